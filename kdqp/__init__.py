@@ -1,0 +1,41 @@
+"""kdqp: redundancy resolution of cooperating robots by Kirchhoff–Davies networks and QPs.
+
+Conventions (owned by :mod:`kdqp.se3`): SI units, twists ``[ω; v_O]``, quaternions
+``[x, y, z, w]``.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, Any
+
+from kdqp.api import plan
+from kdqp.errors import (
+    InfeasibleError,
+    JointLimitError,
+    KdqpError,
+    RequestError,
+    SolverError,
+    UnreachableError,
+)
+from kdqp.robot import Joint, JointType, Robot
+from kdqp.schemas import PlanRequest, PlanResult, parse_request
+
+__version__ = "0.1.0"
+
+if TYPE_CHECKING:
+    from kdqp.client import AsyncClient, Client
+
+__all__ = [
+    "AsyncClient", "Client", "InfeasibleError", "Joint", "JointLimitError", "JointType",
+    "KdqpError", "PlanRequest", "PlanResult", "RequestError", "Robot", "SolverError",
+    "UnreachableError", "__version__", "parse_request", "plan",
+]
+
+
+def __getattr__(name: str) -> Any:
+    """Load the HTTP client lazily (it needs httpx)."""
+    if name in ("Client", "AsyncClient"):
+        from kdqp import client
+
+        return getattr(client, name)
+    raise AttributeError(f"module 'kdqp' has no attribute {name!r}")

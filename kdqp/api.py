@@ -1,0 +1,174 @@
+"""``kdqp.plan``: a planning request in, a plan result out."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from kdqp.errors import JointLimitError, RequestError, UnreachableError
+from kdqp.ik import solve_ik
+from kdqp.planner import PlanOutput, Planner, ProgressCallback, sample_times
+from kdqp.qp.solve import available_backends
+from kdqp.schemas import Diagnostics, PlanRequest, PlanResult, RobotTrajectory, parse_request
+from kdqp.se3 import Array, inverse, pose_distance
+from kdqp.system import System, build_system
+
+#: Largest number of samples a request may ask for (memory guard of the library).
+MAX_SAMPLES = 2_000_000
+#: How far a given ``q0`` may leave the task start before it is rejected [m] / [rad].
+START_TOLERANCE = 1e-6
+
+
+def plan(request: PlanRequest | dict[str, Any], *,
+         progress: ProgressCallback | None = None) -> PlanResult:
+    """Plan joint trajectories for a request.
+
+    Args:
+        request: A :class:`~kdqp.schemas.PlanRequest` or its JSON-compatible dict.
+        progress: Optional callback ``(done_samples, total_samples)``.
+
+    Returns:
+        The :class:`~kdqp.schemas.PlanResult`: ``status`` ``"ok"``, or ``"infeasible"`` /
+        ``"solver_failed"`` with ``failed_step`` and the partial trajectory.
+
+    Raises:
+        RequestError: invalid input, naming the field (``JointLimitError`` for a ``q0``
+            outside the limits).
+        UnreachableError: no start configuration reaches the task at its first sample.
+    """
+    req = parse_request(request)
+    if req.solver.method == "qp" and req.solver.backend not in available_backends():
+        raise RequestError("solver.backend", f"unknown QP backend {req.solver.backend!r}; "
+                           f"installed: {available_backends()}")
+    system = build_system(req)
+    count = sample_times(system.start, system.end, req.dt).size
+    if count > MAX_SAMPLES:
+        raise RequestError("dt", f"{count} samples exceed the limit of {MAX_SAMPLES}")
+    constraints, objectives = _collision_terms(req, system)
+    weights = [np.ones(r.dof) if spec.weights is None else np.asarray(spec.weights)
+               for r, spec in zip(system.robots, req.robots, strict=True)]
+    planner = Planner(system, req.solver, req.dt, weights, constraints, objectives)
+    q0 = start_configuration(req, system)
+    out = planner.run(q0, progress)
+    return to_result(system, out, planner, constraints)
+
+
+def start_configuration(req: PlanRequest, system: System) -> Array:
+    """Joint values of every robot at the first sample (concatenated).
+
+    A given ``q0`` must lie within the limits and close its circuit within
+    :data:`START_TOLERANCE`; it is then refined to full precision. A missing ``q0`` is
+    solved by inverse kinematics within the limits.
+    """
+    desired = system.desired_tools(system.start, system.initial_free())
+    out = []
+    for i, (robot, spec) in enumerate(zip(system.robots, req.robots, strict=True)):
+        field = f"robots[{i}].q0"
+        if spec.q0 is not None:
+            q = np.asarray(spec.q0, dtype=float)
+            if q.size != robot.dof:
+                raise RequestError(field, f"has {q.size} values for {robot.dof} joints")
+            for j in range(robot.dof):
+                if q[j] < robot.lower[j]:
+                    raise JointLimitError(f"{field}[{j}]", j, float(q[j]), float(robot.lower[j]))
+                if q[j] > robot.upper[j]:
+                    raise JointLimitError(f"{field}[{j}]", j, float(q[j]), float(robot.upper[j]))
+            dist, ang = pose_distance(desired[i], robot.tool_in_world(q))
+            if system.planar:
+                ang = abs(float(np.arctan2(*(desired[i][:3, :3].T @ robot.tool_in_world(q)[:3, :3])[[1, 0], 0])))
+            if dist > START_TOLERANCE or ang > START_TOLERANCE:
+                raise RequestError(field, f"puts the tool {dist:.3g} m and {ang:.3g} rad from "
+                                   "the task start; give a closing q0 or null to solve it")
+            q = solve_ik(robot, desired[i], rows=system.rows, seed=q, attempts=1, field=field)
+        else:
+            try:
+                q = solve_ik(robot, desired[i], rows=system.rows, field=field)
+            except UnreachableError:
+                raise
+        out.append(q)
+    return np.concatenate(out)
+
+
+def _collision_terms(req: PlanRequest, system: System) -> tuple[list[Any], list[Any]]:
+    """Collision constraint and cost terms of the request (none without geometry)."""
+    has_geometry = any(r.links for r in req.robots) or bool(req.obstacles)
+    if not has_geometry or not req.collision.enabled:
+        return [], []
+    from kdqp.collision import collision_terms
+
+    return collision_terms(req, system)
+
+
+def _errors(system: System, out: PlanOutput) -> tuple[float, float, float, float]:
+    """Max task error [m], [rad] and closure error [m], [rad] over the samples."""
+    if out.times.size == 0:
+        return 0.0, 0.0, 0.0, 0.0
+    act, des = out.tools, out.desired
+    pos = np.linalg.norm(act[..., :3, 3] - des[..., :3, 3], axis=-1)
+    rel = np.einsum("krji,krjl->kril", des[..., :3, :3], act[..., :3, :3])
+    ang = _angles(rel)
+    if system.planar:  # out-of-plane components are not constrained
+        pos = np.linalg.norm(act[..., :2, 3] - des[..., :2, 3], axis=-1)
+        ang = np.abs(np.arctan2(rel[..., 1, 0], rel[..., 0, 0]))
+    task_m, task_rad = float(pos.max()), float(ang.max())
+    if system.kind != "carry" or len(system.robots) < 2:
+        return task_m, task_rad, task_m, task_rad
+    # Closure: object poses implied by each grasp, relative to the first grasp's.
+    grasp_inv = np.stack([inverse(g) for g in system.grasp_in_object])
+    obj = act @ grasp_inv[None]
+    first = system.circuits[0].robot
+    rel_obj = inverse(obj[:, first])[:, None] @ obj
+    rel_des = inverse(des[:, first] @ grasp_inv[first])[:, None] @ (des @ grasp_inv[None])
+    err = inverse(rel_des) @ rel_obj
+    c_pos = np.linalg.norm(err[..., :3, 3], axis=-1)
+    c_ang = _angles(err[..., :3, :3])
+    if system.planar:
+        c_pos = np.linalg.norm(err[..., :2, 3], axis=-1)
+        c_ang = np.abs(np.arctan2(err[..., 1, 0], err[..., 0, 0]))
+    return task_m, task_rad, float(c_pos.max()), float(c_ang.max())
+
+
+def _angles(rot: Array) -> Array:
+    vee = 0.5 * np.stack([rot[..., 2, 1] - rot[..., 1, 2], rot[..., 0, 2] - rot[..., 2, 0],
+                          rot[..., 1, 0] - rot[..., 0, 1]], axis=-1)
+    trace = rot[..., 0, 0] + rot[..., 1, 1] + rot[..., 2, 2]
+    return np.arctan2(np.linalg.norm(vee, axis=-1), 0.5 * (trace - 1.0))
+
+
+def to_result(system: System, out: PlanOutput, planner: Planner,
+              constraints: list[Any]) -> PlanResult:
+    """Assemble the result document of a planner run."""
+    lower = np.concatenate([r.lower for r in system.robots])
+    upper = np.concatenate([r.upper for r in system.robots])
+    vmax = np.concatenate([r.max_velocity for r in system.robots])
+    with np.errstate(invalid="ignore"):
+        limit = float(np.max(np.maximum(np.maximum(lower - out.q, out.q - upper), 0.0),
+                             initial=0.0))
+        speed = float(np.max(np.maximum(np.abs(out.qd) - vmax, 0.0), initial=0.0))
+    task_m, task_rad, clo_m, clo_rad = _errors(system, out)
+    accel = 0.0
+    if out.times.size > 2:
+        dv = np.diff(out.qd[:-1], axis=0) / np.diff(out.times[:-1])[:, None]
+        accel = float(np.max(np.linalg.norm(dv, axis=1), initial=0.0))
+    diag = Diagnostics(
+        max_task_error_m=task_m, max_task_error_rad=task_rad,
+        max_closure_error_m=clo_m, max_closure_error_rad=clo_rad,
+        max_joint_limit_violation=limit, max_speed_violation=speed,
+        max_equality_residual=out.max_residual, max_condition_number=out.max_condition,
+        max_task_slack=out.max_slack, max_joint_acceleration=accel,
+        steps=len(out.step_status), solve_time_s=out.solve_time,
+        plan_time_s=float(out.extra.get("plan_time", 0.0)),  # type: ignore[arg-type]
+        step_status=out.step_status, step_solve_time_s=out.step_time)
+    for con in constraints:
+        summary = getattr(con, "summary", None)
+        if summary is not None:
+            diag = diag.model_copy(update=summary())
+    robots = []
+    for robot, sl in zip(system.robots, planner.slices, strict=True):
+        robots.append(RobotTrajectory(name=robot.name, q=out.q[:, sl].tolist(),
+                                      qd=out.qd[:, sl].tolist()))
+    message = out.message or ("relaxed at some steps" if "relaxed" in out.step_status else "")
+    return PlanResult(status=out.status, message=message,  # type: ignore[arg-type]
+                      t=out.times.tolist(), robots=robots, failed_step=out.failed_step,
+                      diagnostics=diag)

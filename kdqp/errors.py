@@ -1,0 +1,100 @@
+"""The kdqp exception hierarchy.
+
+Every error kdqp raises on purpose derives from :class:`KdqpError`. Subclasses carry
+the data a caller needs to react (the offending field, joint, value and bound; the
+step index; the solver status), so that the HTTP service can map them to structured
+responses without parsing messages.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+
+class KdqpError(Exception):
+    """Root of every kdqp error.
+
+    Attributes:
+        field: Dotted path of the request field at fault (``robots[0].joints[2].axis``),
+            or ``None`` when no single field is to blame.
+    """
+
+    field: str | None = None
+
+    def __init__(self, message: str, *, field: str | None = None) -> None:
+        super().__init__(message)
+        self.message = message
+        if field is not None:
+            self.field = field
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-compatible description: ``{"type", "message", "field"}``."""
+        return {"type": type(self).__name__, "message": self.message, "field": self.field}
+
+
+class RequestError(KdqpError, ValueError):
+    """The input is invalid; ``field`` names where and the message says why."""
+
+    def __init__(self, field: str, reason: str) -> None:
+        super().__init__(f"{field}: {reason}", field=field)
+        self.reason = reason
+
+
+class JointLimitError(RequestError):
+    """A joint value lies outside its limits (e.g. a given ``q0``).
+
+    Attributes:
+        joint: Index of the joint within its robot.
+        value: The offending value [rad] or [m].
+        bound: The bound it breaks [rad] or [m].
+    """
+
+    def __init__(self, field: str, joint: int, value: float, bound: float) -> None:
+        side = "below the lower" if value < bound else "above the upper"
+        super().__init__(field, f"joint {joint} value {value:.6g} is {side} limit {bound:.6g}")
+        self.joint = joint
+        self.value = value
+        self.bound = bound
+
+
+class UnreachableError(KdqpError):
+    """The task cannot be reached (e.g. no start configuration closes every circuit).
+
+    Attributes:
+        residual: Remaining closure error norm (twist units) at the best configuration found.
+    """
+
+    def __init__(self, message: str, *, residual: float, field: str | None = None) -> None:
+        super().__init__(message, field=field)
+        self.residual = residual
+
+
+class SolverError(KdqpError):
+    """A QP backend failed or returned a solution that does not pass kdqp's checks.
+
+    Attributes:
+        backend: qpsolvers name of the backend.
+        status: Short machine-readable reason (``"not_found"``, ``"non_finite"``,
+            ``"equality_residual"``, ``"bound_violation"``).
+        step: Index of the planning step, when known.
+    """
+
+    def __init__(self, message: str, *, backend: str, status: str, step: int | None = None) -> None:
+        super().__init__(message, field="solver.backend" if status == "unknown_backend" else None)
+        self.backend = backend
+        self.status = status
+        self.step = step
+
+
+class InfeasibleError(KdqpError):
+    """A step has no solution: the limits cannot hold together with the task.
+
+    Attributes:
+        step: Index of the planning step that failed.
+        reason: Which constraints are in conflict, when known.
+    """
+
+    def __init__(self, message: str, *, step: int | None = None, reason: str = "") -> None:
+        super().__init__(message)
+        self.step = step
+        self.reason = reason

@@ -1,0 +1,48 @@
+"""Robot models: shipped models by name, and (where available) URDF and DH import.
+
+Every model is a :class:`~kdqp.schemas.RobotSpec`, the same document as a request's
+``robots[i]`` entry (``model_dump()`` gives its JSON).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+from kdqp.errors import RequestError
+from kdqp.models.roboturb import roboturb
+from kdqp.schemas import RobotSpec
+
+#: Shipped models: name → factory ``(name=..., base=...) -> RobotSpec``.
+MODELS: dict[str, Callable[..., RobotSpec]] = {"roboturb": roboturb}
+
+
+def names() -> list[str]:
+    """Names of the shipped models."""
+    return sorted(MODELS)
+
+
+def load(name: str, **kwargs: Any) -> RobotSpec:
+    """A shipped model as a request fragment.
+
+    Args:
+        name: Model name (see :func:`names`).
+        **kwargs: Passed to the model factory (``name``, ``base``).
+
+    Raises:
+        RequestError: unknown model name.
+    """
+    if name not in MODELS:
+        raise RequestError("model", f"unknown robot model {name!r}; shipped: {names()}")
+    kwargs.setdefault("name", name)
+    return MODELS[name](**kwargs)
+
+
+def from_urdf(text_or_path: str, base_link: str, tool_link: str, **kwargs: Any) -> RobotSpec:
+    """Convert the URDF chain from ``base_link`` to ``tool_link`` (see :mod:`kdqp.models.urdf`)."""
+    from kdqp.models.urdf import from_urdf as convert
+
+    return convert(text_or_path, base_link, tool_link, **kwargs)
+
+
+__all__ = ["MODELS", "from_urdf", "load", "names", "roboturb"]

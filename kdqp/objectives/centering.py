@@ -1,0 +1,33 @@
+"""Joint-limit centering: a linear cost pushing joints toward the middle of their range."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from kdqp.objectives.base import Objective
+from kdqp.qp.problem import StepContext
+from kdqp.se3 import Array
+
+
+class JointCentering(Objective):
+    """Gradient-projection term for ``H(q) = ½ Σ ((q_i − m_i)/r_i)²``.
+
+    Adds ``c += k ∇H`` so that, within the null space of the task, the speeds descend
+    ``H``: ``m_i`` is the middle of joint ``i``'s range and ``r_i`` its half-width
+    (joints without finite limits are skipped).
+
+    Args:
+        gain: ``k`` [1/s].
+    """
+
+    def __init__(self, gain: float) -> None:
+        self.gain = gain
+
+    def add_to(self, context: StepContext, p: Array, c: Array) -> None:
+        lower = np.concatenate([r.lower for r in context.robots])
+        upper = np.concatenate([r.upper for r in context.robots])
+        finite = np.isfinite(lower) & np.isfinite(upper) & (upper > lower)
+        mid = np.where(finite, 0.5 * (lower + upper), 0.0)
+        half = np.where(finite, 0.5 * (upper - lower), 1.0)
+        grad = np.where(finite, (context.q - mid) / half**2, 0.0)
+        c[: grad.size] += self.gain * grad

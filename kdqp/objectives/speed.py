@@ -1,0 +1,36 @@
+"""Weighted joint-speed norm, and the penalty on task slack."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+
+from kdqp.objectives.base import Objective
+from kdqp.qp.problem import StepContext
+from kdqp.se3 import Array
+
+
+class SpeedNorm(Objective):
+    """``½ Σ w_i q̇_i²`` over the given variables (the paper's minimum speed norm).
+
+    Args:
+        weights: One positive weight per variable it covers, starting at variable
+            ``offset``; with all weights 1 the unconstrained optimum is eq. 26.
+        offset: Index of the first variable covered.
+    """
+
+    def __init__(self, weights: Sequence[float] | Array, offset: int = 0) -> None:
+        self.weights = np.asarray(weights, dtype=float)
+        self.offset = offset
+
+    def add_to(self, context: StepContext, p: Array, c: Array) -> None:
+        idx = np.arange(self.offset, self.offset + self.weights.size)
+        p[idx, idx] += self.weights
+
+
+class SlackPenalty(SpeedNorm):
+    """``½ ρ ‖σ‖²`` on the task slack variables: how hard the task is held when relaxing."""
+
+    def __init__(self, weight: float, count: int, offset: int) -> None:
+        super().__init__(np.full(count, weight), offset)

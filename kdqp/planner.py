@@ -1,0 +1,421 @@
+"""Trajectory planning: step the system, resolve each step, integrate, correct drift.
+
+At each sample ``t_k`` the planner evaluates the robots' tool poses and current screws,
+forms for every circuit the Kirchhoff–Davies equality (the paper's eq. 14)::
+
+    σ_r J_i q̇_i + Σ_e B_re C_e θ̇_e  =  σ_r · ε_i / h            (λ rows per circuit)
+
+(``J_i``: robot ``i``'s current screws; ``C_e θ̇_e``: the free joints of virtual chain
+``e``; ``h = t_{k+1} − t_k``) and solves it for the secondary speeds, by the paper's
+pseudo-inverse (eq. 26) or by the QP of :mod:`kdqp.qp`. The right-hand side is the
+prescribed virtual-joint motion (``−N_p q̇_p``) **plus closed-loop feedback**: ``ε_i`` is
+the world twist carrying robot ``i``'s tool from where it is to where the task wants it at
+``t_{k+1}``. With ``feedback_gain = 1`` the closure error left at a sample is only what a
+linear step cannot represent; the second-order (Lie bracket) part of the step's
+displacement, ``½ Σ_{a<b} [$_a Δ_a, $_b Δ_b]``, is predicted from the previous step and
+removed too, and ``corrector_iterations`` Newton corrections take the error to 1e-9 and
+below. ``feedback_gain = 0`` is the open-loop integration of the paper's eq. 29.
+
+Joint values integrate exactly as ``q_{k+1} = q_k + h q̇_k``: ``q̇_k`` is held over the
+step, and the last sample's speed follows the trajectory's exact derivative.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from kdqp.constraints import Constraint, PositionLimit, VelocityLimit
+from kdqp.errors import InfeasibleError, KdqpError, SolverError
+from kdqp.network import pinv_speeds
+from kdqp.objectives import JointCentering, Manipulability, Objective, SlackPenalty, SpeedNorm
+from kdqp.qp.problem import StepContext, build_qp
+from kdqp.qp.solve import solve
+from kdqp.schemas import SolverSettings
+from kdqp.se3 import Array, exp6, inverse, log6
+from kdqp.system import System, tool_node
+
+ProgressCallback = Callable[[int, int], None]
+
+
+def sample_times(start: float, end: float, dt: float) -> Array:
+    """Sample times from ``start`` to ``end`` every ``dt``, ending exactly at ``end``."""
+    count = int(math.floor((end - start) / dt + 1e-9)) + 1
+    times = start + dt * np.arange(count)
+    if end - times[-1] > 1e-9 * dt:
+        times = np.append(times, end)
+    else:
+        times[-1] = end
+    return times
+
+
+def second_order_term(screws: Array, delta: Array) -> Array:
+    """``½ Σ_{a<b} [$_a Δ_a, $_b Δ_b]``: the BCH term of a joint step's displacement (6,).
+
+    ``log(exp($_1Δ_1) ⋯ exp($_nΔ_n)) = Σ $_a Δ_a + ½ Σ_{a<b} [$_a Δ_a, $_b Δ_b] + O(Δ³)``.
+    """
+    a = screws * delta
+    c = np.cumsum(a, axis=1) - a  # Σ_{i<j} A_i for each column j
+    cw, cv, aw, av = c[:3], c[3:], a[:3], a[3:]
+    w = np.cross(cw, aw, axis=0)
+    v = np.cross(cw, av, axis=0) - np.cross(aw, cv, axis=0)
+    return 0.5 * np.concatenate([w.sum(axis=1), v.sum(axis=1)])
+
+
+@dataclass
+class PlanOutput:
+    """Raw planner output, before it becomes a :class:`~kdqp.schemas.PlanResult`."""
+
+    status: str
+    message: str
+    times: Array
+    q: Array  # K×n_joints
+    qd: Array  # K×n_joints
+    failed_step: int | None
+    tools: Array  # K×R×4×4 actual tool poses
+    desired: Array  # K×R×4×4 desired tool poses
+    step_status: list[str] = field(default_factory=list)
+    step_time: list[float] = field(default_factory=list)
+    max_residual: float = 0.0
+    max_condition: float = 0.0
+    max_slack: float = 0.0
+    solve_time: float = 0.0
+    extra: dict[str, object] = field(default_factory=dict)
+
+
+class Planner:
+    """Resolves a :class:`~kdqp.system.System` along its task.
+
+    Args:
+        system: Robots, chains and circuits.
+        settings: Solver settings of the request.
+        dt: Step [s].
+        weights: Per robot, joint weights of the speed norm.
+        constraints: Extra constraint terms (e.g. collision avoidance).
+        objectives: Extra objective terms.
+    """
+
+    def __init__(self, system: System, settings: SolverSettings, dt: float,
+                 weights: Sequence[Array] | None = None,
+                 constraints: Sequence[Constraint] = (),
+                 objectives: Sequence[Objective] = ()) -> None:
+        self.system = system
+        self.settings = settings
+        self.dt = dt
+        robots = system.robots
+        self.slices: list[slice] = []
+        start = 0
+        for r in robots:
+            self.slices.append(slice(start, start + r.dof))
+            start += r.dof
+        self.n_joints = start
+        self.n_vars = start + system.n_free
+        self.rows = system.rows
+        self.lam = system.lam
+        w = np.ones(self.n_vars)
+        if weights is not None:
+            for sl, wi in zip(self.slices, weights, strict=True):
+                w[sl] = wi
+        self.weights = w
+        self.constraints: list[Constraint] = [
+            VelocityLimit(), PositionLimit(settings.position_limit_gain), *constraints]
+        objs: list[Objective] = [SpeedNorm(w)]
+        if settings.joint_centering_weight > 0.0:
+            objs.append(JointCentering(settings.joint_centering_weight))
+        if settings.manipulability_weight > 0.0:
+            objs.append(Manipulability(settings.manipulability_weight))
+        self.objectives = objs + list(objectives)
+        self.times = sample_times(system.start, system.end, dt)
+        # Task poses of every chain at every sample, evaluated once (vectorised).
+        self._task = [c.trajectory.poses(self.times) if c.trajectory is not None else None
+                      for c in system.chains]
+        self._has_free = system.n_free > 0
+        if not self._has_free:
+            self._desired_all = self._desired_batch()
+        # Which chain contributes free columns to which circuit.
+        self._free_cols: list[list[tuple[int, float]]] = [
+            [(ci, s) for ci, s in circ.chains if system.chains[ci].chain.n_free]
+            for circ in system.circuits]
+
+    # -- desired poses -----------------------------------------------------------------
+    def _desired_batch(self) -> Array:
+        """Desired tool poses at every sample (no free joints): K×R×4×4."""
+        ends = [t if t is not None else c.constant
+                for t, c in zip(self._task, self.system.chains, strict=True)]
+        poses = self.system.node_poses(ends)  # broadcasts over the sample axis
+        k = self.times.size
+        return np.stack([np.broadcast_to(poses[tool_node(r.name)], (k, 4, 4))
+                         for r in self.system.robots], axis=1)
+
+    def _ends(self, k: int, free: Array) -> list[Array]:
+        out = []
+        for c, task in zip(self.system.chains, self._task, strict=True):
+            pose = task[k] if task is not None else c.constant
+            assert pose is not None
+            f = free[c.free_offset: c.free_offset + c.chain.n_free]
+            out.append(c.chain.end_pose(pose, f))
+        return out
+
+    def desired_tools(self, k: int, free: Array) -> tuple[list[Array], dict[str, Array],
+                                                          list[Array]]:
+        """Desired tool poses at sample ``k``, the body poses and the chain ends."""
+        if not self._has_free:
+            return list(self._desired_all[k]), {}, []
+        ends = self._ends(k, free)
+        poses = self.system.node_poses(ends)
+        return [poses[tool_node(r.name)] for r in self.system.robots], poses, ends
+
+    # -- one step ----------------------------------------------------------------------
+    def equality(self, screws: Sequence[Array], tools: Sequence[Array],
+                 targets: Sequence[Array], h: float, free: Array, poses: dict[str, Array],
+                 ends: list[Array], predicted: Array | None) -> tuple[Array, Array]:
+        """The step's Kirchhoff–Davies equality ``A x = b`` over the secondary speeds.
+
+        Args:
+            screws: Per robot, current screws (6×n_i).
+            tools: Per robot, current tool pose.
+            targets: Per robot, the desired tool pose at the end of the step.
+            h: Step [s].
+            free: Free joint values.
+            poses: Body poses at the start of the step (for free chain columns).
+            ends: Chain end poses at the start of the step.
+            predicted: Joint speeds predicting the step's second-order term, or None.
+
+        Returns:
+            ``(A, b)``: (λc × n_vars) and (λc,).
+        """
+        lam, rows = self.lam, self.rows
+        circuits = self.system.circuits
+        a = np.zeros((lam * len(circuits), self.n_vars))
+        b = np.empty(lam * len(circuits))
+        for r, circ in enumerate(circuits):
+            i = circ.robot
+            rr = slice(r * lam, (r + 1) * lam)
+            sl = self.slices[i]
+            a[rr, sl] = circ.sign * screws[i][rows]
+            eps = log6(targets[i] @ inverse(tools[i]))
+            if predicted is not None:
+                eps -= second_order_term(screws[i], predicted[sl] * h)
+            b[rr] = (circ.sign / h) * eps[rows]
+            for ci, s in self._free_cols[r]:
+                c = self.system.chains[ci]
+                f = free[c.free_offset: c.free_offset + c.chain.n_free]
+                cols = c.chain.columns_in_world(self.system.tail_pose(ci, poses), ends[ci], f)
+                start = self.n_joints + c.free_offset
+                a[rr, start: start + c.chain.n_free] = s * cols[rows][:, c.chain.free_mask]
+        return a, b
+
+    def _slack_columns(self) -> Array:
+        """Slack columns: a twist deviation of every task chain, per circuit row."""
+        lam = self.lam
+        task_chains = [i for i, c in enumerate(self.system.chains) if c.is_task]
+        cols = np.zeros((lam * len(self.system.circuits), lam * len(task_chains)))
+        for r, circ in enumerate(self.system.circuits):
+            for ci, s in circ.chains:
+                if ci in task_chains:
+                    j = task_chains.index(ci)
+                    cols[r * lam:(r + 1) * lam, j * lam:(j + 1) * lam] = s * np.eye(lam)
+        return cols
+
+    def resolve(self, context: StepContext, a: Array, b: Array, step: int,
+                reference: Array | None = None) -> tuple[Array, str, float, float]:
+        """Solve one step: ``(x, status, equality residual, condition number)``.
+
+        Raises:
+            InfeasibleError, SolverError: from the QP (only for method ``qp``).
+        """
+        s = self.settings
+        if s.method == "pinv":
+            x, cond = pinv_speeds(a, b, s.damping)
+            return x, "ok", float(np.max(np.abs(a @ x - b))), cond
+        objectives = self.objectives if reference is None else [
+            SpeedNorm(self.weights), _Reference(self.weights, reference)]
+        qp = build_qp(context, objectives, self.constraints, a, b)
+        try:
+            sol = solve(qp, s.backend, tolerance=s.equality_tolerance, step=step)
+            return sol.x, "ok", sol.equality_residual, 0.0
+        except InfeasibleError:
+            if not s.relax:
+                raise
+        slack = self._slack_columns()
+        m = slack.shape[1]
+        n = self.n_vars
+        wide = StepContext(context.robots, context.q, context.screws, context.tools,
+                           context.dt, n + m, context.robot_slices, step, context.bodies)
+        qp = build_qp(wide, [*objectives, SlackPenalty(s.slack_weight, m, n)],
+                      self.constraints, np.hstack([a, slack]), b)
+        sol = solve(qp, s.backend, tolerance=s.equality_tolerance, step=step)
+        self._last_slack = float(np.linalg.norm(sol.x[n:]))
+        return sol.x[:n], "relaxed", sol.equality_residual, 0.0
+
+    # -- the plan ----------------------------------------------------------------------
+    def run(self, q0: Array, progress: ProgressCallback | None = None) -> PlanOutput:
+        """Plan from ``q0`` (n_joints,) along the whole task.
+
+        Returns:
+            The raw output; on an infeasible or failed step, the partial trajectory up to
+            and including that step's sample (held at rest).
+        """
+        sysm, s = self.system, self.settings
+        times = self.times
+        k_total = times.size
+        n_r = len(sysm.robots)
+        q_hist = np.zeros((k_total, self.n_joints))
+        qd_hist = np.zeros((k_total, self.n_joints))
+        tools_hist = np.zeros((k_total, n_r, 4, 4))
+        desired_hist = np.zeros((k_total, n_r, 4, 4))
+        status_hist: list[str] = []
+        time_hist: list[float] = []
+        q = np.array(q0, dtype=float)
+        free = sysm.initial_free()
+        predicted: Array | None = None
+        max_res = max_cond = max_slack = 0.0
+        alpha = s.feedback_gain
+        failed: int | None = None
+        status, message = "ok", ""
+        start_clock = time.perf_counter()
+        desired, poses, ends = self.desired_tools(0, free)
+        k = 0
+        for k in range(k_total):
+            kin = [r.kinematics_with_bodies(q[sl]) for r, sl in zip(sysm.robots, self.slices,
+                                                                   strict=True)]
+            tools = [x[0] for x in kin]
+            screws = [x[1] for x in kin]
+            q_hist[k] = q
+            tools_hist[k] = tools
+            desired_hist[k] = desired
+            if k == k_total - 1:
+                break
+            h = times[k + 1] - times[k]
+            nxt, nposes, nends = self.desired_tools(k + 1, free)
+            if alpha == 1.0:
+                targets = nxt
+            else:  # exp(target) = D_{k+1} D_k⁻¹ exp(α ε_k)
+                targets = [n_ @ inverse(d) @ _exp_partial(d @ inverse(t), alpha) @ t
+                           for n_, d, t in zip(nxt, desired, tools, strict=True)]
+            a, b = self.equality(screws, tools, targets, h, free, poses, ends,
+                                 predicted if s.second_order else None)
+            context = StepContext(sysm.robots, q, screws, tools, h, self.n_vars, self.slices,
+                                  k, [x[2] for x in kin])
+            tic = time.perf_counter()
+            self._last_slack = 0.0
+            try:
+                x, st, res, cond = self.resolve(context, a, b, k)
+            except InfeasibleError as exc:
+                failed, status, message = k, "infeasible", str(exc)
+                status_hist.append("infeasible")
+                time_hist.append(time.perf_counter() - tic)
+                break
+            except SolverError as exc:
+                failed, status, message = k, "solver_failed", str(exc)
+                status_hist.append("solver_failed")
+                time_hist.append(time.perf_counter() - tic)
+                break
+            q_next = q + h * x[: self.n_joints]
+            free_next = free + h * x[self.n_joints:]
+            for _ in range(s.corrector_iterations):
+                x, q_next, free_next = self._correct(context, x, q, free, h, k, nxt if not
+                                                     self._has_free else None)
+            time_hist.append(time.perf_counter() - tic)
+            status_hist.append(st)
+            max_res, max_cond = max(max_res, res), max(max_cond, cond)
+            max_slack = max(max_slack, self._last_slack * h)
+            qd_hist[k] = x[: self.n_joints]
+            predicted = x
+            q, free = q_next, free_next
+            if self._has_free:
+                desired, poses, ends = self.desired_tools(k + 1, free)
+            else:
+                desired = nxt
+            if progress is not None and (k % 25 == 0):
+                progress(k + 1, k_total)
+        if failed is None:
+            qd_hist[-1] = self._final_speeds(q, screws, tools, desired, free, poses, ends)
+            count = k_total
+        else:
+            count = failed + 1
+        if progress is not None:
+            progress(count, k_total)
+        out = PlanOutput(status, message, times[:count], q_hist[:count], qd_hist[:count],
+                         failed, tools_hist[:count], desired_hist[:count], status_hist,
+                         time_hist, max_res, max_cond, max_slack, float(sum(time_hist)))
+        out.extra["plan_time"] = time.perf_counter() - start_clock
+        return out
+
+    def _correct(self, context: StepContext, x: Array, q: Array, free: Array, h: float,
+                 k: int, targets: list[Array] | None) -> tuple[Array, Array, Array]:
+        """One Newton correction of step ``k``: re-solve its speeds at the new linearisation."""
+        sysm = self.system
+        q_next = q + h * x[: self.n_joints]
+        free_next = free + h * x[self.n_joints:]
+        if targets is None:
+            targets, poses, ends = self.desired_tools(k + 1, free_next)
+        else:
+            poses, ends = {}, []
+        kin = [r.kinematics(q_next[sl]) for r, sl in zip(sysm.robots, self.slices, strict=True)]
+        tools = [t for t, _ in kin]
+        screws = [sc for _, sc in kin]
+        a, b = self.equality(screws, tools, targets, h, free_next, poses, ends, None)
+        # A (x' − x) h = ε  →  A x' = A x + ε/h
+        b = a @ x + b
+        try:
+            x_new, _, _, _ = self.resolve(context, a, b, k, reference=x)
+        except KdqpError:
+            return x, q_next, free_next
+        return x_new, q + h * x_new[: self.n_joints], free + h * x_new[self.n_joints:]
+
+    def _final_speeds(self, q: Array, screws: list[Array], tools: list[Array],
+                      desired: list[Array], free: Array, poses: dict[str, Array],
+                      ends: list[Array]) -> Array:
+        """Speeds at the last sample, from the trajectory's exact derivative."""
+        sysm = self.system
+        t_end = self.times[-1]
+        h = self.times[-1] - self.times[-2]
+        if self._has_free:
+            delta = 1e-6
+            back = [c.chain.end_pose(c.task_pose(t_end - delta),
+                                     free[c.free_offset: c.free_offset + c.chain.n_free])
+                    for c in sysm.chains]
+            before = sysm.node_poses(back)
+            twists = [log6(d @ inverse(before[tool_node(r.name)])) / delta
+                      for d, r in zip(desired, sysm.robots, strict=True)]
+        else:
+            twists = []
+            for i, _ in enumerate(sysm.robots):
+                circ = next(c for c in sysm.circuits if c.robot == i)
+                tw = np.zeros(6)
+                for ci, _s in circ.chains:
+                    ch = sysm.chains[ci]
+                    if ch.trajectory is not None:
+                        tw = ch.trajectory.twists(t_end)[0]
+                twists.append(tw)
+        targets = [exp6(tw * h) @ d for tw, d in zip(twists, desired, strict=True)]
+        a, b = self.equality(screws, tools, targets, h, free, poses, ends, None)
+        context = StepContext(sysm.robots, q, screws, tools, h, self.n_vars, self.slices,
+                              self.times.size - 1, [])
+        try:
+            x, _, _, _ = self.resolve(context, a, b, self.times.size - 1)
+        except KdqpError:
+            return np.zeros(self.n_joints)
+        return x[: self.n_joints]
+
+
+def _exp_partial(pose: Array, alpha: float) -> Array:
+    """``exp(α log(pose))``: a share of a rigid displacement."""
+    return exp6(alpha * log6(pose))
+
+
+class _Reference(Objective):
+    """Linear part ``−W x_ref`` so that the speed norm becomes ``½‖x − x_ref‖²_W``."""
+
+    def __init__(self, weights: Array, reference: Array) -> None:
+        self.weights = weights
+        self.reference = reference
+
+    def add_to(self, context: StepContext, p: Array, c: Array) -> None:
+        n = self.weights.size
+        c[:n] -= self.weights * self.reference[:n]

@@ -1,0 +1,7 @@
+"""Building (:mod:`kdqp.qp.problem`) and solving (:mod:`kdqp.qp.solve`) the step QP."""
+
+from kdqp.qp.problem import QuadraticProgram, StepContext, build_qp
+from kdqp.qp.solve import QPSolution, available_backends, solve
+
+__all__ = ["QPSolution", "QuadraticProgram", "StepContext", "available_backends", "build_qp",
+           "solve"]

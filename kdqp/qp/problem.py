@@ -1,0 +1,116 @@
+"""The step QP and how it is assembled from objective and constraint terms.
+
+Each step solves, over the secondary speeds ``x`` (robot joint speeds, then free virtual
+joint speeds, then task slacks when relaxing)::
+
+    minimise    ½ xᵀ P x + cᵀ x
+    subject to  A x = b              (Kirchhoff–Davies: N_s q̇_s = −N_p q̇_p + feedback)
+                G x ≤ h              (e.g. collision velocity dampers)
+                lb ≤ x ≤ ub          (speed limits, position limits over the step)
+
+Objective terms (:mod:`kdqp.objectives`) add to ``P`` and ``c``; constraint terms
+(:mod:`kdqp.constraints`) return rows of ``G x ≤ h`` or bounds. :func:`build_qp` only
+stacks them; :func:`kdqp.qp.solve.solve` solves the result.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from kdqp.se3 import Array
+
+if TYPE_CHECKING:
+    from kdqp.constraints.base import Constraint
+    from kdqp.objectives.base import Objective
+    from kdqp.robot import Robot
+
+
+@dataclass
+class StepContext:
+    """What objective and constraint terms may read at one step.
+
+    Attributes:
+        robots: The robots, in variable order.
+        q: Joint values of every robot, concatenated (n_joints,) [rad] or [m].
+        screws: Per robot, current joint screws in the world frame (6×n_i).
+        tools: Per robot, the tool pose in the world (4×4).
+        dt: Step length [s].
+        n_vars: Number of QP variables.
+        robot_slices: Per robot, its slice of ``q`` and of the variables.
+        step: Step index.
+        bodies: Per robot, the body displacements ((n_i+1)×4×4) of
+            :meth:`kdqp.robot.Robot.kinematics_with_bodies` (may be empty).
+    """
+
+    robots: Sequence[Robot]
+    q: Array
+    screws: Sequence[Array]
+    tools: Sequence[Array]
+    dt: float
+    n_vars: int
+    robot_slices: Sequence[slice]
+    step: int = 0
+    bodies: Sequence[Array] = ()
+
+    @property
+    def n_joints(self) -> int:
+        """Number of robot joints (the first variables)."""
+        return int(self.q.size)
+
+
+@dataclass
+class QuadraticProgram:
+    """Dense QP ``min ½xᵀPx + cᵀx  s.t.  Ax = b, Gx ≤ h, lb ≤ x ≤ ub``."""
+
+    P: Array
+    c: Array
+    A: Array
+    b: Array
+    lb: Array
+    ub: Array
+    G: Array | None = None
+    h: Array | None = None
+    labels: list[str] = field(default_factory=list)  # one per row of G
+
+
+def build_qp(context: StepContext, objectives: Sequence[Objective],
+             constraints: Sequence[Constraint], a_eq: Array, b_eq: Array) -> QuadraticProgram:
+    """Stack objective and constraint terms around the equality ``a_eq x = b_eq``.
+
+    Args:
+        context: The step's state.
+        objectives: Terms adding to ``P`` and ``c``.
+        constraints: Terms giving bounds or rows of ``G x ≤ h``.
+        a_eq: Equality matrix (m × n_vars).
+        b_eq: Equality right-hand side (m,).
+
+    Returns:
+        The assembled :class:`QuadraticProgram`.
+    """
+    n = context.n_vars
+    p = np.zeros((n, n))
+    c = np.zeros(n)
+    for term in objectives:
+        term.add_to(context, p, c)
+    lb = np.full(n, -np.inf)
+    ub = np.full(n, np.inf)
+    g_rows: list[Array] = []
+    h_rows: list[Array] = []
+    labels: list[str] = []
+    for con in constraints:
+        bounds = con.bounds(context)
+        if bounds is not None:
+            np.maximum(lb, bounds[0], out=lb)
+            np.minimum(ub, bounds[1], out=ub)
+        ineq = con.inequalities(context)
+        if ineq is not None and ineq[0].shape[0]:
+            g_rows.append(ineq[0])
+            h_rows.append(ineq[1])
+            labels.extend(con.labels(context) or [type(con).__name__] * ineq[0].shape[0])
+    g = np.vstack(g_rows) if g_rows else None
+    h = np.concatenate(h_rows) if h_rows else None
+    return QuadraticProgram(p, c, a_eq, b_eq, lb, ub, g, h, labels)

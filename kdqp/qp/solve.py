@@ -1,0 +1,147 @@
+"""Solving the step QP through qpsolvers, and checking what the backend returns.
+
+Backends are chosen by their qpsolvers name (``daqp`` by default: an exact dual
+active-set solver, the fastest here). Tolerances are set per backend so that the
+equality residual stays far below :data:`DEFAULT_EQUALITY_TOLERANCE`; every solution
+is then checked here (finite, equality residual, bounds, inequalities) because
+backends can report success with NaN or with a loose residual. A backend that finds no
+solution is asked no more: a feasibility check (a phase-one QP with daqp) tells an
+infeasible step (:class:`~kdqp.errors.InfeasibleError`) from a solver failure
+(:class:`~kdqp.errors.SolverError`).
+"""
+
+from __future__ import annotations
+
+import time
+import warnings
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import qpsolvers
+
+from kdqp.errors import InfeasibleError, SolverError
+from kdqp.qp.problem import QuadraticProgram
+from kdqp.se3 import Array
+
+#: Largest accepted ``‖A x − b‖∞`` of a solution [rad/s, m/s].
+DEFAULT_EQUALITY_TOLERANCE = 1e-9
+#: Largest accepted bound or inequality violation of a solution.
+BOUND_TOLERANCE = 1e-9
+
+_SETTINGS: dict[str, dict[str, Any]] = {
+    "daqp": {"primal_tol": 1e-12},
+    "proxqp": {"eps_abs": 1e-12, "eps_rel": 0.0, "max_iter": 100_000},
+    "osqp": {"eps_abs": 1e-12, "eps_rel": 0.0, "polishing": True, "max_iter": 200_000,
+             "verbose": False},
+    "clarabel": {"tol_gap_abs": 1e-12, "tol_gap_rel": 1e-12, "tol_feas": 1e-12},
+    "piqp": {"eps_abs": 1e-12, "eps_rel": 0.0},
+    "highs": {},
+    "quadprog": {},
+}
+
+
+def available_backends() -> list[str]:
+    """qpsolvers backends installed here (names accepted as ``solver.backend``)."""
+    return sorted(qpsolvers.available_solvers)
+
+
+@dataclass
+class QPSolution:
+    """A checked solution.
+
+    Attributes:
+        x: The variables (n,).
+        equality_residual: ``‖A x − b‖∞``.
+        solve_time: Wall time of the backend call [s].
+        backend: Backend name.
+    """
+
+    x: Array
+    equality_residual: float
+    solve_time: float
+    backend: str
+
+
+def call_backend(problem: QuadraticProgram, backend: str) -> tuple[Array | None, float]:
+    """Run a backend once, unchecked: ``(x or None, seconds)``; exceptions are wrapped."""
+    lb = problem.lb
+    ub = problem.ub
+    has_bounds = bool(np.isfinite(lb).any() or np.isfinite(ub).any())
+    qp = qpsolvers.Problem(
+        problem.P, problem.c, problem.G, problem.h, problem.A, problem.b,
+        np.where(np.isfinite(lb), lb, -1e30) if has_bounds else None,
+        np.where(np.isfinite(ub), ub, 1e30) if has_bounds else None,
+    )
+    start = time.perf_counter()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        try:
+            sol = qpsolvers.solve_problem(qp, solver=backend, **_SETTINGS.get(backend, {}))
+        except Exception as exc:  # backend-specific failures are wrapped, never leaked
+            raise SolverError(f"backend {backend!r} raised {type(exc).__name__}: {exc}",
+                              backend=backend, status="exception") from None
+    elapsed = time.perf_counter() - start
+    if not sol.found or sol.x is None:
+        return None, elapsed
+    return np.asarray(sol.x, dtype=float), elapsed
+
+
+def check(problem: QuadraticProgram, x: Array, tolerance: float) -> tuple[str | None, float]:
+    """Check a candidate solution; return ``(failure or None, equality residual)``."""
+    if not np.all(np.isfinite(x)):
+        return "non_finite", float("inf")
+    residual = float(np.max(np.abs(problem.A @ x - problem.b))) if problem.b.size else 0.0
+    if residual > tolerance:
+        return "equality_residual", residual
+    if np.any(x < problem.lb - BOUND_TOLERANCE) or np.any(x > problem.ub + BOUND_TOLERANCE):
+        return "bound_violation", residual
+    if problem.G is not None and problem.h is not None and np.any(
+            problem.G @ x > problem.h + BOUND_TOLERANCE):
+        return "inequality_violation", residual
+    return None, residual
+
+
+def feasible(problem: QuadraticProgram) -> bool:
+    """Whether the constraints of ``problem`` admit any point (phase-one QP, daqp)."""
+    n = problem.c.size
+    trial = QuadraticProgram(np.eye(n), np.zeros(n), problem.A, problem.b, problem.lb,
+                             problem.ub, problem.G, problem.h)
+    x, _ = call_backend(trial, "daqp")
+    return x is not None and check(trial, x, 1e-6)[0] is None
+
+
+def solve(problem: QuadraticProgram, backend: str = "daqp", *,
+          tolerance: float = DEFAULT_EQUALITY_TOLERANCE, step: int | None = None) -> QPSolution:
+    """Solve a step QP and check the result.
+
+    Args:
+        problem: The QP.
+        backend: qpsolvers backend name.
+        tolerance: Largest accepted equality residual.
+        step: Step index, for error reports.
+
+    Returns:
+        The checked solution.
+
+    Raises:
+        InfeasibleError: the constraints admit no point.
+        SolverError: the backend failed, or its answer fails a check.
+    """
+    if backend not in qpsolvers.available_solvers:
+        raise SolverError(f"unknown QP backend {backend!r}; installed: {available_backends()}",
+                          backend=backend, status="unknown_backend", step=step)
+    x, elapsed = call_backend(problem, backend)
+    if x is None:
+        if not feasible(problem):
+            raise InfeasibleError(f"step {step}: the limits cannot hold together with the task",
+                                  step=step, reason="constraints")
+        raise SolverError(f"backend {backend!r} found no solution at step {step}",
+                          backend=backend, status="not_found", step=step)
+    failure, residual = check(problem, x, tolerance)
+    if failure is not None:
+        raise SolverError(f"backend {backend!r} returned a solution failing the "
+                          f"{failure.replace('_', ' ')} check at step {step} "
+                          f"(equality residual {residual:.3g})",
+                          backend=backend, status=failure, step=step)
+    return QPSolution(x, residual, elapsed, backend)

@@ -1,0 +1,192 @@
+"""Serial robots as the seed paper gives them: joint screws at the reference configuration.
+
+A robot is a chain of 1-DOF joints, each with a type (revolute, prismatic, helical), an
+axis ``s`` and a point ``s_o`` expressed in the robot **base frame** at the reference
+configuration ``q = 0`` (the paper's Table 1), a pitch for helical joints, optional
+position limits and a maximum speed. Forward kinematics is the product of successive
+screw displacements (the paper's eq. 17)::
+
+    tool_in_world(q) = base_in_world · A_1(q_1) · … · A_n(q_n) · tool_in_base(0)
+
+and the *current screws* (the columns of ``D`` in the paper) are the joint screws carried
+to the current configuration, expressed in the world frame as ``[ω; v_O]`` twists
+(see :mod:`kdqp.se3`). Their sum weighted by joint speeds is the tool twist (eq. 6).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from enum import Enum
+
+import numpy as np
+from numpy.typing import ArrayLike
+
+from kdqp.se3 import Array, adjoint, prismatic_screw, revolute_screw, skew
+
+
+class JointType(str, Enum):
+    """Kind of a 1-DOF joint."""
+
+    REVOLUTE = "revolute"
+    PRISMATIC = "prismatic"
+    HELICAL = "helical"
+
+
+@dataclass(frozen=True)
+class Joint:
+    """One joint at the reference configuration, in the robot base frame.
+
+    Attributes:
+        type: Revolute, prismatic or helical.
+        axis: Unit direction ``s`` (3,).
+        point: A point ``s_o`` on the axis (3,) [m]; unused for prismatic joints.
+        pitch: Helical pitch ``h`` [m/rad]; zero for revolute joints.
+        lower: Lower position limit [rad] or [m] (``-inf`` if none).
+        upper: Upper position limit [rad] or [m] (``+inf`` if none).
+        max_velocity: Speed limit [rad/s] or [m/s] (``+inf`` if none).
+        name: Optional label.
+    """
+
+    type: JointType
+    axis: tuple[float, float, float]
+    point: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    pitch: float = 0.0
+    lower: float = -np.inf
+    upper: float = np.inf
+    max_velocity: float = np.inf
+    name: str = ""
+
+    @property
+    def screw(self) -> Array:
+        """Unit screw ``[s; s_o × s + h s]`` or ``[0; s]`` in the base frame (6,)."""
+        if self.type is JointType.PRISMATIC:
+            return prismatic_screw(self.axis)
+        pitch = self.pitch if self.type is JointType.HELICAL else 0.0
+        return revolute_screw(self.axis, self.point, pitch)
+
+
+@dataclass
+class Robot:
+    """A serial robot and its fast kinematics.
+
+    Attributes:
+        name: Unique name within a system.
+        joints: The joints, base to tool.
+        tool_in_base: Tool frame at ``q = 0`` in the base frame (4×4).
+        base_in_world: Base frame in the world (4×4).
+    """
+
+    name: str
+    joints: Sequence[Joint]
+    tool_in_base: Array = field(default_factory=lambda: np.eye(4))
+    base_in_world: Array = field(default_factory=lambda: np.eye(4))
+
+    def __post_init__(self) -> None:
+        self.joints = tuple(self.joints)
+        n = len(self.joints)
+        ad_base = adjoint(self.base_in_world)
+        #: Unit screws at q = 0 in the world frame, 6×n.
+        self.screws_at_zero = np.column_stack([ad_base @ j.screw for j in self.joints])
+        self.tool_at_zero_in_world = self.base_in_world @ self.tool_in_base
+        revolute = np.array([j.type is not JointType.PRISMATIC for j in self.joints])
+        w = self.screws_at_zero[:3] * revolute  # rotation axes (zero for prismatic), 3×n
+        v = self.screws_at_zero[3:]
+        self._w = w.T.copy()  # n×3
+        self._k = np.stack([skew(a) for a in self._w]) if n else np.zeros((0, 3, 3))
+        self._k2 = self._k @ self._k
+        # For a revolute/helical screw [s; r×s + h s]: r⊥ = s × v, h = s·v.
+        self._r = np.cross(self._w, v.T)  # point on axis, n×3 (zero for prismatic)
+        pitch = np.einsum("ij,ij->i", self._w, v.T)
+        self._lin = np.where(revolute[:, None], pitch[:, None] * self._w, v.T)  # n×3
+        self.lower = np.array([j.lower for j in self.joints], dtype=float)
+        self.upper = np.array([j.upper for j in self.joints], dtype=float)
+        self.max_velocity = np.array([j.max_velocity for j in self.joints], dtype=float)
+
+    @property
+    def dof(self) -> int:
+        """Number of joints."""
+        return len(self.joints)
+
+    def joint_displacements(self, q: ArrayLike) -> Array:
+        """Screw displacements ``A_i(q_i)`` of every joint in the world frame, n×4×4."""
+        q = np.asarray(q, dtype=float)
+        s = np.sin(q)[:, None, None]
+        c1 = (1.0 - np.cos(q))[:, None, None]
+        n = self.dof
+        out = np.zeros((n, 4, 4))
+        rot = np.eye(3) + s * self._k + c1 * self._k2
+        out[:, :3, :3] = rot
+        out[:, :3, 3] = self._r - np.einsum("nij,nj->ni", rot, self._r) + q[:, None] * self._lin
+        out[:, 3, 3] = 1.0
+        return out
+
+    def kinematics(self, q: ArrayLike) -> tuple[Array, Array]:
+        """Tool pose and current joint screws at ``q``.
+
+        Args:
+            q: Joint values (n,) [rad] or [m].
+
+        Returns:
+            ``(tool_in_world, screws_in_world)``: the 4×4 tool pose and the 6×n matrix
+            whose column ``j`` is the current unit screw ``[ω; v_O]`` of joint ``j`` in
+            the world frame (the spatial Jacobian: ``twist = screws_in_world @ qd``).
+        """
+        tool, screws, _ = self.kinematics_with_bodies(q)
+        return tool, screws
+
+    def kinematics_with_bodies(self, q: ArrayLike) -> tuple[Array, Array, Array]:
+        """Like :meth:`kinematics`, plus the displacement of every body.
+
+        Returns:
+            ``(tool_in_world, screws_in_world, body_displacements)`` where
+            ``body_displacements[k]`` (k = 0..n, (n+1)×4×4) is the world-frame
+            displacement ``A_1 ⋯ A_k`` of the body after joint ``k − 1`` from its
+            reference placement (index 0: the base, identity). A frame fixed to that
+            body at ``frame_at_zero_in_world`` is at ``body_displacements[k] @
+            frame_at_zero_in_world``.
+        """
+        disp = self.joint_displacements(q)
+        n = self.dof
+        prefix = np.empty((n + 1, 4, 4))
+        prefix[0] = np.eye(4)
+        for j in range(n):
+            np.matmul(prefix[j], disp[j], out=prefix[j + 1])
+        rot = prefix[:n, :3, :3]
+        pos = prefix[:n, :3, 3]
+        s0 = self.screws_at_zero
+        w = np.einsum("nij,jn->ni", rot, s0[:3])
+        v = np.einsum("nij,jn->ni", rot, s0[3:]) + np.cross(pos, w)
+        screws = np.empty((6, n))
+        screws[:3] = w.T
+        screws[3:] = v.T
+        return prefix[n] @ self.tool_at_zero_in_world, screws, prefix
+
+    def tool_in_world(self, q: ArrayLike) -> Array:
+        """Tool pose at ``q`` (4×4, world frame)."""
+        return self.kinematics(q)[0]
+
+    def screws_in_world(self, q: ArrayLike) -> Array:
+        """Current unit joint screws at ``q``, 6×n, ``[ω; v_O]`` in the world frame."""
+        return self.kinematics(q)[1]
+
+    def twist_in_world(self, q: ArrayLike, qd: ArrayLike) -> Array:
+        """Tool twist ``Σ $_j q̇_j`` (eq. 6) at ``q`` for joint speeds ``qd`` (6,)."""
+        return self.kinematics(q)[1] @ np.asarray(qd, dtype=float)
+
+    def screw_derivatives(self, screws_in_world: Array) -> Array:
+        """Derivatives of the current screws: ``out[i, :, j] = ∂$_j/∂q_i`` (n×6×n).
+
+        ``∂$_j/∂q_i = [$_i, $_j]`` (Lie bracket) for ``i < j``, zero otherwise.
+        """
+        s = screws_in_world
+        n = s.shape[1]
+        wi = s[:3].T[:, None, :]  # n×1×3
+        vi = s[3:].T[:, None, :]
+        wj = s[:3].T[None, :, :]  # 1×n×3
+        vj = s[3:].T[None, :, :]
+        w = np.cross(wi, wj)
+        v = np.cross(wi, vj) - np.cross(wj, vi)
+        out = np.concatenate([w, v], axis=2).transpose(0, 2, 1)  # n(i)×6×n(j)
+        mask = np.triu(np.ones((n, n), dtype=bool), k=1)
+        return out * mask[:, None, :]

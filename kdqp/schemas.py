@@ -1,0 +1,420 @@
+"""The planning contract: request and result documents shared by library, server and client.
+
+Every quantity is SI ([m], [rad], [s]); poses are ``{"position": [x, y, z],
+"quat_xyzw": [x, y, z, w]}`` (scalar last) and, unless a field says otherwise, are
+expressed in the world frame. Non-finite numbers are rejected everywhere.
+
+:func:`parse_request` turns a JSON-compatible dict into a :class:`PlanRequest` and raises
+:class:`kdqp.errors.RequestError` naming the first offending field.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Annotated, Any, Literal
+
+import numpy as np
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    ValidationError,
+    field_validator,
+    model_validator,
+)
+
+from kdqp.errors import RequestError
+from kdqp.se3 import Array, pose_from
+
+#: Accepted deviation of a quaternion's norm from 1 before it is rejected (it is
+#: normalised within this tolerance).
+QUAT_NORM_TOLERANCE = 1e-3
+
+Vec3 = Annotated[list[float], Field(min_length=3, max_length=3)]
+
+
+class _Model(BaseModel):
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False, frozen=False)
+
+
+class Pose(_Model):
+    """A rigid pose: position [m] and unit quaternion ``[x, y, z, w]``."""
+
+    position: Vec3 = Field(default_factory=lambda: [0.0, 0.0, 0.0])
+    quat_xyzw: Annotated[list[float], Field(min_length=4, max_length=4)] = Field(
+        default_factory=lambda: [0.0, 0.0, 0.0, 1.0]
+    )
+
+    @field_validator("quat_xyzw")
+    @classmethod
+    def _unit_quaternion(cls, value: list[float]) -> list[float]:
+        norm = math.sqrt(sum(x * x for x in value))
+        if abs(norm - 1.0) > QUAT_NORM_TOLERANCE:
+            raise ValueError(f"quaternion norm {norm:.6g} is not 1 (tolerance {QUAT_NORM_TOLERANCE})")
+        return [x / norm for x in value]
+
+    def matrix(self) -> Array:
+        """4×4 homogeneous matrix of this pose."""
+        return pose_from(self.position, self.quat_xyzw)
+
+    @classmethod
+    def from_matrix(cls, pose: Array) -> Pose:
+        """Pose document from a 4×4 matrix."""
+        from kdqp.se3 import matrix_to_quat
+
+        return cls(position=[float(x) for x in pose[:3, 3]],
+                   quat_xyzw=[float(x) for x in matrix_to_quat(pose[:3, :3])])
+
+
+class JointSpec(_Model):
+    """One joint at the reference configuration ``q = 0``, in the robot base frame."""
+
+    type: Literal["revolute", "prismatic", "helical"]
+    axis: Vec3 = Field(description="Joint axis direction s (normalised).")
+    point: Vec3 = Field(default_factory=lambda: [0.0, 0.0, 0.0],
+                        description="A point s_o on the axis [m].")
+    pitch: float = Field(0.0, description="Helical pitch h [m/rad]; 0 for other types.")
+    lower: float | None = Field(None, description="Lower position limit [rad] or [m].")
+    upper: float | None = Field(None, description="Upper position limit [rad] or [m].")
+    max_velocity: float | None = Field(None, gt=0.0, description="Speed limit [rad/s] or [m/s].")
+    name: str = ""
+
+    @field_validator("axis")
+    @classmethod
+    def _nonzero_axis(cls, value: list[float]) -> list[float]:
+        if math.sqrt(sum(x * x for x in value)) < 1e-9:
+            raise ValueError("axis has zero length")
+        return value
+
+    @model_validator(mode="after")
+    def _consistent(self) -> JointSpec:
+        if self.lower is not None and self.upper is not None and self.lower > self.upper:
+            raise ValueError(f"lower limit {self.lower} exceeds upper limit {self.upper}")
+        if self.type != "helical" and self.pitch != 0.0:
+            raise ValueError("pitch is only meaningful for helical joints")
+        return self
+
+
+class ShapeSphere(_Model):
+    """Sphere of radius [m] centred on its pose."""
+
+    type: Literal["sphere"]
+    radius: float = Field(gt=0.0)
+
+
+class ShapeCapsule(_Model):
+    """Capsule along its local z axis: cylinder of ``length`` [m] plus hemispherical caps."""
+
+    type: Literal["capsule"]
+    radius: float = Field(gt=0.0)
+    length: float = Field(gt=0.0)
+
+
+class ShapeCylinder(_Model):
+    """Cylinder along its local z axis, centred on its pose."""
+
+    type: Literal["cylinder"]
+    radius: float = Field(gt=0.0)
+    length: float = Field(gt=0.0)
+
+
+class ShapeBox(_Model):
+    """Box of full side lengths ``size`` [m], centred on its pose."""
+
+    type: Literal["box"]
+    size: Annotated[list[Annotated[float, Field(gt=0.0)]], Field(min_length=3, max_length=3)]
+
+
+class ShapeMesh(_Model):
+    """Convex mesh: the convex hull of ``vertices`` [m] in the shape frame."""
+
+    type: Literal["mesh"]
+    vertices: Annotated[list[Vec3], Field(min_length=4)]
+    faces: list[Annotated[list[int], Field(min_length=3, max_length=3)]] | None = None
+
+
+Shape = Annotated[
+    ShapeSphere | ShapeCapsule | ShapeCylinder | ShapeBox | ShapeMesh,
+    Field(discriminator="type"),
+]
+
+
+class LinkShape(_Model):
+    """A collision shape on a robot body.
+
+    The shape rides on the body moved by joints ``0..after_joint`` (``-1``: the base);
+    ``pose`` is its placement at the reference configuration, in the robot base frame.
+    """
+
+    name: str = Field(min_length=1)
+    after_joint: int = Field(ge=-1)
+    shape: Shape
+    pose: Pose = Field(default_factory=Pose)
+
+
+class Obstacle(_Model):
+    """A static obstacle in the world."""
+
+    name: str = Field(min_length=1)
+    shape: Shape
+    pose: Pose = Field(default_factory=Pose)
+
+
+class RobotSpec(_Model):
+    """A serial robot (the paper's Table 1 form), or a URDF chain to be converted to it."""
+
+    name: str = Field(min_length=1)
+    base: Pose = Field(default_factory=Pose, description="Base frame in the world.")
+    joints: list[JointSpec] = Field(default_factory=list)
+    tool: Pose = Field(default_factory=Pose, description="Tool frame at q = 0 in the base frame.")
+    q0: list[float] | None = Field(None, description="Start configuration; IK at t = 0 if null.")
+    weights: list[Annotated[float, Field(gt=0.0)]] | None = Field(
+        None, description="Per-joint weights of the speed norm (default 1).")
+    links: list[LinkShape] = Field(default_factory=list)
+    urdf: str | None = Field(None, description="Inline URDF text; replaces `joints` and `tool`.")
+    base_link: str | None = None
+    tool_link: str | None = None
+
+    @model_validator(mode="after")
+    def _lengths(self) -> RobotSpec:
+        if self.urdf is None and not self.joints:
+            raise ValueError("a robot needs at least one joint (or a urdf)")
+        n = len(self.joints)
+        if self.urdf is None and self.q0 is not None and len(self.q0) != n:
+            raise ValueError(f"q0 has {len(self.q0)} values for {n} joints")
+        if self.urdf is None and self.weights is not None and len(self.weights) != n:
+            raise ValueError(f"weights has {len(self.weights)} values for {n} joints")
+        return self
+
+
+class Trajectory(_Model):
+    """Timed waypoints of a pose, interpolated cubically (position) and by a C² rotation
+    spline (orientation)."""
+
+    times: Annotated[list[float], Field(min_length=2)]
+    poses: Annotated[list[Pose], Field(min_length=2)]
+    boundary: Literal["not-a-knot", "clamped", "natural"] = Field(
+        "not-a-knot", description="End conditions of the position spline; 'clamped' starts "
+        "and stops at rest.")
+
+    @model_validator(mode="after")
+    def _increasing(self) -> Trajectory:
+        if len(self.times) != len(self.poses):
+            raise ValueError(f"{len(self.times)} times for {len(self.poses)} poses")
+        for i in range(1, len(self.times)):
+            if not self.times[i] > self.times[i - 1]:
+                raise ValueError(f"times must increase strictly (times[{i}] = {self.times[i]} "
+                                 f"after {self.times[i - 1]})")
+        return self
+
+
+ChainType = Literal["3P3R", "PPPS", "RPPS", "RRPS", "PPR", "RPR"]
+
+
+class VirtualChainSpec(_Model):
+    """The Assur virtual chain closing a task loop; ``free`` joints are solved for."""
+
+    type: ChainType = "3P3R"
+    free: list[str] = Field(default_factory=list, description="Names of free virtual joints.")
+
+
+class Grasp(_Model):
+    """A robot holding the carried object rigidly."""
+
+    robot: str
+    tool_in_object: Pose = Field(default_factory=Pose)
+
+
+class CarryTask(_Model):
+    """One object held rigidly by every robot in ``grasps`` follows ``trajectory``."""
+
+    kind: Literal["carry"]
+    trajectory: Trajectory
+    grasps: Annotated[list[Grasp], Field(min_length=1)]
+    virtual_chain: VirtualChainSpec = Field(default_factory=VirtualChainSpec)
+    object_links: list[LinkShape] = Field(
+        default_factory=list, description="Collision shapes of the object (pose in the object "
+        "frame; after_joint is ignored).")
+
+
+class ToolTask(_Model):
+    """One robot's tool frame follows ``trajectory``."""
+
+    robot: str
+    trajectory: Trajectory
+    virtual_chain: VirtualChainSpec = Field(default_factory=VirtualChainSpec)
+
+
+class TrackTask(_Model):
+    """Each listed robot's tool follows its own trajectory."""
+
+    kind: Literal["track"]
+    tools: Annotated[list[ToolTask], Field(min_length=1)]
+
+
+Task = Annotated[CarryTask | TrackTask, Field(discriminator="kind")]
+
+
+class SolverSettings(_Model):
+    """How each step is resolved."""
+
+    method: Literal["qp", "pinv"] = "qp"
+    backend: str = Field("daqp", description="qpsolvers backend name (method 'qp').")
+    damping: float = Field(0.0, ge=0.0, description="Damping λ of the pseudo-inverse.")
+    feedback_gain: float = Field(1.0, ge=0.0, le=1.0, description="Share of the closure error "
+                                 "removed per step (1: dead-beat, 0: open loop, eq. 29).")
+    second_order: bool = Field(True, description="Predict the second-order (Lie bracket) term "
+                               "of each step's displacement.")
+    corrector_iterations: int = Field(0, ge=0, le=10, description="Newton corrections per "
+                                      "sample; 2 reaches 1e-9 closure.")
+    position_limit_gain: float = Field(0.95, gt=0.0, le=1.0, description="Share of the "
+                                       "distance to a position limit allowed per step.")
+    joint_centering_weight: float = Field(0.0, ge=0.0, description="Gain of the joint-limit "
+                                          "centering objective.")
+    manipulability_weight: float = Field(0.0, ge=0.0, description="Gain of the "
+                                         "manipulability (singularity dodging) objective.")
+    relax: bool = Field(False, description="Relax the task with a weighted slack when limits "
+                        "cannot hold, instead of stopping with status 'infeasible'.")
+    slack_weight: float = Field(1e6, gt=0.0, description="Weight of the task slack.")
+    equality_tolerance: float = Field(1e-9, gt=0.0, description="Accepted residual of the "
+                                      "Kirchhoff–Davies equality in a solution.")
+
+
+class CollisionSettings(_Model):
+    """Collision avoidance (Faverjon–Tournassoud velocity damper)."""
+
+    enabled: bool = True
+    safety_distance: float = Field(0.01, ge=0.0, description="d_s [m].")
+    influence_distance: float = Field(0.10, gt=0.0, description="d_i [m].")
+    gain: float = Field(0.5, gt=0.0, le=1.0, description="ξ: share of the margin closed per step.")
+    repulsion_weight: float = Field(0.0, ge=0.0, description="Weight of the repulsive cost.")
+    ignore: list[Annotated[list[str], Field(min_length=2, max_length=2)]] = Field(
+        default_factory=list, description="Pairs of shapes to skip, as 'robot/link' or 'obstacle'.")
+
+    @model_validator(mode="after")
+    def _distances(self) -> CollisionSettings:
+        if self.influence_distance <= self.safety_distance:
+            raise ValueError("influence_distance must exceed safety_distance")
+        return self
+
+
+class PlanRequest(_Model):
+    """A planning request: robots, a task, a step and solver settings."""
+
+    robots: Annotated[list[RobotSpec], Field(min_length=1)]
+    task: Task
+    dt: float = Field(0.01, gt=0.0, description="Step [s].")
+    space: Literal["spatial", "planar"] = Field("spatial", description="λ = 6 or λ = 3.")
+    solver: SolverSettings = Field(default_factory=SolverSettings)
+    obstacles: list[Obstacle] = Field(default_factory=list)
+    collision: CollisionSettings = Field(default_factory=CollisionSettings)
+
+    @model_validator(mode="after")
+    def _names(self) -> PlanRequest:
+        names = [r.name for r in self.robots]
+        if len(set(names)) != len(names):
+            raise ValueError("robot names must be unique")
+        return self
+
+
+class RobotTrajectory(BaseModel):
+    """Joint trajectory of one robot: ``q`` and ``qd`` are K×n.
+
+    ``qd[k]`` is the speed held over ``[t_k, t_{k+1})`` so that
+    ``q[k+1] = q[k] + (t_{k+1} − t_k) qd[k]``; the last row is the speed at the end.
+    """
+
+    model_config = ConfigDict(arbitrary_types_allowed=True)
+
+    name: str
+    q: list[list[float]] | Any
+    qd: list[list[float]] | Any
+
+
+class Diagnostics(BaseModel):
+    """Figures of merit of a plan (maxima over the returned samples)."""
+
+    max_task_error_m: float = 0.0
+    max_task_error_rad: float = 0.0
+    max_closure_error_m: float = 0.0
+    max_closure_error_rad: float = 0.0
+    max_joint_limit_violation: float = 0.0
+    max_speed_violation: float = 0.0
+    max_equality_residual: float = 0.0
+    max_condition_number: float = 0.0
+    max_task_slack: float = 0.0
+    max_joint_acceleration: float = 0.0
+    min_clearance_m: float | None = None
+    closest_pair: list[str] | None = None
+    active_collision_rows: int = 0
+    steps: int = 0
+    solve_time_s: float = 0.0
+    plan_time_s: float = 0.0
+    step_status: list[str] = Field(default_factory=list)
+    step_solve_time_s: list[float] = Field(default_factory=list)
+    step_min_clearance_m: list[float] | None = None
+
+
+class PlanResult(BaseModel):
+    """The answer to a :class:`PlanRequest`."""
+
+    model_config = ConfigDict(arbitrary_types_allowed=True)
+
+    status: Literal["ok", "infeasible", "solver_failed"]
+    message: str = ""
+    t: list[float] | Any
+    robots: list[RobotTrajectory]
+    failed_step: int | None = None
+    diagnostics: Diagnostics = Field(default_factory=Diagnostics)
+
+    def arrays(self) -> PlanResult:
+        """Copy with ``t``, ``q`` and ``qd`` as numpy arrays."""
+        return self.model_copy(update={
+            "t": np.asarray(self.t, dtype=float),
+            "robots": [RobotTrajectory(name=r.name, q=np.asarray(r.q, dtype=float),
+                                       qd=np.asarray(r.qd, dtype=float)) for r in self.robots],
+        })
+
+
+def parse_request(request: PlanRequest | dict[str, Any]) -> PlanRequest:
+    """Validate a request document.
+
+    Args:
+        request: A :class:`PlanRequest` or its JSON-compatible dict.
+
+    Returns:
+        The validated request.
+
+    Raises:
+        RequestError: naming the first invalid field (``robots[0].joints[1].axis``).
+    """
+    if isinstance(request, PlanRequest):
+        return request
+    if not isinstance(request, dict):
+        raise RequestError("request", f"expected an object, got {type(request).__name__}")
+    try:
+        return PlanRequest.model_validate(request)
+    except ValidationError as exc:
+        err = exc.errors()[0]
+        raise RequestError(field_path(err["loc"]), _reason(err)) from None
+
+
+def field_path(loc: tuple[Any, ...] | list[Any]) -> str:
+    """Dotted path of a pydantic error location: ``robots[0].joints[1].axis``."""
+    out = ""
+    skip = {"carry", "track", "sphere", "capsule", "cylinder", "box", "mesh"}
+    for part in loc:
+        if isinstance(part, int):
+            out += f"[{part}]"
+        elif part in skip or str(part).startswith("function-"):
+            continue
+        else:
+            out += ("." if out else "") + str(part)
+    return out or "request"
+
+
+def _reason(err: Any) -> str:
+    msg = str(err.get("msg", "invalid"))
+    if msg.startswith("Value error, "):
+        msg = msg[len("Value error, "):]
+    return msg

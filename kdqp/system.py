@@ -1,0 +1,316 @@
+"""A cooperative system built from a plan request: robots, virtual chains and circuits.
+
+Carry task (the paper's case, Figure 4): the object is held rigidly by the first
+grasping robot's tool, so object and that tool are one body. The task chain runs from
+the ground to that body and places the **object frame** (``tool_in_object`` of the
+first grasp sits between the chain end and the tool); each further grasping robot's tool
+is tied to the first tool by a virtual chain holding their constant relative pose
+(null speeds, as in the paper). Track task: one chain from the ground to each tool.
+
+Virtual chains grow the spanning tree, so every robot is a chord and closes a circuit
+of its own: with two robots and the edge order ``[R1, CV1, R2, CV2]`` the circuit
+matrix is the paper's eq. 19 and the network matrix eq. 22.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from kdqp.errors import RequestError
+from kdqp.interpolation import PoseTrajectory
+from kdqp.network import CouplingGraph, Edge
+from kdqp.robot import Joint, JointType, Robot
+from kdqp.schemas import PlanRequest, RobotSpec, Trajectory, VirtualChainSpec
+from kdqp.se3 import PLANAR_ROWS, Array, inverse
+from kdqp.virtual_chains import CHAIN_KINDS, VirtualChain
+
+GROUND = "ground"
+
+
+def tool_node(robot: str) -> str:
+    """Graph node name of a robot's tool body."""
+    return f"{robot}/tool"
+
+
+@dataclass
+class TaskChain:
+    """A virtual chain of the system.
+
+    Attributes:
+        name: Edge name.
+        chain: The Assur chain.
+        tail: Tail body.
+        head: Head body.
+        trajectory: Task pose of the chain end in the tail frame over time, or ``None``
+            for a constant pose.
+        constant: The constant end pose (4×4) when ``trajectory`` is ``None``.
+        head_offset: Pose of the head body's frame in the chain-end frame (4×4).
+        field: Request field that defines it.
+        is_task: Whether it carries the task (relaxed by slack when allowed).
+        free_offset: Index of its first free joint in the free-joint state vector.
+    """
+
+    name: str
+    chain: VirtualChain
+    tail: str
+    head: str
+    trajectory: PoseTrajectory | None
+    constant: Array | None
+    head_offset: Array
+    field: str
+    is_task: bool
+    free_offset: int = 0
+
+    def task_pose(self, t: float) -> Array:
+        """Task pose of the chain end in the tail frame at ``t`` (4×4)."""
+        if self.trajectory is None:
+            assert self.constant is not None
+            return self.constant
+        return self.trajectory.poses(t)[0]
+
+
+@dataclass
+class Circuit:
+    """One independent circuit: a robot chord closed through virtual chains.
+
+    Attributes:
+        robot: Index of the robot closing the circuit.
+        sign: Its entry in ``B``.
+        chains: ``(chain index, B entry)`` of the virtual chains on the circuit.
+    """
+
+    robot: int
+    sign: float
+    chains: list[tuple[int, float]]
+
+
+@dataclass
+class System:
+    """Robots, virtual chains, coupling graph and circuits of a request."""
+
+    robots: list[Robot]
+    chains: list[TaskChain]
+    graph: CouplingGraph
+    circuits: list[Circuit]
+    planar: bool
+    kind: str
+    start: float
+    end: float
+    robot_edges: list[int]
+    chain_edges: list[int]
+    grasp_in_object: list[Array] = field(default_factory=list)  # carry: per robot
+    n_free: int = 0
+
+    @property
+    def rows(self) -> list[int]:
+        """Twist rows in use: all six, or :data:`PLANAR_ROWS`."""
+        return list(PLANAR_ROWS) if self.planar else list(range(6))
+
+    @property
+    def lam(self) -> int:
+        """Order λ of the screw system (6 spatial, 3 planar)."""
+        return 3 if self.planar else 6
+
+    def initial_free(self) -> Array:
+        """Free joint values at the start (n_free,)."""
+        out = [c.chain.initial_free(c.task_pose(self.start)) for c in self.chains]
+        return np.concatenate(out) if out else np.zeros(0)
+
+    def chain_ends(self, t: float, free: Array) -> list[Array]:
+        """Desired end pose of every chain in its tail frame at ``t`` (4×4 each)."""
+        out = []
+        for c in self.chains:
+            f = free[c.free_offset: c.free_offset + c.chain.n_free]
+            out.append(c.chain.end_pose(c.task_pose(t), f))
+        return out
+
+    def node_poses(self, ends: list[Array]) -> dict[str, Array]:
+        """World pose of every body, composed along the tree of virtual chains."""
+        poses = {GROUND: np.eye(4)}
+        pending = list(range(len(self.chains)))
+        while pending:
+            progressed = False
+            for i in list(pending):
+                c = self.chains[i]
+                if c.tail in poses:
+                    poses[c.head] = poses[c.tail] @ ends[i] @ c.head_offset
+                elif c.head in poses:
+                    poses[c.tail] = poses[c.head] @ inverse(ends[i] @ c.head_offset)
+                else:
+                    continue
+                pending.remove(i)
+                progressed = True
+            if not progressed:  # pragma: no cover - guarded by the graph construction
+                raise RuntimeError("virtual chains do not form a tree from the ground")
+        return poses
+
+    def desired_tools(self, t: float, free: Array) -> list[Array]:
+        """Desired tool pose of every robot at ``t`` for the given free values."""
+        poses = self.node_poses(self.chain_ends(t, free))
+        return [poses[tool_node(r.name)] for r in self.robots]
+
+    def tail_pose(self, chain: int, poses: dict[str, Array]) -> Array:
+        """World pose of a chain's tail body."""
+        return poses[self.chains[chain].tail]
+
+
+def robot_from_spec(spec: RobotSpec, field: str) -> Robot:
+    """Build a :class:`Robot` from its request entry (resolving an inline URDF)."""
+    if spec.urdf is not None:
+        try:
+            from kdqp.models import from_urdf
+        except ImportError:  # pragma: no cover - the models package ships with kdqp
+            raise RequestError(f"{field}.urdf", "URDF import is not available") from None
+        if not spec.base_link or not spec.tool_link:
+            raise RequestError(f"{field}.urdf", "base_link and tool_link are required with urdf")
+        converted = from_urdf(spec.urdf, spec.base_link, spec.tool_link)
+        spec = spec.model_copy(update={"joints": converted.joints, "tool": converted.tool,
+                                       "urdf": None})
+    joints = []
+    for j in spec.joints:
+        joints.append(Joint(
+            JointType(j.type), tuple(j.axis), tuple(j.point), j.pitch,  # type: ignore[arg-type]
+            -np.inf if j.lower is None else j.lower,
+            np.inf if j.upper is None else j.upper,
+            np.inf if j.max_velocity is None else j.max_velocity, j.name))
+    return Robot(spec.name, joints, spec.tool.matrix(), spec.base.matrix())
+
+
+def _chain(spec: VirtualChainSpec, planar: bool, field: str) -> VirtualChain:
+    kind = CHAIN_KINDS.get(spec.type)
+    if kind is None:  # pragma: no cover - the schema restricts the names
+        raise RequestError(f"{field}.type", f"unknown virtual chain type {spec.type!r}")
+    if kind.planar != planar:
+        want = "planar (PPR, RPR)" if planar else "spatial (3P3R, PPPS, RPPS, RRPS)"
+        raise RequestError(f"{field}.type", f"{spec.type} does not fit a "
+                           f"{'planar' if planar else 'spatial'} system; use a {want} chain")
+    try:
+        return VirtualChain(spec.type, spec.free)
+    except ValueError as exc:
+        raise RequestError(f"{field}.free", str(exc)) from None
+
+
+def _trajectory(spec: Trajectory, field: str) -> PoseTrajectory:
+    try:
+        return PoseTrajectory(spec.times, [p.matrix() for p in spec.poses], spec.boundary)
+    except ValueError as exc:
+        raise RequestError(field, str(exc)) from None
+
+
+def _check_planar(robot: Robot, field: str) -> None:
+    base = robot.base_in_world
+    if abs(base[2, 2] - 1.0) > 1e-9:
+        raise RequestError(f"{field}.base", "a planar robot's base may only turn about z")
+    for i, j in enumerate(robot.joints):
+        a = np.asarray(j.axis) / np.linalg.norm(j.axis)
+        if j.type is JointType.PRISMATIC and abs(a[2]) > 1e-9:
+            raise RequestError(f"{field}.joints[{i}].axis", "a planar prismatic joint must "
+                               "slide in the x-y plane")
+        if j.type is not JointType.PRISMATIC and abs(abs(a[2]) - 1.0) > 1e-9:
+            raise RequestError(f"{field}.joints[{i}].axis", "a planar revolute joint must "
+                               "turn about z")
+
+
+def build_system(request: PlanRequest) -> System:
+    """Robots, virtual chains, coupling graph and circuits of a request.
+
+    Raises:
+        RequestError: unknown robot names, unused robots, chains that do not fit the
+            space, singular chain coordinates, invalid trajectories.
+    """
+    planar = request.space == "planar"
+    robots = [robot_from_spec(spec, f"robots[{i}]") for i, spec in enumerate(request.robots)]
+    index = {r.name: i for i, r in enumerate(robots)}
+    if planar:
+        for i, r in enumerate(robots):
+            _check_planar(r, f"robots[{i}]")
+    task = request.task
+    chains: list[TaskChain] = []
+    edges: list[Edge] = []
+    robot_edges = [0] * len(robots)
+    chain_edges: list[int] = []
+    used: list[int] = []
+    grasps: list[Array] = [np.eye(4)] * len(robots)
+
+    def add_robot(i: int) -> None:
+        robot_edges[i] = len(edges)
+        edges.append(Edge(f"R:{robots[i].name}", GROUND, tool_node(robots[i].name),
+                          robots[i].dof))
+
+    def add_chain(c: TaskChain) -> None:
+        chain_edges.append(len(edges))
+        edges.append(Edge(c.name, c.tail, c.head, c.chain.dof, virtual=True))
+        chains.append(c)
+
+    if task.kind == "carry":
+        traj = _trajectory(task.trajectory, "task.trajectory")
+        chain = _chain(task.virtual_chain, planar, "task.virtual_chain")
+        first: str | None = None
+        first_grasp = np.eye(4)
+        for g_i, grasp in enumerate(task.grasps):
+            if grasp.robot not in index:
+                raise RequestError(f"task.grasps[{g_i}].robot", f"unknown robot {grasp.robot!r}")
+            r = index[grasp.robot]
+            if r in used:
+                raise RequestError(f"task.grasps[{g_i}].robot",
+                                   f"robot {grasp.robot!r} grasps twice")
+            used.append(r)
+            g = grasp.tool_in_object.matrix()
+            grasps[r] = g
+            add_robot(r)
+            if first is None:
+                first = grasp.robot
+                first_grasp = g
+                add_chain(TaskChain("CV:object", chain, GROUND, tool_node(grasp.robot), traj,
+                                    None, g, "task.virtual_chain", True))
+            else:
+                rel = inverse(g) @ first_grasp
+                add_chain(TaskChain(f"CV:{grasp.robot}", VirtualChain("PPR" if planar else "3P3R"),
+                                    tool_node(grasp.robot), tool_node(first), None, rel,
+                                    np.eye(4), f"task.grasps[{g_i}]", False))
+    else:
+        for t_i, tool in enumerate(task.tools):
+            if tool.robot not in index:
+                raise RequestError(f"task.tools[{t_i}].robot", f"unknown robot {tool.robot!r}")
+            r = index[tool.robot]
+            if r in used:
+                raise RequestError(f"task.tools[{t_i}].robot", f"robot {tool.robot!r} has two "
+                                   "tool tasks")
+            used.append(r)
+            add_robot(r)
+            add_chain(TaskChain(f"CV:{tool.robot}",
+                                _chain(tool.virtual_chain, planar, f"task.tools[{t_i}].virtual_chain"),
+                                GROUND, tool_node(tool.robot),
+                                _trajectory(tool.trajectory, f"task.tools[{t_i}].trajectory"),
+                                None, np.eye(4), f"task.tools[{t_i}].virtual_chain", True))
+    for i, r in enumerate(robots):
+        if i not in used:
+            raise RequestError(f"robots[{i}].name", f"robot {r.name!r} takes no part in the task")
+    starts = [c.trajectory.start for c in chains if c.trajectory is not None]
+    ends = [c.trajectory.end for c in chains if c.trajectory is not None]
+    start, end = max(starts), min(ends)
+    if not end > start:
+        raise RequestError("task", "the tool trajectories share no time interval")
+    offset = 0
+    for c in chains:
+        c.free_offset = offset
+        offset += c.chain.n_free
+        try:  # singular coordinates of polar/cylindrical/spherical chains
+            c.chain.coordinates(c.task_pose(start)[:3, 3])
+            c.chain.coordinates(c.task_pose(end)[:3, 3])
+        except ValueError as exc:
+            raise RequestError(f"{c.field}.type", str(exc)) from None
+    graph = CouplingGraph(edges, GROUND)
+    edge_to_robot = {e: i for i, e in enumerate(robot_edges) if i in used}
+    edge_to_chain = {e: i for i, e in enumerate(chain_edges)}
+    circuits = []
+    for r in range(graph.n_circuits):
+        members = graph.circuit_edges(r)
+        robots_in = [(edge_to_robot[e], s) for e, s in members if e in edge_to_robot]
+        assert len(robots_in) == 1, "each circuit holds exactly one robot by construction"
+        circuits.append(Circuit(robots_in[0][0], robots_in[0][1],
+                                [(edge_to_chain[e], s) for e, s in members if e in edge_to_chain]))
+    return System(robots, chains, graph, circuits, planar, task.kind, start, end,
+                  robot_edges, chain_edges, grasps if task.kind == "carry" else [], offset)
