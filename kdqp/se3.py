@@ -105,7 +105,9 @@ def exp6(twist: ArrayLike) -> Array:
         c = 1.0 / 6.0 - theta**2 / 120.0
     else:
         a = math.sin(theta) / theta
-        b = (1.0 - math.cos(theta)) / theta**2
+        # (1 − cos θ)/θ² written without cancellation (1 − cos θ loses digits at small θ).
+        half = math.sin(0.5 * theta) / theta
+        b = 2.0 * half * half
         c = (theta - math.sin(theta)) / theta**3
     out[:3, :3] = np.eye(3) + a * k + b * k2
     out[:3, 3] = (np.eye(3) + b * k + c * k2) @ v
