@@ -10,11 +10,14 @@ from collections.abc import Callable
 from typing import Any
 
 from kdqp.errors import RequestError
+from kdqp.models.iiwa import iiwa7
+from kdqp.models.panda import panda
 from kdqp.models.roboturb import roboturb
 from kdqp.schemas import RobotSpec
 
 #: Shipped models: name → factory ``(name=..., base=...) -> RobotSpec``.
-MODELS: dict[str, Callable[..., RobotSpec]] = {"roboturb": roboturb}
+MODELS: dict[str, Callable[..., RobotSpec]] = {"roboturb": roboturb, "panda": panda,
+                                                "iiwa7": iiwa7}
 
 
 def names() -> list[str]:
@@ -45,4 +48,11 @@ def from_urdf(text_or_path: str, base_link: str, tool_link: str, **kwargs: Any) 
     return convert(text_or_path, base_link, tool_link, **kwargs)
 
 
-__all__ = ["MODELS", "from_urdf", "load", "names", "roboturb"]
+def load_urdf(path: str, base_link: str, tool_link: str, **kwargs: Any) -> RobotSpec:
+    """Read a URDF file and its meshes (user code only; see :mod:`kdqp.models.urdf`)."""
+    from kdqp.models.urdf import load_urdf as read
+
+    return read(path, base_link, tool_link, **kwargs)
+
+
+__all__ = ["MODELS", "from_urdf", "iiwa7", "load", "load_urdf", "names", "panda", "roboturb"]

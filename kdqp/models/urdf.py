@@ -1,0 +1,508 @@
+"""URDF import: the chain from a base link to a tool link in the paper's form.
+
+A URDF describes a tree of links joined by joints; each joint carries an ``<origin>``
+(the joint frame in the parent link frame, ``xyz`` [m] and fixed-axis ``rpy`` [rad],
+``R = Rz(yaw) Ry(pitch) Rx(roll)``), an ``<axis>`` in the joint frame and a child link
+whose frame *is* the joint frame. :func:`from_urdf` walks the tree from ``tool_link`` up
+to ``base_link``, composes the origins at ``q = 0`` and gives, per moving joint, the
+axis ``s`` and a point ``s_o`` (the joint frame origin) **in the base-link frame**
+(the paper's Table 1 form, :class:`~kdqp.schemas.JointSpec`), and the tool frame at
+``q = 0`` in the base-link frame.
+
+* ``revolute`` and ``continuous`` joints become revolute joints (continuous ones without
+  position limits), ``prismatic`` joints prismatic ones; ``fixed`` joints are folded
+  into the next body. ``floating`` and ``planar`` joints and ``<mimic>`` joints on the
+  chain are rejected (they are not 1-DOF independent joints).
+* Limits ``lower``/``upper`` [rad] or [m] and ``velocity`` [rad/s] or [m/s] come from
+  ``<limit>``; ``<safety_controller>`` soft limits are ignored.
+* ``<collision>`` elements of the links on the chain (and of links fixed to them) become
+  :class:`~kdqp.schemas.LinkShape` entries placed in the base frame at ``q = 0``, with
+  ``after_joint`` the index of the last chain joint that moves them (``-1``: the base):
+  ``box``, ``cylinder`` (along z, as in URDF), ``sphere`` and ``capsule``; ``mesh``
+  elements become the convex hull of the mesh vertices (through ``trimesh``, the
+  ``mesh`` extra) **only when files may be opened** (below). Links moved by joints off
+  the chain (e.g. gripper fingers) are left out.
+
+Files: the HTTP service passes the URDF inline, and must never open a path a request
+names. :func:`from_urdf` therefore accepts **text only** (a string whose first
+non-blank character is ``<``) unless the caller passes ``allow_files=True``; only then
+does it read a file path and mesh files (``package://`` URIs through ``package_dirs``,
+``file://`` URIs and paths relative to the URDF's folder). :func:`load_urdf` is the
+file-reading entry point for user code. Without ``allow_files`` mesh collision elements
+are skipped.
+
+The XML is parsed with the standard library parser after a guard: at most
+:data:`MAX_URDF_BYTES`, and no ``<!DOCTYPE``/``<!ENTITY`` declarations (a URDF needs
+none; this rules out entity-expansion attacks).
+
+Every problem raises :class:`URDFError` (a :class:`~kdqp.errors.RequestError`) whose
+``field`` names the culprit: ``urdf``, ``base_link``, ``tool_link``,
+``urdf.joint[NAME]`` or ``urdf.link[NAME]``.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import re
+import xml.etree.ElementTree as ET
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from kdqp.errors import RequestError
+from kdqp.schemas import JointSpec, LinkShape, Pose, RobotSpec
+from kdqp.se3 import Array
+
+#: Largest URDF text accepted [bytes].
+MAX_URDF_BYTES = 20_000_000
+#: Largest number of vertices kept from a mesh's convex hull.
+MAX_HULL_VERTICES = 256
+
+#: Where ``package://`` URIs resolve: ``{package: folder}`` or folders holding packages.
+PackageDirs = Mapping[str, "str | os.PathLike[str]"] | Sequence["str | os.PathLike[str]"]
+
+_DECLARATION = re.compile(r"<!\s*(DOCTYPE|ENTITY)", re.IGNORECASE)
+
+
+class URDFError(RequestError):
+    """A URDF that cannot be converted; ``field`` names the element at fault."""
+
+
+@dataclass
+class _Joint:
+    name: str
+    type: str
+    parent: str
+    child: str
+    origin: Array
+    axis: Array
+    lower: float | None
+    upper: float | None
+    velocity: float | None
+    mimic: bool
+
+
+@dataclass
+class _Link:
+    name: str
+    element: ET.Element
+    collisions: list[ET.Element] = field(default_factory=list)
+
+
+@dataclass
+class _Tree:
+    name: str
+    links: dict[str, _Link]
+    joints: dict[str, _Joint]
+    parent_joint: dict[str, str]  # child link -> joint name
+
+
+def rpy_matrix(rpy: Sequence[float]) -> Array:
+    """Rotation of URDF fixed-axis roll-pitch-yaw angles [rad]: ``Rz(y) Ry(p) Rx(r)`` (3×3)."""
+    r, p, y = (float(a) for a in rpy)
+    cr, sr, cp, sp, cy, sy = (math.cos(r), math.sin(r), math.cos(p), math.sin(p),
+                              math.cos(y), math.sin(y))
+    return np.array([
+        [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
+        [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
+        [-sp, cp * sr, cp * cr],
+    ])
+
+
+def _floats(text: str | None, count: int, where: str, what: str,
+            default: Sequence[float] | None = None) -> list[float]:
+    if text is None:
+        if default is None:
+            raise URDFError(where, f"{what} is missing")
+        return list(default)
+    parts = text.split()
+    try:
+        values = [float(x) for x in parts]
+    except ValueError:
+        raise URDFError(where, f"{what} {text!r} is not a list of numbers") from None
+    if len(values) != count:
+        raise URDFError(where, f"{what} {text!r} needs {count} numbers")
+    if not all(math.isfinite(v) for v in values):
+        raise URDFError(where, f"{what} {text!r} is not finite")
+    return values
+
+
+def _origin(element: ET.Element | None, where: str) -> Array:
+    """4×4 pose of an ``<origin>`` element (identity when absent)."""
+    out = np.eye(4)
+    if element is None:
+        return out
+    xyz = _floats(element.get("xyz"), 3, where, "origin xyz", (0.0, 0.0, 0.0))
+    rpy = _floats(element.get("rpy"), 3, where, "origin rpy", (0.0, 0.0, 0.0))
+    out[:3, :3] = rpy_matrix(rpy)
+    out[:3, 3] = xyz
+    return out
+
+
+def _optional_float(element: ET.Element, key: str, where: str) -> float | None:
+    text = element.get(key)
+    if text is None:
+        return None
+    return _floats(text, 1, where, f"limit {key}")[0]
+
+
+def _parse_text(text: str) -> ET.Element:
+    if len(text.encode("utf-8", errors="replace")) > MAX_URDF_BYTES:
+        raise URDFError("urdf", f"is larger than {MAX_URDF_BYTES} bytes")
+    if _DECLARATION.search(text):
+        raise URDFError("urdf", "DOCTYPE and ENTITY declarations are not accepted")
+    try:
+        root = ET.fromstring(text)
+    except ET.ParseError as exc:
+        raise URDFError("urdf", f"is not well-formed XML ({exc})") from None
+    if root.tag != "robot":
+        raise URDFError("urdf", f"root element is <{root.tag}>, expected <robot>")
+    return root
+
+
+def _read_tree(root: ET.Element) -> _Tree:
+    links: dict[str, _Link] = {}
+    for el in root.findall("link"):
+        name = el.get("name")
+        if not name:
+            raise URDFError("urdf", "a <link> has no name")
+        if name in links:
+            raise URDFError(f"urdf.link[{name}]", "is declared twice")
+        links[name] = _Link(name, el, el.findall("collision"))
+    joints: dict[str, _Joint] = {}
+    parent_joint: dict[str, str] = {}
+    for el in root.findall("joint"):
+        name = el.get("name")
+        if not name:
+            raise URDFError("urdf", "a <joint> has no name")
+        where = f"urdf.joint[{name}]"
+        if name in joints:
+            raise URDFError(where, "is declared twice")
+        kind = el.get("type")
+        if kind not in ("revolute", "continuous", "prismatic", "fixed", "floating", "planar"):
+            raise URDFError(where, f"unknown joint type {kind!r}")
+        parent_el, child_el = el.find("parent"), el.find("child")
+        parent = parent_el.get("link") if parent_el is not None else None
+        child = child_el.get("link") if child_el is not None else None
+        if not parent or not child:
+            raise URDFError(where, "needs <parent link=...> and <child link=...>")
+        for role, link in (("parent", parent), ("child", child)):
+            if link not in links:
+                raise URDFError(where, f"{role} link {link!r} is not declared")
+        if parent == child:
+            raise URDFError(where, f"joins link {parent!r} to itself (a loop)")
+        if child in parent_joint:
+            raise URDFError(where, f"link {child!r} already has parent joint "
+                            f"{parent_joint[child]!r}: the joints form a loop, not a tree")
+        axis_el = el.find("axis")
+        axis = np.array(_floats(axis_el.get("xyz") if axis_el is not None else None, 3,
+                                where, "axis xyz", (1.0, 0.0, 0.0)))
+        lower = upper = velocity = None
+        limit = el.find("limit")
+        if limit is not None:
+            lower = _optional_float(limit, "lower", where)
+            upper = _optional_float(limit, "upper", where)
+            velocity = _optional_float(limit, "velocity", where)
+        joints[name] = _Joint(name, kind, parent, child, _origin(el.find("origin"), where),
+                              axis, lower, upper, velocity, el.find("mimic") is not None)
+        parent_joint[child] = name
+    return _Tree(root.get("name") or "robot", links, joints, parent_joint)
+
+
+def _path_to(tree: _Tree, base_link: str, tool_link: str) -> list[_Joint]:
+    """Joints from ``base_link`` down to ``tool_link``, base first."""
+    if base_link not in tree.links:
+        raise URDFError("base_link", f"link {base_link!r} is not in the URDF")
+    if tool_link not in tree.links:
+        raise URDFError("tool_link", f"link {tool_link!r} is not in the URDF")
+    path: list[_Joint] = []
+    link, seen = tool_link, {tool_link}
+    while link != base_link:
+        joint_name = tree.parent_joint.get(link)
+        if joint_name is None:
+            raise URDFError("tool_link", f"link {tool_link!r} is not below base link "
+                            f"{base_link!r} (the chain up from it ends at {link!r})")
+        joint = tree.joints[joint_name]
+        path.append(joint)
+        link = joint.parent
+        if link in seen:
+            raise URDFError(f"urdf.joint[{joint_name}]", "closes a loop of links")
+        seen.add(link)
+    path.reverse()
+    return path
+
+
+def _joint_spec(joint: _Joint, frame_in_base: Array) -> JointSpec:
+    where = f"urdf.joint[{joint.name}]"
+    if joint.type in ("floating", "planar"):
+        raise URDFError(where, f"{joint.type} joints are not supported on the chain "
+                        "(kdqp chains have 1-DOF joints)")
+    if joint.mimic:
+        raise URDFError(where, "mimic joints are not supported on the chain (the joint "
+                        "would not move independently)")
+    norm = float(np.linalg.norm(joint.axis))
+    if norm < 1e-9:
+        raise URDFError(where, "axis has zero length")
+    axis = frame_in_base[:3, :3] @ (joint.axis / norm)
+    lower, upper = joint.lower, joint.upper
+    if joint.type == "continuous":
+        lower = upper = None
+    elif lower is None or upper is None:
+        if joint.lower is None and joint.upper is None:
+            lower = upper = None
+        else:
+            raise URDFError(where, "limit gives only one of lower and upper")
+    if lower is not None and upper is not None and lower > upper:
+        raise URDFError(where, f"limit lower {lower} exceeds upper {upper}")
+    velocity = joint.velocity
+    if velocity is not None and velocity <= 0.0:
+        raise URDFError(where, f"limit velocity {velocity} is not positive")
+    return JointSpec(type="prismatic" if joint.type == "prismatic" else "revolute",
+                     axis=[float(a) for a in axis],
+                     point=[float(p) for p in frame_in_base[:3, 3]],
+                     pitch=0.0, lower=lower, upper=upper, max_velocity=velocity,
+                     name=joint.name)
+
+
+# --------------------------------------------------------------------- collision shapes
+
+
+def _resolve_mesh(filename: str, base_dir: Path | None,
+                  package_dirs: PackageDirs, where: str) -> Path:
+    """Local path of a mesh URI (``package://``, ``file://`` or relative)."""
+    if filename.startswith("package://"):
+        rest = filename[len("package://"):]
+        package, _, inner = rest.partition("/")
+        candidates: list[Path] = []
+        if isinstance(package_dirs, Mapping):
+            if package in package_dirs:
+                candidates.append(Path(package_dirs[package]) / inner)
+        else:
+            for d in package_dirs:
+                candidates += [Path(d) / package / inner, Path(d) / inner]
+        if base_dir is not None:  # a URDF inside its package: <pkg>/urdf/x.urdf
+            for up in (base_dir, *base_dir.parents):
+                if up.name == package:
+                    candidates.append(up / inner)
+        for c in candidates:
+            if c.is_file():
+                return c
+        raise URDFError(where, f"mesh {filename!r} not found (give package_dirs)")
+    if filename.startswith("file://"):
+        path = Path(filename[len("file://"):])
+    elif "://" in filename:
+        raise URDFError(where, f"mesh URI scheme of {filename!r} is not supported")
+    else:
+        path = Path(filename)
+        if not path.is_absolute() and base_dir is not None:
+            path = base_dir / path
+    if not path.is_file():
+        raise URDFError(where, f"mesh file {str(path)!r} not found")
+    return path
+
+
+def mesh_hull_vertices(path: str | os.PathLike[str], scale: Sequence[float] = (1.0, 1.0, 1.0),
+                       max_vertices: int = MAX_HULL_VERTICES) -> Array:
+    """Vertices of the convex hull of a mesh file (STL, OBJ, DAE, ...), in its frame [m].
+
+    Args:
+        path: Mesh file read by ``trimesh`` (the ``mesh`` extra).
+        scale: Per-axis scale applied to the vertices (URDF ``scale``).
+        max_vertices: Upper bound on the number of returned vertices (the hull is
+            simplified by farthest-point subsampling beyond it).
+
+    Returns:
+        m×3 hull vertices.
+    """
+    try:
+        import trimesh
+    except ImportError:  # pragma: no cover - depends on the environment
+        raise RequestError("urdf", "mesh collision needs trimesh (pip install "
+                           "kdqp[mesh])") from None
+    loaded: Any = trimesh.load(str(path), force="mesh")
+    vertices = np.asarray(loaded.vertices, dtype=np.float64) * np.asarray(scale, dtype=np.float64)
+    if vertices.shape[0] < 4:
+        raise RequestError("urdf", f"mesh {str(path)!r} has fewer than 4 vertices")
+    hull = trimesh.convex.convex_hull(vertices)
+    out = np.asarray(hull.vertices, dtype=np.float64)
+    if out.shape[0] > max_vertices:
+        keep = [int(np.argmax(np.linalg.norm(out - out.mean(axis=0), axis=1)))]
+        dist = np.linalg.norm(out - out[keep[0]], axis=1)
+        while len(keep) < max_vertices:
+            k = int(np.argmax(dist))
+            keep.append(k)
+            dist = np.minimum(dist, np.linalg.norm(out - out[k], axis=1))
+        out = out[keep]
+    return out
+
+
+def _shape(geometry: ET.Element, where: str, files: dict[str, Any]) -> dict[str, Any] | None:
+    """Shape document of a ``<geometry>`` child, or ``None`` to skip it."""
+    for child in geometry:
+        tag = child.tag
+        if tag == "box":
+            return {"type": "box", "size": _floats(child.get("size"), 3, where, "box size")}
+        if tag == "sphere":
+            return {"type": "sphere",
+                    "radius": _floats(child.get("radius"), 1, where, "sphere radius")[0]}
+        if tag in ("cylinder", "capsule"):
+            return {"type": tag,
+                    "radius": _floats(child.get("radius"), 1, where, f"{tag} radius")[0],
+                    "length": _floats(child.get("length"), 1, where, f"{tag} length")[0]}
+        if tag == "mesh":
+            if not files["allow"]:
+                return None
+            filename = child.get("filename")
+            if not filename:
+                raise URDFError(where, "mesh has no filename")
+            scale = _floats(child.get("scale"), 3, where, "mesh scale", (1.0, 1.0, 1.0))
+            path = _resolve_mesh(filename, files["base_dir"], files["package_dirs"], where)
+            key = (str(path), tuple(scale))
+            if key not in files["cache"]:
+                files["cache"][key] = mesh_hull_vertices(path, scale)
+            return {"type": "mesh", "vertices": files["cache"][key].tolist()}
+        raise URDFError(where, f"unknown geometry <{tag}>")
+    raise URDFError(where, "collision has an empty <geometry>")
+
+
+def _link_shapes(tree: _Tree, link: _Link, link_in_base: Array, after_joint: int,
+                 files: dict[str, Any]) -> list[LinkShape]:
+    out = []
+    many = len(link.collisions) > 1
+    for i, col in enumerate(link.collisions):
+        where = f"urdf.link[{link.name}]"
+        geometry = col.find("geometry")
+        if geometry is None:
+            raise URDFError(where, f"collision {i} has no <geometry>")
+        shape = _shape(geometry, where, files)
+        if shape is None:
+            continue
+        pose = link_in_base @ _origin(col.find("origin"), where)
+        label = col.get("name") or (f"{link.name}:{i}" if many else link.name)
+        try:
+            out.append(LinkShape.model_validate({"name": label, "after_joint": after_joint,
+                                                 "shape": shape,
+                                                 "pose": Pose.from_matrix(pose).model_dump()}))
+        except ValueError as exc:
+            raise URDFError(where, f"collision {i}: {exc}") from None
+    return out
+
+
+def _fixed_children(tree: _Tree, link: str) -> list[tuple[_Joint, str]]:
+    return [(j, j.child) for j in tree.joints.values() if j.parent == link and j.type == "fixed"]
+
+
+# -------------------------------------------------------------------------- entry points
+
+
+def from_urdf(text_or_path: str, base_link: str, tool_link: str, name: str | None = None, *,
+              allow_files: bool = False,
+              package_dirs: PackageDirs = (),
+              collision: bool = True) -> RobotSpec:
+    """Convert the URDF chain from ``base_link`` to ``tool_link`` to a robot model.
+
+    Args:
+        text_or_path: URDF text (first non-blank character ``<``); a file path only
+            with ``allow_files=True``.
+        base_link: Link whose frame becomes the robot base frame.
+        tool_link: Link whose frame becomes the tool frame; must lie below
+            ``base_link`` in the tree.
+        name: Robot name (default: the URDF's ``<robot name>``).
+        allow_files: Whether a path and mesh files may be opened (Python API only; the
+            HTTP service never sets it).
+        package_dirs: Where ``package://`` URIs resolve: ``{package: folder}`` or a
+            list of folders holding packages.
+        collision: Whether to import ``<collision>`` shapes.
+
+    Returns:
+        The robot as a :class:`~kdqp.schemas.RobotSpec` (joints in the base-link frame
+        at ``q = 0``, tool at ``q = 0``, identity base pose, collision ``links``).
+
+    Raises:
+        URDFError: naming the field at fault (``urdf``, ``base_link``, ``tool_link``,
+            ``urdf.joint[NAME]``, ``urdf.link[NAME]``).
+    """
+    if not isinstance(text_or_path, str):
+        raise URDFError("urdf", f"expected a string, got {type(text_or_path).__name__}")
+    base_dir: Path | None = None
+    text = text_or_path.lstrip("\ufeff \t\r\n")
+    if not text.startswith("<"):
+        if not allow_files:
+            raise URDFError("urdf", "is not URDF text (it must start with '<'); file paths "
+                            "are only read by load_urdf() or from_urdf(..., allow_files=True)")
+        path = Path(text_or_path)
+        if not path.is_file():
+            raise URDFError("urdf", f"file {text_or_path!r} not found")
+        if path.stat().st_size > MAX_URDF_BYTES:
+            raise URDFError("urdf", f"file is larger than {MAX_URDF_BYTES} bytes")
+        text = path.read_text(encoding="utf-8")
+        base_dir = path.resolve().parent
+    tree = _read_tree(_parse_text(text))
+    chain = _path_to(tree, base_link, tool_link)
+    files = {"allow": allow_files, "base_dir": base_dir, "package_dirs": package_dirs,
+             "cache": {}}
+
+    joints: list[JointSpec] = []
+    shapes: list[LinkShape] = []
+    link_in_base = np.eye(4)
+
+    def add_shapes(link: str, pose: Array, after: int) -> None:
+        if not collision:
+            return
+        shapes.extend(_link_shapes(tree, tree.links[link], pose, after, files))
+        for j, child in _fixed_children(tree, link):
+            if child not in on_chain:
+                add_shapes(child, pose @ j.origin, after)
+
+    on_chain = {base_link} | {j.child for j in chain}
+    add_shapes(base_link, link_in_base, -1)
+    for joint in chain:
+        link_in_base = link_in_base @ joint.origin
+        if joint.type == "fixed":
+            if joint.mimic:
+                raise URDFError(f"urdf.joint[{joint.name}]", "mimic on a fixed joint")
+        else:
+            joints.append(_joint_spec(joint, link_in_base))
+        add_shapes(joint.child, link_in_base, len(joints) - 1)
+    if not joints:
+        raise URDFError("tool_link", f"the chain from {base_link!r} to {tool_link!r} has no "
+                        "moving joint")
+    return RobotSpec(name=name or tree.name, joints=joints, tool=Pose.from_matrix(link_in_base),
+                     links=shapes, q0=None, weights=None, urdf=None)
+
+
+def load_urdf(path: str | os.PathLike[str], base_link: str, tool_link: str,
+              name: str | None = None, *,
+              package_dirs: PackageDirs = (),
+              collision: bool = True) -> RobotSpec:
+    """Read a URDF file (and its collision meshes) into a robot model (user code only).
+
+    Args:
+        path: URDF file.
+        base_link: Base link name.
+        tool_link: Tool link name.
+        name: Robot name (default: the URDF's).
+        package_dirs: Where ``package://`` mesh URIs resolve (see :func:`from_urdf`).
+        collision: Whether to import collision shapes.
+
+    Returns:
+        The :class:`~kdqp.schemas.RobotSpec` (see :func:`from_urdf`).
+    """
+    p = Path(path)
+    if not p.is_file():
+        raise URDFError("urdf", f"file {str(p)!r} not found")
+    return from_urdf(str(p), base_link, tool_link, name, allow_files=True,
+                     package_dirs=package_dirs, collision=collision)
+
+
+def link_names(text: str) -> list[str]:
+    """Names of the links of URDF text (to pick ``base_link`` and ``tool_link``)."""
+    return list(_read_tree(_parse_text(text)).links)
+
+
+__all__ = ["MAX_URDF_BYTES", "URDFError", "from_urdf", "link_names", "load_urdf",
+           "mesh_hull_vertices", "rpy_matrix"]
