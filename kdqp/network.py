@@ -171,6 +171,8 @@ class CouplingGraph:
         """
         d = np.hstack([np.asarray(s, dtype=float) for s in screws])
         b = self.circuit_matrix()
+        if not self.n_circuits:  # a tree: no circuit, no constraint row
+            return np.zeros((0, d.shape[1]))
         return np.vstack([d * b[r] for r in range(self.n_circuits)])
 
     def joint_slices(self) -> list[slice]:
