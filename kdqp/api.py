@@ -100,10 +100,8 @@ def _collision_terms(req: PlanRequest, system: System) -> tuple[list[Any], list[
     return collision_terms(req, system)
 
 
-def _errors(system: System, out: PlanOutput) -> tuple[float, float, float, float]:
-    """Max task error [m], [rad] and closure error [m], [rad] over the samples."""
-    if out.times.size == 0:
-        return 0.0, 0.0, 0.0, 0.0
+def _errors(system: System, out: PlanOutput) -> tuple[Array, Array, Array, Array]:
+    """Task error [m], [rad] and closure error [m], [rad] at every sample (K,) each."""
     act, des = out.tools, out.desired
     pos = np.linalg.norm(act[..., :3, 3] - des[..., :3, 3], axis=-1)
     rel = np.einsum("krji,krjl->kril", des[..., :3, :3], act[..., :3, :3])
@@ -111,7 +109,7 @@ def _errors(system: System, out: PlanOutput) -> tuple[float, float, float, float
     if system.planar:  # out-of-plane components are not constrained
         pos = np.linalg.norm(act[..., :2, 3] - des[..., :2, 3], axis=-1)
         ang = np.abs(np.arctan2(rel[..., 1, 0], rel[..., 0, 0]))
-    task_m, task_rad = float(pos.max()), float(ang.max())
+    task_m, task_rad = pos.max(axis=1), ang.max(axis=1)
     if system.kind != "carry" or len(system.robots) < 2:
         return task_m, task_rad, task_m, task_rad
     # Closure: object poses implied by each grasp, relative to the first grasp's.
@@ -126,7 +124,7 @@ def _errors(system: System, out: PlanOutput) -> tuple[float, float, float, float
     if system.planar:
         c_pos = np.linalg.norm(err[..., :2, 3], axis=-1)
         c_ang = np.abs(np.arctan2(err[..., 1, 0], err[..., 0, 0]))
-    return task_m, task_rad, float(c_pos.max()), float(c_ang.max())
+    return task_m, task_rad, c_pos.max(axis=1), c_ang.max(axis=1)
 
 
 def _angles(rot: Array) -> Array:
@@ -152,8 +150,9 @@ def to_result(system: System, out: PlanOutput, planner: Planner,
         dv = np.diff(out.qd[:-1], axis=0) / np.diff(out.times[:-1])[:, None]
         accel = float(np.max(np.linalg.norm(dv, axis=1), initial=0.0))
     diag = Diagnostics(
-        max_task_error_m=task_m, max_task_error_rad=task_rad,
-        max_closure_error_m=clo_m, max_closure_error_rad=clo_rad,
+        max_task_error_m=float(task_m.max()), max_task_error_rad=float(task_rad.max()),
+        max_closure_error_m=float(clo_m.max()), max_closure_error_rad=float(clo_rad.max()),
+        sample_task_error_m=task_m.tolist(), sample_closure_error_m=clo_m.tolist(),
         max_joint_limit_violation=limit, max_speed_violation=speed,
         max_equality_residual=out.max_residual, max_condition_number=out.max_condition,
         max_task_slack=out.max_slack, max_joint_acceleration=accel,

@@ -146,7 +146,7 @@ class CouplingGraph:
                 row[i] += d
             nz = np.flatnonzero(row)
             if row[nz[0]] < 0:
-                row = -row
+                row = 0.0 - row
             rows.append(row)
         return np.array(rows).reshape(len(rows), len(self.edges))
 

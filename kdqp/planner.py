@@ -35,8 +35,9 @@ from kdqp.network import pinv_speeds
 from kdqp.objectives import JointCentering, Manipulability, Objective, SlackPenalty, SpeedNorm
 from kdqp.qp.problem import StepContext, build_qp
 from kdqp.qp.solve import solve
+from kdqp.robot import RobotGroup
 from kdqp.schemas import SolverSettings
-from kdqp.se3 import Array, exp6, inverse, log6
+from kdqp.se3 import LIE_BRACKET, Array, exp6, inverse, log6
 from kdqp.system import System, tool_node
 
 ProgressCallback = Callable[[int, int], None]
@@ -54,16 +55,20 @@ def sample_times(start: float, end: float, dt: float) -> Array:
 
 
 def second_order_term(screws: Array, delta: Array) -> Array:
-    """``½ Σ_{a<b} [$_a Δ_a, $_b Δ_b]``: the BCH term of a joint step's displacement (6,).
+    """``½ Σ_{a<b} [$_a Δ_a, $_b Δ_b]``: the BCH term of a joint step's displacement.
 
     ``log(exp($_1Δ_1) ⋯ exp($_nΔ_n)) = Σ $_a Δ_a + ½ Σ_{a<b} [$_a Δ_a, $_b Δ_b] + O(Δ³)``.
+
+    Args:
+        screws: Current screws 6×n, or a stack R×6×n (one chain per row).
+        delta: Joint steps (n,), or R×n.
+
+    Returns:
+        The term (6,), or R×6.
     """
-    a = screws * delta
-    c = np.cumsum(a, axis=1) - a  # Σ_{i<j} A_i for each column j
-    cw, cv, aw, av = c[:3], c[3:], a[:3], a[3:]
-    w = np.cross(cw, aw, axis=0)
-    v = np.cross(cw, av, axis=0) - np.cross(aw, cv, axis=0)
-    return 0.5 * np.concatenate([w.sum(axis=1), v.sum(axis=1)])
+    a = screws * delta[..., None, :]
+    c = np.cumsum(a, axis=-1) - a  # Σ_{i<j} A_i for each column j
+    return 0.5 * np.einsum("ijk,...jk->...i", LIE_BRACKET, c @ np.swapaxes(a, -1, -2))
 
 
 @dataclass
@@ -107,14 +112,16 @@ class Planner:
         self.settings = settings
         self.dt = dt
         robots = system.robots
-        self.slices: list[slice] = []
-        start = 0
-        for r in robots:
-            self.slices.append(slice(start, start + r.dof))
-            start += r.dof
+        self.group = RobotGroup(robots)
+        self.slices: list[slice] = self.group.slices
+        start = sum(r.dof for r in robots)
         self.n_joints = start
+        self._padded_shape = (len(robots), self.group.n_max)
+        self._pad_index = (np.concatenate([np.full(r.dof, i) for i, r in enumerate(robots)]),
+                           np.concatenate([np.arange(r.dof) for r in robots]))
         self.n_vars = start + system.n_free
-        self.rows = system.rows
+        # A slice (a view, no copy) for the spatial case; the planar rows otherwise.
+        self.rows: slice | list[int] = system.rows if system.planar else slice(0, 6)
         self.lam = system.lam
         w = np.ones(self.n_vars)
         if weights is not None:
@@ -192,14 +199,18 @@ class Planner:
         circuits = self.system.circuits
         a = np.zeros((lam * len(circuits), self.n_vars))
         b = np.empty(lam * len(circuits))
+        errors = np.asarray(targets) @ inverse(np.asarray(tools))
+        if predicted is not None:
+            step = np.zeros(self._padded_shape)
+            step[self._pad_index] = predicted[: self.n_joints] * h
+            second = second_order_term(self.group.padded_screws, step)
         for r, circ in enumerate(circuits):
             i = circ.robot
             rr = slice(r * lam, (r + 1) * lam)
-            sl = self.slices[i]
-            a[rr, sl] = circ.sign * screws[i][rows]
-            eps = log6(targets[i] @ inverse(tools[i]))
+            a[rr, self.slices[i]] = circ.sign * screws[i][rows]
+            eps = log6(errors[i])
             if predicted is not None:
-                eps -= second_order_term(screws[i], predicted[sl] * h)
+                eps -= second[i]
             b[rr] = (circ.sign / h) * eps[rows]
             for ci, s in self._free_cols[r]:
                 c = self.system.chains[ci]
@@ -245,7 +256,8 @@ class Planner:
         m = slack.shape[1]
         n = self.n_vars
         wide = StepContext(context.robots, context.q, context.screws, context.tools,
-                           context.dt, n + m, context.robot_slices, step, context.bodies)
+                           context.dt, n + m, context.robot_slices, step, context.bodies,
+                           context.limits)
         qp = build_qp(wide, [*objectives, SlackPenalty(s.slack_weight, m, n)],
                       self.constraints, np.hstack([a, slack]), b)
         sol = solve(qp, s.backend, tolerance=s.equality_tolerance, step=step)
@@ -280,11 +292,10 @@ class Planner:
         start_clock = time.perf_counter()
         desired, poses, ends = self.desired_tools(0, free)
         k = 0
+        step_wall: list[float] = []
         for k in range(k_total):
-            kin = [r.kinematics_with_bodies(q[sl]) for r, sl in zip(sysm.robots, self.slices,
-                                                                   strict=True)]
-            tools = [x[0] for x in kin]
-            screws = [x[1] for x in kin]
+            wall = time.perf_counter()
+            tools, screws, bodies = self.group.kinematics(q)
             q_hist[k] = q
             tools_hist[k] = tools
             desired_hist[k] = desired
@@ -300,11 +311,15 @@ class Planner:
             a, b = self.equality(screws, tools, targets, h, free, poses, ends,
                                  predicted if s.second_order else None)
             context = StepContext(sysm.robots, q, screws, tools, h, self.n_vars, self.slices,
-                                  k, [x[2] for x in kin])
+                                  k, bodies, self.group.limits)
             tic = time.perf_counter()
             self._last_slack = 0.0
             try:
                 x, st, res, cond = self.resolve(context, a, b, k)
+                if predicted is None and s.second_order:
+                    # No previous step predicts the second-order term: use this one's.
+                    a, b = self.equality(screws, tools, targets, h, free, poses, ends, x)
+                    x, st, res, cond = self.resolve(context, a, b, k)
             except InfeasibleError as exc:
                 failed, status, message = k, "infeasible", str(exc)
                 status_hist.append("infeasible")
@@ -331,6 +346,7 @@ class Planner:
                 desired, poses, ends = self.desired_tools(k + 1, free)
             else:
                 desired = nxt
+            step_wall.append(time.perf_counter() - wall)
             if progress is not None and (k % 25 == 0):
                 progress(k + 1, k_total)
         if failed is None:
@@ -344,6 +360,7 @@ class Planner:
                          failed, tools_hist[:count], desired_hist[:count], status_hist,
                          time_hist, max_res, max_cond, max_slack, float(sum(time_hist)))
         out.extra["plan_time"] = time.perf_counter() - start_clock
+        out.extra["step_wall"] = step_wall
         return out
 
     def _correct(self, context: StepContext, x: Array, q: Array, free: Array, h: float,
@@ -356,9 +373,7 @@ class Planner:
             targets, poses, ends = self.desired_tools(k + 1, free_next)
         else:
             poses, ends = {}, []
-        kin = [r.kinematics(q_next[sl]) for r, sl in zip(sysm.robots, self.slices, strict=True)]
-        tools = [t for t, _ in kin]
-        screws = [sc for _, sc in kin]
+        tools, screws, _ = self.group.kinematics(q_next)
         a, b = self.equality(screws, tools, targets, h, free_next, poses, ends, None)
         # A (x' − x) h = ε  →  A x' = A x + ε/h
         b = a @ x + b

@@ -22,7 +22,10 @@ from enum import Enum
 import numpy as np
 from numpy.typing import ArrayLike
 
-from kdqp.se3 import Array, adjoint, prismatic_screw, revolute_screw, skew
+from kdqp.se3 import LEVI_CIVITA, Array, adjoint, cross_columns, prismatic_screw, revolute_screw, skew
+
+_EYE3 = np.eye(3)
+_EYE4 = np.eye(4)
 
 
 class JointType(str, Enum):
@@ -95,6 +98,8 @@ class Robot:
         self._w = w.T.copy()  # n×3
         self._k = np.stack([skew(a) for a in self._w]) if n else np.zeros((0, 3, 3))
         self._k2 = self._k @ self._k
+        self._s0w = self.screws_at_zero[:3].T[:, :, None].copy()  # n×3×1
+        self._s0v = self.screws_at_zero[3:].T[:, :, None].copy()
         # For a revolute/helical screw [s; r×s + h s]: r⊥ = s × v, h = s·v.
         self._r = np.cross(self._w, v.T)  # point on axis, n×3 (zero for prismatic)
         pitch = np.einsum("ij,ij->i", self._w, v.T)
@@ -102,6 +107,7 @@ class Robot:
         self.lower = np.array([j.lower for j in self.joints], dtype=float)
         self.upper = np.array([j.upper for j in self.joints], dtype=float)
         self.max_velocity = np.array([j.max_velocity for j in self.joints], dtype=float)
+        self._group: RobotGroup | None = None
 
     @property
     def dof(self) -> int:
@@ -111,13 +117,14 @@ class Robot:
     def joint_displacements(self, q: ArrayLike) -> Array:
         """Screw displacements ``A_i(q_i)`` of every joint in the world frame, n×4×4."""
         q = np.asarray(q, dtype=float)
-        s = np.sin(q)[:, None, None]
-        c1 = (1.0 - np.cos(q))[:, None, None]
-        n = self.dof
-        out = np.zeros((n, 4, 4))
-        rot = np.eye(3) + s * self._k + c1 * self._k2
-        out[:, :3, :3] = rot
-        out[:, :3, 3] = self._r - np.einsum("nij,nj->ni", rot, self._r) + q[:, None] * self._lin
+        out = np.empty((self.dof, 4, 4))
+        rot = out[:, :3, :3]
+        np.multiply(np.sin(q)[:, None, None], self._k, out=rot)
+        rot += (1.0 - np.cos(q))[:, None, None] * self._k2
+        rot += _EYE3
+        # p = r − R r + q·lin  (rotation about the axis through r, plus the lead)
+        out[:, :3, 3] = self._r - np.matmul(rot, self._r[:, :, None])[:, :, 0] + q[:, None] * self._lin
+        out[:, 3, :3] = 0.0
         out[:, 3, 3] = 1.0
         return out
 
@@ -146,21 +153,10 @@ class Robot:
             body at ``frame_at_zero_in_world`` is at ``body_displacements[k] @
             frame_at_zero_in_world``.
         """
-        disp = self.joint_displacements(q)
-        n = self.dof
-        prefix = np.empty((n + 1, 4, 4))
-        prefix[0] = np.eye(4)
-        for j in range(n):
-            np.matmul(prefix[j], disp[j], out=prefix[j + 1])
-        rot = prefix[:n, :3, :3]
-        pos = prefix[:n, :3, 3]
-        s0 = self.screws_at_zero
-        w = np.einsum("nij,jn->ni", rot, s0[:3])
-        v = np.einsum("nij,jn->ni", rot, s0[3:]) + np.cross(pos, w)
-        screws = np.empty((6, n))
-        screws[:3] = w.T
-        screws[3:] = v.T
-        return prefix[n] @ self.tool_at_zero_in_world, screws, prefix
+        if self._group is None:
+            self._group = RobotGroup([self])
+        tools, screws, bodies = self._group.kinematics(np.asarray(q, dtype=float))
+        return tools[0], screws[0], bodies[0]
 
     def tool_in_world(self, q: ArrayLike) -> Array:
         """Tool pose at ``q`` (4×4, world frame)."""
@@ -190,3 +186,84 @@ class Robot:
         out = np.concatenate([w, v], axis=2).transpose(0, 2, 1)  # n(i)×6×n(j)
         mask = np.triu(np.ones((n, n), dtype=bool), k=1)
         return out * mask[:, None, :]
+
+
+class RobotGroup:
+    """Batched kinematics of several robots (one numpy pass for all of them).
+
+    Robots with fewer joints are padded with identity joints, so every numpy call works on
+    all robots at once; results are identical to :meth:`Robot.kinematics_with_bodies`.
+
+    Args:
+        robots: The robots; their joint values are concatenated in this order.
+    """
+
+    def __init__(self, robots: Sequence[Robot]) -> None:
+        self.robots = list(robots)
+        self.dofs = [r.dof for r in self.robots]
+        self.n_max = max(self.dofs) if self.dofs else 0
+        n_r, n = len(self.robots), self.n_max
+        # Joint axis first: every per-joint slice is a contiguous R×… block.
+        self._k = np.zeros((n, n_r, 3, 3))
+        self._k2 = np.zeros((n, n_r, 3, 3))
+        self._r = np.zeros((n, n_r, 3))
+        self._lin = np.zeros((n, n_r, 3))
+        self._s0w = np.zeros((n, n_r, 3, 1))
+        self._s0v = np.zeros((n, n_r, 3, 1))
+        self._tool0 = np.stack([r.tool_at_zero_in_world for r in self.robots])
+        for i, r in enumerate(self.robots):
+            d = r.dof
+            self._k[:d, i], self._k2[:d, i] = r._k, r._k2
+            self._r[:d, i], self._lin[:d, i] = r._r, r._lin
+            self._s0w[:d, i], self._s0v[:d, i] = r._s0w, r._s0v
+        starts = np.cumsum([0, *self.dofs])
+        self.slices = [slice(int(a), int(b)) for a, b in zip(starts[:-1], starts[1:], strict=True)]
+        #: ``(lower, upper, max_velocity)`` of all joints, concatenated.
+        self.limits = (np.concatenate([r.lower for r in self.robots]),
+                       np.concatenate([r.upper for r in self.robots]),
+                       np.concatenate([r.max_velocity for r in self.robots]))
+        # Scatter index from the concatenated q into the padded n×R grid.
+        self._flat = np.concatenate([np.arange(d) * n_r + i for i, d in enumerate(self.dofs)])
+        self.padded_screws = np.zeros((n_r, 6, n))
+
+    def kinematics(self, q: Array) -> tuple[Array, list[Array], list[Array]]:
+        """Tool poses, current screws and body displacements of every robot.
+
+        Args:
+            q: Joint values of all robots, concatenated (Σ n_i,).
+
+        Returns:
+            ``(tools_in_world, screws_in_world, body_displacements)`` as in
+            :meth:`Robot.kinematics_with_bodies`: an R×4×4 array of tool poses, and per
+            robot its 6×n_i screws and (n_i+1)×4×4 body displacements. The screws of the
+            last call, padded with zero columns to R×6×n_max, stay in
+            :attr:`padded_screws`.
+        """
+        n, n_r = self.n_max, len(self.robots)
+        qq = np.zeros(n * n_r)
+        qq[self._flat] = q
+        qq = qq.reshape(n, n_r)
+        disp = np.empty((n, n_r, 4, 4))
+        rot = disp[:, :, :3, :3]
+        np.multiply(np.sin(qq)[:, :, None, None], self._k, out=rot)
+        rot += (1.0 - np.cos(qq))[:, :, None, None] * self._k2
+        rot += _EYE3
+        disp[:, :, :3, 3] = (self._r - np.matmul(rot, self._r[..., None])[..., 0]
+                             + qq[..., None] * self._lin)
+        disp[:, :, 3, :3] = 0.0
+        disp[:, :, 3, 3] = 1.0
+        prefix = np.empty((n + 1, n_r, 4, 4))
+        prefix[0] = _EYE4
+        for j in range(n):
+            np.matmul(prefix[j], disp[j], out=prefix[j + 1])
+        prot = prefix[:n, :, :3, :3]
+        w = np.matmul(prot, self._s0w)[..., 0]  # n×R×3
+        v = np.matmul(prot, self._s0v)[..., 0]
+        p = np.ascontiguousarray(prefix[:n, :, :3, 3])
+        v += np.einsum("ijk,...j,...k->...i", LEVI_CIVITA, p, w)
+        screws = np.concatenate([w, v], axis=2).transpose(1, 2, 0)  # R×6×n (padded)
+        self.padded_screws = screws
+        tools = np.matmul(prefix[n], self._tool0)
+        out_screws = [screws[i, :, :d] for i, d in enumerate(self.dofs)]
+        out_bodies = [prefix[: d + 1, i] for i, d in enumerate(self.dofs)]
+        return tools, out_screws, out_bodies

@@ -350,6 +350,10 @@ class Diagnostics(BaseModel):
     steps: int = 0
     solve_time_s: float = 0.0
     plan_time_s: float = 0.0
+    sample_task_error_m: list[float] = Field(default_factory=list,
+                                             description="Task position error per sample [m].")
+    sample_closure_error_m: list[float] = Field(default_factory=list, description="Closure "
+                                                "position error per sample [m].")
     step_status: list[str] = Field(default_factory=list)
     step_solve_time_s: list[float] = Field(default_factory=list)
     step_min_clearance_m: list[float] | None = None

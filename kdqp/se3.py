@@ -45,6 +45,25 @@ def skew(vector: ArrayLike) -> Array:
     return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
 
 
+#: Levi-Civita symbol: ``einsum("ijk,j,k->i", LEVI_CIVITA, a, b) == a × b``.
+LEVI_CIVITA = np.zeros((3, 3, 3))
+LEVI_CIVITA[0, 1, 2] = LEVI_CIVITA[1, 2, 0] = LEVI_CIVITA[2, 0, 1] = 1.0
+LEVI_CIVITA[0, 2, 1] = LEVI_CIVITA[2, 1, 0] = LEVI_CIVITA[1, 0, 2] = -1.0
+
+
+#: Structure constants of se(3) in ``[ω; v_O]`` order:
+#: ``einsum("ijk,j,k->i", LIE_BRACKET, a, b) == bracket(a, b)``.
+LIE_BRACKET = np.zeros((6, 6, 6))
+LIE_BRACKET[:3, :3, :3] = LEVI_CIVITA  # ω_a × ω_b
+LIE_BRACKET[3:, :3, 3:] = LEVI_CIVITA  # ω_a × v_b
+LIE_BRACKET[3:, 3:, :3] = -LEVI_CIVITA.transpose(0, 2, 1)  # − ω_b × v_a
+
+
+def cross_columns(a: Array, b: Array) -> Array:
+    """Column-wise cross products of two 3×n arrays (faster than ``np.cross`` for small n)."""
+    return np.einsum("ijk,j...,k...->i...", LEVI_CIVITA, a, b)
+
+
 def revolute_screw(axis: ArrayLike, point: ArrayLike, pitch: float = 0.0) -> Array:
     """Unit screw of a revolute (``pitch = 0``) or helical joint, eq. 2 of the paper.
 
@@ -166,6 +185,27 @@ def log6(pose: ArrayLike) -> Array:
         Twist ``[ω; v_O]`` (6,) in [rad] and [m], with ``‖ω‖ ≤ π``.
     """
     t = np.asarray(pose, dtype=float)
+    (r00, r01, r02, p0), (r10, r11, r12, p1), (r20, r21, r22, p2) = t[:3].tolist()
+    cos_theta = 0.5 * (r00 + r11 + r22 - 1.0)
+    if cos_theta > -0.99:
+        # Scalar fast path (the common case; small poses on the planner's hot path).
+        cos_theta = min(1.0, cos_theta)
+        x, y, z = 0.5 * (r21 - r12), 0.5 * (r02 - r20), 0.5 * (r10 - r01)
+        sin_theta = math.sqrt(x * x + y * y + z * z)
+        theta = math.atan2(sin_theta, cos_theta)
+        if theta < 1e-6:
+            scale = 1.0 + theta * theta / 6.0
+            c = 1.0 / 12.0 + theta * theta / 720.0
+        else:
+            scale = theta / sin_theta
+            half = 0.5 * theta
+            c = (1.0 - half * math.cos(half) / math.sin(half)) / (theta * theta)
+        x, y, z = scale * x, scale * y, scale * z
+        # V⁻¹ p = p − ½ w × p + c w × (w × p)
+        cx, cy, cz = y * p2 - z * p1, z * p0 - x * p2, x * p1 - y * p0
+        dx, dy, dz = y * cz - z * cy, z * cx - x * cz, x * cy - y * cx
+        return np.array([x, y, z, p0 - 0.5 * cx + c * dx, p1 - 0.5 * cy + c * dy,
+                         p2 - 0.5 * cz + c * dz])
     w = log_so3(t[:3, :3])
     theta = math.sqrt(float(w @ w))
     k = skew(w)

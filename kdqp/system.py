@@ -20,10 +20,10 @@ import numpy as np
 
 from kdqp.errors import RequestError
 from kdqp.interpolation import PoseTrajectory
-from kdqp.network import CouplingGraph, Edge
+from kdqp.network import CouplingGraph, Edge, split
 from kdqp.robot import Joint, JointType, Robot
 from kdqp.schemas import PlanRequest, RobotSpec, Trajectory, VirtualChainSpec
-from kdqp.se3 import PLANAR_ROWS, Array, inverse
+from kdqp.se3 import PLANAR_ROWS, Array, adjoint, inverse
 from kdqp.virtual_chains import CHAIN_KINDS, VirtualChain
 
 GROUND = "ground"
@@ -154,6 +154,72 @@ class System:
     def tail_pose(self, chain: int, poses: dict[str, Array]) -> Array:
         """World pose of a chain's tail body."""
         return poses[self.chains[chain].tail]
+
+
+@dataclass
+class NetworkSnapshot:
+    """The Kirchhoff–Davies matrices of a system at one configuration (eq. 19–24).
+
+    Attributes:
+        circuit_matrix: ``B`` expanded per joint (c × Σ dof), eq. 19.
+        network: ``N = [D diag(B_b)]_b`` ((λc) × Σ dof), eq. 21–22.
+        primary: Mask of the primary (prescribed virtual) joints (Σ dof,).
+        secondary_matrix: ``N_s`` (eq. 24): robot joints and free virtual joints.
+        primary_matrix: ``N_p`` (eq. 23).
+        primary_speeds: ``q̇_p`` (eq. 25, 28): prescribed virtual joint speeds from the
+            task's exact derivative.
+    """
+
+    circuit_matrix: Array
+    network: Array
+    primary: Array
+    secondary_matrix: Array
+    primary_matrix: Array
+    primary_speeds: Array
+
+
+def network_snapshot(system: System, q: list[Array], t: float,
+                     free: Array | None = None) -> NetworkSnapshot:
+    """Network matrices of ``system`` at robot configurations ``q`` and time ``t``.
+
+    Args:
+        system: The system.
+        q: Joint values per robot.
+        t: Time [s] (places the virtual chains on the task).
+        free: Free joint values (defaults to their initial values).
+    """
+    free = system.initial_free() if free is None else free
+    ends = system.chain_ends(t, free)
+    poses = system.node_poses(ends)
+    rows = system.rows
+    blocks: list[Array] = []
+    primary: list[Array] = []
+    speeds: list[Array] = []
+    edge_chain = {e: i for i, e in enumerate(system.chain_edges)}
+    edge_robot = {e: i for i, e in enumerate(system.robot_edges)}
+    for e in range(len(system.graph.edges)):
+        if e in edge_robot:
+            r = edge_robot[e]
+            blocks.append(system.robots[r].screws_in_world(q[r])[rows])
+            primary.append(np.zeros(system.robots[r].dof, dtype=bool))
+            continue
+        c = system.chains[edge_chain[e]]
+        f = free[c.free_offset: c.free_offset + c.chain.n_free]
+        tail = poses[c.tail]
+        blocks.append(c.chain.columns_in_world(tail, ends[edge_chain[e]], f)[rows])
+        primary.append(~c.chain.free_mask)
+        if c.trajectory is None:
+            qd = np.zeros(c.chain.dof)
+        else:  # task twist (world) → tail frame → chain joint speeds
+            twist_world = c.trajectory.twists(t)[0]
+            twist_tail = adjoint(inverse(tail)) @ twist_world
+            qd = c.chain.speeds(ends[edge_chain[e]], twist_tail, f)
+        speeds.append(qd[~c.chain.free_mask])
+    mask = np.concatenate(primary)
+    n = system.graph.network_matrix(blocks)
+    n_s, n_p = split(n, mask)
+    return NetworkSnapshot(system.graph.circuit_matrix(), n, mask, n_s, n_p,
+                           np.concatenate(speeds))
 
 
 def robot_from_spec(spec: RobotSpec, field: str) -> Robot:

@@ -12,13 +12,18 @@ from kdqp.se3 import Array
 class VelocityLimit(Constraint):
     """``−v_max ≤ q̇ ≤ v_max`` for every robot joint [rad/s] or [m/s]."""
 
+    def __init__(self) -> None:
+        self._cache: tuple[Array, Array, Array] | None = None
+
     def bounds(self, context: StepContext) -> tuple[Array, Array]:
-        vmax = np.concatenate([r.max_velocity for r in context.robots])
-        lb = np.full(context.n_vars, -np.inf)
-        ub = np.full(context.n_vars, np.inf)
-        lb[: vmax.size] = -vmax
-        ub[: vmax.size] = vmax
-        return lb, ub
+        vmax = context.joint_limits()[2]
+        if self._cache is None or self._cache[0] is not vmax or self._cache[1].size != context.n_vars:
+            lb = np.full(context.n_vars, -np.inf)
+            ub = np.full(context.n_vars, np.inf)
+            lb[: vmax.size] = -vmax
+            ub[: vmax.size] = vmax
+            self._cache = (vmax, lb, ub)
+        return self._cache[1], self._cache[2]
 
 
 class PositionLimit(Constraint):
@@ -36,12 +41,11 @@ class PositionLimit(Constraint):
         self.gain = gain
 
     def bounds(self, context: StepContext) -> tuple[Array, Array]:
-        lower = np.concatenate([r.lower for r in context.robots])
-        upper = np.concatenate([r.upper for r in context.robots])
+        lower, upper, _ = context.joint_limits()
+        n = lower.size
         lb = np.full(context.n_vars, -np.inf)
         ub = np.full(context.n_vars, np.inf)
         scale = self.gain / context.dt
-        with np.errstate(invalid="ignore"):
-            lb[: lower.size] = np.minimum(scale * (lower - context.q), 0.0)
-            ub[: upper.size] = np.maximum(scale * (upper - context.q), 0.0)
+        np.minimum(scale * (lower - context.q), 0.0, out=lb[:n])
+        np.maximum(scale * (upper - context.q), 0.0, out=ub[:n])
         return lb, ub

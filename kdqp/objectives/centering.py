@@ -24,8 +24,7 @@ class JointCentering(Objective):
         self.gain = gain
 
     def add_to(self, context: StepContext, p: Array, c: Array) -> None:
-        lower = np.concatenate([r.lower for r in context.robots])
-        upper = np.concatenate([r.upper for r in context.robots])
+        lower, upper, _ = context.joint_limits()
         finite = np.isfinite(lower) & np.isfinite(upper) & (upper > lower)
         mid = np.where(finite, 0.5 * (lower + upper), 0.0)
         half = np.where(finite, 0.5 * (upper - lower), 1.0)

@@ -25,8 +25,9 @@ class SpeedNorm(Objective):
         self.offset = offset
 
     def add_to(self, context: StepContext, p: Array, c: Array) -> None:
-        idx = np.arange(self.offset, self.offset + self.weights.size)
-        p[idx, idx] += self.weights
+        n = self.weights.size
+        diagonal = p.reshape(-1)[self.offset * (p.shape[0] + 1)::p.shape[0] + 1]
+        diagonal[:n] += self.weights
 
 
 class SlackPenalty(SpeedNorm):

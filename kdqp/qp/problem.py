@@ -44,6 +44,8 @@ class StepContext:
         step: Step index.
         bodies: Per robot, the body displacements ((n_i+1)×4×4) of
             :meth:`kdqp.robot.Robot.kinematics_with_bodies` (may be empty).
+        limits: ``(lower, upper, max_velocity)`` of all robot joints, concatenated;
+            derived from ``robots`` when not given.
     """
 
     robots: Sequence[Robot]
@@ -55,6 +57,15 @@ class StepContext:
     robot_slices: Sequence[slice]
     step: int = 0
     bodies: Sequence[Array] = ()
+    limits: tuple[Array, Array, Array] | None = None
+
+    def joint_limits(self) -> tuple[Array, Array, Array]:
+        """``(lower, upper, max_velocity)`` of every robot joint (n_joints,) each."""
+        if self.limits is None:
+            self.limits = (np.concatenate([r.lower for r in self.robots]),
+                           np.concatenate([r.upper for r in self.robots]),
+                           np.concatenate([r.max_velocity for r in self.robots]))
+        return self.limits
 
     @property
     def n_joints(self) -> int:

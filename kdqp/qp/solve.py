@@ -12,11 +12,13 @@ infeasible step (:class:`~kdqp.errors.InfeasibleError`) from a solver failure
 
 from __future__ import annotations
 
+import math
 import time
 import warnings
 from dataclasses import dataclass
 from typing import Any
 
+import daqp
 import numpy as np
 import qpsolvers
 
@@ -63,8 +65,45 @@ class QPSolution:
     backend: str
 
 
+#: daqp exit flag meaning "primal infeasible".
+DAQP_INFEASIBLE = -1
+
+
+def call_daqp(problem: QuadraticProgram) -> tuple[Array | None, float, int]:
+    """daqp through its native API (the same solver qpsolvers calls, without conversions).
+
+    Returns:
+        ``(x or None, seconds, exit flag)``; a positive flag means solved.
+    """
+    n = problem.c.size
+    m_in = 0 if problem.h is None else problem.h.size
+    if problem.G is None or problem.h is None:
+        a, upper_in, lower_in = problem.A, problem.b, problem.b
+    else:
+        a = np.vstack([problem.G, problem.A])
+        upper_in = np.concatenate([problem.h, problem.b])
+        lower_in = np.concatenate([np.full(m_in, -1e30), problem.b])
+    upper = np.concatenate([np.minimum(problem.ub, 1e30), upper_in])
+    lower = np.concatenate([np.maximum(problem.lb, -1e30), lower_in])
+    sense = np.zeros(upper.size, dtype=np.intc)
+    sense[n + m_in:] = 5  # equality
+    start = time.perf_counter()
+    x, _, flag, _ = daqp.solve(problem.P, problem.c, np.ascontiguousarray(a), upper, lower,
+                               sense, **_SETTINGS["daqp"])
+    elapsed = time.perf_counter() - start
+    return (np.asarray(x, dtype=float) if flag > 0 else None), elapsed, int(flag)
+
+
 def call_backend(problem: QuadraticProgram, backend: str) -> tuple[Array | None, float]:
     """Run a backend once, unchecked: ``(x or None, seconds)``; exceptions are wrapped."""
+    if backend == "daqp":
+        x, elapsed, _ = call_daqp(problem)
+        return x, elapsed
+    return call_qpsolvers(problem, backend)
+
+
+def call_qpsolvers(problem: QuadraticProgram, backend: str) -> tuple[Array | None, float]:
+    """Run a backend through ``qpsolvers.solve_problem``: ``(x or None, seconds)``."""
     lb = problem.lb
     ub = problem.ub
     has_bounds = bool(np.isfinite(lb).any() or np.isfinite(ub).any())
@@ -89,12 +128,12 @@ def call_backend(problem: QuadraticProgram, backend: str) -> tuple[Array | None,
 
 def check(problem: QuadraticProgram, x: Array, tolerance: float) -> tuple[str | None, float]:
     """Check a candidate solution; return ``(failure or None, equality residual)``."""
-    if not np.all(np.isfinite(x)):
+    residual = float(np.abs(problem.A @ x - problem.b).max(initial=0.0))
+    if not math.isfinite(residual) or not math.isfinite(float(x.sum())):
         return "non_finite", float("inf")
-    residual = float(np.max(np.abs(problem.A @ x - problem.b))) if problem.b.size else 0.0
     if residual > tolerance:
         return "equality_residual", residual
-    if np.any(x < problem.lb - BOUND_TOLERANCE) or np.any(x > problem.ub + BOUND_TOLERANCE):
+    if max(float((problem.lb - x).max()), float((x - problem.ub).max())) > BOUND_TOLERANCE:
         return "bound_violation", residual
     if problem.G is not None and problem.h is not None and np.any(
             problem.G @ x > problem.h + BOUND_TOLERANCE):
@@ -107,7 +146,7 @@ def feasible(problem: QuadraticProgram) -> bool:
     n = problem.c.size
     trial = QuadraticProgram(np.eye(n), np.zeros(n), problem.A, problem.b, problem.lb,
                              problem.ub, problem.G, problem.h)
-    x, _ = call_backend(trial, "daqp")
+    x, _, _ = call_daqp(trial)
     return x is not None and check(trial, x, 1e-6)[0] is None
 
 
@@ -128,12 +167,17 @@ def solve(problem: QuadraticProgram, backend: str = "daqp", *,
         InfeasibleError: the constraints admit no point.
         SolverError: the backend failed, or its answer fails a check.
     """
-    if backend not in qpsolvers.available_solvers:
+    if backend != "daqp" and backend not in qpsolvers.available_solvers:
         raise SolverError(f"unknown QP backend {backend!r}; installed: {available_backends()}",
                           backend=backend, status="unknown_backend", step=step)
-    x, elapsed = call_backend(problem, backend)
+    if backend == "daqp":
+        x, elapsed, flag = call_daqp(problem)
+        infeasible = x is None and flag == DAQP_INFEASIBLE
+    else:
+        x, elapsed = call_qpsolvers(problem, backend)
+        infeasible = x is None and not feasible(problem)
     if x is None:
-        if not feasible(problem):
+        if infeasible:
             raise InfeasibleError(f"step {step}: the limits cannot hold together with the task",
                                   step=step, reason="constraints")
         raise SolverError(f"backend {backend!r} found no solution at step {step}",
