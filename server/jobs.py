@@ -1,0 +1,202 @@
+"""The jobs API's store: plans that run in the background and report progress.
+
+A job is created by ``POST /v1/plans`` and polled with ``GET /v1/plans/{id}`` until its
+state is ``done`` (the plan result is included), ``failed`` (the error and the status
+``POST /v1/plan`` would have answered) or ``cancelled``. Finished jobs are kept
+``job_ttl_s`` seconds; at most ``max_jobs`` jobs are kept (the oldest finished jobs are
+dropped first; when every kept job is unfinished, a new one is refused with 503).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import time
+import uuid
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+from pydantic import BaseModel, Field
+
+from kdqp.schemas import PlanResult
+from server.workers import PoolError, WorkerPool
+
+JobState = Literal["queued", "running", "done", "failed", "cancelled"]
+
+
+class ErrorInfo(BaseModel):
+    """The ``error`` object of every error answer."""
+
+    type: str = Field(description="Error class, e.g. RequestError, LimitExceeded.")
+    message: str
+    field: str | None = Field(None, description="Request field at fault, e.g. "
+                              "robots[0].joints[1].axis.")
+    limit: str | None = Field(None, description="Setting whose limit was passed, if any.")
+
+
+class ErrorResponse(BaseModel):
+    """Body of every error answer."""
+
+    error: ErrorInfo
+
+
+class JobView(BaseModel):
+    """State of a planning job."""
+
+    id: str
+    state: JobState
+    done_samples: int = Field(0, description="Samples planned so far.")
+    total_samples: int = Field(0, description="Samples of the plan (0 until it starts).")
+    created_at: float = Field(description="Unix time [s].")
+    finished_at: float | None = Field(None, description="Unix time [s].")
+    result: PlanResult | None = Field(None, description="The plan result (state done).")
+    error: ErrorInfo | None = Field(None, description="Why the job failed (state failed).")
+    error_status: int | None = Field(None, description="HTTP status POST /v1/plan would "
+                                     "have answered (state failed).")
+
+
+@dataclass
+class Job:
+    """One job (server side)."""
+
+    id: str
+    created_at: float
+    state: JobState = "queued"
+    done_samples: int = 0
+    total_samples: int = 0
+    finished_at: float | None = None
+    finished_mono: float | None = None
+    body: bytes | None = None
+    error: dict[str, Any] | None = None
+    error_status: int | None = None
+    task: asyncio.Task[None] | None = field(default=None, repr=False)
+    entered: bool = False
+
+    @property
+    def finished(self) -> bool:
+        """Whether the job ended (done, failed or cancelled)."""
+        return self.state in ("done", "failed", "cancelled")
+
+    def to_json(self) -> bytes:
+        """The :class:`JobView` JSON (the result is spliced in without re-encoding)."""
+        head = {"id": self.id, "state": self.state, "done_samples": self.done_samples,
+                "total_samples": self.total_samples, "created_at": self.created_at,
+                "finished_at": self.finished_at, "error": self.error,
+                "error_status": self.error_status}
+        text = json.dumps(head).encode()
+        if self.body is None:
+            return text[:-1] + b', "result": null}'
+        return text[:-1] + b', "result": ' + self.body + b"}"
+
+
+class JobStore:
+    """Jobs by id, with time-to-live and cap.
+
+    Args:
+        pool: The worker pool the plans run in.
+        max_jobs: Most jobs kept.
+        ttl: How long a finished job is kept [s].
+        retry_after: ``Retry-After`` of a refusal [s].
+    """
+
+    def __init__(self, pool: WorkerPool, *, max_jobs: int, ttl: float,
+                 retry_after: int = 1) -> None:
+        self.pool = pool
+        self.max_jobs = max_jobs
+        self.ttl = ttl
+        self.retry_after = retry_after
+        self._jobs: dict[str, Job] = {}
+
+    def __len__(self) -> int:
+        return len(self._jobs)
+
+    def purge(self) -> None:
+        """Drop finished jobs older than the TTL."""
+        now = time.monotonic()
+        for key in [k for k, j in self._jobs.items()
+                    if j.finished_mono is not None and now - j.finished_mono > self.ttl]:
+            del self._jobs[key]
+
+    def create(self, request: dict[str, Any], hook: str | None = None) -> Job:
+        """Start a job for a validated request.
+
+        Raises:
+            PoolError: 503 when the cap holds only unfinished jobs or the pool is full.
+        """
+        self.purge()
+        if len(self._jobs) >= self.max_jobs:
+            finished = sorted((j for j in self._jobs.values() if j.finished),
+                              key=lambda j: j.finished_mono or 0.0)
+            if not finished:
+                raise PoolError(f"{self.max_jobs} unfinished jobs are kept (KDQP_MAX_JOBS); "
+                                "retry later", retry_after=self.retry_after)
+            del self._jobs[finished[0].id]
+        self.pool.reserve()
+        job = Job(id=uuid.uuid4().hex, created_at=time.time())
+        self._jobs[job.id] = job
+        job.task = asyncio.get_running_loop().create_task(self._run(job, request, hook))
+        return job
+
+    def get(self, job_id: str) -> Job | None:
+        """The job, or ``None`` when unknown or expired."""
+        self.purge()
+        return self._jobs.get(job_id)
+
+    async def cancel(self, job_id: str) -> Job | None:
+        """Cancel a job (its worker is replaced if it was planning)."""
+        job = self.get(job_id)
+        if job is None:
+            return None
+        if not job.finished and job.task is not None:
+            job.task.cancel()
+            with contextlib.suppress(asyncio.CancelledError, Exception):
+                await job.task
+        self._ended_unstarted(job)
+        return job
+
+    def _ended_unstarted(self, job: Job) -> None:
+        """Account for a job cancelled before its coroutine ran."""
+        if job.entered or job.finished:
+            return
+        job.entered = True
+        self.pool.release()
+        job.state = "cancelled"
+        job.finished_at, job.finished_mono = time.time(), time.monotonic()
+
+    async def close(self) -> None:
+        """Cancel every unfinished job."""
+        for job in list(self._jobs.values()):
+            if job.task is not None and not job.task.done():
+                job.task.cancel()
+
+    async def _run(self, job: Job, request: dict[str, Any], hook: str | None) -> None:
+        job.entered = True
+
+        def progress(done: int, total: int) -> None:
+            job.state = "running"
+            job.done_samples, job.total_samples = done, total
+
+        try:
+            status, body = await self.pool.run(request, hook=hook, progress=progress,
+                                               reserved=True)
+            if status == 200:
+                job.body = body
+                job.state = "done"
+                job.done_samples = job.total_samples = max(job.total_samples,
+                                                           job.done_samples)
+            else:
+                job.error = json.loads(body)["error"]
+                job.error_status = status
+                job.state = "failed"
+        except PoolError as exc:
+            job.error, job.error_status, job.state = exc.to_dict(), exc.status, "failed"
+        except asyncio.CancelledError:
+            job.state = "cancelled"
+            raise
+        except Exception as exc:  # never leave a job running forever
+            job.error = {"type": "InternalError", "message": type(exc).__name__, "field": None}
+            job.error_status, job.state = 503, "failed"
+        finally:
+            job.finished_at = time.time()
+            job.finished_mono = time.monotonic()

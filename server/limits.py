@@ -1,0 +1,230 @@
+"""Reading a request body safely: size cap, strict JSON, and the request limits.
+
+Order of the checks (each answers with a structured error, never a 500):
+
+1. ``Content-Type`` must be JSON (415).
+2. The body is read chunk by chunk and refused as soon as it passes
+   ``max_body_bytes`` (413); a too large ``Content-Length`` is refused before any read
+   (by :class:`server.app.GuardMiddleware`).
+3. Strict JSON: ``NaN``, ``Infinity``, ``-Infinity`` and numbers that overflow a float
+   (``1e400``) are refused (422) naming the field but never echoing the value; a too
+   deep nesting is a 422 too.
+4. Counts (robots, joints per robot, waypoints, obstacles, mesh vertices) are checked on
+   the raw document before the (more expensive) validation: 413 naming the limit.
+5. Validation by :func:`kdqp.schemas.parse_request` (422 naming the field).
+6. Samples (duration / dt + 1): 413 naming the limit.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Iterator
+from typing import Any
+
+from kdqp.errors import KdqpError
+from kdqp.schemas import PlanRequest, parse_request
+from server.settings import Settings
+
+
+class ApiError(KdqpError):
+    """An HTTP-level refusal with a structured body ``{"error": {"type", "message", "field"}}``.
+
+    Attributes:
+        status: HTTP status.
+        type: ``error.type``.
+        limit: Name of the setting whose limit was passed, if any.
+        headers: Extra response headers.
+    """
+
+    def __init__(self, status: int, kind: str, message: str, *, field: str | None = None,
+                 limit: str | None = None, headers: dict[str, str] | None = None) -> None:
+        super().__init__(message, field=field)
+        self.status = status
+        self.type = kind
+        self.limit = limit
+        self.headers = headers or {}
+
+    def to_dict(self) -> dict[str, Any]:
+        """The ``error`` object of the response body."""
+        out: dict[str, Any] = {"type": self.type, "message": self.message, "field": self.field}
+        if self.limit is not None:
+            out["limit"] = self.limit
+        return out
+
+
+def limit_error(field: str, what: str, count: int, name: str, settings: Settings) -> ApiError:
+    """413 for ``count`` ``what`` at ``field`` beyond the setting ``name``."""
+    maximum = getattr(settings, name)
+    return ApiError(413, "LimitExceeded",
+                    f"{field}: {count} {what} exceed the limit {name} = {maximum} "
+                    f"(KDQP_{name.upper()})", field=field, limit=name)
+
+
+def check_content_type(value: str | None) -> None:
+    """Refuse a non-JSON ``Content-Type`` with 415."""
+    media = (value or "").split(";", 1)[0].strip().lower()
+    if media != "application/json" and not (media.startswith("application/")
+                                            and media.endswith("+json")):
+        raise ApiError(415, "UnsupportedMediaType",
+                       "the body must be JSON (Content-Type: application/json)")
+
+
+class _NonFinite:
+    """Marker put in place of a non-finite number while decoding."""
+
+    def __repr__(self) -> str:
+        return "<non-finite>"
+
+
+_NON_FINITE = _NonFinite()
+
+
+def decode_json(body: bytes) -> Any:
+    """Strict JSON decoding.
+
+    Raises:
+        ApiError: 422 for malformed JSON, a non-finite number (naming its field) or a too
+            deep nesting.
+    """
+    found = False
+
+    def constant(_name: str) -> Any:
+        nonlocal found
+        found = True
+        return _NON_FINITE
+
+    def number(text: str) -> Any:
+        nonlocal found
+        value = float(text)
+        if math.isfinite(value):
+            return value
+        found = True
+        return _NON_FINITE
+
+    try:
+        doc = json.loads(body, parse_constant=constant, parse_float=number)
+    except RecursionError:
+        raise ApiError(422, "RequestError", "the JSON nesting is too deep",
+                       field="request") from None
+    except json.JSONDecodeError as exc:
+        raise ApiError(422, "RequestError", f"invalid JSON: {exc.msg} (line {exc.lineno}, "
+                       f"column {exc.colno})", field="request") from None
+    except (ValueError, UnicodeDecodeError) as exc:
+        reason = "not UTF-8" if isinstance(exc, UnicodeDecodeError) else "a number is too long"
+        raise ApiError(422, "RequestError", f"invalid JSON: {reason}", field="request") from None
+    if found:
+        raise ApiError(422, "RequestError",
+                       f"{_find(doc)}: non-finite numbers are not accepted (JSON allows "
+                       "finite numbers only)", field=_find(doc))
+    return doc
+
+
+def _find(doc: Any) -> str:
+    """Path of the first non-finite marker in ``doc`` (iterative: no recursion limit)."""
+    stack: list[tuple[Any, str]] = [(doc, "")]
+    while stack:
+        node, path = stack.pop()
+        if node is _NON_FINITE:
+            return path or "request"
+        if isinstance(node, dict):
+            stack.extend((v, f"{path}.{k}" if path else str(k))
+                         for k, v in reversed(list(node.items())))
+        elif isinstance(node, list):
+            stack.extend((v, f"{path}[{i}]") for i, v in reversed(list(enumerate(node))))
+    return "request"
+
+
+def _list(node: Any, key: str) -> list[Any]:
+    value = node.get(key) if isinstance(node, dict) else None
+    return value if isinstance(value, list) else []
+
+
+def _dict(node: Any, key: str) -> dict[str, Any]:
+    value = node.get(key) if isinstance(node, dict) else None
+    return value if isinstance(value, dict) else {}
+
+
+def _trajectories(doc: Any) -> Iterator[tuple[str, dict[str, Any]]]:
+    task = _dict(doc, "task")
+    if "trajectory" in task:
+        yield "task.trajectory", _dict(task, "trajectory")
+    for i, tool in enumerate(_list(task, "tools")):
+        yield f"task.tools[{i}].trajectory", _dict(tool, "trajectory")
+
+
+def _meshes(doc: Any) -> Iterator[tuple[str, Any]]:
+    for i, robot in enumerate(_list(doc, "robots")):
+        for j, link in enumerate(_list(robot, "links")):
+            yield f"robots[{i}].links[{j}].shape.vertices", _dict(link, "shape").get("vertices")
+    for j, link in enumerate(_list(_dict(doc, "task"), "object_links")):
+        yield f"task.object_links[{j}].shape.vertices", _dict(link, "shape").get("vertices")
+    for j, obstacle in enumerate(_list(doc, "obstacles")):
+        yield f"obstacles[{j}].shape.vertices", _dict(obstacle, "shape").get("vertices")
+
+
+def check_counts(doc: Any, settings: Settings) -> None:
+    """Check the counted limits on the raw (unvalidated) document.
+
+    Raises:
+        ApiError: 413 naming the first limit passed.
+    """
+    robots = _list(doc, "robots")
+    if len(robots) > settings.max_robots:
+        raise limit_error("robots", "robots", len(robots), "max_robots", settings)
+    for i, robot in enumerate(robots):
+        joints = _list(robot, "joints")
+        if len(joints) > settings.max_joints:
+            raise limit_error(f"robots[{i}].joints", "joints", len(joints), "max_joints",
+                              settings)
+    waypoints = 0
+    for path, trajectory in _trajectories(doc):
+        waypoints += max(len(_list(trajectory, "times")), len(_list(trajectory, "poses")))
+        if waypoints > settings.max_waypoints:
+            raise limit_error(f"{path}.times", "waypoints", waypoints, "max_waypoints",
+                              settings)
+    obstacles = _list(doc, "obstacles")
+    if len(obstacles) > settings.max_obstacles:
+        raise limit_error("obstacles", "obstacles", len(obstacles), "max_obstacles", settings)
+    vertices = 0
+    for path, mesh in _meshes(doc):
+        if isinstance(mesh, list):
+            vertices += len(mesh)
+            if vertices > settings.max_mesh_vertices:
+                raise limit_error(path, "mesh vertices", vertices, "max_mesh_vertices",
+                                  settings)
+
+
+def sample_count(request: PlanRequest) -> int:
+    """Planning samples of a validated request, as :func:`kdqp.planner.sample_times` counts."""
+    task = request.task
+    trajectories = [task.trajectory] if task.kind == "carry" else [t.trajectory for t in task.tools]
+    start = min(t.times[0] for t in trajectories)
+    end = max(t.times[-1] for t in trajectories)
+    ratio = (end - start) / request.dt
+    if not math.isfinite(ratio) or ratio > 1e15:
+        return 10**15
+    count = math.floor(ratio + 1e-9) + 1
+    if end - (start + request.dt * (count - 1)) > 1e-9 * request.dt:
+        count += 1
+    return count
+
+
+def validate_plan_request(body: bytes, settings: Settings) -> dict[str, Any]:
+    """Decode, limit-check and validate a plan request body.
+
+    Returns:
+        The request document (JSON-compatible dict), ready for a worker.
+
+    Raises:
+        ApiError: 413 or 422 (see the module docstring).
+        RequestError: 422 naming the invalid field.
+    """
+    doc = decode_json(body)
+    check_counts(doc, settings)
+    request = parse_request(doc)
+    samples = sample_count(request)
+    if samples > settings.max_samples:
+        raise limit_error("dt", "samples", samples, "max_samples", settings)
+    assert isinstance(doc, dict)
+    return doc

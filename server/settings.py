@@ -1,0 +1,70 @@
+"""Service settings: one :class:`Settings` object read from ``KDQP_*`` environment variables.
+
+Every limit of the service is a field here with its default; ``GET /v1/info`` reports
+the values in force. Example: ``KDQP_WORKERS=4 KDQP_MAX_SAMPLES=20000 kdqp serve``.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from pydantic import Field, SecretStr
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+#: Names of the settings that limit a request (reported by ``GET /v1/info``).
+LIMIT_FIELDS = (
+    "max_body_bytes", "max_robots", "max_joints", "max_waypoints", "max_samples",
+    "max_obstacles", "max_mesh_vertices", "plan_timeout_s", "workers", "queue_size",
+    "max_jobs", "job_ttl_s",
+)
+
+
+class Settings(BaseSettings):
+    """Configuration of the planning service (environment variables ``KDQP_<FIELD>``)."""
+
+    model_config = SettingsConfigDict(env_prefix="KDQP_", extra="ignore")
+
+    host: str = Field(default="127.0.0.1", description="Bind address (loopback).")
+    port: int = Field(default=8000, ge=0, le=65535, description="TCP port.")
+    workers: int = Field(default=2, ge=1, le=64,
+                         description="Planning worker processes; one plan each at a time.")
+    queue_size: int = Field(default=8, ge=0,
+                            description="Plans allowed to wait for a free worker; beyond, "
+                            "503 with Retry-After.")
+    plan_timeout_s: float = Field(default=120.0, gt=0.0,
+                                  description="Deadline of one plan in its worker [s]; the "
+                                  "worker is then killed and replaced (504).")
+    retry_after_s: int = Field(default=1, ge=0, description="Retry-After of 503 answers [s].")
+    max_body_bytes: int = Field(default=4 * 1024 * 1024, ge=1024,
+                                description="Largest request body [bytes] (413 beyond, "
+                                "before the body is read whole).")
+    max_robots: int = Field(default=8, ge=1, description="Robots per request.")
+    max_joints: int = Field(default=32, ge=1, description="Joints per robot.")
+    max_waypoints: int = Field(default=10_000, ge=2,
+                               description="Trajectory waypoints per request (summed over "
+                               "all trajectories).")
+    max_samples: int = Field(default=100_000, ge=1,
+                             description="Planning samples per request (duration / dt + 1).")
+    max_obstacles: int = Field(default=256, ge=0, description="Obstacles per request.")
+    max_mesh_vertices: int = Field(default=20_000, ge=4,
+                                   description="Mesh vertices per request (summed over all "
+                                   "meshes).")
+    max_jobs: int = Field(default=64, ge=1,
+                          description="Jobs kept by the jobs API (oldest finished dropped "
+                          "first; 503 when all are unfinished).")
+    job_ttl_s: float = Field(default=600.0, gt=0.0,
+                             description="How long a finished job is kept [s].")
+    api_token: SecretStr | None = Field(default=None,
+                                        description="Bearer token required on every route "
+                                        "but /v1/health when set.")
+    cors_origins: list[str] = Field(default_factory=list,
+                                    description="Origins allowed by CORS (JSON list); empty: "
+                                    "CORS off.")
+    test_hooks: bool = Field(default=False,
+                             description="Honour the X-Kdqp-Test-Hook header (simulated "
+                             "hang/crash); for the test suite only.")
+    log_level: str = Field(default="info", description="uvicorn log level.")
+
+    def limits(self) -> dict[str, Any]:
+        """The limits in force, as reported by ``GET /v1/info``."""
+        return {name: getattr(self, name) for name in LIMIT_FIELDS}
