@@ -6,6 +6,7 @@ Every model is a :class:`~kdqp.schemas.RobotSpec`, the same document as a reques
 
 from __future__ import annotations
 
+import os
 from collections.abc import Callable
 from typing import Any
 
@@ -48,7 +49,8 @@ def from_urdf(text_or_path: str, base_link: str, tool_link: str, **kwargs: Any) 
     return convert(text_or_path, base_link, tool_link, **kwargs)
 
 
-def load_urdf(path: str, base_link: str, tool_link: str, **kwargs: Any) -> RobotSpec:
+def load_urdf(path: str | os.PathLike[str], base_link: str, tool_link: str,
+              **kwargs: Any) -> RobotSpec:
     """Read a URDF file and its meshes (user code only; see :mod:`kdqp.models.urdf`)."""
     from kdqp.models.urdf import load_urdf as read
 

@@ -115,7 +115,7 @@ def dh_frames(rows: Sequence[DHRow], convention: Convention = "standard") -> lis
     return frames
 
 
-def _row(value: DHRow | Mapping[str, Any] | Sequence[float], i: int) -> DHRow:
+def _row(value: DHRow | Mapping[str, Any] | Sequence[Any], i: int) -> DHRow:
     if isinstance(value, DHRow):
         return value
     try:
@@ -126,7 +126,7 @@ def _row(value: DHRow | Mapping[str, Any] | Sequence[float], i: int) -> DHRow:
         raise RequestError(f"dh[{i}]", f"is not a DH row ({exc})") from None
 
 
-def from_dh(rows: Sequence[DHRow | Mapping[str, Any] | Sequence[float]],
+def from_dh(rows: Sequence[DHRow | Mapping[str, Any] | Sequence[Any]],
             convention: Convention = "standard", *, name: str = "robot",
             base: Pose | None = None, tool: Array | Pose | None = None,
             links: Sequence[LinkShape] = ()) -> RobotSpec:

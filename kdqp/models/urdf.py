@@ -210,6 +210,17 @@ def _read_tree(root: ET.Element) -> _Tree:
         joints[name] = _Joint(name, kind, parent, child, _origin(el.find("origin"), where),
                               axis, lower, upper, velocity, el.find("mimic") is not None)
         parent_joint[child] = name
+    done: set[str] = set()
+    for start in links:  # every link must lead up to a root: no cycles
+        trail: list[str] = []
+        link = start
+        while link not in done and link in parent_joint:
+            if link in trail:
+                raise URDFError(f"urdf.joint[{parent_joint[link]}]", "closes a loop of links "
+                                f"({' <- '.join([*trail[trail.index(link):], link])})")
+            trail.append(link)
+            link = joints[parent_joint[link]].parent
+        done.update(trail)
     return _Tree(root.get("name") or "robot", links, joints, parent_joint)
 
 

@@ -1,0 +1,344 @@
+"""URDF import against Pinocchio on URDFs kdqp did not write (example-robot-data).
+
+Pinocchio's ``getFrameJacobian(..., WORLD)`` is the spatial Jacobian at the world origin
+in ``[v; ω]`` order, so kdqp's current screws ``[ω; v_O]`` are its rows swapped.
+"""
+
+from __future__ import annotations
+
+from importlib.metadata import distribution
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pinocchio as pin
+import pytest
+from scipy.spatial import ConvexHull
+
+from kdqp.errors import RequestError
+from kdqp.models import from_urdf, load_urdf
+from kdqp.models.urdf import MAX_URDF_BYTES, URDFError
+from kdqp.robot import Robot
+from kdqp.schemas import RobotSpec
+from kdqp.se3 import adjoint, inverse
+from kdqp.system import robot_from_spec
+
+ROBOTS = Path(str(distribution("example-robot-data").locate_file(
+    "cmeel.prefix/share/example-robot-data/robots")))
+PANDA = ROBOTS / "panda_description/urdf/panda.urdf"
+PANDA_COLLISION = ROBOTS / "panda_description/urdf/panda_collision.urdf"
+UR5 = ROBOTS / "ur_description/urdf/ur5_robot.urdf"
+XARM7 = ROBOTS / "xarm_description/urdf/xarm7.urdf"
+CONFIGS = 100
+TOL = 1e-10
+
+
+def pin_q(model: pin.Model, spec: RobotSpec, q: np.ndarray) -> np.ndarray:
+    """Pinocchio configuration with the chain joints of ``spec`` at ``q``, others neutral."""
+    out = pin.neutral(model)
+    for value, joint in zip(q, spec.joints, strict=True):
+        jm = model.joints[model.getJointId(joint.name)]
+        if jm.nq == 2:  # continuous: (cos, sin)
+            out[jm.idx_q:jm.idx_q + 2] = [np.cos(value), np.sin(value)]
+        else:
+            out[jm.idx_q] = value
+    return out
+
+
+def pinocchio_reference(model: pin.Model, data: pin.Data, spec: RobotSpec, base: str,
+                        tool: str, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Tool pose in the base-link frame and screws ``[ω; v_O]`` in that frame (Pinocchio)."""
+    qp = pin_q(model, spec, q)
+    pin.computeJointJacobians(model, data, qp)
+    pin.updateFramePlacements(model, data)
+    fid, bid = model.getFrameId(tool), model.getFrameId(base)
+    assert fid < model.nframes and bid < model.nframes
+    jac = pin.getFrameJacobian(model, data, fid, pin.ReferenceFrame.WORLD)
+    cols = [model.joints[model.getJointId(j.name)].idx_v for j in spec.joints]
+    spatial = np.vstack([jac[3:, cols], jac[:3, cols]])  # [v; ω] -> [ω; v_O]
+    base_in_world = data.oMf[bid].homogeneous
+    tool_in_base = inverse(base_in_world) @ data.oMf[fid].homogeneous
+    return tool_in_base, adjoint(inverse(base_in_world)) @ spatial
+
+
+def compare(path: Path, base: str, tool: str, dof: int, seed: int = 0) -> float:
+    text = path.read_text()
+    spec = from_urdf(text, base, tool)
+    assert len(spec.joints) == dof
+    robot = robot_from_spec(spec, "robots[0]")
+    model = pin.buildModelFromXML(text)
+    data = model.createData()
+    rng = np.random.default_rng(seed)
+    lo = np.array([-np.pi if j.lower is None else max(j.lower, -np.pi) for j in spec.joints])
+    hi = np.array([np.pi if j.upper is None else min(j.upper, np.pi) for j in spec.joints])
+    worst = 0.0
+    for _ in range(CONFIGS):
+        q = rng.uniform(lo, hi)
+        tool_ref, screws_ref = pinocchio_reference(model, data, spec, base, tool, q)
+        tool_k, screws_k = robot.kinematics(q)
+        worst = max(worst, float(np.abs(tool_k - tool_ref).max()),
+                    float(np.abs(screws_k - screws_ref).max()))
+        assert np.allclose(screws_k, screws_ref, atol=TOL, rtol=0.0)
+    assert worst < TOL, worst
+    return worst
+
+
+def test_panda_against_pinocchio() -> None:
+    compare(PANDA, "panda_link0", "panda_hand_tcp", 7)
+
+
+def test_panda_subchain_against_pinocchio() -> None:
+    """A chain not starting at the URDF root (base frame = panda_link2 at q = 0)."""
+    compare(PANDA, "panda_link2", "panda_link7", 5, seed=1)
+
+
+def test_ur5_against_pinocchio() -> None:
+    """Starts at the 'world' root through a fixed joint; tool0 through a fixed joint."""
+    compare(UR5, "world", "tool0", 6, seed=2)
+
+
+def test_xarm7_against_pinocchio() -> None:
+    spec = from_urdf(XARM7.read_text(), "link_base", "link7")
+    assert len(spec.joints) == 7
+    compare(XARM7, "link_base", "link7", 7, seed=3)
+
+
+def test_limits_and_names_from_urdf() -> None:
+    spec = from_urdf(PANDA.read_text(), "panda_link0", "panda_link8")
+    assert [j.name for j in spec.joints] == [f"panda_joint{i}" for i in range(1, 8)]
+    assert spec.joints[3].lower == -3.0718 and spec.joints[3].upper == -0.0698
+    assert spec.joints[5].lower == -0.0175 and spec.joints[5].upper == 3.7525
+    assert [j.max_velocity for j in spec.joints] == [2.175] * 4 + [2.61] * 3
+    assert spec.name == "panda"
+    assert from_urdf(PANDA.read_text(), "panda_link0", "panda_link8", name="left").name == "left"
+    # The flange is 0.107 m beyond joint 7's frame (axis z of link 7).
+    assert np.allclose(spec.tool.position, [0.088, 0.0, 0.333 + 0.316 + 0.384 - 0.107])
+
+
+def test_request_fragment_round_trip() -> None:
+    """The model dumps to a request fragment that validates and plans the same robot."""
+    spec = from_urdf(PANDA.read_text(), "panda_link0", "panda_link8")
+    again = RobotSpec.model_validate(spec.model_dump())
+    q = np.linspace(-0.5, 0.5, 7)
+    a, b = robot_from_spec(spec, "r"), robot_from_spec(again, "r")
+    assert np.array_equal(a.kinematics(q)[0], b.kinematics(q)[0])
+    # An inline URDF in a request entry resolves to the same joints.
+    inline = RobotSpec.model_validate({"name": "p", "urdf": PANDA.read_text(),
+                                       "base_link": "panda_link0", "tool_link": "panda_link8"})
+    c = robot_from_spec(inline, "robots[0]")
+    assert np.allclose(c.kinematics(q)[1], a.kinematics(q)[1], atol=1e-15)
+
+
+def test_continuous_and_prismatic_joints() -> None:
+    urdf = """<robot name="toy">
+      <link name="a"/><link name="b"/><link name="c"/><link name="d"/>
+      <joint name="spin" type="continuous"><parent link="a"/><child link="b"/>
+        <origin xyz="0 0 0.5" rpy="0 1.5707963267948966 0"/><axis xyz="0 0 1"/>
+        <limit velocity="3.0" effort="1"/></joint>
+      <joint name="slide" type="prismatic"><parent link="b"/><child link="c"/>
+        <origin xyz="0.1 0 0"/><axis xyz="0 2 0"/>
+        <limit lower="-0.2" upper="0.3" velocity="0.5" effort="1"/></joint>
+      <joint name="tip" type="fixed"><parent link="c"/><child link="d"/>
+        <origin xyz="0 0 0.25"/></joint>
+    </robot>"""
+    spec = from_urdf(urdf, "a", "d")
+    spin, slide = spec.joints
+    assert spin.type == "revolute" and spin.lower is None and spin.upper is None
+    assert spin.max_velocity == 3.0
+    assert np.allclose(spin.axis, [1.0, 0.0, 0.0]) and np.allclose(spin.point, [0, 0, 0.5])
+    assert slide.type == "prismatic" and (slide.lower, slide.upper) == (-0.2, 0.3)
+    assert np.allclose(slide.axis, [0.0, 1.0, 0.0])  # normalised
+    model = pin.buildModelFromXML(urdf)
+    data = model.createData()
+    robot = robot_from_spec(spec, "r")
+    rng = np.random.default_rng(4)
+    for _ in range(CONFIGS):
+        q = rng.uniform([-np.pi, -0.2], [np.pi, 0.3])
+        tool_ref, screws_ref = pinocchio_reference(model, data, spec, "a", "d", q)
+        tool_k, screws_k = robot.kinematics(q)
+        assert np.abs(tool_k - tool_ref).max() < TOL
+        assert np.abs(screws_k - screws_ref).max() < TOL
+
+
+# ------------------------------------------------------------------------ collision shapes
+
+
+def test_collision_primitives_move_like_pinocchio_geometry() -> None:
+    """Every primitive of panda_collision.urdf rides on the right body at the right pose."""
+    text = PANDA_COLLISION.read_text()
+    spec = from_urdf(text, "panda_link0", "panda_hand")
+    robot: Robot = robot_from_spec(spec, "r")
+    model = pin.buildModelFromXML(text)
+    geom = pin.buildGeomFromUrdfString(model, text, pin.GeometryType.COLLISION)
+    data, gdata = model.createData(), geom.createData()
+    # Fingers move on joints off the chain and are left out: 33 of 39 primitives.
+    on_chain = [g for g in geom.geometryObjects if "finger" not in g.name]
+    assert len(spec.links) == len(on_chain) == 33
+    kinds = {type(g.geometry).__name__ for g in on_chain}
+    assert kinds == {"Cylinder", "Sphere"}
+    rng = np.random.default_rng(5)
+    for _ in range(20):
+        q = rng.uniform(-2.0, 2.0, 7)
+        qp = pin_q(model, spec, q)
+        pin.updateGeometryPlacements(model, data, geom, gdata, qp)
+        base = data.oMf[model.getFrameId("panda_link0")].homogeneous
+        _, _, bodies = robot.kinematics_with_bodies(q)
+        for shape, g in zip(spec.links, on_chain, strict=True):
+            gi = geom.getGeometryId(g.name)
+            ref = inverse(base) @ gdata.oMg[gi].homogeneous
+            ours = bodies[shape.after_joint + 1] @ shape.pose.matrix()
+            assert np.abs(ours - ref).max() < TOL, shape.name
+            if shape.shape.type == "sphere":
+                assert shape.shape.radius == pytest.approx(g.geometry.radius)
+            else:
+                assert shape.shape.type == "cylinder"
+                assert shape.shape.radius == pytest.approx(g.geometry.radius)
+                assert shape.shape.length == pytest.approx(2.0 * g.geometry.halfLength)
+    assert spec.links[0].after_joint == -1 and spec.links[-1].after_joint == 6
+
+
+def test_box_collision_and_fixed_children() -> None:
+    urdf = """<robot name="t"><link name="base"><collision><origin xyz="0 0 0.1"/>
+      <geometry><box size="0.2 0.3 0.4"/></geometry></collision></link>
+      <link name="l1"/><link name="deco"><collision><geometry><sphere radius="0.05"/>
+      </geometry></collision></link><link name="tool"/>
+      <joint name="j1" type="revolute"><parent link="base"/><child link="l1"/>
+        <origin xyz="0 0 0.5"/><axis xyz="0 0 1"/>
+        <limit lower="-1" upper="1" velocity="1" effort="1"/></joint>
+      <joint name="f" type="fixed"><parent link="l1"/><child link="deco"/>
+        <origin xyz="0.3 0 0"/></joint>
+      <joint name="t" type="fixed"><parent link="l1"/><child link="tool"/>
+        <origin xyz="0 0 0.2"/></joint></robot>"""
+    spec = from_urdf(urdf, "base", "tool")
+    assert [(s.name, s.after_joint, s.shape.type) for s in spec.links] == [
+        ("base", -1, "box"), ("deco", 0, "sphere")]
+    assert spec.links[0].shape.size == [0.2, 0.3, 0.4]  # type: ignore[union-attr]
+    assert np.allclose(spec.links[1].pose.position, [0.3, 0.0, 0.5])
+    assert from_urdf(urdf, "base", "tool", collision=False).links == []
+
+
+def test_meshes_are_skipped_from_text_and_hulled_from_files() -> None:
+    text = PANDA.read_text()
+    assert from_urdf(text, "panda_link0", "panda_hand").links == []  # no file access
+    spec = load_urdf(PANDA, "panda_link0", "panda_hand",
+                     package_dirs={"example-robot-data": ROBOTS.parent})
+    assert [s.name for s in spec.links] == [f"panda_link{i}" for i in range(8)] + ["panda_hand"]
+    import trimesh
+
+    mesh: Any = trimesh.load(ROBOTS / "panda_description/meshes/collision/link3.stl", force="mesh")
+    link3 = spec.links[3]
+    assert link3.shape.type == "mesh" and link3.after_joint == 2
+    ours = ConvexHull(np.asarray(link3.shape.vertices))
+    ref = ConvexHull(np.asarray(mesh.vertices))
+    assert ours.volume == pytest.approx(ref.volume, rel=1e-9)
+    # Placed at link 3's frame at q = 0 (no collision origin on the Panda meshes).
+    assert np.allclose(link3.pose.position, [0.0, 0.0, 0.333 + 0.316])
+
+
+# ----------------------------------------------------------------------------- bad input
+
+GOOD_JOINT = ('<joint name="j" type="revolute"><parent link="a"/><child link="b"/>'
+              '<axis xyz="0 0 1"/><limit lower="-1" upper="1" velocity="1" effort="1"/></joint>')
+
+
+def _bad(urdf: str, base: str = "a", tool: str = "b") -> RequestError:
+    with pytest.raises(RequestError) as info:
+        from_urdf(urdf, base, tool)
+    assert isinstance(info.value, URDFError)
+    return info.value
+
+
+def test_not_xml() -> None:
+    err = _bad("<robot name='x'><link name='a'></robot>")
+    assert err.field == "urdf" and "well-formed" in err.reason
+    assert _bad("<?xml version='1.0'?><model/>").field == "urdf"
+
+
+def test_missing_links() -> None:
+    err = _bad(f'<robot name="r"><link name="a"/>{GOOD_JOINT}</robot>')
+    assert err.field == "urdf.joint[j]" and "'b'" in err.reason
+    err = _bad(f'<robot name="r"><link name="a"/><link name="b"/>{GOOD_JOINT}</robot>',
+               tool="nope")
+    assert err.field == "tool_link" and "nope" in err.reason
+    err = _bad(f'<robot name="r"><link name="a"/><link name="b"/>{GOOD_JOINT}</robot>',
+               base="nope")
+    assert err.field == "base_link"
+
+
+def test_loop() -> None:
+    loop = GOOD_JOINT.replace('name="j"', 'name="back"').replace(
+        '<parent link="a"/><child link="b"/>', '<parent link="b"/><child link="a"/>')
+    err = _bad(f'<robot name="r"><link name="a"/><link name="b"/>{GOOD_JOINT}{loop}</robot>')
+    assert err.field == "urdf.joint[back]" and "loop" in err.reason
+    two = GOOD_JOINT.replace('name="j"', 'name="j2"').replace('link="a"', 'link="c"')
+    err = _bad(f'<robot name="r"><link name="a"/><link name="b"/><link name="c"/>'
+               f'{GOOD_JOINT}{two}</robot>')
+    assert err.field == "urdf.joint[j2]" and "loop" in err.reason
+
+
+def test_mimic_joint_on_chain() -> None:
+    err = _bad(PANDA.read_text(), base="panda_hand", tool="panda_rightfinger")
+    assert err.field == "urdf.joint[panda_finger_joint2]" and "mimic" in err.reason
+    # The same URDF is fine when the mimic joint is off the chain.
+    assert len(from_urdf(PANDA.read_text(), "panda_hand", "panda_leftfinger").joints) == 1
+
+
+def test_floating_and_planar_joints() -> None:
+    for kind in ("floating", "planar"):
+        urdf = GOOD_JOINT.replace('type="revolute"', f'type="{kind}"')
+        err = _bad(f'<robot name="r"><link name="a"/><link name="b"/>{urdf}</robot>')
+        assert err.field == "urdf.joint[j]" and kind in err.reason
+
+
+def test_tool_not_below_base() -> None:
+    text = PANDA.read_text()
+    with pytest.raises(RequestError) as info:
+        from_urdf(text, "panda_link5", "panda_link2")
+    assert info.value.field == "tool_link" and "not below" in info.value.reason
+    with pytest.raises(RequestError) as info:
+        from_urdf(UR5.read_text(), "base", "tool0")  # 'base' is a leaf beside the arm
+    assert info.value.field == "tool_link"
+    with pytest.raises(RequestError) as info:
+        from_urdf(text, "panda_link8", "panda_hand_tcp")  # only fixed joints
+    assert info.value.field == "tool_link" and "no moving joint" in info.value.reason
+
+
+def test_zero_axis_and_bad_numbers() -> None:
+    zero = GOOD_JOINT.replace('xyz="0 0 1"', 'xyz="0 0 0"')
+    err = _bad(f'<robot name="r"><link name="a"/><link name="b"/>{zero}</robot>')
+    assert err.field == "urdf.joint[j]" and "zero length" in err.reason
+    nan = GOOD_JOINT.replace('xyz="0 0 1"', 'xyz="0 nan 1"')
+    assert "finite" in _bad(f'<robot name="r"><link name="a"/><link name="b"/>{nan}</robot>').reason
+    word = GOOD_JOINT.replace('lower="-1"', 'lower="low"')
+    err = _bad(f'<robot name="r"><link name="a"/><link name="b"/>{word}</robot>')
+    assert err.field == "urdf.joint[j]" and "low" in err.reason
+    flipped = GOOD_JOINT.replace('lower="-1" upper="1"', 'lower="1" upper="-1"')
+    assert "exceeds" in _bad(f'<robot name="r"><link name="a"/><link name="b"/>{flipped}'
+                             '</robot>').reason
+
+
+def test_entity_expansion_and_size_guard() -> None:
+    bomb = ('<?xml version="1.0"?><!DOCTYPE r [<!ENTITY a "aaaaaaaaaa">'
+            '<!ENTITY b "&a;&a;&a;&a;&a;&a;&a;&a;&a;&a;">]><robot name="&b;"/>')
+    err = _bad(bomb)
+    assert err.field == "urdf" and "ENTITY" in err.reason
+    huge = "<robot>" + " " * (MAX_URDF_BYTES + 1) + "</robot>"
+    assert "larger" in _bad(huge).reason
+
+
+def test_paths_are_not_opened_unless_allowed(tmp_path: Path) -> None:
+    """The request path (robot_from_spec) hands over text only; a path is refused."""
+    copy = tmp_path / "panda.urdf"
+    copy.write_text(PANDA.read_text())
+    err = _bad(str(copy), base="panda_link0", tool="panda_link8")
+    assert err.field == "urdf" and "allow_files" in err.reason
+    spec = RobotSpec.model_validate({"name": "p", "urdf": str(copy), "base_link": "panda_link0",
+                                     "tool_link": "panda_link8"})
+    with pytest.raises(RequestError):
+        robot_from_spec(spec, "robots[0]")
+    spec = from_urdf(str(copy), "panda_link0", "panda_link8", allow_files=True, collision=False)
+    assert len(spec.joints) == 7
+    # With files allowed, unreachable meshes are an error naming the link.
+    with pytest.raises(URDFError) as info:
+        load_urdf(copy, "panda_link0", "panda_link8")
+    assert info.value.field == "urdf.link[panda_link0]" and "not found" in info.value.reason
