@@ -1,0 +1,273 @@
+"""The ``kdqp`` command line.
+
+::
+
+    kdqp serve [--host 127.0.0.1] [--port 8000] [--workers 2]
+    kdqp plan request.json [-o result.json] [--server URL] [--token T] [--plot out.png]
+    kdqp robots [NAME] [--server URL]
+    kdqp bench [ARGS...]
+
+Exit codes: 0 success; 1 the plan ended ``infeasible`` or ``solver_failed`` (the
+partial result is still written); 2 bad input (usage, unreadable or invalid request,
+planning error); 3 the service failed or could not be reached.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+from typing import Any
+
+EXIT_OK, EXIT_PLAN, EXIT_INPUT, EXIT_SERVICE = 0, 1, 2, 3
+
+
+class CliError(Exception):
+    """A failure to report on stderr with an exit code."""
+
+    def __init__(self, message: str, code: int = EXIT_INPUT) -> None:
+        super().__init__(message)
+        self.code = code
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="kdqp", description="Redundancy resolution of "
+                                     "cooperating robot arms (Kirchhoff–Davies networks + QPs).")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    serve = sub.add_parser("serve", help="run the HTTP planning service")
+    serve.add_argument("--host", help="bind address (default KDQP_HOST or 127.0.0.1)")
+    serve.add_argument("--port", type=int, help="TCP port (default KDQP_PORT or 8000)")
+    serve.add_argument("--workers", type=int, help="planning worker processes "
+                       "(default KDQP_WORKERS or 2)")
+
+    plan = sub.add_parser("plan", help="plan a request (in process or through a service)")
+    plan.add_argument("request", help="request JSON file ('-' for stdin)")
+    plan.add_argument("-o", "--output", help="write the result JSON here (default: stdout)")
+    plan.add_argument("--server", help="service URL, e.g. http://127.0.0.1:8000 "
+                      "(default: plan in this process)")
+    plan.add_argument("--token", default=os.environ.get("KDQP_API_TOKEN"),
+                      help="bearer token of the service (default KDQP_API_TOKEN)")
+    plan.add_argument("--plot", help="save a plot of the joint trajectories (PNG)")
+    bar = plan.add_mutually_exclusive_group()
+    bar.add_argument("--progress", dest="progress", action="store_true", default=None,
+                     help="show a progress bar (default: when stderr is a terminal)")
+    bar.add_argument("--no-progress", dest="progress", action="store_false")
+
+    robots = sub.add_parser("robots", help="list the shipped robot models, or print one")
+    robots.add_argument("name", nargs="?", help="print this model as a request fragment")
+    robots.add_argument("--server", help="ask this service instead of the local library")
+    robots.add_argument("--token", default=os.environ.get("KDQP_API_TOKEN"))
+
+    bench = sub.add_parser("bench", help="run examples/benchmark.py")
+    bench.add_argument("args", nargs=argparse.REMAINDER, help="passed to the benchmark")
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the command line.
+
+    Args:
+        argv: Arguments (default ``sys.argv[1:]``).
+
+    Returns:
+        The exit code.
+    """
+    args = _parser().parse_args(argv)
+    try:
+        if args.command == "serve":
+            return _serve(args)
+        if args.command == "plan":
+            return _plan(args)
+        if args.command == "robots":
+            return _robots(args)
+        return _bench(args)
+    except CliError as exc:
+        print(f"kdqp {args.command}: error: {exc}", file=sys.stderr)
+        return exc.code
+    except KeyboardInterrupt:
+        print(f"kdqp {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+def _serve(args: argparse.Namespace) -> int:
+    try:
+        import uvicorn
+
+        from server.app import create_app
+        from server.settings import Settings
+    except ImportError as exc:
+        raise CliError(f"the service needs the server extra: pip install 'kdqp[server]' "
+                       f"({exc})") from None
+    overrides = {k: v for k, v in (("host", args.host), ("port", args.port),
+                                   ("workers", args.workers)) if v is not None}
+    try:
+        settings = Settings(**overrides)
+    except Exception as exc:  # pydantic ValidationError: bad flag or KDQP_* variable
+        raise CliError(f"invalid settings: {exc}") from None
+    uvicorn.run(create_app(settings), host=settings.host, port=settings.port,
+                log_level=settings.log_level, timeout_graceful_shutdown=5)
+    return EXIT_OK
+
+
+def _read_request(path: str) -> dict[str, Any]:
+    try:
+        text = sys.stdin.read() if path == "-" else Path(path).read_text(encoding="utf-8")
+    except OSError as exc:
+        raise CliError(f"cannot read {path}: {exc.strerror or exc}") from None
+    except UnicodeDecodeError:
+        raise CliError(f"{path} is not UTF-8 text") from None
+
+    def refuse(name: str) -> Any:
+        raise CliError(f"{path}: non-finite number {name} (JSON allows finite numbers only)")
+
+    try:
+        doc = json.loads(text, parse_constant=refuse)
+    except json.JSONDecodeError as exc:
+        raise CliError(f"{path} is not valid JSON: {exc.msg} (line {exc.lineno}, column "
+                       f"{exc.colno})") from None
+    except RecursionError:
+        raise CliError(f"{path}: JSON nesting too deep") from None
+    if not isinstance(doc, dict):
+        raise CliError(f"{path}: a request is a JSON object, not {type(doc).__name__}")
+    return doc
+
+
+def _plan(args: argparse.Namespace) -> int:
+    from kdqp.errors import KdqpError
+
+    request = _read_request(args.request)
+    show = sys.stderr.isatty() if args.progress is None else args.progress
+    try:
+        if args.server:
+            from kdqp.client import Client, HTTPError
+
+            with Client(args.server, token=args.token) as client:
+                try:
+                    result = client.plan(request, progress=show)
+                except HTTPError as exc:
+                    code = EXIT_INPUT if exc.status in (413, 415, 422) else EXIT_SERVICE
+                    raise CliError(str(exc), code) from None
+        else:
+            from kdqp.api import plan
+
+            result = _plan_locally(plan, request, show)
+    except KdqpError as exc:
+        raise CliError(str(exc)) from None
+    text = result.model_dump_json()
+    if args.output:
+        try:
+            Path(args.output).write_text(text, encoding="utf-8")
+        except OSError as exc:
+            raise CliError(f"cannot write {args.output}: {exc.strerror or exc}") from None
+    else:
+        sys.stdout.write(text + "\n")
+    if args.plot:
+        _plot(result, args.plot)
+    steps = len(result.t)
+    print(f"kdqp plan: {result.status}: {steps} samples, {len(result.robots)} robots"
+          + (f", failed at step {result.failed_step}" if result.failed_step is not None else "")
+          + (f" ({result.message})" if result.message else ""), file=sys.stderr)
+    return EXIT_OK if result.status == "ok" else EXIT_PLAN
+
+
+def _plan_locally(plan: Any, request: dict[str, Any], show: bool) -> Any:
+    if not show:
+        return plan(request)
+    from tqdm import tqdm
+
+    bar: Any = None
+
+    def progress(done: int, total: int) -> None:
+        nonlocal bar
+        if bar is None:
+            bar = tqdm(total=total, unit="sample", desc="planning", leave=False)
+        bar.n = done
+        bar.refresh()
+
+    try:
+        return plan(request, progress=progress)
+    finally:
+        if bar is not None:
+            bar.close()
+
+
+def _plot(result: Any, path: str) -> None:
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        raise CliError("--plot needs matplotlib: pip install 'kdqp[plot]'") from None
+    import numpy as np
+
+    res = result.arrays()
+    fig, axes = plt.subplots(len(res.robots), 1, squeeze=False, sharex=True,
+                             figsize=(8, 2.5 * len(res.robots)))
+    for ax, robot in zip(axes[:, 0], res.robots, strict=True):
+        q = np.atleast_2d(robot.q)
+        for j in range(q.shape[1] if q.size else 0):
+            ax.plot(res.t, q[:, j], label=f"q{j + 1}")
+        ax.set_title(robot.name)
+        ax.set_ylabel("q [rad] / [m]")
+        ax.legend(fontsize="x-small", ncol=4, loc="upper right")
+    axes[-1, 0].set_xlabel("t [s]")
+    fig.tight_layout()
+    try:
+        fig.savefig(path)
+    except OSError as exc:
+        raise CliError(f"cannot write {path}: {exc.strerror or exc}") from None
+    finally:
+        plt.close(fig)
+
+
+def _robots(args: argparse.Namespace) -> int:
+    from kdqp.errors import KdqpError
+
+    if args.server:
+        from kdqp.client import Client, HTTPError
+
+        try:
+            with Client(args.server, token=args.token) as client:
+                if args.name:
+                    print(client.robot(args.name).model_dump_json(indent=2, exclude_none=True))
+                else:
+                    print("\n".join(client.robots()))
+        except HTTPError as exc:
+            raise CliError(str(exc), EXIT_INPUT if exc.status == 404 else EXIT_SERVICE) from None
+        return EXIT_OK
+    from kdqp import models
+
+    if args.name:
+        try:
+            print(models.load(args.name).model_dump_json(indent=2, exclude_none=True))
+        except KdqpError as exc:
+            raise CliError(exc.message) from None
+    else:
+        print("\n".join(models.names()))
+    return EXIT_OK
+
+
+def benchmark_script() -> Path | None:
+    """``examples/benchmark.py`` of the source tree (or the working directory), if any."""
+    for root in (Path(__file__).resolve().parents[1], Path.cwd()):
+        script = root / "examples" / "benchmark.py"
+        if script.is_file():
+            return script
+    return None
+
+
+def _bench(args: argparse.Namespace) -> int:
+    script = benchmark_script()
+    if script is None:
+        raise CliError("examples/benchmark.py not found (run from a source checkout)")
+    extra = [a for a in args.args if a != "--"]
+    return subprocess.call([sys.executable, str(script), *extra], cwd=script.parents[1])
+
+
+if __name__ == "__main__":
+    sys.exit(main())
