@@ -26,7 +26,8 @@ class JointCentering(Objective):
     def add_to(self, context: StepContext, p: Array, c: Array) -> None:
         lower, upper, _ = context.joint_limits()
         finite = np.isfinite(lower) & np.isfinite(upper) & (upper > lower)
-        mid = np.where(finite, 0.5 * (lower + upper), 0.0)
-        half = np.where(finite, 0.5 * (upper - lower), 1.0)
+        with np.errstate(invalid="ignore"):  # −inf + inf on unlimited joints, masked out
+            mid = np.where(finite, 0.5 * (lower + upper), 0.0)
+            half = np.where(finite, 0.5 * (upper - lower), 1.0)
         grad = np.where(finite, (context.q - mid) / half**2, 0.0)
         c[: grad.size] += self.gain * grad
