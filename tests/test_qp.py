@@ -313,3 +313,43 @@ def test_step_context_counts():
     ctx = context(n_vars=20)
     assert ctx.n_joints == 14
     assert ctx.n_vars == 20
+
+
+# -- the paper's step QP -------------------------------------------------------------------
+def paper_step_problem(t: float = 0.7) -> tuple[QuadraticProgram, np.ndarray]:
+    """N_s q̇_s = −N_p q̇_p of the paper's network (eq. 22–25) at a bent configuration."""
+    from kdqp.network import CouplingGraph, Edge, split
+    from kdqp.virtual_chains import VirtualChain
+
+    left = robot_from_spec(roboturb("left", Pose(position=[0.35, -0.3, 0.0])), "robots[0]")
+    right = robot_from_spec(roboturb("right", Pose(position=[1.65, -0.3, 0.0],
+                                                    quat_xyzw=[0, 0, 1, 0])), "robots[1]")
+    q = np.array([0.05, 0.3, 0.6, -1.1, 0.2, 0.4, -0.3])
+    t1, s1 = left.kinematics(q)
+    t2, s2 = right.kinematics(-q)
+    cv = VirtualChain("3P3R")
+    d_cv1 = cv.columns(t1)
+    rel = np.linalg.inv(t2) @ t1
+    d_cv2 = cv.columns_in_world(t2, rel)
+    graph = CouplingGraph([Edge("R1", "ground", "t1", 7), Edge("CV1", "ground", "t1", 6, True),
+                           Edge("R2", "ground", "t2", 7), Edge("CV2", "t2", "t1", 6, True)])
+    n = graph.network_matrix([s1, d_cv1, s2, d_cv2])
+    primary = np.zeros(26, dtype=bool)
+    primary[7:13] = primary[20:26] = True
+    n_s, n_p = split(n, primary)
+    qd_p = np.zeros(12)
+    qd_p[:2] = [0.1 * np.cos(t), 0.01]  # eq. 28
+    b = -n_p @ qd_p
+    vmax = np.concatenate([left.max_velocity, right.max_velocity])
+    qp = QuadraticProgram(np.eye(14), np.zeros(14), n_s, b, -vmax, vmax)
+    return qp, n_s.T @ np.linalg.solve(n_s @ n_s.T, b)
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_paper_step_equals_eq_26(backend):
+    for t in (0.0, 0.7, 2.0):
+        qp, pinv = paper_step_problem(t)
+        assert np.all(np.abs(pinv) < qp.ub)  # no bound active
+        sol = solve_mod.solve(qp, backend)
+        assert sol.equality_residual <= 1e-9
+        np.testing.assert_allclose(sol.x, pinv, atol=1e-9)
