@@ -157,6 +157,7 @@ def to_result(system: System, out: PlanOutput, planner: Planner,
         max_equality_residual=out.max_residual, max_condition_number=out.max_condition,
         max_task_slack=out.max_slack, max_joint_acceleration=accel,
         steps=len(out.step_status), solve_time_s=out.solve_time,
+        corrections=int(out.extra.get("corrections", 0)),  # type: ignore[call-overload]
         plan_time_s=float(out.extra.get("plan_time", 0.0)),  # type: ignore[arg-type]
         step_status=out.step_status, step_solve_time_s=out.step_time)
     for con in constraints:

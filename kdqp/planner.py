@@ -37,7 +37,7 @@ from kdqp.qp.problem import StepContext, build_qp
 from kdqp.qp.solve import solve
 from kdqp.robot import RobotGroup
 from kdqp.schemas import SolverSettings
-from kdqp.se3 import LIE_BRACKET, Array, exp6, inverse, log6
+from kdqp.se3 import LIE_BRACKET, Array, bracket, exp6, inverse, log6
 from kdqp.system import System, tool_node
 
 ProgressCallback = Callable[[int, int], None]
@@ -69,6 +69,23 @@ def second_order_term(screws: Array, delta: Array) -> Array:
     a = screws * delta[..., None, :]
     c = np.cumsum(a, axis=-1) - a  # Σ_{i<j} A_i for each column j
     return 0.5 * np.einsum("ijk,...jk->...i", LIE_BRACKET, c @ np.swapaxes(a, -1, -2))
+
+
+#: Newton corrections allowed per sample when its error exceeds the tolerance.
+MAX_CORRECTIONS = 3
+
+
+def sample_error(tools: Array, desired: Array | Sequence[Array]) -> float:
+    """Largest position [m] or rotation [rad] gap between actual and desired tool poses.
+
+    The rotation angle uses ``‖R_dᵀR_a − I‖_F / √2`` (equal to the angle to first order,
+    an upper bound of ``2 sin(θ/2)``), cheap enough for every step.
+    """
+    d = np.asarray(desired)
+    gap = np.abs(d[:, :3, 3] - tools[:, :3, 3]).max()
+    rel = np.einsum("rji,rjk->rik", d[:, :3, :3], tools[:, :3, :3])
+    rel[:, [0, 1, 2], [0, 1, 2]] -= 1.0
+    return max(float(gap), float(np.sqrt(0.5 * np.einsum("rij,rij->r", rel, rel).max())))
 
 
 @dataclass
@@ -209,15 +226,21 @@ class Planner:
             rr = slice(r * lam, (r + 1) * lam)
             a[rr, self.slices[i]] = circ.sign * screws[i][rows]
             eps = log6(errors[i])
-            if predicted is not None:
-                eps -= second[i]
-            b[rr] = (circ.sign / h) * eps[rows]
+            free_motion = np.zeros(6)
             for ci, s in self._free_cols[r]:
                 c = self.system.chains[ci]
                 f = free[c.free_offset: c.free_offset + c.chain.n_free]
-                cols = c.chain.columns_in_world(self.system.tail_pose(ci, poses), ends[ci], f)
+                cols = c.chain.columns_in_world(self.system.tail_pose(ci, poses), ends[ci],
+                                                f)[:, c.chain.free_mask]
                 start = self.n_joints + c.free_offset
-                a[rr, start: start + c.chain.n_free] = s * cols[rows][:, c.chain.free_mask]
+                a[rr, start: start + c.chain.n_free] = s * cols[rows]
+                if predicted is not None:
+                    free_motion -= (s * circ.sign * h) * (cols @ predicted[start: start +
+                                                                           c.chain.n_free])
+            if predicted is not None:
+                # exp(JΔ + ½Σ[..]) = exp(F) exp(ε): move the BCH terms to the right-hand side
+                eps += 0.5 * bracket(free_motion, eps) - second[i]
+            b[rr] = (circ.sign / h) * eps[rows]
         return a, b
 
     def _slack_columns(self) -> Array:
@@ -241,8 +264,16 @@ class Planner:
         """
         s = self.settings
         if s.method == "pinv":
-            x, cond = pinv_speeds(a, b, s.damping)
-            return x, "ok", float(np.max(np.abs(a @ x - b))), cond
+            try:
+                x, cond = pinv_speeds(a, b, s.damping)
+            except np.linalg.LinAlgError:
+                raise SolverError(f"N_s is singular at step {step}; set solver.damping",
+                                  backend="pinv", status="singular", step=step) from None
+            residual = float(np.abs(a @ x - b).max())
+            if not np.isfinite(residual):
+                raise SolverError(f"the pseudo-inverse gave non-finite speeds at step {step}",
+                                  backend="pinv", status="non_finite", step=step)
+            return x, "ok", residual, cond
         objectives = self.objectives if reference is None else [
             SpeedNorm(self.weights), _Reference(self.weights, reference)]
         qp = build_qp(context, objectives, self.constraints, a, b)
@@ -285,6 +316,7 @@ class Planner:
         q = np.array(q0, dtype=float)
         free = sysm.initial_free()
         predicted: Array | None = None
+        previous: Array | None = None
         max_res = max_cond = max_slack = 0.0
         alpha = s.feedback_gain
         failed: int | None = None
@@ -293,9 +325,35 @@ class Planner:
         desired, poses, ends = self.desired_tools(0, free)
         k = 0
         step_wall: list[float] = []
+        last: tuple[StepContext, Array, Array, Array, float, list[Array] | None] | None = None
+        tolerance = s.sample_tolerance
+        total_corrections = 0
         for k in range(k_total):
             wall = time.perf_counter()
             tools, screws, bodies = self.group.kinematics(q)
+            corrections = 0
+            while (last is not None and alpha > 0.0 and status_hist[-1] == "ok"
+                   and corrections < MAX_CORRECTIONS
+                   and sample_error(tools, desired) > tolerance):
+                # The linear step left more than the tolerance: Newton-correct it.
+                context, x, q_prev, free_prev, h, targets = last
+                x, q, free = self._correct(context, x, q_prev, free_prev, h, k - 1, targets)
+                qd_hist[k - 1] = x[: self.n_joints]
+                previous = predicted = x
+                if self._has_free:
+                    desired, poses, ends = self.desired_tools(k, free)
+                tools, screws, bodies = self.group.kinematics(q)
+                corrections += 1
+            total_corrections += corrections
+            if corrections and sample_error(tools, desired) > 10.0 * tolerance:
+                # The limits do not let step k − 1 follow the task: it is the failed one.
+                k -= 1
+                failed, status = k, "infeasible"
+                message = (f"step {k}: the task cannot be followed within the limits (error "
+                           f"{sample_error(tools, desired):.3g} left after Newton corrections)")
+                status_hist[-1] = "infeasible"
+                qd_hist[k] = 0.0
+                break
             q_hist[k] = q
             tools_hist[k] = tools
             desired_hist[k] = desired
@@ -308,7 +366,8 @@ class Planner:
             else:  # exp(target) = D_{k+1} D_k⁻¹ exp(α ε_k)
                 targets = [n_ @ inverse(d) @ _exp_partial(d @ inverse(t), alpha) @ t
                            for n_, d, t in zip(nxt, desired, tools, strict=True)]
-            a, b = self.equality(screws, tools, targets, h, free, poses, ends,
+            # Free columns at the step's target: there a free joint's motion is exact.
+            a, b = self.equality(screws, tools, targets, h, free, nposes, nends,
                                  predicted if s.second_order else None)
             context = StepContext(sysm.robots, q, screws, tools, h, self.n_vars, self.slices,
                                   k, bodies, self.group.limits)
@@ -318,7 +377,7 @@ class Planner:
                 x, st, res, cond = self.resolve(context, a, b, k)
                 if predicted is None and s.second_order:
                     # No previous step predicts the second-order term: use this one's.
-                    a, b = self.equality(screws, tools, targets, h, free, poses, ends, x)
+                    a, b = self.equality(screws, tools, targets, h, free, nposes, nends, x)
                     x, st, res, cond = self.resolve(context, a, b, k)
             except InfeasibleError as exc:
                 failed, status, message = k, "infeasible", str(exc)
@@ -340,7 +399,10 @@ class Planner:
             max_res, max_cond = max(max_res, res), max(max_cond, cond)
             max_slack = max(max_slack, self._last_slack * h)
             qd_hist[k] = x[: self.n_joints]
-            predicted = x
+            last = (context, x, q, free, h, None if self._has_free else nxt)
+            # Linear extrapolation of the speeds predicts the next step's second-order term.
+            predicted = x if previous is None else 2.0 * x - previous
+            previous = x
             q, free = q_next, free_next
             if self._has_free:
                 desired, poses, ends = self.desired_tools(k + 1, free)
@@ -361,6 +423,7 @@ class Planner:
                          time_hist, max_res, max_cond, max_slack, float(sum(time_hist)))
         out.extra["plan_time"] = time.perf_counter() - start_clock
         out.extra["step_wall"] = step_wall
+        out.extra["corrections"] = total_corrections
         return out
 
     def _correct(self, context: StepContext, x: Array, q: Array, free: Array, h: float,

@@ -265,8 +265,11 @@ class SolverSettings(_Model):
                                  "removed per step (1: dead-beat, 0: open loop, eq. 29).")
     second_order: bool = Field(True, description="Predict the second-order (Lie bracket) term "
                                "of each step's displacement.")
-    corrector_iterations: int = Field(0, ge=0, le=10, description="Newton corrections per "
-                                      "sample; 2 reaches 1e-9 closure.")
+    corrector_iterations: int = Field(0, ge=0, le=10, description="Newton corrections of "
+                                      "every step, whatever its error.")
+    sample_tolerance: float = Field(1e-7, gt=0.0, description="Largest task or closure "
+                                    "error [m], [rad] left at a sample before its step is "
+                                    "Newton-corrected (up to 3 times); 1e-10 reaches ≤ 1e-9.")
     position_limit_gain: float = Field(0.95, gt=0.0, le=1.0, description="Share of the "
                                        "distance to a position limit allowed per step.")
     joint_centering_weight: float = Field(0.0, ge=0.0, description="Gain of the joint-limit "
@@ -348,6 +351,8 @@ class Diagnostics(BaseModel):
     closest_pair: list[str] | None = None
     active_collision_rows: int = 0
     steps: int = 0
+    corrections: int = Field(0, description="Newton corrections made (samples whose error "
+                             "exceeded solver.sample_tolerance).")
     solve_time_s: float = 0.0
     plan_time_s: float = 0.0
     sample_task_error_m: list[float] = Field(default_factory=list,
