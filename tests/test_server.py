@@ -1,0 +1,511 @@
+"""The planning service in process (httpx.ASGITransport): routes, errors, limits, jobs."""
+
+from __future__ import annotations
+
+import asyncio
+import copy
+import json
+import math
+import time
+from collections.abc import Coroutine, Iterator
+from typing import Any, cast
+
+import httpx
+import numpy as np
+import pytest
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import Response
+from pydantic import SecretStr
+from starlette.requests import Request
+
+import kdqp
+from kdqp.paper import paper_request
+from server.app import create_app
+from server.limits import decode_json, sample_count
+from server.settings import Settings
+from server.testing import LoopThread
+
+JSON = {"Content-Type": "application/json"}
+
+
+def small_request(**kwargs: Any) -> dict[str, Any]:
+    """The paper's request on a coarse step (a few hundredths of a second to plan)."""
+    return paper_request(dt=kwargs.pop("dt", 0.1), **kwargs)
+
+
+@pytest.fixture(scope="module")
+def harness() -> Iterator[LoopThread]:
+    settings = Settings(workers=2, queue_size=2, plan_timeout_s=20, test_hooks=True,
+                        max_jobs=4, job_ttl_s=60, max_robots=3, max_joints=12,
+                        max_waypoints=500, max_samples=5000, max_obstacles=5,
+                        max_mesh_vertices=50, max_body_bytes=1_000_000)
+    with LoopThread(settings) as h:
+        yield h
+
+
+def call(h: LoopThread, method: str, path: str, **kwargs: Any) -> httpx.Response:
+    async def go() -> httpx.Response:
+        async with h.client() as client:
+            return await client.request(method, path, **kwargs)
+
+    return h.run(go())
+
+
+def post_raw(h: LoopThread, body: bytes, path: str = "/v1/plan",
+             headers: dict[str, str] | None = None) -> httpx.Response:
+    return call(h, "POST", path, content=body, headers=JSON if headers is None else headers)
+
+
+def error_of(response: httpx.Response) -> dict[str, Any]:
+    body = response.json()
+    assert set(body) == {"error"}, body
+    assert {"type", "message", "field"} <= set(body["error"]), body
+    return dict(body["error"])
+
+
+# ------------------------------------------------------------------------- routes
+
+
+def test_health_info_robots(harness: LoopThread) -> None:
+    health = call(harness, "GET", "/v1/health").json()
+    assert health["status"] == "ok" and health["workers"] == 2 and health["alive"] == 2
+    info = call(harness, "GET", "/v1/info").json()
+    assert info["version"] == kdqp.__version__
+    assert "daqp" in info["backends"]
+    assert info["limits"]["max_robots"] == 3 and info["limits"]["max_samples"] == 5000
+    assert info["auth"] is False
+    names = call(harness, "GET", "/v1/robots").json()["robots"]
+    assert "roboturb" in names
+    spec = call(harness, "GET", "/v1/robots/roboturb").json()
+    assert spec["name"] == "roboturb" and len(spec["joints"]) == 7
+    # the fragment is usable as robots[i] of a request
+    req = small_request()
+    req["robots"][0] = {**spec, "name": "left", "base": req["robots"][0]["base"]}
+    kdqp.parse_request(req)
+    missing = call(harness, "GET", "/v1/robots/nope")
+    assert missing.status_code == 404 and error_of(missing)["type"] == "NotFound"
+
+
+def test_openapi_has_paper_example(harness: LoopThread) -> None:
+    doc = call(harness, "GET", "/openapi.json").json()
+    body = doc["paths"]["/v1/plan"]["post"]["requestBody"]["content"]["application/json"]
+    assert body["schema"] == {"$ref": "#/components/schemas/PlanRequest"}
+    assert body["examples"]["paper"]["value"] == paper_request()
+    schemas = doc["components"]["schemas"]
+    assert "PlanRequest" in schemas and "JointSpec" in schemas and "PlanResult" in schemas
+    responses = doc["paths"]["/v1/plan"]["post"]["responses"]
+    assert {"200", "413", "415", "422", "503", "504"} <= set(responses)
+
+
+def test_plan_matches_in_process(harness: LoopThread) -> None:
+    request = small_request(dt=0.05)
+    response = call(harness, "POST", "/v1/plan", json=request)
+    assert response.status_code == 200, response.text
+    remote = kdqp.PlanResult.model_validate_json(response.content).arrays()
+    local = kdqp.plan(request).arrays()
+    assert remote.status == local.status == "ok"
+    np.testing.assert_allclose(remote.t, local.t, rtol=0, atol=1e-12)
+    for a, b in zip(remote.robots, local.robots, strict=True):
+        assert a.name == b.name
+        np.testing.assert_allclose(a.q, b.q, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(a.qd, b.qd, rtol=0, atol=1e-7)
+
+
+def test_infeasible_is_200_with_partial_trajectory(harness: LoopThread) -> None:
+    request = small_request()
+    for robot in request["robots"]:
+        for joint in robot["joints"]:
+            joint["max_velocity"] = 1e-3
+    response = call(harness, "POST", "/v1/plan", json=request)
+    assert response.status_code == 200
+    body = response.json()
+    assert body["status"] == "infeasible" and body["failed_step"] == 0
+    assert len(body["t"]) >= 1 and len(body["robots"]) == 2
+
+
+def test_planner_error_is_422(harness: LoopThread) -> None:
+    request = small_request()
+    request["solver"]["backend"] = "no-such-solver"
+    err = error_of(r := call(harness, "POST", "/v1/plan", json=request))
+    assert r.status_code == 422 and err["type"] == "RequestError"
+    assert err["field"] == "solver.backend"
+    request = small_request()
+    request["robots"][0]["q0"] = [5.0] * 7  # outside the limits
+    err = error_of(r := call(harness, "POST", "/v1/plan", json=request))
+    assert r.status_code == 422 and err["type"] in ("JointLimitError", "RequestError")
+    assert err["field"].startswith("robots[0].q0")
+
+
+# ------------------------------------------------------------------------- bad input
+
+
+def test_validation_error_names_field(harness: LoopThread) -> None:
+    request = small_request()
+    request["robots"][0]["joints"][1]["axis"] = [0.0, 0.0]
+    r = call(harness, "POST", "/v1/plan", json=request)
+    err = error_of(r)
+    assert r.status_code == 422
+    assert err["type"] == "RequestError" and err["field"] == "robots[0].joints[1].axis"
+    request = small_request()
+    request["surprise"] = 1
+    err = error_of(r := call(harness, "POST", "/v1/plan", json=request))
+    assert r.status_code == 422 and err["field"] == "surprise"
+
+
+@pytest.mark.parametrize("literal", ["NaN", "Infinity", "-Infinity", "1e400", "-1e400"])
+def test_non_finite_literals_rejected_without_echo(harness: LoopThread, literal: str) -> None:
+    text = json.dumps(small_request()).replace('"dt": 0.1', f'"dt": {literal}')
+    assert literal in text
+    r = post_raw(harness, text.encode())
+    assert r.status_code == 422
+    err = error_of(r)
+    assert err["field"] == "dt"
+    for echo in (literal, "nan", "inf", "1e400"):
+        assert echo.lower() not in r.text.lower()
+
+
+def test_non_finite_deep_field_is_named(harness: LoopThread) -> None:
+    text = json.dumps(small_request()).replace('"position": [0.35', '"position": [NaN', 1)
+    r = post_raw(harness, text.encode())
+    assert r.status_code == 422
+    assert error_of(r)["field"] == "robots[0].base.position[0]"
+    assert "nan" not in r.text.lower()
+
+
+@pytest.mark.parametrize("value", ["nan", "NaN", "inf", "-Infinity", "1e400"])
+def test_non_finite_strings_rejected_without_echo(harness: LoopThread, value: str) -> None:
+    request = small_request()
+    request["robots"][1]["joints"][0]["upper"] = value
+    r = call(harness, "POST", "/v1/plan", json=request)
+    assert r.status_code == 422
+    assert error_of(r)["field"] == "robots[1].joints[0].upper"
+    assert value.lower() not in r.text.lower()
+    assert "nan" not in r.text.lower() and "inf" not in r.text.lower().replace("finite", "")
+
+
+def test_huge_integer_rejected(harness: LoopThread) -> None:
+    r = post_raw(harness, b'{"dt": 1' + b"0" * 5000 + b"}")
+    assert r.status_code == 422 and error_of(r)["type"] == "RequestError"
+    r = post_raw(harness, json.dumps(small_request()).replace('"dt": 0.1', '"dt": 1' + "0" * 400)
+                 .encode())
+    assert r.status_code == 422 and error_of(r)["field"] == "dt"
+
+
+@pytest.mark.parametrize("body", [b"[" * 100_000 + b"]" * 100_000,
+                                  b'{"a":' * 50_000 + b"1" + b"}" * 50_000,
+                                  b'{"robots": [' + b"[" * 5000 + b"]" * 5000 + b"]}"])
+def test_deep_nesting(harness: LoopThread, body: bytes) -> None:
+    start = time.monotonic()
+    r = post_raw(harness, body)
+    assert r.status_code == 422
+    assert error_of(r)["type"] == "RequestError"
+    assert time.monotonic() - start < 5.0
+
+
+@pytest.mark.parametrize("body", [b"", b"{", b"not json", b"\xff\xfe", b"[]", b"null", b'"x"'])
+def test_malformed_json(harness: LoopThread, body: bytes) -> None:
+    r = post_raw(harness, body)
+    assert r.status_code == 422
+    assert error_of(r)["type"] == "RequestError"
+
+
+@pytest.mark.parametrize("content_type", ["text/plain", "application/x-www-form-urlencoded",
+                                          "multipart/form-data; boundary=x", ""])
+def test_wrong_content_type(harness: LoopThread, content_type: str) -> None:
+    body = json.dumps(small_request()).encode()
+    r = post_raw(harness, body, headers={"Content-Type": content_type} if content_type else {})
+    assert r.status_code == 415
+    assert error_of(r)["type"] == "UnsupportedMediaType"
+
+
+def test_json_charset_accepted(harness: LoopThread) -> None:
+    body = json.dumps(small_request()).encode()
+    r = post_raw(harness, body, headers={"Content-Type": "application/json; charset=utf-8"})
+    assert r.status_code == 200 and r.json()["status"] == "ok"
+
+
+def test_method_not_allowed_and_unknown_route(harness: LoopThread) -> None:
+    r = call(harness, "GET", "/v1/plan")
+    assert r.status_code == 405 and error_of(r)["type"] == "MethodNotAllowed"
+    r = call(harness, "GET", "/nowhere")
+    assert r.status_code == 404 and error_of(r)["type"] == "NotFound"
+
+
+# ------------------------------------------------------------------------- limits
+
+
+def test_body_limit_by_content_length(harness: LoopThread) -> None:
+    r = post_raw(harness, b" " * 1_000_001)
+    assert r.status_code == 413
+    err = error_of(r)
+    assert err["limit"] == "max_body_bytes" and "KDQP_MAX_BODY_BYTES" in err["message"]
+
+
+def test_body_limit_when_streamed(harness: LoopThread) -> None:
+    async def chunks() -> Any:
+        for _ in range(20):
+            yield b" " * 100_000
+
+    r = call(harness, "POST", "/v1/plan", content=chunks(), headers=JSON)
+    assert r.status_code == 413 and error_of(r)["limit"] == "max_body_bytes"
+
+
+def _mesh(n: int) -> dict[str, Any]:
+    return {"type": "mesh", "vertices": [[0.1 * i, 0.0, 0.01 * i * i] for i in range(n)]}
+
+
+@pytest.mark.parametrize(("mutate", "limit", "field"), [
+    (lambda r: r["robots"].extend(copy.deepcopy(r["robots"][:2])), "max_robots", "robots"),
+    (lambda r: r["robots"][1]["joints"].extend(copy.deepcopy(r["robots"][1]["joints"])),
+     "max_joints", "robots[1].joints"),
+    (lambda r: r["task"]["trajectory"].update(
+        times=[float(i) for i in range(501)],
+        poses=[r["task"]["trajectory"]["poses"][0]] * 501), "max_waypoints",
+     "task.trajectory.times"),
+    (lambda r: r.update(obstacles=[{"name": f"o{i}", "shape": {"type": "sphere", "radius": 0.1}}
+                                   for i in range(6)]), "max_obstacles", "obstacles"),
+    (lambda r: r.update(obstacles=[{"name": "m", "shape": _mesh(51)}]), "max_mesh_vertices",
+     "obstacles[0].shape.vertices"),
+    (lambda r: r["robots"][0].update(links=[{"name": "l", "after_joint": 0, "shape": _mesh(30)},
+                                            {"name": "k", "after_joint": 1, "shape": _mesh(30)}]),
+     "max_mesh_vertices", "robots[0].links[1].shape.vertices"),
+    (lambda r: r.update(dt=0.001), "max_samples", "dt"),
+])
+def test_count_limits(harness: LoopThread, mutate: Any, limit: str, field: str) -> None:
+    request = small_request()
+    mutate(request)
+    r = call(harness, "POST", "/v1/plan", json=request)
+    assert r.status_code == 413, r.text
+    err = error_of(r)
+    assert err["type"] == "LimitExceeded" and err["limit"] == limit and err["field"] == field
+    assert f"KDQP_{limit.upper()}" in err["message"]
+
+
+def test_million_waypoints_refused_fast(harness: LoopThread) -> None:
+    n = 1_000_000
+    body = (b'{"robots": [], "task": {"kind": "carry", "grasps": [], "trajectory": {"times": ['
+            + b",".join(b"%d" % i for i in range(n)) + b'], "poses": []}}}')
+    start = time.monotonic()
+    r = post_raw(harness, body)
+    assert r.status_code == 413
+    assert error_of(r)["limit"] == "max_body_bytes"
+    assert time.monotonic() - start < 5.0
+
+
+def test_sample_count_matches_planner() -> None:
+    for dt in (0.01, 0.05, 0.07, 0.3):
+        req = kdqp.parse_request(paper_request(dt=dt))
+        assert sample_count(req) == len(kdqp.plan(paper_request(dt=dt, method="pinv")).t)
+
+
+# ------------------------------------------------------------------------- errors
+
+
+def test_catch_all_returns_structured_503(harness: LoopThread) -> None:
+    r = call(harness, "GET", "/v1/_test/raise")
+    assert r.status_code == 503
+    assert error_of(r) == {"type": "InternalError", "message": "unexpected server error (logged)",
+                           "field": None}
+
+
+def test_unexpected_worker_exception_is_structured(harness: LoopThread) -> None:
+    r = call(harness, "POST", "/v1/plan", json=small_request(),
+             headers={"X-Kdqp-Test-Hook": "raise"})
+    assert r.status_code == 422
+    assert error_of(r)["type"] == "PlanError"
+
+
+def test_validation_handler_survives_non_finite_input(harness: LoopThread) -> None:
+    handler = harness.app.exception_handlers[RequestValidationError]
+    exc = RequestValidationError([{"type": "finite_number", "loc": ("body", "dt"),
+                                   "msg": "Input should be a finite number",
+                                   "input": math.nan}])
+    request = Request({"type": "http", "method": "POST", "path": "/v1/plan", "headers": []})
+    response = asyncio.run(cast(Coroutine[Any, Any, Response], handler(request, exc)))
+    assert response.status_code == 422
+    body = json.loads(bytes(response.body))
+    assert body["error"]["field"] == "dt" and "nan" not in bytes(response.body).decode().lower()
+
+
+def test_decode_json_marks_path() -> None:
+    with pytest.raises(kdqp.KdqpError) as info:
+        decode_json(b'{"a": [1, {"b": [2, Infinity]}]}')
+    assert info.value.field == "a[1].b[1]"
+    assert decode_json(b'{"a": [1.5, -2e10]}') == {"a": [1.5, -2e10]}
+
+
+def test_test_hooks_off_by_default() -> None:
+    app = create_app(Settings())
+    assert not any(getattr(r, "path", "").startswith("/v1/_test") for r in app.routes)
+    assert app.state.service.hook(Request({"type": "http", "headers": [
+        (b"x-kdqp-test-hook", b"crash")]})) is None
+
+
+# ------------------------------------------------------------------------- workers
+
+
+def test_crash_is_structured_and_worker_replaced(harness: LoopThread) -> None:
+    r = call(harness, "POST", "/v1/plan", json=small_request(),
+             headers={"X-Kdqp-Test-Hook": "crash"})
+    assert r.status_code == 503 and r.headers["Retry-After"] == "1"
+    assert error_of(r)["type"] == "WorkerCrashed"
+    r = call(harness, "POST", "/v1/plan", json=small_request())
+    assert r.status_code == 200 and r.json()["status"] == "ok"
+    assert call(harness, "GET", "/v1/health").json()["crashes"] >= 1
+
+
+def test_queue_full_is_503_with_retry_after(harness: LoopThread) -> None:
+    async def go() -> list[httpx.Response]:
+        async with harness.client() as client:
+            return list(await asyncio.gather(*(
+                client.post("/v1/plan", json=small_request(),
+                            headers={"X-Kdqp-Test-Hook": "sleep:0.5"}) for _ in range(7))))
+
+    responses = harness.run(go())
+    codes = sorted(r.status_code for r in responses)
+    assert codes == [200] * 4 + [503] * 3  # 2 workers + 2 queued, then refused
+    for r in responses:
+        if r.status_code == 503:
+            assert r.headers["Retry-After"] == "1" and error_of(r)["type"] == "Overloaded"
+
+
+# ------------------------------------------------------------------------- jobs
+
+
+def test_job_progress_then_result(harness: LoopThread) -> None:
+    request = small_request(dt=0.02)
+    r = call(harness, "POST", "/v1/plans", json=request)
+    assert r.status_code == 202
+    job = r.json()
+    assert r.headers["Location"] == f"/v1/plans/{job['id']}"
+    assert job["state"] in ("queued", "running") and job["result"] is None
+    seen = []
+    for _ in range(400):
+        job = call(harness, "GET", f"/v1/plans/{job['id']}").json()
+        seen.append((job["done_samples"], job["total_samples"]))
+        if job["state"] == "done":
+            break
+        time.sleep(0.01)
+    assert job["state"] == "done"
+    total = len(kdqp.plan(request).t)
+    assert job["total_samples"] == job["done_samples"] == total
+    assert [d for d, _ in seen] == sorted(d for d, _ in seen)
+    result = kdqp.PlanResult.model_validate(job["result"]).arrays()
+    assert result.status == "ok" and np.shape(result.robots[0].q) == (total, 7)
+
+
+def test_job_errors_unknown_and_cancel(harness: LoopThread) -> None:
+    r = call(harness, "GET", "/v1/plans/0123")
+    assert r.status_code == 404 and error_of(r)["type"] == "NotFound"
+    bad = small_request()
+    bad["dt"] = -1
+    assert call(harness, "POST", "/v1/plans", json=bad).status_code == 422
+    request = small_request()
+    request["solver"]["backend"] = "no-such-solver"
+    job = call(harness, "POST", "/v1/plans", json=request).json()
+    for _ in range(200):
+        job = call(harness, "GET", f"/v1/plans/{job['id']}").json()
+        if job["state"] != "queued" and job["state"] != "running":
+            break
+        time.sleep(0.02)
+    assert job["state"] == "failed" and job["error_status"] == 422
+    assert job["error"]["field"] == "solver.backend"
+    slow = call(harness, "POST", "/v1/plans", json=small_request(),
+                headers={"X-Kdqp-Test-Hook": "sleep:30"}).json()
+    time.sleep(0.3)
+    cancelled = call(harness, "DELETE", f"/v1/plans/{slow['id']}").json()
+    assert cancelled["state"] == "cancelled"
+    r = call(harness, "POST", "/v1/plan", json=small_request())
+    assert r.status_code == 200
+
+
+def test_job_cap_evicts_finished_first(harness: LoopThread) -> None:
+    ids = []
+    for _ in range(4):
+        r = call(harness, "POST", "/v1/plans", json=small_request(dt=0.5))
+        assert r.status_code == 202
+        ids.append(r.json()["id"])
+        time.sleep(0.3)
+    assert all(call(harness, "GET", f"/v1/plans/{i}").json()["state"] == "done" for i in ids)
+    r = call(harness, "POST", "/v1/plans", json=small_request(dt=0.5))
+    assert r.status_code == 202
+    assert call(harness, "GET", "/v1/health").json()["jobs"] <= 4
+    assert call(harness, "GET", f"/v1/plans/{ids[0]}").status_code == 404
+
+
+def test_job_cap_full_of_unfinished_is_503() -> None:
+    settings = Settings(workers=1, queue_size=5, max_jobs=1, test_hooks=True)
+    with LoopThread(settings) as h:
+        first = call(h, "POST", "/v1/plans", json=small_request(),
+                     headers={"X-Kdqp-Test-Hook": "sleep:5"})
+        assert first.status_code == 202
+        r = call(h, "POST", "/v1/plans", json=small_request())
+        assert r.status_code == 503 and "Retry-After" in r.headers
+        assert "KDQP_MAX_JOBS" in error_of(r)["message"]
+        call(h, "DELETE", f"/v1/plans/{first.json()['id']}")
+
+
+def test_job_ttl_expires() -> None:
+    settings = Settings(workers=1, job_ttl_s=0.5)
+    with LoopThread(settings) as h:
+        job = call(h, "POST", "/v1/plans", json=small_request(dt=0.5)).json()
+        for _ in range(100):
+            state = call(h, "GET", f"/v1/plans/{job['id']}").json()["state"]
+            if state == "done":
+                break
+            time.sleep(0.02)
+        assert state == "done"
+        time.sleep(0.7)
+        assert call(h, "GET", f"/v1/plans/{job['id']}").status_code == 404
+
+
+# ------------------------------------------------------------------------- security / settings
+
+
+def test_bearer_token() -> None:
+    settings = Settings(workers=1, api_token=SecretStr("s3cret"))
+    with LoopThread(settings) as h:
+        assert call(h, "GET", "/v1/health").status_code == 200
+        for method, path in [("GET", "/v1/info"), ("GET", "/v1/robots"),
+                             ("GET", "/openapi.json"), ("POST", "/v1/plan"),
+                             ("GET", "/v1/plans/x"), ("GET", "/docs")]:
+            r = call(h, method, path)
+            assert r.status_code == 401, path
+            assert r.headers["WWW-Authenticate"] == "Bearer"
+            assert error_of(r)["type"] == "Unauthorized"
+            wrong = call(h, method, path, headers={"Authorization": "Bearer nope"})
+            assert wrong.status_code == 401
+        ok = call(h, "POST", "/v1/plan", json=small_request(dt=0.5),
+                  headers={"Authorization": "Bearer s3cret"})
+        assert ok.status_code == 200
+        assert call(h, "GET", "/v1/info", headers={"Authorization": "Bearer s3cret"}
+                    ).json()["auth"] is True
+
+
+def test_settings_from_environment(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("KDQP_MAX_ROBOTS", "3")
+    monkeypatch.setenv("KDQP_API_TOKEN", "tok-xyz")
+    monkeypatch.setenv("KDQP_CORS_ORIGINS", '["http://localhost:3000"]')
+    s = Settings()
+    assert s.max_robots == 3 and s.api_token is not None
+    assert s.api_token.get_secret_value() == "tok-xyz"
+    assert s.cors_origins == ["http://localhost:3000"]
+    assert "tok-xyz" not in repr(s) and "tok-xyz" not in str(s.limits())
+    monkeypatch.delenv("KDQP_API_TOKEN")
+    monkeypatch.delenv("KDQP_CORS_ORIGINS")
+    default = Settings()
+    assert default.host == "127.0.0.1" and default.api_token is None
+    assert default.cors_origins == [] and default.test_hooks is False
+
+
+def test_cors_off_by_default_and_on_when_configured(harness: LoopThread) -> None:
+    r = call(harness, "GET", "/v1/health", headers={"Origin": "http://evil.example"})
+    assert "access-control-allow-origin" not in r.headers
+    app = create_app(Settings(cors_origins=["http://localhost:3000"]))
+
+    async def go() -> httpx.Response:
+        async with httpx.AsyncClient(transport=httpx.ASGITransport(app=app),
+                                     base_url="http://127.0.0.1") as client:
+            return await client.get("/v1/health", headers={"Origin": "http://localhost:3000"})
+
+    assert asyncio.run(go()).headers["access-control-allow-origin"] == "http://localhost:3000"
