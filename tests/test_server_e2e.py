@@ -1,0 +1,203 @@
+"""End to end: a real ``kdqp serve`` (uvicorn) on a free loopback port, driven over TCP."""
+
+from __future__ import annotations
+
+import concurrent.futures
+import json
+import os
+import signal
+import threading
+import time
+from collections.abc import Iterator
+from typing import Any
+
+import httpx
+import numpy as np
+import pytest
+
+import kdqp
+from kdqp.client import Client, RemoteRequestError, ServiceUnavailableError
+from kdqp.paper import paper_request
+from server.testing import ServerProcess, serve
+
+WORKERS = 2
+DEADLINE_S = 3.0
+JSON = {"Content-Type": "application/json"}
+
+
+@pytest.fixture(scope="module")
+def server() -> Iterator[ServerProcess]:
+    env = {"KDQP_TEST_HOOKS": "1", "KDQP_PLAN_TIMEOUT_S": str(DEADLINE_S),
+           "KDQP_QUEUE_SIZE": "2", "KDQP_LOG_LEVEL": "warning"}
+    with serve(env, workers=WORKERS) as srv:
+        yield srv
+
+
+def test_binds_loopback(server: ServerProcess) -> None:
+    assert server.url.startswith("http://127.0.0.1:")
+    assert httpx.get(f"{server.url}/v1/health").json()["status"] == "ok"
+
+
+def test_paper_request_same_trajectory_as_in_process(server: ServerProcess) -> None:
+    request = paper_request()
+    with Client(server.url) as client:
+        remote = client.plan(request)
+    local = kdqp.plan(request).arrays()
+    assert remote.status == local.status == "ok"
+    assert isinstance(remote.t, np.ndarray) and remote.t.shape == local.t.shape == (630,)
+    np.testing.assert_allclose(remote.t, local.t, rtol=0, atol=1e-12)
+    for a, b in zip(remote.robots, local.robots, strict=True):
+        assert a.name == b.name and a.q.shape == b.q.shape == (630, 7)
+        np.testing.assert_allclose(a.q, b.q, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(a.qd, b.qd, rtol=0, atol=1e-7)
+    assert remote.diagnostics.steps == local.diagnostics.steps
+
+
+def test_sync_client_methods(server: ServerProcess) -> None:
+    with Client(server.url) as client:
+        assert client.health()["workers"] == WORKERS
+        assert client.info()["limits"]["plan_timeout_s"] == DEADLINE_S
+        assert "roboturb" in client.robots()
+        assert len(client.robot("roboturb").joints) == 7
+        seen: list[tuple[int, int]] = []
+        result = client.plan(paper_request(dt=0.05), progress=lambda d, t: seen.append((d, t)))
+        assert result.status == "ok" and seen[-1][0] == seen[-1][1] == len(result.t)
+        bad = paper_request(dt=0.05)
+        bad["robots"][0]["joints"][0]["type"] = "spherical"
+        with pytest.raises(RemoteRequestError) as info:
+            client.plan(bad)
+        assert info.value.status == 422 and info.value.field == "robots[0].joints[0].type"
+        assert isinstance(info.value, kdqp.RequestError)
+
+
+def test_50mb_body_refused_fast(server: ServerProcess) -> None:
+    start = time.monotonic()
+    r = httpx.post(f"{server.url}/v1/plan", content=b" " * 50_000_000, headers=JSON,
+                   timeout=30)
+    assert r.status_code == 413
+    assert r.json()["error"]["limit"] == "max_body_bytes"
+    assert time.monotonic() - start < 5.0
+    assert httpx.get(f"{server.url}/v1/health").status_code == 200
+
+
+def test_50mb_chunked_body_refused_fast(server: ServerProcess) -> None:
+    def chunks() -> Iterator[bytes]:
+        for _ in range(50):
+            yield b" " * 1_000_000
+
+    start = time.monotonic()
+    r = httpx.post(f"{server.url}/v1/plan", content=chunks(), headers=JSON, timeout=30)
+    assert r.status_code == 413
+    assert time.monotonic() - start < 5.0
+
+
+def test_million_waypoints_refused_fast(server: ServerProcess) -> None:
+    request = paper_request(dt=0.05)
+    trajectory = request["task"]["trajectory"]
+    pose = trajectory["poses"][0]
+    trajectory["times"] = [i * 1e-3 for i in range(1_000_000)]
+    trajectory["poses"] = [pose] * 1_000_000
+    body = json.dumps(request).encode()
+    start = time.monotonic()
+    r = httpx.post(f"{server.url}/v1/plan", content=body, headers=JSON, timeout=30)
+    assert r.status_code == 413
+    assert time.monotonic() - start < 5.0
+
+
+def test_non_finite_literal_over_tcp(server: ServerProcess) -> None:
+    text = json.dumps(paper_request(dt=0.05)).replace('"dt": 0.05', '"dt": NaN')
+    r = httpx.post(f"{server.url}/v1/plan", content=text.encode(), headers=JSON)
+    assert r.status_code == 422 and r.json()["error"]["field"] == "dt"
+    assert "nan" not in r.text.lower()
+
+
+def test_hang_killed_at_deadline_while_health_answers(server: ServerProcess) -> None:
+    outcome: dict[str, Any] = {}
+
+    def hang() -> None:
+        start = time.monotonic()
+        r = httpx.post(f"{server.url}/v1/plan", json=paper_request(dt=0.05),
+                       headers={"X-Kdqp-Test-Hook": "hang"}, timeout=30)
+        outcome.update(response=r, elapsed=time.monotonic() - start)
+
+    thread = threading.Thread(target=hang)
+    thread.start()
+    time.sleep(0.5)
+    latencies = []
+    while thread.is_alive():
+        start = time.monotonic()
+        health = httpx.get(f"{server.url}/v1/health", timeout=5)
+        latencies.append(time.monotonic() - start)
+        assert health.status_code == 200
+        # another plan is served by the other worker meanwhile
+        if len(latencies) == 3:
+            assert httpx.post(f"{server.url}/v1/plan", json=paper_request(dt=0.1),
+                              timeout=10).status_code == 200
+        time.sleep(0.1)
+    thread.join()
+    r = outcome["response"]
+    assert r.status_code == 504
+    assert r.json()["error"]["type"] == "PlanTimeout"
+    assert DEADLINE_S - 0.1 <= outcome["elapsed"] < DEADLINE_S + 3.0
+    assert len(latencies) >= 5 and max(latencies) < 1.0
+    # the hung worker was replaced: the next plans succeed
+    for _ in range(WORKERS + 1):
+        assert httpx.post(f"{server.url}/v1/plan", json=paper_request(dt=0.1),
+                          timeout=30).status_code == 200
+    assert httpx.get(f"{server.url}/v1/health").json()["timeouts"] >= 1
+
+
+def test_killed_worker_is_replaced(server: ServerProcess) -> None:
+    before = server.worker_pids()
+    assert len(before) == WORKERS
+    for pid in before:
+        os.kill(pid, signal.SIGKILL)
+    time.sleep(0.2)
+    with Client(server.url) as client:
+        result = client.plan(paper_request(dt=0.1))
+        assert result.status == "ok"
+        for _ in range(100):
+            if client.health()["alive"] == WORKERS:
+                break
+            time.sleep(0.1)
+        assert client.health()["alive"] == WORKERS
+    after = server.worker_pids()
+    assert len(after) == WORKERS and not set(after) & set(before)
+
+
+def test_crash_gives_structured_503_then_next_plan_succeeds(server: ServerProcess) -> None:
+    r = httpx.post(f"{server.url}/v1/plan", json=paper_request(dt=0.1),
+                   headers={"X-Kdqp-Test-Hook": "crash"}, timeout=30)
+    assert r.status_code == 503
+    assert r.json()["error"]["type"] == "WorkerCrashed" and r.headers["Retry-After"] == "1"
+    with Client(server.url) as client:
+        assert client.plan(paper_request(dt=0.1)).status == "ok"
+
+
+def test_load_only_200_or_503(server: ServerProcess) -> None:
+    body = json.dumps(paper_request(dt=0.05)).encode()
+    n = 4 * WORKERS
+
+    def one(_: int) -> httpx.Response:
+        return httpx.post(f"{server.url}/v1/plan", content=body, headers=JSON, timeout=60)
+
+    start = time.monotonic()
+    with concurrent.futures.ThreadPoolExecutor(n) as pool:
+        responses = list(pool.map(one, range(n), timeout=90))
+    assert time.monotonic() - start < 60
+    codes = [r.status_code for r in responses]
+    assert set(codes) <= {200, 503}, codes
+    assert codes.count(200) >= WORKERS
+    for r in responses:
+        if r.status_code == 200:
+            assert r.json()["status"] == "ok"
+        else:
+            assert r.json()["error"]["type"] == "Overloaded" and "Retry-After" in r.headers
+    # the client turns a 503 into ServiceUnavailableError with retry_after
+    with Client(server.url) as client, concurrent.futures.ThreadPoolExecutor(n) as pool:
+        futures = [pool.submit(client.plan, paper_request(dt=0.05)) for _ in range(n)]
+        for future in futures:
+            try:
+                assert future.result(timeout=90).status == "ok"
+            except ServiceUnavailableError as exc:
+                assert exc.status == 503 and exc.retry_after == 1.0
