@@ -8,7 +8,7 @@ import numpy as np
 
 from kdqp.errors import JointLimitError, RequestError, UnreachableError
 from kdqp.ik import solve_ik
-from kdqp.planner import PlanOutput, Planner, ProgressCallback, sample_times
+from kdqp.planner import PlanOutput, Planner, ProgressCallback
 from kdqp.qp.solve import available_backends
 from kdqp.schemas import Diagnostics, PlanRequest, PlanResult, RobotTrajectory, parse_request
 from kdqp.se3 import Array, inverse, pose_distance
@@ -42,9 +42,9 @@ def plan(request: PlanRequest | dict[str, Any], *,
         raise RequestError("solver.backend", f"unknown QP backend {req.solver.backend!r}; "
                            f"installed: {available_backends()}")
     system = build_system(req)
-    count = sample_times(system.start, system.end, req.dt).size
+    count = (system.end - system.start) / req.dt + 1.0
     if count > MAX_SAMPLES:
-        raise RequestError("dt", f"{count} samples exceed the limit of {MAX_SAMPLES}")
+        raise RequestError("dt", f"{count:.3g} samples exceed the limit of {MAX_SAMPLES}")
     constraints, objectives = _collision_terms(req, system)
     weights = [np.ones(r.dof) if spec.weights is None else np.asarray(spec.weights)
                for r, spec in zip(system.robots, req.robots, strict=True)]
