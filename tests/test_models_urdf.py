@@ -342,3 +342,60 @@ def test_paths_are_not_opened_unless_allowed(tmp_path: Path) -> None:
     with pytest.raises(URDFError) as info:
         load_urdf(copy, "panda_link0", "panda_link8")
     assert info.value.field == "urdf.link[panda_link0]" and "not found" in info.value.reason
+
+
+def _mesh_urdf(filename: str, scale: str = "1 1 1") -> str:
+    return f"""<robot name="m"><link name="a"/><link name="b"><collision>
+      <origin xyz="0.1 0 0" rpy="0 0 1.5707963267948966"/>
+      <geometry><mesh filename="{filename}" scale="{scale}"/></geometry></collision></link>
+      {GOOD_JOINT}</robot>"""
+
+
+def test_obj_relative_path_with_scale(tmp_path: Path) -> None:
+    import trimesh
+
+    stl: Any = trimesh.load(ROBOTS / "panda_description/meshes/collision/link2.stl",
+                            force="mesh")
+    (tmp_path / "meshes").mkdir()
+    stl.export(tmp_path / "meshes" / "link2.obj")
+    urdf = tmp_path / "arm.urdf"
+    urdf.write_text(_mesh_urdf("meshes/link2.obj", "2 2 2"))
+    spec = load_urdf(urdf, "a", "b")
+    (shape,) = spec.links
+    assert shape.shape.type == "mesh" and shape.after_joint == 0
+    ours = ConvexHull(np.asarray(shape.shape.vertices)).volume
+    assert ours == pytest.approx(8.0 * ConvexHull(np.asarray(stl.vertices)).volume, rel=1e-6)
+    assert np.allclose(shape.pose.position, [0.1, 0.0, 0.0])
+    assert np.allclose(shape.pose.quat_xyzw, [0, 0, np.sqrt(0.5), np.sqrt(0.5)])
+    # The same URDF as text: the mesh is never opened.
+    assert from_urdf(urdf.read_text(), "a", "b").links == []
+
+
+def test_dae_through_file_uri_is_hulled_conservatively() -> None:
+    """A 40k-vertex DAE: the hull is capped at 256 vertices and still encloses the mesh."""
+    import trimesh
+
+    dae = ROBOTS / "panda_description/meshes/visual/link1.dae"
+    spec = from_urdf(_mesh_urdf(f"file://{dae}"), "a", "b", allow_files=True)
+    vertices = np.asarray(spec.links[0].shape.vertices)  # type: ignore[union-attr]
+    assert 4 <= vertices.shape[0] <= 256
+    mesh: Any = trimesh.load(dae, force="mesh")
+    hull = ConvexHull(vertices)
+    inside = mesh.vertices @ hull.equations[:, :3].T + hull.equations[:, 3]
+    assert inside.max() <= 1e-12  # every mesh vertex inside ours
+    full = ConvexHull(np.asarray(mesh.vertices)).volume
+    assert full <= hull.volume <= 1.15 * full  # ≈ 3 % linear growth at 256 vertices
+
+
+def test_bad_meshes(tmp_path: Path) -> None:
+    flat = tmp_path / "flat.obj"
+    flat.write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nv 1 1 0\nf 1 2 3\nf 2 4 3\n")
+    with pytest.raises(URDFError) as info:
+        from_urdf(_mesh_urdf(str(flat)), "a", "b", allow_files=True)
+    assert info.value.field == "urdf.link[b]" and "hull" in info.value.reason
+    with pytest.raises(URDFError) as info:
+        from_urdf(_mesh_urdf("http://example.com/x.stl"), "a", "b", allow_files=True)
+    assert info.value.field == "urdf.link[b]" and "scheme" in info.value.reason
+    with pytest.raises(URDFError) as info:
+        from_urdf(_mesh_urdf(str(tmp_path / "missing.stl")), "a", "b", allow_files=True)
+    assert info.value.field == "urdf.link[b]" and "not found" in info.value.reason

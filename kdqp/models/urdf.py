@@ -323,23 +323,32 @@ def mesh_hull_vertices(path: str | os.PathLike[str], scale: Sequence[float] = (1
     Args:
         path: Mesh file read by ``trimesh`` (the ``mesh`` extra).
         scale: Per-axis scale applied to the vertices (URDF ``scale``).
-        max_vertices: Upper bound on the number of returned vertices (the hull is
-            simplified by farthest-point subsampling beyond it).
+        max_vertices: Upper bound on the number of returned vertices.
 
     Returns:
-        m×3 hull vertices.
+        m×3 hull vertices. Beyond ``max_vertices`` the hull is subsampled (farthest
+        points) and then scaled about its centroid just enough to enclose the full hull,
+        so the result never under-approximates the mesh.
     """
     try:
         import trimesh
     except ImportError:  # pragma: no cover - depends on the environment
         raise RequestError("urdf", "mesh collision needs trimesh (pip install "
                            "kdqp[mesh])") from None
-    loaded: Any = trimesh.load(str(path), force="mesh")
+    try:
+        loaded: Any = trimesh.load(str(path), force="mesh")
+    except Exception as exc:  # trimesh raises many types (ImportError: DAE without pycollada)
+        raise RequestError("urdf", f"cannot read mesh {str(path)!r}: {exc}") from None
     vertices = np.asarray(loaded.vertices, dtype=np.float64) * np.asarray(scale, dtype=np.float64)
     if vertices.shape[0] < 4:
         raise RequestError("urdf", f"mesh {str(path)!r} has fewer than 4 vertices")
-    hull = trimesh.convex.convex_hull(vertices)
+    try:
+        hull = trimesh.convex.convex_hull(vertices)
+    except Exception as exc:  # coplanar or degenerate points (qhull errors)
+        raise RequestError("urdf", f"mesh {str(path)!r} has no solid convex hull: {exc}") from None
     out = np.asarray(hull.vertices, dtype=np.float64)
+    if out.shape[0] < 4 or float(hull.volume) <= 0.0:
+        raise RequestError("urdf", f"mesh {str(path)!r} has no solid convex hull (flat)")
     if out.shape[0] > max_vertices:
         keep = [int(np.argmax(np.linalg.norm(out - out.mean(axis=0), axis=1)))]
         dist = np.linalg.norm(out - out[keep[0]], axis=1)
@@ -347,7 +356,17 @@ def mesh_hull_vertices(path: str | os.PathLike[str], scale: Sequence[float] = (1
             k = int(np.argmax(dist))
             keep.append(k)
             dist = np.minimum(dist, np.linalg.norm(out - out[k], axis=1))
-        out = out[keep]
+        sub = out[keep]
+        # Scale the subsampled hull about its centroid until it encloses the full hull
+        # (conservative for collision): s = max over vertices and facets of the gauge.
+        from scipy.spatial import ConvexHull
+
+        eq = ConvexHull(sub).equations  # n·y + d ≤ 0 inside
+        centre = sub.mean(axis=0)
+        depth = -(eq[:, :3] @ centre + eq[:, 3])  # > 0: centre inside
+        gauge = ((out - centre) @ eq[:, :3].T) / depth
+        grow = max(1.0, float(gauge.max()))
+        out = centre + grow * (sub - centre)
     return out
 
 
@@ -374,7 +393,12 @@ def _shape(geometry: ET.Element, where: str, files: dict[str, Any]) -> dict[str,
             path = _resolve_mesh(filename, files["base_dir"], files["package_dirs"], where)
             key = (str(path), tuple(scale))
             if key not in files["cache"]:
-                files["cache"][key] = mesh_hull_vertices(path, scale)
+                try:
+                    files["cache"][key] = mesh_hull_vertices(path, scale)
+                except URDFError:
+                    raise
+                except RequestError as exc:
+                    raise URDFError(where, exc.reason) from None
             return {"type": "mesh", "vertices": files["cache"][key].tolist()}
         raise URDFError(where, f"unknown geometry <{tag}>")
     raise URDFError(where, "collision has an empty <geometry>")
