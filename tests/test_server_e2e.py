@@ -44,10 +44,10 @@ def test_paper_request_same_trajectory_as_in_process(server: ServerProcess) -> N
         remote = client.plan(request)
     local = kdqp.plan(request).arrays()
     assert remote.status == local.status == "ok"
-    assert isinstance(remote.t, np.ndarray) and remote.t.shape == local.t.shape == (630,)
+    assert isinstance(remote.t, np.ndarray) and np.shape(remote.t) == np.shape(local.t) == (630,)
     np.testing.assert_allclose(remote.t, local.t, rtol=0, atol=1e-12)
     for a, b in zip(remote.robots, local.robots, strict=True):
-        assert a.name == b.name and a.q.shape == b.q.shape == (630, 7)
+        assert a.name == b.name and np.shape(a.q) == np.shape(b.q) == (630, 7)
         np.testing.assert_allclose(a.q, b.q, rtol=0, atol=1e-9)
         np.testing.assert_allclose(a.qd, b.qd, rtol=0, atol=1e-7)
     assert remote.diagnostics.steps == local.diagnostics.steps
