@@ -59,7 +59,8 @@ class CouplingGraph:
             default: virtual edges first, then the others, each in edge order.
 
     Raises:
-        ValueError: duplicate edge names, or a body not connected to the ground.
+        ValueError: duplicate edge names, a ``tree_priority`` name that is unknown or
+            repeated, or a body not connected to the ground.
     """
 
     def __init__(self, edges: Sequence[Edge], ground: str = "ground",
@@ -80,6 +81,9 @@ class CouplingGraph:
             order = [i for i, e in enumerate(self.edges) if e.virtual]
             order += [i for i, e in enumerate(self.edges) if not e.virtual]
         else:
+            unknown = [n for n in tree_priority if n not in index]
+            if unknown or len(set(tree_priority)) != len(tree_priority):
+                raise ValueError(f"tree_priority must name distinct edges; unknown: {unknown}")
             order = [index[n] for n in tree_priority]
             order += [i for i in range(len(self.edges)) if i not in order]
         parent = {n: n for n in nodes}

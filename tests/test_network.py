@@ -179,6 +179,13 @@ def test_disconnected_graph_raises():
                        Edge("R3", "b", "a", 6)])
 
 
+@pytest.mark.parametrize("priority", [["nope"], ["CV1", "CV1"]])
+def test_bad_tree_priority_raises(priority):
+    # A repeated name would put one edge both in the tree and among the chords.
+    with pytest.raises(ValueError, match="tree_priority"):
+        CouplingGraph(PAPER_EDGES, tree_priority=priority)
+
+
 def test_duplicate_edge_names_raise():
     with pytest.raises(ValueError, match="unique"):
         CouplingGraph([Edge("R", "ground", "t1", 6), Edge("R", "ground", "t1", 6)])
