@@ -6,9 +6,9 @@ from typing import Any
 
 import numpy as np
 
-from kdqp.errors import JointLimitError, RequestError, UnreachableError
+from kdqp.errors import JointLimitError, RequestError
 from kdqp.ik import solve_ik
-from kdqp.planner import PlanOutput, Planner, ProgressCallback
+from kdqp.planner import Planner, PlanOutput, ProgressCallback
 from kdqp.qp.solve import available_backends
 from kdqp.schemas import Diagnostics, PlanRequest, PlanResult, RobotTrajectory, parse_request
 from kdqp.se3 import Array, inverse, pose_distance
@@ -74,20 +74,24 @@ def start_configuration(req: PlanRequest, system: System) -> Array:
                     raise JointLimitError(f"{field}[{j}]", j, float(q[j]), float(robot.lower[j]))
                 if q[j] > robot.upper[j]:
                     raise JointLimitError(f"{field}[{j}]", j, float(q[j]), float(robot.upper[j]))
-            dist, ang = pose_distance(desired[i], robot.tool_in_world(q))
-            if system.planar:
-                ang = abs(float(np.arctan2(*(desired[i][:3, :3].T @ robot.tool_in_world(q)[:3, :3])[[1, 0], 0])))
+            dist, ang = _gap(system, desired[i], robot.tool_in_world(q))
             if dist > START_TOLERANCE or ang > START_TOLERANCE:
                 raise RequestError(field, f"puts the tool {dist:.3g} m and {ang:.3g} rad from "
                                    "the task start; give a closing q0 or null to solve it")
             q = solve_ik(robot, desired[i], rows=system.rows, seed=q, attempts=1, field=field)
         else:
-            try:
-                q = solve_ik(robot, desired[i], rows=system.rows, field=field)
-            except UnreachableError:
-                raise
+            q = solve_ik(robot, desired[i], rows=system.rows, field=field)
         out.append(q)
     return np.concatenate(out)
+
+
+def _gap(system: System, desired: Array, actual: Array) -> tuple[float, float]:
+    """Position [m] and rotation [rad] gap between two tool poses (in-plane if planar)."""
+    if not system.planar:
+        return pose_distance(desired, actual)
+    rel = desired[:3, :3].T @ actual[:3, :3]
+    return (float(np.linalg.norm(desired[:2, 3] - actual[:2, 3])),
+            abs(float(np.arctan2(rel[1, 0], rel[0, 0]))))
 
 
 def _collision_terms(req: PlanRequest, system: System) -> tuple[list[Any], list[Any]]:
@@ -169,6 +173,6 @@ def to_result(system: System, out: PlanOutput, planner: Planner,
         robots.append(RobotTrajectory(name=robot.name, q=out.q[:, sl].tolist(),
                                       qd=out.qd[:, sl].tolist()))
     message = out.message or ("relaxed at some steps" if "relaxed" in out.step_status else "")
-    return PlanResult(status=out.status, message=message,  # type: ignore[arg-type]
+    return PlanResult(status=out.status, message=message,
                       t=out.times.tolist(), robots=robots, failed_step=out.failed_step,
                       diagnostics=diag)

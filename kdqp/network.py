@@ -157,7 +157,7 @@ class CouplingGraph:
     def circuit_edges(self, circuit: int) -> list[tuple[int, float]]:
         """Edges of a circuit with their signs (``B`` row entries), in edge order."""
         row = self.incidence[circuit]
-        return [(i, float(row[i])) for i in np.flatnonzero(row)]
+        return [(int(i), float(row[i])) for i in np.flatnonzero(row)]
 
     def circuit_matrix(self) -> Array:
         """``B`` expanded to one column per joint (the paper's eq. 19): c × Σ dof."""

@@ -45,13 +45,13 @@ ProgressCallback = Callable[[int, int], None]
 
 def sample_times(start: float, end: float, dt: float) -> Array:
     """Sample times from ``start`` to ``end`` every ``dt``, ending exactly at ``end``."""
-    count = int(math.floor((end - start) / dt + 1e-9)) + 1
+    count = math.floor((end - start) / dt + 1e-9) + 1
     times = start + dt * np.arange(count)
     if end - times[-1] > 1e-9 * dt:
         times = np.append(times, end)
     else:
         times[-1] = end
-    return times
+    return np.asarray(times, dtype=float)
 
 
 def second_order_term(screws: Array, delta: Array) -> Array:
@@ -168,8 +168,11 @@ class Planner:
     # -- desired poses -----------------------------------------------------------------
     def _desired_batch(self) -> Array:
         """Desired tool poses at every sample (no free joints): K×R×4×4."""
-        ends = [t if t is not None else c.constant
-                for t, c in zip(self._task, self.system.chains, strict=True)]
+        ends: list[Array] = []
+        for task, chain in zip(self._task, self.system.chains, strict=True):
+            pose = task if task is not None else chain.constant
+            assert pose is not None
+            ends.append(pose)
         poses = self.system.node_poses(ends)  # broadcasts over the sample axis
         k = self.times.size
         return np.stack([np.broadcast_to(poses[tool_node(r.name)], (k, 4, 4))
@@ -194,7 +197,7 @@ class Planner:
         return [poses[tool_node(r.name)] for r in self.system.robots], poses, ends
 
     # -- one step ----------------------------------------------------------------------
-    def equality(self, screws: Sequence[Array], tools: Sequence[Array],
+    def equality(self, screws: Sequence[Array], tools: Array | Sequence[Array],
                  targets: Sequence[Array], h: float, free: Array, poses: dict[str, Array],
                  ends: list[Array], predicted: Array | None) -> tuple[Array, Array]:
         """The step's Kirchhoff–Davies equality ``A x = b`` over the secondary speeds.
@@ -429,7 +432,6 @@ class Planner:
     def _correct(self, context: StepContext, x: Array, q: Array, free: Array, h: float,
                  k: int, targets: list[Array] | None) -> tuple[Array, Array, Array]:
         """One Newton correction of step ``k``: re-solve its speeds at the new linearisation."""
-        sysm = self.system
         q_next = q + h * x[: self.n_joints]
         free_next = free + h * x[self.n_joints:]
         if targets is None:
@@ -446,7 +448,7 @@ class Planner:
             return x, q_next, free_next
         return x_new, q + h * x_new[: self.n_joints], free + h * x_new[self.n_joints:]
 
-    def _final_speeds(self, q: Array, screws: list[Array], tools: list[Array],
+    def _final_speeds(self, q: Array, screws: list[Array], tools: Array | Sequence[Array],
                       desired: list[Array], free: Array, poses: dict[str, Array],
                       ends: list[Array]) -> Array:
         """Speeds at the last sample, from the trajectory's exact derivative."""

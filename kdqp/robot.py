@@ -15,6 +15,7 @@ to the current configuration, expressed in the world frame as ``[ω; v_O]`` twis
 
 from __future__ import annotations
 
+import itertools
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from enum import Enum
@@ -22,7 +23,14 @@ from enum import Enum
 import numpy as np
 from numpy.typing import ArrayLike
 
-from kdqp.se3 import LEVI_CIVITA, Array, adjoint, cross_columns, prismatic_screw, revolute_screw, skew
+from kdqp.se3 import (
+    LEVI_CIVITA,
+    Array,
+    adjoint,
+    prismatic_screw,
+    revolute_screw,
+    skew,
+)
 
 _EYE3 = np.eye(3)
 _EYE4 = np.eye(4)
@@ -123,7 +131,8 @@ class Robot:
         rot += (1.0 - np.cos(q))[:, None, None] * self._k2
         rot += _EYE3
         # p = r − R r + q·lin  (rotation about the axis through r, plus the lead)
-        out[:, :3, 3] = self._r - np.matmul(rot, self._r[:, :, None])[:, :, 0] + q[:, None] * self._lin
+        out[:, :3, 3] = (self._r - np.matmul(rot, self._r[:, :, None])[:, :, 0]
+                         + q[:, None] * self._lin)
         out[:, 3, :3] = 0.0
         out[:, 3, 3] = 1.0
         return out
@@ -217,7 +226,7 @@ class RobotGroup:
             self._r[:d, i], self._lin[:d, i] = r._r, r._lin
             self._s0w[:d, i], self._s0v[:d, i] = r._s0w, r._s0v
         starts = np.cumsum([0, *self.dofs])
-        self.slices = [slice(int(a), int(b)) for a, b in zip(starts[:-1], starts[1:], strict=True)]
+        self.slices = [slice(int(a), int(b)) for a, b in itertools.pairwise(starts)]
         #: ``(lower, upper, max_velocity)`` of all joints, concatenated.
         self.limits = (np.concatenate([r.lower for r in self.robots]),
                        np.concatenate([r.upper for r in self.robots]),
@@ -240,9 +249,9 @@ class RobotGroup:
             :attr:`padded_screws`.
         """
         n, n_r = self.n_max, len(self.robots)
-        qq = np.zeros(n * n_r)
-        qq[self._flat] = q
-        qq = qq.reshape(n, n_r)
+        flat = np.zeros(n * n_r)
+        flat[self._flat] = q
+        qq = flat.reshape(n, n_r)
         disp = np.empty((n, n_r, 4, 4))
         rot = disp[:, :, :3, :3]
         np.multiply(np.sin(qq)[:, :, None, None], self._k, out=rot)

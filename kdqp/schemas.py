@@ -50,7 +50,8 @@ class Pose(_Model):
     def _unit_quaternion(cls, value: list[float]) -> list[float]:
         norm = math.sqrt(sum(x * x for x in value))
         if abs(norm - 1.0) > QUAT_NORM_TOLERANCE:
-            raise ValueError(f"quaternion norm {norm:.6g} is not 1 (tolerance {QUAT_NORM_TOLERANCE})")
+            raise ValueError(f"quaternion norm {norm:.6g} is not 1 "
+                             f"(tolerance {QUAT_NORM_TOLERANCE})")
         return [x / norm for x in value]
 
     def matrix(self) -> Array:

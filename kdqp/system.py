@@ -318,14 +318,14 @@ def build_system(request: PlanRequest) -> System:
         for g_i, grasp in enumerate(task.grasps):
             if grasp.robot not in index:
                 raise RequestError(f"task.grasps[{g_i}].robot", f"unknown robot {grasp.robot!r}")
-            r = index[grasp.robot]
-            if r in used:
+            ri = index[grasp.robot]
+            if ri in used:
                 raise RequestError(f"task.grasps[{g_i}].robot",
                                    f"robot {grasp.robot!r} grasps twice")
-            used.append(r)
+            used.append(ri)
             g = grasp.tool_in_object.matrix()
-            grasps[r] = g
-            add_robot(r)
+            grasps[ri] = g
+            add_robot(ri)
             if first is None:
                 first = grasp.robot
                 first_grasp = g
@@ -340,17 +340,17 @@ def build_system(request: PlanRequest) -> System:
         for t_i, tool in enumerate(task.tools):
             if tool.robot not in index:
                 raise RequestError(f"task.tools[{t_i}].robot", f"unknown robot {tool.robot!r}")
-            r = index[tool.robot]
-            if r in used:
+            ri = index[tool.robot]
+            if ri in used:
                 raise RequestError(f"task.tools[{t_i}].robot", f"robot {tool.robot!r} has two "
                                    "tool tasks")
-            used.append(r)
-            add_robot(r)
-            add_chain(TaskChain(f"CV:{tool.robot}",
-                                _chain(tool.virtual_chain, planar, f"task.tools[{t_i}].virtual_chain"),
+            used.append(ri)
+            add_robot(ri)
+            field = f"task.tools[{t_i}].virtual_chain"
+            add_chain(TaskChain(f"CV:{tool.robot}", _chain(tool.virtual_chain, planar, field),
                                 GROUND, tool_node(tool.robot),
                                 _trajectory(tool.trajectory, f"task.tools[{t_i}].trajectory"),
-                                None, np.eye(4), f"task.tools[{t_i}].virtual_chain", True))
+                                None, np.eye(4), field, True))
     for i, r in enumerate(robots):
         if i not in used:
             raise RequestError(f"robots[{i}].name", f"robot {r.name!r} takes no part in the task")
@@ -372,8 +372,8 @@ def build_system(request: PlanRequest) -> System:
     edge_to_robot = {e: i for i, e in enumerate(robot_edges) if i in used}
     edge_to_chain = {e: i for i, e in enumerate(chain_edges)}
     circuits = []
-    for r in range(graph.n_circuits):
-        members = graph.circuit_edges(r)
+    for ci in range(graph.n_circuits):
+        members = graph.circuit_edges(ci)
         robots_in = [(edge_to_robot[e], s) for e, s in members if e in edge_to_robot]
         assert len(robots_in) == 1, "each circuit holds exactly one robot by construction"
         circuits.append(Circuit(robots_in[0][0], robots_in[0][1],

@@ -241,7 +241,7 @@ class VirtualChain:
                 twist = twist[list(PLANAR_ROWS)]
         else:
             twist = np.asarray(twist_in_tail)
-        return np.linalg.solve(cols, twist)
+        return np.asarray(np.linalg.solve(cols, twist), dtype=float)
 
     def columns_in_world(self, tail_in_world: Array, end_in_tail: Array,
                          free: Array | None = None) -> Array:

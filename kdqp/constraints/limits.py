@@ -17,13 +17,14 @@ class VelocityLimit(Constraint):
 
     def bounds(self, context: StepContext) -> tuple[Array, Array]:
         vmax = context.joint_limits()[2]
-        if self._cache is None or self._cache[0] is not vmax or self._cache[1].size != context.n_vars:
+        cache = self._cache
+        if cache is None or cache[0] is not vmax or cache[1].size != context.n_vars:
             lb = np.full(context.n_vars, -np.inf)
             ub = np.full(context.n_vars, np.inf)
             lb[: vmax.size] = -vmax
             ub[: vmax.size] = vmax
-            self._cache = (vmax, lb, ub)
-        return self._cache[1], self._cache[2]
+            cache = self._cache = (vmax, lb, ub)
+        return cache[1], cache[2]
 
 
 class PositionLimit(Constraint):

@@ -51,7 +51,7 @@ class StepContext:
     robots: Sequence[Robot]
     q: Array
     screws: Sequence[Array]
-    tools: Sequence[Array]
+    tools: Array | Sequence[Array]
     dt: float
     n_vars: int
     robot_slices: Sequence[slice]
