@@ -40,8 +40,8 @@ def test_dual_panda_tray(tmp_path: Path) -> None:
 
 def test_bench_pink_agrees_with_kdqp() -> None:
     bench = _load("bench_pink")
-    out = bench.run(steps=60, dt=0.01, verbose=False)
-    assert set(out) == {"steps", "dt", "ratio", "kdqp_qp", "pink", "kdqp_pinv"}
+    out = bench.run(steps=60, dt=0.01, repeat=1, verbose=False)
+    assert set(out) == {"steps", "dt", "ratio", "ratio_solve", "kdqp_qp", "pink", "kdqp_pinv"}
     for key in ("kdqp_qp", "pink", "kdqp_pinv"):
         r = out[key]
         assert r["steps"] == 60 and 0.0 < r["step_median_s"] < 0.1

@@ -103,6 +103,27 @@ def test_xarm7_against_pinocchio() -> None:
     compare(XARM7, "link_base", "link7", 7, seed=3)
 
 
+@pytest.mark.parametrize(("path", "base", "tool", "dof", "kinds"), [
+    ("kinova_description/robots/kinova.urdf", "base", "j2s6s200_end_effector", 6,
+     {"continuous", "revolute"}),
+    ("z1_description/urdf/z1.urdf", "world", "gripperMover", 7, {"revolute"}),
+    ("so_arm_description/urdf/so100.urdf", "base", "jaw", 6, {"revolute"}),
+    ("baxter_description/urdf/baxter.urdf", "base", "left_gripper", 7, {"revolute"}),
+    ("tiago_description/robots/tiago.urdf", "base_footprint", "arm_tool_link", 8,
+     {"prismatic", "revolute"}),
+])
+def test_more_arms_against_pinocchio(path: str, base: str, tool: str, dof: int,
+                                     kinds: set[str]) -> None:
+    """Continuous joints (Kinova), a prismatic torso (TIAGo), deep trees (Baxter)."""
+    import xml.etree.ElementTree as ET
+
+    spec = from_urdf((ROBOTS / path).read_text(), base, tool)
+    root = ET.fromstring((ROBOTS / path).read_text())
+    urdf_types = {j.get("name"): j.get("type") for j in root.findall("joint")}
+    assert {urdf_types[j.name] for j in spec.joints} == kinds
+    compare(ROBOTS / path, base, tool, dof, seed=dof)
+
+
 def test_limits_and_names_from_urdf() -> None:
     spec = from_urdf(PANDA.read_text(), "panda_link0", "panda_link8")
     assert [j.name for j in spec.joints] == [f"panda_joint{i}" for i in range(1, 8)]
