@@ -420,3 +420,39 @@ def test_bad_meshes(tmp_path: Path) -> None:
     with pytest.raises(URDFError) as info:
         from_urdf(_mesh_urdf(str(tmp_path / "missing.stl")), "a", "b", allow_files=True)
     assert info.value.field == "urdf.link[b]" and "not found" in info.value.reason
+
+
+def _track_request(robot: dict[str, Any], start: np.ndarray) -> dict[str, Any]:
+    from kdqp.schemas import Pose
+
+    end = start.copy()
+    end[:3, 3] += [0.0, 0.05, 0.05]
+    return {"robots": [robot],
+            "task": {"kind": "track", "tools": [{
+                "robot": robot["name"],
+                "trajectory": {"times": [0.0, 0.5],
+                               "poses": [Pose.from_matrix(start).model_dump(),
+                                         Pose.from_matrix(end).model_dump()]}}]},
+            "dt": 0.05, "solver": {"method": "qp", "backend": "daqp"}}
+
+
+def test_plan_with_inline_urdf_matches_plan_with_joints() -> None:
+    """A request carrying the URDF text plans exactly like one carrying its joints."""
+    import kdqp
+
+    text = PANDA.read_text()
+    spec = from_urdf(text, "panda_link0", "panda_hand_tcp", name="arm")
+    q0 = [0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785]
+    start = robot_from_spec(spec, "r").tool_in_world(q0)
+    inline = {"name": "arm", "urdf": text, "base_link": "panda_link0",
+              "tool_link": "panda_hand_tcp", "q0": q0}
+    a = kdqp.plan(_track_request(inline, start)).arrays()
+    b = kdqp.plan(_track_request(spec.model_dump(exclude_defaults=True) | {"q0": q0},
+                                 start)).arrays()
+    assert a.status == b.status == "ok"
+    assert np.allclose(a.robots[0].q, b.robots[0].q, atol=1e-12)
+    assert np.ptp(a.robots[0].q, axis=0).max() > 0.01
+    # The same request with a path instead of text is refused, the file is never read.
+    with pytest.raises(RequestError) as info:
+        kdqp.plan(_track_request(inline | {"urdf": str(PANDA)}, start))
+    assert str(info.value.field).endswith("urdf") and "allow_files" in str(info.value)
