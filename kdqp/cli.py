@@ -5,7 +5,7 @@
     kdqp serve [--host 127.0.0.1] [--port 8000] [--workers 2]
     kdqp plan request.json [-o result.json] [--server URL] [--token T] [--plot out.png]
     kdqp robots [NAME] [--server URL]
-    kdqp bench [ARGS...]
+    kdqp bench [--script PATH] [ARGS...]
 
 Exit codes: 0 success; 1 the plan ended ``infeasible`` or ``solver_failed`` (the
 partial result is still written); 2 bad input (usage, unreadable or invalid request,
@@ -63,6 +63,8 @@ def _parser() -> argparse.ArgumentParser:
     robots.add_argument("--token", default=os.environ.get("KDQP_API_TOKEN"))
 
     bench = sub.add_parser("bench", help="run examples/benchmark.py")
+    bench.add_argument("--script", help="benchmark script to run instead of "
+                       "examples/benchmark.py")
     bench.add_argument("args", nargs=argparse.REMAINDER, help="passed to the benchmark")
     return parser
 
@@ -157,7 +159,7 @@ def _plan(args: argparse.Namespace) -> int:
             result = _plan_locally(plan, request, show)
     except KdqpError as exc:
         raise CliError(str(exc)) from None
-    text = result.model_dump_json()
+    text = result.model_dump_json(fallback=_to_list)
     if args.output:
         try:
             Path(args.output).write_text(text, encoding="utf-8")
@@ -172,6 +174,13 @@ def _plan(args: argparse.Namespace) -> int:
           + (f", failed at step {result.failed_step}" if result.failed_step is not None else "")
           + (f" ({result.message})" if result.message else ""), file=sys.stderr)
     return EXIT_OK if result.status == "ok" else EXIT_PLAN
+
+
+def _to_list(value: Any) -> Any:
+    """JSON fallback for numpy arrays (client results carry arrays)."""
+    if hasattr(value, "tolist"):
+        return value.tolist()
+    raise TypeError(f"cannot serialise {type(value).__name__}")
 
 
 def _plan_locally(plan: Any, request: dict[str, Any], show: bool) -> Any:
@@ -262,11 +271,13 @@ def benchmark_script() -> Path | None:
 
 
 def _bench(args: argparse.Namespace) -> int:
-    script = benchmark_script()
-    if script is None:
-        raise CliError("examples/benchmark.py not found (run from a source checkout)")
+    script = Path(args.script) if args.script else benchmark_script()
+    if script is None or not script.is_file():
+        raise CliError(f"{script or 'examples/benchmark.py'} not found (run from a source "
+                       "checkout)")
     extra = [a for a in args.args if a != "--"]
-    return subprocess.call([sys.executable, str(script), *extra], cwd=script.parents[1])
+    cwd = script.resolve().parents[1] if script.resolve().parent.name == "examples" else None
+    return subprocess.call([sys.executable, str(script), *extra], cwd=cwd)
 
 
 if __name__ == "__main__":
