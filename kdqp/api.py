@@ -163,7 +163,8 @@ def to_result(system: System, out: PlanOutput, planner: Planner,
         steps=len(out.step_status), solve_time_s=out.solve_time,
         corrections=int(out.extra.get("corrections", 0)),  # type: ignore[call-overload]
         plan_time_s=float(out.extra.get("plan_time", 0.0)),  # type: ignore[arg-type]
-        step_status=out.step_status, step_solve_time_s=out.step_time)
+        step_status=out.step_status, step_solve_time_s=out.step_time,
+        step_time_s=list(out.extra.get("step_wall", [])))  # type: ignore[call-overload]
     for con in constraints:
         summary = getattr(con, "summary", None)
         if summary is not None:

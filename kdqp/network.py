@@ -217,7 +217,11 @@ def pinv_speeds(n_s: Array, rhs: Array, damping: float = 0.0) -> tuple[Array, fl
         ``(q̇_s, cond)``: the speeds and the condition number of ``N_s N_sᵀ``.
     """
     gram = n_s @ n_s.T
-    cond = float(np.linalg.cond(gram))
-    if damping > 0.0:
-        gram = gram + damping**2 * np.eye(gram.shape[0])
-    return n_s.T @ np.linalg.solve(gram, rhs), cond
+    # One symmetric eigendecomposition gives both the solve and the condition number.
+    values, vectors = np.linalg.eigh(gram)
+    smallest = float(values[0])
+    cond = float(values[-1] / smallest) if smallest > 0.0 else float("inf")
+    if damping == 0.0 and not smallest > 1e-14 * max(float(values[-1]), 1e-300):
+        raise np.linalg.LinAlgError("N_s N_sᵀ is singular")
+    inv = 1.0 / (values + damping**2)
+    return n_s.T @ (vectors @ (inv * (vectors.T @ rhs))), cond

@@ -164,7 +164,7 @@ class Robot:
         """
         if self._group is None:
             self._group = RobotGroup([self])
-        tools, screws, bodies = self._group.kinematics(np.asarray(q, dtype=float))
+        tools, screws, bodies = self._group.kinematics(np.asarray(q, dtype=float).reshape(-1))
         return tools[0], screws[0], bodies[0]
 
     def tool_in_world(self, q: ArrayLike) -> Array:
@@ -249,6 +249,8 @@ class RobotGroup:
             :attr:`padded_screws`.
         """
         n, n_r = self.n_max, len(self.robots)
+        if q.shape != self._flat.shape:
+            raise ValueError(f"expected {self._flat.size} joint values, got {q.size}")
         flat = np.zeros(n * n_r)
         flat[self._flat] = q
         qq = flat.reshape(n, n_r)

@@ -19,6 +19,7 @@ from pydantic import (
     ConfigDict,
     Field,
     ValidationError,
+    ValidationInfo,
     field_validator,
     model_validator,
 )
@@ -87,13 +88,20 @@ class JointSpec(_Model):
             raise ValueError("axis has zero length")
         return value
 
-    @model_validator(mode="after")
-    def _consistent(self) -> JointSpec:
-        if self.lower is not None and self.upper is not None and self.lower > self.upper:
-            raise ValueError(f"lower limit {self.lower} exceeds upper limit {self.upper}")
-        if self.type != "helical" and self.pitch != 0.0:
+    @field_validator("pitch")
+    @classmethod
+    def _pitch_only_helical(cls, value: float, info: ValidationInfo) -> float:
+        if info.data.get("type") != "helical" and value != 0.0:
             raise ValueError("pitch is only meaningful for helical joints")
-        return self
+        return value
+
+    @field_validator("upper")
+    @classmethod
+    def _ordered_limits(cls, value: float | None, info: ValidationInfo) -> float | None:
+        lower = info.data.get("lower")
+        if value is not None and lower is not None and lower > value:
+            raise ValueError(f"lower limit {lower} exceeds upper limit {value}")
+        return value
 
 
 class ShapeSphere(_Model):
@@ -176,15 +184,19 @@ class RobotSpec(_Model):
     base_link: str | None = None
     tool_link: str | None = None
 
+    @field_validator("q0", "weights")
+    @classmethod
+    def _one_per_joint(cls, value: list[float] | None,
+                       info: ValidationInfo) -> list[float] | None:
+        joints = info.data.get("joints")
+        if value is not None and joints and len(value) != len(joints):
+            raise ValueError(f"has {len(value)} values for {len(joints)} joints")
+        return value
+
     @model_validator(mode="after")
-    def _lengths(self) -> RobotSpec:
+    def _has_joints(self) -> RobotSpec:
         if self.urdf is None and not self.joints:
             raise ValueError("a robot needs at least one joint (or a urdf)")
-        n = len(self.joints)
-        if self.urdf is None and self.q0 is not None and len(self.q0) != n:
-            raise ValueError(f"q0 has {len(self.q0)} values for {n} joints")
-        if self.urdf is None and self.weights is not None and len(self.weights) != n:
-            raise ValueError(f"weights has {len(self.weights)} values for {n} joints")
         return self
 
 
@@ -285,15 +297,28 @@ class SolverSettings(_Model):
 
 
 class CollisionSettings(_Model):
-    """Collision avoidance (Faverjon–Tournassoud velocity damper)."""
+    """Collision avoidance (Faverjon–Tournassoud velocity damper).
+
+    Every checked pair closer than ``influence_distance`` obeys the damper
+    ``ḋ ≥ −ξ (d − d_s)/(d_i − d_s)`` (``ξ = gain``), imposed per step in its exact
+    discrete form: one step may close at most the share ``1 − exp(−ξ dt/(d_i − d_s))``
+    of the margin ``d − d_s`` (5.4 % with the defaults and dt = 0.01 s), so the clearance
+    at the samples never drops below ``d_s`` (see :mod:`kdqp.collision.damper`).
+    """
 
     enabled: bool = True
-    safety_distance: float = Field(0.01, ge=0.0, description="d_s [m].")
-    influence_distance: float = Field(0.10, gt=0.0, description="d_i [m].")
-    gain: float = Field(0.5, gt=0.0, le=1.0, description="ξ: share of the margin closed per step.")
-    repulsion_weight: float = Field(0.0, ge=0.0, description="Weight of the repulsive cost.")
+    safety_distance: float = Field(0.01, ge=0.0, description="d_s [m]: smallest clearance.")
+    influence_distance: float = Field(0.10, gt=0.0, description="d_i [m]: pairs closer "
+                                      "than this are constrained.")
+    gain: float = Field(0.5, gt=0.0, description="ξ [m/s]: damper gain, the largest "
+                        "approach speed allowed at d_i (the approach slows exponentially "
+                        "with time constant (d_i − d_s)/ξ).")
+    repulsion_weight: float = Field(0.0, ge=0.0, description="w [s²/m²]: weight of the "
+                                    "repulsive cost ½ w Σ ((d_i − d)/dt − ḋ)², relative to "
+                                    "the speed norm; 0 disables it.")
     ignore: list[Annotated[list[str], Field(min_length=2, max_length=2)]] = Field(
-        default_factory=list, description="Pairs of shapes to skip, as 'robot/link' or 'obstacle'.")
+        default_factory=list, description="Pairs of shapes to skip, as 'robot/link', "
+        "'obstacle', 'object/name', or a robot name or 'object' for all its shapes.")
 
     @model_validator(mode="after")
     def _distances(self) -> CollisionSettings:
@@ -361,7 +386,10 @@ class Diagnostics(BaseModel):
     sample_closure_error_m: list[float] = Field(default_factory=list, description="Closure "
                                                 "position error per sample [m].")
     step_status: list[str] = Field(default_factory=list)
-    step_solve_time_s: list[float] = Field(default_factory=list)
+    step_solve_time_s: list[float] = Field(default_factory=list, description="Wall time of "
+                                           "each step's QP build and solve [s].")
+    step_time_s: list[float] = Field(default_factory=list, description="Wall time of each "
+                                     "whole step: kinematics, network, solve, integration [s].")
     step_min_clearance_m: list[float] | None = None
 
 

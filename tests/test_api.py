@@ -90,8 +90,9 @@ def bad(mutate) -> RequestError:
 
 @pytest.mark.parametrize(("mutate", "field"), [
     (lambda r: r["robots"][0]["joints"][1].update(axis=[0, 0, 0]), "robots[0].joints[1].axis"),
-    (lambda r: r["robots"][0].update(q0=[0.0] * 3), "robots[0]"),
-    (lambda r: r["robots"][0]["joints"][2].update(lower=1.0, upper=-1.0), "robots[0].joints[2]"),
+    (lambda r: r["robots"][0].update(q0=[0.0] * 3), "robots[0].q0"),
+    (lambda r: r["robots"][0]["joints"][2].update(lower=1.0, upper=-1.0),
+     "robots[0].joints[2].upper"),
     (lambda r: r["robots"][0]["joints"][2].update(max_velocity=-1.0),
      "robots[0].joints[2].max_velocity"),
     (lambda r: r.update(dt=0.0), "dt"),

@@ -219,8 +219,8 @@ def test_duplicate_robot_names():
 
 def test_q0_of_the_wrong_length():
     err = error_of(lambda r: r["robots"][0].update(q0=[0.0] * 6))
-    assert err.field.startswith("robots[0]")
-    assert "q0" in err.reason
+    assert err.field == "robots[0].q0"
+    assert "6 values for 7 joints" in err.reason
 
 
 def test_field_path():
