@@ -36,6 +36,32 @@ _EYE3 = np.eye(3)
 _EYE4 = np.eye(4)
 
 
+def screw_displacements(k: Array, k2: Array, point: Array, lead: Array, q: Array) -> Array:
+    """Rodrigues displacements (the paper's eq. 18) of many joints at once.
+
+    Args:
+        k: Skew matrices of the rotation axes (…×3×3; zero for prismatic joints).
+        k2: Their squares (…×3×3).
+        point: A point on each axis (…×3) [m].
+        lead: Translation per unit joint value (…×3): ``h s`` (helical), ``s``
+            (prismatic), zero (revolute).
+        q: Joint values (…).
+
+    Returns:
+        Homogeneous displacements (…×4×4): rotation ``I + sin q K + (1 − cos q) K²`` about
+        the axis through ``point``, plus ``q · lead``.
+    """
+    out = np.empty((*q.shape, 4, 4))
+    rot = out[..., :3, :3]
+    np.multiply(np.sin(q)[..., None, None], k, out=rot)
+    rot += (1.0 - np.cos(q))[..., None, None] * k2
+    rot += _EYE3
+    out[..., :3, 3] = point - np.matmul(rot, point[..., None])[..., 0] + q[..., None] * lead
+    out[..., 3, :3] = 0.0
+    out[..., 3, 3] = 1.0
+    return out
+
+
 class JointType(str, Enum):
     """Kind of a 1-DOF joint."""
 
@@ -124,18 +150,8 @@ class Robot:
 
     def joint_displacements(self, q: ArrayLike) -> Array:
         """Screw displacements ``A_i(q_i)`` of every joint in the world frame, n×4×4."""
-        q = np.asarray(q, dtype=float)
-        out = np.empty((self.dof, 4, 4))
-        rot = out[:, :3, :3]
-        np.multiply(np.sin(q)[:, None, None], self._k, out=rot)
-        rot += (1.0 - np.cos(q))[:, None, None] * self._k2
-        rot += _EYE3
-        # p = r − R r + q·lin  (rotation about the axis through r, plus the lead)
-        out[:, :3, 3] = (self._r - np.matmul(rot, self._r[:, :, None])[:, :, 0]
-                         + q[:, None] * self._lin)
-        out[:, 3, :3] = 0.0
-        out[:, 3, 3] = 1.0
-        return out
+        return screw_displacements(self._k, self._k2, self._r, self._lin,
+                                   np.asarray(q, dtype=float))
 
     def kinematics(self, q: ArrayLike) -> tuple[Array, Array]:
         """Tool pose and current joint screws at ``q``.
@@ -254,15 +270,7 @@ class RobotGroup:
         flat = np.zeros(n * n_r)
         flat[self._flat] = q
         qq = flat.reshape(n, n_r)
-        disp = np.empty((n, n_r, 4, 4))
-        rot = disp[:, :, :3, :3]
-        np.multiply(np.sin(qq)[:, :, None, None], self._k, out=rot)
-        rot += (1.0 - np.cos(qq))[:, :, None, None] * self._k2
-        rot += _EYE3
-        disp[:, :, :3, 3] = (self._r - np.matmul(rot, self._r[..., None])[..., 0]
-                             + qq[..., None] * self._lin)
-        disp[:, :, 3, :3] = 0.0
-        disp[:, :, 3, 3] = 1.0
+        disp = screw_displacements(self._k, self._k2, self._r, self._lin, qq)
         prefix = np.empty((n + 1, n_r, 4, 4))
         prefix[0] = _EYE4
         for j in range(n):
