@@ -78,14 +78,13 @@ MAX_CORRECTIONS = 3
 def sample_error(tools: Array, desired: Array | Sequence[Array]) -> float:
     """Largest position [m] or rotation [rad] gap between actual and desired tool poses.
 
-    The rotation angle uses ``‖R_dᵀR_a − I‖_F / √2`` (equal to the angle to first order,
-    an upper bound of ``2 sin(θ/2)``), cheap enough for every step.
+    The rotation gap is ``‖R_d − R_a‖_F / √2 = ‖R_dᵀR_a − I‖_F / √2``, equal to the angle
+    to first order and never below ``2 sin(θ/2)``; cheap enough for every step.
     """
-    d = np.asarray(desired)
-    gap = np.abs(d[:, :3, 3] - tools[:, :3, 3]).max()
-    rel = np.einsum("rji,rjk->rik", d[:, :3, :3], tools[:, :3, :3])
-    rel[:, [0, 1, 2], [0, 1, 2]] -= 1.0
-    return max(float(gap), float(np.sqrt(0.5 * np.einsum("rij,rij->r", rel, rel).max())))
+    diff = np.asarray(desired)[:, :3, :] - tools[:, :3, :]
+    rot = diff[:, :, :3]
+    return max(float(np.abs(diff[:, :, 3]).max()),
+               float(np.sqrt(0.5 * np.einsum("rij,rij->r", rot, rot).max())))
 
 
 @dataclass
