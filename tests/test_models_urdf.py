@@ -111,6 +111,8 @@ def test_xarm7_against_pinocchio() -> None:
     ("baxter_description/urdf/baxter.urdf", "base", "left_gripper", 7, {"revolute"}),
     ("tiago_description/robots/tiago.urdf", "base_footprint", "arm_tool_link", 8,
      {"prismatic", "revolute"}),
+    ("double_pendulum_description/urdf/double_pendulum.urdf", "base_link", "link2", 2,
+     {"revolute"}),
 ])
 def test_more_arms_against_pinocchio(path: str, base: str, tool: str, dof: int,
                                      kinds: set[str]) -> None:
@@ -122,6 +124,21 @@ def test_more_arms_against_pinocchio(path: str, base: str, tool: str, dof: int,
     urdf_types = {j.get("name"): j.get("type") for j in root.findall("joint")}
     assert {urdf_types[j.name] for j in spec.joints} == kinds
     compare(ROBOTS / path, base, tool, dof, seed=dof)
+
+
+def test_exporter_zero_limits_mean_unspecified() -> None:
+    """SolidWorks-style <limit lower="0" upper="0" velocity="0"/>: no limits, not a lock."""
+    text = (ROBOTS / "double_pendulum_description/urdf/double_pendulum.urdf").read_text()
+    for j in from_urdf(text, "base_link", "link2").joints:
+        assert (j.lower, j.upper, j.max_velocity) == (None, None, None)
+    # Absent lower/upper default to 0 (URDF specification): upper only → [0, upper].
+    half = GOOD_JOINT.replace('lower="-1" ', "")
+    (joint,) = from_urdf(f'<robot name="r"><link name="a"/><link name="b"/>{half}</robot>',
+                         "a", "b").joints
+    assert (joint.lower, joint.upper) == (0.0, 1.0)
+    neg = GOOD_JOINT.replace('velocity="1"', 'velocity="-1"')
+    err = _bad(f'<robot name="r"><link name="a"/><link name="b"/>{neg}</robot>')
+    assert err.field == "urdf.joint[j]" and "negative" in err.reason
 
 
 def test_limits_and_names_from_urdf() -> None:
@@ -155,7 +172,7 @@ def test_continuous_and_prismatic_joints() -> None:
       <link name="a"/><link name="b"/><link name="c"/><link name="d"/>
       <joint name="spin" type="continuous"><parent link="a"/><child link="b"/>
         <origin xyz="0 0 0.5" rpy="0 1.5707963267948966 0"/><axis xyz="0 0 1"/>
-        <limit velocity="3.0" effort="1"/></joint>
+        <limit lower="-1" upper="1" velocity="3.0" effort="1"/></joint>
       <joint name="slide" type="prismatic"><parent link="b"/><child link="c"/>
         <origin xyz="0.1 0 0"/><axis xyz="0 2 0"/>
         <limit lower="-0.2" upper="0.3" velocity="0.5" effort="1"/></joint>
@@ -164,6 +181,7 @@ def test_continuous_and_prismatic_joints() -> None:
     </robot>"""
     spec = from_urdf(urdf, "a", "d")
     spin, slide = spec.joints
+    # A continuous joint has no position limits, even if <limit> states some.
     assert spin.type == "revolute" and spin.lower is None and spin.upper is None
     assert spin.max_velocity == 3.0
     assert np.allclose(spin.axis, [1.0, 0.0, 0.0]) and np.allclose(spin.point, [0, 0, 0.5])

@@ -168,8 +168,7 @@ def from_dh(rows: Sequence[DHRow | Mapping[str, Any] | Sequence[Any]],
                                 name=r.name or f"joint{i + 1}"))
     offset = np.eye(4) if tool is None else (tool.matrix() if isinstance(tool, Pose)
                                              else np.asarray(tool, dtype=float))
-    return RobotSpec(name=name, base=base or Pose(), joints=joints, q0=None, weights=None,
-                     urdf=None,
+    return RobotSpec(name=name, base=base or Pose(), joints=joints,
                      tool=Pose.from_matrix(frames[-1] @ offset), links=list(links))
 
 

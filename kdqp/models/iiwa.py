@@ -71,6 +71,6 @@ def iiwa7(name: str = "iiwa7", base: Pose | None = None, *,
         for k, (joint, z0, z1, radius) in enumerate(CAPSULES):
             links.append(LinkShape(
                 name=f"iiwa_link_{k}", after_joint=joint,
-                shape={"type": "capsule", "radius": radius, "length": z1 - z0},  # type: ignore[arg-type]
+                shape={"type": "capsule", "radius": radius, "length": z1 - z0},
                 pose=Pose(position=[0.0, 0.0, 0.5 * (z0 + z1)])))
     return from_dh(rows, "standard", name=name, base=base, tool=np.eye(4), links=links)

@@ -120,6 +120,6 @@ def panda(name: str = "panda", base: Pose | None = None, *, hand: bool = True,
             count[link] = k + 1
             links.append(LinkShape(
                 name=label if k == 0 else f"{label}:{k}", after_joint=min(link, 7) - 1,
-                shape={"type": "capsule", "radius": radius, "length": length},  # type: ignore[arg-type]
+                shape={"type": "capsule", "radius": radius, "length": length},
                 pose=Pose.from_matrix(frames[link] @ _pose(xyz, rpy))))
     return from_dh(rows, "modified", name=name, base=base, tool=tool, links=links)

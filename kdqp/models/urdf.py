@@ -14,7 +14,10 @@ axis ``s`` and a point ``s_o`` (the joint frame origin) **in the base-link frame
   into the next body. ``floating`` and ``planar`` joints and ``<mimic>`` joints on the
   chain are rejected (they are not 1-DOF independent joints).
 * Limits ``lower``/``upper`` [rad] or [m] and ``velocity`` [rad/s] or [m/s] come from
-  ``<limit>``; ``<safety_controller>`` soft limits are ignored.
+  ``<limit>`` (absent ``lower``/``upper`` default to 0 as in the URDF specification);
+  ``<safety_controller>`` soft limits are ignored. URDF exporters write
+  zeros for limits they do not know, so ``lower == upper`` means "no position limits"
+  and ``velocity="0"`` "no speed limit" (a joint that cannot move is a ``fixed`` one).
 * ``<collision>`` elements of the links on the chain (and of links fixed to them) become
   :class:`~kdqp.schemas.LinkShape` entries placed in the base frame at ``q = 0``, with
   ``after_joint`` the index of the last chain joint that moves them (``-1``: the base):
@@ -204,8 +207,8 @@ def _read_tree(root: ET.Element) -> _Tree:
         lower = upper = velocity = None
         limit = el.find("limit")
         if limit is not None:
-            lower = _optional_float(limit, "lower", where)
-            upper = _optional_float(limit, "upper", where)
+            lower = _optional_float(limit, "lower", where) or 0.0  # URDF defaults: 0
+            upper = _optional_float(limit, "upper", where) or 0.0
             velocity = _optional_float(limit, "velocity", where)
         joints[name] = _Joint(name, kind, parent, child, _origin(el.find("origin"), where),
                               axis, lower, upper, velocity, el.find("mimic") is not None)
@@ -262,16 +265,15 @@ def _joint_spec(joint: _Joint, frame_in_base: Array) -> JointSpec:
     lower, upper = joint.lower, joint.upper
     if joint.type == "continuous":
         lower = upper = None
-    elif lower is None or upper is None:
-        if joint.lower is None and joint.upper is None:
-            lower = upper = None
-        else:
-            raise URDFError(where, "limit gives only one of lower and upper")
     if lower is not None and upper is not None and lower > upper:
         raise URDFError(where, f"limit lower {lower} exceeds upper {upper}")
+    if lower is not None and lower == upper:  # exporters' "unspecified" (0, 0)
+        lower = upper = None
     velocity = joint.velocity
-    if velocity is not None and velocity <= 0.0:
-        raise URDFError(where, f"limit velocity {velocity} is not positive")
+    if velocity is not None and velocity < 0.0:
+        raise URDFError(where, f"limit velocity {velocity} is negative")
+    if velocity == 0.0:  # exporters' "unspecified"
+        velocity = None
     return JointSpec(type="prismatic" if joint.type == "prismatic" else "revolute",
                      axis=[float(a) for a in axis],
                      point=[float(p) for p in frame_in_base[:3, 3]],
@@ -507,7 +509,7 @@ def from_urdf(text_or_path: str, base_link: str, tool_link: str, name: str | Non
         raise URDFError("tool_link", f"the chain from {base_link!r} to {tool_link!r} has no "
                         "moving joint")
     return RobotSpec(name=name or tree.name, joints=joints, tool=Pose.from_matrix(link_in_base),
-                     links=shapes, q0=None, weights=None, urdf=None)
+                     links=shapes)
 
 
 def load_urdf(path: str | os.PathLike[str], base_link: str, tool_link: str,
