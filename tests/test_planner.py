@@ -46,10 +46,13 @@ def test_paper_example_accuracy_and_limits(paper_pinv: kdqp.PlanResult) -> None:
     assert len(d.sample_task_error_m) == 630
 
 
-def test_high_accuracy_setting_reaches_1e9() -> None:
-    d = kdqp.plan(paper_request(corrector_iterations=2)).diagnostics
+@pytest.mark.parametrize("setting", [{"corrector_iterations": 2}, {"sample_tolerance": 1e-10}])
+def test_high_accuracy_setting_reaches_1e9(setting: dict) -> None:
+    d = kdqp.plan(paper_request(**setting)).diagnostics
     assert max(d.max_task_error_m, d.max_task_error_rad, d.max_closure_error_m,
                d.max_closure_error_rad) <= 1e-9
+    if "sample_tolerance" in setting:
+        assert d.corrections > 0
 
 
 def test_open_loop_integration_drifts_and_feedback_removes_it() -> None:
