@@ -26,6 +26,7 @@ from collections.abc import Callable
 from typing import Any
 
 import httpx
+from pydantic import ValidationError
 
 from kdqp.errors import KdqpError, RequestError, UnreachableError
 from kdqp.schemas import PlanRequest, PlanResult, RobotSpec
@@ -130,9 +131,16 @@ def _encode(request: PlanRequest | dict[str, Any]) -> bytes:
         raise RequestError("request", f"not JSON-serialisable: {exc}") from None
 
 
-def _result(content: bytes) -> PlanResult:
-    """A plan result from its JSON, with numpy arrays."""
-    return PlanResult.model_validate_json(content).arrays()
+def _result(content: bytes | dict[str, Any], status: int = 200) -> PlanResult:
+    """A plan result from its JSON (or decoded JSON), with numpy arrays."""
+    try:
+        if isinstance(content, dict):
+            return PlanResult.model_validate(content).arrays()
+        return PlanResult.model_validate_json(content).arrays()
+    except ValidationError as exc:
+        raise HTTPError(f"the service answered a result that is not a PlanResult: "
+                        f"{exc.errors()[0].get('msg', 'invalid')}", status=status,
+                        kind="InvalidResult") from None
 
 
 def _json(response: httpx.Response) -> Any:
@@ -144,7 +152,7 @@ def _json(response: httpx.Response) -> Any:
 def _job_result(job: dict[str, Any]) -> PlanResult:
     """Result of a finished job, or its error raised."""
     if job["state"] == "done":
-        return PlanResult.model_validate(job["result"]).arrays()
+        return _result(job["result"])
     err = job.get("error") or {"type": "HTTPError", "message": f"job {job['state']}"}
     status = job.get("error_status")
     fake = httpx.Response(status or 503, json={"error": err})

@@ -239,3 +239,14 @@ def test_sync_client_over_transport() -> None:
     assert sent[0].headers["authorization"] == "Bearer abc"
     assert sent[0].headers["content-type"] == "application/json"
     np.testing.assert_array_equal(out.robots[0].q, np.asarray(result.robots[0].q))
+
+
+def test_non_conforming_result_is_http_error() -> None:
+    def handler(request: httpx.Request) -> httpx.Response:
+        return httpx.Response(200, json={"status": "ok", "t": [0.0], "robots": [],
+                                         "diagnostics": {"max_task_error_m": None}})
+
+    with Client("http://127.0.0.1:1", transport=httpx.MockTransport(handler)) as c, \
+            pytest.raises(HTTPError) as info:
+        c.plan(paper_request(dt=0.1))
+    assert info.value.status == 200 and info.value.type == "InvalidResult"
