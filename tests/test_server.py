@@ -56,6 +56,19 @@ def post_raw(h: LoopThread, body: bytes, path: str = "/v1/plan",
     return call(h, "POST", path, content=body, headers=JSON if headers is None else headers)
 
 
+def wait_job(h: LoopThread, job_id: str, timeout: float = 30.0) -> list[dict[str, Any]]:
+    """Poll a job until it ends; every state seen, the last one finished."""
+    seen = []
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        job = call(h, "GET", f"/v1/plans/{job_id}").json()
+        seen.append(job)
+        if job["state"] in ("done", "failed", "cancelled"):
+            return seen
+        time.sleep(0.01)
+    raise AssertionError(f"job {job_id} still {seen[-1]['state']} after {timeout} s")
+
+
 def error_of(response: httpx.Response) -> dict[str, Any]:
     body = response.json()
     assert set(body) == {"error"}, body
@@ -379,13 +392,9 @@ def test_job_progress_then_result(harness: LoopThread) -> None:
     job = r.json()
     assert r.headers["Location"] == f"/v1/plans/{job['id']}"
     assert job["state"] in ("queued", "running") and job["result"] is None
-    seen = []
-    for _ in range(400):
-        job = call(harness, "GET", f"/v1/plans/{job['id']}").json()
-        seen.append((job["done_samples"], job["total_samples"]))
-        if job["state"] == "done":
-            break
-        time.sleep(0.01)
+    states = wait_job(harness, job["id"])
+    seen = [(j["done_samples"], j["total_samples"]) for j in states]
+    job = states[-1]
     assert job["state"] == "done"
     total = len(kdqp.plan(request).t)
     assert job["total_samples"] == job["done_samples"] == total
@@ -402,12 +411,7 @@ def test_job_errors_unknown_and_cancel(harness: LoopThread) -> None:
     assert call(harness, "POST", "/v1/plans", json=bad).status_code == 422
     request = small_request()
     request["solver"]["backend"] = "no-such-solver"
-    job = call(harness, "POST", "/v1/plans", json=request).json()
-    for _ in range(200):
-        job = call(harness, "GET", f"/v1/plans/{job['id']}").json()
-        if job["state"] != "queued" and job["state"] != "running":
-            break
-        time.sleep(0.02)
+    job = wait_job(harness, call(harness, "POST", "/v1/plans", json=request).json()["id"])[-1]
     assert job["state"] == "failed" and job["error_status"] == 422
     assert job["error"]["field"] == "solver.backend"
     slow = call(harness, "POST", "/v1/plans", json=small_request(),
@@ -425,8 +429,7 @@ def test_job_cap_evicts_finished_first(harness: LoopThread) -> None:
         r = call(harness, "POST", "/v1/plans", json=small_request(dt=0.5))
         assert r.status_code == 202
         ids.append(r.json()["id"])
-        time.sleep(0.3)
-    assert all(call(harness, "GET", f"/v1/plans/{i}").json()["state"] == "done" for i in ids)
+        assert wait_job(harness, ids[-1])[-1]["state"] == "done"
     r = call(harness, "POST", "/v1/plans", json=small_request(dt=0.5))
     assert r.status_code == 202
     assert call(harness, "GET", "/v1/health").json()["jobs"] <= 4
@@ -446,16 +449,11 @@ def test_job_cap_full_of_unfinished_is_503() -> None:
 
 
 def test_job_ttl_expires() -> None:
-    settings = Settings(workers=1, job_ttl_s=0.5)
+    settings = Settings(workers=1, job_ttl_s=1.0)
     with LoopThread(settings) as h:
         job = call(h, "POST", "/v1/plans", json=small_request(dt=0.5)).json()
-        for _ in range(100):
-            state = call(h, "GET", f"/v1/plans/{job['id']}").json()["state"]
-            if state == "done":
-                break
-            time.sleep(0.02)
-        assert state == "done"
-        time.sleep(0.7)
+        assert wait_job(h, job["id"])[-1]["state"] == "done"
+        time.sleep(1.3)
         assert call(h, "GET", f"/v1/plans/{job['id']}").status_code == 404
 
 
