@@ -43,7 +43,7 @@ class Settings(BaseSettings):
     max_waypoints: int = Field(default=10_000, ge=2,
                                description="Trajectory waypoints per request (summed over "
                                "all trajectories).")
-    max_samples: int = Field(default=100_000, ge=1,
+    max_samples: int = Field(default=20_000, ge=1,
                              description="Planning samples per request (duration / dt + 1).")
     max_obstacles: int = Field(default=256, ge=0, description="Obstacles per request.")
     max_mesh_vertices: int = Field(default=20_000, ge=4,
