@@ -474,3 +474,19 @@ def test_plan_with_inline_urdf_matches_plan_with_joints() -> None:
     with pytest.raises(RequestError) as info:
         kdqp.plan(_track_request(inline | {"urdf": str(PANDA)}, start))
     assert str(info.value.field).endswith("urdf") and "allow_files" in str(info.value)
+
+
+def test_long_chains_and_long_loops() -> None:
+    """Iterative tree walks: a 3000-joint chain declared leaf-first, and a 3000-link loop."""
+    n = 3000
+    links = "".join(f'<link name="l{i}"/>' for i in reversed(range(n)))
+    joints = "".join(f'<joint name="j{i}" type="revolute"><parent link="l{i}"/>'
+                     f'<child link="l{i + 1}"/><origin xyz="0 0 0.001"/><axis xyz="0 0 1"/>'
+                     '</joint>' for i in reversed(range(n - 1)))
+    spec = from_urdf(f'<robot name="long">{links}{joints}</robot>', "l0", f"l{n - 1}")
+    assert len(spec.joints) == n - 1
+    assert spec.tool.position[2] == pytest.approx(0.001 * (n - 1))
+    back = ('<joint name="back" type="revolute"><parent link="l2999"/><child link="l0"/>'
+            '<axis xyz="0 0 1"/></joint>')
+    err = _bad(f'<robot name="loop">{links}{joints}{back}</robot>', "l0", "l5")
+    assert "loop" in err.reason and err.field is not None and err.field.startswith("urdf.joint[")

@@ -216,12 +216,15 @@ def _read_tree(root: ET.Element) -> _Tree:
     done: set[str] = set()
     for start in links:  # every link must lead up to a root: no cycles
         trail: list[str] = []
+        on_trail: set[str] = set()
         link = start
         while link not in done and link in parent_joint:
-            if link in trail:
+            if link in on_trail:
+                cycle = [*trail[trail.index(link):], link]
                 raise URDFError(f"urdf.joint[{parent_joint[link]}]", "closes a loop of links "
-                                f"({' <- '.join([*trail[trail.index(link):], link])})")
+                                f"({' <- '.join(cycle[:8])}{' ...' if len(cycle) > 8 else ''})")
             trail.append(link)
+            on_trail.add(link)
             link = joints[parent_joint[link]].parent
         done.update(trail)
     return _Tree(root.get("name") or "robot", links, joints, parent_joint)
@@ -429,8 +432,13 @@ def _link_shapes(tree: _Tree, link: _Link, link_in_base: Array, after_joint: int
     return out
 
 
-def _fixed_children(tree: _Tree, link: str) -> list[tuple[_Joint, str]]:
-    return [(j, j.child) for j in tree.joints.values() if j.parent == link and j.type == "fixed"]
+def _fixed_children(tree: _Tree) -> dict[str, list[_Joint]]:
+    """Fixed joints by parent link."""
+    out: dict[str, list[_Joint]] = {}
+    for j in tree.joints.values():
+        if j.type == "fixed":
+            out.setdefault(j.parent, []).append(j)
+    return out
 
 
 # -------------------------------------------------------------------------- entry points
@@ -487,13 +495,18 @@ def from_urdf(text_or_path: str, base_link: str, tool_link: str, name: str | Non
     shapes: list[LinkShape] = []
     link_in_base = np.eye(4)
 
+    fixed = _fixed_children(tree) if collision else {}
+
     def add_shapes(link: str, pose: Array, after: int) -> None:
+        """Shapes of ``link`` and of the links fixed to it off the chain (iterative)."""
         if not collision:
             return
-        shapes.extend(_link_shapes(tree, tree.links[link], pose, after, files))
-        for j, child in _fixed_children(tree, link):
-            if child not in on_chain:
-                add_shapes(child, pose @ j.origin, after)
+        stack = [(link, pose)]
+        while stack:
+            name_, pose_ = stack.pop()
+            shapes.extend(_link_shapes(tree, tree.links[name_], pose_, after, files))
+            stack.extend((j.child, pose_ @ j.origin) for j in reversed(fixed.get(name_, []))
+                         if j.child not in on_chain)
 
     on_chain = {base_link} | {j.child for j in chain}
     add_shapes(base_link, link_in_base, -1)
