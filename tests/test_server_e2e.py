@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import concurrent.futures
+import contextlib
 import json
 import os
 import signal
@@ -201,3 +202,41 @@ def test_load_only_200_or_503(server: ServerProcess) -> None:
                 assert future.result(timeout=90).status == "ok"
             except ServiceUnavailableError as exc:
                 assert exc.status == 503 and exc.retry_after == 1.0
+
+
+def _running(pid: int) -> bool:
+    """Whether ``pid`` runs (a zombie does not)."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except FileNotFoundError:
+        return False
+
+
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGKILL])
+def test_workers_end_with_the_server(sig: signal.Signals) -> None:
+    """Even a worker hung in native code ends with the server (SIGTERM or SIGKILL)."""
+    env = {"KDQP_LOG_LEVEL": "warning", "KDQP_TEST_HOOKS": "1", "KDQP_PLAN_TIMEOUT_S": "60"}
+    with serve(env, workers=1) as srv:
+        pids = srv.worker_pids()
+        assert len(pids) == 1 and _running(pids[0])
+
+        def hang() -> None:
+            with contextlib.suppress(httpx.HTTPError):
+                httpx.post(f"{srv.url}/v1/plan", json=paper_request(dt=0.1),
+                           headers={"X-Kdqp-Test-Hook": "hang"}, timeout=30)
+
+        thread = threading.Thread(target=hang)
+        thread.start()
+        for _ in range(100):
+            if httpx.get(f"{srv.url}/v1/health").json()["busy"] == 1:
+                break
+            time.sleep(0.05)
+        assert httpx.get(f"{srv.url}/v1/health").json()["busy"] == 1
+        os.kill(srv.pid, sig)
+        srv.process.wait(15)
+        thread.join(30)
+        deadline = time.monotonic() + 10
+        while _running(pids[0]) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert not _running(pids[0])
