@@ -12,7 +12,7 @@ from kdqp.planner import Planner, PlanOutput, ProgressCallback
 from kdqp.qp.solve import available_backends
 from kdqp.schemas import Diagnostics, PlanRequest, PlanResult, RobotTrajectory, parse_request
 from kdqp.se3 import Array, inverse, pose_distance
-from kdqp.system import System, build_system
+from kdqp.system import System, build_system, resolve_urdf
 
 #: Largest number of samples a request may ask for (memory guard of the library).
 MAX_SAMPLES = 2_000_000
@@ -38,6 +38,9 @@ def plan(request: PlanRequest | dict[str, Any], *,
         UnreachableError: no start configuration reaches the task at its first sample.
     """
     req = parse_request(request)
+    if any(r.urdf is not None for r in req.robots):
+        req = req.model_copy(update={"robots": [resolve_urdf(r, f"robots[{i}]")
+                                                for i, r in enumerate(req.robots)]})
     if req.solver.method == "qp" and req.solver.backend not in available_backends():
         raise RequestError("solver.backend", f"unknown QP backend {req.solver.backend!r}; "
                            f"installed: {available_backends()}")

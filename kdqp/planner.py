@@ -241,7 +241,9 @@ class Planner:
                                                                            c.chain.n_free])
             if predicted is not None:
                 # exp(JΔ + ½Σ[..]) = exp(F) exp(ε): move the BCH terms to the right-hand side
-                eps += 0.5 * bracket(free_motion, eps) - second[i]
+                eps -= second[i]
+                if self._free_cols[r]:
+                    eps += 0.5 * bracket(free_motion, eps + second[i])
             b[rr] = (circ.sign / h) * eps[rows]
         return a, b
 

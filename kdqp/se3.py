@@ -276,11 +276,12 @@ def bracket(a: ArrayLike, b: ArrayLike) -> Array:
     For the current screws ``$_i, $_j`` of a serial chain, ``∂$_j/∂q_i = [$_i, $_j]``
     when ``i < j`` (and zero otherwise).
     """
-    x = np.asarray(a, dtype=float)
-    y = np.asarray(b, dtype=float)
-    return np.concatenate(
-        [np.cross(x[:3], y[:3]), np.cross(x[:3], y[3:]) - np.cross(y[:3], x[3:])]
-    )
+    wx, wy, wz, vx, vy, vz = np.asarray(a, dtype=float).tolist()
+    ox, oy, oz, ux, uy, uz = np.asarray(b, dtype=float).tolist()
+    return np.array([wy * oz - wz * oy, wz * ox - wx * oz, wx * oy - wy * ox,
+                     (wy * uz - wz * uy) - (oy * vz - oz * vy),
+                     (wz * ux - wx * uz) - (oz * vx - ox * vz),
+                     (wx * uy - wy * ux) - (ox * vy - oy * vx)])
 
 
 def pose_error(desired_in_world: ArrayLike, actual_in_world: ArrayLike) -> Array:

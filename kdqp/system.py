@@ -222,18 +222,36 @@ def network_snapshot(system: System, q: list[Array], t: float,
                            np.concatenate(speeds))
 
 
+def resolve_urdf(spec: RobotSpec, field: str) -> RobotSpec:
+    """Replace an inline URDF by the joints, tool and collision links it describes.
+
+    The URDF comes as text only; no file or URL it names is opened.
+
+    Raises:
+        RequestError: the URDF is invalid, under ``{field}.…``.
+    """
+    if spec.urdf is None:
+        return spec
+    from kdqp.models import from_urdf
+
+    if not spec.base_link or not spec.tool_link:
+        raise RequestError(f"{field}.urdf", "base_link and tool_link are required with urdf")
+    try:
+        converted = from_urdf(spec.urdf, spec.base_link, spec.tool_link)
+    except RequestError as exc:
+        raise RequestError(f"{field}.{exc.field}", exc.reason) from None
+    n = len(converted.joints)
+    for name in ("q0", "weights"):
+        value = getattr(spec, name)
+        if value is not None and len(value) != n:
+            raise RequestError(f"{field}.{name}", f"has {len(value)} values for {n} joints")
+    return spec.model_copy(update={"joints": converted.joints, "tool": converted.tool,
+                                   "links": spec.links or converted.links, "urdf": None})
+
+
 def robot_from_spec(spec: RobotSpec, field: str) -> Robot:
     """Build a :class:`Robot` from its request entry (resolving an inline URDF)."""
-    if spec.urdf is not None:
-        try:
-            from kdqp.models import from_urdf
-        except ImportError:  # pragma: no cover - the models package ships with kdqp
-            raise RequestError(f"{field}.urdf", "URDF import is not available") from None
-        if not spec.base_link or not spec.tool_link:
-            raise RequestError(f"{field}.urdf", "base_link and tool_link are required with urdf")
-        converted = from_urdf(spec.urdf, spec.base_link, spec.tool_link)
-        spec = spec.model_copy(update={"joints": converted.joints, "tool": converted.tool,
-                                       "urdf": None})
+    spec = resolve_urdf(spec, field)
     joints = []
     for j in spec.joints:
         joints.append(Joint(

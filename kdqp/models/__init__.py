@@ -26,20 +26,20 @@ def names() -> list[str]:
     return sorted(MODELS)
 
 
-def load(name: str, **kwargs: Any) -> RobotSpec:
+def load(model: str, /, **kwargs: Any) -> RobotSpec:
     """A shipped model as a request fragment.
 
     Args:
-        name: Model name (see :func:`names`).
-        **kwargs: Passed to the model factory (``name``, ``base``).
+        model: Model name (see :func:`names`).
+        **kwargs: Passed to the model factory (``name`` of the robot, ``base``, ...).
 
     Raises:
         RequestError: unknown model name.
     """
-    if name not in MODELS:
-        raise RequestError("model", f"unknown robot model {name!r}; shipped: {names()}")
-    kwargs.setdefault("name", name)
-    return MODELS[name](**kwargs)
+    if model not in MODELS:
+        raise RequestError("model", f"unknown robot model {model!r}; shipped: {names()}")
+    kwargs.setdefault("name", model)
+    return MODELS[model](**kwargs)
 
 
 def from_urdf(text_or_path: str, base_link: str, tool_link: str, **kwargs: Any) -> RobotSpec:

@@ -44,7 +44,7 @@ def roboturb(name: str = "roboturb", base: Pose | None = None, *, a1: float = A1
         ("revolute", (0.0, 0.0, 1.0), (x5, 0.0, -d4), pi, 2.0),
         ("revolute", (1.0, 0.0, 0.0), (x5, 0.0, -d4), pi, 2.0),
     ]
-    joints = [JointSpec(type=kind, axis=list(axis), point=list(point),  # type: ignore[arg-type]
+    joints = [JointSpec(type=kind, axis=list(axis), point=list(point),
                         lower=-lim, upper=lim, max_velocity=vmax, name=f"j{i + 1}")
               for i, (kind, axis, point, lim, vmax) in enumerate(table)]
     return RobotSpec(name=name, base=base or Pose(), joints=joints,
