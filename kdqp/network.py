@@ -220,7 +220,7 @@ def pinv_speeds(n_s: Array, rhs: Array, damping: float = 0.0) -> tuple[Array, fl
     # One symmetric eigendecomposition gives both the solve and the condition number.
     values, vectors = np.linalg.eigh(gram)
     smallest = float(values[0])
-    cond = float(values[-1] / smallest) if smallest > 0.0 else float("inf")
+    cond = float(values[-1] / max(smallest, 1e-300))  # finite: it goes into JSON
     if damping == 0.0 and not smallest > 1e-14 * max(float(values[-1]), 1e-300):
         raise np.linalg.LinAlgError("N_s N_sᵀ is singular")
     inv = 1.0 / (values + damping**2)
