@@ -384,7 +384,7 @@ class Planner:
                     a, b = self.equality(screws, tools, targets, h, free, nposes, nends, x)
                     x, st, res, cond = self.resolve(context, a, b, k)
             except InfeasibleError as exc:
-                failed, status, message = k, "infeasible", str(exc)
+                failed, status, message = k, "infeasible", self._explain(str(exc), context)
                 status_hist.append("infeasible")
                 time_hist.append(time.perf_counter() - tic)
                 break
@@ -429,6 +429,16 @@ class Planner:
         out.extra["step_wall"] = step_wall
         out.extra["corrections"] = total_corrections
         return out
+
+    def _explain(self, message: str, context: StepContext) -> str:
+        """Append what the constraint terms say about an infeasible step (e.g. the pair)."""
+        notes = []
+        for con in self.constraints:
+            explain = getattr(con, "explain", None)
+            note = explain(context) if explain is not None else None
+            if note:
+                notes.append(str(note))
+        return "; ".join([message, *notes])
 
     def _correct(self, context: StepContext, x: Array, q: Array, free: Array, h: float,
                  k: int, targets: list[Array] | None) -> tuple[Array, Array, Array]:
