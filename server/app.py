@@ -30,6 +30,8 @@ No answer is a 500. Run with ``kdqp serve`` or ``uvicorn --factory server.app:cr
 
 from __future__ import annotations
 
+import asyncio
+import contextlib
 import hmac
 import logging
 from collections.abc import AsyncIterator, Awaitable, Callable
@@ -56,6 +58,9 @@ from server.settings import Settings
 from server.workers import PoolError, WorkerPool
 
 log = logging.getLogger("kdqp.server")
+
+#: Interval between two checks that the client of a running plan is still there [s].
+DISCONNECT_POLL_S = 0.5
 
 #: Header that selects a simulated failure when ``KDQP_TEST_HOOKS=1``.
 TEST_HOOK_HEADER = "x-kdqp-test-hook"
@@ -200,6 +205,32 @@ class Service:
             return value
         return None
 
+    async def run_while_connected(self, request: Request,
+                                  doc: dict[str, Any]) -> tuple[int, bytes] | None:
+        """Run a plan in the pool, abandoning it if the client disconnects.
+
+        A plan whose client has gone leaves the queue, or has its worker replaced, so
+        that it does not hold a place nobody waits for.
+
+        Returns:
+            ``(status, body)``, or ``None`` when the client disconnected first.
+        """
+        task = asyncio.ensure_future(self.pool.run(doc, hook=self.hook(request)))
+        try:
+            while True:
+                done, _ = await asyncio.wait({task}, timeout=DISCONNECT_POLL_S)
+                if done:
+                    return task.result()
+                if await request.is_disconnected():
+                    log.info("client disconnected; plan abandoned")
+                    task.cancel()
+                    with contextlib.suppress(asyncio.CancelledError, PoolError):
+                        await task
+                    return None
+        finally:
+            if not task.done():  # this request itself was cancelled
+                task.cancel()
+
     async def read_plan(self, request: Request) -> dict[str, Any]:
         """Read and validate a plan request body (see :mod:`server.limits`)."""
         check_content_type(request.headers.get("content-type"))
@@ -297,7 +328,10 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     async def plan(request: Request) -> Response:
         """Plan joint trajectories (blocking until the plan is done)."""
         doc = await service.read_plan(request)
-        status, body = await service.pool.run(doc, hook=service.hook(request))
+        answer = await service.run_while_connected(request, doc)
+        if answer is None:  # the client left: nobody reads this
+            return error_json(503, "ClientDisconnected", "the client disconnected")
+        status, body = answer
         return Response(body, status_code=status, media_type="application/json")
 
     @app.post("/v1/plans", status_code=202, response_model=JobView,

@@ -240,3 +240,41 @@ def test_workers_end_with_the_server(sig: signal.Signals) -> None:
         while _running(pids[0]) and time.monotonic() < deadline:
             time.sleep(0.05)
         assert not _running(pids[0])
+
+
+def _health(server: ServerProcess) -> dict[str, Any]:
+    return dict(httpx.get(f"{server.url}/v1/health", timeout=5).json())
+
+
+def _until(predicate: Any, timeout: float) -> bool:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(0.05)
+    return bool(predicate())
+
+
+def test_abandoned_plans_free_their_place(server: ServerProcess) -> None:
+    """A client that gives up leaves the queue; a running plan's worker is replaced."""
+    assert _until(lambda: _health(server)["idle"] == WORKERS, 10)
+    replaced, timeouts = _health(server)["replaced"], _health(server)["timeouts"]
+
+    def give_up(hook: str) -> None:
+        with contextlib.suppress(httpx.TimeoutException):
+            httpx.post(f"{server.url}/v1/plan", json=paper_request(dt=0.1),
+                       headers={"X-Kdqp-Test-Hook": hook}, timeout=0.5)
+
+    threads = [threading.Thread(target=give_up, args=("hang",)) for _ in range(WORKERS + 1)]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join()
+    # both hung plans are abandoned long before their deadline, the queued one too
+    assert _until(lambda: _health(server)["busy"] == 0 and _health(server)["queued"] == 0,
+                  DEADLINE_S - 1.0)
+    assert _health(server)["timeouts"] == timeouts
+    assert _until(lambda: _health(server)["replaced"] == replaced + WORKERS, DEADLINE_S)
+    assert _until(lambda: _health(server)["idle"] == WORKERS, 10)
+    with Client(server.url) as client:
+        assert client.plan(paper_request(dt=0.1)).status == "ok"
