@@ -294,6 +294,29 @@ def test_count_limits(harness: LoopThread, mutate: Any, limit: str, field: str) 
     assert f"KDQP_{limit.upper()}" in err["message"]
 
 
+def test_track_task_waypoints_summed(harness: LoopThread) -> None:
+    request = small_request()
+    trajectory = request["task"]["trajectory"]
+    trajectory["times"] = [float(i) for i in range(300)]
+    trajectory["poses"] = [trajectory["poses"][0]] * 300
+    request["task"] = {"kind": "track", "tools": [{"robot": "left", "trajectory": trajectory},
+                                                  {"robot": "right", "trajectory": trajectory}]}
+    r = call(harness, "POST", "/v1/plan", json=request)
+    assert r.status_code == 413
+    assert error_of(r)["field"] == "task.tools[1].trajectory.times"
+
+
+def test_jobs_share_the_limits(harness: LoopThread) -> None:
+    r = post_raw(harness, b" " * 1_000_001, path="/v1/plans")
+    assert r.status_code == 413 and error_of(r)["limit"] == "max_body_bytes"
+    request = small_request(dt=0.001)
+    r = call(harness, "POST", "/v1/plans", json=request)
+    assert r.status_code == 413 and error_of(r)["limit"] == "max_samples"
+    text = json.dumps(small_request()).replace('"dt": 0.1', '"dt": Infinity')
+    r = post_raw(harness, text.encode(), path="/v1/plans")
+    assert r.status_code == 422 and "infinity" not in r.text.lower()
+
+
 def test_million_waypoints_refused_fast(harness: LoopThread) -> None:
     n = 1_000_000
     body = (b'{"robots": [], "task": {"kind": "carry", "grasps": [], "trajectory": {"times": ['
