@@ -257,7 +257,8 @@ _PLAN_ERRORS: dict[int | str, dict[str, Any]] = {
     504: {"model": ErrorResponse, "description": "Plan past its deadline."},
 }
 _NOT_FOUND: dict[int | str, dict[str, Any]] = {
-    404: {"model": ErrorResponse, "description": "Unknown."}}
+    404: {"model": ErrorResponse, "description": "Unknown."},
+    422: {"model": ErrorResponse, "description": "Invalid parameter."}}
 
 
 def _plan_body(description: str) -> dict[str, Any]:
