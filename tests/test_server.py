@@ -6,6 +6,7 @@ import asyncio
 import copy
 import json
 import math
+import re
 import time
 from collections.abc import Coroutine, Iterator
 from typing import Any, cast
@@ -15,6 +16,9 @@ import numpy as np
 import pytest
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import Response
+from hypothesis import given
+from hypothesis import settings as hyp_settings
+from hypothesis import strategies as st
 from pydantic import SecretStr
 from starlette.requests import Request
 
@@ -368,6 +372,48 @@ def test_decode_json_marks_path() -> None:
         decode_json(b'{"a": [1, {"b": [2, Infinity]}]}')
     assert info.value.field == "a[1].b[1]"
     assert decode_json(b'{"a": [1.5, -2e10]}') == {"a": [1.5, -2e10]}
+
+
+_json_values = st.recursive(
+    st.none() | st.booleans() | st.integers(-10**6, 10**6) | st.floats() | st.text(max_size=5),
+    lambda inner: st.lists(inner, max_size=4) | st.dictionaries(
+        st.text(alphabet="abc", min_size=1, max_size=3), inner, max_size=4),
+    max_leaves=20)
+
+
+def _value_at(doc: Any, path: str) -> Any:
+    for part in re.findall(r"[^.\[\]]+|\[\d+\]", path):
+        doc = doc[int(part[1:-1])] if part.startswith("[") else doc[part]
+    return doc
+
+
+@given(_json_values)
+@hyp_settings(max_examples=200, deadline=None)
+def test_decode_json_property(value: Any) -> None:
+    """Strict decoding accepts exactly the finite documents and names a non-finite leaf."""
+    doc = {"root": value}
+    text = json.dumps(doc, allow_nan=True).encode()
+    leaves: list[Any] = []
+    stack = [value]
+    while stack:
+        node = stack.pop()
+        if isinstance(node, dict):
+            stack.extend(node.values())
+        elif isinstance(node, list):
+            stack.extend(node)
+        else:
+            leaves.append(node)
+    finite = all(not isinstance(x, float) or math.isfinite(x) for x in leaves)
+    if finite:
+        assert decode_json(text) == json.loads(text)
+        return
+    with pytest.raises(kdqp.KdqpError) as info:
+        decode_json(text)
+    field = info.value.field
+    assert field is not None and field.startswith("root")
+    bad = _value_at(doc, field)
+    assert isinstance(bad, float) and not math.isfinite(bad)
+    assert "nan" not in info.value.message.lower() and "infinity" not in info.value.message.lower()
 
 
 def test_test_hooks_off_by_default() -> None:
