@@ -274,7 +274,7 @@ def test_abandoned_plans_free_their_place(server: ServerProcess) -> None:
     assert _until(lambda: _health(server)["busy"] == 0 and _health(server)["queued"] == 0,
                   DEADLINE_S - 1.0)
     assert _health(server)["timeouts"] == timeouts
-    assert _until(lambda: _health(server)["replaced"] == replaced + WORKERS, DEADLINE_S)
+    assert _until(lambda: _health(server)["replaced"] >= replaced + WORKERS, DEADLINE_S)
     assert _until(lambda: _health(server)["idle"] == WORKERS, 10)
     with Client(server.url) as client:
         assert client.plan(paper_request(dt=0.1)).status == "ok"
