@@ -1,0 +1,150 @@
+"""Benchmark of the collision terms: a dual-arm step with 14 capsule links, 5 obstacles.
+
+The scene is the paper's two Roboturbs carrying the part (:mod:`kdqp.collision.scenes`),
+a capsule on each of the 7 moving links of each arm, and five obstacles (the pillar
+the pseudo-inverse hits, a table, a wall, a ball and a post) near the arms. The
+checked pairs are link–obstacle, arm–arm and self-collision pairs.
+
+Measured over the planned states of the whole task:
+
+* ``collision_step_median_us``: the collision term of one step — placing the shapes,
+  broad phase over every pair, exact distances of the pairs inside ``d_i`` and the
+  damper rows (target ≤ 250 µs on 2 cores);
+* ``fcl_share``: the share of that time spent in python-fcl (only cylinder pairs reach
+  fcl; the scene has none, so it is 0 — fcl's capsule/box answers are wrong or loose,
+  see :mod:`kdqp.collision.distance`), and, separately, the cost of one cylinder pair
+  (fcl query + exact polish) with its fcl share;
+* the QP step with and without collision avoidance (median, from the planner).
+
+Run ``python examples/bench_collision.py``; ``run()`` returns the figures as a dict.
+"""
+
+from __future__ import annotations
+
+import statistics
+import time
+from typing import Any
+
+import numpy as np
+
+import kdqp
+from kdqp.collision import build_model, clearance_along
+from kdqp.collision import distance as cdist
+from kdqp.collision.damper import VelocityDamper
+from kdqp.collision.geometry import make_shape
+from kdqp.collision.scenes import bench_obstacles, scene_request
+from kdqp.paper import paper_request
+from kdqp.qp.problem import StepContext
+from kdqp.schemas import parse_request
+from kdqp.system import build_system
+
+TARGET_US = 250.0
+
+
+def _contexts(request: dict[str, Any], result: kdqp.PlanResult) -> list[StepContext]:
+    req = parse_request(request)
+    system = build_system(req)
+    qs = np.hstack([np.asarray(r.q, dtype=float) for r in result.robots])
+    slices, start = [], 0
+    for r in system.robots:
+        slices.append(slice(start, start + r.dof))
+        start += r.dof
+    out = []
+    for k, q in enumerate(qs):
+        kin = [r.kinematics_with_bodies(q[sl]) for r, sl in zip(system.robots, slices,
+                                                                strict=True)]
+        out.append(StepContext(system.robots, q, [x[1] for x in kin], [x[0] for x in kin],
+                               request["dt"], start + system.n_free, slices, k,
+                               [x[2] for x in kin]))
+    return out
+
+
+def _cylinder_pair(repeats: int) -> dict[str, float]:
+    """One capsule–cylinder query (fcl + polish) and its fcl share."""
+    cyl = make_shape({"type": "cylinder", "radius": 0.05, "length": 0.6}, "cyl")
+    cap = make_shape({"type": "capsule", "radius": 0.04, "length": 0.3}, "cap")
+    pa, pb = np.eye(4), np.eye(4)
+    pb[:3, 3] = [0.15, 0.05, 0.1]
+    times = []
+    fcl_before = cdist.FCL_STATS["seconds"]
+    for _ in range(repeats):
+        tic = time.perf_counter()
+        cdist.shape_distance(cyl, pa, cap, pb)
+        times.append(time.perf_counter() - tic)
+    fcl = cdist.FCL_STATS["seconds"] - fcl_before
+    return {"cylinder_pair_median_us": statistics.median(times) * 1e6,
+            "cylinder_pair_fcl_share": fcl / sum(times)}
+
+
+def run(quick: bool = False) -> dict[str, Any]:
+    """Run the benchmark and return its figures."""
+    request = scene_request("qp", bench_obstacles(), corrector_iterations=2)
+    result = kdqp.plan(request)
+    clearance, _ = clearance_along(request, result)
+    contexts = _contexts(request, result)
+    req = parse_request(request)
+    system = build_system(req)
+    model = build_model(req, system)
+    damper = VelocityDamper(model, req.collision.safety_distance, req.collision.gain)
+    repeats = 2 if quick else 5
+    # Each state is timed ``repeats`` times and its fastest run kept (the machine may be
+    # shared); the figure is the median over the states of the whole task.
+    best = np.full(len(contexts), np.inf)
+    fcl = np.zeros(len(contexts))
+    rows: list[int] = []
+    candidates = []
+    for rep in range(repeats):
+        damper = VelocityDamper(model, req.collision.safety_distance, req.collision.gain)
+        for k, ctx in enumerate(contexts):
+            model._cache_key = None
+            fcl_before = cdist.FCL_STATS["seconds"]
+            tic = time.perf_counter()
+            g, _h = damper.inequalities(ctx)
+            elapsed = time.perf_counter() - tic
+            if elapsed < best[k]:
+                best[k] = elapsed
+                fcl[k] = cdist.FCL_STATS["seconds"] - fcl_before
+            if rep == 0:
+                rows.append(g.shape[0])
+    step_times = best.tolist()
+    fcl_seconds = float(fcl.sum())
+    for ctx in contexts[:: max(1, len(contexts) // 50)]:
+        cand, _ = model.broad_phase(model.place(list(ctx.bodies), list(ctx.tools)))
+        candidates.append(int(cand.size))
+    plain = kdqp.plan(paper_request(corrector_iterations=2))
+    kinds = [e.shape.kind for e in model.elements]
+    median_us = statistics.median(step_times) * 1e6
+    out: dict[str, Any] = {
+        "links": sum(1 for e in model.elements if "/" in e.name and not e.is_object),
+        "obstacles": len(req.obstacles),
+        "shape_kinds": {k: kinds.count(k) for k in sorted(set(kinds))},
+        "pairs": len(model.pairs),
+        "steps": len(contexts),
+        "broad_phase_candidates_mean": float(np.mean(candidates)),
+        "damper_rows_mean": float(np.mean(rows)),
+        "damper_rows_max": int(np.max(rows)),
+        "collision_step_median_us": median_us,
+        "collision_step_p90_us": float(np.percentile(step_times, 90) * 1e6),
+        "collision_target_us": TARGET_US,
+        "collision_within_target": median_us <= TARGET_US,
+        "fcl_share": fcl_seconds / sum(step_times),
+        "qp_step_with_collision_median_us": statistics.median(
+            result.diagnostics.step_solve_time_s) * 1e6,
+        "qp_step_without_collision_median_us": statistics.median(
+            plain.diagnostics.step_solve_time_s) * 1e6,
+        "plan_status": result.status,
+        "min_clearance_m": float(np.min(clearance)),
+        "max_task_error_m": result.diagnostics.max_task_error_m,
+    }
+    out.update(_cylinder_pair(50 if quick else 200))
+    return out
+
+
+def main() -> None:
+    """Print the figures."""
+    for key, value in run().items():
+        print(f"{key:40s} {value:.4g}" if isinstance(value, float) else f"{key:40s} {value}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,193 @@
+"""Velocity-damper constraint and repulsive cost (Faverjon & Tournassoud, 1987).
+
+For every checked pair inside the influence distance ``d_i`` the continuous damper is
+``ḋ ≥ −ξ (d − d_s)/(d_i − d_s)``. kdqp plans in steps of ``dt`` with the speed held
+over the step, so it imposes the **per-step** form
+
+    d + dt ḋ + ê  ≥  d_s + (1 − ξ)(d − d_s)      i.e.   −J x ≤ (ξ (d − d_s) + ê) / dt
+
+with ``ḋ = J x = nᵀ (v_b − v_a)`` from the current screws and the witness points
+(:mod:`kdqp.collision.model`), ``ξ = collision.gain ∈ (0, 1]`` the share of the margin
+``d − d_s`` that one step may close (default 0.5), and ``ê ≤ 0`` the second-order part of
+the distance change (curved point paths under rotation, a moving witness) that the
+linear prediction misses: kdqp measures it on the previous step of the same pair,
+``ê = min(0, d_k − d_{k−1} − J_{k−1}(q_k − q_{k−1}))``, and subtracts it (times
+:data:`CURVATURE_SAFETY`). The margin then shrinks at most geometrically, by
+``1 − ξ`` per step, and the clearance at every sample stays ``≥ d_s`` up to the
+change of that second-order term between steps (well below 1e-6 m at the speeds of
+the paper's example; the tests pin ``d ≥ d_s − 1e-6``). Pairs beyond ``d_i`` get no
+row; a step cannot jump from beyond ``d_i`` to below ``d_s`` unless a point moves faster
+than ``(d_i − d_s)/dt`` (9 m/s with the defaults).
+
+The soft term adds, for the pairs inside ``d_i``, ``½ w Σ ((d_i − d)/dt − ḋ)²`` to the
+step cost (``w = collision.repulsion_weight`` [s²/m² relative to the speed norm
+``½ q̇ᵀ W q̇``]): its gradient ``−w ((d_i − d)/dt − ḋ) J`` pushes each pair apart, the
+more the deeper it is inside ``d_i``.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from kdqp.collision.model import CollisionModel, StepDistances
+from kdqp.constraints.base import Constraint
+from kdqp.objectives.base import Objective
+from kdqp.qp.problem import StepContext
+from kdqp.se3 import Array
+
+#: Factor on the measured second-order distance change ``ê`` of the previous step.
+CURVATURE_SAFETY = 1.5
+#: A larger unpredicted drop of a distance over one step is taken for a switch of the
+#: witness features rather than curvature, and not extrapolated [m].
+SWITCH_LIMIT = 2e-4
+#: A row is counted active when its slack is below this [m/s].
+ACTIVE_TOLERANCE = 1e-7
+
+
+class VelocityDamper(Constraint):
+    """The per-step velocity damper rows ``G x ≤ h`` of every pair inside ``d_i``.
+
+    Args:
+        model: The scene's collision model.
+        safety_distance: ``d_s`` [m].
+        gain: ``ξ ∈ (0, 1]``: share of the margin ``d − d_s`` one step may close.
+    """
+
+    def __init__(self, model: CollisionModel, safety_distance: float, gain: float) -> None:
+        if not gain > 0.0:
+            raise ValueError("gain must be positive")
+        if not model.d_i > safety_distance:
+            raise ValueError("the influence distance must exceed the safety distance")
+        self.model = model
+        self.d_s = float(safety_distance)
+        self.gain = float(gain)
+        self._rows_key: tuple[int, bytes] | None = None
+        self._rows: tuple[Array, Array] = (np.zeros((0, 0)), np.zeros(0))
+        self._step_clearance: dict[int, float] = {}
+        self._step_pair: dict[int, tuple[str, str] | None] = {}
+        self._active = 0
+        self._prev: tuple[Array, Array, Array, Array, Array, float] | None = None
+        self._prev_step = -2
+
+    def share(self, dt: float) -> float:
+        """Share ``1 − exp(−ξ dt/(d_i − d_s))`` of the margin one step of ``dt`` may close."""
+        return float(-np.expm1(-self.gain * dt / (self.model.d_i - self.d_s)))
+
+    def _second_order(self, context: StepContext, dist: StepDistances) -> Array:
+        """``ê`` per row (≤ 0): the previous step's unpredicted distance change."""
+        out = np.zeros(dist.pairs.size)
+        prev = self._prev
+        if prev is None or self._prev_step != context.step - 1:
+            return out
+        keys, d_prev, rows_prev, q_prev, _h, _dt = prev
+        n = context.n_joints
+        dq = context.q - q_prev
+        lookup = {int(p): i for i, p in enumerate(keys)}
+        keys = _keys(dist)
+        for i, p in enumerate(keys):
+            j = lookup.get(int(p))
+            if j is not None and _material(int(p), int(self.model.kind[dist.pairs[i]])):
+                e = dist.distance[i] - d_prev[j] - float(rows_prev[j, :n] @ dq)
+                out[i] = min(0.0, e) if e > -SWITCH_LIMIT else 0.0
+        return out
+
+    def inequalities(self, context: StepContext) -> tuple[Array, Array]:
+        """Rows ``−J x ≤ (ξ (d − d_s) + CURVATURE_SAFETY · ê) / dt``."""
+        key = (context.step, context.q.tobytes())
+        if key == self._rows_key:
+            return self._rows
+        dist = self.model.evaluate(context)
+        self._record(context, dist)
+        e_hat = self._second_order(context, dist)
+        g = -dist.rows
+        h = (self.share(context.dt) * (dist.distance - self.d_s)
+             + CURVATURE_SAFETY * e_hat) / context.dt
+        self._prev = (_keys(dist), dist.distance, dist.rows, context.q.copy(), h, context.dt)
+        self._prev_step = context.step
+        self._rows_key, self._rows = key, (g, h)
+        return g, h
+
+    def labels(self, context: StepContext) -> list[str]:
+        """``collision:a|b`` for each row."""
+        dist = self.model.evaluate(context)
+        return [f"collision:{'|'.join(self.model.names[int(p)])}" for p in dist.pairs]
+
+    def _record(self, context: StepContext, dist: StepDistances) -> None:
+        step = context.step
+        prev = self._prev
+        if prev is not None and self._prev_step == step - 1 and prev[0].size:
+            # Rows of the previous step that its solution held tight.
+            x = (context.q - prev[3]) / prev[5]
+            slack = prev[4] + prev[2][:, : x.size] @ x
+            self._active += int(np.count_nonzero(slack <= ACTIVE_TOLERANCE))
+        if dist.pairs.size:
+            i = int(np.argmin(dist.distance))
+            self._step_clearance[step] = float(dist.distance[i])
+            self._step_pair[step] = self.model.names[int(dist.pairs[i])]
+        else:
+            self._step_clearance[step] = dist.lower_bound
+            self._step_pair[step] = None
+
+    def explain(self, context: StepContext) -> str | None:
+        """The pair closest to touching at this step, for an infeasibility message."""
+        dist = self.model.evaluate(context)
+        if not dist.pairs.size:
+            return None
+        i = int(np.argmin(dist.distance))
+        a, b = self.model.names[int(dist.pairs[i])]
+        return (f"collision pair {a} – {b} at {dist.distance[i]:.6g} m "
+                f"(safety distance {self.d_s:g} m)")
+
+    def summary(self) -> dict[str, Any]:
+        """Diagnostics updates: clearance per step and over the plan, closest pair,
+        number of damper rows held tight by the solutions (summed over the steps)."""
+        if not self._step_clearance:
+            return {}
+        steps = sorted(self._step_clearance)
+        values = [self._step_clearance[s] for s in steps]
+        k = int(np.argmin(values))
+        pair = self._step_pair[steps[k]]
+        finite = [float(v) if np.isfinite(v) else 1e300 for v in values]
+        return {"min_clearance_m": finite[k], "closest_pair": list(pair) if pair else None,
+                "active_collision_rows": self._active, "step_min_clearance_m": finite}
+
+
+def _material(key: int, kind: int) -> bool:
+    """Whether a row follows fixed body points (the pair's witness, or a capsule end),
+    so that its one-step prediction error is curvature that recurs next step."""
+    sub = key % 16
+    if kind == 1:  # capsule–box: the main row and the two segment ends
+        return sub in (0, 1, 8)
+    return True
+
+
+def _keys(dist: StepDistances) -> Array:
+    """Identity of each row across steps: pair index and row kind."""
+    return dist.pairs * 16 + dist.sub
+
+
+class Repulsion(Objective):
+    """Soft repulsion ``½ w Σ ((d_i − d)/dt − ḋ)²`` over the pairs inside ``d_i``.
+
+    Args:
+        model: The scene's collision model.
+        weight: ``w`` ≥ 0.
+    """
+
+    def __init__(self, model: CollisionModel, weight: float) -> None:
+        self.model = model
+        self.weight = float(weight)
+
+    def add_to(self, context: StepContext, p: Array, c: Array) -> None:
+        """Add ``w JᵀJ`` to ``p`` and ``−w Jᵀ (d_i − d)/dt`` to ``c``."""
+        if self.weight <= 0.0:
+            return
+        dist = self.model.evaluate(context)
+        if not dist.pairs.size:
+            return
+        j = dist.rows
+        target = (self.model.d_i - dist.distance) / context.dt
+        p += self.weight * (j.T @ j)
+        c -= self.weight * (j.T @ target)

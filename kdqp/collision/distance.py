@@ -1,0 +1,518 @@
+"""Exact signed distances, witness points and normals between collision shapes.
+
+Conventions: for shapes ``a`` and ``b`` the result has the signed distance ``d`` [m]
+(negative: penetration depth, the smallest translation separating them), the witness
+points ``p_a`` on the surface of ``a`` and ``p_b`` on the surface of ``b`` (world
+frame) and the unit normal ``n`` pointing from ``a`` to ``b``, with ``p_b = p_a + d n``.
+Moving ``b`` along ``n`` (or ``a`` along ``−n``) increases ``d`` at rate one.
+
+Why kdqp does not simply call ``fcl.distance`` (python-fcl 0.7):
+
+* box–box (and convex mesh) distances are wrong off the x axis: two unit boxes 3.0 m
+  apart along y or z give 2.236 with either GJK solver type (``GST_LIBCCD``,
+  ``GST_INDEP``), the solver type being ignored;
+* GJK stops at 1e-6, so capsule–box and cylinder–box distances are off by up to ~1e-5 m
+  (the velocity damper needs far better to keep ``d ≥ d_s − 1e-6``);
+* unsigned mode returns −1 for any penetration; signed mode hangs on near-coincident
+  spheres and segfaults on NaN transforms; a reused ``DistanceResult`` keeps a stale
+  minimum.
+
+So sphere, capsule, box and mesh pairs use kdqp's closed-form/enumeration routines
+(cores are points, segments and polytopes, possibly swept by a ball): separated cores by
+enumerating vertex–face and edge–edge feature pairs (exact for convex polytopes), and
+penetration by the separating-axis theorem, whose smallest overlap over the face normals
+and edge–edge cross products **is** the penetration depth of convex polytopes. Only pairs
+with a cylinder reach fcl (fresh request and result per query, inputs checked finite),
+and a separated fcl answer is then polished by alternating exact projections.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from kdqp.collision.geometry import CollisionError, CollisionShape, Polytope
+from kdqp.se3 import Array
+
+_EPS = 1e-12
+#: Alternating-projection polish of cylinder pairs: iteration cap and step tolerance [m].
+POLISH_ITERATIONS = 2000
+POLISH_TOLERANCE = 1e-15
+#: Calls and wall time [s] spent inside python-fcl (for the benchmark's fcl share).
+FCL_STATS: dict[str, float] = {"calls": 0, "seconds": 0.0}
+
+
+@dataclass
+class Witness:
+    """Signed distance between two shapes.
+
+    Attributes:
+        distance: Signed distance [m] (negative: penetration depth).
+        point_a: Witness point on shape a, world frame (3,) [m].
+        point_b: Witness point on shape b, world frame (3,) [m].
+        normal: Unit normal from a to b, world frame (3,).
+    """
+
+    distance: float
+    point_a: Array
+    point_b: Array
+    normal: Array
+
+
+# -- batched closed forms --------------------------------------------------------------
+def _clip01(x: Array) -> Array:
+    return np.minimum(np.maximum(x, 0.0), 1.0)
+
+
+def closest_segment_params(p1: Array, d1: Array, p2: Array, d2: Array) -> tuple[Array, Array]:
+    """Parameters ``(s, t) ∈ [0, 1]²`` of the closest points ``p1 + s d1``, ``p2 + t d2``.
+
+    Batched over the leading axis (M×3 inputs, M outputs); degenerate (zero-length)
+    segments are points. Closed form of Ericson, *Real-Time Collision Detection*, 5.1.9:
+    the unconstrained ``s`` (for parallel or degenerate segments the point of the first
+    segment closest to ``p2``), then ``t`` for that ``s``; when ``t`` is clamped, ``s`` is
+    recomputed for the clamped ``t``.
+    """
+    r = p1 - p2
+    a = (d1 * d1).sum(axis=1)
+    e = (d2 * d2).sum(axis=1)
+    f = (d2 * r).sum(axis=1)
+    c = (d1 * r).sum(axis=1)
+    b = (d1 * d2).sum(axis=1)
+    a_safe = np.maximum(a, 1e-300)
+    e_safe = np.maximum(e, 1e-300)
+    denom = a * e - b * b
+    general = denom > 1e-12 * a * e
+    s = np.where(general, _clip01((b * f - c * e) / np.where(general, denom, 1.0)),
+                 _clip01(-c / a_safe))
+    t = (b * s + f) / e_safe
+    tc = _clip01(t)
+    s = np.where(t != tc, _clip01((b * tc - c) / a_safe), s)
+    return s, tc
+
+
+def _any_perpendicular(d: Array) -> Array:
+    """A unit vector perpendicular to each row of ``d`` (M×3); x when ``d`` is zero."""
+    trial = np.where(np.abs(d[:, :1]) < 0.9, np.array([[1.0, 0.0, 0.0]]),
+                     np.array([[0.0, 1.0, 0.0]]))
+    out = np.cross(d, trial)
+    norm = np.linalg.norm(out, axis=1, keepdims=True)
+    return np.where(norm > _EPS, out / np.where(norm > _EPS, norm, 1.0),
+                    np.array([[1.0, 0.0, 0.0]]))
+
+
+def swept_segments(a0: Array, a1: Array, ra: Array, b0: Array, b1: Array, rb: Array,
+                   params: bool = False) -> tuple[Array, ...]:
+    """Signed distances between ball-swept segments (capsules; spheres: a0 = a1).
+
+    Args:
+        a0, a1: Segment ends of shape a (M×3) [m], world frame.
+        ra: Sweep radii of a (M,) [m].
+        b0, b1: Segment ends of shape b (M×3) [m].
+        rb: Sweep radii of b (M,) [m].
+        params: Also return the segment parameters ``(s, t)`` of the closest points.
+
+    Returns:
+        ``(d, p_a, p_b, n)``: (M,), (M×3), (M×3), (M×3) (and ``s, t`` (M,) with
+        ``params``). Exact for every input, also for coincident centres (the normal is
+        then any unit vector perpendicular to the segments, and ``d = −(ra + rb)``, the
+        true depth).
+    """
+    da = a1 - a0
+    db = b1 - b0
+    s, t = closest_segment_params(a0, da, b0, db)
+    ca = a0 + s[:, None] * da
+    cb = b0 + t[:, None] * db
+    diff = cb - ca
+    core = np.sqrt((diff * diff).sum(axis=1))
+    ok = core > 1e-12
+    n = diff / np.where(ok, core, 1.0)[:, None]
+    if not ok.all():
+        perp = np.cross(da, db)
+        pn = np.linalg.norm(perp, axis=1, keepdims=True)
+        fallback = np.where(pn > _EPS, perp / np.where(pn > _EPS, pn, 1.0),
+                            _any_perpendicular(np.where(np.linalg.norm(da, axis=1,
+                                                                       keepdims=True) > _EPS,
+                                                        da, db)))
+        n = np.where(ok[:, None], n, fallback)
+    d = core - ra - rb
+    pa = ca + ra[:, None] * n
+    pb = cb - rb[:, None] * n
+    if params:
+        return d, pa, pb, n, s, t
+    return d, pa, pb, n
+
+
+def swept_box(a0: Array, a1: Array, ra: Array, half: Array, features: bool = False
+              ) -> tuple[Array, ...]:
+    """Signed distances between ball-swept segments and boxes, in each box's frame.
+
+    The squared distance from ``p(t) = a0 + t (a1 − a0)`` to the box is a convex, C¹,
+    piecewise quadratic function of ``t`` whose pieces end where a coordinate crosses a
+    face plane, so its derivative is piecewise linear between those breakpoints: the
+    minimiser is found exactly by locating the sign change of the derivative. Segments
+    meeting the box go to the separating-axis depth (:func:`_segment_box_depth`).
+
+    Args:
+        a0, a1: Segment ends in the box frame (M×3) [m] (a0 = a1 for spheres).
+        ra: Sweep radii (M,) [m].
+        half: Box half extents (M×3) [m].
+        features: Also return the distances at every breakpoint (see Returns).
+
+    Returns:
+        ``(d, p_a, p_b, n)`` in the box frames: (M,), (M×3), (M×3), (M×3); with
+        ``features`` also ``(fd, fa, fb, fn, t, ts)``: (M×8), (M×8×3) ×3, the same for the
+        segment's points at the sorted breakpoints (index 0: ``a0``, 7: ``a1``; the other
+        ones cross face planes, where the closest point jumps to when the segment turns
+        parallel to a face), ``fd = inf`` for points inside the box; the segment
+        parameter of the closest point (M,) and of the breakpoints (M×8).
+    """
+    m = a0.shape[0]
+    b = a1 - a0
+    lo, hi = -half[:, None, :], half[:, None, :]
+    inv = 1.0 / np.where(np.abs(b) > 1e-300, b, np.inf)  # 0 for axes the segment spans not
+    bp = np.empty((m, 6))
+    bp[:, :3] = (half - a0) * inv
+    bp[:, 3:] = (-half - a0) * inv
+    ts = np.empty((m, 8))
+    ts[:, 0] = 0.0
+    ts[:, 7] = 1.0
+    ts[:, 1:7] = np.sort(_clip01(bp), axis=1)
+    pts = a0[:, None, :] + ts[:, :, None] * b[:, None, :]  # M×8×3
+    box_pts = np.minimum(np.maximum(pts, lo), hi)
+    res = pts - box_pts
+    grad = (res * b[:, None, :]).sum(axis=2)  # nondecreasing along the breakpoints
+    pos = grad >= 0.0
+    k = np.argmax(pos, axis=1)  # first breakpoint with a nonnegative slope
+    km = np.maximum(k - 1, 0)
+    rows = np.arange(m)
+    t_lo, t_hi = ts[rows, km], ts[rows, k]
+    g_lo, g_hi = grad[rows, km], grad[rows, k]
+    span = g_hi - g_lo
+    t_root = np.where(span > 0.0, t_lo - g_lo * (t_hi - t_lo) / np.where(span > 0.0, span, 1.0),
+                      t_hi)
+    t = np.where(pos[:, 7], np.where(k == 0, 0.0, np.minimum(np.maximum(t_root, t_lo), t_hi)),
+                 1.0)
+    ca = a0 + t[:, None] * b
+    cb = np.minimum(np.maximum(ca, -half), half)
+    diff = cb - ca
+    core = np.sqrt((diff * diff).sum(axis=1))
+    ok = core > 1e-12
+    n = diff / np.where(ok, core, 1.0)[:, None]
+    d = core - ra
+    pa = ca + ra[:, None] * n
+    pb = cb
+    if not ok.all():
+        for i in np.flatnonzero(~ok):  # the segment meets the box: separating-axis depth
+            d[i], pa[i], pb[i], n[i] = _segment_box_depth(a0[i], a1[i], float(ra[i]),
+                                                          half[i])
+    if not features:
+        return d, pa, pb, n
+    fcore = np.sqrt((res * res).sum(axis=2))
+    fok = fcore > 1e-12
+    fn = -res / np.where(fok, fcore, 1.0)[..., None]
+    fd = np.where(fok, fcore - ra[:, None], np.inf)
+    return d, pa, pb, n, fd, pts + ra[:, None, None] * fn, box_pts, fn, t, ts
+
+
+def _segment_box_depth(a0: Array, a1: Array, ra: float, half: Array
+                       ) -> tuple[float, Array, Array, Array]:
+    """Penetration of a swept segment meeting a box (box frame)."""
+    seg = np.vstack([a0, a1])
+    box = Polytope(np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)],
+                            float) * half, np.zeros((0, 3), int), np.vstack([np.eye(3),
+                                                                            -np.eye(3)]),
+                   np.concatenate([half, half]), np.zeros((0, 2), int), np.eye(3))
+    dirs = _segment_dirs(seg)
+    depth, n = _sat(seg, np.zeros((0, 3)), dirs, box.vertices, box.normals, box.edge_dirs)
+    if depth is None:  # touching (to rounding): the core distance is zero
+        depth = 0.0
+    pa_core = seg[int(np.argmax(seg @ n))]
+    pa = pa_core + ra * n
+    d = -depth - ra
+    return d, pa, pa + d * n, n
+
+
+# -- polytopes -------------------------------------------------------------------------
+def _segment_dirs(seg: Array) -> Array:
+    d = seg[1] - seg[0]
+    norm = float(np.linalg.norm(d))
+    return (d / norm)[None] if norm > _EPS else np.zeros((0, 3))
+
+
+def _sat(va: Array, na: Array, da: Array, vb: Array, nb: Array, db: Array
+         ) -> tuple[float | None, Array]:
+    """Separating-axis test of two convex cores given by vertices, facet normals, edge dirs.
+
+    Returns:
+        ``(depth, n)``: ``depth`` is the penetration depth (≥ 0) and ``n`` the unit
+        direction (a to b) along which it is smallest, or ``(None, n)`` with ``n`` the
+        best separating axis when the cores are apart (or touching).
+    """
+    axes = [na, nb]
+    if da.shape[0] and db.shape[0]:
+        cr = np.cross(da[:, None, :], db[None, :, :]).reshape(-1, 3)
+        norm = np.linalg.norm(cr, axis=1)
+        keep = norm > 1e-9
+        axes.append(cr[keep] / norm[keep, None])
+    u = np.vstack(axes)
+    pa = va @ u.T
+    pb = vb @ u.T
+    amin, amax = pa.min(axis=0), pa.max(axis=0)
+    bmin, bmax = pb.min(axis=0), pb.max(axis=0)
+    gap_pos = bmin - amax  # b on the +u side
+    gap_neg = amin - bmax  # b on the −u side
+    gap = np.maximum(gap_pos, gap_neg)
+    best = int(np.argmax(gap))
+    if gap[best] >= 0.0:
+        sign = 1.0 if gap_pos[best] >= gap_neg[best] else -1.0
+        return None, sign * u[best]
+    over_pos = amax - bmin  # push a along −u
+    over_neg = bmax - amin
+    over = np.minimum(over_pos, over_neg)
+    best = int(np.argmin(over))
+    sign = 1.0 if over_pos[best] <= over_neg[best] else -1.0
+    return float(over[best]), sign * u[best]
+
+
+def closest_on_triangles(points: Array, tri: Array) -> tuple[Array, Array]:
+    """Closest points on triangles: all point × triangle combinations.
+
+    Args:
+        points: P×3 [m].
+        tri: Triangles as F×3×3 vertex coordinates [m].
+
+    Returns:
+        ``(closest, dist)``: P×F×3 closest points and P×F distances.
+    """
+    a, b, c = tri[:, 0], tri[:, 1], tri[:, 2]
+    ab, ac = b - a, c - a
+    nrm = np.cross(ab, ac)
+    nn = np.einsum("ij,ij->i", nrm, nrm)
+    ap = points[:, None, :] - a[None]  # P×F×3
+    # Barycentric coordinates of the projection onto the plane.
+    v = np.einsum("pfj,fj->pf", np.cross(ap, ac[None]), nrm) / nn
+    w = np.einsum("pfj,fj->pf", np.cross(ab[None], ap), nrm) / nn
+    inside = (v >= 0.0) & (w >= 0.0) & (v + w <= 1.0)
+    proj = a[None] + v[..., None] * ab[None] + w[..., None] * ac[None]
+    best = proj
+    best_d = np.where(inside, np.linalg.norm(points[:, None, :] - proj, axis=2), np.inf)
+    npnt, nf = points.shape[0], tri.shape[0]
+    pp = np.repeat(points, nf, axis=0)
+    for s0, s1 in ((a, b), (b, c), (c, a)):
+        e0 = np.tile(s0, (npnt, 1))
+        e1 = np.tile(s1, (npnt, 1))
+        _, t = closest_segment_params(pp, np.zeros_like(pp), e0, e1 - e0)
+        q = (e0 + t[:, None] * (e1 - e0)).reshape(npnt, nf, 3)
+        dq = np.linalg.norm(points[:, None, :] - q, axis=2)
+        better = dq < best_d
+        best = np.where(better[..., None], q, best)
+        best_d = np.where(better, dq, best_d)
+    return best, best_d
+
+
+@dataclass
+class _Core:
+    """A shape's core placed in the world: vertices, triangles, edges, normals, dirs."""
+
+    vertices: Array
+    triangles: Array  # F×3×3 coordinates
+    edges: Array  # E×2×3 coordinates
+    normals: Array
+    dirs: Array
+    radius: float
+
+
+def _core(shape: CollisionShape, pose: Array) -> _Core:
+    rot, pos = pose[:3, :3], pose[:3, 3]
+    if shape.polytope is not None:
+        p = shape.polytope
+        v = p.vertices @ rot.T + pos
+        return _Core(v, v[p.triangles], v[p.edges], p.normals @ rot.T, p.edge_dirs @ rot.T,
+                     0.0)
+    z = rot[:, 2] * shape.half_length
+    seg = np.vstack([pos - z, pos + z])
+    return _Core(seg, np.zeros((0, 3, 3)), seg[None], np.zeros((0, 3)), _segment_dirs(seg),
+                 shape.radius)
+
+
+def _core_distance(a: _Core, b: _Core) -> Witness:
+    """Signed distance of two cores swept by their radii (a polytope among them)."""
+    depth, n = _sat(a.vertices, a.normals, a.dirs, b.vertices, b.normals, b.dirs)
+    ra, rb = a.radius, b.radius
+    if depth is not None:
+        pa_core = a.vertices[int(np.argmax(a.vertices @ n))]
+        d = -depth - ra - rb
+        pa = pa_core + ra * n
+        return Witness(d, pa, pa + d * n, n)
+    best_d = np.inf
+    best_a = best_b = np.zeros(3)
+    if b.triangles.shape[0]:
+        q, dist = closest_on_triangles(a.vertices, b.triangles)
+        i, j = np.unravel_index(int(np.argmin(dist)), dist.shape)
+        if dist[i, j] < best_d:
+            best_d, best_a, best_b = float(dist[i, j]), a.vertices[i], q[i, j]
+    if a.triangles.shape[0]:
+        q, dist = closest_on_triangles(b.vertices, a.triangles)
+        i, j = np.unravel_index(int(np.argmin(dist)), dist.shape)
+        if dist[i, j] < best_d:
+            best_d, best_a, best_b = float(dist[i, j]), q[i, j], b.vertices[i]
+    ea, eb = a.edges, b.edges
+    na, nb = ea.shape[0], eb.shape[0]
+    a0 = np.repeat(ea[:, 0], nb, axis=0)
+    a1 = np.repeat(ea[:, 1], nb, axis=0)
+    b0 = np.tile(eb[:, 0], (na, 1))
+    b1 = np.tile(eb[:, 1], (na, 1))
+    s, t = closest_segment_params(a0, a1 - a0, b0, b1 - b0)
+    ca = a0 + s[:, None] * (a1 - a0)
+    cb = b0 + t[:, None] * (b1 - b0)
+    dist = np.linalg.norm(cb - ca, axis=1)
+    k = int(np.argmin(dist))
+    if dist[k] < best_d:
+        best_d, best_a, best_b = float(dist[k]), ca[k], cb[k]
+    if best_d > 1e-12:
+        n = (best_b - best_a) / best_d
+    pa = best_a + ra * n
+    pb = best_b - rb * n
+    return Witness(best_d - ra - rb, pa, pb, n)
+
+
+# -- cylinders (through python-fcl, then polished) ------------------------------------
+def project(shape: CollisionShape, pose: Array, point: Array) -> Array:
+    """Closest point of a shape (solid) to a world point (3,) [m]."""
+    rot, pos = pose[:3, :3], pose[:3, 3]
+    p = rot.T @ (point - pos)
+    if shape.kind == "box":
+        q = np.clip(p, -shape.half_extents, shape.half_extents)
+    elif shape.kind == "cylinder":
+        rho = float(np.hypot(p[0], p[1]))
+        scale = min(1.0, shape.radius / rho) if rho > 0.0 else 1.0
+        q = np.array([p[0] * scale, p[1] * scale,
+                      np.clip(p[2], -shape.half_length, shape.half_length)])
+    elif shape.is_swept:
+        c = np.array([0.0, 0.0, np.clip(p[2], -shape.half_length, shape.half_length)])
+        off = p - c
+        r = float(np.linalg.norm(off))
+        q = p if r <= shape.radius else c + off * (shape.radius / r)
+    else:
+        poly = shape.polytope
+        assert poly is not None
+        if np.all(poly.normals @ p <= poly.offsets):
+            q = p
+        else:
+            close, dist = closest_on_triangles(p[None], poly.vertices[poly.triangles])
+            q = close[0, int(np.argmin(dist[0]))]
+    return np.asarray(rot @ q + pos)
+
+
+def fcl_signed_distance(shape_a: CollisionShape, pose_a: Array, shape_b: CollisionShape,
+                        pose_b: Array) -> Witness:
+    """One python-fcl signed-distance query with kdqp's guards.
+
+    Both poses must be finite (checked: fcl segfaults on NaN with signed distance); the
+    request and result objects are fresh for every call (a reused ``DistanceResult``
+    keeps the smallest distance of earlier calls).
+
+    Raises:
+        CollisionError: non-finite pose or an fcl failure.
+    """
+    import fcl
+
+    if not (np.all(np.isfinite(pose_a)) and np.all(np.isfinite(pose_b))):
+        raise CollisionError("non-finite pose passed to a distance query")
+    try:
+        oa = fcl.CollisionObject(shape_a.fcl_geometry(),
+                                 fcl.Transform(pose_a[:3, :3], pose_a[:3, 3]))
+        ob = fcl.CollisionObject(shape_b.fcl_geometry(),
+                                 fcl.Transform(pose_b[:3, :3], pose_b[:3, 3]))
+        request = fcl.DistanceRequest(enable_nearest_points=True, enable_signed_distance=True)
+        result = fcl.DistanceResult()
+        tic = time.perf_counter()
+        d = float(fcl.distance(oa, ob, request, result))
+        FCL_STATS["seconds"] += time.perf_counter() - tic
+        FCL_STATS["calls"] += 1
+        pa, pb = (np.array(p, dtype=float) for p in result.nearest_points)
+    except Exception as exc:  # fcl raises plain RuntimeErrors and TypeErrors
+        raise CollisionError(f"python-fcl distance query failed: {exc}") from exc
+    diff = pb - pa
+    norm = float(np.linalg.norm(diff))
+    if d < 0.0:
+        n = -diff / norm if norm > _EPS else np.array([1.0, 0.0, 0.0])
+        return Witness(d, pa, pa + d * n, n)
+    n = diff / norm if norm > _EPS else np.array([1.0, 0.0, 0.0])
+    return Witness(d, pa, pb, n)
+
+
+def _polish(shape_a: CollisionShape, pose_a: Array, shape_b: CollisionShape, pose_b: Array,
+            start: Witness) -> Witness:
+    """Refine a separated pair by alternating exact projections (converges to the
+    closest pair of two disjoint convex sets)."""
+    pb = project(shape_b, pose_b, start.point_b)
+    pa = project(shape_a, pose_a, pb)
+    for _ in range(POLISH_ITERATIONS):
+        pb_new = project(shape_b, pose_b, pa)
+        pa_new = project(shape_a, pose_a, pb_new)
+        step = max(float(np.linalg.norm(pa_new - pa)), float(np.linalg.norm(pb_new - pb)))
+        pa, pb = pa_new, pb_new
+        if step < POLISH_TOLERANCE:
+            break
+    diff = pb - pa
+    d = float(np.linalg.norm(diff))
+    n = diff / d if d > _EPS else start.normal
+    return Witness(d, pa, pb, n)
+
+
+# -- dispatch --------------------------------------------------------------------------
+def shape_distance(shape_a: CollisionShape, pose_a: Array, shape_b: CollisionShape,
+                   pose_b: Array) -> Witness:
+    """Signed distance between two placed shapes (the generic, one-pair path).
+
+    Args:
+        shape_a, shape_b: The shapes.
+        pose_a, pose_b: Their frames in the world (4×4).
+
+    Returns:
+        The :class:`Witness` (world frame).
+
+    Raises:
+        CollisionError: non-finite poses, or a failing fcl query (cylinder pairs).
+    """
+    if not (np.all(np.isfinite(pose_a)) and np.all(np.isfinite(pose_b))):
+        raise CollisionError("non-finite pose passed to a distance query")
+    if shape_b.is_swept and not shape_a.is_swept:
+        return flip(shape_distance(shape_b, pose_b, shape_a, pose_a))
+    if "cylinder" in (shape_a.kind, shape_b.kind):
+        w = fcl_signed_distance(shape_a, pose_a, shape_b, pose_b)
+        return w if w.distance < 0.0 else _polish(shape_a, pose_a, shape_b, pose_b, w)
+    if shape_a.is_swept and shape_b.is_swept:
+        ends = _ends(shape_a, pose_a) + _ends(shape_b, pose_b)
+        d, pa, pb, n = swept_segments(ends[0], ends[1], np.array([shape_a.radius]),
+                                      ends[2], ends[3], np.array([shape_b.radius]))
+        return Witness(float(d[0]), pa[0], pb[0], n[0])
+    if shape_a.is_swept and shape_b.kind == "box":
+        rot, pos = pose_b[:3, :3], pose_b[:3, 3]
+        e0, e1 = _ends(shape_a, pose_a)
+        d, pa, pb, n = swept_box((e0 - pos) @ rot, (e1 - pos) @ rot,
+                                 np.array([shape_a.radius]), shape_b.half_extents[None])
+        return Witness(float(d[0]), rot @ pa[0] + pos, rot @ pb[0] + pos, rot @ n[0])
+    return _core_distance(_core(shape_a, pose_a), _core(shape_b, pose_b))
+
+
+def _ends(shape: CollisionShape, pose: Array) -> list[Array]:
+    z = pose[:3, 2] * shape.half_length
+    c = pose[:3, 3]
+    return [(c - z)[None], (c + z)[None]]
+
+
+def flip(w: Witness) -> Witness:
+    """The same distance seen from the other shape (points swapped, normal reversed)."""
+    return Witness(w.distance, w.point_b, w.point_a, -w.normal)
+
+
+def witness_dict(w: Witness) -> dict[str, Any]:
+    """JSON-friendly form of a :class:`Witness`."""
+    return {"distance": w.distance, "point_a": w.point_a.tolist(),
+            "point_b": w.point_b.tolist(), "normal": w.normal.tolist()}
