@@ -91,6 +91,10 @@ class NotFoundError(HTTPError):
     """Unknown robot model or job (404)."""
 
 
+#: 422 error types that are not about the request's content (no RequestError).
+_NOT_REQUEST_ERRORS = ("SolverError", "InfeasibleError", "PlanError")
+
+
 def _error(response: httpx.Response) -> HTTPError:
     """The exception for an error answer."""
     try:
@@ -113,7 +117,7 @@ def _error(response: httpx.Response) -> HTTPError:
         cls = ServiceUnavailableError
     elif status == 422 and kind == "UnreachableError":
         cls = RemoteUnreachableError
-    elif status in (413, 415, 422):
+    elif status in (413, 415) or (status == 422 and kind not in _NOT_REQUEST_ERRORS):
         cls = RemoteRequestError
     return cls(message, status=status, body=body, field=field, kind=kind,
                retry_after=retry_after)

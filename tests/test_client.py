@@ -250,3 +250,29 @@ def test_non_conforming_result_is_http_error() -> None:
             pytest.raises(HTTPError) as info:
         c.plan(paper_request(dt=0.1))
     assert info.value.status == 200 and info.value.type == "InvalidResult"
+
+
+@pytest.mark.parametrize(("status", "kind", "expected", "is_request_error"), [
+    (422, "RequestError", RemoteRequestError, True),
+    (422, "JointLimitError", RemoteRequestError, True),
+    (413, "LimitExceeded", RemoteRequestError, True),
+    (415, "UnsupportedMediaType", RemoteRequestError, True),
+    (422, "UnreachableError", RemoteUnreachableError, False),
+    (422, "SolverError", HTTPError, False),
+    (422, "PlanError", HTTPError, False),
+    (503, "Overloaded", ServiceUnavailableError, False),
+    (504, "PlanTimeout", PlanTimeoutError, False),
+    (401, "Unauthorized", AuthError, False),
+    (404, "NotFound", NotFoundError, False),
+])
+def test_error_mapping(status: int, kind: str, expected: type[HTTPError],
+                       is_request_error: bool) -> None:
+    body = {"error": {"type": kind, "message": "m", "field": "dt"}}
+    with Client("http://127.0.0.1:1", transport=httpx.MockTransport(
+            lambda r: httpx.Response(status, json=body, headers={"Retry-After": "2"}))) as c, \
+            pytest.raises(HTTPError) as info:
+        c.info()
+    assert type(info.value) is expected
+    assert isinstance(info.value, kdqp.RequestError) is is_request_error
+    assert info.value.status == status and info.value.body == body
+    assert info.value.type == kind and info.value.field == "dt" and info.value.retry_after == 2.0
