@@ -4,10 +4,13 @@ Plans are CPU-bound and native code (python-fcl) may hang or crash while holding
 GIL, so plans never run in the server process: each runs in a worker process, a fresh
 interpreter (like multiprocessing's ``spawn``, but without re-importing the server's
 ``__main__``). The server talks to a worker over a socket pair with
-:mod:`multiprocessing.connection`'s framing (4-byte big-endian length, then a pickle),
-read and written through :mod:`asyncio` streams so the event loop never blocks on a
-worker. A plan that outlives its deadline gets its worker killed (SIGKILL)
-and replaced; a worker that dies gets replaced too.
+:mod:`multiprocessing.connection`'s framing (4-byte big-endian length, then the
+message), read and written through :mod:`asyncio` streams so the event loop never blocks
+on a worker. The server sends a worker pickled requests; a worker answers with plain
+bytes (a one-letter kind, packed integers, the JSON body), never a pickle, so even a
+worker subverted through native code cannot run code in the server. A plan that
+outlives its deadline gets its worker killed (SIGKILL) and replaced; a worker that dies
+gets replaced too.
 
 This module imports only the standard library at the top: it is what a spawned worker
 imports first, before it limits BLAS threads and imports :mod:`kdqp`.
@@ -142,7 +145,7 @@ def _plan(request: dict[str, Any], hook: str | None, conn: Connection) -> tuple[
         now = time.monotonic()
         if done >= total or now - last >= PROGRESS_INTERVAL:
             last = now
-            conn.send_bytes(pickle.dumps(("progress", int(done), int(total))))
+            conn.send_bytes(b"P" + struct.pack("!qq", int(done), int(total)))
 
     try:
         _apply_hook(hook)
@@ -177,7 +180,7 @@ def worker_main(conn: Connection, warm_up: bool = True) -> None:
             from kdqp.paper import paper_request
 
             plan(paper_request(dt=0.5, waypoints=8))
-    conn.send_bytes(pickle.dumps(("ready", os.getpid())))
+    conn.send_bytes(b"R" + struct.pack("!q", os.getpid()))
     while True:
         try:
             message = pickle.loads(conn.recv_bytes())
@@ -188,7 +191,7 @@ def worker_main(conn: Connection, warm_up: bool = True) -> None:
         request, hook = message
         status, body = _plan(request, hook, conn)
         try:
-            conn.send_bytes(pickle.dumps(("result", status, body)))
+            conn.send_bytes(b"D" + struct.pack("!H", status) + body)
         except OSError:
             return
 
@@ -241,8 +244,15 @@ class Worker:
         (size,) = struct.unpack("!i", await self._reader.readexactly(4))
         if size == -1:
             (size,) = struct.unpack("!Q", await self._reader.readexactly(8))
-        message: tuple[Any, ...] = pickle.loads(await self._reader.readexactly(size))
-        return message
+        data = await self._reader.readexactly(size)
+        kind, payload = data[:1], data[1:]
+        if kind == b"P":
+            return ("progress", *struct.unpack("!qq", payload))
+        if kind == b"R":
+            return ("ready", *struct.unpack("!q", payload))
+        if kind == b"D":
+            return ("result", struct.unpack("!H", payload[:2])[0], payload[2:])
+        raise ConnectionError(f"unknown message {kind!r} from a worker")
 
     async def _send(self, obj: Any) -> None:
         assert self._writer is not None
@@ -393,7 +403,7 @@ class WorkerPool:
                 raise PlanTimeoutError(f"the plan did not finish within {self.timeout:g} s "
                                   "(KDQP_PLAN_TIMEOUT_S); its worker was replaced") from None
             except (asyncio.IncompleteReadError, ConnectionError, OSError, EOFError,
-                    pickle.UnpicklingError):
+                    struct.error):
                 self.crashes += 1
                 await self._replace(worker)
                 raise WorkerCrashedError(f"the planning worker died ({worker.exit_description()}); "
