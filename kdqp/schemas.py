@@ -20,6 +20,7 @@ from pydantic import (
     Field,
     ValidationError,
     ValidationInfo,
+    field_serializer,
     field_validator,
     model_validator,
 )
@@ -140,6 +141,24 @@ class ShapeMesh(_Model):
     type: Literal["mesh"]
     vertices: Annotated[list[Vec3], Field(min_length=4)]
     faces: list[Annotated[list[int], Field(min_length=3, max_length=3)]] | None = None
+
+    @field_validator("vertices")
+    @classmethod
+    def _solid(cls, value: list[list[float]]) -> list[list[float]]:
+        pts = np.asarray(value, dtype=float)
+        extent = float(np.max(np.ptp(pts, axis=0)))
+        sing = np.linalg.svd(pts - pts.mean(axis=0), compute_uv=False)
+        if extent <= 0.0 or sing[-1] <= 1e-9 * extent * math.sqrt(len(value)):
+            raise ValueError("mesh vertices are coplanar (the hull has no volume)")
+        return value
+
+    @model_validator(mode="after")
+    def _faces_in_range(self) -> ShapeMesh:
+        n = len(self.vertices)
+        for i, face in enumerate(self.faces or []):
+            if any(not 0 <= v < n for v in face):
+                raise ValueError(f"faces[{i}] indexes a vertex outside 0..{n - 1}")
+        return self
 
 
 Shape = Annotated[
@@ -359,6 +378,10 @@ class RobotTrajectory(BaseModel):
     q: list[list[float]] | Any
     qd: list[list[float]] | Any
 
+    @field_serializer("q", "qd")
+    def _lists(self, value: Any) -> Any:
+        return value.tolist() if isinstance(value, np.ndarray) else value
+
 
 class Diagnostics(BaseModel):
     """Figures of merit of a plan (maxima over the returned samples)."""
@@ -404,6 +427,10 @@ class PlanResult(BaseModel):
     robots: list[RobotTrajectory]
     failed_step: int | None = None
     diagnostics: Diagnostics = Field(default_factory=Diagnostics)
+
+    @field_serializer("t")
+    def _list(self, value: Any) -> Any:
+        return value.tolist() if isinstance(value, np.ndarray) else value
 
     def arrays(self) -> PlanResult:
         """Copy with ``t``, ``q`` and ``qd`` as numpy arrays."""
