@@ -1,0 +1,357 @@
+"""Signed distances against values computed by hand, and every python-fcl fault handled.
+
+Hand values (unit box = 1 m cube centred on its pose unless said otherwise):
+
+* spheres r=0.2 at 0 and r=0.3 at (1,0,0): 1 − 0.2 − 0.3 = 0.5;
+* sphere r=0.2 at (1,1,0) – unit box: the box edge at (0.5, 0.5): √0.5 − 0.2;
+* capsule (r=0.1, length 0.6, along z) at (0,0,1) – unit box: 1 − 0.3 − 0.1 − 0.5 = 0.1;
+* capsule along z at 0 – capsule along y at (0.5,0,0), both r=0.1: 0.5 − 0.2 = 0.3;
+* unit boxes 3 m apart along x, y or z: 3 − 1 = 2 (python-fcl: 2.236 along y and z);
+* cylinder (r=0.2, length 1, along z) – unit box at (0,1.5,0): 1.5 − 0.5 − 0.2 = 0.8;
+  at (1,1,0): √0.5 − 0.2; at (0,0,1.5): 1.5 − 0.5 − 0.5 = 0.5;
+* unit box – unit box turned π/4 about z at (2,0,0): 2 − 0.5 − √0.5;
+* penetration: spheres r=1 1.5 m apart: −0.5; unit boxes 0.8 apart: −0.2; the capsule at
+  (0,0,0.6): its lowest point 0.2 is 0.3 below the top face: −0.3; a sphere r=0.1 at
+  (0.3,0,0) inside the box: −(0.2 + 0.1) = −0.3.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+import pytest
+import qpsolvers
+
+from kdqp.collision.distance import (
+    closest_segment_params,
+    fcl_signed_distance,
+    project,
+    shape_distance,
+    swept_box,
+    swept_segments,
+)
+from kdqp.collision.geometry import CollisionError, CollisionShape, make_shape
+from kdqp.errors import KdqpError
+from kdqp.se3 import Array, rotation_about
+
+SQRT_HALF = math.sqrt(0.5)
+
+
+def pose(position: Any = (0.0, 0.0, 0.0), axis: Any = (0.0, 0.0, 1.0), angle: float = 0.0
+         ) -> Array:
+    out = np.eye(4)
+    out[:3, :3] = rotation_about(axis, angle)
+    out[:3, 3] = position
+    return out
+
+
+def sphere(r: float) -> CollisionShape:
+    return make_shape({"type": "sphere", "radius": r}, "s")
+
+
+def capsule(r: float, length: float) -> CollisionShape:
+    return make_shape({"type": "capsule", "radius": r, "length": length}, "c")
+
+
+def box(x: float = 1.0, y: float = 1.0, z: float = 1.0) -> CollisionShape:
+    return make_shape({"type": "box", "size": [x, y, z]}, "b")
+
+
+def cylinder(r: float, length: float) -> CollisionShape:
+    return make_shape({"type": "cylinder", "radius": r, "length": length}, "y")
+
+
+UNIT = box()
+ALONG_Y = (1.0, 0.0, 0.0), -math.pi / 2  # z onto y
+
+
+def assert_on_surface(shape: CollisionShape, frame: Array, point: Array, outward: Array
+                      ) -> None:
+    """``point`` is in the shape and ``point + ε·outward`` is ε outside it."""
+    np.testing.assert_allclose(project(shape, frame, point), point, atol=1e-9)
+    eps = 1e-4
+    out = point + eps * outward
+    assert np.linalg.norm(project(shape, frame, out) - out) == pytest.approx(eps, abs=1e-9)
+
+
+GOLDEN = [
+    ("sphere-sphere", sphere(0.2), pose(), sphere(0.3), pose((1, 0, 0)), 0.5),
+    ("sphere-box", sphere(0.2), pose((1, 1, 0)), UNIT, pose(), SQRT_HALF - 0.2),
+    ("capsule-box", capsule(0.1, 0.6), pose((0, 0, 1)), UNIT, pose(), 0.1),
+    ("box-capsule", UNIT, pose(), capsule(0.1, 0.6), pose((0, 0, 1)), 0.1),
+    ("capsule-capsule", capsule(0.1, 0.6), pose(), capsule(0.1, 0.6),
+     pose((0.5, 0, 0), *ALONG_Y), 0.3),
+    ("capsule-capsule parallel", capsule(0.1, 0.6), pose(), capsule(0.1, 0.6),
+     pose((0.3, 0, 0.2)), 0.1),
+    ("box-box x", UNIT, pose(), UNIT, pose((3, 0, 0)), 2.0),
+    ("box-box y", UNIT, pose(), UNIT, pose((0, 3, 0)), 2.0),
+    ("box-box z", UNIT, pose(), UNIT, pose((0, 0, 3)), 2.0),
+    ("box-box -y flat", box(2.0, 0.2, 0.5), pose(), box(0.4, 0.4, 3.0), pose((0.3, -1.5, 0)),
+     1.5 - 0.1 - 0.2),
+    ("cylinder-box y", cylinder(0.2, 1.0), pose(), UNIT, pose((0, 1.5, 0)), 0.8),
+    ("cylinder-box diagonal", cylinder(0.2, 1.0), pose(), UNIT, pose((1, 1, 0)),
+     SQRT_HALF - 0.2),
+    ("cylinder-box end", cylinder(0.2, 1.0), pose(), UNIT, pose((0, 0, 1.5)), 0.5),
+    ("box-cylinder y", UNIT, pose((0, 1.5, 0)), cylinder(0.2, 1.0), pose(), 0.8),
+    ("rotated box", UNIT, pose(), UNIT, pose((2, 0, 0), (0, 0, 1), math.pi / 4),
+     2.0 - 0.5 - SQRT_HALF),
+    ("rotated box face", UNIT, pose(), UNIT, pose((0, 0, 2), (0, 0, 1), math.pi / 4), 1.0),
+    ("rotated box about x", UNIT, pose(), UNIT, pose((0, 2, 0), (1, 0, 0), math.pi / 4),
+     2.0 - 0.5 - SQRT_HALF),
+    ("mesh-sphere", make_shape({"type": "mesh", "vertices": [[0, 0, 0], [1, 0, 0], [0, 1, 0],
+                                                             [0, 0, 1]]}, "m"),
+     pose(), sphere(0.2), pose((1, 1, 1)), math.sqrt(3.0) - 1.0 / math.sqrt(3.0) - 0.2),
+    ("mesh-box", make_shape({"type": "mesh", "vertices": [[x, y, z] for x in (-.5, .5)
+                                                          for y in (-.5, .5) for z in (-.5, .5)]},
+                            "m"), pose(), UNIT, pose((0, 0, -3)), 2.0),
+]
+
+
+@pytest.mark.parametrize(("name", "a", "pa", "b", "pb", "expected"), GOLDEN,
+                         ids=[g[0] for g in GOLDEN])
+def test_golden_distance_and_witnesses(name: str, a: CollisionShape, pa: Array,
+                                       b: CollisionShape, pb: Array, expected: float) -> None:
+    w = shape_distance(a, pa, b, pb)
+    assert w.distance == pytest.approx(expected, abs=1e-10), name
+    assert np.linalg.norm(w.normal) == pytest.approx(1.0)
+    np.testing.assert_allclose(w.point_b - w.point_a, w.distance * w.normal, atol=1e-10)
+    assert_on_surface(a, pa, w.point_a, w.normal)
+    assert_on_surface(b, pb, w.point_b, -w.normal)
+
+
+def test_golden_witness_points_by_hand() -> None:
+    w = shape_distance(sphere(0.2), pose(), sphere(0.3), pose((1, 0, 0)))
+    np.testing.assert_allclose(w.point_a, [0.2, 0, 0])
+    np.testing.assert_allclose(w.point_b, [0.7, 0, 0])
+    w = shape_distance(capsule(0.1, 0.6), pose((0, 0, 1)), UNIT, pose())
+    np.testing.assert_allclose(w.point_a, [0, 0, 0.6], atol=1e-12)
+    np.testing.assert_allclose(w.point_b, [0, 0, 0.5], atol=1e-12)
+    np.testing.assert_allclose(w.normal, [0, 0, -1], atol=1e-12)
+    w = shape_distance(capsule(0.1, 0.6), pose(), capsule(0.1, 0.6), pose((0.5, 0, 0), *ALONG_Y))
+    np.testing.assert_allclose(w.point_a, [0.1, 0, 0], atol=1e-12)
+    np.testing.assert_allclose(w.point_b, [0.4, 0, 0], atol=1e-12)
+    w = shape_distance(sphere(0.2), pose((1, 1, 0)), UNIT, pose())
+    np.testing.assert_allclose(w.point_b, [0.5, 0.5, 0], atol=1e-12)
+
+
+TOUCHING = [
+    ("spheres", sphere(0.5), pose(), sphere(0.5), pose((1, 0, 0))),
+    ("boxes", UNIT, pose(), UNIT, pose((0, 1, 0))),
+    ("capsule-box", capsule(0.1, 0.6), pose((0, 0, 0.9)), UNIT, pose()),
+    ("capsule-capsule", capsule(0.1, 0.6), pose(), capsule(0.1, 0.6), pose((0.2, 0, 0))),
+]
+
+
+@pytest.mark.parametrize(("name", "a", "pa", "b", "pb"), TOUCHING, ids=[t[0] for t in TOUCHING])
+def test_touching_is_zero_not_minus_one(name: str, a: CollisionShape, pa: Array,
+                                        b: CollisionShape, pb: Array) -> None:
+    assert shape_distance(a, pa, b, pb).distance == pytest.approx(0.0, abs=1e-12), name
+
+
+PENETRATING = [
+    ("spheres", sphere(1.0), pose(), sphere(1.0), pose((1.5, 0, 0)), -0.5, 1e-12),
+    ("boxes x", UNIT, pose(), UNIT, pose((0.8, 0, 0)), -0.2, 1e-12),
+    ("boxes y", UNIT, pose(), UNIT, pose((0.1, 0.8, 0.05)), -0.2, 1e-12),
+    ("capsule-box", capsule(0.1, 0.6), pose((0, 0, 0.6)), UNIT, pose(), -0.3, 1e-12),
+    ("sphere in box", sphere(0.1), pose((0.3, 0, 0)), UNIT, pose(), -0.3, 1e-12),
+    ("capsule-capsule", capsule(0.1, 0.6), pose(), capsule(0.1, 0.6), pose((0.15, 0, 0)),
+     -0.05, 1e-12),
+    ("cylinder-box (fcl EPA)", cylinder(0.2, 1.0), pose(), UNIT, pose((0.6, 0, 0)), -0.1, 1e-5),
+]
+
+
+@pytest.mark.parametrize(("name", "a", "pa", "b", "pb", "expected", "tol"), PENETRATING,
+                         ids=[p[0] for p in PENETRATING])
+def test_penetration_gives_the_true_depth(name: str, a: CollisionShape, pa: Array,
+                                          b: CollisionShape, pb: Array, expected: float,
+                                          tol: float) -> None:
+    w = shape_distance(a, pa, b, pb)
+    assert w.distance == pytest.approx(expected, abs=tol), name
+    # Translating b by the depth along the normal makes the shapes touch.
+    moved = pb.copy()
+    moved[:3, 3] -= w.distance * w.normal
+    assert shape_distance(a, pa, b, moved).distance == pytest.approx(0.0, abs=max(tol, 1e-9))
+
+
+def test_fcl_fault_box_box_off_axis_is_real_and_avoided() -> None:
+    """python-fcl's GJK (either solver type) gives √5 = 2.236 for boxes 3 m apart along y."""
+    import fcl
+
+    for solver in (fcl.GJKSolverType.GST_LIBCCD, fcl.GJKSolverType.GST_INDEP):
+        req = fcl.DistanceRequest(enable_nearest_points=True, enable_signed_distance=True,
+                                  gjk_solver_type=solver)
+        a = fcl.CollisionObject(fcl.Box(1, 1, 1), fcl.Transform(np.eye(3), np.zeros(3)))
+        b = fcl.CollisionObject(fcl.Box(1, 1, 1), fcl.Transform(np.eye(3), np.array([0, 3.0, 0])))
+        assert abs(fcl.distance(a, b, req, fcl.DistanceResult()) - 2.0) > 0.1
+    assert shape_distance(UNIT, pose(), UNIT, pose((0, 3, 0))).distance == pytest.approx(2.0)
+
+
+def test_fcl_fault_unsigned_penetration_is_minus_one_and_avoided() -> None:
+    import fcl
+
+    a = fcl.CollisionObject(fcl.Sphere(1.0), fcl.Transform(np.eye(3), np.zeros(3)))
+    b = fcl.CollisionObject(fcl.Sphere(1.0), fcl.Transform(np.eye(3), np.array([1.5, 0, 0])))
+    assert fcl.distance(a, b, fcl.DistanceRequest(), fcl.DistanceResult()) == -1.0
+    assert shape_distance(sphere(1.0), pose(), sphere(1.0), pose((1.5, 0, 0))).distance == \
+        pytest.approx(-0.5)
+
+
+def test_fcl_fault_reused_result_is_stale_and_kdqp_uses_fresh_ones() -> None:
+    import fcl
+
+    near = fcl.CollisionObject(fcl.Cylinder(0.2, 1.0), fcl.Transform(np.eye(3), np.zeros(3)))
+    far = fcl.CollisionObject(fcl.Cylinder(0.2, 1.0), fcl.Transform(np.eye(3), np.zeros(3)))
+    other = fcl.CollisionObject(fcl.Box(1, 1, 1), fcl.Transform(np.eye(3), np.array([1.0, 0, 0])))
+    far.setTransform(fcl.Transform(np.eye(3), np.array([-3.0, 0, 0])))
+    req = fcl.DistanceRequest(enable_nearest_points=True)
+    reused = fcl.DistanceResult()
+    fcl.distance(near, other, req, reused)
+    fcl.distance(far, other, req, reused)
+    assert reused.min_distance == pytest.approx(0.3, abs=1e-5)  # stale: the far pair is 3.3
+    cyl = cylinder(0.2, 1.0)
+    assert fcl_signed_distance(cyl, pose(), UNIT, pose((1, 0, 0))).distance == \
+        pytest.approx(0.3, abs=1e-5)
+    assert fcl_signed_distance(cyl, pose((-3, 0, 0)), UNIT, pose((1, 0, 0))).distance == \
+        pytest.approx(3.3, abs=1e-5)
+
+
+def test_fcl_is_loose_and_kdqp_polishes_cylinder_pairs() -> None:
+    cyl = cylinder(0.2, 1.0)
+    raw = fcl_signed_distance(cyl, pose(), UNIT, pose((0, 1.5, 0))).distance
+    assert abs(raw - 0.8) > 1e-7  # GJK stops at ~1e-6
+    assert shape_distance(cyl, pose(), UNIT, pose((0, 1.5, 0))).distance == \
+        pytest.approx(0.8, abs=1e-12)
+
+
+def test_near_coincident_spheres_never_reach_fcl(monkeypatch: pytest.MonkeyPatch) -> None:
+    """fcl's signed distance hangs on near-coincident spheres: kdqp's closed form answers."""
+    import fcl
+
+    def hang(*_: Any) -> float:
+        raise AssertionError("fcl.distance must not be called for spheres")
+
+    monkeypatch.setattr(fcl, "distance", hang)
+    for offset in (0.0, 1e-15, 1e-13, 1e-9):
+        w = shape_distance(sphere(0.2), pose(), sphere(0.3), pose((offset, 0, 0)))
+        assert w.distance == pytest.approx(offset - 0.5, abs=1e-12)
+        assert np.linalg.norm(w.normal) == pytest.approx(1.0)
+    w = shape_distance(capsule(0.1, 0.4), pose(), capsule(0.1, 0.4), pose())
+    assert w.distance == pytest.approx(-0.2)
+    assert np.linalg.norm(w.normal) == pytest.approx(1.0)
+
+
+def test_fcl_exceptions_become_kdqp_errors(monkeypatch: pytest.MonkeyPatch) -> None:
+    import fcl
+
+    def fail(*_: Any) -> float:
+        raise RuntimeError("boom")
+
+    monkeypatch.setattr(fcl, "distance", fail)
+    with pytest.raises(CollisionError, match="python-fcl") as info:
+        shape_distance(cylinder(0.2, 1.0), pose(), UNIT, pose((0, 2, 0)))
+    assert isinstance(info.value, KdqpError)
+
+
+def test_segment_closest_points_never_exceed_brute_force() -> None:
+    rng = np.random.default_rng(7)
+    m = 400
+    p1, d1, p2, d2 = (rng.normal(size=(m, 3)) for _ in range(4))
+    d1[:40] = 0.0  # points
+    d2[20:60] = 0.0
+    d2[100:140] = d1[100:140] * rng.uniform(-2, 2, size=(40, 1))  # parallel
+    s, t = closest_segment_params(p1, d1, p2, d2)
+    assert np.all((s >= 0) & (s <= 1) & (t >= 0) & (t <= 1))
+    got = np.linalg.norm(p1 + s[:, None] * d1 - p2 - t[:, None] * d2, axis=1)
+    g = np.linspace(0.0, 1.0, 201)
+    pa = p1[:, None, None] + g[None, :, None, None] * d1[:, None, None]
+    pb = p2[:, None, None] + g[None, None, :, None] * d2[:, None, None]
+    brute = np.linalg.norm(pa - pb, axis=3).min(axis=(1, 2))
+    assert np.all(got <= brute + 1e-12)
+    step = (np.linalg.norm(d1, axis=1) + np.linalg.norm(d2, axis=1)) / 200
+    assert np.all(got >= brute - step)
+
+
+def test_swept_segments_matches_sphere_sphere() -> None:
+    a = np.array([[0.0, 0, 0]])
+    b = np.array([[1.0, 2, 2]])
+    d, pa, pb, n = swept_segments(a, a, np.array([0.5]), b, b, np.array([1.0]))
+    np.testing.assert_allclose(pa[0], [0.5 / 3, 1 / 3, 1 / 3])
+    np.testing.assert_allclose(pb[0], [2 / 3, 4 / 3, 4 / 3])
+    assert d[0] == pytest.approx(1.5)
+    np.testing.assert_allclose(n[0], [1 / 3, 2 / 3, 2 / 3])
+
+
+def test_segment_box_matches_dense_sampling() -> None:
+    rng = np.random.default_rng(3)
+    m = 300
+    half = rng.uniform(0.05, 0.5, size=(m, 3))
+    a0 = rng.normal(scale=0.8, size=(m, 3))
+    a1 = a0 + rng.normal(scale=0.5, size=(m, 3))
+    a1[:30] = a0[:30]  # spheres
+    a1[30:60, 1:] = a0[30:60, 1:]  # parallel to x
+    r = np.full(m, 0.02)
+    d, pa, pb, n = swept_box(a0, a1, r, half)
+    g = np.linspace(0.0, 1.0, 4001)
+    pts = a0[:, None] + g[None, :, None] * (a1 - a0)[:, None]
+    outside = np.linalg.norm(pts - np.clip(pts, -half[:, None], half[:, None]), axis=2)
+    brute = outside.min(axis=1) - 0.02
+    sep = brute > 1e-9
+    assert sep.sum() > 150
+    assert np.all(d[sep] <= brute[sep] + 1e-12)
+    assert np.all(d[sep] >= brute[sep] - np.linalg.norm(a1 - a0, axis=1)[sep] / 4000)
+    np.testing.assert_allclose(pb - pa, d[:, None] * n, atol=1e-10)
+
+
+def _box_box_qp(ha: Array, ra: Array, ta: Array, hb: Array, rb: Array, tb: Array) -> float:
+    """Distance of two boxes as a QP: min ‖x − y‖² with x in box a, y in box b."""
+    p = np.block([[np.eye(3), -np.eye(3)], [-np.eye(3), np.eye(3)]])
+    g = np.zeros((12, 6))
+    h = np.zeros(12)
+    for k, (half, rot, pos, cols) in enumerate(((ha, ra, ta, slice(0, 3)),
+                                                (hb, rb, tb, slice(3, 6)))):
+        g[6 * k: 6 * k + 3, cols] = rot.T
+        g[6 * k + 3: 6 * k + 6, cols] = -rot.T
+        h[6 * k: 6 * k + 3] = half + rot.T @ pos
+        h[6 * k + 3: 6 * k + 6] = half - rot.T @ pos
+    x = qpsolvers.solve_qp(2 * p + 1e-12 * np.eye(6), np.zeros(6), g, h, solver="daqp",
+                           primal_tol=1e-12)
+    return float(np.linalg.norm(x[:3] - x[3:]))
+
+
+def test_box_box_matches_a_qp_at_random_poses() -> None:
+    rng = np.random.default_rng(11)
+    checked = 0
+    for _ in range(60):
+        ha, hb = rng.uniform(0.05, 0.4, size=3), rng.uniform(0.05, 0.4, size=3)
+        pa = pose(rng.normal(scale=0.2, size=3), rng.normal(size=3), rng.uniform(0, math.pi))
+        pb = pose(rng.normal(scale=0.6, size=3), rng.normal(size=3), rng.uniform(0, math.pi))
+        a = box(*(2 * ha))
+        b = box(*(2 * hb))
+        w = shape_distance(a, pa, b, pb)
+        if w.distance <= 1e-6:
+            continue
+        ref = _box_box_qp(ha, pa[:3, :3], pa[:3, 3], hb, pb[:3, :3], pb[:3, 3])
+        assert w.distance == pytest.approx(ref, abs=1e-7)
+        checked += 1
+    assert checked > 20
+
+
+def test_cylinder_pairs_agree_with_projections_at_random_poses() -> None:
+    """Polished cylinder pairs: the witness points are mutual closest points."""
+    rng = np.random.default_rng(5)
+    cyl = cylinder(0.05, 0.6)
+    checked = 0
+    for other in (capsule(0.04, 0.3), box(0.2, 0.3, 0.1), cylinder(0.1, 0.2)):
+        for _ in range(6):
+            pb = pose(rng.normal(scale=0.3, size=3) + np.array([0.5, 0, 0]), rng.normal(size=3),
+                      rng.uniform(0, 3))
+            w = shape_distance(cyl, pose(), other, pb)
+            if w.distance <= 0:
+                continue
+            checked += 1
+            np.testing.assert_allclose(project(other, pb, w.point_a), w.point_b, atol=1e-9)
+            np.testing.assert_allclose(project(cyl, pose(), w.point_b), w.point_a, atol=1e-9)
+            assert w.distance == pytest.approx(np.linalg.norm(w.point_b - w.point_a))
+    assert checked >= 12
