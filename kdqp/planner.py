@@ -68,8 +68,11 @@ def second_order_term(screws: Array, delta: Array) -> Array:
     """
     a = screws * delta[..., None, :]
     c = np.cumsum(a, axis=-1) - a  # Σ_{i<j} A_i for each column j
-    return 0.5 * np.einsum("ijk,...jk->...i", LIE_BRACKET, c @ np.swapaxes(a, -1, -2))
+    moments = c @ np.swapaxes(a, -1, -2)  # Σ_j C_j A_jᵀ, …×6×6
+    return 0.5 * (moments.reshape(*moments.shape[:-2], 36) @ _LIE_FLAT)
 
+
+_LIE_FLAT = np.ascontiguousarray(LIE_BRACKET.reshape(6, 36).T)
 
 #: Newton corrections allowed per sample when its error exceeds the tolerance.
 MAX_CORRECTIONS = 3
@@ -158,7 +161,7 @@ class Planner:
                       for c in system.chains]
         self._has_free = system.n_free > 0
         if not self._has_free:
-            self._desired_all = self._desired_batch()
+            self._desired_all = np.ascontiguousarray(self._desired_batch())
         # Which chain contributes free columns to which circuit.
         self._free_cols: list[list[tuple[int, float]]] = [
             [(ci, s) for ci, s in circ.chains if system.chains[ci].chain.n_free]
@@ -186,18 +189,19 @@ class Planner:
             out.append(c.chain.end_pose(pose, f))
         return out
 
-    def desired_tools(self, k: int, free: Array) -> tuple[list[Array], dict[str, Array],
+    def desired_tools(self, k: int, free: Array) -> tuple[Array, dict[str, Array],
                                                           list[Array]]:
-        """Desired tool poses at sample ``k``, the body poses and the chain ends."""
+        """Desired tool poses at sample ``k`` (R×4×4), the body poses and the chain ends."""
         if not self._has_free:
-            return list(self._desired_all[k]), {}, []
+            return self._desired_all[k], {}, []
         ends = self._ends(k, free)
         poses = self.system.node_poses(ends)
-        return [poses[tool_node(r.name)] for r in self.system.robots], poses, ends
+        return np.stack([poses[tool_node(r.name)] for r in self.system.robots]), poses, ends
 
     # -- one step ----------------------------------------------------------------------
     def equality(self, screws: Sequence[Array], tools: Array | Sequence[Array],
-                 targets: Sequence[Array], h: float, free: Array, poses: dict[str, Array],
+                 targets: Array | Sequence[Array], h: float, free: Array,
+                 poses: dict[str, Array],
                  ends: list[Array], predicted: Array | None) -> tuple[Array, Array]:
         """The step's Kirchhoff–Davies equality ``A x = b`` over the secondary speeds.
 

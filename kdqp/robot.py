@@ -34,31 +34,49 @@ from kdqp.se3 import (
 
 _EYE3 = np.eye(3)
 _EYE4 = np.eye(4)
+_LAST_ROW = np.array([0.0, 0.0, 0.0, 1.0])
 
 
-def screw_displacements(k: Array, k2: Array, point: Array, lead: Array, q: Array) -> Array:
-    """Rodrigues displacements (the paper's eq. 18) of many joints at once.
+def rodrigues_basis(k: Array, k2: Array, point: Array, lead: Array) -> Array:
+    """Constant coefficients of the Rodrigues displacement (the paper's eq. 18).
+
+    The top 3×4 block of a joint's displacement ``A(q)`` is linear in
+    ``[1, sin q, 1 − cos q, q]``::
+
+        [R | p] = [I | 0] + sin q [K | −K r] + (1 − cos q) [K² | −K² r] + q [0 | lead]
 
     Args:
         k: Skew matrices of the rotation axes (…×3×3; zero for prismatic joints).
         k2: Their squares (…×3×3).
-        point: A point on each axis (…×3) [m].
+        point: A point ``r`` on each axis (…×3) [m].
         lead: Translation per unit joint value (…×3): ``h s`` (helical), ``s``
             (prismatic), zero (revolute).
-        q: Joint values (…).
 
     Returns:
-        Homogeneous displacements (…×4×4): rotation ``I + sin q K + (1 − cos q) K²`` about
-        the axis through ``point``, plus ``q · lead``.
+        …×4×12: the four flattened 3×4 blocks.
     """
+    shape = k.shape[:-2]
+    out = np.zeros((*shape, 4, 3, 4))
+    out[..., 0, :, :3] = _EYE3
+    out[..., 1, :, :3] = k
+    out[..., 1, :, 3] = -np.matmul(k, point[..., None])[..., 0]
+    out[..., 2, :, :3] = k2
+    out[..., 2, :, 3] = -np.matmul(k2, point[..., None])[..., 0]
+    out[..., 3, :, 3] = lead
+    return out.reshape(*shape, 4, 12)
+
+
+def screw_displacements(basis: Array, q: Array) -> Array:
+    """Displacements ``A_i(q_i)`` (…×4×4) of joints with :func:`rodrigues_basis` ``basis``."""
+    coef = np.empty((*q.shape, 1, 4))
+    coef[..., 0, 0] = 1.0
+    np.sin(q, out=coef[..., 0, 1])
+    np.cos(q, out=coef[..., 0, 2])
+    np.subtract(1.0, coef[..., 0, 2], out=coef[..., 0, 2])
+    coef[..., 0, 3] = q
     out = np.empty((*q.shape, 4, 4))
-    rot = out[..., :3, :3]
-    np.multiply(np.sin(q)[..., None, None], k, out=rot)
-    rot += (1.0 - np.cos(q))[..., None, None] * k2
-    rot += _EYE3
-    out[..., :3, 3] = point - np.matmul(rot, point[..., None])[..., 0] + q[..., None] * lead
-    out[..., 3, :3] = 0.0
-    out[..., 3, 3] = 1.0
+    out[..., :3, :] = np.matmul(coef, basis).reshape(*q.shape, 3, 4)
+    out[..., 3, :] = _LAST_ROW
     return out
 
 
@@ -138,6 +156,7 @@ class Robot:
         self._r = np.cross(self._w, v.T)  # point on axis, n×3 (zero for prismatic)
         pitch = np.einsum("ij,ij->i", self._w, v.T)
         self._lin = np.where(revolute[:, None], pitch[:, None] * self._w, v.T)  # n×3
+        self._basis = rodrigues_basis(self._k, self._k2, self._r, self._lin)
         self.lower = np.array([j.lower for j in self.joints], dtype=float)
         self.upper = np.array([j.upper for j in self.joints], dtype=float)
         self.max_velocity = np.array([j.max_velocity for j in self.joints], dtype=float)
@@ -150,8 +169,7 @@ class Robot:
 
     def joint_displacements(self, q: ArrayLike) -> Array:
         """Screw displacements ``A_i(q_i)`` of every joint in the world frame, n×4×4."""
-        return screw_displacements(self._k, self._k2, self._r, self._lin,
-                                   np.asarray(q, dtype=float))
+        return screw_displacements(self._basis, np.asarray(q, dtype=float))
 
     def kinematics(self, q: ArrayLike) -> tuple[Array, Array]:
         """Tool pose and current joint screws at ``q``.
@@ -229,17 +247,15 @@ class RobotGroup:
         self.n_max = max(self.dofs) if self.dofs else 0
         n_r, n = len(self.robots), self.n_max
         # Joint axis first: every per-joint slice is a contiguous R×… block.
-        self._k = np.zeros((n, n_r, 3, 3))
-        self._k2 = np.zeros((n, n_r, 3, 3))
-        self._r = np.zeros((n, n_r, 3))
-        self._lin = np.zeros((n, n_r, 3))
+        # Padding joints have a zero basis but for the identity block: A = I.
+        self._basis = rodrigues_basis(np.zeros((n, n_r, 3, 3)), np.zeros((n, n_r, 3, 3)),
+                                      np.zeros((n, n_r, 3)), np.zeros((n, n_r, 3)))
         self._s0w = np.zeros((n, n_r, 3, 1))
         self._s0v = np.zeros((n, n_r, 3, 1))
         self._tool0 = np.stack([r.tool_at_zero_in_world for r in self.robots])
         for i, r in enumerate(self.robots):
             d = r.dof
-            self._k[:d, i], self._k2[:d, i] = r._k, r._k2
-            self._r[:d, i], self._lin[:d, i] = r._r, r._lin
+            self._basis[:d, i] = r._basis
             self._s0w[:d, i], self._s0v[:d, i] = r._s0w, r._s0v
         starts = np.cumsum([0, *self.dofs])
         self.slices = [slice(int(a), int(b)) for a, b in itertools.pairwise(starts)]
@@ -270,7 +286,7 @@ class RobotGroup:
         flat = np.zeros(n * n_r)
         flat[self._flat] = q
         qq = flat.reshape(n, n_r)
-        disp = screw_displacements(self._k, self._k2, self._r, self._lin, qq)
+        disp = screw_displacements(self._basis, qq)
         prefix = np.empty((n + 1, n_r, 4, 4))
         prefix[0] = _EYE4
         for j in range(n):

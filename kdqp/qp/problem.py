@@ -107,16 +107,19 @@ def build_qp(context: StepContext, objectives: Sequence[Objective],
     c = np.zeros(n)
     for term in objectives:
         term.add_to(context, p, c)
-    lb = np.full(n, -np.inf)
-    ub = np.full(n, np.inf)
+    lb: Array | None = None
+    ub: Array | None = None
     g_rows: list[Array] = []
     h_rows: list[Array] = []
     labels: list[str] = []
     for con in constraints:
         bounds = con.bounds(context)
         if bounds is not None:
-            np.maximum(lb, bounds[0], out=lb)
-            np.minimum(ub, bounds[1], out=ub)
+            if lb is None or ub is None:
+                lb, ub = bounds[0].copy(), bounds[1].copy()
+            else:
+                np.maximum(lb, bounds[0], out=lb)
+                np.minimum(ub, bounds[1], out=ub)
         ineq = con.inequalities(context)
         if ineq is not None and ineq[0].shape[0]:
             g_rows.append(ineq[0])
@@ -124,4 +127,6 @@ def build_qp(context: StepContext, objectives: Sequence[Objective],
             labels.extend(con.labels(context) or [type(con).__name__] * ineq[0].shape[0])
     g = np.vstack(g_rows) if g_rows else None
     h = np.concatenate(h_rows) if h_rows else None
+    if lb is None or ub is None:
+        lb, ub = np.full(n, -np.inf), np.full(n, np.inf)
     return QuadraticProgram(p, c, a_eq, b_eq, lb, ub, g, h, labels)

@@ -83,13 +83,14 @@ def call_daqp(problem: QuadraticProgram) -> tuple[Array | None, float, int]:
         a = np.vstack([problem.G, problem.A])
         upper_in = np.concatenate([problem.h, problem.b])
         lower_in = np.concatenate([np.full(m_in, -1e30), problem.b])
-    upper = np.concatenate([np.minimum(problem.ub, 1e30), upper_in])
-    lower = np.concatenate([np.maximum(problem.lb, -1e30), lower_in])
+    # daqp reads ±inf as "no bound".
+    upper = np.concatenate([problem.ub, upper_in])
+    lower = np.concatenate([problem.lb, lower_in])
     sense = np.zeros(upper.size, dtype=np.intc)
     sense[n + m_in:] = 5  # equality
     start = time.perf_counter()
-    x, _, flag, _ = daqp.solve(problem.P, problem.c, np.ascontiguousarray(a), upper, lower,
-                               sense, **_SETTINGS["daqp"])
+    x, _, flag, _ = daqp.solve(problem.P, problem.c, a, upper, lower, sense,
+                               **_SETTINGS["daqp"])
     elapsed = time.perf_counter() - start
     return (np.asarray(x, dtype=float) if flag > 0 else None), elapsed, int(flag)
 
@@ -133,7 +134,7 @@ def check(problem: QuadraticProgram, x: Array, tolerance: float) -> tuple[str | 
         return "non_finite", float("inf")
     if residual > tolerance:
         return "equality_residual", residual
-    if max(float((problem.lb - x).max()), float((x - problem.ub).max())) > BOUND_TOLERANCE:
+    if float(np.maximum(problem.lb - x, x - problem.ub).max()) > BOUND_TOLERANCE:
         return "bound_violation", residual
     if problem.G is not None and problem.h is not None and np.any(
             problem.G @ x > problem.h + BOUND_TOLERANCE):
