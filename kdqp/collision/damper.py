@@ -31,7 +31,7 @@ from typing import Any
 
 import numpy as np
 
-from kdqp.collision.model import CollisionModel, StepDistances
+from kdqp.collision.model import SWEPT_BOX, CollisionModel, StepDistances
 from kdqp.constraints.base import Constraint
 from kdqp.objectives.base import Objective
 from kdqp.qp.problem import StepContext
@@ -76,22 +76,29 @@ class VelocityDamper(Constraint):
         return float(-np.expm1(-self.gain * dt / (self.model.d_i - self.d_s)))
 
     def _second_order(self, context: StepContext, dist: StepDistances) -> Array:
-        """``ê`` per row (≤ 0): the previous step's unpredicted distance change."""
-        out = np.zeros(dist.pairs.size)
+        """``ê`` per row (≤ 0): the previous step's unpredicted distance change.
+
+        Only rows that follow fixed body points (the closest points, capsule ends) and were
+        present at the previous step; a drop beyond :data:`SWITCH_LIMIT` is a switch of
+        features, not curvature, and is not extrapolated.
+        """
         prev = self._prev
-        if prev is None or self._prev_step != context.step - 1:
-            return out
-        keys, d_prev, rows_prev, q_prev, _h, _dt = prev
-        n = context.n_joints
-        dq = context.q - q_prev
-        lookup = {int(p): i for i, p in enumerate(keys)}
+        m = dist.pairs.size
+        if prev is None or self._prev_step != context.step - 1 or not m or not prev[0].size:
+            return np.zeros(m)
+        keys_prev, d_prev, rows_prev, q_prev, _h, _dt = prev
+        order = np.argsort(keys_prev)
         keys = _keys(dist)
-        for i, p in enumerate(keys):
-            j = lookup.get(int(p))
-            if j is not None and _material(int(p), int(self.model.kind[dist.pairs[i]])):
-                e = dist.distance[i] - d_prev[j] - float(rows_prev[j, :n] @ dq)
-                out[i] = min(0.0, e) if e > -SWITCH_LIMIT else 0.0
-        return out
+        pos = np.minimum(np.searchsorted(keys_prev, keys, sorter=order), order.size - 1)
+        j = order[pos]
+        found = keys_prev[j] == keys
+        sub = keys % 16
+        material = (self.model.kind[dist.pairs] != SWEPT_BOX) | (sub == 0) | (sub == 1) \
+            | (sub == 8)
+        dq = context.q - q_prev
+        e = dist.distance - d_prev[j] - rows_prev[j, : dq.size] @ dq
+        use = found & material & (e > -SWITCH_LIMIT)
+        return np.where(use, np.minimum(e, 0.0), 0.0)
 
     def inequalities(self, context: StepContext) -> tuple[Array, Array]:
         """Rows ``−J x ≤ (ξ (d − d_s) + CURVATURE_SAFETY · ê) / dt``."""
@@ -152,15 +159,6 @@ class VelocityDamper(Constraint):
         finite = [float(v) if np.isfinite(v) else 1e300 for v in values]
         return {"min_clearance_m": finite[k], "closest_pair": list(pair) if pair else None,
                 "active_collision_rows": self._active, "step_min_clearance_m": finite}
-
-
-def _material(key: int, kind: int) -> bool:
-    """Whether a row follows fixed body points (the pair's witness, or a capsule end),
-    so that its one-step prediction error is curvature that recurs next step."""
-    sub = key % 16
-    if kind == 1:  # capsule–box: the main row and the two segment ends
-        return sub in (0, 1, 8)
-    return True
 
 
 def _keys(dist: StepDistances) -> Array:

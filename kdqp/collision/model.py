@@ -287,17 +287,18 @@ class CollisionModel:
             if sel.size:
                 a, b = ia[sel], ib[sel]
                 rb_, tb = rot[b], pos[b]
-                la = ((e0[a] - tb)[:, None, :] @ rb_)[:, 0]
-                lb = ((e1[a] - tb)[:, None, :] @ rb_)[:, 0]
+                local = (np.stack([e0[a], e1[a]], axis=1) - tb[:, None, :]) @ rb_
                 dd, qa, _qb, qn, fd, fa, _fb, fn, tm, ts = swept_box(
-                    la, lb, self.radius[a], self.half_extents[b], features=True)
+                    local[:, 0], local[:, 1], self.radius[a], self.half_extents[b],
+                    features=True)
+                # Back to the world: the main witness (index 0) and the breakpoints.
                 rt = rb_.transpose(0, 2, 1)
+                wpts = np.concatenate([qa[:, None], fa], axis=1) @ rt + tb[:, None, :]
+                wnrm = np.concatenate([qn[:, None], fn], axis=1) @ rt
                 d[sel] = dd
-                wa = (qa[:, None, :] @ rt)[:, 0] + tb
-                wn = (qn[:, None, :] @ rt)[:, 0]
-                pa[sel] = wa
-                nn[sel] = wn
-                pb[sel] = wa + dd[:, None] * wn
+                pa[sel] = wpts[:, 0]
+                nn[sel] = wnrm[:, 0]
+                pb[sel] = wpts[:, 0] + dd[:, None] * wnrm[:, 0]
                 # A breakpoint row repeats the main row or the previous breakpoint when
                 # their parameters coincide (the box point is a function of it).
                 seg_len = 2.0 * self.half_length[a][:, None]
@@ -306,11 +307,11 @@ class CollisionModel:
                 near = (fd <= np.minimum(dd + FEATURE_BAND, self.d_i)[:, None]) & fresh
                 rr, cc = np.nonzero(near)
                 if rr.size:
+                    fdd = fd[rr, cc]
+                    fwa = wpts[rr, cc + 1]
+                    fwn = wnrm[rr, cc + 1]
                     x_p.append(cand[sel[rr]])
                     x_s.append(cc + 1)
-                    fdd = fd[rr, cc]
-                    fwa = (fa[rr, cc][:, None, :] @ rt[rr])[:, 0] + tb[rr]
-                    fwn = (fn[rr, cc][:, None, :] @ rt[rr])[:, 0]
                     x_d.append(fdd)
                     x_a.append(fwa)
                     x_b.append(fwa + fdd[:, None] * fwn)
