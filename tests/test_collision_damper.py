@@ -329,3 +329,19 @@ def test_collision_disabled_or_no_geometry_adds_nothing() -> None:
     assert result.diagnostics.min_clearance_m is None
     req2 = parse_request(kdqp.paper.paper_request())
     assert collision_terms(req2, build_system(req2)) == ([], [])
+
+
+def test_relaxed_task_keeps_clearance_and_reports_the_miss() -> None:
+    """With ``solver.relax`` the task gives way to the clearance, by a reported slack."""
+    req = scene_request("qp", [{"name": "post", "shape": {"type": "sphere", "radius": 0.01},
+                                "pose": {"position": [1.0, -0.21, -0.05]}}])
+    req["task"]["object_links"] = [{"name": "part", "after_joint": 0,
+                                    "shape": {"type": "box", "size": [0.3, 0.08, 0.04]}}]
+    req["solver"]["relax"] = True
+    result = kdqp.plan(req)
+    assert result.status == "ok"
+    d = result.diagnostics
+    assert "relaxed" in d.step_status
+    assert d.max_task_slack > 1e-3 and d.max_task_error_m > 1e-3
+    clearance, _ = clearance_along(req, result)
+    assert clearance.min() >= D_S - 1e-6

@@ -104,7 +104,7 @@ class VelocityDamper(Constraint):
         """Rows ``−J x ≤ (ξ (d − d_s) + CURVATURE_SAFETY · ê) / dt``."""
         key = (context.step, context.q.tobytes())
         if key == self._rows_key:
-            return self._rows
+            return _widen(self._rows[0], context.n_vars), self._rows[1]
         dist = self.model.evaluate(context)
         self._record(context, dist)
         e_hat = self._second_order(context, dist)
@@ -114,7 +114,7 @@ class VelocityDamper(Constraint):
         self._prev = (_keys(dist), dist.distance, dist.rows, context.q.copy(), h, context.dt)
         self._prev_step = context.step
         self._rows_key, self._rows = key, (g, h)
-        return g, h
+        return _widen(g, context.n_vars), h
 
     def labels(self, context: StepContext) -> list[str]:
         """``collision:a|b`` for each row."""
@@ -161,6 +161,16 @@ class VelocityDamper(Constraint):
                 "active_collision_rows": self._active, "step_min_clearance_m": finite}
 
 
+def _widen(rows: Array, n_vars: int) -> Array:
+    """Rows padded with zero columns for extra variables (e.g. the task slacks of a
+    relaxed step, which reuses the step's cached rows)."""
+    if rows.shape[1] >= n_vars:
+        return rows
+    out = np.zeros((rows.shape[0], n_vars))
+    out[:, : rows.shape[1]] = rows
+    return out
+
+
 def _keys(dist: StepDistances) -> Array:
     """Identity of each row across steps: pair index and row kind."""
     return dist.pairs * 16 + dist.sub
@@ -185,7 +195,7 @@ class Repulsion(Objective):
         dist = self.model.evaluate(context)
         if not dist.pairs.size:
             return
-        j = dist.rows
+        j = _widen(dist.rows, context.n_vars)
         target = (self.model.d_i - dist.distance) / context.dt
         p += self.weight * (j.T @ j)
         c -= self.weight * (j.T @ target)

@@ -45,6 +45,8 @@ Index = npt.NDArray[Any]
 SWEPT_SWEPT, SWEPT_BOX, GENERIC = 0, 1, 2
 #: Extra segment-end rows closer than this to another row of the pair are dropped [m].
 DEDUP_TOLERANCE = 1e-4
+#: Capsule pairs whose axes make an angle below 30° (cos² above this) get end rows.
+PARALLEL_COS2 = 0.75
 #: Extra rows are added for features at most this much farther than the pair [m].
 FEATURE_BAND = 0.02
 
@@ -253,36 +255,46 @@ class CollisionModel:
             sel = np.flatnonzero(kinds == SWEPT_SWEPT)
             if sel.size:
                 a, b = ia[sel], ib[sel]
-                k = sel.size
                 ra, rb = self.radius[a], self.radius[b]
                 pk = cand[sel]
-                # Closest points, then each segment end against the other segment.
-                dd, qa, qb, qn, ps, pt = swept_segments(
-                    ends[self._ss_a0[:, pk].ravel()], ends[self._ss_a1[:, pk].ravel()],
-                    np.tile(ra, 5),
-                    ends[self._ss_b0[:, pk].ravel()], ends[self._ss_b1[:, pk].ravel()],
-                    np.tile(rb, 5), params=True)
-                d[sel], pa[sel], pb[sel], nn[sel] = dd[:k], qa[:k], qb[:k], qn[:k]
-                # Parameters on a and b of each row: ends have s or t fixed at 0 or 1.
-                ps = ps.reshape(5, k)
-                pt = pt.reshape(5, k)
-                ps[1], ps[2] = 0.0, 1.0
-                pt[3], pt[4] = 0.0, 1.0
-                la_ = 2.0 * self.half_length[a]
-                lb_ = 2.0 * self.half_length[b]
-                close = ((np.abs(ps[:, None] - ps[None]) * la_ < DEDUP_TOLERANCE)
-                         & (np.abs(pt[:, None] - pt[None]) * lb_ < DEDUP_TOLERANCE))
-                keep_x = ~(close & _EARLIER5).any(axis=1)[1:] \
-                    & (dd.reshape(5, k)[1:] <= np.minimum(dd[:k] + FEATURE_BAND, self.d_i))
-                sub, rr = np.nonzero(keep_x)
-                if rr.size:
-                    flat = (sub + 1) * k + rr
-                    x_p.append(cand[sel[rr]])
-                    x_s.append(sub + 1)
-                    x_d.append(dd[flat])
-                    x_a.append(qa[flat])
-                    x_b.append(qb[flat])
-                    x_n.append(qn[flat])
+                a0, a1, b0, b1 = e0[a], e1[a], e0[b], e1[b]
+                dd, qa, qb, qn, s0, t0 = swept_segments(a0, a1, ra, b0, b1, rb, params=True)
+                d[sel], pa[sel], pb[sel], nn[sel] = dd, qa, qb, qn
+                # The closest points jump between the segment ends when two capsules turn
+                # parallel: near-parallel pairs inside d_i also get rows for each end
+                # against the other segment.
+                da, db = a1 - a0, b1 - b0
+                dot = (da * db).sum(axis=1)
+                par = np.flatnonzero((dot * dot > PARALLEL_COS2 * (da * da).sum(axis=1)
+                                      * (db * db).sum(axis=1)) & (dd <= self.d_i))
+                if par.size:
+                    kp = par.size
+                    pp = pk[par]
+                    xd, xa, xb, xn, ps, pt = swept_segments(
+                        ends[self._ss_a0[1:, pp].ravel()], ends[self._ss_a1[1:, pp].ravel()],
+                        np.tile(ra[par], 4),
+                        ends[self._ss_b0[1:, pp].ravel()], ends[self._ss_b1[1:, pp].ravel()],
+                        np.tile(rb[par], 4), params=True)
+                    # Parameters on a and b of each row (ends: s or t fixed at 0 or 1).
+                    ps = np.concatenate([s0[par], ps]).reshape(5, kp)
+                    pt = np.concatenate([t0[par], pt]).reshape(5, kp)
+                    ps[1], ps[2] = 0.0, 1.0
+                    pt[3], pt[4] = 0.0, 1.0
+                    la_ = 2.0 * self.half_length[a[par]]
+                    lb_ = 2.0 * self.half_length[b[par]]
+                    close = ((np.abs(ps[:, None] - ps[None]) * la_ < DEDUP_TOLERANCE)
+                             & (np.abs(pt[:, None] - pt[None]) * lb_ < DEDUP_TOLERANCE))
+                    keep_x = ~(close & _EARLIER5).any(axis=1)[1:] \
+                        & (xd.reshape(4, kp) <= np.minimum(dd[par] + FEATURE_BAND, self.d_i))
+                    sub, rr = np.nonzero(keep_x)
+                    if rr.size:
+                        flat = sub * kp + rr
+                        x_p.append(pp[rr])
+                        x_s.append(sub + 1)
+                        x_d.append(xd[flat])
+                        x_a.append(xa[flat])
+                        x_b.append(xb[flat])
+                        x_n.append(xn[flat])
             sel = np.flatnonzero(kinds == SWEPT_BOX)
             if sel.size:
                 a, b = ia[sel], ib[sel]
