@@ -243,6 +243,9 @@ def test_harder_pillar_keeps_clearance() -> None:
     assert result.status == "ok"
     assert clearance.min() >= D_S - 1e-6
     assert result.diagnostics.max_task_error_m <= 1e-6
+    # No kick when the closest point jumps across the face (it was 92 rad/s² before the
+    # jumping witness was told apart from curvature).
+    assert result.diagnostics.max_joint_acceleration < 10.0
     pinv, _ = clearance_along(req, kdqp.plan(scene_request("pinv", [pillar])))
     assert pinv.min() < -0.04
 

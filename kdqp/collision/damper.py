@@ -42,6 +42,8 @@ CURVATURE_SAFETY = 1.5
 #: A larger unpredicted drop of a distance over one step is taken for a switch of the
 #: witness features rather than curvature, and not extrapolated [m].
 SWITCH_LIMIT = 2e-4
+#: A witness point moving more than this on its body over one step has jumped [m].
+WITNESS_JUMP = 0.005
 #: A row is counted active when its slack is below this [m/s].
 ACTIVE_TOLERANCE = 1e-7
 
@@ -68,7 +70,7 @@ class VelocityDamper(Constraint):
         self._step_clearance: dict[int, float] = {}
         self._step_pair: dict[int, tuple[str, str] | None] = {}
         self._active = 0
-        self._prev: tuple[Array, Array, Array, Array, Array, float] | None = None
+        self._prev: tuple[Array, Array, Array, Array, Array, float, Array] | None = None
         self._prev_step = -2
 
     def share(self, dt: float) -> float:
@@ -86,7 +88,7 @@ class VelocityDamper(Constraint):
         m = dist.pairs.size
         if prev is None or self._prev_step != context.step - 1 or not m or not prev[0].size:
             return np.zeros(m)
-        keys_prev, d_prev, rows_prev, q_prev, _h, _dt = prev
+        keys_prev, d_prev, rows_prev, q_prev, _h, _dt, local_prev = prev
         order = np.argsort(keys_prev)
         keys = _keys(dist)
         pos = np.minimum(np.searchsorted(keys_prev, keys, sorter=order), order.size - 1)
@@ -97,7 +99,9 @@ class VelocityDamper(Constraint):
             | (sub == 8)
         dq = context.q - q_prev
         e = dist.distance - d_prev[j] - rows_prev[j, : dq.size] @ dq
-        use = found & material & (e > -SWITCH_LIMIT)
+        # A witness that jumped on its body (parallel contact) is a switch, not curvature.
+        jumped = np.abs(dist.local_a - local_prev[j]).max(axis=1) > WITNESS_JUMP
+        use = found & material & ~jumped & (e > -SWITCH_LIMIT)
         return np.where(use, np.minimum(e, 0.0), 0.0)
 
     def inequalities(self, context: StepContext) -> tuple[Array, Array]:
@@ -111,7 +115,8 @@ class VelocityDamper(Constraint):
         g = -dist.rows
         h = (self.share(context.dt) * (dist.distance - self.d_s)
              + CURVATURE_SAFETY * e_hat) / context.dt
-        self._prev = (_keys(dist), dist.distance, dist.rows, context.q.copy(), h, context.dt)
+        self._prev = (_keys(dist), dist.distance, dist.rows, context.q.copy(), h, context.dt,
+                      dist.local_a)
         self._prev_step = context.step
         self._rows_key, self._rows = key, (g, h)
         return _widen(g, context.n_vars), h

@@ -65,6 +65,8 @@ class StepDistances:
             the clearance when no pair is inside ``d_i``).
         sub: Which row of its pair each row is (m,): 0 the closest points, 1… the
             distance of a capsule end (a pair may have several rows).
+        local_a: ``point_a`` in the frame of shape a (m×3) [m] (tells a witness that
+            slides from one that jumps).
     """
 
     pairs: Index
@@ -75,6 +77,7 @@ class StepDistances:
     rows: Array
     lower_bound: float
     sub: Index = field(default_factory=lambda: np.zeros(0, dtype=int))
+    local_a: Array = field(default_factory=lambda: np.zeros((0, 3)))
 
 
 #: ``[i, j]``: row j comes before row i (dedup of a pair's five capsule rows).
@@ -347,7 +350,9 @@ class CollisionModel:
             nn = np.concatenate([nn, *x_n])
             pairs = np.concatenate([pairs, *x_p])
             subs = np.concatenate([subs, *x_s])
-        return StepDistances(pairs, d, pa, pb, nn, np.zeros((0, 0)), lower, subs)
+        frames = poses[self.ia[pairs]]
+        local = ((pa - frames[:, :3, 3])[:, None, :] @ frames[:, :3, :3])[:, 0]
+        return StepDistances(pairs, d, pa, pb, nn, np.zeros((0, 0)), lower, subs, local)
 
     def rate_rows(self, dist: StepDistances, screws: list[Array], n_vars: int,
                   slices: Sequence[slice]) -> Array:
