@@ -76,12 +76,10 @@ def closest_segment_params(p1: Array, d1: Array, p2: Array, d2: Array) -> tuple[
     segment closest to ``p2``), then ``t`` for that ``s``; when ``t`` is clamped, ``s`` is
     recomputed for the clamped ``t``.
     """
-    r = p1 - p2
-    a = (d1 * d1).sum(axis=1)
-    e = (d2 * d2).sum(axis=1)
-    f = (d2 * r).sum(axis=1)
-    c = (d1 * r).sum(axis=1)
-    b = (d1 * d2).sum(axis=1)
+    m = np.stack([d1, d2, p1 - p2], axis=1)  # M×3×3
+    gram = m @ m.transpose(0, 2, 1)  # all the dot products at once
+    a, e, b = gram[:, 0, 0], gram[:, 1, 1], gram[:, 0, 1]
+    c, f = gram[:, 0, 2], gram[:, 1, 2]
     a_safe = np.maximum(a, 1e-300)
     e_safe = np.maximum(e, 1e-300)
     denom = a * e - b * b
@@ -184,7 +182,7 @@ def swept_box(a0: Array, a1: Array, ra: Array, half: Array, features: bool = Fal
     pts = a0[:, None, :] + ts[:, :, None] * b[:, None, :]  # M×8×3
     box_pts = np.minimum(np.maximum(pts, lo), hi)
     res = pts - box_pts
-    grad = (res * b[:, None, :]).sum(axis=2)  # nondecreasing along the breakpoints
+    grad = (res @ b[:, :, None])[:, :, 0]  # nondecreasing along the breakpoints
     pos = grad >= 0.0
     k = np.argmax(pos, axis=1)  # first breakpoint with a nonnegative slope
     km = np.maximum(k - 1, 0)
