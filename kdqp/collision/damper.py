@@ -1,23 +1,26 @@
 """Velocity-damper constraint and repulsive cost (Faverjon & Tournassoud, 1987).
 
 For every checked pair inside the influence distance ``d_i`` the continuous damper is
-``ḋ ≥ −ξ (d − d_s)/(d_i − d_s)``. kdqp plans in steps of ``dt`` with the speed held
-over the step, so it imposes the **per-step** form
+``ḋ ≥ −ξ (d − d_s)/(d_i − d_s)`` (``ξ = collision.gain`` [m/s]). kdqp plans in steps of
+``dt`` with the speed held over the step, so it imposes the damper's exact discrete form,
+the share ``σ = 1 − exp(−ξ dt/(d_i − d_s))`` of the margin per step::
 
-    d + dt ḋ + ê  ≥  d_s + (1 − ξ)(d − d_s)      i.e.   −J x ≤ (ξ (d − d_s) + ê) / dt
+    d + dt ḋ + ê  ≥  d_s + (1 − σ)(d − d_s)      i.e.   −J x ≤ (σ (d − d_s) + ê) / dt
 
 with ``ḋ = J x = nᵀ (v_b − v_a)`` from the current screws and the witness points
-(:mod:`kdqp.collision.model`), ``ξ = collision.gain ∈ (0, 1]`` the share of the margin
-``d − d_s`` that one step may close (default 0.5), and ``ê ≤ 0`` the second-order part of
-the distance change (curved point paths under rotation, a moving witness) that the
-linear prediction misses: kdqp measures it on the previous step of the same pair,
+(:mod:`kdqp.collision.model`). ``ê ≤ 0`` is the second-order part of the distance
+change (curved point paths under rotation) that the linear prediction misses: kdqp
+measures it on the previous step of the same row,
 ``ê = min(0, d_k − d_{k−1} − J_{k−1}(q_k − q_{k−1}))``, and subtracts it (times
-:data:`CURVATURE_SAFETY`). The margin then shrinks at most geometrically, by
-``1 − ξ`` per step, and the clearance at every sample stays ``≥ d_s`` up to the
-change of that second-order term between steps (well below 1e-6 m at the speeds of
-the paper's example; the tests pin ``d ≥ d_s − 1e-6``). Pairs beyond ``d_i`` get no
-row; a step cannot jump from beyond ``d_i`` to below ``d_s`` unless a point moves faster
-than ``(d_i − d_s)/dt`` (9 m/s with the defaults).
+:data:`CURVATURE_SAFETY`). It is not extrapolated when the row's witness jumped on its
+body (:data:`WITNESS_JUMP`: parallel contact, where the closest point changes feature) or
+when the drop exceeds :data:`SWITCH_LIMIT`; the extra rows of
+:mod:`kdqp.collision.model` (capsule ends, face-plane crossings) see those jumps coming.
+Since ``σ < 1`` the margin shrinks at most geometrically and the clearance at every sample
+stays ``≥ d_s`` up to the change of the second-order term between steps (well below
+1e-6 m at the speeds of the paper's example; the tests pin ``d ≥ d_s − 1e-6``). Pairs
+beyond ``d_i`` get no row; a step cannot jump from beyond ``d_i`` to below ``d_s`` unless a
+point moves faster than ``(d_i − d_s)/dt`` (9 m/s with the defaults).
 
 The soft term adds, for the pairs inside ``d_i``, ``½ w Σ ((d_i − d)/dt − ḋ)²`` to the
 step cost (``w = collision.repulsion_weight`` [s²/m² relative to the speed norm
@@ -54,7 +57,7 @@ class VelocityDamper(Constraint):
     Args:
         model: The scene's collision model.
         safety_distance: ``d_s`` [m].
-        gain: ``ξ ∈ (0, 1]``: share of the margin ``d − d_s`` one step may close.
+        gain: ``ξ`` [m/s] > 0: the approach speed allowed at ``d_i``.
     """
 
     def __init__(self, model: CollisionModel, safety_distance: float, gain: float) -> None:
@@ -105,7 +108,7 @@ class VelocityDamper(Constraint):
         return np.where(use, np.minimum(e, 0.0), 0.0)
 
     def inequalities(self, context: StepContext) -> tuple[Array, Array]:
-        """Rows ``−J x ≤ (ξ (d − d_s) + CURVATURE_SAFETY · ê) / dt``."""
+        """Rows ``−J x ≤ (σ (d − d_s) + CURVATURE_SAFETY · ê) / dt`` (m × n_vars, m)."""
         key = (context.step, context.q.tobytes())
         if key == self._rows_key:
             return _widen(self._rows[0], context.n_vars), self._rows[1]

@@ -5,11 +5,12 @@ cost. At a step it
 
 1. places every moving shape from the robots' body displacements (one batched matrix
    product per robot, into preallocated arrays);
-2. runs a bounding-sphere broad phase over all pairs at once (vectorised), keeping the
-   pairs whose lower bound is within the influence distance ``d_i``;
+2. runs an axis-aligned-bounding-box broad phase over all pairs at once (vectorised),
+   keeping the pairs whose boxes are closer than the influence distance ``d_i``;
 3. computes exact signed distances of those pairs only: capsule/sphere pairs and
    capsule/sphere–box pairs in one batched closed form each, any other pair through
-   :func:`kdqp.collision.distance.shape_distance`;
+   :func:`kdqp.collision.distance.shape_distance`; capsule pairs also get rows where the
+   closest point would jump to when they turn parallel (see :meth:`distances`);
 4. forms for each pair with ``d ≤ d_i`` the distance-rate row ``J`` with
    ``ḋ = J x = nᵀ (v_b(p_b) − v_a(p_a))``, where a point ``p`` on a body moved by
    joints ``0..k`` of robot ``r`` moves at ``Σ_{j≤k} (v_O,j + ω_j × p) q̇_j``, so that
