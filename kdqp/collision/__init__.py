@@ -55,7 +55,8 @@ def build_model(req: PlanRequest, system: System, influence_distance: float | No
     pairs = build_pairs(req, system, elements, carrier)
     grasp = system.grasp_in_object[carrier] if carrier >= 0 else None
     d_i = req.collision.influence_distance if influence_distance is None else influence_distance
-    return CollisionModel(system.robots, elements, pairs, d_i, grasp, carrier)
+    return CollisionModel(system.robots, elements, pairs, d_i, grasp, carrier,
+                          req.collision.safety_distance)
 
 
 def collision_terms(req: PlanRequest, system: System) -> tuple[list[Any], list[Any]]:

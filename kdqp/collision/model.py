@@ -104,14 +104,19 @@ class CollisionModel:
         influence_distance: ``d_i`` [m]: pairs farther apart get no exact query.
         grasp_in_object: Carried object: the carrier's ``tool_in_object`` (4×4), or None.
         carrier: Index of the robot carrying the object (−1: none).
+        safety_distance: ``d_s`` [m]: pairs within :data:`FEATURE_BAND` of it also get
+            rows where their closest points may jump to.
     """
 
     def __init__(self, robots: list[Robot], elements: list[Element],
                  pairs: list[tuple[int, int]], influence_distance: float,
-                 grasp_in_object: Array | None = None, carrier: int = -1) -> None:
+                 grasp_in_object: Array | None = None, carrier: int = -1,
+                 safety_distance: float = 0.0) -> None:
         self.robots = robots
         self.elements = elements
         self.d_i = float(influence_distance)
+        #: Pairs closer than this get the extra (parallel-contact) rows [m].
+        self.feature_distance = min(self.d_i, float(safety_distance) + FEATURE_BAND)
         self.carrier = carrier
         self.object_in_tool = inverse(grasp_in_object) if grasp_in_object is not None else None
         # Canonical order: swept shape first; a box second when paired with a swept one.
@@ -230,7 +235,8 @@ class CollisionModel:
         A pair may give several rows (field ``sub``): its closest points (0) and, for
         capsules, the points where the closest point jumps to when the shapes turn
         parallel (capsule ends against a capsule, face-plane crossings against a box),
-        when they are within :data:`FEATURE_BAND` of the pair's distance.
+        when the pair is within :data:`FEATURE_BAND` of the safety distance and they are
+        within :data:`FEATURE_BAND` of the pair's distance.
         """
         poses = self.place(bodies, tools)
         if not np.isfinite(poses).all():
@@ -270,7 +276,7 @@ class CollisionModel:
                 da, db = a1 - a0, b1 - b0
                 dot = (da * db).sum(axis=1)
                 par = np.flatnonzero((dot * dot > PARALLEL_COS2 * (da * da).sum(axis=1)
-                                      * (db * db).sum(axis=1)) & (dd <= self.d_i))
+                                      * (db * db).sum(axis=1)) & (dd <= self.feature_distance))
                 if par.size:
                     kp = par.size
                     pp = pk[par]
@@ -304,34 +310,41 @@ class CollisionModel:
                 a, b = ia[sel], ib[sel]
                 rb_, tb = rot[b], pos[b]
                 local = (np.stack([e0[a], e1[a]], axis=1) - tb[:, None, :]) @ rb_
-                dd, qa, _qb, qn, fd, fa, _fb, fn, tm, ts = swept_box(
-                    local[:, 0], local[:, 1], self.radius[a], self.half_extents[b],
-                    features=True)
-                # Back to the world: the main witness (index 0) and the breakpoints.
+                la, lb = local[:, 0], local[:, 1]
+                ra, half = self.radius[a], self.half_extents[b]
+                dd, qa, _qb, qn = swept_box(la, lb, ra, half)
                 rt = rb_.transpose(0, 2, 1)
-                wpts = np.concatenate([qa[:, None], fa], axis=1) @ rt + tb[:, None, :]
-                wnrm = np.concatenate([qn[:, None], fn], axis=1) @ rt
-                d[sel] = dd
-                pa[sel] = wpts[:, 0]
-                nn[sel] = wnrm[:, 0]
-                pb[sel] = wpts[:, 0] + dd[:, None] * wnrm[:, 0]
-                # A breakpoint row repeats the main row or the previous breakpoint when
-                # their parameters coincide (the box point is a function of it).
-                seg_len = 2.0 * self.half_length[a][:, None]
-                fresh = np.abs(ts - tm[:, None]) * seg_len >= DEDUP_TOLERANCE
-                fresh[:, 1:] &= (ts[:, 1:] - ts[:, :-1]) * seg_len >= DEDUP_TOLERANCE
-                near = (fd <= np.minimum(dd + FEATURE_BAND, self.d_i)[:, None]) & fresh
-                rr, cc = np.nonzero(near)
-                if rr.size:
-                    fdd = fd[rr, cc]
-                    fwa = wpts[rr, cc + 1]
-                    fwn = wnrm[rr, cc + 1]
-                    x_p.append(cand[sel[rr]])
-                    x_s.append(cc + 1)
-                    x_d.append(fdd)
-                    x_a.append(fwa)
-                    x_b.append(fwa + fdd[:, None] * fwn)
-                    x_n.append(fwn)
+                wa = (qa[:, None, :] @ rt)[:, 0] + tb
+                wn = (qn[:, None, :] @ rt)[:, 0]
+                d[sel], pa[sel], nn[sel] = dd, wa, wn
+                pb[sel] = wa + dd[:, None] * wn
+                # Pairs close to the safety distance also get rows at the breakpoints (the
+                # capsule ends, the face-plane crossings), where the closest point jumps
+                # to when the capsule turns parallel to a face.
+                par = np.flatnonzero(dd <= self.feature_distance)
+                if par.size:
+                    _d, _a, _b, _n, fd, fa, _fb, fn, tm, ts = swept_box(
+                        la[par], lb[par], ra[par], half[par], features=True)
+                    # A breakpoint repeats the closest point or the previous breakpoint
+                    # when their parameters coincide (the box point is a function of it).
+                    seg_len = 2.0 * self.half_length[a[par]][:, None]
+                    fresh = np.abs(ts - tm[:, None]) * seg_len >= DEDUP_TOLERANCE
+                    fresh[:, 1:] &= (ts[:, 1:] - ts[:, :-1]) * seg_len >= DEDUP_TOLERANCE
+                    near = (fd <= np.minimum(dd[par] + FEATURE_BAND, self.d_i)[:, None]) \
+                        & fresh
+                    rr, cc = np.nonzero(near)
+                    if rr.size:
+                        rp = rt[par]
+                        wf = np.concatenate([fa, fn], axis=1) @ rp  # rows 0–7 points, 8–15 normals
+                        fdd = fd[rr, cc]
+                        fwa = wf[rr, cc] + tb[par[rr]]
+                        fwn = wf[rr, cc + 8]
+                        x_p.append(cand[sel[par[rr]]])
+                        x_s.append(cc + 1)
+                        x_d.append(fdd)
+                        x_a.append(fwa)
+                        x_b.append(fwa + fdd[:, None] * fwn)
+                        x_n.append(fwn)
             for s in np.flatnonzero(kinds == GENERIC):
                 a_, b_ = int(ia[s]), int(ib[s])
                 w = shape_distance(self.elements[a_].shape, poses[a_],
