@@ -333,7 +333,7 @@ class Planner:
         desired, poses, ends = self.desired_tools(0, free)
         k = 0
         step_wall: list[float] = []
-        last: tuple[StepContext, Array, Array, Array, float, list[Array] | None] | None = None
+        last: tuple[StepContext, Array, Array, Array, float, Array | None] | None = None
         tolerance = s.sample_tolerance
         total_corrections = 0
         for k in range(k_total):
@@ -367,13 +367,13 @@ class Planner:
             desired_hist[k] = desired
             if k == k_total - 1:
                 break
-            h = times[k + 1] - times[k]
+            h = float(times[k + 1] - times[k])
             nxt, nposes, nends = self.desired_tools(k + 1, free)
             if alpha == 1.0:
                 targets = nxt
             else:  # exp(target) = D_{k+1} D_k⁻¹ exp(α ε_k)
-                targets = [n_ @ inverse(d) @ _exp_partial(d @ inverse(t), alpha) @ t
-                           for n_, d, t in zip(nxt, desired, tools, strict=True)]
+                targets = np.stack([n_ @ inverse(d) @ _exp_partial(d @ inverse(t), alpha) @ t
+                                    for n_, d, t in zip(nxt, desired, tools, strict=True)])
             # Free columns at the step's target: there a free joint's motion is exact.
             a, b = self.equality(screws, tools, targets, h, free, nposes, nends,
                                  predicted if s.second_order else None)
@@ -445,7 +445,7 @@ class Planner:
         return "; ".join([message, *notes])
 
     def _correct(self, context: StepContext, x: Array, q: Array, free: Array, h: float,
-                 k: int, targets: list[Array] | None) -> tuple[Array, Array, Array]:
+                 k: int, targets: Array | None) -> tuple[Array, Array, Array]:
         """One Newton correction of step ``k``: re-solve its speeds at the new linearisation."""
         q_next = q + h * x[: self.n_joints]
         free_next = free + h * x[self.n_joints:]
@@ -464,7 +464,7 @@ class Planner:
         return x_new, q + h * x_new[: self.n_joints], free + h * x_new[self.n_joints:]
 
     def _final_speeds(self, q: Array, screws: list[Array], tools: Array | Sequence[Array],
-                      desired: list[Array], free: Array, poses: dict[str, Array],
+                      desired: Array, free: Array, poses: dict[str, Array],
                       ends: list[Array]) -> Array:
         """Speeds at the last sample, from the trajectory's exact derivative."""
         sysm = self.system
@@ -488,7 +488,7 @@ class Planner:
                     if ch.trajectory is not None:
                         tw = ch.trajectory.twists(t_end)[0]
                 twists.append(tw)
-        targets = [exp6(tw * h) @ d for tw, d in zip(twists, desired, strict=True)]
+        targets = np.stack([exp6(tw * h) @ d for tw, d in zip(twists, desired, strict=True)])
         a, b = self.equality(screws, tools, targets, h, free, poses, ends, None)
         context = StepContext(sysm.robots, q, screws, tools, h, self.n_vars, self.slices,
                               self.times.size - 1, [])
