@@ -109,22 +109,20 @@ class VirtualChain:
         """Position coordinates of a point in the tail frame (n_position,)."""
         x, y, z = point
         kind = self.kind.position
-        if kind in ("PPP",):
+        if kind == "PPP":
             return np.array([x, y, z])
         if kind == "PP":
             return np.array([x, y])
         r = math.hypot(x, y)
-        if kind in ("RPP", "RP", "RRP") and r < MIN_RADIUS and kind != "RRP":
-            raise ValueError(f"{self.kind.name} is singular at radius {r:.3g} m")
+        if r < MIN_RADIUS:  # the azimuth of a point on the chain's z axis is undefined
+            raise ValueError(f"{self.kind.name} is singular on the chain's z axis "
+                             f"(radius {r:.3g} m)")
         phi = math.atan2(y, x)
         if kind == "RPP":
             return np.array([phi, r, z])
         if kind == "RP":
             return np.array([phi, r])
-        rho = math.sqrt(x * x + y * y + z * z)
-        if r < MIN_RADIUS:
-            raise ValueError(f"{self.kind.name} is singular on the chain's z axis")
-        return np.array([phi, math.atan2(z, r), rho])
+        return np.array([phi, math.atan2(z, r), math.sqrt(x * x + y * y + z * z)])
 
     def _position(self, c: Array, z: float) -> Array:
         kind = self.kind.position
