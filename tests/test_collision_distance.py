@@ -355,3 +355,22 @@ def test_cylinder_pairs_agree_with_projections_at_random_poses() -> None:
             np.testing.assert_allclose(project(cyl, pose(), w.point_b), w.point_a, atol=1e-9)
             assert w.distance == pytest.approx(np.linalg.norm(w.point_b - w.point_a))
     assert checked >= 12
+
+
+def test_segment_box_with_and_without_features_agree() -> None:
+    rng = np.random.default_rng(4)
+    m = 200
+    half = rng.uniform(0.05, 0.5, size=(m, 3))
+    a0 = rng.normal(scale=0.8, size=(m, 3))
+    a1 = a0 + rng.normal(scale=0.5, size=(m, 3))
+    a1[:20, :2] = a0[:20, :2]  # parallel to z
+    r = np.full(m, 0.03)
+    plain = swept_box(a0, a1, r, half)
+    full = swept_box(a0, a1, r, half, features=True)
+    for x, y in zip(plain, full[:4], strict=True):
+        np.testing.assert_allclose(x, y, atol=1e-12)
+    fd, fa, fb, fn, _t, ts = full[4:]
+    assert np.all(np.diff(ts, axis=1) >= 0.0)
+    assert np.all(fd >= plain[0][:, None] - 1e-12)  # the closest point is the minimum
+    ok = np.isfinite(fd)
+    np.testing.assert_allclose((fb - fa)[ok], fd[ok][:, None] * fn[ok], atol=1e-10)

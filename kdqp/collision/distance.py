@@ -178,22 +178,22 @@ def swept_box(a0: Array, a1: Array, ra: Array, half: Array, features: bool = Fal
     ts = np.empty((m, 8))
     ts[:, 0] = 0.0
     ts[:, 7] = 1.0
-    ts[:, 1:7] = np.sort(_clip01(bp), axis=1)
+    # Sorted for the feature rows (neighbours are compared); the root search itself
+    # only needs the largest breakpoint of negative slope and the smallest of another.
+    ts[:, 1:7] = np.sort(_clip01(bp), axis=1) if features else _clip01(bp)
     pts = a0[:, None, :] + ts[:, :, None] * b[:, None, :]  # M×8×3
     box_pts = np.minimum(np.maximum(pts, lo), hi)
     res = pts - box_pts
-    grad = (res @ b[:, :, None])[:, :, 0]  # nondecreasing along the breakpoints
-    pos = grad >= 0.0
-    k = np.argmax(pos, axis=1)  # first breakpoint with a nonnegative slope
-    km = np.maximum(k - 1, 0)
-    rows = np.arange(m)
-    t_lo, t_hi = ts[rows, km], ts[rows, k]
-    g_lo, g_hi = grad[rows, km], grad[rows, k]
-    span = g_hi - g_lo
-    t_root = np.where(span > 0.0, t_lo - g_lo * (t_hi - t_lo) / np.where(span > 0.0, span, 1.0),
-                      t_hi)
-    t = np.where(pos[:, 7], np.where(k == 0, 0.0, np.minimum(np.maximum(t_root, t_lo), t_hi)),
-                 1.0)
+    grad = (res @ b[:, :, None])[:, :, 0]  # nondecreasing in t
+    neg = grad < 0.0
+    t_lo = np.where(neg, ts, -1.0).max(axis=1)  # −1: none (the minimum is at t = 0)
+    t_hi = np.where(neg, 2.0, ts).min(axis=1)  # 2: none (the minimum is at t = 1)
+    g_lo = np.where(neg, grad, -1e300).max(axis=1)  # finite sentinels: no inf − inf
+    g_hi = np.where(neg, 1e300, grad).min(axis=1)
+    # The derivative is linear between those two breakpoints: its root is exact.
+    t_root = t_lo - g_lo * (t_hi - t_lo) / (g_hi - g_lo)
+    t = np.where(t_lo < 0.0, 0.0, np.where(t_hi > 1.0, 1.0,
+                                            np.minimum(np.maximum(t_root, t_lo), t_hi)))
     ca = a0 + t[:, None] * b
     cb = np.minimum(np.maximum(ca, -half), half)
     diff = cb - ca
