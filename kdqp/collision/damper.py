@@ -75,6 +75,7 @@ class VelocityDamper(Constraint):
         self._active = 0
         self._prev: tuple[Array, Array, Array, Array, Array, float, Array] | None = None
         self._prev_step = -2
+        self._slot = np.zeros(0, dtype=int)  # row of each key at the previous step, or −1
 
     def share(self, dt: float) -> float:
         """Share ``1 − exp(−ξ dt/(d_i − d_s))`` of the margin one step of ``dt`` may close."""
@@ -92,11 +93,13 @@ class VelocityDamper(Constraint):
         if prev is None or self._prev_step != context.step - 1 or not m or not prev[0].size:
             return np.zeros(m)
         keys_prev, d_prev, rows_prev, q_prev, _h, _dt, local_prev = prev
-        order = np.argsort(keys_prev)
+        if self._slot.size != 16 * len(self.model.pairs):
+            self._slot = np.full(16 * len(self.model.pairs), -1, dtype=int)
         keys = _keys(dist)
-        pos = np.minimum(np.searchsorted(keys_prev, keys, sorter=order), order.size - 1)
-        j = order[pos]
-        found = keys_prev[j] == keys
+        self._slot[keys_prev] = np.arange(keys_prev.size)
+        j = self._slot[keys]
+        self._slot[keys_prev] = -1
+        found = j >= 0
         sub = keys % 16
         material = (self.model.kind[dist.pairs] != SWEPT_BOX) | (sub == 0) | (sub == 1) \
             | (sub == 8)

@@ -226,7 +226,7 @@ class CollisionModel:
         half = (np.abs(rot) @ self.box_half[:, :, None])[:, :, 0]
         gaps = np.abs(centre[self.ia] - centre[self.ib]) - half[self.ia] - half[self.ib]
         gaps = np.maximum(gaps, 0.0)
-        sq = (gaps * gaps).sum(axis=1)
+        sq = np.einsum("ij,ij->i", gaps, gaps)
         return np.flatnonzero(sq <= self._d_i_sq), sq
 
     def distances(self, bodies: list[Array], tools: list[Array]) -> StepDistances:
