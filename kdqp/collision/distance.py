@@ -30,7 +30,6 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
 
@@ -508,9 +507,3 @@ def _ends(shape: CollisionShape, pose: Array) -> list[Array]:
 def flip(w: Witness) -> Witness:
     """The same distance seen from the other shape (points swapped, normal reversed)."""
     return Witness(w.distance, w.point_b, w.point_a, -w.normal)
-
-
-def witness_dict(w: Witness) -> dict[str, Any]:
-    """JSON-friendly form of a :class:`Witness`."""
-    return {"distance": w.distance, "point_a": w.point_a.tolist(),
-            "point_b": w.point_b.tolist(), "normal": w.normal.tolist()}

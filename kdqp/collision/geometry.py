@@ -63,8 +63,6 @@ class CollisionShape:
         half_length: Half length along z [m] (capsule segment, cylinder); 0 otherwise.
         half_extents: Box half extents (3,) [m]; zeros otherwise.
         polytope: The polytope core (box, mesh), else ``None``.
-        bound_center: Centre of a bounding sphere in the shape frame (3,) [m].
-        bound_radius: Radius of that bounding sphere [m].
     """
 
     kind: str
@@ -72,8 +70,6 @@ class CollisionShape:
     half_length: float = 0.0
     half_extents: Array = field(default_factory=lambda: np.zeros(3))
     polytope: Polytope | None = None
-    bound_center: Array = field(default_factory=lambda: np.zeros(3))
-    bound_radius: float = 0.0
     _fcl: Any = None
 
     @property
@@ -233,27 +229,22 @@ def make_shape(spec: Any, field: str) -> CollisionShape:
     kind = data.get("type")
     if kind == "sphere":
         r = _positive(data["radius"], f"{field}.radius")
-        return CollisionShape("sphere", radius=r, bound_radius=r)
+        return CollisionShape("sphere", radius=r)
     if kind == "capsule":
         r = _positive(data["radius"], f"{field}.radius")
         hl = 0.5 * _positive(data["length"], f"{field}.length")
-        return CollisionShape("capsule", radius=r, half_length=hl, bound_radius=r + hl)
+        return CollisionShape("capsule", radius=r, half_length=hl)
     if kind == "cylinder":
         r = _positive(data["radius"], f"{field}.radius")
         hl = 0.5 * _positive(data["length"], f"{field}.length")
-        return CollisionShape("cylinder", radius=r, half_length=hl,
-                              bound_radius=float(np.hypot(r, hl)))
+        return CollisionShape("cylinder", radius=r, half_length=hl)
     if kind == "box":
         size = data.get("size")
         if size is None or len(size) != 3:
             raise RequestError(f"{field}.size", "a box needs 3 side lengths")
         h = 0.5 * np.array([_positive(s, f"{field}.size[{i}]") for i, s in enumerate(size)])
-        return CollisionShape("box", half_extents=h, polytope=box_polytope(h),
-                              bound_radius=float(np.linalg.norm(h)))
+        return CollisionShape("box", half_extents=h, polytope=box_polytope(h))
     if kind == "mesh":
         poly = mesh_polytope(data.get("vertices", []), f"{field}.vertices")
-        lo, hi = poly.vertices.min(axis=0), poly.vertices.max(axis=0)
-        centre = 0.5 * (lo + hi)
-        radius = float(np.max(np.linalg.norm(poly.vertices - centre, axis=1)))
-        return CollisionShape("mesh", polytope=poly, bound_center=centre, bound_radius=radius)
+        return CollisionShape("mesh", polytope=poly)
     raise RequestError(f"{field}.type", f"unknown shape type {kind!r}")
