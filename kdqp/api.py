@@ -54,7 +54,20 @@ def plan(request: PlanRequest | dict[str, Any], *,
     planner = Planner(system, req.solver, req.dt, weights, constraints, objectives)
     q0 = start_configuration(req, system)
     out = planner.run(q0, progress)
-    return to_result(system, out, planner, constraints)
+    result = to_result(system, out, planner, constraints)
+    if req.solver.method == "pinv" and constraints:
+        # The pseudo-inverse never asks the collision terms: measure its clearance after.
+        from kdqp.collision import clearance_along
+
+        clearance, pairs = clearance_along(req, result)
+        if clearance.size:
+            k = int(np.argmin(clearance))
+            pair = pairs[k]
+            result.diagnostics = result.diagnostics.model_copy(update={
+                "min_clearance_m": float(clearance[k]),
+                "closest_pair": list(pair) if pair is not None else None,
+                "step_min_clearance_m": clearance.tolist()})
+    return result
 
 
 def start_configuration(req: PlanRequest, system: System) -> Array:

@@ -392,7 +392,7 @@ class Planner:
                 status_hist.append("infeasible")
                 time_hist.append(time.perf_counter() - tic)
                 break
-            except SolverError as exc:
+            except KdqpError as exc:  # a solver failure, or a constraint term's (e.g. fcl)
                 failed, status, message = k, "solver_failed", str(exc)
                 status_hist.append("solver_failed")
                 time_hist.append(time.perf_counter() - tic)

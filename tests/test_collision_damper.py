@@ -213,6 +213,10 @@ def test_pinv_hits_the_pillar(pillar_plans: dict[str, Any]) -> None:
     assert clearance.min() < -0.01  # the forearm goes through the pillar
     assert names[int(np.argmin(clearance))] == ("left/l4", "pillar")
     assert clearance[0] > 0.03
+    # kdqp.plan reports the pseudo-inverse's clearance too (measured after the plan)
+    d = result.diagnostics
+    assert d.min_clearance_m == pytest.approx(clearance.min())
+    assert d.closest_pair == ["left/l4", "pillar"]
 
 
 def test_qp_keeps_clearance_and_the_task(pillar_plans: dict[str, Any]) -> None:
