@@ -78,6 +78,18 @@ _LIE_FLAT = np.ascontiguousarray(LIE_BRACKET.reshape(6, 36).T)
 MAX_CORRECTIONS = 3
 
 
+def relative_poses(a: Array, b: Array) -> Array:
+    """Top 3×4 blocks of ``a_i b_i⁻¹`` for stacks of poses (R×4×4 each): R×3×4.
+
+    The blocks feed :func:`~kdqp.se3.log6` (which reads only the top three rows).
+    """
+    rot = a[:, :3, :3] @ np.swapaxes(b[:, :3, :3], 1, 2)
+    out = np.empty((a.shape[0], 3, 4))
+    out[:, :, :3] = rot
+    out[:, :, 3] = a[:, :3, 3] - (rot @ b[:, :3, 3, None])[..., 0]
+    return out
+
+
 def sample_error(tools: Array, desired: Array | Sequence[Array]) -> float:
     """Largest position [m] or rotation [rad] gap between actual and desired tool poses.
 
@@ -138,6 +150,7 @@ class Planner:
         self._padded_shape = (len(robots), self.group.n_max)
         self._pad_index = (np.concatenate([np.full(r.dof, i) for i, r in enumerate(robots)]),
                            np.concatenate([np.arange(r.dof) for r in robots]))
+        self._equal_dofs = len({r.dof for r in robots}) == 1
         self.n_vars = start + system.n_free
         # A slice (a view, no copy) for the spatial case; the planar rows otherwise.
         self.rows: slice | list[int] = system.rows if system.planar else slice(0, 6)
@@ -222,10 +235,13 @@ class Planner:
         circuits = self.system.circuits
         a = np.zeros((lam * len(circuits), self.n_vars))
         b = np.empty(lam * len(circuits))
-        errors = np.asarray(targets) @ inverse(np.asarray(tools))
+        errors = relative_poses(np.asarray(targets), np.asarray(tools))
         if predicted is not None:
-            step = np.zeros(self._padded_shape)
-            step[self._pad_index] = predicted[: self.n_joints] * h
+            if self._equal_dofs:
+                step = (predicted[: self.n_joints] * h).reshape(self._padded_shape)
+            else:
+                step = np.zeros(self._padded_shape)
+                step[self._pad_index] = predicted[: self.n_joints] * h
             second = second_order_term(self.group.padded_screws, step)
         for r, circ in enumerate(circuits):
             i = circ.robot

@@ -266,6 +266,7 @@ class RobotGroup:
         # Scatter index from the concatenated q into the padded n×R grid.
         self._flat = np.concatenate([np.arange(d) * n_r + i for i, d in enumerate(self.dofs)])
         self.padded_screws = np.zeros((n_r, 6, n))
+        self._equal = len(set(self.dofs)) <= 1
 
     def kinematics(self, q: Array) -> tuple[Array, list[Array], list[Array]]:
         """Tool poses, current screws and body displacements of every robot.
@@ -283,9 +284,12 @@ class RobotGroup:
         n, n_r = self.n_max, len(self.robots)
         if q.shape != self._flat.shape:
             raise ValueError(f"expected {self._flat.size} joint values, got {q.size}")
-        flat = np.zeros(n * n_r)
-        flat[self._flat] = q
-        qq = flat.reshape(n, n_r)
+        if self._equal:
+            qq = q.reshape(n_r, n).T
+        else:
+            flat = np.zeros(n * n_r)
+            flat[self._flat] = q
+            qq = flat.reshape(n, n_r)
         disp = screw_displacements(self._basis, qq)
         prefix = np.empty((n + 1, n_r, 4, 4))
         prefix[0] = _EYE4

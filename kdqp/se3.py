@@ -179,7 +179,7 @@ def log6(pose: ArrayLike) -> Array:
     """Logarithm of a pose: the twist ``ξ`` with ``exp6(ξ) == pose``.
 
     Args:
-        pose: 4×4 pose.
+        pose: 4×4 pose (or its top 3×4 block).
 
     Returns:
         Twist ``[ω; v_O]`` (6,) in [rad] and [m], with ``‖ω‖ ≤ π``.
