@@ -436,7 +436,8 @@ class Planner:
             if progress is not None and (k % 25 == 0):
                 progress(k + 1, k_total)
         if failed is None:
-            qd_hist[-1] = self._final_speeds(q, screws, tools, desired, free, poses, ends)
+            qd_hist[-1] = self._final_speeds(q, screws, tools, bodies, desired, free, poses,
+                                             ends)
             count = k_total
         else:
             count = failed + 1
@@ -480,7 +481,7 @@ class Planner:
         return x_new, q + h * x_new[: self.n_joints], free + h * x_new[self.n_joints:]
 
     def _final_speeds(self, q: Array, screws: list[Array], tools: Array | Sequence[Array],
-                      desired: Array, free: Array, poses: dict[str, Array],
+                      bodies: list[Array], desired: Array, free: Array, poses: dict[str, Array],
                       ends: list[Array]) -> Array:
         """Speeds at the last sample, from the trajectory's exact derivative."""
         sysm = self.system
@@ -507,7 +508,7 @@ class Planner:
         targets = np.stack([exp6(tw * h) @ d for tw, d in zip(twists, desired, strict=True)])
         a, b = self.equality(screws, tools, targets, h, free, poses, ends, None)
         context = StepContext(sysm.robots, q, screws, tools, h, self.n_vars, self.slices,
-                              self.times.size - 1, [])
+                              self.times.size - 1, bodies, self.group.limits)
         try:
             x, _, _, _ = self.resolve(context, a, b, self.times.size - 1)
         except KdqpError:
