@@ -66,6 +66,28 @@ def single_roboturb_track(free: list[str] | None = None, chain: str = "3P3R",
             "dt": 0.01, "solver": {"method": "qp"}}
 
 
+def three_robot_request() -> dict[str, Any]:
+    """The paper's carry with a third Roboturb on the far side, gripping along +y."""
+    req = paper_request()
+    third = copy.deepcopy(req["robots"][0])
+    third["name"] = "third"
+    third["base"] = {"position": [1.0, 0.35, 0.0], "quat_xyzw": yaw_quat(-math.pi / 2)}
+    req["robots"].append(third)
+    req["task"]["grasps"].append({"robot": "third", "tool_in_object": {
+        "position": [0.0, 0.2, 0.0], "quat_xyzw": yaw_quat(-math.pi / 2)}})
+    return req
+
+
+def step_context(robots: list[Any], q: Any, dt: float = 0.01, extra: int = 0) -> Any:
+    """A :class:`kdqp.qp.problem.StepContext` for robots at concatenated joint values ``q``."""
+    from kdqp.qp.problem import StepContext
+    from kdqp.robot import RobotGroup
+
+    group = RobotGroup(robots)
+    tools, screws, bodies = group.kinematics(q)
+    return StepContext(robots, q, screws, tools, dt, q.size + extra, group.slices, 0, bodies)
+
+
 @pytest.fixture(scope="session")
 def paper_pinv() -> kdqp.PlanResult:
     """The paper's example solved by the pseudo-inverse (eq. 26)."""

@@ -14,21 +14,14 @@ from kdqp.objectives import SpeedNorm
 from kdqp.qp.problem import StepContext, build_qp
 from kdqp.robot import Joint, JointType, Robot
 from kdqp.system import robot_from_spec
+from tests.conftest import step_context
 
 solve_mod = importlib.import_module("kdqp.qp.solve")
 
 
 def make_context(robots: list[Robot], q: np.ndarray, dt: float = 0.01,
                  extra: int = 0) -> StepContext:
-    slices, start, screws, tools = [], 0, [], []
-    for r in robots:
-        sl = slice(start, start + r.dof)
-        tool, s = r.kinematics(q[sl])
-        slices.append(sl)
-        screws.append(s)
-        tools.append(tool)
-        start += r.dof
-    return StepContext(robots, q, screws, tools, dt, start + extra, slices)
+    return step_context(robots, q, dt, extra)
 
 
 def mixed_robot() -> Robot:

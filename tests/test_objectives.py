@@ -19,6 +19,7 @@ from kdqp.qp.problem import StepContext
 from kdqp.robot import Joint, JointType, Robot
 from kdqp.schemas import Pose
 from kdqp.system import robot_from_spec
+from tests.conftest import step_context
 
 
 def random_robot(rng: np.random.Generator, n: int = 7) -> Robot:
@@ -38,15 +39,7 @@ def roboturb_robot(name: str = "a", base: Pose | None = None) -> Robot:
 
 
 def make_context(robots: list[Robot], q: np.ndarray, extra: int = 0) -> StepContext:
-    slices, start, screws, tools = [], 0, [], []
-    for r in robots:
-        sl = slice(start, start + r.dof)
-        tool, s = r.kinematics(q[sl])
-        slices.append(sl)
-        screws.append(s)
-        tools.append(tool)
-        start += r.dof
-    return StepContext(robots, q, screws, tools, 0.01, start + extra, slices)
+    return step_context(robots, q, 0.01, extra)
 
 
 def fd_gradient(f, q: np.ndarray, h: float = 1e-6) -> np.ndarray:

@@ -13,7 +13,13 @@ from kdqp.paper import paper_request
 from kdqp.planner import sample_times, second_order_term
 from kdqp.qp.solve import available_backends
 from kdqp.se3 import bracket, exp6, log6
-from tests.conftest import planar_arm, planar_bar_request, single_roboturb_track, yaw_quat
+from tests.conftest import (
+    planar_arm,
+    planar_bar_request,
+    single_roboturb_track,
+    three_robot_request,
+    yaw_quat,
+)
 
 TOL = 1e-6
 
@@ -146,13 +152,7 @@ def test_relaxed_task_keeps_limits_and_reports_the_miss() -> None:
 
 
 def test_three_robot_carry() -> None:
-    req = paper_request()
-    third = copy.deepcopy(req["robots"][0])
-    third["name"] = "third"
-    third["base"] = {"position": [1.0, 0.35, 0.0], "quat_xyzw": yaw_quat(-math.pi / 2)}
-    req["robots"].append(third)
-    req["task"]["grasps"].append({"robot": "third", "tool_in_object": {
-        "position": [0.0, 0.2, 0.0], "quat_xyzw": yaw_quat(-math.pi / 2)}})
+    req = three_robot_request()
     req["dt"] = 0.02
     res = kdqp.plan(req)
     assert res.status == "ok"

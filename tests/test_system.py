@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import copy
 import math
 
 import numpy as np
@@ -15,7 +14,7 @@ from kdqp.network import pinv_speeds
 from kdqp.paper import paper_request
 from kdqp.schemas import parse_request
 from kdqp.system import build_system, network_snapshot
-from tests.conftest import planar_bar_request, yaw_quat
+from tests.conftest import planar_bar_request, three_robot_request
 
 
 @pytest.fixture(scope="module")
@@ -85,13 +84,7 @@ def test_tree_is_virtual_and_each_circuit_holds_one_robot(paper_system) -> None:
 
 
 def test_three_robots_give_three_circuits() -> None:
-    req = paper_request()
-    third = copy.deepcopy(req["robots"][0])
-    third["name"] = "third"
-    third["base"] = {"position": [1.0, 0.35, 0.0], "quat_xyzw": yaw_quat(-math.pi / 2)}
-    req["robots"].append(third)
-    req["task"]["grasps"].append({"robot": "third"})
-    system = build_system(parse_request(req))
+    system = build_system(parse_request(three_robot_request()))
     assert system.graph.n_circuits == 3
     b = system.graph.incidence
     assert b.shape == (3, 6)
