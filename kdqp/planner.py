@@ -96,10 +96,16 @@ def sample_error(tools: Array, desired: Array | Sequence[Array]) -> float:
     The rotation gap is ``‖R_d − R_a‖_F / √2 = ‖R_dᵀR_a − I‖_F / √2``, equal to the angle
     to first order and never below ``2 sin(θ/2)``; cheap enough for every step.
     """
-    diff = np.asarray(desired)[:, :3, :] - tools[:, :3, :]
-    rot = diff[:, :, :3]
-    return max(float(np.abs(diff[:, :, 3]).max()),
-               float(np.sqrt(0.5 * np.einsum("rij,rij->r", rot, rot).max())))
+    worst = 0.0
+    for d_rows, a_rows in zip(np.asarray(desired)[:, :3].tolist(), tools[:, :3].tolist(),
+                              strict=True):
+        rot = 0.0
+        for d_row, a_row in zip(d_rows, a_rows, strict=True):
+            e0, e1, e2 = d_row[0] - a_row[0], d_row[1] - a_row[1], d_row[2] - a_row[2]
+            rot += e0 * e0 + e1 * e1 + e2 * e2
+            worst = max(worst, abs(d_row[3] - a_row[3]))
+        worst = max(worst, math.sqrt(0.5 * rot))
+    return worst
 
 
 @dataclass
@@ -151,6 +157,8 @@ class Planner:
         self._pad_index = (np.concatenate([np.full(r.dof, i) for i, r in enumerate(robots)]),
                            np.concatenate([np.arange(r.dof) for r in robots]))
         self._equal_dofs = len({r.dof for r in robots}) == 1
+        self._circuit_robot = np.array([c.robot for c in system.circuits])
+        self._circuit_sign = np.array([c.sign for c in system.circuits])
         self.n_vars = start + system.n_free
         # A slice (a view, no copy) for the spatial case; the planar rows otherwise.
         self.rows: slice | list[int] = system.rows if system.planar else slice(0, 6)
@@ -234,7 +242,6 @@ class Planner:
         lam, rows = self.lam, self.rows
         circuits = self.system.circuits
         a = np.zeros((lam * len(circuits), self.n_vars))
-        b = np.empty(lam * len(circuits))
         errors = relative_poses(np.asarray(targets), np.asarray(tools))
         if predicted is not None:
             if self._equal_dofs:
@@ -243,11 +250,15 @@ class Planner:
                 step = np.zeros(self._padded_shape)
                 step[self._pad_index] = predicted[: self.n_joints] * h
             second = second_order_term(self.group.padded_screws, step)
+        eps = np.array([log6(e) for e in errors])  # per robot, world twists
+        if predicted is not None:
+            raw = eps[self._circuit_robot]
+            eps -= second
+        eps = eps[self._circuit_robot]  # per circuit
         for r, circ in enumerate(circuits):
-            i = circ.robot
-            rr = slice(r * lam, (r + 1) * lam)
-            a[rr, self.slices[i]] = circ.sign * screws[i][rows]
-            eps = log6(errors[i])
+            a[r * lam:(r + 1) * lam, self.slices[circ.robot]] = circ.sign * screws[circ.robot][rows]
+            if not self._free_cols[r]:
+                continue
             free_motion = np.zeros(6)
             for ci, s in self._free_cols[r]:
                 c = self.system.chains[ci]
@@ -255,16 +266,14 @@ class Planner:
                 cols = c.chain.columns_in_world(self.system.tail_pose(ci, poses), ends[ci],
                                                 f)[:, c.chain.free_mask]
                 start = self.n_joints + c.free_offset
-                a[rr, start: start + c.chain.n_free] = s * cols[rows]
+                a[r * lam:(r + 1) * lam, start: start + c.chain.n_free] = s * cols[rows]
                 if predicted is not None:
                     free_motion -= (s * circ.sign * h) * (cols @ predicted[start: start +
                                                                            c.chain.n_free])
             if predicted is not None:
                 # exp(JΔ + ½Σ[..]) = exp(F) exp(ε): move the BCH terms to the right-hand side
-                eps -= second[i]
-                if self._free_cols[r]:
-                    eps += 0.5 * bracket(free_motion, eps + second[i])
-            b[rr] = (circ.sign / h) * eps[rows]
+                eps[r] += 0.5 * bracket(free_motion, raw[r])
+        b = ((self._circuit_sign / h)[:, None] * eps[:, rows]).reshape(-1)
         return a, b
 
     def _slack_columns(self) -> Array:
