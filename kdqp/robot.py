@@ -15,10 +15,12 @@ to the current configuration, expressed in the world frame as ``[ω; v_O]`` twis
 
 from __future__ import annotations
 
+import importlib
 import itertools
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from enum import Enum
+from types import ModuleType
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -31,6 +33,12 @@ from kdqp.se3 import (
     revolute_screw,
     skew,
 )
+
+_native: ModuleType | None
+try:  # optional C path of RobotGroup.kinematics (built with the package when possible)
+    _native = importlib.import_module("kdqp._kinematics")
+except ImportError:  # pragma: no cover - the numpy path is the fallback
+    _native = None
 
 _EYE3 = np.eye(3)
 _EYE4 = np.eye(4)
@@ -267,6 +275,11 @@ class RobotGroup:
         self._flat = np.concatenate([np.arange(d) * n_r + i for i, d in enumerate(self.dofs)])
         self.padded_screws = np.zeros((n_r, 6, n))
         self._equal = len(set(self.dofs)) <= 1
+        self._s0 = np.ascontiguousarray(np.concatenate([self._s0w, self._s0v], axis=2)[..., 0])
+        self._basis = np.ascontiguousarray(self._basis)
+        self._tool0 = np.ascontiguousarray(self._tool0)
+        #: Use the C extension when it is built (``False``: the numpy path).
+        self.native = _native is not None
 
     def kinematics(self, q: Array) -> tuple[Array, list[Array], list[Array]]:
         """Tool poses, current screws and body displacements of every robot.
@@ -290,6 +303,8 @@ class RobotGroup:
             flat = np.zeros(n * n_r)
             flat[self._flat] = q
             qq = flat.reshape(n, n_r)
+        if _native is not None and self.native:
+            return self._native_kinematics(np.ascontiguousarray(qq))
         disp = screw_displacements(self._basis, qq)
         prefix = np.empty((n + 1, n_r, 4, 4))
         prefix[0] = _EYE4
@@ -301,8 +316,22 @@ class RobotGroup:
         p = np.ascontiguousarray(prefix[:n, :, :3, 3])
         v += np.einsum("ijk,...j,...k->...i", LEVI_CIVITA, p, w)
         screws = np.concatenate([w, v], axis=2).transpose(1, 2, 0)  # R×6×n (padded)
-        self.padded_screws = screws
         tools = np.matmul(prefix[n], self._tool0)
+        return self._outputs(tools, screws, prefix)
+
+    def _native_kinematics(self, qq: Array) -> tuple[Array, list[Array], list[Array]]:
+        """The same as the numpy path, by the C extension ``kdqp._kinematics``."""
+        assert _native is not None
+        n, n_r = self.n_max, len(self.robots)
+        prefix = np.empty((n + 1, n_r, 4, 4))
+        screws = np.empty((n, n_r, 6))
+        tools = np.empty((n_r, 4, 4))
+        _native.forward(n_r, n, self._basis, self._s0, self._tool0, qq, prefix, screws, tools)
+        return self._outputs(tools, screws.transpose(1, 2, 0), prefix)
+
+    def _outputs(self, tools: Array, screws: Array,
+                 prefix: Array) -> tuple[Array, list[Array], list[Array]]:
+        self.padded_screws = screws
         out_screws = [screws[i, :, :d] for i, d in enumerate(self.dofs)]
         out_bodies = [prefix[: d + 1, i] for i, d in enumerate(self.dofs)]
         return tools, out_screws, out_bodies

@@ -296,3 +296,11 @@ def test_second_order_term_is_the_bch_remainder() -> None:
     manual = 0.5 * sum(bracket(screws[:, i] * delta[i], screws[:, j] * delta[j])
                        for i in range(7) for j in range(i + 1, 7))
     assert np.allclose(term, manual)
+
+
+def test_numpy_fallback_plans_the_same(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Without the C kinematics extension the planner gives the same trajectory."""
+    native = kdqp.plan(paper_request(dt=0.05))
+    monkeypatch.setattr(kdqp.robot, "_native", None)
+    fallback = kdqp.plan(paper_request(dt=0.05))
+    assert np.abs(positions(native) - positions(fallback)).max() <= 1e-12

@@ -308,3 +308,28 @@ def test_roboturb_screws_finite_differences_at_random_configurations():
             t_dot = (robot.tool_in_world(q + dq) - robot.tool_in_world(q - dq)) / (2 * h)
             np.testing.assert_allclose(screws[:, j], spatial_twist(t_dot, tool), atol=1e-8)
         np.testing.assert_allclose(tool, fk_reference(robot, q) @ robot.tool_in_base, atol=1e-12)
+
+
+def test_native_kinematics_is_built_and_matches_numpy() -> None:
+    """The C path of RobotGroup.kinematics (kdqp/_kinematics.c) equals the numpy path."""
+    from kdqp import robot as robot_module
+    from kdqp.robot import RobotGroup
+
+    assert robot_module._native is not None, "the C extension kdqp._kinematics was not built"
+    short = Robot("short", [Joint(JointType.REVOLUTE, (0.0, 0.0, 1.0)),
+                            Joint(JointType.HELICAL, (1.0, 0.0, 0.0), (0.0, 0.2, 0.0), 0.05),
+                            Joint(JointType.PRISMATIC, (0.0, 1.0, 0.0))])
+    robots = [robot_from_spec(roboturb("a"), "robots[0]"), short]
+    group = RobotGroup(robots)  # unequal joint counts: the padded path
+    rng = np.random.default_rng(11)
+    for _ in range(50):
+        q = rng.uniform(-3.0, 3.0, size=10)
+        group.native = True
+        tools, screws, bodies = group.kinematics(q)
+        padded = group.padded_screws.copy()
+        group.native = False
+        tools_np, screws_np, bodies_np = group.kinematics(q)
+        np.testing.assert_allclose(tools, tools_np, atol=1e-12)
+        np.testing.assert_allclose(padded, group.padded_screws, atol=1e-12)
+        for a, b in zip(screws + bodies, screws_np + bodies_np, strict=True):
+            np.testing.assert_allclose(a, b, atol=1e-12)
