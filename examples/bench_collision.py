@@ -76,6 +76,12 @@ def _cylinder_pair(repeats: int) -> dict[str, float]:
             "cylinder_pair_fcl_share": fcl / sum(times)}
 
 
+def _whole_step_us(request: dict[str, Any]) -> float:
+    """Median whole-step wall time of a plan [µs] (best of three plans)."""
+    return min(statistics.median(kdqp.plan(request).diagnostics.step_time_s)
+               for _ in range(3)) * 1e6
+
+
 def run(quick: bool = False) -> dict[str, Any]:
     """Run the benchmark and return its figures."""
     request = scene_request("qp", bench_obstacles(), corrector_iterations=2)
@@ -132,6 +138,11 @@ def run(quick: bool = False) -> dict[str, Any]:
             result.diagnostics.step_solve_time_s) * 1e6,
         "qp_step_without_collision_median_us": statistics.median(
             plain.diagnostics.step_solve_time_s) * 1e6,
+        # Whole planner steps (kinematics, network, collision, QP, integration), default
+        # settings (no forced Newton corrections): the figure to hold against 250 µs.
+        "whole_step_with_collision_median_us": _whole_step_us(
+            scene_request("qp", bench_obstacles())),
+        "whole_step_without_collision_median_us": _whole_step_us(paper_request()),
         "plan_status": result.status,
         "min_clearance_m": float(np.min(clearance)),
         "max_task_error_m": result.diagnostics.max_task_error_m,
