@@ -85,7 +85,16 @@ class QuadraticProgram:
     ub: Array
     G: Array | None = None
     h: Array | None = None
-    labels: list[str] = field(default_factory=list)  # one per row of G
+    #: Which term gave the rows of G, in order: ``(constraint, context, row count)``.
+    sources: list[tuple[Constraint, StepContext, int]] = field(default_factory=list)
+
+    @property
+    def labels(self) -> list[str]:
+        """Name of every row of ``G`` (built on demand: off the per-step path)."""
+        out: list[str] = []
+        for con, context, count in self.sources:
+            out.extend(con.labels(context) or [type(con).__name__] * count)
+        return out
 
 
 def build_qp(context: StepContext, objectives: Sequence[Objective],
@@ -111,7 +120,7 @@ def build_qp(context: StepContext, objectives: Sequence[Objective],
     ub: Array | None = None
     g_rows: list[Array] = []
     h_rows: list[Array] = []
-    labels: list[str] = []
+    sources: list[tuple[Constraint, StepContext, int]] = []
     for con in constraints:
         bounds = con.bounds(context)
         if bounds is not None:
@@ -124,9 +133,9 @@ def build_qp(context: StepContext, objectives: Sequence[Objective],
         if ineq is not None and ineq[0].shape[0]:
             g_rows.append(ineq[0])
             h_rows.append(ineq[1])
-            labels.extend(con.labels(context) or [type(con).__name__] * ineq[0].shape[0])
+            sources.append((con, context, ineq[0].shape[0]))
     g = np.vstack(g_rows) if g_rows else None
     h = np.concatenate(h_rows) if h_rows else None
     if lb is None or ub is None:
         lb, ub = np.full(n, -np.inf), np.full(n, np.inf)
-    return QuadraticProgram(p, c, a_eq, b_eq, lb, ub, g, h, labels)
+    return QuadraticProgram(p, c, a_eq, b_eq, lb, ub, g, h, sources)
