@@ -12,9 +12,12 @@ prescribed virtual-joint motion (``−N_p q̇_p``) **plus closed-loop feedback**
 the world twist carrying robot ``i``'s tool from where it is to where the task wants it at
 ``t_{k+1}``. With ``feedback_gain = 1`` the closure error left at a sample is only what a
 linear step cannot represent; the second-order (Lie bracket) part of the step's
-displacement, ``½ Σ_{a<b} [$_a Δ_a, $_b Δ_b]``, is predicted from the previous step and
-removed too, and ``corrector_iterations`` Newton corrections take the error to 1e-9 and
-below. ``feedback_gain = 0`` is the open-loop integration of the paper's eq. 29.
+displacement, ``½ Σ_{a<b} [$_a Δ_a, $_b Δ_b]``, is predicted from the speeds of the last
+two steps (linear extrapolation) and removed too. A sample whose error still exceeds
+``sample_tolerance`` has its step Newton-corrected (up to :data:`MAX_CORRECTIONS` times;
+if the limits forbid it, that step is reported infeasible), and ``corrector_iterations``
+corrects every step. ``feedback_gain = 0`` is the open-loop integration of the paper's
+eq. 29.
 
 Joint values integrate exactly as ``q_{k+1} = q_k + h q̇_k``: ``q̇_k`` is held over the
 step, and the last sample's speed follows the trajectory's exact derivative.
