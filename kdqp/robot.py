@@ -148,6 +148,8 @@ class Robot:
     def __post_init__(self) -> None:
         self.joints = tuple(self.joints)
         n = len(self.joints)
+        if n == 0:
+            raise ValueError(f"robot {self.name!r} needs at least one joint")
         ad_base = adjoint(self.base_in_world)
         #: Unit screws at q = 0 in the world frame, 6×n.
         self.screws_at_zero = np.column_stack([ad_base @ j.screw for j in self.joints])

@@ -333,3 +333,8 @@ def test_native_kinematics_is_built_and_matches_numpy() -> None:
         np.testing.assert_allclose(padded, group.padded_screws, atol=1e-12)
         for a, b in zip(screws + bodies, screws_np + bodies_np, strict=True):
             np.testing.assert_allclose(a, b, atol=1e-12)
+
+
+def test_robot_without_joints_is_refused() -> None:
+    with pytest.raises(ValueError, match="at least one joint"):
+        Robot("empty", [])
