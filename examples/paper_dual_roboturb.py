@@ -65,10 +65,7 @@ def save_plots(qp: kdqp.PlanResult, pinv: kdqp.PlanResult, out: Path) -> list[Pa
         ax.legend(ncol=4, fontsize=7)
         ax.grid(True)
     axes[-1].set_xlabel("t [s]")
-    files.append(out / "paper_joints.png")
-    fig.tight_layout()
-    fig.savefig(files[-1], dpi=110)
-    plt.close(fig)
+    files.append(_save(fig, out / "paper_joints.png"))
 
     fig, axes = plt.subplots(2, 1, figsize=(9, 7), sharex=True)
     for ax, rq, rp in zip(axes, qp.robots, pinv.robots, strict=True):
@@ -77,10 +74,7 @@ def save_plots(qp: kdqp.PlanResult, pinv: kdqp.PlanResult, out: Path) -> list[Pa
         ax.set_title(f"{rq.name}: max |q_QP − q_pinv| (no active bound, W = I)")
         ax.grid(True)
     axes[-1].set_xlabel("t [s]")
-    files.append(out / "paper_qp_vs_pinv.png")
-    fig.tight_layout()
-    fig.savefig(files[-1], dpi=110)
-    plt.close(fig)
+    files.append(_save(fig, out / "paper_qp_vs_pinv.png"))
 
     fig, ax = plt.subplots(figsize=(9, 4))
     for name, res in (("QP", qp), ("pinv", pinv)):
@@ -92,11 +86,18 @@ def save_plots(qp: kdqp.PlanResult, pinv: kdqp.PlanResult, out: Path) -> list[Pa
     ax.set_title("Task and loop-closure position error per sample")
     ax.legend()
     ax.grid(True)
-    files.append(out / "paper_task_error.png")
-    fig.tight_layout()
-    fig.savefig(files[-1], dpi=110)
-    plt.close(fig)
+    files.append(_save(fig, out / "paper_task_error.png"))
     return files
+
+
+def _save(fig: Any, path: Path) -> Path:
+    """Write a figure as PNG and close it."""
+    import matplotlib.pyplot as plt
+
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -11,7 +11,7 @@ from kdqp.ik import solve_ik
 from kdqp.planner import Planner, PlanOutput, ProgressCallback
 from kdqp.qp.solve import available_backends
 from kdqp.schemas import Diagnostics, PlanRequest, PlanResult, RobotTrajectory, parse_request
-from kdqp.se3 import Array, inverse, pose_distance
+from kdqp.se3 import Array, inverse, rotation_angle
 from kdqp.system import System, build_system, resolve_urdf
 
 #: Largest number of samples a request may ask for (memory guard of the library).
@@ -90,7 +90,8 @@ def start_configuration(req: PlanRequest, system: System) -> Array:
                     raise JointLimitError(f"{field}[{j}]", j, float(q[j]), float(robot.lower[j]))
                 if q[j] > robot.upper[j]:
                     raise JointLimitError(f"{field}[{j}]", j, float(q[j]), float(robot.upper[j]))
-            dist, ang = _gap(system, desired[i], robot.tool_in_world(q))
+            dist, ang = (float(x) for x in _gaps(system.planar, desired[i],
+                                                 robot.tool_in_world(q)))
             if dist > START_TOLERANCE or ang > START_TOLERANCE:
                 raise RequestError(field, f"puts the tool {dist:.3g} m and {ang:.3g} rad from "
                                    "the task start; give a closing q0 or null to solve it")
@@ -101,13 +102,15 @@ def start_configuration(req: PlanRequest, system: System) -> Array:
     return np.concatenate(out)
 
 
-def _gap(system: System, desired: Array, actual: Array) -> tuple[float, float]:
-    """Position [m] and rotation [rad] gap between two tool poses (in-plane if planar)."""
-    if not system.planar:
-        return pose_distance(desired, actual)
-    rel = desired[:3, :3].T @ actual[:3, :3]
-    return (float(np.linalg.norm(desired[:2, 3] - actual[:2, 3])),
-            abs(float(np.arctan2(rel[1, 0], rel[0, 0]))))
+def _gaps(planar: bool, desired: Array, actual: Array) -> tuple[Array, Array]:
+    """Position [m] and rotation [rad] gaps between poses (…×4×4 stacks; in-plane if planar:
+    out-of-plane components are not constrained there)."""
+    rel = np.swapaxes(desired[..., :3, :3], -1, -2) @ actual[..., :3, :3]
+    if planar:
+        return (np.linalg.norm(desired[..., :2, 3] - actual[..., :2, 3], axis=-1),
+                np.abs(np.arctan2(rel[..., 1, 0], rel[..., 0, 0])))
+    return (np.linalg.norm(desired[..., :3, 3] - actual[..., :3, 3], axis=-1),
+            np.asarray(rotation_angle(rel)))
 
 
 def _collision_terms(req: PlanRequest, system: System) -> tuple[list[Any], list[Any]]:
@@ -123,12 +126,7 @@ def _collision_terms(req: PlanRequest, system: System) -> tuple[list[Any], list[
 def _errors(system: System, out: PlanOutput) -> tuple[Array, Array, Array, Array]:
     """Task error [m], [rad] and closure error [m], [rad] at every sample (K,) each."""
     act, des = out.tools, out.desired
-    pos = np.linalg.norm(act[..., :3, 3] - des[..., :3, 3], axis=-1)
-    rel = np.einsum("krji,krjl->kril", des[..., :3, :3], act[..., :3, :3])
-    ang = _angles(rel)
-    if system.planar:  # out-of-plane components are not constrained
-        pos = np.linalg.norm(act[..., :2, 3] - des[..., :2, 3], axis=-1)
-        ang = np.abs(np.arctan2(rel[..., 1, 0], rel[..., 0, 0]))
+    pos, ang = _gaps(system.planar, des, act)
     task_m, task_rad = pos.max(axis=1), ang.max(axis=1)
     if system.kind != "carry" or len(system.robots) < 2:
         return task_m, task_rad, task_m, task_rad
@@ -138,20 +136,8 @@ def _errors(system: System, out: PlanOutput) -> tuple[Array, Array, Array, Array
     first = system.circuits[0].robot
     rel_obj = inverse(obj[:, first])[:, None] @ obj
     rel_des = inverse(des[:, first] @ grasp_inv[first])[:, None] @ (des @ grasp_inv[None])
-    err = inverse(rel_des) @ rel_obj
-    c_pos = np.linalg.norm(err[..., :3, 3], axis=-1)
-    c_ang = _angles(err[..., :3, :3])
-    if system.planar:
-        c_pos = np.linalg.norm(err[..., :2, 3], axis=-1)
-        c_ang = np.abs(np.arctan2(err[..., 1, 0], err[..., 0, 0]))
+    c_pos, c_ang = _gaps(system.planar, rel_des, rel_obj)
     return task_m, task_rad, c_pos.max(axis=1), c_ang.max(axis=1)
-
-
-def _angles(rot: Array) -> Array:
-    vee = 0.5 * np.stack([rot[..., 2, 1] - rot[..., 1, 2], rot[..., 0, 2] - rot[..., 2, 0],
-                          rot[..., 1, 0] - rot[..., 0, 1]], axis=-1)
-    trace = rot[..., 0, 0] + rot[..., 1, 1] + rot[..., 2, 2]
-    return np.arctan2(np.linalg.norm(vee, axis=-1), 0.5 * (trace - 1.0))
 
 
 def to_result(system: System, out: PlanOutput, planner: Planner,

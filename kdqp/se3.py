@@ -22,6 +22,7 @@ matrix, eq. 18).
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -306,11 +307,17 @@ def pose_distance(a_in_world: ArrayLike, b_in_world: ArrayLike) -> tuple[float, 
     return position, rotation_angle(a[:3, :3].T @ b[:3, :3])
 
 
-def rotation_angle(rotation: ArrayLike) -> float:
-    """Angle [rad] of a rotation matrix, accurate near 0 and π."""
+def rotation_angle(rotation: ArrayLike) -> Any:
+    """Angle [rad] of a rotation matrix (3×3: a float) or a stack (…×3×3: an array).
+
+    Accurate near 0 and π: ``atan2(‖vee(R − Rᵀ)‖/2, (tr R − 1)/2)``.
+    """
     r = np.asarray(rotation, dtype=float)
-    vee = 0.5 * np.array([r[2, 1] - r[1, 2], r[0, 2] - r[2, 0], r[1, 0] - r[0, 1]])
-    return math.atan2(float(np.linalg.norm(vee)), 0.5 * (float(np.trace(r)) - 1.0))
+    vee = 0.5 * np.stack([r[..., 2, 1] - r[..., 1, 2], r[..., 0, 2] - r[..., 2, 0],
+                          r[..., 1, 0] - r[..., 0, 1]], axis=-1)
+    trace = r[..., 0, 0] + r[..., 1, 1] + r[..., 2, 2]
+    angle = np.arctan2(np.linalg.norm(vee, axis=-1), 0.5 * (trace - 1.0))
+    return float(angle) if r.ndim == 2 else angle
 
 
 def quat_to_matrix(quat_xyzw: ArrayLike) -> Array:
