@@ -1,5 +1,5 @@
 /*
- * Batched forward kinematics and current screws of serial robots (kdqp.robot.RobotGroup).
+ * Batched forward kinematics and current screws of serial robots (kdqp.robot.RobotGroup),
  *
  * The same computation as the numpy path of RobotGroup.kinematics, without numpy's
  * per-call overhead on 4x4 arrays: for each robot r and joint j (joint axis first),
@@ -9,7 +9,12 @@
  *   screw[j, r] = [R w0; R v0 + p x (R w0)]          (R, p) = prefix[j, r]
  *   tool[r] = prefix[n, r] @ tool0[r]
  *
- * Twists are [w; v_O] (kdqp.se3). All buffers are C-contiguous float64, checked by size.
+ * and, for the planner's step (kdqp.equality), the Kirchhoff-Davies equality of the robot
+ * columns (log of each tool's pose error, the second-order BCH term, A and b) and the
+ * sample's pose gap.
+ *
+ * Twists are [w; v_O] (kdqp.se3). All buffers are C-contiguous float64 (index buffers
+ * int32), checked by size.
  * Built as an optional extension: kdqp falls back to numpy when it is missing.
  */
 #define PY_SSIZE_T_CLEAN
@@ -115,15 +120,276 @@ done:
     return result;
 }
 
+/* ---- the step's Kirchhoff-Davies equality (kdqp.equality.StepEquality) ---------------- */
+
+static void cross3(const double *a, const double *b, double *out) {
+    out[0] = a[1] * b[2] - a[2] * b[1];
+    out[1] = a[2] * b[0] - a[0] * b[2];
+    out[2] = a[0] * b[1] - a[1] * b[0];
+}
+
+/* Lie bracket of twists [w; v]: [wa x wb; wa x vb - wb x va] */
+static void bracket6(const double *a, const double *b, double *out) {
+    double t1[3], t2[3];
+    cross3(a, b, out);
+    cross3(a, b + 3, t1);
+    cross3(b, a + 3, t2);
+    out[3] = t1[0] - t2[0];
+    out[4] = t1[1] - t2[1];
+    out[5] = t1[2] - t2[2];
+}
+
+/*
+ * log of the rigid displacement D A^-1 (D, A: 4x4 row-major) into xi = [w; v_O].
+ * Returns 0 when the rotation angle is near pi (cos < -0.99): the caller then takes
+ * the numpy path (kdqp.se3.log6), which handles that branch.
+ */
+static int log_relative(const double *d, const double *a, double *xi) {
+    double r[9], p[3];
+    for (int i = 0; i < 3; i++) {
+        for (int k = 0; k < 3; k++) {
+            r[3 * i + k] = d[4 * i] * a[4 * k] + d[4 * i + 1] * a[4 * k + 1] +
+                           d[4 * i + 2] * a[4 * k + 2];
+        }
+    }
+    for (int i = 0; i < 3; i++) {
+        p[i] = d[4 * i + 3] -
+               (r[3 * i] * a[3] + r[3 * i + 1] * a[7] + r[3 * i + 2] * a[11]);
+    }
+    double cos_theta = 0.5 * (r[0] + r[4] + r[8] - 1.0);
+    if (!(cos_theta > -0.99)) {
+        return 0;
+    }
+    if (cos_theta > 1.0) {
+        cos_theta = 1.0;
+    }
+    double x = 0.5 * (r[7] - r[5]), y = 0.5 * (r[2] - r[6]), z = 0.5 * (r[3] - r[1]);
+    const double sin_theta = sqrt(x * x + y * y + z * z);
+    const double theta = atan2(sin_theta, cos_theta);
+    double scale, c;
+    if (theta < 1e-6) {
+        scale = 1.0 + theta * theta / 6.0;
+        c = 1.0 / 12.0 + theta * theta / 720.0;
+    } else {
+        const double half = 0.5 * theta;
+        scale = theta / sin_theta;
+        c = (1.0 - half * cos(half) / sin(half)) / (theta * theta);
+    }
+    x *= scale;
+    y *= scale;
+    z *= scale;
+    /* V^-1 p = p - w x p / 2 + c w x (w x p) */
+    const double w[3] = {x, y, z};
+    double cp[3], dp[3];
+    cross3(w, p, cp);
+    cross3(w, cp, dp);
+    xi[0] = x;
+    xi[1] = y;
+    xi[2] = z;
+    for (int i = 0; i < 3; i++) {
+        xi[3 + i] = p[i] - 0.5 * cp[i] + c * dp[i];
+    }
+    return 1;
+}
+
+/*
+ * equality(n_r, n, lam, n_c, n_vars, h, screws, tools, targets, step, rows, c_robot,
+ *          c_sign, col_start, dofs, a_out, b_out, raw_out) -> bool
+ *
+ *   raw_r  = log(targets_r tools_r^-1)                          (per robot, 6)
+ *   eps_r  = raw_r - 1/2 sum_{i<j} [$_i step_i, $_j step_j]     (when step is given)
+ *   A[c lam + i, col_start[r] + j] = sign_c screws[j, r, rows[i]]   (r = c_robot[c])
+ *   b[c lam + i] = sign_c / h * eps_r[rows[i]]
+ *
+ * screws: n x R x 6 (padded), tools/targets: R x 4 x 4, step: R x n or empty,
+ * rows/c_robot/col_start/dofs: int32; A is zero outside the robot blocks.
+ * Returns False (nothing usable written) when some rotation error is near pi.
+ */
+static PyObject *equality(PyObject *self, PyObject *args) {
+    int n_r, n, lam, n_c, n_vars;
+    double h;
+    Py_buffer screws, tools, targets, step, rows, c_robot, c_sign, col_start, dofs, a_out,
+        b_out, raw_out;
+    if (!PyArg_ParseTuple(args, "iiiiidy*y*y*y*y*y*y*y*y*w*w*w*", &n_r, &n, &lam, &n_c,
+                          &n_vars, &h, &screws, &tools, &targets, &step, &rows, &c_robot,
+                          &c_sign, &col_start, &dofs, &a_out, &b_out, &raw_out)) {
+        return NULL;
+    }
+    PyObject *result = NULL;
+    const Py_ssize_t nr = (Py_ssize_t)n_r * n;
+    const int has_step = step.len != 0;
+    if (n_r < 0 || n < 0 || lam < 1 || lam > 6 || n_c < 0 || n_vars < 0) {
+        PyErr_SetString(PyExc_ValueError, "bad sizes");
+        goto done;
+    }
+    if (!check_size(&screws, nr * 6, "screws") ||
+        !check_size(&tools, (Py_ssize_t)n_r * 16, "tools") ||
+        !check_size(&targets, (Py_ssize_t)n_r * 16, "targets") ||
+        (has_step && !check_size(&step, nr, "step")) ||
+        !check_size(&c_sign, n_c, "c_sign") ||
+        !check_size(&a_out, (Py_ssize_t)n_c * lam * n_vars, "a_out") ||
+        !check_size(&b_out, (Py_ssize_t)n_c * lam, "b_out") ||
+        !check_size(&raw_out, (Py_ssize_t)n_r * 6, "raw_out")) {
+        goto done;
+    }
+    if (rows.len != lam * (Py_ssize_t)sizeof(int) ||
+        c_robot.len != n_c * (Py_ssize_t)sizeof(int) ||
+        col_start.len != n_r * (Py_ssize_t)sizeof(int) ||
+        dofs.len != n_r * (Py_ssize_t)sizeof(int)) {
+        PyErr_SetString(PyExc_ValueError, "index buffers have the wrong size");
+        goto done;
+    }
+    {
+        const double *S = (const double *)screws.buf, *T = (const double *)tools.buf;
+        const double *D = (const double *)targets.buf, *St = (const double *)step.buf;
+        const double *sign = (const double *)c_sign.buf;
+        const int *row = (const int *)rows.buf, *cr = (const int *)c_robot.buf;
+        const int *cs = (const int *)col_start.buf, *dof = (const int *)dofs.buf;
+        double *A = (double *)a_out.buf, *b = (double *)b_out.buf;
+        double *raw = (double *)raw_out.buf;
+        for (int i = 0; i < lam; i++) {
+            if (row[i] < 0 || row[i] > 5) {
+                PyErr_SetString(PyExc_ValueError, "row index out of range");
+                goto done;
+            }
+        }
+        for (int r = 0; r < n_r; r++) {
+            if (dof[r] < 0 || dof[r] > n || cs[r] < 0 || cs[r] + dof[r] > n_vars) {
+                PyErr_SetString(PyExc_ValueError, "robot columns out of range");
+                goto done;
+            }
+        }
+        for (int c = 0; c < n_c; c++) {
+            if (cr[c] < 0 || cr[c] >= n_r) {
+                PyErr_SetString(PyExc_ValueError, "circuit robot out of range");
+                goto done;
+            }
+        }
+        double eps[6 * 64];
+        double *e = n_r <= 64 ? eps : (double *)PyMem_Malloc(6 * (size_t)n_r * sizeof(double));
+        if (e == NULL) {
+            PyErr_NoMemory();
+            goto done;
+        }
+        int ok = 1;
+        for (int r = 0; r < n_r && ok; r++) {
+            ok = log_relative(D + 16 * r, T + 16 * r, raw + 6 * r);
+            memcpy(e + 6 * r, raw + 6 * r, 6 * sizeof(double));
+            if (!ok || !has_step) {
+                continue;
+            }
+            /* second-order (BCH) term: 1/2 sum_j [C_j, a_j], C_j = sum_{i<j} a_i */
+            double acc[6] = {0.0, 0.0, 0.0, 0.0, 0.0, 0.0}, sum[6] = {0, 0, 0, 0, 0, 0};
+            for (int j = 0; j < n; j++) {
+                const double dj = St[(Py_ssize_t)r * n + j];
+                const double *s = S + 6 * ((Py_ssize_t)j * n_r + r);
+                double aj[6], br[6];
+                for (int k = 0; k < 6; k++) {
+                    aj[k] = s[k] * dj;
+                }
+                bracket6(acc, aj, br);
+                for (int k = 0; k < 6; k++) {
+                    sum[k] += br[k];
+                    acc[k] += aj[k];
+                }
+            }
+            for (int k = 0; k < 6; k++) {
+                e[6 * r + k] -= 0.5 * sum[k];
+            }
+        }
+        if (ok) {
+            memset(A, 0, (size_t)n_c * lam * n_vars * sizeof(double));
+            for (int c = 0; c < n_c; c++) {
+                const int r = cr[c];
+                for (int i = 0; i < lam; i++) {
+                    double *arow = A + ((Py_ssize_t)c * lam + i) * n_vars + cs[r];
+                    for (int j = 0; j < dof[r]; j++) {
+                        arow[j] = sign[c] * S[6 * ((Py_ssize_t)j * n_r + r) + row[i]];
+                    }
+                    b[c * lam + i] = sign[c] / h * e[6 * r + row[i]];
+                }
+            }
+        }
+        if (e != eps) {
+            PyMem_Free(e);
+        }
+        result = PyBool_FromLong(ok);
+    }
+done:
+    PyBuffer_Release(&screws);
+    PyBuffer_Release(&tools);
+    PyBuffer_Release(&targets);
+    PyBuffer_Release(&step);
+    PyBuffer_Release(&rows);
+    PyBuffer_Release(&c_robot);
+    PyBuffer_Release(&c_sign);
+    PyBuffer_Release(&col_start);
+    PyBuffer_Release(&dofs);
+    PyBuffer_Release(&a_out);
+    PyBuffer_Release(&b_out);
+    PyBuffer_Release(&raw_out);
+    return result;
+}
+
+/*
+ * pose_gap(n_r, actual, desired) -> float: the largest position gap [m] or rotation gap
+ * ||R_d - R_a||_F / sqrt(2) [rad] over R pose pairs (R x 4 x 4 each), as
+ * kdqp.equality.sample_error.
+ */
+static PyObject *pose_gap(PyObject *self, PyObject *args) {
+    int n_r;
+    Py_buffer actual, desired;
+    if (!PyArg_ParseTuple(args, "iy*y*", &n_r, &actual, &desired)) {
+        return NULL;
+    }
+    PyObject *result = NULL;
+    if (n_r < 0 || !check_size(&actual, (Py_ssize_t)n_r * 16, "actual") ||
+        !check_size(&desired, (Py_ssize_t)n_r * 16, "desired")) {
+        if (n_r < 0) {
+            PyErr_SetString(PyExc_ValueError, "negative sizes");
+        }
+        goto done;
+    }
+    {
+        const double *a = (const double *)actual.buf, *d = (const double *)desired.buf;
+        double worst = 0.0;
+        for (int r = 0; r < n_r; r++) {
+            double rot = 0.0;
+            for (int i = 0; i < 3; i++) {
+                for (int k = 0; k < 3; k++) {
+                    const double e = d[16 * r + 4 * i + k] - a[16 * r + 4 * i + k];
+                    rot += e * e;
+                }
+                const double gap = fabs(d[16 * r + 4 * i + 3] - a[16 * r + 4 * i + 3]);
+                /* written so that NaN propagates (a NaN gap is never "small") */
+                worst = (gap > worst || gap != gap) ? gap : worst;
+            }
+            const double g = sqrt(0.5 * rot);
+            worst = (g > worst || g != g) ? g : worst;
+        }
+        result = PyFloat_FromDouble(worst);
+    }
+done:
+    PyBuffer_Release(&actual);
+    PyBuffer_Release(&desired);
+    return result;
+}
+
 static PyMethodDef methods[] = {
     {"forward", forward, METH_VARARGS,
      "forward(n_robots, n_joints, basis, s0, tool0, q, prefix, screws, tools): batched "
      "kinematics into the preallocated prefix, screws and tools buffers."},
+    {"equality", equality, METH_VARARGS,
+     "equality(n_r, n, lam, n_c, n_vars, h, screws, tools, targets, step, rows, c_robot, "
+     "c_sign, col_start, dofs, a_out, b_out, raw_out) -> bool: the step's Kirchhoff-Davies "
+     "equality of the robot columns; False when a rotation error is near pi."},
+    {"pose_gap", pose_gap, METH_VARARGS,
+     "pose_gap(n_r, actual, desired) -> float: largest position or rotation gap."},
     {NULL, NULL, 0, NULL},
 };
 
 static struct PyModuleDef module = {PyModuleDef_HEAD_INIT, "_kinematics",
-                                    "Batched serial-robot kinematics (optional C path).", -1,
+                                    "Batched serial-robot kinematics and the step equality (optional C path).", -1,
                                     methods};
 
 PyMODINIT_FUNC PyInit__kinematics(void) { return PyModule_Create(&module); }

@@ -33,14 +33,15 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from kdqp.constraints import Constraint, PositionLimit, VelocityLimit
+from kdqp.equality import StepEquality, sample_error
 from kdqp.errors import InfeasibleError, KdqpError, SolverError
 from kdqp.network import pinv_speeds
 from kdqp.objectives import JointCentering, Manipulability, Objective, SlackPenalty, SpeedNorm
-from kdqp.qp.problem import StepContext, build_qp
+from kdqp.qp.problem import QPBuilder, StepContext, build_qp
 from kdqp.qp.solve import solve
 from kdqp.robot import RobotGroup
 from kdqp.schemas import SolverSettings
-from kdqp.se3 import LIE_BRACKET, Array, bracket, exp6, inverse, log6
+from kdqp.se3 import Array, exp6, inverse, log6
 from kdqp.system import System, tool_node
 
 ProgressCallback = Callable[[int, int], None]
@@ -57,58 +58,8 @@ def sample_times(start: float, end: float, dt: float) -> Array:
     return np.asarray(times, dtype=float)
 
 
-def second_order_term(screws: Array, delta: Array) -> Array:
-    """``½ Σ_{a<b} [$_a Δ_a, $_b Δ_b]``: the BCH term of a joint step's displacement.
-
-    ``log(exp($_1Δ_1) ⋯ exp($_nΔ_n)) = Σ $_a Δ_a + ½ Σ_{a<b} [$_a Δ_a, $_b Δ_b] + O(Δ³)``.
-
-    Args:
-        screws: Current screws 6×n, or a stack R×6×n (one chain per row).
-        delta: Joint steps (n,), or R×n.
-
-    Returns:
-        The term (6,), or R×6.
-    """
-    a = screws * delta[..., None, :]
-    c = np.cumsum(a, axis=-1) - a  # Σ_{i<j} A_i for each column j
-    moments = c @ np.swapaxes(a, -1, -2)  # Σ_j C_j A_jᵀ, …×6×6
-    return 0.5 * (moments.reshape(*moments.shape[:-2], 36) @ _LIE_FLAT)
-
-
-_LIE_FLAT = np.ascontiguousarray(LIE_BRACKET.reshape(6, 36).T)
-
 #: Newton corrections allowed per sample when its error exceeds the tolerance.
 MAX_CORRECTIONS = 3
-
-
-def relative_poses(a: Array, b: Array) -> Array:
-    """Top 3×4 blocks of ``a_i b_i⁻¹`` for stacks of poses (R×4×4 each): R×3×4.
-
-    The blocks feed :func:`~kdqp.se3.log6` (which reads only the top three rows).
-    """
-    rot = a[:, :3, :3] @ np.swapaxes(b[:, :3, :3], 1, 2)
-    out = np.empty((a.shape[0], 3, 4))
-    out[:, :, :3] = rot
-    out[:, :, 3] = a[:, :3, 3] - (rot @ b[:, :3, 3, None])[..., 0]
-    return out
-
-
-def sample_error(tools: Array, desired: Array | Sequence[Array]) -> float:
-    """Largest position [m] or rotation [rad] gap between actual and desired tool poses.
-
-    The rotation gap is ``‖R_d − R_a‖_F / √2 = ‖R_dᵀR_a − I‖_F / √2``, equal to the angle
-    to first order and never below ``2 sin(θ/2)``; cheap enough for every step.
-    """
-    worst = 0.0
-    for d_rows, a_rows in zip(np.asarray(desired)[:, :3].tolist(), tools[:, :3].tolist(),
-                              strict=True):
-        rot = 0.0
-        for d_row, a_row in zip(d_rows, a_rows, strict=True):
-            e0, e1, e2 = d_row[0] - a_row[0], d_row[1] - a_row[1], d_row[2] - a_row[2]
-            rot += e0 * e0 + e1 * e1 + e2 * e2
-            worst = max(worst, abs(d_row[3] - a_row[3]))
-        worst = max(worst, math.sqrt(0.5 * rot))
-    return worst
 
 
 @dataclass
@@ -156,16 +107,10 @@ class Planner:
         self.slices: list[slice] = self.group.slices
         start = sum(r.dof for r in robots)
         self.n_joints = start
-        self._padded_shape = (len(robots), self.group.n_max)
-        self._pad_index = (np.concatenate([np.full(r.dof, i) for i, r in enumerate(robots)]),
-                           np.concatenate([np.arange(r.dof) for r in robots]))
-        self._equal_dofs = len({r.dof for r in robots}) == 1
-        self._circuit_robot = np.array([c.robot for c in system.circuits])
-        self._circuit_sign = np.array([c.sign for c in system.circuits])
         self.n_vars = start + system.n_free
-        # A slice (a view, no copy) for the spatial case; the planar rows otherwise.
-        self.rows: slice | list[int] = system.rows if system.planar else slice(0, 6)
         self.lam = system.lam
+        #: The step's Kirchhoff–Davies equality ``A x = b`` (:mod:`kdqp.equality`).
+        self.equality = StepEquality(system, self.group)
         w = np.ones(self.n_vars)
         if weights is not None:
             for sl, wi in zip(self.slices, weights, strict=True):
@@ -179,6 +124,10 @@ class Planner:
         if settings.manipulability_weight > 0.0:
             objs.append(Manipulability(settings.manipulability_weight))
         self.objectives = objs + list(objectives)
+        self._builder = QPBuilder(self.objectives, self.constraints)
+        # Newton corrections: the speeds nearest the step's previous ones.
+        self._reference = _Reference(w, np.zeros(self.n_vars))
+        self._correction_builder = QPBuilder([SpeedNorm(w), self._reference], self.constraints)
         self.times = sample_times(system.start, system.end, dt)
         # Task poses of every chain at every sample, evaluated once (vectorised).
         self._task = [c.trajectory.poses(self.times) if c.trajectory is not None else None
@@ -186,10 +135,6 @@ class Planner:
         self._has_free = system.n_free > 0
         if not self._has_free:
             self._desired_all = np.ascontiguousarray(self._desired_batch())
-        # Which chain contributes free columns to which circuit.
-        self._free_cols: list[list[tuple[int, float]]] = [
-            [(ci, s) for ci, s in circ.chains if system.chains[ci].chain.n_free]
-            for circ in system.circuits]
 
     # -- desired poses -----------------------------------------------------------------
     def _desired_batch(self) -> Array:
@@ -223,62 +168,6 @@ class Planner:
         return np.stack([poses[tool_node(r.name)] for r in self.system.robots]), poses, ends
 
     # -- one step ----------------------------------------------------------------------
-    def equality(self, screws: Sequence[Array], tools: Array | Sequence[Array],
-                 targets: Array | Sequence[Array], h: float, free: Array,
-                 poses: dict[str, Array],
-                 ends: list[Array], predicted: Array | None) -> tuple[Array, Array]:
-        """The step's Kirchhoff–Davies equality ``A x = b`` over the secondary speeds.
-
-        Args:
-            screws: Per robot, current screws (6×n_i).
-            tools: Per robot, current tool pose.
-            targets: Per robot, the desired tool pose at the end of the step.
-            h: Step [s].
-            free: Free joint values.
-            poses: Body poses at the start of the step (for free chain columns).
-            ends: Chain end poses at the start of the step.
-            predicted: Joint speeds predicting the step's second-order term, or None.
-
-        Returns:
-            ``(A, b)``: (λc × n_vars) and (λc,).
-        """
-        lam, rows = self.lam, self.rows
-        circuits = self.system.circuits
-        a = np.zeros((lam * len(circuits), self.n_vars))
-        errors = relative_poses(np.asarray(targets), np.asarray(tools))
-        if predicted is not None:
-            if self._equal_dofs:
-                step = (predicted[: self.n_joints] * h).reshape(self._padded_shape)
-            else:
-                step = np.zeros(self._padded_shape)
-                step[self._pad_index] = predicted[: self.n_joints] * h
-            second = second_order_term(self.group.padded_screws, step)
-        eps = np.array([log6(e) for e in errors])  # per robot, world twists
-        if predicted is not None:
-            raw = eps[self._circuit_robot]
-            eps -= second
-        eps = eps[self._circuit_robot]  # per circuit
-        for r, circ in enumerate(circuits):
-            a[r * lam:(r + 1) * lam, self.slices[circ.robot]] = circ.sign * screws[circ.robot][rows]
-            if not self._free_cols[r]:
-                continue
-            free_motion = np.zeros(6)
-            for ci, s in self._free_cols[r]:
-                c = self.system.chains[ci]
-                f = free[c.free_offset: c.free_offset + c.chain.n_free]
-                cols = c.chain.columns_in_world(self.system.tail_pose(ci, poses), ends[ci],
-                                                f)[:, c.chain.free_mask]
-                start = self.n_joints + c.free_offset
-                a[r * lam:(r + 1) * lam, start: start + c.chain.n_free] = s * cols[rows]
-                if predicted is not None:
-                    free_motion -= (s * circ.sign * h) * (cols @ predicted[start: start +
-                                                                           c.chain.n_free])
-            if predicted is not None:
-                # exp(JΔ + ½Σ[..]) = exp(F) exp(ε): move the BCH terms to the right-hand side
-                eps[r] += 0.5 * bracket(free_motion, raw[r])
-        b = ((self._circuit_sign / h)[:, None] * eps[:, rows]).reshape(-1)
-        return a, b
-
     def _slack_columns(self) -> Array:
         """Slack columns: a twist deviation of every task chain, per circuit row."""
         lam = self.lam
@@ -310,9 +199,12 @@ class Planner:
                 raise SolverError(f"the pseudo-inverse gave non-finite speeds at step {step}",
                                   backend="pinv", status="non_finite", step=step)
             return x, "ok", residual, cond
-        objectives = self.objectives if reference is None else [
-            SpeedNorm(self.weights), _Reference(self.weights, reference)]
-        qp = build_qp(context, objectives, self.constraints, a, b)
+        if reference is None:
+            builder = self._builder
+        else:
+            builder = self._correction_builder
+            self._reference.reference = reference
+        qp = builder.build(context, a, b)
         try:
             sol = solve(qp, s.backend, tolerance=s.equality_tolerance, step=step)
             return sol.x, "ok", sol.equality_residual, 0.0
@@ -325,7 +217,7 @@ class Planner:
         wide = StepContext(context.robots, context.q, context.screws, context.tools,
                            context.dt, n + m, context.robot_slices, step, context.bodies,
                            context.limits)
-        qp = build_qp(wide, [*objectives, SlackPenalty(s.slack_weight, m, n)],
+        qp = build_qp(wide, [*builder.objectives, SlackPenalty(s.slack_weight, m, n)],
                       self.constraints, np.hstack([a, slack]), b)
         sol = solve(qp, s.backend, tolerance=s.equality_tolerance, step=step)
         self._last_slack = float(np.linalg.norm(sol.x[n:]))

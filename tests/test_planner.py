@@ -10,9 +10,8 @@ import pytest
 
 import kdqp
 from kdqp.paper import paper_request
-from kdqp.planner import sample_times, second_order_term
+from kdqp.planner import sample_times
 from kdqp.qp.solve import available_backends
-from kdqp.se3 import bracket, exp6, log6
 from tests.conftest import (
     planar_arm,
     planar_bar_request,
@@ -279,23 +278,6 @@ def test_sample_times_end_exactly() -> None:
     t = sample_times(0.0, 1.0, 0.3)
     assert t[0] == 0.0 and t[-1] == 1.0 and np.allclose(np.diff(t)[:-1], 0.3)
     assert sample_times(0.0, 1.0, 0.25).size == 5
-
-
-def test_second_order_term_is_the_bch_remainder() -> None:
-    """Σ$Δ + the term matches log(Π exp($_i Δ_i)) to third order."""
-    rng = np.random.default_rng(3)
-    screws = rng.normal(size=(6, 7))
-    delta = 1e-2 * rng.normal(size=7)
-    product = np.eye(4)
-    for j in range(7):
-        product = product @ exp6(screws[:, j] * delta[j])
-    exact = log6(product)
-    linear = screws @ delta
-    term = second_order_term(screws, delta)
-    assert np.abs(exact - linear - term).max() < 0.05 * np.abs(exact - linear).max()
-    manual = 0.5 * sum(bracket(screws[:, i] * delta[i], screws[:, j] * delta[j])
-                       for i in range(7) for j in range(i + 1, 7))
-    assert np.allclose(term, manual)
 
 
 def test_numpy_fallback_plans_the_same(monkeypatch: pytest.MonkeyPatch) -> None:

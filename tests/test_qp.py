@@ -14,7 +14,7 @@ from kdqp.constraints.base import Constraint
 from kdqp.errors import InfeasibleError, KdqpError, SolverError
 from kdqp.models.roboturb import roboturb
 from kdqp.objectives.base import Objective
-from kdqp.qp.problem import QuadraticProgram, StepContext, build_qp
+from kdqp.qp.problem import QPBuilder, QuadraticProgram, StepContext, build_qp
 from kdqp.schemas import Pose
 from kdqp.system import robot_from_spec
 
@@ -307,6 +307,88 @@ def test_build_qp_without_terms():
     np.testing.assert_array_equal(qp.c, np.zeros(4))
     assert np.all(qp.lb == -np.inf) and np.all(qp.ub == np.inf)
     assert qp.G is None and qp.h is None and qp.labels == []
+
+
+class Counting(Quadratic):
+    """A quadratic term that counts its evaluations."""
+
+    def __init__(self, p, c, constant):
+        super().__init__(p, c)
+        self.constant = constant
+        self.calls = 0
+
+    def add_to(self, ctx, p, c):
+        self.calls += 1
+        super().add_to(ctx, p, c)
+
+
+class CountingBox(Box):
+    def __init__(self, lb, ub, constant):
+        super().__init__(lb, ub)
+        self.constant = constant
+        self.calls = 0
+
+    def bounds(self, ctx):
+        self.calls += 1
+        return super().bounds(ctx)
+
+
+def test_builder_evaluates_constant_terms_once_and_matches_build_qp():
+    from kdqp.constraints import PositionLimit, VelocityLimit
+    from kdqp.objectives import SpeedNorm
+
+    rng = np.random.default_rng(1)
+    fixed = Counting(np.diag([1.0, 2.0, 3.0]), rng.normal(size=3), constant=True)
+    varying = Counting(np.full((3, 3), 0.5), rng.normal(size=3), constant=False)
+    fixed_box = CountingBox([-1, -2, -3], [1, 2, 3], constant=True)
+    varying_box = CountingBox([-0.5, -5, -1], [5, 1.5, 0.2], constant=False)
+    builder = QPBuilder([fixed, varying], [fixed_box, varying_box, Rows(rng.normal(size=(1, 3)),
+                                                                        [1.0])])
+    ctx = context(n_vars=3)
+    a_eq, b_eq = rng.normal(size=(1, 3)), rng.normal(size=1)
+    for _ in range(3):
+        qp = builder.build(ctx, a_eq, b_eq)
+        ref = build_qp(ctx, [fixed, varying], [fixed_box, varying_box, builder.constraints[2]],
+                       a_eq, b_eq)
+        for name in ("P", "c", "lb", "ub", "G", "h"):
+            np.testing.assert_array_equal(getattr(qp, name), getattr(ref, name))
+    # 1 (builder) + 3 (each build_qp builds afresh) evaluations of the constant terms
+    assert fixed.calls == 4 and fixed_box.calls == 4
+    assert varying.calls == 6 and varying_box.calls == 6
+    # The real limit terms: speed limits constant, position limits follow q.
+    assert VelocityLimit.constant and SpeedNorm.constant and not PositionLimit.constant
+    full = context()
+    limits = QPBuilder([SpeedNorm(np.ones(14))], [VelocityLimit(), PositionLimit(0.9)])
+    first = limits.build(full, np.zeros((0, 14)), np.zeros(0))
+    upper = full.joint_limits()[1]
+    near = np.where(np.isfinite(upper), upper - 1e-4, full.q)  # the position limits bind
+    moved = StepContext(full.robots, near, full.screws, full.tools, full.dt, 14,
+                        full.robot_slices)
+    second = limits.build(moved, np.zeros((0, 14)), np.zeros(0))
+    for got, c in ((first, full), (second, moved)):
+        ref = build_qp(c, [SpeedNorm(np.ones(14))], [VelocityLimit(), PositionLimit(0.9)],
+                       np.zeros((0, 14)), np.zeros(0))
+        np.testing.assert_array_equal(got.lb, ref.lb)
+        np.testing.assert_array_equal(got.ub, ref.ub)
+    assert not np.array_equal(first.ub, second.ub)
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_solving_leaves_the_builders_shared_arrays_unchanged(backend):
+    """Built QPs share P, c, lb, ub between steps: no backend may write to them."""
+    from kdqp.constraints import VelocityLimit
+    from kdqp.objectives import SpeedNorm
+
+    ctx = context()
+    builder = QPBuilder([SpeedNorm(np.linspace(1.0, 2.0, 14))], [VelocityLimit()])
+    rng = np.random.default_rng(2)
+    qp = builder.build(ctx, rng.normal(size=(6, 14)), 0.1 * rng.normal(size=6))
+    before = [x.copy() for x in (qp.P, qp.c, qp.lb, qp.ub)]
+    solve_mod.solve(qp, backend)
+    again = builder.build(ctx, qp.A, qp.b)
+    assert again.P is qp.P
+    for arr, ref in zip((again.P, again.c, again.lb, again.ub), before, strict=True):
+        np.testing.assert_array_equal(arr, ref)
 
 
 def test_step_context_counts():

@@ -11,7 +11,14 @@ class Constraint:
 
     Subclasses override :meth:`bounds` (box constraints ``lb ≤ x ≤ ub``) and/or
     :meth:`inequalities` (rows ``G x ≤ h``). Both default to ``None`` (nothing).
+
+    Attributes:
+        constant: Whether the bounds depend on no step state but the variable count (then
+            a :class:`~kdqp.qp.problem.QPBuilder` evaluates them once); such a term has
+            no inequalities.
     """
+
+    constant: bool = False
 
     def bounds(self, context: StepContext) -> tuple[Array, Array] | None:
         """Box constraints ``(lb, ub)``, each (n_vars,), ``±inf`` where unbounded."""

@@ -12,19 +12,15 @@ from kdqp.se3 import Array
 class VelocityLimit(Constraint):
     """``−v_max ≤ q̇ ≤ v_max`` for every robot joint [rad/s] or [m/s]."""
 
-    def __init__(self) -> None:
-        self._cache: tuple[Array, Array, Array] | None = None
+    constant = True
 
     def bounds(self, context: StepContext) -> tuple[Array, Array]:
         vmax = context.joint_limits()[2]
-        cache = self._cache
-        if cache is None or cache[0] is not vmax or cache[1].size != context.n_vars:
-            lb = np.full(context.n_vars, -np.inf)
-            ub = np.full(context.n_vars, np.inf)
-            lb[: vmax.size] = -vmax
-            ub[: vmax.size] = vmax
-            cache = self._cache = (vmax, lb, ub)
-        return cache[1], cache[2]
+        lb = np.full(context.n_vars, -np.inf)
+        ub = np.full(context.n_vars, np.inf)
+        lb[: vmax.size] = -vmax
+        ub[: vmax.size] = vmax
+        return lb, ub
 
 
 class PositionLimit(Constraint):
@@ -43,10 +39,11 @@ class PositionLimit(Constraint):
 
     def bounds(self, context: StepContext) -> tuple[Array, Array]:
         lower, upper, _ = context.joint_limits()
-        n = lower.size
-        lb = np.full(context.n_vars, -np.inf)
-        ub = np.full(context.n_vars, np.inf)
         scale = self.gain / context.dt
-        np.minimum(scale * (lower - context.q), 0.0, out=lb[:n])
-        np.maximum(scale * (upper - context.q), 0.0, out=ub[:n])
+        lb = np.minimum((lower - context.q) * scale, 0.0)
+        ub = np.maximum((upper - context.q) * scale, 0.0)
+        extra = context.n_vars - lower.size
+        if extra:
+            lb = np.concatenate([lb, np.full(extra, -np.inf)])
+            ub = np.concatenate([ub, np.full(extra, np.inf)])
         return lb, ub

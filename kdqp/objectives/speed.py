@@ -20,6 +20,8 @@ class SpeedNorm(Objective):
         offset: Index of the first variable covered.
     """
 
+    constant = True
+
     def __init__(self, weights: Sequence[float] | Array, offset: int = 0) -> None:
         self.weights = np.asarray(weights, dtype=float)
         self.offset = offset

@@ -9,7 +9,8 @@ joint speeds, then task slacks when relaxing)::
                 lb ≤ x ≤ ub          (speed limits, position limits over the step)
 
 Objective terms (:mod:`kdqp.objectives`) add to ``P`` and ``c``; constraint terms
-(:mod:`kdqp.constraints`) return rows of ``G x ≤ h`` or bounds. :func:`build_qp` only
+(:mod:`kdqp.constraints`) return rows of ``G x ≤ h`` or bounds. :func:`build_qp` (and
+:class:`QPBuilder`, which reuses the terms that do not change between steps) only
 stacks them; :func:`kdqp.qp.solve.solve` solves the result.
 """
 
@@ -111,31 +112,87 @@ def build_qp(context: StepContext, objectives: Sequence[Objective],
     Returns:
         The assembled :class:`QuadraticProgram`.
     """
-    n = context.n_vars
-    p = np.zeros((n, n))
-    c = np.zeros(n)
-    for term in objectives:
-        term.add_to(context, p, c)
-    lb: Array | None = None
-    ub: Array | None = None
-    g_rows: list[Array] = []
-    h_rows: list[Array] = []
-    sources: list[tuple[Constraint, StepContext, int]] = []
-    for con in constraints:
-        bounds = con.bounds(context)
-        if bounds is not None:
-            if lb is None or ub is None:
-                lb, ub = bounds[0].copy(), bounds[1].copy()
-            else:
-                np.maximum(lb, bounds[0], out=lb)
-                np.minimum(ub, bounds[1], out=ub)
-        ineq = con.inequalities(context)
-        if ineq is not None and ineq[0].shape[0]:
-            g_rows.append(ineq[0])
-            h_rows.append(ineq[1])
-            sources.append((con, context, ineq[0].shape[0]))
-    g = np.vstack(g_rows) if g_rows else None
-    h = np.concatenate(h_rows) if h_rows else None
-    if lb is None or ub is None:
-        lb, ub = np.full(n, -np.inf), np.full(n, np.inf)
-    return QuadraticProgram(p, c, a_eq, b_eq, lb, ub, g, h, sources)
+    return QPBuilder(objectives, constraints).build(context, a_eq, b_eq)
+
+
+class QPBuilder:
+    """Assembles the QPs of successive steps from fixed lists of terms.
+
+    Terms marked ``constant`` (their contribution depends on no step state, e.g. the
+    speed norm or the speed limits) are evaluated once per variable count and reused;
+    the others are evaluated at every step. The QPs it returns may share ``P``, ``c``,
+    ``lb`` and ``ub`` with each other: treat them as read-only (backends only read them;
+    ``tests/test_qp.py`` checks that solving leaves them unchanged).
+
+    Args:
+        objectives: Terms adding to ``P`` and ``c``.
+        constraints: Terms giving bounds or rows of ``G x ≤ h``.
+    """
+
+    def __init__(self, objectives: Sequence[Objective],
+                 constraints: Sequence[Constraint]) -> None:
+        self.objectives = list(objectives)
+        self.constraints = list(constraints)
+        self._varying_objectives = [t for t in self.objectives if not t.constant]
+        self._varying_constraints = [t for t in self.constraints if not t.constant]
+        self._fixed: dict[int, tuple[Array, Array, Array, Array]] = {}
+
+    def _constant_part(self, context: StepContext) -> tuple[Array, Array, Array, Array]:
+        """``(P, c, lb, ub)`` of the constant terms for ``context.n_vars`` variables."""
+        n = context.n_vars
+        fixed = self._fixed.get(n)
+        if fixed is None:
+            p, c = np.zeros((n, n)), np.zeros(n)
+            lb, ub = np.full(n, -np.inf), np.full(n, np.inf)
+            for term in self.objectives:
+                if term.constant:
+                    term.add_to(context, p, c)
+            for con in self.constraints:
+                if con.constant:
+                    bounds = con.bounds(context)
+                    if bounds is not None:
+                        np.maximum(lb, bounds[0], out=lb)
+                        np.minimum(ub, bounds[1], out=ub)
+            fixed = self._fixed[n] = (p, c, lb, ub)
+        return fixed
+
+    def build(self, context: StepContext, a_eq: Array, b_eq: Array) -> QuadraticProgram:
+        """The QP of one step.
+
+        Args:
+            context: The step's state.
+            a_eq: Equality matrix (m × n_vars).
+            b_eq: Equality right-hand side (m,).
+
+        Returns:
+            The assembled :class:`QuadraticProgram`.
+        """
+        p, c, lb, ub = self._constant_part(context)
+        if self._varying_objectives:
+            p, c = p.copy(), c.copy()
+            for term in self._varying_objectives:
+                term.add_to(context, p, c)
+        g_rows: list[Array] = []
+        h_rows: list[Array] = []
+        sources: list[tuple[Constraint, StepContext, int]] = []
+        copied = False
+        for con in self._varying_constraints:
+            bounds = con.bounds(context)
+            if bounds is not None:
+                if copied:
+                    np.maximum(lb, bounds[0], out=lb)
+                    np.minimum(ub, bounds[1], out=ub)
+                else:
+                    lb, ub = np.maximum(lb, bounds[0]), np.minimum(ub, bounds[1])
+                    copied = True
+        for con in self.constraints:
+            ineq = con.inequalities(context)
+            if ineq is not None and ineq[0].shape[0]:
+                g_rows.append(ineq[0])
+                h_rows.append(ineq[1])
+                sources.append((con, context, ineq[0].shape[0]))
+        if not g_rows:
+            return QuadraticProgram(p, c, a_eq, b_eq, lb, ub, None, None, sources)
+        g = g_rows[0] if len(g_rows) == 1 else np.vstack(g_rows)
+        h = h_rows[0] if len(h_rows) == 1 else np.concatenate(h_rows)
+        return QuadraticProgram(p, c, a_eq, b_eq, lb, ub, g, h, sources)

@@ -12,6 +12,7 @@ infeasible step (:class:`~kdqp.errors.InfeasibleError`) from a solver failure
 
 from __future__ import annotations
 
+import functools
 import math
 import time
 import warnings
@@ -86,13 +87,23 @@ def call_daqp(problem: QuadraticProgram) -> tuple[Array | None, float, int]:
     # daqp reads ±inf as "no bound".
     upper = np.concatenate([problem.ub, upper_in])
     lower = np.concatenate([problem.lb, lower_in])
-    sense = np.zeros(upper.size, dtype=np.intc)
-    sense[n + m_in:] = 5  # equality
+    sense = _daqp_sense(n + m_in, upper.size)
     start = time.perf_counter()
     x, _, flag, _ = daqp.solve(problem.P, problem.c, a, upper, lower, sense,
                                **_SETTINGS["daqp"])
     elapsed = time.perf_counter() - start
     return (np.asarray(x, dtype=float) if flag > 0 else None), elapsed, int(flag)
+
+
+@functools.lru_cache(maxsize=64)
+def _daqp_sense(inequalities: int, total: int) -> np.ndarray[Any, np.dtype[np.intc]]:
+    """daqp's constraint types: bounds and inequalities first, then equalities.
+
+    Shared between calls (daqp reads it only, but needs a writable buffer).
+    """
+    sense = np.zeros(total, dtype=np.intc)
+    sense[inequalities:] = 5  # equality
+    return sense
 
 
 def call_backend(problem: QuadraticProgram, backend: str) -> tuple[Array | None, float]:
@@ -134,7 +145,7 @@ def check(problem: QuadraticProgram, x: Array, tolerance: float) -> tuple[str | 
         return "non_finite", float("inf")
     if residual > tolerance:
         return "equality_residual", residual
-    if float(np.maximum(problem.lb - x, x - problem.ub).max()) > BOUND_TOLERANCE:
+    if (problem.lb - x).max() > BOUND_TOLERANCE or (x - problem.ub).max() > BOUND_TOLERANCE:
         return "bound_violation", residual
     if problem.G is not None and problem.h is not None and np.any(
             problem.G @ x > problem.h + BOUND_TOLERANCE):

@@ -1,0 +1,229 @@
+"""The step's Kirchhoff–Davies equality ``A x = b`` and the sample error it feeds back.
+
+For every circuit ``r`` (robot ``i``, sign ``σ_r``; the paper's eq. 14) the equality over
+the secondary speeds ``x = [q̇; θ̇_free]`` reads::
+
+    σ_r J_i q̇_i + Σ_e B_re C_e θ̇_e  =  σ_r · ε_i / h            (λ rows per circuit)
+
+``J_i`` is robot ``i``'s current screws (6×n_i, ``[ω; v_O]`` in the world frame),
+``C_e θ̇_e`` the free joints of virtual chain ``e`` (their columns in the world frame),
+``h`` the step [s] and ``ε_i`` the world twist carrying the tool from where it is to
+where the task wants it at the end of the step::
+
+    ε_i = log(D_i A_i⁻¹) − ½ Σ_{a<b} [$_a Δ_a, $_b Δ_b]
+
+(``D_i``: the desired, ``A_i``: the current tool pose; the second term is the BCH
+second-order part of the joint step ``Δ = h q̇_pred``, predicted from earlier speeds,
+which a linear step cannot represent). Free chains add their own BCH term
+``½ [F, ε_raw]`` with ``F`` the free joints' motion over the step.
+
+The robot columns, ``ε`` and ``b`` are computed by the C extension ``kdqp._kinematics``
+(the one :mod:`kdqp.robot` loads) when it is built (:attr:`StepEquality.native`), by
+numpy otherwise; both agree to rounding. The planar case keeps the rows ``(ω_z, v_x, v_y)`` (λ = 3).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import numpy as np
+
+from kdqp import robot as _robot
+from kdqp.robot import RobotGroup
+from kdqp.se3 import LIE_BRACKET, Array, bracket, log6
+from kdqp.system import System
+
+__all__ = ["StepEquality", "relative_poses", "sample_error", "second_order_term"]
+
+_LIE_FLAT = np.ascontiguousarray(LIE_BRACKET.reshape(6, 36).T)
+_NO_STEP = np.zeros(0)
+
+
+def second_order_term(screws: Array, delta: Array) -> Array:
+    """``½ Σ_{a<b} [$_a Δ_a, $_b Δ_b]``: the BCH term of a joint step's displacement.
+
+    ``log(exp($_1Δ_1) ⋯ exp($_nΔ_n)) = Σ $_a Δ_a + ½ Σ_{a<b} [$_a Δ_a, $_b Δ_b] + O(Δ³)``.
+
+    Args:
+        screws: Current screws 6×n, or a stack R×6×n (one chain per row).
+        delta: Joint steps (n,), or R×n.
+
+    Returns:
+        The term (6,), or R×6.
+    """
+    a = screws * delta[..., None, :]
+    c = np.cumsum(a, axis=-1) - a  # Σ_{i<j} A_i for each column j
+    moments = c @ np.swapaxes(a, -1, -2)  # Σ_j C_j A_jᵀ, …×6×6
+    return 0.5 * (moments.reshape(*moments.shape[:-2], 36) @ _LIE_FLAT)
+
+
+def relative_poses(a: Array, b: Array) -> Array:
+    """Top 3×4 blocks of ``a_i b_i⁻¹`` for stacks of poses (R×4×4 each): R×3×4.
+
+    The blocks feed :func:`~kdqp.se3.log6` (which reads only the top three rows).
+    """
+    rot = a[:, :3, :3] @ np.swapaxes(b[:, :3, :3], 1, 2)
+    out = np.empty((a.shape[0], 3, 4))
+    out[:, :, :3] = rot
+    out[:, :, 3] = a[:, :3, 3] - (rot @ b[:, :3, 3, None])[..., 0]
+    return out
+
+
+def sample_error(tools: Array, desired: Array | Sequence[Array]) -> float:
+    """Largest position [m] or rotation [rad] gap between actual and desired tool poses.
+
+    The rotation gap is ``‖R_d − R_a‖_F / √2 = ‖R_dᵀR_a − I‖_F / √2``, equal to the angle
+    to first order and never below ``2 sin(θ/2)``; cheap enough for every step.
+
+    Args:
+        tools: Actual tool poses, R×4×4 (world frame).
+        desired: Desired tool poses, R×4×4.
+
+    Returns:
+        The largest gap (NaN if a pose holds NaN).
+    """
+    actual = np.ascontiguousarray(tools, dtype=float)
+    wanted = np.ascontiguousarray(desired, dtype=float)
+    lib = _robot._native
+    if lib is not None and actual.shape == wanted.shape and actual.ndim == 3:
+        return float(lib.pose_gap(actual.shape[0], actual, wanted))
+    return _sample_error_numpy(actual, wanted)
+
+
+def _sample_error_numpy(tools: Array, desired: Array) -> float:
+    diff = desired[:, :3] - tools[:, :3]
+    rot = np.sqrt(0.5 * np.einsum("rij,rij->r", diff[:, :, :3], diff[:, :, :3]))
+    return float(max(np.abs(diff[:, :, 3]).max(initial=0.0), rot.max(initial=0.0))) \
+        if np.isfinite(diff).all() else math.nan
+
+
+class StepEquality:
+    """Builds a step's equality ``A x = b`` for a system (one per planner).
+
+    Args:
+        system: Robots, chains and circuits.
+        group: The robots' batched kinematics (its :attr:`~RobotGroup.padded_screws`
+            are the screws of the last kinematics call).
+    """
+
+    def __init__(self, system: System, group: RobotGroup) -> None:
+        self.system = system
+        self.group = group
+        robots = system.robots
+        self.slices = group.slices
+        self.n_joints = sum(r.dof for r in robots)
+        self.n_vars = self.n_joints + system.n_free
+        self.lam = system.lam
+        # A slice (a view, no copy) for the spatial case; the planar rows otherwise.
+        self.rows: slice | list[int] = system.rows if system.planar else slice(0, 6)
+        self._padded_shape = (len(robots), group.n_max)
+        self._pad_index = (np.concatenate([np.full(r.dof, i) for i, r in enumerate(robots)]),
+                           np.concatenate([np.arange(r.dof) for r in robots]))
+        self._equal_dofs = len({r.dof for r in robots}) == 1
+        self._circuit_robot = np.array([c.robot for c in system.circuits])
+        self._circuit_sign = np.array([float(c.sign) for c in system.circuits])
+        # Which chain contributes free columns to which circuit.
+        self._free_cols: list[list[tuple[int, float]]] = [
+            [(ci, s) for ci, s in circ.chains if system.chains[ci].chain.n_free]
+            for circ in system.circuits]
+        # Index buffers of the C path (int32).
+        self._c_rows = np.array(system.rows, dtype=np.intc)
+        self._c_robot = self._circuit_robot.astype(np.intc)
+        self._c_start = np.array([sl.start for sl in self.slices], dtype=np.intc)
+        self._c_dofs = np.array([r.dof for r in robots], dtype=np.intc)
+        self._lib = _robot._native
+        #: Use the C extension when it is built (``False``: the numpy path).
+        self.native = self._lib is not None
+
+    def __call__(self, screws: Sequence[Array], tools: Array | Sequence[Array],
+                 targets: Array | Sequence[Array], h: float, free: Array,
+                 poses: dict[str, Array], ends: list[Array],
+                 predicted: Array | None) -> tuple[Array, Array]:
+        """The equality ``A x = b`` of one step.
+
+        Args:
+            screws: Per robot, current screws (6×n_i), from the last call of the group's
+                kinematics.
+            tools: Per robot, current tool pose (R×4×4, world frame).
+            targets: Per robot, the desired tool pose at the end of the step (R×4×4).
+            h: Step [s].
+            free: Free joint values (n_free,).
+            poses: Body poses at the end of the step (for free chain columns).
+            ends: Chain end poses at the end of the step.
+            predicted: Joint speeds (n_vars,) predicting the step's second-order term, or
+                None.
+
+        Returns:
+            ``(A, b)``: (λc × n_vars) and (λc,) [rad/s, m/s].
+        """
+        tools_arr = np.asarray(tools, dtype=float)
+        targets_arr = np.asarray(targets, dtype=float)
+        step: Array | None = None
+        if predicted is not None:
+            if self._equal_dofs:
+                step = (predicted[: self.n_joints] * h).reshape(self._padded_shape)
+            else:
+                step = np.zeros(self._padded_shape)
+                step[self._pad_index] = predicted[: self.n_joints] * h
+        out = self._native(tools_arr, targets_arr, h, step) if self.native and \
+            self._lib is not None else None
+        if out is None:
+            out = self._numpy(screws, tools_arr, targets_arr, h, step)
+        a, b, raw = out
+        if self.system.n_free:
+            self._add_free(a, b, raw, h, free, poses, ends, predicted)
+        return a, b
+
+    def _native(self, tools: Array, targets: Array, h: float, step: Array | None
+                ) -> tuple[Array, Array, Array] | None:
+        """Robot columns, ``b`` and the raw errors by the C path (None near θ = π)."""
+        assert self._lib is not None
+        n_c = self._c_robot.size
+        a = np.empty((n_c * self.lam, self.n_vars))
+        b = np.empty(n_c * self.lam)
+        raw = np.empty((self._padded_shape[0], 6))
+        screws = np.ascontiguousarray(self.group.padded_screws.transpose(2, 0, 1))
+        ok = self._lib.equality(
+            self._padded_shape[0], self._padded_shape[1], self.lam, n_c, self.n_vars, h,
+            screws, np.ascontiguousarray(tools), np.ascontiguousarray(targets),
+            _NO_STEP if step is None else np.ascontiguousarray(step), self._c_rows,
+            self._c_robot, self._circuit_sign, self._c_start, self._c_dofs, a, b, raw)
+        return (a, b, raw) if ok else None
+
+    def _numpy(self, screws: Sequence[Array], tools: Array, targets: Array, h: float,
+               step: Array | None) -> tuple[Array, Array, Array]:
+        """Robot columns, ``b`` and the raw errors (per robot, R×6) by numpy."""
+        lam, rows = self.lam, self.rows
+        circuits = self.system.circuits
+        a = np.zeros((lam * len(circuits), self.n_vars))
+        raw = np.array([log6(e) for e in relative_poses(targets, tools)])  # world twists
+        eps = raw if step is None else raw - second_order_term(self.group.padded_screws,
+                                                               step)
+        for r, circ in enumerate(circuits):
+            a[r * lam:(r + 1) * lam, self.slices[circ.robot]] = circ.sign * screws[circ.robot][rows]
+        b = ((self._circuit_sign / h)[:, None] * eps[self._circuit_robot][:, rows]).reshape(-1)
+        return a, b, raw
+
+    def _add_free(self, a: Array, b: Array, raw: Array, h: float, free: Array,
+                  poses: dict[str, Array], ends: list[Array], predicted: Array | None) -> None:
+        """Add the free joints' columns, and their BCH term ``½ [F, ε_raw]`` to ``b``."""
+        lam, rows, sysm = self.lam, self.rows, self.system
+        for r, circ in enumerate(sysm.circuits):
+            if not self._free_cols[r]:
+                continue
+            free_motion = np.zeros(6)
+            for ci, s in self._free_cols[r]:
+                c = sysm.chains[ci]
+                f = free[c.free_offset: c.free_offset + c.chain.n_free]
+                cols = c.chain.columns_in_world(sysm.tail_pose(ci, poses), ends[ci],
+                                                f)[:, c.chain.free_mask]
+                start = self.n_joints + c.free_offset
+                a[r * lam:(r + 1) * lam, start: start + c.chain.n_free] = s * cols[rows]
+                if predicted is not None:
+                    free_motion -= (s * circ.sign * h) * (cols @ predicted[start: start +
+                                                                           c.chain.n_free])
+            if predicted is not None:
+                # exp(JΔ + ½Σ[..]) = exp(F) exp(ε): move the BCH terms to the right-hand side
+                term = 0.5 * bracket(free_motion, raw[circ.robot])
+                b[r * lam:(r + 1) * lam] += (circ.sign / h) * term[rows]
