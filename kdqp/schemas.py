@@ -338,6 +338,11 @@ class CollisionSettings(_Model):
     ignore: list[Annotated[list[str], Field(min_length=2, max_length=2)]] = Field(
         default_factory=list, description="Pairs of shapes to skip, as 'robot/link', "
         "'obstacle', 'object/name', or a robot name or 'object' for all its shapes.")
+    include: list[Annotated[list[str], Field(min_length=2, max_length=2)]] = Field(
+        default_factory=list, description="Pairs of shapes to check although the default "
+        "rules skip them (links on adjacent bodies, links overlapping at q = 0, the held "
+        "object and a holder's links), named as in 'ignore'; pairs that never move "
+        "relative to each other are refused.")
 
     @model_validator(mode="after")
     def _distances(self) -> CollisionSettings:

@@ -11,6 +11,7 @@ import pytest
 from kdqp.collision import build_model
 from kdqp.collision.model import CollisionModel
 from kdqp.collision.scenes import scene_request
+from kdqp.errors import KdqpError
 from kdqp.schemas import parse_request
 from kdqp.system import build_system
 
@@ -112,3 +113,48 @@ def test_broad_phase_is_a_lower_bound(scene: dict[str, Any]) -> None:
         inside = np.flatnonzero(d <= 0.05)
         assert set(inside.tolist()) <= set(cand.tolist())
         assert cand.size < len(model.pairs)
+
+
+def test_include_adds_pairs_the_rules_skip(scene: dict[str, Any]) -> None:
+    """Adjacent, overlapping-at-q=0 and object–holder pairs are checked when stated."""
+    full = _names(_model(scene))
+    req = dict(scene, collision={"include": [["left/l2", "left/l3"], ["left/l2", "left/l4"],
+                                             ["object/part", "left/l2"]]})
+    names = _names(_model(req))
+    added = names - full
+    assert added == {frozenset(("left/l2", "left/l3")), frozenset(("left/l2", "left/l4")),
+                     frozenset(("object/part", "left/l2"))}
+    assert full <= names
+
+
+def test_include_of_a_whole_robot_adds_only_moving_pairs(scene: dict[str, Any]) -> None:
+    names = _names(_model(dict(scene, collision={"include": [["left", "left"]]})))
+    assert frozenset(("left/l1", "left/l2")) in names  # adjacent bodies move
+    # The plinth (base) and the carriage's neighbours: no same-body pair ever appears.
+    assert all(len(p) == 2 for p in names)
+    assert frozenset(("left/plinth", "left/carriage")) in names
+
+
+def test_ignore_wins_over_include(scene: dict[str, Any]) -> None:
+    req = dict(scene, collision={"include": [["left", "left"]],
+                                 "ignore": [["left/l1", "left/l2"]]})
+    names = _names(_model(req))
+    assert frozenset(("left/l1", "left/l2")) not in names
+    assert frozenset(("left/l2", "left/l3")) in names
+
+
+@pytest.mark.parametrize("entry", [["left/plinth", "pillar"],  # both static
+                                   ["object/part", "left/l6"],  # the object on the tool body
+                                   ["pillar", "pillar"]])
+def test_include_of_pairs_that_cannot_move_is_refused(scene: dict[str, Any],
+                                                      entry: list[str]) -> None:
+    req = dict(scene, collision={"include": [["left/l1", "left/l2"], entry]})
+    with pytest.raises(KdqpError, match="never move relative") as info:
+        _model(req)
+    assert getattr(info.value, "field", None) == "collision.include[1]"
+
+
+def test_include_of_an_unknown_shape_is_refused(scene: dict[str, Any]) -> None:
+    with pytest.raises(KdqpError, match="unknown collision shape 'left/l9'") as info:
+        _model(dict(scene, collision={"include": [["left/l9", "left/l1"]]}))
+    assert getattr(info.value, "field", None) == "collision.include[0]"

@@ -10,7 +10,11 @@ every shape of a carried object (``"object/name"``). Pairs checked:
   at the reference configuration ``q = 0`` (they overlap by design, e.g. at a joint);
 * carried-object shape–obstacle, and object shape–links of robots not holding it;
 
-minus the pairs of ``collision.ignore``. An ignore entry names shapes as
+plus the pairs of ``collision.include`` (pairs the rules above skip but the request
+states: adjacent bodies, links overlapping at ``q = 0``, the object and a holder's links;
+pairs that never change their distance — both static, or on one rigid body — are left
+out, and an entry naming only such pairs is refused), minus the pairs of
+``collision.ignore`` (it wins over ``include``). An entry names shapes as
 ``"robot/link"``, ``"obstacle"`` or ``"object/name"``, or a whole robot (``"left"``) or
 ``"object"`` for all of its shapes.
 """
@@ -142,24 +146,35 @@ def build_pairs(req: PlanRequest, system: System, elements: list[Element],
     """Index pairs ``(a, b)`` of elements to check (see the module docstring).
 
     Raises:
-        RequestError: an ``ignore`` entry naming no shape (field ``collision.ignore[i]``).
+        RequestError: an ``ignore`` or ``include`` entry naming no shape (field
+            ``collision.ignore[i]``), or an ``include`` entry naming only pairs that
+            cannot move relative to each other.
     """
     ignore: set[tuple[int, int]] = set()
     for i, entry in enumerate(req.collision.ignore):
-        field = f"collision.ignore[{i}]"
-        left = _resolve(entry[0], elements, field)
-        right = _resolve(entry[1], elements, field)
-        for a in left:
-            for b in right:
-                ignore.add((min(a, b), max(a, b)))
+        ignore |= _entry_pairs(entry, elements, f"collision.ignore[{i}]")
     holders = _holders(req, system)
+    include: set[tuple[int, int]] = set()
+    for i, entry in enumerate(req.collision.include):
+        moving = {(a, b) for a, b in _entry_pairs(entry, elements, f"collision.include[{i}]")
+                  if not _rigid(elements[a], elements[b], holders, system)}
+        if not moving:
+            raise RequestError(f"collision.include[{i}]", f"{entry[0]!r} and {entry[1]!r} "
+                               "never move relative to each other: their distance cannot "
+                               "change")
+        include |= moving
     d_s = req.collision.safety_distance
     ref: list[Array] = [reference_pose(e, system, carrier) for e in elements]
     pairs: list[tuple[int, int]] = []
     for a, ea in enumerate(elements):
         for b in range(a + 1, len(elements)):
             eb = elements[b]
-            if (a, b) in ignore or not _checked(ea, eb, holders):
+            if (a, b) in ignore:
+                continue
+            if (a, b) in include:
+                pairs.append((a, b))
+                continue
+            if not _checked(ea, eb, holders):
                 continue
             if ea.owner >= 0 and ea.owner == eb.owner:
                 # Self-collision: skip links overlapping at the reference configuration.
@@ -168,6 +183,24 @@ def build_pairs(req: PlanRequest, system: System, elements: list[Element],
                     continue
             pairs.append((a, b))
     return pairs
+
+
+def _entry_pairs(entry: list[str], elements: list[Element], field: str) -> set[tuple[int, int]]:
+    """Index pairs ``(a < b)`` named by one ``ignore``/``include`` entry."""
+    left = _resolve(entry[0], elements, field)
+    right = _resolve(entry[1], elements, field)
+    return {(min(a, b), max(a, b)) for a in left for b in right if a != b}
+
+
+def _rigid(ea: Element, eb: Element, holders: set[int], system: System) -> bool:
+    """Whether two elements never move relative to each other (constant distance)."""
+    if ea.robot == eb.robot and ea.body == eb.body:
+        return True  # both static, or on the same body of one robot (or both on the object)
+    if ea.is_object or eb.is_object:  # the object is fixed to each holder's last body
+        other = eb if ea.is_object else ea
+        return other.is_object or (other.robot in holders
+                                   and other.body == system.robots[other.robot].dof)
+    return False
 
 
 def _checked(ea: Element, eb: Element, holders: set[int]) -> bool:
