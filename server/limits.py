@@ -11,7 +11,9 @@ Order of the checks (each answers with a structured error, never a 500):
    deep nesting is a 422 too.
 4. Counts (robots, joints per robot, waypoints, obstacles, mesh vertices) are checked on
    the raw document before the (more expensive) validation: 413 naming the limit.
-5. Validation by :func:`kdqp.schemas.parse_request` (422 naming the field).
+5. Validation by :func:`kdqp.schemas.parse_request` (422 naming the field); an inline
+   URDF is converted here (422 naming the field) and its chain's joints are held to
+   ``max_joints`` (413, field ``robots[i].urdf``).
 6. Samples (duration / dt + 1): 413 naming the limit.
 """
 
@@ -24,6 +26,7 @@ from typing import Any
 
 from kdqp.errors import KdqpError
 from kdqp.schemas import PlanRequest, parse_request
+from kdqp.system import resolve_urdf
 from server.settings import Settings
 
 
@@ -223,6 +226,12 @@ def validate_plan_request(body: bytes, settings: Settings) -> dict[str, Any]:
     doc = decode_json(body)
     check_counts(doc, settings)
     request = parse_request(doc)
+    for i, robot in enumerate(request.robots):
+        if robot.urdf is not None:  # its chain's joints count against max_joints too
+            joints = len(resolve_urdf(robot, f"robots[{i}]").joints)
+            if joints > settings.max_joints:
+                raise limit_error(f"robots[{i}].urdf", "joints", joints, "max_joints",
+                                  settings)
     samples = sample_count(request)
     if samples > settings.max_samples:
         raise limit_error("dt", "samples", samples, "max_samples", settings)

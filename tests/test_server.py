@@ -128,6 +128,42 @@ def test_plan_matches_in_process(harness: LoopThread) -> None:
         np.testing.assert_allclose(a.qd, b.qd, rtol=0, atol=1e-7)
 
 
+def _urdf_track_request(text: str) -> dict[str, Any]:
+    """A short tool line for a robot given as inline URDF text (chain l0 … l7)."""
+    from kdqp.schemas import Pose
+
+    spec = kdqp.models.from_urdf(text, "l0", "l7", name="arm")
+    q0 = [0.3, 0.4, -0.3, 0.5, 0.2, -0.4, 0.3]
+    start = kdqp.system.robot_from_spec(spec, "r").tool_in_world(q0)
+    end = start.copy()
+    end[:3, 3] += [0.02, 0.03, -0.01]
+    return {"robots": [{"name": "arm", "urdf": text, "base_link": "l0", "tool_link": "l7",
+                        "q0": q0}],
+            "task": {"kind": "track", "tools": [{"robot": "arm", "trajectory": {
+                "times": [0.0, 0.5], "poses": [Pose.from_matrix(start).model_dump(),
+                                               Pose.from_matrix(end).model_dump()]}}]},
+            "dt": 0.05}
+
+
+def test_plan_with_inline_urdf(harness: LoopThread) -> None:
+    """The URDF travels as text; the server converts it and plans as in process."""
+    request = _urdf_track_request(_chain_urdf(7))
+    response = call(harness, "POST", "/v1/plan", json=request)
+    assert response.status_code == 200, response.text
+    remote = kdqp.PlanResult.model_validate_json(response.content).arrays()
+    local = kdqp.plan(request).arrays()
+    assert remote.status == local.status == "ok"
+    np.testing.assert_allclose(remote.robots[0].q, local.robots[0].q, rtol=0, atol=1e-9)
+    assert np.ptp(remote.robots[0].q, axis=0).max() > 1e-3
+    # A broken URDF or a path instead of text: 422 naming the field, no file is opened.
+    for bad, part in (("<robot name='x'><link name='l0'/>", "robots[0].urdf"),
+                      ("/etc/passwd", "robots[0].urdf")):
+        r = call(harness, "POST", "/v1/plan", json=request | {"robots": [
+            request["robots"][0] | {"urdf": bad}]})
+        assert r.status_code == 422, r.text
+        assert error_of(r)["field"].startswith(part)
+
+
 def test_infeasible_is_200_with_partial_trajectory(harness: LoopThread) -> None:
     request = small_request()
     for robot in request["robots"]:
@@ -267,6 +303,16 @@ def test_body_limit_when_streamed(harness: LoopThread) -> None:
     assert r.status_code == 413 and error_of(r)["limit"] == "max_body_bytes"
 
 
+def _chain_urdf(n: int) -> str:
+    """A URDF serial chain of ``n`` revolute joints (links l0 … ln)."""
+    links = "".join(f'<link name="l{i}"/>' for i in range(n + 1))
+    joints = "".join(
+        f'<joint name="j{i}" type="revolute"><parent link="l{i}"/><child link="l{i + 1}"/>'
+        f'<origin xyz="0 0 0.1"/><axis xyz="0 {i % 2} {1 - i % 2}"/>'
+        f'<limit lower="-1" upper="1" effort="1" velocity="1"/></joint>' for i in range(n))
+    return f'<robot name="chain">{links}{joints}</robot>'
+
+
 def _mesh(n: int) -> dict[str, Any]:
     return {"type": "mesh", "vertices": [[0.1 * i, 0.0, 0.01 * i * i] for i in range(n)]}
 
@@ -287,6 +333,8 @@ def _mesh(n: int) -> dict[str, Any]:
                                             {"name": "k", "after_joint": 1, "shape": _mesh(30)}]),
      "max_mesh_vertices", "robots[0].links[1].shape.vertices"),
     (lambda r: r.update(dt=0.001), "max_samples", "dt"),
+    (lambda r: r["robots"][0].update(urdf=_chain_urdf(13), base_link="l0", tool_link="l13",
+                                     joints=[], q0=None), "max_joints", "robots[0].urdf"),
 ])
 def test_count_limits(harness: LoopThread, mutate: Any, limit: str, field: str) -> None:
     request = small_request()
