@@ -21,6 +21,7 @@ from kdqp.qp.problem import StepContext
 from kdqp.schemas import parse_request
 from kdqp.se3 import Array
 from kdqp.system import System, build_system
+from tests.test_collision_native import kernel_path  # noqa: F401
 
 D_S = 0.01
 
@@ -69,6 +70,7 @@ def _lookup(dist: StepDistances) -> dict[tuple[int, int], float]:
                                                           strict=True)}
 
 
+@pytest.mark.usefixtures("kernel_path")
 def test_row_rate_matches_finite_differences(busy_scene: tuple[dict[str, Any], Any]) -> None:
     """ḋ = J x from the current screws and witness points equals the central difference
     of the exact distance along q + h x, for every kind of pair and every material row."""
@@ -119,6 +121,7 @@ def _kin(system: System, q: Array) -> tuple[list[Array], list[Array]]:
     return list(ctx.bodies), list(ctx.tools)
 
 
+@pytest.mark.usefixtures("kernel_path")
 def test_rows_are_zero_for_joints_that_do_not_move_the_pair() -> None:
     req = parse_request(scene_request("qp"))
     system = build_system(req)
@@ -136,6 +139,7 @@ def test_rows_are_zero_for_joints_that_do_not_move_the_pair() -> None:
                     assert np.all(rows[i, sl] == 0.0)
 
 
+@pytest.mark.usefixtures("kernel_path")
 def test_discrete_form_and_share() -> None:
     req = parse_request(scene_request("qp"))
     system = build_system(req)
@@ -156,6 +160,7 @@ def test_discrete_form_and_share() -> None:
         VelocityDamper(model, D_S, 0.0)
 
 
+@pytest.mark.usefixtures("kernel_path")
 def test_non_finite_joint_values_raise_a_kdqp_error() -> None:
     req = parse_request(scene_request("qp"))
     system = build_system(req)
@@ -166,6 +171,7 @@ def test_non_finite_joint_values_raise_a_kdqp_error() -> None:
         model.evaluate(_context(system, q))
 
 
+@pytest.mark.usefixtures("kernel_path")
 def test_context_without_bodies_is_computed() -> None:
     req = parse_request(scene_request("qp"))
     system = build_system(req)
@@ -177,6 +183,7 @@ def test_context_without_bodies_is_computed() -> None:
     np.testing.assert_allclose(a.rows, b.rows)
 
 
+@pytest.mark.usefixtures("kernel_path")
 def test_repulsion_pushes_pairs_apart() -> None:
     req = parse_request(scene_request("qp"))
     system = build_system(req)
@@ -237,6 +244,7 @@ def test_qp_keeps_clearance_and_the_task(pillar_plans: dict[str, Any]) -> None:
     assert d.max_joint_acceleration < 10.0
 
 
+@pytest.mark.usefixtures("kernel_path")
 def test_harder_pillar_keeps_clearance() -> None:
     """A pillar deeper in the pinv path: the forearm slides along its face."""
     pillar = copy.deepcopy(PILLAR)
@@ -290,6 +298,7 @@ def arm_arm_request(method: str) -> dict[str, Any]:
     }
 
 
+@pytest.mark.usefixtures("kernel_path")
 def test_arm_arm_clearance() -> None:
     pinv_req = arm_arm_request("pinv")
     pinv, names = clearance_along(pinv_req, kdqp.plan(pinv_req))
@@ -304,6 +313,7 @@ def test_arm_arm_clearance() -> None:
     assert result.diagnostics.max_task_error_m <= 1e-6
 
 
+@pytest.mark.usefixtures("kernel_path")
 def test_unreachable_clearance_is_infeasible_with_the_pair_named() -> None:
     """The carried part drifts into a post: no redundancy can avoid it."""
     req = scene_request("qp", [{"name": "post", "shape": {"type": "sphere", "radius": 0.01},
@@ -329,6 +339,7 @@ def test_unreachable_clearance_is_infeasible_with_the_pair_named() -> None:
     assert "post" in result.message and "object/part" in result.message
 
 
+@pytest.mark.usefixtures("kernel_path")
 def test_collision_disabled_or_no_geometry_adds_nothing() -> None:
     req = scene_request("qp")
     req["collision"] = {"enabled": False}
@@ -338,6 +349,7 @@ def test_collision_disabled_or_no_geometry_adds_nothing() -> None:
     assert collision_terms(req2, build_system(req2)) == ([], [])
 
 
+@pytest.mark.usefixtures("kernel_path")
 def test_relaxed_task_keeps_clearance_and_reports_the_miss() -> None:
     """With ``solver.relax`` the task gives way to the clearance, by a reported slack."""
     req = scene_request("qp", [{"name": "post", "shape": {"type": "sphere", "radius": 0.01},

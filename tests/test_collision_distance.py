@@ -35,6 +35,7 @@ from kdqp.collision.distance import (
 from kdqp.collision.geometry import CollisionError, CollisionShape, make_shape
 from kdqp.errors import KdqpError
 from kdqp.se3 import Array, rotation_about
+from tests.test_collision_native import kernel_path  # noqa: F401
 
 SQRT_HALF = math.sqrt(0.5)
 
@@ -111,6 +112,7 @@ GOLDEN = [
 
 @pytest.mark.parametrize(("name", "a", "pa", "b", "pb", "expected"), GOLDEN,
                          ids=[g[0] for g in GOLDEN])
+@pytest.mark.usefixtures("kernel_path")
 def test_golden_distance_and_witnesses(name: str, a: CollisionShape, pa: Array,
                                        b: CollisionShape, pb: Array, expected: float) -> None:
     w = shape_distance(a, pa, b, pb)
@@ -121,6 +123,7 @@ def test_golden_distance_and_witnesses(name: str, a: CollisionShape, pa: Array,
     assert_on_surface(b, pb, w.point_b, -w.normal)
 
 
+@pytest.mark.usefixtures("kernel_path")
 def test_golden_witness_points_by_hand() -> None:
     w = shape_distance(sphere(0.2), pose(), sphere(0.3), pose((1, 0, 0)))
     np.testing.assert_allclose(w.point_a, [0.2, 0, 0])
@@ -145,6 +148,7 @@ TOUCHING = [
 
 
 @pytest.mark.parametrize(("name", "a", "pa", "b", "pb"), TOUCHING, ids=[t[0] for t in TOUCHING])
+@pytest.mark.usefixtures("kernel_path")
 def test_touching_is_zero_not_minus_one(name: str, a: CollisionShape, pa: Array,
                                         b: CollisionShape, pb: Array) -> None:
     assert shape_distance(a, pa, b, pb).distance == pytest.approx(0.0, abs=1e-12), name
@@ -164,6 +168,7 @@ PENETRATING = [
 
 @pytest.mark.parametrize(("name", "a", "pa", "b", "pb", "expected", "tol"), PENETRATING,
                          ids=[p[0] for p in PENETRATING])
+@pytest.mark.usefixtures("kernel_path")
 def test_penetration_gives_the_true_depth(name: str, a: CollisionShape, pa: Array,
                                           b: CollisionShape, pb: Array, expected: float,
                                           tol: float) -> None:
@@ -225,6 +230,7 @@ def test_fcl_is_loose_and_kdqp_polishes_cylinder_pairs() -> None:
         pytest.approx(0.8, abs=1e-12)
 
 
+@pytest.mark.usefixtures("kernel_path")
 def test_near_coincident_spheres_never_reach_fcl(monkeypatch: pytest.MonkeyPatch) -> None:
     """fcl's signed distance hangs on near-coincident spheres: kdqp's closed form answers."""
     import fcl
@@ -273,6 +279,7 @@ def test_segment_closest_points_never_exceed_brute_force() -> None:
     assert np.all(got >= brute - step)
 
 
+@pytest.mark.usefixtures("kernel_path")
 def test_swept_segments_matches_sphere_sphere() -> None:
     a = np.array([[0.0, 0, 0]])
     b = np.array([[1.0, 2, 2]])
@@ -283,6 +290,7 @@ def test_swept_segments_matches_sphere_sphere() -> None:
     np.testing.assert_allclose(n[0], [1 / 3, 2 / 3, 2 / 3])
 
 
+@pytest.mark.usefixtures("kernel_path")
 def test_segment_box_matches_dense_sampling() -> None:
     rng = np.random.default_rng(3)
     m = 300
@@ -357,6 +365,7 @@ def test_cylinder_pairs_agree_with_projections_at_random_poses() -> None:
     assert checked >= 12
 
 
+@pytest.mark.usefixtures("kernel_path")
 def test_segment_box_with_and_without_features_agree() -> None:
     rng = np.random.default_rng(4)
     m = 200

@@ -34,6 +34,7 @@ from typing import Any
 
 import numpy as np
 
+from kdqp.collision import native
 from kdqp.collision.model import SWEPT_BOX, CollisionModel, StepDistances
 from kdqp.constraints.base import Constraint
 from kdqp.objectives.base import Objective
@@ -76,12 +77,18 @@ class VelocityDamper(Constraint):
         self._prev: tuple[Array, Array, Array, Array, Array, float, Array] | None = None
         self._prev_step = -2
         self._slot = np.zeros(0, dtype=int)  # row of each key at the previous step, or −1
+        self._share_key: tuple[float, float, float, float] | None = None
+        self._share = 0.0
 
     def share(self, dt: float) -> float:
         """Share ``1 − exp(−ξ dt/(d_i − d_s))`` of the margin one step of ``dt`` may close."""
-        return float(-np.expm1(-self.gain * dt / (self.model.d_i - self.d_s)))
+        key = (dt, self.gain, self.model.d_i, self.d_s)
+        if key != self._share_key:
+            self._share_key = key
+            self._share = float(-np.expm1(-self.gain * dt / (self.model.d_i - self.d_s)))
+        return self._share
 
-    def _second_order(self, context: StepContext, dist: StepDistances) -> Array:
+    def _second_order(self, context: StepContext, dist: StepDistances, keys: Array) -> Array:
         """``ê`` per row (≤ 0): the previous step's unpredicted distance change.
 
         Only rows that follow fixed body points (the closest points, capsule ends) and were
@@ -93,9 +100,7 @@ class VelocityDamper(Constraint):
         if prev is None or self._prev_step != context.step - 1 or not m or not prev[0].size:
             return np.zeros(m)
         keys_prev, d_prev, rows_prev, q_prev, _h, _dt, local_prev = prev
-        if self._slot.size != 16 * len(self.model.pairs):
-            self._slot = np.full(16 * len(self.model.pairs), -1, dtype=int)
-        keys = _keys(dist)
+        self._check_slot()
         self._slot[keys_prev] = np.arange(keys_prev.size)
         j = self._slot[keys]
         self._slot[keys_prev] = -1
@@ -116,12 +121,18 @@ class VelocityDamper(Constraint):
         if key == self._rows_key:
             return _widen(self._rows[0], context.n_vars), self._rows[1]
         dist = self.model.evaluate(context)
-        self._record(context, dist)
-        e_hat = self._second_order(context, dist)
+        keys = _keys(dist)
+        lib = native.kernels()
+        if lib is not None:
+            h = self._native_bounds(lib, context, dist, keys)
+        else:
+            self._record(context)
+            e_hat = self._second_order(context, dist, keys)
+            h = (self.share(context.dt) * (dist.distance - self.d_s)
+                 + CURVATURE_SAFETY * e_hat) / context.dt
+        self._record_clearance(context.step, dist)
         g = -dist.rows
-        h = (self.share(context.dt) * (dist.distance - self.d_s)
-             + CURVATURE_SAFETY * e_hat) / context.dt
-        self._prev = (_keys(dist), dist.distance, dist.rows, context.q.copy(), h, context.dt,
+        self._prev = (keys, dist.distance, dist.rows, context.q.copy(), h, context.dt,
                       dist.local_a)
         self._prev_step = context.step
         self._rows_key, self._rows = key, (g, h)
@@ -132,14 +143,48 @@ class VelocityDamper(Constraint):
         dist = self.model.evaluate(context)
         return [f"collision:{'|'.join(self.model.names[int(p)])}" for p in dist.pairs]
 
-    def _record(self, context: StepContext, dist: StepDistances) -> None:
-        step = context.step
+    def _check_slot(self) -> None:
+        if self._slot.size != 16 * len(self.model.pairs):
+            self._slot = np.full(16 * len(self.model.pairs), -1, dtype=np.int64)
+
+    def _native_bounds(self, lib: Any, context: StepContext, dist: StepDistances,
+                       keys: Array) -> Array:
+        """The bounds ``h`` by the C kernel ``damper_terms`` (the same as
+        :meth:`_second_order` and :meth:`_record`'s count of tight rows, to rounding)."""
         prev = self._prev
-        if prev is not None and self._prev_step == step - 1 and prev[0].size:
-            # Rows of the previous step that its solution held tight.
+        linked = prev is not None and self._prev_step == context.step - 1 and prev[0].size > 0
+        h = np.empty(dist.pairs.size)
+        f64 = np.ascontiguousarray
+        if linked:
+            assert prev is not None
+            keys_prev, d_prev, rows_prev, q_prev, h_prev, dt_prev, local_prev = prev
+            dq = context.q - q_prev
+        else:
+            keys_prev = d_prev = h_prev = _EMPTY
+            rows_prev = local_prev = dq = _EMPTY
+            dt_prev = 1.0
+        self._check_slot()
+        rows_prev = f64(rows_prev, dtype=float)
+        self._active += lib.damper_terms(
+            linked, f64(keys, dtype=np.int64), f64(keys_prev, dtype=np.int64),
+            self.model._c_kind, self._slot, f64(dist.distance, dtype=float),
+            f64(d_prev, dtype=float), rows_prev, rows_prev.shape[1] if rows_prev.ndim == 2 else 0,
+            f64(dq, dtype=float), f64(dist.local_a, dtype=float), f64(local_prev, dtype=float),
+            f64(h_prev, dtype=float), float(dt_prev), SWITCH_LIMIT, WITNESS_JUMP,
+            ACTIVE_TOLERANCE, self.share(context.dt), self.d_s, CURVATURE_SAFETY,
+            float(context.dt), h)
+        return h
+
+    def _record(self, context: StepContext) -> None:
+        """Count the rows of the previous step that its solution held tight."""
+        prev = self._prev
+        if prev is not None and self._prev_step == context.step - 1 and prev[0].size:
             x = (context.q - prev[3]) / prev[5]
             slack = prev[4] + prev[2][:, : x.size] @ x
             self._active += int(np.count_nonzero(slack <= ACTIVE_TOLERANCE))
+
+    def _record_clearance(self, step: int, dist: StepDistances) -> None:
+        """Keep the step's clearance and closest pair for :meth:`summary`."""
         if dist.pairs.size:
             i = int(np.argmin(dist.distance))
             self._step_clearance[step] = float(dist.distance[i])
@@ -180,6 +225,9 @@ def _widen(rows: Array, n_vars: int) -> Array:
     out = np.zeros((rows.shape[0], n_vars))
     out[:, : rows.shape[1]] = rows
     return out
+
+
+_EMPTY = np.zeros(0)
 
 
 def _keys(dist: StepDistances) -> Array:

@@ -33,6 +33,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from kdqp.collision import native
 from kdqp.collision.geometry import CollisionError, CollisionShape, Polytope
 from kdqp.se3 import Array
 
@@ -40,6 +41,8 @@ _EPS = 1e-12
 #: Alternating-projection polish of cylinder pairs: iteration cap and step tolerance [m].
 POLISH_ITERATIONS = 2000
 POLISH_TOLERANCE = 1e-15
+#: Penetrating segment–box pairs: the segment end deeper by less than this is a tie [m].
+DEPTH_TIE = 1e-12
 #: Calls and wall time [s] spent inside python-fcl (for the benchmark's fcl share).
 FCL_STATS: dict[str, float] = {"calls": 0, "seconds": 0.0}
 
@@ -62,6 +65,20 @@ class Witness:
 
 
 # -- batched closed forms --------------------------------------------------------------
+def _f64(x: Array) -> Array:
+    """``x`` as a C-contiguous float64 array (no copy when it already is one)."""
+    return np.ascontiguousarray(x, dtype=np.float64)
+
+
+def _batch_ok(m: int, points: tuple[Array, ...], radii: tuple[Array, ...]) -> bool:
+    """Whether batch inputs have exactly the shapes the C kernels take: M×3 and (M,).
+
+    Anything else (broadcast radii, other ranks) stays on the numpy path.
+    """
+    return m >= 0 and all(p.shape == (m, 3) for p in points) \
+        and all(r.shape == (m,) for r in radii)
+
+
 def _clip01(x: Array) -> Array:
     return np.minimum(np.maximum(x, 0.0), 1.0)
 
@@ -118,6 +135,15 @@ def swept_segments(a0: Array, a1: Array, ra: Array, b0: Array, b1: Array, rb: Ar
         then any unit vector perpendicular to the segments, and ``d = −(ra + rb)``, the
         true depth).
     """
+    lib = native.kernels()
+    if lib is not None and _batch_ok(ra.shape[0] if ra.ndim == 1 else -1, (a0, a1, b0, b1),
+                                     (ra, rb)):
+        m = ra.shape[0]
+        d, s, t = np.empty(m), np.empty(m), np.empty(m)
+        pa, pb, n = np.empty((m, 3)), np.empty((m, 3)), np.empty((m, 3))
+        lib.segments(_f64(a0), _f64(a1), _f64(ra), _f64(b0), _f64(b1), _f64(rb), d, pa, pb, n,
+                     s, t)
+        return (d, pa, pb, n, s, t) if params else (d, pa, pb, n)
     da = a1 - a0
     db = b1 - b0
     s, t = closest_segment_params(a0, da, b0, db)
@@ -167,6 +193,17 @@ def swept_box(a0: Array, a1: Array, ra: Array, half: Array, features: bool = Fal
         parallel to a face), ``fd = inf`` for points inside the box; the segment
         parameter of the closest point (M,) and of the breakpoints (M×8).
     """
+    lib = native.kernels()
+    if lib is not None and _batch_ok(ra.shape[0] if ra.ndim == 1 else -1, (a0, a1, half),
+                                     (ra,)):
+        k = ra.shape[0]
+        d, t = np.empty(k), np.empty(k)
+        pa, pb, n = np.empty((k, 3)), np.empty((k, 3)), np.empty((k, 3))
+        fd, ts = np.empty((k, 8)), np.empty((k, 8))
+        fa, fb, fn = np.empty((k, 8, 3)), np.empty((k, 8, 3)), np.empty((k, 8, 3))
+        lib.segment_box(_f64(a0), _f64(a1), _f64(ra), _f64(half), d, pa, pb, n, t, fd, fa, fb,
+                        fn, ts)
+        return (d, pa, pb, n, fd, fa, fb, fn, t, ts) if features else (d, pa, pb, n)
     m = a0.shape[0]
     b = a1 - a0
     lo, hi = -half[:, None, :], half[:, None, :]
@@ -227,7 +264,10 @@ def _segment_box_depth(a0: Array, a1: Array, ra: float, half: Array
     depth, n = _sat(seg, np.zeros((0, 3)), dirs, box.vertices, box.normals, box.edge_dirs)
     if depth is None:  # touching (to rounding): the core distance is zero
         depth = 0.0
-    pa_core = seg[int(np.argmax(seg @ n))]
+    # The deepest end along n; a0 unless a1 is deeper by more than DEPTH_TIE (for an
+    # edge-edge axis n is perpendicular to the segment: both ends are equally deep, and
+    # rounding must not pick one).
+    pa_core = seg[1] if float(seg[1] @ n) > float(seg[0] @ n) + DEPTH_TIE else seg[0]
     pa = pa_core + ra * n
     d = -depth - ra
     return d, pa, pa + d * n, n

@@ -28,6 +28,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from kdqp.collision import native
 from kdqp.collision.distance import (
     shape_distance,
     swept_box,
@@ -177,12 +178,50 @@ class CollisionModel:
         self._masks = [(np.arange(robots[r].dof)[None, :] < self.body[idx][:, None]
                         ).astype(float)[:, None, :] for r, idx in enumerate(self._moved_by)]
         self._screws = np.zeros((n, 6, 0))
+        self._native_constants(n)
         self._cache_key: tuple[int, bytes] | None = None
         self._cache: StepDistances | None = None
+
+    def _native_constants(self, n: int) -> None:
+        """Per-model arrays of the C kernels (C-contiguous int64 / float64)."""
+        i64 = np.int64
+        self._c_ia = np.ascontiguousarray(self.ia, dtype=i64)
+        self._c_ib = np.ascontiguousarray(self.ib, dtype=i64)
+        self._c_kind = np.ascontiguousarray(self.kind, dtype=i64)
+        self._c_mover = np.ascontiguousarray(self.mover, dtype=i64)
+        self._c_body = np.ascontiguousarray(self.body, dtype=i64)
+        self._c_radius = np.ascontiguousarray(self.radius, dtype=float)
+        self._c_half_length = np.ascontiguousarray(self.half_length, dtype=float)
+        self._c_half_extents = np.ascontiguousarray(self.half_extents, dtype=float)
+        self._c_box_center = np.ascontiguousarray(self.box_center, dtype=float)
+        self._c_box_half = np.ascontiguousarray(self.box_half, dtype=float)
+        # Placement: element e is bodies[robot[e]][body[e]] @ frames[e]; the carried
+        # object's shapes ride on an extra "body list" (the object pose), robot −1: static.
+        robot = np.full(n, -1, dtype=i64)
+        body = np.zeros(n, dtype=i64)
+        frames = np.zeros((n, 4, 4))
+        for r, (idx, bod, fr) in enumerate(zip(self._robot_idx, self._robot_body,
+                                               self._robot_frames, strict=True)):
+            robot[idx], body[idx], frames[idx] = r, bod, fr
+        robot[self._object_idx] = len(self.robots)
+        frames[self._object_idx] = self._object_frames
+        self._c_place_robot, self._c_place_body, self._c_place_frames = robot, body, frames
+        #: Most rows a step can have: 5 per capsule pair, 9 per capsule–box pair, 1 else.
+        self._capacity = int(np.sum(np.where(self.kind == SWEPT_SWEPT, 5,
+                                             np.where(self.kind == SWEPT_BOX, 9, 1))))
 
     # -- placement ---------------------------------------------------------------------
     def place(self, bodies: list[Array], tools: list[Array]) -> Array:
         """World poses of every element (n×4×4) from body displacements and tool poses."""
+        lib = native.kernels()
+        if lib is not None:
+            seq = list(bodies)
+            if self._object_idx.size:
+                assert self.object_in_tool is not None
+                seq.append((tools[self.carrier] @ self.object_in_tool)[None])
+            lib.place(seq, self._c_place_robot, self._c_place_body, self._c_place_frames,
+                      self.poses)
+            return self.poses
         for idx, body, frames, disp in zip(self._robot_idx, self._robot_body,
                                            self._robot_frames, bodies, strict=True):
             if idx.size:
@@ -219,6 +258,12 @@ class CollisionModel:
         The distance between the axis-aligned bounding boxes of two shapes (from each
         shape's local bounding box, rotated) is a lower bound of their distance.
         """
+        lib = native.kernels()
+        if lib is not None:
+            sq = np.empty(len(self.pairs))
+            lib.broad_phase(np.ascontiguousarray(poses, dtype=float), self._c_ia, self._c_ib,
+                            self._c_box_center, self._c_box_half, self._offset_bounds, sq)
+            return np.flatnonzero(sq <= self._d_i_sq), sq
         rot = poses[:, :3, :3]
         pos = poses[:, :3, 3]
         centre = (rot @ self.box_center[:, :, None])[:, :, 0] + pos if self._offset_bounds \
@@ -238,6 +283,9 @@ class CollisionModel:
         when the pair is within :data:`FEATURE_BAND` of the safety distance and they are
         within :data:`FEATURE_BAND` of the pair's distance.
         """
+        lib = native.kernels()
+        if lib is not None:
+            return self._native_distances(lib, bodies, tools)
         poses = self.place(bodies, tools)
         if not np.isfinite(poses).all():
             raise CollisionError("non-finite shape pose (joint values not finite?)")
@@ -368,6 +416,52 @@ class CollisionModel:
         local = ((pa - frames[:, :3, 3])[:, None, :] @ frames[:, :3, :3])[:, 0]
         return StepDistances(pairs, d, pa, pb, nn, np.zeros((0, 0)), lower, subs, local)
 
+    def _native_distances(self, lib: Any, bodies: list[Array], tools: list[Array]
+                          ) -> StepDistances:
+        """:meth:`distances` by the C kernels (same rows, same order, to rounding).
+
+        The kernel places nothing: it reads the poses of :meth:`place`, runs the broad
+        phase and the capsule and capsule–box pairs (with their extra rows); other pair
+        kinds come back as rows marked ``sub = −1`` and are filled here.
+        """
+        poses = self.place(bodies, tools)
+        cap = self._capacity
+        pairs: Index = np.empty(cap, dtype=np.int64)
+        sub: Index = np.empty(cap, dtype=np.int64)
+        d: Array = np.empty(cap)
+        pa: Array = np.empty((cap, 3))
+        pb: Array = np.empty((cap, 3))
+        nn: Array = np.empty((cap, 3))
+        local: Array = np.empty((cap, 3))
+        m, n_generic, lower = lib.exact(
+            poses, self._c_ia, self._c_ib, self._c_kind, self._c_radius, self._c_half_length,
+            self._c_half_extents, self._c_box_center, self._c_box_half, self._offset_bounds,
+            float(self.d_i), float(self.feature_distance), FEATURE_BAND, DEDUP_TOLERANCE,
+            PARALLEL_COS2, pairs, sub, d, pa, pb, nn, local)
+        if m < 0:
+            raise CollisionError("non-finite shape pose (joint values not finite?)")
+        keep: slice | Index = slice(0, m)  # rows kept: all m, or without far generics
+        if n_generic:
+            gen = np.flatnonzero(sub[:m] == -1)
+            for i in gen:
+                p = int(pairs[i])
+                a_, b_ = int(self.ia[p]), int(self.ib[p])
+                w = shape_distance(self.elements[a_].shape, poses[a_],
+                                   self.elements[b_].shape, poses[b_])
+                d[i], pa[i], pb[i], nn[i] = w.distance, w.point_a, w.point_b, w.normal
+                local[i] = (pa[i] - poses[a_, :3, 3]) @ poses[a_, :3, :3]
+            sub[gen] = 0
+            lower = min(lower, float(d[gen].min()))
+            inside = np.ones(cap, dtype=bool)
+            inside[m:] = False
+            inside[gen] = d[gen] <= self.d_i
+            keep = np.flatnonzero(inside)
+        out = StepDistances(pairs[keep], d[keep], pa[keep], pb[keep], nn[keep],
+                            np.zeros((0, 0)), np.inf, sub[keep], local[keep])
+        if not out.distance.size:
+            out.lower_bound = float(lower)
+        return out
+
     def rate_rows(self, dist: StepDistances, screws: list[Array], n_vars: int,
                   slices: Sequence[slice]) -> Array:
         """Rows ``J`` (m × n_vars) with ``ḋ = J x`` for the pairs of ``dist``.
@@ -378,6 +472,16 @@ class CollisionModel:
         m = dist.pairs.size
         if not m:
             return np.zeros((0, n_vars))
+        lib = native.kernels()
+        if lib is not None:
+            out = np.empty((m, n_vars))
+            starts = np.array([sl.start or 0 for sl in slices], dtype=np.int64)
+            f64 = np.ascontiguousarray
+            lib.rows(f64(dist.pairs, dtype=np.int64), f64(dist.point_a, dtype=float),
+                     f64(dist.point_b, dtype=float), f64(dist.normal, dtype=float), self._c_ia,
+                     self._c_ib, self._c_mover, self._c_body, list(screws), starts, n_vars,
+                     out)
+            return out
         if self._screws.shape[2] != n_vars:
             self._screws = np.zeros((len(self.elements), 6, n_vars))
         stack = self._screws

@@ -1,0 +1,1137 @@
+/*
+ * Collision kernels of one planning step (kdqp.collision.model.CollisionModel), in C.
+ *
+ * The same computations as the numpy path of kdqp.collision (distance.swept_segments,
+ * distance.swept_box, CollisionModel.place / broad_phase / distances / rate_rows), without
+ * numpy's per-call overhead on arrays of a few rows. Lengths in metres, world frame
+ * unless said otherwise, poses are 4x4 row-major homogeneous matrices.
+ *
+ *   place        poses[e] = bodies[robot[e]][body[e]] @ frames[e]   (moving elements)
+ *   broad_phase  squared gap of the world AABBs of every pair, AABB of a shape from its
+ *                local box (centre c, half sizes h): centre R c + p, half sizes |R| h
+ *   segments     ball-swept segment pairs (capsules, spheres): closest points by Ericson's
+ *                closed form (Real-Time Collision Detection 5.1.9), signed distance
+ *                d = |cb - ca| - ra - rb, witnesses pa = ca + ra n, pb = cb - rb n, and the
+ *                segment parameters (s, t) of ca, cb
+ *   segment_box  ball-swept segment against a box in the box frame: the squared distance
+ *                along the segment is convex piecewise quadratic with breakpoints at the
+ *                face-plane crossings, so the minimiser is the root of its piecewise linear
+ *                derivative between two breakpoints; segments meeting the box get the
+ *                separating-axis depth; also the distances at the sorted breakpoints
+ *   exact        the exact phase of a step: broad phase, then for the candidates closer
+ *                than d_i capsule pairs (closest points, plus the four segment ends against
+ *                the other segment for near-parallel pairs near d_s) and capsule-box pairs
+ *                (closest points, plus the breakpoints near d_s), in the row order of the
+ *                numpy path; other pair kinds are left to Python (rows marked sub = -1)
+ *   rows         distance-rate rows J[i] = [pb x n; n]^T S_b - [pa x n; n]^T S_a, S_e the
+ *                current screws [w; v_O] of the joints moving element e
+ *   damper_terms the velocity damper's bounds h = (share (d - d_s) + c e_hat) / dt, with
+ *                e_hat the unpredicted distance change of the same row over the previous
+ *                step (kdqp.collision.damper), and the count of the previous tight rows
+ *
+ * Float buffers are C-contiguous float64 and index buffers C-contiguous int64, all checked
+ * by size; body displacements and screws may be strided views (buffer strides are used).
+ * Built as an optional extension: kdqp falls back to numpy when it is missing.
+ */
+#define PY_SSIZE_T_CLEAN
+#include <Python.h>
+#include <math.h>
+#include <stdint.h>
+#include <string.h>
+
+/* Pair kinds (kdqp.collision.model.SWEPT_SWEPT, SWEPT_BOX, GENERIC). */
+#define KIND_SS 0
+#define KIND_SB 1
+#define KIND_GENERIC 2
+/* kdqp.collision.distance._EPS and DEPTH_TIE */
+#define EPS 1e-12
+#define DEPTH_TIE 1e-12
+
+/* -- buffers ------------------------------------------------------------------------ */
+static int check_size(Py_buffer *b, Py_ssize_t count, const char *name) {
+    if (b->len != count * 8) {
+        PyErr_Format(PyExc_ValueError, "%s has %zd bytes, expected %zd", name, b->len,
+                     count * 8);
+        return 0;
+    }
+    return 1;
+}
+
+/* A strided float64 array of ndim dimensions (shape[k] < 0: any). */
+static int get_strided(PyObject *obj, Py_buffer *view, int ndim, const Py_ssize_t *shape,
+                       const char *name) {
+    if (PyObject_GetBuffer(obj, view, PyBUF_STRIDED_RO | PyBUF_FORMAT) < 0) {
+        return 0;
+    }
+    int ok = view->ndim == ndim && view->itemsize == 8 && view->format != NULL &&
+             strcmp(view->format, "d") == 0;
+    for (int k = 0; ok && k < ndim; k++) {
+        ok = shape[k] < 0 || view->shape[k] == shape[k];
+    }
+    if (!ok) {
+        PyErr_Format(PyExc_ValueError, "%s must be a float64 array of %d dimensions with "
+                     "the expected shape", name, ndim);
+        PyBuffer_Release(view);
+        return 0;
+    }
+    return 1;
+}
+
+static inline double at2(const Py_buffer *v, Py_ssize_t i, Py_ssize_t j) {
+    return *(const double *)((const char *)v->buf + i * v->strides[0] + j * v->strides[1]);
+}
+
+static inline double at3(const Py_buffer *v, Py_ssize_t i, Py_ssize_t j, Py_ssize_t k) {
+    return *(const double *)((const char *)v->buf + i * v->strides[0] + j * v->strides[1] +
+                             k * v->strides[2]);
+}
+
+/* -- small vector helpers (numpy's operation order) ------------------------------------ */
+static inline double dot3(const double *a, const double *b) {
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2];
+}
+
+static inline void cross3(const double *a, const double *b, double *out) {
+    out[0] = a[1] * b[2] - a[2] * b[1];
+    out[1] = a[2] * b[0] - a[0] * b[2];
+    out[2] = a[0] * b[1] - a[1] * b[0];
+}
+
+/* np.minimum(np.maximum(x, 0), 1), NaN propagating */
+static inline double clip01(double x) { return x < 0.0 ? 0.0 : (x > 1.0 ? 1.0 : x); }
+
+/* np.maximum(x, lo) then np.minimum(., hi), NaN propagating */
+static inline double clamp(double x, double lo, double hi) {
+    double y = (x >= lo || isnan(x)) ? x : lo;
+    return (y <= hi || isnan(y)) ? y : hi;
+}
+
+static void matmul44(const double *a, const double *b, double *out) {
+    for (int i = 0; i < 4; i++) {
+        for (int k = 0; k < 4; k++) {
+            out[4 * i + k] = a[4 * i] * b[k] + a[4 * i + 1] * b[4 + k] +
+                             a[4 * i + 2] * b[8 + k] + a[4 * i + 3] * b[12 + k];
+        }
+    }
+}
+
+/* -- segment pairs ------------------------------------------------------------------- */
+/* distance.closest_segment_params for one pair */
+static void segment_params(const double *p1, const double *d1, const double *p2,
+                           const double *d2, double *s_out, double *t_out) {
+    double r[3] = {p1[0] - p2[0], p1[1] - p2[1], p1[2] - p2[2]};
+    double a = dot3(d1, d1), e = dot3(d2, d2), b = dot3(d1, d2);
+    double c = dot3(d1, r), f = dot3(d2, r);
+    double a_safe = (a >= 1e-300 || isnan(a)) ? a : 1e-300;
+    double e_safe = (e >= 1e-300 || isnan(e)) ? e : 1e-300;
+    double denom = a * e - b * b;
+    double s;
+    if (denom > 1e-12 * a * e) {
+        s = clip01((b * f - c * e) / denom);
+    } else {
+        s = clip01(-c / a_safe);
+    }
+    double t = (b * s + f) / e_safe;
+    double tc = clip01(t);
+    if (t != tc) {
+        s = clip01((b * tc - c) / a_safe);
+    }
+    *s_out = s;
+    *t_out = tc;
+}
+
+/* distance._any_perpendicular for one vector */
+static void any_perpendicular(const double *d, double *out) {
+    const double x[3] = {1.0, 0.0, 0.0}, y[3] = {0.0, 1.0, 0.0};
+    double c[3];
+    cross3(d, fabs(d[0]) < 0.9 ? x : y, c);
+    double norm = sqrt(dot3(c, c));
+    if (norm > EPS) {
+        out[0] = c[0] / norm;
+        out[1] = c[1] / norm;
+        out[2] = c[2] / norm;
+    } else {
+        out[0] = 1.0;
+        out[1] = 0.0;
+        out[2] = 0.0;
+    }
+}
+
+/* distance.swept_segments for one pair */
+static void swept_segment_pair(const double *a0, const double *a1, double ra, const double *b0,
+                               const double *b1, double rb, double *d, double *pa, double *pb,
+                               double *n, double *s_out, double *t_out) {
+    double da[3], db[3], ca[3], cb[3], diff[3], s, t;
+    for (int k = 0; k < 3; k++) {
+        da[k] = a1[k] - a0[k];
+        db[k] = b1[k] - b0[k];
+    }
+    segment_params(a0, da, b0, db, &s, &t);
+    for (int k = 0; k < 3; k++) {
+        ca[k] = a0[k] + s * da[k];
+        cb[k] = b0[k] + t * db[k];
+        diff[k] = cb[k] - ca[k];
+    }
+    double core = sqrt(dot3(diff, diff));
+    if (core > 1e-12) {
+        for (int k = 0; k < 3; k++) {
+            n[k] = diff[k] / core;
+        }
+    } else { /* coincident cores: perpendicular to both segments */
+        double perp[3];
+        cross3(da, db, perp);
+        double pn = sqrt(dot3(perp, perp));
+        if (pn > EPS) {
+            for (int k = 0; k < 3; k++) {
+                n[k] = perp[k] / pn;
+            }
+        } else {
+            any_perpendicular(sqrt(dot3(da, da)) > EPS ? da : db, n);
+        }
+    }
+    *d = core - ra - rb;
+    for (int k = 0; k < 3; k++) {
+        pa[k] = ca[k] + ra * n[k];
+        pb[k] = cb[k] - rb * n[k];
+    }
+    *s_out = s;
+    *t_out = t;
+}
+
+/* -- segment against box (box frame) --------------------------------------------------- */
+/* distance._segment_box_depth: separating-axis depth of a segment meeting a box */
+static void segment_box_depth(const double *a0, const double *a1, double ra,
+                              const double *half, double *d_out, double *pa, double *pb,
+                              double *n_out) {
+    double axes[9][3];
+    int k_axes = 0;
+    for (int s = 0; s < 2; s++) { /* box normals: eye(3), then -eye(3) */
+        for (int i = 0; i < 3; i++) {
+            for (int k = 0; k < 3; k++) {
+                axes[k_axes][k] = (k == i) ? (s ? -1.0 : 1.0) : (s ? -0.0 : 0.0);
+            }
+            k_axes++;
+        }
+    }
+    double dir[3] = {a1[0] - a0[0], a1[1] - a0[1], a1[2] - a0[2]};
+    double len = sqrt(dot3(dir, dir));
+    if (len > EPS) { /* edge-edge axes: segment direction x box edge directions */
+        double u[3] = {dir[0] / len, dir[1] / len, dir[2] / len};
+        for (int i = 0; i < 3; i++) {
+            double e[3] = {0.0, 0.0, 0.0}, c[3];
+            e[i] = 1.0;
+            cross3(u, e, c);
+            double norm = sqrt(dot3(c, c));
+            if (norm > 1e-9) {
+                for (int k = 0; k < 3; k++) {
+                    axes[k_axes][k] = c[k] / norm;
+                }
+                k_axes++;
+            }
+        }
+    }
+    double amin[9], amax[9], bmin[9], bmax[9], gap_pos[9], gap_neg[9];
+    for (int j = 0; j < k_axes; j++) {
+        const double *u = axes[j];
+        double p0 = dot3(a0, u), p1 = dot3(a1, u);
+        amin[j] = p0 < p1 ? p0 : p1;
+        amax[j] = p0 > p1 ? p0 : p1;
+        double lo = INFINITY, hi = -INFINITY;
+        for (int v = 0; v < 8; v++) { /* vertices [x, y, z] for x, y, z in (-1, 1), * half */
+            double w[3] = {((v >> 2) & 1 ? 1.0 : -1.0) * half[0],
+                           ((v >> 1) & 1 ? 1.0 : -1.0) * half[1],
+                           (v & 1 ? 1.0 : -1.0) * half[2]};
+            double p = dot3(w, u);
+            lo = p < lo ? p : lo;
+            hi = p > hi ? p : hi;
+        }
+        bmin[j] = lo;
+        bmax[j] = hi;
+        gap_pos[j] = bmin[j] - amax[j];
+        gap_neg[j] = amin[j] - bmax[j];
+    }
+    int best = 0;
+    double best_gap = -INFINITY;
+    for (int j = 0; j < k_axes; j++) {
+        double g = gap_pos[j] > gap_neg[j] ? gap_pos[j] : gap_neg[j];
+        if (j == 0 || g > best_gap) {
+            best_gap = g;
+            best = j;
+        }
+    }
+    double depth, sign;
+    if (best_gap >= 0.0) { /* touching (to rounding): the core distance is zero */
+        sign = gap_pos[best] >= gap_neg[best] ? 1.0 : -1.0;
+        depth = 0.0;
+    } else {
+        double best_over = INFINITY;
+        for (int j = 0; j < k_axes; j++) {
+            double op = amax[j] - bmin[j], on = bmax[j] - amin[j];
+            double o = op < on ? op : on;
+            if (j == 0 || o < best_over) {
+                best_over = o;
+                best = j;
+            }
+        }
+        sign = (amax[best] - bmin[best]) <= (bmax[best] - amin[best]) ? 1.0 : -1.0;
+        depth = best_over;
+    }
+    double n[3] = {sign * axes[best][0], sign * axes[best][1], sign * axes[best][2]};
+    /* the deepest end; a0 unless a1 is deeper by more than DEPTH_TIE (for an edge-edge
+       axis both ends are equally deep) */
+    const double *core = dot3(a1, n) > dot3(a0, n) + DEPTH_TIE ? a1 : a0;
+    double d = -depth - ra;
+    for (int k = 0; k < 3; k++) {
+        n_out[k] = n[k];
+        pa[k] = core[k] + ra * n[k];
+        pb[k] = pa[k] + d * n[k];
+    }
+    *d_out = d;
+}
+
+/* distance.swept_box for one segment, with features: fd, fa, fb, fn (8 breakpoints) */
+static void swept_box_pair(const double *a0, const double *a1, double ra, const double *half,
+                           double *d, double *pa, double *pb, double *n, double *t_out,
+                           double *fd, double *fa, double *fb, double *fn, double *ts) {
+    double b[3], inv[3], bp[6];
+    for (int k = 0; k < 3; k++) {
+        b[k] = a1[k] - a0[k];
+        inv[k] = fabs(b[k]) > 1e-300 ? 1.0 / b[k] : 0.0;
+    }
+    for (int k = 0; k < 3; k++) {
+        bp[k] = (half[k] - a0[k]) * inv[k];
+        bp[3 + k] = (-half[k] - a0[k]) * inv[k];
+    }
+    ts[0] = 0.0;
+    ts[7] = 1.0;
+    for (int k = 0; k < 6; k++) { /* insertion sort of the clipped breakpoints */
+        double x = clip01(bp[k]);
+        int j = k;
+        while (j > 0 && ts[j] > x) {
+            ts[j + 1] = ts[j];
+            j--;
+        }
+        ts[j + 1] = x;
+    }
+    double res[8][3], grad[8];
+    double t_lo = -INFINITY, t_hi = INFINITY, g_lo = -INFINITY, g_hi = INFINITY;
+    for (int c = 0; c < 8; c++) {
+        for (int k = 0; k < 3; k++) {
+            double p = a0[k] + ts[c] * b[k];
+            double q = clamp(p, -half[k], half[k]);
+            fb[3 * c + k] = q;
+            res[c][k] = p - q;
+            fa[3 * c + k] = p; /* the point itself, shifted below */
+        }
+        grad[c] = dot3(res[c], b);
+        int neg = grad[c] < 0.0;
+        double tl = neg ? ts[c] : -1.0, th = neg ? 2.0 : ts[c];
+        double gl = neg ? grad[c] : -1e300, gh = neg ? 1e300 : grad[c];
+        t_lo = tl > t_lo ? tl : t_lo;
+        t_hi = th < t_hi ? th : t_hi;
+        g_lo = gl > g_lo ? gl : g_lo;
+        g_hi = gh < g_hi ? gh : g_hi;
+    }
+    double t;
+    if (t_lo < 0.0) {
+        t = 0.0;
+    } else if (t_hi > 1.0) {
+        t = 1.0;
+    } else {
+        double t_root = t_lo - g_lo * (t_hi - t_lo) / (g_hi - g_lo);
+        double y = (t_root >= t_lo || isnan(t_root)) ? t_root : t_lo;
+        t = (y <= t_hi || isnan(y)) ? y : t_hi;
+    }
+    double ca[3], cb[3], diff[3];
+    for (int k = 0; k < 3; k++) {
+        ca[k] = a0[k] + t * b[k];
+        cb[k] = clamp(ca[k], -half[k], half[k]);
+        diff[k] = cb[k] - ca[k];
+    }
+    double core = sqrt(dot3(diff, diff));
+    if (core > 1e-12) {
+        for (int k = 0; k < 3; k++) {
+            n[k] = diff[k] / core;
+            pa[k] = ca[k] + ra * n[k];
+            pb[k] = cb[k];
+        }
+        *d = core - ra;
+    } else { /* the segment meets the box */
+        segment_box_depth(a0, a1, ra, half, d, pa, pb, n);
+    }
+    *t_out = t;
+    for (int c = 0; c < 8; c++) {
+        double fcore = sqrt(dot3(res[c], res[c]));
+        int fok = fcore > 1e-12;
+        double div = fok ? fcore : 1.0;
+        for (int k = 0; k < 3; k++) {
+            double v = -res[c][k] / div;
+            fn[3 * c + k] = v;
+            fa[3 * c + k] = fa[3 * c + k] + ra * v;
+        }
+        fd[c] = fok ? fcore - ra : INFINITY;
+    }
+}
+
+/* -- Python entry points ------------------------------------------------------------- */
+static PyObject *py_segments(PyObject *self, PyObject *args) {
+    Py_buffer a0, a1, ra, b0, b1, rb, d, pa, pb, n, s, t;
+    if (!PyArg_ParseTuple(args, "y*y*y*y*y*y*w*w*w*w*w*w*", &a0, &a1, &ra, &b0, &b1, &rb,
+                          &d, &pa, &pb, &n, &s, &t)) {
+        return NULL;
+    }
+    PyObject *result = NULL;
+    Py_ssize_t m = ra.len / 8;
+    if (!check_size(&a0, 3 * m, "a0") || !check_size(&a1, 3 * m, "a1") ||
+        !check_size(&ra, m, "ra") || !check_size(&b0, 3 * m, "b0") ||
+        !check_size(&b1, 3 * m, "b1") || !check_size(&rb, m, "rb") ||
+        !check_size(&d, m, "d") || !check_size(&pa, 3 * m, "pa") ||
+        !check_size(&pb, 3 * m, "pb") || !check_size(&n, 3 * m, "n") ||
+        !check_size(&s, m, "s") || !check_size(&t, m, "t")) {
+        goto done;
+    }
+    {
+        const double *A0 = a0.buf, *A1 = a1.buf, *RA = ra.buf, *B0 = b0.buf, *B1 = b1.buf,
+                     *RB = rb.buf;
+        double *D = d.buf, *PA = pa.buf, *PB = pb.buf, *N = n.buf, *S = s.buf, *T = t.buf;
+        for (Py_ssize_t i = 0; i < m; i++) {
+            swept_segment_pair(A0 + 3 * i, A1 + 3 * i, RA[i], B0 + 3 * i, B1 + 3 * i, RB[i],
+                               D + i, PA + 3 * i, PB + 3 * i, N + 3 * i, S + i, T + i);
+        }
+    }
+    Py_INCREF(Py_None);
+    result = Py_None;
+done:
+    PyBuffer_Release(&a0);
+    PyBuffer_Release(&a1);
+    PyBuffer_Release(&ra);
+    PyBuffer_Release(&b0);
+    PyBuffer_Release(&b1);
+    PyBuffer_Release(&rb);
+    PyBuffer_Release(&d);
+    PyBuffer_Release(&pa);
+    PyBuffer_Release(&pb);
+    PyBuffer_Release(&n);
+    PyBuffer_Release(&s);
+    PyBuffer_Release(&t);
+    return result;
+}
+
+static PyObject *py_segment_box(PyObject *self, PyObject *args) {
+    Py_buffer a0, a1, ra, half, d, pa, pb, n, t, fd, fa, fb, fn, ts;
+    if (!PyArg_ParseTuple(args, "y*y*y*y*w*w*w*w*w*w*w*w*w*w*", &a0, &a1, &ra, &half, &d, &pa,
+                          &pb, &n, &t, &fd, &fa, &fb, &fn, &ts)) {
+        return NULL;
+    }
+    PyObject *result = NULL;
+    Py_ssize_t m = ra.len / 8;
+    if (!check_size(&a0, 3 * m, "a0") || !check_size(&a1, 3 * m, "a1") ||
+        !check_size(&ra, m, "ra") || !check_size(&half, 3 * m, "half") ||
+        !check_size(&d, m, "d") || !check_size(&pa, 3 * m, "pa") ||
+        !check_size(&pb, 3 * m, "pb") || !check_size(&n, 3 * m, "n") ||
+        !check_size(&t, m, "t") || !check_size(&fd, 8 * m, "fd") ||
+        !check_size(&fa, 24 * m, "fa") || !check_size(&fb, 24 * m, "fb") ||
+        !check_size(&fn, 24 * m, "fn") || !check_size(&ts, 8 * m, "ts")) {
+        goto done;
+    }
+    {
+        const double *A0 = a0.buf, *A1 = a1.buf, *RA = ra.buf, *H = half.buf;
+        double *D = d.buf, *PA = pa.buf, *PB = pb.buf, *N = n.buf, *T = t.buf, *FD = fd.buf,
+               *FA = fa.buf, *FB = fb.buf, *FN = fn.buf, *TS = ts.buf;
+        for (Py_ssize_t i = 0; i < m; i++) {
+            swept_box_pair(A0 + 3 * i, A1 + 3 * i, RA[i], H + 3 * i, D + i, PA + 3 * i,
+                           PB + 3 * i, N + 3 * i, T + i, FD + 8 * i, FA + 24 * i, FB + 24 * i,
+                           FN + 24 * i, TS + 8 * i);
+        }
+    }
+    Py_INCREF(Py_None);
+    result = Py_None;
+done:
+    PyBuffer_Release(&a0);
+    PyBuffer_Release(&a1);
+    PyBuffer_Release(&ra);
+    PyBuffer_Release(&half);
+    PyBuffer_Release(&d);
+    PyBuffer_Release(&pa);
+    PyBuffer_Release(&pb);
+    PyBuffer_Release(&n);
+    PyBuffer_Release(&t);
+    PyBuffer_Release(&fd);
+    PyBuffer_Release(&fa);
+    PyBuffer_Release(&fb);
+    PyBuffer_Release(&fn);
+    PyBuffer_Release(&ts);
+    return result;
+}
+
+static PyObject *py_place(PyObject *self, PyObject *args) {
+    PyObject *seq_obj;
+    Py_buffer robot, body, frames, poses;
+    if (!PyArg_ParseTuple(args, "Oy*y*y*w*", &seq_obj, &robot, &body, &frames, &poses)) {
+        return NULL;
+    }
+    PyObject *result = NULL, *seq = NULL;
+    Py_buffer *views = NULL;
+    Py_ssize_t n_views = 0;
+    Py_ssize_t n = robot.len / 8;
+    if (!check_size(&robot, n, "robot") || !check_size(&body, n, "body") ||
+        !check_size(&frames, 16 * n, "frames") || !check_size(&poses, 16 * n, "poses")) {
+        goto done;
+    }
+    seq = PySequence_Fast(seq_obj, "bodies must be a sequence");
+    if (seq == NULL) {
+        goto done;
+    }
+    Py_ssize_t n_b = PySequence_Fast_GET_SIZE(seq);
+    views = PyMem_Calloc(n_b > 0 ? n_b : 1, sizeof(Py_buffer));
+    if (views == NULL) {
+        PyErr_NoMemory();
+        goto done;
+    }
+    const Py_ssize_t shape[3] = {-1, 4, 4};
+    for (; n_views < n_b; n_views++) {
+        if (!get_strided(PySequence_Fast_GET_ITEM(seq, n_views), &views[n_views], 3, shape,
+                         "bodies[i]")) {
+            goto done;
+        }
+    }
+    {
+        const int64_t *R = robot.buf, *B = body.buf;
+        const double *F = frames.buf;
+        double *P = poses.buf;
+        for (Py_ssize_t e = 0; e < n; e++) {
+            if (R[e] < 0) {
+                continue; /* static: its pose is set once */
+            }
+            if (R[e] >= n_b || B[e] < 0 || B[e] >= views[R[e]].shape[0]) {
+                PyErr_SetString(PyExc_IndexError, "element robot or body out of range");
+                goto done;
+            }
+            const Py_buffer *v = &views[R[e]];
+            double disp[16];
+            for (int i = 0; i < 4; i++) {
+                for (int k = 0; k < 4; k++) {
+                    disp[4 * i + k] = at3(v, B[e], i, k);
+                }
+            }
+            matmul44(disp, F + 16 * e, P + 16 * e);
+        }
+    }
+    Py_INCREF(Py_None);
+    result = Py_None;
+done:
+    for (Py_ssize_t i = 0; i < n_views; i++) {
+        PyBuffer_Release(&views[i]);
+    }
+    PyMem_Free(views);
+    Py_XDECREF(seq);
+    PyBuffer_Release(&robot);
+    PyBuffer_Release(&body);
+    PyBuffer_Release(&frames);
+    PyBuffer_Release(&poses);
+    return result;
+}
+
+/* World AABBs (centre, half sizes) of every element: n x 3 each. */
+static void world_boxes(Py_ssize_t n, const double *P, const double *C, const double *H,
+                        int offset, double *centre, double *halfw) {
+    for (Py_ssize_t e = 0; e < n; e++) {
+        const double *p = P + 16 * e;
+        for (int i = 0; i < 3; i++) {
+            const double *row = p + 4 * i;
+            const double *c = C + 3 * e, *h = H + 3 * e;
+            centre[3 * e + i] =
+                offset ? (row[0] * c[0] + row[1] * c[1] + row[2] * c[2]) + row[3] : row[3];
+            halfw[3 * e + i] = fabs(row[0]) * h[0] + fabs(row[1]) * h[1] + fabs(row[2]) * h[2];
+        }
+    }
+}
+
+static inline double pair_gap_sq(const double *centre, const double *halfw, int64_t a,
+                                 int64_t b) {
+    double sq = 0.0;
+    for (int k = 0; k < 3; k++) {
+        double g = fabs(centre[3 * a + k] - centre[3 * b + k]) - halfw[3 * a + k] -
+                   halfw[3 * b + k];
+        g = (g >= 0.0 || isnan(g)) ? g : 0.0;
+        sq += g * g;
+    }
+    return sq;
+}
+
+static int check_pairs(const int64_t *ia, const int64_t *ib, Py_ssize_t n_pairs, Py_ssize_t n) {
+    for (Py_ssize_t p = 0; p < n_pairs; p++) {
+        if (ia[p] < 0 || ia[p] >= n || ib[p] < 0 || ib[p] >= n) {
+            PyErr_SetString(PyExc_IndexError, "pair element index out of range");
+            return 0;
+        }
+    }
+    return 1;
+}
+
+static PyObject *py_broad_phase(PyObject *self, PyObject *args) {
+    Py_buffer poses, ia, ib, bc, bh, sq;
+    int offset;
+    if (!PyArg_ParseTuple(args, "y*y*y*y*y*pw*", &poses, &ia, &ib, &bc, &bh, &offset, &sq)) {
+        return NULL;
+    }
+    PyObject *result = NULL;
+    double *centre = NULL, *halfw = NULL;
+    Py_ssize_t n = bc.len / 24, n_pairs = ia.len / 8;
+    if (!check_size(&poses, 16 * n, "poses") || !check_size(&ia, n_pairs, "ia") ||
+        !check_size(&ib, n_pairs, "ib") || !check_size(&bc, 3 * n, "box_center") ||
+        !check_size(&bh, 3 * n, "box_half") || !check_size(&sq, n_pairs, "sq") ||
+        !check_pairs(ia.buf, ib.buf, n_pairs, n)) {
+        goto done;
+    }
+    centre = PyMem_Malloc((6 * n + 1) * sizeof(double));
+    if (centre == NULL) {
+        PyErr_NoMemory();
+        goto done;
+    }
+    halfw = centre + 3 * n;
+    world_boxes(n, poses.buf, bc.buf, bh.buf, offset, centre, halfw);
+    {
+        const int64_t *IA = ia.buf, *IB = ib.buf;
+        double *SQ = sq.buf;
+        for (Py_ssize_t p = 0; p < n_pairs; p++) {
+            SQ[p] = pair_gap_sq(centre, halfw, IA[p], IB[p]);
+        }
+    }
+    Py_INCREF(Py_None);
+    result = Py_None;
+done:
+    PyMem_Free(centre);
+    PyBuffer_Release(&poses);
+    PyBuffer_Release(&ia);
+    PyBuffer_Release(&ib);
+    PyBuffer_Release(&bc);
+    PyBuffer_Release(&bh);
+    PyBuffer_Release(&sq);
+    return result;
+}
+
+/* One extra row of a pair, kept aside until the primary rows are written. */
+typedef struct {
+    double d, pa[3], pb[3], n[3];
+    int64_t pair, sub;
+    int keep;
+} extra_row;
+
+typedef struct {
+    Py_ssize_t cap, m;
+    int64_t *pairs, *sub;
+    double *d, *pa, *pb, *n;
+} rows_out;
+
+static int push_row(rows_out *o, int64_t pair, int64_t sub, double d, const double *pa,
+                    const double *pb, const double *n) {
+    if (o->m >= o->cap) {
+        PyErr_SetString(PyExc_ValueError, "row capacity exceeded");
+        return 0;
+    }
+    Py_ssize_t i = o->m++;
+    o->pairs[i] = pair;
+    o->sub[i] = sub;
+    o->d[i] = d;
+    for (int k = 0; k < 3; k++) {
+        o->pa[3 * i + k] = pa[k];
+        o->pb[3 * i + k] = pb[k];
+        o->n[3 * i + k] = n[k];
+    }
+    return 1;
+}
+
+/* R v + p (rotate a box-frame vector into the world; p = NULL: no translation) */
+static inline void to_world(const double *pose, const double *v, const double *add,
+                            double *out) {
+    for (int i = 0; i < 3; i++) {
+        const double *row = pose + 4 * i;
+        double x = v[0] * row[0] + v[1] * row[1] + v[2] * row[2];
+        out[i] = add ? x + add[i] : x;
+    }
+}
+
+static PyObject *py_exact(PyObject *self, PyObject *args) {
+    Py_buffer poses, ia, ib, kind, radius, hl, he, bc, bh;
+    Py_buffer o_pairs, o_sub, o_d, o_pa, o_pb, o_n, o_local;
+    int offset;
+    double d_i, feature_distance, band, dedup, cos2;
+    if (!PyArg_ParseTuple(args, "y*y*y*y*y*y*y*y*y*pdddddw*w*w*w*w*w*w*", &poses, &ia, &ib,
+                          &kind, &radius, &hl, &he, &bc, &bh, &offset, &d_i, &feature_distance,
+                          &band, &dedup, &cos2, &o_pairs, &o_sub, &o_d, &o_pa, &o_pb, &o_n,
+                          &o_local)) {
+        return NULL;
+    }
+    PyObject *result = NULL;
+    double *centre = NULL;
+    int64_t *cand = NULL;
+    extra_row *xs = NULL;
+    Py_ssize_t n = radius.len / 8, n_pairs = ia.len / 8, cap = o_d.len / 8;
+    if (!check_size(&poses, 16 * n, "poses") || !check_size(&ia, n_pairs, "ia") ||
+        !check_size(&ib, n_pairs, "ib") || !check_size(&kind, n_pairs, "kind") ||
+        !check_size(&hl, n, "half_length") || !check_size(&he, 3 * n, "half_extents") ||
+        !check_size(&bc, 3 * n, "box_center") || !check_size(&bh, 3 * n, "box_half") ||
+        !check_size(&o_pairs, cap, "pairs") || !check_size(&o_sub, cap, "sub") ||
+        !check_size(&o_pa, 3 * cap, "point_a") || !check_size(&o_pb, 3 * cap, "point_b") ||
+        !check_size(&o_n, 3 * cap, "normal") || !check_size(&o_local, 3 * cap, "local_a") ||
+        !check_pairs(ia.buf, ib.buf, n_pairs, n)) {
+        goto done;
+    }
+    const double *P = poses.buf, *RAD = radius.buf, *HL = hl.buf, *HE = he.buf;
+    const int64_t *IA = ia.buf, *IB = ib.buf, *KIND = kind.buf;
+    for (Py_ssize_t i = 0; i < 16 * n; i++) {
+        if (!isfinite(P[i])) {
+            result = Py_BuildValue("(nnd)", (Py_ssize_t)-1, (Py_ssize_t)0, 0.0);
+            goto done;
+        }
+    }
+    for (Py_ssize_t p = 0; p < n_pairs; p++) {
+        if (KIND[p] < KIND_SS || KIND[p] > KIND_GENERIC) {
+            PyErr_SetString(PyExc_ValueError, "unknown pair kind");
+            goto done;
+        }
+    }
+    /* Element boxes and segment ends e0 = p - R_z l, e1 = p + R_z l (n x 3 each). */
+    centre = PyMem_Malloc((12 * n + 1) * sizeof(double));
+    cand = PyMem_Malloc((n_pairs + 1) * sizeof(int64_t));
+    if (centre == NULL || cand == NULL) {
+        PyErr_NoMemory();
+        goto done;
+    }
+    double *halfw = centre + 3 * n, *e0 = centre + 6 * n, *e1 = centre + 9 * n;
+    world_boxes(n, P, bc.buf, bh.buf, offset, centre, halfw);
+    for (Py_ssize_t e = 0; e < n; e++) {
+        for (int i = 0; i < 3; i++) {
+            double axis = P[16 * e + 4 * i + 2] * HL[e];
+            e0[3 * e + i] = P[16 * e + 4 * i + 3] - axis;
+            e1[3 * e + i] = P[16 * e + 4 * i + 3] + axis;
+        }
+    }
+    /* Broad phase; the smallest bound of the pairs that are not candidates. */
+    double d_i_sq = d_i * d_i, lower_sq = INFINITY, lower_d = INFINITY;
+    Py_ssize_t n_cand = 0, n_extra = 0;
+    for (Py_ssize_t p = 0; p < n_pairs; p++) {
+        double sq = pair_gap_sq(centre, halfw, IA[p], IB[p]);
+        if (sq <= d_i_sq) {
+            cand[n_cand++] = p;
+            n_extra += KIND[p] == KIND_SS ? 4 : (KIND[p] == KIND_SB ? 8 : 0);
+        } else {
+            lower_sq = sq < lower_sq ? sq : lower_sq;
+        }
+    }
+    xs = PyMem_Malloc((n_extra + 1) * sizeof(extra_row));
+    if (xs == NULL) {
+        PyErr_NoMemory();
+        goto done;
+    }
+    rows_out out = {cap, 0, o_pairs.buf, o_sub.buf, o_d.buf, o_pa.buf, o_pb.buf, o_n.buf};
+    extra_row *x_ss = xs;
+    Py_ssize_t n_ss = 0, n_sb = 0, n_generic = 0;
+    /* SS extras are written sub-major after all candidates: count the SS ones first. */
+    for (Py_ssize_t c = 0; c < n_cand; c++) {
+        n_ss += KIND[cand[c]] == KIND_SS;
+    }
+    Py_ssize_t k_ss = 0; /* SS candidates near parallel and near d_s so far */
+    extra_row *x_sb = xs + 4 * n_ss;
+    for (Py_ssize_t c = 0; c < n_cand; c++) {
+        int64_t p = cand[c], a = IA[p], b = IB[p];
+        double d, pa[3], pb[3], nn[3];
+        if (KIND[p] == KIND_SS) {
+            const double *a0 = e0 + 3 * a, *a1 = e1 + 3 * a, *b0 = e0 + 3 * b, *b1 = e1 + 3 * b;
+            double ra = RAD[a], rb = RAD[b], s0, t0;
+            swept_segment_pair(a0, a1, ra, b0, b1, rb, &d, pa, pb, nn, &s0, &t0);
+            double da[3], db[3];
+            for (int k = 0; k < 3; k++) {
+                da[k] = a1[k] - a0[k];
+                db[k] = b1[k] - b0[k];
+            }
+            double dot = dot3(da, db);
+            if (dot * dot > cos2 * dot3(da, da) * dot3(db, db) && d <= feature_distance) {
+                /* each end against the other segment: a0, a1 vs b; a vs b0, b1 */
+                const double *qa0[4] = {a0, a1, a0, a0}, *qa1[4] = {a0, a1, a1, a1};
+                const double *qb0[4] = {b0, b0, b0, b1}, *qb1[4] = {b1, b1, b0, b1};
+                double ps[5], pt[5], xd[4];
+                ps[0] = s0;
+                pt[0] = t0;
+                extra_row *rec = x_ss + k_ss; /* rows k_ss + j n_ss, j = 0..3 (sub-major) */
+                for (int j = 0; j < 4; j++) {
+                    extra_row *r = rec + j * n_ss;
+                    swept_segment_pair(qa0[j], qa1[j], ra, qb0[j], qb1[j], rb, &r->d, r->pa,
+                                       r->pb, r->n, &ps[j + 1], &pt[j + 1]);
+                    r->pair = p;
+                    r->sub = j + 1;
+                    xd[j] = r->d;
+                }
+                ps[1] = 0.0;
+                ps[2] = 1.0;
+                pt[3] = 0.0;
+                pt[4] = 1.0;
+                double la = 2.0 * HL[a], lb = 2.0 * HL[b];
+                double bound = d + band < d_i ? d + band : d_i;
+                for (int i = 1; i < 5; i++) {
+                    int dup = 0;
+                    for (int j = 0; j < i; j++) {
+                        dup |= fabs(ps[i] - ps[j]) * la < dedup && fabs(pt[i] - pt[j]) * lb < dedup;
+                    }
+                    rec[(i - 1) * n_ss].keep = !dup && xd[i - 1] <= bound;
+                }
+            } else {
+                for (int j = 0; j < 4; j++) {
+                    x_ss[k_ss + j * n_ss].keep = 0;
+                }
+            }
+            k_ss++;
+        } else if (KIND[p] == KIND_SB) {
+            const double *pose = P + 16 * b;
+            const double tb[3] = {pose[3], pose[7], pose[11]};
+            double la[3], lb[3];
+            for (int j = 0; j < 3; j++) { /* (e - t) @ R */
+                double u0 = 0.0, u1 = 0.0;
+                for (int i = 0; i < 3; i++) {
+                    u0 += (e0[3 * a + i] - tb[i]) * pose[4 * i + j];
+                    u1 += (e1[3 * a + i] - tb[i]) * pose[4 * i + j];
+                }
+                la[j] = u0;
+                lb[j] = u1;
+            }
+            double qa[3], qb[3], qn[3], tm, fd[8], fa[24], fb[24], fn[24], ts[8];
+            double ra = RAD[a];
+            swept_box_pair(la, lb, ra, HE + 3 * b, &d, qa, qb, qn, &tm, fd, fa, fb, fn, ts);
+            to_world(pose, qa, tb, pa);
+            to_world(pose, qn, NULL, nn);
+            for (int k = 0; k < 3; k++) {
+                pb[k] = pa[k] + d * nn[k];
+            }
+            if (d <= feature_distance) { /* the breakpoints near the pair's distance */
+                double seg_len = 2.0 * HL[a];
+                double bound = d + band < d_i ? d + band : d_i;
+                for (int c8 = 0; c8 < 8; c8++) {
+                    int fresh = fabs(ts[c8] - tm) * seg_len >= dedup;
+                    if (c8 > 0) {
+                        fresh = fresh && (ts[c8] - ts[c8 - 1]) * seg_len >= dedup;
+                    }
+                    extra_row *r = x_sb + n_sb++;
+                    r->keep = fd[c8] <= bound && fresh;
+                    r->pair = p;
+                    r->sub = c8 + 1;
+                    r->d = fd[c8];
+                    to_world(pose, fa + 3 * c8, tb, r->pa);
+                    to_world(pose, fn + 3 * c8, NULL, r->n);
+                    for (int k = 0; k < 3; k++) {
+                        r->pb[k] = r->pa[k] + r->d * r->n[k];
+                    }
+                }
+            }
+        } else { /* generic: filled in by Python */
+            const double nan3[3] = {NAN, NAN, NAN};
+            if (!push_row(&out, p, -1, NAN, nan3, nan3, nan3)) {
+                goto done;
+            }
+            n_generic++;
+            continue;
+        }
+        lower_d = d < lower_d ? d : lower_d;
+        if (d <= d_i && !push_row(&out, p, 0, d, pa, pb, nn)) {
+            goto done;
+        }
+    }
+    /* extra rows: capsule pairs sub-major (k_ss == n_ss here), then capsule-box pairs */
+    for (Py_ssize_t i = 0; i < 4 * n_ss + n_sb; i++) {
+        extra_row *r = xs + i;
+        if (r->keep && !push_row(&out, r->pair, r->sub, r->d, r->pa, r->pb, r->n)) {
+            goto done;
+        }
+    }
+    /* Witness a in the frame of shape a: (p_a - t_a) @ R_a. */
+    {
+        double *L = o_local.buf;
+        for (Py_ssize_t i = 0; i < out.m; i++) {
+            const double *pose = P + 16 * IA[out.pairs[i]];
+            for (int j = 0; j < 3; j++) {
+                double u = 0.0;
+                for (int k = 0; k < 3; k++) {
+                    u += (out.pa[3 * i + k] - pose[4 * k + 3]) * pose[4 * k + j];
+                }
+                L[3 * i + j] = u;
+            }
+        }
+    }
+    {
+        double lower = sqrt(lower_sq);
+        lower = lower_d < lower ? lower_d : lower;
+        result = Py_BuildValue("(nnd)", out.m, n_generic, lower);
+    }
+done:
+    PyMem_Free(centre);
+    PyMem_Free(cand);
+    PyMem_Free(xs);
+    PyBuffer_Release(&poses);
+    PyBuffer_Release(&ia);
+    PyBuffer_Release(&ib);
+    PyBuffer_Release(&kind);
+    PyBuffer_Release(&radius);
+    PyBuffer_Release(&hl);
+    PyBuffer_Release(&he);
+    PyBuffer_Release(&bc);
+    PyBuffer_Release(&bh);
+    PyBuffer_Release(&o_pairs);
+    PyBuffer_Release(&o_sub);
+    PyBuffer_Release(&o_d);
+    PyBuffer_Release(&o_pa);
+    PyBuffer_Release(&o_pb);
+    PyBuffer_Release(&o_n);
+    PyBuffer_Release(&o_local);
+    return result;
+}
+
+static PyObject *py_rows(PyObject *self, PyObject *args) {
+    Py_buffer pairs, pa, pb, nrm, ia, ib, mover, body, starts, out;
+    PyObject *seq_obj;
+    int n_vars;
+    if (!PyArg_ParseTuple(args, "y*y*y*y*y*y*y*y*Oy*iw*", &pairs, &pa, &pb, &nrm, &ia, &ib,
+                          &mover, &body, &seq_obj, &starts, &n_vars, &out)) {
+        return NULL;
+    }
+    PyObject *result = NULL, *seq = NULL;
+    Py_buffer *views = NULL;
+    Py_ssize_t n_views = 0;
+    Py_ssize_t m = pairs.len / 8, n_pairs = ia.len / 8, n = mover.len / 8;
+    Py_ssize_t n_r = starts.len / 8;
+    if (n_vars < 0 || !check_size(&pairs, m, "pairs") || !check_size(&pa, 3 * m, "point_a") ||
+        !check_size(&pb, 3 * m, "point_b") || !check_size(&nrm, 3 * m, "normal") ||
+        !check_size(&ib, n_pairs, "ib") || !check_size(&body, n, "body") ||
+        !check_size(&out, m * (Py_ssize_t)n_vars, "out") ||
+        !check_pairs(ia.buf, ib.buf, n_pairs, n)) {
+        if (!PyErr_Occurred()) {
+            PyErr_SetString(PyExc_ValueError, "negative n_vars");
+        }
+        goto done;
+    }
+    seq = PySequence_Fast(seq_obj, "screws must be a sequence");
+    if (seq == NULL) {
+        goto done;
+    }
+    if (PySequence_Fast_GET_SIZE(seq) != n_r) {
+        PyErr_SetString(PyExc_ValueError, "one screw array and one start per robot");
+        goto done;
+    }
+    views = PyMem_Calloc(n_r > 0 ? n_r : 1, sizeof(Py_buffer));
+    if (views == NULL) {
+        PyErr_NoMemory();
+        goto done;
+    }
+    const Py_ssize_t shape[2] = {6, -1};
+    const int64_t *ST = starts.buf;
+    for (; n_views < n_r; n_views++) {
+        if (!get_strided(PySequence_Fast_GET_ITEM(seq, n_views), &views[n_views], 2, shape,
+                         "screws[i]")) {
+            goto done;
+        }
+        if (ST[n_views] < 0 || ST[n_views] + views[n_views].shape[1] > n_vars) {
+            PyErr_SetString(PyExc_ValueError, "robot columns beyond n_vars");
+            n_views++;
+            goto done;
+        }
+    }
+    {
+        const int64_t *PR = pairs.buf, *IA = ia.buf, *IB = ib.buf, *MV = mover.buf,
+                      *BD = body.buf;
+        for (Py_ssize_t e = 0; e < n; e++) {
+            if (MV[e] >= n_r || (MV[e] >= 0 && (BD[e] < 0 || BD[e] > views[MV[e]].shape[1]))) {
+                PyErr_SetString(PyExc_IndexError, "element robot or body out of range");
+                goto done;
+            }
+        }
+        const double *PA = pa.buf, *PB = pb.buf, *N = nrm.buf;
+        double *J = out.buf;
+        for (Py_ssize_t i = 0; i < m; i++) {
+            if (PR[i] < 0 || PR[i] >= n_pairs) {
+                PyErr_SetString(PyExc_IndexError, "pair index out of range");
+                goto done;
+            }
+            double *row = J + i * (Py_ssize_t)n_vars;
+            memset(row, 0, (size_t)n_vars * sizeof(double));
+            const double *nn = N + 3 * i;
+            for (int side = 0; side < 2; side++) { /* + b, then - a */
+                int64_t e = side ? IA[PR[i]] : IB[PR[i]];
+                int64_t r = MV[e];
+                if (r < 0) {
+                    continue;
+                }
+                double w[6];
+                cross3(side ? PA + 3 * i : PB + 3 * i, nn, w);
+                w[3] = nn[0];
+                w[4] = nn[1];
+                w[5] = nn[2];
+                const Py_buffer *v = &views[r];
+                double *col = row + ST[r];
+                for (int64_t j = 0; j < BD[e]; j++) {
+                    double x = 0.0;
+                    for (int c = 0; c < 6; c++) {
+                        x += w[c] * at2(v, c, j);
+                    }
+                    col[j] = side ? col[j] - x : col[j] + x;
+                }
+            }
+        }
+    }
+    Py_INCREF(Py_None);
+    result = Py_None;
+done:
+    for (Py_ssize_t i = 0; i < n_views; i++) {
+        PyBuffer_Release(&views[i]);
+    }
+    PyMem_Free(views);
+    Py_XDECREF(seq);
+    PyBuffer_Release(&pairs);
+    PyBuffer_Release(&pa);
+    PyBuffer_Release(&pb);
+    PyBuffer_Release(&nrm);
+    PyBuffer_Release(&ia);
+    PyBuffer_Release(&ib);
+    PyBuffer_Release(&mover);
+    PyBuffer_Release(&body);
+    PyBuffer_Release(&starts);
+    PyBuffer_Release(&out);
+    return result;
+}
+
+/* damper.VelocityDamper: the bounds h of a step's rows and the previous step's tight rows.
+ *
+ * Row i (key = 16 pair + sub) matches the previous step's row j with the same key. Its
+ * second-order term is e = d_i - d_prev_j - J_prev_j dq when the row follows a material
+ * point (not a capsule-box face-plane crossing: sub 0, 1, 8 or not a box pair), its witness
+ * did not jump (max |local_a - local_prev| <= witness_jump) and e > -switch_limit; then
+ * e_hat = min(e, 0), else 0, and h = (share (d - d_s) + curvature e_hat) / dt. linked = 0:
+ * no previous step (e_hat = 0). Returns the number of the previous rows whose slack
+ * h_prev + J_prev (dq / dt_prev) is at most active_tol.
+ */
+static PyObject *py_damper_terms(PyObject *self, PyObject *args) {
+    Py_buffer keys, keys_prev, kind, slot, dist, d_prev, rows_prev, dq, local, local_prev,
+        h_prev, h;
+    int linked, n_prev;
+    double dt_prev, switch_limit, witness_jump, active_tol, share, d_s, curvature, dt;
+    if (!PyArg_ParseTuple(args, "py*y*y*w*y*y*y*iy*y*y*y*ddddddddw*", &linked, &keys,
+                          &keys_prev, &kind, &slot, &dist, &d_prev, &rows_prev, &n_prev, &dq,
+                          &local, &local_prev, &h_prev, &dt_prev, &switch_limit, &witness_jump,
+                          &active_tol, &share, &d_s, &curvature, &dt, &h)) {
+        return NULL;
+    }
+    PyObject *result = NULL;
+    Py_ssize_t m = keys.len / 8, mp = keys_prev.len / 8, n_pairs = kind.len / 8;
+    Py_ssize_t nq = dq.len / 8;
+    if (n_prev < 0 || nq > n_prev || !check_size(&slot, 16 * n_pairs, "slot") ||
+        !check_size(&dist, m, "distance") || !check_size(&d_prev, mp, "d_prev") ||
+        !check_size(&rows_prev, mp * (Py_ssize_t)n_prev, "rows_prev") ||
+        !check_size(&local, 3 * m, "local_a") || !check_size(&local_prev, 3 * mp, "local_prev") ||
+        !check_size(&h_prev, mp, "h_prev") || !check_size(&h, m, "h")) {
+        if (!PyErr_Occurred()) {
+            PyErr_SetString(PyExc_ValueError, "rows_prev narrower than dq");
+        }
+        goto done;
+    }
+    const int64_t *K = keys.buf, *KP = keys_prev.buf, *KIND = kind.buf;
+    for (Py_ssize_t i = 0; i < m; i++) {
+        if (K[i] < 0 || K[i] >= 16 * n_pairs) {
+            PyErr_SetString(PyExc_IndexError, "row key out of range");
+            goto done;
+        }
+    }
+    for (Py_ssize_t j = 0; linked && j < mp; j++) {
+        if (KP[j] < 0 || KP[j] >= 16 * n_pairs) {
+            PyErr_SetString(PyExc_IndexError, "row key out of range");
+            goto done;
+        }
+    }
+    {
+        int64_t *SLOT = slot.buf;
+        const double *D = dist.buf, *DP = d_prev.buf, *JP = rows_prev.buf, *DQ = dq.buf;
+        const double *L = local.buf, *LP = local_prev.buf, *HP = h_prev.buf;
+        double *H = h.buf;
+        Py_ssize_t active = 0;
+        if (linked) {
+            for (Py_ssize_t j = 0; j < mp; j++) {
+                SLOT[KP[j]] = j;
+                double slack = 0.0;
+                for (Py_ssize_t c = 0; c < nq; c++) {
+                    slack += JP[j * n_prev + c] * (DQ[c] / dt_prev);
+                }
+                active += HP[j] + slack <= active_tol;
+            }
+        }
+        for (Py_ssize_t i = 0; i < m; i++) {
+            double e_hat = 0.0;
+            int64_t j = linked ? SLOT[K[i]] : -1;
+            int64_t sub = K[i] % 16;
+            int material = KIND[K[i] / 16] != KIND_SB || sub == 0 || sub == 1 || sub == 8;
+            if (j >= 0 && material) {
+                double pred = 0.0;
+                for (Py_ssize_t c = 0; c < nq; c++) {
+                    pred += JP[j * n_prev + c] * DQ[c];
+                }
+                double e = D[i] - DP[j] - pred;
+                double jump = 0.0;
+                for (int k = 0; k < 3; k++) {
+                    double v = fabs(L[3 * i + k] - LP[3 * j + k]);
+                    jump = v > jump ? v : jump;
+                }
+                if (!(jump > witness_jump) && e > -switch_limit) {
+                    e_hat = e < 0.0 ? e : 0.0;
+                }
+            }
+            H[i] = (share * (D[i] - d_s) + curvature * e_hat) / dt;
+        }
+        for (Py_ssize_t j = 0; linked && j < mp; j++) {
+            SLOT[KP[j]] = -1;
+        }
+        result = PyLong_FromSsize_t(active);
+    }
+done:
+    PyBuffer_Release(&keys);
+    PyBuffer_Release(&keys_prev);
+    PyBuffer_Release(&kind);
+    PyBuffer_Release(&slot);
+    PyBuffer_Release(&dist);
+    PyBuffer_Release(&d_prev);
+    PyBuffer_Release(&rows_prev);
+    PyBuffer_Release(&dq);
+    PyBuffer_Release(&local);
+    PyBuffer_Release(&local_prev);
+    PyBuffer_Release(&h_prev);
+    PyBuffer_Release(&h);
+    return result;
+}
+
+static PyMethodDef methods[] = {
+    {"segments", py_segments, METH_VARARGS,
+     "segments(a0, a1, ra, b0, b1, rb, d, pa, pb, n, s, t): swept-segment distances, "
+     "witnesses, normals and segment parameters into the preallocated outputs."},
+    {"segment_box", py_segment_box, METH_VARARGS,
+     "segment_box(a0, a1, ra, half, d, pa, pb, n, t, fd, fa, fb, fn, ts): swept segment "
+     "against box (box frame) with the breakpoint features, into the outputs."},
+    {"place", py_place, METH_VARARGS,
+     "place(bodies, robot, body, frames, poses): poses[e] = bodies[robot[e]][body[e]] @ "
+     "frames[e] for the elements with robot[e] >= 0."},
+    {"broad_phase", py_broad_phase, METH_VARARGS,
+     "broad_phase(poses, ia, ib, box_center, box_half, offset, sq): squared AABB gaps."},
+    {"exact", py_exact, METH_VARARGS,
+     "exact(poses, ia, ib, kind, radius, half_length, half_extents, box_center, box_half, "
+     "offset, d_i, feature_distance, band, dedup, parallel_cos2, pairs, sub, d, pa, pb, n, "
+     "local_a) -> (rows, generic, lower): the exact phase of a step (rows = -1: non-finite "
+     "pose)."},
+    {"rows", py_rows, METH_VARARGS,
+     "rows(pairs, pa, pb, n, ia, ib, mover, body, screws, starts, n_vars, out): "
+     "distance-rate rows."},
+    {"damper_terms", py_damper_terms, METH_VARARGS,
+     "damper_terms(linked, keys, keys_prev, kind, slot, d, d_prev, rows_prev, n_prev, dq, "
+     "local_a, local_prev, h_prev, dt_prev, switch_limit, witness_jump, active_tol, share, "
+     "d_s, curvature, dt, h) -> active: the damper bounds h and the previous tight rows."},
+    {NULL, NULL, 0, NULL},
+};
+
+static struct PyModuleDef module = {PyModuleDef_HEAD_INIT, "_native",
+                                    "Collision kernels of a planning step (optional C path).",
+                                    -1, methods};
+
+PyMODINIT_FUNC PyInit__native(void) { return PyModule_Create(&module); }

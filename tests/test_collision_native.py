@@ -1,0 +1,490 @@
+"""The C kernels of the collision phase (``kdqp.collision._native``) against the numpy path.
+
+Every comparison runs the same inputs through both paths (switch
+:data:`kdqp.collision.native.enabled`) and asks for the same rows in the same order and
+the same numbers to 1e-12: batched segment–segment and segment–box queries on random and
+degenerate inputs (points, parallel and axis-aligned segments, coincident cores,
+segments meeting boxes), and whole steps of a scene with every shape kind (capsules,
+spheres, boxes, a cylinder, a mesh, a carried box) at random joint values, with the
+extra rows of near-parallel contacts; then whole plans. A spy checks that the switch
+really selects the path, so that agreement is not the C path compared with itself.
+"""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from collections.abc import Iterator
+from typing import Any
+
+import numpy as np
+import pytest
+
+import kdqp
+from kdqp.collision import build_model, clearance_along, native
+from kdqp.collision.damper import VelocityDamper
+from kdqp.collision.distance import shape_distance, swept_box, swept_segments
+from kdqp.collision.geometry import CollisionError
+from kdqp.collision.model import (
+    GENERIC,
+    SWEPT_BOX,
+    SWEPT_SWEPT,
+    CollisionModel,
+    StepDistances,
+)
+from kdqp.collision.scenes import bench_obstacles, scene_request
+from kdqp.qp.problem import StepContext
+from kdqp.schemas import parse_request
+from kdqp.se3 import Array
+from kdqp.system import System, build_system
+
+pytestmark = pytest.mark.skipif(not native.AVAILABLE, reason="C extension not built")
+
+TOL = 1e-12
+#: Generic pairs are computed by the same numpy code on both paths, from poses that differ
+#: by rounding (C and numpy 4×4 products); the alternating-projection polish of cylinder
+#: pairs amplifies that to ~1e-12.
+GENERIC_TOL = 1e-9
+FIELDS = ("distance", "point_a", "point_b", "normal", "local_a", "rows")
+#: The two paths, for ``kernel_path`` (the native one skipped when it is not built).
+PATHS = [pytest.param("numpy"),
+         pytest.param("native", marks=pytest.mark.skipif(not native.AVAILABLE,
+                                                         reason="C extension not built"))]
+
+
+@pytest.fixture(params=PATHS)
+def kernel_path(request: pytest.FixtureRequest, monkeypatch: pytest.MonkeyPatch) -> str:
+    """Run a test on the numpy path and on the C kernels (imported by the other collision
+    test modules)."""
+    monkeypatch.setattr(native, "enabled", request.param == "native")
+    return str(request.param)
+
+
+@pytest.fixture()
+def both(monkeypatch: pytest.MonkeyPatch) -> Iterator[Any]:
+    """``run(f)``: ``(f() on numpy, f() on the C kernels)``."""
+
+    def run(f: Any) -> tuple[Any, Any]:
+        monkeypatch.setattr(native, "enabled", False)
+        ref = f()
+        monkeypatch.setattr(native, "enabled", True)
+        return ref, f()
+
+    yield run
+
+
+def _close(a: tuple[Array, ...], b: tuple[Array, ...], tol: float = TOL) -> None:
+    assert len(a) == len(b)
+    for x, y in zip(a, b, strict=True):
+        assert x.shape == y.shape
+        fin = np.isfinite(x)
+        np.testing.assert_array_equal(fin, np.isfinite(y))
+        np.testing.assert_array_equal(x[~fin], y[~fin])  # inf breakpoints inside the box
+        np.testing.assert_allclose(y[fin], x[fin], rtol=0, atol=tol)
+
+
+# -- batched kernels --------------------------------------------------------------------
+def _segment_inputs(rng: np.random.Generator, m: int) -> tuple[Array, ...]:
+    a0, b0 = rng.normal(size=(m, 3)), rng.normal(size=(m, 3))
+    a1 = a0 + rng.normal(scale=0.6, size=(m, 3))
+    b1 = b0 + rng.normal(scale=0.6, size=(m, 3))
+    a1[:40] = a0[:40]  # spheres
+    b1[20:60] = b0[20:60]
+    b1[100:140] = b0[100:140] + (a1 - a0)[100:140] * rng.uniform(-2, 2, size=(40, 1))
+    b0[140:160] = a0[140:160] + 0.3 * (a1 - a0)[140:160]  # crossing segments: core 0
+    b1[140:160] = b0[140:160] + rng.normal(size=(20, 3))
+    b0[160:170], b1[160:170] = a0[160:170], a1[160:170]  # the same segment
+    b0[170:180] = b1[170:180] = a0[170:180]  # a point on the segment's end
+    b0[180:190], b1[180:190] = a1[180:190], a0[180:190]  # reversed
+    a1[190:200] = a0[190:200]  # coincident points
+    b0[190:200] = b1[190:200] = a0[190:200]
+    ra, rb = rng.uniform(0.0, 0.1, size=m), rng.uniform(0.0, 0.1, size=m)
+    return a0, a1, ra, b0, b1, rb
+
+
+def test_segment_kernel_matches_numpy(both: Any) -> None:
+    args = _segment_inputs(np.random.default_rng(0), 600)
+    ref, got = both(lambda: swept_segments(*args, params=True))
+    _close(ref, got)
+    d, pa, pb, n = got[:4]
+    assert np.all(np.abs(np.linalg.norm(n, axis=1) - 1.0) < 1e-12)
+    np.testing.assert_allclose(pb - pa, d[:, None] * n, atol=1e-12)
+    assert np.all(d[140:160] < 0.0) and np.all(d[190:200] == -(args[2] + args[5])[190:200])
+
+
+def test_segment_kernel_without_params_and_single_pair(both: Any) -> None:
+    a = np.array([[0.0, 0, 0]])
+    b = np.array([[1.0, 2, 2]])
+    ref, got = both(lambda: swept_segments(a, a, np.array([0.5]), b, b, np.array([1.0])))
+    assert len(got) == 4
+    _close(ref, got)
+    assert got[0][0] == pytest.approx(1.5)
+
+
+def _box_inputs(rng: np.random.Generator, m: int) -> tuple[Array, ...]:
+    half = rng.uniform(0.05, 0.5, size=(m, 3))
+    a0 = rng.normal(scale=0.8, size=(m, 3))
+    a1 = a0 + rng.normal(scale=0.5, size=(m, 3))
+    a1[:30] = a0[:30]  # spheres
+    a1[30:60, 1:] = a0[30:60, 1:]  # parallel to x
+    a1[60:80, :2] = a0[60:80, :2]  # parallel to z
+    a0[80:120] *= 0.1  # starting inside the box: the separating-axis depth
+    a0[120:130] = 0.3 * half[120:130]  # spheres inside
+    a1[120:130] = a0[120:130]
+    a0[130:140, 0] = half[130:140, 0]  # starting on a face
+    a0[140:150] = half[140:150]  # starting at a corner
+    r = rng.uniform(0.0, 0.05, size=m)
+    return a0, a1, r, half
+
+
+def test_box_kernel_matches_numpy(both: Any) -> None:
+    a0, a1, r, half = _box_inputs(np.random.default_rng(1), 400)
+    ref, got = both(lambda: swept_box(a0, a1, r, half, features=True))
+    _close(ref, got)
+    d = got[0]
+    assert np.sum(d < 0.0) >= 40  # the penetration branch was exercised
+    plain_ref, plain = both(lambda: swept_box(a0, a1, r, half))
+    assert len(plain) == 4
+    _close(plain_ref, plain)
+    _close(got[:4], plain, tol=0.0)
+
+
+def test_kernels_take_views_and_other_dtypes(both: Any) -> None:
+    """Non-contiguous and integer inputs are converted, as numpy takes them."""
+    rng = np.random.default_rng(2)
+    big = rng.normal(size=(50, 6))
+    ends = np.round(big * 4)
+    ra = np.full(50, 0.1)
+    ref, got = both(lambda: swept_segments(big[:, :3], big[:, 3:], ra, ends[:, :3].astype(int),
+                                           ends[:, 3:].astype(int), ra))
+    _close(ref, got)
+    half = np.full((50, 3), 0.4)
+    ref, got = both(lambda: swept_box(big[:, :3], big[:, 3:], ra, half))
+    _close(ref, got)
+
+
+def test_kernels_check_buffer_sizes() -> None:
+    lib = native.kernels()
+    assert lib is not None
+    m = np.zeros((3, 3))
+    r = np.zeros(3)
+    outs = [np.empty(3), np.empty((3, 3)), np.empty((3, 3)), np.empty((3, 3)), np.empty(3),
+            np.empty(3)]
+    lib.segments(m, m, r, m, m, r, *outs)
+    with pytest.raises(ValueError, match="b1"):
+        lib.segments(m, m, r, m, np.zeros((2, 3)), r, *outs)
+    with pytest.raises(ValueError, match="pa"):
+        lib.segments(m, m, r, m, m, r, outs[0], np.empty((2, 3)), *outs[2:])
+    with pytest.raises(ValueError, match="fd"):
+        lib.segment_box(m, m, r, m, np.empty(3), *(np.empty((3, 3)) for _ in range(3)),
+                        np.empty(3), np.empty((3, 7)), *(np.empty((3, 8, 3)) for _ in range(3)),
+                        np.empty((3, 8)))
+    with pytest.raises(ValueError, match="float64"):
+        lib.place([np.zeros((2, 4, 4), dtype=np.float32)], np.zeros(1, dtype=np.int64),
+                  np.zeros(1, dtype=np.int64), np.zeros(16), np.zeros(16))
+    with pytest.raises(IndexError, match="out of range"):
+        lib.place([np.zeros((2, 4, 4))], np.zeros(1, dtype=np.int64),
+                  np.full(1, 2, dtype=np.int64), np.zeros(16), np.zeros(16))
+
+
+def test_broadcast_radii_stay_on_numpy(both: Any) -> None:
+    """Shapes the kernels do not take (a radius broadcast over the batch) keep working."""
+    args = list(_segment_inputs(np.random.default_rng(3), 200))
+    args[2] = np.array([0.05])
+    ref, got = both(lambda: swept_segments(*args))
+    _close(ref, got, tol=0.0)
+
+
+# -- whole steps ------------------------------------------------------------------------
+def busy_request(safety: float = 0.01, influence: float = 0.3) -> dict[str, Any]:
+    """The bench scene plus a cylinder, a mesh, a tilted box and a box on the object."""
+    obstacles = [*bench_obstacles(),
+                 {"name": "drum", "shape": {"type": "cylinder", "radius": 0.04, "length": 0.4},
+                  "pose": {"position": [1.33, -0.47, 0.0]}},
+                 {"name": "wedge", "shape": {"type": "mesh", "vertices": [
+                     [0, 0, 0], [0.1, 0, 0], [0, 0.1, 0], [0, 0, 0.1]]},
+                  "pose": {"position": [1.0, -0.2, -0.15]}},
+                 {"name": "crate", "shape": {"type": "box", "size": [0.1, 0.1, 0.1]},
+                  "pose": {"position": [1.0, -0.42, -0.05],
+                           "quat_xyzw": [0.1749, 0.1749, 0.0, 0.9689]}}]
+    req = scene_request("qp", obstacles)
+    req["task"]["object_links"] = [{"name": "part", "after_joint": 0,
+                                    "shape": {"type": "box", "size": [0.3, 0.08, 0.04]}}]
+    req["collision"] = {"influence_distance": influence, "safety_distance": safety}
+    return req
+
+
+def _context(system: System, q: Array, step: int = 0) -> StepContext:
+    slices, start = [], 0
+    for r in system.robots:
+        slices.append(slice(start, start + r.dof))
+        start += r.dof
+    kin = [r.kinematics_with_bodies(q[sl]) for r, sl in zip(system.robots, slices, strict=True)]
+    return StepContext(system.robots, q, [k[1] for k in kin], [k[0] for k in kin], 0.01,
+                       start + system.n_free + 2, slices, step, [k[2] for k in kin])
+
+
+def _model(req: dict[str, Any], **kw: Any) -> tuple[CollisionModel, System]:
+    r = parse_request(req)
+    system = build_system(r)
+    return build_model(r, system, **kw), system
+
+
+def _step(model: CollisionModel, ctx: StepContext) -> StepDistances:
+    model._cache_key = None
+    return model.evaluate(ctx)
+
+
+def _same_step(ref: StepDistances, got: StepDistances, model: CollisionModel) -> None:
+    """The same rows in the same order; capsule and capsule–box rows (the kernels) to
+    :data:`TOL`, the other pairs (the shared generic code: fcl + polish, polytopes) to
+    :data:`GENERIC_TOL`."""
+    np.testing.assert_array_equal(got.pairs, ref.pairs)
+    np.testing.assert_array_equal(got.sub, ref.sub)
+    generic = model.kind[got.pairs] == GENERIC
+    for rows, tol in ((~generic, TOL), (generic, GENERIC_TOL)):
+        _close(tuple(getattr(ref, f)[rows] for f in FIELDS),
+               tuple(getattr(got, f)[rows] for f in FIELDS), tol)
+    tol = GENERIC_TOL if np.any(model.kind == GENERIC) else TOL
+    assert got.lower_bound == pytest.approx(ref.lower_bound, abs=tol, rel=0)
+
+
+@pytest.mark.parametrize(("safety", "influence"), [(0.01, 0.3), (0.1, 0.3), (0.01, 0.06)])
+def test_steps_match_numpy_at_random_configurations(both: Any, safety: float,
+                                                     influence: float) -> None:
+    """Every shape kind, penetrations, (with a large d_s) many extra rows, (with a small
+    d_i) generic candidates beyond d_i dropped."""
+    model, system = _model(busy_request(safety=safety, influence=influence))
+    rng = np.random.default_rng(5)
+    subs: dict[int, set[int]] = {SWEPT_SWEPT: set(), SWEPT_BOX: set(), GENERIC: set()}
+    rows = negative = dropped = 0
+    for k in range(60):
+        q = rng.uniform(-1.2, 1.2, size=14) * (k % 3) / 2
+        ctx = _context(system, q, step=k)
+        ref, got = both(lambda ctx=ctx: _step(model, ctx))
+        _same_step(ref, got, model)
+        for p, s in zip(got.pairs, got.sub, strict=True):
+            subs[int(model.kind[p])].add(int(s))
+        rows += got.pairs.size
+        negative += int(np.sum(got.distance < 0.0))
+        cand, _ = model.broad_phase(model.poses)
+        dropped += len(set(cand[model.kind[cand] == GENERIC].tolist())
+                       - set(got.pairs.tolist()))
+    assert rows > (300 if influence > 0.1 else 100) and negative > 10
+    assert subs[GENERIC] == {0} and dropped > 0
+    if safety > 0.05:
+        assert subs[SWEPT_SWEPT] == {0, 1, 2, 3, 4}
+        assert {0, 1} <= subs[SWEPT_BOX] and len(subs[SWEPT_BOX]) >= 5
+
+
+def test_steps_match_numpy_along_a_plan(both: Any) -> None:
+    """The states of the bench plan, with a small d_i: rows, or the lower bound when no
+    pair is inside d_i."""
+    req = scene_request("qp", bench_obstacles())
+    out = kdqp.plan(req)
+    model, system = _model(dict(req, collision={"influence_distance": 0.03}))
+    qs = np.hstack([np.asarray(r.q) for r in out.robots])
+    empty = 0
+    for k in range(0, qs.shape[0], 7):
+        ctx = _context(system, qs[k], step=k)
+        ref, got = both(lambda ctx=ctx: _step(model, ctx))
+        _same_step(ref, got, model)
+        empty += int(got.pairs.size == 0)
+        assert np.isfinite(got.lower_bound) == (got.pairs.size == 0)
+    assert 0 < empty < qs.shape[0] // 7
+
+
+def test_lower_bound_of_a_generic_pair_beyond_influence(both: Any) -> None:
+    """A capsule–cylinder pair (generic) that the broad phase keeps but that is beyond d_i:
+    no row, and the bound is its exact distance on both paths."""
+    req = scene_request("qp", [{"name": "drum", "shape": {"type": "cylinder", "radius": 0.04,
+                                                          "length": 0.4},
+                                "pose": {"position": [0.75, -0.35, 0.0]}}])
+    req["collision"] = {"influence_distance": 0.1}
+    full, system = _model(req)
+    link = next(k for k, e in enumerate(full.elements) if e.name == "left/l4")
+    drum = next(k for k, e in enumerate(full.elements) if e.name == "drum")
+    model = CollisionModel(full.robots, full.elements, [(link, drum)], 0.1)
+    assert model.kind.tolist() == [GENERIC]
+    rng = np.random.default_rng(9)
+    found = 0
+    for k in range(40):
+        ctx = _context(system, rng.uniform(-0.6, 0.6, size=14), step=k)
+        ref, got = both(lambda ctx=ctx: _step(model, ctx))
+        _same_step(ref, got, model)
+        cand, _ = model.broad_phase(model.poses)
+        if cand.size and not got.pairs.size:
+            found += 1
+            w = full.elements[link].shape, full.elements[drum].shape
+            exact = shape_distance(w[0], model.poses[link], w[1], model.poses[drum])
+            assert 0.1 < got.lower_bound == pytest.approx(exact.distance, abs=GENERIC_TOL)
+    assert found >= 3
+
+
+def test_place_and_broad_phase_match_numpy(both: Any) -> None:
+    model, system = _model(busy_request())
+    rng = np.random.default_rng(6)
+    for _ in range(10):
+        ctx = _context(system, rng.uniform(-1, 1, size=14))
+        poses, got = both(lambda ctx=ctx: model.place(list(ctx.bodies),
+                                                      list(ctx.tools)).copy())
+        _close((poses,), (got,), tol=1e-15)
+        ref_bp, got_bp = both(lambda poses=poses: model.broad_phase(poses))
+        np.testing.assert_array_equal(got_bp[0], ref_bp[0])
+        _close(ref_bp[1:], got_bp[1:], tol=1e-15)
+
+
+def test_rows_match_numpy_with_shifted_slices(both: Any) -> None:
+    """Robot columns after free variables (a slice not starting at 0), extra columns."""
+    model, system = _model(busy_request(safety=0.1))
+    q = np.random.default_rng(7).uniform(-0.5, 0.5, size=14)
+    ctx = _context(system, q)
+    dist = model.distances(list(ctx.bodies), list(ctx.tools))
+    slices = [slice(3, 10), slice(10, 17)]
+    ref, got = both(lambda: model.rate_rows(dist, list(ctx.screws), 20, slices))
+    assert got.shape == (dist.pairs.size, 20) and dist.pairs.size > 5
+    assert np.all(got[:, :3] == 0.0) and np.all(got[:, 17:] == 0.0)
+    assert np.any(got[:, 3:17] != 0.0)
+    _close((ref,), (got,))
+
+
+def test_unlimited_influence_matches_numpy(both: Any) -> None:
+    """d_i = inf (as in clearance_along): every pair exact, the bound is never needed."""
+    model, system = _model(busy_request(), influence_distance=np.inf)
+    rng = np.random.default_rng(8)
+    for k in range(10):
+        ctx = _context(system, rng.uniform(-1, 1, size=14), step=k)
+        ref, got = both(lambda ctx=ctx: _step(model, ctx))
+        _same_step(ref, got, model)
+        assert np.sum(got.sub == 0) == len(model.pairs)
+
+
+def test_non_finite_joints_raise_on_both_paths(both: Any) -> None:
+    model, system = _model(busy_request())
+    q = np.zeros(14)
+    q[3] = np.nan
+    ctx = _context(system, q)
+
+    def run() -> str:
+        with pytest.raises(CollisionError, match="non-finite") as info:
+            _step(model, ctx)
+        return str(info.value)
+
+    ref, got = both(run)
+    assert ref == got
+
+
+def test_switch_selects_the_path(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The numpy path calls no kernel; the native path calls them (no silent fallback)."""
+    real = native.kernels()
+    calls: list[str] = []
+
+    class Spy:
+        def __getattr__(self, name: str) -> Any:
+            calls.append(name)
+            return getattr(real, name)
+
+    model, system = _model(busy_request())
+    ctx = _context(system, np.full(14, 0.3))
+    monkeypatch.setattr(native, "_module", Spy())
+    monkeypatch.setattr(native, "enabled", False)
+    ref = _step(model, ctx)
+    assert calls == [] and ref.pairs.size
+    monkeypatch.setattr(native, "enabled", True)
+    got = _step(model, ctx)
+    assert {"place", "exact", "rows"} <= set(calls)
+    _same_step(ref, got, model)
+
+
+def test_damper_bounds_match_numpy_over_consecutive_steps(both: Any) -> None:
+    """Rows G, bounds h (with the second-order term of the previous step's rows) and the
+    count of tight rows over the consecutive states of a plan, also with a jump in q."""
+    req = scene_request("qp", bench_obstacles())
+    out = kdqp.plan(req)
+    model, system = _model(req)
+    r = parse_request(req)
+    qs = _qs(out)
+    qs[300:] += 1e-3 * np.sin(np.arange(14))  # unpredicted drops, jumps, new rows
+
+    def run() -> tuple[list[Array], list[Array], dict[str, Any], int]:
+        damper = VelocityDamper(model, r.collision.safety_distance, r.collision.gain)
+        gs, hs, curvature = [], [], 0
+        for k in range(0, 600):
+            model._cache_key = None
+            g, h = damper.inequalities(_context(system, qs[k], step=k))
+            # the same bounds without the second-order term: the difference is ê
+            bare = damper.share(0.01) * (model.evaluate(_context(system, qs[k], step=k))
+                                         .distance - damper.d_s) / 0.01
+            curvature += int(np.sum(np.abs(h - bare) > 1e-9))
+            gs.append(g)
+            hs.append(h)
+        return gs, hs, damper.summary(), curvature
+
+    ref, got = both(run)
+    for a, b in zip(ref[0] + ref[1], got[0] + got[1], strict=True):
+        _close((a,), (b,))
+    assert got[2]["active_collision_rows"] == ref[2]["active_collision_rows"] > 0
+    assert got[2]["closest_pair"] == ref[2]["closest_pair"]
+    np.testing.assert_allclose(got[2]["step_min_clearance_m"], ref[2]["step_min_clearance_m"],
+                               rtol=0, atol=TOL)
+    assert got[3] == ref[3] > 50  # rows with a second-order term, on both paths
+
+
+def _qs(result: kdqp.PlanResult) -> Array:
+    return np.hstack([np.asarray(r.q) for r in result.robots])
+
+
+@pytest.mark.parametrize("request_", [
+    pytest.param(lambda: scene_request("qp", bench_obstacles()), id="bench"),
+    pytest.param(lambda: scene_request("qp", corrector_iterations=2), id="example"),
+    pytest.param(lambda: dict(scene_request("qp"), collision={"repulsion_weight": 0.01}),
+                 id="repulsion"),
+])
+def test_plans_match_numpy(both: Any, request_: Any) -> None:
+    """Whole plans with velocity dampers: the same trajectories on both paths."""
+    ref, got = both(lambda: kdqp.plan(request_()))
+    assert ref.status == got.status == "ok"
+    np.testing.assert_allclose(_qs(got), _qs(ref), rtol=0, atol=1e-9)
+    assert got.diagnostics.max_task_error_m <= 1e-6
+
+
+def test_clearance_along_matches_numpy(both: Any) -> None:
+    """Every pair at every sample of a pinv plan (capsules, spheres, boxes: the generic
+    pairs are covered above, and take long through fcl at every sample)."""
+    req = scene_request("pinv", bench_obstacles())
+    result = kdqp.plan(req)
+    ref, got = both(lambda: clearance_along(req, result))
+    np.testing.assert_allclose(got[0], ref[0], rtol=0, atol=TOL)
+    assert np.min(got[0]) < 0.0
+    differ = [k for k, (a, b) in enumerate(zip(ref[1], got[1], strict=True)) if a != b]
+    assert len(differ) < len(ref[1]) // 20
+    # A different closest pair only where two pairs tie (links sharing a joint point).
+    model, system = _model(req, influence_distance=np.inf)
+    qs = _qs(result)
+    for k in differ:
+        dist = model.distances(*_bodies_tools(system, qs[k]))
+        by_name = {model.names[int(p)]: float(d) for p, d, s in zip(
+            dist.pairs, dist.distance, dist.sub, strict=True) if s == 0}
+        assert by_name[ref[1][k]] == pytest.approx(by_name[got[1][k]], abs=TOL)
+
+
+def _bodies_tools(system: System, q: Array) -> tuple[list[Array], list[Array]]:
+    ctx = _context(system, q)
+    return list(ctx.bodies), list(ctx.tools)
+
+
+def test_missing_extension_falls_back_to_numpy() -> None:
+    """Without the extension (import fails) kdqp runs on numpy and says so."""
+    code = (
+        "import sys\n"
+        "sys.modules['kdqp.collision._native'] = None\n"
+        "import numpy as np\n"
+        "from kdqp.collision import native\n"
+        "from kdqp.collision.distance import swept_segments\n"
+        "assert not native.AVAILABLE and native.kernels() is None\n"
+        "a = np.zeros((1, 3)); b = np.ones((1, 3)); r = np.zeros(1)\n"
+        "print(float(swept_segments(a, a, r, b, b, r)[0][0]))\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True)
+    assert float(out.stdout) == pytest.approx(np.sqrt(3.0))
