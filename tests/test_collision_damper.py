@@ -313,6 +313,38 @@ def test_arm_arm_clearance() -> None:
     assert result.diagnostics.max_task_error_m <= 1e-6
 
 
+def _accelerations(result: kdqp.PlanResult) -> np.ndarray:
+    """Joint accelerations between samples (K−2)×n, as the diagnostics measure them."""
+    arrays = result.arrays()
+    qd = np.hstack([r.qd for r in arrays.robots])[:-1]
+    return np.diff(qd, axis=0) / np.diff(arrays.t[:-1])[:, None]
+
+
+def test_arm_arm_braking_is_smooth() -> None:
+    """The damper brakes the approaching arms without chattering as its rows switch on.
+
+    The arms close at ≈0.4 m/s; the damper allows ``ξ (d − d_s)/(d_i − d_s)``, so the
+    braking is set by ``d_i``: the peak is ≈20 rad/s² with d_i = 0.1 m and halves with
+    d_i = 0.2 m. Chattering would flip the accelerations' signs from step to step.
+    """
+    peaks = {}
+    for d_i in (0.1, 0.2):
+        req = arm_arm_request("qp")
+        req["collision"] = {"influence_distance": d_i}
+        result = kdqp.plan(req)
+        assert result.status == "ok"
+        acc = _accelerations(result)
+        peaks[d_i] = float(np.linalg.norm(acc, axis=1).max())
+        assert peaks[d_i] == pytest.approx(result.diagnostics.max_joint_acceleration)
+        strong = np.where(np.abs(acc) > 0.5, np.sign(acc), 0.0)
+        flips = (np.diff(strong, axis=0) != 0).sum(axis=0)
+        assert flips.max() <= 8, flips  # over 200 steps: no step-to-step reversals
+    pinv = _accelerations(kdqp.plan(arm_arm_request("pinv")))
+    assert np.linalg.norm(pinv, axis=1).max() < 3.0
+    assert peaks[0.1] < 25.0
+    assert peaks[0.2] < 0.6 * peaks[0.1]
+
+
 @pytest.mark.usefixtures("kernel_path")
 def test_unreachable_clearance_is_infeasible_with_the_pair_named() -> None:
     """The carried part drifts into a post: no redundancy can avoid it."""
