@@ -28,6 +28,12 @@ from tests.conftest import planar_bar_request, single_roboturb_track, three_robo
 NATIVE = robot_module._native is not None
 
 
+def test_the_c_extension_is_built() -> None:
+    """The package builds kdqp._kinematics (gcc is on every machine it targets); the
+    numpy fallback is checked by unloading it (see the tests below)."""
+    assert NATIVE, "the C extension kdqp._kinematics was not built"
+
+
 def unequal_robots_request() -> dict[str, Any]:
     """Two tracking robots with 7 and 6 joints (the padded C layout must hold both)."""
     req = single_roboturb_track()
@@ -70,7 +76,6 @@ REQUESTS = {
 }
 
 
-@pytest.mark.skipif(not NATIVE, reason="the C extension is not built here")
 @pytest.mark.parametrize("name", sorted(REQUESTS))
 @pytest.mark.parametrize("with_prediction", [False, True])
 def test_native_equality_matches_numpy(name: str, with_prediction: bool) -> None:
@@ -92,8 +97,6 @@ def test_native_equality_matches_numpy(name: str, with_prediction: bool) -> None
 @pytest.mark.parametrize("native", [False, True])
 def test_equality_is_the_paper_circuit_law(native: bool) -> None:
     """Without prediction: A's robot block is σ J_i, b = σ log(D A⁻¹)/h (eq. 14)."""
-    if native and not NATIVE:
-        pytest.skip("the C extension is not built here")
     planner, args = _prepare(paper_request(), 1)
     planner.equality.native = native
     args["predicted"] = None
@@ -111,8 +114,6 @@ def test_equality_is_the_paper_circuit_law(native: bool) -> None:
 @pytest.mark.parametrize("native", [False, True])
 def test_prediction_removes_the_second_order_term(native: bool) -> None:
     """With a prediction, b changes by exactly −σ/h · ½Σ[$Δ, $Δ] of the predicted step."""
-    if native and not NATIVE:
-        pytest.skip("the C extension is not built here")
     planner, args = _prepare(paper_request(), 2)
     planner.equality.native = native
     _, b_pred = planner.equality(**args)
@@ -125,7 +126,6 @@ def test_prediction_removes_the_second_order_term(native: bool) -> None:
         assert np.allclose(change, -circ.sign * term / args["h"], rtol=0, atol=1e-12)
 
 
-@pytest.mark.skipif(not NATIVE, reason="the C extension is not built here")
 def test_rotation_error_near_pi_falls_back_to_numpy() -> None:
     """The C log refuses cos θ ≤ −0.99; the numpy log then gives the right answer."""
     planner, args = _prepare(single_roboturb_track(), 0)
@@ -211,8 +211,6 @@ def test_sample_error_native_matches_numpy(seed: int) -> None:
 
 @pytest.mark.parametrize("native", [False, True])
 def test_sample_error_of_nan_is_nan(native: bool, monkeypatch: pytest.MonkeyPatch) -> None:
-    if native and not NATIVE:
-        pytest.skip("the C extension is not built here")
     if not native:
         monkeypatch.setattr(robot_module, "_native", None)
     actual = np.stack([np.eye(4)] * 2)
