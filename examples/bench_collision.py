@@ -8,13 +8,17 @@ checked pairs are link–obstacle, arm–arm and self-collision pairs.
 Measured over the planned states of the whole task:
 
 * ``collision_step_median_us``: the collision term of one step — placing the shapes,
-  broad phase over every pair, exact distances of the pairs inside ``d_i`` and the
-  damper rows (target ≤ 250 µs on 2 cores);
+  broad phase over every pair, exact distances of the pairs inside ``d_i``, the
+  damper rows and bounds — on the C kernels of :mod:`kdqp.collision.native` when they
+  are built (``collision_native``), and ``collision_step_numpy_median_us`` the same on
+  the numpy path;
 * ``fcl_share``: the share of that time spent in python-fcl (only cylinder pairs reach
   fcl; the scene has none, so it is 0 — fcl's capsule/box answers are wrong or loose,
   see :mod:`kdqp.collision.distance`), and, separately, the cost of one cylinder pair
   (fcl query + exact polish) with its fcl share;
-* the QP step with and without collision avoidance (median, from the planner).
+* the QP step with and without collision avoidance (median, from the planner), and the
+  whole planner step with and without it: the target of the issue is the whole step
+  with collision ≤ 250 µs median on 2 cores (``whole_step_within_target``).
 
 Run ``python examples/bench_collision.py``; ``run()`` returns the figures as a dict.
 """
@@ -28,10 +32,11 @@ from typing import Any
 import numpy as np
 
 import kdqp
-from kdqp.collision import build_model, clearance_along
+from kdqp.collision import build_model, clearance_along, native
 from kdqp.collision import distance as cdist
 from kdqp.collision.damper import VelocityDamper
 from kdqp.collision.geometry import make_shape
+from kdqp.collision.model import CollisionModel
 from kdqp.collision.scenes import bench_obstacles, scene_request
 from kdqp.paper import paper_request
 from kdqp.qp.problem import StepContext
@@ -76,6 +81,32 @@ def _cylinder_pair(repeats: int) -> dict[str, float]:
             "cylinder_pair_fcl_share": fcl / sum(times)}
 
 
+def _collision_steps(model: CollisionModel, contexts: list[StepContext], d_s: float,
+                     gain: float, repeats: int) -> tuple[list[float], list[float], list[int]]:
+    """Fastest time [s] and fcl time [s] of the collision term at every state, row counts.
+
+    Each state is timed ``repeats`` times and its fastest run kept (the machine may be
+    shared); a fresh damper per pass sees the states in order, as the planner does.
+    """
+    best = np.full(len(contexts), np.inf)
+    fcl = np.zeros(len(contexts))
+    rows: list[int] = []
+    for rep in range(repeats):
+        damper = VelocityDamper(model, d_s, gain)
+        for k, ctx in enumerate(contexts):
+            model._cache_key = None
+            fcl_before = cdist.FCL_STATS["seconds"]
+            tic = time.perf_counter()
+            g, _h = damper.inequalities(ctx)
+            elapsed = time.perf_counter() - tic
+            if elapsed < best[k]:
+                best[k] = elapsed
+                fcl[k] = cdist.FCL_STATS["seconds"] - fcl_before
+            if rep == 0:
+                rows.append(g.shape[0])
+    return best.tolist(), fcl.tolist(), rows
+
+
 def _whole_step_us(request: dict[str, Any]) -> float:
     """Median whole-step wall time of a plan [µs] (best of three plans)."""
     return min(statistics.median(kdqp.plan(request).diagnostics.step_time_s)
@@ -91,35 +122,25 @@ def run(quick: bool = False) -> dict[str, Any]:
     req = parse_request(request)
     system = build_system(req)
     model = build_model(req, system)
-    damper = VelocityDamper(model, req.collision.safety_distance, req.collision.gain)
     repeats = 2 if quick else 5
-    # Each state is timed ``repeats`` times and its fastest run kept (the machine may be
-    # shared); the figure is the median over the states of the whole task.
-    best = np.full(len(contexts), np.inf)
-    fcl = np.zeros(len(contexts))
-    rows: list[int] = []
+    d_s, gain = req.collision.safety_distance, req.collision.gain
+    # The figures are medians over the states of the whole task.
+    step_times, fcl, rows = _collision_steps(model, contexts, d_s, gain, repeats)
+    fcl_seconds = float(sum(fcl))
+    use_native = native.enabled
+    try:
+        native.enabled = False
+        numpy_times, _, _ = _collision_steps(model, contexts, d_s, gain, max(1, repeats - 2))
+    finally:
+        native.enabled = use_native
     candidates = []
-    for rep in range(repeats):
-        damper = VelocityDamper(model, req.collision.safety_distance, req.collision.gain)
-        for k, ctx in enumerate(contexts):
-            model._cache_key = None
-            fcl_before = cdist.FCL_STATS["seconds"]
-            tic = time.perf_counter()
-            g, _h = damper.inequalities(ctx)
-            elapsed = time.perf_counter() - tic
-            if elapsed < best[k]:
-                best[k] = elapsed
-                fcl[k] = cdist.FCL_STATS["seconds"] - fcl_before
-            if rep == 0:
-                rows.append(g.shape[0])
-    step_times = best.tolist()
-    fcl_seconds = float(fcl.sum())
     for ctx in contexts[:: max(1, len(contexts) // 50)]:
         cand, _ = model.broad_phase(model.place(list(ctx.bodies), list(ctx.tools)))
         candidates.append(int(cand.size))
     plain = kdqp.plan(paper_request(corrector_iterations=2))
     kinds = [e.shape.kind for e in model.elements]
     median_us = statistics.median(step_times) * 1e6
+    whole_us = _whole_step_us(scene_request("qp", bench_obstacles()))
     out: dict[str, Any] = {
         "links": sum(1 for e in model.elements if "/" in e.name and not e.is_object),
         "obstacles": len(req.obstacles),
@@ -129,10 +150,10 @@ def run(quick: bool = False) -> dict[str, Any]:
         "broad_phase_candidates_mean": float(np.mean(candidates)),
         "damper_rows_mean": float(np.mean(rows)),
         "damper_rows_max": int(np.max(rows)),
+        "collision_native": native.kernels() is not None,
         "collision_step_median_us": median_us,
         "collision_step_p90_us": float(np.percentile(step_times, 90) * 1e6),
-        "collision_target_us": TARGET_US,
-        "collision_within_target": median_us <= TARGET_US,
+        "collision_step_numpy_median_us": statistics.median(numpy_times) * 1e6,
         "fcl_share": fcl_seconds / sum(step_times),
         "qp_step_with_collision_median_us": statistics.median(
             result.diagnostics.step_solve_time_s) * 1e6,
@@ -140,9 +161,10 @@ def run(quick: bool = False) -> dict[str, Any]:
             plain.diagnostics.step_solve_time_s) * 1e6,
         # Whole planner steps (kinematics, network, collision, QP, integration), default
         # settings (no forced Newton corrections): the figure to hold against 250 µs.
-        "whole_step_with_collision_median_us": _whole_step_us(
-            scene_request("qp", bench_obstacles())),
+        "whole_step_with_collision_median_us": whole_us,
         "whole_step_without_collision_median_us": _whole_step_us(paper_request()),
+        "target_us": TARGET_US,
+        "whole_step_within_target": whole_us <= TARGET_US,
         "plan_status": result.status,
         "min_clearance_m": float(np.min(clearance)),
         "max_task_error_m": result.diagnostics.max_task_error_m,

@@ -430,6 +430,60 @@ def test_damper_bounds_match_numpy_over_consecutive_steps(both: Any) -> None:
     assert got[3] == ref[3] > 50  # rows with a second-order term, on both paths
 
 
+def test_damper_bounds_match_numpy_on_synthetic_rows(both: Any,
+                                                     monkeypatch: pytest.MonkeyPatch) -> None:
+    """Distances fed to the damper directly: every pair kind and row kind (capsule ends,
+    every capsule–box breakpoint), rows appearing and vanishing, curvature drops, feature
+    switches beyond SWITCH_LIMIT and witness jumps."""
+    model, system = _model(scene_request("qp", bench_obstacles()))
+    r = parse_request(scene_request("qp", bench_obstacles()))
+    ss = np.flatnonzero(model.kind == SWEPT_SWEPT)[:6]
+    sb = np.flatnonzero(model.kind == SWEPT_BOX)[:4]
+    keys = [(int(p), s) for p in ss for s in range(5)] + [(int(p), s) for p in sb
+                                                          for s in range(9)]
+    rng = np.random.default_rng(12)
+    n_vars, steps = 16, 80
+    q = np.cumsum(rng.normal(scale=1e-3, size=(steps, 14)), axis=0)
+    present = rng.uniform(size=(steps, len(keys))) < 0.85
+    d = np.empty((steps, len(keys)))
+    d[0] = rng.uniform(0.0, 0.1, size=len(keys))
+    jac = rng.normal(size=(steps, len(keys), n_vars))
+    local = np.cumsum(rng.normal(scale=1e-3, size=(steps, len(keys), 3)), axis=0)
+    local[rng.uniform(size=(steps, len(keys))) < 0.05] += 0.01  # witness jumps
+    for k in range(1, steps):
+        noise = rng.choice([-1e-5, -5e-4, 1e-5, -2e-6], size=len(keys))
+        d[k] = d[k - 1] + jac[k - 1, :, :14] @ (q[k] - q[k - 1]) + noise
+    dists = []
+    for k in range(steps):
+        i = np.flatnonzero(present[k])
+        dists.append(StepDistances(
+            np.array([keys[j][0] for j in i], dtype=np.int64), d[k, i], np.zeros((i.size, 3)),
+            np.zeros((i.size, 3)), np.zeros((i.size, 3)), jac[k, i], np.inf,
+            np.array([keys[j][1] for j in i], dtype=np.int64), local[k, i]))
+    monkeypatch.setattr(model, "evaluate", lambda ctx: dists[ctx.step])
+    ctxs = [StepContext(system.robots, q[k], [], [], 0.01, n_vars, [slice(0, 7), slice(7, 14)],
+                        k) for k in range(steps)]
+
+    def run() -> tuple[list[Array], int, set[tuple[int, int]]]:
+        damper = VelocityDamper(model, r.collision.safety_distance, r.collision.gain)
+        hs, curved = [], set()
+        for k, ctx in enumerate(ctxs):
+            h = damper.inequalities(ctx)[1]
+            bare = damper.share(0.01) * (dists[k].distance - damper.d_s) / 0.01
+            for p, s in zip(dists[k].pairs[h != bare], dists[k].sub[h != bare], strict=True):
+                curved.add((int(model.kind[p]), int(s)))
+            hs.append(h)
+        return hs, damper.summary()["active_collision_rows"], curved
+
+    ref, got = both(run)
+    for a, b in zip(ref[0], got[0], strict=True):
+        _close((a,), (b,))
+    assert got[1] == ref[1]
+    # ê only on rows that follow a body point: all capsule rows, box rows 0, 1 and 8.
+    material = {(SWEPT_SWEPT, s) for s in range(5)} | {(SWEPT_BOX, s) for s in (0, 1, 8)}
+    assert ref[2] == got[2] == material
+
+
 def _qs(result: kdqp.PlanResult) -> Array:
     return np.hstack([np.asarray(r.q) for r in result.robots])
 

@@ -26,6 +26,10 @@ The soft term adds, for the pairs inside ``d_i``, ``½ w Σ ((d_i − d)/dt − 
 step cost (``w = collision.repulsion_weight`` [s²/m² relative to the speed norm
 ``½ q̇ᵀ W q̇``]): its gradient ``−w ((d_i − d)/dt − ḋ) J`` pushes each pair apart, the
 more the deeper it is inside ``d_i``.
+
+The bounds ``h`` (with ``ê``) and the count of tight rows are computed by the C kernel
+``damper_terms`` of ``kdqp.collision._native`` when it is enabled
+(:mod:`kdqp.collision.native`), else by the numpy code of this module.
 """
 
 from __future__ import annotations
@@ -93,7 +97,8 @@ class VelocityDamper(Constraint):
 
         Only rows that follow fixed body points (the closest points, capsule ends) and were
         present at the previous step; a drop beyond :data:`SWITCH_LIMIT` is a switch of
-        features, not curvature, and is not extrapolated.
+        features, not curvature, and is not extrapolated. ``keys`` are the rows' identities
+        (:func:`_keys`, (m,)).
         """
         prev = self._prev
         m = dist.pairs.size
@@ -144,6 +149,7 @@ class VelocityDamper(Constraint):
         return [f"collision:{'|'.join(self.model.names[int(p)])}" for p in dist.pairs]
 
     def _check_slot(self) -> None:
+        """Size the key → previous-row map (16 keys per pair, −1: no row)."""
         if self._slot.size != 16 * len(self.model.pairs):
             self._slot = np.full(16 * len(self.model.pairs), -1, dtype=np.int64)
 

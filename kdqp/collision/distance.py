@@ -24,6 +24,11 @@ penetration by the separating-axis theorem, whose smallest overlap over the face
 and edge–edge cross products **is** the penetration depth of convex polytopes. Only pairs
 with a cylinder reach fcl (fresh request and result per query, inputs checked finite),
 and a separated fcl answer is then polished by alternating exact projections.
+
+The batched closed forms :func:`swept_segments` and :func:`swept_box` run in C
+(``kdqp.collision._native``) when it is built and :data:`kdqp.collision.native.enabled`,
+on inputs of exactly the shapes M×3 and (M,); the numpy code is the fallback and the
+reference.
 """
 
 from __future__ import annotations

@@ -17,6 +17,11 @@ cost. At a step it
    ``nᵀ v(p) = Σ_{j≤k} [p × n; n]ᵀ $_j q̇_j`` (``$_j = [ω_j; v_O,j]``, current screws).
 
 Results are cached per step (the planner's Newton corrector re-reads the same step).
+
+Steps 1–4 run in the C kernels of ``kdqp.collision._native`` when the extension is built
+and :data:`kdqp.collision.native.enabled` (the default then), with the same rows in the
+same order and the same numbers to rounding; pairs of the generic kind still go through
+:func:`~kdqp.collision.distance.shape_distance`. The numpy code below is the fallback.
 """
 
 from __future__ import annotations
