@@ -38,18 +38,20 @@ from kdqp.schemas import parse_request
 from kdqp.se3 import Array
 from kdqp.system import System, build_system
 
-pytestmark = pytest.mark.skipif(not native.AVAILABLE, reason="C extension not built")
-
 TOL = 1e-12
 #: Generic pairs are computed by the same numpy code on both paths, from poses that differ
 #: by rounding (C and numpy 4×4 products); the alternating-projection polish of cylinder
 #: pairs amplifies that to ~1e-12.
 GENERIC_TOL = 1e-9
 FIELDS = ("distance", "point_a", "point_b", "normal", "local_a", "rows")
-#: The two paths, for ``kernel_path`` (the native one skipped when it is not built).
-PATHS = [pytest.param("numpy"),
-         pytest.param("native", marks=pytest.mark.skipif(not native.AVAILABLE,
-                                                         reason="C extension not built"))]
+#: The two paths, for ``kernel_path``.
+PATHS = ["numpy", "native"]
+
+
+def test_the_collision_extension_is_built() -> None:
+    """The package builds kdqp.collision._native (gcc is on every machine it targets);
+    the numpy fallback is checked by switching it off (``kernel_path``)."""
+    assert native.AVAILABLE, "the C extension kdqp.collision._native was not built"
 
 
 @pytest.fixture(params=PATHS)
