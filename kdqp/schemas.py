@@ -439,10 +439,13 @@ class PlanResult(BaseModel):
 
     def arrays(self) -> PlanResult:
         """Copy with ``t``, ``q`` and ``qd`` as numpy arrays."""
+        # The values are validated already: construct without re-validating (which would
+        # walk every array element against the list type first).
         return self.model_copy(update={
             "t": np.asarray(self.t, dtype=float),
-            "robots": [RobotTrajectory(name=r.name, q=np.asarray(r.q, dtype=float),
-                                       qd=np.asarray(r.qd, dtype=float)) for r in self.robots],
+            "robots": [RobotTrajectory.model_construct(
+                name=r.name, q=np.asarray(r.q, dtype=float), qd=np.asarray(r.qd, dtype=float))
+                for r in self.robots],
         })
 
 

@@ -237,3 +237,22 @@ def test_pose_document_matrix_round_trip():
     np.testing.assert_allclose(back.position, [1, 2, 3])
     np.testing.assert_allclose(back.quat_xyzw, q, atol=1e-15)
     assert Pose().matrix().tolist() == np.eye(4).tolist()
+
+
+def test_result_arrays_are_numpy_copies_of_the_lists() -> None:
+    import kdqp
+    from kdqp.schemas import PlanResult
+
+    result = kdqp.plan(paper_request(dt=0.1))
+    arrays = result.arrays()
+    assert isinstance(arrays.t, np.ndarray) and arrays.t.dtype == float
+    for lists, arr in zip(result.robots, arrays.robots, strict=True):
+        assert arr.name == lists.name
+        for field in ("q", "qd"):
+            value = getattr(arr, field)
+            assert isinstance(value, np.ndarray) and value.dtype == float
+            assert value.shape == (len(result.t), len(getattr(lists, field)[0]))
+            np.testing.assert_array_equal(value, np.asarray(getattr(lists, field)))
+    # The array form serialises to the same document as the list form.
+    again = PlanResult.model_validate_json(arrays.model_dump_json())
+    assert again.model_dump() == result.model_dump()
