@@ -333,8 +333,9 @@ class CollisionSettings(_Model):
                         "approach speed allowed at d_i (the approach slows exponentially "
                         "with time constant (d_i − d_s)/ξ).")
     repulsion_weight: float = Field(0.0, ge=0.0, description="w [s²/m²]: weight of the "
-                                    "repulsive cost ½ w Σ ((d_i − d)/dt − ḋ)², relative to "
-                                    "the speed norm; 0 disables it.")
+                                    "repulsive cost ½ w Σ u² (ḋ − ξ u)², u = (d_i − d)/"
+                                    "(d_i − d_s) clipped to [0, 1], relative to the speed "
+                                    "norm; 0 disables it.")
     ignore: list[Annotated[list[str], Field(min_length=2, max_length=2)]] = Field(
         default_factory=list, description="Pairs of shapes to skip, as 'robot/link', "
         "'obstacle', 'object/name', or a robot name or 'object' for all its shapes.")

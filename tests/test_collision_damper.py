@@ -203,6 +203,62 @@ def test_repulsion_pushes_pairs_apart() -> None:
     assert np.array_equal(p0, np.eye(ctx.n_vars)) and not c0.any()
 
 
+@pytest.mark.usefixtures("kernel_path")
+def test_repulsion_is_its_definition() -> None:
+    """P and c add exactly ½ w Σ u² (ḋ − ξ u)² (up to a constant), closest-point rows only."""
+    request = scene_request("qp")
+    qs = np.hstack([np.asarray(r.q) for r in kdqp.plan(request).robots])
+    req = parse_request(request)
+    system = build_system(req)
+    for k in range(0, len(qs), 5):  # the first planned state with extra feature rows
+        model = build_model(req, system)
+        ctx = _context(system, qs[k], step=k)
+        dist = model.evaluate(ctx)
+        if (dist.sub != 0).any():
+            break
+    term = Repulsion(model, 7.0, gain=0.4, safety_distance=0.02)
+    p, c = np.zeros((ctx.n_vars, ctx.n_vars)), np.zeros(ctx.n_vars)
+    term.add_to(ctx, p, c)
+    main = dist.sub == 0
+    assert main.sum() >= 2 and (~main).any()  # extra feature rows exist and are left out
+    u = np.clip((model.d_i - dist.distance[main]) / (model.d_i - 0.02), 0.0, 1.0)
+    rng = np.random.default_rng(0)
+    xs = rng.normal(size=(3, ctx.n_vars))
+    def cost(x: np.ndarray) -> float:
+        return float(0.5 * 7.0 * np.sum(u**2 * (dist.rows[main] @ x - 0.4 * u) ** 2))
+    quad = [0.5 * x @ p @ x + c @ x for x in xs]
+    # The quadratic form differs from the cost by the same constant at every x.
+    offsets = [cost(x) - qx for x, qx in zip(xs, quad, strict=True)]
+    assert np.ptp(offsets) < 1e-9 * max(1.0, abs(offsets[0]))
+    assert np.allclose(p, p.T)
+
+
+def test_repulsion_fades_in_from_the_influence_distance() -> None:
+    req = parse_request(scene_request("qp"))
+    model = build_model(req, build_system(req))
+    term = Repulsion(model, 1.0, gain=0.5, safety_distance=0.01)
+    d_i = model.d_i
+    u = term.depth(np.array([d_i + 0.1, d_i, d_i - 1e-6, 0.5 * (d_i + 0.01), 0.01, -0.05]))
+    np.testing.assert_allclose(u, [0.0, 0.0, 1e-6 / (d_i - 0.01), 0.5, 1.0, 1.0], atol=1e-15)
+    with pytest.raises(ValueError, match="influence distance"):
+        Repulsion(model, 1.0, safety_distance=d_i)
+
+
+def test_repulsion_smooths_the_pillar_avoidance() -> None:
+    """With the soft term the arm starts turning away before the damper's bound bites."""
+    plans = {}
+    for weight in (0.0, 10.0):
+        req = scene_request("qp")
+        req["collision"] = {"repulsion_weight": weight}
+        result = kdqp.plan(req)
+        clearance, _ = clearance_along(req, result)
+        assert result.status == "ok" and clearance.min() >= D_S - 1e-6
+        assert result.diagnostics.max_task_error_m <= 1e-6
+        plans[weight] = (result.diagnostics.max_joint_acceleration, clearance.min())
+    assert plans[10.0][0] < 0.6 * plans[0.0][0]  # measured: 1.7 against 3.7 rad/s²
+    assert plans[10.0][1] >= plans[0.0][1]
+
+
 # -- whole plans -----------------------------------------------------------------------
 @pytest.fixture(scope="module")
 def pillar_plans() -> dict[str, Any]:

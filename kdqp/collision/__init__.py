@@ -70,8 +70,8 @@ def collision_terms(req: PlanRequest, system: System) -> tuple[list[Any], list[A
         return [], []
     s = req.collision
     constraints: list[Any] = [VelocityDamper(model, s.safety_distance, s.gain)]
-    objectives: list[Any] = [Repulsion(model, s.repulsion_weight)] if s.repulsion_weight > 0 \
-        else []
+    objectives: list[Any] = [Repulsion(model, s.repulsion_weight, s.gain, s.safety_distance)
+                             ] if s.repulsion_weight > 0 else []
     return constraints, objectives
 
 

@@ -22,10 +22,15 @@ stays ``≥ d_s`` up to the change of the second-order term between steps (well 
 beyond ``d_i`` get no row; a step cannot jump from beyond ``d_i`` to below ``d_s`` unless a
 point moves faster than ``(d_i − d_s)/dt`` (9 m/s with the defaults).
 
-The soft term adds, for the pairs inside ``d_i``, ``½ w Σ ((d_i − d)/dt − ḋ)²`` to the
-step cost (``w = collision.repulsion_weight`` [s²/m² relative to the speed norm
-``½ q̇ᵀ W q̇``]): its gradient ``−w ((d_i − d)/dt − ḋ) J`` pushes each pair apart, the
-more the deeper it is inside ``d_i``.
+The soft term adds, for the pairs inside ``d_i``, ::
+
+    ½ w Σ u² (ḋ − ξ u)²,      u = clip((d_i − d)/(d_i − d_s), 0, 1)
+
+to the step cost (``w = collision.repulsion_weight`` [s²/m² relative to the speed norm
+``½ q̇ᵀ W q̇``]): each pair is asked to separate at ``ξ u`` (0 at ``d_i``, the damper's
+gain ``ξ`` at ``d_s``), with a weight ``w u²`` that fades in from 0 at ``d_i``, so the term
+switches on without a kick. Only each pair's closest-point row takes part (the extra
+feature rows appear already inside ``d_i``; they serve the hard constraint).
 
 The bounds ``h`` (with ``ê``) and the count of tight rows are computed by the C kernel
 ``damper_terms`` of ``kdqp.collision._native`` when it is enabled
@@ -242,25 +247,39 @@ def _keys(dist: StepDistances) -> Array:
 
 
 class Repulsion(Objective):
-    """Soft repulsion ``½ w Σ ((d_i − d)/dt − ḋ)²`` over the pairs inside ``d_i``.
+    """Soft repulsion ``½ w Σ u² (ḋ − ξ u)²`` over the pairs inside ``d_i`` (module doc).
 
     Args:
         model: The scene's collision model.
-        weight: ``w`` ≥ 0.
+        weight: ``w`` ≥ 0 [s²/m²].
+        gain: ``ξ`` > 0 [m/s]: the separation speed asked for at ``d_s``.
+        safety_distance: ``d_s`` [m].
     """
 
-    def __init__(self, model: CollisionModel, weight: float) -> None:
+    def __init__(self, model: CollisionModel, weight: float, gain: float = 0.5,
+                 safety_distance: float = 0.01) -> None:
+        if not model.d_i > safety_distance:
+            raise ValueError("the influence distance must exceed the safety distance")
         self.model = model
         self.weight = float(weight)
+        self.gain = float(gain)
+        self.d_s = float(safety_distance)
+
+    def depth(self, distance: Array) -> Array:
+        """``u = clip((d_i − d)/(d_i − d_s), 0, 1)`` for distances [m] (m,)."""
+        return np.asarray(np.clip((self.model.d_i - distance) / (self.model.d_i - self.d_s),
+                                  0.0, 1.0))
 
     def add_to(self, context: StepContext, p: Array, c: Array) -> None:
-        """Add ``w JᵀJ`` to ``p`` and ``−w Jᵀ (d_i − d)/dt`` to ``c``."""
+        """Add ``w Jᵀ diag(u²) J`` to ``p`` and ``−w ξ Jᵀ u³`` to ``c``."""
         if self.weight <= 0.0:
             return
         dist = self.model.evaluate(context)
-        if not dist.pairs.size:
+        main = dist.sub == 0
+        if not main.any():
             return
-        j = _widen(dist.rows, context.n_vars)
-        target = (self.model.d_i - dist.distance) / context.dt
-        p += self.weight * (j.T @ j)
-        c -= self.weight * (j.T @ target)
+        j = _widen(dist.rows, context.n_vars)[main]
+        u = self.depth(dist.distance[main])
+        weights = self.weight * u * u
+        p += j.T @ (weights[:, None] * j)
+        c -= j.T @ (weights * self.gain * u)
