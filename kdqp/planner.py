@@ -1,7 +1,8 @@
 """Trajectory planning: step the system, resolve each step, integrate, correct drift.
 
 At each sample ``t_k`` the planner evaluates the robots' tool poses and current screws,
-forms for every circuit the Kirchhoff–Davies equality (the paper's eq. 14)::
+forms for every circuit the Kirchhoff–Davies equality (the paper's eq. 14; built by
+:class:`kdqp.equality.StepEquality`)::
 
     σ_r J_i q̇_i + Σ_e B_re C_e θ̇_e  =  σ_r · ε_i / h            (λ rows per circuit)
 
@@ -18,6 +19,10 @@ two steps (linear extrapolation) and removed too. A sample whose error still exc
 if the limits forbid it, that step is reported infeasible), and ``corrector_iterations``
 corrects every step. ``feedback_gain = 0`` is the open-loop integration of the paper's
 eq. 29.
+
+The QP of each step is assembled by a :class:`~kdqp.qp.problem.QPBuilder` from the speed
+norm, the joint limits and the extra terms (collision avoidance), and solved by
+:func:`kdqp.qp.solve.solve`.
 
 Joint values integrate exactly as ``q_{k+1} = q_k + h q̇_k``: ``q̇_k`` is held over the
 step, and the last sample's speed follows the trajectory's exact derivative.
