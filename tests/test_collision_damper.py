@@ -43,7 +43,10 @@ def busy_scene() -> tuple[dict[str, Any], kdqp.PlanResult]:
     """The paper scene with every shape kind near the arms and a shape on the object."""
     obstacles = [*bench_obstacles(),
                  {"name": "drum", "shape": {"type": "cylinder", "radius": 0.04, "length": 0.4},
-                  "pose": {"position": [1.33, -0.47, 0.0]}},
+                  # tilted 3° about x: upright, it lies parallel to an edge of the
+                  # carried box, a line contact where the distance has a kink
+                  "pose": {"position": [1.33, -0.47, 0.0],
+                           "quat_xyzw": [0.0262, 0.0, 0.0, 0.99966]}},
                  {"name": "wedge", "shape": {"type": "mesh", "vertices": [
                      [0, 0, 0], [0.1, 0, 0], [0, 0.1, 0], [0, 0, 0.1]]},
                   "pose": {"position": [1.0, -0.2, -0.15]}},

@@ -27,6 +27,7 @@ import qpsolvers
 from kdqp.collision.distance import (
     closest_segment_params,
     fcl_signed_distance,
+    polish_pair,
     project,
     shape_distance,
     swept_box,
@@ -383,3 +384,303 @@ def test_segment_box_with_and_without_features_agree() -> None:
     assert np.all(fd >= plain[0][:, None] - 1e-12)  # the closest point is the minimum
     ok = np.isfinite(fd)
     np.testing.assert_allclose((fb - fa)[ok], fd[ok][:, None] * fn[ok], atol=1e-10)
+
+
+# -- cylinder pairs: exact to 1e-12 m, also where alternating projections crawl ----------
+#: The cylinder a of the cylinder-pair tests: radius 0.05, along z, 0.6 long, at the origin.
+CYL = cylinder(0.05, 0.6)
+#: The other shapes b, with their half thickness across their long axis [m].
+OTHERS = {"capsule": (capsule(0.04, 0.3), 0.04), "cylinder": (cylinder(0.03, 0.4), 0.03),
+          "box": (box(0.3, 0.1, 0.06), 0.03)}
+#: A box's long local x onto world z and its thin local z onto world −x (its 0.3 × 0.1 face
+#: at x_min faces the cylinder); round shapes keep their axis on z.
+BOX_UPRIGHT = np.array([[0.0, 0.0, -1.0], [0.0, 1.0, 0.0], [1.0, 0.0, 0.0]])
+
+
+def _side_by_side(kind: str, tilt: str, theta: float, gap: float) -> tuple[Array, float]:
+    """Pose of ``OTHERS[kind]`` beside ``CYL`` (+x side), long axes tilted by ``theta``,
+    and its distance by hand.
+
+    ``tilt = "cross"``: turned about x (the common perpendicular of the axes), the axes
+    cross in projection and the closest points are mid-length (lateral surface against
+    lateral surface, capsule side, or the box face): the distance is the gap ``D − r_a −
+    t_b`` set by the centre offset ``D``. ``tilt = "lean"``: turned about y, the lower end
+    of b leans in: with ``b = (sin θ, 0, cos θ)`` the point of b nearest the axis of a is
+    at ``x = D − h sin θ`` (capsule core end), ``D − h sin θ − r cos θ`` (cylinder rim) or
+    ``D − h_x sin θ − h_z cos θ`` (box edge), on y = 0, so its distance to a is that
+    ``x − r_a (− r_b for the capsule)``; ``D`` is chosen so it is ``gap``.
+    """
+    shape, thick = OTHERS[kind]
+    base = BOX_UPRIGHT if kind == "box" else np.eye(3)
+    frame = pose((0.0, 0.0, 0.05))
+    if tilt == "cross":
+        frame[:3, :3] = rotation_about((1, 0, 0), theta) @ base
+        frame[0, 3] = 0.05 + thick + gap
+    else:
+        frame[:3, :3] = rotation_about((0, 1, 0), theta) @ base
+        s, c = math.sin(theta), math.cos(theta)
+        if kind == "capsule":
+            frame[0, 3] = 0.05 + gap + shape.half_length * s + shape.radius
+        elif kind == "cylinder":
+            frame[0, 3] = 0.05 + gap + shape.half_length * s + shape.radius * c
+        else:
+            hx, _, hz = shape.half_extents
+            frame[0, 3] = 0.05 + gap + hx * s + hz * c
+    return frame, gap
+
+
+TILTED = [(kind, tilt, deg, gap) for kind in OTHERS for tilt in ("cross", "lean")
+          for deg in (0.01, 0.5, 2.0, 5.0) for gap in (1e-4, 1e-2)]
+
+
+@pytest.mark.parametrize(("kind", "tilt", "deg", "gap"), TILTED,
+                         ids=[f"{k}-{t}-{d}deg-{g}" for k, t, d, g in TILTED])
+@pytest.mark.usefixtures("kernel_path")
+def test_near_parallel_cylinder_pairs_match_hand_values(kind: str, tilt: str, deg: float,
+                                                       gap: float) -> None:
+    """Side by side, tilted by 0.01°–5°: alternating projections converge at a rate
+    1 − O(θ²) there (2000 of them from fcl's witness were off by up to 1.3e-7 m in these
+    cases, fcl by 5e-7 m); the Newton polish is exact, certified, and needs a few
+    evaluations, also from a's origin."""
+    frame, expected = _side_by_side(kind, tilt, math.radians(deg), gap)
+    other = OTHERS[kind][0]
+    for a, pa, b, pb in ((CYL, pose(), other, frame), (other, frame, CYL, pose())):
+        w = shape_distance(a, pa, b, pb)
+        assert w.distance == pytest.approx(expected, abs=1e-12)
+        assert np.linalg.norm(w.normal) == pytest.approx(1.0)
+        np.testing.assert_allclose(w.point_b - w.point_a, w.distance * w.normal, atol=1e-13)
+        assert_on_surface(a, pa, w.point_a, w.normal)
+        assert_on_surface(b, pb, w.point_b, -w.normal)
+        polished = polish_pair(a, pa, b, pb)  # from a's origin, not from fcl's witness
+        assert polished.certified and polished.evaluations <= 40
+        assert polished.witness.distance == pytest.approx(expected, abs=1e-12)
+    if tilt == "lean":  # the witness is at b's lower end (capsule core end, rim, edge)
+        local = frame[:3, :3].T @ (w.point_a - frame[:3, 3])
+        end = {"capsule": local[2] + other.half_length, "cylinder": local[2] + other.half_length,
+               "box": local[0] + other.half_extents[0]}[kind]
+        assert end == pytest.approx(0.0, abs=(other.radius if kind == "capsule" else 1e-9))
+
+
+def test_alternating_projections_alone_crawl_where_the_polish_is_exact() -> None:
+    """The case the Newton steps are for: a capsule crossing the cylinder at 0.5°, 0.01 m
+    apart. 2000 alternating projections from fcl's witness are still 1e-7 m off (the rate
+    is 1 − O(θ²) along the axes); the polish is exact in a handful of evaluations."""
+    frame, expected = _side_by_side("capsule", "cross", math.radians(0.5), 1e-2)
+    other = OTHERS["capsule"][0]
+    start = fcl_signed_distance(CYL, pose(), other, frame)
+    pb = project(other, frame, start.point_b)
+    for _ in range(2000):
+        pa = project(CYL, pose(), pb)
+        pb = project(other, frame, pa)
+    assert np.linalg.norm(pb - pa) - expected > 5e-8
+    polished = polish_pair(CYL, pose(), other, frame, start.point_b)
+    assert polished.certified and polished.evaluations <= 10
+    assert polished.witness.distance == pytest.approx(expected, abs=1e-13)
+
+
+# Independent reference: the distance from points of one surface to the other solid
+# (closed forms written here), minimised over each surface patch (dense grid, then
+# L-BFGS-B with analytic gradients), over the patches of both shapes.
+def _point_to_solid(shape: CollisionShape, frame: Array, p: Array) -> tuple[float, Array]:
+    """Distance [m] from the world point ``p`` to the solid and its gradient (world)."""
+    q = frame[:3, :3].T @ (p - frame[:3, 3])
+    if shape.kind == "box":
+        c = np.clip(q, -shape.half_extents, shape.half_extents)
+    elif shape.kind == "cylinder":
+        rho = math.hypot(q[0], q[1])
+        s = min(1.0, shape.radius / rho) if rho > 0.0 else 1.0
+        c = np.array([q[0] * s, q[1] * s, np.clip(q[2], -shape.half_length, shape.half_length)])
+    else:
+        core = np.array([0.0, 0.0, np.clip(q[2], -shape.half_length, shape.half_length)])
+        off = q - core
+        n = float(np.linalg.norm(off))
+        c = q if n <= shape.radius else core + off * shape.radius / n
+    diff = q - c
+    d = float(np.linalg.norm(diff))
+    return d, frame[:3, :3] @ (diff / d if d > 0.0 else diff)
+
+
+def _patches(shape: CollisionShape) -> list[tuple[Any, list[tuple[Any, Any]], Array, Array]]:
+    """Surface patches ``(x ↦ (point, ∂point/∂x) in the shape frame, bounds, grid, grid)``."""
+    out: list[tuple[Any, list[tuple[Any, Any]], Array, Array]] = []
+    r, h = shape.radius, shape.half_length
+    turn = np.linspace(0.0, 2 * math.pi, 37)[:-1]
+    if shape.kind in ("cylinder", "capsule"):  # lateral surface (φ, z)
+        def lateral(x: Array) -> tuple[Array, Array]:
+            c, s = math.cos(x[0]), math.sin(x[0])
+            return np.array([r * c, r * s, x[1]]), np.array([[-r * s, 0], [r * c, 0], [0, 1]])
+        out.append((lateral, [(None, None), (-h, h)], turn, np.linspace(-h, h, 25)))
+    if shape.kind == "cylinder":  # caps (ρ, φ)
+        for sign in (1.0, -1.0):
+            def cap(x: Array, sign: float = sign) -> tuple[Array, Array]:
+                c, s = math.cos(x[1]), math.sin(x[1])
+                return (np.array([x[0] * c, x[0] * s, sign * h]),
+                        np.array([[c, -x[0] * s], [s, x[0] * c], [0, 0]]))
+            out.append((cap, [(0.0, r), (None, None)], np.linspace(0, r, 6), turn))
+    if shape.kind in ("sphere", "capsule"):  # (hemi)spheres (polar angle, φ)
+        for sign in ((1.0, -1.0) if shape.kind == "capsule" else (1.0,)):
+            def ball(x: Array, sign: float = sign) -> tuple[Array, Array]:
+                st, ct, sp, cp = math.sin(x[0]), math.cos(x[0]), math.sin(x[1]), math.cos(x[1])
+                return (np.array([r * st * cp, r * st * sp, sign * (h + r * ct)]),
+                        np.array([[r * ct * cp, -r * st * sp], [r * ct * sp, r * st * cp],
+                                  [-sign * r * st, 0]]))
+            top = math.pi / 2 if shape.kind == "capsule" else math.pi
+            out.append((ball, [(0.0, top), (None, None)], np.linspace(0, top, 10), turn))
+    if shape.kind == "box":  # faces (u, v)
+        he = shape.half_extents
+        for axis in range(3):
+            u, v = (k for k in range(3) if k != axis)
+            for sign in (1.0, -1.0):
+                def face(x: Array, axis: int = axis, sign: float = sign, u: int = u,
+                         v: int = v) -> tuple[Array, Array]:
+                    p = np.zeros(3)
+                    p[axis], p[u], p[v] = sign * he[axis], x[0], x[1]
+                    jac = np.zeros((3, 2))
+                    jac[u, 0] = jac[v, 1] = 1.0
+                    return p, jac
+                out.append((face, [(-he[u], he[u]), (-he[v], he[v])],
+                            np.linspace(-he[u], he[u], 13), np.linspace(-he[v], he[v], 13)))
+    return out
+
+
+def _reference_distance(a: CollisionShape, pa: Array, b: CollisionShape, pb: Array) -> float:
+    """min over the surface of either shape of the distance to the other solid [m]."""
+    from scipy.optimize import minimize
+
+    best = math.inf
+    for surf, fs, solid, fo in ((a, pa, b, pb), (b, pb, a, pa)):
+        rot, pos = fs[:3, :3], fs[:3, 3]
+        for patch, bounds, g1, g2 in _patches(surf):
+            grid = sorted((_point_to_solid(solid, fo, rot @ patch((x, y))[0] + pos)[0], x, y)
+                          for x in g1 for y in g2)
+
+            def objective(x: Array, patch: Any = patch, solid: CollisionShape = solid,
+                          fo: Array = fo, rot: Array = rot, pos: Array = pos
+                          ) -> tuple[float, Array]:
+                p, jac = patch(x)
+                d, g = _point_to_solid(solid, fo, rot @ p + pos)
+                return d, (rot @ jac).T @ g
+
+            for _, x, y in grid[:3]:
+                res = minimize(objective, np.array([x, y]), jac=True, method="L-BFGS-B",
+                               bounds=bounds, options={"ftol": 1e-17, "gtol": 1e-15,
+                                                       "maxiter": 10000, "maxls": 60})
+                best = min(best, _point_to_solid(solid, fo, rot @ patch(res.x)[0] + pos)[0])
+    return best
+
+
+def _support(shape: CollisionShape, frame: Array, n: Array) -> float:
+    """max over the solid of n · x (closed forms written here)."""
+    m = frame[:3, :3].T @ n
+    base = float(frame[:3, 3] @ n)
+    if shape.kind == "box":
+        return base + float(np.abs(m) @ shape.half_extents)
+    if shape.kind == "cylinder":
+        return base + shape.half_length * abs(m[2]) + shape.radius * math.hypot(m[0], m[1])
+    return base + shape.half_length * abs(m[2]) + shape.radius * float(np.linalg.norm(m))
+
+
+def _random_cylinder_pairs() -> list[tuple[str, CollisionShape, Array, CollisionShape, Array]]:
+    """Separated pairs at random poses, a quarter of them nearly parallel (b's axis within
+    3° of a's, side by side)."""
+    rng = np.random.default_rng(21)
+    others = {"sphere": sphere(0.04), **{k: v[0] for k, v in OTHERS.items()}}
+    out = []
+    for kind, other in others.items():
+        k = 0
+        while k < 8:
+            pa = pose(rng.normal(scale=0.05, size=3), rng.normal(size=3), rng.uniform(0, 3))
+            if k % 4 == 3 and kind != "sphere":
+                axis = pa[:3, :3] @ rotation_about(rng.normal(size=3), math.radians(3.0)
+                                                   * rng.uniform(-1, 1))
+                pb = pa.copy()
+                pb[:3, :3] = axis @ (BOX_UPRIGHT if kind == "box" else np.eye(3))
+                pb[:3, 3] = pa[:3, 3] + pa[:3, :3] @ [0.05 + OTHERS[kind][1]
+                                                      + rng.uniform(1e-4, 0.02), 0.0,
+                                                      rng.uniform(-0.2, 0.2)]
+            else:
+                pb = pose(pa[:3, 3] + rng.normal(scale=0.25, size=3), rng.normal(size=3),
+                          rng.uniform(0, 3))
+            if fcl_signed_distance(CYL, pa, other, pb).distance > 1e-5:
+                out.append((f"{kind}-{k}", CYL, pa, other, pb))
+                k += 1
+    return out
+
+
+RANDOM_PAIRS = _random_cylinder_pairs()
+_REFERENCE: dict[str, float] = {}
+
+
+@pytest.mark.parametrize(("name", "a", "pa", "b", "pb"), RANDOM_PAIRS,
+                         ids=[c[0] for c in RANDOM_PAIRS])
+@pytest.mark.usefixtures("kernel_path")
+def test_cylinder_pairs_match_an_independent_reference(name: str, a: CollisionShape,
+                                                       pa: Array, b: CollisionShape,
+                                                       pb: Array) -> None:
+    """Random and nearly parallel poses: the distance is the reference's to 1e-12 m, never
+    above it (the reference is an upper bound), the witnesses lie on the surfaces, and the
+    slab between the two support planes normal to the witness direction (support
+    functions written here) is as wide as the distance: the pair is optimal."""
+    if name not in _REFERENCE:
+        _REFERENCE[name] = _reference_distance(a, pa, b, pb)
+    ref = _REFERENCE[name]
+    w = shape_distance(a, pa, b, pb)
+    assert w.distance == pytest.approx(ref, abs=1e-12)
+    assert w.distance <= ref + 1e-14
+    slab = -_support(b, pb, -w.normal) - _support(a, pa, w.normal)
+    assert slab <= w.distance + 1e-14 and slab == pytest.approx(w.distance, abs=1e-12)
+    np.testing.assert_allclose(w.point_b - w.point_a, w.distance * w.normal, atol=1e-13)
+    assert_on_surface(a, pa, w.point_a, w.normal)
+    assert_on_surface(b, pb, w.point_b, -w.normal)
+    flipped = shape_distance(b, pb, a, pa)
+    assert flipped.distance == pytest.approx(ref, abs=1e-12)
+
+
+@pytest.mark.usefixtures("kernel_path")
+def test_mesh_cylinder_pairs_polish_like_the_box() -> None:
+    """A mesh with a box's vertices (numpy polish with facet/edge/vertex Jacobians) is as
+    far from a cylinder as that box (the C kernel on the native path)."""
+    half = np.array([0.15, 0.05, 0.03])
+    corners = [[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)] * half
+    mesh = make_shape({"type": "mesh", "vertices": corners.tolist()}, "m")
+    plain = box(*(2 * half))
+    rng = np.random.default_rng(8)
+    checked = 0
+    for k in range(16):
+        pb = pose(rng.normal(scale=0.25, size=3), rng.normal(size=3), rng.uniform(0, 3))
+        if k % 4 == 0:  # leaning beside the cylinder
+            pb, _ = _side_by_side("box", "lean", math.radians(rng.uniform(0.1, 3.0)), 1e-3)
+        ref = shape_distance(CYL, pose(), plain, pb)
+        if ref.distance <= 1e-5:
+            continue
+        w = shape_distance(CYL, pose(), mesh, pb)
+        assert w.distance == pytest.approx(ref.distance, abs=1e-12)
+        assert polish_pair(CYL, pose(), mesh, pb).certified
+        checked += 1
+    assert checked >= 10
+
+
+@pytest.mark.usefixtures("kernel_path")
+def test_penetrating_and_touching_cylinder_pairs() -> None:
+    """fcl's signed distance answers penetration (cylinders crossing 0.02 m deep: fcl's
+    EPA to ~1e-5); touching pairs come out at zero, not negative."""
+    other = cylinder(0.03, 0.4)
+    crossing = pose((0.06, 0.0, 0.0), (1, 0, 0), math.pi / 2)
+    w = shape_distance(CYL, pose(), other, crossing)
+    assert w.distance == pytest.approx(-0.02, abs=1e-5)
+    touching = pose((0.08, 0.0, 0.0), (1, 0, 0), math.pi / 2)
+    w = shape_distance(CYL, pose(), other, touching)
+    assert w.distance == pytest.approx(0.0, abs=1e-9)
+    assert np.linalg.norm(w.normal) == pytest.approx(1.0)
+
+
+@pytest.mark.usefixtures("kernel_path")
+def test_polish_rejects_non_finite_input() -> None:
+    bad = pose()
+    bad[0, 3] = np.nan
+    with pytest.raises(CollisionError, match="non-finite"):
+        polish_pair(CYL, pose(), OTHERS["box"][0], bad)
+    with pytest.raises(CollisionError, match="non-finite"):
+        polish_pair(CYL, pose(), OTHERS["box"][0], pose((1, 0, 0)), np.array([np.inf, 0, 0]))
+    with pytest.raises(CollisionError, match="non-finite"):
+        shape_distance(CYL, bad, OTHERS["box"][0], pose((1, 0, 0)))

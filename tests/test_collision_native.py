@@ -22,9 +22,10 @@ import pytest
 
 import kdqp
 from kdqp.collision import build_model, clearance_along, native
+from kdqp.collision import distance as cdist
 from kdqp.collision.damper import VelocityDamper
-from kdqp.collision.distance import shape_distance, swept_box, swept_segments
-from kdqp.collision.geometry import CollisionError
+from kdqp.collision.distance import polish_pair, shape_distance, swept_box, swept_segments
+from kdqp.collision.geometry import CollisionError, CollisionShape, make_shape
 from kdqp.collision.model import (
     GENERIC,
     SWEPT_BOX,
@@ -35,14 +36,18 @@ from kdqp.collision.model import (
 from kdqp.collision.scenes import bench_obstacles, scene_request
 from kdqp.qp.problem import StepContext
 from kdqp.schemas import parse_request
-from kdqp.se3 import Array
+from kdqp.se3 import Array, rotation_about
 from kdqp.system import System, build_system
 
 TOL = 1e-12
-#: Generic pairs are computed by the same numpy code on both paths, from poses that differ
-#: by rounding (C and numpy 4×4 products); the alternating-projection polish of cylinder
-#: pairs amplifies that to ~1e-12.
+#: Generic pairs: from poses that differ by rounding (C and numpy 4×4 products), through
+#: fcl and the cylinder polish (C or numpy); a polished witness is only defined to
+#: ~1e-12 where the distance varies slowly along the surfaces.
 GENERIC_TOL = 1e-9
+#: Closest points of long shapes side by side at a small angle θ lie in a valley of the
+#: pair distance that is flat to O(θ²) along the axes: rounding moves them by ~1e-16/θ²
+#: (~1e-11 m at 0.1°) while the distance agrees to 1e-15.
+WITNESS_TOL = 1e-10
 FIELDS = ("distance", "point_a", "point_b", "normal", "local_a", "rows")
 #: The two paths, for ``kernel_path``.
 PATHS = ["numpy", "native"]
@@ -396,6 +401,19 @@ def test_switch_selects_the_path(monkeypatch: pytest.MonkeyPatch) -> None:
     got = _step(model, ctx)
     assert {"place", "exact", "rows"} <= set(calls)
     _same_step(ref, got, model)
+    calls.clear()
+    shapes = [e.shape for e in model.elements]
+    cyl = next(s for s in shapes if s.kind == "cylinder")
+    box = next(s for s in shapes if s.kind == "box")
+    far = np.eye(4)
+    far[0, 3] = 1.0
+    monkeypatch.setattr(native, "enabled", False)
+    ref_w = shape_distance(cyl, np.eye(4), box, far)
+    assert calls == []
+    monkeypatch.setattr(native, "enabled", True)
+    got_w = shape_distance(cyl, np.eye(4), box, far)
+    assert calls == ["polish"]
+    assert got_w.distance == pytest.approx(ref_w.distance, abs=TOL)
 
 
 def test_damper_bounds_match_numpy_over_consecutive_steps(both: Any) -> None:
@@ -544,3 +562,106 @@ def test_missing_extension_falls_back_to_numpy() -> None:
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          check=True)
     assert float(out.stdout) == pytest.approx(np.sqrt(3.0))
+
+
+# -- cylinder pairs (the polish kernel) ------------------------------------------------
+def _polish_cases(rng: np.random.Generator) -> list[tuple[CollisionShape, Array,
+                                                          CollisionShape, Array]]:
+    """Cylinders against every shape the kernel takes, both orders: random poses, and
+    long shapes side by side tilted 0.1°–5° (crossing or leaning), 1e-4–1e-2 m apart."""
+    cyl = make_shape({"type": "cylinder", "radius": 0.05, "length": 0.6}, "c")
+    others = [make_shape({"type": "sphere", "radius": 0.04}, "s"),
+              make_shape({"type": "capsule", "radius": 0.04, "length": 0.3}, "k"),
+              make_shape({"type": "cylinder", "radius": 0.03, "length": 0.4}, "y"),
+              make_shape({"type": "box", "size": [0.06, 0.1, 0.3]}, "b")]
+    out = []
+    for other in others:
+        for k in range(24):
+            pa = np.eye(4)
+            pa[:3, :3] = rotation_about(rng.normal(size=3), rng.uniform(0, 3))
+            pb = np.eye(4)
+            if k < 16:
+                pb[:3, :3] = rotation_about(rng.normal(size=3), rng.uniform(0, 3))
+                pb[:3, 3] = rng.normal(scale=0.25, size=3)
+            else:  # beside a, tilted about a's x (crossing) or y (leaning)
+                tilt = rotation_about((1, 0, 0) if k % 2 else (0, 1, 0),
+                                      np.radians(rng.uniform(0.1, 5.0)))
+                pb[:3, :3] = pa[:3, :3] @ tilt
+                thick = other.radius if other.kind != "box" else other.half_extents[0]
+                lean = 0.0 if k % 2 else 0.2 * np.sin(np.radians(5.0))
+                pb[:3, 3] = pa[:3, :3] @ [0.05 + thick + lean + rng.uniform(1e-4, 1e-2), 0.0,
+                                          rng.uniform(-0.05, 0.05)]
+            out += [(cyl, pa, other, pb), (other, pb, cyl, pa)]
+    return out
+
+
+def test_polish_kernel_matches_numpy(both: Any) -> None:
+    """The C polish and the numpy one: the same distance and dual bound to 1e-12 and
+    witnesses to :data:`WITNESS_TOL`, from a's origin and from a given start; separated pairs are
+    certified on both paths, nearly always after the same number of evaluations (the
+    stopping tests compare numbers that differ by rounding)."""
+    rng = np.random.default_rng(14)
+    cases = _polish_cases(rng)
+    certified = same_count = 0
+    for a, pa, b, pb in cases:
+        start = pb[:3, 3] + rng.normal(scale=0.05, size=3)
+        for s0 in (None, start):
+            ref, got = both(lambda a=a, pa=pa, b=b, pb=pb, s0=s0: polish_pair(a, pa, b, pb, s0))
+            w0, w1 = ref.witness, got.witness
+            if w0.distance <= 1e-6:  # shapes that meet: a common point, no direction
+                assert w1.distance == pytest.approx(w0.distance, abs=TOL)
+                continue
+            _close((np.array([w0.distance, ref.dual]),), (np.array([w1.distance, got.dual]),))
+            _close((w0.point_a, w0.point_b, w0.normal), (w1.point_a, w1.point_b, w1.normal),
+                   WITNESS_TOL)
+            assert got.certified and ref.certified
+            assert got.evaluations <= 40 and ref.evaluations <= 40
+            certified += 1
+            same_count += got.evaluations == ref.evaluations
+    assert certified > 300 and same_count > 0.9 * certified
+
+
+def test_cylinder_pairs_match_numpy_through_fcl(both: Any) -> None:
+    """shape_distance of cylinder pairs (fcl, then the polish from its witness): the same on
+    both paths, penetrating pairs included."""
+    rng = np.random.default_rng(15)
+    negative = 0
+    for a, pa, b, pb in _polish_cases(rng)[::3]:
+        pb = pb.copy()
+        pb[:3, 3] *= rng.choice([1.0, 0.3])  # some of them meet
+        ref, got = both(lambda a=a, pa=pa, b=b, pb=pb: shape_distance(a, pa, b, pb))
+        _close((np.array([ref.distance]),), (np.array([got.distance]),))
+        _close((ref.point_a, ref.point_b, ref.normal), (got.point_a, got.point_b, got.normal),
+               WITNESS_TOL)
+        negative += got.distance < 0.0
+    assert negative > 5
+
+
+def test_polish_constants_are_the_kernels() -> None:
+    lib = native.kernels()
+    assert lib is not None
+    assert {name: getattr(cdist, f"POLISH_{name}") for name in lib.POLISH} == lib.POLISH
+    assert set(lib.POLISH) == {n[len("POLISH_"):] for n in dir(cdist) if n.startswith("POLISH_")}
+
+
+def test_polish_kernel_checks_its_inputs() -> None:
+    lib = native.kernels()
+    assert lib is not None
+    h, pose, out = np.zeros(3), np.eye(4), np.empty(11)
+    far = np.eye(4)
+    far[0, 3] = 1.0
+    assert lib.polish(3, 0.1, 0.2, h, pose, 0, 0.1, 0.0, h, far, None, out) > 0
+    assert out[9] == pytest.approx(0.8)
+    with pytest.raises(ValueError, match="shape code"):
+        lib.polish(4, 0.1, 0.2, h, pose, 0, 0.1, 0.0, h, far, None, out)
+    with pytest.raises(ValueError, match="pose"):
+        lib.polish(3, 0.1, 0.2, h, np.eye(3), 0, 0.1, 0.0, h, far, None, out)
+    with pytest.raises(ValueError, match="out"):
+        lib.polish(3, 0.1, 0.2, h, pose, 0, 0.1, 0.0, h, far, None, np.empty(10))
+    with pytest.raises(ValueError, match="start"):
+        lib.polish(3, 0.1, 0.2, h, pose, 0, 0.1, 0.0, h, far, np.zeros(2), out)
+    nan = far.copy()
+    nan[1, 3] = np.nan
+    assert lib.polish(3, 0.1, 0.2, h, pose, 0, 0.1, 0.0, h, nan, None, out) == -1
+    assert lib.polish(3, 0.1, 0.2, h, pose, 0, 0.1, 0.0, h, far, np.array([np.inf, 0, 0]),
+                      out) == -1

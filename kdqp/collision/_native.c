@@ -28,6 +28,12 @@
  *   damper_terms the velocity damper's bounds h = (share (d - d_s) + c e_hat) / dt, with
  *                e_hat the unpredicted distance change of the same row over the previous
  *                step (kdqp.collision.damper), and the count of the previous tight rows
+ *   polish       closest points of two convex shapes (a cylinder against a sphere, capsule,
+ *                box or cylinder; distance.polish_pair): Newton steps on the fixed point
+ *                y = P_B(P_A(y)) of alternating exact projections, with the projections'
+ *                Jacobians, cut at the first boundary of their pieces, line-searched on
+ *                the pair distance, plain alternating steps as the fallback; stopped when
+ *                the support planes normal to the pair direction certify the distance
  *
  * Float buffers are C-contiguous float64 and index buffers C-contiguous int64, all checked
  * by size; body displacements and screws may be strided views (buffer strides are used).
@@ -371,6 +377,317 @@ static void swept_box_pair(const double *a0, const double *a1, double ra, const 
         }
         fd[c] = fok ? fcore - ra : INFINITY;
     }
+}
+
+/* -- cylinder pairs: certified Newton-accelerated alternating projections ------------------ */
+/* Shape codes of the polish (distance._NATIVE_KIND). */
+#define SHAPE_SPHERE 0
+#define SHAPE_CAPSULE 1
+#define SHAPE_BOX 2
+#define SHAPE_CYLINDER 3
+/* distance.POLISH_* (exposed as the module's POLISH dict, checked by a test) */
+#define POLISH_ITERATIONS 60
+#define POLISH_LINE_SEARCH 20
+#define POLISH_GAP 1e-13
+#define POLISH_TOUCH 1e-13
+#define POLISH_STEP 1e-9
+#define POLISH_SINGULAR 1e-14
+#define POLISH_DEAD_ZONE 1e-14
+#define POLISH_CROSSING 1e-12
+#define POLISH_SLACK 1e-15
+#define POLISH_STALL 3
+#define POLISH_STALL_STEP 1e-16
+
+/* A placed shape: its code, sizes (shape frame) and 4x4 row-major pose (world <- shape). */
+typedef struct {
+    int kind;
+    double radius, half_length, half[3];
+    const double *pose;
+} shape_t;
+
+/* R^T (p - t): a world point in the shape frame */
+static inline void point_to_local(const double *pose, const double *p, double *q) {
+    double d[3] = {p[0] - pose[3], p[1] - pose[7], p[2] - pose[11]};
+    for (int j = 0; j < 3; j++) {
+        q[j] = pose[j] * d[0] + pose[4 + j] * d[1] + pose[8 + j] * d[2];
+    }
+}
+
+/* R^T v: a world vector in the shape frame */
+static inline void vector_to_local(const double *pose, const double *v, double *q) {
+    for (int j = 0; j < 3; j++) {
+        q[j] = pose[j] * v[0] + pose[4 + j] * v[1] + pose[8 + j] * v[2];
+    }
+}
+
+/* distance._project_jacobian: the closest point `out` of the solid to the world point p and
+   the Jacobian J (3x3 row-major, world frame) of that projection, R J_local R^T */
+static void project_jacobian(const shape_t *s, const double *p, double *out, double *J) {
+    double q[3], c[3], L[9] = {1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0};
+    point_to_local(s->pose, p, q);
+    c[0] = q[0];
+    c[1] = q[1];
+    c[2] = q[2];
+    if (s->kind == SHAPE_BOX) {
+        for (int k = 0; k < 3; k++) {
+            c[k] = clamp(q[k], -s->half[k], s->half[k]);
+            L[4 * k] = fabs(q[k]) <= s->half[k] ? 1.0 : 0.0;
+        }
+    } else if (s->kind == SHAPE_CYLINDER) {
+        double rho = hypot(q[0], q[1]);
+        if (rho > s->radius) { /* outside the lateral surface: radial scaling */
+            double f = s->radius / rho, tx = -q[1] / rho, ty = q[0] / rho;
+            c[0] = q[0] * f;
+            c[1] = q[1] * f;
+            L[0] = f * tx * tx;
+            L[1] = L[3] = f * tx * ty;
+            L[4] = f * ty * ty;
+        }
+        if (fabs(q[2]) > s->half_length) { /* beyond a cap */
+            c[2] = copysign(s->half_length, q[2]);
+            L[8] = 0.0;
+        }
+    } else { /* sphere, capsule: a point or segment core swept by the radius */
+        double h = s->half_length;
+        double z = clamp(q[2], -h, h);
+        double off[3] = {q[0], q[1], q[2] - z};
+        double r_off = sqrt(dot3(off, off));
+        if (r_off > s->radius) {
+            double f = s->radius / r_off, u[3] = {off[0] / r_off, off[1] / r_off, off[2] / r_off};
+            int side = h > 0.0 && fabs(q[2]) <= h; /* closest core point inside the segment */
+            for (int i = 0; i < 3; i++) {
+                c[i] = (i == 2 ? z : 0.0) + s->radius * u[i];
+                for (int k = 0; k < 3; k++) {
+                    L[3 * i + k] = f * ((i == k ? 1.0 : 0.0) - u[i] * u[k]);
+                }
+            }
+            if (side) { /* J = f (I - e_z e_z^T - u u^T) + e_z e_z^T (u is normal to z) */
+                L[8] = 1.0;
+            }
+        }
+    }
+    const double *P = s->pose;
+    double T[9];
+    for (int i = 0; i < 3; i++) {
+        out[i] = P[4 * i] * c[0] + P[4 * i + 1] * c[1] + P[4 * i + 2] * c[2] + P[4 * i + 3];
+        for (int k = 0; k < 3; k++) {
+            T[3 * i + k] = P[4 * i] * L[k] + P[4 * i + 1] * L[3 + k] + P[4 * i + 2] * L[6 + k];
+        }
+    }
+    for (int i = 0; i < 3; i++) {
+        for (int k = 0; k < 3; k++) {
+            J[3 * i + k] = T[3 * i] * P[4 * k] + T[3 * i + 1] * P[4 * k + 1] +
+                           T[3 * i + 2] * P[4 * k + 2];
+        }
+    }
+}
+
+/* distance._support: max over the solid of n . x (n a world unit vector) */
+static double support(const shape_t *s, const double *n) {
+    const double *P = s->pose;
+    double m[3];
+    vector_to_local(P, n, m);
+    double base = P[3] * n[0] + P[7] * n[1] + P[11] * n[2];
+    if (s->kind == SHAPE_BOX) {
+        return base + (fabs(m[0]) * s->half[0] + fabs(m[1]) * s->half[1] +
+                       fabs(m[2]) * s->half[2]);
+    }
+    if (s->kind == SHAPE_CYLINDER) {
+        return base + (s->half_length * fabs(m[2]) + s->radius * hypot(m[0], m[1]));
+    }
+    return base + (s->half_length * fabs(m[2]) + s->radius * sqrt(dot3(m, m)));
+}
+
+/* distance._crossing: the first alpha in (0, 1] where p + alpha d (world) crosses a boundary
+   of the shape's projection regions (box face planes; cap planes; the lateral cylinder);
+   crossings closer than POLISH_CROSSING along the step are ignored */
+static double crossing(const shape_t *s, const double *p, const double *d) {
+    double q[3], e[3];
+    point_to_local(s->pose, p, q);
+    vector_to_local(s->pose, d, e);
+    double length = sqrt(dot3(e, e));
+    if (!(length > 0.0) || s->kind == SHAPE_SPHERE) {
+        return 1.0;
+    }
+    double lo = POLISH_CROSSING / length, best = 1.0;
+    int first = s->kind == SHAPE_BOX ? 0 : 2;
+    for (int k = first; k < 3; k++) {
+        double bound = s->kind == SHAPE_BOX ? s->half[k] : s->half_length;
+        if (e[k] != 0.0) {
+            for (int side = 0; side < 2; side++) {
+                double a = ((side ? -bound : bound) - q[k]) / e[k];
+                if (lo < a && a < best) {
+                    best = a;
+                }
+            }
+        }
+    }
+    if (s->kind == SHAPE_CYLINDER) { /* |q_xy + a e_xy| = r */
+        double a2 = e[0] * e[0] + e[1] * e[1];
+        double b1 = q[0] * e[0] + q[1] * e[1];
+        double c0 = q[0] * q[0] + q[1] * q[1] - s->radius * s->radius;
+        double disc = b1 * b1 - a2 * c0;
+        if (a2 > 0.0 && disc >= 0.0) {
+            double r = sqrt(disc);
+            double roots[2] = {(-b1 - r) / a2, (-b1 + r) / a2};
+            for (int k = 0; k < 2; k++) {
+                if (lo < roots[k] && roots[k] < best) {
+                    best = roots[k];
+                }
+            }
+        }
+    }
+    return best;
+}
+
+/* One-sided Jacobi SVD of a 3x3 matrix: M V = W with orthogonal columns, s[i] = |W_i|
+   (row-major; the columns of V are the right singular vectors, W_i / s[i] the left ones). */
+static void svd3(const double *M, double *W, double *V, double *s) {
+    memcpy(W, M, 9 * sizeof(double));
+    for (int k = 0; k < 9; k++) {
+        V[k] = (k % 4 == 0) ? 1.0 : 0.0;
+    }
+    for (int sweep = 0; sweep < 40; sweep++) {
+        int rotated = 0;
+        for (int p = 0; p < 2; p++) {
+            for (int q = p + 1; q < 3; q++) {
+                double a = 0.0, b = 0.0, g = 0.0;
+                for (int i = 0; i < 3; i++) {
+                    a += W[3 * i + p] * W[3 * i + p];
+                    b += W[3 * i + q] * W[3 * i + q];
+                    g += W[3 * i + p] * W[3 * i + q];
+                }
+                if (!(fabs(g) > 2.2e-16 * sqrt(a * b)) || !(fabs(g) > 1e-300)) {
+                    continue;
+                }
+                rotated = 1;
+                double zeta = (b - a) / (2.0 * g);
+                double t = copysign(1.0, zeta) / (fabs(zeta) + sqrt(1.0 + zeta * zeta));
+                double cs = 1.0 / sqrt(1.0 + t * t), sn = cs * t;
+                for (int i = 0; i < 3; i++) {
+                    double wp = W[3 * i + p], wq = W[3 * i + q];
+                    W[3 * i + p] = cs * wp - sn * wq;
+                    W[3 * i + q] = sn * wp + cs * wq;
+                    double vp = V[3 * i + p], vq = V[3 * i + q];
+                    V[3 * i + p] = cs * vp - sn * vq;
+                    V[3 * i + q] = sn * vp + cs * vq;
+                }
+            }
+        }
+        if (!rotated) {
+            break;
+        }
+    }
+    for (int i = 0; i < 3; i++) {
+        s[i] = sqrt(W[i] * W[i] + W[3 + i] * W[3 + i] + W[6 + i] * W[6 + i]);
+    }
+}
+
+/* distance._newton_step: the step d with (I - Jb Ja) d = r by the pseudo-inverse; along
+   flat directions (singular value < POLISH_SINGULAR) r's component is taken as a long step
+   (the fixed point lies at a region boundary), unless it is rounding (< POLISH_DEAD_ZONE) */
+static void newton_step(const double *Ja, const double *Jb, const double *r, double *d) {
+    double M[9], W[9], V[9], s[3];
+    for (int i = 0; i < 3; i++) {
+        for (int k = 0; k < 3; k++) {
+            double x = Jb[3 * i] * Ja[k] + Jb[3 * i + 1] * Ja[3 + k] + Jb[3 * i + 2] * Ja[6 + k];
+            M[3 * i + k] = (i == k ? 1.0 : 0.0) - x;
+        }
+    }
+    svd3(M, W, V, s);
+    d[0] = d[1] = d[2] = 0.0;
+    for (int i = 0; i < 3; i++) {
+        double coef;
+        if (s[i] >= POLISH_SINGULAR) {
+            double ur = (W[i] * r[0] + W[3 + i] * r[1] + W[6 + i] * r[2]) / s[i];
+            coef = ur / s[i];
+        } else {
+            double vr = V[i] * r[0] + V[3 + i] * r[1] + V[6 + i] * r[2];
+            coef = fabs(vr) > POLISH_DEAD_ZONE ? vr / POLISH_SINGULAR : 0.0;
+        }
+        for (int k = 0; k < 3; k++) {
+            d[k] += V[3 * k + i] * coef;
+        }
+    }
+}
+
+/* One evaluation of the polish at y: x = P_A(y), yb = P_B(x), their Jacobians, f = |yb - x|
+   and the duality gap f + h_B(-n) + h_A(n), n = (yb - x) / f (inf when f = 0). */
+typedef struct {
+    double x[3], yb[3], Ja[9], Jb[9], f, gap;
+} polish_eval;
+
+static void polish_evaluate(const shape_t *a, const shape_t *b, const double *y,
+                            polish_eval *e) {
+    project_jacobian(a, y, e->x, e->Ja);
+    project_jacobian(b, e->x, e->yb, e->Jb);
+    double diff[3] = {e->yb[0] - e->x[0], e->yb[1] - e->x[1], e->yb[2] - e->x[2]};
+    e->f = sqrt(dot3(diff, diff));
+    if (e->f > 0.0) {
+        double n[3] = {diff[0] / e->f, diff[1] / e->f, diff[2] / e->f};
+        double m[3] = {-n[0], -n[1], -n[2]};
+        e->gap = e->f + support(b, m) + support(a, n);
+    } else {
+        e->gap = INFINITY;
+    }
+}
+
+/* distance._polish_numpy: returns the number of evaluations; the last pair in *e */
+static int polish_run(const shape_t *a, const shape_t *b, const double *start,
+                      polish_eval *e) {
+    double y[3], J[9];
+    project_jacobian(b, start, y, J);
+    polish_evaluate(a, b, y, e);
+    int evals = 1, stall = 0;
+    double moved = INFINITY;
+    polish_eval c;
+    for (int it = 0; it < POLISH_ITERATIONS; it++) {
+        if ((e->gap <= POLISH_GAP && e->f - e->gap > 0.0 && moved <= POLISH_STEP) ||
+            e->f <= POLISH_TOUCH) {
+            break;
+        }
+        double r[3] = {e->yb[0] - y[0], e->yb[1] - y[1], e->yb[2] - y[2]}, d[3], jd[3];
+        newton_step(e->Ja, e->Jb, r, d);
+        for (int i = 0; i < 3; i++) {
+            jd[i] = e->Ja[3 * i] * d[0] + e->Ja[3 * i + 1] * d[1] + e->Ja[3 * i + 2] * d[2];
+        }
+        double alpha = crossing(a, y, d), alpha_b = crossing(b, e->x, jd);
+        alpha = alpha_b < alpha ? alpha_b : alpha;
+        double f_old = e->f, gap_old = e->gap;
+        int accepted = 0;
+        for (int ls = 0; ls < POLISH_LINE_SEARCH; ls++) {
+            double trial[3] = {y[0] + alpha * d[0], y[1] + alpha * d[1], y[2] + alpha * d[2]};
+            double yc[3];
+            project_jacobian(b, trial, yc, J);
+            polish_evaluate(a, b, yc, &c);
+            evals++;
+            if (c.f <= e->f ||
+                (c.f <= e->f + POLISH_SLACK && (c.gap < e->gap || c.gap <= POLISH_GAP))) {
+                double dy[3] = {yc[0] - y[0], yc[1] - y[1], yc[2] - y[2]};
+                moved = sqrt(dot3(dy, dy));
+                memcpy(y, yc, sizeof y);
+                *e = c;
+                accepted = 1;
+                break;
+            }
+            alpha *= 0.5;
+        }
+        if (!accepted) { /* alternating projection step */
+            double dy[3] = {e->yb[0] - y[0], e->yb[1] - y[1], e->yb[2] - y[2]};
+            moved = sqrt(dot3(dy, dy));
+            memcpy(y, e->yb, sizeof y);
+            polish_evaluate(a, b, y, e);
+            evals++;
+        }
+        if (f_old - e->f <= POLISH_STALL_STEP && gap_old - e->gap <= POLISH_STALL_STEP) {
+            if (++stall >= POLISH_STALL) {
+                break;
+            }
+        } else {
+            stall = 0;
+        }
+    }
+    return evals;
 }
 
 /* -- Python entry points ------------------------------------------------------------- */
@@ -1103,6 +1420,92 @@ done:
     return result;
 }
 
+static int read_shape(int kind, double radius, double half_length, Py_buffer *half,
+                      Py_buffer *pose, shape_t *s, const char *name) {
+    if (kind < SHAPE_SPHERE || kind > SHAPE_CYLINDER) {
+        PyErr_Format(PyExc_ValueError, "unknown shape code %d of %s", kind, name);
+        return 0;
+    }
+    if (!check_size(half, 3, "half_extents") || !check_size(pose, 16, "pose")) {
+        return 0;
+    }
+    const double *h = half->buf;
+    s->kind = kind;
+    s->radius = radius;
+    s->half_length = half_length;
+    s->half[0] = h[0];
+    s->half[1] = h[1];
+    s->half[2] = h[2];
+    s->pose = pose->buf;
+    return 1;
+}
+
+static PyObject *py_polish(PyObject *self, PyObject *args) {
+    int ka, kb;
+    double ra, la, rb, lb;
+    Py_buffer ha, pa, hb, pb, out, st = {0};
+    PyObject *start;
+    if (!PyArg_ParseTuple(args, "iddy*y*iddy*y*Ow*", &ka, &ra, &la, &ha, &pa, &kb, &rb, &lb,
+                          &hb, &pb, &start, &out)) {
+        return NULL;
+    }
+    PyObject *result = NULL;
+    shape_t a, b;
+    int have_start = 0;
+    if (!read_shape(ka, ra, la, &ha, &pa, &a, "a") || !read_shape(kb, rb, lb, &hb, &pb, &b, "b") ||
+        !check_size(&out, 11, "out")) {
+        goto done;
+    }
+    if (start != Py_None) {
+        if (PyObject_GetBuffer(start, &st, PyBUF_C_CONTIGUOUS | PyBUF_FORMAT) < 0) {
+            goto done;
+        }
+        have_start = 1;
+        if (st.format == NULL || strcmp(st.format, "d") != 0 || !check_size(&st, 3, "start")) {
+            if (!PyErr_Occurred()) {
+                PyErr_SetString(PyExc_ValueError, "start must be 3 float64 values");
+            }
+            goto done;
+        }
+    }
+    {
+        const double *A = pa.buf, *B = pb.buf;
+        for (int k = 0; k < 16; k++) {
+            if (!isfinite(A[k]) || !isfinite(B[k])) {
+                result = PyLong_FromLong(-1);
+                goto done;
+            }
+        }
+        double origin[3] = {A[3], A[7], A[11]};
+        const double *s0 = have_start ? (const double *)st.buf : origin;
+        if (!isfinite(s0[0]) || !isfinite(s0[1]) || !isfinite(s0[2])) {
+            result = PyLong_FromLong(-1);
+            goto done;
+        }
+        polish_eval e;
+        int evals = polish_run(&a, &b, s0, &e);
+        double *O = out.buf;
+        for (int k = 0; k < 3; k++) {
+            O[k] = e.x[k];
+            O[3 + k] = e.yb[k];
+            O[6 + k] = e.f > 0.0 ? (e.yb[k] - e.x[k]) / e.f : 0.0;
+        }
+        O[9] = e.f;
+        O[10] = e.gap;
+        result = PyLong_FromLong(evals);
+    }
+done:
+    if (have_start) {
+        PyBuffer_Release(&st);
+    }
+    PyBuffer_Release(&ha);
+    PyBuffer_Release(&pa);
+    PyBuffer_Release(&hb);
+    PyBuffer_Release(&pb);
+    PyBuffer_Release(&out);
+    return result;
+}
+
 static PyMethodDef methods[] = {
     {"segments", py_segments, METH_VARARGS,
      "segments(a0, a1, ra, b0, b1, rb, d, pa, pb, n, s, t): swept-segment distances, "
@@ -1127,6 +1530,10 @@ static PyMethodDef methods[] = {
      "damper_terms(linked, keys, keys_prev, kind, slot, d, d_prev, rows_prev, n_prev, dq, "
      "local_a, local_prev, h_prev, dt_prev, switch_limit, witness_jump, active_tol, share, "
      "d_s, curvature, dt, h) -> active: the damper bounds h and the previous tight rows."},
+    {"polish", py_polish, METH_VARARGS,
+     "polish(kind_a, radius_a, half_length_a, half_extents_a, pose_a, kind_b, ..., pose_b, "
+     "start, out) -> evaluations: the certified closest pair of two convex shapes (cylinder "
+     "pairs), out = [p_a, p_b, n, distance, gap] (evaluations = -1: non-finite input)."},
     {NULL, NULL, 0, NULL},
 };
 
@@ -1134,4 +1541,23 @@ static struct PyModuleDef module = {PyModuleDef_HEAD_INIT, "_native",
                                     "Collision kernels of a planning step (optional C path).",
                                     -1, methods};
 
-PyMODINIT_FUNC PyInit__native(void) { return PyModule_Create(&module); }
+PyMODINIT_FUNC PyInit__native(void) {
+    PyObject *m = PyModule_Create(&module);
+    if (m == NULL) {
+        return NULL;
+    }
+    /* the polish constants, for the test that they match kdqp.collision.distance */
+    PyObject *consts = Py_BuildValue(
+        "{s:i,s:i,s:d,s:d,s:d,s:d,s:d,s:d,s:d,s:i,s:d}", "ITERATIONS", POLISH_ITERATIONS,
+        "LINE_SEARCH", POLISH_LINE_SEARCH, "GAP", POLISH_GAP, "TOUCH", POLISH_TOUCH, "STEP",
+        POLISH_STEP,
+        "SINGULAR", POLISH_SINGULAR, "DEAD_ZONE", POLISH_DEAD_ZONE, "CROSSING",
+        POLISH_CROSSING, "SLACK", POLISH_SLACK, "STALL", POLISH_STALL, "STALL_STEP",
+        POLISH_STALL_STEP);
+    if (consts == NULL || PyModule_AddObject(m, "POLISH", consts) < 0) {
+        Py_XDECREF(consts);
+        Py_DECREF(m);
+        return NULL;
+    }
+    return m;
+}

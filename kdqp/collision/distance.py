@@ -23,16 +23,29 @@ enumerating vertex–face and edge–edge feature pairs (exact for convex polyto
 penetration by the separating-axis theorem, whose smallest overlap over the face normals
 and edge–edge cross products **is** the penetration depth of convex polytopes. Only pairs
 with a cylinder reach fcl (fresh request and result per query, inputs checked finite),
-and a separated fcl answer is then polished by alternating exact projections.
+and a separated fcl answer is then polished (:func:`polish_pair`).
 
-The batched closed forms :func:`swept_segments` and :func:`swept_box` run in C
-(``kdqp.collision._native``) when it is built and :data:`kdqp.collision.native.enabled`,
-on inputs of exactly the shapes M×3 and (M,); the numpy code is the fallback and the
-reference.
+The polish solves for the fixed point of alternating exact projections,
+``y = P_B(P_A(y))``, by safeguarded Newton steps. Plain alternating projections converge
+linearly at a rate that tends to 1 exactly where cylinders matter: long shapes side by
+side at a small angle θ (rate 1 − O(θ²) along their axes), or leaning so that the closest
+points sit at an end (2000 of them left errors up to ~4e-6 m). The Newton steps use the
+projections' Jacobians, are cut at the first boundary of the projections' pieces, and
+fall back to a plain step when they do not shorten the pair. The result is certified:
+``min_{y ∈ B} n·y − max_{x ∈ A} n·x`` (the support planes normal to the witness direction)
+is a lower bound of the distance, and the iteration stops when it is within
+:data:`POLISH_GAP` (1e-13 m) of the witness distance ``|p_b − p_a|``, an upper bound.
+
+The batched closed forms :func:`swept_segments` and :func:`swept_box`, and the polish of
+cylinders against spheres, capsules, boxes and cylinders, run in C
+(``kdqp.collision._native``) when it is built and :data:`kdqp.collision.native.enabled`
+(the batched ones on inputs of exactly the shapes M×3 and (M,)); the numpy code is the
+fallback and the reference (meshes are always polished in numpy).
 """
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass
 
@@ -43,12 +56,32 @@ from kdqp.collision.geometry import CollisionError, CollisionShape, Polytope
 from kdqp.se3 import Array
 
 _EPS = 1e-12
-#: Alternating-projection polish of cylinder pairs: iteration cap and step tolerance [m].
-POLISH_ITERATIONS = 2000
-POLISH_TOLERANCE = 1e-15
+#: Polish of cylinder pairs (:func:`polish_pair`; the C kernel has the same values):
+#: Newton iterations, and step halvings of each line search;
+POLISH_ITERATIONS = 60
+POLISH_LINE_SEARCH = 20
+#: certified when distance − dual ≤ POLISH_GAP [m]; the points meet below POLISH_TOUCH [m];
+POLISH_GAP = 1e-13
+POLISH_TOUCH = 1e-13
+#: and the last step moved the point on b by at most POLISH_STEP [m] (converged);
+POLISH_STEP = 1e-9
+#: singular values of I − J_B J_A below POLISH_SINGULAR are flat directions, residuals
+#: along them below POLISH_DEAD_ZONE [m] rounding; region boundaries closer than
+#: POLISH_CROSSING [m] along a step are ignored;
+POLISH_SINGULAR = 1e-14
+POLISH_DEAD_ZONE = 1e-14
+POLISH_CROSSING = 1e-12
+#: a step may lengthen the pair by POLISH_SLACK [m] (rounding) if it shrinks the gap;
+#: POLISH_STALL iterations improving neither by more than POLISH_STALL_STEP [m] end it.
+POLISH_SLACK = 1e-15
+POLISH_STALL = 3
+POLISH_STALL_STEP = 1e-16
+#: Shape codes of the C polish.
+_NATIVE_KIND = {"sphere": 0, "capsule": 1, "box": 2, "cylinder": 3}
 #: Penetrating segment–box pairs: the segment end deeper by less than this is a tie [m].
 DEPTH_TIE = 1e-12
-#: Calls and wall time [s] spent inside python-fcl (for the benchmark's fcl share).
+#: Queries and wall time [s] spent in python-fcl, building its objects included (for the
+#: benchmark's fcl share).
 FCL_STATS: dict[str, float] = {"calls": 0, "seconds": 0.0}
 
 
@@ -422,7 +455,7 @@ def _core_distance(a: _Core, b: _Core) -> Witness:
     return Witness(best_d - ra - rb, pa, pb, n)
 
 
-# -- cylinders (through python-fcl, then polished) ------------------------------------
+# -- cylinder pairs: python-fcl, then the certified polish --------------------------
 def project(shape: CollisionShape, pose: Array, point: Array) -> Array:
     """Closest point of a shape (solid) to a world point (3,) [m]."""
     rot, pos = pose[:3, :3], pose[:3, 3]
@@ -463,8 +496,9 @@ def fcl_signed_distance(shape_a: CollisionShape, pose_a: Array, shape_b: Collisi
     """
     import fcl
 
-    if not (np.all(np.isfinite(pose_a)) and np.all(np.isfinite(pose_b))):
+    if not (np.isfinite(pose_a).all() and np.isfinite(pose_b).all()):
         raise CollisionError("non-finite pose passed to a distance query")
+    tic = time.perf_counter()  # FCL_STATS: every python-fcl call (objects and query)
     try:
         oa = fcl.CollisionObject(shape_a.fcl_geometry(),
                                  fcl.Transform(pose_a[:3, :3], pose_a[:3, 3]))
@@ -472,15 +506,15 @@ def fcl_signed_distance(shape_a: CollisionShape, pose_a: Array, shape_b: Collisi
                                  fcl.Transform(pose_b[:3, :3], pose_b[:3, 3]))
         request = fcl.DistanceRequest(enable_nearest_points=True, enable_signed_distance=True)
         result = fcl.DistanceResult()
-        tic = time.perf_counter()
         d = float(fcl.distance(oa, ob, request, result))
-        FCL_STATS["seconds"] += time.perf_counter() - tic
-        FCL_STATS["calls"] += 1
         pa, pb = (np.array(p, dtype=float) for p in result.nearest_points)
     except Exception as exc:  # fcl raises plain RuntimeErrors and TypeErrors
         raise CollisionError(f"python-fcl distance query failed: {exc}") from exc
+    finally:
+        FCL_STATS["seconds"] += time.perf_counter() - tic
+        FCL_STATS["calls"] += 1
     diff = pb - pa
-    norm = float(np.linalg.norm(diff))
+    norm = math.sqrt(float(diff @ diff))
     if d < 0.0:
         n = -diff / norm if norm > _EPS else np.array([1.0, 0.0, 0.0])
         return Witness(d, pa, pa + d * n, n)
@@ -488,23 +522,311 @@ def fcl_signed_distance(shape_a: CollisionShape, pose_a: Array, shape_b: Collisi
     return Witness(d, pa, pb, n)
 
 
-def _polish(shape_a: CollisionShape, pose_a: Array, shape_b: CollisionShape, pose_b: Array,
-            start: Witness) -> Witness:
-    """Refine a separated pair by alternating exact projections (converges to the
-    closest pair of two disjoint convex sets)."""
-    pb = project(shape_b, pose_b, start.point_b)
-    pa = project(shape_a, pose_a, pb)
+_PolishState = tuple[Array, Array, Array, Array, float, float]
+
+
+def _project_jacobian(shape: CollisionShape, pose: Array, point: Array) -> tuple[Array, Array]:
+    """Closest point of a solid to a world point, and the Jacobian of that projection.
+
+    The projection onto a convex set is piecewise smooth; its Jacobian (symmetric, eigenvalues
+    in [0, 1]) on each piece, in the shape frame: inside, ``I``; box, ``diag(free axes)``;
+    cylinder, ``(r/ρ) t tᵀ`` on the radial plane outside the lateral surface (``t`` the
+    circle's tangent) and ``0`` along the axis beyond a cap; sphere/capsule outside,
+    ``(r/ρ)(I − u uᵀ)`` (``u`` from the closest core point) plus ``e_z e_zᵀ`` when that core
+    point is inside the segment; mesh, the facet plane projection, an edge's ``e eᵀ`` or
+    ``0`` at a vertex.
+
+    Args:
+        shape: The shape.
+        pose: Its frame in the world (4×4).
+        point: The world point (3,) [m].
+
+    Returns:
+        ``(closest, jacobian)``: the closest point (3,) [m] and ``∂closest/∂point`` (3×3),
+        world frame.
+    """
+    rot, pos = pose[:3, :3], pose[:3, 3]
+    p = rot.T @ (point - pos)
+    q = p.copy()
+    jac = np.eye(3)
+    kind = shape.kind
+    if kind == "box":
+        half = shape.half_extents
+        q = np.minimum(np.maximum(p, -half), half)
+        jac[(0, 1, 2), (0, 1, 2)] = np.abs(p) <= half
+    elif kind == "cylinder":
+        rho = math.hypot(p[0], p[1])
+        if rho > shape.radius:
+            f = shape.radius / rho
+            q[:2] *= f
+            tangent = np.array([-p[1], p[0]]) / rho
+            jac[:2, :2] = f * np.outer(tangent, tangent)
+        if abs(p[2]) > shape.half_length:
+            q[2] = math.copysign(shape.half_length, p[2])
+            jac[2, 2] = 0.0
+    elif shape.is_swept:
+        h = shape.half_length
+        z = min(max(float(p[2]), -h), h)
+        off = p - np.array([0.0, 0.0, z])
+        r_off = float(np.sqrt(off @ off))
+        if r_off > shape.radius:
+            f = shape.radius / r_off
+            u = off / r_off
+            q = np.array([0.0, 0.0, z]) + shape.radius * u
+            jac = f * (np.eye(3) - np.outer(u, u))
+            if h > 0.0 and abs(p[2]) <= h:  # closest core point inside the segment
+                jac[2, 2] = 1.0
+    else:
+        q, jac = _project_mesh(shape, p)
+    return rot @ q + pos, rot @ jac @ rot.T
+
+
+def _project_mesh(shape: CollisionShape, p: Array) -> tuple[Array, Array]:
+    """Closest point of a convex mesh to ``p`` and its Jacobian (shape frame)."""
+    poly = shape.polytope
+    assert poly is not None
+    if np.all(poly.normals @ p <= poly.offsets):
+        return p, np.eye(3)
+    tri = poly.vertices[poly.triangles]
+    close, dist = closest_on_triangles(p[None], tri)
+    k = int(np.argmin(dist[0]))
+    q = close[0, k]
+    a, b, c = tri[k]
+    e0, e1, e2 = b - a, c - a, q - a
+    d00, d01, d11 = e0 @ e0, e0 @ e1, e1 @ e1
+    d20, d21 = e2 @ e0, e2 @ e1
+    den = d00 * d11 - d01 * d01
+    v = (d11 * d20 - d01 * d21) / den
+    w = (d00 * d21 - d01 * d20) / den
+    lam = np.array([1.0 - v - w, v, w])
+    on_edge = lam <= 1e-9  # barycentric coordinates that vanish: q on an edge or a vertex
+    if not on_edge.any():
+        n = np.cross(e0, e1)
+        n /= np.linalg.norm(n)
+        return q, np.eye(3) - np.outer(n, n)
+    if on_edge.sum() == 1:
+        ends = tri[k][~on_edge]
+        e = (ends[1] - ends[0]) / np.linalg.norm(ends[1] - ends[0])
+        return q, np.outer(e, e)
+    return q, np.zeros((3, 3))
+
+
+def _support(shape: CollisionShape, pose: Array, n: Array) -> float:
+    """Support function ``max_{x ∈ shape} n · x`` for a world unit vector ``n`` [m]."""
+    rot, pos = pose[:3, :3], pose[:3, 3]
+    m = rot.T @ n
+    base = float(pos @ n)
+    if shape.kind == "box":
+        return base + float(np.abs(m) @ shape.half_extents)
+    if shape.kind == "cylinder":
+        return base + (shape.half_length * abs(m[2]) + shape.radius * math.hypot(m[0], m[1]))
+    if shape.is_swept:
+        return base + (shape.half_length * abs(m[2]) + shape.radius * float(np.sqrt(m @ m)))
+    assert shape.polytope is not None
+    return base + float(np.max(shape.polytope.vertices @ m))
+
+
+def _crossing(shape: CollisionShape, pose: Array, point: Array, step: Array) -> float:
+    """First ``α ∈ (0, 1]`` where ``point + α step`` crosses a boundary of the shape's
+    projection pieces (box face planes, cylinder and capsule cap planes, the cylinder's
+    lateral surface), 1 if none; crossings closer than :data:`POLISH_CROSSING` [m] along
+    the step are ignored (the point may sit on a boundary)."""
+    rot, pos = pose[:3, :3], pose[:3, 3]
+    q = rot.T @ (point - pos)
+    e = rot.T @ step
+    length = float(np.sqrt(e @ e))
+    if not length > 0.0 or shape.kind in ("sphere", "mesh"):
+        return 1.0
+    lo = POLISH_CROSSING / length
+    best = 1.0
+    planes = [(k, float(shape.half_extents[k])) for k in range(3)] if shape.kind == "box" \
+        else [(2, shape.half_length)]
+    for k, bound in planes:
+        if e[k] != 0.0:
+            for b in (bound, -bound):
+                alpha = (b - q[k]) / e[k]
+                if lo < alpha < best:
+                    best = alpha
+    if shape.kind == "cylinder":  # |q_xy + α e_xy| = r
+        a2 = e[0] * e[0] + e[1] * e[1]
+        b1 = q[0] * e[0] + q[1] * e[1]
+        c0 = q[0] * q[0] + q[1] * q[1] - shape.radius * shape.radius
+        disc = b1 * b1 - a2 * c0
+        if a2 > 0.0 and disc >= 0.0:
+            root = math.sqrt(disc)
+            for alpha in ((-b1 - root) / a2, (-b1 + root) / a2):
+                if lo < alpha < best:
+                    best = alpha
+    return float(best)
+
+
+def _newton_step(ja: Array, jb: Array, r: Array) -> Array:
+    """Newton step ``d`` of the fixed point ``y = P_B(P_A(y))``: ``(I − J_B J_A) d = r``.
+
+    Solved by the SVD's pseudo-inverse. Along flat directions (singular value below
+    :data:`POLISH_SINGULAR`: parallel faces, rulings or edges) the residual's component
+    ``c`` becomes the long step ``c / POLISH_SINGULAR`` (a fixed point along a flat direction
+    lies where a region ends, and the step is cut there by :func:`_crossing`), unless it is
+    rounding (``|c| ≤`` :data:`POLISH_DEAD_ZONE`).
+    """
+    u, s, vt = np.linalg.svd(np.eye(3) - jb @ ja)
+    step = np.zeros(3)
+    for i in range(3):
+        if s[i] >= POLISH_SINGULAR:
+            step += vt[i] * (float(u[:, i] @ r) / s[i])
+        else:
+            c = float(vt[i] @ r)
+            if abs(c) > POLISH_DEAD_ZONE:
+                step += vt[i] * (c / POLISH_SINGULAR)
+    return step
+
+
+def _polish_numpy(a: CollisionShape, pose_a: Array, b: CollisionShape, pose_b: Array,
+                  start: Array) -> tuple[_PolishState, int]:
+    """:func:`polish_pair` in numpy (the C kernel's reference); returns the last state
+    ``(p_a, p_b, J_A, J_B, distance, gap)`` and the number of evaluations."""
+
+    def evaluate(y: Array) -> _PolishState:
+        x, ja = _project_jacobian(a, pose_a, y)
+        yb, jb = _project_jacobian(b, pose_b, x)
+        diff = yb - x
+        f = float(np.sqrt(diff @ diff))
+        if f > 0.0:
+            n = diff / f
+            return x, yb, ja, jb, f, f + _support(b, pose_b, -n) + _support(a, pose_a, n)
+        return x, yb, ja, jb, f, math.inf
+
+    y = _project_jacobian(b, pose_b, start)[0]
+    state = evaluate(y)
+    evals, stall, moved = 1, 0, math.inf
     for _ in range(POLISH_ITERATIONS):
-        pb_new = project(shape_b, pose_b, pa)
-        pa_new = project(shape_a, pose_a, pb_new)
-        step = max(float(np.linalg.norm(pa_new - pa)), float(np.linalg.norm(pb_new - pb)))
-        pa, pb = pa_new, pb_new
-        if step < POLISH_TOLERANCE:
+        x, yb, ja, jb, f, gap = state
+        if (gap <= POLISH_GAP and f - gap > 0.0 and moved <= POLISH_STEP) or f <= POLISH_TOUCH:
             break
-    diff = pb - pa
-    d = float(np.linalg.norm(diff))
-    n = diff / d if d > _EPS else start.normal
-    return Witness(d, pa, pb, n)
+        step = _newton_step(ja, jb, yb - y)
+        alpha = min(_crossing(a, pose_a, y, step), _crossing(b, pose_b, x, ja @ step))
+        for _ls in range(POLISH_LINE_SEARCH):
+            yc = _project_jacobian(b, pose_b, y + alpha * step)[0]
+            trial = evaluate(yc)
+            evals += 1
+            if trial[4] <= f or (trial[4] <= f + POLISH_SLACK
+                                 and (trial[5] < gap or trial[5] <= POLISH_GAP)):
+                moved = float(np.linalg.norm(yc - y))
+                y, state = yc, trial
+                break
+            alpha *= 0.5
+        else:  # no descent along the Newton step: an alternating-projection step
+            moved = float(np.linalg.norm(yb - y))
+            y = yb
+            state = evaluate(y)
+            evals += 1
+        if f - state[4] <= POLISH_STALL_STEP and gap - state[5] <= POLISH_STALL_STEP:
+            stall += 1
+            if stall >= POLISH_STALL:
+                break
+        else:
+            stall = 0
+    return state, evals
+
+
+@dataclass
+class Polished:
+    """A pair refined by :func:`polish_pair`.
+
+    Attributes:
+        witness: The closest points found: ``distance = |p_b − p_a| ≥ 0`` [m], ``p_a`` on
+            shape a, ``p_b`` on shape b (world frame), normal a → b (``[1, 0, 0]`` when
+            the points coincide).
+        dual: ``min_{y ∈ b} n·y − max_{x ∈ a} n·x`` for the witness normal ``n`` [m]: the
+            width of the slab between the shapes' support planes, a lower bound of their
+            distance (> 0: they are apart).
+        evaluations: Projection pairs evaluated.
+        certified: ``dual > 0`` and ``distance − dual ≤`` :data:`POLISH_GAP`: the shapes are
+            apart and ``witness.distance`` is their distance to within that.
+    """
+
+    witness: Witness
+    dual: float
+    evaluations: int
+    certified: bool
+
+
+def polish_pair(shape_a: CollisionShape, pose_a: Array, shape_b: CollisionShape,
+                pose_b: Array, start: Array | None = None) -> Polished:
+    """Closest points of two convex shapes, certified by a separating slab.
+
+    Fixed point of alternating exact projections ``y ← P_B(P_A(y))`` (whose fixed points
+    are the closest pairs of two convex sets), accelerated by Newton steps on
+    ``y − P_B(P_A(y)) = 0`` with the projections' Jacobians (:func:`_project_jacobian`,
+    :func:`_newton_step`). A step is cut where the linearisation stops holding (the first
+    region boundary, :func:`_crossing`), projected onto b, halved up to
+    :data:`POLISH_LINE_SEARCH` times until the pair distance does not grow (within
+    :data:`POLISH_SLACK`, then the duality gap must shrink or stay certified), else replaced
+    by a plain alternating step (which never increases it). The iteration stops when the
+    duality gap ``distance − dual`` is at most :data:`POLISH_GAP` (certified) and the last
+    step moved the point by at most :data:`POLISH_STEP` (converged), when the points meet
+    (:data:`POLISH_TOUCH`), when neither distance nor gap improves for
+    :data:`POLISH_STALL` iterations, or after :data:`POLISH_ITERATIONS`.
+
+    Runs in C (``kdqp.collision._native.polish``) for cylinders, spheres, capsules and
+    boxes when the extension is enabled, else (and for meshes) in numpy; both compute the
+    same to rounding.
+
+    Args:
+        shape_a, shape_b: The shapes.
+        pose_a, pose_b: Their frames in the world (4×4).
+        start: World point (3,) [m] whose projection on b starts the iteration (default:
+            the origin of a's frame).
+
+    Returns:
+        The :class:`Polished` pair.
+
+    Raises:
+        CollisionError: non-finite poses or start.
+    """
+    lib = native.kernels()
+    ka, kb = _NATIVE_KIND.get(shape_a.kind), _NATIVE_KIND.get(shape_b.kind)
+    if lib is not None and ka is not None and kb is not None:
+        out = np.empty(11)
+        evals = lib.polish(ka, shape_a.radius, shape_a.half_length, _f64(shape_a.half_extents),
+                           _f64(pose_a), kb, shape_b.radius, shape_b.half_length,
+                           _f64(shape_b.half_extents), _f64(pose_b),
+                           None if start is None else _f64(start), out)
+        if evals < 0:
+            raise CollisionError("non-finite pose passed to a distance query")
+        f, gap = float(out[9]), float(out[10])
+        normal = out[6:9] if f > 0.0 else np.array([1.0, 0.0, 0.0])
+        return Polished(Witness(f, out[0:3], out[3:6], normal), f - gap, evals,
+                        bool(gap <= POLISH_GAP and f - gap > 0.0))
+    if start is None:
+        start = pose_a[:3, 3]
+    if not (np.all(np.isfinite(pose_a)) and np.all(np.isfinite(pose_b))
+            and np.all(np.isfinite(start))):
+        raise CollisionError("non-finite pose passed to a distance query")
+    (x, yb, _ja, _jb, f, gap), evals = _polish_numpy(shape_a, pose_a, shape_b, pose_b,
+                                                     np.asarray(start, dtype=float))
+    normal = (yb - x) / f if f > 0.0 else np.array([1.0, 0.0, 0.0])
+    return Polished(Witness(f, x, yb, normal), f - gap, evals,
+                    bool(gap <= POLISH_GAP and f - gap > 0.0))
+
+
+def _cylinder_distance(shape_a: CollisionShape, pose_a: Array, shape_b: CollisionShape,
+                       pose_b: Array) -> Witness:
+    """Signed distance of a pair with a cylinder: python-fcl, then the certified polish.
+
+    fcl's signed distance (its guards: finite poses, fresh result) answers penetration; a
+    separated (or touching) answer, good to ~1e-6 m only, is refined by
+    :func:`polish_pair` from fcl's witness on b (from a's origin when fcl gives NaN
+    witnesses, as it does for shapes touching exactly).
+    """
+    w = fcl_signed_distance(shape_a, pose_a, shape_b, pose_b)
+    if w.distance < 0.0:
+        return w
+    start = w.point_b if np.isfinite(w.point_b).all() else None
+    best = polish_pair(shape_a, pose_a, shape_b, pose_b, start).witness
+    if best.distance > _EPS:
+        return best
+    return Witness(best.distance, best.point_a, best.point_b, w.normal)
 
 
 # -- dispatch --------------------------------------------------------------------------
@@ -522,13 +844,12 @@ def shape_distance(shape_a: CollisionShape, pose_a: Array, shape_b: CollisionSha
     Raises:
         CollisionError: non-finite poses, or a failing fcl query (cylinder pairs).
     """
+    if shape_a.kind == "cylinder" or shape_b.kind == "cylinder":
+        return _cylinder_distance(shape_a, pose_a, shape_b, pose_b)  # checks the poses
     if not (np.all(np.isfinite(pose_a)) and np.all(np.isfinite(pose_b))):
         raise CollisionError("non-finite pose passed to a distance query")
     if shape_b.is_swept and not shape_a.is_swept:
         return flip(shape_distance(shape_b, pose_b, shape_a, pose_a))
-    if "cylinder" in (shape_a.kind, shape_b.kind):
-        w = fcl_signed_distance(shape_a, pose_a, shape_b, pose_b)
-        return w if w.distance < 0.0 else _polish(shape_a, pose_a, shape_b, pose_b, w)
     if shape_a.is_swept and shape_b.is_swept:
         ends = _ends(shape_a, pose_a) + _ends(shape_b, pose_b)
         d, pa, pb, n = swept_segments(ends[0], ends[1], np.array([shape_a.radius]),
