@@ -40,9 +40,30 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from kdqp.se3 import PLANAR_ROWS, Array, adjoint, rotation_about
+from kdqp.se3 import PLANAR_ROWS, Array, adjoint
 
 _E = np.eye(3)
+
+
+def principal_rotation(axis: int, angle: float) -> Array:
+    """Rotation by ``angle`` [rad] about the frame's axis ``axis`` (0: x, 1: y, 2: z), 3×3.
+
+    The same matrix as :func:`kdqp.se3.rotation_about` for a unit axis (to rounding),
+    without its general Rodrigues products (the chains call it at every step).
+    """
+    c, s = math.cos(angle), math.sin(angle)
+    if axis == 0:
+        return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
+    if axis == 1:
+        return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def _cross(a: Array, b: Array) -> tuple[float, float, float]:
+    """``a × b`` of two 3-vectors (scalar arithmetic: ``np.cross`` costs ≈10 µs here)."""
+    a0, a1, a2 = float(a[0]), float(a[1]), float(a[2])
+    b0, b1, b2 = float(b[0]), float(b[1]), float(b[2])
+    return a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0
 
 
 @dataclass(frozen=True)
@@ -93,6 +114,11 @@ class VirtualChain:
         self._free_pos = self.free_mask[:npos]
         self._free_rot = self.free_mask[npos:]
         self._rot_axes = [2] if self.kind.planar else [0, 1, 2]
+        # Plain flags and counts (the chains are evaluated at every step).
+        self._any_free = bool(self.free_mask.any())
+        self._any_free_pos = bool(self._free_pos.any())
+        self._n_free_rot = int(self._free_rot.sum())
+        self._free_count = int(self.free_mask.sum())
 
     @property
     def dof(self) -> int:
@@ -102,7 +128,7 @@ class VirtualChain:
     @property
     def n_free(self) -> int:
         """Number of free joints."""
-        return int(self.free_mask.sum())
+        return self._free_count
 
     # -- coordinates -------------------------------------------------------------------
     def coordinates(self, point: Array) -> Array:
@@ -142,9 +168,9 @@ class VirtualChain:
         kind = self.kind.position
         if kind in ("PPP", "PP"):
             return _E
-        rz = rotation_about((0.0, 0.0, 1.0), float(c[0]))
-        if kind == "RRP":
-            return rz @ rotation_about((0.0, -1.0, 0.0), float(c[1]))
+        rz = principal_rotation(2, float(c[0]))
+        if kind == "RRP":  # elevation: a turn about −y
+            return rz @ principal_rotation(1, -float(c[1]))
         return rz
 
     # -- free state --------------------------------------------------------------------
@@ -161,7 +187,7 @@ class VirtualChain:
             task_in_tail: Task pose ``X`` of the head in the tail frame (4×4).
             free: Values of the free joints (n_free,), chain order.
         """
-        if not self.free_mask.any():
+        if not self._any_free:
             return task_in_tail
         c_task = self.coordinates(task_in_tail[:3, 3])
         values = np.concatenate([c_task, np.zeros(len(self._rot_axes))])
@@ -169,11 +195,11 @@ class VirtualChain:
         c = values[: self.n_position]
         out = np.eye(4)
         rot = task_in_tail[:3, :3]
-        if self._free_pos.any() and self.kind.position not in ("PPP", "PP"):
+        if self._any_free_pos and self.kind.position not in ("PPP", "PP"):
             rot = self._wrist(c) @ self._wrist(c_task).T @ rot
         for k, axis in enumerate(self._rot_axes):
             if self._free_rot[k]:
-                rot = rot @ rotation_about(_E[axis], float(values[self.n_position + k]))
+                rot = rot @ principal_rotation(axis, float(values[self.n_position + k]))
         out[:3, :3] = rot
         out[:3, 3] = self._position(c, float(task_in_tail[2, 3]))
         return out
@@ -208,18 +234,18 @@ class VirtualChain:
         # Orientation joints: held-frame axes, undoing the free rotations after each.
         rot = end_in_tail[:3, :3].copy()
         values = np.zeros(len(self._rot_axes))
-        if free is not None and self._free_rot.any():
-            values[self._free_rot] = np.asarray(free)[self.n_free - int(self._free_rot.sum()):]
+        if free is not None and self._n_free_rot:
+            values[self._free_rot] = np.asarray(free)[self._free_count - self._n_free_rot:]
         for k in reversed(range(len(self._rot_axes))):
             if values[k] != 0.0:
-                rot = rot @ rotation_about(_E[self._rot_axes[k]], -float(values[k]))
+                rot = rot @ principal_rotation(self._rot_axes[k], -float(values[k]))
         for k, axis in enumerate(self._rot_axes):
             a = rot[:, axis]
             j = self.n_position + k
             cols[:3, j] = a
-            cols[3:, j] = np.cross(p, a)
+            cols[3:, j] = _cross(p, a)
             if values[k] != 0.0:
-                rot = rot @ rotation_about(_E[axis], float(values[k]))
+                rot = rot @ principal_rotation(axis, float(values[k]))
         return cols
 
     def speeds(self, end_in_tail: Array, twist_in_tail: Array, free: Array | None = None) -> Array:

@@ -211,3 +211,14 @@ def test_free_mask_and_counts():
     x = np.eye(4)
     x[:3, 3] = [0.0, 1.0, 1.0]
     np.testing.assert_allclose(chain.initial_free(x), [math.pi / 2, 0.0], atol=1e-15)
+
+
+@pytest.mark.parametrize("axis", [0, 1, 2])
+def test_principal_rotation_is_rotation_about_the_axis(axis: int) -> None:
+    from kdqp.se3 import rotation_about
+    from kdqp.virtual_chains import principal_rotation
+
+    for angle in (-3.0, -0.4, 0.0, 1e-9, 0.7, 2.5):
+        unit = np.eye(3)[axis]
+        np.testing.assert_allclose(principal_rotation(axis, angle),
+                                   rotation_about(unit, angle), rtol=0, atol=1e-15)
