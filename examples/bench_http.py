@@ -67,7 +67,7 @@ def run(quick: bool = False) -> dict[str, Any]:
     Returns:
         Flat figures: times [ms], the HTTP / in-process ratio, throughputs [plans/s].
     """
-    repeats = 3 if quick else 7
+    repeats = 5 if quick else 15  # medians: the 2 cores also run the server and client
     count = 24 if quick else 80
     paper = paper_request()
     small = paper_request(dt=0.1)
