@@ -684,3 +684,117 @@ def test_polish_rejects_non_finite_input() -> None:
         polish_pair(CYL, pose(), OTHERS["box"][0], pose((1, 0, 0)), np.array([np.inf, 0, 0]))
     with pytest.raises(CollisionError, match="non-finite"):
         shape_distance(CYL, bad, OTHERS["box"][0], pose((1, 0, 0)))
+
+
+SMALL = box(0.4, 0.4, 0.4)
+R2 = math.sqrt(2.0)
+
+
+def _axis(axis: int, side: float) -> Array:
+    e = np.zeros(3)
+    e[axis] = side
+    return e
+
+
+def _first_facing(axis: int, side: float) -> Array:
+    """SMALL's first vertex (binary order of the signs, x major) on its face towards the
+    origin, relative to its centre: its coordinate along ``axis`` is ``−side``, the others
+    −0.2 (the witness the tie rule picks among the face's four)."""
+    v = np.full(3, -0.2)
+    v[axis] = -0.2 * side
+    return v
+
+
+@pytest.mark.parametrize("side", [1.0, -1.0])
+@pytest.mark.parametrize("axis", [0, 1, 2])
+@pytest.mark.usefixtures("kernel_path")
+def test_golden_box_box_along_every_axis(axis: int, side: float) -> None:
+    """The 0.4 m cube 2 m from the unit cube along ±x, ±y, ±z: 2 − 0.5 − 0.2 = 1.3, normal
+    ±e; parallel faces: the witness on the small cube is its first vertex on the facing
+    face, the one on the unit cube its foot on the face x = ±0.5 (a vertex–face pair)."""
+    e = _axis(axis, side)
+    w = shape_distance(UNIT, pose(), SMALL, pose(2.0 * e))
+    assert w.distance == pytest.approx(1.3, abs=1e-12)
+    np.testing.assert_allclose(w.normal, e, atol=1e-12)
+    pb = 2.0 * e + _first_facing(axis, side)
+    np.testing.assert_allclose(w.point_b, pb, atol=1e-12)
+    np.testing.assert_allclose(w.point_a, pb - 1.3 * e, atol=1e-12)
+    # and seen from the small cube
+    w = shape_distance(SMALL, pose(2.0 * e), UNIT, pose())
+    assert w.distance == pytest.approx(1.3, abs=1e-12)
+    np.testing.assert_allclose(w.normal, -e, atol=1e-12)
+    np.testing.assert_allclose(w.point_a, pb, atol=1e-12)
+
+
+@pytest.mark.parametrize("side", [1.0, -1.0])
+@pytest.mark.parametrize("axis", [0, 1, 2])
+@pytest.mark.usefixtures("kernel_path")
+def test_golden_box_box_penetration_along_every_axis(axis: int, side: float) -> None:
+    """Unit cubes 0.8 m apart along ±e overlap by 0.2: d = −0.2, normal ±e (a's face normal
+    comes first among the tied axes), the witness on a its first vertex (binary order) on the
+    face x_axis = ±0.5, the one on b 0.2 back inside a."""
+    e = _axis(axis, side)
+    w = shape_distance(UNIT, pose(), UNIT, pose(0.8 * e))
+    assert w.distance == pytest.approx(-0.2, abs=1e-12)
+    np.testing.assert_allclose(w.normal, e, atol=1e-12)
+    pa = np.full(3, -0.5)
+    pa[axis] = 0.5 * side
+    np.testing.assert_allclose(w.point_a, pa, atol=1e-12)
+    np.testing.assert_allclose(w.point_b, pa - 0.2 * e, atol=1e-12)
+
+
+@pytest.mark.usefixtures("kernel_path")
+def test_golden_box_box_rotated_by_hand() -> None:
+    """Rotated cubes, witnesses by hand.
+
+    * the unit cube turned π/4 about z at (2, 0, 0): its edge x = 2 − √½, y = 0 faces the
+      face x = 0.5: d = 1.5 − √½; the edge's first vertex (local signs (−, +, −)) at
+      z = −0.5;
+    * turned π/4 about x at (0, 2, 0): the edge y = 2 − √½, z = 0, local signs (−, −, +)
+      first: x = −0.5;
+    * edge across edge: a turned π/4 about x (its top edge along x at z = √½), b turned π/4
+      about y at (0, 0, 2) (its bottom edge along y at z = 2 − √½): d = 2 − √2, the
+      crossing points on the z axis;
+    * a vertex on a face: b turned so that a diagonal is vertical, at height 0.5 + √¾ +
+      0.1: its lowest vertex is 0.1 above the top face, straight above the origin.
+    """
+    h = math.sqrt(0.5)
+    w = shape_distance(UNIT, pose(), UNIT, pose((2, 0, 0), (0, 0, 1), math.pi / 4))
+    assert w.distance == pytest.approx(1.5 - h, abs=1e-12)
+    np.testing.assert_allclose(w.point_b, [2 - h, 0, -0.5], atol=1e-12)
+    np.testing.assert_allclose(w.point_a, [0.5, 0, -0.5], atol=1e-12)
+    np.testing.assert_allclose(w.normal, [1, 0, 0], atol=1e-12)
+    w = shape_distance(UNIT, pose(), UNIT, pose((0, 2, 0), (1, 0, 0), math.pi / 4))
+    assert w.distance == pytest.approx(1.5 - h, abs=1e-12)
+    np.testing.assert_allclose(w.point_b, [-0.5, 2 - h, 0], atol=1e-12)
+    np.testing.assert_allclose(w.point_a, [-0.5, 0.5, 0], atol=1e-12)
+    np.testing.assert_allclose(w.normal, [0, 1, 0], atol=1e-12)
+    w = shape_distance(UNIT, pose((0, 0, 0), (1, 0, 0), math.pi / 4), UNIT,
+                       pose((0, 0, 2), (0, 1, 0), math.pi / 4))
+    assert w.distance == pytest.approx(2 - R2, abs=1e-12)
+    np.testing.assert_allclose(w.point_a, [0, 0, h], atol=1e-12)
+    np.testing.assert_allclose(w.point_b, [0, 0, 2 - h], atol=1e-12)
+    np.testing.assert_allclose(w.normal, [0, 0, 1], atol=1e-12)
+    corner = pose((0, 0, 0.6 + math.sqrt(0.75)), (1, -1, 0), math.atan(R2))
+    w = shape_distance(UNIT, pose(), UNIT, corner)
+    assert w.distance == pytest.approx(0.1, abs=1e-12)
+    np.testing.assert_allclose(w.point_b, [0, 0, 0.6], atol=1e-12)
+    np.testing.assert_allclose(w.point_a, [0, 0, 0.5], atol=1e-12)
+    np.testing.assert_allclose(w.normal, [0, 0, 1], atol=1e-12)
+
+
+@pytest.mark.usefixtures("kernel_path")
+def test_golden_concentric_and_touching_boxes() -> None:
+    """Equal concentric cubes: every axis ties at overlap 1; the first (a's +x) wins with the
+    +u side: d = −1, n = +x, a's first vertex on x = 0.5. Cubes touching face to face along y:
+    d = 0 and the normal is the separating axis +y."""
+    w = shape_distance(UNIT, pose(), UNIT, pose())
+    assert w.distance == pytest.approx(-1.0, abs=1e-12)
+    np.testing.assert_allclose(w.normal, [1, 0, 0], atol=1e-12)
+    np.testing.assert_allclose(w.point_a, [0.5, -0.5, -0.5], atol=1e-12)
+    np.testing.assert_allclose(w.point_b, [-0.5, -0.5, -0.5], atol=1e-12)
+    w = shape_distance(UNIT, pose(), UNIT, pose((0, 1, 0)))
+    assert w.distance == pytest.approx(0.0, abs=1e-12)
+    np.testing.assert_allclose(w.normal, [0, 1, 0], atol=1e-12)
+    np.testing.assert_allclose(w.point_a, w.point_b, atol=1e-12)
+    assert w.point_a[1] == pytest.approx(0.5, abs=1e-12)

@@ -665,3 +665,193 @@ def test_polish_kernel_checks_its_inputs() -> None:
     assert lib.polish(3, 0.1, 0.2, h, pose, 0, 0.1, 0.0, h, nan, None, out) == -1
     assert lib.polish(3, 0.1, 0.2, h, pose, 0, 0.1, 0.0, h, far, np.array([np.inf, 0, 0]),
                       out) == -1
+
+
+# -- polytope cores (box-box, meshes) -------------------------------------------------
+def _rot(rng: np.random.Generator) -> Array:
+    return rotation_about(rng.normal(size=3), rng.uniform(0.0, np.pi))
+
+
+def _frame(position: Any, rot: Array | None = None) -> Array:
+    out = np.eye(4)
+    out[:3, 3] = position
+    if rot is not None:
+        out[:3, :3] = rot
+    return out
+
+
+def _hull(rng: np.random.Generator, n: int = 30, scale: float = 0.2) -> CollisionShape:
+    """A random hull; half of them with all ``n`` points on a sphere (all vertices)."""
+    pts = rng.normal(size=(n, 3))
+    if rng.uniform() < 0.5:
+        pts /= np.linalg.norm(pts, axis=1, keepdims=True)
+    return make_shape({"type": "mesh", "vertices": (scale * pts).tolist()}, "m")
+
+
+def _random_box(rng: np.random.Generator) -> CollisionShape:
+    return make_shape({"type": "box", "size": rng.uniform(0.02, 0.8, size=3).tolist()}, "b")
+
+
+def _core_cases(rng: np.random.Generator) -> list[tuple[CollisionShape, Array, CollisionShape,
+                                                        Array]]:
+    """Polytope pairs the core kernel takes: random boxes and hulls against boxes, hulls,
+    capsules and spheres (both orders), apart and penetrating; then degenerate ones: parallel
+    faces (aligned and turned by multiples of 90°), touching faces, edges and vertices,
+    crossing edges, a vertex on a face, concentric and nested shapes."""
+    swept = [make_shape({"type": "capsule", "radius": 0.05, "length": 0.3}, "c"),
+             make_shape({"type": "sphere", "radius": 0.07}, "s"),
+             make_shape({"type": "capsule", "radius": 0.02, "length": 0.8}, "c")]
+    out = []
+    for k in range(240):
+        a = _random_box(rng) if k % 2 else _hull(rng)
+        b = [_random_box(rng), _hull(rng), swept[k % 3]][k % 3]
+        pa = _frame(rng.normal(scale=0.1, size=3), _rot(rng))
+        pb = _frame(rng.normal(scale=0.5 if k % 4 else 0.15, size=3), _rot(rng))
+        out += [(a, pa, b, pb), (b, pb, a, pa)]
+    unit = make_shape({"type": "box", "size": [1.0, 1.0, 1.0]}, "b")
+    small = make_shape({"type": "box", "size": [0.4, 0.4, 0.4]}, "b")
+    flat = make_shape({"type": "box", "size": [1.0, 1.0, 0.1]}, "b")
+    quarter = rotation_about((0, 0, 1), np.pi / 2)
+    diag = rotation_about((0, 0, 1), np.pi / 4)
+    tilt_x = rotation_about((1, 0, 0), np.pi / 4)
+    tilt_y = rotation_about((0, 1, 0), np.pi / 4)
+    corner = rotation_about((1, -1, 0), np.arctan(np.sqrt(2.0)))  # a vertex straight down
+    for axis in range(3):
+        for side in (1.0, -1.0):
+            e = np.zeros(3)
+            e[axis] = side
+            for gap in (1.3, 0.7, 0.5, 0.3, 0.0, 0.5 * rng.uniform()):
+                for other, rot in ((unit, None), (small, None), (small, quarter), (flat, diag),
+                                   (unit, tilt_x), (unit, tilt_y)):
+                    out.append((unit, _frame(np.zeros(3)), other, _frame(gap * e, rot)))
+                    out.append((other, _frame(gap * e, rot), unit, _frame(np.zeros(3))))
+            # a vertex onto a face, edge across edge, shifted along the face
+            out.append((unit, _frame(np.zeros(3)), unit,
+                        _frame((0.5 + np.sqrt(0.75) + 0.1) * e, corner if axis == 2 else None)))
+            out.append((unit, _frame(np.zeros(3), tilt_x), unit,
+                        _frame([0.2, 0.1, 2.0 * side * (np.sqrt(0.5) + rng.uniform(0, 0.1))],
+                               tilt_y)))
+    out.append((unit, _frame(np.zeros(3)), unit, _frame(np.zeros(3))))  # concentric
+    out.append((unit, _frame(np.zeros(3)), small, _frame([0.05, 0.0, 0.0])))  # nested
+    out.append((small, _frame([0.05, 0.0, 0.0]), unit, _frame(np.zeros(3))))
+    hull = _hull(rng)
+    out.append((hull, _frame(np.zeros(3)), hull, _frame(np.zeros(3))))  # the same hull
+    out.append((hull, _frame(np.zeros(3)), swept[0], _frame(np.zeros(3))))  # inside
+    return out
+
+
+def test_polytope_core_kernel_matches_numpy(both: Any) -> None:
+    """box-box, box-mesh, mesh-mesh and swept-mesh pairs: the C core and numpy give the same
+    distance, witnesses and normal to 1e-12 (the same features chosen among ties: parallel
+    faces, equal overlaps), apart, touching and penetrating."""
+    cases = _core_cases(np.random.default_rng(21))
+    counts = {"apart": 0, "touching": 0, "penetrating": 0}
+    for a, pa, b, pb in cases:
+        ref, got = both(lambda a=a, pa=pa, b=b, pb=pb: shape_distance(a, pa, b, pb))
+        _close((np.array([ref.distance]), ref.point_a, ref.point_b, ref.normal),
+               (np.array([got.distance]), got.point_a, got.point_b, got.normal))
+        assert np.linalg.norm(got.normal) == pytest.approx(1.0, abs=1e-12)
+        np.testing.assert_allclose(got.point_b - got.point_a, got.distance * got.normal,
+                                   atol=1e-12)
+        counts["touching" if abs(got.distance) <= 1e-12 else
+               "apart" if got.distance > 0 else "penetrating"] += 1
+    assert counts["apart"] > 350 and counts["penetrating"] > 400 and counts["touching"] > 20
+
+
+def test_mesh_projection_matches_numpy(both: Any) -> None:
+    """The closest point of a hull to points inside and outside (shape frame), and the
+    projection Jacobians the cylinder polish uses."""
+    rng = np.random.default_rng(22)
+    inside = 0
+    for _ in range(40):
+        hull = _hull(rng)
+        frame = _frame(rng.normal(scale=0.3, size=3), _rot(rng))
+        for p in frame[:3, 3] + rng.normal(scale=0.15, size=(10, 3)):
+            ref, got = both(lambda h=hull, f=frame, p=p: cdist._project_jacobian(h, f, p))
+            _close(ref, got)
+            inside += bool(np.allclose(got[0], p, rtol=0, atol=1e-14))
+    assert 10 < inside < 300
+
+
+def test_mesh_cylinder_pairs_match_numpy(both: Any) -> None:
+    """Cylinder-mesh pairs (fcl, then the numpy polish projecting on the mesh in C)."""
+    rng = np.random.default_rng(23)
+    cyl = make_shape({"type": "cylinder", "radius": 0.05, "length": 0.4}, "y")
+    for _ in range(10):
+        hull = _hull(rng)
+        pa = _frame(np.zeros(3), _rot(rng))
+        pb = _frame(rng.normal(scale=0.5, size=3), _rot(rng))
+        ref, got = both(lambda h=hull, pa=pa, pb=pb: shape_distance(cyl, pa, h, pb))
+        _close((np.array([ref.distance]),), (np.array([got.distance]),))
+        if ref.distance > 1e-6:
+            _close((ref.point_a, ref.point_b, ref.normal),
+                   (got.point_a, got.point_b, got.normal), WITNESS_TOL)
+
+
+def test_core_kernel_checks_its_inputs() -> None:
+    lib = native.kernels()
+    assert lib is not None
+    poly = make_shape({"type": "box", "size": [1.0, 1.0, 1.0]}, "b").polytope
+    assert poly is not None
+    f, i = poly.packed
+    none_f, none_i = np.zeros(0), np.zeros(0, dtype=np.int64)
+    far = np.eye(4)
+    far[0, 3] = 3.0
+    out = np.empty(10)
+    assert lib.core(0, 0.0, 0.0, f, i, np.eye(4), 0, 0.0, 0.0, f, i, far, out) == 0
+    assert out[0] == pytest.approx(2.0)
+    assert lib.core(1, 0.1, 0.2, none_f, none_i, far, 0, 0.0, 0.0, f, i, np.eye(4), out) == 0
+    assert out[0] == pytest.approx(2.4)
+    with pytest.raises(ValueError, match="kinds"):
+        lib.core(2, 0.0, 0.0, f, i, np.eye(4), 0, 0.0, 0.0, f, i, far, out)
+    with pytest.raises(ValueError, match="segment cores"):
+        lib.core(1, 0.1, 0.0, f, i, np.eye(4), 1, 0.1, 0.0, f, i, far, out)
+    with pytest.raises(ValueError, match="size"):
+        lib.core(0, 0.0, 0.0, f[:-1], i, np.eye(4), 0, 0.0, 0.0, f, i, far, out)
+    with pytest.raises(ValueError, match="size"):
+        lib.core(0, 0.0, 0.0, f, i, np.eye(4), 0, 0.0, 0.0, f, i[:-1], far, out)
+    with pytest.raises(ValueError, match="size"):
+        lib.core(0, 0.0, 0.0, none_f, none_i, np.eye(4), 0, 0.0, 0.0, f, i, far, out)
+    bad = i.copy()
+    bad[-1] = 8
+    with pytest.raises(ValueError, match="index"):
+        lib.core(0, 0.0, 0.0, f, i, np.eye(4), 0, 0.0, 0.0, f, bad, far, out)
+    bad[-1] = -1
+    with pytest.raises(ValueError, match="index"):
+        lib.core(0, 0.0, 0.0, f, i, np.eye(4), 0, 0.0, 0.0, f, bad, far, out)
+    bad = i.copy()
+    bad[3] = 13  # one triangle more than the buffer has
+    with pytest.raises(ValueError, match="size"):
+        lib.core(0, 0.0, 0.0, f, bad, np.eye(4), 0, 0.0, 0.0, f, i, far, out)
+    bad[3] = -1
+    with pytest.raises(ValueError, match="counts"):
+        lib.core(0, 0.0, 0.0, f, bad, np.eye(4), 0, 0.0, 0.0, f, i, far, out)
+    with pytest.raises(ValueError, match="pose_b"):
+        lib.core(0, 0.0, 0.0, f, i, np.eye(4), 0, 0.0, 0.0, f, i, far[:3], out)
+    with pytest.raises(ValueError, match="out"):
+        lib.core(0, 0.0, 0.0, f, i, np.eye(4), 0, 0.0, 0.0, f, i, far, np.empty(9))
+    nan = far.copy()
+    nan[2, 3] = np.nan
+    assert lib.core(0, 0.0, 0.0, f, i, np.eye(4), 0, 0.0, 0.0, f, i, nan, out) == -1
+    q = np.empty(3)
+    assert lib.mesh_project(f, i, np.array([0.1, 0.2, 0.3]), q) == -1
+    assert lib.mesh_project(f, i, np.array([2.0, 0.2, 0.3]), q) >= 0
+    np.testing.assert_allclose(q, [0.5, 0.2, 0.3], atol=1e-15)
+    with pytest.raises(ValueError, match="point"):
+        lib.mesh_project(f, i, np.zeros(2), q)
+    with pytest.raises(ValueError, match="out"):
+        lib.mesh_project(f, i, np.zeros(3), np.empty(2))
+    with pytest.raises(ValueError, match="size"):
+        lib.mesh_project(f[:5], i, np.zeros(3), q)
+
+
+def test_non_finite_polytope_poses_raise_on_both_paths(kernel_path: str) -> None:
+    unit = make_shape({"type": "box", "size": [1.0, 1.0, 1.0]}, "b")
+    bad = np.eye(4)
+    bad[0, 3] = np.inf
+    with pytest.raises(CollisionError):
+        shape_distance(unit, np.eye(4), unit, bad)
+    cap = make_shape({"type": "capsule", "radius": 0.1, "length": 0.2}, "c")
+    hull = make_shape({"type": "mesh", "vertices": [*np.eye(3).tolist(), [0, 0, 0]]}, "m")
+    with pytest.raises(CollisionError):
+        shape_distance(hull, bad, cap, np.eye(4))

@@ -39,8 +39,11 @@ is a lower bound of the distance, and the iteration stops when it is within
 The batched closed forms :func:`swept_segments` and :func:`swept_box`, and the polish of
 cylinders against spheres, capsules, boxes and cylinders, run in C
 (``kdqp.collision._native``) when it is built and :data:`kdqp.collision.native.enabled`
-(the batched ones on inputs of exactly the shapes M×3 and (M,)); the numpy code is the
-fallback and the reference (meshes are always polished in numpy).
+(the batched ones on inputs of exactly the shapes M×3 and (M,)); so do the polytope cores
+(box–box, box–mesh, mesh–mesh, sphere/capsule–mesh: ``_native.core``, from the shapes'
+cached packed arrays) and the closest point of a mesh (``_native.mesh_project``). The numpy
+code is the fallback and the reference (meshes are always polished in numpy); ties among
+equivalent features are resolved to the first within :data:`CORE_TIE` on both paths.
 """
 
 from __future__ import annotations
@@ -80,6 +83,11 @@ POLISH_STALL_STEP = 1e-16
 _NATIVE_KIND = {"sphere": 0, "capsule": 1, "box": 2, "cylinder": 3}
 #: Penetrating segment–box pairs: the segment end deeper by less than this is a tie [m].
 DEPTH_TIE = 1e-12
+#: Polytope cores (:func:`_core_distance`): separating axes, closest feature pairs and
+#: deepest vertices within CORE_TIE [m] of the best are ties, resolved to the first in
+#: order, so that rounding (numpy or C) does not choose among equivalent features (parallel
+#: faces, equal overlaps); the distance is then within CORE_TIE of the smallest.
+CORE_TIE = 1e-12
 #: Queries and wall time [s] spent in python-fcl, building its objects included (for the
 #: benchmark's fcl share).
 FCL_STATS: dict[str, float] = {"calls": 0, "seconds": 0.0}
@@ -318,14 +326,28 @@ def _segment_dirs(seg: Array) -> Array:
     return (d / norm)[None] if norm > _EPS else np.zeros((0, 3))
 
 
-def _sat(va: Array, na: Array, da: Array, vb: Array, nb: Array, db: Array
-         ) -> tuple[float | None, Array]:
+def _sat(va: Array, na: Array, da: Array, vb: Array, nb: Array, db: Array,
+         tie: float = 0.0) -> tuple[float | None, Array]:
     """Separating-axis test of two convex cores given by vertices, facet normals, edge dirs.
+
+    The axes are ``na``, then ``nb``, then the unit cross products ``da[i] × db[j]`` (row
+    major, those of norm above 1e-9), all world frame. For each axis ``u`` the gaps
+    ``bmin − amax`` (b on the +u side) and ``amin − bmax`` (b on the −u side) of the
+    projected cores; the gap of the axis is the larger one, and the overlap its negative.
+
+    Args:
+        va, vb: Core vertices (V×3) [m].
+        na, nb: Facet normals (N×3, unit).
+        da, db: Edge directions (D×3, unit).
+        tie: Gaps within ``tie`` [m] of the largest are ties, resolved to the first axis
+            (and the +u side within ``tie``): 0 is plain ``argmax``; the polytope cores use
+            :data:`CORE_TIE` so that rounding does not pick among equivalent axes.
 
     Returns:
         ``(depth, n)``: ``depth`` is the penetration depth (≥ 0) and ``n`` the unit
         direction (a to b) along which it is smallest, or ``(None, n)`` with ``n`` the
-        best separating axis when the cores are apart (or touching).
+        best separating axis when the cores are apart (or touching: the largest gap is at
+        least ``−tie``).
     """
     axes = [na, nb]
     if da.shape[0] and db.shape[0]:
@@ -341,16 +363,12 @@ def _sat(va: Array, na: Array, da: Array, vb: Array, nb: Array, db: Array
     gap_pos = bmin - amax  # b on the +u side
     gap_neg = amin - bmax  # b on the −u side
     gap = np.maximum(gap_pos, gap_neg)
-    best = int(np.argmax(gap))
-    if gap[best] >= 0.0:
-        sign = 1.0 if gap_pos[best] >= gap_neg[best] else -1.0
+    top = float(gap.max())
+    best = int(np.argmax(gap >= top - tie))  # the overlap amax − bmin or bmax − amin: −gap
+    sign = 1.0 if gap_pos[best] >= gap_neg[best] - tie else -1.0
+    if top >= -tie:
         return None, sign * u[best]
-    over_pos = amax - bmin  # push a along −u
-    over_neg = bmax - amin
-    over = np.minimum(over_pos, over_neg)
-    best = int(np.argmin(over))
-    sign = 1.0 if over_pos[best] <= over_neg[best] else -1.0
-    return float(over[best]), sign * u[best]
+    return float(-gap[best]), sign * u[best]
 
 
 def closest_on_triangles(points: Array, tri: Array) -> tuple[Array, Array]:
@@ -415,26 +433,33 @@ def _core(shape: CollisionShape, pose: Array) -> _Core:
 
 
 def _core_distance(a: _Core, b: _Core) -> Witness:
-    """Signed distance of two cores swept by their radii (a polytope among them)."""
-    depth, n = _sat(a.vertices, a.normals, a.dirs, b.vertices, b.normals, b.dirs)
+    """Signed distance of two cores swept by their radii (a polytope among them).
+
+    Penetration (the largest separating-axis gap below ``−CORE_TIE``): the depth and axis
+    of :func:`_sat`, the witness on a its deepest vertex along the normal (the first within
+    :data:`CORE_TIE`). Else the closest of the feature pairs, in the order a's vertices ×
+    b's triangles, b's vertices × a's triangles, a's edges × b's edges (each row major): the
+    first pair within :data:`CORE_TIE` of the smallest distance; the normal is the
+    separating axis when the cores touch (≤ 1e-12 m). The C kernel ``core`` computes the
+    same.
+    """
+    depth, n = _sat(a.vertices, a.normals, a.dirs, b.vertices, b.normals, b.dirs, CORE_TIE)
     ra, rb = a.radius, b.radius
     if depth is not None:
-        pa_core = a.vertices[int(np.argmax(a.vertices @ n))]
+        proj = a.vertices @ n
+        pa_core = a.vertices[int(np.argmax(proj >= proj.max() - CORE_TIE))]
         d = -depth - ra - rb
         pa = pa_core + ra * n
         return Witness(d, pa, pa + d * n, n)
-    best_d = np.inf
-    best_a = best_b = np.zeros(3)
+    blocks: list[tuple[Array, Array, Array]] = []  # (distances, points on a, points on b)
     if b.triangles.shape[0]:
         q, dist = closest_on_triangles(a.vertices, b.triangles)
-        i, j = np.unravel_index(int(np.argmin(dist)), dist.shape)
-        if dist[i, j] < best_d:
-            best_d, best_a, best_b = float(dist[i, j]), a.vertices[i], q[i, j]
+        pts_a = np.broadcast_to(a.vertices[:, None, :], q.shape)
+        blocks.append((dist.ravel(), pts_a.reshape(-1, 3), q.reshape(-1, 3)))
     if a.triangles.shape[0]:
         q, dist = closest_on_triangles(b.vertices, a.triangles)
-        i, j = np.unravel_index(int(np.argmin(dist)), dist.shape)
-        if dist[i, j] < best_d:
-            best_d, best_a, best_b = float(dist[i, j]), q[i, j], b.vertices[i]
+        pts_b = np.broadcast_to(b.vertices[:, None, :], q.shape)
+        blocks.append((dist.ravel(), q.reshape(-1, 3), pts_b.reshape(-1, 3)))
     ea, eb = a.edges, b.edges
     na, nb = ea.shape[0], eb.shape[0]
     a0 = np.repeat(ea[:, 0], nb, axis=0)
@@ -444,10 +469,14 @@ def _core_distance(a: _Core, b: _Core) -> Witness:
     s, t = closest_segment_params(a0, a1 - a0, b0, b1 - b0)
     ca = a0 + s[:, None] * (a1 - a0)
     cb = b0 + t[:, None] * (b1 - b0)
-    dist = np.linalg.norm(cb - ca, axis=1)
-    k = int(np.argmin(dist))
-    if dist[k] < best_d:
-        best_d, best_a, best_b = float(dist[k]), ca[k], cb[k]
+    blocks.append((np.linalg.norm(cb - ca, axis=1), ca, cb))
+    smallest = min(float(blk[0].min()) for blk in blocks)
+    for dist, pts_a, pts_b in blocks:
+        hit = dist <= smallest + CORE_TIE
+        if hit.any():
+            k = int(np.argmax(hit))
+            best_d, best_a, best_b = float(dist[k]), pts_a[k], pts_b[k]
+            break
     if best_d > 1e-12:
         n = (best_b - best_a) / best_d
     pa = best_a + ra * n
@@ -475,12 +504,33 @@ def project(shape: CollisionShape, pose: Array, point: Array) -> Array:
     else:
         poly = shape.polytope
         assert poly is not None
-        if np.all(poly.normals @ p <= poly.offsets):
-            q = p
-        else:
-            close, dist = closest_on_triangles(p[None], poly.vertices[poly.triangles])
-            q = close[0, int(np.argmin(dist[0]))]
+        q = _mesh_closest(poly, p)[1]
     return np.asarray(rot @ q + pos)
+
+
+def _mesh_closest(poly: Polytope, p: Array) -> tuple[int, Array]:
+    """Closest point of a convex polytope (solid) to a point, shape frame.
+
+    Args:
+        poly: The polytope.
+        p: The point (3,) [m], shape frame.
+
+    Returns:
+        ``(k, q)``: ``k = −1`` and ``q = p`` when ``p`` is inside, else the first closest
+        triangle and the closest point on it (3,) [m]. In C (``_native.mesh_project``)
+        when the extension is enabled.
+    """
+    lib = native.kernels()
+    if lib is not None:
+        floats, ints = poly.packed
+        q = np.empty(3)
+        k = int(lib.mesh_project(floats, ints, _f64(p), q))
+        return k, (p if k < 0 else q)
+    if np.all(poly.normals @ p <= poly.offsets):
+        return -1, p
+    close, dist = closest_on_triangles(p[None], poly.vertices[poly.triangles])
+    k = int(np.argmin(dist[0]))
+    return k, close[0, k]
 
 
 def fcl_signed_distance(shape_a: CollisionShape, pose_a: Array, shape_b: CollisionShape,
@@ -585,13 +635,10 @@ def _project_mesh(shape: CollisionShape, p: Array) -> tuple[Array, Array]:
     """Closest point of a convex mesh to ``p`` and its Jacobian (shape frame)."""
     poly = shape.polytope
     assert poly is not None
-    if np.all(poly.normals @ p <= poly.offsets):
+    k, q = _mesh_closest(poly, p)
+    if k < 0:
         return p, np.eye(3)
-    tri = poly.vertices[poly.triangles]
-    close, dist = closest_on_triangles(p[None], tri)
-    k = int(np.argmin(dist[0]))
-    q = close[0, k]
-    a, b, c = tri[k]
+    a, b, c = poly.vertices[poly.triangles[k]]
     e0, e1, e2 = b - a, c - a, q - a
     d00, d01, d11 = e0 @ e0, e0 @ e1, e1 @ e1
     d20, d21 = e2 @ e0, e2 @ e1
@@ -605,7 +652,7 @@ def _project_mesh(shape: CollisionShape, p: Array) -> tuple[Array, Array]:
         n /= np.linalg.norm(n)
         return q, np.eye(3) - np.outer(n, n)
     if on_edge.sum() == 1:
-        ends = tri[k][~on_edge]
+        ends = np.array([a, b, c])[~on_edge]
         e = (ends[1] - ends[0]) / np.linalg.norm(ends[1] - ends[0])
         return q, np.outer(e, e)
     return q, np.zeros((3, 3))
@@ -846,6 +893,12 @@ def shape_distance(shape_a: CollisionShape, pose_a: Array, shape_b: CollisionSha
     """
     if shape_a.kind == "cylinder" or shape_b.kind == "cylinder":
         return _cylinder_distance(shape_a, pose_a, shape_b, pose_b)  # checks the poses
+    lib = native.kernels()
+    if lib is not None and (shape_a.kind == "mesh" or shape_b.kind == "mesh"
+                            or not (shape_a.is_swept or shape_b.is_swept)):
+        if shape_b.is_swept:  # a mesh against a swept shape: seen from the swept one
+            return flip(_native_core(lib, shape_b, pose_b, shape_a, pose_a))
+        return _native_core(lib, shape_a, pose_a, shape_b, pose_b)
     if not (np.all(np.isfinite(pose_a)) and np.all(np.isfinite(pose_b))):
         raise CollisionError("non-finite pose passed to a distance query")
     if shape_b.is_swept and not shape_a.is_swept:
@@ -862,6 +915,29 @@ def shape_distance(shape_a: CollisionShape, pose_a: Array, shape_b: CollisionSha
                                  np.array([shape_a.radius]), shape_b.half_extents[None])
         return Witness(float(d[0]), rot @ pa[0] + pos, rot @ pb[0] + pos, rot @ n[0])
     return _core_distance(_core(shape_a, pose_a), _core(shape_b, pose_b))
+
+
+_NO_FLOATS = np.zeros(0)
+_NO_INTS = np.zeros(0, dtype=np.int64)
+
+
+def _native_core(lib: object, shape_a: CollisionShape, pose_a: Array, shape_b: CollisionShape,
+                 pose_b: Array) -> Witness:
+    """:func:`_core_distance` of two shapes in C (``_native.core``): a polytope against a
+    polytope, or a swept shape (a) against a polytope (b); the same numbers to rounding.
+
+    Raises:
+        CollisionError: non-finite poses.
+    """
+    pa, pb = shape_a.polytope, shape_b.polytope
+    fa, ia = (_NO_FLOATS, _NO_INTS) if pa is None else pa.packed
+    fb, ib = (_NO_FLOATS, _NO_INTS) if pb is None else pb.packed
+    out = np.empty(10)
+    if lib.core(int(pa is None), shape_a.radius, shape_a.half_length, fa, ia,  # type: ignore[attr-defined]
+                _f64(pose_a), int(pb is None), shape_b.radius, shape_b.half_length, fb, ib,
+                _f64(pose_b), out) < 0:
+        raise CollisionError("non-finite pose passed to a distance query")
+    return Witness(float(out[0]), out[1:4], out[4:7], out[7:10])
 
 
 def _ends(shape: CollisionShape, pose: Array) -> list[Array]:

@@ -51,6 +51,30 @@ class Polytope:
     offsets: Array
     edges: Array
     edge_dirs: Array
+    _packed: tuple[Array, Array] | None = field(default=None, repr=False, compare=False)
+
+    @property
+    def packed(self) -> tuple[Array, Array]:
+        """The polytope as the C kernels take it (built once, read only).
+
+        Returns:
+            ``(floats, ints)``: float64 ``[vertices (V×3), normals (N×3), offsets (N),
+            edge_dirs (D×3)]`` flattened (shape frame, [m]) and int64 ``[V, N, D, F, E,
+            triangles (F×3), edges (E×2)]`` flattened.
+        """
+        if self._packed is None:
+            floats = np.concatenate([np.ravel(self.vertices), np.ravel(self.normals),
+                                     np.ravel(self.offsets), np.ravel(self.edge_dirs)])
+            tri = np.asarray(self.triangles, dtype=np.int64).reshape(-1, 3)
+            edges = np.asarray(self.edges, dtype=np.int64).reshape(-1, 2)
+            head = [len(self.vertices), len(self.normals), len(self.edge_dirs), len(tri),
+                    len(edges)]
+            ints = np.concatenate([np.array(head, dtype=np.int64), tri.ravel(), edges.ravel()])
+            floats = np.ascontiguousarray(floats, dtype=np.float64)
+            floats.flags.writeable = False
+            ints.flags.writeable = False
+            self._packed = (floats, ints)
+        return self._packed
 
 
 @dataclass

@@ -3,7 +3,8 @@
 The extension ``kdqp.collision._native`` (``kdqp/collision/_native.c``) is built with the
 package when a C compiler is available; it computes the same as the numpy code of
 :mod:`kdqp.collision.distance` (``swept_segments``, ``swept_box``, ``polish_pair`` for
-cylinders against spheres, capsules, boxes and cylinders) and
+cylinders against spheres, capsules, boxes and cylinders, the polytope cores of
+box and mesh pairs, the closest point of a mesh) and
 :class:`kdqp.collision.model.CollisionModel` (``place``, ``broad_phase``, ``distances``,
 ``rate_rows``) without numpy's per-call overhead on arrays of a few rows, to rounding
 (≈1e-15 m). Without the extension, or with :data:`enabled` set to ``False``, everything
