@@ -121,7 +121,8 @@ class StepEquality:
         self._pad_index = (np.concatenate([np.full(r.dof, i) for i, r in enumerate(robots)]),
                            np.concatenate([np.arange(r.dof) for r in robots]))
         self._equal_dofs = len({r.dof for r in robots}) == 1
-        self._circuit_robot = np.array([c.robot for c in system.circuits])
+        # Robot of each circuit (int32: also an index buffer of the C path).
+        self._circuit_robot = np.array([c.robot for c in system.circuits], dtype=np.intc)
         self._circuit_sign = np.array([float(c.sign) for c in system.circuits])
         # Which chain contributes free columns to which circuit.
         self._free_cols: list[list[tuple[int, float]]] = [
@@ -129,7 +130,6 @@ class StepEquality:
             for circ in system.circuits]
         # Index buffers of the C path (int32).
         self._c_rows = np.array(system.rows, dtype=np.intc)
-        self._c_robot = self._circuit_robot.astype(np.intc)
         self._c_start = np.array([sl.start for sl in self.slices], dtype=np.intc)
         self._c_dofs = np.array([r.dof for r in robots], dtype=np.intc)
         self._lib = _robot._native
@@ -179,7 +179,7 @@ class StepEquality:
                 ) -> tuple[Array, Array, Array] | None:
         """Robot columns, ``b`` and the raw errors by the C path (None near θ = π)."""
         assert self._lib is not None
-        n_c = self._c_robot.size
+        n_c = self._circuit_robot.size
         a = np.empty((n_c * self.lam, self.n_vars))
         b = np.empty(n_c * self.lam)
         raw = np.empty((self._padded_shape[0], 6))
@@ -188,7 +188,7 @@ class StepEquality:
             self._padded_shape[0], self._padded_shape[1], self.lam, n_c, self.n_vars, h,
             screws, np.ascontiguousarray(tools), np.ascontiguousarray(targets),
             _NO_STEP if step is None else np.ascontiguousarray(step), self._c_rows,
-            self._c_robot, self._circuit_sign, self._c_start, self._c_dofs, a, b, raw)
+            self._circuit_robot, self._circuit_sign, self._c_start, self._c_dofs, a, b, raw)
         return (a, b, raw) if ok else None
 
     def _numpy(self, screws: Sequence[Array], tools: Array, targets: Array, h: float,

@@ -12,8 +12,9 @@ Order of the checks (each answers with a structured error, never a 500):
 4. Counts (robots, joints per robot, waypoints, obstacles, mesh vertices) are checked on
    the raw document before the (more expensive) validation: 413 naming the limit.
 5. Validation by :func:`kdqp.schemas.parse_request` (422 naming the field); an inline
-   URDF is converted here (422 naming the field) and its chain's joints are held to
-   ``max_joints`` (413, field ``robots[i].urdf``).
+   URDF is converted here (422 naming the field), its chain's joints are held to
+   ``max_joints`` (413, field ``robots[i].urdf``), and the worker gets the converted
+   robot.
 6. Samples (duration / dt + 1): 413 naming the limit.
 """
 
@@ -226,14 +227,17 @@ def validate_plan_request(body: bytes, settings: Settings) -> dict[str, Any]:
     doc = decode_json(body)
     check_counts(doc, settings)
     request = parse_request(doc)
+    assert isinstance(doc, dict)
     for i, robot in enumerate(request.robots):
         if robot.urdf is not None:  # its chain's joints count against max_joints too
-            joints = len(resolve_urdf(robot, f"robots[{i}]").joints)
+            resolved = resolve_urdf(robot, f"robots[{i}]")
+            joints = len(resolved.joints)
             if joints > settings.max_joints:
                 raise limit_error(f"robots[{i}].urdf", "joints", joints, "max_joints",
                                   settings)
+            # The worker gets the converted robot: the URDF is parsed once.
+            doc["robots"][i] = resolved.model_dump(mode="json", exclude_defaults=True)
     samples = sample_count(request)
     if samples > settings.max_samples:
         raise limit_error("dt", "samples", samples, "max_samples", settings)
-    assert isinstance(doc, dict)
     return doc

@@ -16,12 +16,12 @@ from kdqp.collision import build_model, clearance_along, collision_terms
 from kdqp.collision.damper import Repulsion, VelocityDamper
 from kdqp.collision.geometry import CollisionError
 from kdqp.collision.model import SWEPT_BOX, CollisionModel, StepDistances
-from kdqp.collision.scenes import PILLAR, Z_TO_X, bench_obstacles, scene_request
+from kdqp.collision.scenes import PILLAR, Z_TO_X, scene_request
 from kdqp.qp.problem import StepContext
 from kdqp.schemas import parse_request
 from kdqp.se3 import Array
 from kdqp.system import System, build_system
-from tests.test_collision_native import kernel_path  # noqa: F401
+from tests.test_collision_native import busy_request, kernel_path  # noqa: F401
 
 D_S = 0.01
 
@@ -41,22 +41,11 @@ def _context(system: System, q: Array, step: int = 0, dt: float = 0.01,
 @pytest.fixture(scope="module")
 def busy_scene() -> tuple[dict[str, Any], kdqp.PlanResult]:
     """The paper scene with every shape kind near the arms and a shape on the object."""
-    obstacles = [*bench_obstacles(),
-                 {"name": "drum", "shape": {"type": "cylinder", "radius": 0.04, "length": 0.4},
-                  # tilted 3° about x: upright, it lies parallel to an edge of the
-                  # carried box, a line contact where the distance has a kink
-                  "pose": {"position": [1.33, -0.47, 0.0],
-                           "quat_xyzw": [0.0262, 0.0, 0.0, 0.99966]}},
-                 {"name": "wedge", "shape": {"type": "mesh", "vertices": [
-                     [0, 0, 0], [0.1, 0, 0], [0, 0.1, 0], [0, 0, 0.1]]},
-                  "pose": {"position": [1.0, -0.2, -0.15]}},
-                 {"name": "crate", "shape": {"type": "box", "size": [0.1, 0.1, 0.1]},
-                  "pose": {"position": [1.0, -0.42, -0.05],
-                           "quat_xyzw": [0.1749, 0.1749, 0.0, 0.9689]}}]
-    req = scene_request("qp", obstacles, corrector_iterations=1)
-    req["task"]["object_links"] = [{"name": "part", "after_joint": 0,
-                                    "shape": {"type": "box", "size": [0.3, 0.08, 0.04]}}]
-    req["collision"] = {"influence_distance": 0.3}
+    req = busy_request(influence=0.3)
+    # The drum tilted 3° about x: upright, it lies parallel to an edge of the carried box,
+    # a line contact where the distance has a kink.
+    drum = next(o for o in req["obstacles"] if o["name"] == "drum")
+    drum["pose"]["quat_xyzw"] = [0.0262, 0.0, 0.0, 0.99966]
     out = kdqp.plan(scene_request("qp", corrector_iterations=1))  # states to look at
     assert out.status == "ok"
     return req, out
@@ -119,6 +108,20 @@ def test_row_rate_matches_finite_differences(busy_scene: tuple[dict[str, Any], A
             "capsule-mesh", "box-box/object", "cylinder-box/object"} <= kinds_seen
 
 
+def _pillar_scene() -> tuple[System, CollisionModel]:
+    """The system and collision model of the pillar scene (capsules on every link)."""
+    req = parse_request(scene_request("qp"))
+    system = build_system(req)
+    return system, build_model(req, system)
+
+
+def _bent() -> Array:
+    """Joint values that bend both arms towards the pillar and each other (14,)."""
+    q = np.zeros(14)
+    q[[2, 3, 9, 10]] = [0.9, 0.3, -0.9, -0.3]
+    return q
+
+
 def _kin(system: System, q: Array) -> tuple[list[Array], list[Array]]:
     ctx = _context(system, q)
     return list(ctx.bodies), list(ctx.tools)
@@ -126,11 +129,8 @@ def _kin(system: System, q: Array) -> tuple[list[Array], list[Array]]:
 
 @pytest.mark.usefixtures("kernel_path")
 def test_rows_are_zero_for_joints_that_do_not_move_the_pair() -> None:
-    req = parse_request(scene_request("qp"))
-    system = build_system(req)
-    model = build_model(req, system)
-    q = np.zeros(14)
-    q[[2, 3, 9, 10]] = [0.9, 0.3, -0.9, -0.3]
+    system, model = _pillar_scene()
+    q = _bent()
     dist, rows = _rows_at(model, system, q)
     for i, p in enumerate(dist.pairs):
         for side in (model.ia[p], model.ib[p]):
@@ -144,14 +144,11 @@ def test_rows_are_zero_for_joints_that_do_not_move_the_pair() -> None:
 
 @pytest.mark.usefixtures("kernel_path")
 def test_discrete_form_and_share() -> None:
-    req = parse_request(scene_request("qp"))
-    system = build_system(req)
-    model = build_model(req, system)
+    system, model = _pillar_scene()
     damper = VelocityDamper(model, D_S, 0.5)
     share = damper.share(0.01)
     assert share == pytest.approx(1 - math.exp(-0.5 * 0.01 / (0.1 - D_S)))
-    q = np.zeros(14)
-    q[[2, 3, 9, 10]] = [0.9, 0.3, -0.9, -0.3]
+    q = _bent()
     ctx = _context(system, q)
     g, h = damper.inequalities(ctx)
     dist = model.evaluate(ctx)
@@ -165,9 +162,7 @@ def test_discrete_form_and_share() -> None:
 
 @pytest.mark.usefixtures("kernel_path")
 def test_non_finite_joint_values_raise_a_kdqp_error() -> None:
-    req = parse_request(scene_request("qp"))
-    system = build_system(req)
-    model = build_model(req, system)
+    system, model = _pillar_scene()
     q = np.zeros(14)
     q[4] = math.nan
     with pytest.raises(CollisionError):
@@ -176,9 +171,7 @@ def test_non_finite_joint_values_raise_a_kdqp_error() -> None:
 
 @pytest.mark.usefixtures("kernel_path")
 def test_context_without_bodies_is_computed() -> None:
-    req = parse_request(scene_request("qp"))
-    system = build_system(req)
-    model = build_model(req, system)
+    system, model = _pillar_scene()
     q = np.full(14, 0.2)
     a = model.evaluate(_context(system, q, step=3))
     b = model.evaluate(_context(system, q, step=4, bodies=False))
@@ -188,11 +181,8 @@ def test_context_without_bodies_is_computed() -> None:
 
 @pytest.mark.usefixtures("kernel_path")
 def test_repulsion_pushes_pairs_apart() -> None:
-    req = parse_request(scene_request("qp"))
-    system = build_system(req)
-    model = build_model(req, system)
-    q = np.zeros(14)
-    q[[2, 3, 9, 10]] = [0.9, 0.3, -0.9, -0.3]
+    system, model = _pillar_scene()
+    q = _bent()
     ctx = _context(system, q)
     dist = model.evaluate(ctx)
     p = np.eye(ctx.n_vars)  # the speed norm

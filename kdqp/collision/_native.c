@@ -88,6 +88,33 @@ static int get_strided(PyObject *obj, Py_buffer *view, int ndim, const Py_ssize_
     return 1;
 }
 
+/* Release the first `count` views of get_views and free the array (NULL is fine). */
+static void release_views(Py_buffer *views, Py_ssize_t count) {
+    for (Py_ssize_t i = 0; i < count && views != NULL; i++) {
+        PyBuffer_Release(&views[i]);
+    }
+    PyMem_Free(views);
+}
+
+/* Strided float64 views (get_strided) of every item of a PySequence_Fast `seq`; NULL
+ * with an exception set on failure (nothing held then). Release with release_views. */
+static Py_buffer *get_views(PyObject *seq, int ndim, const Py_ssize_t *shape,
+                            const char *name) {
+    const Py_ssize_t n = PySequence_Fast_GET_SIZE(seq);
+    Py_buffer *views = PyMem_Calloc(n > 0 ? n : 1, sizeof(Py_buffer));
+    if (views == NULL) {
+        PyErr_NoMemory();
+        return NULL;
+    }
+    for (Py_ssize_t i = 0; i < n; i++) {
+        if (!get_strided(PySequence_Fast_GET_ITEM(seq, i), &views[i], ndim, shape, name)) {
+            release_views(views, i);
+            return NULL;
+        }
+    }
+    return views;
+}
+
 static inline double at2(const Py_buffer *v, Py_ssize_t i, Py_ssize_t j) {
     return *(const double *)((const char *)v->buf + i * v->strides[0] + j * v->strides[1]);
 }
@@ -805,18 +832,12 @@ static PyObject *py_place(PyObject *self, PyObject *args) {
         goto done;
     }
     Py_ssize_t n_b = PySequence_Fast_GET_SIZE(seq);
-    views = PyMem_Calloc(n_b > 0 ? n_b : 1, sizeof(Py_buffer));
+    const Py_ssize_t shape[3] = {-1, 4, 4};
+    views = get_views(seq, 3, shape, "bodies[i]");
     if (views == NULL) {
-        PyErr_NoMemory();
         goto done;
     }
-    const Py_ssize_t shape[3] = {-1, 4, 4};
-    for (; n_views < n_b; n_views++) {
-        if (!get_strided(PySequence_Fast_GET_ITEM(seq, n_views), &views[n_views], 3, shape,
-                         "bodies[i]")) {
-            goto done;
-        }
-    }
+    n_views = n_b;
     {
         const int64_t *R = robot.buf, *B = body.buf;
         const double *F = frames.buf;
@@ -842,10 +863,7 @@ static PyObject *py_place(PyObject *self, PyObject *args) {
     Py_INCREF(Py_None);
     result = Py_None;
 done:
-    for (Py_ssize_t i = 0; i < n_views; i++) {
-        PyBuffer_Release(&views[i]);
-    }
-    PyMem_Free(views);
+    release_views(views, n_views);
     Py_XDECREF(seq);
     PyBuffer_Release(&robot);
     PyBuffer_Release(&body);
@@ -1238,21 +1256,16 @@ static PyObject *py_rows(PyObject *self, PyObject *args) {
         PyErr_SetString(PyExc_ValueError, "one screw array and one start per robot");
         goto done;
     }
-    views = PyMem_Calloc(n_r > 0 ? n_r : 1, sizeof(Py_buffer));
+    const Py_ssize_t shape[2] = {6, -1};
+    views = get_views(seq, 2, shape, "screws[i]");
     if (views == NULL) {
-        PyErr_NoMemory();
         goto done;
     }
-    const Py_ssize_t shape[2] = {6, -1};
+    n_views = n_r;
     const int64_t *ST = starts.buf;
-    for (; n_views < n_r; n_views++) {
-        if (!get_strided(PySequence_Fast_GET_ITEM(seq, n_views), &views[n_views], 2, shape,
-                         "screws[i]")) {
-            goto done;
-        }
-        if (ST[n_views] < 0 || ST[n_views] + views[n_views].shape[1] > n_vars) {
+    for (Py_ssize_t r = 0; r < n_r; r++) {
+        if (ST[r] < 0 || ST[r] + views[r].shape[1] > n_vars) {
             PyErr_SetString(PyExc_ValueError, "robot columns beyond n_vars");
-            n_views++;
             goto done;
         }
     }
@@ -1301,10 +1314,7 @@ static PyObject *py_rows(PyObject *self, PyObject *args) {
     Py_INCREF(Py_None);
     result = Py_None;
 done:
-    for (Py_ssize_t i = 0; i < n_views; i++) {
-        PyBuffer_Release(&views[i]);
-    }
-    PyMem_Free(views);
+    release_views(views, n_views);
     Py_XDECREF(seq);
     PyBuffer_Release(&pairs);
     PyBuffer_Release(&pa);

@@ -175,17 +175,10 @@ class QPBuilder:
         g_rows: list[Array] = []
         h_rows: list[Array] = []
         sources: list[tuple[Constraint, StepContext, int]] = []
-        copied = False
-        for con in self._varying_constraints:
+        for con in self._varying_constraints:  # constant terms have no inequalities
             bounds = con.bounds(context)
-            if bounds is not None:
-                if copied:
-                    np.maximum(lb, bounds[0], out=lb)
-                    np.minimum(ub, bounds[1], out=ub)
-                else:
-                    lb, ub = np.maximum(lb, bounds[0]), np.minimum(ub, bounds[1])
-                    copied = True
-        for con in self.constraints:
+            if bounds is not None:  # new arrays: the constant ones are shared
+                lb, ub = np.maximum(lb, bounds[0]), np.minimum(ub, bounds[1])
             ineq = con.inequalities(context)
             if ineq is not None and ineq[0].shape[0]:
                 g_rows.append(ineq[0])
