@@ -486,26 +486,11 @@ def _core_distance(a: _Core, b: _Core) -> Witness:
 
 # -- cylinder pairs: python-fcl, then the certified polish --------------------------
 def project(shape: CollisionShape, pose: Array, point: Array) -> Array:
-    """Closest point of a shape (solid) to a world point (3,) [m]."""
-    rot, pos = pose[:3, :3], pose[:3, 3]
-    p = rot.T @ (point - pos)
-    if shape.kind == "box":
-        q = np.clip(p, -shape.half_extents, shape.half_extents)
-    elif shape.kind == "cylinder":
-        rho = float(np.hypot(p[0], p[1]))
-        scale = min(1.0, shape.radius / rho) if rho > 0.0 else 1.0
-        q = np.array([p[0] * scale, p[1] * scale,
-                      np.clip(p[2], -shape.half_length, shape.half_length)])
-    elif shape.is_swept:
-        c = np.array([0.0, 0.0, np.clip(p[2], -shape.half_length, shape.half_length)])
-        off = p - c
-        r = float(np.linalg.norm(off))
-        q = p if r <= shape.radius else c + off * (shape.radius / r)
-    else:
-        poly = shape.polytope
-        assert poly is not None
-        q = _mesh_closest(poly, p)[1]
-    return np.asarray(rot @ q + pos)
+    """Closest point of a shape (solid) to a world point (3,) [m], world frame.
+
+    The projection of :func:`_project_jacobian` (which also gives its Jacobian).
+    """
+    return _project_jacobian(shape, pose, point)[0]
 
 
 def _mesh_closest(poly: Polytope, p: Array) -> tuple[int, Array]:
