@@ -14,7 +14,7 @@ from kdqp.collision.scenes import scene_request
 from kdqp.errors import KdqpError
 from kdqp.schemas import parse_request
 from kdqp.system import build_system
-from tests.test_collision_native import kernel_path  # noqa: F401
+from tests.collision.test_native import kernel_path  # noqa: F401
 
 #: Every test on the numpy path and on the C kernels.
 pytestmark = pytest.mark.usefixtures("kernel_path")

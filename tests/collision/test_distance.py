@@ -36,7 +36,7 @@ from kdqp.collision.distance import (
 from kdqp.collision.geometry import CollisionError, CollisionShape, make_shape
 from kdqp.errors import KdqpError
 from kdqp.se3 import Array, rotation_about
-from tests.test_collision_native import kernel_path  # noqa: F401
+from tests.collision.test_native import kernel_path  # noqa: F401
 
 SQRT_HALF = math.sqrt(0.5)
 

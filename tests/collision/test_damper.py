@@ -21,7 +21,7 @@ from kdqp.qp.problem import StepContext
 from kdqp.schemas import parse_request
 from kdqp.se3 import Array
 from kdqp.system import System, build_system
-from tests.test_collision_native import busy_request, kernel_path  # noqa: F401
+from tests.collision.test_native import busy_request, kernel_path  # noqa: F401
 
 D_S = 0.01
 

@@ -10,7 +10,7 @@ import numpy as np
 
 from kdqp.models.panda import Q_MAX, Q_MIN, QD_MAX
 
-EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
+EXAMPLES = Path(__file__).resolve().parents[2] / "examples"
 
 
 def _load(name: str) -> ModuleType:
