@@ -122,7 +122,7 @@ class QPBuilder:
     speed norm or the speed limits) are evaluated once per variable count and reused;
     the others are evaluated at every step. The QPs it returns may share ``P``, ``c``,
     ``lb`` and ``ub`` with each other: treat them as read-only (backends only read them;
-    ``tests/test_qp.py`` checks that solving leaves them unchanged).
+    ``tests/qp/test_qp.py`` checks that solving leaves them unchanged).
 
     Args:
         objectives: Terms adding to ``P`` and ``c``.
