@@ -64,6 +64,26 @@ class Settings(BaseSettings):
                              description="Honour the X-Kdqp-Test-Hook header (simulated "
                              "hang/crash); for the test suite only.")
     log_level: str = Field(default="info", description="uvicorn log level.")
+    # connection limits (kdqp.service.connection): slow clients, header floods, fd exhaustion
+    max_header_bytes: int = Field(default=16 * 1024, ge=1024,
+                                  description="Largest request line + headers [bytes] (431 "
+                                  "beyond, connection closed).")
+    max_headers: int = Field(default=100, ge=8, description="Most request headers (431 beyond).")
+    header_timeout_s: float = Field(default=10.0, gt=0.0,
+                                    description="Time to receive a request's headers, from "
+                                    "the connection (or its first byte after a keep-alive "
+                                    "pause) [s]; 408 and close beyond.")
+    body_timeout_s: float = Field(default=30.0, gt=0.0,
+                                  description="Time to receive a request's whole body, from "
+                                  "its headers [s]; 408 and close beyond.")
+    keepalive_s: int = Field(default=5, ge=1,
+                             description="Idle keep-alive connections are closed after [s].")
+    max_connections: int = Field(default=1000, ge=8,
+                                 description="Open connections; beyond, a new connection is "
+                                 "answered 503 and closed (capped below the fd limit).")
+    max_concurrency: int = Field(default=32, ge=1,
+                                 description="Requests answered at once (/v1/health not "
+                                 "counted); beyond, 503 with Retry-After.")
 
     def limits(self) -> dict[str, Any]:
         """The limits in force, as reported by ``GET /v1/info``."""
