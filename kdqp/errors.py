@@ -98,3 +98,27 @@ class InfeasibleError(KdqpError):
         super().__init__(message)
         self.step = step
         self.reason = reason
+
+
+#: Most characters of user input an error message repeats (see :func:`abbreviate`).
+ECHO_LIMIT = 100
+
+
+def abbreviate(text: object, limit: int = ECHO_LIMIT) -> str:
+    """Text of user input cut to at most ``limit`` characters for an error message.
+
+    Longer text keeps its head and says how long it was: ``abbreviate("x" * 10**6)`` is
+    99 ``x``, then ``… (1000000 characters)``.
+
+    Args:
+        text: The input (converted with ``str``).
+        limit: Largest number of input characters kept (≥ 1).
+
+    Returns:
+        ``text`` unchanged when short enough, else its first ``limit − 1`` characters,
+        ``…`` and the original length.
+    """
+    out = str(text)
+    if len(out) <= limit:
+        return out
+    return f"{out[:max(limit - 1, 0)]}… ({len(out)} characters)"
