@@ -9,6 +9,7 @@ from __future__ import annotations
 from typing import TYPE_CHECKING, Any
 
 from kdqp.api import plan
+from kdqp.batch import BatchResult, batch
 from kdqp.errors import (
     InfeasibleError,
     JointLimitError,
@@ -26,9 +27,9 @@ if TYPE_CHECKING:
     from kdqp.client import AsyncClient, Client
 
 __all__ = [
-    "AsyncClient", "Client", "InfeasibleError", "Joint", "JointLimitError", "JointType",
-    "KdqpError", "PlanRequest", "PlanResult", "RequestError", "Robot", "SolverError",
-    "UnreachableError", "__version__", "parse_request", "plan",
+    "AsyncClient", "BatchResult", "Client", "InfeasibleError", "Joint", "JointLimitError",
+    "JointType", "KdqpError", "PlanRequest", "PlanResult", "RequestError", "Robot", "SolverError",
+    "UnreachableError", "__version__", "batch", "parse_request", "plan",
 ]
 
 

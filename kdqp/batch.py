@@ -1,0 +1,378 @@
+"""Batch planning: many requests planned in parallel, results streamed as they finish.
+
+::
+
+    for rec in kdqp.batch(requests, executor="local", max_workers=2, deadline_s=30):
+        print(rec.index, rec.id, rec.status, rec.error)
+
+``requests`` is any iterable (a list, or a generator for studies too big to hold) of
+request dicts or :class:`~kdqp.schemas.PlanRequest` objects. A dict may carry an
+``"id"`` (a string or an integer): :class:`~kdqp.schemas.PlanRequest` has no such field,
+so it is taken out of the dict before the request is validated and comes back on the
+result. Every request gives exactly one :class:`BatchResult`, in completion order (or in
+input order with ``ordered=True``): the plan result's JSON bytes, or an error record
+``{"type", "message", "field"}``. An invalid request, a failed plan, a plan past its
+deadline or a worker that died never aborts the batch.
+
+Executors:
+
+* ``"local"`` (:mod:`kdqp.batch_local`): worker processes on this machine, fresh
+  interpreters; a plan past ``deadline_s`` has its worker killed and replaced.
+* ``"ray"`` (:mod:`kdqp.batch_ray`): Ray tasks on a cluster (``address``) or a local
+  one, one task per chunk of about ``chunk_s`` of estimated work; needs
+  ``pip install "kdqp[ray]"``.
+
+Results are planned by :func:`kdqp.plan` in the worker and equal the in-process result
+bit for bit except the wall-clock fields :data:`TIMING_FIELDS` of ``diagnostics``
+(compare with :func:`strip_timing`).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import threading
+import time
+from collections.abc import Callable, Generator, Iterable, Iterator
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+from kdqp.errors import KdqpError
+
+#: Wall-clock fields of ``PlanResult.diagnostics``: they differ from run to run; every
+#: other byte of a result is reproducible.
+TIMING_FIELDS = ("plan_time_s", "solve_time_s", "step_time_s", "step_solve_time_s")
+
+#: Estimated planning cost of one sample of one robot [s] (paper plan: 35 ms for
+#: 630 samples × 2 robots on this project's 2-core machine; see examples/bench_batch.py).
+SAMPLE_COST_S = 2.8e-5
+#: Cost factor of a request with collision geometry (pillar scene: 71 ms vs 35 ms).
+COLLISION_FACTOR = 2.0
+#: Longest accepted request id (characters).
+MAX_ID_LENGTH = 200
+
+Status = Literal["ok", "infeasible", "solver_failed", "error"]
+RequestId = str | int | None
+
+
+@dataclass(frozen=True)
+class BatchResult:
+    """The outcome of one request of a batch.
+
+    Attributes:
+        index: Position of the request in the input (0-based).
+        id: The request's ``"id"``, or ``None``.
+        status: The plan's status (``"ok"``, ``"infeasible"``, ``"solver_failed"``), or
+            ``"error"`` when no plan result exists (then see ``error``).
+        body: The :class:`~kdqp.schemas.PlanResult` JSON bytes, or ``None``.
+        error: ``{"type", "message", "field"}`` when ``status`` is ``"error"``: a
+            :class:`~kdqp.errors.KdqpError` of the request (``RequestError``, ...),
+            ``PlanTimeout``, ``WorkerCrashed`` or ``PlanError`` (unexpected failure).
+        attempts: How many times the request was started (> 1 after a worker died).
+        elapsed_s: Wall time of the plan in its worker [s] (chunk share on Ray).
+    """
+
+    index: int
+    id: RequestId
+    status: Status
+    body: bytes | None = None
+    error: dict[str, Any] | None = None
+    attempts: int = 1
+    elapsed_s: float = 0.0
+
+    @property
+    def ok(self) -> bool:
+        """Whether the plan ended with status ``"ok"``."""
+        return self.status == "ok"
+
+    def result(self) -> Any:
+        """The :class:`~kdqp.schemas.PlanResult` (parsed from :attr:`body`).
+
+        Raises:
+            KdqpError: the request has no result (``status == "error"``).
+        """
+        if self.body is None:
+            err = self.error or {}
+            raise KdqpError(f"request {self.index} has no result: {err.get('type')}: "
+                            f"{err.get('message')}", field=err.get("field"))
+        from kdqp.schemas import PlanResult
+
+        return PlanResult.model_validate_json(self.body)
+
+    def to_json(self) -> bytes:
+        """One NDJSON line (without the newline): ``{"index", "id", "status", "attempts",
+        "elapsed_s", "error", "result"}``, the result spliced in without re-encoding."""
+        head = json.dumps({"index": self.index, "id": self.id, "status": self.status,
+                           "attempts": self.attempts, "elapsed_s": round(self.elapsed_s, 6),
+                           "error": self.error}).encode()
+        return head[:-1] + b', "result": ' + (self.body or b"null") + b"}"
+
+
+@dataclass
+class Item:
+    """One request on its way to a worker (internal)."""
+
+    index: int
+    id: RequestId
+    payload: Any
+    error: dict[str, Any] | None = None
+    attempts: int = 0
+    cost_s: float = field(default=0.0)
+
+
+def error_record(kind: str, message: str, field: str | None = None) -> dict[str, Any]:
+    """An error record ``{"type", "message", "field"}``."""
+    return {"type": kind, "message": message, "field": field}
+
+
+def strip_timing(body: bytes | str | dict[str, Any]) -> dict[str, Any]:
+    """A result document without the wall-clock fields :data:`TIMING_FIELDS`.
+
+    Args:
+        body: A :class:`~kdqp.schemas.PlanResult` as JSON bytes, text or dict.
+
+    Returns:
+        The parsed document with ``diagnostics`` minus the timing fields.
+    """
+    doc = dict(body) if isinstance(body, dict) else json.loads(body)
+    doc["diagnostics"] = {k: v for k, v in doc.get("diagnostics", {}).items()
+                          if k not in TIMING_FIELDS}
+    return doc
+
+
+def estimate_cost(payload: Any) -> float:
+    """Rough planning time of a request [s]: samples × robots × :data:`SAMPLE_COST_S`.
+
+    Reads the raw document without validating it; an unreadable one costs nothing (it
+    fails fast in the worker).
+    """
+    try:
+        doc = payload if isinstance(payload, dict) else payload.model_dump()
+        task = doc["task"]
+        times = ([task["trajectory"]["times"]] if task.get("kind") == "carry"
+                 else [t["trajectory"]["times"] for t in task["tools"]])
+        start = min(float(t[0]) for t in times)
+        end = max(float(t[-1]) for t in times)
+        samples = (end - start) / float(doc.get("dt", 0.01)) + 1.0
+        robots = len(doc["robots"])
+        geometry = bool(doc.get("obstacles")) or any(r.get("links") for r in doc["robots"])
+    except Exception:  # any malformed document: the worker reports it
+        return 0.0
+    if not math.isfinite(samples) or samples < 0:
+        return 0.0
+    return min(samples, 1e9) * robots * SAMPLE_COST_S * (COLLISION_FACTOR if geometry else 1.0)
+
+
+def make_items(requests: Iterable[Any]) -> Iterator[Item]:
+    """Number the requests and take each dict's ``"id"`` out (lazily)."""
+    for index, request in enumerate(requests):
+        rid: RequestId = None
+        error = None
+        payload = request
+        if isinstance(request, dict) and "id" in request:
+            payload = {k: v for k, v in request.items() if k != "id"}
+            value = request["id"]
+            if isinstance(value, bool) or not isinstance(value, str | int) or (
+                    isinstance(value, str) and len(value) > MAX_ID_LENGTH):
+                error = error_record("RequestError", f"id: must be a string of at most "
+                                     f"{MAX_ID_LENGTH} characters or an integer", "id")
+            else:
+                rid = value
+        yield Item(index, rid, payload, error, cost_s=estimate_cost(payload))
+
+
+class DeadlineExceededError(Exception):
+    """Raised inside a plan run past its deadline (Ray workers; internal)."""
+
+
+def plan_payload(payload: Any, deadline_s: float | None = None) -> tuple[Status, bytes]:
+    """Plan one request in a worker: ``(status, body)``.
+
+    ``body`` is the :class:`~kdqp.schemas.PlanResult` JSON, or, with status
+    ``"error"``, the JSON error record. With ``deadline_s`` the plan is stopped between
+    samples once it runs longer (a ``PlanTimeout`` error).
+    """
+    from kdqp.api import plan
+
+    check = None
+    if deadline_s is not None:
+        stop = time.monotonic() + deadline_s
+
+        def check(_done: int, _total: int) -> None:
+            if time.monotonic() > stop:
+                raise DeadlineExceededError
+
+    try:
+        result = plan(payload, progress=check)
+        return result.status, type(result).__pydantic_serializer__.to_json(result)
+    except DeadlineExceededError:
+        err = timeout_record(deadline_s or 0.0)
+    except KdqpError as exc:
+        err = exc.to_dict()
+    except Exception as exc:  # a bug or an input the core did not foresee
+        err = error_record("PlanError", f"{type(exc).__name__}: {exc}"[:300])
+    return "error", json.dumps(err).encode()
+
+
+def timeout_record(deadline_s: float) -> dict[str, Any]:
+    """Error record of a plan stopped at its deadline."""
+    return error_record("PlanTimeout", f"the plan ran past its deadline of {deadline_s:g} s")
+
+
+def decode(item: Item, status: str, body: bytes, elapsed: float) -> BatchResult:
+    """The :class:`BatchResult` of a worker's answer ``(status, body)``."""
+    if status == "error":
+        return BatchResult(item.index, item.id, "error", None, json.loads(body),
+                           item.attempts, elapsed)
+    return BatchResult(item.index, item.id, status, body, None,  # type: ignore[arg-type]
+                       item.attempts, elapsed)
+
+
+def failed(item: Item, error: dict[str, Any], elapsed: float = 0.0) -> BatchResult:
+    """The error :class:`BatchResult` of an item."""
+    return BatchResult(item.index, item.id, "error", None, error, max(item.attempts, 1),
+                       elapsed)
+
+
+class BatchRun:
+    """The iterator :func:`batch` returns: results as they finish.
+
+    Closing it (``close()``, leaving a ``with`` block, or a ``KeyboardInterrupt`` while
+    iterating) stops the outstanding work: queued requests are dropped and running plans
+    killed. :meth:`cancel` may be called from another thread.
+
+    Attributes:
+        total: Number of requests when the input has a length, else ``None``.
+        done: Results delivered so far.
+        counts: Results by status.
+    """
+
+    def __init__(self, source: Callable[[threading.Event], Generator[BatchResult, None, None]],
+                 total: int | None, progress: bool, ordered: bool) -> None:
+        self.total = total
+        self.done = 0
+        self.counts: dict[str, int] = {}
+        self._cancel = threading.Event()
+        self._gen = source(self._cancel)
+        self._ordered = ordered
+        self._buffer: dict[int, BatchResult] = {}
+        self._next = 0
+        self._bar: Any = _bar(total) if progress else None
+
+    def __iter__(self) -> BatchRun:
+        return self
+
+    def __next__(self) -> BatchResult:
+        try:
+            rec = self._pull()
+        except BaseException:
+            self.close()
+            raise
+        self.done += 1
+        self.counts[rec.status] = self.counts.get(rec.status, 0) + 1
+        if self._bar is not None:
+            self._bar.update(1)
+            self._bar.set_postfix_str(", ".join(f"{k} {v}" for k, v in self.counts.items()),
+                                      refresh=False)
+        return rec
+
+    def _pull(self) -> BatchResult:
+        if not self._ordered:
+            return next(self._gen)
+        while self._next not in self._buffer:
+            rec = next(self._gen, None)
+            if rec is None:
+                if self._buffer:  # pragma: no cover - every index is delivered once
+                    raise KdqpError(f"batch lost results before index {min(self._buffer)}")
+                raise StopIteration
+            self._buffer[rec.index] = rec
+        self._next += 1
+        return self._buffer.pop(self._next - 1)
+
+    def cancel(self) -> None:
+        """Ask the run to stop (thread-safe); iteration ends within about 0.2 s."""
+        self._cancel.set()
+
+    def close(self) -> None:
+        """Stop the outstanding work and release the workers."""
+        self._cancel.set()
+        self._gen.close()
+        if self._bar is not None:
+            self._bar.close()
+            self._bar = None
+
+    def __enter__(self) -> BatchRun:
+        return self
+
+    def __exit__(self, *_exc: object) -> None:
+        self.close()
+
+
+def _bar(total: int | None) -> Any:
+    try:
+        from tqdm import tqdm
+    except ImportError:  # the bar is a convenience: no tqdm, no bar
+        return None
+    return tqdm(total=total, unit="plan", desc="kdqp batch", leave=False)
+
+
+def batch(requests: Iterable[Any], *, executor: Literal["local", "ray"] = "local",
+          max_workers: int | None = None, progress: bool = True,
+          deadline_s: float | None = None, address: str | None = None,
+          ordered: bool = False, max_retries: int = 1, chunk_size: int | None = None,
+          chunk_s: float = 0.1) -> BatchRun:
+    """Plan many requests in parallel; iterate over the results as they finish.
+
+    Args:
+        requests: Request dicts (each may carry an ``"id"``) or
+            :class:`~kdqp.schemas.PlanRequest` objects; any iterable, read lazily.
+        executor: ``"local"`` (worker processes here) or ``"ray"`` (Ray tasks).
+        max_workers: Local: worker processes (default: the usable CPUs). Ray: CPUs of
+            the local cluster started when none runs and no ``address`` is given.
+        progress: Show a tqdm bar on stderr.
+        deadline_s: Wall-time limit of each plan [s] (``None``: none). Local: the
+            worker is killed and replaced; Ray: the plan stops at its next sample check.
+        address: Ray cluster address (``"auto"``, ``"ray://host:10001"``); ``None``
+            joins the running one or starts a local cluster.
+        ordered: Deliver in input order instead of completion order.
+        max_retries: How often a request whose worker died is started again before it
+            is reported as ``WorkerCrashed``.
+        chunk_size: Ray: requests per task (default: about ``chunk_s`` of estimated work).
+        chunk_s: Ray: estimated work per task [s].
+
+    Returns:
+        A :class:`BatchRun`: an iterator of :class:`BatchResult`, one per request.
+
+    Raises:
+        KdqpError: ``executor="ray"`` without Ray installed, or an invalid argument.
+    """
+    if deadline_s is not None and not deadline_s > 0:
+        raise KdqpError("deadline_s must be positive", field="deadline_s")
+    if max_workers is not None and max_workers < 1:
+        raise KdqpError("max_workers must be at least 1", field="max_workers")
+    if max_retries < 0:
+        raise KdqpError("max_retries must not be negative", field="max_retries")
+    total = len(requests) if hasattr(requests, "__len__") else None  # type: ignore[arg-type]
+    items = make_items(requests)
+    if executor == "local":
+        from kdqp.batch_local import run_local
+
+        def source(cancel: threading.Event) -> Generator[BatchResult, None, None]:
+            return run_local(items, cancel, workers=max_workers, deadline_s=deadline_s,
+                             max_retries=max_retries, total=total)
+    elif executor == "ray":
+        from kdqp.batch_ray import RayOptions, import_ray, run_ray
+
+        import_ray()  # fail here, not on the first next()
+        options = RayOptions(address, max_workers, deadline_s, max_retries, chunk_size, chunk_s)
+
+        def source(cancel: threading.Event) -> Generator[BatchResult, None, None]:
+            return run_ray(items, cancel, options, total=total)
+    else:
+        raise KdqpError(f"executor must be 'local' or 'ray', not {str(executor)[:40]!r}",
+                        field="executor")
+    return BatchRun(source, total, progress, ordered)
+
+
+__all__ = ["TIMING_FIELDS", "BatchResult", "BatchRun", "batch", "estimate_cost",
+           "strip_timing"]
