@@ -144,7 +144,9 @@ class LocalPool:
             yield from self._feed()
             if self.exhausted and not self.retry and all(w.item is None for w in self.workers):
                 return
-            yield from self._collect()
+            finished = list(self._collect())
+            yield from self._feed()  # idle workers get work before the caller runs
+            yield from finished
 
     def close(self) -> None:
         """Kill every worker."""
