@@ -25,6 +25,8 @@ MIN_SIZE = 1e-6
 #: Largest shape size [m]: radius, length, box side; also ``|coordinate|`` of a mesh
 #: vertex in its shape frame.
 MAX_SIZE = 100.0
+#: Largest ``|factor|`` of a URDF mesh ``scale``.
+MAX_MESH_SCALE = 1e3
 #: Largest ``|q|`` of a joint position limit or start value [rad] or [m]; also ``|angle|``
 #: of a URDF ``<origin rpy>`` [rad].
 MAX_JOINT_POSITION = 1e3
@@ -66,8 +68,8 @@ MAX_JOINT_INDEX = 10_000
 __all__ = [
     "MAX_AXIS_COMPONENT", "MAX_COORDINATE", "MAX_DAMPER_GAIN", "MAX_DAMPING", "MAX_DISTANCE",
     "MAX_DT", "MAX_JOINT_INDEX", "MAX_JOINT_POSITION", "MAX_JOINT_SPEED", "MAX_JOINT_WEIGHT",
-    "MAX_NAME_LENGTH", "MAX_OBJECTIVE_WEIGHT", "MAX_PITCH", "MAX_SIZE", "MAX_SLACK_WEIGHT",
-    "MAX_TIME", "MAX_TOLERANCE", "MIN_AXIS_NORM", "MIN_DAMPER_GAIN", "MIN_DT",
-    "MIN_JOINT_SPEED", "MIN_JOINT_WEIGHT", "MIN_SIZE", "MIN_SLACK_WEIGHT", "MIN_TOLERANCE",
-    "MIN_WAYPOINT_INTERVAL",
+    "MAX_MESH_SCALE", "MAX_NAME_LENGTH", "MAX_OBJECTIVE_WEIGHT", "MAX_PITCH", "MAX_SIZE",
+    "MAX_SLACK_WEIGHT", "MAX_TIME", "MAX_TOLERANCE", "MIN_AXIS_NORM", "MIN_DAMPER_GAIN",
+    "MIN_DT", "MIN_JOINT_SPEED", "MIN_JOINT_WEIGHT", "MIN_SIZE", "MIN_SLACK_WEIGHT",
+    "MIN_TOLERANCE", "MIN_WAYPOINT_INTERVAL",
 ]

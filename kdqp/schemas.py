@@ -2,10 +2,14 @@
 
 Every quantity is SI ([m], [rad], [s]); poses are ``{"position": [x, y, z],
 "quat_xyzw": [x, y, z, w]}`` (scalar last) and, unless a field says otherwise, are
-expressed in the world frame. Non-finite numbers are rejected everywhere.
+expressed in the world frame. Non-finite numbers are rejected everywhere, and every
+number is held within the physical plausibility bounds of :mod:`kdqp.bounds`. Types are
+strict: a boolean or a string is never read as a number (``"dt": true`` and ``"dt":
+"0.01"`` are refused), while an integer is accepted where a float is expected.
 
 :func:`parse_request` turns a JSON-compatible dict into a :class:`PlanRequest` and raises
-:class:`kdqp.errors.RequestError` naming the first offending field.
+:class:`kdqp.errors.RequestError` naming the first offending field; it never repeats more
+than :data:`kdqp.errors.ECHO_LIMIT` characters of the input.
 """
 
 from __future__ import annotations
@@ -16,6 +20,7 @@ from typing import Annotated, Any, Literal
 import numpy as np
 from pydantic import (
     BaseModel,
+    BeforeValidator,
     ConfigDict,
     Field,
     ValidationError,
@@ -25,14 +30,39 @@ from pydantic import (
     model_validator,
 )
 
-from kdqp.errors import RequestError
+from kdqp import bounds
+from kdqp.errors import ECHO_LIMIT, RequestError, abbreviate
 from kdqp.se3 import Array, pose_from
 
 #: Accepted deviation of a quaternion's norm from 1 before it is rejected (it is
 #: normalised within this tolerance).
 QUAT_NORM_TOLERANCE = 1e-3
 
-Vec3 = Annotated[list[float], Field(min_length=3, max_length=3)]
+
+
+def _plain_integer(value: Any) -> Any:
+    """numpy integers as ``int``; anything else is left for the strict check."""
+    return int(value) if isinstance(value, np.integer) else value
+
+
+#: A float: strict (no bool or string), integers accepted, finite (model config).
+Real = Annotated[float, Field(strict=True)]
+#: An integer: strict (no bool, float or string); numpy integers accepted.
+Int = Annotated[int, BeforeValidator(_plain_integer), Field(strict=True)]
+#: A boolean: strict (no number or string).
+Flag = Annotated[bool, Field(strict=True)]
+#: A name: at most :data:`kdqp.bounds.MAX_NAME_LENGTH` characters.
+Name = Annotated[str, Field(max_length=bounds.MAX_NAME_LENGTH)]
+Coordinate = Annotated[float, Field(strict=True, ge=-bounds.MAX_COORDINATE,
+                                    le=bounds.MAX_COORDINATE)]
+Vec3 = Annotated[list[Coordinate], Field(min_length=3, max_length=3)]
+Time = Annotated[float, Field(strict=True, ge=-bounds.MAX_TIME, le=bounds.MAX_TIME)]
+Size = Annotated[float, Field(strict=True, ge=bounds.MIN_SIZE, le=bounds.MAX_SIZE)]
+AxisComponent = Annotated[float, Field(strict=True, ge=-bounds.MAX_AXIS_COMPONENT,
+                                       le=bounds.MAX_AXIS_COMPONENT)]
+JointValue = Annotated[float, Field(strict=True, ge=-bounds.MAX_JOINT_POSITION,
+                                    le=bounds.MAX_JOINT_POSITION)]
+MeshCoordinate = Annotated[float, Field(strict=True, ge=-bounds.MAX_SIZE, le=bounds.MAX_SIZE)]
 
 
 class _Model(BaseModel):
@@ -43,7 +73,7 @@ class Pose(_Model):
     """A rigid pose: position [m] and unit quaternion ``[x, y, z, w]``."""
 
     position: Vec3 = Field(default_factory=lambda: [0.0, 0.0, 0.0])
-    quat_xyzw: Annotated[list[float], Field(min_length=4, max_length=4)] = Field(
+    quat_xyzw: Annotated[list[Real], Field(min_length=4, max_length=4)] = Field(
         default_factory=lambda: [0.0, 0.0, 0.0, 1.0]
     )
 
@@ -73,19 +103,23 @@ class JointSpec(_Model):
     """One joint at the reference configuration ``q = 0``, in the robot base frame."""
 
     type: Literal["revolute", "prismatic", "helical"]
-    axis: Vec3 = Field(description="Joint axis direction s (normalised).")
+    axis: Annotated[list[AxisComponent], Field(min_length=3, max_length=3)] = Field(
+        description="Joint axis direction s (normalised).")
     point: Vec3 = Field(default_factory=lambda: [0.0, 0.0, 0.0],
                         description="A point s_o on the axis [m].")
-    pitch: float = Field(0.0, description="Helical pitch h [m/rad]; 0 for other types.")
-    lower: float | None = Field(None, description="Lower position limit [rad] or [m].")
-    upper: float | None = Field(None, description="Upper position limit [rad] or [m].")
-    max_velocity: float | None = Field(None, gt=0.0, description="Speed limit [rad/s] or [m/s].")
-    name: str = ""
+    pitch: float = Field(0.0, strict=True, ge=-bounds.MAX_PITCH, le=bounds.MAX_PITCH,
+                         description="Helical pitch h [m/rad]; 0 for other types.")
+    lower: JointValue | None = Field(None, description="Lower position limit [rad] or [m].")
+    upper: JointValue | None = Field(None, description="Upper position limit [rad] or [m].")
+    max_velocity: float | None = Field(None, strict=True, ge=bounds.MIN_JOINT_SPEED,
+                                       le=bounds.MAX_JOINT_SPEED,
+                                       description="Speed limit [rad/s] or [m/s].")
+    name: Name = ""
 
     @field_validator("axis")
     @classmethod
     def _nonzero_axis(cls, value: list[float]) -> list[float]:
-        if math.sqrt(sum(x * x for x in value)) < 1e-9:
+        if math.sqrt(sum(x * x for x in value)) < bounds.MIN_AXIS_NORM:
             raise ValueError("axis has zero length")
         return value
 
@@ -109,38 +143,39 @@ class ShapeSphere(_Model):
     """Sphere of radius [m] centred on its pose."""
 
     type: Literal["sphere"]
-    radius: float = Field(gt=0.0)
+    radius: Size
 
 
 class ShapeCapsule(_Model):
     """Capsule along its local z axis: cylinder of ``length`` [m] plus hemispherical caps."""
 
     type: Literal["capsule"]
-    radius: float = Field(gt=0.0)
-    length: float = Field(gt=0.0)
+    radius: Size
+    length: Size
 
 
 class ShapeCylinder(_Model):
     """Cylinder along its local z axis, centred on its pose."""
 
     type: Literal["cylinder"]
-    radius: float = Field(gt=0.0)
-    length: float = Field(gt=0.0)
+    radius: Size
+    length: Size
 
 
 class ShapeBox(_Model):
     """Box of full side lengths ``size`` [m], centred on its pose."""
 
     type: Literal["box"]
-    size: Annotated[list[Annotated[float, Field(gt=0.0)]], Field(min_length=3, max_length=3)]
+    size: Annotated[list[Size], Field(min_length=3, max_length=3)]
 
 
 class ShapeMesh(_Model):
     """Convex mesh: the convex hull of ``vertices`` [m] in the shape frame."""
 
     type: Literal["mesh"]
-    vertices: Annotated[list[Vec3], Field(min_length=4)]
-    faces: list[Annotated[list[int], Field(min_length=3, max_length=3)]] | None = None
+    vertices: Annotated[list[Annotated[list[MeshCoordinate], Field(min_length=3, max_length=3)]],
+                        Field(min_length=4)]
+    faces: list[Annotated[list[Int], Field(min_length=3, max_length=3)]] | None = None
 
     @field_validator("vertices")
     @classmethod
@@ -174,8 +209,8 @@ class LinkShape(_Model):
     ``pose`` is its placement at the reference configuration, in the robot base frame.
     """
 
-    name: str = Field(min_length=1)
-    after_joint: int = Field(ge=-1)
+    name: Name = Field(min_length=1)
+    after_joint: Int = Field(ge=-1, le=bounds.MAX_JOINT_INDEX)
     shape: Shape
     pose: Pose = Field(default_factory=Pose)
 
@@ -183,7 +218,7 @@ class LinkShape(_Model):
 class Obstacle(_Model):
     """A static obstacle in the world."""
 
-    name: str = Field(min_length=1)
+    name: Name = Field(min_length=1)
     shape: Shape
     pose: Pose = Field(default_factory=Pose)
 
@@ -191,17 +226,19 @@ class Obstacle(_Model):
 class RobotSpec(_Model):
     """A serial robot (the paper's Table 1 form), or a URDF chain to be converted to it."""
 
-    name: str = Field(min_length=1)
+    name: Name = Field(min_length=1)
     base: Pose = Field(default_factory=Pose, description="Base frame in the world.")
     joints: list[JointSpec] = Field(default_factory=list)
     tool: Pose = Field(default_factory=Pose, description="Tool frame at q = 0 in the base frame.")
-    q0: list[float] | None = Field(None, description="Start configuration; IK at t = 0 if null.")
-    weights: list[Annotated[float, Field(gt=0.0)]] | None = Field(
+    q0: list[JointValue] | None = Field(None, description="Start configuration; IK at t = 0 "
+                                        "if null.")
+    weights: list[Annotated[float, Field(strict=True, ge=bounds.MIN_JOINT_WEIGHT,
+                                         le=bounds.MAX_JOINT_WEIGHT)]] | None = Field(
         None, description="Per-joint weights of the speed norm (default 1).")
     links: list[LinkShape] = Field(default_factory=list)
     urdf: str | None = Field(None, description="Inline URDF text; replaces `joints` and `tool`.")
-    base_link: str | None = None
-    tool_link: str | None = None
+    base_link: Name | None = None
+    tool_link: Name | None = None
 
     @field_validator("q0", "weights")
     @classmethod
@@ -223,7 +260,7 @@ class Trajectory(_Model):
     """Timed waypoints of a pose, interpolated cubically (position) and by a C² rotation
     spline (orientation)."""
 
-    times: Annotated[list[float], Field(min_length=2)]
+    times: Annotated[list[Time], Field(min_length=2)]
     poses: Annotated[list[Pose], Field(min_length=2)]
     boundary: Literal["not-a-knot", "clamped", "natural"] = Field(
         "not-a-knot", description="End conditions of the position spline; 'clamped' starts "
@@ -234,9 +271,10 @@ class Trajectory(_Model):
         if len(self.times) != len(self.poses):
             raise ValueError(f"{len(self.times)} times for {len(self.poses)} poses")
         for i in range(1, len(self.times)):
-            if not self.times[i] > self.times[i - 1]:
-                raise ValueError(f"times must increase strictly (times[{i}] = {self.times[i]} "
-                                 f"after {self.times[i - 1]})")
+            if not self.times[i] - self.times[i - 1] >= bounds.MIN_WAYPOINT_INTERVAL:
+                raise ValueError("times must increase by at least "
+                                 f"{bounds.MIN_WAYPOINT_INTERVAL} s (times[{i}] = "
+                                 f"{self.times[i]:.9g} after {self.times[i - 1]:.9g})")
         return self
 
 
@@ -247,13 +285,13 @@ class VirtualChainSpec(_Model):
     """The Assur virtual chain closing a task loop; ``free`` joints are solved for."""
 
     type: ChainType = "3P3R"
-    free: list[str] = Field(default_factory=list, description="Names of free virtual joints.")
+    free: list[Name] = Field(default_factory=list, description="Names of free virtual joints.")
 
 
 class Grasp(_Model):
     """A robot holding the carried object rigidly."""
 
-    robot: str
+    robot: Name
     tool_in_object: Pose = Field(default_factory=Pose)
 
 
@@ -272,7 +310,7 @@ class CarryTask(_Model):
 class ToolTask(_Model):
     """One robot's tool frame follows ``trajectory``."""
 
-    robot: str
+    robot: Name
     trajectory: Trajectory
     virtual_chain: VirtualChainSpec = Field(default_factory=VirtualChainSpec)
 
@@ -291,28 +329,37 @@ class SolverSettings(_Model):
     """How each step is resolved."""
 
     method: Literal["qp", "pinv"] = "qp"
-    backend: str = Field("daqp", description="qpsolvers backend name (method 'qp').")
-    damping: float = Field(0.0, ge=0.0, description="Damping λ of the pseudo-inverse.")
-    feedback_gain: float = Field(1.0, ge=0.0, le=1.0, description="Share of the closure error "
-                                 "removed per step (1: dead-beat, 0: open loop, eq. 29).")
-    second_order: bool = Field(True, description="Predict the second-order (Lie bracket) term "
+    backend: str = Field("daqp", max_length=bounds.MAX_NAME_LENGTH,
+                         description="qpsolvers backend name (method 'qp').")
+    damping: float = Field(0.0, strict=True, ge=0.0, le=bounds.MAX_DAMPING,
+                           description="Damping λ of the pseudo-inverse.")
+    feedback_gain: float = Field(1.0, strict=True, ge=0.0, le=1.0, description="Share of the "
+                                 "closure error removed per step (1: dead-beat, 0: open loop, "
+                                 "eq. 29).")
+    second_order: Flag = Field(True, description="Predict the second-order (Lie bracket) term "
                                "of each step's displacement.")
-    corrector_iterations: int = Field(0, ge=0, le=10, description="Newton corrections of "
+    corrector_iterations: Int = Field(0, ge=0, le=10, description="Newton corrections of "
                                       "every step, whatever its error.")
-    sample_tolerance: float = Field(1e-7, gt=0.0, description="Largest task or closure "
+    sample_tolerance: float = Field(1e-7, strict=True, ge=bounds.MIN_TOLERANCE,
+                                    le=bounds.MAX_TOLERANCE, description="Largest task or closure "
                                     "error [m], [rad] left at a sample before its step is "
                                     "Newton-corrected (up to 3 times); 1e-10 reaches ≤ 1e-9.")
-    position_limit_gain: float = Field(0.95, gt=0.0, le=1.0, description="Share of the "
-                                       "distance to a position limit allowed per step.")
-    joint_centering_weight: float = Field(0.0, ge=0.0, description="Gain of the joint-limit "
-                                          "centering objective.")
-    manipulability_weight: float = Field(0.0, ge=0.0, description="Gain of the "
+    position_limit_gain: float = Field(0.95, strict=True, gt=0.0, le=1.0, description="Share "
+                                       "of the distance to a position limit allowed per step.")
+    joint_centering_weight: float = Field(0.0, strict=True, ge=0.0,
+                                          le=bounds.MAX_OBJECTIVE_WEIGHT,
+                                          description="Gain of the joint-limit centering "
+                                          "objective.")
+    manipulability_weight: float = Field(0.0, strict=True, ge=0.0,
+                                         le=bounds.MAX_OBJECTIVE_WEIGHT, description="Gain of the "
                                          "manipulability (singularity dodging) objective.")
-    relax: bool = Field(False, description="Relax the task with a weighted slack when limits "
+    relax: Flag = Field(False, description="Relax the task with a weighted slack when limits "
                         "cannot hold, instead of stopping with status 'infeasible'.")
-    slack_weight: float = Field(1e6, gt=0.0, description="Weight of the task slack.")
-    equality_tolerance: float = Field(1e-9, gt=0.0, description="Accepted residual of the "
-                                      "Kirchhoff–Davies equality in a solution.")
+    slack_weight: float = Field(1e6, strict=True, ge=bounds.MIN_SLACK_WEIGHT,
+                                le=bounds.MAX_SLACK_WEIGHT, description="Weight of the task slack.")
+    equality_tolerance: float = Field(1e-9, strict=True, ge=bounds.MIN_TOLERANCE,
+                                      le=bounds.MAX_TOLERANCE, description="Accepted residual "
+                                      "of the Kirchhoff–Davies equality in a solution.")
 
 
 class CollisionSettings(_Model):
@@ -325,21 +372,25 @@ class CollisionSettings(_Model):
     at the samples never drops below ``d_s`` (see :mod:`kdqp.collision.damper`).
     """
 
-    enabled: bool = True
-    safety_distance: float = Field(0.01, ge=0.0, description="d_s [m]: smallest clearance.")
-    influence_distance: float = Field(0.10, gt=0.0, description="d_i [m]: pairs closer "
+    enabled: Flag = True
+    safety_distance: float = Field(0.01, strict=True, ge=0.0, le=bounds.MAX_DISTANCE,
+                                   description="d_s [m]: smallest clearance.")
+    influence_distance: float = Field(0.10, strict=True, gt=0.0, le=bounds.MAX_DISTANCE,
+                                      description="d_i [m]: pairs closer "
                                       "than this are constrained.")
-    gain: float = Field(0.5, gt=0.0, description="ξ [m/s]: damper gain, the largest "
+    gain: float = Field(0.5, strict=True, ge=bounds.MIN_DAMPER_GAIN, le=bounds.MAX_DAMPER_GAIN,
+                        description="ξ [m/s]: damper gain, the largest "
                         "approach speed allowed at d_i (the approach slows exponentially "
                         "with time constant (d_i − d_s)/ξ).")
-    repulsion_weight: float = Field(0.0, ge=0.0, description="w [s²/m²]: weight of the "
+    repulsion_weight: float = Field(0.0, strict=True, ge=0.0, le=bounds.MAX_OBJECTIVE_WEIGHT,
+                                    description="w [s²/m²]: weight of the "
                                     "repulsive cost ½ w Σ u² (ḋ − ξ u)², u = (d_i − d)/"
                                     "(d_i − d_s) clipped to [0, 1], relative to the speed "
                                     "norm; 0 disables it.")
-    ignore: list[Annotated[list[str], Field(min_length=2, max_length=2)]] = Field(
+    ignore: list[Annotated[list[Name], Field(min_length=2, max_length=2)]] = Field(
         default_factory=list, description="Pairs of shapes to skip, as 'robot/link', "
         "'obstacle', 'object/name', or a robot name or 'object' for all its shapes.")
-    include: list[Annotated[list[str], Field(min_length=2, max_length=2)]] = Field(
+    include: list[Annotated[list[Name], Field(min_length=2, max_length=2)]] = Field(
         default_factory=list, description="Pairs of shapes to check although the default "
         "rules skip them (links on adjacent bodies, links overlapping at q = 0, the held "
         "object and a holder's links), named as in 'ignore'; pairs that never move "
@@ -357,7 +408,8 @@ class PlanRequest(_Model):
 
     robots: Annotated[list[RobotSpec], Field(min_length=1)]
     task: Task
-    dt: float = Field(0.01, gt=0.0, description="Step [s].")
+    dt: float = Field(0.01, strict=True, ge=bounds.MIN_DT, le=bounds.MAX_DT,
+                      description="Step [s].")
     space: Literal["spatial", "planar"] = Field("spatial", description="λ = 6 or λ = 3.")
     solver: SolverSettings = Field(default_factory=SolverSettings)
     obstacles: list[Obstacle] = Field(default_factory=list)
@@ -469,12 +521,32 @@ def parse_request(request: PlanRequest | dict[str, Any]) -> PlanRequest:
     try:
         return PlanRequest.model_validate(request)
     except ValidationError as exc:
-        err = exc.errors()[0]
-        raise RequestError(field_path(err["loc"]), _reason(err)) from None
+        raise request_error(exc) from None
+
+
+def request_error(exc: ValidationError, prefix: str = "") -> RequestError:
+    """The :class:`~kdqp.errors.RequestError` of a pydantic error (its first one).
+
+    The field path and the reason are cut to :data:`kdqp.errors.ECHO_LIMIT` characters
+    of input each, and never carry pydantic's version or documentation URL.
+
+    Args:
+        exc: A pydantic validation error.
+        prefix: Field path the error's locations are relative to (``urdf.joint[j1]``).
+    """
+    err = exc.errors(include_url=False, include_input=False)[0]
+    where = field_path(err["loc"])
+    if prefix:
+        where = prefix if where == "request" else f"{prefix}.{where}"
+    return RequestError(where, _reason(err))
 
 
 def field_path(loc: tuple[Any, ...] | list[Any]) -> str:
-    """Dotted path of a pydantic error location: ``robots[0].joints[1].axis``."""
+    """Dotted path of a pydantic error location: ``robots[0].joints[1].axis``.
+
+    A key longer than :data:`kdqp.errors.ECHO_LIMIT` characters (an unknown key of a
+    request) is abbreviated.
+    """
     out = ""
     skip = {"carry", "track", "sphere", "capsule", "cylinder", "box", "mesh"}
     for part in loc:
@@ -483,7 +555,7 @@ def field_path(loc: tuple[Any, ...] | list[Any]) -> str:
         elif part in skip or str(part).startswith("function-"):
             continue
         else:
-            out += ("." if out else "") + str(part)
+            out += ("." if out else "") + abbreviate(part)
     return out or "request"
 
 
@@ -491,4 +563,4 @@ def _reason(err: Any) -> str:
     msg = str(err.get("msg", "invalid"))
     if msg.startswith("Value error, "):
         msg = msg[len("Value error, "):]
-    return msg
+    return abbreviate(msg, 2 * ECHO_LIMIT)

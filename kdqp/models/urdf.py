@@ -38,9 +38,18 @@ The XML is parsed with the standard library parser after a guard: at most
 :data:`MAX_URDF_BYTES`, and no ``<!DOCTYPE``/``<!ENTITY`` declarations (a URDF needs
 none; this rules out entity-expansion attacks).
 
+Numbers are held within the bounds of :mod:`kdqp.bounds`: ``<origin xyz>`` within
+:data:`~kdqp.bounds.MAX_COORDINATE`, ``rpy`` and position limits within
+:data:`~kdqp.bounds.MAX_JOINT_POSITION`, ``velocity`` within
+:data:`~kdqp.bounds.MAX_JOINT_SPEED`, mesh ``scale`` within
+:data:`~kdqp.bounds.MAX_MESH_SCALE`, and the converted joints, tool and shapes pass the
+request schema's bounds.
+
 Every problem raises :class:`URDFError` (a :class:`~kdqp.errors.RequestError`) whose
 ``field`` names the culprit: ``urdf``, ``base_link``, ``tool_link``,
-``urdf.joint[NAME]`` or ``urdf.link[NAME]``.
+``urdf.joint[NAME]`` or ``urdf.link[NAME]``. Messages repeat at most
+:data:`~kdqp.errors.ECHO_LIMIT` characters of any name or attribute, and never pydantic's
+own text.
 """
 
 from __future__ import annotations
@@ -55,9 +64,11 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from pydantic import ValidationError
 
-from kdqp.errors import RequestError
-from kdqp.schemas import JointSpec, LinkShape, Pose, RobotSpec
+from kdqp import bounds
+from kdqp.errors import RequestError, abbreviate
+from kdqp.schemas import JointSpec, LinkShape, Pose, RobotSpec, request_error
 from kdqp.se3 import Array
 
 #: Largest URDF text accepted [bytes].
@@ -73,6 +84,21 @@ _DECLARATION = re.compile(r"<!\s*(DOCTYPE|ENTITY)", re.IGNORECASE)
 
 class URDFError(RequestError):
     """A URDF that cannot be converted; ``field`` names the element at fault."""
+
+
+def _joint_field(name: str) -> str:
+    return f"urdf.joint[{abbreviate(name)}]"
+
+
+def _link_field(name: str) -> str:
+    return f"urdf.link[{abbreviate(name)}]"
+
+
+def _schema_error(exc: ValidationError, where: str, what: str = "") -> URDFError:
+    """The :class:`URDFError` of a converted element the request schema refuses."""
+    err = request_error(exc)
+    inner = "" if err.field == "request" else f"{err.field}: "
+    return URDFError(where, f"{what}{inner}{err.reason}")
 
 
 @dataclass
@@ -117,20 +143,23 @@ def rpy_matrix(rpy: Sequence[float]) -> Array:
 
 
 def _floats(text: str | None, count: int, where: str, what: str,
-            default: Sequence[float] | None = None) -> list[float]:
+            default: Sequence[float] | None = None, limit: float | None = None) -> list[float]:
+    """``count`` numbers of an attribute, each finite and within ``±limit`` if given."""
     if text is None:
         if default is None:
             raise URDFError(where, f"{what} is missing")
         return list(default)
-    parts = text.split()
+    shown = repr(abbreviate(text))
     try:
-        values = [float(x) for x in parts]
+        values = [float(x) for x in text.split()]
     except ValueError:
-        raise URDFError(where, f"{what} {text!r} is not a list of numbers") from None
+        raise URDFError(where, f"{what} {shown} is not a list of numbers") from None
     if len(values) != count:
-        raise URDFError(where, f"{what} {text!r} needs {count} numbers")
+        raise URDFError(where, f"{what} {shown} needs {count} numbers")
     if not all(math.isfinite(v) for v in values):
-        raise URDFError(where, f"{what} {text!r} is not finite")
+        raise URDFError(where, f"{what} {shown} is not finite")
+    if limit is not None and any(abs(v) > limit for v in values):
+        raise URDFError(where, f"{what} {shown} is out of bounds (|value| ≤ {limit:g})")
     return values
 
 
@@ -139,8 +168,10 @@ def _origin(element: ET.Element | None, where: str) -> Array:
     out = np.eye(4)
     if element is None:
         return out
-    xyz = _floats(element.get("xyz"), 3, where, "origin xyz", (0.0, 0.0, 0.0))
-    rpy = _floats(element.get("rpy"), 3, where, "origin rpy", (0.0, 0.0, 0.0))
+    xyz = _floats(element.get("xyz"), 3, where, "origin xyz", (0.0, 0.0, 0.0),
+                  bounds.MAX_COORDINATE)
+    rpy = _floats(element.get("rpy"), 3, where, "origin rpy", (0.0, 0.0, 0.0),
+                  bounds.MAX_JOINT_POSITION)
     out[:3, :3] = rpy_matrix(rpy)
     out[:3, 3] = xyz
     return out
@@ -163,98 +194,148 @@ def _parse_text(text: str) -> ET.Element:
     except ET.ParseError as exc:
         raise URDFError("urdf", f"is not well-formed XML ({exc})") from None
     if root.tag != "robot":
-        raise URDFError("urdf", f"root element is <{root.tag}>, expected <robot>")
+        raise URDFError("urdf", f"root element is <{abbreviate(root.tag)}>, expected <robot>")
     return root
 
 
-def _read_tree(root: ET.Element) -> _Tree:
+def _read_links(root: ET.Element) -> dict[str, _Link]:
     links: dict[str, _Link] = {}
     for el in root.findall("link"):
         name = el.get("name")
         if not name:
             raise URDFError("urdf", "a <link> has no name")
         if name in links:
-            raise URDFError(f"urdf.link[{name}]", "is declared twice")
+            raise URDFError(_link_field(name), "is declared twice")
         links[name] = _Link(name, el, el.findall("collision"))
-    joints: dict[str, _Joint] = {}
-    parent_joint: dict[str, str] = {}
-    for el in root.findall("joint"):
-        name = el.get("name")
-        if not name:
-            raise URDFError("urdf", "a <joint> has no name")
-        where = f"urdf.joint[{name}]"
-        if name in joints:
-            raise URDFError(where, "is declared twice")
-        kind = el.get("type")
-        if kind not in ("revolute", "continuous", "prismatic", "fixed", "floating", "planar"):
-            raise URDFError(where, f"unknown joint type {kind!r}")
-        parent_el, child_el = el.find("parent"), el.find("child")
-        parent = parent_el.get("link") if parent_el is not None else None
-        child = child_el.get("link") if child_el is not None else None
-        if not parent or not child:
-            raise URDFError(where, "needs <parent link=...> and <child link=...>")
-        for role, link in (("parent", parent), ("child", child)):
-            if link not in links:
-                raise URDFError(where, f"{role} link {link!r} is not declared")
-        if parent == child:
-            raise URDFError(where, f"joins link {parent!r} to itself (a loop)")
-        if child in parent_joint:
-            raise URDFError(where, f"link {child!r} already has parent joint "
-                            f"{parent_joint[child]!r}: the joints form a loop, not a tree")
-        axis_el = el.find("axis")
-        axis = np.array(_floats(axis_el.get("xyz") if axis_el is not None else None, 3,
-                                where, "axis xyz", (1.0, 0.0, 0.0)))
-        lower = upper = velocity = None
-        limit = el.find("limit")
-        if limit is not None:
-            lower = _optional_float(limit, "lower", where) or 0.0  # URDF defaults: 0
-            upper = _optional_float(limit, "upper", where) or 0.0
-            velocity = _optional_float(limit, "velocity", where)
-        joints[name] = _Joint(name, kind, parent, child, _origin(el.find("origin"), where),
-                              axis, lower, upper, velocity, el.find("mimic") is not None)
-        parent_joint[child] = name
+    return links
+
+
+def _joint_links(el: ET.Element, where: str, links: dict[str, _Link],
+                 parent_joint: dict[str, str]) -> tuple[str, str]:
+    """``(parent, child)`` link names of a ``<joint>``, checked against the tree so far."""
+    parent_el, child_el = el.find("parent"), el.find("child")
+    parent = parent_el.get("link") if parent_el is not None else None
+    child = child_el.get("link") if child_el is not None else None
+    if not parent or not child:
+        raise URDFError(where, "needs <parent link=...> and <child link=...>")
+    for role, link in (("parent", parent), ("child", child)):
+        if link not in links:
+            raise URDFError(where, f"{role} link {abbreviate(link)!r} is not declared")
+    if parent == child:
+        raise URDFError(where, f"joins link {abbreviate(parent)!r} to itself (a loop)")
+    if child in parent_joint:
+        raise URDFError(where, f"link {abbreviate(child)!r} already has parent joint "
+                        f"{abbreviate(parent_joint[child])!r}: the joints form a loop, "
+                        "not a tree")
+    return parent, child
+
+
+def _read_joint(el: ET.Element, links: dict[str, _Link], joints: dict[str, _Joint],
+                parent_joint: dict[str, str]) -> _Joint:
+    name = el.get("name")
+    if not name:
+        raise URDFError("urdf", "a <joint> has no name")
+    where = _joint_field(name)
+    if name in joints:
+        raise URDFError(where, "is declared twice")
+    kind = el.get("type")
+    if kind not in ("revolute", "continuous", "prismatic", "fixed", "floating", "planar"):
+        raise URDFError(where, f"unknown joint type {abbreviate(kind)!r}")
+    parent, child = _joint_links(el, where, links, parent_joint)
+    axis_el = el.find("axis")
+    axis = np.array(_floats(axis_el.get("xyz") if axis_el is not None else None, 3,
+                            where, "axis xyz", (1.0, 0.0, 0.0), bounds.MAX_AXIS_COMPONENT))
+    lower = upper = velocity = None
+    limit = el.find("limit")
+    if limit is not None:  # bounds are checked on the chain only (_joint_limits)
+        lower = _optional_float(limit, "lower", where) or 0.0  # URDF defaults: 0
+        upper = _optional_float(limit, "upper", where) or 0.0
+        velocity = _optional_float(limit, "velocity", where)
+    return _Joint(name, kind, parent, child, _origin(el.find("origin"), where), axis,
+                  lower, upper, velocity, el.find("mimic") is not None)
+
+
+def _check_acyclic(links: dict[str, _Link], joints: dict[str, _Joint],
+                   parent_joint: dict[str, str]) -> None:
+    """Every link must lead up to a root: no cycles."""
     done: set[str] = set()
-    for start in links:  # every link must lead up to a root: no cycles
+    for start in links:
         trail: list[str] = []
         on_trail: set[str] = set()
         link = start
         while link not in done and link in parent_joint:
             if link in on_trail:
-                cycle = [*trail[trail.index(link):], link]
-                raise URDFError(f"urdf.joint[{parent_joint[link]}]", "closes a loop of links "
-                                f"({' <- '.join(cycle[:8])}{' ...' if len(cycle) > 8 else ''})")
+                cycle = [abbreviate(x, 40) for x in [*trail[trail.index(link):], link][:8]]
+                more = " ..." if len(trail) - trail.index(link) + 1 > 8 else ""
+                raise URDFError(_joint_field(parent_joint[link]),
+                                f"closes a loop of links ({' <- '.join(cycle)}{more})")
             trail.append(link)
             on_trail.add(link)
             link = joints[parent_joint[link]].parent
         done.update(trail)
+
+
+def _read_tree(root: ET.Element) -> _Tree:
+    links = _read_links(root)
+    joints: dict[str, _Joint] = {}
+    parent_joint: dict[str, str] = {}
+    for el in root.findall("joint"):
+        joint = _read_joint(el, links, joints, parent_joint)
+        joints[joint.name] = joint
+        parent_joint[joint.child] = joint.name
+    _check_acyclic(links, joints, parent_joint)
     return _Tree(root.get("name") or "robot", links, joints, parent_joint)
 
 
 def _path_to(tree: _Tree, base_link: str, tool_link: str) -> list[_Joint]:
     """Joints from ``base_link`` down to ``tool_link``, base first."""
     if base_link not in tree.links:
-        raise URDFError("base_link", f"link {base_link!r} is not in the URDF")
+        raise URDFError("base_link", f"link {abbreviate(base_link)!r} is not in the URDF")
     if tool_link not in tree.links:
-        raise URDFError("tool_link", f"link {tool_link!r} is not in the URDF")
+        raise URDFError("tool_link", f"link {abbreviate(tool_link)!r} is not in the URDF")
     path: list[_Joint] = []
     link, seen = tool_link, {tool_link}
     while link != base_link:
         joint_name = tree.parent_joint.get(link)
         if joint_name is None:
-            raise URDFError("tool_link", f"link {tool_link!r} is not below base link "
-                            f"{base_link!r} (the chain up from it ends at {link!r})")
+            raise URDFError("tool_link", f"link {abbreviate(tool_link)!r} is not below base "
+                            f"link {abbreviate(base_link)!r} (the chain up from it ends at "
+                            f"{abbreviate(link)!r})")
         joint = tree.joints[joint_name]
         path.append(joint)
         link = joint.parent
         if link in seen:
-            raise URDFError(f"urdf.joint[{joint_name}]", "closes a loop of links")
+            raise URDFError(_joint_field(joint_name), "closes a loop of links")
         seen.add(link)
     path.reverse()
     return path
 
 
+def _joint_limits(joint: _Joint, where: str) -> tuple[float | None, float | None, float | None]:
+    """``(lower, upper, velocity)`` of a chain joint, ``None`` where there is no limit."""
+    lower, upper = joint.lower, joint.upper
+    if joint.type == "continuous":
+        lower = upper = None
+    if lower is not None and upper is not None and lower > upper:
+        raise URDFError(where, f"limit lower {lower:.9g} exceeds upper {upper:.9g}")
+    if lower is not None and lower == upper:  # exporters' "unspecified" (0, 0)
+        lower = upper = None
+    velocity = joint.velocity
+    if velocity is not None and velocity < 0.0:
+        raise URDFError(where, f"limit velocity {velocity:.9g} is negative")
+    if velocity == 0.0:  # exporters' "unspecified"
+        velocity = None
+    for key, value, limit in (("lower", lower, bounds.MAX_JOINT_POSITION),
+                              ("upper", upper, bounds.MAX_JOINT_POSITION),
+                              ("velocity", velocity, bounds.MAX_JOINT_SPEED)):
+        if value is not None and abs(value) > limit:
+            raise URDFError(where, f"limit {key} {value:.9g} is out of bounds "
+                            f"(|value| ≤ {limit:g})")
+    return lower, upper, velocity
+
+
 def _joint_spec(joint: _Joint, frame_in_base: Array) -> JointSpec:
-    where = f"urdf.joint[{joint.name}]"
+    where = _joint_field(joint.name)
     if joint.type in ("floating", "planar"):
         raise URDFError(where, f"{joint.type} joints are not supported on the chain "
                         "(kdqp chains have 1-DOF joints)")
@@ -262,62 +343,58 @@ def _joint_spec(joint: _Joint, frame_in_base: Array) -> JointSpec:
         raise URDFError(where, "mimic joints are not supported on the chain (the joint "
                         "would not move independently)")
     norm = float(np.linalg.norm(joint.axis))
-    if norm < 1e-9:
+    if norm < bounds.MIN_AXIS_NORM:
         raise URDFError(where, "axis has zero length")
     axis = frame_in_base[:3, :3] @ (joint.axis / norm)
-    lower, upper = joint.lower, joint.upper
-    if joint.type == "continuous":
-        lower = upper = None
-    if lower is not None and upper is not None and lower > upper:
-        raise URDFError(where, f"limit lower {lower} exceeds upper {upper}")
-    if lower is not None and lower == upper:  # exporters' "unspecified" (0, 0)
-        lower = upper = None
-    velocity = joint.velocity
-    if velocity is not None and velocity < 0.0:
-        raise URDFError(where, f"limit velocity {velocity} is negative")
-    if velocity == 0.0:  # exporters' "unspecified"
-        velocity = None
-    return JointSpec(type="prismatic" if joint.type == "prismatic" else "revolute",
-                     axis=[float(a) for a in axis],
-                     point=[float(p) for p in frame_in_base[:3, 3]],
-                     pitch=0.0, lower=lower, upper=upper, max_velocity=velocity,
-                     name=joint.name)
+    lower, upper, velocity = _joint_limits(joint, where)
+    try:
+        return JointSpec(type="prismatic" if joint.type == "prismatic" else "revolute",
+                         axis=[float(a) for a in axis],
+                         point=[float(p) for p in frame_in_base[:3, 3]],
+                         pitch=0.0, lower=lower, upper=upper, max_velocity=velocity,
+                         name=joint.name)
+    except ValidationError as exc:  # e.g. the composed origins end beyond MAX_COORDINATE
+        raise _schema_error(exc, where) from None
 
 
 # --------------------------------------------------------------------- collision shapes
 
 
+def _package_candidates(filename: str, base_dir: Path | None,
+                        package_dirs: PackageDirs) -> list[Path]:
+    """Where a ``package://`` URI may resolve, in order."""
+    package, _, inner = filename[len("package://"):].partition("/")
+    candidates: list[Path] = []
+    if isinstance(package_dirs, Mapping):
+        if package in package_dirs:
+            candidates.append(Path(package_dirs[package]) / inner)
+    else:
+        for d in package_dirs:
+            candidates += [Path(d) / package / inner, Path(d) / inner]
+    if base_dir is not None:  # a URDF inside its package: <pkg>/urdf/x.urdf
+        candidates += [up / inner for up in (base_dir, *base_dir.parents) if up.name == package]
+    return candidates
+
+
 def _resolve_mesh(filename: str, base_dir: Path | None,
                   package_dirs: PackageDirs, where: str) -> Path:
     """Local path of a mesh URI (``package://``, ``file://`` or relative)."""
+    shown = repr(abbreviate(filename))
     if filename.startswith("package://"):
-        rest = filename[len("package://"):]
-        package, _, inner = rest.partition("/")
-        candidates: list[Path] = []
-        if isinstance(package_dirs, Mapping):
-            if package in package_dirs:
-                candidates.append(Path(package_dirs[package]) / inner)
-        else:
-            for d in package_dirs:
-                candidates += [Path(d) / package / inner, Path(d) / inner]
-        if base_dir is not None:  # a URDF inside its package: <pkg>/urdf/x.urdf
-            for up in (base_dir, *base_dir.parents):
-                if up.name == package:
-                    candidates.append(up / inner)
-        for c in candidates:
+        for c in _package_candidates(filename, base_dir, package_dirs):
             if c.is_file():
                 return c
-        raise URDFError(where, f"mesh {filename!r} not found (give package_dirs)")
+        raise URDFError(where, f"mesh {shown} not found (give package_dirs)")
     if filename.startswith("file://"):
         path = Path(filename[len("file://"):])
     elif "://" in filename:
-        raise URDFError(where, f"mesh URI scheme of {filename!r} is not supported")
+        raise URDFError(where, f"mesh URI scheme of {shown} is not supported")
     else:
         path = Path(filename)
         if not path.is_absolute() and base_dir is not None:
             path = base_dir / path
     if not path.is_file():
-        raise URDFError(where, f"mesh file {str(path)!r} not found")
+        raise URDFError(where, f"mesh file {abbreviate(str(path))!r} not found")
     return path
 
 
@@ -375,6 +452,27 @@ def mesh_hull_vertices(path: str | os.PathLike[str], scale: Sequence[float] = (1
     return out
 
 
+def _mesh_shape(element: ET.Element, where: str, files: dict[str, Any]) -> dict[str, Any] | None:
+    """Shape document of a ``<mesh>`` (its convex hull), ``None`` when files are closed."""
+    if not files["allow"]:
+        return None
+    filename = element.get("filename")
+    if not filename:
+        raise URDFError(where, "mesh has no filename")
+    scale = _floats(element.get("scale"), 3, where, "mesh scale", (1.0, 1.0, 1.0),
+                    bounds.MAX_MESH_SCALE)
+    path = _resolve_mesh(filename, files["base_dir"], files["package_dirs"], where)
+    key = (str(path), tuple(scale))
+    if key not in files["cache"]:
+        try:
+            files["cache"][key] = mesh_hull_vertices(path, scale)
+        except URDFError:
+            raise
+        except RequestError as exc:
+            raise URDFError(where, exc.reason) from None
+    return {"type": "mesh", "vertices": files["cache"][key].tolist()}
+
+
 def _shape(geometry: ET.Element, where: str, files: dict[str, Any]) -> dict[str, Any] | None:
     """Shape document of a ``<geometry>`` child, or ``None`` to skip it."""
     for child in geometry:
@@ -389,23 +487,8 @@ def _shape(geometry: ET.Element, where: str, files: dict[str, Any]) -> dict[str,
                     "radius": _floats(child.get("radius"), 1, where, f"{tag} radius")[0],
                     "length": _floats(child.get("length"), 1, where, f"{tag} length")[0]}
         if tag == "mesh":
-            if not files["allow"]:
-                return None
-            filename = child.get("filename")
-            if not filename:
-                raise URDFError(where, "mesh has no filename")
-            scale = _floats(child.get("scale"), 3, where, "mesh scale", (1.0, 1.0, 1.0))
-            path = _resolve_mesh(filename, files["base_dir"], files["package_dirs"], where)
-            key = (str(path), tuple(scale))
-            if key not in files["cache"]:
-                try:
-                    files["cache"][key] = mesh_hull_vertices(path, scale)
-                except URDFError:
-                    raise
-                except RequestError as exc:
-                    raise URDFError(where, exc.reason) from None
-            return {"type": "mesh", "vertices": files["cache"][key].tolist()}
-        raise URDFError(where, f"unknown geometry <{tag}>")
+            return _mesh_shape(child, where, files)
+        raise URDFError(where, f"unknown geometry <{abbreviate(tag)}>")
     raise URDFError(where, "collision has an empty <geometry>")
 
 
@@ -413,8 +496,8 @@ def _link_shapes(tree: _Tree, link: _Link, link_in_base: Array, after_joint: int
                  files: dict[str, Any]) -> list[LinkShape]:
     out = []
     many = len(link.collisions) > 1
+    where = _link_field(link.name)
     for i, col in enumerate(link.collisions):
-        where = f"urdf.link[{link.name}]"
         geometry = col.find("geometry")
         if geometry is None:
             raise URDFError(where, f"collision {i} has no <geometry>")
@@ -427,8 +510,8 @@ def _link_shapes(tree: _Tree, link: _Link, link_in_base: Array, after_joint: int
             out.append(LinkShape.model_validate({"name": label, "after_joint": after_joint,
                                                  "shape": shape,
                                                  "pose": Pose.from_matrix(pose).model_dump()}))
-        except ValueError as exc:
-            raise URDFError(where, f"collision {i}: {exc}") from None
+        except ValidationError as exc:
+            raise _schema_error(exc, where, f"collision {i}: ") from None
     return out
 
 
@@ -439,6 +522,62 @@ def _fixed_children(tree: _Tree) -> dict[str, list[_Joint]]:
         if j.type == "fixed":
             out.setdefault(j.parent, []).append(j)
     return out
+
+
+def _read_source(text_or_path: str, allow_files: bool) -> tuple[str, Path | None]:
+    """URDF text and the folder of its file (``None`` for text)."""
+    if not isinstance(text_or_path, str):
+        raise URDFError("urdf", f"expected a string, got {type(text_or_path).__name__}")
+    text = text_or_path.lstrip("\ufeff \t\r\n")
+    if text.startswith("<"):
+        return text, None
+    if not allow_files:
+        raise URDFError("urdf", "is not URDF text (it must start with '<'); file paths "
+                        "are only read by load_urdf() or from_urdf(..., allow_files=True)")
+    path = Path(text_or_path)
+    if not path.is_file():
+        raise URDFError("urdf", f"file {abbreviate(text_or_path)!r} not found")
+    if path.stat().st_size > MAX_URDF_BYTES:
+        raise URDFError("urdf", f"file is larger than {MAX_URDF_BYTES} bytes")
+    return path.read_text(encoding="utf-8"), path.resolve().parent
+
+
+@dataclass
+class _Conversion:
+    """The chain's joints and collision shapes, gathered base first."""
+
+    tree: _Tree
+    files: dict[str, Any] | None  # None: no collision shapes
+    on_chain: set[str]
+    fixed: dict[str, list[_Joint]]
+    joints: list[JointSpec] = field(default_factory=list)
+    shapes: list[LinkShape] = field(default_factory=list)
+
+    def add_shapes(self, link: str, pose: Array, after: int) -> None:
+        """Shapes of ``link`` and of the links fixed to it off the chain (iterative)."""
+        if self.files is None:
+            return
+        stack = [(link, pose)]
+        while stack:
+            name, at = stack.pop()
+            self.shapes.extend(_link_shapes(self.tree, self.tree.links[name], at, after,
+                                            self.files))
+            stack.extend((j.child, at @ j.origin) for j in reversed(self.fixed.get(name, []))
+                         if j.child not in self.on_chain)
+
+    def walk(self, base_link: str, chain: list[_Joint]) -> Array:
+        """Gather joints and shapes along ``chain``; the tool frame in the base frame (4×4)."""
+        link_in_base = np.eye(4)
+        self.add_shapes(base_link, link_in_base, -1)
+        for joint in chain:
+            link_in_base = link_in_base @ joint.origin
+            if joint.type == "fixed":
+                if joint.mimic:
+                    raise URDFError(_joint_field(joint.name), "mimic on a fixed joint")
+            else:
+                self.joints.append(_joint_spec(joint, link_in_base))
+            self.add_shapes(joint.child, link_in_base, len(self.joints) - 1)
+        return link_in_base
 
 
 # -------------------------------------------------------------------------- entry points
@@ -471,58 +610,25 @@ def from_urdf(text_or_path: str, base_link: str, tool_link: str, name: str | Non
         URDFError: naming the field at fault (``urdf``, ``base_link``, ``tool_link``,
             ``urdf.joint[NAME]``, ``urdf.link[NAME]``).
     """
-    if not isinstance(text_or_path, str):
-        raise URDFError("urdf", f"expected a string, got {type(text_or_path).__name__}")
-    base_dir: Path | None = None
-    text = text_or_path.lstrip("\ufeff \t\r\n")
-    if not text.startswith("<"):
-        if not allow_files:
-            raise URDFError("urdf", "is not URDF text (it must start with '<'); file paths "
-                            "are only read by load_urdf() or from_urdf(..., allow_files=True)")
-        path = Path(text_or_path)
-        if not path.is_file():
-            raise URDFError("urdf", f"file {text_or_path!r} not found")
-        if path.stat().st_size > MAX_URDF_BYTES:
-            raise URDFError("urdf", f"file is larger than {MAX_URDF_BYTES} bytes")
-        text = path.read_text(encoding="utf-8")
-        base_dir = path.resolve().parent
+    text, base_dir = _read_source(text_or_path, allow_files)
     tree = _read_tree(_parse_text(text))
     chain = _path_to(tree, base_link, tool_link)
     files = {"allow": allow_files, "base_dir": base_dir, "package_dirs": package_dirs,
              "cache": {}}
-
-    joints: list[JointSpec] = []
-    shapes: list[LinkShape] = []
-    link_in_base = np.eye(4)
-
-    fixed = _fixed_children(tree) if collision else {}
-
-    def add_shapes(link: str, pose: Array, after: int) -> None:
-        """Shapes of ``link`` and of the links fixed to it off the chain (iterative)."""
-        if not collision:
-            return
-        stack = [(link, pose)]
-        while stack:
-            name_, pose_ = stack.pop()
-            shapes.extend(_link_shapes(tree, tree.links[name_], pose_, after, files))
-            stack.extend((j.child, pose_ @ j.origin) for j in reversed(fixed.get(name_, []))
-                         if j.child not in on_chain)
-
-    on_chain = {base_link} | {j.child for j in chain}
-    add_shapes(base_link, link_in_base, -1)
-    for joint in chain:
-        link_in_base = link_in_base @ joint.origin
-        if joint.type == "fixed":
-            if joint.mimic:
-                raise URDFError(f"urdf.joint[{joint.name}]", "mimic on a fixed joint")
-        else:
-            joints.append(_joint_spec(joint, link_in_base))
-        add_shapes(joint.child, link_in_base, len(joints) - 1)
-    if not joints:
-        raise URDFError("tool_link", f"the chain from {base_link!r} to {tool_link!r} has no "
-                        "moving joint")
-    return RobotSpec(name=name or tree.name, joints=joints, tool=Pose.from_matrix(link_in_base),
-                     links=shapes)
+    work = _Conversion(tree, files if collision else None,
+                       {base_link} | {j.child for j in chain},
+                       _fixed_children(tree) if collision else {})
+    tool = work.walk(base_link, chain)
+    if not work.joints:
+        raise URDFError("tool_link", f"the chain from {abbreviate(base_link)!r} to "
+                        f"{abbreviate(tool_link)!r} has no moving joint")
+    try:
+        return RobotSpec(name=name or tree.name, joints=work.joints,
+                         tool=Pose.from_matrix(tool), links=work.shapes)
+    except ValidationError as exc:  # the tool beyond MAX_COORDINATE, a too long name
+        err = request_error(exc)
+        where = "tool_link" if err.field.startswith("tool") else "urdf"
+        raise URDFError(where, f"{err.field}: {err.reason}") from None
 
 
 def load_urdf(path: str | os.PathLike[str], base_link: str, tool_link: str,
