@@ -9,9 +9,11 @@ Every shape is described in its own frame (the frame of its ``pose``):
 * mesh: the convex hull of its vertices (triangulated with Qhull), no sweep;
 * cylinder: along z, centred, ``length`` long; kept as a cylinder (not a polytope).
 
-Sizes and poses are checked here again (``> 0`` and finite) before any shape reaches
-python-fcl: fcl has no checks of its own and crashes (segfault) on a NaN transform with
-signed distance enabled.
+Sizes and poses are checked here again before any shape reaches python-fcl: sizes
+within ``[MIN_SIZE, MAX_SIZE]`` and mesh vertices within ``±MAX_SIZE``
+(:mod:`kdqp.bounds`), poses finite. fcl has no checks of its own: it crashes (segfault)
+on a NaN transform with signed distance enabled, and on finite sizes from ≈1e155 m
+(a box or cylinder against a cylinder).
 """
 
 from __future__ import annotations
@@ -21,6 +23,7 @@ from typing import Any
 
 import numpy as np
 
+from kdqp.bounds import MAX_SIZE, MIN_SIZE
 from kdqp.errors import KdqpError, RequestError
 from kdqp.se3 import Array
 
@@ -142,9 +145,16 @@ class CollisionShape:
 
 
 def _positive(value: float, field: str) -> float:
-    value = float(value)
+    """A size within ``[MIN_SIZE, MAX_SIZE]`` [m] (what fcl can take)."""
+    try:
+        value = float(value)
+    except (TypeError, ValueError, OverflowError):
+        raise RequestError(field, "must be a number") from None
     if not np.isfinite(value) or value <= 0.0:
-        raise RequestError(field, f"must be a finite size > 0 (got {value!r})")
+        raise RequestError(field, f"must be a finite size > 0 (got {value:.6g})")
+    if not MIN_SIZE <= value <= MAX_SIZE:
+        raise RequestError(field, f"size {value:.6g} m is out of bounds "
+                           f"[{MIN_SIZE:g}, {MAX_SIZE:g}] m")
     return value
 
 
@@ -194,6 +204,8 @@ def mesh_polytope(vertices: Array, field: str) -> Polytope:
         raise RequestError(field, "a mesh needs at least 4 vertices [x, y, z]")
     if not np.all(np.isfinite(v)):
         raise RequestError(field, "mesh vertices must be finite")
+    if np.max(np.abs(v)) > MAX_SIZE:
+        raise RequestError(field, f"mesh vertex coordinates must lie within ±{MAX_SIZE:g} m")
     extent = float(np.max(np.ptp(v, axis=0)))
     try:
         hull = ConvexHull(v)

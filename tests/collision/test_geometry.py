@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 import kdqp
+from kdqp.bounds import MAX_SIZE, MIN_SIZE
 from kdqp.collision.distance import shape_distance
 from kdqp.collision.geometry import CollisionError, box_polytope, check_pose, make_shape
 from kdqp.collision.scenes import scene_request
@@ -135,3 +136,48 @@ def test_shapes_have_the_requested_dimensions() -> None:
     assert mesh.polytope is not None
     assert mesh.polytope.vertices.shape == (4, 3)  # the interior point is dropped
     assert mesh.polytope.normals.shape == (4, 3)
+
+
+@pytest.mark.parametrize(("spec", "field"), [
+    ({"type": "cylinder", "radius": 1e160, "length": 1e160}, "s.radius"),
+    ({"type": "cylinder", "radius": 0.1, "length": 1e160}, "s.length"),
+    ({"type": "box", "size": [1e155, 1.0, 1.0]}, "s.size[0]"),
+    ({"type": "capsule", "radius": 1e-300, "length": 1.0}, "s.radius"),
+    ({"type": "sphere", "radius": 5e-324}, "s.radius"),
+    ({"type": "mesh", "vertices": [[0, 0, 0], [1e200, 0, 0], [0, 1, 0], [0, 0, 1]]},
+     "s.vertices"),
+])
+def test_make_shape_rejects_sizes_out_of_bounds(spec: dict[str, Any], field: str) -> None:
+    """Issue 15 item 2: fcl segfaults on finite sizes from ≈1e155 (box or cylinder against
+    a cylinder): they are refused before any fcl object is built."""
+    with pytest.raises(RequestError) as info:
+        make_shape(spec, "s")
+    assert info.value.field == field
+    assert "bounds" in info.value.reason or "±" in info.value.reason
+
+
+def test_sizes_at_the_bounds_are_safe_for_fcl() -> None:
+    """The largest and smallest admitted sizes give finite fcl distances (cylinder pairs)."""
+    big, small = MAX_SIZE, MIN_SIZE
+    shapes = [make_shape({"type": "cylinder", "radius": big, "length": big}, "a"),
+              make_shape({"type": "cylinder", "radius": small, "length": small}, "b"),
+              make_shape({"type": "box", "size": [big, big, big]}, "c"),
+              make_shape({"type": "box", "size": [small, small, small]}, "d")]
+    far = np.eye(4)
+    far[0, 3] = 3.0 * big
+    for a in shapes[:2]:
+        for b in shapes:
+            got = shape_distance(a, np.eye(4), b, far)
+            assert math.isfinite(got.distance) and got.distance > 0.0
+
+
+@pytest.mark.parametrize(("shape", "field"), [
+    ({"type": "cylinder", "radius": 1e160, "length": 1e160}, "obstacles[1].shape.radius"),
+    ({"type": "box", "size": [1e155, 1e155, 1e155]}, "obstacles[1].shape.size[0]"),
+])
+def test_huge_obstacles_against_cylinder_links_are_request_errors(
+        base: dict[str, Any], shape: dict[str, Any], field: str) -> None:
+    req = copy.deepcopy(base)
+    req["robots"][0]["links"][1]["shape"] = {"type": "cylinder", "radius": 0.05, "length": 0.2}
+    req["obstacles"].append({"name": "huge", "shape": shape})
+    assert _field(req, lambda r: None) == field
