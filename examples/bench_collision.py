@@ -32,23 +32,22 @@ from typing import Any
 import numpy as np
 
 import kdqp
-from kdqp.collision import build_model, clearance_along, native
+from kdqp.collision import build_model, native
 from kdqp.collision import distance as cdist
 from kdqp.collision.damper import VelocityDamper
 from kdqp.collision.geometry import make_shape
 from kdqp.collision.model import CollisionModel
 from kdqp.collision.scenes import bench_obstacles, scene_request
+from kdqp.compile import compile_request
+from kdqp.diagnostics import clearance_along
 from kdqp.paper import paper_request
 from kdqp.qp.problem import StepContext
-from kdqp.schemas import parse_request
-from kdqp.system import build_system
 
 TARGET_US = 250.0
 
 
 def _contexts(request: dict[str, Any], result: kdqp.PlanResult) -> list[StepContext]:
-    req = parse_request(request)
-    system = build_system(req)
+    system = compile_request(request).system
     qs = np.hstack([np.asarray(r.q, dtype=float) for r in result.robots])
     slices, start = [], 0
     for r in system.robots:
@@ -119,9 +118,10 @@ def run(quick: bool = False) -> dict[str, Any]:
     result = kdqp.plan(request)
     clearance, _ = clearance_along(request, result)
     contexts = _contexts(request, result)
-    req = parse_request(request)
-    system = build_system(req)
-    model = build_model(req, system)
+    problem = compile_request(request)
+    assert problem.scene is not None
+    model = build_model(problem.scene, problem.system, problem.collision)
+    req = problem.request
     repeats = 2 if quick else 5
     d_s, gain = req.collision.safety_distance, req.collision.gain
     # The figures are medians over the states of the whole task.

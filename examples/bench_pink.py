@@ -40,13 +40,10 @@ from typing import Any
 import numpy as np
 
 import kdqp
-from kdqp.api import start_configuration
 from kdqp.interpolation import PoseTrajectory
 from kdqp.models.panda import Q_READY, panda
-from kdqp.planner import Planner
-from kdqp.schemas import Pose, parse_request
+from kdqp.schemas import Pose
 from kdqp.se3 import Array, pose_distance, rotation_about
-from kdqp.system import build_system
 
 TOOL_FRAME = "panda_hand_tcp"
 
@@ -94,16 +91,11 @@ def run_kdqp(req: dict[str, Any]) -> dict[str, Any]:
     """kdqp through :func:`kdqp.plan`, and its planner's per-step wall times."""
     result = kdqp.plan(req)
     diag = result.diagnostics
-    # The same plan, timing each full step (the planner records it).
-    parsed = parse_request(req)
-    system = build_system(parsed)
-    planner = Planner(system, parsed.solver, parsed.dt)
-    out = planner.run(start_configuration(parsed, system))
     steps = max(diag.steps, 1)
     return {
         "status": result.status,
         "steps": diag.steps,
-        "step_median_s": statistics.median(out.extra["step_wall"]),  # type: ignore[arg-type]
+        "step_median_s": statistics.median(diag.step_time_s),
         "solve_median_s": statistics.median(diag.step_solve_time_s),
         "plan_time_per_step_s": diag.plan_time_s / steps,
         "max_task_error_m": diag.max_task_error_m,
@@ -171,7 +163,7 @@ def run(steps: int = 400, dt: float = 0.01, *, repeat: int = 3, verbose: bool = 
         tracking errors; ``ratio`` = kdqp QP whole-step median / pink whole-step median,
         ``ratio_solve`` = the same for the solve parts.
     """
-    robot = kdqp.system.robot_from_spec(panda("panda"), "robots[0]")
+    robot = kdqp.compile.robot_from_spec(panda("panda"), "robots[0]")
     start = robot.tool_in_world(np.array(Q_READY))
     duration = steps * dt
     times, poses = trajectory_waypoints(duration, start)

@@ -27,8 +27,8 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 import kdqp
-from kdqp.collision import clearance_along
 from kdqp.collision.scenes import scene_request
+from kdqp.diagnostics import clearance_along
 
 HERE = Path(__file__).resolve().parent
 

@@ -8,12 +8,15 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING, Any
 
-from kdqp.api import plan
+from kdqp.api import plan, run_problem
 from kdqp.batch import BatchResult, batch
+from kdqp.compile import PlanProblem, RequestLimits, compile_request
+from kdqp.diagnostics import clearance_along
 from kdqp.errors import (
     InfeasibleError,
     JointLimitError,
     KdqpError,
+    LimitError,
     RequestError,
     SolverError,
     UnreachableError,
@@ -28,8 +31,10 @@ if TYPE_CHECKING:
 
 __all__ = [
     "AsyncClient", "BatchResult", "Client", "InfeasibleError", "Joint", "JointLimitError",
-    "JointType", "KdqpError", "PlanRequest", "PlanResult", "RequestError", "Robot", "SolverError",
-    "UnreachableError", "__version__", "batch", "parse_request", "plan",
+    "JointType", "KdqpError", "LimitError", "PlanProblem", "PlanRequest", "PlanResult",
+    "RequestError", "RequestLimits", "Robot", "SolverError", "UnreachableError",
+    "__version__", "batch", "clearance_along", "compile_request", "parse_request", "plan",
+    "run_problem",
 ]
 
 

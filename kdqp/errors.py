@@ -57,6 +57,23 @@ class JointLimitError(RequestError):
         self.bound = bound
 
 
+class LimitError(RequestError):
+    """The request asks for more than a configured limit allows (HTTP 413).
+
+    Attributes:
+        limit: Name of the limit (``max_samples``; the service's setting is
+            ``KDQP_<LIMIT>``).
+        count: What the request asks for.
+        maximum: The limit.
+    """
+
+    def __init__(self, field: str, what: str, count: int, limit: str, maximum: int) -> None:
+        super().__init__(field, f"{count} {what} exceed the limit {limit} = {maximum}")
+        self.limit = limit
+        self.count = count
+        self.maximum = maximum
+
+
 class UnreachableError(KdqpError):
     """The task cannot be reached (e.g. no start configuration closes every circuit).
 

@@ -73,3 +73,30 @@ class PoseTrajectory:
         p = self._position(tt)
         pdot = self._position(tt, 1)
         return np.concatenate([omega, pdot - np.cross(omega, p)], axis=1)
+
+
+def sample_count(start: float, end: float, dt: float) -> int:
+    """Number of samples of :func:`sample_times` from ``start`` to ``end`` every ``dt`` [s]
+    (the only place kdqp counts them; a huge ratio is returned as is, not built)."""
+    ratio = (end - start) / dt
+    if not np.isfinite(ratio) or ratio > 1e15:
+        return 10**15
+    count = int(np.floor(ratio + 1e-9)) + 1
+    if end - (start + dt * (count - 1)) > 1e-9 * dt:
+        count += 1
+    return count
+
+
+def sample_times(start: float, end: float, dt: float) -> Array:
+    """Sample times from ``start`` to ``end`` every ``dt`` [s], ending exactly at ``end``.
+
+    The last interval is shorter than ``dt`` when ``dt`` does not divide the duration
+    (e.g. 6.28 → 6.283185 for a 2π s task at ``dt = 0.01``).
+    """
+    count = int(np.floor((end - start) / dt + 1e-9)) + 1
+    times = start + dt * np.arange(count)
+    if end - times[-1] > 1e-9 * dt:
+        times = np.append(times, end)
+    else:
+        times[-1] = end
+    return np.asarray(times, dtype=float)

@@ -1,8 +1,8 @@
-"""Trajectory planning: step the system, resolve each step, integrate, correct drift.
+"""Trajectory planning: one reusable step, and the plan as a loop over it.
 
 At each sample ``t_k`` the planner evaluates the robots' tool poses and current screws,
-forms for every circuit the Kirchhoff–Davies equality (the paper's eq. 14; built by
-:class:`kdqp.equality.StepEquality`)::
+forms for every circuit the Kirchhoff–Davies equality (the paper's eq. 14, ``A = N_s``;
+built by :class:`kdqp.equality.StepEquality`)::
 
     σ_r J_i q̇_i + Σ_e B_re C_e θ̇_e  =  σ_r · ε_i / h            (λ rows per circuit)
 
@@ -13,79 +13,167 @@ prescribed virtual-joint motion (``−N_p q̇_p``) **plus closed-loop feedback**
 the world twist carrying robot ``i``'s tool from where it is to where the task wants it at
 ``t_{k+1}``. With ``feedback_gain = 1`` the closure error left at a sample is only what a
 linear step cannot represent; the second-order (Lie bracket) part of the step's
-displacement, ``½ Σ_{a<b} [$_a Δ_a, $_b Δ_b]``, is predicted from the speeds of the last
-two steps (linear extrapolation) and removed too. A sample whose error still exceeds
-``sample_tolerance`` has its step Newton-corrected (up to :data:`MAX_CORRECTIONS` times;
-if the limits forbid it, that step is reported infeasible), and ``corrector_iterations``
-corrects every step. ``feedback_gain = 0`` is the open-loop integration of the paper's
-eq. 29.
+displacement is predicted from the speeds of the last two steps (linear extrapolation) and
+removed too. A step whose next sample still misses the task by more than
+``sample_tolerance`` is Newton-corrected (up to :data:`MAX_CORRECTIONS` times; if the
+limits forbid it, the step is reported infeasible), and ``corrector_iterations`` corrects
+every step. ``feedback_gain = 0`` is the open-loop integration of the paper's eq. 29.
 
-The QP of each step is assembled by a :class:`~kdqp.qp.problem.QPBuilder` from the speed
-norm, the joint limits and the extra terms (collision avoidance), and solved by
-:func:`kdqp.qp.solve.solve`.
-
+:meth:`Planner.step` takes a :class:`StepState` and returns a :class:`StepRecord` (speeds,
+status, residual, times, clearance, and the next state); :meth:`Planner.run` loops over it.
 Joint values integrate exactly as ``q_{k+1} = q_k + h q̇_k``: ``q̇_k`` is held over the
 step, and the last sample's speed follows the trajectory's exact derivative.
 """
 
 from __future__ import annotations
 
-import math
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
 
-from kdqp.constraints import Constraint, PositionLimit, VelocityLimit
+from kdqp.config import SolverConfig
+from kdqp.constraints import PositionLimit, VelocityLimit
 from kdqp.equality import StepEquality, sample_error
 from kdqp.errors import InfeasibleError, KdqpError, SolverError
+from kdqp.interpolation import sample_times
 from kdqp.network import pinv_speeds
-from kdqp.objectives import JointCentering, Manipulability, Objective, SlackPenalty, SpeedNorm
-from kdqp.qp.problem import QPBuilder, StepContext, build_qp
+from kdqp.objectives import JointCentering, Manipulability, SlackPenalty, SpeedNorm
+from kdqp.qp.problem import QPBuilder, QuadraticProgram
 from kdqp.qp.solve import solve
 from kdqp.robot import RobotGroup
-from kdqp.schemas import SolverSettings
 from kdqp.se3 import Array, exp6, inverse, log6
 from kdqp.system import System, tool_node
+from kdqp.terms import (
+    ClearanceRecord,
+    Constraint,
+    Cost,
+    Diagnoses,
+    Explains,
+    Objective,
+    StepContext,
+    zero_cost,
+)
+
+__all__ = ["MAX_CORRECTIONS", "PlanOutput", "Planner", "ProgressCallback", "StepRecord",
+           "StepState", "sample_times"]
 
 ProgressCallback = Callable[[int, int], None]
 
-
-def sample_times(start: float, end: float, dt: float) -> Array:
-    """Sample times from ``start`` to ``end`` every ``dt``, ending exactly at ``end``."""
-    count = math.floor((end - start) / dt + 1e-9) + 1
-    times = start + dt * np.arange(count)
-    if end - times[-1] > 1e-9 * dt:
-        times = np.append(times, end)
-    else:
-        times[-1] = end
-    return np.asarray(times, dtype=float)
-
-
-#: Newton corrections allowed per sample when its error exceeds the tolerance.
+#: Newton corrections allowed per step when its next sample misses the tolerance.
 MAX_CORRECTIONS = 3
+#: A damper row is counted active when its slack ``h − G x`` is below this [m/s].
+ACTIVE_TOLERANCE = 1e-7
+#: Kinematics of the robots at one state: tool poses (R×4×4), screws and bodies per robot.
+Kinematics = tuple[Array, list[Array], list[Array]]
+
+
+@dataclass
+class StepState:
+    """What one step starts from: the system at sample ``k``.
+
+    Attributes:
+        k: Sample index.
+        q: Joint values of every robot, concatenated (n_joints,) [rad] or [m].
+        free: Free virtual joint values (n_free,).
+        kinematics: Tool poses (R×4×4, world), screws ``[ω; v_O]`` (6×n_i, world) and body
+            displacements per robot, at ``q``.
+        desired: Desired tool poses at sample ``k`` (R×4×4, world).
+        poses: World pose of every body of the desired configuration (free joints only).
+        ends: Desired chain end poses (free joints only).
+        predicted: Speeds predicting the step's second-order term (n_vars,), or ``None``.
+        previous: The previous step's speeds (n_vars,), or ``None``.
+    """
+
+    k: int
+    q: Array
+    free: Array
+    kinematics: Kinematics
+    desired: Array
+    poses: dict[str, Array] = field(default_factory=dict)
+    ends: list[Array] = field(default_factory=list)
+    predicted: Array | None = None
+    previous: Array | None = None
+
+
+@dataclass
+class StepRecord:
+    """What one step did.
+
+    Attributes:
+        k: Sample index the step starts from.
+        status: ``ok``, ``relaxed``, ``infeasible`` or ``solver_failed``.
+        message: Why it failed (empty when it did not).
+        x: Secondary speeds held over the step (n_vars,): robot joints [rad/s] or [m/s],
+            then free virtual joints; zeros when it failed.
+        residual: Equality residual ``‖A x − b‖∞`` of the solution.
+        condition: Condition number of ``N_s N_sᵀ`` (pseudo-inverse only, else 0).
+        slack: Task slack over the step (relaxed steps) [m, rad].
+        solve_time: Wall time of the resolution, corrections included [s].
+        wall_time: Wall time of the whole step [s].
+        corrections: Newton corrections made.
+        clearance: The collision terms' record at the step's start, if any.
+        active_rows: Collision rows held tight by the solution.
+        next_state: The state at sample ``k + 1`` (``None`` when the step failed).
+    """
+
+    k: int
+    status: str
+    message: str
+    x: Array
+    residual: float = 0.0
+    condition: float = 0.0
+    slack: float = 0.0
+    solve_time: float = 0.0
+    wall_time: float = 0.0
+    corrections: int = 0
+    clearance: ClearanceRecord | None = None
+    active_rows: int = 0
+    next_state: StepState | None = None
 
 
 @dataclass
 class PlanOutput:
-    """Raw planner output, before it becomes a :class:`~kdqp.schemas.PlanResult`."""
+    """Raw planner output: arrays over the K returned samples and one record per step.
+
+    Attributes:
+        status: ``ok``, ``infeasible`` or ``solver_failed``.
+        message: Why the plan stopped early (empty when it did not).
+        times: Sample times (K,) [s].
+        q: Joint values (K × n_joints).
+        qd: Joint speeds held from each sample (K × n_joints).
+        failed_step: The failed step, or ``None``.
+        tools: Actual tool poses (K × R × 4 × 4, world).
+        desired: Desired tool poses (K × R × 4 × 4, world).
+        records: One :class:`StepRecord` per step taken.
+        final_clearance: The collision record of the last sample of a complete plan.
+        plan_time: Wall time of the run [s].
+    """
 
     status: str
     message: str
     times: Array
-    q: Array  # K×n_joints
-    qd: Array  # K×n_joints
+    q: Array
+    qd: Array
     failed_step: int | None
-    tools: Array  # K×R×4×4 actual tool poses
-    desired: Array  # K×R×4×4 desired tool poses
-    step_status: list[str] = field(default_factory=list)
-    step_time: list[float] = field(default_factory=list)
-    max_residual: float = 0.0
-    max_condition: float = 0.0
-    max_slack: float = 0.0
-    solve_time: float = 0.0
-    extra: dict[str, object] = field(default_factory=dict)
+    tools: Array
+    desired: Array
+    records: list[StepRecord]
+    final_clearance: ClearanceRecord | None = None
+    plan_time: float = 0.0
+
+
+@dataclass
+class _Solved:
+    """A step's resolution: speeds, status, residual, condition, slack, active rows."""
+
+    x: Array
+    status: str
+    residual: float
+    condition: float = 0.0
+    slack: float = 0.0
+    active_rows: int = 0
 
 
 class Planner:
@@ -93,53 +181,55 @@ class Planner:
 
     Args:
         system: Robots, chains and circuits.
-        settings: Solver settings of the request.
-        dt: Step [s].
+        settings: Solver settings.
+        times: Sample times (K,) [s] (:func:`kdqp.interpolation.sample_times`).
         weights: Per robot, joint weights of the speed norm.
         constraints: Extra constraint terms (e.g. collision avoidance).
         objectives: Extra objective terms.
     """
 
-    def __init__(self, system: System, settings: SolverSettings, dt: float,
+    def __init__(self, system: System, settings: SolverConfig, times: Array,
                  weights: Sequence[Array] | None = None,
                  constraints: Sequence[Constraint] = (),
                  objectives: Sequence[Objective] = ()) -> None:
         self.system = system
         self.settings = settings
-        self.dt = dt
-        robots = system.robots
-        self.group = RobotGroup(robots)
+        self.times = np.asarray(times, dtype=float)
+        self.group = RobotGroup(system.robots)
         self.slices: list[slice] = self.group.slices
-        start = sum(r.dof for r in robots)
-        self.n_joints = start
-        self.n_vars = start + system.n_free
-        self.lam = system.lam
+        self.n_joints = sum(r.dof for r in system.robots)
+        self.n_vars = self.n_joints + system.n_free
         #: The step's Kirchhoff–Davies equality ``A x = b`` (:mod:`kdqp.equality`).
         self.equality = StepEquality(system, self.group)
-        w = np.ones(self.n_vars)
-        if weights is not None:
-            for sl, wi in zip(self.slices, weights, strict=True):
-                w[sl] = wi
-        self.weights = w
+        self.weights = np.ones(self.n_vars)
+        for sl, wi in zip(self.slices, weights or [], strict=False):
+            self.weights[sl] = wi
         self.constraints: list[Constraint] = [
             VelocityLimit(), PositionLimit(settings.position_limit_gain), *constraints]
-        objs: list[Objective] = [SpeedNorm(w)]
-        if settings.joint_centering_weight > 0.0:
-            objs.append(JointCentering(settings.joint_centering_weight))
-        if settings.manipulability_weight > 0.0:
-            objs.append(Manipulability(settings.manipulability_weight))
-        self.objectives = objs + list(objectives)
+        self.objectives = self._objectives(objectives)
         self._builder = QPBuilder(self.objectives, self.constraints)
         # Newton corrections: the speeds nearest the step's previous ones.
-        self._reference = _Reference(w, np.zeros(self.n_vars))
-        self._correction_builder = QPBuilder([SpeedNorm(w), self._reference], self.constraints)
-        self.times = sample_times(system.start, system.end, dt)
+        self._reference = _Reference(self.weights, np.zeros(self.n_vars))
+        self._correction_builder = QPBuilder([SpeedNorm(self.weights), self._reference],
+                                             self.constraints)
+        self._explainers = [c for c in self.constraints if isinstance(c, Explains)]
+        self._diagnosers = [c for c in self.constraints if isinstance(c, Diagnoses)]
+        self._slack = self._slack_columns()
         # Task poses of every chain at every sample, evaluated once (vectorised).
         self._task = [c.trajectory.poses(self.times) if c.trajectory is not None else None
                       for c in system.chains]
         self._has_free = system.n_free > 0
         if not self._has_free:
             self._desired_all = np.ascontiguousarray(self._desired_batch())
+
+    def _objectives(self, extra: Sequence[Objective]) -> list[Objective]:
+        s = self.settings
+        objs: list[Objective] = [SpeedNorm(self.weights)]
+        if s.joint_centering_weight > 0.0:
+            objs.append(JointCentering(s.joint_centering_weight))
+        if s.manipulability_weight > 0.0:
+            objs.append(Manipulability(s.manipulability_weight))
+        return objs + list(extra)
 
     # -- desired poses -----------------------------------------------------------------
     def _desired_batch(self) -> Array:
@@ -172,10 +262,17 @@ class Planner:
         poses = self.system.node_poses(ends)
         return np.stack([poses[tool_node(r.name)] for r in self.system.robots]), poses, ends
 
-    # -- one step ----------------------------------------------------------------------
+    def initial_state(self, q0: Array) -> StepState:
+        """The state at the first sample from joint values ``q0`` (n_joints,)."""
+        q = np.array(q0, dtype=float)
+        free = self.system.initial_free()
+        desired, poses, ends = self.desired_tools(0, free)
+        return StepState(0, q, free, self.group.kinematics(q), desired, poses, ends)
+
+    # -- resolution ----------------------------------------------------------------------
     def _slack_columns(self) -> Array:
         """Slack columns: a twist deviation of every task chain, per circuit row."""
-        lam = self.lam
+        lam = self.system.lam
         task_chains = [i for i, c in enumerate(self.system.chains) if c.is_task]
         cols = np.zeros((lam * len(self.system.circuits), lam * len(task_chains)))
         for r, circ in enumerate(self.system.circuits):
@@ -185,25 +282,29 @@ class Planner:
                     cols[r * lam:(r + 1) * lam, j * lam:(j + 1) * lam] = s * np.eye(lam)
         return cols
 
+    def _pinv(self, a: Array, b: Array, step: int) -> _Solved:
+        """The paper's eq. 26 (damped when ``solver.damping`` > 0)."""
+        try:
+            x, cond = pinv_speeds(a, b, self.settings.damping)
+        except np.linalg.LinAlgError:
+            raise SolverError(f"N_s is singular at step {step}; set solver.damping",
+                              backend="pinv", status="singular", step=step) from None
+        residual = float(np.abs(a @ x - b).max())
+        if not np.isfinite(residual):
+            raise SolverError(f"the pseudo-inverse gave non-finite speeds at step {step}",
+                              backend="pinv", status="non_finite", step=step)
+        return _Solved(x, "ok", residual, cond)
+
     def resolve(self, context: StepContext, a: Array, b: Array, step: int,
-                reference: Array | None = None) -> tuple[Array, str, float, float]:
-        """Solve one step: ``(x, status, equality residual, condition number)``.
+                reference: Array | None = None) -> _Solved:
+        """Solve one step's equality ``a x = b`` under the terms.
 
         Raises:
             InfeasibleError, SolverError: from the QP (only for method ``qp``).
         """
         s = self.settings
         if s.method == "pinv":
-            try:
-                x, cond = pinv_speeds(a, b, s.damping)
-            except np.linalg.LinAlgError:
-                raise SolverError(f"N_s is singular at step {step}; set solver.damping",
-                                  backend="pinv", status="singular", step=step) from None
-            residual = float(np.abs(a @ x - b).max())
-            if not np.isfinite(residual):
-                raise SolverError(f"the pseudo-inverse gave non-finite speeds at step {step}",
-                                  backend="pinv", status="non_finite", step=step)
-            return x, "ok", residual, cond
+            return self._pinv(a, b, step)
         if reference is None:
             builder = self._builder
         else:
@@ -212,21 +313,163 @@ class Planner:
         qp = builder.build(context, a, b)
         try:
             sol = solve(qp, s.backend, tolerance=s.equality_tolerance, step=step)
-            return sol.x, "ok", sol.equality_residual, 0.0
         except InfeasibleError:
             if not s.relax:
                 raise
-        slack = self._slack_columns()
-        m = slack.shape[1]
-        n = self.n_vars
-        wide = StepContext(context.robots, context.q, context.screws, context.tools,
-                           context.dt, n + m, context.robot_slices, step, context.bodies,
-                           context.limits)
-        qp = build_qp(wide, [*builder.objectives, SlackPenalty(s.slack_weight, m, n)],
-                      self.constraints, np.hstack([a, slack]), b)
+            return self._relaxed(context, builder, a, b, step)
+        return _Solved(sol.x, "ok", sol.equality_residual, 0.0, 0.0,
+                       self._active_rows(qp, sol.x))
+
+    def _relaxed(self, context: StepContext, builder: QPBuilder, a: Array, b: Array,
+                 step: int) -> _Solved:
+        """The step with a weighted task slack (``solver.relax``)."""
+        s, n, m = self.settings, self.n_vars, self._slack.shape[1]
+        wide = context.widened(n + m)
+        objectives = [*builder.objectives, SlackPenalty(s.slack_weight, m, n)]
+        qp = QPBuilder(objectives, self.constraints).build(wide, np.hstack([a, self._slack]), b)
         sol = solve(qp, s.backend, tolerance=s.equality_tolerance, step=step)
-        self._last_slack = float(np.linalg.norm(sol.x[n:]))
-        return sol.x[:n], "relaxed", sol.equality_residual, 0.0
+        slack = float(np.linalg.norm(sol.x[n:])) * context.dt
+        return _Solved(sol.x[:n], "relaxed", sol.equality_residual, 0.0, slack,
+                       self._active_rows(qp, sol.x))
+
+    def _active_rows(self, qp: QuadraticProgram, x: Array) -> int:
+        """Rows of the diagnosed (collision) terms that the solution holds tight."""
+        if qp.G is None or qp.h is None or not self._diagnosers:
+            return 0
+        start, active = 0, 0
+        for con, _context, count in qp.sources:
+            if isinstance(con, Diagnoses):
+                slack = qp.h[start:start + count] - qp.G[start:start + count] @ x
+                active += int(np.count_nonzero(slack <= ACTIVE_TOLERANCE))
+            start += count
+        return active
+
+    # -- one step ----------------------------------------------------------------------
+    def step(self, state: StepState) -> StepRecord:
+        """Resolve the step from sample ``state.k`` to ``state.k + 1``.
+
+        Returns:
+            The step's record; ``next_state`` is the state at ``k + 1`` unless it failed.
+            An infeasible or failed step has zero speeds and a message (never raises for
+            an infeasible step).
+        """
+        wall = time.perf_counter()
+        k, s = state.k, self.settings
+        h = float(self.times[k + 1] - self.times[k])
+        nxt, nposes, nends = self.desired_tools(k + 1, state.free)
+        tools, screws, bodies = state.kinematics
+        targets = nxt if s.feedback_gain == 1.0 else self._partial_targets(nxt, state)
+        context = StepContext(self.system.robots, state.q, screws, tools, h, self.n_vars,
+                              self.slices, k, bodies, self.group.limits)
+        clearance = self._diagnose(context)
+        tic = time.perf_counter()
+        try:
+            solved = self._solve_first(context, state, targets, h, nposes, nends)
+        except InfeasibleError as exc:
+            return self._failed(state, "infeasible", self._explain(str(exc), context),
+                                tic, wall, clearance)
+        except KdqpError as exc:  # a solver failure, or a constraint term's (e.g. fcl)
+            return self._failed(state, "solver_failed", str(exc), tic, wall, clearance)
+        x, q_next, free_next = solved.x, state.q + h * solved.x[: self.n_joints], \
+            state.free + h * solved.x[self.n_joints:]
+        for _ in range(s.corrector_iterations):
+            x, q_next, free_next = self._correct(context, x, state, h,
+                                                 None if self._has_free else nxt)
+        record = StepRecord(k, solved.status, "", x, solved.residual, solved.condition,
+                            solved.slack, 0.0, 0.0, 0, clearance, solved.active_rows)
+        self._finish(record, context, state, h, q_next, free_next, nxt)
+        record.solve_time = time.perf_counter() - tic
+        record.wall_time = time.perf_counter() - wall
+        return record
+
+    def _solve_first(self, context: StepContext, state: StepState, targets: Array,
+                     h: float, poses: dict[str, Array], ends: list[Array]) -> _Solved:
+        """The step's solution; the first step predicts its second-order term from itself."""
+        predicted = state.predicted if self.settings.second_order else None
+        tools, screws, _ = state.kinematics
+        a, b = self.equality(screws, tools, targets, h, state.free, poses, ends, predicted)
+        solved = self.resolve(context, a, b, state.k)
+        if state.predicted is None and self.settings.second_order:
+            a, b = self.equality(screws, tools, targets, h, state.free, poses, ends, solved.x)
+            solved = self.resolve(context, a, b, state.k)
+        return solved
+
+    def _finish(self, record: StepRecord, context: StepContext, state: StepState, h: float,
+                q_next: Array, free_next: Array, nxt: Array) -> None:
+        """Newton-correct the step while its next sample misses the task, then set the
+        record's speeds and next state (or mark it infeasible)."""
+        s = self.settings
+        x = record.x
+        kin = self.group.kinematics(q_next)
+        desired, poses, ends = (nxt, {}, []) if not self._has_free else \
+            self.desired_tools(state.k + 1, free_next)
+        targets = None if self._has_free else nxt
+        while (s.feedback_gain > 0.0 and record.status == "ok"
+               and record.corrections < MAX_CORRECTIONS
+               and sample_error(kin[0], desired) > s.sample_tolerance):
+            x, q_next, free_next = self._correct(context, x, state, h, targets)
+            if self._has_free:
+                desired, poses, ends = self.desired_tools(state.k + 1, free_next)
+            kin = self.group.kinematics(q_next)
+            record.corrections += 1
+        error = sample_error(kin[0], desired)
+        if record.corrections and error > 10.0 * s.sample_tolerance:
+            # The limits do not let this step follow the task.
+            record.status, record.x = "infeasible", np.zeros_like(x)
+            record.message = (f"step {state.k}: the task cannot be followed within the limits "
+                              f"(error {error:.3g} left after Newton corrections)")
+            return
+        record.x = x
+        if record.corrections:
+            predicted = previous = x
+        else:
+            predicted, previous = (x if state.previous is None else 2.0 * x - state.previous), x
+        record.next_state = StepState(state.k + 1, q_next, free_next, kin, desired, poses,
+                                      ends, predicted, previous)
+
+    def _failed(self, state: StepState, status: str, message: str, tic: float, wall: float,
+                clearance: ClearanceRecord | None) -> StepRecord:
+        now = time.perf_counter()
+        return StepRecord(state.k, status, message, np.zeros(self.n_vars), solve_time=now - tic,
+                          wall_time=now - wall, clearance=clearance)
+
+    def _partial_targets(self, nxt: Array, state: StepState) -> Array:
+        """``exp(target) = D_{k+1} D_k⁻¹ exp(α ε_k)``: a share α of the error fed back."""
+        alpha = self.settings.feedback_gain
+        return np.stack([n_ @ inverse(d) @ _exp_partial(d @ inverse(t), alpha) @ t
+                         for n_, d, t in zip(nxt, state.desired, state.kinematics[0],
+                                             strict=True)])
+
+    def _diagnose(self, context: StepContext) -> ClearanceRecord | None:
+        """The collision record of a QP step's start (the pseudo-inverse asks no term)."""
+        if self.settings.method != "qp" or not self._diagnosers:
+            return None
+        return self._diagnosers[0].diagnose(context)
+
+    def _explain(self, message: str, context: StepContext) -> str:
+        """Append what the constraint terms say about an infeasible step (e.g. the pair)."""
+        notes = [note for con in self._explainers if (note := con.explain(context))]
+        return "; ".join([message, *notes])
+
+    def _correct(self, context: StepContext, x: Array, state: StepState, h: float,
+                 targets: Array | None) -> tuple[Array, Array, Array]:
+        """One Newton correction of the step: re-solve its speeds at the new linearisation."""
+        q_next = state.q + h * x[: self.n_joints]
+        free_next = state.free + h * x[self.n_joints:]
+        if targets is None:
+            targets, poses, ends = self.desired_tools(state.k + 1, free_next)
+        else:
+            poses, ends = {}, []
+        tools, screws, _ = self.group.kinematics(q_next)
+        a, b = self.equality(screws, tools, targets, h, free_next, poses, ends, None)
+        # A (x' − x) h = ε  →  A x' = A x + ε/h
+        b = a @ x + b
+        try:
+            x_new = self.resolve(context, a, b, state.k, reference=x).x
+        except KdqpError:
+            return x, q_next, free_next
+        return (x_new, state.q + h * x_new[: self.n_joints],
+                state.free + h * x_new[self.n_joints:])
 
     # -- the plan ----------------------------------------------------------------------
     def run(self, q0: Array, progress: ProgressCallback | None = None) -> PlanOutput:
@@ -236,193 +479,91 @@ class Planner:
             The raw output; on an infeasible or failed step, the partial trajectory up to
             and including that step's sample (held at rest).
         """
-        sysm, s = self.system, self.settings
-        times = self.times
-        k_total = times.size
-        n_r = len(sysm.robots)
-        q_hist = np.zeros((k_total, self.n_joints))
-        qd_hist = np.zeros((k_total, self.n_joints))
-        tools_hist = np.zeros((k_total, n_r, 4, 4))
-        desired_hist = np.zeros((k_total, n_r, 4, 4))
-        status_hist: list[str] = []
-        time_hist: list[float] = []
-        q = np.array(q0, dtype=float)
-        free = sysm.initial_free()
-        predicted: Array | None = None
-        previous: Array | None = None
-        max_res = max_cond = max_slack = 0.0
-        alpha = s.feedback_gain
-        failed: int | None = None
-        status, message = "ok", ""
         start_clock = time.perf_counter()
-        desired, poses, ends = self.desired_tools(0, free)
-        k = 0
-        step_wall: list[float] = []
-        last: tuple[StepContext, Array, Array, Array, float, Array | None] | None = None
-        tolerance = s.sample_tolerance
-        total_corrections = 0
-        for k in range(k_total):
-            wall = time.perf_counter()
-            tools, screws, bodies = self.group.kinematics(q)
-            corrections = 0
-            while (last is not None and alpha > 0.0 and status_hist[-1] == "ok"
-                   and corrections < MAX_CORRECTIONS
-                   and sample_error(tools, desired) > tolerance):
-                # The linear step left more than the tolerance: Newton-correct it.
-                context, x, q_prev, free_prev, h, targets = last
-                x, q, free = self._correct(context, x, q_prev, free_prev, h, k - 1, targets)
-                qd_hist[k - 1] = x[: self.n_joints]
-                previous = predicted = x
-                if self._has_free:
-                    desired, poses, ends = self.desired_tools(k, free)
-                tools, screws, bodies = self.group.kinematics(q)
-                corrections += 1
-            total_corrections += corrections
-            if corrections and sample_error(tools, desired) > 10.0 * tolerance:
-                # The limits do not let step k − 1 follow the task: it is the failed one.
-                k -= 1
-                failed, status = k, "infeasible"
-                message = (f"step {k}: the task cannot be followed within the limits (error "
-                           f"{sample_error(tools, desired):.3g} left after Newton corrections)")
-                status_hist[-1] = "infeasible"
-                qd_hist[k] = 0.0
+        k_total = self.times.size
+        trace = _Trace(k_total, self.n_joints, len(self.system.robots))
+        state = self.initial_state(q0)
+        records: list[StepRecord] = []
+        failed: StepRecord | None = None
+        for k in range(k_total - 1):
+            trace.keep(state)
+            record = self.step(state)
+            records.append(record)
+            trace.qd[k] = record.x[: self.n_joints]
+            if record.next_state is None:
+                failed = record
                 break
-            q_hist[k] = q
-            tools_hist[k] = tools
-            desired_hist[k] = desired
-            if k == k_total - 1:
-                break
-            h = float(times[k + 1] - times[k])
-            nxt, nposes, nends = self.desired_tools(k + 1, free)
-            if alpha == 1.0:
-                targets = nxt
-            else:  # exp(target) = D_{k+1} D_k⁻¹ exp(α ε_k)
-                targets = np.stack([n_ @ inverse(d) @ _exp_partial(d @ inverse(t), alpha) @ t
-                                    for n_, d, t in zip(nxt, desired, tools, strict=True)])
-            # Free columns at the step's target: there a free joint's motion is exact.
-            a, b = self.equality(screws, tools, targets, h, free, nposes, nends,
-                                 predicted if s.second_order else None)
-            context = StepContext(sysm.robots, q, screws, tools, h, self.n_vars, self.slices,
-                                  k, bodies, self.group.limits)
-            tic = time.perf_counter()
-            self._last_slack = 0.0
-            try:
-                x, st, res, cond = self.resolve(context, a, b, k)
-                if predicted is None and s.second_order:
-                    # No previous step predicts the second-order term: use this one's.
-                    a, b = self.equality(screws, tools, targets, h, free, nposes, nends, x)
-                    x, st, res, cond = self.resolve(context, a, b, k)
-            except InfeasibleError as exc:
-                failed, status, message = k, "infeasible", self._explain(str(exc), context)
-                status_hist.append("infeasible")
-                time_hist.append(time.perf_counter() - tic)
-                break
-            except KdqpError as exc:  # a solver failure, or a constraint term's (e.g. fcl)
-                failed, status, message = k, "solver_failed", str(exc)
-                status_hist.append("solver_failed")
-                time_hist.append(time.perf_counter() - tic)
-                break
-            q_next = q + h * x[: self.n_joints]
-            free_next = free + h * x[self.n_joints:]
-            for _ in range(s.corrector_iterations):
-                x, q_next, free_next = self._correct(context, x, q, free, h, k, nxt if not
-                                                     self._has_free else None)
-            time_hist.append(time.perf_counter() - tic)
-            status_hist.append(st)
-            max_res, max_cond = max(max_res, res), max(max_cond, cond)
-            max_slack = max(max_slack, self._last_slack * h)
-            qd_hist[k] = x[: self.n_joints]
-            last = (context, x, q, free, h, None if self._has_free else nxt)
-            # Linear extrapolation of the speeds predicts the next step's second-order term.
-            predicted = x if previous is None else 2.0 * x - previous
-            previous = x
-            q, free = q_next, free_next
-            if self._has_free:
-                desired, poses, ends = self.desired_tools(k + 1, free)
-            else:
-                desired = nxt
-            step_wall.append(time.perf_counter() - wall)
-            if progress is not None and (k % 25 == 0):
+            state = record.next_state
+            if progress is not None and k % 25 == 0:
                 progress(k + 1, k_total)
+        final: ClearanceRecord | None = None
         if failed is None:
-            qd_hist[-1] = self._final_speeds(q, screws, tools, bodies, desired, free, poses,
-                                             ends)
-            count = k_total
-        else:
-            count = failed + 1
+            trace.keep(state)
+            trace.qd[-1], final = self._final_speeds(state)
+        count = k_total if failed is None else failed.k + 1
         if progress is not None:
             progress(count, k_total)
-        out = PlanOutput(status, message, times[:count], q_hist[:count], qd_hist[:count],
-                         failed, tools_hist[:count], desired_hist[:count], status_hist,
-                         time_hist, max_res, max_cond, max_slack, float(sum(time_hist)))
-        out.extra["plan_time"] = time.perf_counter() - start_clock
-        out.extra["step_wall"] = step_wall
-        out.extra["corrections"] = total_corrections
-        return out
+        status, message = ("ok", "") if failed is None else (failed.status, failed.message)
+        return PlanOutput(status, message, self.times[:count], trace.q[:count],
+                          trace.qd[:count], None if failed is None else failed.k,
+                          trace.tools[:count], trace.desired[:count], records, final,
+                          time.perf_counter() - start_clock)
 
-    def _explain(self, message: str, context: StepContext) -> str:
-        """Append what the constraint terms say about an infeasible step (e.g. the pair)."""
-        notes = []
-        for con in self.constraints:
-            explain = getattr(con, "explain", None)
-            note = explain(context) if explain is not None else None
-            if note:
-                notes.append(str(note))
-        return "; ".join([message, *notes])
-
-    def _correct(self, context: StepContext, x: Array, q: Array, free: Array, h: float,
-                 k: int, targets: Array | None) -> tuple[Array, Array, Array]:
-        """One Newton correction of step ``k``: re-solve its speeds at the new linearisation."""
-        q_next = q + h * x[: self.n_joints]
-        free_next = free + h * x[self.n_joints:]
-        if targets is None:
-            targets, poses, ends = self.desired_tools(k + 1, free_next)
-        else:
-            poses, ends = {}, []
-        tools, screws, _ = self.group.kinematics(q_next)
-        a, b = self.equality(screws, tools, targets, h, free_next, poses, ends, None)
-        # A (x' − x) h = ε  →  A x' = A x + ε/h
-        b = a @ x + b
-        try:
-            x_new, _, _, _ = self.resolve(context, a, b, k, reference=x)
-        except KdqpError:
-            return x, q_next, free_next
-        return x_new, q + h * x_new[: self.n_joints], free + h * x_new[self.n_joints:]
-
-    def _final_speeds(self, q: Array, screws: list[Array], tools: Array | Sequence[Array],
-                      bodies: list[Array], desired: Array, free: Array, poses: dict[str, Array],
-                      ends: list[Array]) -> Array:
-        """Speeds at the last sample, from the trajectory's exact derivative."""
-        sysm = self.system
-        t_end = self.times[-1]
-        h = self.times[-1] - self.times[-2]
+    def _final_twists(self, state: StepState) -> list[Array]:
+        """World twist of every robot's desired tool at the last sample (exact derivative)."""
+        sysm, t_end = self.system, self.times[-1]
         if self._has_free:
             delta = 1e-6
             back = [c.chain.end_pose(c.task_pose(t_end - delta),
-                                     free[c.free_offset: c.free_offset + c.chain.n_free])
+                                     state.free[c.free_offset: c.free_offset + c.chain.n_free])
                     for c in sysm.chains]
             before = sysm.node_poses(back)
-            twists = [log6(d @ inverse(before[tool_node(r.name)])) / delta
-                      for d, r in zip(desired, sysm.robots, strict=True)]
-        else:
-            twists = []
-            for i, _ in enumerate(sysm.robots):
-                circ = next(c for c in sysm.circuits if c.robot == i)
-                tw = np.zeros(6)
-                for ci, _s in circ.chains:
-                    ch = sysm.chains[ci]
-                    if ch.trajectory is not None:
-                        tw = ch.trajectory.twists(t_end)[0]
-                twists.append(tw)
-        targets = np.stack([exp6(tw * h) @ d for tw, d in zip(twists, desired, strict=True)])
-        a, b = self.equality(screws, tools, targets, h, free, poses, ends, None)
-        context = StepContext(sysm.robots, q, screws, tools, h, self.n_vars, self.slices,
-                              self.times.size - 1, bodies, self.group.limits)
+            return [log6(d @ inverse(before[tool_node(r.name)])) / delta
+                    for d, r in zip(state.desired, sysm.robots, strict=True)]
+        twists = []
+        for i, _ in enumerate(sysm.robots):
+            circ = next(c for c in sysm.circuits if c.robot == i)
+            tw = np.zeros(6)
+            for ci, _s in circ.chains:
+                ch = sysm.chains[ci]
+                if ch.trajectory is not None:
+                    tw = ch.trajectory.twists(t_end)[0]
+            twists.append(tw)
+        return twists
+
+    def _final_speeds(self, state: StepState) -> tuple[Array, ClearanceRecord | None]:
+        """Speeds at the last sample, from the trajectory's exact derivative, and the
+        collision record there."""
+        h = float(self.times[-1] - self.times[-2])
+        tools, screws, bodies = state.kinematics
+        targets = np.stack([exp6(tw * h) @ d for tw, d in
+                            zip(self._final_twists(state), state.desired, strict=True)])
+        a, b = self.equality(screws, tools, targets, h, state.free, state.poses, state.ends,
+                             None)
+        context = StepContext(self.system.robots, state.q, screws, tools, h, self.n_vars,
+                              self.slices, state.k, bodies, self.group.limits)
+        clearance = self._diagnose(context)
         try:
-            x, _, _, _ = self.resolve(context, a, b, self.times.size - 1)
+            x = self.resolve(context, a, b, state.k).x
         except KdqpError:
-            return np.zeros(self.n_joints)
-        return x[: self.n_joints]
+            return np.zeros(self.n_joints), clearance
+        return x[: self.n_joints], clearance
+
+
+class _Trace:
+    """Preallocated per-sample arrays of a run."""
+
+    def __init__(self, k_total: int, n_joints: int, n_robots: int) -> None:
+        self.q = np.zeros((k_total, n_joints))
+        self.qd = np.zeros((k_total, n_joints))
+        self.tools = np.zeros((k_total, n_robots, 4, 4))
+        self.desired = np.zeros((k_total, n_robots, 4, 4))
+
+    def keep(self, state: StepState) -> None:
+        """Store the state of sample ``state.k``."""
+        self.q[state.k] = state.q
+        self.tools[state.k] = state.kinematics[0]
+        self.desired[state.k] = state.desired
 
 
 def _exp_partial(pose: Array, alpha: float) -> Array:
@@ -437,6 +578,10 @@ class _Reference(Objective):
         self.weights = weights
         self.reference = reference
 
-    def add_to(self, context: StepContext, p: Array, c: Array) -> None:
+    def cost(self, context: StepContext) -> Cost:
+        """``P = 0``, ``c = −W x_ref`` on the covered variables."""
+        p, c = zero_cost(context.n_vars)
         n = self.weights.size
         c[:n] -= self.weights * self.reference[:n]
+        return Cost(p, c)
+

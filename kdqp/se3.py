@@ -320,6 +320,23 @@ def rotation_angle(rotation: ArrayLike) -> Any:
     return float(angle) if r.ndim == 2 else angle
 
 
+def pose_gaps(planar: bool, desired: Array, actual: Array) -> tuple[Array, Array]:
+    """Position [m] and rotation [rad] gaps between poses (…×4×4 stacks each).
+
+    Planar (``planar=True``): in-plane components only (``x, y`` and the turn about
+    ``z``); out-of-plane components are not constrained there.
+
+    Returns:
+        ``(distance, angle)``, arrays of the stacks' leading shape.
+    """
+    rel = np.swapaxes(desired[..., :3, :3], -1, -2) @ actual[..., :3, :3]
+    if planar:
+        return (np.linalg.norm(desired[..., :2, 3] - actual[..., :2, 3], axis=-1),
+                np.abs(np.arctan2(rel[..., 1, 0], rel[..., 0, 0])))
+    return (np.linalg.norm(desired[..., :3, 3] - actual[..., :3, 3], axis=-1),
+            np.asarray(rotation_angle(rel)))
+
+
 def quat_to_matrix(quat_xyzw: ArrayLike) -> Array:
     """Rotation matrix of a unit quaternion ``[x, y, z, w]`` (normalised here)."""
     x, y, z, w = np.asarray(quat_xyzw, dtype=float) / np.linalg.norm(quat_xyzw)

@@ -1,4 +1,6 @@
-"""A cooperative system built from a plan request: robots, virtual chains and circuits.
+"""A cooperative system: robots, virtual chains, coupling graph and circuits.
+
+:mod:`kdqp.compile` builds it from a request; nothing here reads the request.
 
 Carry task (the paper's case, Figure 4): the object is held rigidly by the first
 grasping robot's tool, so object and that tool are one body. The task chain runs from
@@ -21,10 +23,9 @@ import numpy as np
 from kdqp.errors import RequestError
 from kdqp.interpolation import PoseTrajectory
 from kdqp.network import CouplingGraph, Edge, split
-from kdqp.robot import Joint, JointType, Robot
-from kdqp.schemas import PlanRequest, RobotSpec, Trajectory, VirtualChainSpec
+from kdqp.robot import Robot
 from kdqp.se3 import PLANAR_ROWS, Array, adjoint, inverse
-from kdqp.virtual_chains import CHAIN_KINDS, VirtualChain
+from kdqp.virtual_chains import VirtualChain
 
 GROUND = "ground"
 
@@ -102,6 +103,7 @@ class System:
     chain_edges: list[int]
     grasp_in_object: list[Array] = field(default_factory=list)  # carry: per robot
     n_free: int = 0
+    carrier: int = -1  # carry: the first grasping robot (the object rides on its tool)
 
     @property
     def rows(self) -> list[int]:
@@ -222,156 +224,27 @@ def network_snapshot(system: System, q: list[Array], t: float,
                            np.concatenate(speeds))
 
 
-def resolve_urdf(spec: RobotSpec, field: str) -> RobotSpec:
-    """Replace an inline URDF by the joints, tool and collision links it describes.
+def assemble_system(robots: list[Robot], chains: list[TaskChain], edges: list[Edge],
+                    robot_edges: list[int], chain_edges: list[int], *, planar: bool,
+                    kind: str, grasps: list[Array], carrier: int) -> System:
+    """The system of robots and virtual chains joined by the coupling-graph ``edges``.
 
-    The URDF comes as text only; no file or URL it names is opened.
-
-    Raises:
-        RequestError: the URDF is invalid, under ``{field}.…``.
-    """
-    if spec.urdf is None:
-        return spec
-    from kdqp.models import from_urdf
-
-    if not spec.base_link or not spec.tool_link:
-        raise RequestError(f"{field}.urdf", "base_link and tool_link are required with urdf")
-    try:
-        converted = from_urdf(spec.urdf, spec.base_link, spec.tool_link)
-    except RequestError as exc:
-        raise RequestError(f"{field}.{exc.field}", exc.reason) from None
-    n = len(converted.joints)
-    for name in ("q0", "weights"):
-        value = getattr(spec, name)
-        if value is not None and len(value) != n:
-            raise RequestError(f"{field}.{name}", f"has {len(value)} values for {n} joints")
-    return spec.model_copy(update={"joints": converted.joints, "tool": converted.tool,
-                                   "links": spec.links or converted.links, "urdf": None})
-
-
-def robot_from_spec(spec: RobotSpec, field: str) -> Robot:
-    """Build a :class:`Robot` from its request entry (resolving an inline URDF)."""
-    spec = resolve_urdf(spec, field)
-    joints = []
-    for j in spec.joints:
-        joints.append(Joint(
-            JointType(j.type), tuple(j.axis), tuple(j.point), j.pitch,  # type: ignore[arg-type]
-            -np.inf if j.lower is None else j.lower,
-            np.inf if j.upper is None else j.upper,
-            np.inf if j.max_velocity is None else j.max_velocity, j.name))
-    return Robot(spec.name, joints, spec.tool.matrix(), spec.base.matrix())
-
-
-def _chain(spec: VirtualChainSpec, planar: bool, field: str) -> VirtualChain:
-    kind = CHAIN_KINDS.get(spec.type)
-    if kind is None:  # pragma: no cover - the schema restricts the names
-        raise RequestError(f"{field}.type", f"unknown virtual chain type {spec.type!r}")
-    if kind.planar != planar:
-        want = "planar (PPR, RPR)" if planar else "spatial (3P3R, PPPS, RPPS, RRPS)"
-        raise RequestError(f"{field}.type", f"{spec.type} does not fit a "
-                           f"{'planar' if planar else 'spatial'} system; use a {want} chain")
-    try:
-        return VirtualChain(spec.type, spec.free)
-    except ValueError as exc:
-        raise RequestError(f"{field}.free", str(exc)) from None
-
-
-def _trajectory(spec: Trajectory, field: str) -> PoseTrajectory:
-    try:
-        return PoseTrajectory(spec.times, [p.matrix() for p in spec.poses], spec.boundary)
-    except ValueError as exc:
-        raise RequestError(field, str(exc)) from None
-
-
-def _check_planar(robot: Robot, field: str) -> None:
-    base = robot.base_in_world
-    if abs(base[2, 2] - 1.0) > 1e-9:
-        raise RequestError(f"{field}.base", "a planar robot's base may only turn about z")
-    for i, j in enumerate(robot.joints):
-        a = np.asarray(j.axis) / np.linalg.norm(j.axis)
-        if j.type is JointType.PRISMATIC and abs(a[2]) > 1e-9:
-            raise RequestError(f"{field}.joints[{i}].axis", "a planar prismatic joint must "
-                               "slide in the x-y plane")
-        if j.type is not JointType.PRISMATIC and abs(abs(a[2]) - 1.0) > 1e-9:
-            raise RequestError(f"{field}.joints[{i}].axis", "a planar revolute joint must "
-                               "turn about z")
-
-
-def build_system(request: PlanRequest) -> System:
-    """Robots, virtual chains, coupling graph and circuits of a request.
+    Args:
+        robots: The robots.
+        chains: The virtual chains, in edge order.
+        edges: Every coupling, robots and chains; their order is the column order of
+            ``B`` and ``N``.
+        robot_edges: Edge index of every robot.
+        chain_edges: Edge index of every chain.
+        planar: Whether the system is planar (λ = 3).
+        kind: ``carry`` or ``track``.
+        grasps: Carry: per robot, its tool in the object frame (4×4); else empty.
+        carrier: Carry: index of the first grasping robot; else −1.
 
     Raises:
-        RequestError: unknown robot names, unused robots, chains that do not fit the
-            space, singular chain coordinates, invalid trajectories.
+        RequestError: the trajectories share no time interval, or a chain's coordinates
+            are singular at its start or end.
     """
-    planar = request.space == "planar"
-    robots = [robot_from_spec(spec, f"robots[{i}]") for i, spec in enumerate(request.robots)]
-    index = {r.name: i for i, r in enumerate(robots)}
-    if planar:
-        for i, r in enumerate(robots):
-            _check_planar(r, f"robots[{i}]")
-    task = request.task
-    chains: list[TaskChain] = []
-    edges: list[Edge] = []
-    robot_edges = [0] * len(robots)
-    chain_edges: list[int] = []
-    used: list[int] = []
-    grasps: list[Array] = [np.eye(4)] * len(robots)
-
-    def add_robot(i: int) -> None:
-        robot_edges[i] = len(edges)
-        edges.append(Edge(f"R:{robots[i].name}", GROUND, tool_node(robots[i].name),
-                          robots[i].dof))
-
-    def add_chain(c: TaskChain) -> None:
-        chain_edges.append(len(edges))
-        edges.append(Edge(c.name, c.tail, c.head, c.chain.dof, virtual=True))
-        chains.append(c)
-
-    if task.kind == "carry":
-        traj = _trajectory(task.trajectory, "task.trajectory")
-        chain = _chain(task.virtual_chain, planar, "task.virtual_chain")
-        first: str | None = None
-        first_grasp = np.eye(4)
-        for g_i, grasp in enumerate(task.grasps):
-            if grasp.robot not in index:
-                raise RequestError(f"task.grasps[{g_i}].robot", f"unknown robot {grasp.robot!r}")
-            ri = index[grasp.robot]
-            if ri in used:
-                raise RequestError(f"task.grasps[{g_i}].robot",
-                                   f"robot {grasp.robot!r} grasps twice")
-            used.append(ri)
-            g = grasp.tool_in_object.matrix()
-            grasps[ri] = g
-            add_robot(ri)
-            if first is None:
-                first = grasp.robot
-                first_grasp = g
-                add_chain(TaskChain("CV:object", chain, GROUND, tool_node(grasp.robot), traj,
-                                    None, g, "task.virtual_chain", True))
-            else:
-                rel = inverse(g) @ first_grasp
-                add_chain(TaskChain(f"CV:{grasp.robot}", VirtualChain("PPR" if planar else "3P3R"),
-                                    tool_node(grasp.robot), tool_node(first), None, rel,
-                                    np.eye(4), f"task.grasps[{g_i}]", False))
-    else:
-        for t_i, tool in enumerate(task.tools):
-            if tool.robot not in index:
-                raise RequestError(f"task.tools[{t_i}].robot", f"unknown robot {tool.robot!r}")
-            ri = index[tool.robot]
-            if ri in used:
-                raise RequestError(f"task.tools[{t_i}].robot", f"robot {tool.robot!r} has two "
-                                   "tool tasks")
-            used.append(ri)
-            add_robot(ri)
-            field = f"task.tools[{t_i}].virtual_chain"
-            add_chain(TaskChain(f"CV:{tool.robot}", _chain(tool.virtual_chain, planar, field),
-                                GROUND, tool_node(tool.robot),
-                                _trajectory(tool.trajectory, f"task.tools[{t_i}].trajectory"),
-                                None, np.eye(4), field, True))
-    for i, r in enumerate(robots):
-        if i not in used:
-            raise RequestError(f"robots[{i}].name", f"robot {r.name!r} takes no part in the task")
     starts = [c.trajectory.start for c in chains if c.trajectory is not None]
     ends = [c.trajectory.end for c in chains if c.trajectory is not None]
     start, end = max(starts), min(ends)
@@ -387,7 +260,14 @@ def build_system(request: PlanRequest) -> System:
         except ValueError as exc:
             raise RequestError(f"{c.field}.type", str(exc)) from None
     graph = CouplingGraph(edges, GROUND)
-    edge_to_robot = {e: i for i, e in enumerate(robot_edges) if i in used}
+    return System(robots, chains, graph, _circuits(graph, robot_edges, chain_edges), planar,
+                  kind, start, end, robot_edges, chain_edges, grasps, offset, carrier)
+
+
+def _circuits(graph: CouplingGraph, robot_edges: list[int], chain_edges: list[int]
+              ) -> list[Circuit]:
+    """One circuit per chord of the graph, each closed by exactly one robot."""
+    edge_to_robot = {e: i for i, e in enumerate(robot_edges)}
     edge_to_chain = {e: i for i, e in enumerate(chain_edges)}
     circuits = []
     for ci in range(graph.n_circuits):
@@ -396,5 +276,4 @@ def build_system(request: PlanRequest) -> System:
         assert len(robots_in) == 1, "each circuit holds exactly one robot by construction"
         circuits.append(Circuit(robots_in[0][0], robots_in[0][1],
                                 [(edge_to_chain[e], s) for e, s in members if e in edge_to_chain]))
-    return System(robots, chains, graph, circuits, planar, task.kind, start, end,
-                  robot_edges, chain_edges, grasps if task.kind == "carry" else [], offset)
+    return circuits

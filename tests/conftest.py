@@ -98,3 +98,17 @@ def paper_pinv() -> kdqp.PlanResult:
 def paper() -> dict[str, Any]:
     """A fresh copy of the paper's request."""
     return copy.deepcopy(paper_request())
+
+
+def add_cost(term: Any, context: Any, p: Any, c: Any) -> None:
+    """Add an objective term's :class:`kdqp.terms.Cost` to ``p`` and ``c`` in place."""
+    cost = term.cost(context)
+    p += cost.P
+    c += cost.c
+
+
+def scene_of(request: Any) -> tuple[Any, Any, Any]:
+    """``(scene, system, collision settings)`` of a request, for
+    :func:`kdqp.collision.build_model` and :func:`kdqp.collision.collision_terms`."""
+    problem = kdqp.compile_request(request)
+    return problem.scene, problem.system, problem.collision

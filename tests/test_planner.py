@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 import kdqp
+from kdqp.interpolation import sample_times
 from kdqp.paper import paper_request
-from kdqp.planner import sample_times
 from kdqp.qp.solve import available_backends
 from tests.conftest import (
     planar_arm,
@@ -173,7 +173,7 @@ def test_planar_bar_with_free_orientation_is_redundant() -> None:
     norm_fixed = float((speeds(fixed) ** 2).sum())
     assert norm_free < 0.9 * norm_fixed  # the freedom is used to lower the speed norm
     # the bar no longer follows the prescribed 0.2 rad/s turn
-    arm = kdqp.system.build_system(kdqp.parse_request(planar_bar_request(True))).robots[0]
+    arm = kdqp.compile_request(planar_bar_request(True)).system.robots[0]
     tool_end = arm.tool_in_world(np.asarray(free.robots[0].q)[-1])
     yaw_end = math.atan2(tool_end[1, 0], tool_end[0, 0])
     assert abs(yaw_end - 0.4) > 1e-3
@@ -267,7 +267,7 @@ def test_speed_limit_that_cannot_hold_stops_with_accurate_samples() -> None:
 def test_last_sample_speed_is_the_trajectory_derivative() -> None:
     """The last row of qd carries the task's exact end velocity: the tool moves with it."""
     res = kdqp.plan(paper_request()).arrays()
-    system = kdqp.system.build_system(kdqp.parse_request(paper_request()))
+    system = kdqp.compile_request(paper_request()).system
     robot = system.robots[0]
     twist = robot.twist_in_world(res.robots[0].q[-1], res.robots[0].qd[-1])
     expected = system.chains[0].trajectory.twists(2 * math.pi)[0]
@@ -280,9 +280,12 @@ def test_sample_times_end_exactly() -> None:
     assert sample_times(0.0, 1.0, 0.25).size == 5
 
 
-def test_numpy_fallback_plans_the_same(monkeypatch: pytest.MonkeyPatch) -> None:
-    """Without the C kinematics extension the planner gives the same trajectory."""
-    native = kdqp.plan(paper_request(dt=0.05))
-    monkeypatch.setattr(kdqp.robot, "_native", None)
-    fallback = kdqp.plan(paper_request(dt=0.05))
+def test_numpy_kernels_plan_the_same() -> None:
+    """On the numpy kernels the planner gives the same trajectory as on the C ones."""
+    from kdqp import kernels
+
+    with kernels.use("native"):
+        native = kdqp.plan(paper_request(dt=0.05))
+    with kernels.use("numpy"):
+        fallback = kdqp.plan(paper_request(dt=0.05))
     assert np.abs(positions(native) - positions(fallback)).max() <= 1e-12

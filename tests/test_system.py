@@ -8,21 +8,21 @@ import numpy as np
 import pytest
 
 import kdqp
-from kdqp.api import start_configuration
+from kdqp.compile import compile_request
 from kdqp.errors import RequestError
 from kdqp.network import pinv_speeds
 from kdqp.paper import paper_request
-from kdqp.schemas import parse_request
-from kdqp.system import build_system, network_snapshot
+from kdqp.start import start_configuration
+from kdqp.system import network_snapshot
 from tests.conftest import planar_bar_request, three_robot_request
 
 
 @pytest.fixture(scope="module")
 def paper_system():
-    req = parse_request(paper_request())
-    system = build_system(req)
-    q0 = start_configuration(req, system)
-    return req, system, [q0[:7], q0[7:]]
+    problem = compile_request(paper_request())
+    system = problem.system
+    q0 = start_configuration(system, problem.q0)
+    return problem.request, system, [q0[:7], q0[7:]]
 
 
 def test_circuit_matrix_is_eq_19(paper_system) -> None:
@@ -84,7 +84,7 @@ def test_tree_is_virtual_and_each_circuit_holds_one_robot(paper_system) -> None:
 
 
 def test_three_robots_give_three_circuits() -> None:
-    system = build_system(parse_request(three_robot_request()))
+    system = compile_request(three_robot_request()).system
     assert system.graph.n_circuits == 3
     b = system.graph.incidence
     assert b.shape == (3, 6)
@@ -93,7 +93,7 @@ def test_three_robots_give_three_circuits() -> None:
 
 
 def test_planar_system_uses_three_rows() -> None:
-    system = build_system(parse_request(planar_bar_request(True)))
+    system = compile_request(planar_bar_request(True)).system
     assert system.lam == 3 and system.planar and system.n_free == 1
 
 
@@ -108,7 +108,7 @@ def test_inconsistent_tasks_name_the_field(mutate, field: str) -> None:
     req = paper_request()
     mutate(req)
     with pytest.raises(RequestError) as info:
-        build_system(parse_request(req))
+        compile_request(req)
     assert info.value.field == field
 
 
@@ -116,7 +116,7 @@ def test_spatial_chain_on_planar_system_is_refused() -> None:
     req = planar_bar_request(False)
     req["task"]["virtual_chain"]["type"] = "3P3R"
     with pytest.raises(RequestError) as info:
-        build_system(parse_request(req))
+        compile_request(req)
     assert info.value.field == "task.virtual_chain.type"
 
 
@@ -124,5 +124,5 @@ def test_non_planar_joint_on_planar_system_is_refused() -> None:
     req = planar_bar_request(False)
     req["robots"][0]["joints"][1]["axis"] = [1, 0, 0]
     with pytest.raises(RequestError) as info:
-        build_system(parse_request(req))
+        compile_request(req)
     assert info.value.field == "robots[0].joints[1].axis"

@@ -45,10 +45,16 @@ import numpy as np
 
 from kdqp.collision import native
 from kdqp.collision.model import SWEPT_BOX, CollisionModel, StepDistances
-from kdqp.constraints.base import Constraint
-from kdqp.objectives.base import Objective
-from kdqp.qp.problem import StepContext
 from kdqp.se3 import Array
+from kdqp.terms import (
+    ClearanceRecord,
+    Constraint,
+    Cost,
+    Inequalities,
+    Objective,
+    StepContext,
+    zero_cost,
+)
 
 #: Factor on the measured second-order distance change ``ê`` of the previous step.
 CURVATURE_SAFETY = 1.5
@@ -59,6 +65,11 @@ SWITCH_LIMIT = 2e-4
 WITNESS_JUMP = 0.005
 #: A row is counted active when its slack is below this [m/s].
 ACTIVE_TOLERANCE = 1e-7
+
+
+def distances(model: CollisionModel, context: StepContext) -> StepDistances:
+    """The model's distances and rows at this step, evaluated once per step context."""
+    return context.shared(model, model.evaluate)
 
 
 class VelocityDamper(Constraint):
@@ -78,16 +89,16 @@ class VelocityDamper(Constraint):
         self.model = model
         self.d_s = float(safety_distance)
         self.gain = float(gain)
-        self._rows_key: tuple[int, bytes] | None = None
-        self._rows: tuple[Array, Array] = (np.zeros((0, 0)), np.zeros(0))
-        self._step_clearance: dict[int, float] = {}
-        self._step_pair: dict[int, tuple[str, str] | None] = {}
-        self._active = 0
         self._prev: tuple[Array, Array, Array, Array, Array, float, Array] | None = None
         self._prev_step = -2
         self._slot = np.zeros(0, dtype=int)  # row of each key at the previous step, or −1
         self._share_key: tuple[float, float, float, float] | None = None
         self._share = 0.0
+
+    def reset(self) -> None:
+        """Forget the previous step (a new start: no second-order term is carried over)."""
+        self._prev = None
+        self._prev_step = -2
 
     def share(self, dt: float) -> float:
         """Share ``1 − exp(−ξ dt/(d_i − d_s))`` of the margin one step of ``dt`` may close."""
@@ -125,32 +136,31 @@ class VelocityDamper(Constraint):
         use = found & material & ~jumped & (e > -SWITCH_LIMIT)
         return np.where(use, np.minimum(e, 0.0), 0.0)
 
-    def inequalities(self, context: StepContext) -> tuple[Array, Array]:
+    def inequalities(self, context: StepContext) -> Inequalities:
         """Rows ``−J x ≤ (σ (d − d_s) + CURVATURE_SAFETY · ê) / dt`` (m × n_vars, m)."""
-        key = (context.step, context.q.tobytes())
-        if key == self._rows_key:
-            return _widen(self._rows[0], context.n_vars), self._rows[1]
-        dist = self.model.evaluate(context)
+        g, h = context.shared(self, self._rows)
+        return Inequalities(_widen(g, context.n_vars), h)
+
+    def _rows(self, context: StepContext) -> tuple[Array, Array]:
+        """The step's rows, once per step context (the Newton corrections reuse them)."""
+        dist = distances(self.model, context)
         keys = _keys(dist)
         lib = native.kernels()
         if lib is not None:
             h = self._native_bounds(lib, context, dist, keys)
         else:
-            self._record(context)
             e_hat = self._second_order(context, dist, keys)
             h = (self.share(context.dt) * (dist.distance - self.d_s)
                  + CURVATURE_SAFETY * e_hat) / context.dt
-        self._record_clearance(context.step, dist)
         g = -dist.rows
         self._prev = (keys, dist.distance, dist.rows, context.q.copy(), h, context.dt,
                       dist.local_a)
         self._prev_step = context.step
-        self._rows_key, self._rows = key, (g, h)
-        return _widen(g, context.n_vars), h
+        return g, h
 
     def labels(self, context: StepContext) -> list[str]:
         """``collision:a|b`` for each row."""
-        dist = self.model.evaluate(context)
+        dist = distances(self.model, context)
         return [f"collision:{'|'.join(self.model.names[int(p)])}" for p in dist.pairs]
 
     def _check_slot(self) -> None:
@@ -176,7 +186,7 @@ class VelocityDamper(Constraint):
             dt_prev = 1.0
         self._check_slot()
         rows_prev = f64(rows_prev, dtype=float)
-        self._active += lib.damper_terms(
+        lib.damper_terms(  # also counts the previous rows held tight: unused here
             linked, f64(keys, dtype=np.int64), f64(keys_prev, dtype=np.int64),
             self.model._c_kind, self._slot, f64(dist.distance, dtype=float),
             f64(d_prev, dtype=float), rows_prev, rows_prev.shape[1] if rows_prev.ndim == 2 else 0,
@@ -186,46 +196,24 @@ class VelocityDamper(Constraint):
             float(context.dt), h)
         return h
 
-    def _record(self, context: StepContext) -> None:
-        """Count the rows of the previous step that its solution held tight."""
-        prev = self._prev
-        if prev is not None and self._prev_step == context.step - 1 and prev[0].size:
-            x = (context.q - prev[3]) / prev[5]
-            slack = prev[4] + prev[2][:, : x.size] @ x
-            self._active += int(np.count_nonzero(slack <= ACTIVE_TOLERANCE))
-
-    def _record_clearance(self, step: int, dist: StepDistances) -> None:
-        """Keep the step's clearance and closest pair for :meth:`summary`."""
-        if dist.pairs.size:
-            i = int(np.argmin(dist.distance))
-            self._step_clearance[step] = float(dist.distance[i])
-            self._step_pair[step] = self.model.names[int(dist.pairs[i])]
-        else:
-            self._step_clearance[step] = dist.lower_bound
-            self._step_pair[step] = None
+    def diagnose(self, context: StepContext) -> ClearanceRecord:
+        """The step's clearance and closest pair (a lower bound when no pair is inside)."""
+        dist = distances(self.model, context)
+        if not dist.pairs.size:
+            return ClearanceRecord(float(dist.lower_bound), None, 0)
+        i = int(np.argmin(dist.distance))
+        a, b = self.model.names[int(dist.pairs[i])]
+        return ClearanceRecord(float(dist.distance[i]), (a, b), int(dist.pairs.size))
 
     def explain(self, context: StepContext) -> str | None:
         """The pair closest to touching at this step, for an infeasibility message."""
-        dist = self.model.evaluate(context)
+        dist = distances(self.model, context)
         if not dist.pairs.size:
             return None
         i = int(np.argmin(dist.distance))
         a, b = self.model.names[int(dist.pairs[i])]
         return (f"collision pair {a} – {b} at {dist.distance[i]:.6g} m "
                 f"(safety distance {self.d_s:g} m)")
-
-    def summary(self) -> dict[str, Any]:
-        """Diagnostics updates: clearance per step and over the plan, closest pair,
-        number of damper rows held tight by the solutions (summed over the steps)."""
-        if not self._step_clearance:
-            return {}
-        steps = sorted(self._step_clearance)
-        values = [self._step_clearance[s] for s in steps]
-        k = int(np.argmin(values))
-        pair = self._step_pair[steps[k]]
-        finite = [float(v) if np.isfinite(v) else 1e300 for v in values]
-        return {"min_clearance_m": finite[k], "closest_pair": list(pair) if pair else None,
-                "active_collision_rows": self._active, "step_min_clearance_m": finite}
 
 
 def _widen(rows: Array, n_vars: int) -> Array:
@@ -270,16 +258,18 @@ class Repulsion(Objective):
         return np.asarray(np.clip((self.model.d_i - distance) / (self.model.d_i - self.d_s),
                                   0.0, 1.0))
 
-    def add_to(self, context: StepContext, p: Array, c: Array) -> None:
-        """Add ``w Jᵀ diag(u²) J`` to ``p`` and ``−w ξ Jᵀ u³`` to ``c``."""
+    def cost(self, context: StepContext) -> Cost:
+        """``P = w Jᵀ diag(u²) J`` and ``c = −w ξ Jᵀ u³`` over the pairs inside ``d_i``."""
+        p, c = zero_cost(context.n_vars)
         if self.weight <= 0.0:
-            return
-        dist = self.model.evaluate(context)
+            return Cost(p, c)
+        dist = distances(self.model, context)
         main = dist.sub == 0
         if not main.any():
-            return
+            return Cost(p, c)
         j = _widen(dist.rows, context.n_vars)[main]
         u = self.depth(dist.distance[main])
         weights = self.weight * u * u
         p += j.T @ (weights[:, None] * j)
         c -= j.T @ (weights * self.gain * u)
+        return Cost(p, c)

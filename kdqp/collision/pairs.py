@@ -21,14 +21,15 @@ out, and an entry naming only such pairs is refused), minus the pairs of
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
 
 from kdqp.collision.distance import shape_distance
-from kdqp.collision.geometry import CollisionShape, check_pose, make_shape
-from kdqp.errors import RequestError
-from kdqp.schemas import PlanRequest
+from kdqp.collision.geometry import CollisionShape
+from kdqp.config import CollisionConfig
+from kdqp.errors import LimitError, RequestError, abbreviate
 from kdqp.se3 import Array
 from kdqp.system import System
 
@@ -67,50 +68,99 @@ class Element:
     owner: int = -1
 
 
-def build_elements(req: PlanRequest, system: System) -> tuple[list[Element], int]:
-    """Elements of a request, and the index of the robot carrying the object (−1: none).
+@dataclass(frozen=True)
+class ShapeInput:
+    """One collision shape as the request states it (converted by :mod:`kdqp.compile`).
+
+    Attributes:
+        name: Its name (a link's, an obstacle's or an object shape's).
+        field: Request field that defines it (``robots[0].links[2]``).
+        shape: The validated shape.
+        pose: Robot link: its placement at ``q = 0`` in the robot's base frame; obstacle:
+            its world pose; object shape: its pose in the object frame (4×4).
+        after_joint: Robot link: it rides on the body moved by joints ``0..after_joint``
+            (``-1``: the base); unused otherwise.
+    """
+
+    name: str
+    field: str
+    shape: CollisionShape
+    pose: Array
+    after_joint: int = -1
+
+
+@dataclass(frozen=True)
+class CollisionScene:
+    """The collision elements of a problem and the pairs that are checked.
+
+    Attributes:
+        elements: Every shape of the scene.
+        pairs: Index pairs ``(a, b)`` into ``elements``.
+        carrier: Index of the robot carrying the object (−1: none).
+    """
+
+    elements: tuple[Element, ...]
+    pairs: tuple[tuple[int, int], ...]
+    carrier: int
+
+
+def build_scene(system: System, links: Sequence[Sequence[ShapeInput]],
+                obstacles: Sequence[ShapeInput], object_links: Sequence[ShapeInput],
+                config: CollisionConfig, max_pairs: int | None = None) -> CollisionScene:
+    """Elements and checked pairs of a system's geometry.
+
+    Args:
+        system: The system (robots, grasps).
+        links: Per robot, its link shapes.
+        obstacles: The obstacles.
+        object_links: The carried object's shapes (carry tasks).
+        config: Collision settings (``ignore``, ``include``, ``safety_distance``).
+        max_pairs: Largest number of checked pairs (``None``: no limit).
 
     Raises:
-        RequestError: invalid geometry, ``after_joint`` beyond the robot, duplicate names.
+        RequestError: bad geometry or ``ignore``/``include`` entries, naming the field;
+            :class:`~kdqp.errors.LimitError` for more pairs than ``max_pairs``.
+    """
+    elements, carrier = build_elements(system, links, obstacles, object_links)
+    pairs = build_pairs(system, elements, carrier, config, max_pairs)
+    return CollisionScene(tuple(elements), tuple(pairs), carrier)
+
+
+def build_elements(system: System, links: Sequence[Sequence[ShapeInput]],
+                   obstacles: Sequence[ShapeInput], object_links: Sequence[ShapeInput]
+                   ) -> tuple[list[Element], int]:
+    """Elements of a scene, and the index of the robot carrying the object (−1: none).
+
+    Raises:
+        RequestError: ``after_joint`` beyond the robot, duplicate names.
     """
     out: list[Element] = []
     seen: dict[str, str] = {}
 
     def add(e: Element) -> None:
         if e.name in seen:
-            raise RequestError(f"{e.field}.name", f"duplicate collision shape name {e.name!r} "
-                               f"(also {seen[e.name]})")
+            raise RequestError(f"{e.field}.name", f"duplicate collision shape name "
+                               f"{abbreviate(e.name)!r} (also {seen[e.name]})")
         seen[e.name] = e.field
         out.append(e)
 
-    for i, (spec, robot) in enumerate(zip(req.robots, system.robots, strict=True)):
-        for j, link in enumerate(spec.links):
-            field = f"robots[{i}].links[{j}]"
+    for i, (robot_links, robot) in enumerate(zip(links, system.robots, strict=True)):
+        for link in robot_links:
             if link.after_joint >= robot.dof:
-                raise RequestError(f"{field}.after_joint", f"robot {robot.name!r} has "
+                raise RequestError(f"{link.field}.after_joint", f"robot {robot.name!r} has "
                                    f"{robot.dof} joints (after_joint ≤ {robot.dof - 1})")
-            shape = make_shape(link.shape, f"{field}.shape")
-            frame = robot.base_in_world @ check_pose(link.pose.matrix(), f"{field}.pose")
             moving = link.after_joint >= 0
-            add(Element(f"{robot.name}/{link.name}", robot.name, field, shape,
-                        i if moving else STATIC, link.after_joint + 1 if moving else 0, frame,
-                        owner=i))
-    for j, obs in enumerate(req.obstacles):
-        field = f"obstacles[{j}]"
-        shape = make_shape(obs.shape, f"{field}.shape")
-        add(Element(obs.name, obs.name, field, shape, STATIC, 0,
-                    check_pose(obs.pose.matrix(), f"{field}.pose")))
+            add(Element(f"{robot.name}/{link.name}", robot.name, link.field, link.shape,
+                        i if moving else STATIC, link.after_joint + 1 if moving else 0,
+                        robot.base_in_world @ link.pose, owner=i))
+    for obs in obstacles:
+        add(Element(obs.name, obs.name, obs.field, obs.shape, STATIC, 0, obs.pose))
     carrier = -1
-    task = req.task
-    if task.kind == "carry" and task.object_links:
-        names = [r.name for r in system.robots]
-        carrier = names.index(task.grasps[0].robot)
-        for j, link in enumerate(task.object_links):
-            field = f"task.object_links[{j}]"
-            shape = make_shape(link.shape, f"{field}.shape")
-            add(Element(f"{OBJECT}/{link.name}", OBJECT, field, shape, carrier,
-                        system.robots[carrier].dof,
-                        check_pose(link.pose.matrix(), f"{field}.pose"), is_object=True))
+    if object_links:
+        carrier = system.carrier
+        for link in object_links:
+            add(Element(f"{OBJECT}/{link.name}", OBJECT, link.field, link.shape, carrier,
+                        system.robots[carrier].dof, link.pose, is_object=True))
     return out, carrier
 
 
@@ -123,11 +173,11 @@ def reference_pose(e: Element, system: System, carrier: int) -> Array:
     return robot.tool_at_zero_in_world @ np.linalg.inv(grasp) @ e.frame
 
 
-def _holders(req: PlanRequest, system: System) -> set[int]:
-    if req.task.kind != "carry":
+def _holders(system: System) -> set[int]:
+    """Robots holding the carried object."""
+    if system.kind != "carry":
         return set()
-    names = [r.name for r in system.robots]
-    return {names.index(g.robot) for g in req.task.grasps}
+    return {c.robot for c in system.circuits}
 
 
 def _resolve(name: str, elements: list[Element], field: str) -> set[int]:
@@ -137,55 +187,68 @@ def _resolve(name: str, elements: list[Element], field: str) -> set[int]:
     group = {k for k, e in enumerate(elements) if e.group == name}
     if group:
         return group
-    known = ", ".join(sorted({e.name for e in elements})) or "none"
-    raise RequestError(field, f"unknown collision shape {name!r} (known: {known})")
+    known = abbreviate(", ".join(sorted({e.name for e in elements})) or "none")
+    raise RequestError(field, f"unknown collision shape {abbreviate(name)!r} (known: {known})")
 
 
-def build_pairs(req: PlanRequest, system: System, elements: list[Element],
-                carrier: int) -> list[tuple[int, int]]:
+def build_pairs(system: System, elements: list[Element], carrier: int,
+                config: CollisionConfig, max_pairs: int | None = None) -> list[tuple[int, int]]:
     """Index pairs ``(a, b)`` of elements to check (see the module docstring).
 
     Raises:
         RequestError: an ``ignore`` or ``include`` entry naming no shape (field
             ``collision.ignore[i]``), or an ``include`` entry naming only pairs that
-            cannot move relative to each other.
+            cannot move relative to each other; :class:`~kdqp.errors.LimitError` for more
+            pairs than ``max_pairs``.
     """
-    ignore: set[tuple[int, int]] = set()
-    for i, entry in enumerate(req.collision.ignore):
-        ignore |= _entry_pairs(entry, elements, f"collision.ignore[{i}]")
-    holders = _holders(req, system)
-    include: set[tuple[int, int]] = set()
-    for i, entry in enumerate(req.collision.include):
-        moving = {(a, b) for a, b in _entry_pairs(entry, elements, f"collision.include[{i}]")
-                  if not _rigid(elements[a], elements[b], holders, system)}
-        if not moving:
-            raise RequestError(f"collision.include[{i}]", f"{entry[0]!r} and {entry[1]!r} "
-                               "never move relative to each other: their distance cannot "
-                               "change")
-        include |= moving
-    d_s = req.collision.safety_distance
+    holders = _holders(system)
+    ignore, include = _stated_pairs(system, elements, holders, config)
     ref: list[Array] = [reference_pose(e, system, carrier) for e in elements]
     pairs: list[tuple[int, int]] = []
     for a, ea in enumerate(elements):
         for b in range(a + 1, len(elements)):
-            eb = elements[b]
             if (a, b) in ignore:
                 continue
-            if (a, b) in include:
+            eb = elements[b]
+            if (a, b) in include or _kept(ea, eb, ref[a], ref[b], holders,
+                                          config.safety_distance):
                 pairs.append((a, b))
-                continue
-            if not _checked(ea, eb, holders):
-                continue
-            if ea.owner >= 0 and ea.owner == eb.owner:
-                # Self-collision: skip links overlapping at the reference configuration.
-                w = shape_distance(ea.shape, ref[a], eb.shape, ref[b])
-                if w.distance <= d_s:
-                    continue
-            pairs.append((a, b))
+        if max_pairs is not None and len(pairs) > max_pairs:
+            raise LimitError("collision", "checked collision pairs", len(pairs), "max_pairs",
+                             max_pairs)
     return pairs
 
 
-def _entry_pairs(entry: list[str], elements: list[Element], field: str) -> set[tuple[int, int]]:
+def _kept(ea: Element, eb: Element, ref_a: Array, ref_b: Array, holders: set[int],
+          safety_distance: float) -> bool:
+    """Whether the default rules check a pair."""
+    if not _checked(ea, eb, holders):
+        return False
+    if ea.owner >= 0 and ea.owner == eb.owner:
+        # Self-collision: skip links overlapping at the reference configuration.
+        return shape_distance(ea.shape, ref_a, eb.shape, ref_b).distance > safety_distance
+    return True
+
+
+def _stated_pairs(system: System, elements: list[Element], holders: set[int],
+                  config: CollisionConfig) -> tuple[set[tuple[int, int]], set[tuple[int, int]]]:
+    """The pairs of ``collision.ignore`` and of ``collision.include``."""
+    ignore: set[tuple[int, int]] = set()
+    for i, entry in enumerate(config.ignore):
+        ignore |= _entry_pairs(entry, elements, f"collision.ignore[{i}]")
+    include: set[tuple[int, int]] = set()
+    for i, entry in enumerate(config.include):
+        moving = {(a, b) for a, b in _entry_pairs(entry, elements, f"collision.include[{i}]")
+                  if not _rigid(elements[a], elements[b], holders, system)}
+        if not moving:
+            raise RequestError(f"collision.include[{i}]", f"{abbreviate(entry[0])!r} and "
+                               f"{abbreviate(entry[1])!r} never move relative to each other: "
+                               "their distance cannot change")
+        include |= moving
+    return ignore, include
+
+
+def _entry_pairs(entry: Sequence[str], elements: list[Element], field: str) -> set[tuple[int, int]]:
     """Index pairs ``(a < b)`` named by one ``ignore``/``include`` entry."""
     left = _resolve(entry[0], elements, field)
     right = _resolve(entry[1], elements, field)

@@ -4,9 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from kdqp.constraints.base import Constraint
-from kdqp.qp.problem import StepContext
-from kdqp.se3 import Array
+from kdqp.terms import Bounds, Constraint, StepContext
 
 
 class VelocityLimit(Constraint):
@@ -14,13 +12,14 @@ class VelocityLimit(Constraint):
 
     constant = True
 
-    def bounds(self, context: StepContext) -> tuple[Array, Array]:
+    def bounds(self, context: StepContext) -> Bounds:
+        """``±v_max`` on the robot joints' speeds, unbounded elsewhere."""
         vmax = context.joint_limits()[2]
         lb = np.full(context.n_vars, -np.inf)
         ub = np.full(context.n_vars, np.inf)
         lb[: vmax.size] = -vmax
         ub[: vmax.size] = vmax
-        return lb, ub
+        return Bounds(lb, ub)
 
 
 class PositionLimit(Constraint):
@@ -37,7 +36,8 @@ class PositionLimit(Constraint):
             raise ValueError("gain must lie in (0, 1]")
         self.gain = gain
 
-    def bounds(self, context: StepContext) -> tuple[Array, Array]:
+    def bounds(self, context: StepContext) -> Bounds:
+        """Speed bounds keeping the joints inside their position limits over the step."""
         lower, upper, _ = context.joint_limits()
         scale = self.gain / context.dt
         lb = np.minimum((lower - context.q) * scale, 0.0)
@@ -46,4 +46,4 @@ class PositionLimit(Constraint):
         if extra:
             lb = np.concatenate([lb, np.full(extra, -np.inf)])
             ub = np.concatenate([ub, np.full(extra, np.inf)])
-        return lb, ub
+        return Bounds(lb, ub)

@@ -4,9 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from kdqp.objectives.base import Objective
-from kdqp.qp.problem import StepContext
-from kdqp.se3 import Array
+from kdqp.terms import Cost, Objective, StepContext, zero_cost
 
 
 class JointCentering(Objective):
@@ -23,7 +21,9 @@ class JointCentering(Objective):
     def __init__(self, gain: float) -> None:
         self.gain = gain
 
-    def add_to(self, context: StepContext, p: Array, c: Array) -> None:
+    def cost(self, context: StepContext) -> Cost:
+        """``c = k ∇H`` on the robot joints, ``P = 0``."""
+        p, c = zero_cost(context.n_vars)
         lower, upper, _ = context.joint_limits()
         finite = np.isfinite(lower) & np.isfinite(upper) & (upper > lower)
         with np.errstate(invalid="ignore"):  # −inf + inf on unlimited joints, masked out
@@ -31,3 +31,4 @@ class JointCentering(Objective):
             half = np.where(finite, 0.5 * (upper - lower), 1.0)
         grad = np.where(finite, (context.q - mid) / half**2, 0.0)
         c[: grad.size] += self.gain * grad
+        return Cost(p, c)

@@ -4,10 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from kdqp.objectives.base import Objective
-from kdqp.qp.problem import StepContext
 from kdqp.robot import Robot
 from kdqp.se3 import Array
+from kdqp.terms import Cost, Objective, StepContext, zero_cost
 
 
 def manipulability(screws_in_world: Array) -> float:
@@ -38,8 +37,11 @@ class Manipulability(Objective):
     def __init__(self, gain: float) -> None:
         self.gain = gain
 
-    def add_to(self, context: StepContext, p: Array, c: Array) -> None:
+    def cost(self, context: StepContext) -> Cost:
+        """``c = −k ∇w`` per robot of six or more joints, ``P = 0``."""
+        p, c = zero_cost(context.n_vars)
         for robot, screws, sl in zip(context.robots, context.screws, context.robot_slices,
                                      strict=True):
             if robot.dof >= 6:
                 c[sl] -= self.gain * manipulability_gradient(robot, screws)
+        return Cost(p, c)

@@ -6,9 +6,8 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from kdqp.objectives.base import Objective
-from kdqp.qp.problem import StepContext
 from kdqp.se3 import Array
+from kdqp.terms import Cost, Objective, StepContext, zero_cost
 
 
 class SpeedNorm(Objective):
@@ -26,10 +25,13 @@ class SpeedNorm(Objective):
         self.weights = np.asarray(weights, dtype=float)
         self.offset = offset
 
-    def add_to(self, context: StepContext, p: Array, c: Array) -> None:
+    def cost(self, context: StepContext) -> Cost:
+        """``P = diag(w)`` over the covered variables, ``c = 0``."""
+        p, c = zero_cost(context.n_vars)
         n = self.weights.size
         diagonal = p.reshape(-1)[self.offset * (p.shape[0] + 1)::p.shape[0] + 1]
         diagonal[:n] += self.weights
+        return Cost(p, c)
 
 
 class SlackPenalty(SpeedNorm):

@@ -1,77 +1,21 @@
-"""The step QP and how it is assembled from objective and constraint terms.
+"""The step QP and how it is assembled from the records of objective and constraint terms.
 
-Each step solves, over the secondary speeds ``x`` (robot joint speeds, then free virtual
-joint speeds, then task slacks when relaxing)::
-
-    minimise    ½ xᵀ P x + cᵀ x
-    subject to  A x = b              (Kirchhoff–Davies: N_s q̇_s = −N_p q̇_p + feedback)
-                G x ≤ h              (e.g. collision velocity dampers)
-                lb ≤ x ≤ ub          (speed limits, position limits over the step)
-
-Objective terms (:mod:`kdqp.objectives`) add to ``P`` and ``c``; constraint terms
-(:mod:`kdqp.constraints`) return rows of ``G x ≤ h`` or bounds. :func:`build_qp` (and
-:class:`QPBuilder`, which reuses the terms that do not change between steps) only
-stacks them; :func:`kdqp.qp.solve.solve` solves the result.
+The terms and their records are defined in :mod:`kdqp.terms`. :func:`build_qp` (and
+:class:`QPBuilder`, which reuses the terms that do not change between steps) only stacks
+them around the Kirchhoff–Davies equality; :func:`kdqp.qp.solve.solve` solves the result.
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING
 
 import numpy as np
 
 from kdqp.se3 import Array
+from kdqp.terms import Constraint, Objective, StepContext
 
-if TYPE_CHECKING:
-    from kdqp.constraints.base import Constraint
-    from kdqp.objectives.base import Objective
-    from kdqp.robot import Robot
-
-
-@dataclass
-class StepContext:
-    """What objective and constraint terms may read at one step.
-
-    Attributes:
-        robots: The robots, in variable order.
-        q: Joint values of every robot, concatenated (n_joints,) [rad] or [m].
-        screws: Per robot, current joint screws in the world frame (6×n_i).
-        tools: Per robot, the tool pose in the world (4×4).
-        dt: Step length [s].
-        n_vars: Number of QP variables.
-        robot_slices: Per robot, its slice of ``q`` and of the variables.
-        step: Step index.
-        bodies: Per robot, the body displacements ((n_i+1)×4×4) of
-            :meth:`kdqp.robot.Robot.kinematics_with_bodies` (may be empty).
-        limits: ``(lower, upper, max_velocity)`` of all robot joints, concatenated;
-            derived from ``robots`` when not given.
-    """
-
-    robots: Sequence[Robot]
-    q: Array
-    screws: Sequence[Array]
-    tools: Array | Sequence[Array]
-    dt: float
-    n_vars: int
-    robot_slices: Sequence[slice]
-    step: int = 0
-    bodies: Sequence[Array] = ()
-    limits: tuple[Array, Array, Array] | None = None
-
-    def joint_limits(self) -> tuple[Array, Array, Array]:
-        """``(lower, upper, max_velocity)`` of every robot joint (n_joints,) each."""
-        if self.limits is None:
-            self.limits = (np.concatenate([r.lower for r in self.robots]),
-                           np.concatenate([r.upper for r in self.robots]),
-                           np.concatenate([r.max_velocity for r in self.robots]))
-        return self.limits
-
-    @property
-    def n_joints(self) -> int:
-        """Number of robot joints (the first variables)."""
-        return int(self.q.size)
+__all__ = ["QPBuilder", "QuadraticProgram", "StepContext", "build_qp"]
 
 
 @dataclass
@@ -146,13 +90,15 @@ class QPBuilder:
             lb, ub = np.full(n, -np.inf), np.full(n, np.inf)
             for term in self.objectives:
                 if term.constant:
-                    term.add_to(context, p, c)
+                    cost = term.cost(context)
+                    p += cost.P
+                    c += cost.c
             for con in self.constraints:
                 if con.constant:
                     bounds = con.bounds(context)
                     if bounds is not None:
-                        np.maximum(lb, bounds[0], out=lb)
-                        np.minimum(ub, bounds[1], out=ub)
+                        np.maximum(lb, bounds.lower, out=lb)
+                        np.minimum(ub, bounds.upper, out=ub)
             fixed = self._fixed[n] = (p, c, lb, ub)
         return fixed
 
@@ -171,19 +117,21 @@ class QPBuilder:
         if self._varying_objectives:
             p, c = p.copy(), c.copy()
             for term in self._varying_objectives:
-                term.add_to(context, p, c)
+                cost = term.cost(context)
+                p += cost.P
+                c += cost.c
         g_rows: list[Array] = []
         h_rows: list[Array] = []
         sources: list[tuple[Constraint, StepContext, int]] = []
         for con in self._varying_constraints:  # constant terms have no inequalities
             bounds = con.bounds(context)
             if bounds is not None:  # new arrays: the constant ones are shared
-                lb, ub = np.maximum(lb, bounds[0]), np.minimum(ub, bounds[1])
+                lb, ub = np.maximum(lb, bounds.lower), np.minimum(ub, bounds.upper)
             ineq = con.inequalities(context)
-            if ineq is not None and ineq[0].shape[0]:
-                g_rows.append(ineq[0])
-                h_rows.append(ineq[1])
-                sources.append((con, context, ineq[0].shape[0]))
+            if ineq is not None and ineq.count:
+                g_rows.append(ineq.G)
+                h_rows.append(ineq.h)
+                sources.append((con, context, ineq.count))
         if not g_rows:
             return QuadraticProgram(p, c, a_eq, b_eq, lb, ub, None, None, sources)
         g = g_rows[0] if len(g_rows) == 1 else np.vstack(g_rows)

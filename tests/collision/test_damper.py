@@ -12,16 +12,19 @@ import numpy as np
 import pytest
 
 import kdqp
-from kdqp.collision import build_model, clearance_along, collision_terms
+from kdqp.collision import build_model, collision_terms
 from kdqp.collision.damper import Repulsion, VelocityDamper
 from kdqp.collision.geometry import CollisionError
 from kdqp.collision.model import SWEPT_BOX, CollisionModel, StepDistances
 from kdqp.collision.scenes import PILLAR, Z_TO_X, scene_request
+from kdqp.compile import compile_request
+from kdqp.diagnostics import clearance_along
 from kdqp.qp.problem import StepContext
 from kdqp.schemas import parse_request
 from kdqp.se3 import Array
-from kdqp.system import System, build_system
+from kdqp.system import System
 from tests.collision.test_native import busy_request, kernel_path  # noqa: F401
+from tests.conftest import add_cost, scene_of
 
 D_S = 0.01
 
@@ -68,8 +71,8 @@ def test_row_rate_matches_finite_differences(busy_scene: tuple[dict[str, Any], A
     of the exact distance along q + h x, for every kind of pair and every material row."""
     req_dict, out = busy_scene
     req = parse_request(req_dict)
-    system = build_system(req)
-    model = build_model(req, system)
+    system = compile_request(req).system
+    model = build_model(*scene_of(req))
     rng = np.random.default_rng(0)
     qs = np.hstack([np.asarray(r.q) for r in out.robots])
     kinds_seen: set[str] = set()
@@ -111,8 +114,8 @@ def test_row_rate_matches_finite_differences(busy_scene: tuple[dict[str, Any], A
 def _pillar_scene() -> tuple[System, CollisionModel]:
     """The system and collision model of the pillar scene (capsules on every link)."""
     req = parse_request(scene_request("qp"))
-    system = build_system(req)
-    return system, build_model(req, system)
+    system = compile_request(req).system
+    return system, build_model(*scene_of(req))
 
 
 def _bent() -> Array:
@@ -187,12 +190,12 @@ def test_repulsion_pushes_pairs_apart() -> None:
     dist = model.evaluate(ctx)
     p = np.eye(ctx.n_vars)  # the speed norm
     c = np.zeros(ctx.n_vars)
-    Repulsion(model, 1e-3).add_to(ctx, p, c)
+    add_cost(Repulsion(model, 1e-3), ctx, p, c)
     x = np.linalg.solve(p, -c)
     rates = dist.rows @ x
     assert np.all(rates >= -1e-12) and rates.max() > 0.0
     p0, c0 = np.eye(ctx.n_vars), np.zeros(ctx.n_vars)
-    Repulsion(model, 0.0).add_to(ctx, p0, c0)
+    add_cost(Repulsion(model, 0.0), ctx, p0, c0)
     assert np.array_equal(p0, np.eye(ctx.n_vars)) and not c0.any()
 
 
@@ -202,16 +205,16 @@ def test_repulsion_is_its_definition() -> None:
     request = scene_request("qp")
     qs = np.hstack([np.asarray(r.q) for r in kdqp.plan(request).robots])
     req = parse_request(request)
-    system = build_system(req)
+    system = compile_request(req).system
     for k in range(0, len(qs), 5):  # the first planned state with extra feature rows
-        model = build_model(req, system)
+        model = build_model(*scene_of(req))
         ctx = _context(system, qs[k], step=k)
         dist = model.evaluate(ctx)
         if (dist.sub != 0).any():
             break
     term = Repulsion(model, 7.0, gain=0.4, safety_distance=0.02)
     p, c = np.zeros((ctx.n_vars, ctx.n_vars)), np.zeros(ctx.n_vars)
-    term.add_to(ctx, p, c)
+    add_cost(term, ctx, p, c)
     main = dist.sub == 0
     assert main.sum() >= 2 and (~main).any()  # extra feature rows exist and are left out
     u = np.clip((model.d_i - dist.distance[main]) / (model.d_i - 0.02), 0.0, 1.0)
@@ -228,7 +231,7 @@ def test_repulsion_is_its_definition() -> None:
 
 def test_repulsion_fades_in_from_the_influence_distance() -> None:
     req = parse_request(scene_request("qp"))
-    model = build_model(req, build_system(req))
+    model = build_model(*scene_of(req))
     term = Repulsion(model, 1.0, gain=0.5, safety_distance=0.01)
     d_i = model.d_i
     u = term.depth(np.array([d_i + 0.1, d_i, d_i - 1e-6, 0.5 * (d_i + 0.01), 0.01, -0.05]))
@@ -412,8 +415,8 @@ def test_unreachable_clearance_is_infeasible_with_the_pair_named() -> None:
     assert clearance.min() >= D_S - 1e-6
     # The damper explains the failed step (the planner appends it to the message).
     req_m = parse_request(req)
-    system = build_system(req_m)
-    constraints, _ = collision_terms(req_m, system)
+    system = compile_request(req_m).system
+    constraints, _ = collision_terms(*scene_of(req_m))
     qs = np.hstack([np.asarray(r.q) for r in result.robots])
     text = constraints[0].explain(_context(system, qs[-1], step=result.failed_step))
     assert text is not None and "post" in text and "object/part" in text
@@ -427,7 +430,7 @@ def test_collision_disabled_or_no_geometry_adds_nothing() -> None:
     result = kdqp.plan(req)
     assert result.diagnostics.min_clearance_m is None
     req2 = parse_request(kdqp.paper.paper_request())
-    assert collision_terms(req2, build_system(req2)) == ([], [])
+    assert collision_terms(*scene_of(req2)) == ([], [])
 
 
 @pytest.mark.usefixtures("kernel_path")

@@ -11,10 +11,11 @@ import pytest
 from kdqp.collision import build_model
 from kdqp.collision.model import CollisionModel
 from kdqp.collision.scenes import scene_request
+from kdqp.compile import compile_request
 from kdqp.errors import KdqpError
 from kdqp.schemas import parse_request
-from kdqp.system import build_system
 from tests.collision.test_native import kernel_path  # noqa: F401
+from tests.conftest import scene_of
 
 #: Every test on the numpy path and on the C kernels.
 pytestmark = pytest.mark.usefixtures("kernel_path")
@@ -22,7 +23,7 @@ pytestmark = pytest.mark.usefixtures("kernel_path")
 
 def _model(req: dict[str, Any]) -> CollisionModel:
     r = parse_request(req)
-    return build_model(r, build_system(r))
+    return build_model(*scene_of(r))
 
 
 def _names(model: CollisionModel) -> set[frozenset[str]]:
@@ -103,7 +104,7 @@ def test_broad_phase_is_a_lower_bound(scene: dict[str, Any]) -> None:
     exact._d_i_sq = np.inf
     rng = np.random.default_rng(1)
     r = parse_request(req)
-    system = build_system(r)
+    system = compile_request(r).system
     for _ in range(5):
         q = rng.uniform(-1.0, 1.0, size=14)
         kin = [rb.kinematics_with_bodies(q[7 * i: 7 * i + 7]) for i, rb in enumerate(system.robots)]

@@ -7,13 +7,13 @@ import importlib
 import numpy as np
 import pytest
 
+from kdqp.compile import robot_from_spec
 from kdqp.constraints import PositionLimit, VelocityLimit
-from kdqp.constraints.base import Constraint
 from kdqp.models.roboturb import roboturb
 from kdqp.objectives import SpeedNorm
 from kdqp.qp.problem import StepContext, build_qp
 from kdqp.robot import Joint, JointType, Robot
-from kdqp.system import robot_from_spec
+from kdqp.terms import Constraint
 from tests.conftest import step_context
 
 solve_mod = importlib.import_module("kdqp.qp.solve")

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
+from kdqp.compile import robot_from_spec
 from kdqp.models.roboturb import roboturb
 from kdqp.objectives import (
     JointCentering,
@@ -18,8 +19,7 @@ from kdqp.objectives import (
 from kdqp.qp.problem import StepContext
 from kdqp.robot import Joint, JointType, Robot
 from kdqp.schemas import Pose
-from kdqp.system import robot_from_spec
-from tests.conftest import step_context
+from tests.conftest import add_cost, step_context
 
 
 def random_robot(rng: np.random.Generator, n: int = 7) -> Robot:
@@ -91,7 +91,7 @@ def test_manipulability_objective_descends_minus_gradient():
     q = rng.uniform(-1, 1, 17)
     ctx = make_context(robots, q, extra=2)
     p, c = np.zeros((19, 19)), np.ones(19)
-    Manipulability(0.5).add_to(ctx, p, c)
+    add_cost(Manipulability(0.5), ctx, p, c)
     np.testing.assert_array_equal(p, 0.0)
     expected = np.ones(19)
     expected[0:7] -= 0.5 * manipulability_gradient(robots[0], ctx.screws[0])
@@ -120,7 +120,7 @@ def test_joint_centering_is_gradient_of_h():
         return 0.5 * np.sum(((x[finite] - m) / r) ** 2)
 
     p, c = np.zeros((12, 12)), np.zeros(12)
-    JointCentering(2.0).add_to(ctx, p, c)
+    add_cost(JointCentering(2.0), ctx, p, c)
     np.testing.assert_allclose(c[:11], 2.0 * fd_gradient(h, q), atol=1e-8)
     assert c[1] == 0.0 and c[3] == 0.0 and c[11] == 0.0
     np.testing.assert_array_equal(p, 0.0)
@@ -128,7 +128,7 @@ def test_joint_centering_is_gradient_of_h():
     mid = np.full(11, 0.3)
     mid[finite] = m
     c = np.zeros(12)
-    JointCentering(2.0).add_to(make_context(robots, mid, 1), p, c)
+    add_cost(JointCentering(2.0), make_context(robots, mid, 1), p, c)
     np.testing.assert_allclose(c, 0.0, atol=1e-15)
 
 
@@ -136,11 +136,11 @@ def test_joint_centering_is_gradient_of_h():
 def test_speed_norm_and_slack_penalty():
     ctx = make_context([roboturb_robot()], np.zeros(7), extra=3)
     p, c = np.eye(10), np.zeros(10)
-    SpeedNorm(np.arange(1.0, 8.0)).add_to(ctx, p, c)
-    SlackPenalty(1e6, 3, 7).add_to(ctx, p, c)
+    add_cost(SpeedNorm(np.arange(1.0, 8.0)), ctx, p, c)
+    add_cost(SlackPenalty(1e6, 3, 7), ctx, p, c)
     np.testing.assert_array_equal(np.diag(p), [2, 3, 4, 5, 6, 7, 8, 1e6 + 1, 1e6 + 1, 1e6 + 1])
     np.testing.assert_array_equal(p - np.diag(np.diag(p)), 0.0)
     np.testing.assert_array_equal(c, 0.0)
     p = np.zeros((10, 10))
-    SpeedNorm([5.0, 6.0], offset=4).add_to(ctx, p, c)
+    add_cost(SpeedNorm([5.0, 6.0], offset=4), ctx, p, c)
     np.testing.assert_array_equal(np.diag(p), [0, 0, 0, 0, 5, 6, 0, 0, 0, 0])

@@ -10,13 +10,12 @@ import pytest
 import qpsolvers
 import scipy.optimize
 
-from kdqp.constraints.base import Constraint
+from kdqp.compile import robot_from_spec
 from kdqp.errors import InfeasibleError, KdqpError, SolverError
 from kdqp.models.roboturb import roboturb
-from kdqp.objectives.base import Objective
 from kdqp.qp.problem import QPBuilder, QuadraticProgram, StepContext, build_qp
 from kdqp.schemas import Pose
-from kdqp.system import robot_from_spec
+from kdqp.terms import Bounds, Constraint, Cost, Inequalities, Objective
 
 solve_mod = importlib.import_module("kdqp.qp.solve")
 BACKENDS = solve_mod.available_backends()
@@ -255,7 +254,7 @@ class Box(Constraint):
         self.lb, self.ub = np.asarray(lb, float), np.asarray(ub, float)
 
     def bounds(self, ctx):
-        return self.lb, self.ub
+        return Bounds(self.lb, self.ub)
 
 
 class Rows(Constraint):
@@ -263,7 +262,7 @@ class Rows(Constraint):
         self.g, self.h, self._labels = np.asarray(g, float), np.asarray(h, float), labels
 
     def inequalities(self, ctx):
-        return self.g, self.h
+        return Inequalities(self.g, self.h)
 
     def labels(self, ctx):
         return self._labels
@@ -273,9 +272,8 @@ class Quadratic(Objective):
     def __init__(self, p, c):
         self.p, self.c = np.asarray(p, float), np.asarray(c, float)
 
-    def add_to(self, ctx, p, c):
-        p += self.p
-        c += self.c
+    def cost(self, ctx):
+        return Cost(self.p.copy(), self.c.copy())
 
 
 def test_build_qp_stacks_terms():
@@ -317,9 +315,9 @@ class Counting(Quadratic):
         self.constant = constant
         self.calls = 0
 
-    def add_to(self, ctx, p, c):
+    def cost(self, ctx):
         self.calls += 1
-        super().add_to(ctx, p, c)
+        return super().cost(ctx)
 
 
 class CountingBox(Box):

@@ -1,0 +1,425 @@
+"""Compile a plan request once into a frozen, fully checked :class:`PlanProblem`.
+
+This is the only module that reads a request: it validates it (:mod:`kdqp.schemas`),
+converts inline URDF, builds the system (robots, virtual chains, coupling graph, circuits;
+:mod:`kdqp.system`), the collision scene (:mod:`kdqp.collision.pairs`) and the time grid,
+counts everything a request may ask for against :class:`RequestLimits`, and checks a given
+start. Everything below it (system, planner, terms, collision, kinematics) works on the
+problem's plain records and never imports the wire schema. A problem is picklable, so a
+service can compile in one process and plan in another.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, fields
+from typing import Any
+
+import numpy as np
+
+from kdqp.collision.geometry import check_pose, make_shape
+from kdqp.collision.pairs import CollisionScene, ShapeInput, build_scene
+from kdqp.config import CollisionConfig, SolverConfig
+from kdqp.errors import JointLimitError, LimitError, RequestError
+from kdqp.interpolation import PoseTrajectory, sample_count, sample_times
+from kdqp.network import Edge
+from kdqp.qp.solve import available_backends
+from kdqp.robot import Joint, JointType, Robot
+from kdqp.schemas import (
+    CarryTask,
+    LinkShape,
+    PlanRequest,
+    RobotSpec,
+    TrackTask,
+    Trajectory,
+    VirtualChainSpec,
+    parse_request,
+)
+from kdqp.se3 import Array, inverse, pose_gaps
+from kdqp.system import GROUND, System, TaskChain, assemble_system, tool_node
+from kdqp.virtual_chains import CHAIN_KINDS, VirtualChain
+
+__all__ = ["MAX_SAMPLES", "START_TOLERANCE", "PlanProblem", "RequestLimits",
+           "compile_request", "resolve_urdf"]
+
+#: Largest number of samples a request may ask for without other limits (memory guard).
+MAX_SAMPLES = 2_000_000
+#: How far a given ``q0`` may leave the task start before it is rejected [m] / [rad].
+START_TOLERANCE = 1e-6
+
+
+@dataclass(frozen=True)
+class RequestLimits:
+    """What one request may ask for (``None``: unlimited). The service fills them from its
+    settings (``KDQP_MAX_…``); a request beyond one raises :class:`~kdqp.errors.LimitError`.
+
+    Attributes:
+        max_robots: Robots.
+        max_joints: Joints per robot (listed, or an inline URDF's chain).
+        max_waypoints: Trajectory waypoints, summed over the trajectories.
+        max_samples: Planning samples (duration / dt + 1).
+        max_obstacles: Obstacles.
+        max_mesh_vertices: Mesh vertices, summed over every shape.
+        max_shapes: Collision shapes: robot links (URDF ones included), object shapes and
+            obstacles.
+        max_pairs: Checked collision pairs.
+        max_result_values: Numbers in the result's trajectories (samples × joints × 2).
+    """
+
+    max_robots: int | None = None
+    max_joints: int | None = None
+    max_waypoints: int | None = None
+    max_samples: int | None = MAX_SAMPLES
+    max_obstacles: int | None = None
+    max_mesh_vertices: int | None = None
+    max_shapes: int | None = None
+    max_pairs: int | None = None
+    max_result_values: int | None = None
+
+    def check(self, name: str, count: int, field: str, what: str) -> None:
+        """Raise :class:`~kdqp.errors.LimitError` when ``count`` passes limit ``name``."""
+        maximum = getattr(self, name)
+        if maximum is not None and count > maximum:
+            raise LimitError(field, what, count, name, maximum)
+
+
+@dataclass(frozen=True)
+class PlanProblem:
+    """A request compiled for planning.
+
+    Attributes:
+        request: The validated request (inline URDF already converted).
+        system: Robots, virtual chains, coupling graph and circuits.
+        solver: Solver settings.
+        collision: Collision settings.
+        scene: Collision elements and checked pairs, or ``None`` without geometry (or
+            with collision avoidance disabled).
+        times: Sample times (K,) [s].
+        weights: Per robot, joint weights of the speed norm (n_i,).
+        q0: Per robot, the given start (n_i,) [rad] or [m], or ``None`` to solve it.
+    """
+
+    request: PlanRequest
+    system: System
+    solver: SolverConfig
+    collision: CollisionConfig
+    scene: CollisionScene | None
+    times: Array
+    weights: tuple[Array, ...]
+    q0: tuple[Array | None, ...]
+
+    @property
+    def sample_count(self) -> int:
+        """Number of samples K."""
+        return int(self.times.size)
+
+    @property
+    def dt(self) -> float:
+        """The request's step [s] (the last step may be shorter)."""
+        return float(self.request.dt)
+
+
+def compile_request(request: PlanRequest | dict[str, Any], *,
+                    limits: RequestLimits | None = None) -> PlanProblem:
+    """Validate, convert and check a request once.
+
+    Args:
+        request: A :class:`~kdqp.schemas.PlanRequest` or its JSON-compatible dict.
+        limits: What the request may ask for (default: :data:`MAX_SAMPLES` samples only).
+
+    Returns:
+        The frozen :class:`PlanProblem`.
+
+    Raises:
+        RequestError: invalid input, naming the field (``JointLimitError`` for a ``q0``
+            outside the limits, ``LimitError`` beyond a limit).
+    """
+    limits = RequestLimits() if limits is None else limits
+    req = parse_request(request)
+    limits.check("max_robots", len(req.robots), "robots", "robots")
+    if any(r.urdf is not None for r in req.robots):
+        req = req.model_copy(update={"robots": [resolve_urdf(r, f"robots[{i}]", limits)
+                                                for i, r in enumerate(req.robots)]})
+    _check_counts(req, limits)
+    if req.solver.method == "qp" and req.solver.backend not in available_backends():
+        raise RequestError("solver.backend", f"unknown QP backend {req.solver.backend!r}; "
+                           f"installed: {available_backends()}")
+    system = build_system(req)
+    count = sample_count(system.start, system.end, req.dt)
+    limits.check("max_samples", count, "dt", "samples")
+    limits.check("max_result_values", 2 * count * sum(r.dof for r in system.robots), "dt",
+                 "result values (samples × joints × 2)")
+    collision = _plain(CollisionConfig, req.collision.model_dump())
+    return PlanProblem(req, system, _plain(SolverConfig, req.solver.model_dump()), collision,
+                       _scene(req, system, collision, limits),
+                       sample_times(system.start, system.end, req.dt), _weights(req, system),
+                       _starts(req, system))
+
+
+def _plain(kind: type[Any], data: dict[str, Any]) -> Any:
+    """A plain settings record from a schema section's fields."""
+    names = {f.name for f in fields(kind)}
+    values = {k: (tuple(tuple(e) for e in v) if isinstance(v, list) else v)
+              for k, v in data.items() if k in names}
+    return kind(**values)
+
+
+# -- counts ------------------------------------------------------------------------------
+def _trajectories(req: PlanRequest) -> list[tuple[str, Trajectory]]:
+    task = req.task
+    if isinstance(task, CarryTask):
+        return [("task.trajectory", task.trajectory)]
+    return [(f"task.tools[{i}].trajectory", t.trajectory) for i, t in enumerate(task.tools)]
+
+
+def _shapes(req: PlanRequest) -> list[tuple[str, LinkShape]]:
+    out = [(f"robots[{i}].links[{j}]", link) for i, r in enumerate(req.robots)
+           for j, link in enumerate(r.links)]
+    if isinstance(req.task, CarryTask):
+        out += [(f"task.object_links[{j}]", link) for j, link in enumerate(req.task.object_links)]
+    return out
+
+
+def _check_counts(req: PlanRequest, limits: RequestLimits) -> None:
+    """Count robots, joints, waypoints, obstacles, shapes and mesh vertices."""
+    limits.check("max_robots", len(req.robots), "robots", "robots")
+    for i, robot in enumerate(req.robots):
+        limits.check("max_joints", len(robot.joints), f"robots[{i}].joints", "joints")
+    waypoints = 0
+    for path, trajectory in _trajectories(req):
+        waypoints += len(trajectory.times)
+        limits.check("max_waypoints", waypoints, f"{path}.times", "waypoints")
+    limits.check("max_obstacles", len(req.obstacles), "obstacles", "obstacles")
+    shapes = _shapes(req) + [(f"obstacles[{j}]", o) for j, o in enumerate(req.obstacles)]
+    limits.check("max_shapes", len(shapes), "robots", "collision shapes")
+    vertices = 0
+    for path, item in shapes:
+        vertices += len(getattr(item.shape, "vertices", ()))
+        limits.check("max_mesh_vertices", vertices, f"{path}.shape.vertices", "mesh vertices")
+
+
+# -- robots --------------------------------------------------------------------------------
+def resolve_urdf(spec: RobotSpec, field: str, limits: RequestLimits | None = None
+                 ) -> RobotSpec:
+    """Replace an inline URDF by the joints, tool and collision links it describes.
+
+    The URDF comes as text only; no file or URL it names is opened. Its chain's joints
+    count against ``max_joints``.
+
+    Raises:
+        RequestError: the URDF is invalid, under ``{field}.…``; LimitError beyond a limit.
+    """
+    if spec.urdf is None:
+        return spec
+    from kdqp.models import from_urdf
+
+    if not spec.base_link or not spec.tool_link:
+        raise RequestError(f"{field}.urdf", "base_link and tool_link are required with urdf")
+    try:
+        converted = from_urdf(spec.urdf, spec.base_link, spec.tool_link)
+    except RequestError as exc:
+        raise RequestError(f"{field}.{exc.field}", exc.reason) from None
+    n = len(converted.joints)
+    if limits is not None:
+        limits.check("max_joints", n, f"{field}.urdf", "joints")
+    for name in ("q0", "weights"):
+        value = getattr(spec, name)
+        if value is not None and len(value) != n:
+            raise RequestError(f"{field}.{name}", f"has {len(value)} values for {n} joints")
+    return spec.model_copy(update={"joints": converted.joints, "tool": converted.tool,
+                                   "links": spec.links or converted.links, "urdf": None})
+
+
+def robot_from_spec(spec: RobotSpec, field: str) -> Robot:
+    """Build a :class:`~kdqp.robot.Robot` from its request entry (resolving an inline URDF)."""
+    spec = resolve_urdf(spec, field)
+    joints = []
+    for j in spec.joints:
+        joints.append(Joint(
+            JointType(j.type), tuple(j.axis), tuple(j.point), j.pitch,  # type: ignore[arg-type]
+            -np.inf if j.lower is None else j.lower,
+            np.inf if j.upper is None else j.upper,
+            np.inf if j.max_velocity is None else j.max_velocity, j.name))
+    return Robot(spec.name, joints, spec.tool.matrix(), spec.base.matrix())
+
+
+def _check_planar(robot: Robot, field: str) -> None:
+    base = robot.base_in_world
+    if abs(base[2, 2] - 1.0) > 1e-9:
+        raise RequestError(f"{field}.base", "a planar robot's base may only turn about z")
+    for i, j in enumerate(robot.joints):
+        a = np.asarray(j.axis) / np.linalg.norm(j.axis)
+        if j.type is JointType.PRISMATIC and abs(a[2]) > 1e-9:
+            raise RequestError(f"{field}.joints[{i}].axis", "a planar prismatic joint must "
+                               "slide in the x-y plane")
+        if j.type is not JointType.PRISMATIC and abs(abs(a[2]) - 1.0) > 1e-9:
+            raise RequestError(f"{field}.joints[{i}].axis", "a planar revolute joint must "
+                               "turn about z")
+
+
+# -- system --------------------------------------------------------------------------------
+def _chain(spec: VirtualChainSpec, planar: bool, field: str) -> VirtualChain:
+    kind = CHAIN_KINDS.get(spec.type)
+    if kind is None:  # pragma: no cover - the schema restricts the names
+        raise RequestError(f"{field}.type", f"unknown virtual chain type {spec.type!r}")
+    if kind.planar != planar:
+        want = "planar (PPR, RPR)" if planar else "spatial (3P3R, PPPS, RPPS, RRPS)"
+        raise RequestError(f"{field}.type", f"{spec.type} does not fit a "
+                           f"{'planar' if planar else 'spatial'} system; use a {want} chain")
+    try:
+        return VirtualChain(spec.type, spec.free)
+    except ValueError as exc:
+        raise RequestError(f"{field}.free", str(exc)) from None
+
+
+def _trajectory(spec: Trajectory, field: str) -> PoseTrajectory:
+    try:
+        return PoseTrajectory(spec.times, [p.matrix() for p in spec.poses], spec.boundary)
+    except ValueError as exc:
+        raise RequestError(field, str(exc)) from None
+
+
+class _GraphBuilder:
+    """Edges of the coupling graph, in the order robots and chains are added."""
+
+    def __init__(self, robots: list[Robot]) -> None:
+        self.robots = robots
+        self.index = {r.name: i for i, r in enumerate(robots)}
+        self.edges: list[Edge] = []
+        self.robot_edges = [0] * len(robots)
+        self.chain_edges: list[int] = []
+        self.chains: list[TaskChain] = []
+        self.used: list[int] = []
+
+    def robot(self, name: str, field: str, again: str) -> int:
+        """Add the robot called ``name`` (named at ``field``) and return its index."""
+        if name not in self.index:
+            raise RequestError(field, f"unknown robot {name!r}")
+        ri = self.index[name]
+        if ri in self.used:
+            raise RequestError(field, f"robot {name!r} {again}")
+        self.used.append(ri)
+        self.robot_edges[ri] = len(self.edges)
+        r = self.robots[ri]
+        self.edges.append(Edge(f"R:{r.name}", GROUND, tool_node(r.name), r.dof))
+        return ri
+
+    def chain(self, c: TaskChain) -> None:
+        """Add a virtual chain."""
+        self.chain_edges.append(len(self.edges))
+        self.edges.append(Edge(c.name, c.tail, c.head, c.chain.dof, virtual=True))
+        self.chains.append(c)
+
+
+def _carry(task: CarryTask, graph: _GraphBuilder, planar: bool) -> tuple[list[Array], int]:
+    """Carry chains (the paper's Figure 4); returns the grasps per robot and the carrier."""
+    traj = _trajectory(task.trajectory, "task.trajectory")
+    chain = _chain(task.virtual_chain, planar, "task.virtual_chain")
+    grasps: list[Array] = [np.eye(4)] * len(graph.robots)
+    first, first_grasp = -1, np.eye(4)
+    for g_i, grasp in enumerate(task.grasps):
+        ri = graph.robot(grasp.robot, f"task.grasps[{g_i}].robot", "grasps twice")
+        g = grasps[ri] = grasp.tool_in_object.matrix()
+        name = graph.robots[ri].name
+        if first < 0:
+            first, first_grasp = ri, g
+            graph.chain(TaskChain("CV:object", chain, GROUND, tool_node(name), traj, None, g,
+                                  "task.virtual_chain", True))
+            continue
+        head = tool_node(graph.robots[first].name)
+        graph.chain(TaskChain(f"CV:{name}", VirtualChain("PPR" if planar else "3P3R"),
+                              tool_node(name), head, None, inverse(g) @ first_grasp,
+                              np.eye(4), f"task.grasps[{g_i}]", False))
+    return grasps, first
+
+
+def _track(task: TrackTask, graph: _GraphBuilder, planar: bool) -> None:
+    """Track chains: one from the ground to each tool."""
+    for t_i, tool in enumerate(task.tools):
+        ri = graph.robot(tool.robot, f"task.tools[{t_i}].robot", "has two tool tasks")
+        field = f"task.tools[{t_i}].virtual_chain"
+        name = graph.robots[ri].name
+        graph.chain(TaskChain(f"CV:{name}", _chain(tool.virtual_chain, planar, field), GROUND,
+                              tool_node(name),
+                              _trajectory(tool.trajectory, f"task.tools[{t_i}].trajectory"),
+                              None, np.eye(4), field, True))
+
+
+def build_system(request: PlanRequest) -> System:
+    """Robots, virtual chains, coupling graph and circuits of a validated request.
+
+    Raises:
+        RequestError: unknown robot names, unused robots, chains that do not fit the
+            space, singular chain coordinates, invalid trajectories.
+    """
+    planar = request.space == "planar"
+    robots = [robot_from_spec(spec, f"robots[{i}]") for i, spec in enumerate(request.robots)]
+    if planar:
+        for i, r in enumerate(robots):
+            _check_planar(r, f"robots[{i}]")
+    graph = _GraphBuilder(robots)
+    grasps: list[Array] = []
+    carrier = -1
+    if isinstance(request.task, CarryTask):
+        grasps, carrier = _carry(request.task, graph, planar)
+    else:
+        _track(request.task, graph, planar)
+    for i, r in enumerate(robots):
+        if i not in graph.used:
+            raise RequestError(f"robots[{i}].name", f"robot {r.name!r} takes no part in the task")
+    return assemble_system(robots, graph.chains, graph.edges, graph.robot_edges,
+                           graph.chain_edges, planar=planar, kind=request.task.kind,
+                           grasps=grasps, carrier=carrier)
+
+
+# -- geometry, weights, start ---------------------------------------------------------------
+def _shape_input(link: LinkShape, field: str) -> ShapeInput:
+    return ShapeInput(link.name, field, make_shape(link.shape, f"{field}.shape"),
+                      check_pose(link.pose.matrix(), f"{field}.pose"), link.after_joint)
+
+
+def _scene(req: PlanRequest, system: System, config: CollisionConfig,
+           limits: RequestLimits) -> CollisionScene | None:
+    """The collision scene, or ``None`` without geometry or with avoidance disabled."""
+    if not (any(r.links for r in req.robots) or req.obstacles) or not config.enabled:
+        return None
+    links = [[_shape_input(link, f"robots[{i}].links[{j}]") for j, link in enumerate(r.links)]
+             for i, r in enumerate(req.robots)]
+    obstacles = [ShapeInput(o.name, f"obstacles[{j}]",
+                            make_shape(o.shape, f"obstacles[{j}].shape"),
+                            check_pose(o.pose.matrix(), f"obstacles[{j}].pose"))
+                 for j, o in enumerate(req.obstacles)]
+    object_links = [] if not isinstance(req.task, CarryTask) else [
+        _shape_input(link, f"task.object_links[{j}]")
+        for j, link in enumerate(req.task.object_links)]
+    return build_scene(system, links, obstacles, object_links, config, limits.max_pairs)
+
+
+def _weights(req: PlanRequest, system: System) -> tuple[Array, ...]:
+    return tuple(np.ones(r.dof) if spec.weights is None else np.asarray(spec.weights)
+                 for r, spec in zip(system.robots, req.robots, strict=True))
+
+
+def _starts(req: PlanRequest, system: System) -> tuple[Array | None, ...]:
+    """Given starts, checked: one value per joint, within the limits, closing the task."""
+    desired = system.desired_tools(system.start, system.initial_free())
+    out: list[Array | None] = []
+    for i, (robot, spec) in enumerate(zip(system.robots, req.robots, strict=True)):
+        if spec.q0 is None:
+            out.append(None)
+            continue
+        field = f"robots[{i}].q0"
+        q = np.asarray(spec.q0, dtype=float)
+        if q.size != robot.dof:
+            raise RequestError(field, f"has {q.size} values for {robot.dof} joints")
+        for j in range(robot.dof):
+            if q[j] < robot.lower[j]:
+                raise JointLimitError(f"{field}[{j}]", j, float(q[j]), float(robot.lower[j]))
+            if q[j] > robot.upper[j]:
+                raise JointLimitError(f"{field}[{j}]", j, float(q[j]), float(robot.upper[j]))
+        dist, ang = (float(x) for x in pose_gaps(system.planar, desired[i],
+                                                 robot.tool_in_world(q)))
+        if dist > START_TOLERANCE or ang > START_TOLERANCE:
+            raise RequestError(field, f"puts the tool {dist:.3g} m and {ang:.3g} rad from "
+                               "the task start; give a closing q0 or null to solve it")
+        out.append(q)
+    return tuple(out)
