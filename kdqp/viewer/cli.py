@@ -1,0 +1,155 @@
+"""``kdqp view``: show a plan in the browser, or write it as one offline HTML file.
+
+::
+
+    kdqp view REQUEST.json RESULT.json [--html FILE] [--no-browser] [--port P]
+    kdqp view REQUEST.json --server URL --job ID [--token T] [--html FILE]
+
+Without ``--html`` the page is served on 127.0.0.1 until Ctrl-C (or ``--timeout``).
+Exit codes as the rest of ``kdqp``: 0 shown or written, 2 bad input (unreadable or
+truncated file, invalid request, result of another request, job not done or unknown),
+3 the service failed or could not be reached.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+EXIT_OK, EXIT_INPUT, EXIT_SERVICE = 0, 2, 3
+
+
+class ViewCliError(Exception):
+    """A failure reported on stderr with an exit code."""
+
+    def __init__(self, message: str, code: int = EXIT_INPUT) -> None:
+        super().__init__(message)
+        self.code = code
+
+
+def register(subparsers: Any) -> None:
+    """Add the ``view`` subcommand to ``kdqp``'s subparsers (sets ``run`` to :func:`run`)."""
+    view = subparsers.add_parser("view", help="show a plan in 3D in the browser, or write "
+                                 "it as one HTML file that works offline")
+    view.add_argument("request", help="request JSON file")
+    view.add_argument("result", nargs="?", help="result JSON file (or use --server/--job)")
+    view.add_argument("--html", help="write the page to this file instead of serving it")
+    view.add_argument("--server", help="fetch the result of --job from this service")
+    view.add_argument("--job", help="job id on --server (POST /v1/plans)")
+    view.add_argument("--token", default=os.environ.get("KDQP_API_TOKEN"),
+                      help="bearer token of the service (default KDQP_API_TOKEN)")
+    view.add_argument("--port", type=int, default=0, help="local port (default: any free)")
+    view.add_argument("--no-browser", action="store_true", help="serve without opening a "
+                      "browser (print the URL)")
+    view.add_argument("--timeout", type=float, default=None,
+                      help="stop serving after this many seconds (default: until Ctrl-C)")
+    view.set_defaults(run=run)
+
+
+def read_json(path: str, what: str) -> dict[str, Any]:
+    """A JSON object from a file.
+
+    Raises:
+        ViewCliError: unreadable, not UTF-8, not JSON (e.g. truncated), not an object.
+    """
+    try:
+        text = Path(path).read_text(encoding="utf-8")
+    except OSError as exc:
+        raise ViewCliError(f"cannot read {what} {path}: {exc.strerror or exc}") from None
+    except UnicodeDecodeError:
+        raise ViewCliError(f"{what} {path} is not UTF-8 text") from None
+    try:
+        doc = json.loads(text)
+    except json.JSONDecodeError as exc:
+        end = " (the file ends early: truncated?)" if exc.pos >= len(text.rstrip()) else ""
+        raise ViewCliError(f"{what} {path} is not valid JSON: {exc.msg} (line {exc.lineno}, "
+                           f"column {exc.colno}){end}") from None
+    except RecursionError:
+        raise ViewCliError(f"{what} {path}: JSON nesting too deep") from None
+    if not isinstance(doc, dict):
+        raise ViewCliError(f"{what} {path}: expected a JSON object, not {type(doc).__name__}")
+    return doc
+
+
+def _job_result(args: argparse.Namespace) -> dict[str, Any]:
+    """The result of a finished job on the service.
+
+    Raises:
+        ViewCliError: the job is unknown or not done, the token is refused (exit 2), or
+            the service failed or gave no answer (exit 3).
+    """
+    from kdqp.client import Client, RemoteError
+
+    try:
+        with Client(args.server, token=args.token) as client:
+            job = client.job(args.job)
+    except RemoteError as exc:
+        code = EXIT_INPUT if exc.status in (401, 403, 404, 409, 422) else EXIT_SERVICE
+        raise ViewCliError(str(exc), code) from None
+    if job.get("state") != "done" or not isinstance(job.get("result"), dict):
+        raise ViewCliError(f"job {args.job[:40]} is not done (state "
+                           f"{str(job.get('state'))[:20]!r}): nothing to show yet")
+    result: dict[str, Any] = job["result"]
+    return result
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run ``kdqp view``; returns the exit code (errors on stderr)."""
+    try:
+        return _run(args)
+    except ViewCliError as exc:
+        print(f"kdqp view: error: {exc}", file=sys.stderr)
+        return exc.code
+    except KeyboardInterrupt:
+        print("kdqp view: stopped", file=sys.stderr)
+        return EXIT_OK
+
+
+def _run(args: argparse.Namespace) -> int:
+    from kdqp.errors import KdqpError
+    from kdqp.viewer import page_html
+
+    request = read_json(args.request, "request")
+    if args.server or args.job:
+        if not (args.server and args.job) or args.result:
+            raise ViewCliError("give RESULT.json, or both --server URL and --job ID")
+        result = _job_result(args)
+    elif args.result:
+        result = read_json(args.result, "result")
+    else:
+        raise ViewCliError("give RESULT.json, or --server URL --job ID")
+    try:
+        text = page_html(request, result, title=Path(args.request).stem)
+    except KdqpError as exc:
+        raise ViewCliError(str(exc)) from None
+    if args.html:
+        try:
+            Path(args.html).write_text(text, encoding="utf-8")
+        except OSError as exc:
+            raise ViewCliError(f"cannot write {args.html}: {exc.strerror or exc}") from None
+        print(f"kdqp view: wrote {args.html}", file=sys.stderr)
+        return EXIT_OK
+    return _serve(text, args)
+
+
+def _serve(text: str, args: argparse.Namespace) -> int:
+    from kdqp.viewer.local import serve_page
+
+    try:
+        page = serve_page(text, port=args.port, open_browser=not args.no_browser)
+    except OSError as exc:
+        raise ViewCliError(f"cannot serve on 127.0.0.1:{args.port}: {exc.strerror or exc}"
+                           ) from None
+    print(f"kdqp view: serving {page.url} (Ctrl-C to stop)", file=sys.stderr, flush=True)
+    deadline = None if args.timeout is None else time.monotonic() + max(args.timeout, 0.0)
+    try:
+        while deadline is None or time.monotonic() < deadline:
+            time.sleep(0.2)
+    finally:
+        page.close()
+    return EXIT_OK

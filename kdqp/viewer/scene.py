@@ -1,0 +1,320 @@
+"""The viewer's one adapter to kdqp: request + result → the data the page draws.
+
+Every use of kdqp's kinematics and collision code by the viewer is here (the rest of
+:mod:`kdqp.viewer` only handles the JSON document this module returns), so a change of
+those internals touches this file only. Per sample ``k`` it computes, in the world
+frame [m]:
+
+* the pose of every collision shape (robot links, carried-object shapes, obstacles);
+* every robot's tool frame and joint "skeleton" (base, joint points, tool);
+* the carried object's frame (carry task) and the path of the object or tools;
+* the closest checked pair, its witness points and its exact clearance.
+
+Poses are ``[x, y, z, qx, qy, qz, qw]`` (quaternion scalar last), rounded to 1 µm.
+"""
+
+from __future__ import annotations
+
+import importlib
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from pydantic import ValidationError
+
+from kdqp.errors import RequestError
+from kdqp.schemas import PlanRequest, PlanResult, field_path, parse_request
+from kdqp.se3 import Array, inverse, matrix_to_quat
+
+#: Decimals kept of every length [m] and quaternion component in the page data.
+DECIMALS = 6
+#: Largest accepted gap between a result time and the request's sample time [s].
+TIME_TOLERANCE = 1e-6
+
+
+class ViewerError(RequestError):
+    """A result that cannot be shown with its request (it does not belong to it, or is
+    not a plan result); ``field`` names the part of the result (``result.robots[1].q``)."""
+
+
+@dataclass
+class Witnesses:
+    """Closest checked pair at every sample (what ``kdqp.collision.witnesses_along``
+    returns once it lands).
+
+    Attributes:
+        clearance: Smallest signed distance over the checked pairs (K,) [m] (``inf``
+            without pairs).
+        pairs: Names of the pair attaining it per sample (``None`` without pairs).
+        point_a, point_b: Witness points on its two shapes (K×3) [m], world frame.
+    """
+
+    clearance: Array
+    pairs: list[tuple[str, str] | None]
+    point_a: Array
+    point_b: Array
+
+
+@dataclass
+class Compiled:
+    """What the viewer needs of a request.
+
+    Attributes:
+        request: The validated request.
+        system: Its robots and task (``kdqp.system.System``).
+        times: The request's sample times (K,) [s].
+        model: Its collision model with exact distances of every pair, or ``None``
+            without collision shapes.
+    """
+
+    request: PlanRequest
+    system: Any
+    times: Array
+    model: Any
+
+
+def compile_for_view(request: PlanRequest | dict[str, Any]) -> Compiled:
+    """Validate a request and build its system, sample times and collision model.
+
+    Uses ``kdqp.compile.compile_request`` when kdqp has it, else today's
+    ``build_system`` + ``build_model`` (the two are looked up at run time so that this
+    adapter works on both sides of that change).
+
+    Raises:
+        RequestError: the request is invalid, naming the field.
+    """
+    collision: Any = importlib.import_module("kdqp.collision")
+    try:
+        compiler: Any = importlib.import_module("kdqp.compile")
+    except ImportError:
+        compiler = None
+    if compiler is not None and hasattr(compiler, "compile_request"):
+        data = request.model_dump() if isinstance(request, PlanRequest) else request
+        if isinstance(data, dict) and isinstance(data.get("collision"), dict) \
+                and data["collision"].get("enabled") is False:
+            # Shapes are drawn even when avoidance is off (the scene is not built then).
+            data = {**data, "collision": {**data["collision"], "enabled": True}}
+        problem = compiler.compile_request(data)
+        model = None if problem.scene is None else collision.build_model(
+            problem.scene, problem.system, problem.collision, influence_distance=np.inf)
+        return Compiled(problem.request, problem.system, np.asarray(problem.times), model)
+    req = parse_request(request)
+    system: Any = importlib.import_module("kdqp.system").build_system(req)
+    times = importlib.import_module("kdqp.planner").sample_times(system.start, system.end,
+                                                                 req.dt)
+    model = collision.build_model(req, system, influence_distance=np.inf)
+    return Compiled(req, system, np.asarray(times), model)
+
+
+def parse_result(result: PlanResult | dict[str, Any]) -> PlanResult:
+    """Validate a result document.
+
+    Raises:
+        ViewerError: naming the first invalid field under ``result.``.
+    """
+    if isinstance(result, PlanResult):
+        return result
+    if not isinstance(result, dict):
+        raise ViewerError("result", f"expected an object, got {type(result).__name__}")
+    try:
+        return PlanResult.model_validate(result)
+    except ValidationError as exc:
+        err = exc.errors()[0]
+        raise ViewerError(f"result.{field_path(err['loc'])}",
+                          str(err.get("msg", "invalid"))[:100]) from None
+
+
+def _check_match(compiled: Compiled, res: PlanResult) -> list[Array]:
+    """Joint values per robot (K×n each) after checking the result fits the request.
+
+    Raises:
+        ViewerError: other robots, joint counts or sample times than the request's.
+    """
+    system, times = compiled.system, compiled.times
+    names = [r.name for r in system.robots]
+    got = [r.name for r in res.robots]
+    if got != names:
+        raise ViewerError("result.robots", f"robots {_short(got)} are not the request's "
+                          f"robots {_short(names)}")
+    t = np.asarray(res.t, dtype=float).reshape(-1)
+    k = t.size
+    if k == 0 or k > times.size or (res.status == "ok" and k != times.size):
+        raise ViewerError("result.t", f"{k} samples where the request has {times.size} "
+                          f"(from t = {times[0]:g} s to {times[-1]:g} s every "
+                          f"{compiled.request.dt:g} s)")
+    if not np.all(np.abs(t - times[:k]) <= TIME_TOLERANCE):
+        i = int(np.argmax(np.abs(t - times[:k])))
+        raise ViewerError(f"result.t[{i}]", f"time {t[i]:.6g} s is not the request's "
+                          f"sample time {times[i]:.6g} s")
+    qs = []
+    for i, (robot, traj) in enumerate(zip(system.robots, res.robots, strict=True)):
+        for name in ("q", "qd"):
+            arr = np.asarray(getattr(traj, name), dtype=float)
+            if arr.ndim != 2 or arr.shape != (k, robot.dof):
+                raise ViewerError(f"result.robots[{i}].{name}", f"shape {arr.shape} where "
+                                  f"robot {robot.name!r} needs {k} samples × {robot.dof} joints")
+            if not np.all(np.isfinite(arr)):
+                raise ViewerError(f"result.robots[{i}].{name}", "values must be finite")
+        qs.append(np.asarray(traj.q, dtype=float))
+    return qs
+
+
+def _short(names: list[str]) -> str:
+    text = ", ".join(repr(n) for n in names)
+    return f"[{text[:80]}{'…' if len(text) > 80 else ''}]"
+
+
+def _pose7(m: Array) -> list[float]:
+    """``[x, y, z, qx, qy, qz, qw]`` of a 4×4 pose, rounded."""
+    return [round(float(x), DECIMALS) for x in (*m[:3, 3], *matrix_to_quat(m[:3, :3]))]
+
+
+def _points(p: Array) -> list[list[float]]:
+    return np.round(np.asarray(p, dtype=float), DECIMALS).tolist()
+
+
+def _shape_doc(element: Any) -> dict[str, Any]:
+    """A shape as the page builds it (sizes [m]; a mesh as its outward hull triangles)."""
+    s = element.shape
+    doc: dict[str, Any] = {"name": element.name, "kind": s.kind, "group": element.group,
+                           "object": bool(element.is_object), "static": element.robot < 0}
+    if s.kind in ("sphere", "capsule", "cylinder"):
+        doc.update(radius=s.radius, length=2.0 * s.half_length)
+    elif s.kind == "box":
+        doc["size"] = [2.0 * float(h) for h in s.half_extents]
+    else:
+        v = np.asarray(s.polytope.vertices, dtype=float)
+        tri = np.asarray(s.polytope.triangles, dtype=int).copy()
+        centre = v.mean(axis=0)
+        normal = np.cross(v[tri[:, 1]] - v[tri[:, 0]], v[tri[:, 2]] - v[tri[:, 0]])
+        inward = np.einsum("ij,ij->i", normal, v[tri].mean(axis=1) - centre) < 0.0
+        tri[inward] = tri[inward][:, ::-1]
+        doc.update(vertices=_points(v), triangles=tri.tolist())
+    return doc
+
+
+def _witnesses(model: Any, bodies: list[Array], tools: list[Array]
+               ) -> tuple[float, tuple[str, str] | None, Array, Array]:
+    """Closest pair at one configuration (exact, every pair: ``d_i = inf``)."""
+    dist = model.distances(bodies, tools)
+    rows = np.flatnonzero(dist.sub == 0) if dist.sub.size == dist.pairs.size else \
+        np.arange(dist.pairs.size)
+    if not rows.size:
+        return math.inf, None, np.zeros(3), np.zeros(3)
+    i = int(rows[np.argmin(dist.distance[rows])])
+    return (float(dist.distance[i]), model.names[int(dist.pairs[i])], dist.point_a[i],
+            dist.point_b[i])
+
+
+def _skeleton(system: Any, r: int, bodies: Array, tool: Array) -> list[list[float]]:
+    """Base origin, each joint's point carried to the current configuration, tool origin."""
+    robot = system.robots[r]
+    pts = [robot.base_in_world[:3, 3]]
+    for j, joint in enumerate(robot.joints):
+        p0 = robot.base_in_world @ np.array([*joint.point, 1.0])
+        pts.append((bodies[j] @ p0)[:3])
+    pts.append(tool[:3, 3])
+    return _points(np.array(pts))
+
+
+def _limits(robot: Any) -> list[dict[str, Any]]:
+    def finite(x: float) -> float | None:
+        return float(x) if math.isfinite(x) else None
+
+    return [{"name": j.name or f"q{i + 1}", "type": j.type.value, "lower": finite(j.lower),
+             "upper": finite(j.upper), "max_velocity": finite(j.max_velocity)}
+            for i, j in enumerate(robot.joints)]
+
+
+def scene_data(request: PlanRequest | dict[str, Any],
+               result: PlanResult | dict[str, Any]) -> dict[str, Any]:
+    """The page data of a plan: geometry per sample, clearance, joint tables.
+
+    Args:
+        request: The planned request (model or JSON dict).
+        result: Its result (model or JSON dict), possibly partial (not ``ok``).
+
+    Returns:
+        A JSON-compatible dict (see ``static/viewer.js`` for how each key is drawn).
+
+    Raises:
+        RequestError: the request is invalid.
+        ViewerError: the result is not a plan result, or not one of this request.
+    """
+    compiled = compile_for_view(request)
+    res = parse_result(result)
+    qs = _check_match(compiled, res)
+    req, system, model = compiled.request, compiled.system, compiled.model
+    elements = list(model.elements) if model is not None else []
+    frames = _frames(compiled, qs)
+    return {
+        "status": res.status, "message": res.message[:200],
+        "t": [round(float(x), 9) for x in np.asarray(res.t, dtype=float)],
+        "space": req.space, "task": req.task.kind,
+        "safety_distance": req.collision.safety_distance,
+        "influence_distance": req.collision.influence_distance,
+        "shapes": [_shape_doc(e) for e in elements],
+        "pair_count": len(model.pairs) if model is not None else 0,
+        **frames,
+        "plan_clearance": _plan_clearance(res, len(qs[0])),
+        "robots": [{"name": robot.name, "joints": _limits(robot),
+                    "q": _points(q), "qd": _points(np.asarray(traj.qd, dtype=float)),
+                    **_accelerations(traj)}
+                   for robot, q, traj in zip(system.robots, qs, res.robots, strict=True)],
+    }
+
+
+def _frames(compiled: Compiled, qs: list[Array]) -> dict[str, Any]:
+    """Per-sample poses, tools, skeletons, object frame, paths and closest pairs."""
+    req, system, model = compiled.request, compiled.system, compiled.model
+    k_total = qs[0].shape[0]
+    carrier = -1
+    if req.task.kind == "carry":
+        carrier = [r.name for r in system.robots].index(req.task.grasps[0].robot)
+    object_in_tool = inverse(system.grasp_in_object[carrier]) if carrier >= 0 else None
+    poses, tools, skeletons, objects = [], [], [], []
+    wit = Witnesses(np.full(k_total, np.inf), [None] * k_total, np.zeros((k_total, 3)),
+                    np.zeros((k_total, 3)))
+    for k in range(k_total):
+        kin = [r.kinematics_with_bodies(q[k]) for r, q in zip(system.robots, qs, strict=True)]
+        bodies, tool_poses = [x[2] for x in kin], [x[0] for x in kin]
+        if model is not None and model.elements:
+            placed = model.place(bodies, tool_poses)
+            poses.append([_pose7(m) for m in placed])
+        if model is not None and model.pairs:
+            d, pair, pa, pb = _witnesses(model, bodies, tool_poses)
+            wit.clearance[k], wit.pairs[k], wit.point_a[k], wit.point_b[k] = d, pair, pa, pb
+        tools.append([_pose7(m) for m in tool_poses])
+        skeletons.append([_skeleton(system, r, bodies[r], tool_poses[r])
+                          for r in range(len(system.robots))])
+        if object_in_tool is not None:
+            objects.append(_pose7(tool_poses[carrier] @ object_in_tool))
+    paths = ([[p[:3] for p in objects]] if objects
+             else [[t[r][:3] for t in tools] for r in range(len(system.robots))])
+    return {
+        "poses": poses, "tools": tools, "skeletons": skeletons,
+        "object": objects or None, "paths": paths,
+        "closest": {
+            "clearance": [round(float(d), 9) if math.isfinite(d) else None
+                          for d in wit.clearance],
+            "pair": [list(p) if p is not None else None for p in wit.pairs],
+            "a": _points(wit.point_a), "b": _points(wit.point_b),
+        },
+    }
+
+
+def _accelerations(traj: Any) -> dict[str, Any]:
+    """``{"qdd": K×n}`` when the result carries joint accelerations, else ``{}``."""
+    qdd = getattr(traj, "qdd", None)
+    return {} if qdd is None else {"qdd": _points(np.asarray(qdd, dtype=np.float64))}
+
+
+def _plan_clearance(res: PlanResult, k_total: int) -> list[float | None] | None:
+    """The plan's own clearance per sample (``diagnostics.step_min_clearance_m``)."""
+    values = res.diagnostics.step_min_clearance_m
+    if not values:
+        return None
+    out: list[float | None] = [float(v) if math.isfinite(v) and v < 1e299 else None
+                               for v in values[:k_total]]
+    return out + [None] * (k_total - len(out))

@@ -1,0 +1,111 @@
+"""Fixtures of the viewer tests: the three examples' plans and a headless Chromium.
+
+The browser is Debian's ``chromium`` (``/usr/bin/chromium``, installed by ``.ci/run``)
+driven by Playwright; every request that leaves the page for anything but a ``file:``,
+``data:``, ``blob:`` URL or the loopback interface is aborted and recorded.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+from urllib.parse import urlsplit
+
+import pytest
+
+import kdqp
+from kdqp.collision.scenes import scene_request
+from kdqp.paper import paper_request
+
+ROOT = Path(__file__).absolute().parents[2]
+CHROMIUM = "/usr/bin/chromium"
+CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--use-angle=swiftshader",
+                 "--enable-unsafe-swiftshader", "--disable-background-networking",
+                 "--disable-component-update", "--disable-sync", "--no-first-run"]
+VIEWPORT = {"width": 1280, "height": 760}
+
+
+def _tray_request() -> dict[str, Any]:
+    spec = importlib.util.spec_from_file_location("dual_panda_tray",
+                                                  ROOT / "examples" / "dual_panda_tray.py")
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    request: dict[str, Any] = module.build_request()[0]
+    return request
+
+
+def _requests() -> dict[str, dict[str, Any]]:
+    return {"pillar": scene_request("qp", corrector_iterations=2), "paper": paper_request(),
+            "tray": _tray_request()}
+
+
+@pytest.fixture(scope="session")
+def plans() -> dict[str, tuple[dict[str, Any], dict[str, Any]]]:
+    """``{name: (request, result JSON)}`` of the pillar, paper-carry and tray examples."""
+    out = {}
+    for name, request in _requests().items():
+        result = kdqp.plan(request)
+        assert result.status == "ok", (name, result.message)
+        out[name] = (request, json.loads(result.model_dump_json()))
+    return out
+
+
+@pytest.fixture(scope="session")
+def shots(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """Folder of the screenshots kept as test artefacts."""
+    return tmp_path_factory.mktemp("viewer-screenshots", numbered=False)
+
+
+def allowed(url: str) -> bool:
+    """Whether a page may load ``url``: local files, inline data, the loopback interface."""
+    parts = urlsplit(url)
+    if parts.scheme in ("file", "data", "blob", "about"):
+        return True
+    return parts.scheme in ("http", "https", "ws") and parts.hostname in (
+        "127.0.0.1", "localhost", "::1")
+
+
+class Tab:
+    """A page with the network blocked and its console errors and blocked URLs recorded."""
+
+    def __init__(self, page: Any) -> None:
+        self.page = page
+        self.errors: list[str] = []
+        self.blocked: list[str] = []
+        page.on("console", lambda m: self.errors.append(m.text) if m.type == "error" else None)
+        page.on("pageerror", lambda e: self.errors.append(str(e)))
+        page.route("**/*", self._route)
+
+    def _route(self, route: Any) -> None:
+        url = route.request.url
+        if allowed(url):
+            route.continue_()
+        else:
+            self.blocked.append(url[:100])
+            route.abort()
+
+
+@pytest.fixture(scope="session")
+def browser() -> Iterator[Any]:
+    """Headless Debian Chromium (never a downloaded browser)."""
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as pw:
+        chromium = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS,
+                                      timeout=60_000)
+        yield chromium
+        chromium.close()
+
+
+@pytest.fixture
+def tab(browser: Any) -> Iterator[Tab]:
+    """A fresh page (own context) with the network blocked."""
+    context = browser.new_context(viewport=VIEWPORT)
+    page = context.new_page()
+    page.set_default_timeout(30_000)
+    yield Tab(page)
+    context.close()
