@@ -27,7 +27,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import kdqp
 from kdqp.client import AsyncClient, Client
 from kdqp.paper import paper_request
-from server.testing import serve
+from kdqp.service.testing import serve
 
 WORKERS = 2
 CONCURRENCY = 4

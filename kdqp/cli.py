@@ -97,10 +97,8 @@ def main(argv: list[str] | None = None) -> int:
 
 def _serve(args: argparse.Namespace) -> int:
     try:
-        import uvicorn
-
-        from server.app import create_app
-        from server.settings import Settings
+        from kdqp.service.connection import run
+        from kdqp.service.settings import Settings
     except ImportError as exc:
         raise CliError(f"the service needs the server extra: pip install 'kdqp[server]' "
                        f"({exc})") from None
@@ -110,8 +108,7 @@ def _serve(args: argparse.Namespace) -> int:
         settings = Settings(**overrides)
     except Exception as exc:  # pydantic ValidationError: bad flag or KDQP_* variable
         raise CliError(f"invalid settings: {exc}") from None
-    uvicorn.run(create_app(settings), host=settings.host, port=settings.port,
-                log_level=settings.log_level, timeout_graceful_shutdown=5)
+    run(settings)  # uvicorn with the connection limits
     return EXIT_OK
 
 
@@ -145,12 +142,12 @@ def _plan(args: argparse.Namespace) -> int:
     show = sys.stderr.isatty() if args.progress is None else args.progress
     try:
         if args.server:
-            from kdqp.client import Client, HTTPError
+            from kdqp.client import Client, RemoteError
 
             with Client(args.server, token=args.token) as client:
                 try:
                     result = client.plan(request, progress=show)
-                except HTTPError as exc:
+                except RemoteError as exc:
                     code = EXIT_INPUT if exc.status in (413, 415, 422) else EXIT_SERVICE
                     raise CliError(str(exc), code) from None
         else:
@@ -238,7 +235,7 @@ def _robots(args: argparse.Namespace) -> int:
     from kdqp.errors import KdqpError
 
     if args.server:
-        from kdqp.client import Client, HTTPError
+        from kdqp.client import Client, RemoteError
 
         try:
             with Client(args.server, token=args.token) as client:
@@ -246,7 +243,7 @@ def _robots(args: argparse.Namespace) -> int:
                     print(client.robot(args.name).model_dump_json(indent=2, exclude_none=True))
                 else:
                     print("\n".join(client.robots()))
-        except HTTPError as exc:
+        except RemoteError as exc:
             raise CliError(str(exc), EXIT_INPUT if exc.status == 404 else EXIT_SERVICE) from None
         return EXIT_OK
     from kdqp import models

@@ -9,12 +9,21 @@ Example::
         result = client.plan(paper_request())       # PlanResult, q/qd as numpy arrays
         print(result.status, result.robots[0].q.shape)
 
-:class:`Client` and :class:`AsyncClient` have the same methods. Errors answered by the
-service are raised as :class:`HTTPError` (a :class:`~kdqp.errors.KdqpError`) carrying
-the HTTP status and the server's error body; a 422 about the request is also a
-:class:`~kdqp.errors.RequestError`, an unreachable task also an
-:class:`~kdqp.errors.UnreachableError`, so code written for :func:`kdqp.plan` keeps
-working.
+:class:`Client` and :class:`AsyncClient` have the same methods: both build their
+requests and read the answers in :class:`_BaseClient` and only add the transport calls.
+
+Exceptions (all :class:`~kdqp.errors.KdqpError`)::
+
+    RemoteError                  an error answer of the service, or no answer at all
+    ├── RemoteRequestError       413, 415, 422 about the request (also a RequestError)
+    ├── RemoteUnreachableError   422 UnreachableError (also an UnreachableError)
+    ├── AuthError                401
+    ├── NotFoundError            404
+    ├── PlanTimeoutError         504, or no answer within the client's read timeout
+    └── ServiceUnavailableError  503 (Overloaded, WorkerCrashed, InternalError, ...)
+        └── ServiceUnreachableError  no connection (refused, DNS, connect timeout)
+
+so code written for :func:`kdqp.plan` keeps working.
 """
 
 from __future__ import annotations
@@ -23,13 +32,15 @@ import asyncio
 import json
 import time
 from collections.abc import Callable
-from typing import Any
+from dataclasses import dataclass, field
+from typing import Any, Generic, TypeVar
 
 import httpx
 from pydantic import ValidationError
 
 from kdqp.errors import KdqpError, RequestError, UnreachableError
 from kdqp.schemas import PlanRequest, PlanResult, RobotSpec
+from kdqp.service.errors import PLANNING_ERRORS, read_envelope, status_of
 
 #: Default timeout of one HTTP exchange [s] (a plan through ``POST /v1/plan`` included).
 DEFAULT_TIMEOUT = 300.0
@@ -37,13 +48,14 @@ DEFAULT_TIMEOUT = 300.0
 POLL_INTERVAL = 0.1
 
 ProgressArg = bool | Callable[[int, int], None]
+T = TypeVar("T")
 
 
-class HTTPError(KdqpError):
+class RemoteError(KdqpError):
     """An error answer of the service, or no answer at all.
 
     Attributes:
-        status: HTTP status, or ``None`` when the service could not be reached.
+        status: HTTP status, or ``None`` when the service gave no answer.
         body: The server's JSON error body (``{"error": {"type", "message", "field"}}``),
             or ``None``.
         type: ``error.type`` of the body (``"RequestError"``, ``"Overloaded"``, ...).
@@ -65,62 +77,79 @@ class HTTPError(KdqpError):
         return f"{self.message} ({where})"
 
 
-class RemoteRequestError(HTTPError, RequestError):
+class RemoteRequestError(RemoteError, RequestError):
     """The service refused the request (422, 413, 415); ``field`` names where."""
 
 
-class RemoteUnreachableError(HTTPError, UnreachableError):
+class RemoteUnreachableError(RemoteError, UnreachableError):
     """The service found the task unreachable (422 ``UnreachableError``)."""
 
     residual = float("nan")
 
 
-class ServiceUnavailableError(HTTPError):
-    """The service is overloaded, its worker crashed, or it is unreachable (retry later)."""
+class ServiceUnavailableError(RemoteError):
+    """The service is overloaded, its worker crashed or it failed (503; retry later)."""
 
 
-class PlanTimeoutError(HTTPError):
-    """The plan passed the service's deadline (504)."""
+class ServiceUnreachableError(ServiceUnavailableError):
+    """No connection to the service (refused, unknown host, connect timeout)."""
 
 
-class AuthError(HTTPError):
+class PlanTimeoutError(RemoteError):
+    """The plan passed the service's deadline (504), or no answer came in time."""
+
+
+class AuthError(RemoteError):
     """Missing or wrong bearer token (401)."""
 
 
-class NotFoundError(HTTPError):
+class NotFoundError(RemoteError):
     """Unknown robot model or job (404)."""
 
 
-#: 422 error types that are not about the request's content (no RequestError).
-_NOT_REQUEST_ERRORS = ("SolverError", "InfeasibleError", "PlanError")
+#: Exception class of an error status (a 422 is refined by ``error.type``).
+_CLASS_OF_STATUS: dict[int, type[RemoteError]] = {
+    401: AuthError, 404: NotFoundError, 413: RemoteRequestError, 415: RemoteRequestError,
+    422: RemoteRequestError, 503: ServiceUnavailableError, 504: PlanTimeoutError,
+}
 
 
-def _error(response: httpx.Response) -> HTTPError:
-    """The exception for an error answer."""
-    try:
-        body = response.json()
-        err = body["error"]
-        message, field, kind = str(err["message"]), err.get("field"), str(err["type"])
-    except (ValueError, KeyError, TypeError):
-        body, message, field, kind = None, response.text[:500] or response.reason_phrase, None, None
-    retry = response.headers.get("retry-after")
-    retry_after = float(retry) if retry and retry.replace(".", "", 1).isdigit() else None
-    status = response.status_code
-    cls: type[HTTPError] = HTTPError
-    if status == 401:
-        cls = AuthError
-    elif status == 404:
-        cls = NotFoundError
-    elif status == 504:
-        cls = PlanTimeoutError
-    elif status == 503:
-        cls = ServiceUnavailableError
-    elif status == 422 and kind == "UnreachableError":
+def remote_error(status: int, body: Any, retry_after: float | None = None,
+                 text: str = "") -> RemoteError:
+    """The exception for an error answer: the one status → exception mapper.
+
+    Args:
+        status: HTTP status of the answer.
+        body: Its decoded JSON (an error envelope, see :mod:`kdqp.service.errors`).
+        retry_after: Its ``Retry-After`` [s].
+        text: Its text, shown when the body is not an envelope.
+    """
+    error = read_envelope(body) or {}
+    kind = error.get("type")
+    cls = _CLASS_OF_STATUS.get(status, RemoteError)
+    if status == 422 and kind == "UnreachableError":
         cls = RemoteUnreachableError
-    elif status in (413, 415) or (status == 422 and kind not in _NOT_REQUEST_ERRORS):
-        cls = RemoteRequestError
-    return cls(message, status=status, body=body, field=field, kind=kind,
+    elif status == 422 and kind in PLANNING_ERRORS:
+        cls = RemoteError
+    field, message = error.get("field"), error.get("message") or text[:500] or f"HTTP {status}"
+    return cls(str(message), status=status, body=body if error else None,
+               field=field if isinstance(field, str) else None, kind=kind,
                retry_after=retry_after)
+
+
+def _retry_after(response: httpx.Response) -> float | None:
+    value = response.headers.get("retry-after")
+    return float(value) if value and value.replace(".", "", 1).isdigit() else None
+
+
+def _transport_error(exc: httpx.TransportError) -> RemoteError:
+    """The exception for an exchange that got no answer."""
+    if isinstance(exc, httpx.ConnectError | httpx.ConnectTimeout):
+        return ServiceUnreachableError(f"cannot reach the service: {exc}", status=None)
+    if isinstance(exc, httpx.ReadTimeout):
+        return PlanTimeoutError(f"no answer within the client's timeout: {exc}", status=None)
+    return ServiceUnavailableError(f"the service did not answer: {type(exc).__name__}: {exc}",
+                                   status=None)
 
 
 def _encode(request: PlanRequest | dict[str, Any]) -> bytes:
@@ -135,6 +164,23 @@ def _encode(request: PlanRequest | dict[str, Any]) -> bytes:
         raise RequestError("request", f"not JSON-serialisable: {exc}") from None
 
 
+def _checked(response: httpx.Response) -> httpx.Response:
+    """``response`` itself, or its error raised."""
+    if response.status_code >= 400:
+        try:
+            body = response.json()
+        except ValueError:
+            body = None
+        raise remote_error(response.status_code, body, _retry_after(response),
+                           response.text if body is None else "")
+    return response
+
+
+def _json_object(response: httpx.Response) -> dict[str, Any]:
+    out: dict[str, Any] = _checked(response).json()
+    return out
+
+
 def _result(content: bytes | dict[str, Any], status: int = 200) -> PlanResult:
     """A plan result from its JSON (or decoded JSON), with numpy arrays."""
     try:
@@ -142,25 +188,37 @@ def _result(content: bytes | dict[str, Any], status: int = 200) -> PlanResult:
             return PlanResult.model_validate(content).arrays()
         return PlanResult.model_validate_json(content).arrays()
     except ValidationError as exc:
-        raise HTTPError(f"the service answered a result that is not a PlanResult: "
-                        f"{exc.errors()[0].get('msg', 'invalid')}", status=status,
-                        kind="InvalidResult") from None
-
-
-def _json(response: httpx.Response) -> Any:
-    if response.status_code >= 400:
-        raise _error(response)
-    return response.json()
+        raise RemoteError(f"the service answered a result that is not a PlanResult: "
+                          f"{exc.errors()[0].get('msg', 'invalid')}", status=status,
+                          kind="InvalidResult") from None
 
 
 def _job_result(job: dict[str, Any]) -> PlanResult:
     """Result of a finished job, or its error raised."""
     if job["state"] == "done":
         return _result(job["result"])
-    err = job.get("error") or {"type": "HTTPError", "message": f"job {job['state']}"}
-    status = job.get("error_status")
-    fake = httpx.Response(status or 503, json={"error": err})
-    raise _error(fake)
+    error = job.get("error")
+    if not isinstance(error, dict):
+        raise RemoteError(f"job {job.get('id')} {job['state']}", status=None,
+                          kind=f"Job{str(job['state']).capitalize()}")
+    status = job.get("error_status") or status_of(error.get("type"))
+    raise remote_error(int(status), {"error": error})
+
+
+@dataclass(frozen=True)
+class _Call(Generic[T]):
+    """One HTTP exchange: what to send and how to read the answer."""
+
+    method: str
+    path: str
+    parse: Callable[[httpx.Response], T]
+    content: bytes | None = None
+    headers: dict[str, str] = field(default_factory=dict)
+
+
+def _plan_call(path: str, request: PlanRequest | dict[str, Any],
+               parse: Callable[[httpx.Response], T]) -> _Call[T]:
+    return _Call("POST", path, parse, _encode(request), {"Content-Type": "application/json"})
 
 
 class _Bar:
@@ -169,7 +227,6 @@ class _Bar:
     def __init__(self, progress: ProgressArg) -> None:
         self.callback = progress if callable(progress) else None
         self.bar: Any = None
-        self.enabled = bool(progress)
 
     def update(self, done: int, total: int) -> None:
         if self.callback is not None:
@@ -189,14 +246,75 @@ class _Bar:
             self.bar.close()
 
 
-def _headers(token: str | None) -> dict[str, str]:
-    headers = {"Accept": "application/json"}
-    if token:
-        headers["Authorization"] = f"Bearer {token}"
-    return headers
+class _Poll:
+    """The state of waiting for a job: progress display and deadline."""
+
+    def __init__(self, progress: ProgressArg, timeout: float | None) -> None:
+        self.bar = _Bar(progress)
+        self.deadline = None if timeout is None else time.monotonic() + timeout
+
+    def outcome(self, job: dict[str, Any]) -> PlanResult | None:
+        """The job's result (or its error raised) once it ended; ``None`` while it runs."""
+        self.bar.update(job["done_samples"], job["total_samples"])
+        if job["state"] in ("done", "failed", "cancelled"):
+            return _job_result(job)
+        if self.deadline is not None and time.monotonic() > self.deadline:
+            raise PlanTimeoutError("job still running", status=None)
+        return None
 
 
-class Client:
+class _BaseClient:
+    """What both clients share: the calls, the headers, the reading of every answer.
+
+    Args:
+        token: Bearer token (the service's ``KDQP_API_TOKEN``), if any.
+    """
+
+    def __init__(self, token: str | None) -> None:
+        self._headers = {"Accept": "application/json"}
+        if token:
+            self._headers["Authorization"] = f"Bearer {token}"
+
+    @staticmethod
+    def _health() -> _Call[dict[str, Any]]:
+        return _Call("GET", "/v1/health", _json_object)
+
+    @staticmethod
+    def _info() -> _Call[dict[str, Any]]:
+        return _Call("GET", "/v1/info", _json_object)
+
+    @staticmethod
+    def _robots() -> _Call[list[str]]:
+        return _Call("GET", "/v1/robots", lambda r: list(_json_object(r)["robots"]))
+
+    @staticmethod
+    def _robot(name: str) -> _Call[RobotSpec]:
+        return _Call("GET", f"/v1/robots/{name}",
+                     lambda r: RobotSpec.model_validate(_json_object(r)))
+
+    @staticmethod
+    def _plan(request: PlanRequest | dict[str, Any]) -> _Call[PlanResult]:
+        return _plan_call("/v1/plan", request, lambda r: _result(_checked(r).content))
+
+    @staticmethod
+    def _submit(request: PlanRequest | dict[str, Any]) -> _Call[str]:
+        return _plan_call("/v1/plans", request, lambda r: str(_json_object(r)["id"]))
+
+    @staticmethod
+    def _job(job_id: str) -> _Call[dict[str, Any]]:
+        return _Call("GET", f"/v1/plans/{job_id}", _json_object)
+
+    @staticmethod
+    def _cancel(job_id: str) -> _Call[dict[str, Any]]:
+        return _Call("DELETE", f"/v1/plans/{job_id}", _json_object)
+
+    @staticmethod
+    def _arguments(call: _Call[Any]) -> dict[str, Any]:
+        """Keyword arguments of ``httpx.(Async)Client.request`` for ``call``."""
+        return {"content": call.content, "headers": call.headers or None}
+
+
+class Client(_BaseClient):
     """Synchronous client.
 
     Args:
@@ -209,7 +327,8 @@ class Client:
     def __init__(self, base_url: str = "http://127.0.0.1:8000", token: str | None = None,
                  timeout: float = DEFAULT_TIMEOUT,
                  transport: httpx.BaseTransport | None = None) -> None:
-        self._http = httpx.Client(base_url=base_url, headers=_headers(token), timeout=timeout,
+        super().__init__(token)
+        self._http = httpx.Client(base_url=base_url, headers=self._headers, timeout=timeout,
                                   transport=transport)
 
     def __enter__(self) -> Client:
@@ -222,32 +341,28 @@ class Client:
         """Close the connections."""
         self._http.close()
 
-    def _send(self, method: str, path: str, **kwargs: Any) -> httpx.Response:
+    def _do(self, call: _Call[T]) -> T:
         try:
-            return self._http.request(method, path, **kwargs)
-        except httpx.TimeoutException as exc:
-            raise PlanTimeoutError(f"no answer in time: {exc}", status=None) from None
+            response = self._http.request(call.method, call.path, **self._arguments(call))
         except httpx.TransportError as exc:
-            raise ServiceUnavailableError(f"cannot reach the service: {exc}",
-                                          status=None) from None
+            raise _transport_error(exc) from None
+        return call.parse(response)
 
     def health(self) -> dict[str, Any]:
         """``GET /v1/health``: liveness and worker counts."""
-        out: dict[str, Any] = _json(self._send("GET", "/v1/health"))
-        return out
+        return self._do(self._health())
 
     def info(self) -> dict[str, Any]:
         """``GET /v1/info``: version, QP backends, robot models, limits in force."""
-        out: dict[str, Any] = _json(self._send("GET", "/v1/info"))
-        return out
+        return self._do(self._info())
 
     def robots(self) -> list[str]:
         """Names of the shipped robot models."""
-        return list(_json(self._send("GET", "/v1/robots"))["robots"])
+        return self._do(self._robots())
 
     def robot(self, name: str) -> RobotSpec:
         """A shipped robot model as a request fragment."""
-        return RobotSpec.model_validate(_json(self._send("GET", f"/v1/robots/{name}")))
+        return self._do(self._robot(name))
 
     def plan(self, request: PlanRequest | dict[str, Any], *,
              progress: ProgressArg = False) -> PlanResult:
@@ -262,31 +377,23 @@ class Client:
             The result with numpy arrays for ``t``, ``q`` and ``qd``.
 
         Raises:
-            HTTPError: an error answer (a subclass per status).
+            RemoteError: an error answer (a subclass per status), or no answer.
         """
         if progress:
             return self.wait(self.submit(request), progress=progress)
-        response = self._send("POST", "/v1/plan", content=_encode(request),
-                              headers={"Content-Type": "application/json"})
-        if response.status_code >= 400:
-            raise _error(response)
-        return _result(response.content)
+        return self._do(self._plan(request))
 
     def submit(self, request: PlanRequest | dict[str, Any]) -> str:
         """Start a planning job; returns its id."""
-        response = self._send("POST", "/v1/plans", content=_encode(request),
-                              headers={"Content-Type": "application/json"})
-        return str(_json(response)["id"])
+        return self._do(self._submit(request))
 
     def job(self, job_id: str) -> dict[str, Any]:
         """State of a job (``JobView`` JSON)."""
-        out: dict[str, Any] = _json(self._send("GET", f"/v1/plans/{job_id}"))
-        return out
+        return self._do(self._job(job_id))
 
     def cancel(self, job_id: str) -> dict[str, Any]:
         """Cancel a job."""
-        out: dict[str, Any] = _json(self._send("DELETE", f"/v1/plans/{job_id}"))
-        return out
+        return self._do(self._cancel(job_id))
 
     def wait(self, job_id: str, *, progress: ProgressArg = False,
              poll_interval: float = POLL_INTERVAL, timeout: float | None = None) -> PlanResult:
@@ -298,22 +405,16 @@ class Client:
             poll_interval: Interval between polls [s].
             timeout: Longest wait [s] (``None``: no limit).
         """
-        bar = _Bar(progress)
-        deadline = None if timeout is None else time.monotonic() + timeout
+        poll = _Poll(progress, timeout)
         try:
-            while True:
-                job = self.job(job_id)
-                bar.update(job["done_samples"], job["total_samples"])
-                if job["state"] in ("done", "failed", "cancelled"):
-                    return _job_result(job)
-                if deadline is not None and time.monotonic() > deadline:
-                    raise PlanTimeoutError("job still running", status=None)
+            while (result := poll.outcome(self.job(job_id))) is None:
                 time.sleep(poll_interval)
+            return result
         finally:
-            bar.close()
+            poll.bar.close()
 
 
-class AsyncClient:
+class AsyncClient(_BaseClient):
     """Asynchronous client: the methods of :class:`Client`, as coroutines.
 
     Args:
@@ -326,7 +427,8 @@ class AsyncClient:
     def __init__(self, base_url: str = "http://127.0.0.1:8000", token: str | None = None,
                  timeout: float = DEFAULT_TIMEOUT,
                  transport: httpx.AsyncBaseTransport | None = None) -> None:
-        self._http = httpx.AsyncClient(base_url=base_url, headers=_headers(token),
+        super().__init__(token)
+        self._http = httpx.AsyncClient(base_url=base_url, headers=self._headers,
                                        timeout=timeout, transport=transport)
 
     async def __aenter__(self) -> AsyncClient:
@@ -339,79 +441,62 @@ class AsyncClient:
         """Close the connections."""
         await self._http.aclose()
 
-    async def _send(self, method: str, path: str, **kwargs: Any) -> httpx.Response:
+    async def _do(self, call: _Call[T]) -> T:
         try:
-            return await self._http.request(method, path, **kwargs)
-        except httpx.TimeoutException as exc:
-            raise PlanTimeoutError(f"no answer in time: {exc}", status=None) from None
+            response = await self._http.request(call.method, call.path,
+                                                **self._arguments(call))
         except httpx.TransportError as exc:
-            raise ServiceUnavailableError(f"cannot reach the service: {exc}",
-                                          status=None) from None
+            raise _transport_error(exc) from None
+        return call.parse(response)
 
     async def health(self) -> dict[str, Any]:
         """``GET /v1/health``."""
-        out: dict[str, Any] = _json(await self._send("GET", "/v1/health"))
-        return out
+        return await self._do(self._health())
 
     async def info(self) -> dict[str, Any]:
         """``GET /v1/info``."""
-        out: dict[str, Any] = _json(await self._send("GET", "/v1/info"))
-        return out
+        return await self._do(self._info())
 
     async def robots(self) -> list[str]:
         """Names of the shipped robot models."""
-        return list(_json(await self._send("GET", "/v1/robots"))["robots"])
+        return await self._do(self._robots())
 
     async def robot(self, name: str) -> RobotSpec:
         """A shipped robot model as a request fragment."""
-        return RobotSpec.model_validate(_json(await self._send("GET", f"/v1/robots/{name}")))
+        return await self._do(self._robot(name))
 
     async def plan(self, request: PlanRequest | dict[str, Any], *,
                    progress: ProgressArg = False) -> PlanResult:
         """Plan through the service (see :meth:`Client.plan`)."""
         if progress:
             return await self.wait(await self.submit(request), progress=progress)
-        response = await self._send("POST", "/v1/plan", content=_encode(request),
-                                    headers={"Content-Type": "application/json"})
-        if response.status_code >= 400:
-            raise _error(response)
-        return _result(response.content)
+        return await self._do(self._plan(request))
 
     async def submit(self, request: PlanRequest | dict[str, Any]) -> str:
         """Start a planning job; returns its id."""
-        response = await self._send("POST", "/v1/plans", content=_encode(request),
-                                    headers={"Content-Type": "application/json"})
-        return str(_json(response)["id"])
+        return await self._do(self._submit(request))
 
     async def job(self, job_id: str) -> dict[str, Any]:
         """State of a job."""
-        out: dict[str, Any] = _json(await self._send("GET", f"/v1/plans/{job_id}"))
-        return out
+        return await self._do(self._job(job_id))
 
     async def cancel(self, job_id: str) -> dict[str, Any]:
         """Cancel a job."""
-        out: dict[str, Any] = _json(await self._send("DELETE", f"/v1/plans/{job_id}"))
-        return out
+        return await self._do(self._cancel(job_id))
 
     async def wait(self, job_id: str, *, progress: ProgressArg = False,
                    poll_interval: float = POLL_INTERVAL,
                    timeout: float | None = None) -> PlanResult:
         """Poll a job until it ends and return its result (see :meth:`Client.wait`)."""
-        bar = _Bar(progress)
-        deadline = None if timeout is None else time.monotonic() + timeout
+        poll = _Poll(progress, timeout)
         try:
-            while True:
-                job = await self.job(job_id)
-                bar.update(job["done_samples"], job["total_samples"])
-                if job["state"] in ("done", "failed", "cancelled"):
-                    return _job_result(job)
-                if deadline is not None and time.monotonic() > deadline:
-                    raise PlanTimeoutError("job still running", status=None)
+            while (result := poll.outcome(await self.job(job_id))) is None:
                 await asyncio.sleep(poll_interval)
+            return result
         finally:
-            bar.close()
+            poll.bar.close()
 
 
-__all__ = ["AsyncClient", "AuthError", "Client", "HTTPError", "NotFoundError",
-           "PlanTimeoutError", "RemoteRequestError", "RemoteUnreachableError",
-           "ServiceUnavailableError"]
+__all__ = ["AsyncClient", "AuthError", "Client", "NotFoundError", "PlanTimeoutError",
+           "RemoteError", "RemoteRequestError", "RemoteUnreachableError",
+           "ServiceUnavailableError", "ServiceUnreachableError", "remote_error"]

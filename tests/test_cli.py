@@ -13,7 +13,7 @@ import pytest
 
 import kdqp
 from kdqp.paper import paper_request
-from server.testing import ServerProcess, free_port, serve
+from kdqp.service.testing import ServerProcess, free_port, serve
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 

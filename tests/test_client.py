@@ -17,16 +17,17 @@ from kdqp.client import (
     AsyncClient,
     AuthError,
     Client,
-    HTTPError,
     NotFoundError,
     PlanTimeoutError,
+    RemoteError,
     RemoteRequestError,
     RemoteUnreachableError,
     ServiceUnavailableError,
+    ServiceUnreachableError,
 )
 from kdqp.paper import paper_request
-from server.settings import Settings
-from server.testing import LoopThread
+from kdqp.service.settings import Settings
+from kdqp.service.testing import LoopThread
 
 
 @pytest.fixture(scope="module")
@@ -44,7 +45,8 @@ def client(h: LoopThread, token: str | None = "tkn") -> AsyncClient:
 
 def test_lazy_exports() -> None:
     assert kdqp.Client is Client and kdqp.AsyncClient is AsyncClient
-    assert issubclass(HTTPError, kdqp.KdqpError)
+    assert issubclass(RemoteError, kdqp.KdqpError)
+    assert not hasattr(kdqp.client, "HTTPError")  # no name shadowing httpx's
     assert issubclass(RemoteRequestError, kdqp.RequestError)
     assert issubclass(RemoteUnreachableError, kdqp.UnreachableError)
 
@@ -211,9 +213,75 @@ def test_unreachable_service() -> None:
         raise httpx.ConnectError("refused", request=request)
 
     with Client("http://127.0.0.1:9", transport=httpx.MockTransport(refuse)) as c, \
-            pytest.raises(ServiceUnavailableError) as info:
+            pytest.raises(ServiceUnreachableError) as info:
         c.health()
+    assert isinstance(info.value, ServiceUnavailableError)
     assert info.value.status is None and "cannot reach" in str(info.value)
+
+
+@pytest.mark.parametrize(("error", "expected"), [
+    (httpx.ConnectError, ServiceUnreachableError),
+    (httpx.ConnectTimeout, ServiceUnreachableError),
+    (httpx.ReadTimeout, PlanTimeoutError),
+    (httpx.WriteTimeout, ServiceUnavailableError),
+    (httpx.RemoteProtocolError, ServiceUnavailableError),
+])
+def test_transport_errors_told_apart(error: type[httpx.TransportError],
+                                     expected: type[RemoteError]) -> None:
+    """Connect failures, read timeouts and dropped connections are different exceptions."""
+    def fail(request: httpx.Request) -> httpx.Response:
+        raise error("boom", request=request)
+
+    async def go() -> None:
+        async with AsyncClient("http://127.0.0.1:9", transport=httpx.MockTransport(fail)) as c:
+            await c.plan(paper_request(dt=0.1))
+
+    with Client("http://127.0.0.1:9", transport=httpx.MockTransport(fail)) as c, \
+            pytest.raises(RemoteError) as sync_info:
+        c.plan(paper_request(dt=0.1))
+    with pytest.raises(RemoteError) as async_info:
+        asyncio.run(go())
+    for info in (sync_info, async_info):
+        assert type(info.value) is expected and info.value.status is None
+
+
+def test_answer_without_envelope() -> None:
+    """A proxy's HTML 502/503 is still mapped by its status, with its text."""
+    def handler(request: httpx.Request) -> httpx.Response:
+        code = 503 if request.url.path == "/v1/health" else 502
+        return httpx.Response(code, text="<html>Bad Gateway</html>")
+
+    with Client("http://127.0.0.1:1", transport=httpx.MockTransport(handler)) as c:
+        with pytest.raises(ServiceUnavailableError) as unavailable:
+            c.health()
+        with pytest.raises(RemoteError) as gateway:
+            c.info()
+    assert unavailable.value.body is None and unavailable.value.type is None
+    assert type(gateway.value) is RemoteError and gateway.value.status == 502
+    assert "Bad Gateway" in gateway.value.message
+
+
+@pytest.mark.parametrize(("job", "expected", "status"), [
+    ({"state": "failed", "error": {"type": "WorkerCrashed", "message": "m", "field": None},
+      "error_status": 503}, ServiceUnavailableError, 503),
+    ({"state": "failed", "error": {"type": "LimitExceeded", "message": "m", "field": "dt",
+                                   "limit": "max_samples"}, "error_status": None},
+     RemoteRequestError, 413),
+    ({"state": "cancelled", "error": None, "error_status": None}, RemoteError, None),
+])
+def test_job_errors_map_like_answers(job: dict[str, Any], expected: type[RemoteError],
+                                     status: int | None) -> None:
+    """A failed job raises what ``POST /v1/plan`` would have (status from the table)."""
+    view = {"id": "j", "done_samples": 0, "total_samples": 0, "created_at": 0.0,
+            "finished_at": 1.0, "result": None, **job}
+    with Client("http://127.0.0.1:1", transport=httpx.MockTransport(
+            lambda r: httpx.Response(200, json=view))) as c, \
+            pytest.raises(RemoteError) as info:
+        c.wait("j")
+    assert type(info.value) is expected and info.value.status == status
+    if job["error"] is not None:
+        assert info.value.type == job["error"]["type"]
+        assert info.value.body == {"error": job["error"]}
 
 
 def test_sync_client_over_transport() -> None:
@@ -247,7 +315,7 @@ def test_non_conforming_result_is_http_error() -> None:
                                          "diagnostics": {"max_task_error_m": None}})
 
     with Client("http://127.0.0.1:1", transport=httpx.MockTransport(handler)) as c, \
-            pytest.raises(HTTPError) as info:
+            pytest.raises(RemoteError) as info:
         c.plan(paper_request(dt=0.1))
     assert info.value.status == 200 and info.value.type == "InvalidResult"
 
@@ -258,19 +326,20 @@ def test_non_conforming_result_is_http_error() -> None:
     (413, "LimitExceeded", RemoteRequestError, True),
     (415, "UnsupportedMediaType", RemoteRequestError, True),
     (422, "UnreachableError", RemoteUnreachableError, False),
-    (422, "SolverError", HTTPError, False),
-    (422, "PlanError", HTTPError, False),
+    (422, "SolverError", RemoteError, False),
+    (422, "InfeasibleError", RemoteError, False),
     (503, "Overloaded", ServiceUnavailableError, False),
+    (503, "InternalError", ServiceUnavailableError, False),
     (504, "PlanTimeout", PlanTimeoutError, False),
     (401, "Unauthorized", AuthError, False),
     (404, "NotFound", NotFoundError, False),
 ])
-def test_error_mapping(status: int, kind: str, expected: type[HTTPError],
+def test_error_mapping(status: int, kind: str, expected: type[RemoteError],
                        is_request_error: bool) -> None:
     body = {"error": {"type": kind, "message": "m", "field": "dt"}}
     with Client("http://127.0.0.1:1", transport=httpx.MockTransport(
             lambda r: httpx.Response(status, json=body, headers={"Retry-After": "2"}))) as c, \
-            pytest.raises(HTTPError) as info:
+            pytest.raises(RemoteError) as info:
         c.info()
     assert type(info.value) is expected
     assert isinstance(info.value, kdqp.RequestError) is is_request_error

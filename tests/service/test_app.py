@@ -5,6 +5,7 @@ from __future__ import annotations
 import asyncio
 import copy
 import json
+import logging
 import math
 import re
 import time
@@ -24,10 +25,11 @@ from starlette.requests import Request
 
 import kdqp
 from kdqp.paper import paper_request
-from server.app import create_app
-from server.limits import decode_json, sample_count
-from server.settings import Settings
-from server.testing import LoopThread
+from kdqp.service.admission import decode_json, sample_count
+from kdqp.service.app import create_app
+from kdqp.service.errors import INTERNAL_MESSAGE
+from kdqp.service.settings import Settings
+from kdqp.service.testing import LoopThread
 
 JSON = {"Content-Type": "application/json"}
 
@@ -134,7 +136,7 @@ def _urdf_track_request(text: str) -> dict[str, Any]:
 
     spec = kdqp.models.from_urdf(text, "l0", "l7", name="arm")
     q0 = [0.3, 0.4, -0.3, 0.5, 0.2, -0.4, 0.3]
-    start = kdqp.system.robot_from_spec(spec, "r").tool_in_world(q0)
+    start = kdqp.compile.robot_from_spec(spec, "r").tool_in_world(q0)
     end = start.copy()
     end[:3, 3] += [0.02, 0.03, -0.01]
     return {"robots": [{"name": "arm", "urdf": text, "base_link": "l0", "tool_link": "l7",
@@ -389,18 +391,42 @@ def test_sample_count_matches_planner() -> None:
 # ------------------------------------------------------------------------- errors
 
 
-def test_catch_all_returns_structured_503(harness: LoopThread) -> None:
-    r = call(harness, "GET", "/v1/_test/raise")
+def test_catch_all_returns_structured_503(harness: LoopThread,
+                                         caplog: pytest.LogCaptureFixture) -> None:
+    with caplog.at_level(logging.ERROR, logger="kdqp.service"):
+        r = call(harness, "GET", "/v1/_test/raise")
     assert r.status_code == 503
-    assert error_of(r) == {"type": "InternalError", "message": "unexpected server error (logged)",
-                           "field": None}
+    rid = r.headers["X-Request-Id"]
+    assert error_of(r) == {"type": "InternalError", "message": INTERNAL_MESSAGE,
+                           "field": None, "request_id": rid}
+    assert "simulated" not in r.text and "RuntimeError" not in r.text
+    logged = [rec for rec in caplog.records if rid in rec.getMessage()]
+    assert logged and logged[0].exc_info is not None  # logged with its traceback
+    assert "simulated bug in the server" in str(logged[0].exc_info[1])
+
+
+def test_request_id_given_or_made(harness: LoopThread) -> None:
+    mine = call(harness, "GET", "/v1/health", headers={"X-Request-Id": "abc-123"})
+    assert mine.headers["X-Request-Id"] == "abc-123"
+    made = [call(harness, "GET", "/v1/health", headers={"X-Request-Id": bad})
+            .headers["X-Request-Id"] for bad in ("", "a b\n", "x" * 65)]
+    assert len(set(made)) == 3 and all(re.fullmatch(r"[0-9a-f]{32}", m) for m in made)
 
 
 def test_unexpected_worker_exception_is_structured(harness: LoopThread) -> None:
+    """The same 503 InternalError as the app's: the id only, never the exception text."""
     r = call(harness, "POST", "/v1/plan", json=small_request(),
-             headers={"X-Kdqp-Test-Hook": "raise"})
-    assert r.status_code == 422
-    assert error_of(r)["type"] == "PlanError"
+             headers={"X-Kdqp-Test-Hook": "raise", "X-Request-Id": "worker-raise-1"})
+    assert r.status_code == 503 and "Retry-After" not in r.headers
+    assert error_of(r) == {"type": "InternalError", "message": INTERNAL_MESSAGE,
+                           "field": None, "request_id": "worker-raise-1"}
+    assert "simulated" not in r.text and "RuntimeError" not in r.text
+    job = call(harness, "POST", "/v1/plans", json=small_request(),
+               headers={"X-Kdqp-Test-Hook": "raise", "X-Request-Id": "job-raise-1"}).json()
+    failed = wait_job(harness, job["id"])[-1]
+    assert failed["state"] == "failed" and failed["error_status"] == 503
+    assert failed["error"] == {"type": "InternalError", "message": INTERNAL_MESSAGE,
+                               "field": None, "request_id": "job-raise-1"}
 
 
 def test_validation_handler_survives_non_finite_input(harness: LoopThread) -> None:

@@ -19,7 +19,9 @@ import pytest
 import kdqp
 from kdqp.client import Client, RemoteRequestError, ServiceUnavailableError
 from kdqp.paper import paper_request
-from server.testing import ServerProcess, serve
+from kdqp.service.testing import ServerProcess, serve
+
+pytestmark = pytest.mark.slow
 
 WORKERS = 2
 DEADLINE_S = 3.0
@@ -69,6 +71,18 @@ def test_sync_client_methods(server: ServerProcess) -> None:
             client.plan(bad)
         assert info.value.status == 422 and info.value.field == "robots[0].joints[0].type"
         assert isinstance(info.value, kdqp.RequestError)
+
+
+def test_worker_exception_logged_with_request_id(server: ServerProcess) -> None:
+    """The worker logs the traceback under the request id; the answer carries the id only."""
+    r = httpx.post(f"{server.url}/v1/plan", json=paper_request(dt=0.1), timeout=30,
+                   headers={"X-Kdqp-Test-Hook": "raise", "X-Request-Id": "e2e-raise-7"})
+    assert r.status_code == 503 and r.json()["error"]["request_id"] == "e2e-raise-7"
+    assert "simulated" not in r.text
+    assert _until(lambda: "e2e-raise-7" in server.log(), 5)
+    log = server.log()
+    after = log[log.index("e2e-raise-7"):]
+    assert "Traceback" in after and "RuntimeError: simulated internal failure" in after
 
 
 def test_50mb_body_refused_fast(server: ServerProcess) -> None:

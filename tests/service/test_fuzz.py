@@ -22,9 +22,11 @@ from schemathesis.checks import (
     status_code_conformance,
 )
 
-from server.app import create_app
-from server.settings import Settings
-from server.testing import ServerProcess, serve
+from kdqp.service.app import create_app
+from kdqp.service.settings import Settings
+from kdqp.service.testing import ServerProcess, serve
+
+pytestmark = pytest.mark.slow
 
 CHECKS = [not_a_server_error, status_code_conformance, content_type_conformance,
           response_headers_conformance, response_schema_conformance]
@@ -54,5 +56,4 @@ def test_served_document_is_the_fuzzed_one(server: ServerProcess) -> None:
 @settings(max_examples=30, deadline=None, derandomize=True,
           suppress_health_check=list(HealthCheck))
 def test_api_conforms(case: Any, server: ServerProcess) -> None:
-    response = case.call_and_validate(base_url=server.url, checks=CHECKS, timeout=60)
-    assert response.status_code < 500
+    case.call_and_validate(base_url=server.url, checks=CHECKS, timeout=60)

@@ -12,49 +12,17 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import json
+import logging
 import time
 import uuid
 from dataclasses import dataclass, field
-from typing import Any, Literal
+from typing import Any
 
-from pydantic import BaseModel, Field
+from kdqp.service.errors import ServiceError, internal_answer
+from kdqp.service.pool import WorkerPool
+from kdqp.service.views import JobState
 
-from kdqp.schemas import PlanResult
-from server.workers import PoolError, WorkerPool
-
-JobState = Literal["queued", "running", "done", "failed", "cancelled"]
-
-
-class ErrorInfo(BaseModel):
-    """The ``error`` object of every error answer."""
-
-    type: str = Field(description="Error class, e.g. RequestError, LimitExceeded.")
-    message: str
-    field: str | None = Field(None, description="Request field at fault, e.g. "
-                              "robots[0].joints[1].axis.")
-    limit: str | None = Field(None, description="Setting whose limit was passed, if any.")
-
-
-class ErrorResponse(BaseModel):
-    """Body of every error answer."""
-
-    error: ErrorInfo
-
-
-class JobView(BaseModel):
-    """State of a planning job."""
-
-    id: str
-    state: JobState
-    done_samples: int = Field(0, description="Samples planned so far.")
-    total_samples: int = Field(0, description="Samples of the plan (0 until it starts).")
-    created_at: float = Field(description="Unix time [s].")
-    finished_at: float | None = Field(None, description="Unix time [s].")
-    result: PlanResult | None = Field(None, description="The plan result (state done).")
-    error: ErrorInfo | None = Field(None, description="Why the job failed (state failed).")
-    error_status: int | None = Field(None, description="HTTP status POST /v1/plan would "
-                                     "have answered (state failed).")
-
+log = logging.getLogger("kdqp.service")
 
 @dataclass
 class Job:
@@ -118,24 +86,31 @@ class JobStore:
                     if j.finished_mono is not None and now - j.finished_mono > self.ttl]:
             del self._jobs[key]
 
-    def create(self, request: dict[str, Any], hook: str | None = None) -> Job:
-        """Start a job for a validated request.
+    def create(self, payload: Any, hook: str | None = None,
+               request_id: str | None = None) -> Job:
+        """Start a job for an admitted request.
+
+        Args:
+            payload: The admitted request (:func:`kdqp.service.admission.admit`).
+            hook: Test hook, or ``None``.
+            request_id: Id of the creating HTTP request (logged on an unexpected error).
 
         Raises:
-            PoolError: 503 when the cap holds only unfinished jobs or the pool is full.
+            ServiceError: 503 when the cap holds only unfinished jobs or the pool is full.
         """
         self.purge()
         if len(self._jobs) >= self.max_jobs:
             finished = sorted((j for j in self._jobs.values() if j.finished),
                               key=lambda j: j.finished_mono or 0.0)
             if not finished:
-                raise PoolError(f"{self.max_jobs} unfinished jobs are kept (KDQP_MAX_JOBS); "
+                raise ServiceError(f"{self.max_jobs} unfinished jobs are kept (KDQP_MAX_JOBS); "
                                 "retry later", retry_after=self.retry_after)
             del self._jobs[finished[0].id]
         self.pool.reserve()
         job = Job(id=uuid.uuid4().hex, created_at=time.time())
         self._jobs[job.id] = job
-        job.task = asyncio.get_running_loop().create_task(self._run(job, request, hook))
+        job.task = asyncio.get_running_loop().create_task(
+            self._run(job, payload, hook, request_id))
         return job
 
     def get(self, job_id: str) -> Job | None:
@@ -170,7 +145,8 @@ class JobStore:
             if job.task is not None and not job.task.done():
                 job.task.cancel()
 
-    async def _run(self, job: Job, request: dict[str, Any], hook: str | None) -> None:
+    async def _run(self, job: Job, payload: Any, hook: str | None,
+                   request_id: str | None) -> None:
         job.entered = True
 
         def progress(done: int, total: int) -> None:
@@ -178,8 +154,8 @@ class JobStore:
             job.done_samples, job.total_samples = done, total
 
         try:
-            status, body = await self.pool.run(request, hook=hook, progress=progress,
-                                               reserved=True)
+            status, body = await self.pool.run(payload, hook=hook, request_id=request_id,
+                                               progress=progress, reserved=True)
             if status == 200:
                 job.body = body
                 job.state = "done"
@@ -189,14 +165,15 @@ class JobStore:
                 job.error = json.loads(body)["error"]
                 job.error_status = status
                 job.state = "failed"
-        except PoolError as exc:
+        except ServiceError as exc:
             job.error, job.error_status, job.state = exc.to_dict(), exc.status, "failed"
         except asyncio.CancelledError:
             job.state = "cancelled"
             raise
-        except Exception as exc:  # never leave a job running forever
-            job.error = {"type": "InternalError", "message": type(exc).__name__, "field": None}
-            job.error_status, job.state = 503, "failed"
+        except Exception:  # never leave a job running forever
+            log.exception("unexpected error in job %s (request_id %s)", job.id, request_id)
+            job.error_status, answer = internal_answer(request_id)
+            job.error, job.state = answer["error"], "failed"
         finally:
             job.finished_at = time.time()
             job.finished_mono = time.monotonic()

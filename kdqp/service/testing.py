@@ -21,7 +21,7 @@ from typing import Any, TypeVar
 
 import httpx
 
-from server.settings import Settings
+from kdqp.service.settings import Settings
 
 T = TypeVar("T")
 
@@ -129,11 +129,11 @@ class LoopThread:
     ``harness.run(coro)`` runs a coroutine on the loop and returns its result.
 
     Args:
-        settings: Settings of the app (:func:`server.app.create_app`).
+        settings: Settings of the app (:func:`kdqp.service.app.create_app`).
     """
 
     def __init__(self, settings: Settings) -> None:
-        from server.app import create_app
+        from kdqp.service.app import create_app
 
         self.app = create_app(settings)
         self.loop = asyncio.new_event_loop()

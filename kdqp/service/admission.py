@@ -1,11 +1,11 @@
-"""Reading a request body safely: size cap, strict JSON, and the request limits.
+"""Admission of a plan request: size cap, strict JSON, the request limits, validation.
 
 Order of the checks (each answers with a structured error, never a 500):
 
 1. ``Content-Type`` must be JSON (415).
 2. The body is read chunk by chunk and refused as soon as it passes
    ``max_body_bytes`` (413); a too large ``Content-Length`` is refused before any read
-   (by :class:`server.app.GuardMiddleware`).
+   (by :class:`kdqp.service.middleware.GuardMiddleware`).
 3. Strict JSON: ``NaN``, ``Infinity``, ``-Infinity`` and numbers that overflow a float
    (``1e400``) are refused (422) naming the field but never echoing the value; a too
    deep nesting is a 422 too.
@@ -25,36 +25,12 @@ import math
 from collections.abc import Iterator
 from typing import Any
 
-from kdqp.errors import KdqpError
+from starlette.requests import Request
+
 from kdqp.schemas import PlanRequest, parse_request
+from kdqp.service.errors import ApiError
+from kdqp.service.settings import Settings
 from kdqp.system import resolve_urdf
-from server.settings import Settings
-
-
-class ApiError(KdqpError):
-    """An HTTP-level refusal with a structured body ``{"error": {"type", "message", "field"}}``.
-
-    Attributes:
-        status: HTTP status.
-        type: ``error.type``.
-        limit: Name of the setting whose limit was passed, if any.
-        headers: Extra response headers.
-    """
-
-    def __init__(self, status: int, kind: str, message: str, *, field: str | None = None,
-                 limit: str | None = None, headers: dict[str, str] | None = None) -> None:
-        super().__init__(message, field=field)
-        self.status = status
-        self.type = kind
-        self.limit = limit
-        self.headers = headers or {}
-
-    def to_dict(self) -> dict[str, Any]:
-        """The ``error`` object of the response body."""
-        out: dict[str, Any] = {"type": self.type, "message": self.message, "field": self.field}
-        if self.limit is not None:
-            out["limit"] = self.limit
-        return out
 
 
 def limit_error(field: str, what: str, count: int, name: str, settings: Settings) -> ApiError:
@@ -241,3 +217,28 @@ def validate_plan_request(body: bytes, settings: Settings) -> dict[str, Any]:
     if samples > settings.max_samples:
         raise limit_error("dt", "samples", samples, "max_samples", settings)
     return doc
+
+
+async def read_body(request: Request, settings: Settings) -> bytes:
+    """The body of a plan request, refused (413) as soon as it passes ``max_body_bytes``."""
+    check_content_type(request.headers.get("content-type"))
+    limit = settings.max_body_bytes
+    body = bytearray()
+    async for chunk in request.stream():
+        body += chunk
+        if len(body) > limit:
+            raise limit_error("body", "bytes (at least)", len(body), "max_body_bytes", settings)
+    return bytes(body)
+
+
+async def admit(request: Request, settings: Settings) -> dict[str, Any]:
+    """Read, decode, limit-check and validate a plan request.
+
+    Returns:
+        What the worker plans (the validated request document).
+
+    Raises:
+        ApiError: 413, 415 or 422 (see the module docstring).
+        RequestError: 422 naming the invalid field.
+    """
+    return validate_plan_request(await read_body(request, settings), settings)

@@ -1,0 +1,197 @@
+"""The pool of planning workers: a fixed number of processes, one plan each at a time.
+
+A plan takes a place (:meth:`WorkerPool.reserve`: running or queued, 503 ``Overloaded``
+beyond ``workers + queue_size``), waits for an idle worker and runs there within its
+deadline. A plan that outlives the deadline gets its worker killed (SIGKILL) and
+replaced (504); a worker that dies is replaced too (503 ``WorkerCrashed``).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import struct
+from typing import Any
+
+from kdqp.service.errors import (
+    DeadlineError,
+    OverloadedError,
+    ShuttingDownError,
+    WorkerCrashedError,
+)
+from kdqp.service.worker import Progress, Worker
+
+log = logging.getLogger("kdqp.service")
+
+#: What a dead worker's pipe raises.
+_PIPE_ERRORS = (asyncio.IncompleteReadError, ConnectionError, OSError, EOFError, struct.error)
+
+
+class WorkerPool:
+    """A fixed number of worker processes, each running one plan at a time.
+
+    Args:
+        size: Number of workers.
+        queue_size: Plans that may wait for a free worker beyond the running ones.
+        timeout: Deadline of one plan [s].
+        retry_after: ``Retry-After`` of 503 answers [s].
+        start_timeout: Longest start-up of a worker [s].
+        warm_up: Workers plan a tiny request before reporting ready.
+    """
+
+    def __init__(self, size: int, *, queue_size: int, timeout: float,
+                 retry_after: int = 1,
+                 start_timeout: float = 120.0, warm_up: bool = True) -> None:
+        self.size = size
+        self.queue_size = queue_size
+        self.timeout = timeout
+        self.retry_after = retry_after
+        self.start_timeout = start_timeout
+        self.warm_up = warm_up
+        self._idle: asyncio.Queue[Worker] = asyncio.Queue()
+        self._workers: set[Worker] = set()
+        self._pending = 0
+        self._busy = 0
+        self._closed = False
+        self._tasks: set[asyncio.Task[None]] = set()
+        self.replaced = 0
+        self.timeouts = 0
+        self.crashes = 0
+
+    async def start(self) -> None:
+        """Start every worker and wait until all are ready."""
+        workers = [self._new_worker() for _ in range(self.size)]
+        self._workers.update(workers)
+        await asyncio.gather(*(w.start(self.start_timeout) for w in workers))
+        for worker in workers:
+            self._idle.put_nowait(worker)
+
+    def _new_worker(self) -> Worker:
+        return Worker(warm_up=self.warm_up)
+
+    async def close(self) -> None:
+        """Stop every worker (running plans fail with :class:`ShuttingDownError`)."""
+        self._closed = True
+        for task in list(self._tasks):
+            task.cancel()
+        await asyncio.gather(*(w.kill() for w in list(self._workers)), return_exceptions=True)
+        self._workers.clear()
+
+    def stats(self) -> dict[str, int]:
+        """Worker counts for ``/v1/health``."""
+        return {"workers": self.size, "alive": sum(w.alive for w in self._workers),
+                "idle": self._idle.qsize(), "busy": self._busy,
+                "queued": max(self._pending - self._busy, 0), "replaced": self.replaced,
+                "timeouts": self.timeouts, "crashes": self.crashes}
+
+    def reserve(self) -> None:
+        """Take a place in the pool (running or queued) for one plan.
+
+        Raises:
+            ShuttingDownError: the pool is closed.
+            OverloadedError: every worker is busy and ``queue_size`` plans already wait.
+        """
+        if self._closed:
+            raise ShuttingDownError("the service is shutting down", retry_after=self.retry_after)
+        if self._pending >= self.size + self.queue_size:
+            raise OverloadedError(f"all {self.size} workers are busy and {self.queue_size} "
+                                  "plans are queued; retry later", retry_after=self.retry_after)
+        self._pending += 1
+
+    def release(self) -> None:
+        """Give back a place taken by :meth:`reserve` without running a plan."""
+        self._pending -= 1
+
+    async def run(self, payload: Any, *, hook: str | None = None, request_id: str | None = None,
+                  progress: Progress | None = None, reserved: bool = False) -> tuple[int, bytes]:
+        """Run a plan in a worker within the deadline.
+
+        Args:
+            payload: An admitted request (:func:`kdqp.service.admission.admit`).
+            hook: Test hook name (see :func:`kdqp.service.worker._apply_hook`), or ``None``.
+            request_id: Id of the HTTP request, logged by the worker on an unexpected error.
+            progress: Called with ``(done_samples, total_samples)`` as the plan runs.
+            reserved: The caller already holds a place from :meth:`reserve`.
+
+        Returns:
+            ``(HTTP status, JSON body)``: 200 and the result, or an error answer.
+
+        Raises:
+            OverloadedError, DeadlineError, WorkerCrashedError, ShuttingDownError.
+        """
+        if not reserved:
+            self.reserve()
+        try:
+            worker = await self._acquire()
+            self._busy += 1
+            try:
+                answer = await asyncio.wait_for(
+                    worker.run(payload, hook, request_id, progress), self.timeout)
+            except asyncio.TimeoutError:
+                self.timeouts += 1
+                await self._replace(worker)
+                raise DeadlineError(f"the plan did not finish within {self.timeout:g} s "
+                                    "(KDQP_PLAN_TIMEOUT_S); its worker was replaced") from None
+            except _PIPE_ERRORS:
+                self.crashes += 1
+                await self._replace(worker)
+                raise WorkerCrashedError(f"the planning worker died "
+                                         f"({worker.exit_description()}); it was replaced",
+                                         retry_after=self.retry_after) from None
+            except BaseException:  # cancelled: the worker's state is unknown
+                await self._replace(worker)
+                raise
+            finally:
+                self._busy -= 1
+            self._idle.put_nowait(worker)
+            return answer
+        finally:
+            self._pending -= 1
+
+    async def _acquire(self) -> Worker:
+        while True:
+            if self._closed:
+                raise ShuttingDownError("the service is shutting down",
+                                        retry_after=self.retry_after)
+            worker = await self._idle.get()
+            if worker.alive:
+                return worker
+            log.warning("worker %s died while idle (%s)", worker.pid, worker.exit_description())
+            self.crashes += 1
+            await self._replace(worker)
+
+    async def _replace(self, worker: Worker) -> None:
+        """Kill ``worker`` and start another one in the background."""
+        self._workers.discard(worker)
+        await worker.kill()
+        if self._closed:
+            return
+        self.replaced += 1
+        task = asyncio.get_running_loop().create_task(self._spawn())
+        self._tasks.add(task)
+        task.add_done_callback(self._tasks.discard)
+
+    async def _spawn(self) -> None:
+        delay = 0.5
+        while not self._closed:
+            worker = self._new_worker()
+            self._workers.add(worker)
+            try:
+                await worker.start(self.start_timeout)
+            except (Exception, asyncio.CancelledError) as exc:
+                self._workers.discard(worker)
+                await worker.kill()
+                if isinstance(exc, asyncio.CancelledError):
+                    raise
+                log.error("a replacement worker failed to start: %s", exc)
+                await asyncio.sleep(delay)
+                delay = min(delay * 2, 30.0)
+                continue
+            if self._closed:
+                await worker.kill()
+                return
+            self._idle.put_nowait(worker)
+            return
+
+
+__all__ = ["WorkerPool"]

@@ -1,0 +1,41 @@
+"""``POST /v1/plan``: a plan request in, the plan result out (blocking)."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from fastapi import APIRouter, Depends, Request
+from fastapi.responses import JSONResponse, Response
+
+from kdqp.paper import paper_request
+from kdqp.schemas import PlanResult
+from kdqp.service.admission import admit
+from kdqp.service.deps import RequestIdDep, ServiceDep, require_token
+from kdqp.service.errors import envelope
+from kdqp.service.views import PLAN_ERRORS
+
+router = APIRouter(prefix="/v1", tags=["plan"], dependencies=[Depends(require_token)])
+
+
+def plan_body(description: str) -> dict[str, Any]:
+    """OpenAPI ``requestBody`` of a route reading a plan request by hand."""
+    return {"requestBody": {
+        "required": True, "description": description,
+        "content": {"application/json": {
+            "schema": {"$ref": "#/components/schemas/PlanRequest"},
+            "examples": {"paper": {
+                "summary": "The paper's two Roboturbs carrying one part (dt = 0.01 s)",
+                "value": paper_request()}}}}}}
+
+
+@router.post("/plan", response_model=PlanResult, responses=PLAN_ERRORS,
+             openapi_extra=plan_body("A plan request (kdqp.schemas.PlanRequest)."))
+async def plan(request: Request, service: ServiceDep, rid: RequestIdDep) -> Response:
+    """Plan joint trajectories (blocking until the plan is done)."""
+    payload = await admit(request, service.settings)
+    answer = await service.run_while_connected(request, payload, rid)
+    if answer is None:  # the client left: nobody reads this
+        return JSONResponse(envelope("ClientDisconnected", "the client disconnected"),
+                            status_code=503)
+    status, body = answer
+    return Response(body, status_code=status, media_type="application/json")

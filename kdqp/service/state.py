@@ -1,0 +1,98 @@
+"""The state of a running service: its settings, worker pool and jobs."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+from typing import Any
+
+from starlette.requests import Request
+
+from kdqp.service.errors import ServiceError
+from kdqp.service.jobs import JobStore
+from kdqp.service.pool import WorkerPool
+from kdqp.service.settings import Settings
+
+log = logging.getLogger("kdqp.service")
+
+#: Interval between two checks that the client of a running plan is still there [s].
+DISCONNECT_POLL_S = 0.5
+
+#: Header that selects a simulated failure when ``KDQP_TEST_HOOKS=1``.
+TEST_HOOK_HEADER = "x-kdqp-test-hook"
+_HOOKS = ("hang", "crash", "raise")
+
+
+class Service:
+    """State of a running service: settings, worker pool and jobs.
+
+    Args:
+        settings: The configuration.
+    """
+
+    def __init__(self, settings: Settings) -> None:
+        self.settings = settings
+        self.pool = WorkerPool(settings.workers, queue_size=settings.queue_size,
+                               timeout=settings.plan_timeout_s,
+                               retry_after=settings.retry_after_s)
+        self.jobs = JobStore(self.pool, max_jobs=settings.max_jobs, ttl=settings.job_ttl_s,
+                             retry_after=settings.retry_after_s)
+        self.started = False
+
+    async def start(self) -> None:
+        """Start the workers."""
+        await self.pool.start()
+        self.started = True
+
+    async def stop(self) -> None:
+        """Cancel jobs and stop the workers."""
+        await self.jobs.close()
+        await self.pool.close()
+
+    def hook(self, request: Request) -> str | None:
+        """The test hook of a request (``None`` unless ``KDQP_TEST_HOOKS=1``)."""
+        if not self.settings.test_hooks:
+            return None
+        value = request.headers.get(TEST_HOOK_HEADER)
+        if value is None:
+            return None
+        if value in _HOOKS:
+            return value
+        if value.startswith("sleep:"):
+            try:
+                float(value[6:])
+            except ValueError:
+                return None
+            return value
+        return None
+
+    async def run_while_connected(self, request: Request, payload: Any,
+                                  request_id: str | None = None) -> tuple[int, bytes] | None:
+        """Run a plan in the pool, abandoning it if the client disconnects.
+
+        A plan whose client has gone leaves the queue, or has its worker replaced, so
+        that it does not hold a place nobody waits for.
+
+        Returns:
+            ``(status, body)``, or ``None`` when the client disconnected first.
+        """
+        task = asyncio.ensure_future(self.pool.run(payload, hook=self.hook(request),
+                                                   request_id=request_id))
+        try:
+            while True:
+                done, _ = await asyncio.wait({task}, timeout=DISCONNECT_POLL_S)
+                if done:
+                    return task.result()
+                if await request.is_disconnected():
+                    log.info("client disconnected; plan abandoned (request_id %s)", request_id)
+                    task.cancel()
+                    with contextlib.suppress(asyncio.CancelledError, ServiceError):
+                        await task
+                    return None
+        finally:
+            if not task.done():  # this request itself was cancelled
+                task.cancel()
+
+
+__all__ = ["TEST_HOOK_HEADER", "Service"]

@@ -1,0 +1,280 @@
+"""Planning worker processes: the worker's main loop and the server's handle on one worker.
+
+Plans are CPU-bound and native code (python-fcl) may hang or crash while holding the
+GIL, so plans never run in the server process: each runs in a worker process, a fresh
+interpreter (like multiprocessing's ``spawn``, but without re-importing the server's
+``__main__``). The server talks to a worker over a socket pair with
+:mod:`multiprocessing.connection`'s framing (4-byte big-endian length, then the
+message), read and written through :mod:`asyncio` streams so the event loop never blocks
+on a worker. The server sends a worker pickled requests; a worker answers with plain
+bytes (a one-letter kind, packed integers, the JSON body), never a pickle, so even a
+worker subverted through native code cannot run code in the server.
+
+An unexpected exception inside a plan is logged by the worker with the request id and
+its traceback, and answered as 503 ``InternalError`` carrying only that id.
+
+This module imports only the standard library and :mod:`kdqp.service.errors` at the top;
+:mod:`kdqp`'s planner is imported inside the worker.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import logging
+import os
+import pickle
+import signal
+import socket
+import struct
+import subprocess
+import sys
+import time
+from collections.abc import Callable
+from multiprocessing.connection import Connection
+from typing import Any
+
+from kdqp.service.errors import internal_answer, kdqp_error_answer
+
+log = logging.getLogger("kdqp.service")
+
+#: Progress callback of a running plan: ``(done_samples, total_samples)``.
+Progress = Callable[[int, int], None]
+
+#: Directory holding the ``kdqp`` package (put on the workers' ``PYTHONPATH``).
+_SOURCE_ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+#: Least interval between two progress messages of a worker [s].
+PROGRESS_INTERVAL = 0.05
+
+
+# --------------------------------------------------------------------------- worker side
+
+
+def _die_with_parent() -> None:
+    """Ask Linux to SIGKILL this process when its parent dies (no orphans on a hang)."""
+    if sys.platform.startswith("linux"):
+        with contextlib.suppress(Exception):
+            import ctypes
+
+            ctypes.CDLL(None).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+
+
+def _apply_hook(hook: str | None) -> None:
+    """Simulate a failure of native code (only reachable with ``KDQP_TEST_HOOKS=1``).
+
+    Args:
+        hook: ``"hang"`` (block in C holding the GIL), ``"crash"`` (SIGSEGV),
+            ``"raise"`` (an unexpected Python exception), ``"sleep:<s>"`` (sleep [s]).
+    """
+    if not hook:
+        return
+    if hook == "hang":
+        import ctypes
+
+        ctypes.PyDLL(None).pause()  # native call that keeps the GIL
+    elif hook == "crash":
+        os.kill(os.getpid(), signal.SIGSEGV)
+        time.sleep(10)
+    elif hook == "raise":
+        raise RuntimeError("simulated internal failure")
+    elif hook.startswith("sleep:"):
+        time.sleep(min(max(float(hook[6:]), 0.0), 60.0))
+
+
+def _progress_sender(conn: Connection) -> Progress:
+    """A progress callback sending at most one message per :data:`PROGRESS_INTERVAL`."""
+    last = 0.0
+
+    def progress(done: int, total: int) -> None:
+        nonlocal last
+        now = time.monotonic()
+        if done >= total or now - last >= PROGRESS_INTERVAL:
+            last = now
+            conn.send_bytes(b"P" + struct.pack("!qq", int(done), int(total)))
+
+    return progress
+
+
+def run_plan(payload: Any, progress: Progress | None = None) -> bytes:
+    """Plan one admitted request and return the result's JSON.
+
+    Args:
+        payload: What admission produced (:func:`kdqp.service.admission.admit`).
+        progress: Called with ``(done_samples, total_samples)``.
+    """
+    from kdqp.api import plan
+    from kdqp.schemas import PlanResult
+
+    result = plan(payload, progress=progress)
+    return PlanResult.__pydantic_serializer__.to_json(result)
+
+
+def _plan(payload: Any, hook: str | None, request_id: str | None,
+          conn: Connection) -> tuple[int, bytes]:
+    """Run one plan: ``(HTTP status, JSON body)``."""
+    from kdqp.errors import KdqpError
+
+    try:
+        _apply_hook(hook)
+        return 200, run_plan(payload, _progress_sender(conn))
+    except KdqpError as exc:
+        status, body = kdqp_error_answer(exc)
+    except Exception:  # a bug, or an input the core did not foresee
+        log.exception("unexpected error in a plan (request_id %s)", request_id)
+        status, body = internal_answer(request_id)
+    return status, json.dumps(body).encode()
+
+
+def worker_main_fd(fd: int, warm_up: bool = True) -> None:
+    """Entry point of a worker interpreter: :func:`worker_main` on socket ``fd``."""
+    worker_main(Connection(fd), warm_up)
+
+
+def worker_main(conn: Connection, warm_up: bool = True) -> None:
+    """Entry point of a worker process: plan requests until the pipe closes.
+
+    Args:
+        conn: The worker's end of the pipe.
+        warm_up: Run a tiny plan before reporting ready (first plans are slower).
+    """
+    _die_with_parent()
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the server stops its workers itself
+    logging.basicConfig(level=logging.INFO,
+                        format=f"kdqp worker {os.getpid()}: %(levelname)s %(message)s")
+    import kdqp  # noqa: F401  (the expensive import happens before "ready")
+
+    if warm_up:
+        with contextlib.suppress(Exception):
+            from kdqp.api import plan
+            from kdqp.paper import paper_request
+
+            plan(paper_request(dt=0.5, waypoints=8))
+    conn.send_bytes(b"R" + struct.pack("!q", os.getpid()))
+    while True:
+        try:
+            message = pickle.loads(conn.recv_bytes())
+        except (EOFError, OSError):
+            return
+        if message is None:
+            return
+        payload, hook, request_id = message
+        status, body = _plan(payload, hook, request_id, conn)
+        try:
+            conn.send_bytes(b"D" + struct.pack("!H", status) + body)
+        except OSError:
+            return
+
+
+# --------------------------------------------------------------------------- server side
+
+
+def _worker_env() -> dict[str, str]:
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join([_SOURCE_ROOT, *filter(None, [env.get("PYTHONPATH")])])
+    for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+        env.setdefault(var, "1")
+    return env
+
+
+class Worker:
+    """One worker process (a fresh interpreter) and the server's end of its socket pair.
+
+    Args:
+        warm_up: Forwarded to :func:`worker_main`.
+    """
+
+    def __init__(self, *, warm_up: bool = True) -> None:
+        parent, child = socket.socketpair()
+        code = (f"from kdqp.service.worker import worker_main_fd; "
+                f"worker_main_fd({child.fileno()}, {warm_up!r})")
+        self.process = subprocess.Popen([sys.executable, "-c", code], pass_fds=[child.fileno()],
+                                        env=_worker_env(), stdin=subprocess.DEVNULL,
+                                        start_new_session=False)
+        child.close()
+        self._sock = parent
+        self._reader: asyncio.StreamReader | None = None
+        self._writer: asyncio.StreamWriter | None = None
+        self.pid: int = self.process.pid
+
+    async def start(self, timeout: float) -> None:
+        """Wait until the worker reports ready.
+
+        Args:
+            timeout: Longest wait [s].
+        """
+        self._reader, self._writer = await asyncio.open_unix_connection(sock=self._sock)
+        message = await asyncio.wait_for(self._recv(), timeout)
+        if message[0] != "ready":
+            raise RuntimeError(f"unexpected first message from a worker: {message[0]!r}")
+
+    @property
+    def alive(self) -> bool:
+        """Whether the process runs."""
+        return self.process.poll() is None
+
+    async def _recv(self) -> tuple[Any, ...]:
+        assert self._reader is not None
+        (size,) = struct.unpack("!i", await self._reader.readexactly(4))
+        if size == -1:
+            (size,) = struct.unpack("!Q", await self._reader.readexactly(8))
+        data = await self._reader.readexactly(size)
+        kind, payload = data[:1], data[1:]
+        if kind == b"P":
+            return ("progress", *struct.unpack("!qq", payload))
+        if kind == b"R":
+            return ("ready", *struct.unpack("!q", payload))
+        if kind == b"D":
+            return ("result", struct.unpack("!H", payload[:2])[0], payload[2:])
+        raise ConnectionError(f"unknown message {kind!r} from a worker")
+
+    async def _send(self, obj: Any) -> None:
+        assert self._writer is not None
+        data = pickle.dumps(obj, protocol=pickle.HIGHEST_PROTOCOL)
+        if len(data) > 0x7FFFFFFF:
+            header = struct.pack("!i", -1) + struct.pack("!Q", len(data))
+        else:
+            header = struct.pack("!i", len(data))
+        self._writer.write(header + data)
+        await self._writer.drain()
+
+    async def run(self, payload: Any, hook: str | None, request_id: str | None,
+                  progress: Progress | None) -> tuple[int, bytes]:
+        """Send a plan and wait for its answer (no deadline here).
+
+        Returns:
+            ``(HTTP status, JSON body)``.
+        """
+        await self._send((payload, hook, request_id))
+        while True:
+            message = await self._recv()
+            if message[0] == "progress":
+                if progress is not None:
+                    progress(message[1], message[2])
+                continue
+            return int(message[1]), bytes(message[2])
+
+    async def kill(self) -> None:
+        """SIGKILL the process, close the pipe and reap the process."""
+        with contextlib.suppress(Exception):
+            self.process.kill()
+        if self._writer is not None:
+            with contextlib.suppress(Exception):
+                self._writer.close()
+        else:
+            self._sock.close()
+        for _ in range(500):
+            if self.process.poll() is not None:
+                break
+            await asyncio.sleep(0.01)
+
+    def exit_description(self) -> str:
+        """How the process ended (``"signal 11"``, ``"exit code 1"``), or ``"running"``."""
+        code = self.process.poll()
+        if code is None:
+            return "running"
+        return f"signal {-code}" if code < 0 else f"exit code {code}"
+
+
+__all__ = ["Progress", "Worker", "run_plan", "worker_main", "worker_main_fd"]
