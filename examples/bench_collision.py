@@ -1,6 +1,6 @@
 """Benchmark of the collision terms: a dual-arm step with 14 capsule links, 5 obstacles.
 
-The scene is the paper's two Roboturbs carrying the part (:mod:`kdqp.collision.scenes`),
+The scene is the paper's two Roboturbs carrying the part (:mod:`kdqp.scenes`),
 a capsule on each of the 7 moving links of each arm, and five obstacles (the pillar
 the pseudo-inverse hits, a table, a wall, a ball and a post) near the arms. The
 checked pairs are link–obstacle, arm–arm and self-collision pairs.
@@ -37,7 +37,7 @@ from kdqp.collision import distance as cdist
 from kdqp.collision.damper import VelocityDamper
 from kdqp.collision.geometry import make_shape
 from kdqp.collision.model import CollisionModel
-from kdqp.collision.scenes import bench_obstacles, scene_request
+from kdqp.scenes import bench_obstacles, scene_request
 from kdqp.compile import compile_request
 from kdqp.diagnostics import clearance_along
 from kdqp.paper import paper_request

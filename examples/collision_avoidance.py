@@ -1,7 +1,7 @@
 """Collision avoidance on the seed paper's example: two Roboturbs carry the part past a pillar.
 
 Every moving link of both arms carries a collision capsule
-(:func:`kdqp.collision.scenes.roboturb_links`); a 6 cm square pillar stands where the
+(:func:`kdqp.scenes.roboturb_links`); a 6 cm square pillar stands where the
 paper's pseudo-inverse (eq. 26) drives the left forearm through it. The QP keeps the
 clearance above the safety distance with the velocity damper while tracking the task to
 the same accuracy. Saves, in ``--out`` (default ``examples/out/``):
@@ -27,7 +27,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 import kdqp
-from kdqp.collision.scenes import scene_request
+from kdqp.scenes import scene_request
 from kdqp.diagnostics import clearance_along
 
 HERE = Path(__file__).resolve().parent

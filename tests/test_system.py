@@ -8,9 +8,11 @@ import numpy as np
 import pytest
 
 import kdqp
+from kdqp.api import planner_of
 from kdqp.compile import compile_request
 from kdqp.errors import RequestError
 from kdqp.network import pinv_speeds
+from kdqp.se3 import exp6
 from kdqp.paper import paper_request
 from kdqp.start import start_configuration
 from kdqp.system import network_snapshot
@@ -34,6 +36,11 @@ def test_circuit_matrix_is_eq_19(paper_system) -> None:
     assert [e.name for e in system.graph.edges] == ["R:left", "CV:object", "R:right", "CV:right"]
 
 
+def _exact(a: np.ndarray, b: np.ndarray) -> bool:
+    """Equal to rounding: ≤ 1e-12 relative to the larger entry."""
+    return bool(np.abs(np.asarray(a) - np.asarray(b)).max() <= 1e-12 * max(1.0, np.abs(b).max()))
+
+
 def test_network_matrix_is_eq_22_to_24(paper_system) -> None:
     _, system, q = paper_system
     snap = network_snapshot(system, q, 1.0)
@@ -42,18 +49,20 @@ def test_network_matrix_is_eq_22_to_24(paper_system) -> None:
     n = snap.network
     s_cv1 = -n[:6, 7:13]  # the first row holds −$_CV1
     s_cv2 = -n[6:, 20:26]
+    z = np.zeros
     # eq. 22 block structure
-    assert np.allclose(n[:6, :7], r1) and np.allclose(n[:6, 13:], 0.0)
-    assert np.allclose(n[6:, :7], 0.0) and np.allclose(n[6:, 7:13], s_cv1)
-    assert np.allclose(n[6:, 13:20], -r2)
+    assert _exact(n[:6, :7], r1) and _exact(n[:6, 13:], z((6, 13)))
+    assert _exact(n[6:, :7], z((6, 7))) and _exact(n[6:, 7:13], s_cv1)
+    assert _exact(n[6:, 13:20], -r2)
     # the object chain is the 3P3R of Table 2: prismatic x, y, z first
-    assert np.allclose(s_cv1[:, :3], np.vstack([np.zeros((3, 3)), np.eye(3)]))
+    assert _exact(s_cv1[:, :3], np.vstack([z((3, 3)), np.eye(3)]))
     assert np.linalg.matrix_rank(s_cv2) == 6
     # eq. 23–24
-    assert np.allclose(snap.secondary_matrix, np.block([[r1, np.zeros((6, 7))],
-                                                        [np.zeros((6, 7)), -r2]]))
-    assert np.allclose(snap.primary_matrix, np.block([[-s_cv1, np.zeros((6, 6))],
-                                                      [s_cv1, -s_cv2]]))
+    assert _exact(snap.secondary_matrix, np.block([[r1, z((6, 7))], [z((6, 7)), -r2]]))
+    assert _exact(snap.primary_matrix, np.block([[-s_cv1, z((6, 6))], [s_cv1, -s_cv2]]))
+    # eq. 21: N = [D diag(B_1); D diag(B_2)] from the graph's circuit matrix
+    d = np.hstack([r1, s_cv1, r2, s_cv2])
+    assert _exact(n, np.vstack([d * snap.circuit_matrix[0], d * snap.circuit_matrix[1]]))
 
 
 def test_primary_speeds_are_eq_28(paper_system) -> None:
@@ -67,14 +76,28 @@ def test_primary_speeds_are_eq_28(paper_system) -> None:
         assert np.allclose(snap.primary_speeds, expected, atol=2e-6)
 
 
-def test_pinv_step_matches_eq_26(paper_system) -> None:
-    """The planner's first pinv step is eq. 26 on the paper's matrices (to O(dt))."""
+@pytest.mark.parametrize("t", [0.0, 1.3, 4.0])
+def test_planner_equality_is_the_network(paper_system, t: float) -> None:
+    """The planner's step equality is the Kirchhoff–Davies ``N_s q̇_s = −N_p q̇_p``:
+    its ``A`` is ``N_s`` (eq. 24) and, for a step whose target moves each tool by the
+    twist the primary speeds prescribe, its ``b`` is ``−N_p q̇_p``, both to rounding; its
+    pseudo-inverse solution is then eq. 26 exactly."""
     _, system, q = paper_system
-    snap = network_snapshot(system, q, 0.0)
-    qs, _ = pinv_speeds(snap.secondary_matrix, -snap.primary_matrix @ snap.primary_speeds)
-    res = kdqp.plan(paper_request(method="pinv", dt=0.001))
-    first = np.concatenate([np.asarray(r.qd)[0] for r in res.robots])
-    assert np.abs(qs - first).max() < 2e-3 * np.abs(qs).max()
+    problem = compile_request(paper_request())
+    planner = planner_of(problem)
+    snap = network_snapshot(system, q, t)
+    rhs = -snap.primary_matrix @ snap.primary_speeds
+    tools, screws, _ = planner.group.kinematics(np.concatenate(q))
+    h = 0.01
+    targets = np.stack([exp6(h * circ.sign * rhs[6 * r: 6 * r + 6]) @ tools[circ.robot]
+                        for r, circ in enumerate(system.circuits)])
+    a, b = planner.equality(screws, tools, targets, h, np.zeros(0), {}, [], None)
+    assert _exact(a, snap.secondary_matrix)
+    assert _exact(b, rhs)
+    x, _ = pinv_speeds(a, b)
+    eq26 = snap.secondary_matrix.T @ np.linalg.solve(
+        snap.secondary_matrix @ snap.secondary_matrix.T, rhs)
+    assert _exact(x, eq26)
 
 
 def test_tree_is_virtual_and_each_circuit_holds_one_robot(paper_system) -> None:

@@ -16,7 +16,7 @@ from kdqp.collision import build_model, collision_terms
 from kdqp.collision.damper import Repulsion, VelocityDamper
 from kdqp.collision.geometry import CollisionError
 from kdqp.collision.model import SWEPT_BOX, CollisionModel, StepDistances
-from kdqp.collision.scenes import PILLAR, Z_TO_X, scene_request
+from kdqp.scenes import PILLAR, Z_TO_X, scene_request
 from kdqp.compile import compile_request
 from kdqp.diagnostics import clearance_along
 from kdqp.qp.problem import StepContext

@@ -10,7 +10,7 @@ import pytest
 
 from kdqp.collision import build_model
 from kdqp.collision.model import CollisionModel
-from kdqp.collision.scenes import scene_request
+from kdqp.scenes import scene_request
 from kdqp.compile import compile_request
 from kdqp.errors import KdqpError
 from kdqp.schemas import parse_request
