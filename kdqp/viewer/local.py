@@ -29,8 +29,20 @@ class LocalPage:
 
     def close(self) -> None:
         """Stop the server and free its port."""
+        if self in SERVED:
+            SERVED.remove(self)
         self.server.shutdown()
         self.server.server_close()
+
+
+#: Pages served by :func:`serve_page` in this process and not closed yet.
+SERVED: list[LocalPage] = []
+
+
+def stop_all() -> None:
+    """Close every page still served by this process."""
+    while SERVED:
+        SERVED.pop().close()
 
 
 def _handler(body: bytes) -> type[BaseHTTPRequestHandler]:
@@ -67,6 +79,7 @@ def serve_page(text: str, *, port: int = 0, open_browser: bool = True) -> LocalP
     server.daemon_threads = True
     threading.Thread(target=server.serve_forever, name="kdqp-viewer", daemon=True).start()
     page = LocalPage(f"http://127.0.0.1:{server.server_address[1]}/", server)
+    SERVED.append(page)
     if open_browser:
         webbrowser.open(page.url)
     return page

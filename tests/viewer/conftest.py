@@ -17,8 +17,12 @@ from urllib.parse import urlsplit
 import pytest
 
 import kdqp
-from kdqp.collision.scenes import scene_request
 from kdqp.paper import paper_request
+
+try:  # the demo scenes moved from kdqp.collision.scenes to kdqp.scenes
+    from kdqp.scenes import scene_request
+except ImportError:  # pragma: no cover - before the move
+    from kdqp.collision.scenes import scene_request  # type: ignore[no-redef]
 
 ROOT = Path(__file__).absolute().parents[2]
 CHROMIUM = "/usr/bin/chromium"

@@ -1,0 +1,134 @@
+"""The viewer's page data: geometry per sample from kdqp's kinematics, clearance, checks."""
+
+from __future__ import annotations
+
+import copy
+import json
+from typing import Any
+
+import numpy as np
+import pytest
+
+import kdqp
+from kdqp.se3 import quat_to_matrix
+from kdqp.viewer import ViewerError, page_html, scene_data
+from kdqp.viewer.page import _script_json
+
+
+def pose_matrix(p: list[float]) -> Any:
+    out = np.eye(4)
+    out[:3, :3] = quat_to_matrix(p[3:])
+    out[:3, 3] = p[:3]
+    return out
+
+
+def test_link_poses_follow_the_robot(plans: Any) -> None:
+    request, result = plans["pillar"]
+    data = scene_data(request, result)
+    names = [s["name"] for s in data["shapes"]]
+    spec = kdqp.parse_request(request).robots[0]  # rebuild the left robot from its joints
+    joints = [kdqp.Joint(kdqp.JointType(j.type), tuple(j.axis), tuple(j.point))  # type: ignore[arg-type]
+              for j in spec.joints]
+    base = spec.base.matrix()
+    left = kdqp.Robot("left", joints, spec.tool.matrix(), base)
+    link = next(x for x in spec.links if x.after_joint == 3)
+    k = len(result["t"]) // 3
+    tool, _, bodies = left.kinematics_with_bodies(np.asarray(result["robots"][0]["q"][k]))
+    expected = bodies[4] @ base @ link.pose.matrix()
+    got = pose_matrix(data["poses"][k][names.index(f"left/{link.name}")])
+    assert np.allclose(got, expected, atol=2e-6)
+    assert np.allclose(pose_matrix(data["tools"][k][0]), tool, atol=2e-6)
+    moved = pose_matrix(data["poses"][0][names.index(f"left/{link.name}")])
+    assert not np.allclose(moved, got, atol=1e-3)  # it did move between the two samples
+
+
+def test_closest_pair_is_the_plans_clearance_with_its_witnesses(plans: Any) -> None:
+    request, result = plans["tray"]
+    data = scene_data(request, result)
+    figures = np.asarray(result["diagnostics"]["step_min_clearance_m"])
+    ours = np.array([np.inf if c is None else c for c in data["closest"]["clearance"]])
+    near = figures < request.get("collision", {}).get("influence_distance", 0.1)
+    assert near.any()
+    assert np.allclose(ours[near], figures[near], atol=1e-8)  # exact where the plan is
+    k = int(np.argmin(ours))
+    assert data["closest"]["pair"][k] == result["diagnostics"]["closest_pair"]
+    gap = np.linalg.norm(np.subtract(data["closest"]["a"][k], data["closest"]["b"][k]))
+    assert gap == pytest.approx(ours[k], abs=3e-6)  # the segment drawn is the clearance
+
+
+def test_object_frame_follows_the_task(plans: Any) -> None:
+    request, result = plans["paper"]
+    data = scene_data(request, result)
+    waypoints = request["task"]["trajectory"]
+    first = waypoints["poses"][0]["position"]
+    assert np.allclose(data["object"][0][:3], first, atol=1e-5)
+    assert data["paths"][0][0] == data["object"][0][:3]
+    assert len(data["paths"]) == 1 and len(data["paths"][0]) == len(result["t"])
+    assert data["shapes"] == [] and data["pair_count"] == 0
+    assert all(c is None for c in data["closest"]["clearance"])
+    sk = data["skeletons"][0][0]
+    assert len(sk) == len(request["robots"][0]["joints"]) + 2  # base, joints, tool
+
+
+def test_mesh_hulls_face_outward(plans: Any) -> None:
+    request, result = copy.deepcopy(plans["pillar"])
+    tetra = [[0, 0, 0], [0.1, 0, 0], [0, 0.1, 0], [0, 0, 0.1]]
+    request["obstacles"].append({"name": "rock", "shape": {"type": "mesh", "vertices": tetra},
+                                 "pose": {"position": [2.0, 2.0, 0.0]}})
+    shape = next(s for s in scene_data(request, result)["shapes"] if s["name"] == "rock")
+    v = np.asarray(shape["vertices"])
+    centre = v.mean(axis=0)
+    for a, b, c in shape["triangles"]:
+        normal = np.cross(v[b] - v[a], v[c] - v[a])
+        assert normal @ ((v[a] + v[b] + v[c]) / 3 - centre) > 0
+
+
+def test_a_result_of_another_request_is_refused(plans: Any) -> None:
+    request, result = plans["pillar"]
+    renamed = copy.deepcopy(result)
+    renamed["robots"][1]["name"] = "other"
+    with pytest.raises(ViewerError) as info:
+        scene_data(request, renamed)
+    assert info.value.field == "result.robots" and "'other'" in info.value.message
+    fewer = copy.deepcopy(result)
+    fewer["robots"][0]["q"] = [row[:-1] for row in fewer["robots"][0]["q"]]
+    with pytest.raises(ViewerError) as info:
+        scene_data(request, fewer)
+    assert info.value.field == "result.robots[0].q" and "7 joints" in info.value.message
+    short = copy.deepcopy(result)
+    for key in ("q", "qd"):
+        for r in short["robots"]:
+            r[key] = r[key][:-5]
+    short["t"] = short["t"][:-5]
+    with pytest.raises(ViewerError) as info:
+        scene_data(request, short)
+    assert info.value.field == "result.t" and f"{len(result['t'])}" in info.value.message
+    _, tray_result = plans["tray"]
+    with pytest.raises(ViewerError):
+        scene_data(request, tray_result)
+    with pytest.raises(ViewerError) as info:
+        scene_data(request, {"status": "ok"})
+    assert info.value.field == "result.t"
+    assert isinstance(info.value, kdqp.KdqpError)
+
+
+def test_a_partial_result_is_shown(plans: Any) -> None:
+    request, result = plans["pillar"]
+    partial = copy.deepcopy(result)
+    partial["status"], partial["message"] = "infeasible", "step 100: limits conflict"
+    for r in partial["robots"]:
+        r["q"], r["qd"] = r["q"][:100], r["qd"][:100]
+    partial["t"] = partial["t"][:100]
+    data = scene_data(request, partial)
+    assert len(data["t"]) == len(data["poses"]) == 100 and data["status"] == "infeasible"
+
+
+def test_page_is_self_contained(plans: Any) -> None:
+    request, result = plans["pillar"]
+    page = page_html(request, result, title="<b>x</b>")
+    assert "<title>kdqp viewer — &lt;b&gt;x&lt;/b&gt;</title>" in page
+    for remote in ("src=\"http", "href=\"http", "import(\"http", "from\"http", "url(http"):
+        assert remote not in page
+    assert page.count("data:text/javascript;base64,") == 3
+    text = _script_json({"name": "</script><script>alert(1)</script>"})
+    assert "</script>" not in text and json.loads(text)["name"].startswith("</script>")
