@@ -24,6 +24,53 @@ def _ranges(robot: Robot) -> tuple[Array, Array]:
     return lo, hi
 
 
+def _seeds(robot: Robot, seed: Array | None, attempts: int) -> list[Array]:
+    """Start configurations: the given seed, the middle of the ranges, then random ones."""
+    lo, hi = _ranges(robot)
+    rng = np.random.default_rng(7)
+    seeds = [np.clip(0.5 * (lo + hi), robot.lower, robot.upper)]
+    if seed is not None:
+        seeds.insert(0, np.clip(np.asarray(seed, dtype=float), robot.lower, robot.upper))
+    while len(seeds) < attempts:
+        seeds.append(rng.uniform(lo, hi))
+    return seeds
+
+
+def _descend(robot: Robot, tool_in_world: Array, rows: list[int], q: Array,
+             iterations: int) -> tuple[Array, float]:
+    """Levenberg–Marquardt steps from ``q`` within the limits: the best ``(q, error)``."""
+    q = q.copy()
+    best, best_err = q.copy(), np.inf
+    n = robot.dof
+    damping = 1e-3
+    for _ in range(iterations):
+        tool, screws = robot.kinematics(q)
+        err = pose_error(tool_in_world, tool)[rows]
+        norm = float(np.linalg.norm(err))
+        if norm < best_err:
+            best, best_err = q.copy(), norm
+        if norm < IK_TOLERANCE:
+            break
+        jac = screws[rows]
+        step_qp = QuadraticProgram(jac.T @ jac + damping * np.eye(n), -jac.T @ err,
+                                   np.zeros((0, n)), np.zeros(0), robot.lower - q,
+                                   robot.upper - q)
+        dq, _ = call_backend(step_qp, "daqp")
+        if dq is None or not np.all(np.isfinite(dq)):
+            break
+        trial = q + dq
+        trial_err = float(np.linalg.norm(pose_error(tool_in_world,
+                                                    robot.tool_in_world(trial))[rows]))
+        if trial_err < norm:
+            q = np.clip(trial, robot.lower, robot.upper)
+            damping = max(damping * 0.3, 1e-12)
+        else:
+            damping *= 10.0
+            if damping > 1e6:
+                break
+    return best, best_err
+
+
 def solve_ik(robot: Robot, tool_in_world: Array, *, rows: list[int] | None = None,
              seed: Array | None = None, attempts: int = 12, iterations: int = 200,
              field: str | None = None) -> Array:
@@ -45,47 +92,13 @@ def solve_ik(robot: Robot, tool_in_world: Array, *, rows: list[int] | None = Non
         UnreachableError: no seed converges.
     """
     rows = list(range(6)) if rows is None else rows
-    lo, hi = _ranges(robot)
-    rng = np.random.default_rng(7)
-    seeds = [np.clip(0.5 * (lo + hi), robot.lower, robot.upper)]
-    if seed is not None:
-        seeds.insert(0, np.clip(np.asarray(seed, dtype=float), robot.lower, robot.upper))
-    while len(seeds) < attempts:
-        seeds.append(rng.uniform(lo, hi))
-    best, best_err = seeds[0], np.inf
-    n = robot.dof
-    for q in seeds:
-        q = q.copy()
-        damping = 1e-3
-        for _ in range(iterations):
-            tool, screws = robot.kinematics(q)
-            err = pose_error(tool_in_world, tool)[rows]
-            norm = float(np.linalg.norm(err))
-            if norm < best_err:
-                best, best_err = q.copy(), norm
-            if norm < IK_TOLERANCE:
-                return q
-            jac = screws[rows]
-            step_qp = QuadraticProgram(jac.T @ jac + damping * np.eye(n), -jac.T @ err,
-                                       np.zeros((0, n)), np.zeros(0), robot.lower - q,
-                                       robot.upper - q)
-            dq, _ = call_backend(step_qp, "daqp")
-            if dq is None or not np.all(np.isfinite(dq)):
-                break
-            trial = q + dq
-            trial_err = float(np.linalg.norm(pose_error(tool_in_world,
-                                                        robot.tool_in_world(trial))[rows]))
-            if trial_err < norm:
-                q = np.clip(trial, robot.lower, robot.upper)
-                damping = max(damping * 0.3, 1e-12)
-            else:
-                damping *= 10.0
-                if damping > 1e6:
-                    break
+    best, best_err = np.zeros(robot.dof), np.inf
+    for q in _seeds(robot, seed, attempts):
+        q, err = _descend(robot, tool_in_world, rows, q, iterations)
+        if err < best_err:
+            best, best_err = q, err
         if best_err < 1e-9:
             return best
-    if best_err < 1e-9:
-        return best
     raise UnreachableError(
         f"no configuration of robot {robot.name!r} within its limits reaches the task pose "
         f"at the start (best closure error {best_err:.3g})", residual=best_err, field=field)

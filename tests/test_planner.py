@@ -12,6 +12,7 @@ import kdqp
 from kdqp.interpolation import sample_times
 from kdqp.paper import paper_request
 from kdqp.qp.solve import available_backends
+from tests import oracle
 from tests.conftest import (
     planar_arm,
     planar_bar_request,
@@ -289,3 +290,35 @@ def test_numpy_kernels_plan_the_same() -> None:
     with kernels.use("numpy"):
         fallback = kdqp.plan(paper_request(dt=0.05))
     assert np.abs(positions(native) - positions(fallback)).max() <= 1e-12
+
+
+# -- the independent oracle (tests/oracle.py: kdqp.se3 kinematics, scipy splines) ----------
+@pytest.mark.parametrize(("name", "request_of", "tol"), [
+    ("paper carry, qp", lambda: paper_request(), TOL),
+    ("paper carry, pinv", lambda: paper_request(method="pinv"), TOL),
+    ("three-robot carry", three_robot_request, TOL),
+    ("planar bar", lambda: planar_bar_request(False), TOL),
+    ("tool track, free Rz", lambda: single_roboturb_track(["Rz"]), TOL),
+    ("paper carry, 1e-10", lambda: paper_request(sample_tolerance=1e-10), 1e-9),
+])
+def test_returned_joints_follow_the_task_by_the_oracle(name: str, request_of, tol: float) -> None:
+    """Forward kinematics of the returned q (kdqp.se3 only) meets the requested trajectory
+    (scipy splines) at every sample, and q integrates the returned speeds exactly."""
+    request = request_of()
+    result = kdqp.plan(request)
+    assert result.status == "ok", name
+    dist, ang = oracle.task_errors(request, result, spin_free=name == "tool track, free Rz")
+    assert dist <= tol, (name, dist)
+    assert ang <= max(tol, 1e-6), (name, ang)
+    assert oracle.speeds_integrate(result) <= 1e-12
+
+
+def test_oracle_sees_a_wrong_trajectory() -> None:
+    """The oracle is not blind: a result shifted by one sample misses the task."""
+    request = paper_request()
+    result = kdqp.plan(request)
+    shifted = result.model_copy(deep=True)
+    for r in shifted.robots:
+        r.q = r.q[1:] + r.q[-1:]
+    dist, _ = oracle.task_errors(request, shifted)
+    assert dist > 1e-4

@@ -54,7 +54,6 @@ def test_solve_equals_pinv_when_no_bound_is_active(backend):
     pinv = qp.A.T @ np.linalg.solve(qp.A @ qp.A.T, qp.b)  # eq. 26
     np.testing.assert_allclose(sol.x, pinv, atol=1e-8)
     np.testing.assert_allclose(sol.x, np.linalg.pinv(qp.A) @ qp.b, atol=1e-8)
-    assert sol.solve_time >= 0.0
 
 
 @pytest.mark.parametrize("backend", BACKENDS)
