@@ -25,6 +25,11 @@ def static_text(name: str) -> str:
     return (resources.files("kdqp.viewer") / "static" / name).read_text(encoding="utf-8")
 
 
+def static_bytes(name: str) -> bytes:
+    """Bytes of a file shipped in ``kdqp/viewer/static`` (``"redoc/redoc.standalone.js"``)."""
+    return (resources.files("kdqp.viewer") / "static" / name).read_bytes()
+
+
 def _module_url(source: str) -> str:
     return "data:text/javascript;base64," + base64.b64encode(source.encode()).decode()
 

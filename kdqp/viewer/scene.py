@@ -15,7 +15,6 @@ Poses are ``[x, y, z, qx, qy, qz, qw]`` (quaternion scalar last), rounded to 1 Â
 
 from __future__ import annotations
 
-import importlib
 import math
 from dataclasses import dataclass
 from typing import Any
@@ -23,9 +22,13 @@ from typing import Any
 import numpy as np
 from pydantic import ValidationError
 
+from kdqp.collision import CollisionModel, build_model
+from kdqp.compile import PlanProblem, compile_request
+from kdqp.diagnostics import exact_clearance
 from kdqp.errors import RequestError
 from kdqp.schemas import PlanRequest, PlanResult, field_path, parse_request
 from kdqp.se3 import Array, inverse, matrix_to_quat
+from kdqp.system import System
 
 #: Decimals kept of every length [m] and quaternion component in the page data.
 DECIMALS = 6
@@ -39,72 +42,50 @@ class ViewerError(RequestError):
 
 
 @dataclass
-class Witnesses:
-    """Closest checked pair at every sample (what ``kdqp.collision.witnesses_along``
-    returns once it lands).
-
-    Attributes:
-        clearance: Smallest signed distance over the checked pairs (K,) [m] (``inf``
-            without pairs).
-        pairs: Names of the pair attaining it per sample (``None`` without pairs).
-        point_a, point_b: Witness points on its two shapes (KÃ—3) [m], world frame.
-    """
-
-    clearance: Array
-    pairs: list[tuple[str, str] | None]
-    point_a: Array
-    point_b: Array
-
-
-@dataclass
 class Compiled:
     """What the viewer needs of a request.
 
     Attributes:
-        request: The validated request.
-        system: Its robots and task (``kdqp.system.System``).
-        times: The request's sample times (K,) [s].
+        problem: The compiled request (validated request, system, scene, sample times).
         model: Its collision model with exact distances of every pair, or ``None``
             without collision shapes.
     """
 
-    request: PlanRequest
-    system: Any
-    times: Array
-    model: Any
+    problem: PlanProblem
+    model: CollisionModel | None
+
+    @property
+    def request(self) -> PlanRequest:
+        """The validated request."""
+        return self.problem.request
+
+    @property
+    def system(self) -> System:
+        """Its robots and task."""
+        return self.problem.system
+
+    @property
+    def times(self) -> Array:
+        """The request's sample times (K,) [s]."""
+        return self.problem.times
 
 
 def compile_for_view(request: PlanRequest | dict[str, Any]) -> Compiled:
-    """Validate a request and build its system, sample times and collision model.
+    """Compile a request and build its collision model (exact distances, every pair).
 
-    Uses ``kdqp.compile.compile_request`` when kdqp has it, else today's
-    ``build_system`` + ``build_model`` (the two are looked up at run time so that this
-    adapter works on both sides of that change).
+    Shapes are drawn even when the request turns collision avoidance off.
 
     Raises:
         RequestError: the request is invalid, naming the field.
     """
-    collision: Any = importlib.import_module("kdqp.collision")
-    try:
-        compiler: Any = importlib.import_module("kdqp.compile")
-    except ImportError:
-        compiler = None
-    if compiler is not None and hasattr(compiler, "compile_request"):
-        data = request.model_dump() if isinstance(request, PlanRequest) else request
-        if isinstance(data, dict) and isinstance(data.get("collision"), dict) \
-                and data["collision"].get("enabled") is False:
-            # Shapes are drawn even when avoidance is off (the scene is not built then).
-            data = {**data, "collision": {**data["collision"], "enabled": True}}
-        problem = compiler.compile_request(data)
-        model = None if problem.scene is None else collision.build_model(
-            problem.scene, problem.system, problem.collision, influence_distance=np.inf)
-        return Compiled(problem.request, problem.system, np.asarray(problem.times), model)
     req = parse_request(request)
-    system: Any = importlib.import_module("kdqp.system").build_system(req)
-    times = importlib.import_module("kdqp.planner").sample_times(system.start, system.end,
-                                                                 req.dt)
-    model = collision.build_model(req, system, influence_distance=np.inf)
-    return Compiled(req, system, np.asarray(times), model)
+    if not req.collision.enabled:
+        req = req.model_copy(update={"collision": req.collision.model_copy(
+            update={"enabled": True})})
+    problem = compile_request(req)
+    model = None if problem.scene is None else build_model(
+        problem.scene, problem.system, problem.collision, influence_distance=np.inf)
+    return Compiled(problem, model)
 
 
 def parse_result(result: PlanResult | dict[str, Any]) -> PlanResult:
@@ -194,20 +175,7 @@ def _shape_doc(element: Any) -> dict[str, Any]:
     return doc
 
 
-def _witnesses(model: Any, bodies: list[Array], tools: list[Array]
-               ) -> tuple[float, tuple[str, str] | None, Array, Array]:
-    """Closest pair at one configuration (exact, every pair: ``d_i = inf``)."""
-    dist = model.distances(bodies, tools)
-    rows = np.flatnonzero(dist.sub == 0) if dist.sub.size == dist.pairs.size else \
-        np.arange(dist.pairs.size)
-    if not rows.size:
-        return math.inf, None, np.zeros(3), np.zeros(3)
-    i = int(rows[np.argmin(dist.distance[rows])])
-    return (float(dist.distance[i]), model.names[int(dist.pairs[i])], dist.point_a[i],
-            dist.point_b[i])
-
-
-def _skeleton(system: Any, r: int, bodies: Array, tool: Array) -> list[list[float]]:
+def _skeleton(system: System, r: int, bodies: Array, tool: Array) -> list[list[float]]:
     """Base origin, each joint's point carried to the current configuration, tool origin."""
     robot = system.robots[r]
     pts = [robot.base_in_world[:3, 3]]
@@ -274,17 +242,13 @@ def _frames(compiled: Compiled, qs: list[Array]) -> dict[str, Any]:
         carrier = [r.name for r in system.robots].index(req.task.grasps[0].robot)
     object_in_tool = inverse(system.grasp_in_object[carrier]) if carrier >= 0 else None
     poses, tools, skeletons, objects = [], [], [], []
-    wit = Witnesses(np.full(k_total, np.inf), [None] * k_total, np.zeros((k_total, 3)),
-                    np.zeros((k_total, 3)))
+    wit = exact_clearance(compiled.problem, np.hstack(qs))
     for k in range(k_total):
         kin = [r.kinematics_with_bodies(q[k]) for r, q in zip(system.robots, qs, strict=True)]
         bodies, tool_poses = [x[2] for x in kin], [x[0] for x in kin]
         if model is not None and model.elements:
             placed = model.place(bodies, tool_poses)
             poses.append([_pose7(m) for m in placed])
-        if model is not None and model.pairs:
-            d, pair, pa, pb = _witnesses(model, bodies, tool_poses)
-            wit.clearance[k], wit.pairs[k], wit.point_a[k], wit.point_b[k] = d, pair, pa, pb
         tools.append([_pose7(m) for m in tool_poses])
         skeletons.append([_skeleton(system, r, bodies[r], tool_poses[r])
                           for r in range(len(system.robots))])
@@ -299,7 +263,7 @@ def _frames(compiled: Compiled, qs: list[Array]) -> dict[str, Any]:
             "clearance": [round(float(d), 9) if math.isfinite(d) else None
                           for d in wit.clearance],
             "pair": [list(p) if p is not None else None for p in wit.pairs],
-            "a": _points(wit.point_a), "b": _points(wit.point_b),
+            "a": _points(np.nan_to_num(wit.point_a)), "b": _points(np.nan_to_num(wit.point_b)),
         },
     }
 

@@ -103,10 +103,12 @@ def test_clearance_readout_is_the_plans_figure(name: str, plans: Any, tab: Tab,
 def test_play_pause_and_speed(plans: Any, tab: Tab, tmp_path: Path) -> None:
     request, result = plans["paper"]
     open_page(tab, write_html(request, result, tmp_path / "paper.html"))
-    tab.page.select_option("#speed", "4")
+    tab.page.select_option("#speed", "0.5")  # the whole plan lasts 12 s of playback
     tab.page.click("#play")
     tab.page.wait_for_function("window.kdqpViewer.sample() > 20")
+    assert "pause" in tab.page.locator("#play").inner_text()
     tab.page.click("#play")  # pause
+    assert "play" in tab.page.locator("#play").inner_text()
     k = tab.page.evaluate("window.kdqpViewer.sample()")
     tab.page.wait_for_timeout(300)
     assert tab.page.evaluate("window.kdqpViewer.sample()") == k
