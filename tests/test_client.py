@@ -179,20 +179,28 @@ def test_jobs_api(harness: LoopThread) -> None:
 
 
 def test_failed_job_raises_like_plan(harness: LoopThread) -> None:
-    request = paper_request(dt=0.05)
-    request["solver"]["backend"] = "nope"
+    refused = paper_request(dt=0.05)
+    refused["solver"]["backend"] = "nope"  # refused when the job is submitted
+    unreachable = paper_request(dt=0.05)  # valid: the job runs and fails in its worker
+    for pose in unreachable["task"]["trajectory"]["poses"]:
+        pose["position"][0] += 5.0
 
-    async def go() -> BaseException:
+    async def go(request: dict[str, Any], progress: bool) -> BaseException:
         async with client(harness) as c:
             try:
-                await c.plan(request, progress=True)
+                await c.plan(request, progress=progress)
             except BaseException as exc:
                 return exc
         raise AssertionError("no error")
 
-    exc = harness.run(go())
+    exc = harness.run(go(refused, True))
     assert isinstance(exc, RemoteRequestError) and exc.status == 422
     assert exc.field == "solver.backend"
+    as_job, direct = harness.run(go(unreachable, True)), harness.run(go(unreachable, False))
+    for err in (as_job, direct):
+        assert isinstance(err, RemoteUnreachableError) and err.status == 422
+        assert isinstance(err, kdqp.UnreachableError)
+    assert str(as_job) == str(direct)
 
 
 def test_non_finite_request_refused_client_side() -> None:

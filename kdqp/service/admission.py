@@ -11,11 +11,12 @@ Order of the checks (each answers with a structured error, never a 500):
    deep nesting is a 422 too.
 4. Counts (robots, joints per robot, waypoints, obstacles, mesh vertices) are checked on
    the raw document before the (more expensive) validation: 413 naming the limit.
-5. Validation by :func:`kdqp.schemas.parse_request` (422 naming the field); an inline
-   URDF is converted here (422 naming the field), its chain's joints are held to
-   ``max_joints`` (413, field ``robots[i].urdf``), and the worker gets the converted
-   robot.
-6. Samples (duration / dt + 1): 413 naming the limit.
+5. :func:`kdqp.compile.compile_request` with the settings' limits
+   (:meth:`~kdqp.service.settings.Settings.request_limits`): validation (422 naming the
+   field), inline URDF conversion (its chain's joints held to ``max_joints``), samples,
+   and every other count (413 ``LimitExceeded`` naming the field and the setting). It
+   runs in a thread, off the event loop. The worker gets the compiled
+   :class:`~kdqp.compile.PlanProblem`: the request is parsed once.
 """
 
 from __future__ import annotations
@@ -25,12 +26,12 @@ import math
 from collections.abc import Iterator
 from typing import Any
 
+from starlette.concurrency import run_in_threadpool
 from starlette.requests import Request
 
-from kdqp.schemas import PlanRequest, parse_request
+from kdqp.compile import PlanProblem, compile_request
 from kdqp.service.errors import ApiError
 from kdqp.service.settings import Settings
-from kdqp.system import resolve_urdf
 
 
 def limit_error(field: str, what: str, count: int, name: str, settings: Settings) -> ApiError:
@@ -175,48 +176,19 @@ def check_counts(doc: Any, settings: Settings) -> None:
                                   settings)
 
 
-def sample_count(request: PlanRequest) -> int:
-    """Planning samples of a validated request, as :func:`kdqp.planner.sample_times` counts."""
-    task = request.task
-    trajectories = [task.trajectory] if task.kind == "carry" else [t.trajectory for t in task.tools]
-    start = min(t.times[0] for t in trajectories)
-    end = max(t.times[-1] for t in trajectories)
-    ratio = (end - start) / request.dt
-    if not math.isfinite(ratio) or ratio > 1e15:
-        return 10**15
-    count = math.floor(ratio + 1e-9) + 1
-    if end - (start + request.dt * (count - 1)) > 1e-9 * request.dt:
-        count += 1
-    return count
-
-
-def validate_plan_request(body: bytes, settings: Settings) -> dict[str, Any]:
-    """Decode, limit-check and validate a plan request body.
+def validate_plan_request(body: bytes, settings: Settings) -> PlanProblem:
+    """Decode, limit-check and compile a plan request body (blocking: call it in a thread).
 
     Returns:
-        The request document (JSON-compatible dict), ready for a worker.
+        The compiled problem, ready for a worker.
 
     Raises:
         ApiError: 413 or 422 (see the module docstring).
-        RequestError: 422 naming the invalid field.
+        RequestError: 422 naming the invalid field; ``LimitError`` (413) beyond a limit.
     """
     doc = decode_json(body)
     check_counts(doc, settings)
-    request = parse_request(doc)
-    assert isinstance(doc, dict)
-    for i, robot in enumerate(request.robots):
-        if robot.urdf is not None:  # its chain's joints count against max_joints too
-            resolved = resolve_urdf(robot, f"robots[{i}]")
-            joints = len(resolved.joints)
-            if joints > settings.max_joints:
-                raise limit_error(f"robots[{i}].urdf", "joints", joints, "max_joints",
-                                  settings)
-            # The worker gets the converted robot: the URDF is parsed once.
-            doc["robots"][i] = resolved.model_dump(mode="json", exclude_defaults=True)
-    samples = sample_count(request)
-    if samples > settings.max_samples:
-        raise limit_error("dt", "samples", samples, "max_samples", settings)
-    return doc
+    return compile_request(doc, limits=settings.request_limits())
 
 
 async def read_body(request: Request, settings: Settings) -> bytes:
@@ -231,14 +203,15 @@ async def read_body(request: Request, settings: Settings) -> bytes:
     return bytes(body)
 
 
-async def admit(request: Request, settings: Settings) -> dict[str, Any]:
-    """Read, decode, limit-check and validate a plan request.
+async def admit(request: Request, settings: Settings) -> PlanProblem:
+    """Read, decode, limit-check and compile a plan request (compiled in a thread).
 
     Returns:
-        What the worker plans (the validated request document).
+        What the worker plans: the compiled problem.
 
     Raises:
         ApiError: 413, 415 or 422 (see the module docstring).
-        RequestError: 422 naming the invalid field.
+        RequestError: 422 naming the invalid field; ``LimitError`` (413) beyond a limit.
     """
-    return validate_plan_request(await read_body(request, settings), settings)
+    body = await read_body(request, settings)
+    return await run_in_threadpool(validate_plan_request, body, settings)

@@ -18,6 +18,7 @@ import uuid
 from dataclasses import dataclass, field
 from typing import Any
 
+from kdqp.compile import PlanProblem
 from kdqp.service.errors import ServiceError, internal_answer
 from kdqp.service.pool import WorkerPool
 from kdqp.service.views import JobState
@@ -86,7 +87,7 @@ class JobStore:
                     if j.finished_mono is not None and now - j.finished_mono > self.ttl]:
             del self._jobs[key]
 
-    def create(self, payload: Any, hook: str | None = None,
+    def create(self, payload: PlanProblem, hook: str | None = None,
                request_id: str | None = None) -> Job:
         """Start a job for an admitted request.
 
@@ -145,7 +146,7 @@ class JobStore:
             if job.task is not None and not job.task.done():
                 job.task.cancel()
 
-    async def _run(self, job: Job, payload: Any, hook: str | None,
+    async def _run(self, job: Job, payload: PlanProblem, hook: str | None,
                    request_id: str | None) -> None:
         job.entered = True
 

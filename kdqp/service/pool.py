@@ -11,8 +11,8 @@ from __future__ import annotations
 import asyncio
 import logging
 import struct
-from typing import Any
 
+from kdqp.compile import PlanProblem
 from kdqp.service.errors import (
     DeadlineError,
     OverloadedError,
@@ -102,8 +102,9 @@ class WorkerPool:
         """Give back a place taken by :meth:`reserve` without running a plan."""
         self._pending -= 1
 
-    async def run(self, payload: Any, *, hook: str | None = None, request_id: str | None = None,
-                  progress: Progress | None = None, reserved: bool = False) -> tuple[int, bytes]:
+    async def run(self, payload: PlanProblem, *, hook: str | None = None,
+                  request_id: str | None = None, progress: Progress | None = None,
+                  reserved: bool = False) -> tuple[int, bytes]:
         """Run a plan in a worker within the deadline.
 
         Args:

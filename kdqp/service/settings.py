@@ -11,6 +11,8 @@ from typing import Any
 from pydantic import Field, SecretStr
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
+from kdqp.compile import RequestLimits
+
 #: Names of the settings that limit a request (reported by ``GET /v1/info``).
 LIMIT_FIELDS = (
     "max_body_bytes", "max_robots", "max_joints", "max_waypoints", "max_samples",
@@ -84,6 +86,13 @@ class Settings(BaseSettings):
     max_concurrency: int = Field(default=32, ge=1,
                                  description="Requests answered at once (/v1/health not "
                                  "counted); beyond, 503 with Retry-After.")
+
+    def request_limits(self) -> RequestLimits:
+        """The counted limits of one request, for :func:`kdqp.compile.compile_request`."""
+        return RequestLimits(max_robots=self.max_robots, max_joints=self.max_joints,
+                             max_waypoints=self.max_waypoints, max_samples=self.max_samples,
+                             max_obstacles=self.max_obstacles,
+                             max_mesh_vertices=self.max_mesh_vertices)
 
     def limits(self) -> dict[str, Any]:
         """The limits in force, as reported by ``GET /v1/info``."""

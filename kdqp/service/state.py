@@ -5,10 +5,10 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
-from typing import Any
 
 from starlette.requests import Request
 
+from kdqp.compile import PlanProblem
 from kdqp.service.errors import ServiceError
 from kdqp.service.jobs import JobStore
 from kdqp.service.pool import WorkerPool
@@ -67,7 +67,7 @@ class Service:
             return value
         return None
 
-    async def run_while_connected(self, request: Request, payload: Any,
+    async def run_while_connected(self, request: Request, payload: PlanProblem,
                                   request_id: str | None = None) -> tuple[int, bytes] | None:
         """Run a plan in the pool, abandoning it if the client disconnects.
 

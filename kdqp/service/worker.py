@@ -33,9 +33,12 @@ import sys
 import time
 from collections.abc import Callable
 from multiprocessing.connection import Connection
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from kdqp.service.errors import internal_answer, kdqp_error_answer
+
+if TYPE_CHECKING:
+    from kdqp.compile import PlanProblem
 
 log = logging.getLogger("kdqp.service")
 
@@ -97,21 +100,22 @@ def _progress_sender(conn: Connection) -> Progress:
     return progress
 
 
-def run_plan(payload: Any, progress: Progress | None = None) -> bytes:
+def run_plan(problem: PlanProblem, progress: Progress | None = None) -> bytes:
     """Plan one admitted request and return the result's JSON.
 
     Args:
-        payload: What admission produced (:func:`kdqp.service.admission.admit`).
+        problem: The compiled :class:`~kdqp.compile.PlanProblem` admission produced
+            (:func:`kdqp.service.admission.admit`); it is not parsed again.
         progress: Called with ``(done_samples, total_samples)``.
     """
-    from kdqp.api import plan
+    from kdqp.api import run_problem
     from kdqp.schemas import PlanResult
 
-    result = plan(payload, progress=progress)
+    result = run_problem(problem, progress=progress)
     return PlanResult.__pydantic_serializer__.to_json(result)
 
 
-def _plan(payload: Any, hook: str | None, request_id: str | None,
+def _plan(payload: PlanProblem, hook: str | None, request_id: str | None,
           conn: Connection) -> tuple[int, bytes]:
     """Run one plan: ``(HTTP status, JSON body)``."""
     from kdqp.errors import KdqpError
@@ -239,7 +243,7 @@ class Worker:
         self._writer.write(header + data)
         await self._writer.drain()
 
-    async def run(self, payload: Any, hook: str | None, request_id: str | None,
+    async def run(self, payload: PlanProblem, hook: str | None, request_id: str | None,
                   progress: Progress | None) -> tuple[int, bytes]:
         """Send a plan and wait for its answer (no deadline here).
 

@@ -25,7 +25,7 @@ from starlette.requests import Request
 
 import kdqp
 from kdqp.paper import paper_request
-from kdqp.service.admission import decode_json, sample_count
+from kdqp.service.admission import decode_json, validate_plan_request
 from kdqp.service.app import create_app
 from kdqp.service.errors import INTERNAL_MESSAGE
 from kdqp.service.settings import Settings
@@ -382,10 +382,17 @@ def test_million_waypoints_refused_fast(harness: LoopThread) -> None:
     assert time.monotonic() - start < 5.0
 
 
-def test_sample_count_matches_planner() -> None:
+def test_sample_limit_is_the_planners_count() -> None:
+    """Admission counts samples as the planner does: exactly K passes, K - 1 is refused."""
     for dt in (0.01, 0.05, 0.07, 0.3):
-        req = kdqp.parse_request(paper_request(dt=dt))
-        assert sample_count(req) == len(kdqp.plan(paper_request(dt=dt, method="pinv")).t)
+        request = paper_request(dt=dt)
+        body = json.dumps(request).encode()
+        samples = len(kdqp.plan(paper_request(dt=dt, method="pinv")).t)
+        problem = validate_plan_request(body, Settings(max_samples=samples))
+        assert problem.sample_count == samples
+        with pytest.raises(kdqp.KdqpError) as info:
+            validate_plan_request(body, Settings(max_samples=samples - 1))
+        assert getattr(info.value, "limit", None) == "max_samples" and info.value.field == "dt"
 
 
 # ------------------------------------------------------------------------- errors
@@ -553,10 +560,15 @@ def test_job_errors_unknown_and_cancel(harness: LoopThread) -> None:
     bad["dt"] = -1
     assert call(harness, "POST", "/v1/plans", json=bad).status_code == 422
     request = small_request()
-    request["solver"]["backend"] = "no-such-solver"
+    request["solver"]["backend"] = "no-such-solver"  # refused at admission
+    r = call(harness, "POST", "/v1/plans", json=request)
+    assert r.status_code == 422 and error_of(r)["field"] == "solver.backend"
+    request = small_request()  # valid, but out of reach: fails in the worker
+    for pose in request["task"]["trajectory"]["poses"]:
+        pose["position"][0] += 5.0
     job = wait_job(harness, call(harness, "POST", "/v1/plans", json=request).json()["id"])[-1]
     assert job["state"] == "failed" and job["error_status"] == 422
-    assert job["error"]["field"] == "solver.backend"
+    assert job["error"]["type"] == "UnreachableError"
     slow = call(harness, "POST", "/v1/plans", json=small_request(),
                 headers={"X-Kdqp-Test-Hook": "sleep:30"}).json()
     time.sleep(0.3)
