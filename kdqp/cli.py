@@ -6,6 +6,7 @@
     kdqp plan request.json [-o result.json] [--server URL] [--token T] [--plot out.png]
     kdqp robots [NAME] [--server URL]
     kdqp bench [--script PATH] [ARGS...]
+    kdqp view request.json result.json [--html out.html] [--server URL --job ID]
 
 Exit codes: 0 success; 1 the plan ended ``infeasible`` or ``solver_failed`` (the
 partial result is still written); 2 bad input (usage, unreadable or invalid request,
@@ -66,6 +67,8 @@ def _parser() -> argparse.ArgumentParser:
     bench.add_argument("--script", help="benchmark script to run instead of "
                        "examples/benchmark.py")
     bench.add_argument("args", nargs=argparse.REMAINDER, help="passed to the benchmark")
+    from kdqp.viewer.cli import register as register_view  # kdqp view (its own module)
+    register_view(sub)
     return parser
 
 
@@ -86,6 +89,8 @@ def main(argv: list[str] | None = None) -> int:
             return _plan(args)
         if args.command == "robots":
             return _robots(args)
+        if args.command == "view":
+            return int(args.run(args))
         return _bench(args)
     except CliError as exc:
         print(f"kdqp {args.command}: error: {exc}", file=sys.stderr)

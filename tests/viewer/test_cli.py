@@ -105,3 +105,15 @@ def test_local_server_serves_the_page_then_stops(files: tuple[Path, Path]) -> No
     assert codes == [EXIT_OK]
     with pytest.raises(httpx.TransportError):  # stopped by itself
         httpx.get(f"http://127.0.0.1:{port}/", timeout=1.0)
+
+
+def test_kdqp_main_has_the_view_subcommand(files: tuple[Path, Path], tmp_path: Path,
+                                           capsys: pytest.CaptureFixture[str]) -> None:
+    from kdqp.cli import main
+
+    out = tmp_path / "main.html"
+    assert main(["view", str(files[0]), str(files[1]), "--html", str(out)]) == EXIT_OK
+    assert out.stat().st_size > 500_000  # three.js and the data are inside
+    files[0].write_text('{"robots": []}')
+    assert main(["view", str(files[0]), str(files[1]), "--html", str(out)]) == EXIT_INPUT
+    assert "robots" in capsys.readouterr().err
