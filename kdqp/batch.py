@@ -11,7 +11,9 @@ request dicts or :class:`~kdqp.schemas.PlanRequest` objects. A dict may carry an
 so it is taken out of the dict before the request is validated and comes back on the
 result. Every request gives exactly one :class:`BatchResult`, in completion order (or in
 input order with ``ordered=True``): the plan result's JSON bytes, or an error record
-``{"type", "message", "field"}``. An invalid request, a failed plan, a plan past its
+``{"type", "message", "field"}``. A request that cannot carry an id (a ``PlanRequest``, or
+a :class:`~kdqp.compile.PlanProblem` compiled beforehand with the caller's limits) comes
+wrapped in a :class:`BatchRequest`. An invalid request, a failed plan, a plan past its
 deadline or a worker that died never aborts the batch.
 
 Executors:
@@ -140,12 +142,25 @@ def strip_timing(body: bytes | str | dict[str, Any]) -> dict[str, Any]:
     return doc
 
 
+def _problem(payload: Any) -> Any:
+    """``payload`` if it is a compiled :class:`~kdqp.compile.PlanProblem`, else ``None``."""
+    if isinstance(payload, dict | list | str | int | float) or payload is None:
+        return None
+    from kdqp.compile import PlanProblem
+
+    return payload if isinstance(payload, PlanProblem) else None
+
+
 def estimate_cost(payload: Any) -> float:
     """Rough planning time of a request [s]: samples × robots × :data:`SAMPLE_COST_S`.
 
     Reads the raw document without validating it; an unreadable one costs nothing (it
     fails fast in the worker).
     """
+    problem = _problem(payload)
+    if problem is not None:
+        factor = COLLISION_FACTOR if problem.scene is not None else 1.0
+        return float(problem.sample_count * len(problem.system.robots) * SAMPLE_COST_S * factor)
     try:
         doc = payload if isinstance(payload, dict) else payload.model_dump()
         task = doc["task"]
@@ -163,21 +178,56 @@ def estimate_cost(payload: Any) -> float:
     return min(samples, 1e9) * robots * SAMPLE_COST_S * (COLLISION_FACTOR if geometry else 1.0)
 
 
+@dataclass(frozen=True)
+class InvalidRequest:
+    """A placeholder for a request that failed before the batch (an NDJSON line that is
+    not JSON, ...): it is not planned and comes back as an error result.
+
+    Attributes:
+        error: The error record ``{"type", "message", "field"}`` to report.
+        id: The request id to report, if known.
+    """
+
+    error: dict[str, Any]
+    id: RequestId = None
+
+
+@dataclass(frozen=True)
+class BatchRequest:
+    """A request with its id, for requests that cannot carry one (a
+    :class:`~kdqp.schemas.PlanRequest`, a compiled :class:`~kdqp.compile.PlanProblem`).
+
+    Attributes:
+        request: The request dict, ``PlanRequest`` or ``PlanProblem``.
+        id: Its id (a string or an integer), or ``None``.
+    """
+
+    request: Any
+    id: RequestId = None
+
+
+def check_id(value: Any) -> tuple[RequestId, dict[str, Any] | None]:
+    """``(id, None)`` for a valid request id, ``(None, error record)`` otherwise."""
+    if value is None or (isinstance(value, str | int) and not isinstance(value, bool)
+                         and not (isinstance(value, str) and len(value) > MAX_ID_LENGTH)):
+        return value, None
+    return None, error_record("RequestError", f"id: must be a string of at most "
+                              f"{MAX_ID_LENGTH} characters or an integer", "id")
+
+
 def make_items(requests: Iterable[Any]) -> Iterator[Item]:
     """Number the requests and take each dict's ``"id"`` out (lazily)."""
     for index, request in enumerate(requests):
-        rid: RequestId = None
-        error = None
-        payload = request
-        if isinstance(request, dict) and "id" in request:
+        if isinstance(request, InvalidRequest):
+            yield Item(index, request.id, None, dict(request.error))
+            continue
+        payload, rid, error = request, None, None
+        if isinstance(request, BatchRequest):
+            payload = request.request
+            rid, error = check_id(request.id)
+        elif isinstance(request, dict) and "id" in request:
             payload = {k: v for k, v in request.items() if k != "id"}
-            value = request["id"]
-            if isinstance(value, bool) or not isinstance(value, str | int) or (
-                    isinstance(value, str) and len(value) > MAX_ID_LENGTH):
-                error = error_record("RequestError", f"id: must be a string of at most "
-                                     f"{MAX_ID_LENGTH} characters or an integer", "id")
-            else:
-                rid = value
+            rid, error = check_id(request["id"])
         yield Item(index, rid, payload, error, cost_s=estimate_cost(payload))
 
 
@@ -192,7 +242,7 @@ def plan_payload(payload: Any, deadline_s: float | None = None) -> tuple[Status,
     ``"error"``, the JSON error record. With ``deadline_s`` the plan is stopped between
     samples once it runs longer (a ``PlanTimeout`` error).
     """
-    from kdqp.api import plan
+    from kdqp.api import plan, run_problem
 
     check = None
     if deadline_s is not None:
@@ -203,7 +253,9 @@ def plan_payload(payload: Any, deadline_s: float | None = None) -> tuple[Status,
                 raise DeadlineExceededError
 
     try:
-        result = plan(payload, progress=check)
+        problem = _problem(payload)
+        result = (plan(payload, progress=check) if problem is None
+                  else run_problem(problem, progress=check))
         return result.status, type(result).__pydantic_serializer__.to_json(result)
     except DeadlineExceededError:
         err = timeout_record(deadline_s or 0.0)
@@ -324,8 +376,10 @@ def batch(requests: Iterable[Any], *, executor: Literal["local", "ray"] = "local
     """Plan many requests in parallel; iterate over the results as they finish.
 
     Args:
-        requests: Request dicts (each may carry an ``"id"``) or
-            :class:`~kdqp.schemas.PlanRequest` objects; any iterable, read lazily.
+        requests: Request dicts (each may carry an ``"id"``),
+            :class:`~kdqp.schemas.PlanRequest` or :class:`~kdqp.compile.PlanProblem`
+            objects, :class:`BatchRequest` (a request and its id) or
+            :class:`InvalidRequest` (reported as is); any iterable, read lazily.
         executor: ``"local"`` (worker processes here) or ``"ray"`` (Ray tasks).
         max_workers: Local: worker processes (default: the usable CPUs). Ray: CPUs of
             the local cluster started when none runs and no ``address`` is given.
@@ -374,5 +428,5 @@ def batch(requests: Iterable[Any], *, executor: Literal["local", "ray"] = "local
     return BatchRun(source, total, progress, ordered)
 
 
-__all__ = ["TIMING_FIELDS", "BatchResult", "BatchRun", "batch", "estimate_cost",
-           "strip_timing"]
+__all__ = ["TIMING_FIELDS", "BatchRequest", "BatchResult", "BatchRun", "InvalidRequest", "batch",
+           "estimate_cost", "strip_timing"]
