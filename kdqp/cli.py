@@ -4,6 +4,7 @@
 
     kdqp serve [--host 127.0.0.1] [--port 8000] [--workers 2]
     kdqp plan request.json [-o result.json] [--server URL] [--token T] [--plot out.png]
+    kdqp plan --batch requests.jsonl [-o results.jsonl] [--ray [ADDRESS]] [--deadline S]
     kdqp robots [NAME] [--server URL]
     kdqp bench [--script PATH] [ARGS...]
     kdqp view request.json result.json [--html out.html] [--server URL --job ID]
@@ -46,7 +47,7 @@ def _parser() -> argparse.ArgumentParser:
                        "(default KDQP_WORKERS or 2)")
 
     plan = sub.add_parser("plan", help="plan a request (in process or through a service)")
-    plan.add_argument("request", help="request JSON file ('-' for stdin)")
+    plan.add_argument("request", nargs="?", help="request JSON file ('-' for stdin)")
     plan.add_argument("-o", "--output", help="write the result JSON here (default: stdout)")
     plan.add_argument("--server", help="service URL, e.g. http://127.0.0.1:8000 "
                       "(default: plan in this process)")
@@ -57,6 +58,8 @@ def _parser() -> argparse.ArgumentParser:
     bar.add_argument("--progress", dest="progress", action="store_true", default=None,
                      help="show a progress bar (default: when stderr is a terminal)")
     bar.add_argument("--no-progress", dest="progress", action="store_false")
+    from kdqp.batch_cli import register as register_batch  # kdqp plan --batch (its own module)
+    register_batch(plan)
 
     robots = sub.add_parser("robots", help="list the shipped robot models, or print one")
     robots.add_argument("name", nargs="?", help="print this model as a request fragment")
@@ -143,6 +146,12 @@ def _read_request(path: str) -> dict[str, Any]:
 def _plan(args: argparse.Namespace) -> int:
     from kdqp.errors import KdqpError
 
+    if args.batch is not None:
+        from kdqp.batch_cli import run as run_batch
+
+        return run_batch(args)
+    if args.request is None:
+        raise CliError("give a request file (or --batch FILE.jsonl)")
     request = _read_request(args.request)
     show = sys.stderr.isatty() if args.progress is None else args.progress
     try:
