@@ -17,7 +17,7 @@ from kdqp.compile import RequestLimits
 LIMIT_FIELDS = (
     "max_body_bytes", "max_robots", "max_joints", "max_waypoints", "max_samples",
     "max_obstacles", "max_mesh_vertices", "plan_timeout_s", "workers", "queue_size",
-    "max_jobs", "job_ttl_s",
+    "max_jobs", "job_ttl_s", "max_batch", "max_batches",
 )
 
 
@@ -86,6 +86,16 @@ class Settings(BaseSettings):
     max_concurrency: int = Field(default=32, ge=1,
                                  description="Requests answered at once (/v1/health not "
                                  "counted); beyond, 503 with Retry-After.")
+    # batches (kdqp.service.routes.batches): POST /v1/batches runs kdqp.batch in the service
+    max_batch: int = Field(default=256, ge=1, description="Requests per batch (413 beyond); "
+                           "the whole body is held to max_body_bytes.")
+    max_batches: int = Field(default=4, ge=1, description="Unfinished batches at once (503 "
+                             "beyond); finished ones are kept job_ttl_s.")
+    batch_workers: int | None = Field(default=None, ge=1, description="Local worker "
+                                      "processes of a batch (default: workers).")
+    ray_address: str | None = Field(default=None, description="Run batches on this Ray "
+                                    "cluster ('auto', 'ray://host:10001'; 'local' starts "
+                                    "one in the service); unset: local worker processes.")
 
     def request_limits(self) -> RequestLimits:
         """The counted limits of one request, for :func:`kdqp.compile.compile_request`."""
