@@ -85,16 +85,21 @@ def _limit_figures(system: System, out: PlanOutput) -> dict[str, float]:
 
 def _step_figures(records: Sequence[StepRecord], out: PlanOutput) -> dict[str, Any]:
     """Residuals, slack, corrections and times of the steps."""
-    solved = [r for r in records if r.next_state is not None]
-    return {
-        "max_equality_residual": max((r.residual for r in solved), default=0.0),
-        "max_condition_number": max((r.condition for r in solved), default=0.0),
-        "max_task_slack": max((r.slack for r in solved), default=0.0),
-        "steps": len(records), "corrections": sum(r.corrections for r in records),
-        "solve_time_s": float(sum(r.solve_time for r in records)),
-        "plan_time_s": out.plan_time, "step_status": [r.status for r in records],
-        "step_solve_time_s": [r.solve_time for r in records],
-        "step_time_s": [r.wall_time for r in solved]}
+    residual = condition = slack = 0.0
+    corrections = 0
+    walls: list[float] = []
+    for r in records:
+        corrections += r.corrections
+        if r.next_state is not None:
+            residual, condition = max(residual, r.residual), max(condition, r.condition)
+            slack = max(slack, r.slack)
+            walls.append(r.wall_time)
+    solve_times = [r.solve_time for r in records]
+    return {"max_equality_residual": residual, "max_condition_number": condition,
+            "max_task_slack": slack, "steps": len(records), "corrections": corrections,
+            "solve_time_s": float(sum(solve_times)), "plan_time_s": out.plan_time,
+            "step_status": [r.status for r in records], "step_solve_time_s": solve_times,
+            "step_time_s": walls}
 
 
 def _clearance_figures(clearances: Sequence[ClearanceRecord], active: int) -> dict[str, Any]:
@@ -113,7 +118,7 @@ def _recorded_clearance(records: Sequence[StepRecord], out: PlanOutput) -> dict[
     clearances = [r.clearance for r in records if r.clearance is not None]
     if out.final_clearance is not None:
         clearances.append(out.final_clearance)
-    return _clearance_figures(clearances, sum(r.active_rows for r in records))
+    return _clearance_figures(clearances, sum(c.held for c in clearances))
 
 
 def to_result(problem: PlanProblem, out: PlanOutput) -> PlanResult:

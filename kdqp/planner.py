@@ -40,7 +40,7 @@ from kdqp.errors import InfeasibleError, KdqpError, SolverError
 from kdqp.interpolation import sample_times
 from kdqp.network import pinv_speeds
 from kdqp.objectives import JointCentering, Manipulability, SlackPenalty, SpeedNorm
-from kdqp.qp.problem import QPBuilder, QuadraticProgram
+from kdqp.qp.problem import QPBuilder
 from kdqp.qp.solve import solve
 from kdqp.robot import RobotGroup
 from kdqp.se3 import Array, exp6, inverse, log6
@@ -63,13 +63,11 @@ ProgressCallback = Callable[[int, int], None]
 
 #: Newton corrections allowed per step when its next sample misses the tolerance.
 MAX_CORRECTIONS = 3
-#: A damper row is counted active when its slack ``h − G x`` is below this [m/s].
-ACTIVE_TOLERANCE = 1e-7
 #: Kinematics of the robots at one state: tool poses (R×4×4), screws and bodies per robot.
 Kinematics = tuple[Array, list[Array], list[Array]]
 
 
-@dataclass
+@dataclass(slots=True)
 class StepState:
     """What one step starts from: the system at sample ``k``.
 
@@ -97,7 +95,7 @@ class StepState:
     previous: Array | None = None
 
 
-@dataclass
+@dataclass(slots=True)
 class StepRecord:
     """What one step did.
 
@@ -110,11 +108,11 @@ class StepRecord:
         residual: Equality residual ``‖A x − b‖∞`` of the solution.
         condition: Condition number of ``N_s N_sᵀ`` (pseudo-inverse only, else 0).
         slack: Task slack over the step (relaxed steps) [m, rad].
-        solve_time: Wall time of the resolution, corrections included [s].
+        solve_time: Wall time of the QP build and solve (or pseudo-inverse), with the
+            ``corrector_iterations`` corrections [s].
         wall_time: Wall time of the whole step [s].
         corrections: Newton corrections made.
         clearance: The collision terms' record at the step's start, if any.
-        active_rows: Collision rows held tight by the solution.
         next_state: The state at sample ``k + 1`` (``None`` when the step failed).
     """
 
@@ -129,7 +127,6 @@ class StepRecord:
     wall_time: float = 0.0
     corrections: int = 0
     clearance: ClearanceRecord | None = None
-    active_rows: int = 0
     next_state: StepState | None = None
 
 
@@ -164,16 +161,15 @@ class PlanOutput:
     plan_time: float = 0.0
 
 
-@dataclass
+@dataclass(slots=True)
 class _Solved:
-    """A step's resolution: speeds, status, residual, condition, slack, active rows."""
+    """A step's resolution: speeds, status, residual, condition, slack."""
 
     x: Array
     status: str
     residual: float
     condition: float = 0.0
     slack: float = 0.0
-    active_rows: int = 0
 
 
 class Planner:
@@ -317,8 +313,7 @@ class Planner:
             if not s.relax:
                 raise
             return self._relaxed(context, builder, a, b, step)
-        return _Solved(sol.x, "ok", sol.equality_residual, 0.0, 0.0,
-                       self._active_rows(qp, sol.x))
+        return _Solved(sol.x, "ok", sol.equality_residual)
 
     def _relaxed(self, context: StepContext, builder: QPBuilder, a: Array, b: Array,
                  step: int) -> _Solved:
@@ -329,20 +324,7 @@ class Planner:
         qp = QPBuilder(objectives, self.constraints).build(wide, np.hstack([a, self._slack]), b)
         sol = solve(qp, s.backend, tolerance=s.equality_tolerance, step=step)
         slack = float(np.linalg.norm(sol.x[n:])) * context.dt
-        return _Solved(sol.x[:n], "relaxed", sol.equality_residual, 0.0, slack,
-                       self._active_rows(qp, sol.x))
-
-    def _active_rows(self, qp: QuadraticProgram, x: Array) -> int:
-        """Rows of the diagnosed (collision) terms that the solution holds tight."""
-        if qp.G is None or qp.h is None or not self._diagnosers:
-            return 0
-        start, active = 0, 0
-        for con, _context, count in qp.sources:
-            if isinstance(con, Diagnoses):
-                slack = qp.h[start:start + count] - qp.G[start:start + count] @ x
-                active += int(np.count_nonzero(slack <= ACTIVE_TOLERANCE))
-            start += count
-        return active
+        return _Solved(sol.x[:n], "relaxed", sol.equality_residual, 0.0, slack)
 
     # -- one step ----------------------------------------------------------------------
     def step(self, state: StepState) -> StepRecord:
@@ -361,7 +343,7 @@ class Planner:
         targets = nxt if s.feedback_gain == 1.0 else self._partial_targets(nxt, state)
         context = StepContext(self.system.robots, state.q, screws, tools, h, self.n_vars,
                               self.slices, k, bodies, self.group.limits)
-        clearance = self._diagnose(context)
+        clearance = self._diagnose(context) if self._diagnosers else None
         tic = time.perf_counter()
         try:
             solved = self._solve_first(context, state, targets, h, nposes, nends)
@@ -376,9 +358,8 @@ class Planner:
             x, q_next, free_next = self._correct(context, x, state, h,
                                                  None if self._has_free else nxt)
         record = StepRecord(k, solved.status, "", x, solved.residual, solved.condition,
-                            solved.slack, 0.0, 0.0, 0, clearance, solved.active_rows)
+                            solved.slack, time.perf_counter() - tic, 0.0, 0, clearance)
         self._finish(record, context, state, h, q_next, free_next, nxt)
-        record.solve_time = time.perf_counter() - tic
         record.wall_time = time.perf_counter() - wall
         return record
 
@@ -404,15 +385,15 @@ class Planner:
         desired, poses, ends = (nxt, {}, []) if not self._has_free else \
             self.desired_tools(state.k + 1, free_next)
         targets = None if self._has_free else nxt
-        while (s.feedback_gain > 0.0 and record.status == "ok"
-               and record.corrections < MAX_CORRECTIONS
-               and sample_error(kin[0], desired) > s.sample_tolerance):
+        error = sample_error(kin[0], desired)
+        while (error > s.sample_tolerance and s.feedback_gain > 0.0 and record.status == "ok"
+               and record.corrections < MAX_CORRECTIONS):
             x, q_next, free_next = self._correct(context, x, state, h, targets)
             if self._has_free:
                 desired, poses, ends = self.desired_tools(state.k + 1, free_next)
             kin = self.group.kinematics(q_next)
             record.corrections += 1
-        error = sample_error(kin[0], desired)
+            error = sample_error(kin[0], desired)
         if record.corrections and error > 10.0 * s.sample_tolerance:
             # The limits do not let this step follow the task.
             record.status, record.x = "infeasible", np.zeros_like(x)
@@ -485,8 +466,10 @@ class Planner:
         state = self.initial_state(q0)
         records: list[StepRecord] = []
         failed: StepRecord | None = None
+        q_trace, tools_trace, desired_trace = trace.q, trace.tools, trace.desired
         for k in range(k_total - 1):
-            trace.keep(state)
+            q_trace[k], tools_trace[k], desired_trace[k] = (state.q, state.kinematics[0],
+                                                            state.desired)
             record = self.step(state)
             records.append(record)
             trace.qd[k] = record.x[: self.n_joints]

@@ -37,7 +37,7 @@ if TYPE_CHECKING:
 T = TypeVar("T")
 
 
-@dataclass
+@dataclass(slots=True)
 class StepContext:
     """What objective and constraint terms may read at one step.
 
@@ -136,11 +136,13 @@ class ClearanceRecord:
             influence distance, otherwise a lower bound above it.
         pair: Names of the pair attaining it, or ``None`` when no pair is inside.
         rows: Number of inequality rows the term gave.
+        held: Rows of the previous step that its solution held tight.
     """
 
     clearance: float
     pair: tuple[str, str] | None
     rows: int
+    held: int = 0
 
 
 class Constraint:

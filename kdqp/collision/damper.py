@@ -138,17 +138,19 @@ class VelocityDamper(Constraint):
 
     def inequalities(self, context: StepContext) -> Inequalities:
         """Rows ``−J x ≤ (σ (d − d_s) + CURVATURE_SAFETY · ê) / dt`` (m × n_vars, m)."""
-        g, h = context.shared(self, self._rows)
+        g, h, _held = context.shared(self, self._rows)
         return Inequalities(_widen(g, context.n_vars), h)
 
-    def _rows(self, context: StepContext) -> tuple[Array, Array]:
-        """The step's rows, once per step context (the Newton corrections reuse them)."""
+    def _rows(self, context: StepContext) -> tuple[Array, Array, int]:
+        """The step's rows ``(G, h)``, and how many rows of the previous step its solution
+        held tight; once per step context (the Newton corrections reuse them)."""
         dist = distances(self.model, context)
         keys = _keys(dist)
         lib = native.kernels()
         if lib is not None:
-            h = self._native_bounds(lib, context, dist, keys)
+            h, held = self._native_bounds(lib, context, dist, keys)
         else:
+            held = self._held_tight(context)
             e_hat = self._second_order(context, dist, keys)
             h = (self.share(context.dt) * (dist.distance - self.d_s)
                  + CURVATURE_SAFETY * e_hat) / context.dt
@@ -156,7 +158,17 @@ class VelocityDamper(Constraint):
         self._prev = (keys, dist.distance, dist.rows, context.q.copy(), h, context.dt,
                       dist.local_a)
         self._prev_step = context.step
-        return g, h
+        return g, h, held
+
+    def _held_tight(self, context: StepContext) -> int:
+        """Rows of the previous step that its solution held tight (slack ≤
+        :data:`ACTIVE_TOLERANCE`), from the joint motion since."""
+        prev = self._prev
+        if prev is None or self._prev_step != context.step - 1 or not prev[0].size:
+            return 0
+        x = (context.q - prev[3]) / prev[5]
+        slack = prev[4] + prev[2][:, : x.size] @ x
+        return int(np.count_nonzero(slack <= ACTIVE_TOLERANCE))
 
     def labels(self, context: StepContext) -> list[str]:
         """``collision:a|b`` for each row."""
@@ -169,9 +181,10 @@ class VelocityDamper(Constraint):
             self._slot = np.full(16 * len(self.model.pairs), -1, dtype=np.int64)
 
     def _native_bounds(self, lib: Any, context: StepContext, dist: StepDistances,
-                       keys: Array) -> Array:
-        """The bounds ``h`` by the C kernel ``damper_terms`` (the same as
-        :meth:`_second_order` and :meth:`_record`'s count of tight rows, to rounding)."""
+                       keys: Array) -> tuple[Array, int]:
+        """The bounds ``h`` and the previous rows held tight, by the C kernel
+        ``damper_terms`` (the same as :meth:`_second_order` and :meth:`_held_tight`, to
+        rounding)."""
         prev = self._prev
         linked = prev is not None and self._prev_step == context.step - 1 and prev[0].size > 0
         h = np.empty(dist.pairs.size)
@@ -186,7 +199,7 @@ class VelocityDamper(Constraint):
             dt_prev = 1.0
         self._check_slot()
         rows_prev = f64(rows_prev, dtype=float)
-        lib.damper_terms(  # also counts the previous rows held tight: unused here
+        held = lib.damper_terms(
             linked, f64(keys, dtype=np.int64), f64(keys_prev, dtype=np.int64),
             self.model._c_kind, self._slot, f64(dist.distance, dtype=float),
             f64(d_prev, dtype=float), rows_prev, rows_prev.shape[1] if rows_prev.ndim == 2 else 0,
@@ -194,16 +207,18 @@ class VelocityDamper(Constraint):
             f64(h_prev, dtype=float), float(dt_prev), SWITCH_LIMIT, WITNESS_JUMP,
             ACTIVE_TOLERANCE, self.share(context.dt), self.d_s, CURVATURE_SAFETY,
             float(context.dt), h)
-        return h
+        return h, int(held)
 
     def diagnose(self, context: StepContext) -> ClearanceRecord:
-        """The step's clearance and closest pair (a lower bound when no pair is inside)."""
+        """The step's clearance and closest pair (a lower bound when no pair is inside),
+        and the rows of the previous step held tight."""
         dist = distances(self.model, context)
+        held = context.shared(self, self._rows)[2]
         if not dist.pairs.size:
-            return ClearanceRecord(float(dist.lower_bound), None, 0)
+            return ClearanceRecord(float(dist.lower_bound), None, 0, held)
         i = int(np.argmin(dist.distance))
         a, b = self.model.names[int(dist.pairs[i])]
-        return ClearanceRecord(float(dist.distance[i]), (a, b), int(dist.pairs.size))
+        return ClearanceRecord(float(dist.distance[i]), (a, b), int(dist.pairs.size), held)
 
     def explain(self, context: StepContext) -> str | None:
         """The pair closest to touching at this step, for an infeasibility message."""
