@@ -5,7 +5,7 @@ from __future__ import annotations
 from typing import Any
 
 from fastapi import APIRouter, Depends, FastAPI, Request
-from fastapi.openapi.docs import get_swagger_ui_html
+from fastapi.openapi.docs import get_redoc_html, get_swagger_ui_html
 from fastapi.openapi.utils import get_openapi
 from fastapi.responses import HTMLResponse, JSONResponse
 
@@ -14,6 +14,7 @@ from kdqp import models
 from kdqp.qp.solve import available_backends
 from kdqp.schemas import PlanRequest
 from kdqp.service.deps import ServiceDep, SettingsDep, require_token
+from kdqp.service.routes.view import DOCS_ASSETS
 from kdqp.service.views import ERRORS, HealthView, InfoView
 
 #: Routes without the token (liveness only).
@@ -48,8 +49,16 @@ async def openapi(request: Request) -> JSONResponse:
 
 @router.get("/docs", include_in_schema=False)
 async def docs(request: Request) -> HTMLResponse:
-    """Swagger UI over ``/openapi.json``."""
-    return get_swagger_ui_html(openapi_url="/openapi.json", title=f"{request.app.title} docs")
+    """Swagger UI over ``/openapi.json`` (its files served by the service: works offline)."""
+    return get_swagger_ui_html(openapi_url="/openapi.json", title=f"{request.app.title} docs",
+                               **DOCS_ASSETS["swagger"])
+
+
+@router.get("/redoc", include_in_schema=False)
+async def redoc(request: Request) -> HTMLResponse:
+    """ReDoc over ``/openapi.json`` (served by the service: works offline)."""
+    return get_redoc_html(openapi_url="/openapi.json", title=f"{request.app.title} reference",
+                          **DOCS_ASSETS["redoc"])
 
 
 @test_hooks.get("/raise")
