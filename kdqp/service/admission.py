@@ -1,17 +1,20 @@
 """Admission of a plan request: size cap, strict JSON, the request limits, validation.
 
-Order of the checks (each answers with a structured error, never a 500):
+Order of the checks (each answers with a structured error, never a 500); the first
+three cost no parsing and run in the event loop, the rest in a thread:
 
-1. ``Content-Type`` must be JSON (415).
+1. A too large ``Content-Length`` is refused before any read (413, by
+   :class:`kdqp.service.middleware.GuardMiddleware`); ``Content-Type`` must be JSON (415).
 2. The body is read chunk by chunk and refused as soon as it passes
-   ``max_body_bytes`` (413); a too large ``Content-Length`` is refused before any read
-   (by :class:`kdqp.service.middleware.GuardMiddleware`).
-3. Strict JSON: ``NaN``, ``Infinity``, ``-Infinity`` and numbers that overflow a float
+   ``max_body_bytes`` (413).
+3. The overload check: the request takes its place in the worker pool (and the job
+   store), or is answered 503 ``Overloaded`` at once, before any parsing.
+4. Strict JSON: ``NaN``, ``Infinity``, ``-Infinity`` and numbers that overflow a float
    (``1e400``) are refused (422) naming the field but never echoing the value; a too
    deep nesting is a 422 too.
-4. Counts (robots, joints per robot, waypoints, obstacles, mesh vertices) are checked on
+5. Counts (robots, joints per robot, waypoints, obstacles, mesh vertices) are checked on
    the raw document before the (more expensive) validation: 413 naming the limit.
-5. :func:`kdqp.compile.compile_request` with the settings' limits
+6. :func:`kdqp.compile.compile_request` with the settings' limits
    (:meth:`~kdqp.service.settings.Settings.request_limits`): validation (422 naming the
    field), inline URDF conversion (its chain's joints held to ``max_joints``), samples,
    and every other count (413 ``LimitExceeded`` naming the field and the setting). It
@@ -23,7 +26,7 @@ from __future__ import annotations
 
 import json
 import math
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from typing import Any
 
 from starlette.concurrency import run_in_threadpool
@@ -31,6 +34,7 @@ from starlette.requests import Request
 
 from kdqp.compile import PlanProblem, compile_request
 from kdqp.service.errors import ApiError
+from kdqp.service.pool import Place
 from kdqp.service.settings import Settings
 
 
@@ -203,15 +207,28 @@ async def read_body(request: Request, settings: Settings) -> bytes:
     return bytes(body)
 
 
-async def admit(request: Request, settings: Settings) -> PlanProblem:
-    """Read, decode, limit-check and compile a plan request (compiled in a thread).
+async def admit(request: Request, settings: Settings,
+                reserve: Callable[[], Place]) -> tuple[PlanProblem, Place]:
+    """Admit a plan request: body, overload check, then decoding and compiling in a thread.
+
+    Args:
+        request: The HTTP request.
+        settings: The limits.
+        reserve: Takes the request's place in the pool, or raises the 503 (``Overloaded``,
+            full job store); called once the body is read, before any parsing.
 
     Returns:
-        What the worker plans: the compiled problem.
+        What the worker plans (the compiled problem) and its place in the pool.
 
     Raises:
-        ApiError: 413, 415 or 422 (see the module docstring).
+        ApiError: 413, 415 or 422 (see the module docstring); 503 from ``reserve``.
         RequestError: 422 naming the invalid field; ``LimitError`` (413) beyond a limit.
     """
     body = await read_body(request, settings)
-    return await run_in_threadpool(validate_plan_request, body, settings)
+    place = reserve()
+    try:
+        problem = await run_in_threadpool(validate_plan_request, body, settings)
+    except BaseException:
+        place.release()
+        raise
+    return problem, place

@@ -20,7 +20,7 @@ from typing import Any
 
 from kdqp.compile import PlanProblem
 from kdqp.service.errors import ServiceError, internal_answer
-from kdqp.service.pool import WorkerPool
+from kdqp.service.pool import Place, WorkerPool
 from kdqp.service.views import JobState
 
 log = logging.getLogger("kdqp.service")
@@ -41,6 +41,8 @@ class Job:
     error_status: int | None = None
     task: asyncio.Task[None] | None = field(default=None, repr=False)
     entered: bool = False
+    place: Place | None = field(default=None, repr=False)
+    problem: PlanProblem | None = field(default=None, repr=False)  # shown by .../view
 
     @property
     def finished(self) -> bool:
@@ -87,17 +89,11 @@ class JobStore:
                     if j.finished_mono is not None and now - j.finished_mono > self.ttl]:
             del self._jobs[key]
 
-    def create(self, payload: PlanProblem, hook: str | None = None,
-               request_id: str | None = None) -> Job:
-        """Start a job for an admitted request.
-
-        Args:
-            payload: The admitted request (:func:`kdqp.service.admission.admit`).
-            hook: Test hook, or ``None``.
-            request_id: Id of the creating HTTP request (logged on an unexpected error).
+    def reserve(self) -> Place:
+        """Make room for one more job and take its place in the pool (before admission).
 
         Raises:
-            ServiceError: 503 when the cap holds only unfinished jobs or the pool is full.
+            ServiceError: 503 when the cap holds only unfinished jobs, or the pool is full.
         """
         self.purge()
         if len(self._jobs) >= self.max_jobs:
@@ -105,10 +101,25 @@ class JobStore:
                               key=lambda j: j.finished_mono or 0.0)
             if not finished:
                 raise ServiceError(f"{self.max_jobs} unfinished jobs are kept (KDQP_MAX_JOBS); "
-                                "retry later", retry_after=self.retry_after)
+                                   "retry later", retry_after=self.retry_after)
             del self._jobs[finished[0].id]
-        self.pool.reserve()
-        job = Job(id=uuid.uuid4().hex, created_at=time.time())
+        return self.pool.reserve()
+
+    def create(self, payload: PlanProblem, place: Place | None = None, hook: str | None = None,
+               request_id: str | None = None) -> Job:
+        """Start a job for an admitted request.
+
+        Args:
+            payload: The admitted request (:func:`kdqp.service.admission.admit`).
+            place: Its place from :meth:`reserve` (``None``: reserve now).
+            hook: Test hook, or ``None``.
+            request_id: Id of the creating HTTP request (logged on an unexpected error).
+
+        Raises:
+            ServiceError: 503 when the cap holds only unfinished jobs or the pool is full.
+        """
+        place = self.reserve() if place is None else place
+        job = Job(id=uuid.uuid4().hex, created_at=time.time(), problem=payload, place=place)
         self._jobs[job.id] = job
         job.task = asyncio.get_running_loop().create_task(
             self._run(job, payload, hook, request_id))
@@ -136,7 +147,8 @@ class JobStore:
         if job.entered or job.finished:
             return
         job.entered = True
-        self.pool.release()
+        if job.place is not None:
+            job.place.release()
         job.state = "cancelled"
         job.finished_at, job.finished_mono = time.time(), time.monotonic()
 
@@ -156,7 +168,7 @@ class JobStore:
 
         try:
             status, body = await self.pool.run(payload, hook=hook, request_id=request_id,
-                                               progress=progress, reserved=True)
+                                               progress=progress, place=job.place)
             if status == 200:
                 job.body = body
                 job.state = "done"

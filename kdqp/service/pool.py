@@ -27,6 +27,28 @@ log = logging.getLogger("kdqp.service")
 _PIPE_ERRORS = (asyncio.IncompleteReadError, ConnectionError, OSError, EOFError, struct.error)
 
 
+class Place:
+    """A place taken in the pool (running or queued) for one plan; released once.
+
+    Args:
+        pool: The pool it was taken from.
+    """
+
+    def __init__(self, pool: WorkerPool) -> None:
+        self._pool: WorkerPool | None = pool
+
+    def release(self) -> None:
+        """Give the place back (later calls do nothing)."""
+        if self._pool is not None:
+            self._pool._pending -= 1
+            self._pool = None
+
+    @property
+    def held(self) -> bool:
+        """Whether the place is still taken."""
+        return self._pool is not None
+
+
 class WorkerPool:
     """A fixed number of worker processes, each running one plan at a time.
 
@@ -84,8 +106,11 @@ class WorkerPool:
                 "queued": max(self._pending - self._busy, 0), "replaced": self.replaced,
                 "timeouts": self.timeouts, "crashes": self.crashes}
 
-    def reserve(self) -> None:
+    def reserve(self) -> Place:
         """Take a place in the pool (running or queued) for one plan.
+
+        Returns:
+            The place; :meth:`run` releases it, or the caller with :meth:`Place.release`.
 
         Raises:
             ShuttingDownError: the pool is closed.
@@ -97,14 +122,11 @@ class WorkerPool:
             raise OverloadedError(f"all {self.size} workers are busy and {self.queue_size} "
                                   "plans are queued; retry later", retry_after=self.retry_after)
         self._pending += 1
-
-    def release(self) -> None:
-        """Give back a place taken by :meth:`reserve` without running a plan."""
-        self._pending -= 1
+        return Place(self)
 
     async def run(self, payload: PlanProblem, *, hook: str | None = None,
                   request_id: str | None = None, progress: Progress | None = None,
-                  reserved: bool = False) -> tuple[int, bytes]:
+                  place: Place | None = None) -> tuple[int, bytes]:
         """Run a plan in a worker within the deadline.
 
         Args:
@@ -112,7 +134,8 @@ class WorkerPool:
             hook: Test hook name (see :func:`kdqp.service.worker._apply_hook`), or ``None``.
             request_id: Id of the HTTP request, logged by the worker on an unexpected error.
             progress: Called with ``(done_samples, total_samples)`` as the plan runs.
-            reserved: The caller already holds a place from :meth:`reserve`.
+            place: A place the caller took with :meth:`reserve` (released here), or
+                ``None`` to take one now.
 
         Returns:
             ``(HTTP status, JSON body)``: 200 and the result, or an error answer.
@@ -120,8 +143,7 @@ class WorkerPool:
         Raises:
             OverloadedError, DeadlineError, WorkerCrashedError, ShuttingDownError.
         """
-        if not reserved:
-            self.reserve()
+        place = self.reserve() if place is None else place
         try:
             worker = await self._acquire()
             self._busy += 1
@@ -147,7 +169,7 @@ class WorkerPool:
             self._idle.put_nowait(worker)
             return answer
         finally:
-            self._pending -= 1
+            place.release()
 
     async def _acquire(self) -> Worker:
         while True:
@@ -195,4 +217,4 @@ class WorkerPool:
             return
 
 
-__all__ = ["WorkerPool"]
+__all__ = ["Place", "WorkerPool"]

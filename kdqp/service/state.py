@@ -11,7 +11,7 @@ from starlette.requests import Request
 from kdqp.compile import PlanProblem
 from kdqp.service.errors import ServiceError
 from kdqp.service.jobs import JobStore
-from kdqp.service.pool import WorkerPool
+from kdqp.service.pool import Place, WorkerPool
 from kdqp.service.settings import Settings
 
 log = logging.getLogger("kdqp.service")
@@ -68,17 +68,25 @@ class Service:
         return None
 
     async def run_while_connected(self, request: Request, payload: PlanProblem,
-                                  request_id: str | None = None) -> tuple[int, bytes] | None:
+                                  request_id: str | None = None,
+                                  place: Place | None = None) -> tuple[int, bytes] | None:
         """Run a plan in the pool, abandoning it if the client disconnects.
 
         A plan whose client has gone leaves the queue, or has its worker replaced, so
         that it does not hold a place nobody waits for.
 
+        Args:
+            request: The HTTP request (for the disconnect checks and the test hook).
+            payload: The admitted request.
+            request_id: Its id.
+            place: Its place in the pool (:meth:`WorkerPool.reserve`), released here.
+
         Returns:
             ``(status, body)``, or ``None`` when the client disconnected first.
         """
+        place = self.pool.reserve() if place is None else place
         task = asyncio.ensure_future(self.pool.run(payload, hook=self.hook(request),
-                                                   request_id=request_id))
+                                                   request_id=request_id, place=place))
         try:
             while True:
                 done, _ = await asyncio.wait({task}, timeout=DISCONNECT_POLL_S)
@@ -93,6 +101,7 @@ class Service:
         finally:
             if not task.done():  # this request itself was cancelled
                 task.cancel()
+            place.release()  # in case the task was cancelled before it started
 
 
 __all__ = ["TEST_HOOK_HEADER", "Service"]

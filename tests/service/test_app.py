@@ -8,6 +8,7 @@ import json
 import logging
 import math
 import re
+import threading
 import time
 from collections.abc import Coroutine, Iterator
 from typing import Any, cast
@@ -25,6 +26,7 @@ from starlette.requests import Request
 
 import kdqp
 from kdqp.paper import paper_request
+from kdqp.service import admission
 from kdqp.service.admission import decode_json, validate_plan_request
 from kdqp.service.app import create_app
 from kdqp.service.errors import INTERNAL_MESSAGE
@@ -530,6 +532,76 @@ def test_queue_full_is_503_with_retry_after(harness: LoopThread) -> None:
     for r in responses:
         if r.status_code == 503:
             assert r.headers["Retry-After"] == "1" and error_of(r)["type"] == "Overloaded"
+
+
+def test_overload_answered_before_parsing(harness: LoopThread,
+                                          monkeypatch: pytest.MonkeyPatch) -> None:
+    """With every place taken, a request is 503 before it is parsed; cheaper checks first."""
+    compiled: list[int] = []
+    real = admission.validate_plan_request
+
+    def counting(body: bytes, settings: Settings) -> Any:
+        compiled.append(len(body))
+        return real(body, settings)
+
+    monkeypatch.setattr(admission, "validate_plan_request", counting)
+
+    async def go() -> tuple[list[httpx.Response], list[httpx.Response]]:
+        async with harness.client() as client:
+            busy = [asyncio.ensure_future(client.post(
+                "/v1/plan", json=small_request(), headers={"X-Kdqp-Test-Hook": "sleep:1.5"}))
+                for _ in range(4)]  # 2 workers + 2 queued: the pool is full
+            for _ in range(100):
+                if len(compiled) == 4:
+                    break
+                await asyncio.sleep(0.02)
+            refused = [
+                await client.post("/v1/plan", content=b"not json", headers=JSON),
+                await client.post("/v1/plans", json=small_request()),
+                await client.post("/v1/plan", content=b"x", headers={"Content-Type": "text/plain"}),
+                await client.post("/v1/plan", content=b" " * 1_000_001, headers=JSON),
+            ]
+            return list(await asyncio.gather(*busy)), refused
+
+    busy, (garbage, job, media, big) = harness.run(go())
+    assert [r.status_code for r in busy] == [200] * 4
+    for r in (garbage, job):
+        assert r.status_code == 503 and error_of(r)["type"] == "Overloaded"
+        assert r.headers["Retry-After"] == "1"
+    assert media.status_code == 415 and big.status_code == 413
+    assert len(compiled) == 4  # the refused requests were never decoded nor compiled
+    health = call(harness, "GET", "/v1/health").json()
+    assert health["busy"] == 0 and health["queued"] == 0  # every place was given back
+
+
+def test_refused_admissions_give_their_place_back(harness: LoopThread) -> None:
+    bad = small_request()
+    bad["dt"] = -1
+    for body in (bad, small_request(dt=0.0001)):  # 422, then 413 (max_samples)
+        for path in ("/v1/plan", "/v1/plans"):
+            assert call(harness, "POST", path, json=body).status_code in (413, 422)
+    assert harness.app.state.service.pool.stats()["queued"] == 0
+    assert harness.app.state.service.pool._pending == 0
+
+
+def test_compile_runs_off_the_event_loop(harness: LoopThread,
+                                         monkeypatch: pytest.MonkeyPatch) -> None:
+    threads: list[int] = []
+    real = admission.validate_plan_request
+
+    def recording(body: bytes, settings: Settings) -> Any:
+        threads.append(threading.get_ident())
+        return real(body, settings)
+
+    monkeypatch.setattr(admission, "validate_plan_request", recording)
+    assert call(harness, "POST", "/v1/plan", json=small_request(dt=0.5)).status_code == 200
+    assert call(harness, "POST", "/v1/plans", json=small_request(dt=0.5)).status_code == 202
+    loop_thread = harness.run(_thread_ident())
+    assert len(threads) == 2 and loop_thread not in threads
+
+
+async def _thread_ident() -> int:
+    return threading.get_ident()
 
 
 # ------------------------------------------------------------------------- jobs

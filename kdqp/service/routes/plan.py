@@ -32,8 +32,8 @@ def plan_body(description: str) -> dict[str, Any]:
              openapi_extra=plan_body("A plan request (kdqp.schemas.PlanRequest)."))
 async def plan(request: Request, service: ServiceDep, rid: RequestIdDep) -> Response:
     """Plan joint trajectories (blocking until the plan is done)."""
-    payload = await admit(request, service.settings)
-    answer = await service.run_while_connected(request, payload, rid)
+    problem, place = await admit(request, service.settings, service.pool.reserve)
+    answer = await service.run_while_connected(request, problem, rid, place)
     if answer is None:  # the client left: nobody reads this
         return JSONResponse(envelope("ClientDisconnected", "the client disconnected"),
                             status_code=503)
