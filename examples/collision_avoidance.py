@@ -27,8 +27,9 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 import kdqp
-from kdqp.scenes import scene_request
 from kdqp.diagnostics import clearance_along
+from kdqp.scenes import scene_request
+from kdqp.viewer import write_html
 
 HERE = Path(__file__).resolve().parent
 
@@ -46,6 +47,7 @@ def run(out: Path) -> dict[str, Any]:
                            "closest": pairs[k], "safety": request.get("collision", {}).get(
                                "safety_distance", 0.01)}
     d_s = results["qp"]["safety"]
+    write_html(request, results["qp"]["result"], out / "collision_view.html")  # 3D, offline
 
     fig, ax = plt.subplots(figsize=(8, 4))
     for method, style in (("pinv", "C3"), ("qp", "C0")):

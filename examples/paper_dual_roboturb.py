@@ -23,6 +23,7 @@ import numpy as np
 
 import kdqp
 from kdqp.paper import paper_request
+from kdqp.viewer import write_html
 
 HERE = Path(__file__).resolve().parent
 
@@ -116,6 +117,7 @@ def main(argv: list[str] | None = None) -> int:
     print(summary("pinv", pinv))
     for path in save_plots(qp, pinv, args.out):
         print(f"wrote {path}")
+    print(f"wrote {write_html(request, qp, args.out / 'paper_view.html')} (3D viewer, offline)")
     return 0 if qp.status == "ok" and pinv.status == "ok" else 1
 
 
