@@ -9,7 +9,7 @@ Measured over the planned states of the whole task:
 
 * ``collision_step_median_us``: the collision term of one step — placing the shapes,
   broad phase over every pair, exact distances of the pairs inside ``d_i``, the
-  damper rows and bounds — on the C kernels of :mod:`kdqp.collision.native` when they
+  damper rows and bounds — on the C kernels (:mod:`kdqp.kernels`) when they
   are built (``collision_native``), and ``collision_step_numpy_median_us`` the same on
   the numpy path;
 * ``fcl_share``: the share of that time spent in python-fcl (only cylinder pairs reach
@@ -32,16 +32,17 @@ from typing import Any
 import numpy as np
 
 import kdqp
-from kdqp.collision import build_model, native
+from kdqp import kernels
+from kdqp.collision import build_model
 from kdqp.collision import distance as cdist
 from kdqp.collision.damper import VelocityDamper
 from kdqp.collision.geometry import make_shape
 from kdqp.collision.model import CollisionModel
-from kdqp.scenes import bench_obstacles, scene_request
 from kdqp.compile import compile_request
 from kdqp.diagnostics import clearance_along
 from kdqp.paper import paper_request
 from kdqp.qp.problem import StepContext
+from kdqp.scenes import bench_obstacles, scene_request
 
 TARGET_US = 250.0
 
@@ -127,12 +128,10 @@ def run(quick: bool = False) -> dict[str, Any]:
     # The figures are medians over the states of the whole task.
     step_times, fcl, rows = _collision_steps(model, contexts, d_s, gain, repeats)
     fcl_seconds = float(sum(fcl))
-    use_native = native.enabled
-    try:
-        native.enabled = False
-        numpy_times, _, _ = _collision_steps(model, contexts, d_s, gain, max(1, repeats - 2))
-    finally:
-        native.enabled = use_native
+    with kernels.use("numpy"):  # the same steps with everything on numpy
+        numpy_model = build_model(problem.scene, problem.system, problem.collision)
+        numpy_times, _, _ = _collision_steps(numpy_model, contexts, d_s, gain,
+                                             max(1, repeats - 2))
     candidates = []
     for ctx in contexts[:: max(1, len(contexts) // 50)]:
         cand, _ = model.broad_phase(model.place(list(ctx.bodies), list(ctx.tools)))
@@ -150,7 +149,7 @@ def run(quick: bool = False) -> dict[str, Any]:
         "broad_phase_candidates_mean": float(np.mean(candidates)),
         "damper_rows_mean": float(np.mean(rows)),
         "damper_rows_max": int(np.max(rows)),
-        "collision_native": native.kernels() is not None,
+        "collision_native": model.native is not None,
         "collision_step_median_us": median_us,
         "collision_step_p90_us": float(np.percentile(step_times, 90) * 1e6),
         "collision_step_numpy_median_us": statistics.median(numpy_times) * 1e6,

@@ -13,13 +13,15 @@
  * columns (log of each tool's pose error, the second-order BCH term, A and b) and the
  * sample's pose gap.
  *
- * Twists are [w; v_O] (kdqp.se3). All buffers are C-contiguous float64 (index buffers
- * int32), checked by size.
+ * Twists are [w; v_O] (kdqp.se3). Buffers are C-contiguous float64 (index buffers int64,
+ * screws of the equality strided views), checked by size. The tolerances are the
+ * LOG_* macros below, exported as CONSTANTS and tested equal to kdqp.se3.log6's.
  * Built as an optional extension: kdqp falls back to numpy when it is missing.
  */
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
 #include <math.h>
+#include <stdint.h>
 #include <string.h>
 
 static int check_size(Py_buffer *b, Py_ssize_t count, const char *name) {
@@ -139,6 +141,10 @@ static void bracket6(const double *a, const double *b, double *out) {
     out[5] = t1[2] - t2[2];
 }
 
+/* log6's branches: the numpy path below this cos(theta) (near pi), series below this angle */
+#define LOG_NEAR_PI_COS (-0.99)
+#define LOG_SMALL_ANGLE 1e-6
+
 /*
  * log of the rigid displacement D A^-1 (D, A: 4x4 row-major) into xi = [w; v_O].
  * Returns 0 when the rotation angle is near pi (cos < -0.99): the caller then takes
@@ -157,7 +163,7 @@ static int log_relative(const double *d, const double *a, double *xi) {
                (r[3 * i] * a[3] + r[3 * i + 1] * a[7] + r[3 * i + 2] * a[11]);
     }
     double cos_theta = 0.5 * (r[0] + r[4] + r[8] - 1.0);
-    if (!(cos_theta > -0.99)) {
+    if (!(cos_theta > LOG_NEAR_PI_COS)) {
         return 0;
     }
     if (cos_theta > 1.0) {
@@ -167,7 +173,7 @@ static int log_relative(const double *d, const double *a, double *xi) {
     const double sin_theta = sqrt(x * x + y * y + z * z);
     const double theta = atan2(sin_theta, cos_theta);
     double scale, c;
-    if (theta < 1e-6) {
+    if (theta < LOG_SMALL_ANGLE) {
         scale = 1.0 + theta * theta / 6.0;
         c = 1.0 / 12.0 + theta * theta / 720.0;
     } else {
@@ -192,119 +198,161 @@ static int log_relative(const double *d, const double *a, double *xi) {
     return 1;
 }
 
+/* One robot's current screws: a strided float64 view of shape 6 x dof (or NULL). */
+static int get_screws(PyObject *obj, Py_buffer *view, int n) {
+    if (PyObject_GetBuffer(obj, view, PyBUF_STRIDED_RO | PyBUF_FORMAT) < 0) {
+        return 0;
+    }
+    if (view->ndim != 2 || view->itemsize != 8 || view->format == NULL ||
+        strcmp(view->format, "d") != 0 || view->shape[0] != 6 || view->shape[1] > n) {
+        PyErr_SetString(PyExc_ValueError,
+                        "screws[i] must be a 6 x n_i float64 array with n_i <= n");
+        PyBuffer_Release(view);
+        return 0;
+    }
+    return 1;
+}
+
+static inline double screw_at(const Py_buffer *v, Py_ssize_t k, Py_ssize_t j) {
+    return *(const double *)((const char *)v->buf + k * v->strides[0] + j * v->strides[1]);
+}
+
+/* eps_r -= 1/2 sum_j [C_j, a_j], C_j = sum_{i<j} a_i, a_j = screw_j step_j (BCH term) */
+static void subtract_second_order(const Py_buffer *sc, const double *step, double *eps) {
+    double acc[6] = {0.0, 0.0, 0.0, 0.0, 0.0, 0.0}, sum[6] = {0.0, 0.0, 0.0, 0.0, 0.0, 0.0};
+    for (Py_ssize_t j = 0; j < sc->shape[1]; j++) {
+        double aj[6], br[6];
+        for (int k = 0; k < 6; k++) {
+            aj[k] = screw_at(sc, k, j) * step[j];
+        }
+        bracket6(acc, aj, br);
+        for (int k = 0; k < 6; k++) {
+            sum[k] += br[k];
+            acc[k] += aj[k];
+        }
+    }
+    for (int k = 0; k < 6; k++) {
+        eps[k] -= 0.5 * sum[k];
+    }
+}
+
+/* Index buffers of the equality: in range for n_r robots, lam rows, n_vars columns. */
+static int check_layout(const Py_buffer *sc, Py_ssize_t n_r, int lam, int n_vars,
+                        const int64_t *row, const int64_t *cr, Py_ssize_t n_c,
+                        const int64_t *cs) {
+    for (int i = 0; i < lam; i++) {
+        if (row[i] < 0 || row[i] > 5) {
+            PyErr_SetString(PyExc_ValueError, "row index out of range");
+            return 0;
+        }
+    }
+    for (Py_ssize_t r = 0; r < n_r; r++) {
+        if (cs[r] < 0 || cs[r] + sc[r].shape[1] > n_vars) {
+            PyErr_SetString(PyExc_ValueError, "robot columns out of range");
+            return 0;
+        }
+    }
+    for (Py_ssize_t c = 0; c < n_c; c++) {
+        if (cr[c] < 0 || cr[c] >= n_r) {
+            PyErr_SetString(PyExc_ValueError, "circuit robot out of range");
+            return 0;
+        }
+    }
+    return 1;
+}
+
+#define MAX_ROBOTS_ON_STACK 16
+
 /*
- * equality(n_r, n, lam, n_c, n_vars, h, screws, tools, targets, step, rows, c_robot,
- *          c_sign, col_start, dofs, a_out, b_out, raw_out) -> bool
+ * equality(n, lam, n_vars, h, screws, tools, targets, step, rows, c_robot, c_sign,
+ *          col_start, a_out, b_out, raw_out) -> bool
  *
  *   raw_r  = log(targets_r tools_r^-1)                          (per robot, 6)
  *   eps_r  = raw_r - 1/2 sum_{i<j} [$_i step_i, $_j step_j]     (when step is given)
- *   A[c lam + i, col_start[r] + j] = sign_c screws[j, r, rows[i]]   (r = c_robot[c])
+ *   A[c lam + i, col_start[r] + j] = sign_c screws[r][rows[i], j]   (r = c_robot[c])
  *   b[c lam + i] = sign_c / h * eps_r[rows[i]]
  *
- * screws: n x R x 6 (padded), tools/targets: R x 4 x 4, step: R x n or empty,
- * rows/c_robot/col_start/dofs: int32; A is zero outside the robot blocks.
- * Returns False (nothing usable written) when some rotation error is near pi.
+ * screws: a sequence of R strided 6 x n_r float64 arrays (n_r <= n), tools/targets:
+ * R x 4 x 4, step: R x n (padded) or empty; rows/c_robot/col_start: int64. A is zero
+ * outside the robot blocks. Returns False (nothing usable written) when some rotation
+ * error is near pi.
  */
 static PyObject *equality(PyObject *self, PyObject *args) {
-    int n_r, n, lam, n_c, n_vars;
+    int n, lam, n_vars;
     double h;
-    Py_buffer screws, tools, targets, step, rows, c_robot, c_sign, col_start, dofs, a_out,
-        b_out, raw_out;
-    if (!PyArg_ParseTuple(args, "iiiiidy*y*y*y*y*y*y*y*y*w*w*w*", &n_r, &n, &lam, &n_c,
-                          &n_vars, &h, &screws, &tools, &targets, &step, &rows, &c_robot,
-                          &c_sign, &col_start, &dofs, &a_out, &b_out, &raw_out)) {
+    PyObject *seq_obj;
+    Py_buffer tools, targets, step, rows, c_robot, c_sign, col_start, a_out, b_out, raw_out;
+    if (!PyArg_ParseTuple(args, "iiidOy*y*y*y*y*y*y*w*w*w*", &n, &lam, &n_vars, &h, &seq_obj,
+                          &tools, &targets, &step, &rows, &c_robot, &c_sign, &col_start,
+                          &a_out, &b_out, &raw_out)) {
         return NULL;
     }
-    PyObject *result = NULL;
-    const Py_ssize_t nr = (Py_ssize_t)n_r * n;
+    PyObject *result = NULL, *seq = NULL;
+    Py_buffer stack_views[MAX_ROBOTS_ON_STACK], *sc = stack_views;
+    Py_ssize_t n_views = 0, n_r = 0;
+    const Py_ssize_t n_c = c_sign.len / 8;
     const int has_step = step.len != 0;
-    if (n_r < 0 || n < 0 || lam < 1 || lam > 6 || n_c < 0 || n_vars < 0) {
+    if (n < 0 || lam < 1 || lam > 6 || n_vars < 0) {
         PyErr_SetString(PyExc_ValueError, "bad sizes");
         goto done;
     }
-    if (!check_size(&screws, nr * 6, "screws") ||
-        !check_size(&tools, (Py_ssize_t)n_r * 16, "tools") ||
-        !check_size(&targets, (Py_ssize_t)n_r * 16, "targets") ||
-        (has_step && !check_size(&step, nr, "step")) ||
-        !check_size(&c_sign, n_c, "c_sign") ||
-        !check_size(&a_out, (Py_ssize_t)n_c * lam * n_vars, "a_out") ||
-        !check_size(&b_out, (Py_ssize_t)n_c * lam, "b_out") ||
-        !check_size(&raw_out, (Py_ssize_t)n_r * 6, "raw_out")) {
+    seq = PySequence_Fast(seq_obj, "screws must be a sequence");
+    if (seq == NULL) {
         goto done;
     }
-    if (rows.len != lam * (Py_ssize_t)sizeof(int) ||
-        c_robot.len != n_c * (Py_ssize_t)sizeof(int) ||
-        col_start.len != n_r * (Py_ssize_t)sizeof(int) ||
-        dofs.len != n_r * (Py_ssize_t)sizeof(int)) {
+    n_r = PySequence_Fast_GET_SIZE(seq);
+    if (n_r > MAX_ROBOTS_ON_STACK) {
+        sc = PyMem_Calloc((size_t)n_r, sizeof(Py_buffer));
+        if (sc == NULL) {
+            PyErr_NoMemory();
+            goto done;
+        }
+    }
+    for (; n_views < n_r; n_views++) {
+        if (!get_screws(PySequence_Fast_GET_ITEM(seq, n_views), &sc[n_views], n)) {
+            goto done;
+        }
+    }
+    if (!check_size(&tools, n_r * 16, "tools") || !check_size(&targets, n_r * 16, "targets") ||
+        (has_step && !check_size(&step, n_r * n, "step")) ||
+        !check_size(&a_out, n_c * lam * n_vars, "a_out") ||
+        !check_size(&b_out, n_c * lam, "b_out") || !check_size(&raw_out, n_r * 6, "raw_out")) {
+        goto done;
+    }
+    if (rows.len != lam * 8 || c_robot.len != n_c * 8 || col_start.len != n_r * 8) {
         PyErr_SetString(PyExc_ValueError, "index buffers have the wrong size");
         goto done;
     }
+    const int64_t *row = rows.buf, *cr = c_robot.buf, *cs = col_start.buf;
+    if (!check_layout(sc, n_r, lam, n_vars, row, cr, n_c, cs)) {
+        goto done;
+    }
     {
-        const double *S = (const double *)screws.buf, *T = (const double *)tools.buf;
-        const double *D = (const double *)targets.buf, *St = (const double *)step.buf;
-        const double *sign = (const double *)c_sign.buf;
-        const int *row = (const int *)rows.buf, *cr = (const int *)c_robot.buf;
-        const int *cs = (const int *)col_start.buf, *dof = (const int *)dofs.buf;
-        double *A = (double *)a_out.buf, *b = (double *)b_out.buf;
-        double *raw = (double *)raw_out.buf;
-        for (int i = 0; i < lam; i++) {
-            if (row[i] < 0 || row[i] > 5) {
-                PyErr_SetString(PyExc_ValueError, "row index out of range");
-                goto done;
-            }
-        }
-        for (int r = 0; r < n_r; r++) {
-            if (dof[r] < 0 || dof[r] > n || cs[r] < 0 || cs[r] + dof[r] > n_vars) {
-                PyErr_SetString(PyExc_ValueError, "robot columns out of range");
-                goto done;
-            }
-        }
-        for (int c = 0; c < n_c; c++) {
-            if (cr[c] < 0 || cr[c] >= n_r) {
-                PyErr_SetString(PyExc_ValueError, "circuit robot out of range");
-                goto done;
-            }
-        }
-        double eps[6 * 64];
-        double *e = n_r <= 64 ? eps : (double *)PyMem_Malloc(6 * (size_t)n_r * sizeof(double));
+        const double *T = tools.buf, *D = targets.buf, *St = step.buf, *sign = c_sign.buf;
+        double *A = a_out.buf, *b = b_out.buf, *raw = raw_out.buf;
+        double eps[6 * MAX_ROBOTS_ON_STACK];
+        double *e = n_r <= MAX_ROBOTS_ON_STACK ? eps
+                                               : PyMem_Malloc(6 * (size_t)n_r * sizeof(double));
         if (e == NULL) {
             PyErr_NoMemory();
             goto done;
         }
         int ok = 1;
-        for (int r = 0; r < n_r && ok; r++) {
+        for (Py_ssize_t r = 0; r < n_r && ok; r++) {
             ok = log_relative(D + 16 * r, T + 16 * r, raw + 6 * r);
             memcpy(e + 6 * r, raw + 6 * r, 6 * sizeof(double));
-            if (!ok || !has_step) {
-                continue;
-            }
-            /* second-order (BCH) term: 1/2 sum_j [C_j, a_j], C_j = sum_{i<j} a_i */
-            double acc[6] = {0.0, 0.0, 0.0, 0.0, 0.0, 0.0}, sum[6] = {0, 0, 0, 0, 0, 0};
-            for (int j = 0; j < n; j++) {
-                const double dj = St[(Py_ssize_t)r * n + j];
-                const double *s = S + 6 * ((Py_ssize_t)j * n_r + r);
-                double aj[6], br[6];
-                for (int k = 0; k < 6; k++) {
-                    aj[k] = s[k] * dj;
-                }
-                bracket6(acc, aj, br);
-                for (int k = 0; k < 6; k++) {
-                    sum[k] += br[k];
-                    acc[k] += aj[k];
-                }
-            }
-            for (int k = 0; k < 6; k++) {
-                e[6 * r + k] -= 0.5 * sum[k];
+            if (ok && has_step) {
+                subtract_second_order(&sc[r], St + r * n, e + 6 * r);
             }
         }
         if (ok) {
             memset(A, 0, (size_t)n_c * lam * n_vars * sizeof(double));
-            for (int c = 0; c < n_c; c++) {
-                const int r = cr[c];
+            for (Py_ssize_t c = 0; c < n_c; c++) {
+                const int64_t r = cr[c];
                 for (int i = 0; i < lam; i++) {
-                    double *arow = A + ((Py_ssize_t)c * lam + i) * n_vars + cs[r];
-                    for (int j = 0; j < dof[r]; j++) {
-                        arow[j] = sign[c] * S[6 * ((Py_ssize_t)j * n_r + r) + row[i]];
+                    double *arow = A + (c * lam + i) * n_vars + cs[r];
+                    for (Py_ssize_t j = 0; j < sc[r].shape[1]; j++) {
+                        arow[j] = sign[c] * screw_at(&sc[r], row[i], j);
                     }
                     b[c * lam + i] = sign[c] / h * e[6 * r + row[i]];
                 }
@@ -316,7 +364,13 @@ static PyObject *equality(PyObject *self, PyObject *args) {
         result = PyBool_FromLong(ok);
     }
 done:
-    PyBuffer_Release(&screws);
+    for (Py_ssize_t i = 0; i < n_views; i++) {
+        PyBuffer_Release(&sc[i]);
+    }
+    if (sc != stack_views) {
+        PyMem_Free(sc);
+    }
+    Py_XDECREF(seq);
     PyBuffer_Release(&tools);
     PyBuffer_Release(&targets);
     PyBuffer_Release(&step);
@@ -324,7 +378,6 @@ done:
     PyBuffer_Release(&c_robot);
     PyBuffer_Release(&c_sign);
     PyBuffer_Release(&col_start);
-    PyBuffer_Release(&dofs);
     PyBuffer_Release(&a_out);
     PyBuffer_Release(&b_out);
     PyBuffer_Release(&raw_out);
@@ -380,9 +433,10 @@ static PyMethodDef methods[] = {
      "forward(n_robots, n_joints, basis, s0, tool0, q, prefix, screws, tools): batched "
      "kinematics into the preallocated prefix, screws and tools buffers."},
     {"equality", equality, METH_VARARGS,
-     "equality(n_r, n, lam, n_c, n_vars, h, screws, tools, targets, step, rows, c_robot, "
-     "c_sign, col_start, dofs, a_out, b_out, raw_out) -> bool: the step's Kirchhoff-Davies "
-     "equality of the robot columns; False when a rotation error is near pi."},
+     "equality(n, lam, n_vars, h, screws, tools, targets, step, rows, c_robot, c_sign, "
+     "col_start, a_out, b_out, raw_out) -> bool: the step's Kirchhoff-Davies equality of "
+     "the robot columns (screws: one 6 x n_i array per robot; int64 indices); False when "
+     "a rotation error is near pi."},
     {"pose_gap", pose_gap, METH_VARARGS,
      "pose_gap(n_r, actual, desired) -> float: largest position or rotation gap."},
     {NULL, NULL, 0, NULL},
@@ -392,4 +446,18 @@ static struct PyModuleDef module = {PyModuleDef_HEAD_INIT, "_kinematics",
                                     "Batched serial-robot kinematics and the step equality (optional C path).", -1,
                                     methods};
 
-PyMODINIT_FUNC PyInit__kinematics(void) { return PyModule_Create(&module); }
+PyMODINIT_FUNC PyInit__kinematics(void) {
+    PyObject *m = PyModule_Create(&module);
+    if (m == NULL) {
+        return NULL;
+    }
+    /* the tolerances of log_relative, for the test that they match kdqp.se3.log6 */
+    PyObject *consts = Py_BuildValue("{s:d,s:d}", "LOG_NEAR_PI_COS", LOG_NEAR_PI_COS,
+                                     "LOG_SMALL_ANGLE", LOG_SMALL_ANGLE);
+    if (consts == NULL || PyModule_AddObject(m, "CONSTANTS", consts) < 0) {
+        Py_XDECREF(consts);
+        Py_DECREF(m);
+        return NULL;
+    }
+    return m;
+}

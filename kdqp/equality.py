@@ -17,19 +17,22 @@ second-order part of the joint step ``Δ = h q̇_pred``, predicted from earlier 
 which a linear step cannot represent). Free chains add their own BCH term
 ``½ [F, ε_raw]`` with ``F`` the free joints' motion over the step.
 
-The robot columns, ``ε`` and ``b`` are computed by the C extension ``kdqp._kinematics``
-(the one :mod:`kdqp.robot` loads) when it is built (:attr:`StepEquality.native`), by
-numpy otherwise; both agree to rounding. The planar case keeps the rows ``(ω_z, v_x, v_y)`` (λ = 3).
+The robot columns, ``ε`` and ``b`` have a numpy and a C implementation of
+:class:`kdqp.kernels.EqualityKernels` (README, "What runs in C"); both agree to rounding.
+The planar case keeps the rows ``(ω_z, v_x, v_y)`` (λ = 3).
 """
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Sequence
+from types import ModuleType
 
 import numpy as np
 
-from kdqp import robot as _robot
+from kdqp import kernels as _kernels
+from kdqp.kernels import EqualityKernels, EqualityLayout
 from kdqp.robot import RobotGroup
 from kdqp.se3 import LIE_BRACKET, Array, bracket, log6
 from kdqp.system import System
@@ -70,7 +73,8 @@ def relative_poses(a: Array, b: Array) -> Array:
     return out
 
 
-def sample_error(tools: Array, desired: Array | Sequence[Array]) -> float:
+def sample_error(tools: Array, desired: Array | Sequence[Array],
+                 kernels: str | None = None) -> float:
     """Largest position [m] or rotation [rad] gap between actual and desired tool poses.
 
     The rotation gap is ``‖R_d − R_a‖_F / √2 = ‖R_dᵀR_a − I‖_F / √2``, equal to the angle
@@ -79,23 +83,84 @@ def sample_error(tools: Array, desired: Array | Sequence[Array]) -> float:
     Args:
         tools: Actual tool poses, R×4×4 (world frame).
         desired: Desired tool poses, R×4×4.
+        kernels: ``"numpy"``, ``"native"`` or None (the process-wide choice).
 
     Returns:
         The largest gap (NaN if a pose holds NaN).
     """
     actual = np.ascontiguousarray(tools, dtype=float)
     wanted = np.ascontiguousarray(desired, dtype=float)
-    lib = _robot._native
-    if lib is not None and actual.shape == wanted.shape and actual.ndim == 3:
-        return float(lib.pose_gap(actual.shape[0], actual, wanted))
-    return _sample_error_numpy(actual, wanted)
+    if actual.shape != wanted.shape or actual.ndim != 3:
+        return NUMPY_EQUALITY.pose_gap(actual, wanted)
+    return equality_kernels(_kernels.resolve(kernels)).pose_gap(actual, wanted)
 
 
-def _sample_error_numpy(tools: Array, desired: Array) -> float:
-    diff = desired[:, :3] - tools[:, :3]
-    rot = np.sqrt(0.5 * np.einsum("rij,rij->r", diff[:, :, :3], diff[:, :, :3]))
-    return float(max(np.abs(diff[:, :, 3]).max(initial=0.0), rot.max(initial=0.0))) \
-        if np.isfinite(diff).all() else math.nan
+class NumpyEquality:
+    """:class:`~kdqp.kernels.EqualityKernels` in numpy (the reference)."""
+
+    def equality(self, layout: EqualityLayout, screws: Sequence[Array], tools: Array,
+                 targets: Array, h: float, step: Array | None
+                 ) -> tuple[Array, Array, Array]:
+        """See :meth:`kdqp.kernels.EqualityKernels.equality`."""
+        lam, rows, n_c = layout.lam, layout.rows, layout.circuit_robot.size
+        a = np.zeros((lam * n_c, layout.n_vars))
+        raw = np.array([log6(e) for e in relative_poses(targets, tools)])  # world twists
+        if step is None:
+            eps = raw
+        else:
+            padded = np.zeros((len(screws), 6, layout.n_max))
+            for i, s in enumerate(screws):
+                padded[i, :, :s.shape[1]] = s
+            eps = raw - second_order_term(padded, step)
+        for c, (r, sign) in enumerate(zip(layout.circuit_robot.tolist(),
+                                          layout.circuit_sign.tolist(), strict=True)):
+            start = int(layout.col_start[r])
+            a[c * lam:(c + 1) * lam, start:start + screws[r].shape[1]] = sign * screws[r][rows]
+        b = ((layout.circuit_sign / h)[:, None] * eps[layout.circuit_robot][:, rows]).reshape(-1)
+        return a, b, raw
+
+    def pose_gap(self, actual: Array, desired: Array) -> float:
+        """See :meth:`kdqp.kernels.EqualityKernels.pose_gap`."""
+        diff = desired[:, :3] - actual[:, :3]
+        rot = np.sqrt(0.5 * np.einsum("rij,rij->r", diff[:, :, :3], diff[:, :, :3]))
+        return float(max(np.abs(diff[:, :, 3]).max(initial=0.0), rot.max(initial=0.0))) \
+            if np.isfinite(diff).all() else math.nan
+
+
+class NativeEquality:
+    """:class:`~kdqp.kernels.EqualityKernels` by the C extension ``kdqp._kinematics``."""
+
+    def __init__(self, lib: ModuleType) -> None:
+        self._lib = lib
+
+    def equality(self, layout: EqualityLayout, screws: Sequence[Array], tools: Array,
+                 targets: Array, h: float, step: Array | None
+                 ) -> tuple[Array, Array, Array] | None:
+        """See :meth:`kdqp.kernels.EqualityKernels.equality`."""
+        n_c = layout.circuit_robot.size
+        a = np.empty((n_c * layout.lam, layout.n_vars))
+        b = np.empty(n_c * layout.lam)
+        raw = np.empty((len(screws), 6))
+        ok = self._lib.equality(
+            layout.n_max, layout.lam, layout.n_vars, h, screws, np.ascontiguousarray(tools),
+            np.ascontiguousarray(targets), _NO_STEP if step is None else
+            np.ascontiguousarray(step), layout.rows, layout.circuit_robot, layout.circuit_sign,
+            layout.col_start, a, b, raw)
+        return (a, b, raw) if ok else None
+
+    def pose_gap(self, actual: Array, desired: Array) -> float:
+        """See :meth:`kdqp.kernels.EqualityKernels.pose_gap`."""
+        return float(self._lib.pose_gap(actual.shape[0], actual, desired))
+
+
+NUMPY_EQUALITY = NumpyEquality()
+
+
+@functools.cache
+def equality_kernels(choice: _kernels.Choice) -> EqualityKernels:
+    """The implementation of a resolved choice (:func:`kdqp.kernels.resolve`)."""
+    lib = _kernels.kinematics_extension(choice)
+    return NUMPY_EQUALITY if lib is None else NativeEquality(lib)
 
 
 class StepEquality:
@@ -103,11 +168,12 @@ class StepEquality:
 
     Args:
         system: Robots, chains and circuits.
-        group: The robots' batched kinematics (its :attr:`~RobotGroup.padded_screws`
-            are the screws of the last kinematics call).
+        group: The robots' batched kinematics (its slices order the columns).
+        kernels: ``"numpy"`` or ``"native"`` (README, "What runs in C"); default: the
+            group's choice. Resolved here once.
     """
 
-    def __init__(self, system: System, group: RobotGroup) -> None:
+    def __init__(self, system: System, group: RobotGroup, kernels: str | None = None) -> None:
         self.system = system
         self.group = group
         robots = system.robots
@@ -115,26 +181,26 @@ class StepEquality:
         self.n_joints = sum(r.dof for r in robots)
         self.n_vars = self.n_joints + system.n_free
         self.lam = system.lam
-        # A slice (a view, no copy) for the spatial case; the planar rows otherwise.
-        self.rows: slice | list[int] = system.rows if system.planar else slice(0, 6)
         self._padded_shape = (len(robots), group.n_max)
         self._pad_index = (np.concatenate([np.full(r.dof, i) for i, r in enumerate(robots)]),
                            np.concatenate([np.arange(r.dof) for r in robots]))
         self._equal_dofs = len({r.dof for r in robots}) == 1
-        # Robot of each circuit (int32: also an index buffer of the C path).
-        self._circuit_robot = np.array([c.robot for c in system.circuits], dtype=np.intc)
-        self._circuit_sign = np.array([float(c.sign) for c in system.circuits])
+        i64 = np.int64
+        self.layout = EqualityLayout(
+            lam=self.lam, n_vars=self.n_vars, n_max=group.n_max,
+            rows=np.array(system.rows if system.planar else range(6), dtype=i64),
+            circuit_robot=np.array([c.robot for c in system.circuits], dtype=i64),
+            circuit_sign=np.array([float(c.sign) for c in system.circuits]),
+            col_start=np.array([sl.start for sl in self.slices], dtype=i64))
+        # A slice (a view, no copy) for the spatial case; the planar rows otherwise.
+        self.rows: slice | list[int] = system.rows if system.planar else slice(0, 6)
         # Which chain contributes free columns to which circuit.
         self._free_cols: list[list[tuple[int, float]]] = [
             [(ci, s) for ci, s in circ.chains if system.chains[ci].chain.n_free]
             for circ in system.circuits]
-        # Index buffers of the C path (int32).
-        self._c_rows = np.array(system.rows, dtype=np.intc)
-        self._c_start = np.array([sl.start for sl in self.slices], dtype=np.intc)
-        self._c_dofs = np.array([r.dof for r in robots], dtype=np.intc)
-        self._lib = _robot._native
-        #: Use the C extension when it is built (``False``: the numpy path).
-        self.native = self._lib is not None
+        #: The resolved kernels choice, ``"numpy"`` or ``"native"``.
+        self.kernels = group.kernels if kernels is None else _kernels.resolve(kernels)
+        self._kernels = equality_kernels(self.kernels)
 
     def __call__(self, screws: Sequence[Array], tools: Array | Sequence[Array],
                  targets: Array | Sequence[Array], h: float, free: Array,
@@ -143,8 +209,7 @@ class StepEquality:
         """The equality ``A x = b`` of one step.
 
         Args:
-            screws: Per robot, current screws (6×n_i), from the last call of the group's
-                kinematics.
+            screws: Per robot, current screws (6×n_i, world frame) at the step's ``q``.
             tools: Per robot, current tool pose (R×4×4, world frame).
             targets: Per robot, the desired tool pose at the end of the step (R×4×4).
             h: Step [s].
@@ -166,44 +231,13 @@ class StepEquality:
             else:
                 step = np.zeros(self._padded_shape)
                 step[self._pad_index] = predicted[: self.n_joints] * h
-        out = self._native(tools_arr, targets_arr, h, step) if self.native and \
-            self._lib is not None else None
-        if out is None:
-            out = self._numpy(screws, tools_arr, targets_arr, h, step)
+        out = self._kernels.equality(self.layout, screws, tools_arr, targets_arr, h, step)
+        if out is None:  # a rotation error near π: the numpy path's log6 branch
+            out = NUMPY_EQUALITY.equality(self.layout, screws, tools_arr, targets_arr, h, step)
         a, b, raw = out
         if self.system.n_free:
             self._add_free(a, b, raw, h, free, poses, ends, predicted)
         return a, b
-
-    def _native(self, tools: Array, targets: Array, h: float, step: Array | None
-                ) -> tuple[Array, Array, Array] | None:
-        """Robot columns, ``b`` and the raw errors by the C path (None near θ = π)."""
-        assert self._lib is not None
-        n_c = self._circuit_robot.size
-        a = np.empty((n_c * self.lam, self.n_vars))
-        b = np.empty(n_c * self.lam)
-        raw = np.empty((self._padded_shape[0], 6))
-        screws = np.ascontiguousarray(self.group.padded_screws.transpose(2, 0, 1))
-        ok = self._lib.equality(
-            self._padded_shape[0], self._padded_shape[1], self.lam, n_c, self.n_vars, h,
-            screws, np.ascontiguousarray(tools), np.ascontiguousarray(targets),
-            _NO_STEP if step is None else np.ascontiguousarray(step), self._c_rows,
-            self._circuit_robot, self._circuit_sign, self._c_start, self._c_dofs, a, b, raw)
-        return (a, b, raw) if ok else None
-
-    def _numpy(self, screws: Sequence[Array], tools: Array, targets: Array, h: float,
-               step: Array | None) -> tuple[Array, Array, Array]:
-        """Robot columns, ``b`` and the raw errors (per robot, R×6) by numpy."""
-        lam, rows = self.lam, self.rows
-        circuits = self.system.circuits
-        a = np.zeros((lam * len(circuits), self.n_vars))
-        raw = np.array([log6(e) for e in relative_poses(targets, tools)])  # world twists
-        eps = raw if step is None else raw - second_order_term(self.group.padded_screws,
-                                                               step)
-        for r, circ in enumerate(circuits):
-            a[r * lam:(r + 1) * lam, self.slices[circ.robot]] = circ.sign * screws[circ.robot][rows]
-        b = ((self._circuit_sign / h)[:, None] * eps[self._circuit_robot][:, rows]).reshape(-1)
-        return a, b, raw
 
     def _add_free(self, a: Array, b: Array, raw: Array, h: float, free: Array,
                   poses: dict[str, Array], ends: list[Array], predicted: Array | None) -> None:

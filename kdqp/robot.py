@@ -15,7 +15,6 @@ to the current configuration, expressed in the world frame as ``[ω; v_O]`` twis
 
 from __future__ import annotations
 
-import importlib
 import itertools
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -25,6 +24,8 @@ from types import ModuleType
 import numpy as np
 from numpy.typing import ArrayLike
 
+from kdqp import kernels as _kernels
+from kdqp.kernels import KinematicsKernels
 from kdqp.se3 import (
     LEVI_CIVITA,
     Array,
@@ -33,12 +34,6 @@ from kdqp.se3 import (
     revolute_screw,
     skew,
 )
-
-_native: ModuleType | None
-try:  # optional C path of RobotGroup.kinematics (built with the package when possible)
-    _native = importlib.import_module("kdqp._kinematics")
-except ImportError:  # pragma: no cover - the numpy path is the fallback
-    _native = None
 
 _EYE3 = np.eye(3)
 _EYE4 = np.eye(4)
@@ -109,6 +104,8 @@ class Joint:
         upper: Upper position limit [rad] or [m] (``+inf`` if none).
         max_velocity: Speed limit [rad/s] or [m/s] (``+inf`` if none).
         name: Optional label.
+        max_acceleration: Acceleration limit [rad/s²] or [m/s²] (``+inf`` if none).
+        max_jerk: Jerk limit [rad/s³] or [m/s³] (``+inf`` if none).
     """
 
     type: JointType
@@ -119,6 +116,8 @@ class Joint:
     upper: float = np.inf
     max_velocity: float = np.inf
     name: str = ""
+    max_acceleration: float = np.inf
+    max_jerk: float = np.inf
 
     @property
     def screw(self) -> Array:
@@ -160,8 +159,6 @@ class Robot:
         self._w = w.T.copy()  # n×3
         self._k = np.stack([skew(a) for a in self._w]) if n else np.zeros((0, 3, 3))
         self._k2 = self._k @ self._k
-        self._s0w = self.screws_at_zero[:3].T[:, :, None].copy()  # n×3×1
-        self._s0v = self.screws_at_zero[3:].T[:, :, None].copy()
         # For a revolute/helical screw [s; r×s + h s]: r⊥ = s × v, h = s·v.
         self._r = np.cross(self._w, v.T)  # point on axis, n×3 (zero for prismatic)
         pitch = np.einsum("ij,ij->i", self._w, v.T)
@@ -170,6 +167,8 @@ class Robot:
         self.lower = np.array([j.lower for j in self.joints], dtype=float)
         self.upper = np.array([j.upper for j in self.joints], dtype=float)
         self.max_velocity = np.array([j.max_velocity for j in self.joints], dtype=float)
+        self.max_acceleration = np.array([j.max_acceleration for j in self.joints], dtype=float)
+        self.max_jerk = np.array([j.max_jerk for j in self.joints], dtype=float)
         self._group: RobotGroup | None = None
 
     @property
@@ -241,32 +240,79 @@ class Robot:
         return out * mask[:, None, :]
 
 
+class NumpyKinematics:
+    """:class:`~kdqp.kernels.KinematicsKernels` in numpy (the reference)."""
+
+    def forward(self, basis: Array, s0: Array, tool0: Array, q: Array
+                ) -> tuple[Array, Array, Array]:
+        """See :meth:`kdqp.kernels.KinematicsKernels.forward`."""
+        n, n_r = q.shape
+        disp = screw_displacements(basis, q)
+        prefix = np.empty((n + 1, n_r, 4, 4))
+        prefix[0] = _EYE4
+        for j in range(n):
+            np.matmul(prefix[j], disp[j], out=prefix[j + 1])
+        prot = prefix[:n, :, :3, :3]
+        w = np.matmul(prot, s0[..., :3, None])[..., 0]  # n×R×3
+        v = np.matmul(prot, s0[..., 3:, None])[..., 0]
+        p = np.ascontiguousarray(prefix[:n, :, :3, 3])
+        v += np.einsum("ijk,...j,...k->...i", LEVI_CIVITA, p, w)
+        screws = np.concatenate([w, v], axis=2).transpose(1, 2, 0)  # R×6×n (padded)
+        return np.matmul(prefix[n], tool0), screws, prefix
+
+
+class NativeKinematics:
+    """:class:`~kdqp.kernels.KinematicsKernels` by the C extension ``kdqp._kinematics``."""
+
+    def __init__(self, lib: ModuleType) -> None:
+        self._lib = lib
+
+    def forward(self, basis: Array, s0: Array, tool0: Array, q: Array
+                ) -> tuple[Array, Array, Array]:
+        """See :meth:`kdqp.kernels.KinematicsKernels.forward`."""
+        n, n_r = q.shape
+        prefix = np.empty((n + 1, n_r, 4, 4))
+        screws = np.empty((n, n_r, 6))
+        tools = np.empty((n_r, 4, 4))
+        self._lib.forward(n_r, n, basis, s0, tool0, q, prefix, screws, tools)
+        return tools, screws.transpose(1, 2, 0), prefix
+
+
+def kinematics_kernels(choice: _kernels.Choice) -> KinematicsKernels:
+    """The implementation of a resolved choice (:func:`kdqp.kernels.resolve`)."""
+    lib = _kernels.kinematics_extension(choice)
+    return NumpyKinematics() if lib is None else NativeKinematics(lib)
+
+
 class RobotGroup:
-    """Batched kinematics of several robots (one numpy pass for all of them).
+    """Batched kinematics of several robots (one pass for all of them).
 
     Robots with fewer joints are padded with identity joints, so every numpy call works on
     all robots at once; results are identical to :meth:`Robot.kinematics_with_bodies`.
 
     Args:
         robots: The robots; their joint values are concatenated in this order.
+        kernels: ``"numpy"`` or ``"native"`` (README, "What runs in C"); default: the
+            process-wide choice of :mod:`kdqp.kernels`, resolved here once.
     """
 
-    def __init__(self, robots: Sequence[Robot]) -> None:
+    def __init__(self, robots: Sequence[Robot], kernels: str | None = None) -> None:
         self.robots = list(robots)
         self.dofs = [r.dof for r in self.robots]
         self.n_max = max(self.dofs) if self.dofs else 0
         n_r, n = len(self.robots), self.n_max
         # Joint axis first: every per-joint slice is a contiguous R×… block.
         # Padding joints have a zero basis but for the identity block: A = I.
-        self._basis = rodrigues_basis(np.zeros((n, n_r, 3, 3)), np.zeros((n, n_r, 3, 3)),
-                                      np.zeros((n, n_r, 3)), np.zeros((n, n_r, 3)))
-        self._s0w = np.zeros((n, n_r, 3, 1))
-        self._s0v = np.zeros((n, n_r, 3, 1))
-        self._tool0 = np.stack([r.tool_at_zero_in_world for r in self.robots])
+        basis = rodrigues_basis(np.zeros((n, n_r, 3, 3)), np.zeros((n, n_r, 3, 3)),
+                                np.zeros((n, n_r, 3)), np.zeros((n, n_r, 3)))
+        s0 = np.zeros((n, n_r, 6))
         for i, r in enumerate(self.robots):
-            d = r.dof
-            self._basis[:d, i] = r._basis
-            self._s0w[:d, i], self._s0v[:d, i] = r._s0w, r._s0v
+            basis[:r.dof, i] = r._basis
+            s0[:r.dof, i] = r.screws_at_zero.T
+        self._basis = np.ascontiguousarray(basis)
+        self._s0 = np.ascontiguousarray(s0)
+        self._tool0 = np.ascontiguousarray(np.stack([r.tool_at_zero_in_world
+                                                     for r in self.robots]))
         starts = np.cumsum([0, *self.dofs])
         self.slices = [slice(int(a), int(b)) for a, b in itertools.pairwise(starts)]
         #: ``(lower, upper, max_velocity)`` of all joints, concatenated.
@@ -275,13 +321,10 @@ class RobotGroup:
                        np.concatenate([r.max_velocity for r in self.robots]))
         # Scatter index from the concatenated q into the padded n×R grid.
         self._flat = np.concatenate([np.arange(d) * n_r + i for i, d in enumerate(self.dofs)])
-        self.padded_screws = np.zeros((n_r, 6, n))
         self._equal = len(set(self.dofs)) <= 1
-        self._s0 = np.ascontiguousarray(np.concatenate([self._s0w, self._s0v], axis=2)[..., 0])
-        self._basis = np.ascontiguousarray(self._basis)
-        self._tool0 = np.ascontiguousarray(self._tool0)
-        #: Use the C extension when it is built (``False``: the numpy path).
-        self.native = _native is not None
+        #: The resolved kernels choice, ``"numpy"`` or ``"native"``.
+        self.kernels = _kernels.resolve(kernels)
+        self._kernels = kinematics_kernels(self.kernels)
 
     def kinematics(self, q: Array) -> tuple[Array, list[Array], list[Array]]:
         """Tool poses, current screws and body displacements of every robot.
@@ -292,48 +335,19 @@ class RobotGroup:
         Returns:
             ``(tools_in_world, screws_in_world, body_displacements)`` as in
             :meth:`Robot.kinematics_with_bodies`: an R×4×4 array of tool poses, and per
-            robot its 6×n_i screws and (n_i+1)×4×4 body displacements. The screws of the
-            last call, padded with zero columns to R×6×n_max, stay in
-            :attr:`padded_screws`.
+            robot its 6×n_i screws and (n_i+1)×4×4 body displacements (views of padded
+            arrays: the screws of robot ``i`` are ``padded[i, :, :n_i]``).
         """
         n, n_r = self.n_max, len(self.robots)
         if q.shape != self._flat.shape:
             raise ValueError(f"expected {self._flat.size} joint values, got {q.size}")
         if self._equal:
-            qq = q.reshape(n_r, n).T
+            qq = np.ascontiguousarray(q.reshape(n_r, n).T)
         else:
             flat = np.zeros(n * n_r)
             flat[self._flat] = q
             qq = flat.reshape(n, n_r)
-        if _native is not None and self.native:
-            return self._native_kinematics(np.ascontiguousarray(qq))
-        disp = screw_displacements(self._basis, qq)
-        prefix = np.empty((n + 1, n_r, 4, 4))
-        prefix[0] = _EYE4
-        for j in range(n):
-            np.matmul(prefix[j], disp[j], out=prefix[j + 1])
-        prot = prefix[:n, :, :3, :3]
-        w = np.matmul(prot, self._s0w)[..., 0]  # n×R×3
-        v = np.matmul(prot, self._s0v)[..., 0]
-        p = np.ascontiguousarray(prefix[:n, :, :3, 3])
-        v += np.einsum("ijk,...j,...k->...i", LEVI_CIVITA, p, w)
-        screws = np.concatenate([w, v], axis=2).transpose(1, 2, 0)  # R×6×n (padded)
-        tools = np.matmul(prefix[n], self._tool0)
-        return self._outputs(tools, screws, prefix)
-
-    def _native_kinematics(self, qq: Array) -> tuple[Array, list[Array], list[Array]]:
-        """The same as the numpy path, by the C extension ``kdqp._kinematics``."""
-        assert _native is not None
-        n, n_r = self.n_max, len(self.robots)
-        prefix = np.empty((n + 1, n_r, 4, 4))
-        screws = np.empty((n, n_r, 6))
-        tools = np.empty((n_r, 4, 4))
-        _native.forward(n_r, n, self._basis, self._s0, self._tool0, qq, prefix, screws, tools)
-        return self._outputs(tools, screws.transpose(1, 2, 0), prefix)
-
-    def _outputs(self, tools: Array, screws: Array,
-                 prefix: Array) -> tuple[Array, list[Array], list[Array]]:
-        self.padded_screws = screws
+        tools, screws, prefix = self._kernels.forward(self._basis, self._s0, self._tool0, qq)
         out_screws = [screws[i, :, :d] for i, d in enumerate(self.dofs)]
         out_bodies = [prefix[: d + 1, i] for i, d in enumerate(self.dofs)]
         return tools, out_screws, out_bodies

@@ -1,4 +1,7 @@
-"""The step equality A x = b: its definition, the BCH term, and the C path against numpy."""
+"""The step equality A x = b: its definition, the BCH term, and the C path against numpy.
+
+Tests that take ``kernel_path`` run on numpy and on the C kernels (:mod:`kdqp.kernels`).
+"""
 
 from __future__ import annotations
 
@@ -10,10 +13,14 @@ import numpy as np
 import pytest
 
 import kdqp
-from kdqp import robot as robot_module
+from kdqp import kernels
+from kdqp.api import planner_of
+from kdqp.compile import compile_request
 from kdqp.equality import (
+    NUMPY_EQUALITY,
+    NativeEquality,
+    NumpyEquality,
     StepEquality,
-    _sample_error_numpy,
     relative_poses,
     sample_error,
     second_order_term,
@@ -22,16 +29,14 @@ from kdqp.paper import paper_request
 from kdqp.planner import Planner
 from kdqp.robot import RobotGroup
 from kdqp.se3 import bracket, exp6, inverse, log6, pose_error
-from kdqp.system import build_system
 from tests.conftest import planar_bar_request, single_roboturb_track, three_robot_request
-
-NATIVE = robot_module._native is not None
+from tests.test_kernels import kernel_path  # noqa: F401
 
 
 def test_the_c_extension_is_built() -> None:
     """The package builds kdqp._kinematics (gcc is on every machine it targets); the
-    numpy fallback is checked by unloading it (see the tests below)."""
-    assert NATIVE, "the C extension kdqp._kinematics was not built"
+    numpy path is chosen explicitly (``kernel_path``, ``kernels="numpy"``)."""
+    assert kernels.kinematics_extension("native") is not None
 
 
 def unequal_robots_request() -> dict[str, Any]:
@@ -50,9 +55,8 @@ def unequal_robots_request() -> dict[str, Any]:
 
 def _prepare(request: dict[str, Any], seed: int) -> tuple[Planner, dict[str, Any]]:
     """A planner, and the arguments of one step's equality at a perturbed state."""
-    parsed = kdqp.parse_request(request)
-    system = build_system(parsed)
-    planner = Planner(system, parsed.solver, parsed.dt)
+    planner = planner_of(compile_request(request))
+    system = planner.system
     rng = np.random.default_rng(seed)
     q = rng.uniform(-0.5, 0.5, planner.n_joints)
     for i, r in enumerate(system.robots):  # stay inside prismatic ranges
@@ -83,22 +87,24 @@ def test_native_equality_matches_numpy(name: str, with_prediction: bool) -> None
         planner, args = _prepare(REQUESTS[name](), seed)
         if not with_prediction:
             args["predicted"] = None
-        eq = planner.equality
-        assert eq.native
+        eq = StepEquality(planner.system, planner.group, kernels="native")
+        eq_np = StepEquality(planner.system, planner.group, kernels="numpy")
+        assert isinstance(eq._kernels, NativeEquality)
+        assert isinstance(eq_np._kernels, NumpyEquality)
         a_c, b_c = eq(**args)
-        eq.native = False
-        a_np, b_np = eq(**args)
+        a_np, b_np = eq_np(**args)
         assert a_c.shape == a_np.shape == (eq.lam * len(planner.system.circuits),
                                            planner.n_vars)
         assert np.abs(a_c - a_np).max() <= 1e-14
         assert np.abs(b_c - b_np).max() <= 1e-9 * max(1.0, np.abs(b_np).max())
 
 
-@pytest.mark.parametrize("native", [False, True])
-def test_equality_is_the_paper_circuit_law(native: bool) -> None:
+@pytest.mark.usefixtures("kernel_path")
+def test_equality_is_the_paper_circuit_law() -> None:
     """Without prediction: A's robot block is σ J_i, b = σ log(D A⁻¹)/h (eq. 14)."""
+    path = kernels.default()
     planner, args = _prepare(paper_request(), 1)
-    planner.equality.native = native
+    assert planner.equality.kernels == path
     args["predicted"] = None
     a, b = planner.equality(**args)
     for r, circ in enumerate(planner.system.circuits):
@@ -111,11 +117,12 @@ def test_equality_is_the_paper_circuit_law(native: bool) -> None:
         assert np.allclose(b[rows], circ.sign * eps / args["h"], rtol=0, atol=1e-12)
 
 
-@pytest.mark.parametrize("native", [False, True])
-def test_prediction_removes_the_second_order_term(native: bool) -> None:
+@pytest.mark.usefixtures("kernel_path")
+def test_prediction_removes_the_second_order_term() -> None:
     """With a prediction, b changes by exactly −σ/h · ½Σ[$Δ, $Δ] of the predicted step."""
+    path = kernels.default()
     planner, args = _prepare(paper_request(), 2)
-    planner.equality.native = native
+    assert planner.equality.kernels == path
     _, b_pred = planner.equality(**args)
     pred = args.pop("predicted")
     _, b_plain = planner.equality(**args, predicted=None)
@@ -126,9 +133,11 @@ def test_prediction_removes_the_second_order_term(native: bool) -> None:
         assert np.allclose(change, -circ.sign * term / args["h"], rtol=0, atol=1e-12)
 
 
+@pytest.mark.usefixtures("kernel_path")
 def test_rotation_error_near_pi_falls_back_to_numpy() -> None:
     """The C log refuses cos θ ≤ −0.99; the numpy log then gives the right answer."""
     planner, args = _prepare(single_roboturb_track(), 0)
+    assert planner.equality.kernels == kernels.default()
     turn = np.eye(4)
     turn[:3, :3] = exp6(np.array([0.0, 0.0, 3.1, 0.0, 0.0, 0.0]))[:3, :3]
     targets = np.asarray(args["targets"]).copy()
@@ -205,23 +214,54 @@ def test_sample_error_native_matches_numpy(seed: int) -> None:
     rng = np.random.default_rng(seed)
     actual = _random_poses(rng, 1 + seed)
     desired = _random_poses(rng, 1 + seed)
-    numpy_value = _sample_error_numpy(actual, desired)
-    assert math.isclose(sample_error(actual, desired), numpy_value, rel_tol=1e-12)
+    numpy_value = sample_error(actual, desired, kernels="numpy")
+    assert numpy_value == NUMPY_EQUALITY.pose_gap(actual, desired) > 0.0
+    assert math.isclose(sample_error(actual, desired, kernels="native"), numpy_value,
+                        rel_tol=1e-12)
 
 
-@pytest.mark.parametrize("native", [False, True])
-def test_sample_error_of_nan_is_nan(native: bool, monkeypatch: pytest.MonkeyPatch) -> None:
-    if not native:
-        monkeypatch.setattr(robot_module, "_native", None)
+@pytest.mark.usefixtures("kernel_path")
+def test_sample_error_of_nan_is_nan() -> None:
+    path = kernels.default()
     actual = np.stack([np.eye(4)] * 2)
     desired = actual.copy()
     desired[1, 0, 3] = np.nan
     assert math.isnan(sample_error(actual, desired))
+    assert math.isnan(sample_error(actual, desired, kernels=path))
 
 
-def test_numpy_path_is_taken_without_the_extension(monkeypatch: pytest.MonkeyPatch) -> None:
-    """With the extension unloaded, a new equality uses numpy and plans the same."""
-    monkeypatch.setattr(robot_module, "_native", None)
+@pytest.mark.usefixtures("kernel_path")
+def test_equality_uses_the_screws_it_is_given() -> None:
+    """No "last kinematics call" state: A's robot blocks are the screws passed in, also
+    after the group has evaluated another configuration, and b's second-order term is
+    computed from them (both paths agree with numpy on the same inputs)."""
+    path = kernels.default()
+    planner, args = _prepare(unequal_robots_request(), 3)
+    eq = planner.equality
+    assert eq.kernels == path
+    other = args["screws"]
+    planner.group.kinematics(np.zeros(planner.n_joints))  # another state in between
+    rng = np.random.default_rng(4)
+    args["screws"] = [s + 0.01 * rng.normal(size=s.shape) for s in other]
+    a, b = eq(**args)
+    a_np, b_np = StepEquality(planner.system, planner.group, kernels="numpy")(**args)
+    for r, circ in enumerate(planner.system.circuits):
+        block = a[6 * r: 6 * r + 6, planner.slices[circ.robot]]
+        assert np.array_equal(block, circ.sign * args["screws"][circ.robot])
+    assert np.abs(a - a_np).max() == 0.0
+    assert np.abs(b - b_np).max() <= 1e-9 * max(1.0, np.abs(b_np).max())
+    # the second-order term follows the screws given: other screws, other b
+    args["screws"] = other
+    _, b_other = eq(**args)
+    assert np.abs(b_other - b).max() > 1e-6
+
+
+def test_explicit_kernels_and_the_groups_choice() -> None:
+    """StepEquality takes its group's choice unless given one."""
     parsed = kdqp.parse_request(paper_request())
-    system = build_system(parsed)
-    assert not StepEquality(system, RobotGroup(system.robots)).native
+    system = compile_request(parsed).system
+    for choice in ("numpy", "native"):
+        group = RobotGroup(system.robots, kernels=choice)
+        assert StepEquality(system, group).kernels == choice
+        other = "native" if choice == "numpy" else "numpy"
+        assert StepEquality(system, group, kernels=other).kernels == other

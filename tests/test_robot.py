@@ -14,10 +14,12 @@ import pytest
 import scipy.linalg
 from scipy.spatial.transform import Rotation
 
+from kdqp import kernels
+from kdqp.compile import robot_from_spec
 from kdqp.models.roboturb import roboturb
 from kdqp.robot import Joint, JointType, Robot
 from kdqp.schemas import Pose
-from kdqp.system import robot_from_spec
+from tests.test_kernels import kernel_path  # noqa: F401
 
 A1, A2, A3, D4 = 0.150, 0.300, 0.300, 0.089
 
@@ -312,27 +314,48 @@ def test_roboturb_screws_finite_differences_at_random_configurations():
 
 def test_native_kinematics_is_built_and_matches_numpy() -> None:
     """The C path of RobotGroup.kinematics (kdqp/_kinematics.c) equals the numpy path."""
-    from kdqp import robot as robot_module
-    from kdqp.robot import RobotGroup
+    from kdqp import kernels
+    from kdqp.robot import NativeKinematics, NumpyKinematics, RobotGroup
 
-    assert robot_module._native is not None, "the C extension kdqp._kinematics was not built"
+    assert kernels.available(), "the C extensions (kdqp._kinematics) were not built"
     short = Robot("short", [Joint(JointType.REVOLUTE, (0.0, 0.0, 1.0)),
                             Joint(JointType.HELICAL, (1.0, 0.0, 0.0), (0.0, 0.2, 0.0), 0.05),
                             Joint(JointType.PRISMATIC, (0.0, 1.0, 0.0))])
     robots = [robot_from_spec(roboturb("a"), "robots[0]"), short]
-    group = RobotGroup(robots)  # unequal joint counts: the padded path
+    native = RobotGroup(robots, kernels="native")  # unequal joint counts: the padded path
+    numpy = RobotGroup(robots, kernels="numpy")
+    assert isinstance(native._kernels, NativeKinematics)
+    assert isinstance(numpy._kernels, NumpyKinematics)
     rng = np.random.default_rng(11)
     for _ in range(50):
         q = rng.uniform(-3.0, 3.0, size=10)
-        group.native = True
-        tools, screws, bodies = group.kinematics(q)
-        padded = group.padded_screws.copy()
-        group.native = False
-        tools_np, screws_np, bodies_np = group.kinematics(q)
+        tools, screws, bodies = native.kinematics(q)
+        tools_np, screws_np, bodies_np = numpy.kinematics(q)
         np.testing.assert_allclose(tools, tools_np, atol=1e-12)
-        np.testing.assert_allclose(padded, group.padded_screws, atol=1e-12)
         for a, b in zip(screws + bodies, screws_np + bodies_np, strict=True):
+            assert a.shape == b.shape
             np.testing.assert_allclose(a, b, atol=1e-12)
+
+
+@pytest.mark.usefixtures("kernel_path")
+def test_group_kinematics_match_each_robot() -> None:
+    """The batched kinematics of a group equal each robot's own, on both paths."""
+    path = kernels.default()
+    from kdqp.robot import RobotGroup
+
+    short = Robot("short", [Joint(JointType.PRISMATIC, (0.0, 1.0, 0.0)),
+                            Joint(JointType.REVOLUTE, (1.0, 0.0, 0.0), (0.0, 0.1, 0.0))])
+    robots = [robot_from_spec(roboturb("a"), "robots[0]"), short]
+    group = RobotGroup(robots, kernels=path)
+    assert group.kernels == path
+    q = np.random.default_rng(12).uniform(-1.0, 1.0, size=9)
+    tools, screws, bodies = group.kinematics(q)
+    for i, (r, sl) in enumerate(zip(robots, group.slices, strict=True)):
+        np.testing.assert_allclose(tools[i], fk_reference(r, q[sl]) @ r.tool_in_base,
+                                   atol=1e-12)
+        assert screws[i].shape == (6, r.dof) and bodies[i].shape == (r.dof + 1, 4, 4)
+    with pytest.raises(ValueError, match="expected 9 joint values"):
+        group.kinematics(np.zeros(8))
 
 
 def test_robot_without_joints_is_refused() -> None:

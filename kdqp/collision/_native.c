@@ -50,11 +50,16 @@
 #include <stdint.h>
 #include <string.h>
 
-/* Pair kinds (kdqp.collision.model.SWEPT_SWEPT, SWEPT_BOX, GENERIC). */
+/* The constants shared with the Python code: exported as CONSTANTS (and POLISH) and tested
+ * equal to kdqp.collision.model's and kdqp.collision.distance's (tests/test_kernels.py).
+ * Pair kinds (model.SWEPT_SWEPT, SWEPT_BOX, GENERIC) and their most rows at a step
+ * (model.ROWS_PER_KIND). */
 #define KIND_SS 0
 #define KIND_SB 1
 #define KIND_GENERIC 2
-/* kdqp.collision.distance._EPS and DEPTH_TIE */
+#define ROWS_SS 5
+#define ROWS_SB 9
+/* distance._EPS and DEPTH_TIE */
 #define EPS 1e-12
 #define DEPTH_TIE 1e-12
 
@@ -992,236 +997,291 @@ static inline void to_world(const double *pose, const double *v, const double *a
     }
 }
 
-static PyObject *py_exact(PyObject *self, PyObject *args) {
-    Py_buffer poses, ia, ib, kind, radius, hl, he, bc, bh;
-    Py_buffer o_pairs, o_sub, o_d, o_pa, o_pb, o_n, o_local;
-    int offset;
+/* The constant inputs of the exact phase and the segment ends of the step. */
+typedef struct {
+    Py_ssize_t n, n_pairs;
+    const double *P, *RAD, *HL, *HE;
+    const int64_t *IA, *IB, *KIND;
     double d_i, feature_distance, band, dedup, cos2;
-    if (!PyArg_ParseTuple(args, "y*y*y*y*y*y*y*y*y*pdddddw*w*w*w*w*w*w*", &poses, &ia, &ib,
-                          &kind, &radius, &hl, &he, &bc, &bh, &offset, &d_i, &feature_distance,
-                          &band, &dedup, &cos2, &o_pairs, &o_sub, &o_d, &o_pa, &o_pb, &o_n,
-                          &o_local)) {
+    const double *e0, *e1;
+} exact_in;
+
+/* A capsule pair: closest points, and (near parallel, near d_s) each segment end against
+ * the other segment into rec[j * stride], j = 0..3, kept unless they repeat a row. */
+static void exact_swept_swept(const exact_in *in, int64_t p, extra_row *rec, Py_ssize_t stride,
+                              double *d, double *pa, double *pb, double *nn) {
+    const int64_t a = in->IA[p], b = in->IB[p];
+    const double *a0 = in->e0 + 3 * a, *a1 = in->e1 + 3 * a;
+    const double *b0 = in->e0 + 3 * b, *b1 = in->e1 + 3 * b;
+    const double ra = in->RAD[a], rb = in->RAD[b];
+    double s0, t0, da[3], db[3];
+    swept_segment_pair(a0, a1, ra, b0, b1, rb, d, pa, pb, nn, &s0, &t0);
+    for (int k = 0; k < 3; k++) {
+        da[k] = a1[k] - a0[k];
+        db[k] = b1[k] - b0[k];
+    }
+    const double dot = dot3(da, db);
+    if (!(dot * dot > in->cos2 * dot3(da, da) * dot3(db, db) && *d <= in->feature_distance)) {
+        for (int j = 0; j < 4; j++) {
+            rec[j * stride].keep = 0;
+        }
+        return;
+    }
+    /* each end against the other segment: a0, a1 vs b; a vs b0, b1 */
+    const double *qa0[4] = {a0, a1, a0, a0}, *qa1[4] = {a0, a1, a1, a1};
+    const double *qb0[4] = {b0, b0, b0, b1}, *qb1[4] = {b1, b1, b0, b1};
+    double ps[5] = {s0, 0.0, 1.0, 0.0, 0.0}, pt[5] = {t0, 0.0, 0.0, 0.0, 1.0}, xd[4];
+    for (int j = 0; j < 4; j++) {
+        extra_row *r = rec + j * stride;
+        swept_segment_pair(qa0[j], qa1[j], ra, qb0[j], qb1[j], rb, &r->d, r->pa, r->pb, r->n,
+                           &ps[j + 1], &pt[j + 1]);
+        r->pair = p;
+        r->sub = j + 1;
+        xd[j] = r->d;
+    }
+    ps[1] = 0.0;
+    ps[2] = 1.0;
+    pt[3] = 0.0;
+    pt[4] = 1.0;
+    const double la = 2.0 * in->HL[a], lb = 2.0 * in->HL[b];
+    const double bound = *d + in->band < in->d_i ? *d + in->band : in->d_i;
+    for (int i = 1; i < 5; i++) {
+        int dup = 0;
+        for (int j = 0; j < i; j++) {
+            dup |= fabs(ps[i] - ps[j]) * la < in->dedup && fabs(pt[i] - pt[j]) * lb < in->dedup;
+        }
+        rec[(i - 1) * stride].keep = !dup && xd[i - 1] <= bound;
+    }
+}
+
+/* A capsule-box pair: closest points (world), and (near d_s) the 8 breakpoint rows into
+ * rec[0..7] (returns how many rows it wrote: 0 or 8). */
+static int exact_swept_box(const exact_in *in, int64_t p, extra_row *rec, double *d,
+                           double *pa, double *pb, double *nn) {
+    const int64_t a = in->IA[p], b = in->IB[p];
+    const double *pose = in->P + 16 * b;
+    const double tb[3] = {pose[3], pose[7], pose[11]};
+    double la[3], lb[3];
+    for (int j = 0; j < 3; j++) { /* (e - t) @ R */
+        double u0 = 0.0, u1 = 0.0;
+        for (int i = 0; i < 3; i++) {
+            u0 += (in->e0[3 * a + i] - tb[i]) * pose[4 * i + j];
+            u1 += (in->e1[3 * a + i] - tb[i]) * pose[4 * i + j];
+        }
+        la[j] = u0;
+        lb[j] = u1;
+    }
+    double qa[3], qb[3], qn[3], tm, fd[8], fa[24], fb[24], fn[24], ts[8];
+    swept_box_pair(la, lb, in->RAD[a], in->HE + 3 * b, d, qa, qb, qn, &tm, fd, fa, fb, fn, ts);
+    to_world(pose, qa, tb, pa);
+    to_world(pose, qn, NULL, nn);
+    for (int k = 0; k < 3; k++) {
+        pb[k] = pa[k] + *d * nn[k];
+    }
+    if (!(*d <= in->feature_distance)) {
+        return 0;
+    }
+    const double seg_len = 2.0 * in->HL[a];
+    const double bound = *d + in->band < in->d_i ? *d + in->band : in->d_i;
+    for (int c8 = 0; c8 < 8; c8++) { /* the breakpoints near the pair's distance */
+        int fresh = fabs(ts[c8] - tm) * seg_len >= in->dedup;
+        if (c8 > 0) {
+            fresh = fresh && (ts[c8] - ts[c8 - 1]) * seg_len >= in->dedup;
+        }
+        extra_row *r = rec + c8;
+        r->keep = fd[c8] <= bound && fresh;
+        r->pair = p;
+        r->sub = c8 + 1;
+        r->d = fd[c8];
+        to_world(pose, fa + 3 * c8, tb, r->pa);
+        to_world(pose, fn + 3 * c8, NULL, r->n);
+        for (int k = 0; k < 3; k++) {
+            r->pb[k] = r->pa[k] + r->d * r->n[k];
+        }
+    }
+    return 8;
+}
+
+/* The rows of the candidates, in the numpy path's order: the closest points of each
+ * candidate within d_i (generic ones as sub = -1 placeholders), then the capsule pairs'
+ * extra rows sub-major, then the capsule-box pairs' extra rows. xs holds 4 rows per
+ * capsule candidate and 8 per capsule-box candidate. Returns 0 with an exception set. */
+static int exact_rows(const exact_in *in, const int64_t *cand, Py_ssize_t n_cand,
+                      extra_row *xs, rows_out *out, double *lower_d, Py_ssize_t *n_generic) {
+    Py_ssize_t n_ss = 0, k_ss = 0, n_sb = 0;
+    for (Py_ssize_t c = 0; c < n_cand; c++) { /* capsule extras go sub-major: count first */
+        n_ss += in->KIND[cand[c]] == KIND_SS;
+    }
+    extra_row *x_sb = xs + (ROWS_SS - 1) * n_ss;
+    for (Py_ssize_t c = 0; c < n_cand; c++) {
+        const int64_t p = cand[c];
+        double d, pa[3], pb[3], nn[3];
+        if (in->KIND[p] == KIND_SS) {
+            exact_swept_swept(in, p, xs + k_ss++, n_ss, &d, pa, pb, nn);
+        } else if (in->KIND[p] == KIND_SB) {
+            n_sb += exact_swept_box(in, p, x_sb + n_sb, &d, pa, pb, nn);
+        } else { /* generic: filled in by Python */
+            const double nan3[3] = {NAN, NAN, NAN};
+            if (!push_row(out, p, -1, NAN, nan3, nan3, nan3)) {
+                return 0;
+            }
+            (*n_generic)++;
+            continue;
+        }
+        *lower_d = d < *lower_d ? d : *lower_d;
+        if (d <= in->d_i && !push_row(out, p, 0, d, pa, pb, nn)) {
+            return 0;
+        }
+    }
+    for (Py_ssize_t i = 0; i < (ROWS_SS - 1) * n_ss + n_sb; i++) {
+        const extra_row *r = xs + i;
+        if (r->keep && !push_row(out, r->pair, r->sub, r->d, r->pa, r->pb, r->n)) {
+            return 0;
+        }
+    }
+    return 1;
+}
+
+/* Witness a of every row in the frame of shape a: (p_a - t_a) @ R_a. */
+static void local_witnesses(const double *P, const int64_t *IA, const rows_out *out,
+                            double *L) {
+    for (Py_ssize_t i = 0; i < out->m; i++) {
+        const double *pose = P + 16 * IA[out->pairs[i]];
+        for (int j = 0; j < 3; j++) {
+            double u = 0.0;
+            for (int k = 0; k < 3; k++) {
+                u += (out->pa[3 * i + k] - pose[4 * k + 3]) * pose[4 * k + j];
+            }
+            L[3 * i + j] = u;
+        }
+    }
+}
+
+/* Element boxes (centre, half sizes) and segment ends e0 = p - R_z l, e1 = p + R_z l
+ * (n x 3 each, into work: 12 n doubles). */
+static void exact_geometry(const exact_in *in, const double *bc, const double *bh, int offset,
+                           double *work) {
+    double *e0 = work + 6 * in->n, *e1 = work + 9 * in->n;
+    world_boxes(in->n, in->P, bc, bh, offset, work, work + 3 * in->n);
+    for (Py_ssize_t e = 0; e < in->n; e++) {
+        for (int i = 0; i < 3; i++) {
+            const double axis = in->P[16 * e + 4 * i + 2] * in->HL[e];
+            e0[3 * e + i] = in->P[16 * e + 4 * i + 3] - axis;
+            e1[3 * e + i] = in->P[16 * e + 4 * i + 3] + axis;
+        }
+    }
+}
+
+/* Broad phase into cand (returns the count); the smallest bound of the other pairs and
+ * the number of extra rows the candidates may have. */
+static Py_ssize_t exact_candidates(const exact_in *in, const double *work, int64_t *cand,
+                                   double *lower_sq, Py_ssize_t *n_extra) {
+    const double d_i_sq = in->d_i * in->d_i;
+    Py_ssize_t n_cand = 0;
+    for (Py_ssize_t p = 0; p < in->n_pairs; p++) {
+        const double sq = pair_gap_sq(work, work + 3 * in->n, in->IA[p], in->IB[p]);
+        if (sq <= d_i_sq) {
+            cand[n_cand++] = p;
+            *n_extra += in->KIND[p] == KIND_SS ? ROWS_SS - 1
+                                               : (in->KIND[p] == KIND_SB ? ROWS_SB - 1 : 0);
+        } else {
+            *lower_sq = sq < *lower_sq ? sq : *lower_sq;
+        }
+    }
+    return n_cand;
+}
+
+/* 0 (exception set) unless the buffers have the sizes of n elements, n_pairs pairs and
+ * cap rows and the pair kinds and indices are valid. */
+static int exact_check(Py_buffer *b, Py_ssize_t n, Py_ssize_t n_pairs, Py_ssize_t cap) {
+    /* b: poses ia ib kind radius hl he bc bh | pairs sub d pa pb n local */
+    if (!check_size(&b[0], 16 * n, "poses") || !check_size(&b[1], n_pairs, "ia") ||
+        !check_size(&b[2], n_pairs, "ib") || !check_size(&b[3], n_pairs, "kind") ||
+        !check_size(&b[5], n, "half_length") || !check_size(&b[6], 3 * n, "half_extents") ||
+        !check_size(&b[7], 3 * n, "box_center") || !check_size(&b[8], 3 * n, "box_half") ||
+        !check_size(&b[9], cap, "pairs") || !check_size(&b[10], cap, "sub") ||
+        !check_size(&b[12], 3 * cap, "point_a") || !check_size(&b[13], 3 * cap, "point_b") ||
+        !check_size(&b[14], 3 * cap, "normal") || !check_size(&b[15], 3 * cap, "local_a") ||
+        !check_pairs(b[1].buf, b[2].buf, n_pairs, n)) {
+        return 0;
+    }
+    const int64_t *kind = b[3].buf;
+    for (Py_ssize_t p = 0; p < n_pairs; p++) {
+        if (kind[p] < KIND_SS || kind[p] > KIND_GENERIC) {
+            PyErr_SetString(PyExc_ValueError, "unknown pair kind");
+            return 0;
+        }
+    }
+    return 1;
+}
+
+static int all_finite(const double *x, Py_ssize_t count) {
+    for (Py_ssize_t i = 0; i < count; i++) {
+        if (!isfinite(x[i])) {
+            return 0;
+        }
+    }
+    return 1;
+}
+
+/* exact(...) -> (rows, generic, lower): see the methods table. */
+static PyObject *py_exact(PyObject *self, PyObject *args) {
+    Py_buffer b[16]; /* poses ia ib kind radius hl he bc bh | pairs sub d pa pb n local */
+    int offset;
+    exact_in in;
+    if (!PyArg_ParseTuple(args, "y*y*y*y*y*y*y*y*y*pdddddw*w*w*w*w*w*w*", &b[0], &b[1], &b[2],
+                          &b[3], &b[4], &b[5], &b[6], &b[7], &b[8], &offset, &in.d_i,
+                          &in.feature_distance, &in.band, &in.dedup, &in.cos2, &b[9], &b[10],
+                          &b[11], &b[12], &b[13], &b[14], &b[15])) {
         return NULL;
     }
     PyObject *result = NULL;
-    double *centre = NULL;
+    double *work = NULL;
     int64_t *cand = NULL;
     extra_row *xs = NULL;
-    Py_ssize_t n = radius.len / 8, n_pairs = ia.len / 8, cap = o_d.len / 8;
-    if (!check_size(&poses, 16 * n, "poses") || !check_size(&ia, n_pairs, "ia") ||
-        !check_size(&ib, n_pairs, "ib") || !check_size(&kind, n_pairs, "kind") ||
-        !check_size(&hl, n, "half_length") || !check_size(&he, 3 * n, "half_extents") ||
-        !check_size(&bc, 3 * n, "box_center") || !check_size(&bh, 3 * n, "box_half") ||
-        !check_size(&o_pairs, cap, "pairs") || !check_size(&o_sub, cap, "sub") ||
-        !check_size(&o_pa, 3 * cap, "point_a") || !check_size(&o_pb, 3 * cap, "point_b") ||
-        !check_size(&o_n, 3 * cap, "normal") || !check_size(&o_local, 3 * cap, "local_a") ||
-        !check_pairs(ia.buf, ib.buf, n_pairs, n)) {
+    in.n = b[4].len / 8;
+    in.n_pairs = b[1].len / 8;
+    const Py_ssize_t cap = b[11].len / 8;
+    if (!exact_check(b, in.n, in.n_pairs, cap)) {
         goto done;
     }
-    const double *P = poses.buf, *RAD = radius.buf, *HL = hl.buf, *HE = he.buf;
-    const int64_t *IA = ia.buf, *IB = ib.buf, *KIND = kind.buf;
-    for (Py_ssize_t i = 0; i < 16 * n; i++) {
-        if (!isfinite(P[i])) {
-            result = Py_BuildValue("(nnd)", (Py_ssize_t)-1, (Py_ssize_t)0, 0.0);
-            goto done;
-        }
+    in.P = b[0].buf, in.RAD = b[4].buf, in.HL = b[5].buf, in.HE = b[6].buf;
+    in.IA = b[1].buf, in.IB = b[2].buf, in.KIND = b[3].buf;
+    if (!all_finite(in.P, 16 * in.n)) {
+        result = Py_BuildValue("(nnd)", (Py_ssize_t)-1, (Py_ssize_t)0, 0.0);
+        goto done;
     }
-    for (Py_ssize_t p = 0; p < n_pairs; p++) {
-        if (KIND[p] < KIND_SS || KIND[p] > KIND_GENERIC) {
-            PyErr_SetString(PyExc_ValueError, "unknown pair kind");
-            goto done;
-        }
-    }
-    /* Element boxes and segment ends e0 = p - R_z l, e1 = p + R_z l (n x 3 each). */
-    centre = PyMem_Malloc((12 * n + 1) * sizeof(double));
-    cand = PyMem_Malloc((n_pairs + 1) * sizeof(int64_t));
-    if (centre == NULL || cand == NULL) {
+    work = PyMem_Malloc((12 * in.n + 1) * sizeof(double));
+    cand = PyMem_Malloc((in.n_pairs + 1) * sizeof(int64_t));
+    if (work == NULL || cand == NULL) {
         PyErr_NoMemory();
         goto done;
     }
-    double *halfw = centre + 3 * n, *e0 = centre + 6 * n, *e1 = centre + 9 * n;
-    world_boxes(n, P, bc.buf, bh.buf, offset, centre, halfw);
-    for (Py_ssize_t e = 0; e < n; e++) {
-        for (int i = 0; i < 3; i++) {
-            double axis = P[16 * e + 4 * i + 2] * HL[e];
-            e0[3 * e + i] = P[16 * e + 4 * i + 3] - axis;
-            e1[3 * e + i] = P[16 * e + 4 * i + 3] + axis;
-        }
-    }
-    /* Broad phase; the smallest bound of the pairs that are not candidates. */
-    double d_i_sq = d_i * d_i, lower_sq = INFINITY, lower_d = INFINITY;
-    Py_ssize_t n_cand = 0, n_extra = 0;
-    for (Py_ssize_t p = 0; p < n_pairs; p++) {
-        double sq = pair_gap_sq(centre, halfw, IA[p], IB[p]);
-        if (sq <= d_i_sq) {
-            cand[n_cand++] = p;
-            n_extra += KIND[p] == KIND_SS ? 4 : (KIND[p] == KIND_SB ? 8 : 0);
-        } else {
-            lower_sq = sq < lower_sq ? sq : lower_sq;
-        }
-    }
+    exact_geometry(&in, b[7].buf, b[8].buf, offset, work);
+    in.e0 = work + 6 * in.n;
+    in.e1 = work + 9 * in.n;
+    double lower_sq = INFINITY, lower_d = INFINITY;
+    Py_ssize_t n_extra = 0, n_generic = 0;
+    const Py_ssize_t n_cand = exact_candidates(&in, work, cand, &lower_sq, &n_extra);
     xs = PyMem_Malloc((n_extra + 1) * sizeof(extra_row));
     if (xs == NULL) {
         PyErr_NoMemory();
         goto done;
     }
-    rows_out out = {cap, 0, o_pairs.buf, o_sub.buf, o_d.buf, o_pa.buf, o_pb.buf, o_n.buf};
-    extra_row *x_ss = xs;
-    Py_ssize_t n_ss = 0, n_sb = 0, n_generic = 0;
-    /* SS extras are written sub-major after all candidates: count the SS ones first. */
-    for (Py_ssize_t c = 0; c < n_cand; c++) {
-        n_ss += KIND[cand[c]] == KIND_SS;
+    rows_out out = {cap, 0, b[9].buf, b[10].buf, b[11].buf, b[12].buf, b[13].buf, b[14].buf};
+    if (!exact_rows(&in, cand, n_cand, xs, &out, &lower_d, &n_generic)) {
+        goto done;
     }
-    Py_ssize_t k_ss = 0; /* SS candidates near parallel and near d_s so far */
-    extra_row *x_sb = xs + 4 * n_ss;
-    for (Py_ssize_t c = 0; c < n_cand; c++) {
-        int64_t p = cand[c], a = IA[p], b = IB[p];
-        double d, pa[3], pb[3], nn[3];
-        if (KIND[p] == KIND_SS) {
-            const double *a0 = e0 + 3 * a, *a1 = e1 + 3 * a, *b0 = e0 + 3 * b, *b1 = e1 + 3 * b;
-            double ra = RAD[a], rb = RAD[b], s0, t0;
-            swept_segment_pair(a0, a1, ra, b0, b1, rb, &d, pa, pb, nn, &s0, &t0);
-            double da[3], db[3];
-            for (int k = 0; k < 3; k++) {
-                da[k] = a1[k] - a0[k];
-                db[k] = b1[k] - b0[k];
-            }
-            double dot = dot3(da, db);
-            if (dot * dot > cos2 * dot3(da, da) * dot3(db, db) && d <= feature_distance) {
-                /* each end against the other segment: a0, a1 vs b; a vs b0, b1 */
-                const double *qa0[4] = {a0, a1, a0, a0}, *qa1[4] = {a0, a1, a1, a1};
-                const double *qb0[4] = {b0, b0, b0, b1}, *qb1[4] = {b1, b1, b0, b1};
-                double ps[5], pt[5], xd[4];
-                ps[0] = s0;
-                pt[0] = t0;
-                extra_row *rec = x_ss + k_ss; /* rows k_ss + j n_ss, j = 0..3 (sub-major) */
-                for (int j = 0; j < 4; j++) {
-                    extra_row *r = rec + j * n_ss;
-                    swept_segment_pair(qa0[j], qa1[j], ra, qb0[j], qb1[j], rb, &r->d, r->pa,
-                                       r->pb, r->n, &ps[j + 1], &pt[j + 1]);
-                    r->pair = p;
-                    r->sub = j + 1;
-                    xd[j] = r->d;
-                }
-                ps[1] = 0.0;
-                ps[2] = 1.0;
-                pt[3] = 0.0;
-                pt[4] = 1.0;
-                double la = 2.0 * HL[a], lb = 2.0 * HL[b];
-                double bound = d + band < d_i ? d + band : d_i;
-                for (int i = 1; i < 5; i++) {
-                    int dup = 0;
-                    for (int j = 0; j < i; j++) {
-                        dup |= fabs(ps[i] - ps[j]) * la < dedup && fabs(pt[i] - pt[j]) * lb < dedup;
-                    }
-                    rec[(i - 1) * n_ss].keep = !dup && xd[i - 1] <= bound;
-                }
-            } else {
-                for (int j = 0; j < 4; j++) {
-                    x_ss[k_ss + j * n_ss].keep = 0;
-                }
-            }
-            k_ss++;
-        } else if (KIND[p] == KIND_SB) {
-            const double *pose = P + 16 * b;
-            const double tb[3] = {pose[3], pose[7], pose[11]};
-            double la[3], lb[3];
-            for (int j = 0; j < 3; j++) { /* (e - t) @ R */
-                double u0 = 0.0, u1 = 0.0;
-                for (int i = 0; i < 3; i++) {
-                    u0 += (e0[3 * a + i] - tb[i]) * pose[4 * i + j];
-                    u1 += (e1[3 * a + i] - tb[i]) * pose[4 * i + j];
-                }
-                la[j] = u0;
-                lb[j] = u1;
-            }
-            double qa[3], qb[3], qn[3], tm, fd[8], fa[24], fb[24], fn[24], ts[8];
-            double ra = RAD[a];
-            swept_box_pair(la, lb, ra, HE + 3 * b, &d, qa, qb, qn, &tm, fd, fa, fb, fn, ts);
-            to_world(pose, qa, tb, pa);
-            to_world(pose, qn, NULL, nn);
-            for (int k = 0; k < 3; k++) {
-                pb[k] = pa[k] + d * nn[k];
-            }
-            if (d <= feature_distance) { /* the breakpoints near the pair's distance */
-                double seg_len = 2.0 * HL[a];
-                double bound = d + band < d_i ? d + band : d_i;
-                for (int c8 = 0; c8 < 8; c8++) {
-                    int fresh = fabs(ts[c8] - tm) * seg_len >= dedup;
-                    if (c8 > 0) {
-                        fresh = fresh && (ts[c8] - ts[c8 - 1]) * seg_len >= dedup;
-                    }
-                    extra_row *r = x_sb + n_sb++;
-                    r->keep = fd[c8] <= bound && fresh;
-                    r->pair = p;
-                    r->sub = c8 + 1;
-                    r->d = fd[c8];
-                    to_world(pose, fa + 3 * c8, tb, r->pa);
-                    to_world(pose, fn + 3 * c8, NULL, r->n);
-                    for (int k = 0; k < 3; k++) {
-                        r->pb[k] = r->pa[k] + r->d * r->n[k];
-                    }
-                }
-            }
-        } else { /* generic: filled in by Python */
-            const double nan3[3] = {NAN, NAN, NAN};
-            if (!push_row(&out, p, -1, NAN, nan3, nan3, nan3)) {
-                goto done;
-            }
-            n_generic++;
-            continue;
-        }
-        lower_d = d < lower_d ? d : lower_d;
-        if (d <= d_i && !push_row(&out, p, 0, d, pa, pb, nn)) {
-            goto done;
-        }
-    }
-    /* extra rows: capsule pairs sub-major (k_ss == n_ss here), then capsule-box pairs */
-    for (Py_ssize_t i = 0; i < 4 * n_ss + n_sb; i++) {
-        extra_row *r = xs + i;
-        if (r->keep && !push_row(&out, r->pair, r->sub, r->d, r->pa, r->pb, r->n)) {
-            goto done;
-        }
-    }
-    /* Witness a in the frame of shape a: (p_a - t_a) @ R_a. */
-    {
-        double *L = o_local.buf;
-        for (Py_ssize_t i = 0; i < out.m; i++) {
-            const double *pose = P + 16 * IA[out.pairs[i]];
-            for (int j = 0; j < 3; j++) {
-                double u = 0.0;
-                for (int k = 0; k < 3; k++) {
-                    u += (out.pa[3 * i + k] - pose[4 * k + 3]) * pose[4 * k + j];
-                }
-                L[3 * i + j] = u;
-            }
-        }
-    }
-    {
-        double lower = sqrt(lower_sq);
-        lower = lower_d < lower ? lower_d : lower;
-        result = Py_BuildValue("(nnd)", out.m, n_generic, lower);
-    }
+    local_witnesses(in.P, in.IA, &out, b[15].buf);
+    const double lower = sqrt(lower_sq);
+    result = Py_BuildValue("(nnd)", out.m, n_generic, lower_d < lower ? lower_d : lower);
 done:
-    PyMem_Free(centre);
+    PyMem_Free(work);
     PyMem_Free(cand);
     PyMem_Free(xs);
-    PyBuffer_Release(&poses);
-    PyBuffer_Release(&ia);
-    PyBuffer_Release(&ib);
-    PyBuffer_Release(&kind);
-    PyBuffer_Release(&radius);
-    PyBuffer_Release(&hl);
-    PyBuffer_Release(&he);
-    PyBuffer_Release(&bc);
-    PyBuffer_Release(&bh);
-    PyBuffer_Release(&o_pairs);
-    PyBuffer_Release(&o_sub);
-    PyBuffer_Release(&o_d);
-    PyBuffer_Release(&o_pa);
-    PyBuffer_Release(&o_pb);
-    PyBuffer_Release(&o_n);
-    PyBuffer_Release(&o_local);
+    for (int k = 0; k < 16; k++) {
+        PyBuffer_Release(&b[k]);
+    }
     return result;
 }
 
@@ -2109,7 +2169,18 @@ PyMODINIT_FUNC PyInit__native(void) {
     if (m == NULL) {
         return NULL;
     }
-    /* the polish constants, for the test that they match kdqp.collision.distance */
+    /* the shared constants, for the test that they match the Python ones */
+    PyObject *shared = Py_BuildValue(
+        "{s:d,s:d,s:d,s:i,s:i,s:i,s:i,s:i,s:i,s:i,s:i,s:i}", "EPS", EPS, "DEPTH_TIE",
+        DEPTH_TIE, "CORE_TIE", CORE_TIE, "KIND_SWEPT_SWEPT", KIND_SS, "KIND_SWEPT_BOX", KIND_SB,
+        "KIND_GENERIC", KIND_GENERIC, "SHAPE_SPHERE", SHAPE_SPHERE, "SHAPE_CAPSULE",
+        SHAPE_CAPSULE, "SHAPE_BOX", SHAPE_BOX, "SHAPE_CYLINDER", SHAPE_CYLINDER,
+        "ROWS_PER_SWEPT_SWEPT", ROWS_SS, "ROWS_PER_SWEPT_BOX", ROWS_SB);
+    if (shared == NULL || PyModule_AddObject(m, "CONSTANTS", shared) < 0) {
+        Py_XDECREF(shared);
+        Py_DECREF(m);
+        return NULL;
+    }
     PyObject *consts = Py_BuildValue(
         "{s:i,s:i,s:d,s:d,s:d,s:d,s:d,s:d,s:d,s:i,s:d}", "ITERATIONS", POLISH_ITERATIONS,
         "LINE_SEARCH", POLISH_LINE_SEARCH, "GAP", POLISH_GAP, "TOUCH", POLISH_TOUCH, "STEP",

@@ -36,28 +36,28 @@ fall back to a plain step when they do not shorten the pair. The result is certi
 is a lower bound of the distance, and the iteration stops when it is within
 :data:`POLISH_GAP` (1e-13 m) of the witness distance ``|p_b − p_a|``, an upper bound.
 
-The batched closed forms :func:`swept_segments` and :func:`swept_box`, and the polish of
-cylinders against spheres, capsules, boxes and cylinders, run in C
-(``kdqp.collision._native``) when it is built and :data:`kdqp.collision.native.enabled`
-(the batched ones on inputs of exactly the shapes M×3 and (M,)); so do the polytope cores
-(box–box, box–mesh, mesh–mesh, sphere/capsule–mesh: ``_native.core``, from the shapes'
-cached packed arrays) and the closest point of a mesh (``_native.mesh_project``). The numpy
-code is the fallback and the reference (meshes are always polished in numpy); ties among
+Every query has a numpy implementation (the reference) and a C one
+(:class:`NumpyShapes`, :class:`NativeShapes` of :class:`kdqp.kernels.ShapeKernels`; README,
+"What runs in C"), chosen by the ``kernels`` argument or the process-wide choice; ties among
 equivalent features are resolved to the first within :data:`CORE_TIE` on both paths.
 """
 
 from __future__ import annotations
 
+import functools
 import math
 import time
 from dataclasses import dataclass
+from types import ModuleType
 
 import numpy as np
 
-from kdqp.collision import native
+from kdqp import kernels as _kernels
 from kdqp.collision.geometry import CollisionError, CollisionShape, Polytope
+from kdqp.kernels import ShapeKernels
 from kdqp.se3 import Array
 
+#: Distances below this are zero (normals from other features) [m].
 _EPS = 1e-12
 #: Polish of cylinder pairs (:func:`polish_pair`; the C kernel has the same values):
 #: Newton iterations, and step halvings of each line search;
@@ -79,8 +79,8 @@ POLISH_CROSSING = 1e-12
 POLISH_SLACK = 1e-15
 POLISH_STALL = 3
 POLISH_STALL_STEP = 1e-16
-#: Shape codes of the C polish.
-_NATIVE_KIND = {"sphere": 0, "capsule": 1, "box": 2, "cylinder": 3}
+#: Shape codes of the C polish (exported by the extension as ``CONSTANTS``).
+NATIVE_SHAPE = {"sphere": 0, "capsule": 1, "box": 2, "cylinder": 3}
 #: Penetrating segment–box pairs: the segment end deeper by less than this is a tie [m].
 DEPTH_TIE = 1e-12
 #: Polytope cores (:func:`_core_distance`): separating axes, closest feature pairs and
@@ -165,7 +165,7 @@ def _any_perpendicular(d: Array) -> Array:
 
 
 def swept_segments(a0: Array, a1: Array, ra: Array, b0: Array, b1: Array, rb: Array,
-                   params: bool = False) -> tuple[Array, ...]:
+                   params: bool = False, kernels: str | None = None) -> tuple[Array, ...]:
     """Signed distances between ball-swept segments (capsules; spheres: a0 = a1).
 
     Args:
@@ -174,6 +174,7 @@ def swept_segments(a0: Array, a1: Array, ra: Array, b0: Array, b1: Array, rb: Ar
         b0, b1: Segment ends of shape b (M×3) [m].
         rb: Sweep radii of b (M,) [m].
         params: Also return the segment parameters ``(s, t)`` of the closest points.
+        kernels: ``"numpy"``, ``"native"`` or None (the process-wide choice).
 
     Returns:
         ``(d, p_a, p_b, n)``: (M,), (M×3), (M×3), (M×3) (and ``s, t`` (M,) with
@@ -181,15 +182,13 @@ def swept_segments(a0: Array, a1: Array, ra: Array, b0: Array, b1: Array, rb: Ar
         then any unit vector perpendicular to the segments, and ``d = −(ra + rb)``, the
         true depth).
     """
-    lib = native.kernels()
-    if lib is not None and _batch_ok(ra.shape[0] if ra.ndim == 1 else -1, (a0, a1, b0, b1),
-                                     (ra, rb)):
-        m = ra.shape[0]
-        d, s, t = np.empty(m), np.empty(m), np.empty(m)
-        pa, pb, n = np.empty((m, 3)), np.empty((m, 3)), np.empty((m, 3))
-        lib.segments(_f64(a0), _f64(a1), _f64(ra), _f64(b0), _f64(b1), _f64(rb), d, pa, pb, n,
-                     s, t)
-        return (d, pa, pb, n, s, t) if params else (d, pa, pb, n)
+    out = shape_kernels(_kernels.resolve(kernels)).segments(a0, a1, ra, b0, b1, rb)
+    return out if params else out[:4]
+
+
+def _swept_segments_numpy(a0: Array, a1: Array, ra: Array, b0: Array, b1: Array, rb: Array
+                          ) -> tuple[Array, ...]:
+    """:func:`swept_segments` in numpy: ``(d, p_a, p_b, n, s, t)``."""
     da = a1 - a0
     db = b1 - b0
     s, t = closest_segment_params(a0, da, b0, db)
@@ -197,7 +196,7 @@ def swept_segments(a0: Array, a1: Array, ra: Array, b0: Array, b1: Array, rb: Ar
     cb = b0 + t[:, None] * db
     diff = cb - ca
     core = np.sqrt((diff * diff).sum(axis=1))
-    ok = core > 1e-12
+    ok = core > _EPS
     n = diff / np.where(ok, core, 1.0)[:, None]
     if not ok.all():
         perp = np.cross(da, db)
@@ -208,15 +207,11 @@ def swept_segments(a0: Array, a1: Array, ra: Array, b0: Array, b1: Array, rb: Ar
                                                         da, db)))
         n = np.where(ok[:, None], n, fallback)
     d = core - ra - rb
-    pa = ca + ra[:, None] * n
-    pb = cb - rb[:, None] * n
-    if params:
-        return d, pa, pb, n, s, t
-    return d, pa, pb, n
+    return d, ca + ra[:, None] * n, cb - rb[:, None] * n, n, s, t
 
 
-def swept_box(a0: Array, a1: Array, ra: Array, half: Array, features: bool = False
-              ) -> tuple[Array, ...]:
+def swept_box(a0: Array, a1: Array, ra: Array, half: Array, features: bool = False,
+              kernels: str | None = None) -> tuple[Array, ...]:
     """Signed distances between ball-swept segments and boxes, in each box's frame.
 
     The squared distance from ``p(t) = a0 + t (a1 − a0)`` to the box is a convex, C¹,
@@ -230,6 +225,7 @@ def swept_box(a0: Array, a1: Array, ra: Array, half: Array, features: bool = Fal
         ra: Sweep radii (M,) [m].
         half: Box half extents (M×3) [m].
         features: Also return the distances at every breakpoint (see Returns).
+        kernels: ``"numpy"``, ``"native"`` or None (the process-wide choice).
 
     Returns:
         ``(d, p_a, p_b, n)`` in the box frames: (M,), (M×3), (M×3), (M×3); with
@@ -239,20 +235,15 @@ def swept_box(a0: Array, a1: Array, ra: Array, half: Array, features: bool = Fal
         parallel to a face), ``fd = inf`` for points inside the box; the segment
         parameter of the closest point (M,) and of the breakpoints (M×8).
     """
-    lib = native.kernels()
-    if lib is not None and _batch_ok(ra.shape[0] if ra.ndim == 1 else -1, (a0, a1, half),
-                                     (ra,)):
-        k = ra.shape[0]
-        d, t = np.empty(k), np.empty(k)
-        pa, pb, n = np.empty((k, 3)), np.empty((k, 3)), np.empty((k, 3))
-        fd, ts = np.empty((k, 8)), np.empty((k, 8))
-        fa, fb, fn = np.empty((k, 8, 3)), np.empty((k, 8, 3)), np.empty((k, 8, 3))
-        lib.segment_box(_f64(a0), _f64(a1), _f64(ra), _f64(half), d, pa, pb, n, t, fd, fa, fb,
-                        fn, ts)
-        return (d, pa, pb, n, fd, fa, fb, fn, t, ts) if features else (d, pa, pb, n)
+    return shape_kernels(_kernels.resolve(kernels)).segment_box(a0, a1, ra, half, features)
+
+
+def _box_breakpoints(a0: Array, b: Array, half: Array, features: bool
+                     ) -> tuple[Array, Array, Array, Array]:
+    """Segment parameters ``ts`` (M×8: 0, the six face-plane crossings clipped to [0, 1]
+    (sorted with ``features``), 1), the points there, their closest box points and the
+    residuals (M×8×3 each), box frame."""
     m = a0.shape[0]
-    b = a1 - a0
-    lo, hi = -half[:, None, :], half[:, None, :]
     inv = 1.0 / np.where(np.abs(b) > 1e-300, b, np.inf)  # 0 for axes the segment spans not
     bp = np.empty((m, 6))
     bp[:, :3] = (half - a0) * inv
@@ -264,35 +255,44 @@ def swept_box(a0: Array, a1: Array, ra: Array, half: Array, features: bool = Fal
     # only needs the largest breakpoint of negative slope and the smallest of another.
     ts[:, 1:7] = np.sort(_clip01(bp), axis=1) if features else _clip01(bp)
     pts = a0[:, None, :] + ts[:, :, None] * b[:, None, :]  # M×8×3
-    box_pts = np.minimum(np.maximum(pts, lo), hi)
-    res = pts - box_pts
-    grad = (res @ b[:, :, None])[:, :, 0]  # nondecreasing in t
+    box_pts = np.minimum(np.maximum(pts, -half[:, None, :]), half[:, None, :])
+    return ts, pts, box_pts, pts - box_pts
+
+
+def _closest_parameter(ts: Array, grad: Array) -> Array:
+    """The minimiser ``t`` (M,) of the squared distance from the derivative ``grad`` at the
+    breakpoints ``ts`` (nondecreasing in t, linear between breakpoints: its root)."""
     neg = grad < 0.0
     t_lo = np.where(neg, ts, -1.0).max(axis=1)  # −1: none (the minimum is at t = 0)
     t_hi = np.where(neg, 2.0, ts).min(axis=1)  # 2: none (the minimum is at t = 1)
     g_lo = np.where(neg, grad, -1e300).max(axis=1)  # finite sentinels: no inf − inf
     g_hi = np.where(neg, 1e300, grad).min(axis=1)
-    # The derivative is linear between those two breakpoints: its root is exact.
     t_root = t_lo - g_lo * (t_hi - t_lo) / (g_hi - g_lo)
-    t = np.where(t_lo < 0.0, 0.0, np.where(t_hi > 1.0, 1.0,
-                                            np.minimum(np.maximum(t_root, t_lo), t_hi)))
+    return np.where(t_lo < 0.0, 0.0, np.where(t_hi > 1.0, 1.0,
+                                               np.minimum(np.maximum(t_root, t_lo), t_hi)))
+
+
+def _swept_box_numpy(a0: Array, a1: Array, ra: Array, half: Array, features: bool
+                     ) -> tuple[Array, ...]:
+    """:func:`swept_box` in numpy."""
+    b = a1 - a0
+    ts, pts, box_pts, res = _box_breakpoints(a0, b, half, features)
+    t = _closest_parameter(ts, (res @ b[:, :, None])[:, :, 0])
     ca = a0 + t[:, None] * b
     cb = np.minimum(np.maximum(ca, -half), half)
     diff = cb - ca
     core = np.sqrt((diff * diff).sum(axis=1))
-    ok = core > 1e-12
+    ok = core > _EPS
     n = diff / np.where(ok, core, 1.0)[:, None]
     d = core - ra
     pa = ca + ra[:, None] * n
     pb = cb
-    if not ok.all():
-        for i in np.flatnonzero(~ok):  # the segment meets the box: separating-axis depth
-            d[i], pa[i], pb[i], n[i] = _segment_box_depth(a0[i], a1[i], float(ra[i]),
-                                                          half[i])
+    for i in np.flatnonzero(~ok):  # the segment meets the box: separating-axis depth
+        d[i], pa[i], pb[i], n[i] = _segment_box_depth(a0[i], a1[i], float(ra[i]), half[i])
     if not features:
         return d, pa, pb, n
     fcore = np.sqrt((res * res).sum(axis=2))
-    fok = fcore > 1e-12
+    fok = fcore > _EPS
     fn = -res / np.where(fok, fcore, 1.0)[..., None]
     fd = np.where(fok, fcore - ra[:, None], np.inf)
     return d, pa, pb, n, fd, pts + ra[:, None, None] * fn, box_pts, fn, t, ts
@@ -485,12 +485,14 @@ def _core_distance(a: _Core, b: _Core) -> Witness:
 
 
 # -- cylinder pairs: python-fcl, then the certified polish --------------------------
-def project(shape: CollisionShape, pose: Array, point: Array) -> Array:
+def project(shape: CollisionShape, pose: Array, point: Array,
+            kernels: str | None = None) -> Array:
     """Closest point of a shape (solid) to a world point (3,) [m], world frame.
 
-    The projection of :func:`_project_jacobian` (which also gives its Jacobian).
+    The projection of :func:`_project_jacobian` (which also gives its Jacobian);
+    ``kernels``: ``"numpy"``, ``"native"`` or None (the process-wide choice).
     """
-    return _project_jacobian(shape, pose, point)[0]
+    return _project_jacobian(shape, pose, point, shape_kernels(_kernels.resolve(kernels)))[0]
 
 
 def _mesh_closest(poly: Polytope, p: Array) -> tuple[int, Array]:
@@ -502,15 +504,9 @@ def _mesh_closest(poly: Polytope, p: Array) -> tuple[int, Array]:
 
     Returns:
         ``(k, q)``: ``k = −1`` and ``q = p`` when ``p`` is inside, else the first closest
-        triangle and the closest point on it (3,) [m]. In C (``_native.mesh_project``)
-        when the extension is enabled.
+        triangle and the closest point on it (3,) [m] (numpy;
+        :meth:`NativeShapes.mesh_project` is the C kernel).
     """
-    lib = native.kernels()
-    if lib is not None:
-        floats, ints = poly.packed
-        q = np.empty(3)
-        k = int(lib.mesh_project(floats, ints, _f64(p), q))
-        return k, (p if k < 0 else q)
     if np.all(poly.normals @ p <= poly.offsets):
         return -1, p
     close, dist = closest_on_triangles(p[None], poly.vertices[poly.triangles])
@@ -560,7 +556,8 @@ def fcl_signed_distance(shape_a: CollisionShape, pose_a: Array, shape_b: Collisi
 _PolishState = tuple[Array, Array, Array, Array, float, float]
 
 
-def _project_jacobian(shape: CollisionShape, pose: Array, point: Array) -> tuple[Array, Array]:
+def _project_jacobian(shape: CollisionShape, pose: Array, point: Array,
+                      shapes: ShapeKernels) -> tuple[Array, Array]:
     """Closest point of a solid to a world point, and the Jacobian of that projection.
 
     The projection onto a convex set is piecewise smooth; its Jacobian (symmetric, eigenvalues
@@ -575,6 +572,7 @@ def _project_jacobian(shape: CollisionShape, pose: Array, point: Array) -> tuple
         shape: The shape.
         pose: Its frame in the world (4×4).
         point: The world point (3,) [m].
+        shapes: The kernels (meshes: their closest point).
 
     Returns:
         ``(closest, jacobian)``: the closest point (3,) [m] and ``∂closest/∂point`` (3×3),
@@ -612,15 +610,16 @@ def _project_jacobian(shape: CollisionShape, pose: Array, point: Array) -> tuple
             if h > 0.0 and abs(p[2]) <= h:  # closest core point inside the segment
                 jac[2, 2] = 1.0
     else:
-        q, jac = _project_mesh(shape, p)
+        q, jac = _project_mesh(shape, p, shapes)
     return rot @ q + pos, rot @ jac @ rot.T
 
 
-def _project_mesh(shape: CollisionShape, p: Array) -> tuple[Array, Array]:
+def _project_mesh(shape: CollisionShape, p: Array, shapes: ShapeKernels
+                  ) -> tuple[Array, Array]:
     """Closest point of a convex mesh to ``p`` and its Jacobian (shape frame)."""
     poly = shape.polytope
     assert poly is not None
-    k, q = _mesh_closest(poly, p)
+    k, q = shapes.mesh_project(poly, p)
     if k < 0:
         return p, np.eye(3)
     a, b, c = poly.vertices[poly.triangles[k]]
@@ -714,13 +713,13 @@ def _newton_step(ja: Array, jb: Array, r: Array) -> Array:
 
 
 def _polish_numpy(a: CollisionShape, pose_a: Array, b: CollisionShape, pose_b: Array,
-                  start: Array) -> tuple[_PolishState, int]:
+                  start: Array, shapes: ShapeKernels) -> tuple[_PolishState, int]:
     """:func:`polish_pair` in numpy (the C kernel's reference); returns the last state
     ``(p_a, p_b, J_A, J_B, distance, gap)`` and the number of evaluations."""
 
     def evaluate(y: Array) -> _PolishState:
-        x, ja = _project_jacobian(a, pose_a, y)
-        yb, jb = _project_jacobian(b, pose_b, x)
+        x, ja = _project_jacobian(a, pose_a, y, shapes)
+        yb, jb = _project_jacobian(b, pose_b, x, shapes)
         diff = yb - x
         f = float(np.sqrt(diff @ diff))
         if f > 0.0:
@@ -728,7 +727,7 @@ def _polish_numpy(a: CollisionShape, pose_a: Array, b: CollisionShape, pose_b: A
             return x, yb, ja, jb, f, f + _support(b, pose_b, -n) + _support(a, pose_a, n)
         return x, yb, ja, jb, f, math.inf
 
-    y = _project_jacobian(b, pose_b, start)[0]
+    y = _project_jacobian(b, pose_b, start, shapes)[0]
     state = evaluate(y)
     evals, stall, moved = 1, 0, math.inf
     for _ in range(POLISH_ITERATIONS):
@@ -738,7 +737,7 @@ def _polish_numpy(a: CollisionShape, pose_a: Array, b: CollisionShape, pose_b: A
         step = _newton_step(ja, jb, yb - y)
         alpha = min(_crossing(a, pose_a, y, step), _crossing(b, pose_b, x, ja @ step))
         for _ls in range(POLISH_LINE_SEARCH):
-            yc = _project_jacobian(b, pose_b, y + alpha * step)[0]
+            yc = _project_jacobian(b, pose_b, y + alpha * step, shapes)[0]
             trial = evaluate(yc)
             evals += 1
             if trial[4] <= f or (trial[4] <= f + POLISH_SLACK
@@ -784,7 +783,8 @@ class Polished:
 
 
 def polish_pair(shape_a: CollisionShape, pose_a: Array, shape_b: CollisionShape,
-                pose_b: Array, start: Array | None = None) -> Polished:
+                pose_b: Array, start: Array | None = None, kernels: str | None = None
+                ) -> Polished:
     """Closest points of two convex shapes, certified by a separating slab.
 
     Fixed point of alternating exact projections ``y ← P_B(P_A(y))`` (whose fixed points
@@ -800,15 +800,15 @@ def polish_pair(shape_a: CollisionShape, pose_a: Array, shape_b: CollisionShape,
     (:data:`POLISH_TOUCH`), when neither distance nor gap improves for
     :data:`POLISH_STALL` iterations, or after :data:`POLISH_ITERATIONS`.
 
-    Runs in C (``kdqp.collision._native.polish``) for cylinders, spheres, capsules and
-    boxes when the extension is enabled, else (and for meshes) in numpy; both compute the
-    same to rounding.
+    Cylinders, spheres, capsules and boxes have a C kernel (README, "What runs in C");
+    meshes are polished in numpy on both paths.
 
     Args:
         shape_a, shape_b: The shapes.
         pose_a, pose_b: Their frames in the world (4×4).
         start: World point (3,) [m] whose projection on b starts the iteration (default:
             the origin of a's frame).
+        kernels: ``"numpy"``, ``"native"`` or None (the process-wide choice).
 
     Returns:
         The :class:`Polished` pair.
@@ -816,34 +816,18 @@ def polish_pair(shape_a: CollisionShape, pose_a: Array, shape_b: CollisionShape,
     Raises:
         CollisionError: non-finite poses or start.
     """
-    lib = native.kernels()
-    ka, kb = _NATIVE_KIND.get(shape_a.kind), _NATIVE_KIND.get(shape_b.kind)
-    if lib is not None and ka is not None and kb is not None:
-        out = np.empty(11)
-        evals = lib.polish(ka, shape_a.radius, shape_a.half_length, _f64(shape_a.half_extents),
-                           _f64(pose_a), kb, shape_b.radius, shape_b.half_length,
-                           _f64(shape_b.half_extents), _f64(pose_b),
-                           None if start is None else _f64(start), out)
-        if evals < 0:
-            raise CollisionError("non-finite pose passed to a distance query")
-        f, gap = float(out[9]), float(out[10])
-        normal = out[6:9] if f > 0.0 else np.array([1.0, 0.0, 0.0])
-        return Polished(Witness(f, out[0:3], out[3:6], normal), f - gap, evals,
-                        bool(gap <= POLISH_GAP and f - gap > 0.0))
     if start is None:
         start = pose_a[:3, 3]
-    if not (np.all(np.isfinite(pose_a)) and np.all(np.isfinite(pose_b))
-            and np.all(np.isfinite(start))):
-        raise CollisionError("non-finite pose passed to a distance query")
-    (x, yb, _ja, _jb, f, gap), evals = _polish_numpy(shape_a, pose_a, shape_b, pose_b,
-                                                     np.asarray(start, dtype=float))
-    normal = (yb - x) / f if f > 0.0 else np.array([1.0, 0.0, 0.0])
-    return Polished(Witness(f, x, yb, normal), f - gap, evals,
+    out, evals = shape_kernels(_kernels.resolve(kernels)).polish(shape_a, pose_a, shape_b,
+                                                                 pose_b, start)
+    f, gap = float(out[9]), float(out[10])
+    normal = out[6:9] if f > 0.0 else np.array([1.0, 0.0, 0.0])
+    return Polished(Witness(f, out[0:3], out[3:6], normal), f - gap, evals,
                     bool(gap <= POLISH_GAP and f - gap > 0.0))
 
 
 def _cylinder_distance(shape_a: CollisionShape, pose_a: Array, shape_b: CollisionShape,
-                       pose_b: Array) -> Witness:
+                       pose_b: Array, kernels: str | None) -> Witness:
     """Signed distance of a pair with a cylinder: python-fcl, then the certified polish.
 
     fcl's signed distance (its guards: finite poses, fresh result) answers penetration; a
@@ -855,20 +839,26 @@ def _cylinder_distance(shape_a: CollisionShape, pose_a: Array, shape_b: Collisio
     if w.distance < 0.0:
         return w
     start = w.point_b if np.isfinite(w.point_b).all() else None
-    best = polish_pair(shape_a, pose_a, shape_b, pose_b, start).witness
+    best = polish_pair(shape_a, pose_a, shape_b, pose_b, start, kernels).witness
     if best.distance > _EPS:
         return best
     return Witness(best.distance, best.point_a, best.point_b, w.normal)
 
 
 # -- dispatch --------------------------------------------------------------------------
+def _check_finite(*poses: Array) -> None:
+    if not all(np.all(np.isfinite(p)) for p in poses):
+        raise CollisionError("non-finite pose passed to a distance query")
+
+
 def shape_distance(shape_a: CollisionShape, pose_a: Array, shape_b: CollisionShape,
-                   pose_b: Array) -> Witness:
+                   pose_b: Array, kernels: str | None = None) -> Witness:
     """Signed distance between two placed shapes (the generic, one-pair path).
 
     Args:
         shape_a, shape_b: The shapes.
         pose_a, pose_b: Their frames in the world (4×4).
+        kernels: ``"numpy"``, ``"native"`` or None (the process-wide choice).
 
     Returns:
         The :class:`Witness` (world frame).
@@ -877,51 +867,25 @@ def shape_distance(shape_a: CollisionShape, pose_a: Array, shape_b: CollisionSha
         CollisionError: non-finite poses, or a failing fcl query (cylinder pairs).
     """
     if shape_a.kind == "cylinder" or shape_b.kind == "cylinder":
-        return _cylinder_distance(shape_a, pose_a, shape_b, pose_b)  # checks the poses
-    lib = native.kernels()
-    if lib is not None and (shape_a.kind == "mesh" or shape_b.kind == "mesh"
-                            or not (shape_a.is_swept or shape_b.is_swept)):
-        if shape_b.is_swept:  # a mesh against a swept shape: seen from the swept one
-            return flip(_native_core(lib, shape_b, pose_b, shape_a, pose_a))
-        return _native_core(lib, shape_a, pose_a, shape_b, pose_b)
-    if not (np.all(np.isfinite(pose_a)) and np.all(np.isfinite(pose_b))):
-        raise CollisionError("non-finite pose passed to a distance query")
+        return _cylinder_distance(shape_a, pose_a, shape_b, pose_b, kernels)  # checks poses
     if shape_b.is_swept and not shape_a.is_swept:
-        return flip(shape_distance(shape_b, pose_b, shape_a, pose_a))
+        return flip(shape_distance(shape_b, pose_b, shape_a, pose_a, kernels))
+    shapes = shape_kernels(_kernels.resolve(kernels))
     if shape_a.is_swept and shape_b.is_swept:
+        _check_finite(pose_a, pose_b)
         ends = _ends(shape_a, pose_a) + _ends(shape_b, pose_b)
-        d, pa, pb, n = swept_segments(ends[0], ends[1], np.array([shape_a.radius]),
-                                      ends[2], ends[3], np.array([shape_b.radius]))
+        d, pa, pb, n = shapes.segments(ends[0], ends[1], np.array([shape_a.radius]),
+                                       ends[2], ends[3], np.array([shape_b.radius]))[:4]
         return Witness(float(d[0]), pa[0], pb[0], n[0])
     if shape_a.is_swept and shape_b.kind == "box":
+        _check_finite(pose_a, pose_b)
         rot, pos = pose_b[:3, :3], pose_b[:3, 3]
         e0, e1 = _ends(shape_a, pose_a)
-        d, pa, pb, n = swept_box((e0 - pos) @ rot, (e1 - pos) @ rot,
-                                 np.array([shape_a.radius]), shape_b.half_extents[None])
+        d, pa, pb, n = shapes.segment_box((e0 - pos) @ rot, (e1 - pos) @ rot,
+                                          np.array([shape_a.radius]),
+                                          shape_b.half_extents[None], False)
         return Witness(float(d[0]), rot @ pa[0] + pos, rot @ pb[0] + pos, rot @ n[0])
-    return _core_distance(_core(shape_a, pose_a), _core(shape_b, pose_b))
-
-
-_NO_FLOATS = np.zeros(0)
-_NO_INTS = np.zeros(0, dtype=np.int64)
-
-
-def _native_core(lib: object, shape_a: CollisionShape, pose_a: Array, shape_b: CollisionShape,
-                 pose_b: Array) -> Witness:
-    """:func:`_core_distance` of two shapes in C (``_native.core``): a polytope against a
-    polytope, or a swept shape (a) against a polytope (b); the same numbers to rounding.
-
-    Raises:
-        CollisionError: non-finite poses.
-    """
-    pa, pb = shape_a.polytope, shape_b.polytope
-    fa, ia = (_NO_FLOATS, _NO_INTS) if pa is None else pa.packed
-    fb, ib = (_NO_FLOATS, _NO_INTS) if pb is None else pb.packed
-    out = np.empty(10)
-    if lib.core(int(pa is None), shape_a.radius, shape_a.half_length, fa, ia,  # type: ignore[attr-defined]
-                _f64(pose_a), int(pb is None), shape_b.radius, shape_b.half_length, fb, ib,
-                _f64(pose_b), out) < 0:
-        raise CollisionError("non-finite pose passed to a distance query")
+    out = shapes.core(shape_a, pose_a, shape_b, pose_b)  # polytopes (a may be swept)
     return Witness(float(out[0]), out[1:4], out[4:7], out[7:10])
 
 
@@ -934,3 +898,131 @@ def _ends(shape: CollisionShape, pose: Array) -> list[Array]:
 def flip(w: Witness) -> Witness:
     """The same distance seen from the other shape (points swapped, normal reversed)."""
     return Witness(w.distance, w.point_b, w.point_a, -w.normal)
+
+
+# -- the two implementations of kdqp.kernels.ShapeKernels -------------------------------
+_NO_FLOATS = np.zeros(0)
+_NO_INTS = np.zeros(0, dtype=np.int64)
+
+
+def _pack_witness(w: Witness) -> Array:
+    return np.concatenate([[w.distance], w.point_a, w.point_b, w.normal])
+
+
+class NumpyShapes:
+    """:class:`~kdqp.kernels.ShapeKernels` in numpy (the reference)."""
+
+    def segments(self, a0: Array, a1: Array, ra: Array, b0: Array, b1: Array, rb: Array
+                 ) -> tuple[Array, ...]:
+        """See :meth:`kdqp.kernels.ShapeKernels.segments`."""
+        return _swept_segments_numpy(a0, a1, ra, b0, b1, rb)
+
+    def segment_box(self, a0: Array, a1: Array, ra: Array, half: Array, features: bool
+                    ) -> tuple[Array, ...]:
+        """See :meth:`kdqp.kernels.ShapeKernels.segment_box`."""
+        return _swept_box_numpy(a0, a1, ra, half, features)
+
+    def polish(self, a: CollisionShape, pose_a: Array, b: CollisionShape, pose_b: Array,
+               start: Array) -> tuple[Array, int]:
+        """See :meth:`kdqp.kernels.ShapeKernels.polish`."""
+        _check_finite(pose_a, pose_b, start)
+        (x, yb, _ja, _jb, f, gap), evals = _polish_numpy(a, pose_a, b, pose_b,
+                                                         np.asarray(start, dtype=float), self)
+        normal = (yb - x) / f if f > 0.0 else np.zeros(3)
+        return np.concatenate([x, yb, normal, [f, gap]]), evals
+
+    def core(self, a: CollisionShape, pose_a: Array, b: CollisionShape, pose_b: Array
+             ) -> Array:
+        """See :meth:`kdqp.kernels.ShapeKernels.core`."""
+        _check_finite(pose_a, pose_b)
+        return _pack_witness(_core_distance(_core(a, pose_a), _core(b, pose_b)))
+
+    def mesh_project(self, poly: Polytope, p: Array) -> tuple[int, Array]:
+        """See :meth:`kdqp.kernels.ShapeKernels.mesh_project`."""
+        return _mesh_closest(poly, p)
+
+
+class NativeShapes:
+    """:class:`~kdqp.kernels.ShapeKernels` by the C extension ``kdqp.collision._native``.
+
+    Inputs the kernels do not take (a radius broadcast over the batch, other ranks; the
+    polish of a mesh) go to the numpy code, with this object's kernels inside.
+    """
+
+    def __init__(self, lib: ModuleType) -> None:
+        self._lib = lib
+
+    def segments(self, a0: Array, a1: Array, ra: Array, b0: Array, b1: Array, rb: Array
+                 ) -> tuple[Array, ...]:
+        """See :meth:`kdqp.kernels.ShapeKernels.segments`."""
+        m = ra.shape[0] if ra.ndim == 1 else -1
+        if not _batch_ok(m, (a0, a1, b0, b1), (ra, rb)):
+            return _swept_segments_numpy(a0, a1, ra, b0, b1, rb)
+        d, s, t = np.empty(m), np.empty(m), np.empty(m)
+        pa, pb, n = np.empty((m, 3)), np.empty((m, 3)), np.empty((m, 3))
+        self._lib.segments(_f64(a0), _f64(a1), _f64(ra), _f64(b0), _f64(b1), _f64(rb), d, pa,
+                           pb, n, s, t)
+        return d, pa, pb, n, s, t
+
+    def segment_box(self, a0: Array, a1: Array, ra: Array, half: Array, features: bool
+                    ) -> tuple[Array, ...]:
+        """See :meth:`kdqp.kernels.ShapeKernels.segment_box`."""
+        k = ra.shape[0] if ra.ndim == 1 else -1
+        if not _batch_ok(k, (a0, a1, half), (ra,)):
+            return _swept_box_numpy(a0, a1, ra, half, features)
+        d, t = np.empty(k), np.empty(k)
+        pa, pb, n = np.empty((k, 3)), np.empty((k, 3)), np.empty((k, 3))
+        fd, ts = np.empty((k, 8)), np.empty((k, 8))
+        fa, fb, fn = np.empty((k, 8, 3)), np.empty((k, 8, 3)), np.empty((k, 8, 3))
+        self._lib.segment_box(_f64(a0), _f64(a1), _f64(ra), _f64(half), d, pa, pb, n, t, fd,
+                              fa, fb, fn, ts)
+        return (d, pa, pb, n, fd, fa, fb, fn, t, ts) if features else (d, pa, pb, n)
+
+    def polish(self, a: CollisionShape, pose_a: Array, b: CollisionShape, pose_b: Array,
+               start: Array) -> tuple[Array, int]:
+        """See :meth:`kdqp.kernels.ShapeKernels.polish`."""
+        ka, kb = NATIVE_SHAPE.get(a.kind), NATIVE_SHAPE.get(b.kind)
+        if ka is None or kb is None:  # meshes: numpy, with the C mesh projection
+            _check_finite(pose_a, pose_b, start)
+            (x, yb, _ja, _jb, f, gap), evals = _polish_numpy(a, pose_a, b, pose_b,
+                                                             np.asarray(start, dtype=float),
+                                                             self)
+            normal = (yb - x) / f if f > 0.0 else np.zeros(3)
+            return np.concatenate([x, yb, normal, [f, gap]]), evals
+        out = np.empty(11)
+        evals = self._lib.polish(ka, a.radius, a.half_length, _f64(a.half_extents),
+                                 _f64(pose_a), kb, b.radius, b.half_length,
+                                 _f64(b.half_extents), _f64(pose_b), _f64(start), out)
+        if evals < 0:
+            raise CollisionError("non-finite pose passed to a distance query")
+        return out, int(evals)
+
+    def core(self, a: CollisionShape, pose_a: Array, b: CollisionShape, pose_b: Array
+             ) -> Array:
+        """See :meth:`kdqp.kernels.ShapeKernels.core`."""
+        pa, pb = a.polytope, b.polytope
+        fa, ia = (_NO_FLOATS, _NO_INTS) if pa is None else pa.packed
+        fb, ib = (_NO_FLOATS, _NO_INTS) if pb is None else pb.packed
+        out = np.empty(10)
+        if self._lib.core(int(pa is None), a.radius, a.half_length, fa, ia, _f64(pose_a),
+                          int(pb is None), b.radius, b.half_length, fb, ib, _f64(pose_b),
+                          out) < 0:
+            raise CollisionError("non-finite pose passed to a distance query")
+        return out
+
+    def mesh_project(self, poly: Polytope, p: Array) -> tuple[int, Array]:
+        """See :meth:`kdqp.kernels.ShapeKernels.mesh_project`."""
+        floats, ints = poly.packed
+        q = np.empty(3)
+        k = int(self._lib.mesh_project(floats, ints, _f64(p), q))
+        return k, (p if k < 0 else q)
+
+
+NUMPY_SHAPES = NumpyShapes()
+
+
+@functools.cache
+def shape_kernels(choice: _kernels.Choice) -> ShapeKernels:
+    """The implementation of a resolved choice (:func:`kdqp.kernels.resolve`)."""
+    lib = _kernels.collision_extension(choice)
+    return NUMPY_SHAPES if lib is None else NativeShapes(lib)

@@ -18,38 +18,33 @@ cost. At a step it
 
 Results are cached per step (the planner's Newton corrector re-reads the same step).
 
-Steps 1–4 run in the C kernels of ``kdqp.collision._native`` when the extension is built
-and :data:`kdqp.collision.native.enabled` (the default then), with the same rows in the
-same order and the same numbers to rounding; pairs of the generic kind still go through
-:func:`~kdqp.collision.distance.shape_distance`. The numpy code below is the fallback.
+Steps 1–4 have a numpy and a C implementation (:class:`NumpyStep`, :class:`NativeStep` of
+:class:`kdqp.kernels.StepKernels`; README, "What runs in C"), chosen once when the model is
+built, with the same rows in the same order and the same numbers to rounding; pairs of the
+generic kind go through :func:`~kdqp.collision.distance.shape_distance` on both.
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from types import ModuleType
 
 import numpy as np
-import numpy.typing as npt
 
-from kdqp.collision import native
-from kdqp.collision.distance import (
-    shape_distance,
-    swept_box,
-    swept_segments,
-)
+from kdqp import kernels as _kernels
+from kdqp.collision.distance import shape_distance, shape_kernels
 from kdqp.collision.geometry import CollisionError
 from kdqp.collision.pairs import STATIC, Element
+from kdqp.kernels import Index, StepKernels
 from kdqp.qp.problem import StepContext
 from kdqp.robot import Robot
 from kdqp.se3 import Array, inverse
 
-#: Integer (index) arrays.
-Index = npt.NDArray[Any]
-
-#: Pair kinds of the exact phase.
+#: Pair kinds of the exact phase (exported by the C extension as ``CONSTANTS``).
 SWEPT_SWEPT, SWEPT_BOX, GENERIC = 0, 1, 2
+#: Most rows of a pair of each kind at a step: closest points and extra rows.
+ROWS_PER_KIND = {SWEPT_SWEPT: 5, SWEPT_BOX: 9, GENERIC: 1}
 #: Extra segment-end rows closer than this to another row of the pair are dropped [m].
 DEDUP_TOLERANCE = 1e-4
 #: Capsule pairs whose axes make an angle below 30° (cos² above this) get end rows.
@@ -83,7 +78,7 @@ class StepDistances:
     normal: Array
     rows: Array
     lower_bound: float
-    sub: Index = field(default_factory=lambda: np.zeros(0, dtype=int))
+    sub: Index = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
     local_a: Array = field(default_factory=lambda: np.zeros((0, 3)))
 
 
@@ -112,130 +107,97 @@ class CollisionModel:
         carrier: Index of the robot carrying the object (−1: none).
         safety_distance: ``d_s`` [m]: pairs within :data:`FEATURE_BAND` of it also get
             rows where their closest points may jump to.
+        kernels: ``"numpy"`` or ``"native"`` (README, "What runs in C"); default: the
+            process-wide choice of :mod:`kdqp.kernels`, resolved here once.
     """
 
     def __init__(self, robots: list[Robot], elements: list[Element],
                  pairs: list[tuple[int, int]], influence_distance: float,
                  grasp_in_object: Array | None = None, carrier: int = -1,
-                 safety_distance: float = 0.0) -> None:
+                 safety_distance: float = 0.0, kernels: str | None = None) -> None:
         self.robots = robots
         self.elements = elements
         self.d_i = float(influence_distance)
+        self._d_i_sq = self.d_i ** 2
         #: Pairs closer than this get the extra (parallel-contact) rows [m].
         self.feature_distance = min(self.d_i, float(safety_distance) + FEATURE_BAND)
         self.carrier = carrier
         self.object_in_tool = inverse(grasp_in_object) if grasp_in_object is not None else None
-        # Canonical order: swept shape first; a box second when paired with a swept one.
-        canon: list[tuple[int, int]] = []
-        kinds: list[int] = []
-        for a, b in pairs:
-            sa, sb = elements[a].shape, elements[b].shape
-            if sb.is_swept and not sa.is_swept:
-                a, b, sa, sb = b, a, sb, sa
-            if sa.is_swept and sb.is_swept:
-                kinds.append(SWEPT_SWEPT)
-            elif sa.is_swept and sb.kind == "box":
-                kinds.append(SWEPT_BOX)
-            else:
-                kinds.append(GENERIC)
-            canon.append((a, b))
-        self.pairs = canon
-        self.names = [(elements[a].name, elements[b].name) for a, b in canon]
-        n = len(elements)
-        self.ia = np.array([a for a, _ in canon], dtype=int)
-        self.ib = np.array([b for _, b in canon], dtype=int)
-        self.kind = np.array(kinds, dtype=int)
-
-        self._d_i_sq = self.d_i ** 2
-        self.box_center = np.array([e.shape.box_center for e in elements]).reshape(n, 3)
-        self.box_half = np.array([e.shape.box_half for e in elements]).reshape(n, 3)
-        self._offset_bounds = bool(np.any(self.box_center != 0.0))
-        # Capsule–capsule rows: closest points, then each end against the other segment,
-        # as indices into the stacked segment ends [e0; e1] (2n×3).
-        self._ss_a0 = np.stack([self.ia, self.ia, self.ia + n, self.ia, self.ia])
-        self._ss_a1 = np.stack([self.ia + n, self.ia, self.ia + n, self.ia + n, self.ia + n])
-        self._ss_b0 = np.stack([self.ib, self.ib, self.ib, self.ib, self.ib + n])
-        self._ss_b1 = np.stack([self.ib + n, self.ib + n, self.ib + n, self.ib, self.ib + n])
-        self.radius = np.array([e.shape.radius if e.shape.is_swept else 0.0 for e in elements])
-        self.half_length = np.array([e.shape.half_length for e in elements])
-        self.half_extents = np.array([e.shape.half_extents for e in elements]).reshape(n, 3)
-        # Placement: per robot, which elements ride on it and on which body.
-        self.poses = np.zeros((n, 4, 4))
-        self._robot_idx: list[Array] = []
-        self._robot_body: list[Array] = []
-        self._robot_frames: list[Array] = []
-        for r in range(len(robots)):
-            idx = np.array([k for k, e in enumerate(elements)
-                            if e.robot == r and not e.is_object], dtype=int)
-            self._robot_idx.append(idx)
-            self._robot_body.append(np.array([elements[k].body for k in idx], dtype=int))
-            self._robot_frames.append(np.array([elements[k].frame for k in idx]).reshape(-1, 4, 4))
-        self._object_idx = np.array([k for k, e in enumerate(elements) if e.is_object], int)
-        self._object_frames = np.array([elements[k].frame for k in self._object_idx]
-                                       ).reshape(-1, 4, 4)
-        for k, e in enumerate(elements):
-            if e.robot == STATIC:
-                self.poses[k] = e.frame
-        self.mover = np.array([e.robot for e in elements], dtype=int)
-        self.body = np.array([e.body for e in elements], dtype=int)
-        # Masked screws: element e moves with the first ``body[e]`` joints of its robot.
-        self._moved_by = [np.flatnonzero(self.mover == r) for r in range(len(robots))]
-        self._masks = [(np.arange(robots[r].dof)[None, :] < self.body[idx][:, None]
-                        ).astype(float)[:, None, :] for r, idx in enumerate(self._moved_by)]
-        self._screws = np.zeros((n, 6, 0))
-        self._native_constants(n)
+        self.pairs, self.kind = _canonical_pairs(elements, pairs)
+        self.names = [(elements[a].name, elements[b].name) for a, b in self.pairs]
+        #: Shapes a and b of each pair (element indices, int64 as every index array here).
+        self.ia = np.array([a for a, _ in self.pairs], dtype=np.int64)
+        self.ib = np.array([b for _, b in self.pairs], dtype=np.int64)
+        self._shape_arrays()
+        self._placement()
+        #: The resolved kernels choice, ``"numpy"`` or ``"native"``.
+        self.kernels = _kernels.resolve(kernels)
+        #: The C module of the collision kernels, or None on the numpy path.
+        self.native: ModuleType | None = _kernels.collision_extension(self.kernels)
+        self._step: StepKernels = NumpyStep(self) if self.native is None \
+            else NativeStep(self, self.native)
+        self._c_kind = self.kind  # the damper's C kernel reads it (int64)
         self._cache_key: tuple[int, bytes] | None = None
         self._cache: StepDistances | None = None
 
-    def _native_constants(self, n: int) -> None:
-        """Per-model arrays of the C kernels (C-contiguous int64 / float64)."""
-        i64 = np.int64
-        self._c_ia = np.ascontiguousarray(self.ia, dtype=i64)
-        self._c_ib = np.ascontiguousarray(self.ib, dtype=i64)
-        self._c_kind = np.ascontiguousarray(self.kind, dtype=i64)
-        self._c_mover = np.ascontiguousarray(self.mover, dtype=i64)
-        self._c_body = np.ascontiguousarray(self.body, dtype=i64)
-        self._c_radius = np.ascontiguousarray(self.radius, dtype=float)
-        self._c_half_length = np.ascontiguousarray(self.half_length, dtype=float)
-        self._c_half_extents = np.ascontiguousarray(self.half_extents, dtype=float)
-        self._c_box_center = np.ascontiguousarray(self.box_center, dtype=float)
-        self._c_box_half = np.ascontiguousarray(self.box_half, dtype=float)
-        # Placement: element e is bodies[robot[e]][body[e]] @ frames[e]; the carried
-        # object's shapes ride on an extra "body list" (the object pose), robot −1: static.
-        robot = np.full(n, -1, dtype=i64)
-        body = np.zeros(n, dtype=i64)
-        frames = np.zeros((n, 4, 4))
-        for r, (idx, bod, fr) in enumerate(zip(self._robot_idx, self._robot_body,
-                                               self._robot_frames, strict=True)):
-            robot[idx], body[idx], frames[idx] = r, bod, fr
-        robot[self._object_idx] = len(self.robots)
-        frames[self._object_idx] = self._object_frames
-        self._c_place_robot, self._c_place_body, self._c_place_frames = robot, body, frames
-        #: Most rows a step can have: 5 per capsule pair, 9 per capsule–box pair, 1 else.
-        self._capacity = int(np.sum(np.where(self.kind == SWEPT_SWEPT, 5,
-                                             np.where(self.kind == SWEPT_BOX, 9, 1))))
+    def _shape_arrays(self) -> None:
+        """Per-element sizes and local bounding boxes (n…), capsule-row indices."""
+        shapes = [e.shape for e in self.elements]
+        n = len(shapes)
+        self.box_center = np.array([s.box_center for s in shapes], dtype=float).reshape(n, 3)
+        self.box_half = np.array([s.box_half for s in shapes], dtype=float).reshape(n, 3)
+        self._offset_bounds = bool(np.any(self.box_center != 0.0))
+        self.radius = np.array([s.radius if s.is_swept else 0.0 for s in shapes], dtype=float)
+        self.half_length = np.array([s.half_length for s in shapes], dtype=float)
+        self.half_extents = np.array([s.half_extents for s in shapes], dtype=float
+                                     ).reshape(n, 3)
+        # Capsule–capsule rows: closest points, then each end against the other segment,
+        # as indices into the stacked segment ends [e0; e1] (2n×3).
+        ia, ib = self.ia, self.ib
+        self._ss_a0 = np.stack([ia, ia, ia + n, ia, ia])
+        self._ss_a1 = np.stack([ia + n, ia, ia + n, ia + n, ia + n])
+        self._ss_b0 = np.stack([ib, ib, ib, ib, ib + n])
+        self._ss_b1 = np.stack([ib + n, ib + n, ib + n, ib, ib + n])
+        #: Most rows a step can have (:data:`ROWS_PER_KIND`).
+        self._capacity = int(sum(ROWS_PER_KIND[int(k)] for k in self.kind))
+
+    def _placement(self) -> None:
+        """Which elements ride on which robot body (or the carried object), static poses.
+
+        Element e is at ``bodies[robot[e]][body[e]] @ frames[e]``; the carried object's
+        shapes ride on an extra "body list" (the object pose, robot index R), static
+        elements (robot −1) keep their frame.
+        """
+        elements, n_r = self.elements, len(self.robots)
+        n = len(elements)
+        self.poses = np.zeros((n, 4, 4))
+        self.mover = np.array([e.robot for e in elements], dtype=np.int64)
+        self.body = np.array([e.body for e in elements], dtype=np.int64)
+        self._place_robot = np.full(n, -1, dtype=np.int64)
+        self._place_body = np.zeros(n, dtype=np.int64)
+        self._place_frames = np.zeros((n, 4, 4))
+        for k, e in enumerate(elements):
+            if e.robot == STATIC:
+                self.poses[k] = e.frame
+            elif e.is_object:
+                self._place_robot[k], self._place_frames[k] = n_r, e.frame
+            else:
+                self._place_robot[k], self._place_body[k] = e.robot, e.body
+                self._place_frames[k] = e.frame
+        self._has_object = bool(np.any(self._place_robot == n_r))
+        # Masked screws: element e moves with the first ``body[e]`` joints of its robot.
+        self._moved_by = [np.flatnonzero(self.mover == r) for r in range(n_r)]
+        self._masks = [(np.arange(self.robots[r].dof)[None, :] < self.body[idx][:, None]
+                        ).astype(float)[:, None, :] for r, idx in enumerate(self._moved_by)]
 
     # -- placement ---------------------------------------------------------------------
     def place(self, bodies: list[Array], tools: list[Array]) -> Array:
         """World poses of every element (n×4×4) from body displacements and tool poses."""
-        lib = native.kernels()
-        if lib is not None:
-            seq = list(bodies)
-            if self._object_idx.size:
-                assert self.object_in_tool is not None
-                seq.append((tools[self.carrier] @ self.object_in_tool)[None])
-            lib.place(seq, self._c_place_robot, self._c_place_body, self._c_place_frames,
-                      self.poses)
-            return self.poses
-        for idx, body, frames, disp in zip(self._robot_idx, self._robot_body,
-                                           self._robot_frames, bodies, strict=True):
-            if idx.size:
-                self.poses[idx] = disp[body] @ frames
-        if self._object_idx.size:
+        obj = None
+        if self._has_object:
             assert self.object_in_tool is not None
             obj = tools[self.carrier] @ self.object_in_tool
-            self.poses[self._object_idx] = obj @ self._object_frames
-        return self.poses
+        return self._step.place(bodies, obj, self.poses)
 
     def kinematics(self, context: StepContext) -> tuple[list[Array], list[Array], list[Array]]:
         """Bodies, screws and tools of every robot at the context's ``q``."""
@@ -263,20 +225,7 @@ class CollisionModel:
         The distance between the axis-aligned bounding boxes of two shapes (from each
         shape's local bounding box, rotated) is a lower bound of their distance.
         """
-        lib = native.kernels()
-        if lib is not None:
-            sq = np.empty(len(self.pairs))
-            lib.broad_phase(np.ascontiguousarray(poses, dtype=float), self._c_ia, self._c_ib,
-                            self._c_box_center, self._c_box_half, self._offset_bounds, sq)
-            return np.flatnonzero(sq <= self._d_i_sq), sq
-        rot = poses[:, :3, :3]
-        pos = poses[:, :3, 3]
-        centre = (rot @ self.box_center[:, :, None])[:, :, 0] + pos if self._offset_bounds \
-            else pos
-        half = (np.abs(rot) @ self.box_half[:, :, None])[:, :, 0]
-        gaps = np.abs(centre[self.ia] - centre[self.ib]) - half[self.ia] - half[self.ib]
-        gaps = np.maximum(gaps, 0.0)
-        sq = np.einsum("ij,ij->i", gaps, gaps)
+        sq = self._step.broad_phase(np.ascontiguousarray(poses, dtype=float))
         return np.flatnonzero(sq <= self._d_i_sq), sq
 
     def distances(self, bodies: list[Array], tools: list[Array]) -> StepDistances:
@@ -287,185 +236,34 @@ class CollisionModel:
         parallel (capsule ends against a capsule, face-plane crossings against a box),
         when the pair is within :data:`FEATURE_BAND` of the safety distance and they are
         within :data:`FEATURE_BAND` of the pair's distance.
-        """
-        lib = native.kernels()
-        if lib is not None:
-            return self._native_distances(lib, bodies, tools)
-        poses = self.place(bodies, tools)
-        if not np.isfinite(poses).all():
-            raise CollisionError("non-finite shape pose (joint values not finite?)")
-        rot = poses[:, :3, :3]
-        pos = poses[:, :3, 3]
-        cand, sq = self.broad_phase(poses)
-        m = cand.size
-        lower = np.inf
-        d = np.empty(m)
-        pa = np.empty((m, 3))
-        pb = np.empty((m, 3))
-        nn = np.empty((m, 3))
-        x_p: list[Index] = []
-        x_s: list[Index] = []
-        x_d: list[Array] = []
-        x_a: list[Array] = []
-        x_b: list[Array] = []
-        x_n: list[Array] = []
-        if m:
-            kinds = self.kind[cand]
-            ia, ib = self.ia[cand], self.ib[cand]
-            axis = rot[:, :, 2] * self.half_length[:, None]
-            ends = np.concatenate([pos - axis, pos + axis])
-            e0, e1 = ends[: pos.shape[0]], ends[pos.shape[0]:]
-            sel = np.flatnonzero(kinds == SWEPT_SWEPT)
-            if sel.size:
-                a, b = ia[sel], ib[sel]
-                ra, rb = self.radius[a], self.radius[b]
-                pk = cand[sel]
-                a0, a1, b0, b1 = e0[a], e1[a], e0[b], e1[b]
-                dd, qa, qb, qn, s0, t0 = swept_segments(a0, a1, ra, b0, b1, rb, params=True)
-                d[sel], pa[sel], pb[sel], nn[sel] = dd, qa, qb, qn
-                # The closest points jump between the segment ends when two capsules turn
-                # parallel: near-parallel pairs inside d_i also get rows for each end
-                # against the other segment.
-                da, db = a1 - a0, b1 - b0
-                dot = (da * db).sum(axis=1)
-                par = np.flatnonzero((dot * dot > PARALLEL_COS2 * (da * da).sum(axis=1)
-                                      * (db * db).sum(axis=1)) & (dd <= self.feature_distance))
-                if par.size:
-                    kp = par.size
-                    pp = pk[par]
-                    xd, xa, xb, xn, ps, pt = swept_segments(
-                        ends[self._ss_a0[1:, pp].ravel()], ends[self._ss_a1[1:, pp].ravel()],
-                        np.tile(ra[par], 4),
-                        ends[self._ss_b0[1:, pp].ravel()], ends[self._ss_b1[1:, pp].ravel()],
-                        np.tile(rb[par], 4), params=True)
-                    # Parameters on a and b of each row (ends: s or t fixed at 0 or 1).
-                    ps = np.concatenate([s0[par], ps]).reshape(5, kp)
-                    pt = np.concatenate([t0[par], pt]).reshape(5, kp)
-                    ps[1], ps[2] = 0.0, 1.0
-                    pt[3], pt[4] = 0.0, 1.0
-                    la_ = 2.0 * self.half_length[a[par]]
-                    lb_ = 2.0 * self.half_length[b[par]]
-                    close = ((np.abs(ps[:, None] - ps[None]) * la_ < DEDUP_TOLERANCE)
-                             & (np.abs(pt[:, None] - pt[None]) * lb_ < DEDUP_TOLERANCE))
-                    keep_x = ~(close & _EARLIER5).any(axis=1)[1:] \
-                        & (xd.reshape(4, kp) <= np.minimum(dd[par] + FEATURE_BAND, self.d_i))
-                    sub, rr = np.nonzero(keep_x)
-                    if rr.size:
-                        flat = sub * kp + rr
-                        x_p.append(pp[rr])
-                        x_s.append(sub + 1)
-                        x_d.append(xd[flat])
-                        x_a.append(xa[flat])
-                        x_b.append(xb[flat])
-                        x_n.append(xn[flat])
-            sel = np.flatnonzero(kinds == SWEPT_BOX)
-            if sel.size:
-                a, b = ia[sel], ib[sel]
-                rb_, tb = rot[b], pos[b]
-                local = (np.stack([e0[a], e1[a]], axis=1) - tb[:, None, :]) @ rb_
-                la, lb = local[:, 0], local[:, 1]
-                ra, half = self.radius[a], self.half_extents[b]
-                dd, qa, _qb, qn = swept_box(la, lb, ra, half)
-                rt = rb_.transpose(0, 2, 1)
-                wa = (qa[:, None, :] @ rt)[:, 0] + tb
-                wn = (qn[:, None, :] @ rt)[:, 0]
-                d[sel], pa[sel], nn[sel] = dd, wa, wn
-                pb[sel] = wa + dd[:, None] * wn
-                # Pairs close to the safety distance also get rows at the breakpoints (the
-                # capsule ends, the face-plane crossings), where the closest point jumps
-                # to when the capsule turns parallel to a face.
-                par = np.flatnonzero(dd <= self.feature_distance)
-                if par.size:
-                    _d, _a, _b, _n, fd, fa, _fb, fn, tm, ts = swept_box(
-                        la[par], lb[par], ra[par], half[par], features=True)
-                    # A breakpoint repeats the closest point or the previous breakpoint
-                    # when their parameters coincide (the box point is a function of it).
-                    seg_len = 2.0 * self.half_length[a[par]][:, None]
-                    fresh = np.abs(ts - tm[:, None]) * seg_len >= DEDUP_TOLERANCE
-                    fresh[:, 1:] &= (ts[:, 1:] - ts[:, :-1]) * seg_len >= DEDUP_TOLERANCE
-                    near = (fd <= np.minimum(dd[par] + FEATURE_BAND, self.d_i)[:, None]) \
-                        & fresh
-                    rr, cc = np.nonzero(near)
-                    if rr.size:
-                        rp = rt[par]
-                        wf = np.concatenate([fa, fn], axis=1) @ rp  # rows 0–7 points, 8–15 normals
-                        fdd = fd[rr, cc]
-                        fwa = wf[rr, cc] + tb[par[rr]]
-                        fwn = wf[rr, cc + 8]
-                        x_p.append(cand[sel[par[rr]]])
-                        x_s.append(cc + 1)
-                        x_d.append(fdd)
-                        x_a.append(fwa)
-                        x_b.append(fwa + fdd[:, None] * fwn)
-                        x_n.append(fwn)
-            for s in np.flatnonzero(kinds == GENERIC):
-                a_, b_ = int(ia[s]), int(ib[s])
-                w = shape_distance(self.elements[a_].shape, poses[a_],
-                                   self.elements[b_].shape, poses[b_])
-                d[s], pa[s], pb[s], nn[s] = w.distance, w.point_a, w.point_b, w.normal
-        keep = d <= self.d_i
-        if not keep.any() and sq.size:  # no row: the smallest bound (exact for candidates)
-            bound = np.sqrt(sq)
-            bound[cand] = d
-            lower = float(bound.min())
-        pairs, subs = cand[keep], np.zeros(int(keep.sum()), dtype=int)
-        d, pa, pb, nn = d[keep], pa[keep], pb[keep], nn[keep]
-        if x_p:
-            d = np.concatenate([d, *x_d])
-            pa = np.concatenate([pa, *x_a])
-            pb = np.concatenate([pb, *x_b])
-            nn = np.concatenate([nn, *x_n])
-            pairs = np.concatenate([pairs, *x_p])
-            subs = np.concatenate([subs, *x_s])
-        frames = poses[self.ia[pairs]]
-        local = ((pa - frames[:, :3, 3])[:, None, :] @ frames[:, :3, :3])[:, 0]
-        return StepDistances(pairs, d, pa, pb, nn, np.zeros((0, 0)), lower, subs, local)
 
-    def _native_distances(self, lib: Any, bodies: list[Array], tools: list[Array]
-                          ) -> StepDistances:
-        """:meth:`distances` by the C kernels (same rows, same order, to rounding).
+        The step kernels (:meth:`StepKernels.exact <kdqp.kernels.StepKernels.exact>`) give
+        the rows of capsule and capsule–box pairs and mark the generic candidates
+        (``sub = −1``); those are computed here by
+        :func:`~kdqp.collision.distance.shape_distance` and kept when within ``d_i``.
 
-        The kernel places nothing: it reads the poses of :meth:`place`, runs the broad
-        phase and the capsule and capsule–box pairs (with their extra rows); other pair
-        kinds come back as rows marked ``sub = −1`` and are filled here.
+        Raises:
+            CollisionError: a non-finite shape pose.
         """
         poses = self.place(bodies, tools)
-        cap = self._capacity
-        pairs: Index = np.empty(cap, dtype=np.int64)
-        sub: Index = np.empty(cap, dtype=np.int64)
-        d: Array = np.empty(cap)
-        pa: Array = np.empty((cap, 3))
-        pb: Array = np.empty((cap, 3))
-        nn: Array = np.empty((cap, 3))
-        local: Array = np.empty((cap, 3))
-        m, n_generic, lower = lib.exact(
-            poses, self._c_ia, self._c_ib, self._c_kind, self._c_radius, self._c_half_length,
-            self._c_half_extents, self._c_box_center, self._c_box_half, self._offset_bounds,
-            float(self.d_i), float(self.feature_distance), FEATURE_BAND, DEDUP_TOLERANCE,
-            PARALLEL_COS2, pairs, sub, d, pa, pb, nn, local)
-        if m < 0:
-            raise CollisionError("non-finite shape pose (joint values not finite?)")
-        keep: slice | Index = slice(0, m)  # rows kept: all m, or without far generics
-        if n_generic:
-            gen = np.flatnonzero(sub[:m] == -1)
+        pairs, sub, d, pa, pb, nn, local, lower = self._step.exact(poses)
+        gen = np.flatnonzero(sub == -1)
+        if gen.size:
             for i in gen:
-                p = int(pairs[i])
-                a_, b_ = int(self.ia[p]), int(self.ib[p])
+                a_, b_ = int(self.ia[pairs[i]]), int(self.ib[pairs[i]])
                 w = shape_distance(self.elements[a_].shape, poses[a_],
-                                   self.elements[b_].shape, poses[b_])
+                                   self.elements[b_].shape, poses[b_], self.kernels)
                 d[i], pa[i], pb[i], nn[i] = w.distance, w.point_a, w.point_b, w.normal
                 local[i] = (pa[i] - poses[a_, :3, 3]) @ poses[a_, :3, :3]
             sub[gen] = 0
             lower = min(lower, float(d[gen].min()))
-            inside = np.ones(cap, dtype=bool)
-            inside[m:] = False
-            inside[gen] = d[gen] <= self.d_i
-            keep = np.flatnonzero(inside)
-        out = StepDistances(pairs[keep], d[keep], pa[keep], pb[keep], nn[keep],
-                            np.zeros((0, 0)), np.inf, sub[keep], local[keep])
-        if not out.distance.size:
-            out.lower_bound = float(lower)
-        return out
+            beyond = np.zeros(d.size, dtype=bool)
+            beyond[gen] = ~(d[gen] <= self.d_i)
+            keep = np.flatnonzero(~beyond)
+            pairs, sub, d, pa, pb, nn, local = (x[keep] for x in (pairs, sub, d, pa, pb, nn,
+                                                                  local))
+        return StepDistances(pairs, d, pa, pb, nn, np.zeros((0, 0)),
+                             np.inf if d.size else float(lower), sub, local)
 
     def rate_rows(self, dist: StepDistances, screws: list[Array], n_vars: int,
                   slices: Sequence[slice]) -> Array:
@@ -474,28 +272,241 @@ class CollisionModel:
         ``J = [p_b × n; n]ᵀ S_b − [p_a × n; n]ᵀ S_a`` where ``S_e`` (6 × n_vars) holds the
         current screws of the joints moving element ``e`` (zero for static elements).
         """
-        m = dist.pairs.size
-        if not m:
+        if not dist.pairs.size:
             return np.zeros((0, n_vars))
-        lib = native.kernels()
-        if lib is not None:
-            out = np.empty((m, n_vars))
-            starts = np.array([sl.start or 0 for sl in slices], dtype=np.int64)
-            f64 = np.ascontiguousarray
-            lib.rows(f64(dist.pairs, dtype=np.int64), f64(dist.point_a, dtype=float),
-                     f64(dist.point_b, dtype=float), f64(dist.normal, dtype=float), self._c_ia,
-                     self._c_ib, self._c_mover, self._c_body, list(screws), starts, n_vars,
-                     out)
-            return out
-        if self._screws.shape[2] != n_vars:
-            self._screws = np.zeros((len(self.elements), 6, n_vars))
-        stack = self._screws
-        for r, sl in enumerate(slices):
-            idx = self._moved_by[r]
+        starts = np.array([sl.start or 0 for sl in slices], dtype=np.int64)
+        return self._step.rows(dist.pairs, dist.point_a, dist.point_b, dist.normal,
+                               list(screws), starts, n_vars)
+
+
+def _canonical_pairs(elements: list[Element], pairs: list[tuple[int, int]]
+                     ) -> tuple[list[tuple[int, int]], Index]:
+    """Pairs in canonical order (a swept shape first; a box second when paired with a swept
+    one) and their kinds (:data:`SWEPT_SWEPT`, :data:`SWEPT_BOX`, :data:`GENERIC`)."""
+    canon: list[tuple[int, int]] = []
+    kinds: list[int] = []
+    for a, b in pairs:
+        sa, sb = elements[a].shape, elements[b].shape
+        if sb.is_swept and not sa.is_swept:
+            a, b, sa, sb = b, a, sb, sa
+        if sa.is_swept and sb.is_swept:
+            kinds.append(SWEPT_SWEPT)
+        elif sa.is_swept and sb.kind == "box":
+            kinds.append(SWEPT_BOX)
+        else:
+            kinds.append(GENERIC)
+        canon.append((a, b))
+    return canon, np.array(kinds, dtype=np.int64)
+
+
+# -- the two implementations of kdqp.kernels.StepKernels --------------------------------
+class NativeStep:
+    """:class:`~kdqp.kernels.StepKernels` by the C extension ``kdqp.collision._native``."""
+
+    def __init__(self, model: CollisionModel, lib: ModuleType) -> None:
+        self.model = model
+        self._lib = lib
+
+    def place(self, bodies: Sequence[Array], obj: Array | None, poses: Array) -> Array:
+        """See :meth:`kdqp.kernels.StepKernels.place`."""
+        m = self.model
+        seq = list(bodies) if obj is None else [*bodies, obj[None]]
+        self._lib.place(seq, m._place_robot, m._place_body, m._place_frames, poses)
+        return poses
+
+    def broad_phase(self, poses: Array) -> Array:
+        """See :meth:`kdqp.kernels.StepKernels.broad_phase`."""
+        m = self.model
+        sq = np.empty(len(m.pairs))
+        self._lib.broad_phase(poses, m.ia, m.ib, m.box_center, m.box_half, m._offset_bounds, sq)
+        return sq
+
+    def exact(self, poses: Array) -> tuple[Index, Index, Array, Array, Array, Array, Array,
+                                           float]:
+        """See :meth:`kdqp.kernels.StepKernels.exact`."""
+        m, cap = self.model, self.model._capacity
+        pairs, sub = np.empty(cap, dtype=np.int64), np.empty(cap, dtype=np.int64)
+        d, pa, pb = np.empty(cap), np.empty((cap, 3)), np.empty((cap, 3))
+        nn, local = np.empty((cap, 3)), np.empty((cap, 3))
+        rows, _generic, lower = self._lib.exact(
+            poses, m.ia, m.ib, m.kind, m.radius, m.half_length, m.half_extents, m.box_center,
+            m.box_half, m._offset_bounds, m.d_i, m.feature_distance, FEATURE_BAND,
+            DEDUP_TOLERANCE, PARALLEL_COS2, pairs, sub, d, pa, pb, nn, local)
+        if rows < 0:
+            raise CollisionError("non-finite shape pose (joint values not finite?)")
+        return (pairs[:rows], sub[:rows], d[:rows], pa[:rows], pb[:rows], nn[:rows],
+                local[:rows], float(lower))
+
+    def rows(self, pairs: Index, point_a: Array, point_b: Array, normal: Array,
+             screws: Sequence[Array], starts: Index, n_vars: int) -> Array:
+        """See :meth:`kdqp.kernels.StepKernels.rows`."""
+        m = self.model
+        out = np.empty((pairs.size, n_vars))
+        f64 = np.ascontiguousarray
+        self._lib.rows(f64(pairs, dtype=np.int64), f64(point_a, dtype=float),
+                       f64(point_b, dtype=float), f64(normal, dtype=float), m.ia, m.ib,
+                       m.mover, m.body, list(screws), starts, n_vars, out)
+        return out
+
+
+class NumpyStep:
+    """:class:`~kdqp.kernels.StepKernels` in numpy (the reference)."""
+
+    def __init__(self, model: CollisionModel) -> None:
+        self.model = model
+        robot = model._place_robot
+        #: Per robot (and the carried object last): its elements and their bodies.
+        self._riders = [np.flatnonzero(robot == r) for r in range(len(model.robots) + 1)]
+        self._screws = np.zeros((len(model.elements), 6, 0))
+
+    def place(self, bodies: Sequence[Array], obj: Array | None, poses: Array) -> Array:
+        """See :meth:`kdqp.kernels.StepKernels.place`."""
+        m = self.model
+        for r, idx in enumerate(self._riders[:-1]):
             if idx.size:
-                stack[idx, :, sl] = screws[r][None] * self._masks[r]
-        ia, ib = self.ia[dist.pairs], self.ib[dist.pairs]
-        n = dist.normal
-        wa = np.concatenate([cross(dist.point_a, n), n], axis=1)[:, None, :]  # m×1×6
-        wb = np.concatenate([cross(dist.point_b, n), n], axis=1)[:, None, :]
+                poses[idx] = bodies[r][m._place_body[idx]] @ m._place_frames[idx]
+        idx = self._riders[-1]
+        if idx.size:
+            assert obj is not None
+            poses[idx] = obj @ m._place_frames[idx]
+        return poses
+
+    def broad_phase(self, poses: Array) -> Array:
+        """See :meth:`kdqp.kernels.StepKernels.broad_phase`."""
+        m = self.model
+        rot = poses[:, :3, :3]
+        pos = poses[:, :3, 3]
+        centre = (rot @ m.box_center[:, :, None])[:, :, 0] + pos if m._offset_bounds else pos
+        half = (np.abs(rot) @ m.box_half[:, :, None])[:, :, 0]
+        gaps = np.abs(centre[m.ia] - centre[m.ib]) - half[m.ia] - half[m.ib]
+        gaps = np.maximum(gaps, 0.0)
+        return np.einsum("ij,ij->i", gaps, gaps)
+
+    def exact(self, poses: Array) -> tuple[Index, Index, Array, Array, Array, Array, Array,
+                                           float]:
+        """See :meth:`kdqp.kernels.StepKernels.exact`."""
+        m = self.model
+        if not np.isfinite(poses).all():
+            raise CollisionError("non-finite shape pose (joint values not finite?)")
+        sq = self.broad_phase(poses)
+        inside = sq <= m._d_i_sq
+        cand = np.flatnonzero(inside)
+        lower = float(np.sqrt(sq[~inside].min(initial=np.inf)))
+        c = cand.size
+        d, pa, pb, nn = np.full(c, np.nan), np.full((c, 3), np.nan), np.full((c, 3), np.nan), \
+            np.full((c, 3), np.nan)
+        extra: list[_Rows] = []
+        if c:
+            axis = poses[:, :3, 2] * m.half_length[:, None]
+            ends = np.concatenate([poses[:, :3, 3] - axis, poses[:, :3, 3] + axis])
+            kinds = m.kind[cand]
+            for kind, rows_of in ((SWEPT_SWEPT, _swept_swept_rows), (SWEPT_BOX, _swept_box_rows)):
+                sel = np.flatnonzero(kinds == kind)
+                if sel.size:
+                    prim, more = rows_of(m, cand[sel], poses, ends)
+                    d[sel], pa[sel], pb[sel], nn[sel] = prim
+                    extra += more
+        generic = m.kind[cand] == GENERIC
+        lower = min(lower, float(d[~generic].min(initial=np.inf)))
+        keep = generic | (d <= m.d_i)
+        pairs = [cand[keep]] + [x[0] for x in extra]
+        sub = [np.where(generic[keep], -1, 0)] + [x[1] for x in extra]
+        cols = [(d[keep], pa[keep], pb[keep], nn[keep])] + [x[2:] for x in extra]
+        p_all = np.concatenate(pairs).astype(np.int64)
+        d_all, pa_all, pb_all, n_all = (np.concatenate([x[k] for x in cols]) for k in range(4))
+        frames = poses[m.ia[p_all]]
+        local = ((pa_all - frames[:, :3, 3])[:, None, :] @ frames[:, :3, :3])[:, 0]
+        return (p_all, np.concatenate(sub).astype(np.int64), d_all, pa_all, pb_all, n_all,
+                local, lower)
+
+    def rows(self, pairs: Index, point_a: Array, point_b: Array, normal: Array,
+             screws: Sequence[Array], starts: Index, n_vars: int) -> Array:
+        """See :meth:`kdqp.kernels.StepKernels.rows`."""
+        m = self.model
+        if self._screws.shape[2] != n_vars:
+            self._screws = np.zeros((len(m.elements), 6, n_vars))
+        stack = self._screws
+        for r, start in enumerate(starts.tolist()):
+            idx = m._moved_by[r]
+            if idx.size:
+                stack[idx, :, start:start + screws[r].shape[1]] = screws[r][None] * m._masks[r]
+        ia, ib = m.ia[pairs], m.ib[pairs]
+        wa = np.concatenate([cross(point_a, normal), normal], axis=1)[:, None, :]  # m×1×6
+        wb = np.concatenate([cross(point_b, normal), normal], axis=1)[:, None, :]
         return (wb @ stack[ib])[:, 0] - (wa @ stack[ia])[:, 0]
+
+
+#: Extra rows of a kind: ``(pairs, sub, d, p_a, p_b, n)``.
+_Rows = tuple[Index, Index, Array, Array, Array, Array]
+
+
+def _swept_swept_rows(m: CollisionModel, pk: Index, poses: Array, ends: Array
+                      ) -> tuple[tuple[Array, Array, Array, Array], list[_Rows]]:
+    """Capsule pairs ``pk``: their closest points, and rows for each segment end against the
+    other segment when they are near parallel and near ``d_s`` (the closest points jump
+    between the ends when two capsules turn parallel), sub-major, without repeats."""
+    n = poses.shape[0]
+    a, b = m.ia[pk], m.ib[pk]
+    ra, rb = m.radius[a], m.radius[b]
+    a0, a1, b0, b1 = ends[a], ends[a + n], ends[b], ends[b + n]
+    shapes = shape_kernels(m.kernels)
+    dd, qa, qb, qn, s0, t0 = shapes.segments(a0, a1, ra, b0, b1, rb)
+    da, db = a1 - a0, b1 - b0
+    dot = (da * db).sum(axis=1)
+    par = np.flatnonzero((dot * dot > PARALLEL_COS2 * (da * da).sum(axis=1)
+                          * (db * db).sum(axis=1)) & (dd <= m.feature_distance))
+    if not par.size:
+        return (dd, qa, qb, qn), []
+    kp, pp = par.size, pk[par]
+    xd, xa, xb, xn, ps, pt = shapes.segments(
+        ends[m._ss_a0[1:, pp].ravel()], ends[m._ss_a1[1:, pp].ravel()], np.tile(ra[par], 4),
+        ends[m._ss_b0[1:, pp].ravel()], ends[m._ss_b1[1:, pp].ravel()], np.tile(rb[par], 4))
+    # Parameters on a and b of each row (ends: s or t fixed at 0 or 1).
+    ps = np.concatenate([s0[par], ps]).reshape(5, kp)
+    pt = np.concatenate([t0[par], pt]).reshape(5, kp)
+    ps[1], ps[2] = 0.0, 1.0
+    pt[3], pt[4] = 0.0, 1.0
+    la_, lb_ = 2.0 * m.half_length[a[par]], 2.0 * m.half_length[b[par]]
+    close = ((np.abs(ps[:, None] - ps[None]) * la_ < DEDUP_TOLERANCE)
+             & (np.abs(pt[:, None] - pt[None]) * lb_ < DEDUP_TOLERANCE))
+    keep_x = ~np.asarray((close & _EARLIER5).any(axis=1))[1:] \
+        & (xd.reshape(4, kp) <= np.minimum(dd[par] + FEATURE_BAND, m.d_i))
+    sub, rr = np.nonzero(keep_x)
+    flat = sub * kp + rr
+    return (dd, qa, qb, qn), [(pp[rr], sub + 1, xd[flat], xa[flat], xb[flat], xn[flat])]
+
+
+def _swept_box_rows(m: CollisionModel, pk: Index, poses: Array, ends: Array
+                    ) -> tuple[tuple[Array, Array, Array, Array], list[_Rows]]:
+    """Capsule–box pairs ``pk``: their closest points, and for pairs near ``d_s`` rows at
+    the breakpoints (the capsule ends, the face-plane crossings: where the closest point
+    jumps to when the capsule turns parallel to a face), pair-major, without repeats."""
+    n = poses.shape[0]
+    a, b = m.ia[pk], m.ib[pk]
+    rb_, tb = poses[b, :3, :3], poses[b, :3, 3]
+    local = (np.stack([ends[a], ends[a + n]], axis=1) - tb[:, None, :]) @ rb_
+    la, lb = local[:, 0], local[:, 1]
+    ra, half = m.radius[a], m.half_extents[b]
+    shapes = shape_kernels(m.kernels)
+    dd, qa, _qb, qn = shapes.segment_box(la, lb, ra, half, False)
+    rt = rb_.transpose(0, 2, 1)
+    wa = (qa[:, None, :] @ rt)[:, 0] + tb
+    wn = (qn[:, None, :] @ rt)[:, 0]
+    prim = (dd, wa, wa + dd[:, None] * wn, wn)
+    par = np.flatnonzero(dd <= m.feature_distance)
+    if not par.size:
+        return prim, []
+    _d, _a, _b, _n, fd, fa, _fb, fn, tm, ts = shapes.segment_box(la[par], lb[par], ra[par],
+                                                                 half[par], True)
+    # A breakpoint repeats the closest point or the previous breakpoint when their
+    # parameters coincide (the box point is a function of it).
+    seg_len = 2.0 * m.half_length[a[par]][:, None]
+    fresh = np.abs(ts - tm[:, None]) * seg_len >= DEDUP_TOLERANCE
+    fresh[:, 1:] &= (ts[:, 1:] - ts[:, :-1]) * seg_len >= DEDUP_TOLERANCE
+    near = (fd <= np.minimum(dd[par] + FEATURE_BAND, m.d_i)[:, None]) & fresh
+    rr, cc = np.nonzero(near)
+    wf = np.concatenate([fa, fn], axis=1) @ rt[par]  # rows 0–7 points, 8–15 normals
+    fdd = fd[rr, cc]
+    fwa = wf[rr, cc] + tb[par[rr]]
+    fwn = wf[rr, cc + 8]
+    return prim, [(pk[par[rr]], cc + 1, fdd, fwa, fwa + fdd[:, None] * fwn, fwn)]

@@ -1,7 +1,8 @@
 """The C kernels of the collision phase (``kdqp.collision._native``) against the numpy path.
 
-Every comparison runs the same inputs through both paths (switch
-:data:`kdqp.collision.native.enabled`) and asks for the same rows in the same order and
+Every comparison runs the same inputs through both paths (models built with
+``kernels="numpy"`` and ``"native"``, or the process-wide choice of :mod:`kdqp.kernels`
+switched around free functions) and asks for the same rows in the same order and
 the same numbers to 1e-12: batched segment–segment and segment–box queries on random and
 degenerate inputs (points, parallel and axis-aligned segments, coincident cores,
 segments meeting boxes), and whole steps of a scene with every shape kind (capsules,
@@ -14,14 +15,16 @@ from __future__ import annotations
 
 import subprocess
 import sys
-from collections.abc import Iterator
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
 import pytest
 
 import kdqp
-from kdqp.collision import build_model, clearance_along, native
+import tests.test_kernels as seam
+from kdqp import kernels
+from kdqp.collision import build_model, native
 from kdqp.collision import distance as cdist
 from kdqp.collision.damper import VelocityDamper
 from kdqp.collision.distance import polish_pair, shape_distance, swept_box, swept_segments
@@ -33,11 +36,14 @@ from kdqp.collision.model import (
     CollisionModel,
     StepDistances,
 )
-from kdqp.collision.scenes import bench_obstacles, scene_request
+from kdqp.compile import compile_request
+from kdqp.diagnostics import clearance_along
 from kdqp.qp.problem import StepContext
+from kdqp.scenes import bench_obstacles, scene_request
 from kdqp.schemas import parse_request
 from kdqp.se3 import Array, rotation_about
-from kdqp.system import System, build_system
+from kdqp.system import System
+from tests.conftest import scene_of
 
 TOL = 1e-12
 #: Generic pairs: from poses that differ by rounding (C and numpy 4×4 products), through
@@ -50,34 +56,34 @@ GENERIC_TOL = 1e-9
 WITNESS_TOL = 1e-10
 FIELDS = ("distance", "point_a", "point_b", "normal", "local_a", "rows")
 #: The two paths, for ``kernel_path``.
-PATHS = ["numpy", "native"]
+PATHS = seam.PATHS
+#: Run a test on the numpy path and on the C kernels (the process-wide choice; imported by
+#: the other collision test modules), and ``run(f)`` → ``(f() on numpy, f() on native)``.
+kernel_path = seam.kernel_path
+both = seam.both
+#: The C module, whatever the process-wide choice.
+LIB = kernels.collision_extension("native")
 
 
 def test_the_collision_extension_is_built() -> None:
     """The package builds kdqp.collision._native (gcc is on every machine it targets);
-    the numpy fallback is checked by switching it off (``kernel_path``)."""
-    assert native.AVAILABLE, "the C extension kdqp.collision._native was not built"
+    the numpy path is chosen explicitly (``kernel_path``, ``kernels="numpy"``)."""
+    assert native.available() and LIB is not None
 
 
-@pytest.fixture(params=PATHS)
-def kernel_path(request: pytest.FixtureRequest, monkeypatch: pytest.MonkeyPatch) -> str:
-    """Run a test on the numpy path and on the C kernels (imported by the other collision
-    test modules)."""
-    monkeypatch.setattr(native, "enabled", request.param == "native")
-    return str(request.param)
+class Twin:
+    """The same collision model built for numpy and for the C kernels; calling it gives
+    the one of the process-wide choice (the path ``both`` is running)."""
 
+    def __init__(self, build: Callable[[], CollisionModel]) -> None:
+        with kernels.use("numpy"):
+            self.numpy = build()
+        with kernels.use("native"):
+            self.native = build()
+        assert self.numpy.native is None and self.native.native is LIB
 
-@pytest.fixture()
-def both(monkeypatch: pytest.MonkeyPatch) -> Iterator[Any]:
-    """``run(f)``: ``(f() on numpy, f() on the C kernels)``."""
-
-    def run(f: Any) -> tuple[Any, Any]:
-        monkeypatch.setattr(native, "enabled", False)
-        ref = f()
-        monkeypatch.setattr(native, "enabled", True)
-        return ref, f()
-
-    yield run
+    def __call__(self) -> CollisionModel:
+        return self.native if kernels.default() == "native" else self.numpy
 
 
 def _close(a: tuple[Array, ...], b: tuple[Array, ...], tol: float = TOL) -> None:
@@ -171,7 +177,7 @@ def test_kernels_take_views_and_other_dtypes(both: Any) -> None:
 
 
 def test_kernels_check_buffer_sizes() -> None:
-    lib = native.kernels()
+    lib = LIB
     assert lib is not None
     m = np.zeros((3, 3))
     r = np.zeros(3)
@@ -233,8 +239,14 @@ def _context(system: System, q: Array, step: int = 0) -> StepContext:
 
 def _model(req: dict[str, Any], **kw: Any) -> tuple[CollisionModel, System]:
     r = parse_request(req)
-    system = build_system(r)
-    return build_model(r, system, **kw), system
+    system = compile_request(r).system
+    return build_model(*scene_of(r), **kw), system
+
+
+def _twin(req: dict[str, Any], **kw: Any) -> tuple[Twin, System]:
+    """A :class:`Twin` of :func:`_model`'s model."""
+    system = _model(req, **kw)[1]
+    return Twin(lambda: _model(req, **kw)[0]), system
 
 
 def _step(model: CollisionModel, ctx: StepContext) -> StepDistances:
@@ -261,14 +273,15 @@ def test_steps_match_numpy_at_random_configurations(both: Any, safety: float,
                                                      influence: float) -> None:
     """Every shape kind, penetrations, (with a large d_s) many extra rows, (with a small
     d_i) generic candidates beyond d_i dropped."""
-    model, system = _model(busy_request(safety=safety, influence=influence))
+    twin, system = _twin(busy_request(safety=safety, influence=influence))
+    model = twin.native
     rng = np.random.default_rng(5)
     subs: dict[int, set[int]] = {SWEPT_SWEPT: set(), SWEPT_BOX: set(), GENERIC: set()}
     rows = negative = dropped = 0
     for k in range(60):
         q = rng.uniform(-1.2, 1.2, size=14) * (k % 3) / 2
         ctx = _context(system, q, step=k)
-        ref, got = both(lambda ctx=ctx: _step(model, ctx))
+        ref, got = both(lambda ctx=ctx: _step(twin(), ctx))
         _same_step(ref, got, model)
         for p, s in zip(got.pairs, got.sub, strict=True):
             subs[int(model.kind[p])].add(int(s))
@@ -289,12 +302,13 @@ def test_steps_match_numpy_along_a_plan(both: Any) -> None:
     pair is inside d_i."""
     req = scene_request("qp", bench_obstacles())
     out = kdqp.plan(req)
-    model, system = _model(dict(req, collision={"influence_distance": 0.03}))
+    twin, system = _twin(dict(req, collision={"influence_distance": 0.03}))
+    model = twin.native
     qs = np.hstack([np.asarray(r.q) for r in out.robots])
     empty = 0
     for k in range(0, qs.shape[0], 7):
         ctx = _context(system, qs[k], step=k)
-        ref, got = both(lambda ctx=ctx: _step(model, ctx))
+        ref, got = both(lambda ctx=ctx: _step(twin(), ctx))
         _same_step(ref, got, model)
         empty += int(got.pairs.size == 0)
         assert np.isfinite(got.lower_bound) == (got.pairs.size == 0)
@@ -311,13 +325,14 @@ def test_lower_bound_of_a_generic_pair_beyond_influence(both: Any) -> None:
     full, system = _model(req)
     link = next(k for k, e in enumerate(full.elements) if e.name == "left/l4")
     drum = next(k for k, e in enumerate(full.elements) if e.name == "drum")
-    model = CollisionModel(full.robots, full.elements, [(link, drum)], 0.1)
+    twin = Twin(lambda: CollisionModel(full.robots, full.elements, [(link, drum)], 0.1))
+    model = twin.native
     assert model.kind.tolist() == [GENERIC]
     rng = np.random.default_rng(9)
     found = 0
     for k in range(40):
         ctx = _context(system, rng.uniform(-0.6, 0.6, size=14), step=k)
-        ref, got = both(lambda ctx=ctx: _step(model, ctx))
+        ref, got = both(lambda ctx=ctx: _step(twin(), ctx))
         _same_step(ref, got, model)
         cand, _ = model.broad_phase(model.poses)
         if cand.size and not got.pairs.size:
@@ -329,26 +344,26 @@ def test_lower_bound_of_a_generic_pair_beyond_influence(both: Any) -> None:
 
 
 def test_place_and_broad_phase_match_numpy(both: Any) -> None:
-    model, system = _model(busy_request())
+    twin, system = _twin(busy_request())
     rng = np.random.default_rng(6)
     for _ in range(10):
         ctx = _context(system, rng.uniform(-1, 1, size=14))
-        poses, got = both(lambda ctx=ctx: model.place(list(ctx.bodies),
-                                                      list(ctx.tools)).copy())
+        poses, got = both(lambda ctx=ctx: twin().place(list(ctx.bodies),
+                                                       list(ctx.tools)).copy())
         _close((poses,), (got,), tol=1e-15)
-        ref_bp, got_bp = both(lambda poses=poses: model.broad_phase(poses))
+        ref_bp, got_bp = both(lambda poses=poses: twin().broad_phase(poses))
         np.testing.assert_array_equal(got_bp[0], ref_bp[0])
-        _close(ref_bp[1:], got_bp[1:], tol=1e-15)
+        _close(ref_bp[1:], got_bp[1:], tol=1e-14)  # squared gaps up to ~3 m²
 
 
 def test_rows_match_numpy_with_shifted_slices(both: Any) -> None:
     """Robot columns after free variables (a slice not starting at 0), extra columns."""
-    model, system = _model(busy_request(safety=0.1))
+    twin, system = _twin(busy_request(safety=0.1))
     q = np.random.default_rng(7).uniform(-0.5, 0.5, size=14)
     ctx = _context(system, q)
-    dist = model.distances(list(ctx.bodies), list(ctx.tools))
+    dist = twin.native.distances(list(ctx.bodies), list(ctx.tools))
     slices = [slice(3, 10), slice(10, 17)]
-    ref, got = both(lambda: model.rate_rows(dist, list(ctx.screws), 20, slices))
+    ref, got = both(lambda: twin().rate_rows(dist, list(ctx.screws), 20, slices))
     assert got.shape == (dist.pairs.size, 20) and dist.pairs.size > 5
     assert np.all(got[:, :3] == 0.0) and np.all(got[:, 17:] == 0.0)
     assert np.any(got[:, 3:17] != 0.0)
@@ -357,76 +372,75 @@ def test_rows_match_numpy_with_shifted_slices(both: Any) -> None:
 
 def test_unlimited_influence_matches_numpy(both: Any) -> None:
     """d_i = inf (as in clearance_along): every pair exact, the bound is never needed."""
-    model, system = _model(busy_request(), influence_distance=np.inf)
+    twin, system = _twin(busy_request(), influence_distance=np.inf)
+    model = twin.native
     rng = np.random.default_rng(8)
     for k in range(10):
         ctx = _context(system, rng.uniform(-1, 1, size=14), step=k)
-        ref, got = both(lambda ctx=ctx: _step(model, ctx))
+        ref, got = both(lambda ctx=ctx: _step(twin(), ctx))
         _same_step(ref, got, model)
         assert np.sum(got.sub == 0) == len(model.pairs)
 
 
 def test_non_finite_joints_raise_on_both_paths(both: Any) -> None:
-    model, system = _model(busy_request())
+    twin, system = _twin(busy_request())
     q = np.zeros(14)
     q[3] = np.nan
     ctx = _context(system, q)
 
     def run() -> str:
         with pytest.raises(CollisionError, match="non-finite") as info:
-            _step(model, ctx)
+            _step(twin(), ctx)
         return str(info.value)
 
     ref, got = both(run)
     assert ref == got
 
 
-def test_switch_selects_the_path(monkeypatch: pytest.MonkeyPatch) -> None:
-    """The numpy path calls no kernel; the native path calls them (no silent fallback)."""
-    real = native.kernels()
+def test_choice_selects_the_path(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A numpy model calls no kernel; a native one calls them (no silent fallback), and so
+    do the free functions with ``kernels=``."""
     calls: list[str] = []
 
     class Spy:
         def __getattr__(self, name: str) -> Any:
             calls.append(name)
-            return getattr(real, name)
+            return getattr(LIB, name)
 
-    model, system = _model(busy_request())
+    twin, system = _twin(busy_request())
     ctx = _context(system, np.full(14, 0.3))
-    monkeypatch.setattr(native, "_module", Spy())
-    monkeypatch.setattr(native, "enabled", False)
-    ref = _step(model, ctx)
+    monkeypatch.setattr(twin.native._step, "_lib", Spy())
+    monkeypatch.setattr(cdist.shape_kernels("native"), "_lib", Spy())
+    ref = _step(twin.numpy, ctx)
     assert calls == [] and ref.pairs.size
-    monkeypatch.setattr(native, "enabled", True)
-    got = _step(model, ctx)
-    assert {"place", "exact", "rows"} <= set(calls)
-    _same_step(ref, got, model)
+    got = _step(twin.native, ctx)
+    assert {"place", "exact", "rows", "polish", "core"} <= set(calls)
+    _same_step(ref, got, twin.native)
     calls.clear()
-    shapes = [e.shape for e in model.elements]
+    shapes = [e.shape for e in twin.native.elements]
     cyl = next(s for s in shapes if s.kind == "cylinder")
     box = next(s for s in shapes if s.kind == "box")
     far = np.eye(4)
     far[0, 3] = 1.0
-    monkeypatch.setattr(native, "enabled", False)
-    ref_w = shape_distance(cyl, np.eye(4), box, far)
+    ref_w = shape_distance(cyl, np.eye(4), box, far, kernels="numpy")
     assert calls == []
-    monkeypatch.setattr(native, "enabled", True)
-    got_w = shape_distance(cyl, np.eye(4), box, far)
+    got_w = shape_distance(cyl, np.eye(4), box, far, kernels="native")
     assert calls == ["polish"]
     assert got_w.distance == pytest.approx(ref_w.distance, abs=TOL)
 
 
 def test_damper_bounds_match_numpy_over_consecutive_steps(both: Any) -> None:
     """Rows G, bounds h (with the second-order term of the previous step's rows) and the
-    count of tight rows over the consecutive states of a plan, also with a jump in q."""
+    step's clearance record over the consecutive states of a plan, also with a jump in q."""
     req = scene_request("qp", bench_obstacles())
     out = kdqp.plan(req)
-    model, system = _model(req)
+    twin, system = _twin(req)
     r = parse_request(req)
     qs = _qs(out)
     qs[300:] += 1e-3 * np.sin(np.arange(14))  # unpredicted drops, jumps, new rows
 
-    def run() -> tuple[list[Array], list[Array], dict[str, Any], int]:
+    def run() -> tuple[list[Array], list[Array], Any, int]:
+        model = twin()
         damper = VelocityDamper(model, r.collision.safety_distance, r.collision.gain)
         gs, hs, curvature = [], [], 0
         for k in range(0, 600):
@@ -438,15 +452,14 @@ def test_damper_bounds_match_numpy_over_consecutive_steps(both: Any) -> None:
             curvature += int(np.sum(np.abs(h - bare) > 1e-9))
             gs.append(g)
             hs.append(h)
-        return gs, hs, damper.summary(), curvature
+        return gs, hs, damper.diagnose(_context(system, qs[599], step=599)), curvature
 
     ref, got = both(run)
     for a, b in zip(ref[0] + ref[1], got[0] + got[1], strict=True):
         _close((a,), (b,))
-    assert got[2]["active_collision_rows"] == ref[2]["active_collision_rows"] > 0
-    assert got[2]["closest_pair"] == ref[2]["closest_pair"]
-    np.testing.assert_allclose(got[2]["step_min_clearance_m"], ref[2]["step_min_clearance_m"],
-                               rtol=0, atol=TOL)
+    assert got[2].pair == ref[2].pair is not None
+    assert got[2].rows == ref[2].rows > 0
+    assert got[2].clearance == pytest.approx(ref[2].clearance, abs=TOL)
     assert got[3] == ref[3] > 50  # rows with a second-order term, on both paths
 
 
@@ -455,7 +468,8 @@ def test_damper_bounds_match_numpy_on_synthetic_rows(both: Any,
     """Distances fed to the damper directly: every pair kind and row kind (capsule ends,
     every capsule–box breakpoint), rows appearing and vanishing, curvature drops, feature
     switches beyond SWITCH_LIMIT and witness jumps."""
-    model, system = _model(scene_request("qp", bench_obstacles()))
+    twin, system = _twin(scene_request("qp", bench_obstacles()))
+    model = twin.native
     r = parse_request(scene_request("qp", bench_obstacles()))
     ss = np.flatnonzero(model.kind == SWEPT_SWEPT)[:6]
     sb = np.flatnonzero(model.kind == SWEPT_BOX)[:4]
@@ -480,12 +494,13 @@ def test_damper_bounds_match_numpy_on_synthetic_rows(both: Any,
             np.array([keys[j][0] for j in i], dtype=np.int64), d[k, i], np.zeros((i.size, 3)),
             np.zeros((i.size, 3)), np.zeros((i.size, 3)), jac[k, i], np.inf,
             np.array([keys[j][1] for j in i], dtype=np.int64), local[k, i]))
-    monkeypatch.setattr(model, "evaluate", lambda ctx: dists[ctx.step])
+    for m in (twin.numpy, twin.native):
+        monkeypatch.setattr(m, "evaluate", lambda ctx: dists[ctx.step])
     ctxs = [StepContext(system.robots, q[k], [], [], 0.01, n_vars, [slice(0, 7), slice(7, 14)],
                         k) for k in range(steps)]
 
-    def run() -> tuple[list[Array], int, set[tuple[int, int]]]:
-        damper = VelocityDamper(model, r.collision.safety_distance, r.collision.gain)
+    def run() -> tuple[list[Array], set[tuple[int, int]]]:
+        damper = VelocityDamper(twin(), r.collision.safety_distance, r.collision.gain)
         hs, curved = [], set()
         for k, ctx in enumerate(ctxs):
             h = damper.inequalities(ctx)[1]
@@ -493,15 +508,14 @@ def test_damper_bounds_match_numpy_on_synthetic_rows(both: Any,
             for p, s in zip(dists[k].pairs[h != bare], dists[k].sub[h != bare], strict=True):
                 curved.add((int(model.kind[p]), int(s)))
             hs.append(h)
-        return hs, damper.summary()["active_collision_rows"], curved
+        return hs, curved
 
     ref, got = both(run)
     for a, b in zip(ref[0], got[0], strict=True):
         _close((a,), (b,))
-    assert got[1] == ref[1]
     # ê only on rows that follow a body point: all capsule rows, box rows 0, 1 and 8.
     material = {(SWEPT_SWEPT, s) for s in range(5)} | {(SWEPT_BOX, s) for s in (0, 1, 8)}
-    assert ref[2] == got[2] == material
+    assert ref[1] == got[1] == material
 
 
 def _qs(result: kdqp.PlanResult) -> Array:
@@ -555,7 +569,9 @@ def test_missing_extension_falls_back_to_numpy() -> None:
         "import numpy as np\n"
         "from kdqp.collision import native\n"
         "from kdqp.collision.distance import swept_segments\n"
-        "assert not native.AVAILABLE and native.kernels() is None\n"
+        "from kdqp import kernels\n"
+        "assert not native.available() and native.kernels() is None\n"
+        "assert kernels.default() == 'numpy'\n"
         "a = np.zeros((1, 3)); b = np.ones((1, 3)); r = np.zeros(1)\n"
         "print(float(swept_segments(a, a, r, b, b, r)[0][0]))\n"
     )
@@ -637,15 +653,8 @@ def test_cylinder_pairs_match_numpy_through_fcl(both: Any) -> None:
     assert negative > 5
 
 
-def test_polish_constants_are_the_kernels() -> None:
-    lib = native.kernels()
-    assert lib is not None
-    assert {name: getattr(cdist, f"POLISH_{name}") for name in lib.POLISH} == lib.POLISH
-    assert set(lib.POLISH) == {n[len("POLISH_"):] for n in dir(cdist) if n.startswith("POLISH_")}
-
-
 def test_polish_kernel_checks_its_inputs() -> None:
-    lib = native.kernels()
+    lib = LIB
     assert lib is not None
     h, pose, out = np.zeros(3), np.eye(4), np.empty(11)
     far = np.eye(4)
@@ -767,7 +776,8 @@ def test_mesh_projection_matches_numpy(both: Any) -> None:
         hull = _hull(rng)
         frame = _frame(rng.normal(scale=0.3, size=3), _rot(rng))
         for p in frame[:3, 3] + rng.normal(scale=0.15, size=(10, 3)):
-            ref, got = both(lambda h=hull, f=frame, p=p: cdist._project_jacobian(h, f, p))
+            ref, got = both(lambda h=hull, f=frame, p=p: cdist._project_jacobian(
+                h, f, p, cdist.shape_kernels(kernels.default())))
             _close(ref, got)
             inside += bool(np.allclose(got[0], p, rtol=0, atol=1e-14))
     assert 10 < inside < 300
@@ -789,7 +799,7 @@ def test_mesh_cylinder_pairs_match_numpy(both: Any) -> None:
 
 
 def test_core_kernel_checks_its_inputs() -> None:
-    lib = native.kernels()
+    lib = LIB
     assert lib is not None
     poly = make_shape({"type": "box", "size": [1.0, 1.0, 1.0]}, "b").polytope
     assert poly is not None
