@@ -25,7 +25,7 @@ from fastapi import FastAPI
 import kdqp
 from kdqp.service import handlers
 from kdqp.service.middleware import GuardMiddleware
-from kdqp.service.routes import jobs, meta, plan, robots
+from kdqp.service.routes import batches, jobs, meta, plan, robots, view
 from kdqp.service.settings import Settings
 from kdqp.service.state import Service
 
@@ -56,8 +56,10 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                   docs_url=None, redoc_url=None)
     app.state.service = Service(settings)
     handlers.install(app)
-    for router in (meta.public, meta.router, robots.router, plan.router, jobs.router):
+    for router in (meta.public, meta.router, robots.router, plan.router, jobs.router,
+                   view.router, view.assets):
         app.include_router(router)
+    app.include_router(batches.router)  # /v1/batches (kdqp.batch in the service)
     if settings.test_hooks:
         app.include_router(meta.test_hooks)
     app.openapi = lambda: meta.openapi_document(app)  # type: ignore[method-assign]
