@@ -57,9 +57,10 @@ FD_RESERVE = 64
 #: the 431 of :class:`GuardedH11Protocol` comes first, after at most one read).
 H11_SLACK_BYTES = 1024 * 1024
 
-#: How long a connection refused by the cap is kept to read the client's request, so the
-#: client reads the 503 instead of a reset [s].
-REFUSE_LINGER_S = 0.5
+#: How long a refused connection is kept, its answer sent and its writing side shut,
+#: reading (and dropping) what the client still sends, so that the client reads the
+#: answer instead of a reset [s].
+LINGER_S = 0.5
 
 #: Paths not counted by the concurrency limit (cheap, and what monitoring polls).
 EXEMPT_PATHS = frozenset({"/v1/health"})
@@ -148,6 +149,7 @@ class GuardedH11Protocol(H11Protocol):
     def __init__(self, *args: Any, **kwargs: Any) -> None:
         super().__init__(*args, **kwargs)
         self._refused = False
+        self._lingering = False
         self._header_timer: asyncio.TimerHandle | None = None
         self._body_timer: asyncio.TimerHandle | None = None
         self._pending = 0  # bytes of headers received and not yet parsed into a request
@@ -169,13 +171,21 @@ class GuardedH11Protocol(H11Protocol):
         if cls.refused == 1 or cls.refused % 1000 == 0:
             log.warning("connection cap %d reached: %d connections refused so far",
                         self.limits.max_connections, cls.refused)
-        transport.write(raw_answer(503, "Overloaded", "too many open connections",
-                                   retry_after=self.limits.retry_after_s))
-        self.loop.call_later(REFUSE_LINGER_S, transport.close)
+        self._linger(raw_answer(503, "Overloaded", "too many open connections",
+                                retry_after=self.limits.retry_after_s))
+
+    def _linger(self, answer: bytes | None) -> None:
+        """Send ``answer``, shut the writing side, drop further input, close soon."""
+        self._lingering = True
+        if answer is not None:
+            self.transport.write(answer)
+        if self.transport.can_write_eof():
+            self.transport.write_eof()
+        self.loop.call_later(LINGER_S, self.transport.close)
 
     def data_received(self, data: bytes) -> None:
         """Feed h11, then check the header size and (re)arm or stop the timers."""
-        if self._refused:
+        if self._lingering:
             return
         super().data_received(data)
         if self.transport.is_closing():
@@ -227,20 +237,23 @@ class GuardedH11Protocol(H11Protocol):
                                f"body_timeout_s ({self.limits.body_timeout_s:g} s)")
 
     def _answer_and_close(self, status: int, kind: str, message: str) -> None:
-        """Answer ``status`` unless a response already started, and close the connection.
+        """Answer ``status`` unless a response already started, and close the connection
+        (after :data:`LINGER_S`).
 
         The application's cycle (if any) is told the client left: its reads return
         ``http.disconnect`` and its writes are dropped.
         """
         cycle = self.cycle
-        if cycle is None or not cycle.response_started:
-            self.transport.write(raw_answer(status, kind, message))
+        started = cycle is not None and cycle.response_started
         if cycle is not None:
             cycle.disconnected = True
             cycle.message_event.set()
         self._header_timer = _cancel(self._header_timer)
         self._body_timer = _cancel(self._body_timer)
-        self.transport.close()
+        if started:
+            self.transport.close()
+        else:
+            self._linger(raw_answer(status, kind, message))
 
 
 def _cancel(timer: asyncio.TimerHandle | None) -> asyncio.TimerHandle | None:
@@ -330,7 +343,7 @@ def build_config(app: ASGIApp, settings: Any) -> uvicorn.Config:
         guarded, host=settings.host, port=settings.port, log_level=settings.log_level,
         http=protocol_class(limits),
         h11_max_incomplete_event_size=settings.max_header_bytes + H11_SLACK_BYTES,
-        timeout_keep_alive=settings.keepalive_s, backlog=min(2048, cap),
+        timeout_keep_alive=settings.keepalive_s, backlog=2048,
         # uvicorn's own cap (a plain-text 503) stays above ours, as a backstop
         limit_concurrency=cap + 1, timeout_graceful_shutdown=5)
 
