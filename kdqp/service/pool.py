@@ -59,17 +59,19 @@ class WorkerPool:
         retry_after: ``Retry-After`` of 503 answers [s].
         start_timeout: Longest start-up of a worker [s].
         warm_up: Workers plan a tiny request before reporting ready.
+        memory_mb: Address-space cap of each worker [MB] (0: none).
     """
 
     def __init__(self, size: int, *, queue_size: int, timeout: float,
-                 retry_after: int = 1,
-                 start_timeout: float = 120.0, warm_up: bool = True) -> None:
+                 retry_after: int = 1, start_timeout: float = 120.0, warm_up: bool = True,
+                 memory_mb: int = 0) -> None:
         self.size = size
         self.queue_size = queue_size
         self.timeout = timeout
         self.retry_after = retry_after
         self.start_timeout = start_timeout
         self.warm_up = warm_up
+        self.memory_mb = memory_mb
         self._idle: asyncio.Queue[Worker] = asyncio.Queue()
         self._workers: set[Worker] = set()
         self._pending = 0
@@ -89,7 +91,7 @@ class WorkerPool:
             self._idle.put_nowait(worker)
 
     def _new_worker(self) -> Worker:
-        return Worker(warm_up=self.warm_up)
+        return Worker(warm_up=self.warm_up, memory_mb=self.memory_mb)
 
     async def close(self) -> None:
         """Stop every worker (running plans fail with :class:`ShuttingDownError`)."""
@@ -148,7 +150,7 @@ class WorkerPool:
             worker = await self._acquire()
             self._busy += 1
             try:
-                answer = await asyncio.wait_for(
+                status, body, retire = await asyncio.wait_for(
                     worker.run(payload, hook, request_id, progress), self.timeout)
             except asyncio.TimeoutError:
                 self.timeouts += 1
@@ -166,8 +168,11 @@ class WorkerPool:
                 raise
             finally:
                 self._busy -= 1
-            self._idle.put_nowait(worker)
-            return answer
+            if retire:  # it ran out of memory: a fresh one takes its place
+                await self._replace(worker)
+            else:
+                self._idle.put_nowait(worker)
+            return status, body
         finally:
             place.release()
 

@@ -17,7 +17,7 @@ from kdqp.compile import RequestLimits
 LIMIT_FIELDS = (
     "max_body_bytes", "max_robots", "max_joints", "max_waypoints", "max_samples",
     "max_obstacles", "max_mesh_vertices", "plan_timeout_s", "workers", "queue_size",
-    "max_jobs", "job_ttl_s", "max_batch", "max_batches",
+    "max_jobs", "job_ttl_s", "max_batch", "max_batches", "worker_memory_mb",
 )
 
 
@@ -86,6 +86,11 @@ class Settings(BaseSettings):
     max_concurrency: int = Field(default=32, ge=1,
                                  description="Requests answered at once (/v1/health not "
                                  "counted); beyond, 503 with Retry-After.")
+    # memory (kdqp.service.worker, kdqp.service.jobs)
+    worker_memory_mb: int = Field(default=2048, ge=0,
+                                  description="Address-space cap of each planning worker "
+                                  "[MB] (RLIMIT_AS; 0: none); a plan beyond it is answered "
+                                  "413 and its worker replaced.")
     # batches (kdqp.service.routes.batches): POST /v1/batches runs kdqp.batch in the service
     max_batch: int = Field(default=256, ge=1, description="Requests per batch (413 beyond); "
                            "the whole body is held to max_body_bytes.")

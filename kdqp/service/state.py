@@ -35,7 +35,8 @@ class Service:
         self.settings = settings
         self.pool = WorkerPool(settings.workers, queue_size=settings.queue_size,
                                timeout=settings.plan_timeout_s,
-                               retry_after=settings.retry_after_s)
+                               retry_after=settings.retry_after_s,
+                               memory_mb=settings.worker_memory_mb)
         self.jobs = JobStore(self.pool, max_jobs=settings.max_jobs, ttl=settings.job_ttl_s,
                              retry_after=settings.retry_after_s)
         self.started = False
@@ -59,7 +60,7 @@ class Service:
             return None
         if value in _HOOKS:
             return value
-        if value.startswith("sleep:"):
+        if value.startswith(("sleep:", "alloc:")):
             try:
                 float(value[6:])
             except ValueError:

@@ -13,6 +13,11 @@ worker subverted through native code cannot run code in the server.
 An unexpected exception inside a plan is logged by the worker with the request id and
 its traceback, and answered as 503 ``InternalError`` carrying only that id.
 
+Each worker may have an address-space cap (``RLIMIT_AS``, ``KDQP_WORKER_MEMORY_MB``), set
+first thing in its interpreter. A plan that needs more (``MemoryError``) is answered 413
+``LimitExceeded`` (limit ``worker_memory_mb``) and the worker retires: the pool replaces it,
+as it does a worker killed by the kernel (503 ``WorkerCrashed`` naming the signal).
+
 This module imports only the standard library and :mod:`kdqp.service.errors` at the top;
 :mod:`kdqp`'s planner is imported inside the worker.
 """
@@ -21,6 +26,8 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import importlib
+import io
 import json
 import logging
 import os
@@ -31,11 +38,12 @@ import struct
 import subprocess
 import sys
 import time
+import types
 from collections.abc import Callable
 from multiprocessing.connection import Connection
 from typing import TYPE_CHECKING, Any
 
-from kdqp.service.errors import internal_answer, kdqp_error_answer
+from kdqp.service.errors import envelope, internal_answer, kdqp_error_answer
 
 if TYPE_CHECKING:
     from kdqp.compile import PlanProblem
@@ -69,7 +77,8 @@ def _apply_hook(hook: str | None) -> None:
 
     Args:
         hook: ``"hang"`` (block in C holding the GIL), ``"crash"`` (SIGSEGV),
-            ``"raise"`` (an unexpected Python exception), ``"sleep:<s>"`` (sleep [s]).
+            ``"raise"`` (an unexpected Python exception), ``"sleep:<s>"`` (sleep [s]),
+            ``"alloc:<MB>"`` (hold that much memory).
     """
     if not hook:
         return
@@ -84,6 +93,9 @@ def _apply_hook(hook: str | None) -> None:
         raise RuntimeError("simulated internal failure")
     elif hook.startswith("sleep:"):
         time.sleep(min(max(float(hook[6:]), 0.0), 60.0))
+    elif hook.startswith("alloc:"):  # hold this many MB (a plan needing much memory)
+        block = bytearray(int(min(max(float(hook[6:]), 0.0), 1e6) * 2**20))
+        block[::4096] = b"x" * len(block[::4096])
 
 
 def _progress_sender(conn: Connection) -> Progress:
@@ -115,20 +127,56 @@ def run_plan(problem: PlanProblem, progress: Progress | None = None) -> bytes:
     return PlanResult.__pydantic_serializer__.to_json(result)
 
 
+def memory_answer(cap_mb: int | None) -> tuple[int, dict[str, Any]]:
+    """Status and body of a plan that ran out of its worker's memory (413)."""
+    cap = f"worker_memory_mb = {cap_mb}" if cap_mb else "the memory available"
+    return 413, envelope("LimitExceeded", f"the plan needs more memory than {cap} allows "
+                         "(KDQP_WORKER_MEMORY_MB); its worker was replaced",
+                         limit="worker_memory_mb")
+
+
 def _plan(payload: PlanProblem, hook: str | None, request_id: str | None,
-          conn: Connection) -> tuple[int, bytes]:
-    """Run one plan: ``(HTTP status, JSON body)``."""
+          conn: Connection) -> tuple[int, bytes, bool]:
+    """Run one plan: ``(HTTP status, JSON body, whether this worker must retire)``."""
     from kdqp.errors import KdqpError
 
+    retire = False
     try:
         _apply_hook(hook)
-        return 200, run_plan(payload, _progress_sender(conn))
+        return 200, run_plan(payload, _progress_sender(conn)), False
+    except MemoryError:
+        log.warning("a plan ran out of memory (request_id %s); this worker retires", request_id)
+        status, body, retire = *memory_answer(_memory_cap_mb()), True
     except KdqpError as exc:
         status, body = kdqp_error_answer(exc)
     except Exception:  # a bug, or an input the core did not foresee
         log.exception("unexpected error in a plan (request_id %s)", request_id)
         status, body = internal_answer(request_id)
-    return status, json.dumps(body).encode()
+    return status, json.dumps(body).encode(), retire
+
+
+def _memory_cap_mb() -> int | None:
+    try:
+        import resource
+    except ImportError:
+        return None
+    soft = resource.getrlimit(resource.RLIMIT_AS)[0]
+    return None if soft == resource.RLIM_INFINITY else soft // 2**20
+
+
+def limit_memory(cap_mb: int) -> None:
+    """Cap this process's address space at ``cap_mb`` [MB] (``RLIMIT_AS``; 0: no cap)."""
+    if cap_mb <= 0:
+        return
+    try:
+        import resource
+    except ImportError:  # not POSIX: no cap
+        return
+    size = cap_mb * 2**20
+    hard = resource.getrlimit(resource.RLIMIT_AS)[1]
+    if hard != resource.RLIM_INFINITY:
+        size = min(size, hard)
+    resource.setrlimit(resource.RLIMIT_AS, (size, hard))
 
 
 def worker_main_fd(fd: int, warm_up: bool = True) -> None:
@@ -164,14 +212,33 @@ def worker_main(conn: Connection, warm_up: bool = True) -> None:
         if message is None:
             return
         payload, hook, request_id = message
-        status, body = _plan(payload, hook, request_id, conn)
+        del message
+        status, body, retire = _plan(payload, hook, request_id, conn)
         try:
-            conn.send_bytes(b"D" + struct.pack("!H", status) + body)
+            conn.send_bytes((b"X" if retire else b"D") + struct.pack("!H", status) + body)
         except OSError:
+            return
+        if retire:
             return
 
 
 # --------------------------------------------------------------------------- server side
+
+
+class _Pickler(pickle.Pickler):
+    """A pickler that sends a module by its name (a problem may cache a kernel module)."""
+
+    def reducer_override(self, obj: Any) -> Any:
+        if isinstance(obj, types.ModuleType):
+            return importlib.import_module, (obj.__name__,)
+        return NotImplemented
+
+
+def dumps(obj: Any) -> bytes:
+    """``obj`` pickled for a worker (modules by name)."""
+    buffer = io.BytesIO()
+    _Pickler(buffer, protocol=pickle.HIGHEST_PROTOCOL).dump(obj)
+    return buffer.getvalue()
 
 
 def _worker_env() -> dict[str, str]:
@@ -187,11 +254,14 @@ class Worker:
 
     Args:
         warm_up: Forwarded to :func:`worker_main`.
+        memory_mb: Address-space cap of the process [MB] (0: none), set before it reports
+            ready.
     """
 
-    def __init__(self, *, warm_up: bool = True) -> None:
+    def __init__(self, *, warm_up: bool = True, memory_mb: int = 0) -> None:
         parent, child = socket.socketpair()
-        code = (f"from kdqp.service.worker import worker_main_fd; "
+        code = (f"from kdqp.service.worker import limit_memory, worker_main_fd; "
+                f"limit_memory({int(memory_mb)}); "
                 f"worker_main_fd({child.fileno()}, {warm_up!r})")
         self.process = subprocess.Popen([sys.executable, "-c", code], pass_fds=[child.fileno()],
                                         env=_worker_env(), stdin=subprocess.DEVNULL,
@@ -229,13 +299,13 @@ class Worker:
             return ("progress", *struct.unpack("!qq", payload))
         if kind == b"R":
             return ("ready", *struct.unpack("!q", payload))
-        if kind == b"D":
-            return ("result", struct.unpack("!H", payload[:2])[0], payload[2:])
+        if kind in (b"D", b"X"):  # X: the answer, and the worker retires
+            return ("result", struct.unpack("!H", payload[:2])[0], payload[2:], kind == b"X")
         raise ConnectionError(f"unknown message {kind!r} from a worker")
 
     async def _send(self, obj: Any) -> None:
         assert self._writer is not None
-        data = pickle.dumps(obj, protocol=pickle.HIGHEST_PROTOCOL)
+        data = dumps(obj)
         if len(data) > 0x7FFFFFFF:
             header = struct.pack("!i", -1) + struct.pack("!Q", len(data))
         else:
@@ -244,11 +314,11 @@ class Worker:
         await self._writer.drain()
 
     async def run(self, payload: PlanProblem, hook: str | None, request_id: str | None,
-                  progress: Progress | None) -> tuple[int, bytes]:
+                  progress: Progress | None) -> tuple[int, bytes, bool]:
         """Send a plan and wait for its answer (no deadline here).
 
         Returns:
-            ``(HTTP status, JSON body)``.
+            ``(HTTP status, JSON body, whether the worker retires)``.
         """
         await self._send((payload, hook, request_id))
         while True:
@@ -257,7 +327,7 @@ class Worker:
                 if progress is not None:
                     progress(message[1], message[2])
                 continue
-            return int(message[1]), bytes(message[2])
+            return int(message[1]), bytes(message[2]), bool(message[3])
 
     async def kill(self) -> None:
         """SIGKILL the process, close the pipe and reap the process."""
@@ -278,7 +348,14 @@ class Worker:
         code = self.process.poll()
         if code is None:
             return "running"
-        return f"signal {-code}" if code < 0 else f"exit code {code}"
+        if code >= 0:
+            return f"exit code {code}"
+        try:
+            name = signal.Signals(-code).name
+        except ValueError:
+            name = "unknown"
+        cause = ": killed, e.g. out of memory" if -code == signal.SIGKILL else ""
+        return f"signal {-code}, {name}{cause}"
 
 
 __all__ = ["Progress", "Worker", "run_plan", "worker_main", "worker_main_fd"]

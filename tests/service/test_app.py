@@ -604,6 +604,34 @@ async def _thread_ident() -> int:
     return threading.get_ident()
 
 
+def test_worker_memory_cap() -> None:
+    """Beyond KDQP_WORKER_MEMORY_MB a plan is a 413 naming the cap; its worker is replaced."""
+    settings = Settings(workers=1, queue_size=2, test_hooks=True, worker_memory_mb=900)
+    with LoopThread(settings) as h:
+        pool = h.app.state.service.pool
+        (worker,) = pool._workers
+        with open(f"/proc/{worker.pid}/limits") as f:
+            line = next(x for x in f if x.startswith("Max address space"))
+        assert line.split()[3] == str(900 * 2**20)
+        fits = call(h, "POST", "/v1/plan", json=small_request(dt=0.5),
+                    headers={"X-Kdqp-Test-Hook": "alloc:100"})
+        assert fits.status_code == 200 and pool.replaced == 0
+        r = call(h, "POST", "/v1/plan", json=small_request(dt=0.5),
+                 headers={"X-Kdqp-Test-Hook": "alloc:4000"})
+        assert r.status_code == 413, r.text
+        err = error_of(r)
+        assert err["type"] == "LimitExceeded" and err["limit"] == "worker_memory_mb"
+        assert "KDQP_WORKER_MEMORY_MB" in err["message"] and "900" in err["message"]
+        assert pool.replaced == 1 and pool.crashes == 0
+        job = call(h, "POST", "/v1/plans", json=small_request(dt=0.5),
+                   headers={"X-Kdqp-Test-Hook": "alloc:4000"}).json()
+        failed = wait_job(h, job["id"])[-1]
+        assert failed["error_status"] == 413 and failed["error"]["limit"] == "worker_memory_mb"
+        ok = call(h, "POST", "/v1/plan", json=small_request(dt=0.5))
+        assert ok.status_code == 200 and ok.json()["status"] == "ok"
+        assert pool.replaced == 2 and worker.pid not in {w.pid for w in pool._workers}
+
+
 # ------------------------------------------------------------------------- jobs
 
 
