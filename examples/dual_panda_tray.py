@@ -11,7 +11,8 @@ capsule collision model of both arms.
 
 Plots (headless, matplotlib Agg) go to ``--out`` (default ``examples/out/``):
 ``dual_panda_tray_joints.png`` (joint positions and speeds against their limits) and
-``dual_panda_tray_task.png`` (tray path and the closure error of the two grasps).
+``dual_panda_tray_task.png`` (tray path and the closure error of the two grasps), and
+the 3D viewer page ``dual_panda_tray_view.html`` (one file, opens offline).
 
 Run ``python examples/dual_panda_tray.py [--duration S] [--dt S] [--out DIR]``.
 """
@@ -26,10 +27,11 @@ from typing import Any
 import numpy as np
 
 import kdqp
+from kdqp.compile import robot_from_spec
 from kdqp.models.panda import Q_READY, panda
 from kdqp.schemas import Pose
 from kdqp.se3 import Array, inverse, pose_distance, rotation_about
-from kdqp.system import robot_from_spec
+from kdqp.viewer import write_html
 
 #: Base placements: (position [m], yaw [rad]).
 BASES = {"left": ((0.0, 0.7, 0.0), -math.pi / 2.0), "right": ((0.0, -0.7, 0.0), math.pi / 2.0)}
@@ -173,6 +175,7 @@ def run(out_dir: Path | str = DEFAULT_OUT, duration: float = 6.0, dt: float = 0.
     qd = {r.name: np.asarray(r.qd) for r in result.robots}
     pos, err_m, err_rad = closure_errors(req, q, grasps)
     figures = plot(Path(out_dir), np.asarray(result.t), q, qd, pos, err_m, err_rad)
+    write_html(req, result, Path(out_dir) / "dual_panda_tray_view.html")  # 3D, offline
     d = result.diagnostics
     summary = {
         "status": result.status, "steps": d.steps,
