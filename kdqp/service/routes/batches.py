@@ -295,7 +295,9 @@ async def batch_results(batch_id: str, request: Request) -> StreamingResponse:
     job = _store(request).get(batch_id)
     if job is None:
         raise _unknown()
-    return StreamingResponse(_stream(job), media_type="application/x-ndjson")
+    # X-Accel-Buffering: a reverse proxy (nginx) passes each line on as it comes
+    return StreamingResponse(_stream(job), media_type="application/x-ndjson",
+                             headers={"X-Accel-Buffering": "no", "Cache-Control": "no-cache"})
 
 
 @router.delete("/{batch_id}", response_model=BatchView, responses=NOT_FOUND)

@@ -1,0 +1,201 @@
+"""Benchmark of :func:`kdqp.batch`: throughput of the local pool and the Ray overhead.
+
+On ``--plans`` (default 200) paper-sized plans (the seed paper's two-Roboturb carry,
+630 samples at dt = 0.01 s), measures:
+
+* the per-plan cost in this process (:func:`kdqp.plan`, one after the other);
+* the local pool with 1 and 2 worker processes: wall time of the whole batch (worker
+  start included) and the steady throughput between the first and the last result;
+  the target is a 2-worker speed-up ≥ 1.8 on 2 cores;
+* Ray on a local 2-CPU cluster: the round trip of an empty task (Ray's own overhead per
+  task), then the batch with 1 plan per task, with chunks of ≈100 ms (the default) and
+  with 16 plans per task; the overhead per plan against the 2-worker local pool (target
+  ≤ 5 ms per plan);
+* the size of a result (bytes of JSON per plan), what the object store carries.
+
+Prints a table and writes JSON (``--json``, default ``examples/out/bench_batch.json``).
+The machine of this project has 2 cores shared with other work: run it twice and keep
+the quieter run (``--repeat``).
+
+Run::
+
+    python examples/bench_batch.py [--plans 200] [--dt 0.01] [--no-ray] [--repeat 1]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import statistics
+import time
+from pathlib import Path
+from typing import Any
+
+import kdqp
+from kdqp.batch import SAMPLE_COST_S
+from kdqp.paper import paper_request
+
+HERE = Path(__file__).resolve().parent
+
+
+def requests(count: int, dt: float) -> list[dict[str, Any]]:
+    """``count`` paper plans, each with its id (the same plan: equal work)."""
+    return [paper_request(dt=dt) | {"id": i} for i in range(count)]
+
+
+def in_process(reqs: list[dict[str, Any]]) -> dict[str, float]:
+    """Serial :func:`kdqp.plan` in this process: median and mean per plan [s]."""
+    kdqp.plan({k: v for k, v in reqs[0].items() if k != "id"})  # warm-up
+    times = []
+    for req in reqs:
+        tic = time.perf_counter()
+        kdqp.plan({k: v for k, v in req.items() if k != "id"})
+        times.append(time.perf_counter() - tic)
+    return {"median_s": statistics.median(times), "mean_s": statistics.fmean(times),
+            "total_s": sum(times)}
+
+
+def run_batch(reqs: list[dict[str, Any]], **options: Any) -> dict[str, float]:
+    """One batch: wall time, steady throughput, result size; every plan must be ok."""
+    tic = time.perf_counter()
+    stamps, sizes = [], []
+    for rec in kdqp.batch(reqs, progress=False, **options):
+        if not rec.ok:
+            raise SystemExit(f"plan {rec.index} ended {rec.status}: {rec.error}")
+        stamps.append(time.perf_counter())
+        sizes.append(len(rec.body or b""))
+    wall = time.perf_counter() - tic
+    steady = (len(stamps) - 1) / (stamps[-1] - stamps[0]) if len(stamps) > 1 else 0.0
+    return {"wall_s": wall, "plans_per_s": len(reqs) / wall, "steady_plans_per_s": steady,
+            "first_result_s": stamps[0] - tic, "result_bytes": statistics.fmean(sizes)}
+
+
+def ray_task_overhead(count: int = 400) -> dict[str, float]:
+    """Round trip of empty Ray tasks: submitted together [s per task], and one at a time."""
+    import ray
+
+    @ray.remote(num_cpus=1)
+    def nothing() -> bytes:
+        return b""
+
+    ray.get([nothing.remote() for _ in range(20)])  # workers up
+    tic = time.perf_counter()
+    ray.get([nothing.remote() for _ in range(count)])
+    together = (time.perf_counter() - tic) / count
+    tic = time.perf_counter()
+    for _ in range(50):
+        ray.get(nothing.remote())
+    alone = (time.perf_counter() - tic) / 50
+    return {"pipelined_s": together, "round_trip_s": alone}
+
+
+def bench_ray(reqs: list[dict[str, Any]]) -> dict[str, Any]:
+    """Ray start, empty-task overhead and the batch with three chunkings."""
+    import ray
+
+    tic = time.perf_counter()
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    out: dict[str, Any] = {"init_s": time.perf_counter() - tic}
+    try:
+        out["empty_task"] = ray_task_overhead()
+        run_batch(reqs[:8], executor="ray", chunk_size=1)  # workers import kdqp
+        for name, options in (("chunk_1", {"chunk_size": 1}), ("chunk_auto", {}),
+                              ("chunk_16", {"chunk_size": 16})):
+            out[name] = run_batch(reqs, executor="ray", **options)
+    finally:
+        ray.shutdown()
+    return out
+
+
+def measure(count: int, dt: float, with_ray: bool) -> dict[str, Any]:
+    """Every figure of one run."""
+    reqs = requests(count, dt)
+    load = os.getloadavg()[0]
+    out: dict[str, Any] = {"load_average": load, "plans": count, "dt": dt, "samples": len(kdqp.plan(
+        paper_request(dt=dt)).t), "python": platform.python_version(),
+        "estimated_plan_s": 2 * len(kdqp.plan(paper_request(dt=dt)).t) * SAMPLE_COST_S}
+    out["in_process"] = in_process(reqs[: min(count, 50)])
+    out["local_1"] = run_batch(reqs, max_workers=1)
+    out["local_2"] = run_batch(reqs, max_workers=2)
+    out["speedup_2"] = out["local_2"]["steady_plans_per_s"] / out["local_1"][
+        "steady_plans_per_s"]
+    if with_ray:
+        out["ray"] = bench_ray(reqs)
+        local = 1.0 / out["local_2"]["steady_plans_per_s"]
+        out["ray_overhead_per_plan_s"] = {
+            name: 1.0 / out["ray"][name]["steady_plans_per_s"] - local
+            for name in ("chunk_1", "chunk_auto", "chunk_16")}
+    return out
+
+
+def best_of(runs: list[dict[str, Any]]) -> dict[str, Any]:
+    """Per configuration, the run with the highest steady throughput (the least disturbed
+    by other work on the machine); the derived figures recomputed from those."""
+    best = dict(runs[0])
+    best["in_process"] = min((r["in_process"] for r in runs), key=lambda x: x["median_s"])
+    for name in ("local_1", "local_2"):
+        best[name] = max((r[name] for r in runs), key=lambda x: x["steady_plans_per_s"])
+    best["speedup_2"] = best["local_2"]["steady_plans_per_s"] / best["local_1"][
+        "steady_plans_per_s"]
+    if "ray" in best:
+        best["ray"] = dict(runs[0]["ray"])
+        for name in ("chunk_1", "chunk_auto", "chunk_16"):
+            best["ray"][name] = max((r["ray"][name] for r in runs),
+                                    key=lambda x: x["steady_plans_per_s"])
+        local = 1.0 / best["local_2"]["steady_plans_per_s"]
+        best["ray_overhead_per_plan_s"] = {
+            name: 1.0 / best["ray"][name]["steady_plans_per_s"] - local
+            for name in ("chunk_1", "chunk_auto", "chunk_16")}
+    best["runs"] = len(runs)
+    best["load_average"] = [r["load_average"] for r in runs]
+    return best
+
+
+def table(res: dict[str, Any]) -> str:
+    """The figures as a text table."""
+    ms = 1e3
+    loads = ", ".join(f"{x:.1f}" for x in res["load_average"])
+    rows = [f"{res['plans']} paper plans, {res['samples']} samples each (dt = {res['dt']} s); "
+            f"best of {res['runs']} run(s), 1-min load average at the start: {loads}",
+            f"in process        {ms * res['in_process']['median_s']:8.1f} ms per plan (median)",
+            f"estimate          {ms * res['estimated_plan_s']:8.1f} ms per plan (chunk sizing)"]
+    for name in ("local_1", "local_2"):
+        r = res[name]
+        rows.append(f"{name:<17} {r['steady_plans_per_s']:8.1f} plans/s steady, wall "
+                    f"{r['wall_s']:.2f} s (first result {r['first_result_s']:.2f} s)")
+    rows.append(f"speed-up 2 workers {res['speedup_2']:7.2f}x (target >= 1.8)")
+    if "ray" in res:
+        ray = res["ray"]
+        rows.append(f"ray init          {ray['init_s']:8.2f} s")
+        rows.append(f"ray empty task    {ms * ray['empty_task']['pipelined_s']:8.2f} ms "
+                    f"pipelined, {ms * ray['empty_task']['round_trip_s']:.2f} ms round trip")
+        for name in ("chunk_1", "chunk_auto", "chunk_16"):
+            r = ray[name]
+            over = ms * res["ray_overhead_per_plan_s"][name]
+            rows.append(f"ray {name:<13} {r['steady_plans_per_s']:8.1f} plans/s steady, "
+                        f"overhead {over:+.2f} ms per plan vs local_2 (target <= 5)")
+    rows.append(f"result size       {res['local_2']['result_bytes'] / 1024:8.1f} KiB JSON per plan")
+    return "\n".join(rows)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the benchmark ``--repeat`` times; print and save the run with the best speed-up."""
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n", 1)[0])
+    parser.add_argument("--plans", type=int, default=200)
+    parser.add_argument("--dt", type=float, default=0.01, help="plan step [s] (0.01: paper)")
+    parser.add_argument("--no-ray", action="store_true", help="skip the Ray figures")
+    parser.add_argument("--repeat", type=int, default=1)
+    parser.add_argument("--json", type=Path, default=HERE / "out" / "bench_batch.json")
+    args = parser.parse_args(argv)
+    runs = [measure(args.plans, args.dt, not args.no_ray) for _ in range(args.repeat)]
+    best = best_of(runs)
+    print(table(best))
+    args.json.parent.mkdir(parents=True, exist_ok=True)
+    args.json.write_text(json.dumps(best, indent=2) + "\n", encoding="utf-8")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
