@@ -116,3 +116,15 @@ def test_play_pause_and_speed(plans: Any, tab: Tab, tmp_path: Path) -> None:
     q = result["robots"][0]["q"][k][0]
     assert tab.page.locator("#robots tr:nth-child(2) td.q").first.inner_text() == f"{q:.3f}"
     assert tab.errors == []
+
+
+def test_a_failure_is_said_on_the_page(plans: Any, tab: Tab, tmp_path: Path) -> None:
+    request, result = plans["paper"]
+    path = write_html(request, result, tmp_path / "broken.html")
+    text = path.read_text()
+    path.write_text(text.replace('"three": "data:text/javascript;base64,', '"three": "data:'
+                                 'text/javascript;base64,AAAA', 1))  # a corrupted library
+    assert "base64,AAAA" in path.read_text()
+    tab.page.goto(path.as_uri())
+    tab.page.wait_for_selector("#error")
+    assert "could not start" in tab.page.locator("#error").inner_text()

@@ -134,3 +134,28 @@ def test_docs_render_offline(path: str, text: str, service: str, browser: Any,
     assert httpx.get(f"{service}/v1/assets/nothing.js").status_code == 404
     asset = httpx.get(f"{service}/v1/assets/swagger-ui.css")  # public: no token
     assert asset.status_code == 200 and asset.headers["content-type"].startswith("text/css")
+
+
+def test_kdqp_view_of_a_service_job(service: str, plans: Any, tmp_path: Any,
+                                    capsys: pytest.CaptureFixture[str]) -> None:
+    from kdqp.cli import main
+
+    request, _ = plans["tray"]
+    req = tmp_path / "tray.json"
+    req.write_text(json.dumps(request))
+    job_id = httpx.post(f"{service}/v1/plans", json=request, headers=AUTH,
+                        timeout=60).json()["id"]
+    assert wait_done(service, job_id)["state"] == "done"
+    out = tmp_path / "job.html"
+    base = ["view", str(req), "--server", service, "--html", str(out)]
+    assert main([*base, "--job", job_id, "--token", TOKEN]) == 0
+    assert 'id="kdqp-data"' in out.read_text()
+    assert main([*base, "--job", "nope", "--token", TOKEN]) == 2
+    assert "unknown or expired job" in capsys.readouterr().err
+    assert main([*base, "--job", job_id, "--token", "wrong"]) == 2
+    assert "token" in capsys.readouterr().err
+    slow = httpx.post(f"{service}/v1/plans", json=request,
+                      headers={**AUTH, TEST_HOOK_HEADER: "sleep:2"}, timeout=60).json()["id"]
+    assert main([*base, "--job", slow, "--token", TOKEN]) == 2
+    assert "not done" in capsys.readouterr().err
+    wait_done(service, slow)
