@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import asyncio
+import json
 import os
 import signal
 import time
@@ -67,3 +69,27 @@ def test_killed_worker_without_retries_is_reported() -> None:
     assert len(crashed) == 2  # the killed chunk's two requests
     assert all(r.error is not None and r.error["type"] == "WorkerCrashed" for r in crashed)
     assert all(r.ok for r in results if r.status != "error")
+
+
+def test_service_runs_batches_on_ray_when_told() -> None:
+    from kdqp.service.settings import Settings
+    from kdqp.service.testing import LoopThread
+    from tests.batch.cases import in_process, short_request
+
+    good = short_request() | {"id": "r"}
+    with LoopThread(Settings(workers=1, ray_address="local")) as h:
+        async def go() -> list[dict[str, object]]:
+            async with h.client(timeout=60) as client:
+                view = (await client.post("/v1/batches", json=[good, {"robots": []}])).json()
+                assert view["executor"] == "ray"
+                for _ in range(600):
+                    state = (await client.get(f"/v1/batches/{view['id']}")).json()["state"]
+                    if state != "running":
+                        break
+                    await asyncio.sleep(0.1)
+                text = (await client.get(view["results"])).text
+                return [json.loads(line) for line in text.splitlines()]
+
+        records = sorted(h.run(go()), key=lambda r: int(str(r["index"])))
+    assert [r["status"] for r in records] == ["ok", "error"]
+    assert strip_timing(records[0]["result"]) == in_process(good)[1]  # type: ignore[arg-type]
