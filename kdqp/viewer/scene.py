@@ -32,6 +32,8 @@ from kdqp.system import System
 
 #: Decimals kept of every length [m] and quaternion component in the page data.
 DECIMALS = 6
+#: Most samples drawn: a longer plan is shown every n-th sample (see :func:`shown_samples`).
+MAX_SHOWN_SAMPLES = 3000
 #: Largest accepted gap between a result time and the request's sample time [s].
 TIME_TOLERANCE = 1e-6
 
@@ -214,23 +216,39 @@ def scene_data(request: PlanRequest | dict[str, Any],
     res = parse_result(result)
     qs = _check_match(compiled, res)
     req, system, model = compiled.request, compiled.system, compiled.model
+    plan = _plan_clearance(res, len(qs[0]))
+    keep = shown_samples(len(qs[0]), plan)
+    qs = [q[keep] for q in qs]
     elements = list(model.elements) if model is not None else []
-    frames = _frames(compiled, qs)
     return {
         "status": res.status, "message": res.message[:200],
-        "t": [round(float(x), 9) for x in np.asarray(res.t, dtype=float)],
+        "t": [round(float(x), 9) for x in np.asarray(res.t, dtype=float)[keep]],
+        "sample_index": keep.tolist(), "sample_total": len(res.t),
         "space": req.space, "task": req.task.kind,
         "safety_distance": req.collision.safety_distance,
         "influence_distance": req.collision.influence_distance,
         "shapes": [_shape_doc(e) for e in elements],
         "pair_count": len(model.pairs) if model is not None else 0,
-        **frames,
-        "plan_clearance": _plan_clearance(res, len(qs[0])),
-        "robots": [{"name": robot.name, "joints": _limits(robot),
-                    "q": _points(q), "qd": _points(np.asarray(traj.qd, dtype=float)),
-                    **_accelerations(traj)}
+        **_frames(compiled, qs),
+        "plan_clearance": None if plan is None else [plan[k] for k in keep],
+        "robots": [{"name": robot.name, "joints": _limits(robot), "q": _points(q),
+                    "qd": _points(np.asarray(traj.qd, dtype=float)[keep]),
+                    **_accelerations(traj, keep)}
                    for robot, q, traj in zip(system.robots, qs, res.robots, strict=True)],
     }
+
+
+def shown_samples(k_total: int, plan_clearance: list[float | None] | None) -> Any:
+    """Indices of the samples drawn: all of them up to :data:`MAX_SHOWN_SAMPLES`, else
+    every n-th, the last one and the plan's closest one (int array, increasing)."""
+    if k_total <= MAX_SHOWN_SAMPLES:
+        return np.arange(k_total)
+    stride = math.ceil(k_total / (MAX_SHOWN_SAMPLES - 2))
+    keep = set(range(0, k_total, stride)) | {k_total - 1}
+    known = [(v, k) for k, v in enumerate(plan_clearance or []) if v is not None]
+    if known:
+        keep.add(min(known)[1])
+    return np.array(sorted(keep), dtype=int)
 
 
 def _frames(compiled: Compiled, qs: list[Array]) -> dict[str, Any]:
@@ -268,10 +286,10 @@ def _frames(compiled: Compiled, qs: list[Array]) -> dict[str, Any]:
     }
 
 
-def _accelerations(traj: Any) -> dict[str, Any]:
+def _accelerations(traj: Any, keep: Any) -> dict[str, Any]:
     """``{"qdd": K×n}`` when the result carries joint accelerations, else ``{}``."""
     qdd = getattr(traj, "qdd", None)
-    return {} if qdd is None else {"qdd": _points(np.asarray(qdd, dtype=np.float64))}
+    return {} if qdd is None else {"qdd": _points(np.asarray(qdd, dtype=np.float64)[keep])}
 
 
 def _plan_clearance(res: PlanResult, k_total: int) -> list[float | None] | None:

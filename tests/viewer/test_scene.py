@@ -132,3 +132,21 @@ def test_page_is_self_contained(plans: Any) -> None:
     assert page.count("data:text/javascript;base64,") == 3
     text = _script_json({"name": "</script><script>alert(1)</script>"})
     assert "</script>" not in text and json.loads(text)["name"].startswith("</script>")
+
+
+def test_a_long_plan_is_shown_every_nth_sample(plans: Any,
+                                               monkeypatch: pytest.MonkeyPatch) -> None:
+    request, result = plans["pillar"]
+    full = scene_data(request, result)
+    monkeypatch.setattr("kdqp.viewer.scene.MAX_SHOWN_SAMPLES", 100)
+    data = scene_data(request, result)
+    index = data["sample_index"]
+    total = len(result["t"])
+    assert data["sample_total"] == total and len(index) <= 101 and index[-1] == total - 1
+    figures = result["diagnostics"]["step_min_clearance_m"]
+    assert int(np.argmin(figures)) in index  # the closest sample is never skipped
+    for j, k in enumerate(index[::17]):
+        assert data["poses"][j * 17] == full["poses"][k]
+        assert data["robots"][1]["qd"][j * 17] == full["robots"][1]["qd"][k]
+        assert data["closest"]["clearance"][j * 17] == full["closest"]["clearance"][k]
+    assert len(data["t"]) == len(data["poses"]) == len(data["plan_clearance"]) == len(index)

@@ -3,7 +3,8 @@
 // Data (JSON in #kdqp-data): t (K) [s]; shapes (M) with their sizes [m]; poses (K×M×7,
 // [x, y, z, qx, qy, qz, qw], world frame); tools (K×R×7); skeletons (K×R×(n+2)×3);
 // object (K×7 or null); paths (list of point lists); closest {clearance (K) [m], pair,
-// a, b (K×3)}; plan_clearance (K or null); robots [{name, joints, q, qd, qdd?}].
+// a, b (K×3)}; plan_clearance (K or null); robots [{name, joints, q, qd, qdd?}];
+// sample_index (K): each drawn sample's index in the result, of sample_total.
 import * as THREE from 'three';
 import { OrbitControls } from 'three/addons/controls/OrbitControls.js';
 
@@ -230,7 +231,7 @@ function showSample(k) {
     }
   }
   el('time').value = String(k);
-  el('time-readout').textContent = `t = ${data.t[k].toFixed(3)} s / ${data.t[K - 1].toFixed(3)} s · sample ${k + 1}/${K}`;
+  el('time-readout').textContent = `t = ${data.t[k].toFixed(3)} s / ${data.t[K - 1].toFixed(3)} s · sample ${data.sample_index[k] + 1}/${data.sample_total}`;
   updatePanel(k);
   dirty = true;
 }
