@@ -37,6 +37,7 @@ from typing import Any, Literal
 import numpy as np
 
 from kdqp.batch import batch
+from kdqp.compile import build_system
 from kdqp.errors import KdqpError
 from kdqp.robot import Robot
 from kdqp.schemas import PlanRequest, PlanResult, parse_request
@@ -173,16 +174,7 @@ def _turn_z(quat: Sequence[float], yaw: float) -> list[float]:
 
 def _robots(request: PlanRequest) -> list[Robot]:
     """The request's robots (kinematics in the base pose of the request)."""
-    import importlib
-
-    for name in ("kdqp.compile", "kdqp.system"):  # build_system moves to the compile layer
-        try:
-            module = importlib.import_module(name)
-        except ImportError:
-            continue
-        if hasattr(module, "build_system"):
-            return list(module.build_system(request).robots)
-    raise KdqpError("kdqp has no build_system")  # pragma: no cover
+    return list(build_system(request).robots)
 
 
 def manipulability(robot: Robot, q: np.ndarray) -> np.ndarray:
