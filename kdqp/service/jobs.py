@@ -5,6 +5,11 @@ state is ``done`` (the plan result is included), ``failed`` (the error and the s
 ``POST /v1/plan`` would have answered) or ``cancelled``. Finished jobs are kept
 ``job_ttl_s`` seconds; at most ``max_jobs`` jobs are kept (the oldest finished jobs are
 dropped first; when every kept job is unfinished, a new one is refused with 503).
+
+Results are not kept in memory: they go to a :class:`~kdqp.service.results.ResultStore`
+on disk, within ``KDQP_JOB_STORE_MB`` (the oldest results, and their jobs, are evicted
+first; a result larger than the whole store fails its job with 413), and a poll streams
+its job's result from there (:meth:`JobStore.answer`).
 """
 
 from __future__ import annotations
@@ -15,12 +20,16 @@ import json
 import logging
 import time
 import uuid
+from collections.abc import AsyncIterator
 from dataclasses import dataclass, field
 from typing import Any
 
+from fastapi.responses import Response, StreamingResponse
+
 from kdqp.compile import PlanProblem
-from kdqp.service.errors import ServiceError, internal_answer
+from kdqp.service.errors import ServiceError, envelope, internal_answer
 from kdqp.service.pool import Place, WorkerPool
+from kdqp.service.results import ResultReader, ResultStore, ResultTooLargeError
 from kdqp.service.views import JobState
 
 log = logging.getLogger("kdqp.service")
@@ -36,29 +45,45 @@ class Job:
     total_samples: int = 0
     finished_at: float | None = None
     finished_mono: float | None = None
-    body: bytes | None = None
     error: dict[str, Any] | None = None
     error_status: int | None = None
     task: asyncio.Task[None] | None = field(default=None, repr=False)
     entered: bool = False
     place: Place | None = field(default=None, repr=False)
     problem: PlanProblem | None = field(default=None, repr=False)  # shown by .../view
+    results: ResultStore | None = field(default=None, repr=False)
 
     @property
     def finished(self) -> bool:
         """Whether the job ended (done, failed or cancelled)."""
         return self.state in ("done", "failed", "cancelled")
 
-    def to_json(self) -> bytes:
-        """The :class:`JobView` JSON (the result is spliced in without re-encoding)."""
+    @property
+    def body(self) -> bytes | None:
+        """The result's JSON, read whole from the store (``None`` until done)."""
+        if self.state != "done" or self.results is None:
+            return None
+        return self.results.read(self.id)
+
+    def head(self) -> bytes:
+        """The :class:`JobView` JSON up to its ``result`` value (``b'{..., "result": '``)."""
         head = {"id": self.id, "state": self.state, "done_samples": self.done_samples,
                 "total_samples": self.total_samples, "created_at": self.created_at,
                 "finished_at": self.finished_at, "error": self.error,
                 "error_status": self.error_status}
-        text = json.dumps(head).encode()
-        if self.body is None:
-            return text[:-1] + b', "result": null}'
-        return text[:-1] + b', "result": ' + self.body + b"}"
+        return json.dumps(head).encode()[:-1] + b', "result": '
+
+    def to_json(self) -> bytes:
+        """The :class:`JobView` JSON (the result is spliced in without re-encoding)."""
+        body = self.body
+        return self.head() + (b"null" if body is None else body) + b"}"
+
+
+async def _stream(head: bytes, reader: ResultReader) -> AsyncIterator[bytes]:
+    yield head
+    async for chunk in reader.chunks():
+        yield chunk
+    yield b"}"
 
 
 class JobStore:
@@ -69,14 +94,16 @@ class JobStore:
         max_jobs: Most jobs kept.
         ttl: How long a finished job is kept [s].
         retry_after: ``Retry-After`` of a refusal [s].
+        store_bytes: Budget of the results on disk [bytes] (``KDQP_JOB_STORE_MB``).
     """
 
     def __init__(self, pool: WorkerPool, *, max_jobs: int, ttl: float,
-                 retry_after: int = 1) -> None:
+                 retry_after: int = 1, store_bytes: int = 1 << 30) -> None:
         self.pool = pool
         self.max_jobs = max_jobs
         self.ttl = ttl
         self.retry_after = retry_after
+        self.results = ResultStore(store_bytes)
         self._jobs: dict[str, Job] = {}
 
     def __len__(self) -> int:
@@ -87,7 +114,11 @@ class JobStore:
         now = time.monotonic()
         for key in [k for k, j in self._jobs.items()
                     if j.finished_mono is not None and now - j.finished_mono > self.ttl]:
-            del self._jobs[key]
+            self._drop(key)
+
+    def _drop(self, key: str) -> None:
+        self._jobs.pop(key, None)
+        self.results.discard(key)
 
     def reserve(self) -> Place:
         """Make room for one more job and take its place in the pool (before admission).
@@ -102,7 +133,7 @@ class JobStore:
             if not finished:
                 raise ServiceError(f"{self.max_jobs} unfinished jobs are kept (KDQP_MAX_JOBS); "
                                    "retry later", retry_after=self.retry_after)
-            del self._jobs[finished[0].id]
+            self._drop(finished[0].id)
         return self.pool.reserve()
 
     def create(self, payload: PlanProblem, place: Place | None = None, hook: str | None = None,
@@ -119,7 +150,8 @@ class JobStore:
             ServiceError: 503 when the cap holds only unfinished jobs or the pool is full.
         """
         place = self.reserve() if place is None else place
-        job = Job(id=uuid.uuid4().hex, created_at=time.time(), problem=payload, place=place)
+        job = Job(id=uuid.uuid4().hex, created_at=time.time(), problem=payload, place=place,
+                  results=self.results)
         self._jobs[job.id] = job
         job.task = asyncio.get_running_loop().create_task(
             self._run(job, payload, hook, request_id))
@@ -129,6 +161,17 @@ class JobStore:
         """The job, or ``None`` when unknown or expired."""
         self.purge()
         return self._jobs.get(job_id)
+
+    def answer(self, job: Job, status_code: int = 200) -> Response:
+        """The :class:`JobView` answer of ``job``, its result streamed from the store."""
+        reader = self.results.reader(job.id) if job.state == "done" else None
+        if reader is None:
+            return Response(job.to_json(), status_code=status_code,
+                            media_type="application/json")
+        head = job.head()
+        return StreamingResponse(_stream(head, reader), status_code=status_code,
+                                 media_type="application/json",
+                                 headers={"Content-Length": str(len(head) + reader.size + 1)})
 
     async def cancel(self, job_id: str) -> Job | None:
         """Cancel a job (its worker is replaced if it was planning)."""
@@ -153,10 +196,11 @@ class JobStore:
         job.finished_at, job.finished_mono = time.time(), time.monotonic()
 
     async def close(self) -> None:
-        """Cancel every unfinished job."""
+        """Cancel every unfinished job and forget the results."""
         for job in list(self._jobs.values()):
             if job.task is not None and not job.task.done():
                 job.task.cancel()
+        self.results.close()
 
     async def _run(self, job: Job, payload: PlanProblem, hook: str | None,
                    request_id: str | None) -> None:
@@ -170,14 +214,16 @@ class JobStore:
             status, body = await self.pool.run(payload, hook=hook, request_id=request_id,
                                                progress=progress, place=job.place)
             if status == 200:
-                job.body = body
-                job.state = "done"
-                job.done_samples = job.total_samples = max(job.total_samples,
-                                                           job.done_samples)
+                await self._keep(job, body)
             else:
                 job.error = json.loads(body)["error"]
                 job.error_status = status
                 job.state = "failed"
+        except ResultTooLargeError as exc:
+            job.error = envelope("LimitExceeded", f"the result ({exc.size / 2**20:.1f} MB) is "
+                                 f"larger than job_store_mb = {exc.budget / 2**20:g} "
+                                 "(KDQP_JOB_STORE_MB)", limit="job_store_mb")["error"]
+            job.error_status, job.state = 413, "failed"
         except ServiceError as exc:
             job.error, job.error_status, job.state = exc.to_dict(), exc.status, "failed"
         except asyncio.CancelledError:
@@ -190,3 +236,11 @@ class JobStore:
         finally:
             job.finished_at = time.time()
             job.finished_mono = time.monotonic()
+
+    async def _keep(self, job: Job, body: bytes) -> None:
+        """Store a job's result (evicting the oldest results and their jobs) and end it."""
+        for key in await self.results.put(job.id, body):
+            log.info("job %s evicted: its result made room (KDQP_JOB_STORE_MB)", key)
+            self._jobs.pop(key, None)
+        job.state = "done"
+        job.done_samples = job.total_samples = max(job.total_samples, job.done_samples)

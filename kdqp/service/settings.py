@@ -18,6 +18,7 @@ LIMIT_FIELDS = (
     "max_body_bytes", "max_robots", "max_joints", "max_waypoints", "max_samples",
     "max_obstacles", "max_mesh_vertices", "plan_timeout_s", "workers", "queue_size",
     "max_jobs", "job_ttl_s", "max_batch", "max_batches", "worker_memory_mb",
+    "job_store_mb",
 )
 
 
@@ -91,6 +92,10 @@ class Settings(BaseSettings):
                                   description="Address-space cap of each planning worker "
                                   "[MB] (RLIMIT_AS; 0: none); a plan beyond it is answered "
                                   "413 and its worker replaced.")
+    job_store_mb: int = Field(default=1024, ge=1,
+                              description="Disk budget of the jobs' results [MB] (temporary "
+                              "files; the oldest results and their jobs are evicted first; "
+                              "a larger result fails its job with 413).")
     # batches (kdqp.service.routes.batches): POST /v1/batches runs kdqp.batch in the service
     max_batch: int = Field(default=256, ge=1, description="Requests per batch (413 beyond); "
                            "the whole body is held to max_body_bytes.")

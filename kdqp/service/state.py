@@ -38,7 +38,8 @@ class Service:
                                retry_after=settings.retry_after_s,
                                memory_mb=settings.worker_memory_mb)
         self.jobs = JobStore(self.pool, max_jobs=settings.max_jobs, ttl=settings.job_ttl_s,
-                             retry_after=settings.retry_after_s)
+                             retry_after=settings.retry_after_s,
+                             store_bytes=settings.job_store_mb * 2**20)
         self.started = False
 
     async def start(self) -> None:

@@ -703,6 +703,32 @@ def test_job_cap_full_of_unfinished_is_503() -> None:
         call(h, "DELETE", f"/v1/plans/{first.json()['id']}")
 
 
+def test_job_results_bounded_store() -> None:
+    """Results live on disk within KDQP_JOB_STORE_MB: oldest evicted, too large a 413."""
+    with LoopThread(Settings(workers=1, job_store_mb=1)) as h:
+        ids = []
+        for _ in range(3):  # ≈ 0.4 MB each: the third evicts the first
+            job = call(h, "POST", "/v1/plans", json=paper_request()).json()
+            assert wait_job(h, job["id"])[-1]["state"] == "done"
+            ids.append(job["id"])
+        store = h.app.state.service.jobs.results
+        assert store.used <= 2**20 and len(store) == 2
+        assert call(h, "GET", f"/v1/plans/{ids[0]}").status_code == 404
+        r = call(h, "GET", f"/v1/plans/{ids[2]}")
+        assert r.status_code == 200 and int(r.headers["Content-Length"]) == len(r.content)
+        view = r.json()
+        assert view["id"] == ids[2] and view["state"] == "done" and view["error"] is None
+        local = kdqp.plan(paper_request()).arrays()
+        remote = kdqp.PlanResult.model_validate(view["result"]).arrays()
+        np.testing.assert_allclose(remote.robots[0].q, local.robots[0].q, rtol=0, atol=1e-9)
+        big = call(h, "POST", "/v1/plans", json=paper_request(dt=0.002)).json()
+        failed = wait_job(h, big["id"])[-1]
+        assert failed["state"] == "failed" and failed["error_status"] == 413
+        assert failed["error"]["limit"] == "job_store_mb"
+        assert "KDQP_JOB_STORE_MB" in failed["error"]["message"]
+        assert call(h, "GET", f"/v1/plans/{ids[2]}").status_code == 200  # nothing evicted
+
+
 def test_job_ttl_expires() -> None:
     settings = Settings(workers=1, job_ttl_s=1.0)
     with LoopThread(settings) as h:

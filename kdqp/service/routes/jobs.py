@@ -34,7 +34,7 @@ async def get_job(job_id: str, service: ServiceDep) -> Response:
     job = service.jobs.get(job_id)
     if job is None:
         raise _unknown()
-    return Response(job.to_json(), media_type="application/json")
+    return service.jobs.answer(job)  # a result is streamed from disk
 
 
 @router.delete("/{job_id}", response_model=JobView, responses=NOT_FOUND)
@@ -43,4 +43,4 @@ async def cancel_job(job_id: str, service: ServiceDep) -> Response:
     job = await service.jobs.cancel(job_id)
     if job is None:
         raise _unknown()
-    return Response(job.to_json(), media_type="application/json")
+    return service.jobs.answer(job)
