@@ -17,6 +17,7 @@ a 500. Run with ``kdqp serve``, ``uvicorn --factory kdqp.service.app:create_app`
 
 from __future__ import annotations
 
+import logging
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 
@@ -41,6 +42,21 @@ async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         await service.stop()
 
 
+def configure_logging(level: str) -> None:
+    """Show the service's ``kdqp`` log lines at ``level``, unless logging is set up already.
+
+    uvicorn configures its own loggers only; without a handler here, the service's info
+    lines (one per request, client disconnects) would not be shown.
+    """
+    logger = logging.getLogger("kdqp")
+    if logger.handlers or logging.getLogger().handlers:
+        return
+    handler = logging.StreamHandler()
+    handler.setFormatter(logging.Formatter("%(levelname)s:     %(name)s: %(message)s"))
+    logger.addHandler(handler)
+    logger.setLevel(level.upper())
+
+
 def create_app(settings: Settings | None = None) -> FastAPI:
     """Build the application.
 
@@ -51,6 +67,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         The FastAPI app; its lifespan starts and stops the worker pool.
     """
     settings = settings or Settings()
+    configure_logging(settings.log_level)
     app = FastAPI(title="kdqp planning service", version=kdqp.__version__, lifespan=lifespan,
                   description=(__doc__ or "").split("\n\n", 1)[0], openapi_url=None,
                   docs_url=None, redoc_url=None)
@@ -73,4 +90,4 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     return app
 
 
-__all__ = ["create_app", "lifespan"]
+__all__ = ["configure_logging", "create_app", "lifespan"]

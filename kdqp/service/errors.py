@@ -61,8 +61,8 @@ PLANNING_ERRORS = frozenset({"SolverError", "InfeasibleError"})
 
 #: Longest ``error.field`` of an answer [characters] (a field name may be user input).
 MAX_FIELD_CHARS = 100
-#: Longest ``error.message`` of an answer [characters].
-MAX_MESSAGE_CHARS = 240
+#: Longest ``error.message`` of an answer [characters] (at most ≈100 of them input).
+MAX_MESSAGE_CHARS = 200
 
 #: Message of every ``InternalError`` (never the exception's text).
 INTERNAL_MESSAGE = "unexpected server error (logged with its request_id)"

@@ -1,7 +1,10 @@
 """The outermost ASGI layer of the service: request id, early body-size refusal, catch-all.
 
 * every HTTP request gets an id (a sane incoming ``X-Request-Id``, or a fresh one),
-  kept in ``request.state.request_id`` and returned in the ``X-Request-Id`` header;
+  kept in ``request.state.request_id``, returned in the ``X-Request-Id`` header and
+  logged with the answer's status and duration (one info line per request);
+* a client that disconnects before its request is read is one info line (Starlette's
+  ``ClientDisconnect``), not an error with a traceback;
 * a ``Content-Length`` above ``max_body_bytes`` is refused (413) before the body is read;
 * any exception escaping the application is logged with the request id and its
   traceback, and answered 503 ``InternalError`` carrying only the id (never a 500, never
@@ -13,9 +16,10 @@ from __future__ import annotations
 import json
 import logging
 import re
+import time
 import uuid
 
-from starlette.requests import Request
+from starlette.requests import ClientDisconnect, Request
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from kdqp.service.admission import limit_error
@@ -62,12 +66,13 @@ class GuardMiddleware:
             await self.app(scope, receive, send)
             return
         rid = self._request_id(scope)
-        started = False
+        began = time.perf_counter()
+        status: int | None = None
 
         async def tracked(message: Message) -> None:
-            nonlocal started
+            nonlocal status
             if message["type"] == "http.response.start":
-                started = True
+                status = int(message["status"])
                 message["headers"] = [*message.get("headers", []),
                                       (b"x-request-id", rid.encode())]
             await send(message)
@@ -76,14 +81,20 @@ class GuardMiddleware:
             refusal = self._refusal(scope)
             if refusal is not None:
                 await send_json(tracked, refusal.status, refusal.body(), refusal.headers)
-                return
-            await self.app(scope, receive, tracked)
+            else:
+                await self.app(scope, receive, tracked)
+        except ClientDisconnect:
+            log.info("%s %s: the client disconnected (request_id %s)", scope.get("method"),
+                     scope.get("path"), rid)
+            return
         except Exception:
             log.exception("unexpected error answering %s %s (request_id %s)",
                           scope.get("method"), scope.get("path"), rid)
-            if not started:
-                status, body = internal_answer(rid)
-                await send_json(tracked, status, body)
+            if status is None:
+                answer_status, body = internal_answer(rid)
+                await send_json(tracked, answer_status, body)
+        log.info("%s %s %s %.3f s (request_id %s)", scope.get("method"), scope.get("path"),
+                 status, time.perf_counter() - began, rid)
 
     @staticmethod
     def _request_id(scope: Scope) -> str:

@@ -414,12 +414,62 @@ def test_catch_all_returns_structured_503(harness: LoopThread,
     assert "simulated bug in the server" in str(logged[0].exc_info[1])
 
 
-def test_request_id_given_or_made(harness: LoopThread) -> None:
-    mine = call(harness, "GET", "/v1/health", headers={"X-Request-Id": "abc-123"})
+def test_request_id_given_or_made(harness: LoopThread,
+                                  caplog: pytest.LogCaptureFixture) -> None:
+    with caplog.at_level(logging.INFO, logger="kdqp.service"):
+        mine = call(harness, "GET", "/v1/health", headers={"X-Request-Id": "abc-123"})
     assert mine.headers["X-Request-Id"] == "abc-123"
+    lines = [r.getMessage() for r in caplog.records if "abc-123" in r.getMessage()]
+    assert len(lines) == 1 and "GET /v1/health 200" in lines[0]  # one line per request
     made = [call(harness, "GET", "/v1/health", headers={"X-Request-Id": bad})
             .headers["X-Request-Id"] for bad in ("", "a b\n", "x" * 65)]
     assert len(set(made)) == 3 and all(re.fullmatch(r"[0-9a-f]{32}", m) for m in made)
+    refused = post_raw(harness, b" " * 1_000_001)  # answered by the middleware itself
+    assert refused.status_code == 413 and re.fullmatch(r"[0-9a-f]{32}",
+                                                       refused.headers["X-Request-Id"])
+
+
+def test_client_disconnect_is_one_info_line(harness: LoopThread,
+                                            caplog: pytest.LogCaptureFixture) -> None:
+    """An upload aborted half-way: one info line, no traceback, nothing answered."""
+    scope = {"type": "http", "asgi": {"version": "3.0"}, "http_version": "1.1",
+             "method": "POST", "scheme": "http", "path": "/v1/plan", "raw_path": b"/v1/plan",
+             "query_string": b"", "root_path": "", "client": ("127.0.0.1", 5),
+             "server": ("127.0.0.1", 80), "state": {},
+             "headers": [(b"content-type", b"application/json"), (b"content-length", b"900"),
+                         (b"x-request-id", b"gone-1")]}
+    incoming = [{"type": "http.request", "body": b'{"robots": [', "more_body": True},
+                {"type": "http.disconnect"}]
+    sent: list[dict[str, Any]] = []
+
+    async def receive() -> dict[str, Any]:
+        return incoming.pop(0) if incoming else {"type": "http.disconnect"}
+
+    async def send(message: dict[str, Any]) -> None:
+        sent.append(message)
+
+    with caplog.at_level(logging.INFO, logger="kdqp.service"):
+        harness.run(harness.app(scope, receive, send))
+    mine = [r for r in caplog.records if "gone-1" in r.getMessage()]
+    assert len(mine) == 1 and mine[0].levelno == logging.INFO and mine[0].exc_info is None
+    assert "disconnected" in mine[0].getMessage()
+    assert not [r for r in caplog.records if r.levelno >= logging.WARNING]
+    assert sent == []
+    assert call(harness, "GET", "/v1/health").json()["queued"] == 0
+
+
+def test_errors_echo_little_input(harness: LoopThread) -> None:
+    """A huge unknown key or value comes back cut to ≈100 characters, never whole."""
+    key = small_request()
+    key["k" * 300_000] = 1
+    value = small_request()
+    value["solver"]["backend"] = "b" * 300_000
+    for request in (key, value):
+        r = call(harness, "POST", "/v1/plan", json=request)
+        assert r.status_code == 422 and len(r.content) < 600, r.text[:300]
+        err = error_of(r)
+        assert len(err["field"]) <= 100 and len(err["message"]) <= 200
+        assert "k" * 101 not in r.text and "b" * 101 not in r.text
 
 
 def test_unexpected_worker_exception_is_structured(harness: LoopThread) -> None:
