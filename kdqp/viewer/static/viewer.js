@@ -126,10 +126,11 @@ const skeletons = data.robots.map((r, i) => {
 const toolAxes = data.robots.map(() => { const a = new THREE.AxesHelper(0.08 * size); moving.add(a); return a; });
 const objectAxes = data.object ? new THREE.AxesHelper(0.14 * size) : null;
 if (objectAxes) moving.add(objectAxes);
-const closestRod = new THREE.Mesh(ROD, new THREE.MeshBasicMaterial({ color: 0x2ca02c }));
+// The closest pair's segment is drawn over everything (it often runs inside a link).
+const closestRod = new THREE.Mesh(ROD, new THREE.MeshBasicMaterial({ color: 0x2ca02c, depthTest: false }));
 const witnessA = new THREE.Mesh(new THREE.SphereGeometry(1, 14, 10), closestRod.material);
 const witnessB = new THREE.Mesh(witnessA.geometry, closestRod.material);
-for (const m of [closestRod, witnessA, witnessB]) moving.add(m);
+for (const m of [closestRod, witnessA, witnessB]) { m.renderOrder = 10; moving.add(m); }
 
 // ---- side panel -----------------------------------------------------------------------
 const el = (id) => document.getElementById(id);
