@@ -15,13 +15,13 @@ import pinocchio as pin
 import pytest
 from scipy.spatial import ConvexHull
 
+from kdqp.compile import robot_from_spec
 from kdqp.errors import RequestError
 from kdqp.models import from_urdf, load_urdf
 from kdqp.models.urdf import MAX_URDF_BYTES, URDFError
 from kdqp.robot import Robot
 from kdqp.schemas import RobotSpec
 from kdqp.se3 import adjoint, inverse
-from kdqp.system import robot_from_spec
 
 ROBOTS = Path(str(distribution("example-robot-data").locate_file(
     "cmeel.prefix/share/example-robot-data/robots")))
@@ -490,3 +490,81 @@ def test_long_chains_and_long_loops() -> None:
             '<axis xyz="0 0 1"/></joint>')
     err = _bad(f'<robot name="loop">{links}{joints}{back}</robot>', "l0", "l5")
     assert "loop" in err.reason and err.field is not None and err.field.startswith("urdf.joint[")
+
+
+def _two_links(joint: str, extra: str = "") -> str:
+    return f'<robot name="r"><link name="a"/><link name="b">{extra}</link>{joint}</robot>'
+
+
+def _no_pydantic_text(err: RequestError) -> None:
+    text = err.message.lower()
+    assert "pydantic" not in text and "http" not in text and "input_value" not in text
+
+
+@pytest.mark.parametrize(("old", "new", "what"), [
+    ('<axis xyz="0 0 1"/>', '<axis xyz="0 0 1"/><origin xyz="1e308 0 0"/>', "origin xyz"),
+    ('<axis xyz="0 0 1"/>', '<axis xyz="0 0 1"/><origin xyz="0 0 0" rpy="0 1e300 0"/>',
+     "origin rpy"),
+    ('<axis xyz="0 0 1"/>', '<axis xyz="1e200 0 1"/>', "axis xyz"),
+    ('lower="-1"', 'lower="-1e308"', "limit lower"),
+    ('upper="1"', 'upper="1e300"', "limit upper"),
+])
+def test_out_of_bounds_numbers_name_the_joint(old: str, new: str, what: str) -> None:
+    """Issue 15 item 7: a 1e308 origin raised a pydantic ValidationError (503)."""
+    assert old in GOOD_JOINT
+    err = _bad(_two_links(GOOD_JOINT.replace(old, new)))
+    assert err.field == "urdf.joint[j]" and what in err.reason and "bounds" in err.reason
+    _no_pydantic_text(err)
+
+
+def test_speed_limits_are_bounded_on_the_chain_only() -> None:
+    fast = GOOD_JOINT.replace('velocity="1"', 'velocity="1e9"')
+    err = _bad(_two_links(fast))
+    assert err.field == "urdf.joint[j]" and "velocity" in err.reason
+    slow = GOOD_JOINT.replace('velocity="1"', 'velocity="1e-300"')
+    err = _bad(_two_links(slow))
+    assert err.field == "urdf.joint[j]" and "max_velocity" in err.reason
+    _no_pydantic_text(err)
+    off = GOOD_JOINT.replace('name="j"', 'name="off"').replace('link="b"', 'link="c"').replace(
+        'velocity="1"', 'velocity="1e9"')
+    spec = from_urdf(f'<robot name="r"><link name="a"/><link name="b"/><link name="c"/>'
+                     f'{GOOD_JOINT}{off}</robot>', "a", "b")
+    assert [j.name for j in spec.joints] == ["j"]
+
+
+def test_composed_origins_beyond_the_coordinate_bound() -> None:
+    """Each origin is in bounds, the chain they compose is not."""
+    n = 4
+    links = "".join(f'<link name="l{i}"/>' for i in range(n))
+    joints = "".join(f'<joint name="j{i}" type="revolute"><parent link="l{i}"/>'
+                     f'<child link="l{i + 1}"/><origin xyz="900 0 0"/><axis xyz="0 0 1"/>'
+                     '</joint>' for i in range(n - 1))
+    with pytest.raises(URDFError) as info:
+        from_urdf(f'<robot name="far">{links}{joints}</robot>', "l0", f"l{n - 1}")
+    assert info.value.field == "urdf.joint[j1]" and "point" in info.value.reason
+    _no_pydantic_text(info.value)
+
+
+@pytest.mark.parametrize(("geometry", "what"), [
+    ('<box size="1e155 1 1"/>', "size"),
+    ('<cylinder radius="1e160" length="1e160"/>', "radius"),
+    ('<sphere radius="1e-300"/>', "radius"),
+])
+def test_collision_sizes_out_of_bounds(geometry: str, what: str) -> None:
+    col = f"<collision><geometry>{geometry}</geometry></collision>"
+    err = _bad(_two_links(GOOD_JOINT, col))
+    assert err.field == "urdf.link[b]" and what in err.reason and "collision 0" in err.reason
+    _no_pydantic_text(err)
+
+
+def test_long_names_and_attributes_are_not_echoed() -> None:
+    name = "n" * 100_000
+    err = _bad(_two_links(GOOD_JOINT.replace('type="revolute"', f'type="{name}"')))
+    assert err.field == "urdf.joint[j]" and len(err.message) < 300
+    err = _bad(_two_links(GOOD_JOINT.replace('name="j"', f'name="{name}"')
+                          .replace('xyz="0 0 1"', 'xyz="0 0 0"')))
+    assert err.field is not None and len(err.field) < 200 and len(err.message) < 400
+    err = _bad(_two_links(GOOD_JOINT.replace('xyz="0 0 1"', f'xyz="{"1 " * 50_000}"')))
+    assert "needs 3 numbers" in err.reason and len(err.message) < 300
+    err = _bad(_two_links(GOOD_JOINT), tool=name)
+    assert err.field == "tool_link" and len(err.message) < 300
