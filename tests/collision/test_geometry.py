@@ -13,8 +13,8 @@ import kdqp
 from kdqp.bounds import MAX_SIZE, MIN_SIZE
 from kdqp.collision.distance import shape_distance
 from kdqp.collision.geometry import CollisionError, box_polytope, check_pose, make_shape
-from kdqp.scenes import scene_request
 from kdqp.errors import KdqpError, RequestError
+from kdqp.scenes import scene_request
 
 
 @pytest.fixture(scope="module")
