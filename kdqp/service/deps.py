@@ -48,15 +48,19 @@ RequestIdDep = Annotated[str | None, Depends(get_request_id)]
 def require_token(request: Request, settings: SettingsDep) -> None:
     """Refuse a request without the configured bearer token (401).
 
+    The scheme is case-insensitive (RFC 7235: ``bearer``, ``Bearer``, ``BEARER``); the
+    token is compared in constant time.
+
     Raises:
         ApiError: 401 ``Unauthorized`` with ``WWW-Authenticate: Bearer``.
     """
     token = settings.api_token.get_secret_value() if settings.api_token is not None else ""
     if not token:
         return
-    expected = f"Bearer {token}".encode()
-    given = request.headers.get("authorization", "").encode("latin-1", "replace")
-    if not hmac.compare_digest(given, expected):
+    scheme, _, credentials = request.headers.get("authorization", "").partition(" ")
+    given = credentials.strip(" ").encode("latin-1", "replace")
+    matches = hmac.compare_digest(given, token.encode())
+    if scheme.lower() != "bearer" or not matches:
         raise ApiError(401, "Unauthorized", "missing or wrong bearer token",
                        headers={"WWW-Authenticate": "Bearer"})
 

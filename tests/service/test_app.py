@@ -804,6 +804,13 @@ def test_bearer_token() -> None:
             assert error_of(r)["type"] == "Unauthorized"
             wrong = call(h, method, path, headers={"Authorization": "Bearer nope"})
             assert wrong.status_code == 401
+        for wrong in ("Basic s3cret", "Bearers3cret", "s3cret", "Bearer s3cre",
+                      "Bearer s3cret2", "Bearer", ""):
+            r = call(h, "GET", "/v1/info", headers={"Authorization": wrong})
+            assert r.status_code == 401, wrong
+        for right in ("bearer s3cret", "BEARER s3cret", "Bearer  s3cret"):  # RFC 7235
+            assert call(h, "GET", "/v1/info", headers={"Authorization": right}
+                        ).status_code == 200, right
         ok = call(h, "POST", "/v1/plan", json=small_request(dt=0.5),
                   headers={"Authorization": "Bearer s3cret"})
         assert ok.status_code == 200
