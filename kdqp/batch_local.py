@@ -129,9 +129,10 @@ class LocalPool:
     """
 
     def __init__(self, size: int, deadline_s: float | None, max_retries: int) -> None:
+        self.size = size
         self.deadline_s = deadline_s
         self.max_retries = max_retries
-        self.workers = [Worker() for _ in range(size)]
+        self.workers: list[Worker] = []
         self.retry: deque[Item] = deque()
         self.source: Iterator[Item] = iter(())
         self.exhausted = False
@@ -139,6 +140,8 @@ class LocalPool:
 
     def run(self, items: Iterable[Item], cancel: threading.Event) -> Iterator[BatchResult]:
         """Plan every item; yield results as they finish, until done or cancelled."""
+        while len(self.workers) < self.size:  # one by one: close() kills those started
+            self.workers.append(Worker())
         self.source = iter(items)
         while not cancel.is_set():
             yield from self._feed()

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import signal
+import threading
 import time
 
 import pytest
@@ -38,23 +39,24 @@ def test_ordered_run_delivers_in_input_order() -> None:
     assert run.counts == {"ok": 5} and run.done == 5 and run.total == 5
 
 
-def _kill_a_busy_worker() -> int:
-    """SIGKILL one batch worker (after a result is delivered every worker is busy)."""
+def _kill_the_workers() -> None:
+    """SIGKILL every batch worker: the one that delivered the first result was given its
+    next request before the result was handed over, so at least one dies planning."""
     pids = children_running(MARKER, os.getpid())
     assert pids
-    os.kill(pids[0], signal.SIGKILL)
-    return pids[0]
+    for pid in pids:
+        os.kill(pid, signal.SIGKILL)
 
 
 def test_killed_worker_has_its_request_retried() -> None:
     requests = [short_request() | {"id": i} for i in range(6)]
     run = kdqp.batch(requests, max_workers=2, progress=False)
     results = [next(run)]
-    _kill_a_busy_worker()
+    _kill_the_workers()
     results += list(run)
     assert sorted(r.index for r in results) == list(range(6))
     assert all(r.ok for r in results)
-    assert max(r.attempts for r in results) == 2  # the killed plan ran again
+    assert max(r.attempts for r in results) == 2  # a killed plan ran again
     expected = strip_timing(kdqp.plan(short_request()).model_dump_json())
     assert all(strip_timing(r.body or b"") == expected for r in results)
 
@@ -63,13 +65,15 @@ def test_killed_worker_without_retries_is_reported() -> None:
     requests = [short_request() for _ in range(6)]
     run = kdqp.batch(requests, max_workers=2, progress=False, max_retries=0)
     results = [next(run)]
-    _kill_a_busy_worker()
+    _kill_the_workers()
     results += list(run)
-    assert sorted(r.index for r in results) == list(range(6))
+    assert sorted(r.index for r in results) == list(range(6))  # nothing lost
     crashed = [r for r in results if r.status == "error"]
-    assert len(crashed) == 1 and crashed[0].error is not None
-    assert crashed[0].error["type"] == "WorkerCrashed"
-    assert "signal 9" in crashed[0].error["message"]
+    assert 1 <= len(crashed) <= 2  # the plans running when the workers died
+    for rec in crashed:
+        assert rec.error is not None and rec.error["type"] == "WorkerCrashed"
+        assert "signal 9" in rec.error["message"]
+    assert all(r.ok for r in results if r.status != "error")
 
 
 def test_closing_the_iterator_stops_the_workers() -> None:
@@ -107,3 +111,17 @@ def test_ray_missing_says_how_to_install(monkeypatch: pytest.MonkeyPatch) -> Non
     monkeypatch.setitem(sys.modules, "ray", None)  # import ray -> ImportError
     with pytest.raises(KdqpError, match=r'pip install "kdqp\[ray\]"'):
         kdqp.batch([short_request()], executor="ray")
+
+
+def test_keyboard_interrupt_stops_the_workers() -> None:
+    requests = [short_request() | {"dt": 5e-5}] * 4  # ≈ 7 s each
+    run = kdqp.batch(requests, max_workers=2, progress=False)
+    timer = threading.Timer(3.0, os.kill, (os.getpid(), signal.SIGINT))
+    timer.start()
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            for _ in run:
+                pass
+    finally:
+        timer.cancel()
+    assert not children_running(MARKER, os.getpid())
