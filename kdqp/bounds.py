@@ -37,8 +37,9 @@ MAX_JOINT_SPEED = 1e3
 MAX_PITCH = 10.0
 #: Largest ``|t|`` of a waypoint time [s] (11.6 days).
 MAX_TIME = 1e6
-#: Smallest interval between consecutive waypoints [s].
-MIN_WAYPOINT_INTERVAL = 1e-3
+#: Smallest interval between consecutive waypoints [s] (met within a relative 1e-6, so
+#: that times such as ``k * 1e-4`` pass).
+MIN_WAYPOINT_INTERVAL = 1e-4
 #: Planning step range [s] (with the sample-count limit of the service).
 MIN_DT = 1e-5
 MAX_DT = 10.0

@@ -130,13 +130,12 @@ class JointSpec(_Model):
             raise ValueError("pitch is only meaningful for helical joints")
         return value
 
-    @field_validator("upper")
-    @classmethod
-    def _ordered_limits(cls, value: float | None, info: ValidationInfo) -> float | None:
-        lower = info.data.get("lower")
-        if value is not None and lower is not None and lower > value:
-            raise ValueError(f"lower limit {lower} exceeds upper limit {value}")
-        return value
+    @model_validator(mode="after")
+    def _ordered_limits(self) -> JointSpec:
+        if self.lower is not None and self.upper is not None and self.lower > self.upper:
+            raise ValueError(f"lower limit {self.lower:.9g} exceeds upper limit "
+                             f"{self.upper:.9g}")
+        return self
 
 
 class ShapeSphere(_Model):
@@ -270,8 +269,9 @@ class Trajectory(_Model):
     def _increasing(self) -> Trajectory:
         if len(self.times) != len(self.poses):
             raise ValueError(f"{len(self.times)} times for {len(self.poses)} poses")
+        least = bounds.MIN_WAYPOINT_INTERVAL * (1.0 - 1e-6)
         for i in range(1, len(self.times)):
-            if not self.times[i] - self.times[i - 1] >= bounds.MIN_WAYPOINT_INTERVAL:
+            if not self.times[i] - self.times[i - 1] >= least:
                 raise ValueError("times must increase by at least "
                                  f"{bounds.MIN_WAYPOINT_INTERVAL} s (times[{i}] = "
                                  f"{self.times[i]:.9g} after {self.times[i - 1]:.9g})")
