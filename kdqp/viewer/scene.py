@@ -121,15 +121,11 @@ def _check_match(compiled: Compiled, res: PlanResult) -> list[Array]:
         raise ViewerError("result.robots", f"robots {_short(got)} are not the request's "
                           f"robots {_short(names)}")
     t = np.asarray(res.t, dtype=float).reshape(-1)
+    if getattr(compiled.request.task, "timing", "given") == "given":
+        _check_times(t, times, compiled.request.dt, res.status)
+    else:
+        _check_retimed(t, times, compiled.request.dt)
     k = t.size
-    if k == 0 or k > times.size or (res.status == "ok" and k != times.size):
-        raise ViewerError("result.t", f"{k} samples where the request has {times.size} "
-                          f"(from t = {times[0]:g} s to {times[-1]:g} s every "
-                          f"{compiled.request.dt:g} s)")
-    if not np.all(np.abs(t - times[:k]) <= TIME_TOLERANCE):
-        i = int(np.argmax(np.abs(t - times[:k])))
-        raise ViewerError(f"result.t[{i}]", f"time {t[i]:.6g} s is not the request's "
-                          f"sample time {times[i]:.6g} s")
     qs = []
     for i, (robot, traj) in enumerate(zip(system.robots, res.robots, strict=True)):
         for name in ("q", "qd"):
@@ -141,6 +137,31 @@ def _check_match(compiled: Compiled, res: PlanResult) -> list[Array]:
                 raise ViewerError(f"result.robots[{i}].{name}", "values must be finite")
         qs.append(np.asarray(traj.q, dtype=float))
     return qs
+
+
+def _check_times(t: Array, times: Array, dt: float, status: str) -> None:
+    """A result on the request's own time grid: the same times (all of them if ``ok``)."""
+    k = t.size
+    if k == 0 or k > times.size or (status == "ok" and k != times.size):
+        raise ViewerError("result.t", f"{k} samples where the request has {times.size} "
+                          f"(from t = {times[0]:g} s to {times[-1]:g} s every {dt:g} s)")
+    if not np.all(np.abs(t - times[:k]) <= TIME_TOLERANCE):
+        i = int(np.argmax(np.abs(t - times[:k])))
+        raise ViewerError(f"result.t[{i}]", f"time {t[i]:.6g} s is not the request's "
+                          f"sample time {times[i]:.6g} s")
+
+
+def _check_retimed(t: Array, times: Array, dt: float) -> None:
+    """A retimed task (timing ``optimal``/``scaled``): its own duration, the request's step."""
+    if t.size == 0 or not np.all(np.isfinite(t)):
+        raise ViewerError("result.t", "no finite sample times")
+    if abs(t[0] - times[0]) > TIME_TOLERANCE:
+        raise ViewerError("result.t[0]", f"starts at {t[0]:.6g} s, not at the request's "
+                          f"{times[0]:.6g} s")
+    steps = np.diff(t)
+    if steps.size and (steps.min() <= 0.0 or steps.max() > dt + TIME_TOLERANCE):
+        raise ViewerError("result.t", f"steps from {steps.min():.3g} s to {steps.max():.3g} "
+                          f"s where the request steps by {dt:g} s")
 
 
 def _short(names: list[str]) -> str:
@@ -193,7 +214,8 @@ def _limits(robot: Any) -> list[dict[str, Any]]:
         return float(x) if math.isfinite(x) else None
 
     return [{"name": j.name or f"q{i + 1}", "type": j.type.value, "lower": finite(j.lower),
-             "upper": finite(j.upper), "max_velocity": finite(j.max_velocity)}
+             "upper": finite(j.upper), "max_velocity": finite(j.max_velocity),
+             "max_acceleration": finite(getattr(j, "max_acceleration", math.inf))}
             for i, j in enumerate(robot.joints)]
 
 

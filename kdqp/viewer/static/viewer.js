@@ -152,11 +152,12 @@ const jointRows = data.robots.map((r, i) => {
   const table = document.createElement('table');
   table.className = 'joints';
   const hasQdd = Array.isArray(r.qdd);
-  table.innerHTML = `<tr><th>joint</th><th>q</th><th>in limits</th><th>q̇</th><th>in ± limit</th>${hasQdd ? '<th>q̈</th>' : ''}</tr>`;
+  table.innerHTML = `<tr><th>joint</th><th>q</th><th>in limits</th><th>q̇</th><th>in ± limit</th>${hasQdd ? '<th>q̈</th><th>in ± limit</th>' : ''}</tr>`;
   const rows = r.joints.map((j) => {
     const tr = document.createElement('tr');
     tr.innerHTML = `<td>${j.name}</td><td class="num q"></td><td><div class="bar"><i></i></div></td>` +
-      `<td class="num qd"></td><td><div class="bar speed"><i></i></div></td>${hasQdd ? '<td class="num qdd"></td>' : ''}`;
+      `<td class="num qd"></td><td><div class="bar speed"><i></i></div></td>` +
+      (hasQdd ? '<td class="num qdd"></td><td><div class="bar accel"><i></i></div></td>' : '');
     table.appendChild(tr);
     return tr;
   });
@@ -181,8 +182,10 @@ function updatePanel(k) {
     tr.querySelector('.q').textContent = fmt(q);
     tr.querySelector('.qd').textContent = fmt(qd);
     if (r.qdd) tr.querySelector('.qdd').textContent = fmt(r.qdd[k][n], 2);
-    const v = j.max_velocity;
-    for (const [sel, b] of [['.bar:not(.speed)', bar(q, j.lower, j.upper)], ['.bar.speed', bar(qd, v === null ? null : -v, v)]]) {
+    const v = j.max_velocity, a = j.max_acceleration;
+    const bars = [['.bar:not(.speed):not(.accel)', bar(q, j.lower, j.upper)], ['.bar.speed', bar(qd, v === null ? null : -v, v)]];
+    if (r.qdd) bars.push(['.bar.accel', bar(r.qdd[k][n], a === null ? null : -a, a)]);
+    for (const [sel, b] of bars) {
       const div = tr.querySelector(sel);
       div.firstChild.style.left = `${b.left}%`;
       div.classList.toggle('over', b.over);
