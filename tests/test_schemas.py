@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+import json
 import math
 from collections.abc import Callable
 from typing import Any
@@ -10,12 +11,14 @@ from typing import Any
 import numpy as np
 import pytest
 
-from kdqp.errors import KdqpError, RequestError
+from kdqp import bounds
+from kdqp.errors import ECHO_LIMIT, KdqpError, RequestError, abbreviate
 from kdqp.paper import paper_request
 from kdqp.schemas import (
     QUAT_NORM_TOLERANCE,
     PlanRequest,
     Pose,
+    RobotSpec,
     field_path,
     parse_request,
 )
@@ -256,3 +259,125 @@ def test_result_arrays_are_numpy_copies_of_the_lists() -> None:
     # The array form serialises to the same document as the list form.
     again = PlanResult.model_validate_json(arrays.model_dump_json())
     assert again.model_dump() == result.model_dump()
+
+
+@pytest.mark.parametrize(("field", "change"), [
+    ("dt", lambda r: r.update(dt=True)),
+    ("dt", lambda r: r.update(dt="0.01")),
+    ("solver.corrector_iterations", lambda r: r["solver"].update(corrector_iterations=True)),
+    ("solver.corrector_iterations", lambda r: r["solver"].update(corrector_iterations="1")),
+    ("solver.corrector_iterations", lambda r: r["solver"].update(corrector_iterations=1.0)),
+    ("solver.feedback_gain", lambda r: r["solver"].update(feedback_gain="1.0")),
+    ("solver.second_order", lambda r: r["solver"].update(second_order=1)),
+    ("solver.relax", lambda r: r["solver"].update(relax="true")),
+    ("collision.enabled", lambda r: r.update(collision={"enabled": 0})),
+    ("robots[0].joints[1].lower", lambda r: r["robots"][0]["joints"][1].update(lower=False)),
+    ("task.trajectory.times[1]",
+     lambda r: r["task"]["trajectory"]["times"].__setitem__(1, "0.1")),
+    ("robots[1].base.position[2]",
+     lambda r: r["robots"][1]["base"]["position"].__setitem__(2, True)),
+])
+def test_no_coercion_from_booleans_or_strings(field, change):
+    """Issue 15: ``dt: true`` was read as 1 and ``"1.0"`` as 1.0."""
+    err = error_of(change)
+    assert err.field == field
+    assert "valid" in err.reason
+
+
+def test_integers_and_numpy_scalars_are_numbers():
+    doc = mutated(lambda r: r.update(dt=1))
+    doc["task"]["trajectory"]["times"] = [float(t) * 2 for t in doc["task"]["trajectory"]["times"]]
+    req = PlanRequest.model_validate_json(json.dumps(doc))
+    assert req.dt == 1.0 and isinstance(req.dt, float)
+    req = parse_request(mutated(lambda r: (r.update(dt=np.float64(0.02)),
+                                           r["solver"].update(corrector_iterations=np.int64(2)),
+                                           r["robots"][0]["base"].update(
+                                               position=list(np.array([0.1, 0.2, 0.3]))))))
+    assert req.dt == 0.02 and req.solver.corrector_iterations == 2
+    assert type(req.solver.corrector_iterations) is int
+    assert req.robots[0].base.position == pytest.approx([0.1, 0.2, 0.3])
+
+
+@pytest.mark.parametrize(("field", "change"), [
+    ("dt", lambda r: r.update(dt=1e308)),
+    ("dt", lambda r: r.update(dt=bounds.MIN_DT / 2)),
+    ("dt", lambda r: r.update(dt=bounds.MAX_DT * 2)),
+    ("robots[0].base.position[0]",
+     lambda r: r["robots"][0]["base"]["position"].__setitem__(0, 2 * bounds.MAX_COORDINATE)),
+    ("robots[1].joints[2].point[1]",
+     lambda r: r["robots"][1]["joints"][2]["point"].__setitem__(1, -1e200)),
+    ("robots[0].joints[0].axis[2]",
+     lambda r: r["robots"][0]["joints"][0]["axis"].__setitem__(2, 1e200)),
+    ("robots[0].joints[3].lower", lambda r: r["robots"][0]["joints"][3].update(lower=-1e300)),
+    ("robots[0].joints[3].max_velocity",
+     lambda r: r["robots"][0]["joints"][3].update(max_velocity=1e-300)),
+    ("robots[0].joints[3].pitch",
+     lambda r: r["robots"][0]["joints"][3].update(type="helical", pitch=1e10)),
+    ("robots[0].q0[1]", lambda r: r["robots"][0].update(q0=[0.0, 1e300] + [0.0] * 5)),
+    ("robots[0].weights[0]", lambda r: r["robots"][0].update(weights=[1e-300] + [1.0] * 6)),
+    ("task.trajectory.times[3]",
+     lambda r: r["task"]["trajectory"]["times"].__setitem__(3, 1e300)),
+    ("task.grasps[0].tool_in_object.position[0]",
+     lambda r: r["task"]["grasps"][0]["tool_in_object"]["position"].__setitem__(0, 1e9)),
+    ("solver.damping", lambda r: r["solver"].update(damping=1e300)),
+    ("solver.sample_tolerance", lambda r: r["solver"].update(sample_tolerance=5e-324)),
+    ("solver.slack_weight", lambda r: r["solver"].update(slack_weight=1e300)),
+    ("solver.joint_centering_weight",
+     lambda r: r["solver"].update(joint_centering_weight=1e300)),
+    ("collision.influence_distance", lambda r: r.update(collision={"influence_distance": 1e200})),
+    ("collision.gain", lambda r: r.update(collision={"gain": 1e-300})),
+    ("obstacles[0].shape.radius", lambda r: r.update(obstacles=[{
+        "name": "c", "shape": {"type": "cylinder", "radius": 1e160, "length": 1.0}}])),
+    ("obstacles[0].shape.size[0]", lambda r: r.update(obstacles=[{
+        "name": "b", "shape": {"type": "box", "size": [1e155, 1.0, 1.0]}}])),
+    ("obstacles[0].shape.vertices[3][1]", lambda r: r.update(obstacles=[{
+        "name": "m", "shape": {"type": "mesh", "vertices": [[0, 0, 0], [1, 0, 0], [0, 1, 0],
+                                                            [0, 1e9, 1]]}}])),
+])
+def test_numbers_out_of_bounds_name_the_field(field, change):
+    """Issue 15: finite values past physical bounds overflowed or crashed fcl."""
+    err = error_of(change)
+    assert err.field == field
+    assert "should be" in err.reason  # pydantic's range message, without the value
+
+
+def test_waypoints_closer_than_the_smallest_interval():
+    err = error_of(lambda r: r["task"]["trajectory"]["times"].__setitem__(
+        1, r["task"]["trajectory"]["times"][0] + bounds.MIN_WAYPOINT_INTERVAL / 2))
+    assert err.field == "task.trajectory" and "at least" in err.reason
+    # Float error in times such as k * 1e-4 is tolerated.
+    times = [k * bounds.MIN_WAYPOINT_INTERVAL for k in range(64)]
+    assert min(np.diff(times)) < bounds.MIN_WAYPOINT_INTERVAL
+    parse_request(mutated(lambda r: r["task"]["trajectory"].update(times=times)))
+
+
+def test_the_bounds_admit_the_shipped_examples():
+    import kdqp.scenes as scenes
+    from kdqp.models import iiwa7, panda
+
+    for doc in (paper_request(), paper_request(method="pinv", damping=0.1),
+                scenes.scene_request("qp", scenes.bench_obstacles())):
+        parse_request(doc)
+    for robot in (panda("p"), iiwa7("i")):
+        assert robot.links and RobotSpec.model_validate(robot.model_dump()) == robot
+
+
+@pytest.mark.parametrize("change", [
+    lambda r: r.update({"k" * 1_000_000: 1}),
+    lambda r: r["solver"].update(backend="b" * 3_900_000),
+    lambda r: r["task"].update(kind="x" * 1_000_000),
+    lambda r: r["robots"][0].update(name="n" * 1_000_000),
+    lambda r: r["robots"][0]["joints"][0].update(type="t" * 1_000_000),
+])
+def test_errors_never_echo_long_input(change):
+    """Issue 15: a 1 MB unknown key came back twice, a 3.9 MB backend whole."""
+    err = error_of(change)
+    assert len(err.message) <= 2 * ECHO_LIMIT + 120
+    assert len(err.field or "") <= ECHO_LIMIT + 40
+
+
+def test_abbreviate_and_field_path_of_long_keys():
+    assert abbreviate("short") == "short"
+    long = abbreviate("x" * 10**6)
+    assert long.startswith("x" * (ECHO_LIMIT - 1) + "…") and "1000000 characters" in long
+    assert len(field_path(("robots", 0, "y" * 10**5))) < ECHO_LIMIT + 40
