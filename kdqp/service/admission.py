@@ -33,9 +33,10 @@ from starlette.concurrency import run_in_threadpool
 from starlette.requests import Request
 
 from kdqp.compile import PlanProblem, compile_request
+from kdqp.errors import LimitError
 from kdqp.service.errors import ApiError
 from kdqp.service.pool import Place
-from kdqp.service.settings import Settings
+from kdqp.service.settings import RESULT_BYTES_PER_VALUE, Settings
 
 
 def limit_error(field: str, what: str, count: int, name: str, settings: Settings) -> ApiError:
@@ -192,7 +193,16 @@ def validate_plan_request(body: bytes, settings: Settings) -> PlanProblem:
     """
     doc = decode_json(body)
     check_counts(doc, settings)
-    return compile_request(doc, limits=settings.request_limits())
+    try:
+        return compile_request(doc, limits=settings.request_limits())
+    except LimitError as exc:
+        if exc.limit != "max_result_values":
+            raise
+        megabytes = exc.count * RESULT_BYTES_PER_VALUE / 2**20
+        raise ApiError(413, "LimitExceeded", f"{exc.field}: the result would be ≈ "
+                       f"{megabytes:.3g} MB ({exc.count} trajectory values), beyond "
+                       f"max_result_mb = {settings.max_result_mb:g} (KDQP_MAX_RESULT_MB)",
+                       field=exc.field, limit="max_result_mb") from None
 
 
 async def read_body(request: Request, settings: Settings) -> bytes:

@@ -18,8 +18,12 @@ LIMIT_FIELDS = (
     "max_body_bytes", "max_robots", "max_joints", "max_waypoints", "max_samples",
     "max_obstacles", "max_mesh_vertices", "plan_timeout_s", "workers", "queue_size",
     "max_jobs", "job_ttl_s", "max_batch", "max_batches", "worker_memory_mb",
-    "job_store_mb",
+    "job_store_mb", "max_shapes", "max_pairs", "max_result_mb",
 )
+
+#: Bytes of result JSON per trajectory value (``q`` and ``qd``), for ``max_result_mb``: a
+#: float written with 17 significant digits, its sign, point, exponent and comma.
+RESULT_BYTES_PER_VALUE = 24
 
 
 class Settings(BaseSettings):
@@ -52,6 +56,16 @@ class Settings(BaseSettings):
     max_mesh_vertices: int = Field(default=20_000, ge=4,
                                    description="Mesh vertices per request (summed over all "
                                    "meshes).")
+    max_shapes: int = Field(default=512, ge=0,
+                            description="Collision shapes per request: robot links (inline "
+                            "URDF ones included), object links and obstacles.")
+    max_pairs: int = Field(default=20_000, ge=0,
+                           description="Checked collision pairs per request (≈ 550 B of "
+                           "worker memory each).")
+    max_result_mb: float = Field(default=64.0, gt=0.0,
+                                 description="Largest result per request [MB], estimated "
+                                 "before planning as samples × joints × 2 values × "
+                                 f"{RESULT_BYTES_PER_VALUE} B.")
     max_jobs: int = Field(default=64, ge=1,
                           description="Jobs kept by the jobs API (oldest finished dropped "
                           "first; 503 when all are unfinished).")
@@ -112,7 +126,13 @@ class Settings(BaseSettings):
         return RequestLimits(max_robots=self.max_robots, max_joints=self.max_joints,
                              max_waypoints=self.max_waypoints, max_samples=self.max_samples,
                              max_obstacles=self.max_obstacles,
-                             max_mesh_vertices=self.max_mesh_vertices)
+                             max_mesh_vertices=self.max_mesh_vertices,
+                             max_shapes=self.max_shapes, max_pairs=self.max_pairs,
+                             max_result_values=self.max_result_values())
+
+    def max_result_values(self) -> int:
+        """``max_result_mb`` as a count of trajectory values (``RequestLimits``)."""
+        return int(self.max_result_mb * 2**20 / RESULT_BYTES_PER_VALUE)
 
     def limits(self) -> dict[str, Any]:
         """The limits in force, as reported by ``GET /v1/info``."""

@@ -29,8 +29,8 @@ from kdqp.paper import paper_request
 from kdqp.service import admission
 from kdqp.service.admission import decode_json, validate_plan_request
 from kdqp.service.app import create_app
-from kdqp.service.errors import INTERNAL_MESSAGE
-from kdqp.service.settings import Settings
+from kdqp.service.errors import INTERNAL_MESSAGE, kdqp_error_answer
+from kdqp.service.settings import RESULT_BYTES_PER_VALUE, Settings
 from kdqp.service.testing import LoopThread
 
 JSON = {"Content-Type": "application/json"}
@@ -46,7 +46,7 @@ def harness() -> Iterator[LoopThread]:
     settings = Settings(workers=2, queue_size=2, plan_timeout_s=20, test_hooks=True,
                         max_jobs=4, job_ttl_s=60, max_robots=3, max_joints=12,
                         max_waypoints=500, max_samples=5000, max_obstacles=5,
-                        max_mesh_vertices=50, max_body_bytes=1_000_000)
+                        max_mesh_vertices=50, max_body_bytes=1_000_000, max_shapes=8)
     with LoopThread(settings) as h:
         yield h
 
@@ -94,6 +94,9 @@ def test_health_info_robots(harness: LoopThread) -> None:
     assert info["version"] == kdqp.__version__
     assert "daqp" in info["backends"]
     assert info["limits"]["max_robots"] == 3 and info["limits"]["max_samples"] == 5000
+    assert info["limits"]["max_shapes"] == 8 and info["limits"]["max_pairs"] == 20_000
+    assert info["limits"]["max_result_mb"] == 64 and info["limits"]["job_store_mb"] == 1024
+    assert info["limits"]["worker_memory_mb"] == 2048
     assert info["auth"] is False
     names = call(harness, "GET", "/v1/robots").json()["robots"]
     assert "roboturb" in names
@@ -317,6 +320,12 @@ def _chain_urdf(n: int) -> str:
     return f'<robot name="chain">{links}{joints}</robot>'
 
 
+def _spheres(n: int) -> list[dict[str, Any]]:
+    """``n`` small sphere links, one after each of the first joints."""
+    return [{"name": f"s{j}", "after_joint": j, "shape": {"type": "sphere", "radius": 0.02}}
+            for j in range(n)]
+
+
 def _mesh(n: int) -> dict[str, Any]:
     return {"type": "mesh", "vertices": [[0.1 * i, 0.0, 0.01 * i * i] for i in range(n)]}
 
@@ -337,6 +346,8 @@ def _mesh(n: int) -> dict[str, Any]:
                                             {"name": "k", "after_joint": 1, "shape": _mesh(30)}]),
      "max_mesh_vertices", "robots[0].links[1].shape.vertices"),
     (lambda r: r.update(dt=0.001), "max_samples", "dt"),
+    (lambda r: [robot.update(links=_spheres(5)) for robot in r["robots"]], "max_shapes",
+     "robots"),
     (lambda r: r["robots"][0].update(urdf=_chain_urdf(13), base_link="l0", tool_link="l13",
                                      joints=[], q0=None), "max_joints", "robots[0].urdf"),
 ])
@@ -348,6 +359,35 @@ def test_count_limits(harness: LoopThread, mutate: Any, limit: str, field: str) 
     err = error_of(r)
     assert err["type"] == "LimitExceeded" and err["limit"] == limit and err["field"] == field
     assert f"KDQP_{limit.upper()}" in err["message"]
+
+
+def test_pair_and_result_limits() -> None:
+    """KDQP_MAX_PAIRS and KDQP_MAX_RESULT_MB reach the compile: 413 naming the setting."""
+    request = small_request()
+    for robot in request["robots"]:
+        robot["links"] = _spheres(4)
+    request["obstacles"] = [{"name": "o", "shape": {"type": "sphere", "radius": 0.05},
+                             "pose": {"position": [3.0, 3.0, 3.0]}}]
+    body = json.dumps(request).encode()
+    assert validate_plan_request(body, Settings()).scene is not None
+    cases = [(Settings(max_pairs=4), "max_pairs", "KDQP_MAX_PAIRS"),
+             (Settings(max_shapes=8), "max_shapes", "KDQP_MAX_SHAPES")]
+    paper = json.dumps(paper_request(dt=0.01)).encode()  # 630 samples × 14 joints × 2
+    values = 630 * 14 * 2
+    small = values * RESULT_BYTES_PER_VALUE / 2**20
+    for settings, limit, variable in cases:
+        with pytest.raises(kdqp.KdqpError) as info:
+            validate_plan_request(body, settings)
+        status, answer = kdqp_error_answer(info.value)
+        assert status == 413 and answer["error"]["limit"] == limit
+        assert variable in answer["error"]["message"]
+    assert validate_plan_request(paper, Settings(max_result_mb=small * 1.01)).sample_count == 630
+    with pytest.raises(kdqp.KdqpError) as info:
+        validate_plan_request(paper, Settings(max_result_mb=small * 0.99))
+    status, answer = kdqp_error_answer(info.value)
+    assert status == 413 and answer["error"]["limit"] == "max_result_mb"
+    assert answer["error"]["field"] == "dt" and "KDQP_MAX_RESULT_MB" in answer["error"]["message"]
+    assert f"({values} trajectory values)" in answer["error"]["message"]
 
 
 def test_track_task_waypoints_summed(harness: LoopThread) -> None:
