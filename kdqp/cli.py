@@ -4,6 +4,7 @@
 
     kdqp serve [--host 127.0.0.1] [--port 8000] [--workers 2]
     kdqp plan request.json [-o result.json] [--server URL] [--token T] [--plot out.png]
+    kdqp plan request.json --export ros|csv|rosbag [--robot NAME] [-o PATH]
     kdqp plan --batch requests.jsonl [-o results.jsonl] [--ray [ADDRESS]] [--deadline S]
     kdqp robots [NAME] [--server URL]
     kdqp bench [--script PATH] [ARGS...]
@@ -60,6 +61,8 @@ def _parser() -> argparse.ArgumentParser:
     bar.add_argument("--no-progress", dest="progress", action="store_false")
     from kdqp.batch_cli import register as register_batch  # kdqp plan --batch (its own module)
     register_batch(plan)
+    from kdqp.export_cli import add_arguments as add_export  # kdqp plan --export
+    add_export(plan)
 
     robots = sub.add_parser("robots", help="list the shipped robot models, or print one")
     robots.add_argument("name", nargs="?", help="print this model as a request fragment")
@@ -171,7 +174,14 @@ def _plan(args: argparse.Namespace) -> int:
     except KdqpError as exc:
         raise CliError(str(exc)) from None
     text = result.model_dump_json(fallback=_to_list)
-    if args.output:
+    if args.export:  # kdqp plan --export FORMAT: the export replaces the result JSON
+        from kdqp.export_cli import write as write_export
+
+        try:
+            write_export(result, args)
+        except KdqpError as exc:
+            raise CliError(str(exc)) from None
+    elif args.output:
         try:
             Path(args.output).write_text(text, encoding="utf-8")
         except OSError as exc:

@@ -25,19 +25,22 @@ With these, ``v_k = qd[k] − ½ h_k a_k`` and ``v_{k+1} = qd[k] + ½ h_k a_{k+1
 step ``k``, and the samples of a motion of piecewise-constant acceleration lie exactly on its
 parabolas: a controller interpolating cubically (positions and velocities) or quintically
 (with accelerations) between the samples reproduces a constant-acceleration stretch
-exactly, and every exported velocity lies between speeds the plan held. Where the
-acceleration changes (``a_k ≠ a_{k+1}``), the interpolated speed on step ``k`` leaves the
-straight line from ``v_k`` to ``v_{k+1}`` by at most ``C h_k |a_k − a_{k+1}|``
-(``C`` = 3/8 cubic, 7/16 quintic), so it can pass a speed limit by that much: entering a
-limit held from sample ``k+1`` on after an acceleration ``a`` it passes it by ``a h/6``
-(cubic; 0.21 ``a h`` quintic), 0.6 % of a 2.5 rad/s limit at 15 rad/s² and ``h`` = 0.01 s.
+exactly, and every exported velocity lies between speeds the plan held. Where the motion's
+acceleration switches from ``α`` to ``β`` at a sample, that sample gets the mean
+acceleration ``½(α + β)`` and a velocity ``¼ h (β − α)`` off the motion's. Where the
+exported acceleration changes (``a_k ≠ a_{k+1}``), the interpolated speed on step ``k``
+leaves the straight line from ``v_k`` to ``v_{k+1}`` by at most ``C h_k |a_k − a_{k+1}|``
+(``C`` = 3/8 cubic, 7/16 quintic), so it can pass a speed limit by that much: when the held
+speeds reach a limit with a last rise ``Δ = qd[k] − qd[k−1]`` and stay there, the cubic
+passes the limit by ``Δ/6`` (the quintic by 0.21 ``Δ``); for a plan accelerating at
+15 rad/s² with ``h`` = 0.01 s into a 2.5 rad/s limit, 1 %.
 The interpolated *acceleration* on step ``k`` spans ``2a_k − a_{k+1}`` to ``2a_{k+1} − a_k``
 (cubic) or passes ``a_k``, ``a_{k+1}`` by up to 1.27 ``|a_k − a_{k+1}|`` (quintic): where a
 plan's acceleration jumps, a controller's interpolation exceeds it by about the jump.
 :func:`check_limits` measures all of this on an export.
 
 Everything here reads the result by attribute (``t``; ``robots[i].name``, ``q``, ``qd``
-and, when present, ``joint_names`` and ``qdd``), so it works on a
+and, when present, ``joint_names``), so it works on a
 :class:`kdqp.schemas.PlanResult` with lists or numpy arrays and imports no wire schema.
 """
 
@@ -145,8 +148,10 @@ def _listing(names: Sequence[str]) -> str:
 def robot_samples(result: Any, robot: str | int | None = None) -> RobotSamples:
     """The exported samples of one robot of a plan.
 
-    Uses the result's ``joint_names`` and ``qdd`` when it carries them, else names the
-    joints ``joint_1…joint_n`` and computes the accelerations (:func:`sample_derivatives`).
+    Velocities and accelerations come from ``t`` and ``qd`` (:func:`sample_derivatives`),
+    never from the result's ``qdd`` (the changes of the held speeds: the same at interior
+    samples of a uniform grid, not at the ends, where the export's velocities need their own
+    accelerations). Joint names are the result's ``joint_names``, else ``joint_1…joint_n``.
 
     Args:
         result: A :class:`kdqp.schemas.PlanResult` (lists or arrays).
@@ -159,9 +164,6 @@ def robot_samples(result: Any, robot: str | int | None = None) -> RobotSamples:
     t = np.asarray(result.t, dtype=float).reshape(-1)
     q = np.asarray(traj.q, dtype=float).reshape(t.size, -1)
     v, a = sample_derivatives(t, np.asarray(traj.qd, dtype=float).reshape(q.shape))
-    given = getattr(traj, "qdd", None)
-    if given is not None and np.shape(given) == q.shape:
-        a = np.asarray(given, dtype=float)
     names = getattr(traj, "joint_names", None)
     if not names or len(names) != q.shape[1]:
         names = [f"joint_{j + 1}" for j in range(q.shape[1])]
