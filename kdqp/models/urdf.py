@@ -627,7 +627,7 @@ def from_urdf(text_or_path: str, base_link: str, tool_link: str, name: str | Non
                          tool=Pose.from_matrix(tool), links=work.shapes)
     except ValidationError as exc:  # the tool beyond MAX_COORDINATE, a too long name
         err = request_error(exc)
-        where = "tool_link" if err.field.startswith("tool") else "urdf"
+        where = "tool_link" if (err.field or "").startswith("tool") else "urdf"
         raise URDFError(where, f"{err.field}: {err.reason}") from None
 
 
