@@ -81,12 +81,19 @@ async def job_view(job_id: str, service: ServiceDep) -> HTMLResponse:
     if job is None:
         raise ApiError(404, "NotFound", "unknown or expired job", field="job_id")
     request = _job_request(job)
-    if job.state != "done" or job.body is None or request is None:
+    if job.state != "done" or request is None:
         raise ApiError(409, "Conflict", f"job is {job.state}, not done: no result to show "
                        "yet", field="job_id")
-    result = json.loads(job.body)
-    text = await run_in_threadpool(page_html, request, result, "job " + job_id[:12])
+    text = await run_in_threadpool(_job_page, job, request)
     return HTMLResponse(text)
+
+
+def _job_page(job: Any, request: Any) -> str:
+    """The page of a done job (blocking: reads its stored result; run it in a thread)."""
+    body = job.body
+    if body is None:
+        raise ApiError(404, "NotFound", "the job's result expired", field="job_id")
+    return page_html(request, json.loads(body), "job " + job.id[:12])
 
 
 def _posted_pair(body: bytes, settings: Settings) -> str:
