@@ -28,6 +28,7 @@ import argparse
 import json
 import os
 import platform
+import resource
 import statistics
 import time
 from pathlib import Path
@@ -48,18 +49,20 @@ def requests(count: int, dt: float) -> list[dict[str, Any]]:
 def in_process(reqs: list[dict[str, Any]]) -> dict[str, float]:
     """Serial :func:`kdqp.plan` in this process: median and mean per plan [s]."""
     kdqp.plan({k: v for k, v in reqs[0].items() if k != "id"})  # warm-up
-    times = []
+    times, cpu = [], []
     for req in reqs:
-        tic = time.perf_counter()
+        tic, cpu0 = time.perf_counter(), time.process_time()
         kdqp.plan({k: v for k, v in req.items() if k != "id"})
         times.append(time.perf_counter() - tic)
+        cpu.append(time.process_time() - cpu0)
     return {"median_s": statistics.median(times), "mean_s": statistics.fmean(times),
-            "total_s": sum(times)}
+            "total_s": sum(times), "cpu_median_s": statistics.median(cpu)}
 
 
 def run_batch(reqs: list[dict[str, Any]], **options: Any) -> dict[str, float]:
     """One batch: wall time, steady throughput, result size; every plan must be ok."""
     tic = time.perf_counter()
+    cpu0 = _children_cpu()
     stamps, sizes = [], []
     for rec in kdqp.batch(reqs, progress=False, **options):
         if not rec.ok:
@@ -69,7 +72,14 @@ def run_batch(reqs: list[dict[str, Any]], **options: Any) -> dict[str, float]:
     wall = time.perf_counter() - tic
     steady = (len(stamps) - 1) / (stamps[-1] - stamps[0]) if len(stamps) > 1 else 0.0
     return {"wall_s": wall, "plans_per_s": len(reqs) / wall, "steady_plans_per_s": steady,
-            "first_result_s": stamps[0] - tic, "result_bytes": statistics.fmean(sizes)}
+            "first_result_s": stamps[0] - tic, "result_bytes": statistics.fmean(sizes),
+            # local workers are reaped at the end: their CPU time, start-up included
+            "worker_cpu_per_plan_s": (_children_cpu() - cpu0) / len(reqs)}
+
+
+def _children_cpu() -> float:
+    usage = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return usage.ru_utime + usage.ru_stime
 
 
 def ray_task_overhead(count: int = 400) -> dict[str, float]:
@@ -159,12 +169,14 @@ def table(res: dict[str, Any]) -> str:
     loads = ", ".join(f"{x:.1f}" for x in res["load_average"])
     rows = [f"{res['plans']} paper plans, {res['samples']} samples each (dt = {res['dt']} s); "
             f"best of {res['runs']} run(s), 1-min load average at the start: {loads}",
-            f"in process        {ms * res['in_process']['median_s']:8.1f} ms per plan (median)",
+            f"in process        {ms * res['in_process']['median_s']:8.1f} ms per plan (median; "
+            f"CPU {ms * res['in_process']['cpu_median_s']:.1f} ms)",
             f"estimate          {ms * res['estimated_plan_s']:8.1f} ms per plan (chunk sizing)"]
     for name in ("local_1", "local_2"):
         r = res[name]
         rows.append(f"{name:<17} {r['steady_plans_per_s']:8.1f} plans/s steady, wall "
-                    f"{r['wall_s']:.2f} s (first result {r['first_result_s']:.2f} s)")
+                    f"{r['wall_s']:.2f} s (first result {r['first_result_s']:.2f} s), worker "
+                    f"CPU {ms * r['worker_cpu_per_plan_s']:.1f} ms per plan")
     rows.append(f"speed-up 2 workers {res['speedup_2']:7.2f}x (target >= 1.8)")
     if "ray" in res:
         ray = res["ray"]
