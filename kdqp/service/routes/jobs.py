@@ -5,6 +5,7 @@ from __future__ import annotations
 from fastapi import APIRouter, Depends, Request
 from fastapi.responses import Response
 
+from kdqp.service import formats
 from kdqp.service.admission import admit
 from kdqp.service.deps import RequestIdDep, ServiceDep, require_token
 from kdqp.service.errors import ApiError
@@ -28,12 +29,16 @@ async def create_job(request: Request, service: ServiceDep, rid: RequestIdDep) -
                     headers={"Location": f"/v1/plans/{job.id}"})
 
 
-@router.get("/{job_id}", response_model=JobView, responses=NOT_FOUND)
-async def get_job(job_id: str, service: ServiceDep) -> Response:
+@router.get("/{job_id}", response_model=JobView | formats.ExportView,
+            responses={**NOT_FOUND, **formats.JOB_RESPONSES})
+async def get_job(job_id: str, service: ServiceDep, format: formats.FormatQuery = None,
+                  robot: formats.RobotQuery = None) -> Response:
     """Progress of a job, then its result (state ``done``) or error (``failed``)."""
     job = service.jobs.get(job_id)
     if job is None:
         raise _unknown()
+    if format is not None:  # the result exported (?format=)
+        return formats.job_answer(job, format, robot)
     return service.jobs.answer(job)  # a result is streamed from disk
 
 

@@ -9,6 +9,7 @@ from fastapi.responses import JSONResponse, Response
 
 from kdqp.paper import paper_request
 from kdqp.schemas import PlanResult
+from kdqp.service import formats
 from kdqp.service.admission import admit
 from kdqp.service.deps import RequestIdDep, ServiceDep, require_token
 from kdqp.service.errors import envelope
@@ -28,9 +29,12 @@ def plan_body(description: str) -> dict[str, Any]:
                 "value": paper_request()}}}}}}
 
 
-@router.post("/plan", response_model=PlanResult, responses=PLAN_ERRORS,
+@router.post("/plan", response_model=PlanResult | formats.ExportView,
+             responses={**PLAN_ERRORS, **formats.RESPONSES},
              openapi_extra=plan_body("A plan request (kdqp.schemas.PlanRequest)."))
-async def plan(request: Request, service: ServiceDep, rid: RequestIdDep) -> Response:
+async def plan(request: Request, service: ServiceDep, rid: RequestIdDep,
+               format: formats.FormatQuery = None, robot: formats.RobotQuery = None
+               ) -> Response:
     """Plan joint trajectories (blocking until the plan is done)."""
     problem, place = await admit(request, service.settings, service.pool.reserve)
     answer = await service.run_while_connected(request, problem, rid, place)
@@ -38,4 +42,4 @@ async def plan(request: Request, service: ServiceDep, rid: RequestIdDep) -> Resp
         return JSONResponse(envelope("ClientDisconnected", "the client disconnected"),
                             status_code=503)
     status, body = answer
-    return Response(body, status_code=status, media_type="application/json")
+    return formats.answer(status, body, format, robot)  # as is, or ?format= exported
