@@ -16,7 +16,9 @@ limit                 what happens beyond it                                  st
 ``header_timeout_s``  headers not complete in time after the connection (or    408
                       after the first byte of a keep-alive request): closed
                       (an idle new connection is closed silently)
-``body_timeout_s``    body not complete in time after its headers: closed      408
+``body_timeout_s``    body not complete after this much reading time (not      408
+                      counted while the application has not consumed what
+                      came): closed
 ``max_connections``   a new connection beyond the open ones: answered, closed  503
                       (capped below the process's file-descriptor limit, whose
                       soft value is raised to the hard one when needed)
@@ -38,11 +40,13 @@ import asyncio
 import importlib
 import json
 import logging
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, ClassVar
 
 import h11
 import uvicorn
+from uvicorn.protocols.http.flow_control import FlowControl
 from uvicorn.protocols.http.h11_impl import H11Protocol
 
 if TYPE_CHECKING:
@@ -138,6 +142,73 @@ def connection_cap(max_connections: int, reserve: int = FD_RESERVE) -> int:
     return cap
 
 
+class BodyClock:
+    """Time left to receive a request body, counted only while the server reads it (not
+    while uvicorn's flow control has paused reading because the application has not
+    consumed what came), so a slow application never times a client out.
+
+    Args:
+        loop: The event loop.
+        budget: Reading time allowed for one body [s].
+        expired: Called when it is used up.
+    """
+
+    def __init__(self, loop: asyncio.AbstractEventLoop, budget: float,
+                 expired: Callable[[], None]) -> None:
+        self.loop, self.budget, self.expired = loop, budget, expired
+        self.left: float | None = None  # None: no body being read
+        self._since = 0.0
+        self._timer: asyncio.TimerHandle | None = None
+
+    def start(self, paused: bool) -> None:
+        """A body begins (no-op if one is being timed)."""
+        if self.left is None:
+            self.left = self.budget
+            if not paused:
+                self.resume()
+
+    def pause(self) -> None:
+        """Reading paused: stop counting."""
+        if self._timer is not None and self.left is not None:
+            self._timer.cancel()
+            self._timer = None
+            self.left -= self.loop.time() - self._since
+
+    def resume(self) -> None:
+        """Reading resumed: count again."""
+        if self.left is not None and self._timer is None:
+            self._since = self.loop.time()
+            self._timer = self.loop.call_later(max(0.0, self.left), self._expire)
+
+    def stop(self) -> None:
+        """The body is complete (or the connection gone)."""
+        self._timer = _cancel(self._timer)
+        self.left = None
+
+    def _expire(self) -> None:
+        self._timer = None
+        self.left = None
+        self.expired()
+
+
+class ClockedFlow(FlowControl):
+    """uvicorn's flow control, pausing and resuming a :class:`BodyClock` with reading."""
+
+    def __init__(self, transport: asyncio.Transport, clock: BodyClock) -> None:
+        super().__init__(transport)
+        self.clock = clock
+
+    def pause_reading(self) -> None:
+        """Pause reading and the clock."""
+        super().pause_reading()
+        self.clock.pause()
+
+    def resume_reading(self) -> None:
+        """Resume reading and the clock."""
+        super().resume_reading()
+        self.clock.resume()
+
+
 class GuardedH11Protocol(H11Protocol):
     """uvicorn's h11 protocol with header and body read timeouts, a header size limit and
     a connection cap (values in the class attribute :attr:`limits`; see
@@ -151,7 +222,7 @@ class GuardedH11Protocol(H11Protocol):
         self._refused = False
         self._lingering = False
         self._header_timer: asyncio.TimerHandle | None = None
-        self._body_timer: asyncio.TimerHandle | None = None
+        self._body = BodyClock(self.loop, self.limits.body_timeout_s, self._body_timeout)
         self._pending = 0  # bytes of headers received and not yet parsed into a request
 
     def connection_made(self, transport: asyncio.Transport) -> None:  # type: ignore[override]
@@ -160,6 +231,7 @@ class GuardedH11Protocol(H11Protocol):
             self._refuse(transport)
             return
         super().connection_made(transport)
+        self.flow = ClockedFlow(transport, self._body)
         self._header_timer = self.loop.call_later(self.limits.header_timeout_s,
                                                   self._header_timeout)
 
@@ -202,16 +274,14 @@ class GuardedH11Protocol(H11Protocol):
         self._pending = 0
         self._header_timer = _cancel(self._header_timer)
         if self.conn.their_state is h11.SEND_BODY:
-            if self._body_timer is None:
-                self._body_timer = self.loop.call_later(self.limits.body_timeout_s,
-                                                        self._body_timeout)
+            self._body.start(paused=self.flow.read_paused)
         else:
-            self._body_timer = _cancel(self._body_timer)
+            self._body.stop()
 
     def connection_lost(self, exc: Exception | None) -> None:
         """Stop the timers, then let uvicorn clean up."""
         self._header_timer = _cancel(self._header_timer)
-        self._body_timer = _cancel(self._body_timer)
+        self._body.stop()
         if not self._refused:
             super().connection_lost(exc)
 
@@ -228,7 +298,6 @@ class GuardedH11Protocol(H11Protocol):
                                f"header_timeout_s ({self.limits.header_timeout_s:g} s)")
 
     def _body_timeout(self) -> None:
-        self._body_timer = None
         if self.transport.is_closing() or self.conn.their_state is not h11.SEND_BODY:
             return
         log.info("request body not received within %g s: connection closed",
@@ -249,7 +318,7 @@ class GuardedH11Protocol(H11Protocol):
             cycle.disconnected = True
             cycle.message_event.set()
         self._header_timer = _cancel(self._header_timer)
-        self._body_timer = _cancel(self._body_timer)
+        self._body.stop()
         if started:
             self.transport.close()
         else:

@@ -172,22 +172,32 @@ def status_of(answer: bytes) -> int | None:
     return int(answer[9:12])
 
 
+#: Connections a :class:`Crowd` opens at once, and the pause between two such batches [s].
+CROWD_BATCH = 25
+CROWD_PAUSE_S = 0.05
+
+
 class Crowd:
     """Many raw connections driven from one thread: what each received, and whether the
     server closed it.
 
     Args:
         server: The server.
-        count: Connections to open (one after the other).
-        first: Bytes each sends at once.
+        count: Connections to open, :data:`CROWD_BATCH` every :data:`CROWD_PAUSE_S`
+            (≈ 500 new connections a second).
+        first: Bytes each sends once connected.
     """
 
     def __init__(self, server: ServerProcess, count: int, first: bytes) -> None:
-        self.socks = [connect(server) for _ in range(count)]
+        self.socks: list[socket.socket] = []
         self.answers = [b""] * count
         self.closed = [False] * count
         self._selector = selectors.DefaultSelector()
-        for i, sock in enumerate(self.socks):
+        for i in range(count):
+            if i and i % CROWD_BATCH == 0:
+                time.sleep(CROWD_PAUSE_S)
+            sock = connect(server)
+            self.socks.append(sock)
             self._send(i, first)
             sock.setblocking(False)
             self._selector.register(sock, selectors.EVENT_READ, i)
