@@ -130,12 +130,13 @@ class JointSpec(_Model):
             raise ValueError("pitch is only meaningful for helical joints")
         return value
 
-    @model_validator(mode="after")
-    def _ordered_limits(self) -> JointSpec:
-        if self.lower is not None and self.upper is not None and self.lower > self.upper:
-            raise ValueError(f"lower limit {self.lower:.9g} exceeds upper limit "
-                             f"{self.upper:.9g}")
-        return self
+    @field_validator("upper")
+    @classmethod
+    def _ordered_limits(cls, value: float | None, info: ValidationInfo) -> float | None:
+        lower = info.data.get("lower")
+        if value is not None and lower is not None and lower > value:
+            raise ValueError(f"lower limit {lower:.9g} exceeds upper limit {value:.9g}")
+        return value
 
 
 class ShapeSphere(_Model):
