@@ -27,7 +27,6 @@ from kdqp.service.admission import decode_json, read_body, validate_plan_request
 from kdqp.service.deps import ServiceDep, require_token
 from kdqp.service.errors import ApiError
 from kdqp.service.settings import Settings
-from kdqp.service.views import ERRORS, NOT_FOUND
 from kdqp.viewer import page_html
 from kdqp.viewer.page import static_bytes
 
@@ -62,9 +61,25 @@ DOCS_ASSETS: dict[str, dict[str, Any]] = {
 
 _HTML: dict[int | str, dict[str, Any]] = {
     200: {"content": {"text/html": {}}, "description": "The viewer page (HTML)."}}
-_CONFLICT: dict[int | str, dict[str, Any]] = {
-    409: {"description": "The job is not done (queued, running, failed or cancelled): "
-          "there is no result to show."}}
+
+
+def _errors(**described: str) -> dict[int | str, dict[str, Any]]:
+    """OpenAPI ``responses`` of error answers: the JSON envelope (these routes answer
+    HTML otherwise, so the envelope's media type is given explicitly)."""
+    schema = {"$ref": "#/components/schemas/ErrorResponse"}
+    return {int(code[1:]): {"description": text,
+                            "content": {"application/json": {"schema": schema}}}
+            for code, text in described.items()}
+
+
+_COMMON = {"s401": "Missing or wrong bearer token.",
+           "s503": "Overloaded or unexpected server error."}
+_JOB_ERRORS = _errors(**_COMMON, s404="Unknown or expired job.", s422="Invalid job id.",
+                      s409="The job is not done (queued, running, failed or cancelled): "
+                      "there is no result to show.")
+_POST_ERRORS = _errors(**_COMMON, s413="Body or a counted limit too large.",
+                       s415="Body is not JSON.", s422="Invalid request or result, or a "
+                       "result that does not belong to the request.")
 
 
 def _job_request(job: Any) -> Any:
@@ -74,7 +89,7 @@ def _job_request(job: Any) -> Any:
 
 
 @router.get("/v1/plans/{job_id}/view", response_class=HTMLResponse,
-            responses={**_HTML, **NOT_FOUND, **_CONFLICT})
+            responses={**_HTML, **_JOB_ERRORS})
 async def job_view(job_id: str, service: ServiceDep) -> HTMLResponse:
     """The 3D viewer page of a finished job (robots, object, obstacles, clearance)."""
     job = service.jobs.get(job_id)
@@ -107,7 +122,7 @@ def _posted_pair(body: bytes, settings: Settings) -> str:
     return page_html(getattr(admitted, "request", admitted), doc["result"])
 
 
-@router.post("/v1/view", response_class=HTMLResponse, responses={**_HTML, **ERRORS},
+@router.post("/v1/view", response_class=HTMLResponse, responses={**_HTML, **_POST_ERRORS},
              openapi_extra={"requestBody": {"required": True, "content": {
                  "application/json": {"schema": {
                      "type": "object", "required": ["request", "result"],
