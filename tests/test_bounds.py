@@ -165,7 +165,11 @@ def numeric_leaves(doc: Any, path: str = "") -> Iterator[tuple[str, Any, Any, An
 
 
 def _names_the_field(err: RequestError, where: str) -> bool:
+    """``err`` names ``where``, an object holding it, or (``lower`` above ``upper``) the
+    other limit of the same joint."""
     field = err.field or ""
+    if where.endswith(".lower") and field == where[:-len("lower")] + "upper":
+        return "exceeds upper" in err.reason
     return field == where or where.startswith(field + ".") or where.startswith(field + "[")
 
 
