@@ -10,7 +10,9 @@ On ``--plans`` (default 200) paper-sized plans (the seed paper's two-Roboturb ca
 * Ray on a local 2-CPU cluster: the round trip of an empty task (Ray's own overhead per
   task), then the batch with 1 plan per task, with chunks of ≈100 ms (the default) and
   with 16 plans per task; the overhead per plan against the 2-worker local pool (target
-  ≤ 5 ms per plan);
+  ≤ 5 ms per plan), as the time per plan a worker slot spends not planning (slots ×
+  steady span / plans − mean plan time in the worker), Ray's minus the pool's: both terms
+  come from the same period, which holds up when other work shares the machine;
 * the size of a result (bytes of JSON per plan), what the object store carries.
 
 Prints a table and writes JSON (``--json``, default ``examples/out/bench_batch.json``).
@@ -59,19 +61,25 @@ def in_process(reqs: list[dict[str, Any]]) -> dict[str, float]:
             "total_s": sum(times), "cpu_median_s": statistics.median(cpu)}
 
 
-def run_batch(reqs: list[dict[str, Any]], **options: Any) -> dict[str, float]:
-    """One batch: wall time, steady throughput, result size; every plan must be ok."""
+def run_batch(reqs: list[dict[str, Any]], slots: int, **options: Any) -> dict[str, float]:
+    """One batch on ``slots`` workers: wall time, steady throughput, the time per plan a
+    worker slot spends not planning (measured in the same period as the plans, so it
+    holds up better than throughputs when other work shares the machine), result size."""
     tic = time.perf_counter()
     cpu0 = _children_cpu()
-    stamps, sizes = [], []
+    stamps, sizes, planning = [], [], []
     for rec in kdqp.batch(reqs, progress=False, **options):
         if not rec.ok:
             raise SystemExit(f"plan {rec.index} ended {rec.status}: {rec.error}")
         stamps.append(time.perf_counter())
         sizes.append(len(rec.body or b""))
+        planning.append(rec.elapsed_s)
     wall = time.perf_counter() - tic
-    steady = (len(stamps) - 1) / (stamps[-1] - stamps[0]) if len(stamps) > 1 else 0.0
+    span = stamps[-1] - stamps[0]
+    steady = (len(stamps) - 1) / span if len(stamps) > 1 else 0.0
+    idle = slots * span / max(len(stamps) - 1, 1) - statistics.fmean(planning)
     return {"wall_s": wall, "plans_per_s": len(reqs) / wall, "steady_plans_per_s": steady,
+            "plan_in_worker_s": statistics.fmean(planning), "slot_idle_per_plan_s": idle,
             "first_result_s": stamps[0] - tic, "result_bytes": statistics.fmean(sizes),
             # local workers are reaped at the end: their CPU time, start-up included
             "worker_cpu_per_plan_s": (_children_cpu() - cpu0) / len(reqs)}
@@ -110,10 +118,10 @@ def bench_ray(reqs: list[dict[str, Any]]) -> dict[str, Any]:
     out: dict[str, Any] = {"init_s": time.perf_counter() - tic}
     try:
         out["empty_task"] = ray_task_overhead()
-        run_batch(reqs[:8], executor="ray", chunk_size=1)  # workers import kdqp
+        run_batch(reqs[:8], 2, executor="ray", chunk_size=1)  # workers import kdqp
         for name, options in (("chunk_1", {"chunk_size": 1}), ("chunk_auto", {}),
                               ("chunk_16", {"chunk_size": 16})):
-            out[name] = run_batch(reqs, executor="ray", **options)
+            out[name] = run_batch(reqs, 2, executor="ray", **options)
     finally:
         ray.shutdown()
     return out
@@ -127,17 +135,21 @@ def measure(count: int, dt: float, with_ray: bool) -> dict[str, Any]:
         paper_request(dt=dt)).t), "python": platform.python_version(),
         "estimated_plan_s": 2 * len(kdqp.plan(paper_request(dt=dt)).t) * SAMPLE_COST_S}
     out["in_process"] = in_process(reqs[: min(count, 50)])
-    out["local_1"] = run_batch(reqs, max_workers=1)
-    out["local_2"] = run_batch(reqs, max_workers=2)
+    out["local_1"] = run_batch(reqs, 1, max_workers=1)
+    out["local_2"] = run_batch(reqs, 2, max_workers=2)
     out["speedup_2"] = out["local_2"]["steady_plans_per_s"] / out["local_1"][
         "steady_plans_per_s"]
     if with_ray:
         out["ray"] = bench_ray(reqs)
-        local = 1.0 / out["local_2"]["steady_plans_per_s"]
-        out["ray_overhead_per_plan_s"] = {
-            name: 1.0 / out["ray"][name]["steady_plans_per_s"] - local
-            for name in ("chunk_1", "chunk_auto", "chunk_16")}
+        out["ray_overhead_per_plan_s"] = _overheads(out)
     return out
+
+
+def _overheads(res: dict[str, Any]) -> dict[str, float]:
+    """Ray's idle slot time per plan minus the local pool's (2 slots each) [s]."""
+    local = res["local_2"]["slot_idle_per_plan_s"]
+    return {name: res["ray"][name]["slot_idle_per_plan_s"] - local
+            for name in ("chunk_1", "chunk_auto", "chunk_16")}
 
 
 def best_of(runs: list[dict[str, Any]]) -> dict[str, Any]:
@@ -154,10 +166,7 @@ def best_of(runs: list[dict[str, Any]]) -> dict[str, Any]:
         for name in ("chunk_1", "chunk_auto", "chunk_16"):
             best["ray"][name] = max((r["ray"][name] for r in runs),
                                     key=lambda x: x["steady_plans_per_s"])
-        local = 1.0 / best["local_2"]["steady_plans_per_s"]
-        best["ray_overhead_per_plan_s"] = {
-            name: 1.0 / best["ray"][name]["steady_plans_per_s"] - local
-            for name in ("chunk_1", "chunk_auto", "chunk_16")}
+        best["ray_overhead_per_plan_s"] = _overheads(best)
     best["runs"] = len(runs)
     best["load_average"] = [r["load_average"] for r in runs]
     return best
@@ -175,8 +184,10 @@ def table(res: dict[str, Any]) -> str:
     for name in ("local_1", "local_2"):
         r = res[name]
         rows.append(f"{name:<17} {r['steady_plans_per_s']:8.1f} plans/s steady, wall "
-                    f"{r['wall_s']:.2f} s (first result {r['first_result_s']:.2f} s), worker "
-                    f"CPU {ms * r['worker_cpu_per_plan_s']:.1f} ms per plan")
+                    f"{r['wall_s']:.2f} s (first result {r['first_result_s']:.2f} s); per plan: "
+                    f"{ms * r['plan_in_worker_s']:.1f} ms planning, "
+                    f"{ms * r['worker_cpu_per_plan_s']:.1f} ms worker CPU, "
+                    f"{ms * r['slot_idle_per_plan_s']:.2f} ms slot idle")
     rows.append(f"speed-up 2 workers {res['speedup_2']:7.2f}x (target >= 1.8)")
     if "ray" in res:
         ray = res["ray"]
@@ -186,8 +197,10 @@ def table(res: dict[str, Any]) -> str:
         for name in ("chunk_1", "chunk_auto", "chunk_16"):
             r = ray[name]
             over = ms * res["ray_overhead_per_plan_s"][name]
-            rows.append(f"ray {name:<13} {r['steady_plans_per_s']:8.1f} plans/s steady, "
-                        f"overhead {over:+.2f} ms per plan vs local_2 (target <= 5)")
+            rows.append(f"ray {name:<13} {r['steady_plans_per_s']:8.1f} plans/s steady; per "
+                        f"plan: {ms * r['plan_in_worker_s']:.1f} ms planning, "
+                        f"{ms * r['slot_idle_per_plan_s']:.2f} ms slot idle, overhead "
+                        f"{over:+.2f} ms vs local_2 (target <= 5)")
     rows.append(f"result size       {res['local_2']['result_bytes'] / 1024:8.1f} KiB JSON per plan")
     return "\n".join(rows)
 
