@@ -9,8 +9,10 @@ from typing import Any
 import numpy as np
 import pytest
 
+import kdqp
 from kdqp import export
 from kdqp.errors import RequestError
+from kdqp.paper import paper_request
 from kdqp.schemas import PlanResult, RobotTrajectory
 
 H = 0.01
@@ -188,3 +190,18 @@ def test_topic_names_are_valid_ros_names() -> None:
     assert export.topic_name("left") == "/left/joint_trajectory"
     assert export.topic_name("arm-1 b") == "/arm_1_b/joint_trajectory"
     assert export.topic_name("2nd") == "/_2nd/joint_trajectory"
+
+
+def test_infeasible_plan_exports_its_partial_trajectory() -> None:
+    """tests/test_planner.py's rail too slow for the task: the samples up to the failed step."""
+    base = kdqp.plan(paper_request(dt=0.02))
+    req = paper_request(dt=0.02)
+    for robot, traj in zip(req["robots"], base.robots, strict=True):
+        robot["joints"][0]["max_velocity"] = float(0.7 * np.abs(np.asarray(traj.qd)[:, 0]).max())
+    result = kdqp.plan(req)
+    assert result.status == "infeasible"
+    doc = export.to_joint_trajectory(result, "left")
+    assert len(doc["points"]) == len(result.t) == result.failed_step + 1
+    cap = req["robots"][0]["joints"][0]["max_velocity"]
+    assert max(abs(p["velocities"][0]) for p in doc["points"]) <= cap * (1 + 1e-12)
+    assert all(np.isfinite(p["accelerations"]).all() for p in doc["points"])

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -55,3 +56,11 @@ def test_bag_refuses_an_existing_path(tmp_path: Path,
                                       capped: tuple[dict[str, Any], PlanResult]) -> None:
     with pytest.raises(KdqpError, match="exists"):
         export.write_rosbag(capped[1], tmp_path)
+
+
+def test_bag_without_rosbags_says_which_extra(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                              capped: tuple[dict[str, Any], PlanResult]) -> None:
+    monkeypatch.setitem(sys.modules, "rosbags.typesys", None)  # import fails
+    with pytest.raises(KdqpError, match=r"kdqp\[ros\]"):
+        export.write_rosbag(capped[1], tmp_path / "bag")
+    assert not (tmp_path / "bag").exists()
