@@ -120,7 +120,7 @@ def _check_match(compiled: Compiled, res: PlanResult) -> list[Array]:
     if got != names:
         raise ViewerError("result.robots", f"robots {_short(got)} are not the request's "
                           f"robots {_short(names)}")
-    t = np.asarray(res.t, dtype=float).reshape(-1)
+    t = _numbers(res.t, "result.t").reshape(-1)
     if getattr(compiled.request.task, "timing", "given") == "given":
         _check_times(t, times, compiled.request.dt, res.status)
     else:
@@ -129,14 +129,27 @@ def _check_match(compiled: Compiled, res: PlanResult) -> list[Array]:
     qs = []
     for i, (robot, traj) in enumerate(zip(system.robots, res.robots, strict=True)):
         for name in ("q", "qd"):
-            arr = np.asarray(getattr(traj, name), dtype=float)
+            arr = _numbers(getattr(traj, name), f"result.robots[{i}].{name}")
             if arr.ndim != 2 or arr.shape != (k, robot.dof):
                 raise ViewerError(f"result.robots[{i}].{name}", f"shape {arr.shape} where "
                                   f"robot {robot.name!r} needs {k} samples × {robot.dof} joints")
             if not np.all(np.isfinite(arr)):
                 raise ViewerError(f"result.robots[{i}].{name}", "values must be finite")
-        qs.append(np.asarray(traj.q, dtype=float))
+        qs.append(_numbers(traj.q, f"result.robots[{i}].q"))
     return qs
+
+
+def _numbers(value: Any, field: str) -> Array:
+    """A float array of a result field.
+
+    Raises:
+        ViewerError: not numbers, or rows of unequal lengths.
+    """
+    try:
+        return np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        raise ViewerError(field, "must be numbers (a list, or a list of equal-length "
+                          "rows)") from None
 
 
 def _check_times(t: Array, times: Array, dt: float, status: str) -> None:
@@ -255,8 +268,9 @@ def scene_data(request: PlanRequest | dict[str, Any],
         "plan_clearance": None if plan is None else [plan[k] for k in keep],
         "robots": [{"name": robot.name, "joints": _limits(robot), "q": _points(q),
                     "qd": _points(np.asarray(traj.qd, dtype=float)[keep]),
-                    **_accelerations(traj, keep)}
-                   for robot, q, traj in zip(system.robots, qs, res.robots, strict=True)],
+                    **_accelerations(traj, keep, f"result.robots[{i}].qdd")}
+                   for i, (robot, q, traj) in enumerate(zip(system.robots, qs, res.robots,
+                                                            strict=True))],
     }
 
 
@@ -308,10 +322,17 @@ def _frames(compiled: Compiled, qs: list[Array]) -> dict[str, Any]:
     }
 
 
-def _accelerations(traj: Any, keep: Any) -> dict[str, Any]:
+def _accelerations(traj: Any, keep: Any, field: str) -> dict[str, Any]:
     """``{"qdd": K×n}`` when the result carries joint accelerations, else ``{}``."""
     qdd = getattr(traj, "qdd", None)
-    return {} if qdd is None else {"qdd": _points(np.asarray(qdd, dtype=np.float64)[keep])}
+    if qdd is None:
+        return {}
+    arr = _numbers(qdd, field)
+    q = np.asarray(traj.q)
+    if arr.shape != q.shape or not np.all(np.isfinite(arr)):
+        raise ViewerError(field, f"shape {arr.shape} or values do not match "
+                          f"q {q.shape} (finite numbers)")
+    return {"qdd": _points(arr[keep])}
 
 
 def _plan_clearance(res: PlanResult, k_total: int) -> list[float | None] | None:

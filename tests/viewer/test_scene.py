@@ -150,3 +150,22 @@ def test_a_long_plan_is_shown_every_nth_sample(plans: Any,
         assert data["robots"][1]["qd"][j * 17] == full["robots"][1]["qd"][k]
         assert data["closest"]["clearance"][j * 17] == full["closest"]["clearance"][k]
     assert len(data["t"]) == len(data["poses"]) == len(data["plan_clearance"]) == len(index)
+
+
+@pytest.mark.parametrize(("where", "value", "field"), [
+    (("t",), "abc", "result.t"),
+    (("robots", 0, "q", 3), [1.0], "result.robots[0].q"),
+    (("robots", 1, "qd", 3, 0), "x", "result.robots[1].qd"),
+    (("t", 2), 1e9, "result.t[2]"),
+])
+def test_garbage_in_a_result_is_named(where: tuple[Any, ...], value: Any, field: str,
+                                      plans: Any) -> None:
+    request, result = plans["paper"]
+    bad = copy.deepcopy(result)
+    node = bad
+    for key in where[:-1]:
+        node = node[key]
+    node[where[-1]] = value
+    with pytest.raises(ViewerError) as info:
+        scene_data(request, bad)
+    assert info.value.field == field
