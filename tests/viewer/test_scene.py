@@ -96,9 +96,10 @@ def test_a_result_of_another_request_is_refused(plans: Any) -> None:
         scene_data(request, fewer)
     assert info.value.field == "result.robots[0].q" and "7 joints" in info.value.message
     short = copy.deepcopy(result)
-    for key in ("q", "qd"):
+    for key in ("q", "qd", "qdd"):
         for r in short["robots"]:
-            r[key] = r[key][:-5]
+            if r.get(key) is not None:
+                r[key] = r[key][:-5]
     short["t"] = short["t"][:-5]
     with pytest.raises(ViewerError) as info:
         scene_data(request, short)
@@ -117,7 +118,9 @@ def test_a_partial_result_is_shown(plans: Any) -> None:
     partial = copy.deepcopy(result)
     partial["status"], partial["message"] = "infeasible", "step 100: limits conflict"
     for r in partial["robots"]:
-        r["q"], r["qd"] = r["q"][:100], r["qd"][:100]
+        for key in ("q", "qd", "qdd"):
+            if r.get(key) is not None:
+                r[key] = r[key][:100]
     partial["t"] = partial["t"][:100]
     data = scene_data(request, partial)
     assert len(data["t"]) == len(data["poses"]) == 100 and data["status"] == "infeasible"
