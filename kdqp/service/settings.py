@@ -86,13 +86,14 @@ class Settings(BaseSettings):
                                   description="Largest request line + headers [bytes] (431 "
                                   "beyond, connection closed).")
     max_headers: int = Field(default=100, ge=8, description="Most request headers (431 beyond).")
-    header_timeout_s: float = Field(default=10.0, gt=0.0,
+    header_timeout_s: float = Field(default=10.0, gt=0.0, le=3600.0,
                                     description="Time to receive a request's headers, from "
                                     "the connection (or its first byte after a keep-alive "
                                     "pause) [s]; 408 and close beyond.")
-    body_timeout_s: float = Field(default=30.0, gt=0.0,
-                                  description="Time to receive a request's whole body, from "
-                                  "its headers [s]; 408 and close beyond.")
+    body_timeout_s: float = Field(default=30.0, gt=0.0, le=3600.0,
+                                  description="Reading time allowed for a request's whole "
+                                  "body, after its headers (not counted while the service "
+                                  "is not reading) [s]; 408 and close beyond.")
     keepalive_s: int = Field(default=5, ge=1,
                              description="Idle keep-alive connections are closed after [s].")
     max_connections: int = Field(default=1000, ge=8,
