@@ -219,12 +219,11 @@ def to_csv(result: Any, robot: str | int | None = None) -> str:
         robot: Robot name or index; ``None`` when the plan has one robot.
     """
     s = robot_samples(result, robot)
-    out = io.StringIO()
-    writer = csv.writer(out, lineterminator="\n")
-    writer.writerow(["t", *(f"{n}.{col}" for col in ("q", "qd", "qdd") for n in s.joint_names)])
-    table = np.column_stack([s.t, s.positions, s.velocities, s.accelerations])
-    writer.writerows([repr(float(x)) for x in row] for row in table)
-    return out.getvalue()
+    head = io.StringIO()
+    csv.writer(head, lineterminator="\n").writerow(
+        ["t", *(f"{n}.{col}" for col in ("q", "qd", "qdd") for n in s.joint_names)])
+    table = np.column_stack([s.t, s.positions, s.velocities, s.accelerations]).tolist()
+    return head.getvalue() + "".join(",".join(map(repr, row)) + "\n" for row in table)
 
 
 def topic_name(robot: str) -> str:

@@ -15,6 +15,7 @@ job that is not ``done`` a 409 ``JobNotDone``.
 
 from __future__ import annotations
 
+import asyncio
 import json
 from typing import Annotated, Any, Literal
 
@@ -91,8 +92,10 @@ JOB_RESPONSES: dict[int | str, dict[str, Any]] = {
                        "not done (poll without format until state is done)."}}
 
 
-def answer(status: int, body: bytes, fmt: str | None, robot: str | None) -> Response:
+async def answer(status: int, body: bytes, fmt: str | None, robot: str | None) -> Response:
     """The answer of a plan route: the result ``body`` as is, or exported as ``fmt``.
+
+    The export runs in a thread (a long plan takes seconds), off the event loop.
 
     Args:
         status: HTTP status of the plan's answer (only a 200 is exported).
@@ -105,6 +108,10 @@ def answer(status: int, body: bytes, fmt: str | None, robot: str | None) -> Resp
     """
     if fmt is None or status != 200:
         return Response(body, status_code=status, media_type="application/json")
+    return await asyncio.to_thread(_exported, body, fmt, robot)
+
+
+def _exported(body: bytes, fmt: str, robot: str | None) -> Response:
     result = PlanResult.model_validate_json(body)
     headers = {STATUS_HEADER: result.status}
     if fmt == "csv":
@@ -117,7 +124,7 @@ def answer(status: int, body: bytes, fmt: str | None, robot: str | None) -> Resp
     return Response(json.dumps(doc).encode(), media_type="application/json", headers=headers)
 
 
-def job_answer(job: Any, fmt: str, robot: str | None) -> Response:
+async def job_answer(job: Any, fmt: str, robot: str | None) -> Response:
     """The answer of ``GET /v1/plans/{id}?format=``: the job's result exported as ``fmt``.
 
     Args:
@@ -132,7 +139,7 @@ def job_answer(job: Any, fmt: str, robot: str | None) -> Response:
     if job.state != "done":
         raise ApiError(409, "JobNotDone", f"the job is {job.state}; a format is answered for "
                        "a done job only", field="format")
-    body = job.body
+    body = await asyncio.to_thread(lambda: job.body)  # read from the store on disk
     if body is None:
         raise ApiError(404, "NotFound", "the job's result is no longer kept", field="job_id")
-    return answer(200, body, fmt, robot)
+    return await answer(200, body, fmt, robot)

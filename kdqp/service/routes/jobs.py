@@ -38,7 +38,7 @@ async def get_job(job_id: str, service: ServiceDep, format: formats.FormatQuery 
     if job is None:
         raise _unknown()
     if format is not None:  # the result exported (?format=)
-        return formats.job_answer(job, format, robot)
+        return await formats.job_answer(job, format, robot)
     return service.jobs.answer(job)  # a result is streamed from disk
 
 

@@ -42,4 +42,4 @@ async def plan(request: Request, service: ServiceDep, rid: RequestIdDep,
         return JSONResponse(envelope("ClientDisconnected", "the client disconnected"),
                             status_code=503)
     status, body = answer
-    return formats.answer(status, body, format, robot)  # as is, or ?format= exported
+    return await formats.answer(status, body, format, robot)  # as is, or ?format= exported
