@@ -54,7 +54,8 @@ def configure_logging(level: str) -> None:
     handler = logging.StreamHandler()
     handler.setFormatter(logging.Formatter("%(levelname)s:     %(name)s: %(message)s"))
     logger.addHandler(handler)
-    logger.setLevel(level.upper())
+    numeric = logging.getLevelName(level.upper())  # uvicorn's "trace": below DEBUG
+    logger.setLevel(numeric if isinstance(numeric, int) else logging.DEBUG)
 
 
 def create_app(settings: Settings | None = None) -> FastAPI:

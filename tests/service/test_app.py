@@ -28,7 +28,7 @@ import kdqp
 from kdqp.paper import paper_request
 from kdqp.service import admission
 from kdqp.service.admission import decode_json, validate_plan_request
-from kdqp.service.app import create_app
+from kdqp.service.app import configure_logging, create_app
 from kdqp.service.errors import INTERNAL_MESSAGE, kdqp_error_answer
 from kdqp.service.settings import RESULT_BYTES_PER_VALUE, Settings
 from kdqp.service.testing import LoopThread
@@ -872,6 +872,21 @@ def test_settings_from_environment(monkeypatch: pytest.MonkeyPatch) -> None:
     default = Settings()
     assert default.host == "127.0.0.1" and default.api_token is None
     assert default.cors_origins == [] and default.test_hooks is False
+
+
+@pytest.mark.parametrize(("level", "expected"), [("info", logging.INFO),
+                                                  ("warning", logging.WARNING),
+                                                  ("trace", logging.DEBUG)])
+def test_service_logs_shown_at_the_log_level(monkeypatch: pytest.MonkeyPatch, level: str,
+                                             expected: int) -> None:
+    logger = logging.getLogger("kdqp")
+    monkeypatch.setattr(logging.getLogger(), "handlers", [])
+    monkeypatch.setattr(logger, "handlers", [])
+    monkeypatch.setattr(logger, "level", logger.level)
+    configure_logging(level)
+    assert len(logger.handlers) == 1 and logger.level == expected
+    configure_logging(level)  # once only
+    assert len(logger.handlers) == 1
 
 
 def test_cors_off_by_default_and_on_when_configured(harness: LoopThread) -> None:
