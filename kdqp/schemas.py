@@ -564,4 +564,8 @@ def _reason(err: Any) -> str:
     msg = str(err.get("msg", "invalid"))
     if msg.startswith("Value error, "):
         msg = msg[len("Value error, "):]
+    for value in (err.get("ctx") or {}).values():  # input pydantic quotes (a union tag)
+        text = str(value)
+        if len(text) > ECHO_LIMIT:
+            msg = msg.replace(text, abbreviate(text))
     return abbreviate(msg, 2 * ECHO_LIMIT)
