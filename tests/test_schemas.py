@@ -5,6 +5,7 @@ from __future__ import annotations
 import copy
 import json
 import math
+import re
 from collections.abc import Callable
 from typing import Any
 
@@ -374,6 +375,8 @@ def test_errors_never_echo_long_input(change):
     err = error_of(change)
     assert len(err.message) <= 2 * ECHO_LIMIT + 120
     assert len(err.field or "") <= ECHO_LIMIT + 40
+    longest = max(len(m.group(0)) for m in re.finditer(r"(.)\1*", err.message))
+    assert longest < ECHO_LIMIT  # the input's filler, cut to ECHO_LIMIT - 1 characters
 
 
 def test_abbreviate_and_field_path_of_long_keys():
