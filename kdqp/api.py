@@ -2,16 +2,28 @@
 
 from __future__ import annotations
 
+import dataclasses
+from collections.abc import Sequence
 from typing import Any
+
+import numpy as np
 
 from kdqp.collision import collision_terms
 from kdqp.compile import PlanProblem, compile_request
 from kdqp.diagnostics import to_result
-from kdqp.planner import Planner, ProgressCallback
+from kdqp.objectives import PathReference
+from kdqp.planner import Planner, PlanOutput, ProgressCallback
 from kdqp.schemas import PlanRequest, PlanResult
+from kdqp.se3 import Array
 from kdqp.start import start_configuration
+from kdqp.terms import Objective
+from kdqp.timing import LIMIT_SHARES, TimingError, keeps_pace, path_of, retime, time_path
 
-__all__ = ["plan", "planner_of", "run_problem"]
+__all__ = ["REFERENCE_WEIGHT", "plan", "planner_of", "run_problem"]
+
+#: Weight of the joint path a retimed task was timed on, against the speed norm [s²]: its
+#: plan keeps that path's redundancy resolution (and so the timing's joint motion).
+REFERENCE_WEIGHT = 1e3
 
 
 def plan(request: PlanRequest | dict[str, Any], *,
@@ -34,11 +46,11 @@ def plan(request: PlanRequest | dict[str, Any], *,
     return run_problem(compile_request(request), progress=progress)
 
 
-def planner_of(problem: PlanProblem) -> Planner:
-    """The planner of a compiled problem, with its collision terms."""
-    constraints, objectives = collision_terms(problem.scene, problem.system, problem.collision)
+def planner_of(problem: PlanProblem, objectives: Sequence[Objective] = ()) -> Planner:
+    """The planner of a compiled problem, with its collision terms (and ``objectives``)."""
+    constraints, costs = collision_terms(problem.scene, problem.system, problem.collision)
     return Planner(problem.system, problem.solver, problem.times, problem.weights,
-                   constraints, objectives)
+                   constraints, [*costs, *objectives])
 
 
 def run_problem(problem: PlanProblem, *, progress: ProgressCallback | None = None
@@ -47,7 +59,45 @@ def run_problem(problem: PlanProblem, *, progress: ProgressCallback | None = Non
 
     Raises:
         UnreachableError: no start configuration reaches the task at its first sample.
+        LimitError: a retimed task (timing ``optimal`` or ``scaled``) needs more samples
+            than the problem's ``max_samples``.
     """
     q0 = start_configuration(problem.system, problem.q0)
-    out = planner_of(problem).run(q0, progress)
-    return to_result(problem, out)
+    if problem.timing.mode == "given":
+        return to_result(problem, planner_of(problem).run(q0, progress))
+    return _run_timed(problem, q0, progress)
+
+
+def _stopped_at_start(first: PlanOutput, message: str) -> PlanOutput:
+    """An infeasible output holding only the first sample, at rest."""
+    return dataclasses.replace(first, status="infeasible", message=message,
+                               times=first.times[:1], q=first.q[:1],
+                               qd=np.zeros_like(first.qd[:1]), failed_step=0,
+                               tools=first.tools[:1], desired=first.desired[:1],
+                               records=[], final_clearance=None)
+
+
+def _run_timed(problem: PlanProblem, q0: Array, progress: ProgressCallback | None
+               ) -> PlanResult:
+    """Path, TOPP-RA timing, then the plan along the retimed task (:mod:`kdqp.timing`)."""
+    mode = problem.timing.mode
+    path = path_of(problem, q0)
+    if path.output.status != "ok":
+        out = dataclasses.replace(path.output, message=f"on the path ({mode} timing): "
+                                  f"{path.output.message}")
+        return to_result(problem, out)
+    for share in LIMIT_SHARES:
+        try:
+            timing = time_path(problem, path, share)
+        except TimingError as exc:
+            return to_result(problem, _stopped_at_start(path.output, str(exc)))
+        if mode == "scaled" and keeps_pace(timing):  # no limit binds: the given plan
+            out = planner_of(problem).run(q0, progress)
+            return to_result(problem, out, delay=0.0)
+        timed = retime(problem, timing, problem.limits.max_samples)
+        follow = PathReference(path.along(timing), timed.problem.times,
+                               np.concatenate(problem.weights), REFERENCE_WEIGHT)
+        out = planner_of(timed.problem, [follow]).run(q0, progress)
+        if out.status != "infeasible":
+            break
+    return to_result(timed.problem, out, timed.task_time, timed.delay)

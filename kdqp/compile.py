@@ -11,6 +11,7 @@ service can compile in one process and plan in another.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, fields
 from typing import Any
 
@@ -18,9 +19,9 @@ import numpy as np
 
 from kdqp.collision.geometry import check_pose, make_shape
 from kdqp.collision.pairs import CollisionScene, ShapeInput, build_scene
-from kdqp.config import CollisionConfig, SolverConfig
+from kdqp.config import CollisionConfig, SolverConfig, TimingConfig
 from kdqp.errors import JointLimitError, LimitError, RequestError
-from kdqp.interpolation import PoseTrajectory, sample_count, sample_times
+from kdqp.interpolation import PoseTrajectory, path_parameter, sample_count, sample_times
 from kdqp.network import Edge
 from kdqp.qp.solve import available_backends
 from kdqp.robot import Joint, JointType, Robot
@@ -96,6 +97,8 @@ class PlanProblem:
         times: Sample times (K,) [s].
         weights: Per robot, joint weights of the speed norm (n_i,).
         q0: Per robot, the given start (n_i,) [rad] or [m], or ``None`` to solve it.
+        timing: How the task is timed.
+        limits: The limits it was compiled under (a retimed task is held to them too).
     """
 
     request: PlanRequest
@@ -106,6 +109,8 @@ class PlanProblem:
     times: Array
     weights: tuple[Array, ...]
     q0: tuple[Array | None, ...]
+    timing: TimingConfig = dataclasses.field(default_factory=TimingConfig)
+    limits: RequestLimits = dataclasses.field(default_factory=lambda: RequestLimits())
 
     @property
     def sample_count(self) -> int:
@@ -149,10 +154,31 @@ def compile_request(request: PlanRequest | dict[str, Any], *,
     limits.check("max_result_values", 2 * count * sum(r.dof for r in system.robots), "dt",
                  "result values (samples × joints × 2)")
     collision = _plain(CollisionConfig, req.collision.model_dump())
+    _check_timing(req, system)
     return PlanProblem(req, system, _plain(SolverConfig, req.solver.model_dump()), collision,
                        _scene(req, system, collision, limits),
                        sample_times(system.start, system.end, req.dt), _weights(req, system),
-                       _starts(req, system))
+                       _starts(req, system), _timing(req), limits)
+
+
+def _check_timing(req: PlanRequest, system: System) -> None:
+    """Timing ``optimal`` needs a limit to be fast against."""
+    speed = req.task.max_object_speed
+    limited = any(np.isfinite(r.max_velocity).any() or np.isfinite(r.max_acceleration).any()
+                  for r in system.robots) or (speed is not None and (
+                      speed.linear is not None or speed.angular is not None))
+    if req.task.timing == "optimal" and not limited:
+        raise RequestError("task.timing", "'optimal' timing needs joint speed or acceleration "
+                           "limits, or task.max_object_speed, to move as fast as they allow")
+
+
+def _timing(req: PlanRequest) -> TimingConfig:
+    """The task's timing settings."""
+    speed = req.task.max_object_speed
+    inf = float("inf")
+    return TimingConfig(req.task.timing,
+                        inf if speed is None or speed.linear is None else speed.linear,
+                        inf if speed is None or speed.angular is None else speed.angular)
 
 
 def _plain(kind: type[Any], data: dict[str, Any]) -> Any:
@@ -186,7 +212,7 @@ def _check_counts(req: PlanRequest, limits: RequestLimits) -> None:
         limits.check("max_joints", len(robot.joints), f"robots[{i}].joints", "joints")
     waypoints = 0
     for path, trajectory in _trajectories(req):
-        waypoints += len(trajectory.times)
+        waypoints += len(trajectory.poses)
         limits.check("max_waypoints", waypoints, f"{path}.times", "waypoints")
     limits.check("max_obstacles", len(req.obstacles), "obstacles", "obstacles")
     shapes = _shapes(req) + [(f"obstacles[{j}]", o) for j, o in enumerate(req.obstacles)]
@@ -238,7 +264,9 @@ def robot_from_spec(spec: RobotSpec, field: str) -> Robot:
             JointType(j.type), tuple(j.axis), tuple(j.point), j.pitch,  # type: ignore[arg-type]
             -np.inf if j.lower is None else j.lower,
             np.inf if j.upper is None else j.upper,
-            np.inf if j.max_velocity is None else j.max_velocity, j.name))
+            np.inf if j.max_velocity is None else j.max_velocity, j.name,
+            np.inf if j.max_acceleration is None else j.max_acceleration,
+            np.inf if j.max_jerk is None else j.max_jerk))
     return Robot(spec.name, joints, spec.tool.matrix(), spec.base.matrix())
 
 
@@ -271,9 +299,16 @@ def _chain(spec: VirtualChainSpec, planar: bool, field: str) -> VirtualChain:
         raise RequestError(f"{field}.free", str(exc)) from None
 
 
-def _trajectory(spec: Trajectory, field: str) -> PoseTrajectory:
+def _trajectory(spec: Trajectory, field: str, timing: str) -> PoseTrajectory:
+    poses = [p.matrix() for p in spec.poses]
+    times: list[float] | Array | None = spec.times
+    if times is None:
+        if timing != "optimal":
+            raise RequestError(f"{field}.times", "waypoint times are required unless "
+                               "task.timing is 'optimal'")
+        times = path_parameter(poses, f"{field}.poses")
     try:
-        return PoseTrajectory(spec.times, [p.matrix() for p in spec.poses], spec.boundary)
+        return PoseTrajectory(times, poses, spec.boundary)
     except ValueError as exc:
         raise RequestError(field, str(exc)) from None
 
@@ -312,7 +347,7 @@ class _GraphBuilder:
 
 def _carry(task: CarryTask, graph: _GraphBuilder, planar: bool) -> tuple[list[Array], int]:
     """Carry chains (the paper's Figure 4); returns the grasps per robot and the carrier."""
-    traj = _trajectory(task.trajectory, "task.trajectory")
+    traj = _trajectory(task.trajectory, "task.trajectory", task.timing)
     chain = _chain(task.virtual_chain, planar, "task.virtual_chain")
     grasps: list[Array] = [np.eye(4)] * len(graph.robots)
     first, first_grasp = -1, np.eye(4)
@@ -340,7 +375,8 @@ def _track(task: TrackTask, graph: _GraphBuilder, planar: bool) -> None:
         name = graph.robots[ri].name
         graph.chain(TaskChain(f"CV:{name}", _chain(tool.virtual_chain, planar, field), GROUND,
                               tool_node(name),
-                              _trajectory(tool.trajectory, f"task.tools[{t_i}].trajectory"),
+                              _trajectory(tool.trajectory, f"task.tools[{t_i}].trajectory",
+                                          task.timing),
                               None, np.eye(4), field, True))
 
 

@@ -41,3 +41,19 @@ class CollisionConfig:
     repulsion_weight: float = 0.0
     ignore: tuple[tuple[str, str], ...] = field(default_factory=tuple)
     include: tuple[tuple[str, str], ...] = field(default_factory=tuple)
+
+
+@dataclass(frozen=True)
+class TimingConfig:
+    """How the task is timed (:mod:`kdqp.timing`).
+
+    Attributes:
+        mode: ``given`` (the waypoint times), ``optimal`` (as fast as the limits allow
+            along the path) or ``scaled`` (the given times, slowed where limits bind).
+        max_linear_speed: Speed limit of the task frame's origin [m/s] (``inf``: none).
+        max_angular_speed: Angular speed limit of the task frame [rad/s] (``inf``: none).
+    """
+
+    mode: str = "given"
+    max_linear_speed: float = float("inf")
+    max_angular_speed: float = float("inf")

@@ -102,6 +102,56 @@ def _step_figures(records: Sequence[StepRecord], out: PlanOutput) -> dict[str, A
             "step_time_s": walls}
 
 
+def accelerations(times: Array, qd: Array, at_rest: bool) -> tuple[Array, Array]:
+    """Accelerations and jerks of the held speeds (K×n each).
+
+    A held speed is the mean over its step, so two consecutive ones stand for the middles
+    of their steps: ``qdd[k] = (qd[k] − qd[k−1]) / c_k`` with ``c_k = (h_{k−1} + h_k)/2``
+    (``h_k = t_{k+1} − t_k``; the last row, the end's exact speed, counts ``h_{K−1} = 0``).
+    From rest, ``qdd[0] = qd[0] / (h_0/2)``, else 0. The jerk is the same difference of
+    ``qdd`` over ``c_k``.
+    """
+    qdd = np.zeros_like(qd)
+    jerk = np.zeros_like(qd)
+    if times.size < 2:
+        return qdd, jerk
+    h = np.concatenate([np.diff(times), [0.0]])
+    spacing = 0.5 * (np.concatenate([[0.0], h[:-1]]) + h)[:, None]
+    qdd[1:] = (qd[1:] - qd[:-1]) / spacing[1:]
+    if at_rest:
+        qdd[0] = qd[0] / spacing[0]
+    jerk[1:] = (qdd[1:] - qdd[:-1]) / spacing[1:]
+    if at_rest:
+        jerk[0] = qdd[0] / spacing[0]
+    return qdd, jerk
+
+
+def _motion_figures(system: System, out: PlanOutput, qdd: Array, jerk: Array
+                    ) -> dict[str, Any]:
+    """Peak acceleration and jerk per joint and their ratios to the limits, and the
+    duration. The last sample counts only when the task ends at rest there (its exact
+    speed is no held one otherwise)."""
+    last = out.times.size if out.ends_at_rest else out.times.size - 1
+    held = slice(0, max(last, 1))
+    peaks_a = np.abs(qdd[held]).max(axis=0) if out.times.size else np.zeros(qdd.shape[1])
+    peaks_j = np.abs(jerk[held]).max(axis=0) if out.times.size else np.zeros(qdd.shape[1])
+    out_a, out_j, ratio_a, ratio_j = [], [], [], []
+    start = 0
+    for r in system.robots:
+        sl = slice(start, start + r.dof)
+        start += r.dof
+        out_a.append(peaks_a[sl].tolist())
+        out_j.append(peaks_j[sl].tolist())
+        ratio_a.append([float(p / m) if np.isfinite(m) else None
+                        for p, m in zip(peaks_a[sl], r.max_acceleration, strict=True)])
+        ratio_j.append([float(p / m) if np.isfinite(m) else None
+                        for p, m in zip(peaks_j[sl], r.max_jerk, strict=True)])
+    duration = float(out.times[-1] - out.times[0]) if out.times.size else 0.0
+    return {"peak_joint_acceleration": out_a, "peak_joint_jerk": out_j,
+            "peak_acceleration_ratio": ratio_a, "peak_jerk_ratio": ratio_j,
+            "duration_s": duration}
+
+
 def _clearance_figures(clearances: Sequence[ClearanceRecord], active: int) -> dict[str, Any]:
     """Clearance per sample and over the plan, the closest pair, active rows."""
     if not clearances:
@@ -121,16 +171,27 @@ def _recorded_clearance(records: Sequence[StepRecord], out: PlanOutput) -> dict[
     return _clearance_figures(clearances, sum(c.held for c in clearances))
 
 
-def to_result(problem: PlanProblem, out: PlanOutput) -> PlanResult:
-    """The result document of a planner run on ``problem``."""
+def to_result(problem: PlanProblem, out: PlanOutput, task_time: Array | None = None,
+              delay: float | None = None) -> PlanResult:
+    """The result document of a planner run on ``problem``.
+
+    Args:
+        problem: The problem planned.
+        out: The planner's output.
+        task_time: Where on the requested trajectory each sample is (K,) [s]; default the
+            sample times (timing ``given``).
+        delay: Timing ``scaled``: the delay against the given times [s].
+    """
     system = problem.system
     task_m, task_rad, clo_m, clo_rad = errors(system, out)
+    qdd, jerk = accelerations(out.times, out.qd, out.at_rest)
     figures: dict[str, Any] = {
         "max_task_error_m": float(task_m.max()), "max_task_error_rad": float(task_rad.max()),
         "max_closure_error_m": float(clo_m.max()),
         "max_closure_error_rad": float(clo_rad.max()),
         "sample_task_error_m": task_m.tolist(), "sample_closure_error_m": clo_m.tolist(),
-        **_limit_figures(system, out), **_step_figures(out.records, out)}
+        "delay_s": delay, **_limit_figures(system, out), **_step_figures(out.records, out),
+        **_motion_figures(system, out, qdd, jerk)}
     if problem.solver.method == "qp":
         figures.update(_recorded_clearance(out.records, out))
     elif problem.scene is not None and problem.scene.pairs:
@@ -139,12 +200,16 @@ def to_result(problem: PlanProblem, out: PlanOutput) -> PlanResult:
     for robot in system.robots:
         sl = slice(start, start + robot.dof)
         start += robot.dof
-        robots.append(RobotTrajectory(name=robot.name, q=out.q[:, sl].tolist(),
-                                      qd=out.qd[:, sl].tolist()))
+        names = [j.name or f"joint_{i + 1}" for i, j in enumerate(robot.joints)]
+        robots.append(RobotTrajectory(name=robot.name, joint_names=names,
+                                      q=out.q[:, sl].tolist(), qd=out.qd[:, sl].tolist(),
+                                      qdd=qdd[:, sl].tolist()))
     relaxed = any(r.status == "relaxed" for r in out.records)
     message = out.message or ("relaxed at some steps" if relaxed else "")
+    task = out.times if task_time is None else task_time
     return PlanResult(status=out.status, message=message, t=out.times.tolist(), robots=robots,
-                      failed_step=out.failed_step, diagnostics=Diagnostics(**figures))
+                      task_time=task.tolist(), failed_step=out.failed_step,
+                      diagnostics=Diagnostics(**figures))
 
 
 def _pinv_clearance(problem: PlanProblem, q: Array) -> dict[str, Any]:

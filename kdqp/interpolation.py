@@ -100,3 +100,95 @@ def sample_times(start: float, end: float, dt: float) -> Array:
     else:
         times[-1] = end
     return np.asarray(times, dtype=float)
+
+
+def path_parameter(poses: Sequence[Array], field: str) -> Array:
+    """Waypoint parameters of untimed poses: their indices ``0, 1, …, N−1`` (N,).
+
+    Only the order of the waypoints matters for a time-optimal plan; even knots keep the
+    splines through them smooth where the path slows down or turns back (a length
+    parameter would crowd the knots there).
+
+    Raises:
+        RequestError: two consecutive waypoints are the same pose (``field[i]``).
+    """
+    from kdqp.errors import RequestError
+
+    for i in range(1, len(poses)):
+        a, b = np.asarray(poses[i - 1]), np.asarray(poses[i])
+        if np.abs(b - a).max() <= 1e-12:
+            raise RequestError(f"{field}[{i}]", f"repeats the pose of {field}[{i - 1}]: an "
+                               "untimed path needs distinct consecutive waypoints")
+    return np.arange(len(poses), dtype=float)
+
+
+class PathTiming:
+    """A timing ``s(t)`` of a path parameter: constant path acceleration between grid points.
+
+    Args:
+        grid: Path parameter at the grid points (N+1,), increasing [path units].
+        speeds: Path speeds ``ṡ`` at the grid points (N+1,), ≥ 0, never two zeros in a row
+            [path units/s].
+    """
+
+    def __init__(self, grid: ArrayLike, speeds: ArrayLike) -> None:
+        self.grid = np.asarray(grid, dtype=float)
+        self.speeds = np.maximum(np.asarray(speeds, dtype=float), 0.0)
+        ds = np.diff(self.grid)
+        mean = self.speeds[:-1] + self.speeds[1:]
+        if np.any(mean <= 0.0):
+            raise ValueError("the path speed is zero on a whole segment")
+        #: Times at the grid points (N+1,) [s].
+        self.times = np.concatenate([[0.0], np.cumsum(2.0 * ds / mean)])
+        #: Path accelerations on the segments (N,) [path units/s²].
+        self.accelerations = (self.speeds[1:] ** 2 - self.speeds[:-1] ** 2) / (2.0 * ds)
+
+    @property
+    def duration(self) -> float:
+        """Total time [s]."""
+        return float(self.times[-1])
+
+    def at(self, t: ArrayLike) -> tuple[Array, Array, Array]:
+        """``(s, ṡ, s̈)`` at times ``t`` (K,) within ``[0, duration]``."""
+        tt = np.clip(np.atleast_1d(np.asarray(t, dtype=float)), 0.0, self.duration)
+        i = np.clip(np.searchsorted(self.times, tt, side="right") - 1, 0, self.grid.size - 2)
+        tau = tt - self.times[i]
+        acc = self.accelerations[i]
+        speed = self.speeds[i] + acc * tau
+        s = self.grid[i] + self.speeds[i] * tau + 0.5 * acc * tau * tau
+        return np.minimum(s, self.grid[i + 1]), np.maximum(speed, 0.0), acc
+
+
+class RetimedTrajectory:
+    """A pose trajectory moved along at a new pace: ``D(s(t))`` for a :class:`PathTiming`.
+
+    It reads like :class:`PoseTrajectory` (``start``, ``end``, ``poses``, ``twists``) with
+    time running from 0 to the timing's duration.
+
+    Args:
+        path: The trajectory whose time is the path parameter.
+        timing: ``s(t)``, with ``s`` in ``path``'s time units.
+    """
+
+    def __init__(self, path: PoseTrajectory, timing: PathTiming) -> None:
+        self.path = path
+        self.timing = timing
+
+    @property
+    def start(self) -> float:
+        """0 [s]."""
+        return 0.0
+
+    @property
+    def end(self) -> float:
+        """The duration [s]."""
+        return self.timing.duration
+
+    def poses(self, t: ArrayLike) -> Array:
+        """Poses at times ``t`` (K,): K×4×4, world frame."""
+        return self.path.poses(self.timing.at(t)[0])
+
+    def twists(self, t: ArrayLike) -> Array:
+        """World twists ``[ω; v_O]`` at times ``t``: the path's times ``ṡ`` (K×6)."""
+        s, speed, _ = self.timing.at(t)
+        return self.path.twists(s) * speed[:, None]

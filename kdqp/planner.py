@@ -34,7 +34,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from kdqp.config import SolverConfig
-from kdqp.constraints import PositionLimit, VelocityLimit
+from kdqp.constraints import AccelerationLimit, JerkLimit, PositionLimit, VelocityLimit
 from kdqp.equality import StepEquality, sample_error
 from kdqp.errors import InfeasibleError, KdqpError, SolverError
 from kdqp.interpolation import sample_times
@@ -82,6 +82,9 @@ class StepState:
         ends: Desired chain end poses (free joints only).
         predicted: Speeds predicting the step's second-order term (n_vars,), or ``None``.
         previous: The previous step's speeds (n_vars,), or ``None``.
+        speeds: Robot joint speeds of the previous step and of the one before (n_joints,
+            each, or ``None``; zeros when the task starts at rest), for the acceleration
+            and jerk limits.
     """
 
     k: int
@@ -93,6 +96,7 @@ class StepState:
     ends: list[Array] = field(default_factory=list)
     predicted: Array | None = None
     previous: Array | None = None
+    speeds: tuple[Array | None, Array | None] = (None, None)
 
 
 @dataclass(slots=True)
@@ -146,6 +150,9 @@ class PlanOutput:
         records: One :class:`StepRecord` per step taken.
         final_clearance: The collision record of the last sample of a complete plan.
         plan_time: Wall time of the run [s].
+        at_rest: Whether the task starts at rest (the speeds before the first sample are 0).
+        ends_at_rest: Whether the returned trajectory ends at rest (a complete plan of a
+            task that ends at rest).
     """
 
     status: str
@@ -159,6 +166,8 @@ class PlanOutput:
     records: list[StepRecord]
     final_clearance: ClearanceRecord | None = None
     plan_time: float = 0.0
+    at_rest: bool = False
+    ends_at_rest: bool = False
 
 
 @dataclass(slots=True)
@@ -200,8 +209,7 @@ class Planner:
         self.weights = np.ones(self.n_vars)
         for sl, wi in zip(self.slices, weights or [], strict=False):
             self.weights[sl] = wi
-        self.constraints: list[Constraint] = [
-            VelocityLimit(), PositionLimit(settings.position_limit_gain), *constraints]
+        self.constraints: list[Constraint] = [*self._limits(), *constraints]
         self.objectives = self._objectives(objectives)
         self._builder = QPBuilder(self.objectives, self.constraints)
         # Newton corrections: the speeds nearest the step's previous ones.
@@ -215,8 +223,24 @@ class Planner:
         self._task = [c.trajectory.poses(self.times) if c.trajectory is not None else None
                       for c in system.chains]
         self._has_free = system.n_free > 0
+        self._ends_at_rest = self._at_rest(float(self.times[-1]))
         if not self._has_free:
             self._desired_all = np.ascontiguousarray(self._desired_batch())
+
+    def _limits(self) -> list[Constraint]:
+        """Speed and position limits, and acceleration and jerk limits where joints have
+        them."""
+        robots = self.system.robots
+        accel = np.concatenate([r.max_acceleration for r in robots])
+        jerk = np.concatenate([r.max_jerk for r in robots])
+        has_accel = bool(np.isfinite(accel).any())
+        limits: list[Constraint] = [VelocityLimit(), PositionLimit(
+            self.settings.position_limit_gain, accel if has_accel else None)]
+        if has_accel:
+            limits.append(AccelerationLimit(accel))
+        if np.isfinite(jerk).any():
+            limits.append(JerkLimit(jerk))
+        return limits
 
     def _objectives(self, extra: Sequence[Objective]) -> list[Objective]:
         s = self.settings
@@ -263,7 +287,18 @@ class Planner:
         q = np.array(q0, dtype=float)
         free = self.system.initial_free()
         desired, poses, ends = self.desired_tools(0, free)
-        return StepState(0, q, free, self.group.kinematics(q), desired, poses, ends)
+        rest = np.zeros(self.n_joints) if self.starts_at_rest() else None
+        return StepState(0, q, free, self.group.kinematics(q), desired, poses, ends,
+                         speeds=(rest, rest))
+
+    def starts_at_rest(self) -> bool:
+        """Whether every task trajectory starts at rest (e.g. a ``clamped`` boundary)."""
+        return self._at_rest(float(self.times[0]))
+
+    def _at_rest(self, t: float) -> bool:
+        return all(c.trajectory is None or
+                   float(np.abs(c.trajectory.twists(t)).max()) <= 1e-12
+                   for c in self.system.chains)
 
     # -- resolution ----------------------------------------------------------------------
     def _slack_columns(self) -> Array:
@@ -341,14 +376,17 @@ class Planner:
         nxt, nposes, nends = self.desired_tools(k + 1, state.free)
         tools, screws, bodies = state.kinematics
         targets = nxt if s.feedback_gain == 1.0 else self._partial_targets(nxt, state)
+        previous_dt = float(self.times[k] - self.times[k - 1]) if k else 0.0
+        stops = k == self.times.size - 2 and self._ends_at_rest
         context = StepContext(self.system.robots, state.q, screws, tools, h, self.n_vars,
-                              self.slices, k, bodies, self.group.limits)
+                              self.slices, k, bodies, self.group.limits, *state.speeds,
+                              previous_dt, stops)
         clearance = self._diagnose(context) if self._diagnosers else None
         tic = time.perf_counter()
         try:
             solved = self._solve_first(context, state, targets, h, nposes, nends)
-        except InfeasibleError as exc:
-            return self._failed(state, "infeasible", self._explain(str(exc), context),
+        except _InfeasibleStepError as exc:
+            return self._failed(state, "infeasible", self._explain(exc, context),
                                 tic, wall, clearance)
         except KdqpError as exc:  # a solver failure, or a constraint term's (e.g. fcl)
             return self._failed(state, "solver_failed", str(exc), tic, wall, clearance)
@@ -369,10 +407,14 @@ class Planner:
         predicted = state.predicted if self.settings.second_order else None
         tools, screws, _ = state.kinematics
         a, b = self.equality(screws, tools, targets, h, state.free, poses, ends, predicted)
-        solved = self.resolve(context, a, b, state.k)
-        if state.predicted is None and self.settings.second_order:
-            a, b = self.equality(screws, tools, targets, h, state.free, poses, ends, solved.x)
+        try:
             solved = self.resolve(context, a, b, state.k)
+            if state.predicted is None and self.settings.second_order:
+                a, b = self.equality(screws, tools, targets, h, state.free, poses, ends,
+                                     solved.x)
+                solved = self.resolve(context, a, b, state.k)
+        except InfeasibleError as exc:
+            raise _InfeasibleStepError(str(exc), a, b) from exc
         return solved
 
     def _finish(self, record: StepRecord, context: StepContext, state: StepState, h: float,
@@ -406,7 +448,8 @@ class Planner:
         else:
             predicted, previous = (x if state.previous is None else 2.0 * x - state.previous), x
         record.next_state = StepState(state.k + 1, q_next, free_next, kin, desired, poses,
-                                      ends, predicted, previous)
+                                      ends, predicted, previous,
+                                      (x[: self.n_joints], state.speeds[0]))
 
     def _failed(self, state: StepState, status: str, message: str, tic: float, wall: float,
                 clearance: ClearanceRecord | None) -> StepRecord:
@@ -427,10 +470,21 @@ class Planner:
             return None
         return self._diagnosers[0].diagnose(context)
 
-    def _explain(self, message: str, context: StepContext) -> str:
-        """Append what the constraint terms say about an infeasible step (e.g. the pair)."""
-        notes = [note for con in self._explainers if (note := con.explain(context))]
-        return "; ".join([message, *notes])
+    def _explain(self, failure: _InfeasibleStepError, context: StepContext) -> str:
+        """Name the binding constraint family and member of an infeasible step: the first
+        family without which the step is feasible names the member that solution breaks."""
+        s = self.settings
+        for con in self.constraints:
+            others = [c for c in self.constraints if c is not con]
+            qp = QPBuilder(self.objectives, others).build(context, failure.a, failure.b)
+            try:
+                x = solve(qp, s.backend, tolerance=s.equality_tolerance, step=context.step).x
+            except KdqpError:
+                continue
+            note = con.explain(context, x) if isinstance(con, Explains) else None
+            return f"{failure}; binding: {note or type(con).__name__}"
+        notes = [note for con in self._explainers if (note := con.explain(context, None))]
+        return "; ".join([str(failure), *notes])
 
     def _correct(self, context: StepContext, x: Array, state: StepState, h: float,
                  targets: Array | None) -> tuple[Array, Array, Array]:
@@ -490,7 +544,8 @@ class Planner:
         return PlanOutput(status, message, self.times[:count], trace.q[:count],
                           trace.qd[:count], None if failed is None else failed.k,
                           trace.tools[:count], trace.desired[:count], records, final,
-                          time.perf_counter() - start_clock)
+                          time.perf_counter() - start_clock, self.starts_at_rest(),
+                          failed is None and self._ends_at_rest)
 
     def _final_twists(self, state: StepState) -> list[Array]:
         """World twist of every robot's desired tool at the last sample (exact derivative)."""
@@ -531,6 +586,14 @@ class Planner:
         except KdqpError:
             return np.zeros(self.n_joints), clearance
         return x[: self.n_joints], clearance
+
+
+class _InfeasibleStepError(KdqpError):
+    """An infeasible step, with the equality ``a x = b`` it could not meet."""
+
+    def __init__(self, message: str, a: Array, b: Array) -> None:
+        super().__init__(message)
+        self.a, self.b = a, b
 
 
 class _Trace:

@@ -115,6 +115,12 @@ class JointSpec(_Model):
                                        le=bounds.MAX_JOINT_SPEED,
                                        description="Speed limit [rad/s] or [m/s].")
     name: Name = ""
+    max_acceleration: float | None = Field(
+        None, strict=True, ge=bounds.MIN_JOINT_ACCELERATION, le=bounds.MAX_JOINT_ACCELERATION,
+        description="Acceleration limit [rad/s²] or [m/s²]; none if unset.")
+    max_jerk: float | None = Field(None, strict=True, ge=bounds.MIN_JOINT_JERK,
+                                   le=bounds.MAX_JOINT_JERK,
+                                   description="Jerk limit [rad/s³] or [m/s³]; none if unset.")
 
     @field_validator("axis")
     @classmethod
@@ -260,7 +266,9 @@ class Trajectory(_Model):
     """Timed waypoints of a pose, interpolated cubically (position) and by a C² rotation
     spline (orientation)."""
 
-    times: Annotated[list[Time], Field(min_length=2)]
+    times: Annotated[list[Time], Field(min_length=2)] | None = Field(
+        None, description="Waypoint times [s], strictly increasing; optional only with "
+        "task.timing 'optimal' (then only the waypoints' order matters).")
     poses: Annotated[list[Pose], Field(min_length=2)]
     boundary: Literal["not-a-knot", "clamped", "natural"] = Field(
         "not-a-knot", description="End conditions of the position spline; 'clamped' starts "
@@ -268,6 +276,8 @@ class Trajectory(_Model):
 
     @model_validator(mode="after")
     def _increasing(self) -> Trajectory:
+        if self.times is None:
+            return self
         if len(self.times) != len(self.poses):
             raise ValueError(f"{len(self.times)} times for {len(self.poses)} poses")
         least = bounds.MIN_WAYPOINT_INTERVAL * (1.0 - 1e-6)
@@ -296,10 +306,29 @@ class Grasp(_Model):
     tool_in_object: Pose = Field(default_factory=Pose)
 
 
+Timing = Literal["given", "optimal", "scaled"]
+_TIMING = ("Timing of the path: 'given' keeps the waypoint times; 'optimal' keeps the path "
+           "and moves along it as fast as every joint's speed and acceleration limits (and "
+           "max_object_speed) allow (TOPP-RA); 'scaled' keeps the given times where the "
+           "limits hold and slows down only where they bind.")
+
+
+class ObjectSpeed(_Model):
+    """A Cartesian speed limit of the task frame (the carried object, or each tool)."""
+
+    linear: float | None = Field(None, strict=True, ge=bounds.MIN_OBJECT_SPEED,
+                                 le=bounds.MAX_OBJECT_SPEED, description="[m/s] of its origin.")
+    angular: float | None = Field(None, strict=True, ge=bounds.MIN_OBJECT_SPEED,
+                                  le=bounds.MAX_OBJECT_SPEED, description="[rad/s].")
+
+
 class CarryTask(_Model):
     """One object held rigidly by every robot in ``grasps`` follows ``trajectory``."""
 
     kind: Literal["carry"]
+    timing: Timing = Field("given", description=_TIMING)
+    max_object_speed: ObjectSpeed | None = Field(
+        None, description="Speed limit of the object in 'optimal' and 'scaled' timing.")
     trajectory: Trajectory
     grasps: Annotated[list[Grasp], Field(min_length=1)]
     virtual_chain: VirtualChainSpec = Field(default_factory=VirtualChainSpec)
@@ -320,6 +349,9 @@ class TrackTask(_Model):
     """Each listed robot's tool follows its own trajectory."""
 
     kind: Literal["track"]
+    timing: Timing = Field("given", description=_TIMING)
+    max_object_speed: ObjectSpeed | None = Field(
+        None, description="Speed limit of each tool in 'optimal' and 'scaled' timing.")
     tools: Annotated[list[ToolTask], Field(min_length=1)]
 
 
@@ -425,19 +457,28 @@ class PlanRequest(_Model):
 
 
 class RobotTrajectory(BaseModel):
-    """Joint trajectory of one robot: ``q`` and ``qd`` are K×n.
+    """Joint trajectory of one robot: ``q``, ``qd`` and ``qdd`` are K×n.
 
     ``qd[k]`` is the speed held over ``[t_k, t_{k+1})`` so that
     ``q[k+1] = q[k] + (t_{k+1} − t_k) qd[k]``; the last row is the speed at the end.
+    ``qdd[k]`` is the change of the held speed at sample ``k`` over the distance of the
+    steps' middles, ``(qd[k] − qd[k−1]) / ((h_{k−1} + h_k)/2)`` with
+    ``h_k = t_{k+1} − t_k`` (``h_{K−1} = 0`` for the end's exact speed); from rest
+    ``qdd[0] = qd[0] / (h_0/2)``, else 0 (:func:`kdqp.diagnostics.accelerations`).
     """
 
     model_config = ConfigDict(arbitrary_types_allowed=True)
 
     name: str
-    q: list[list[float]] | Any
-    qd: list[list[float]] | Any
+    joint_names: list[str] = Field(default_factory=list, description="One name per joint "
+                                   "(the URDF's, the request's, or joint_1… 1-based).")
+    q: list[list[float]] | Any = Field(description="Joint positions K×n [rad] or [m].")
+    qd: list[list[float]] | Any = Field(description="Joint speeds K×n [rad/s] or [m/s], each "
+                                        "held until the next sample.")
+    qdd: list[list[float]] | Any = Field(None, description="Joint accelerations K×n "
+                                         "[rad/s²] or [m/s²] (changes of the held speeds).")
 
-    @field_serializer("q", "qd")
+    @field_serializer("q", "qd", "qdd")
     def _lists(self, value: Any) -> Any:
         return value.tolist() if isinstance(value, np.ndarray) else value
 
@@ -473,6 +514,21 @@ class Diagnostics(BaseModel):
     step_time_s: list[float] = Field(default_factory=list, description="Wall time of each "
                                      "whole step: kinematics, network, solve, integration [s].")
     step_min_clearance_m: list[float] | None = None
+    duration_s: float = Field(0.0, description="Duration of the returned trajectory [s].")
+    delay_s: float | None = Field(None, description="Timing 'scaled': how much longer than "
+                                  "the given times the trajectory takes [s].")
+    peak_joint_acceleration: list[list[float]] = Field(
+        default_factory=list, description="Per robot and joint, the largest |qdd| [rad/s²] "
+        "or [m/s²].")
+    peak_joint_jerk: list[list[float]] = Field(
+        default_factory=list, description="Per robot and joint, the largest change of qdd "
+        "per second [rad/s³] or [m/s³].")
+    peak_acceleration_ratio: list[list[float | None]] = Field(
+        default_factory=list, description="Per robot and joint, peak acceleration over its "
+        "limit (null: no limit).")
+    peak_jerk_ratio: list[list[float | None]] = Field(
+        default_factory=list, description="Per robot and joint, peak jerk over its limit "
+        "(null: no limit).")
 
 
 class PlanResult(BaseModel):
@@ -484,10 +540,13 @@ class PlanResult(BaseModel):
     message: str = ""
     t: list[float] | Any
     robots: list[RobotTrajectory]
+    task_time: list[float] | Any = Field(None, description="Where on the requested "
+                                         "trajectory each sample is [s] (equal to t with "
+                                         "timing 'given').")
     failed_step: int | None = None
     diagnostics: Diagnostics = Field(default_factory=Diagnostics)
 
-    @field_serializer("t")
+    @field_serializer("t", "task_time")
     def _list(self, value: Any) -> Any:
         return value.tolist() if isinstance(value, np.ndarray) else value
 
@@ -497,8 +556,12 @@ class PlanResult(BaseModel):
         # walk every array element against the list type first).
         return self.model_copy(update={
             "t": np.asarray(self.t, dtype=float),
+            "task_time": None if self.task_time is None else np.asarray(self.task_time,
+                                                                         dtype=float),
             "robots": [RobotTrajectory.model_construct(
-                name=r.name, q=np.asarray(r.q, dtype=float), qd=np.asarray(r.qd, dtype=float))
+                name=r.name, joint_names=list(r.joint_names), q=np.asarray(r.q, dtype=float),
+                qd=np.asarray(r.qd, dtype=float),
+                qdd=None if r.qdd is None else np.asarray(r.qdd, dtype=float))
                 for r in self.robots],
         })
 

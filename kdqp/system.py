@@ -21,7 +21,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from kdqp.errors import RequestError
-from kdqp.interpolation import PoseTrajectory
+from kdqp.interpolation import PoseTrajectory, RetimedTrajectory
 from kdqp.network import CouplingGraph, Edge, split
 from kdqp.robot import Robot
 from kdqp.se3 import PLANAR_ROWS, Array, adjoint, inverse
@@ -57,7 +57,7 @@ class TaskChain:
     chain: VirtualChain
     tail: str
     head: str
-    trajectory: PoseTrajectory | None
+    trajectory: PoseTrajectory | RetimedTrajectory | None
     constant: Array | None
     head_offset: Array
     field: str

@@ -54,6 +54,12 @@ class StepContext:
             :meth:`kdqp.robot.Robot.kinematics_with_bodies` (may be empty).
         limits: ``(lower, upper, max_velocity)`` of all robot joints, concatenated;
             derived from ``robots`` when not given.
+        previous: Robot joint speeds of the previous step (n_joints,), or ``None`` (no
+            previous step; zeros when the task starts at rest).
+        earlier: Robot joint speeds of the step before that (n_joints,), or ``None``.
+        previous_dt: Length of the previous step [s] (0 when the task starts at rest
+            there: a rest is a point, not a held interval).
+        stops: Whether the task ends at rest right after this step.
     """
 
     robots: Sequence[Robot]
@@ -66,6 +72,10 @@ class StepContext:
     step: int = 0
     bodies: Sequence[Array] = ()
     limits: tuple[Array, Array, Array] | None = None
+    previous: Array | None = None
+    earlier: Array | None = None
+    previous_dt: float = 0.0
+    stops: bool = False
     _shared: dict[int, Any] = field(default_factory=dict, repr=False, compare=False)
 
     def joint_limits(self) -> tuple[Array, Array, Array]:
@@ -91,14 +101,27 @@ class StepContext:
         key = id(owner)
         if key not in self._shared:
             self._shared[key] = compute(self)
-        return self._shared[key]  # type: ignore[no-any-return]
+        value: T = self._shared[key]
+        return value
 
     def widened(self, n_vars: int) -> StepContext:
         """The same state over ``n_vars`` variables (e.g. with task slacks), sharing the
         evaluations already made."""
         return StepContext(self.robots, self.q, self.screws, self.tools, self.dt, n_vars,
                            self.robot_slices, self.step, self.bodies, self.limits,
+                           self.previous, self.earlier, self.previous_dt, self.stops,
                            self._shared)
+
+    def joint_label(self, index: int) -> tuple[str, str]:
+        """``("robot joint", unit)`` of a robot joint's index in ``q``: its name, else
+        ``joint_<j>`` (1-based, as in results and plots), and ``m`` (prismatic) or
+        ``rad``."""
+        for robot, sl in zip(self.robots, self.robot_slices, strict=True):
+            if sl.start <= index < sl.stop:
+                joint = robot.joints[index - sl.start]
+                name = joint.name or f"joint_{index - sl.start + 1}"
+                return f"{robot.name} {name}", "m" if joint.type.value == "prismatic" else "rad"
+        return f"variable {index}", ""
 
 
 class Bounds(NamedTuple):
@@ -115,7 +138,7 @@ class Inequalities(NamedTuple):
     h: Array
 
     @property
-    def count(self) -> int:
+    def rows(self) -> int:
         """Number of rows ``m``."""
         return int(self.h.shape[0])
 
@@ -189,10 +212,17 @@ class Objective:
 
 @runtime_checkable
 class Explains(Protocol):
-    """A term that can say why a step was infeasible (e.g. the closest collision pair)."""
+    """A term that can say which of its members made a step infeasible."""
 
-    def explain(self, context: StepContext) -> str | None:
-        """A short note naming the term's binding member, or ``None``."""
+    def explain(self, context: StepContext, x: Array | None) -> str | None:
+        """A short note naming the binding member (the joint and its limit, the pair and
+        its distance), or ``None``.
+
+        Args:
+            context: The step.
+            x: The step's solution without this term (so the member it breaks most is the
+                binding one), or ``None`` when the step is infeasible without it too.
+        """
 
 
 @runtime_checkable

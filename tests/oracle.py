@@ -100,3 +100,41 @@ def speeds_integrate(result: Any) -> float:
             gap = q[1:] - q[:-1] - np.diff(t)[:, None] * qd[:-1]
             worst = max(worst, float(np.abs(gap).max()))
     return worst
+
+
+def limit_excess(request: dict[str, Any], result: Any, *, at_rest: bool = False
+                 ) -> dict[str, float]:
+    """Largest relative excess of the returned motion over the request's joint limits.
+
+    Speeds, accelerations and jerks are recomputed from ``q`` and ``t`` alone by finite
+    differences: held speeds ``v_k = (q_{k+1} − q_k)/h_k``; accelerations between the
+    middles of consecutive steps, ``(v_k − v_{k−1}) / ((h_{k−1} + h_k)/2)`` (from rest:
+    ``v_0 / (h_0/2)``); jerks the same difference of those. Returns ``{"position",
+    "speed", "acceleration", "jerk"}``: ``max(|x| / limit) − 1`` (≤ 0 within the limits).
+    """
+    t = np.asarray(result.t, dtype=float)
+    h = np.diff(t)
+    worst = {"position": -1.0, "speed": -1.0, "acceleration": -1.0, "jerk": -1.0}
+    specs = {r["name"]: r for r in request["robots"]}
+    for traj in result.robots:
+        q = np.asarray(traj.q, dtype=float)
+        joints = specs[traj.name]["joints"]
+        v = np.diff(q, axis=0) / h[:, None]
+        spacing = 0.5 * (h[:-1] + h[1:])[:, None]  # between the middles of steps k−1, k
+        a = np.diff(v, axis=0) / spacing
+        if at_rest:  # from a point at rest to the middle of the first step
+            spacing = np.vstack([[[0.5 * h[0]]], spacing])
+            a = np.vstack([v[:1] / spacing[0], a])
+        jerk = np.diff(a, axis=0) / spacing[1:]
+        for j, joint in enumerate(joints):
+            for key, values in (("speed", v), ("acceleration", a), ("jerk", jerk)):
+                limit = joint.get({"speed": "max_velocity", "acceleration": "max_acceleration",
+                                   "jerk": "max_jerk"}[key])
+                if limit is not None and values.size:
+                    worst[key] = max(worst[key], float(np.abs(values[:, j]).max()) / limit - 1)
+            lo, hi = joint.get("lower"), joint.get("upper")
+            if lo is not None:
+                worst["position"] = max(worst["position"], float((lo - q[:, j]).max()))
+            if hi is not None:
+                worst["position"] = max(worst["position"], float((q[:, j] - hi).max()))
+    return worst

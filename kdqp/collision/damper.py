@@ -220,12 +220,16 @@ class VelocityDamper(Constraint):
         a, b = self.model.names[int(dist.pairs[i])]
         return ClearanceRecord(float(dist.distance[i]), (a, b), int(dist.pairs.size), held)
 
-    def explain(self, context: StepContext) -> str | None:
-        """The pair closest to touching at this step, for an infeasibility message."""
+    def explain(self, context: StepContext, x: Array | None) -> str | None:
+        """The pair whose row the step without this term breaks most (else the pair
+        closest to touching), for an infeasibility message."""
         dist = distances(self.model, context)
         if not dist.pairs.size:
             return None
         i = int(np.argmin(dist.distance))
+        if x is not None:
+            g, h, _ = context.shared(self, self._rows)
+            i = int(np.argmax(g @ x[: g.shape[1]] - h))
         a, b = self.model.names[int(dist.pairs[i])]
         return (f"collision pair {a} – {b} at {dist.distance[i]:.6g} m "
                 f"(safety distance {self.d_s:g} m)")

@@ -52,6 +52,9 @@ HAND_YAW = -math.pi / 4.0
 Q_MIN = (-2.8973, -1.7628, -2.8973, -3.0718, -2.8973, -0.0175, -2.8973)
 Q_MAX = (2.8973, 1.7628, 2.8973, -0.0698, 2.8973, 3.7525, 2.8973)
 QD_MAX = (2.1750, 2.1750, 2.1750, 2.1750, 2.6100, 2.6100, 2.6100)
+#: Franka's published joint acceleration [rad/s²] and jerk [rad/s³] limits.
+QDD_MAX = (15.0, 7.5, 10.0, 12.5, 15.0, 20.0, 20.0)
+QDDD_MAX = (7500.0, 3750.0, 5000.0, 6250.0, 7500.0, 10000.0, 10000.0)
 #: A comfortable configuration inside the limits (Franka's "ready" pose) [rad].
 Q_READY = (0.0, -math.pi / 4.0, 0.0, -3.0 * math.pi / 4.0, 0.0, math.pi / 2.0, math.pi / 4.0)
 
@@ -98,7 +101,8 @@ def panda(name: str = "panda", base: Pose | None = None, *, hand: bool = True,
         collision: Whether to include the collision capsules.
 
     Returns:
-        A 7-joint :class:`~kdqp.schemas.RobotSpec` with joints ``panda_joint1..7``.
+        A 7-joint :class:`~kdqp.schemas.RobotSpec` with joints ``panda_joint1..7``, with
+        Franka's position, speed, acceleration and jerk limits.
     """
     rows = [DHRow(a=a, alpha=alpha, d=d, lower=lo, upper=hi, max_velocity=v,
                   name=f"panda_joint{i + 1}")
@@ -122,4 +126,7 @@ def panda(name: str = "panda", base: Pose | None = None, *, hand: bool = True,
                 name=label if k == 0 else f"{label}:{k}", after_joint=min(link, 7) - 1,
                 shape={"type": "capsule", "radius": radius, "length": length},
                 pose=Pose.from_matrix(frames[link] @ _pose(xyz, rpy))))
-    return from_dh(rows, "modified", name=name, base=base, tool=tool, links=links)
+    spec = from_dh(rows, "modified", name=name, base=base, tool=tool, links=links)
+    joints = [j.model_copy(update={"max_acceleration": a, "max_jerk": jerk})
+              for j, a, jerk in zip(spec.joints, QDD_MAX, QDDD_MAX, strict=True)]
+    return spec.model_copy(update={"joints": joints})

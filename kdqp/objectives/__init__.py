@@ -3,8 +3,10 @@
 
 from kdqp.objectives.centering import JointCentering
 from kdqp.objectives.manipulability import Manipulability, manipulability, manipulability_gradient
+from kdqp.objectives.reference import PathReference
 from kdqp.objectives.speed import SlackPenalty, SpeedNorm
 from kdqp.terms import Objective
 
-__all__ = ["JointCentering", "Manipulability", "Objective", "SlackPenalty", "SpeedNorm",
+__all__ = ["JointCentering", "Manipulability", "Objective", "PathReference", "SlackPenalty",
+           "SpeedNorm",
            "manipulability", "manipulability_gradient"]

@@ -128,10 +128,10 @@ class QPBuilder:
             if bounds is not None:  # new arrays: the constant ones are shared
                 lb, ub = np.maximum(lb, bounds.lower), np.minimum(ub, bounds.upper)
             ineq = con.inequalities(context)
-            if ineq is not None and ineq.count:
+            if ineq is not None and ineq.rows:
                 g_rows.append(ineq.G)
                 h_rows.append(ineq.h)
-                sources.append((con, context, ineq.count))
+                sources.append((con, context, ineq.rows))
         if not g_rows:
             return QuadraticProgram(p, c, a_eq, b_eq, lb, ub, None, None, sources)
         g = g_rows[0] if len(g_rows) == 1 else np.vstack(g_rows)

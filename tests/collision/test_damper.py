@@ -418,8 +418,10 @@ def test_unreachable_clearance_is_infeasible_with_the_pair_named() -> None:
     system = compile_request(req_m).system
     constraints, _ = collision_terms(*scene_of(req_m))
     qs = np.hstack([np.asarray(r.q) for r in result.robots])
-    text = constraints[0].explain(_context(system, qs[-1], step=result.failed_step))
+    text = constraints[0].explain(_context(system, qs[-1], step=result.failed_step), None)
     assert text is not None and "post" in text and "object/part" in text
+    # The planner names the collision family as the binding one, and the pair.
+    assert "binding: collision pair" in result.message
     assert "post" in result.message and "object/part" in result.message
 
 

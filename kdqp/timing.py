@@ -1,0 +1,257 @@
+"""Timing of a task along its path: ``given``, ``optimal`` and ``scaled`` (TOPP-RA).
+
+``given`` keeps the waypoint times. The two others keep the *path* of the task and choose
+its timing ``s(t)`` (``s``: the task trajectory's own time, or its length for untimed
+waypoints):
+
+1. **Path.** The Kirchhoff–Davies QP resolves the joint path ``q(s)`` of every robot
+   over the path parameter (one plan over ``s`` with the position limits and collision
+   avoidance, without speed, acceleration and jerk limits, which depend on the timing).
+   All robots' joints form one path, so the closure holds wherever it is sampled.
+2. **Timing.** TOPP-RA (the ``toppra`` package) finds the fastest ``s(t)`` along that
+   path within a share of every joint's speed and acceleration limits (the first of
+   :data:`LIMIT_SHARES`; the rest is the discrete step's room), and within
+   ``max_object_speed`` (the speeds of the task frame's origin and of its turn, as two
+   more path coordinates). ``scaled`` adds ``ṡ ≤ 1``: the given pace where the limits
+   allow it, slower only where they bind. ``optimal`` starts and ends at rest.
+3. **Plan.** The task trajectory retimed by ``s(t)``
+   (:class:`~kdqp.interpolation.RetimedTrajectory`) is planned as usual at ``dt``, with
+   every limit (jerk included) as a hard bound, so the accuracy promise holds at every
+   returned sample, and the path's redundancy resolution is followed
+   (:class:`~kdqp.objectives.PathReference`). Should a step not fit the limits, the path
+   is retimed with the next share. TOPP-RA bounds no jerk: a time-optimal profile that
+   needs more than a joint's jerk limit at ``dt`` ends ``infeasible`` naming the joint.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+from kdqp.collision import collision_terms
+from kdqp.compile import PlanProblem
+from kdqp.errors import KdqpError, LimitError
+from kdqp.interpolation import (
+    PathTiming,
+    PoseTrajectory,
+    RetimedTrajectory,
+    sample_count,
+    sample_times,
+)
+from kdqp.planner import Planner, PlanOutput
+from kdqp.robot import Robot
+from kdqp.se3 import Array, rotation_angle
+from kdqp.system import System
+
+__all__ = ["LIMIT_SHARES", "PathSamples", "Timed", "TimingError", "path_of", "retime"]
+
+#: Shares of each speed and acceleration limit TOPP-RA may use, tried in turn; the rest is
+#: the discrete step's room (held speeds differ from the continuous profile by O(dt)). A
+#: plan that the next share would make feasible is retimed with it.
+LIMIT_SHARES = (0.995, 0.98, 0.95, 0.9)
+#: Stand-in for "no limit" in TOPP-RA's constraint arrays.
+UNLIMITED = 1e9
+#: Path grid: one point per this many samples of ``dt`` and at least this many points per
+#: waypoint interval (reversals and tight turns of the path need them), within the bounds.
+SAMPLES_PER_POINT = 4
+POINTS_PER_WAYPOINT = 4
+MIN_POINTS, MAX_POINTS = 50, 400
+#: TOPP-RA's grid is this many times finer than the path's (it keeps the limits at its grid
+#: points; between them the joint path's curvature may ask a little more).
+TOPPRA_REFINE = 4
+
+
+class TimingError(KdqpError):
+    """No timing of the path satisfies the limits (TOPP-RA found no parameterisation).
+
+    Attributes:
+        path_time: Where on the task trajectory it fails [s].
+    """
+
+    def __init__(self, message: str, *, path_time: float) -> None:
+        super().__init__(message)
+        self.path_time = path_time
+
+
+@dataclasses.dataclass(frozen=True)
+class PathSamples:
+    """The joint path over the path parameter.
+
+    Attributes:
+        grid: Path parameter of the points (N+1,) [s of the task trajectory].
+        q: Joint values of every robot at the points ((N+1) × n_joints).
+        output: The planner's run over the path (its status tells whether the path holds).
+    """
+
+    grid: Array
+    q: Array
+    output: PlanOutput
+
+    def joints(self, s: Array) -> Array:
+        """Joint values at path parameters ``s`` (K,), by the cubic spline TOPP-RA times
+        (K × n_joints)."""
+        from scipy.interpolate import CubicSpline
+
+        return np.asarray(CubicSpline(self.grid, self.q, axis=0)(np.asarray(s)))
+
+    def along(self, timing: PathTiming) -> Callable[[Array], Array]:
+        """``q(s(t))``: the joint path as a function of time under ``timing``."""
+        return lambda t: self.joints(timing.at(t)[0])
+
+
+@dataclasses.dataclass(frozen=True)
+class Timed:
+    """A problem retimed along its path.
+
+    Attributes:
+        problem: The retimed problem (times from 0 to the new duration).
+        task_time: Where on the requested trajectory each sample is (K,) [s].
+        delay: ``scaled``: duration minus the given duration [s]; else ``None``.
+        timing: ``s(t)``.
+    """
+
+    problem: PlanProblem
+    task_time: Array
+    delay: float | None
+    timing: PathTiming
+
+
+def _unlimited(robot: Robot) -> Robot:
+    """The robot without speed, acceleration and jerk limits (the path is timeless)."""
+    joints = [dataclasses.replace(j, max_velocity=np.inf, max_acceleration=np.inf,
+                                  max_jerk=np.inf) for j in robot.joints]
+    return Robot(robot.name, joints, robot.tool_in_base, robot.base_in_world)
+
+
+def path_of(problem: PlanProblem, q0: Array) -> PathSamples:
+    """The joint path ``q(s)`` of a problem (step 1 of the module docstring)."""
+    system = problem.system
+    path_system = dataclasses.replace(system, robots=[_unlimited(r) for r in system.robots])
+    waypoints = max(c.trajectory.times.size for c in system.chains
+                    if isinstance(c.trajectory, PoseTrajectory))
+    points = int(np.clip(max(problem.sample_count // SAMPLES_PER_POINT,
+                             POINTS_PER_WAYPOINT * (waypoints - 1)), MIN_POINTS, MAX_POINTS))
+    grid = np.linspace(system.start, system.end, points + 1)
+    constraints, objectives = collision_terms(problem.scene, path_system, problem.collision)
+    planner = Planner(path_system, problem.solver, grid, problem.weights, constraints,
+                      objectives)
+    out = planner.run(q0)
+    return PathSamples(grid[: out.times.size], out.q, out)
+
+
+def _task_lengths(system: System, grid: Array) -> tuple[Array, Array]:
+    """Cumulated distance [m] and turn [rad] of the first task chain's frame over the grid."""
+    chain = next(c for c in system.chains if c.trajectory is not None)
+    assert chain.trajectory is not None
+    poses = chain.trajectory.poses(grid)
+    step = np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1)
+    rel = np.swapaxes(poses[:-1, :3, :3], 1, 2) @ poses[1:, :3, :3]
+    turn = np.asarray(rotation_angle(rel))
+    return np.concatenate([[0.0], np.cumsum(step)]), np.concatenate([[0.0], np.cumsum(turn)])
+
+
+def _coordinates(problem: PlanProblem, path: PathSamples, share: float
+                 ) -> tuple[Array, Array, Array]:
+    """TOPP-RA's path coordinates with their speed and acceleration limits: the joints,
+    then ``s`` itself (``scaled``) and the task frame's distance and turn (object speed)."""
+    robots = problem.system.robots
+    vmax = np.concatenate([r.max_velocity for r in robots]) * share
+    amax = np.concatenate([r.max_acceleration for r in robots]) * share
+    columns, speeds, accels = [path.q], [vmax], [amax]
+    timing = problem.timing
+    extra: list[tuple[Array, float]] = []
+    if timing.mode == "scaled":
+        extra.append((path.grid, 1.0))
+    if np.isfinite(timing.max_linear_speed) or np.isfinite(timing.max_angular_speed):
+        distance, turn = _task_lengths(problem.system, path.grid)
+        extra += [(distance, timing.max_linear_speed * share),
+                  (turn, timing.max_angular_speed * share)]
+    for values, limit in extra:
+        columns.append(values[:, None])
+        speeds.append(np.array([limit]))
+        accels.append(np.array([np.inf]))
+    q = np.hstack(columns)
+    v = np.minimum(np.concatenate(speeds), UNLIMITED)
+    a = np.minimum(np.concatenate(accels), UNLIMITED)
+    return q, v, a
+
+
+def time_path(problem: PlanProblem, path: PathSamples, share: float = LIMIT_SHARES[0]
+              ) -> PathTiming:
+    """The fastest timing ``s(t)`` of a joint path within ``share`` of the limits (step 2).
+
+    Raises:
+        TimingError: TOPP-RA finds no parameterisation; the place on the path is named.
+    """
+    import toppra
+    import toppra.algorithm as algo
+    import toppra.constraint as constraint
+
+    q, vmax, amax = _coordinates(problem, path, share)
+    # TOPP-RA over u = (s − s_0)/L ∈ [0, 1] (its solver is sensitive to the scale of s).
+    length = float(path.grid[-1] - path.grid[0])
+    spline = toppra.SplineInterpolator((path.grid - path.grid[0]) / length, q)
+    limits = [constraint.JointVelocityConstraint(np.column_stack([-vmax, vmax])),
+              constraint.JointAccelerationConstraint(np.column_stack([-amax, amax]))]
+    grid = np.linspace(0.0, 1.0, TOPPRA_REFINE * (path.grid.size - 1) + 1)
+    solver = algo.TOPPRA(limits, spline, gridpoints=grid, solver_wrapper="seidel")
+    sd = None
+    for start, end in _boundary_speeds(problem):
+        _sdd, sd, _v, sets = solver.compute_parameterization(start / length, end / length,
+                                                             return_data=True)
+        if sd is not None and np.all(np.isfinite(sd)):
+            return PathTiming(path.grid[0] + length * grid, length * np.asarray(sd))
+    bad = np.flatnonzero(~np.all(np.isfinite(np.asarray(sets, dtype=float)), axis=1))
+    place = float(path.grid[0] + length * grid[bad[0] if bad.size else 0])
+    raise TimingError(f"no timing of the path keeps the joint speed and acceleration "
+                      f"limits near task time {place:.6g} s (TOPP-RA)", path_time=place)
+
+
+def _boundary_speeds(problem: PlanProblem) -> list[tuple[float, float]]:
+    """Path speeds ``ṡ`` at the start and the end to try, in turn: rest for ``optimal``;
+    for ``scaled`` the given pace 1, then rest at the end, then at both ends (where the
+    given pace cannot be kept at an end, the path stops there)."""
+    if problem.timing.mode != "scaled":
+        return [(0.0, 0.0)]
+    return [(1.0, 1.0), (1.0, 0.0), (0.0, 0.0)]
+
+
+def keeps_pace(timing: PathTiming) -> bool:
+    """Whether a ``scaled`` timing is the given one (no limit slowed it down)."""
+    inner = timing.speeds[1:-1]
+    return bool(inner.size == 0 or np.abs(inner - 1.0).max() <= 1e-6)
+
+
+def retime(problem: PlanProblem, timing: PathTiming, max_samples: int | None) -> Timed:
+    """The problem moved along its path by ``timing`` (step 3's input).
+
+    Raises:
+        LimitError: the retimed task needs more samples than ``max_samples``.
+    """
+    chains = [c if c.trajectory is None else dataclasses.replace(
+        c, trajectory=RetimedTrajectory(_as_path(c.trajectory), timing))
+        for c in problem.system.chains]
+    system = dataclasses.replace(problem.system, chains=chains, start=0.0,
+                                 end=timing.duration)
+    count = sample_count(0.0, timing.duration, problem.dt)
+    if max_samples is not None and count > max_samples:
+        raise LimitError("dt", f"samples of the retimed task ({timing.duration:.6g} s)",
+                         count, "max_samples", max_samples)
+    times = sample_times(0.0, timing.duration, problem.dt)
+    delay = None
+    if problem.timing.mode == "scaled":
+        delay = timing.duration - (problem.system.end - problem.system.start)
+    return Timed(dataclasses.replace(problem, system=system, times=times),
+                 timing.at(times)[0], delay, timing)
+
+
+def _as_path(trajectory: Any) -> PoseTrajectory:
+    """The task trajectory as a function of the path parameter."""
+    if isinstance(trajectory, RetimedTrajectory):
+        return trajectory.path
+    assert isinstance(trajectory, PoseTrajectory)
+    return trajectory
+

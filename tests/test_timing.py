@@ -1,0 +1,247 @@
+"""Acceleration and jerk limits, and the timing modes (given, scaled, optimal by TOPP-RA),
+checked independently: finite differences of the returned q against the limits, forward
+kinematics (tests/oracle.py) against the task."""
+
+from __future__ import annotations
+
+import copy
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import kdqp
+from kdqp import timing
+from kdqp.errors import RequestError
+from kdqp.paper import paper_request
+from kdqp.start import start_configuration
+from tests import oracle
+from tests.conftest import planar_arm, yaw_quat
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "examples"))
+from dual_panda_tray import build_request
+
+EXCESS = 1e-9  # relative excess over a limit allowed by the finite-difference check
+
+
+def limited_paper(mode: str, accel: float = 2.0, **settings) -> dict:
+    """The paper's carry with an acceleration limit on every joint."""
+    req = paper_request(**settings)
+    req["task"]["timing"] = mode
+    for r in req["robots"]:
+        for j in r["joints"]:
+            j["max_acceleration"] = accel
+    return req
+
+
+@pytest.fixture(scope="module")
+def paper_modes() -> dict[str, tuple[dict, kdqp.PlanResult]]:
+    out = {}
+    for mode in ("given", "scaled", "optimal"):
+        req = limited_paper(mode)
+        out[mode] = (req, kdqp.plan(req))
+    return out
+
+
+def assert_follows(req: dict, result: kdqp.PlanResult, *, at_rest: bool = False,
+                   spin_free: bool = False) -> None:
+    """Within every limit by finite differences, and on the task by forward kinematics."""
+    assert result.status == "ok", result.message
+    excess = oracle.limit_excess(req, result, at_rest=at_rest)
+    assert max(excess.values()) <= EXCESS, excess
+    task = copy.deepcopy(req)
+    # the oracle evaluates the task at task_time: where on the trajectory each sample is
+    retimed = result.model_copy(update={"t": result.task_time})
+    dist, ang = oracle.task_errors(task, retimed)
+    assert dist <= 1e-6 and (spin_free or ang <= 1e-6)
+
+
+def test_every_mode_keeps_the_limits_and_the_task(paper_modes) -> None:
+    for mode, (req, result) in paper_modes.items():
+        assert_follows(req, result, at_rest=mode == "optimal")
+        d = result.diagnostics
+        assert d.max_closure_error_m <= 1e-6
+        assert max(max(r) for r in d.peak_acceleration_ratio) <= 1.0 + EXCESS
+
+
+def test_scaled_equals_given_when_no_limit_binds(paper_modes) -> None:
+    _, given = paper_modes["given"]
+    _, scaled = paper_modes["scaled"]
+    assert abs(scaled.diagnostics.delay_s) < 1e-5
+    assert len(scaled.t) == len(given.t)
+    q_given = np.hstack([np.asarray(r.q) for r in given.robots])
+    q_scaled = np.hstack([np.asarray(r.q) for r in scaled.robots])
+    assert np.abs(q_given - q_scaled).max() < 1e-5
+    np.testing.assert_allclose(scaled.task_time, given.t, atol=1e-5)
+
+
+def test_optimal_is_faster_than_a_feasible_given(paper_modes) -> None:
+    _, given = paper_modes["given"]
+    _, optimal = paper_modes["optimal"]
+    assert optimal.diagnostics.duration_s < given.diagnostics.duration_s
+    # it starts and ends at rest, and spends its acceleration budget somewhere
+    assert max(max(r) for r in optimal.diagnostics.peak_acceleration_ratio) > 0.9
+    assert np.abs(np.asarray(optimal.robots[0].qd)[-1]).max() <= 1e-6
+
+
+def test_optimal_duration_is_toppra_on_the_same_path(paper_modes) -> None:
+    """TOPP-RA run directly (toppra, full limits) on the joint path kdqp resolved."""
+    import toppra
+    import toppra.algorithm as algo
+    import toppra.constraint as constraint
+
+    req, optimal = paper_modes["optimal"]
+    problem = kdqp.compile_request(req)
+    path = timing.path_of(problem, start_configuration(problem.system, problem.q0))
+    n = path.q.shape[1]
+    limits = [constraint.JointVelocityConstraint(np.tile([-1e9, 1e9], (n, 1))),
+              constraint.JointAccelerationConstraint(np.tile([-2.0, 2.0], (n, 1)))]
+    spline = toppra.SplineInterpolator(path.grid, path.q)
+    grid = np.linspace(path.grid[0], path.grid[-1], 2001)
+    direct = algo.TOPPRA(limits, spline, gridpoints=grid).compute_trajectory(0.0, 0.0)
+    assert optimal.diagnostics.duration_s == pytest.approx(direct.duration, rel=0.01)
+
+
+def test_fast_panda_tray_breaks_given_and_holds_scaled_and_optimal() -> None:
+    """Two Pandas (Franka's acceleration and jerk limits): at 1.5 s the given timing breaks
+    them; scaled and optimal timing keep every limit."""
+    req, _ = build_request(duration=1.5, dt=0.01, collision=False, waypoints=16)
+    given = kdqp.plan(req)
+    assert given.status == "infeasible"
+    assert "limit of" in given.message  # names the binding joint limit
+    results = {}
+    for mode in ("scaled", "optimal"):
+        timed = copy.deepcopy(req)
+        timed["task"]["timing"] = mode
+        results[mode] = kdqp.plan(timed)
+        assert_follows(timed, results[mode], at_rest=mode == "optimal")
+    assert results["scaled"].diagnostics.delay_s > 0.0
+    assert results["optimal"].diagnostics.duration_s <= results["scaled"].diagnostics.duration_s
+
+
+def test_untimed_waypoints_are_for_optimal_only() -> None:
+    req = limited_paper("optimal")
+    req["task"]["trajectory"]["times"] = None
+    result = kdqp.plan(req)
+    assert result.status == "ok" and result.diagnostics.duration_s > 0.0
+    req["task"]["timing"] = "given"
+    with pytest.raises(RequestError) as info:
+        kdqp.plan(req)
+    assert info.value.field == "task.trajectory.times"
+
+
+def test_repeated_untimed_waypoint_is_refused() -> None:
+    req = limited_paper("optimal")
+    poses = req["task"]["trajectory"]["poses"]
+    poses.insert(3, copy.deepcopy(poses[2]))
+    req["task"]["trajectory"]["times"] = None
+    with pytest.raises(RequestError) as info:
+        kdqp.plan(req)
+    assert info.value.field == "task.trajectory.poses[3]"
+
+
+def test_optimal_without_any_limit_is_refused() -> None:
+    req = paper_request()
+    req["task"]["timing"] = "optimal"
+    for r in req["robots"]:
+        for j in r["joints"]:
+            j.pop("max_velocity", None)
+    with pytest.raises(RequestError) as info:
+        kdqp.plan(req)
+    assert info.value.field == "task.timing"
+
+
+@pytest.mark.parametrize("field", ["max_acceleration", "max_jerk"])
+@pytest.mark.parametrize("value", [0.0, -1.0])
+def test_non_positive_limits_are_refused(field: str, value: float) -> None:
+    req = paper_request()
+    req["robots"][0]["joints"][2][field] = value
+    with pytest.raises(RequestError) as info:
+        kdqp.plan(req)
+    assert info.value.field == f"robots[0].joints[2].{field}"
+
+
+def test_zero_object_speed_is_refused() -> None:
+    req = limited_paper("optimal")
+    req["task"]["max_object_speed"] = {"linear": 0.0}
+    with pytest.raises(RequestError) as info:
+        kdqp.plan(req)
+    assert info.value.field == "task.max_object_speed.linear"
+
+
+def test_object_speed_limit_holds_in_optimal_timing() -> None:
+    req = limited_paper("optimal")
+    req["task"]["max_object_speed"] = {"linear": 0.02}
+    result = kdqp.plan(req)
+    assert_follows(req, result, at_rest=True)
+    times = np.asarray(result.task_time)
+    poses = oracle.trajectory_at(req["task"]["trajectory"], times)
+    speed = np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1) / np.diff(result.t)
+    assert speed.max() <= 0.02 * (1 + 1e-6)
+    assert speed.max() >= 0.9 * 0.02  # the limit binds
+
+
+# -- acceleration, jerk and braking in given timing --------------------------------------------
+def planar_sweep(accel: float | None, jerk: float | None = None, upper: float | None = None,
+                 duration: float = 2.0) -> dict:
+    """A redundant planar 4R arm sweeping its tool along a line (position only)."""
+    arm = planar_arm("arm", 0.0, 0.0, 0.0, links=(0.4, 0.4, 0.3, 0.2))
+    for j in arm["joints"]:
+        if accel is not None:
+            j["max_acceleration"] = accel
+        if jerk is not None:
+            j["max_jerk"] = jerk
+    if upper is not None:
+        arm["joints"][1]["upper"] = upper
+    times = [duration * i / 8 for i in range(9)]
+    poses = [{"position": [0.9, -0.4 + 0.8 * i / 8, 0.0], "quat_xyzw": yaw_quat(0.0)}
+             for i in range(9)]
+    return {"space": "planar", "robots": [arm],
+            "task": {"kind": "track", "tools": [{
+                "robot": "arm", "trajectory": {"times": times, "poses": poses,
+                                               "boundary": "clamped"},
+                "virtual_chain": {"type": "PPR", "free": ["Rz"]}}]},
+            "dt": 0.01}
+
+
+def test_acceleration_limit_is_held_from_rest_to_rest() -> None:
+    free = kdqp.plan(planar_sweep(None))
+    peak = max(free.diagnostics.peak_joint_acceleration[0])
+    req = planar_sweep(0.9 * peak)
+    result = kdqp.plan(req)
+    assert_follows(req, result, at_rest=True, spin_free=True)
+    assert max(result.diagnostics.peak_acceleration_ratio[0]) > 0.99  # it binds
+    qd = np.asarray(result.robots[0].qd)
+    assert np.abs(qd[-1]).max() <= 1e-5  # ends at rest (but for the closure feedback)
+
+
+def test_acceleration_the_task_itself_needs_is_infeasible_naming_the_joint() -> None:
+    req = planar_sweep(0.01)
+    result = kdqp.plan(req)
+    assert result.status == "infeasible"
+    assert "binding: the acceleration limit of arm" in result.message
+
+
+def test_jerk_limit_is_held() -> None:
+    free = kdqp.plan(planar_sweep(None))
+    peak = max(free.diagnostics.peak_joint_jerk[0])
+    req = planar_sweep(None, jerk=0.7 * peak)
+    result = kdqp.plan(req)
+    assert_follows(req, result, at_rest=True, spin_free=True)
+    assert max(result.diagnostics.peak_jerk_ratio[0]) > 0.99
+
+
+def test_braking_starts_early_enough_near_a_position_limit() -> None:
+    """With an acceleration limit the viability bound brakes the joint before its position
+    limit as early as needed; the position-limit gain alone brakes in the last steps."""
+    free = kdqp.plan(planar_sweep(None)).arrays()
+    q2 = free.robots[0].q[:, 1]
+    upper = float(q2.min() + 0.6 * (q2.max() - q2.min()))
+    late = kdqp.plan(planar_sweep(None, upper=upper)).arrays()
+    assert late.status == "ok"
+    assert np.abs(late.robots[0].qdd[:-1, 1]).max() > 2.0 * 10.0  # hard braking at the end
+    req = planar_sweep(10.0, upper=upper)
+    result = kdqp.plan(req)
+    assert_follows(req, result, at_rest=True, spin_free=True)
+    assert np.asarray(result.robots[0].q)[:, 1].max() <= upper + 1e-12
