@@ -17,7 +17,12 @@ The choice is resolved once, when an object is built (:func:`resolve`); the obje
 holds the implementation of its kernel protocol: :class:`KinematicsKernels`,
 :class:`EqualityKernels`, :class:`ShapeKernels` and :class:`StepKernels`. Each protocol has
 a numpy and a C implementation, both in the module that owns the math (``kdqp.robot``,
-``kdqp.equality``, ``kdqp.collision.distance``, ``kdqp.collision.model``). Between Python
+``kdqp.equality``, ``kdqp.collision.distance``, ``kdqp.collision.model``). Free functions
+(``sample_error``, ``swept_segments``, ``shape_distance``, ``polish_pair``, …) take the same
+``kernels=`` argument, the process-wide choice by default. The velocity damper's bounds
+(the thirteenth kernel, :mod:`kdqp.collision.damper`) call the C module of a model's
+choice, :attr:`CollisionModel.native <kdqp.collision.model.CollisionModel.native>` (None:
+numpy). Between Python
 and C every index is int64 and every float float64; the tolerances the kernels use are
 passed in or exported by the extensions (``CONSTANTS``) and tested equal to the Python ones.
 
@@ -287,16 +292,16 @@ class StepKernels(Protocol):
         ...
 
     def exact(self, poses: Array) -> tuple[Index, Index, Array, Array, Array, Array, Array,
-                                           float]:
+                                           float, int]:
         """The exact phase: broad phase, then the rows of the candidates.
 
         Args:
             poses: World poses of every element (n×4×4).
 
         Returns:
-            ``(pairs, sub, d, p_a, p_b, n, local_a, lower)`` of the rows (m…): the closest
-            points of the capsule and capsule–box candidates within ``d_i`` and of every
-            generic candidate (placeholder rows with ``sub = −1``, left to
+            ``(pairs, sub, d, p_a, p_b, n, local_a, lower, generic)``: the rows (m…): the
+            closest points of the capsule and capsule–box candidates within ``d_i`` and of
+            every generic candidate (``generic`` placeholder rows with ``sub = −1``, left to
             :func:`~kdqp.collision.distance.shape_distance`), then the extra rows; and the
             smallest bound of the other pairs and capsule candidates [m].
 

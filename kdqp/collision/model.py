@@ -246,9 +246,9 @@ class CollisionModel:
             CollisionError: a non-finite shape pose.
         """
         poses = self.place(bodies, tools)
-        pairs, sub, d, pa, pb, nn, local, lower = self._step.exact(poses)
-        gen = np.flatnonzero(sub == -1)
-        if gen.size:
+        pairs, sub, d, pa, pb, nn, local, lower, n_generic = self._step.exact(poses)
+        if n_generic:
+            gen = np.flatnonzero(sub == -1)
             for i in gen:
                 a_, b_ = int(self.ia[pairs[i]]), int(self.ib[pairs[i]])
                 w = shape_distance(self.elements[a_].shape, poses[a_],
@@ -306,12 +306,17 @@ class NativeStep:
     def __init__(self, model: CollisionModel, lib: ModuleType) -> None:
         self.model = model
         self._lib = lib
+        m = model
+        # The model's constant arrays, in the order of the kernels' arguments.
+        self._exact_args = (m.ia, m.ib, m.kind, m.radius, m.half_length, m.half_extents,
+                            m.box_center, m.box_half, m._offset_bounds)
+        self._place_args = (m._place_robot, m._place_body, m._place_frames)
+        self._rows_args = (m.ia, m.ib, m.mover, m.body)
 
     def place(self, bodies: Sequence[Array], obj: Array | None, poses: Array) -> Array:
         """See :meth:`kdqp.kernels.StepKernels.place`."""
-        m = self.model
         seq = list(bodies) if obj is None else [*bodies, obj[None]]
-        self._lib.place(seq, m._place_robot, m._place_body, m._place_frames, poses)
+        self._lib.place(seq, *self._place_args, poses)
         return poses
 
     def broad_phase(self, poses: Array) -> Array:
@@ -322,30 +327,28 @@ class NativeStep:
         return sq
 
     def exact(self, poses: Array) -> tuple[Index, Index, Array, Array, Array, Array, Array,
-                                           float]:
+                                           float, int]:
         """See :meth:`kdqp.kernels.StepKernels.exact`."""
         m, cap = self.model, self.model._capacity
         pairs, sub = np.empty(cap, dtype=np.int64), np.empty(cap, dtype=np.int64)
         d, pa, pb = np.empty(cap), np.empty((cap, 3)), np.empty((cap, 3))
         nn, local = np.empty((cap, 3)), np.empty((cap, 3))
-        rows, _generic, lower = self._lib.exact(
-            poses, m.ia, m.ib, m.kind, m.radius, m.half_length, m.half_extents, m.box_center,
-            m.box_half, m._offset_bounds, m.d_i, m.feature_distance, FEATURE_BAND,
-            DEDUP_TOLERANCE, PARALLEL_COS2, pairs, sub, d, pa, pb, nn, local)
+        rows, generic, lower = self._lib.exact(
+            poses, *self._exact_args, m.d_i, m.feature_distance, FEATURE_BAND, DEDUP_TOLERANCE,
+            PARALLEL_COS2, pairs, sub, d, pa, pb, nn, local)
         if rows < 0:
             raise CollisionError("non-finite shape pose (joint values not finite?)")
         return (pairs[:rows], sub[:rows], d[:rows], pa[:rows], pb[:rows], nn[:rows],
-                local[:rows], float(lower))
+                local[:rows], lower, generic)
 
     def rows(self, pairs: Index, point_a: Array, point_b: Array, normal: Array,
              screws: Sequence[Array], starts: Index, n_vars: int) -> Array:
         """See :meth:`kdqp.kernels.StepKernels.rows`."""
-        m = self.model
         out = np.empty((pairs.size, n_vars))
         f64 = np.ascontiguousarray
         self._lib.rows(f64(pairs, dtype=np.int64), f64(point_a, dtype=float),
-                       f64(point_b, dtype=float), f64(normal, dtype=float), m.ia, m.ib,
-                       m.mover, m.body, list(screws), starts, n_vars, out)
+                       f64(point_b, dtype=float), f64(normal, dtype=float), *self._rows_args,
+                       list(screws), starts, n_vars, out)
         return out
 
 
@@ -383,7 +386,7 @@ class NumpyStep:
         return np.einsum("ij,ij->i", gaps, gaps)
 
     def exact(self, poses: Array) -> tuple[Index, Index, Array, Array, Array, Array, Array,
-                                           float]:
+                                           float, int]:
         """See :meth:`kdqp.kernels.StepKernels.exact`."""
         m = self.model
         if not np.isfinite(poses).all():
@@ -417,7 +420,7 @@ class NumpyStep:
         frames = poses[m.ia[p_all]]
         local = ((pa_all - frames[:, :3, 3])[:, None, :] @ frames[:, :3, :3])[:, 0]
         return (p_all, np.concatenate(sub).astype(np.int64), d_all, pa_all, pb_all, n_all,
-                local, lower)
+                local, lower, int(generic.sum()))
 
     def rows(self, pairs: Index, point_a: Array, point_b: Array, normal: Array,
              screws: Sequence[Array], starts: Index, n_vars: int) -> Array:
