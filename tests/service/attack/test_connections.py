@@ -6,6 +6,8 @@ keep-alive 2 s) and holds it to the figures of :mod:`.harness`."""
 from __future__ import annotations
 
 import select
+import subprocess
+import sys
 import time
 
 import pytest
@@ -130,3 +132,24 @@ def test_connection_flood_above_cap() -> None:
         assert {error_type(a) for a in refused} == {"Overloaded"}
         mon.check()
         next_plan_succeeds(server)
+
+
+#: (soft, hard) descriptor limits, in decreasing hard order (lowering needs no privilege),
+#: and the connection cap expected of ``max_connections = 1000`` under them.
+FD_CASES = [((100, 5000), 1000), ((100, 400), 400 - 64), ((200, 200), 200 - 64)]
+
+
+def test_connection_cap_below_fd_limit() -> None:
+    """The cap stays 64 descriptors below the file-descriptor limit, whose soft value is
+    first raised towards the hard one (in a child process given those limits)."""
+    code = ("import resource, sys\n"
+            "from kdqp.service.connection import connection_cap\n"
+            f"for soft, hard in {[limits for limits, _ in FD_CASES]}:\n"
+            "    resource.setrlimit(resource.RLIMIT_NOFILE, (soft, hard))\n"
+            "    cap = connection_cap(1000)\n"
+            "    print(cap, resource.getrlimit(resource.RLIMIT_NOFILE)[0])\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         timeout=120, check=True).stdout.splitlines()
+    for line, ((_, hard), cap) in zip(out, FD_CASES, strict=True):
+        got_cap, got_soft = map(int, line.split())
+        assert got_cap == cap and got_soft == min(hard, 1000 + 64), (line, hard, cap)
