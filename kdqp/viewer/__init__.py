@@ -18,43 +18,48 @@ from pathlib import Path
 from typing import Any
 
 from kdqp.viewer.page import THREE_VERSION, render_page
-from kdqp.viewer.scene import ViewerError, scene_data
+from kdqp.viewer.scene import MeshFiles, ViewerError, scene_data
 
-__all__ = ["THREE_VERSION", "ViewerError", "page_html", "scene_data", "show", "write_html"]
+__all__ = ["THREE_VERSION", "MeshFiles", "ViewerError", "page_html", "scene_data", "show",
+           "write_html"]
 
 
-def page_html(request: Any, result: Any, title: str | None = None) -> str:
+def page_html(request: Any, result: Any, title: str | None = None, *,
+              mesh_files: MeshFiles | None = None) -> str:
     """The viewer page of a plan as one self-contained HTML document.
 
     Args:
         request: The planned request (:class:`kdqp.PlanRequest` or its JSON dict).
         result: Its result (:class:`kdqp.PlanResult` or its JSON dict).
         title: Page title (default: the robots' names and the task kind).
+        mesh_files: Leave to read the mesh files of the request's inline URDF robots, to
+            draw them by their ``<visual>`` shapes (``None``: no file is read).
 
     Raises:
         RequestError: the request is invalid.
         ViewerError: the result is not a result of this request (robots, joint counts,
             sample times), naming the field.
     """
-    data = scene_data(request, result)
+    data = scene_data(request, result, mesh_files)
     if title is None:
         title = f"{' + '.join(r['name'] for r in data['robots'])}: {data['task']}"
     return render_page(data, title)
 
 
-def write_html(request: Any, result: Any, path: str | Path, title: str | None = None) -> Path:
+def write_html(request: Any, result: Any, path: str | Path, title: str | None = None, *,
+               mesh_files: MeshFiles | None = None) -> Path:
     """Write the viewer page of a plan to ``path`` (see :func:`page_html`).
 
     Returns:
         The path written.
     """
     out = Path(path)
-    out.write_text(page_html(request, result, title), encoding="utf-8")
+    out.write_text(page_html(request, result, title, mesh_files=mesh_files), encoding="utf-8")
     return out
 
 
 def show(request: Any, result: Any, title: str | None = None, *,
-         open_browser: bool = True) -> Any:
+         mesh_files: MeshFiles | None = None, open_browser: bool = True) -> Any:
     """Show a plan: in a notebook, an inline display object; else a browser tab.
 
     Outside a notebook (or without IPython), serves the page from a local server on
@@ -66,7 +71,7 @@ def show(request: Any, result: Any, title: str | None = None, *,
     """
     from kdqp.viewer.local import in_notebook, notebook_display, serve_page
 
-    text = page_html(request, result, title)
+    text = page_html(request, result, title, mesh_files=mesh_files)
     if in_notebook():
         return notebook_display(text)
     return serve_page(text, open_browser=open_browser).url

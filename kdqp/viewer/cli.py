@@ -2,7 +2,7 @@
 
 ::
 
-    kdqp view REQUEST.json RESULT.json [--html FILE] [--no-browser] [--port P]
+    kdqp view REQUEST.json RESULT.json [--html FILE] [--mesh-dir DIR] [--no-browser] [--port P]
     kdqp view REQUEST.json --server URL --job ID [--token T] [--html FILE]
 
 Without ``--html`` the page is served on 127.0.0.1 until Ctrl-C (or ``--timeout``).
@@ -43,6 +43,9 @@ def register(subparsers: Any) -> None:
     view.add_argument("--job", help="job id on --server (POST /v1/plans)")
     view.add_argument("--token", default=os.environ.get("KDQP_API_TOKEN"),
                       help="bearer token of the service (default KDQP_API_TOKEN)")
+    view.add_argument("--mesh-dir", action="append", default=[], metavar="DIR",
+                      help="read the mesh files of inline URDF robots from DIR (package:// "
+                      "URIs and relative paths; repeatable) to draw their visual shapes")
     view.add_argument("--port", type=int, default=0, help="local port (default: any free)")
     view.add_argument("--no-browser", action="store_true", help="serve without opening a "
                       "browser (print the URL)")
@@ -123,8 +126,11 @@ def _run(args: argparse.Namespace) -> int:
         result = read_json(args.result, "result")
     else:
         raise ViewCliError("give RESULT.json, or --server URL --job ID")
+    from kdqp.viewer import MeshFiles
+
+    files = MeshFiles(args.mesh_dir, args.mesh_dir[0]) if args.mesh_dir else None
     try:
-        text = page_html(request, result, title=Path(args.request).stem)
+        text = page_html(request, result, title=Path(args.request).stem, mesh_files=files)
     except KdqpError as exc:
         raise ViewCliError(str(exc)) from None
     if args.html:

@@ -16,17 +16,21 @@ Poses are ``[x, y, z, qx, qy, qz, qw]`` (quaternion scalar last), rounded to 1 �
 from __future__ import annotations
 
 import math
+import os
+import re
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 from pydantic import ValidationError
 
-from kdqp.collision import CollisionModel, build_model
+from kdqp.collision import CollisionModel, build_model, make_shape
 from kdqp.compile import PlanProblem, compile_request
 from kdqp.diagnostics import exact_clearance
 from kdqp.errors import RequestError
-from kdqp.schemas import PlanRequest, PlanResult, field_path, parse_request
+from kdqp.schemas import LinkShape, PlanRequest, PlanResult, RobotSpec, field_path, parse_request
 from kdqp.se3 import Array, inverse, matrix_to_quat
 from kdqp.system import System
 
@@ -88,6 +92,66 @@ def compile_for_view(request: PlanRequest | dict[str, Any]) -> Compiled:
     model = None if problem.scene is None else build_model(
         problem.scene, problem.system, problem.collision, influence_distance=np.inf)
     return Compiled(problem, model)
+
+
+@dataclass(frozen=True)
+class MeshFiles:
+    """Leave to read the mesh files of a request's inline URDF robots (Python API and
+    ``kdqp view --mesh-dir`` only; the service never reads files).
+
+    With it, every robot given as ``urdf`` is also drawn by its ``<visual>`` elements
+    (a mesh as the convex hull of its vertices), its collision shapes then hidden by
+    default.
+
+    Attributes:
+        package_dirs: Where ``package://`` URIs resolve: ``{package: folder}`` or folders
+            holding packages (as :func:`kdqp.models.from_urdf`).
+        base_dir: Folder that relative mesh paths start from (the URDF's own folder).
+    """
+
+    package_dirs: Mapping[str, str | os.PathLike[str]] | Sequence[str | os.PathLike[str]] = ()
+    base_dir: str | os.PathLike[str] | None = None
+
+
+#: ``<collision>…</collision>`` elements (dropped to read the visuals through the
+#: collision converter).
+_COLLISION = re.compile(r"<collision\b.*?</collision\s*>|<collision\b[^>]*/>", re.S)
+_VISUAL = re.compile(r"<(/?)visual\b")
+_FILENAME = re.compile(r'filename\s*=\s*"([^"]*)"')
+
+
+def _visuals_as_collisions(urdf: str, base_dir: Path | None) -> str:
+    """URDF text whose ``<visual>`` elements stand where its ``<collision>`` ones were."""
+    text = _VISUAL.sub(lambda m: f"<{m.group(1)}collision", _COLLISION.sub("", urdf))
+    if base_dir is None:
+        return text
+
+    def absolute(m: re.Match[str]) -> str:
+        name = m.group(1)
+        if "://" in name or os.path.isabs(name):
+            return m.group(0)
+        return f'filename="{(base_dir / name).resolve()}"'
+
+    return _FILENAME.sub(absolute, text)
+
+
+def visual_links(spec: RobotSpec, files: MeshFiles, field: str) -> list[LinkShape]:
+    """The ``<visual>`` shapes of a URDF robot as link shapes (base frame, at ``q = 0``).
+
+    Raises:
+        RequestError: the URDF or one of its meshes cannot be read (``field.urdf…``).
+    """
+    if spec.urdf is None or not spec.base_link or not spec.tool_link:
+        return []
+    from kdqp.models import from_urdf
+
+    base = None if files.base_dir is None else Path(files.base_dir)
+    try:
+        visual = from_urdf(_visuals_as_collisions(spec.urdf, base), spec.base_link,
+                           spec.tool_link, allow_files=True, package_dirs=files.package_dirs)
+    except RequestError as exc:
+        raise RequestError(f"{field}.urdf (visual)", exc.message) from None
+    return list(visual.links)
 
 
 def parse_result(result: PlanResult | dict[str, Any]) -> PlanResult:
@@ -192,10 +256,14 @@ def _points(p: Array) -> list[list[float]]:
 
 
 def _shape_doc(element: Any) -> dict[str, Any]:
-    """A shape as the page builds it (sizes [m]; a mesh as its outward hull triangles)."""
-    s = element.shape
-    doc: dict[str, Any] = {"name": element.name, "kind": s.kind, "group": element.group,
-                           "object": bool(element.is_object), "static": element.robot < 0}
+    """A collision element as the page builds it."""
+    return {"name": element.name, "group": element.group, "object": bool(element.is_object),
+            "static": element.robot < 0, **_geometry(element.shape)}
+
+
+def _geometry(s: Any) -> dict[str, Any]:
+    """A shape's kind and sizes [m]; a mesh as its hull's outward triangles."""
+    doc: dict[str, Any] = {"kind": s.kind}
     if s.kind in ("sphere", "capsule", "cylinder"):
         doc.update(radius=s.radius, length=2.0 * s.half_length)
     elif s.kind == "box":
@@ -209,6 +277,13 @@ def _shape_doc(element: Any) -> dict[str, Any]:
         tri[inward] = tri[inward][:, ::-1]
         doc.update(vertices=_points(v), triangles=tri.tolist())
     return doc
+
+
+def _visual_doc(robot: str, link: LinkShape) -> dict[str, Any]:
+    """A visual shape of a robot as the page builds it (moves with the robot)."""
+    shape = make_shape(link.shape, f"{robot} visual {link.name}")
+    return {"name": f"{robot}/{link.name}", "group": robot, "object": False,
+            "static": False, **_geometry(shape)}
 
 
 def _skeleton(system: System, r: int, bodies: Array, tool: Array) -> list[list[float]]:
@@ -232,13 +307,15 @@ def _limits(robot: Any) -> list[dict[str, Any]]:
             for i, j in enumerate(robot.joints)]
 
 
-def scene_data(request: PlanRequest | dict[str, Any],
-               result: PlanResult | dict[str, Any]) -> dict[str, Any]:
+def scene_data(request: PlanRequest | dict[str, Any], result: PlanResult | dict[str, Any],
+               mesh_files: MeshFiles | None = None) -> dict[str, Any]:
     """The page data of a plan: geometry per sample, clearance, joint tables.
 
     Args:
         request: The planned request (model or JSON dict).
         result: Its result (model or JSON dict), possibly partial (not ``ok``).
+        mesh_files: Leave to read the mesh files of inline URDF robots, to draw their
+            ``<visual>`` shapes (``None``: no file is read).
 
     Returns:
         A JSON-compatible dict (see ``static/viewer.js`` for how each key is drawn).
@@ -247,7 +324,8 @@ def scene_data(request: PlanRequest | dict[str, Any],
         RequestError: the request is invalid.
         ViewerError: the result is not a plan result, or not one of this request.
     """
-    compiled = compile_for_view(request)
+    raw = parse_request(request)
+    compiled = compile_for_view(raw)
     res = parse_result(result)
     qs = _check_match(compiled, res)
     req, system, model = compiled.request, compiled.system, compiled.model
@@ -255,6 +333,9 @@ def scene_data(request: PlanRequest | dict[str, Any],
     keep = shown_samples(len(qs[0]), plan)
     qs = [q[keep] for q in qs]
     elements = list(model.elements) if model is not None else []
+    visuals = [] if mesh_files is None else [
+        (r, link) for r, spec in enumerate(raw.robots)
+        for link in visual_links(spec, mesh_files, f"robots[{r}]")]
     return {
         "status": res.status, "message": res.message[:200],
         "t": [round(float(x), 9) for x in np.asarray(res.t, dtype=float)[keep]],
@@ -264,7 +345,8 @@ def scene_data(request: PlanRequest | dict[str, Any],
         "influence_distance": req.collision.influence_distance,
         "shapes": [_shape_doc(e) for e in elements],
         "pair_count": len(model.pairs) if model is not None else 0,
-        **_frames(compiled, qs),
+        "visuals": [_visual_doc(system.robots[r].name, link) for r, link in visuals],
+        **_frames(compiled, qs, visuals),
         "plan_clearance": None if plan is None else [plan[k] for k in keep],
         "robots": [{"name": robot.name, "joints": _limits(robot), "q": _points(q),
                     "qd": _points(np.asarray(traj.qd, dtype=float)[keep]),
@@ -287,16 +369,20 @@ def shown_samples(k_total: int, plan_clearance: list[float | None] | None) -> An
     return np.array(sorted(keep), dtype=int)
 
 
-def _frames(compiled: Compiled, qs: list[Array]) -> dict[str, Any]:
-    """Per-sample poses, tools, skeletons, object frame, paths and closest pairs."""
+def _frames(compiled: Compiled, qs: list[Array], visuals: list[tuple[int, LinkShape]]
+            ) -> dict[str, Any]:
+    """Per-sample poses (collision and visual shapes), tools, skeletons, object frame,
+    paths and closest pairs."""
     req, system, model = compiled.request, compiled.system, compiled.model
     k_total = qs[0].shape[0]
     carrier = -1
     if req.task.kind == "carry":
         carrier = [r.name for r in system.robots].index(req.task.grasps[0].robot)
     object_in_tool = inverse(system.grasp_in_object[carrier]) if carrier >= 0 else None
-    poses, tools, skeletons, objects = [], [], [], []
+    poses, tools, skeletons, objects, visual_poses = [], [], [], [], []
     wit = exact_clearance(compiled.problem, np.hstack(qs))
+    rest = [(r, link.after_joint + 1, system.robots[r].base_in_world @ link.pose.matrix())
+            for r, link in visuals]  # visual shape frames at q = 0, world
     for k in range(k_total):
         kin = [r.kinematics_with_bodies(q[k]) for r, q in zip(system.robots, qs, strict=True)]
         bodies, tool_poses = [x[2] for x in kin], [x[0] for x in kin]
@@ -304,6 +390,8 @@ def _frames(compiled: Compiled, qs: list[Array]) -> dict[str, Any]:
             placed = model.place(bodies, tool_poses)
             poses.append([_pose7(m) for m in placed])
         tools.append([_pose7(m) for m in tool_poses])
+        if rest:
+            visual_poses.append([_pose7(bodies[r][b] @ f) for r, b, f in rest])
         skeletons.append([_skeleton(system, r, bodies[r], tool_poses[r])
                           for r in range(len(system.robots))])
         if object_in_tool is not None:
@@ -311,7 +399,7 @@ def _frames(compiled: Compiled, qs: list[Array]) -> dict[str, Any]:
     paths = ([[p[:3] for p in objects]] if objects
              else [[t[r][:3] for t in tools] for r in range(len(system.robots))])
     return {
-        "poses": poses, "tools": tools, "skeletons": skeletons,
+        "poses": poses, "visual_poses": visual_poses, "tools": tools, "skeletons": skeletons,
         "object": objects or None, "paths": paths,
         "closest": {
             "clearance": [round(float(d), 9) if math.isfinite(d) else None

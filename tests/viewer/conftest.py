@@ -17,6 +17,8 @@ from urllib.parse import urlsplit
 import pytest
 
 import kdqp
+import kdqp.models
+import kdqp.schemas
 from kdqp.paper import paper_request
 
 try:  # the demo scenes moved from kdqp.collision.scenes to kdqp.scenes
@@ -56,6 +58,59 @@ def plans() -> dict[str, tuple[dict[str, Any], dict[str, Any]]]:
         assert result.status == "ok", (name, result.message)
         out[name] = (request, json.loads(result.model_dump_json()))
     return out
+
+
+CUBE_OBJ = "".join(f"v {x} {y} {z}\n" for x in (-0.05, 0.05) for y in (-0.05, 0.05)
+                   for z in (0.0, 0.3)) + "".join(
+    f"f {a} {b} {c}\n" for a, b, c in [(1, 2, 4), (1, 4, 3), (5, 7, 8), (5, 8, 6), (1, 5, 6),
+                                       (1, 6, 2), (3, 4, 8), (3, 8, 7), (1, 3, 7), (1, 7, 5),
+                                       (2, 6, 8), (2, 8, 4)])
+ARM_URDF = """<robot name="arm">
+  <link name="base"/>
+  <link name="l1">
+    <visual><origin xyz="0 0 0"/><geometry><mesh filename="meshes/cube.obj"/></geometry></visual>
+    <collision><geometry><cylinder radius="0.04" length="0.3"/></geometry></collision>
+  </link>
+  <link name="l2">
+    <visual><origin xyz="0.1 0 0"/><geometry><box size="0.2 0.04 0.04"/></geometry></visual>
+  </link>
+  <link name="tool"/>
+  <joint name="j1" type="revolute"><parent link="base"/><child link="l1"/>
+    <axis xyz="0 0 1"/><limit lower="-3" upper="3" velocity="2" effort="1"/></joint>
+  <joint name="j2" type="revolute"><parent link="l1"/><child link="l2"/>
+    <origin xyz="0 0 0.3"/><axis xyz="0 1 0"/>
+    <limit lower="-3" upper="3" velocity="2" effort="1"/></joint>
+  <joint name="j3" type="fixed"><parent link="l2"/><child link="tool"/>
+    <origin xyz="0.2 0 0"/></joint>
+</robot>"""
+
+
+
+
+@pytest.fixture(scope="session")
+def urdf_arm(tmp_path_factory: pytest.TempPathFactory
+             ) -> tuple[dict[str, Any], dict[str, Any], Path]:
+    """A 2-joint URDF arm whose links have ``<visual>`` shapes (a mesh file beside it):
+    ``(request, result JSON, mesh folder)``."""
+    folder = tmp_path_factory.mktemp("urdf-arm")
+    (folder / "meshes").mkdir()
+    (folder / "meshes" / "cube.obj").write_text(CUBE_OBJ)
+    spec = kdqp.models.from_urdf(ARM_URDF, "base", "tool")
+    joints = [kdqp.Joint(kdqp.JointType(j.type), tuple(j.axis), tuple(j.point))  # type: ignore[arg-type]
+              for j in spec.joints]
+    tool = kdqp.Robot("arm", joints, spec.tool.matrix()).tool_in_world([0.2, 0.5])
+    start = kdqp.schemas.Pose.from_matrix(tool).model_dump()
+    end = {**start, "position": [start["position"][0], start["position"][1] + 0.05,
+                                 start["position"][2]]}
+    request = {"robots": [{"name": "arm", "urdf": ARM_URDF, "base_link": "base",
+                           "tool_link": "tool", "q0": [0.2, 0.5]}], "dt": 0.05,
+               "task": {"kind": "track", "tools": [{
+                   "robot": "arm", "virtual_chain": {"type": "3P3R",
+                                                     "free": ["Px", "Rx", "Ry", "Rz"]},
+                   "trajectory": {"times": [0.0, 1.0], "poses": [start, end]}}]}}
+    result = kdqp.plan(request)
+    assert result.status == "ok", result.message
+    return request, json.loads(result.model_dump_json()), folder
 
 
 @pytest.fixture(scope="session")

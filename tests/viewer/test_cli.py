@@ -117,3 +117,17 @@ def test_kdqp_main_has_the_view_subcommand(files: tuple[Path, Path], tmp_path: P
     files[0].write_text('{"robots": []}')
     assert main(["view", str(files[0]), str(files[1]), "--html", str(out)]) == EXIT_INPUT
     assert "robots" in capsys.readouterr().err
+
+
+def test_mesh_dir_gives_leave_to_read_urdf_meshes(urdf_arm: Any, tmp_path: Path) -> None:
+    request, result, mesh_dir = urdf_arm
+    req, res = tmp_path / "arm.json", tmp_path / "arm_result.json"
+    req.write_text(json.dumps(request))
+    res.write_text(json.dumps(result))
+    closed, opened = tmp_path / "closed.html", tmp_path / "opened.html"
+    assert view([str(req), str(res), "--html", str(closed)]) == EXIT_OK
+    assert view([str(req), str(res), "--html", str(opened), "--mesh-dir", str(mesh_dir)]) == 0
+    assert '"visuals":[]' in closed.read_text()
+    assert '"visuals":[{"name":"arm/' in opened.read_text()
+    assert view([str(req), str(res), "--html", str(opened), "--mesh-dir",
+                 str(tmp_path / "none")]) == EXIT_INPUT

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from kdqp.viewer import write_html
+from kdqp.viewer import MeshFiles, write_html
 from tests.viewer.conftest import Tab
 
 EXAMPLES = ["pillar", "paper", "tray"]
@@ -128,3 +128,22 @@ def test_a_failure_is_said_on_the_page(plans: Any, tab: Tab, tmp_path: Path) -> 
     tab.page.goto(path.as_uri())
     tab.page.wait_for_selector("#error")
     assert "could not start" in tab.page.locator("#error").inner_text()
+
+
+def test_urdf_visuals_with_collision_shapes_on_demand(urdf_arm: Any, tab: Tab,
+                                                      shots: Path, tmp_path: Path) -> None:
+    request, result, mesh_dir = urdf_arm
+    path = write_html(request, result, tmp_path / "urdf.html",
+                      mesh_files=MeshFiles(base_dir=mesh_dir))
+    open_page(tab, path)
+    toggle = tab.page.locator("#show-collision")
+    assert toggle.is_visible() and not toggle.is_checked()
+    hidden = canvas_pixels(tab, shots / "urdf-visuals.png").astype(int)
+    toggle.check()
+    tab.page.wait_for_timeout(200)
+    shown = canvas_pixels(tab, shots / "urdf-visuals-and-collision.png").astype(int)
+    assert np.any(np.abs(shown - hidden) > 8, axis=2).sum() > 100  # the cylinder appears
+    assert tab.errors == [] and tab.blocked == []
+    plain = write_html(request, result, tmp_path / "plain.html")  # no leave to read files
+    open_page(tab, plain)
+    assert not tab.page.locator("#show-collision").is_visible()

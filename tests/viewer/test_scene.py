@@ -10,9 +10,12 @@ import numpy as np
 import pytest
 
 import kdqp
+import kdqp.models
+import kdqp.schemas
 from kdqp.se3 import quat_to_matrix
-from kdqp.viewer import ViewerError, page_html, scene_data
+from kdqp.viewer import MeshFiles, ViewerError, page_html, scene_data
 from kdqp.viewer.page import _script_json
+from tests.viewer.conftest import ARM_URDF
 
 
 def pose_matrix(p: list[float]) -> Any:
@@ -172,3 +175,32 @@ def test_garbage_in_a_result_is_named(where: tuple[Any, ...], value: Any, field:
     with pytest.raises(ViewerError) as info:
         scene_data(request, bad)
     assert info.value.field == field
+
+
+def test_urdf_visuals_are_drawn_when_their_files_may_be_read(urdf_arm: Any) -> None:
+    request, result, mesh_dir = urdf_arm
+    spec = kdqp.models.from_urdf(ARM_URDF, "base", "tool")
+    closed = scene_data(request, result)  # no leave to read files: no visuals
+    assert closed["visuals"] == [] and closed["visual_poses"] == []
+    data = scene_data(request, result, MeshFiles(base_dir=mesh_dir))
+    names = [v["name"] for v in data["visuals"]]
+    assert len(names) == 2 and all(n.startswith("arm/") for n in names)  # <visual> only
+    mesh = next(v for v in data["visuals"] if v["kind"] == "mesh")
+    assert np.ptp(np.asarray(mesh["vertices"]), axis=0) == pytest.approx([0.1, 0.1, 0.3],
+                                                                         abs=1e-6)
+    box = next(v for v in data["visuals"] if v["kind"] == "box")
+    assert box["size"] == pytest.approx([0.2, 0.04, 0.04])
+    k = len(result["t"]) - 1
+    q = np.asarray(result["robots"][0]["q"])[k]
+    bodies = kdqp.Robot("arm", [kdqp.Joint(kdqp.JointType(j.type), tuple(j.axis),  # type: ignore[arg-type]
+                                           tuple(j.point)) for j in spec.joints],
+                        spec.tool.matrix()).kinematics_with_bodies(q)[2]
+    link = next(x for x in kdqp.models.from_urdf(
+        ARM_URDF.replace("<collision>", "<!--").replace("</collision>", "-->").replace(
+            "visual>", "collision>"), "base", "tool").links if x.shape.type == "box")
+    expected = bodies[link.after_joint + 1] @ link.pose.matrix()
+    got = pose_matrix(data["visual_poses"][k][names.index(box["name"])])
+    assert np.allclose(got, expected, atol=2e-6)
+    with pytest.raises(kdqp.RequestError) as info:  # the mesh file is not there
+        scene_data(request, result, MeshFiles(base_dir=mesh_dir / "elsewhere"))
+    assert info.value.field is not None and info.value.field.startswith("robots[0].urdf")

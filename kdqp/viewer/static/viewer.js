@@ -4,7 +4,8 @@
 // [x, y, z, qx, qy, qz, qw], world frame); tools (K×R×7); skeletons (K×R×(n+2)×3);
 // object (K×7 or null); paths (list of point lists); closest {clearance (K) [m], pair,
 // a, b (K×3)}; plan_clearance (K or null); robots [{name, joints, q, qd, qdd?}];
-// sample_index (K): each drawn sample's index in the result, of sample_total.
+// sample_index (K): each drawn sample's index in the result, of sample_total; visuals (V)
+// and visual_poses (K×V×7): URDF visual shapes, when the page was given their files.
 import * as THREE from 'three';
 import { OrbitControls } from 'three/addons/controls/OrbitControls.js';
 
@@ -83,7 +84,22 @@ function robotColour(name) {
 const box = new THREE.Box3();
 for (const frame of data.skeletons) for (const sk of frame) for (const p of sk) box.expandByPoint(new THREE.Vector3(...p));
 for (const path of data.paths) for (const p of path) box.expandByPoint(new THREE.Vector3(...p));
-if (data.poses.length) for (const p of data.poses[0]) box.expandByPoint(new THREE.Vector3(p[0], p[1], p[2]));
+function shapeRadius(s) {
+  // Radius of a ball about the shape's origin holding the whole shape [m].
+  if (s.kind === 'sphere') return s.radius;
+  if (s.kind === 'capsule' || s.kind === 'cylinder') return s.radius + s.length / 2;
+  if (s.kind === 'box') return Math.hypot(...s.size) / 2;
+  return Math.max(...s.vertices.map((v) => Math.hypot(...v)));
+}
+function expandByShapes(shapes, poses) {
+  shapes.forEach((s, i) => {
+    const r = shapeRadius(s), p = poses[i];
+    box.expandByPoint(new THREE.Vector3(p[0] - r, p[1] - r, p[2] - r));
+    box.expandByPoint(new THREE.Vector3(p[0] + r, p[1] + r, p[2] + r));
+  });
+}
+if (data.poses.length) expandByShapes(data.shapes, data.poses[0]);
+if ((data.visuals || []).length) expandByShapes(data.visuals, data.visual_poses[0]);
 const size = Math.max(box.getSize(new THREE.Vector3()).length(), 0.2);
 const centre = box.getCenter(new THREE.Vector3());
 
@@ -107,7 +123,20 @@ const shapeMeshes = data.shapes.map((s, i) => {
   (s.static ? scene : moving).add(mesh);
   return mesh;
 });
-const hasShapes = data.shapes.some((s) => !s.static && !s.object);
+// Visual shapes (URDF <visual>, when its mesh files could be read) move with their robot;
+// the collision shapes of those robots are then shown on demand only.
+const visuals = data.visuals || [];
+const visualMeshes = visuals.map((s) => {
+  const mesh = new THREE.Mesh(shapeGeometry(s), material(robotColour(s.group)));
+  moving.add(mesh);
+  return mesh;
+});
+const withVisuals = new Set(visuals.map((s) => s.group));
+function showCollisionShapes(on) {
+  data.shapes.forEach((s, i) => { if (!s.object && withVisuals.has(s.group)) shapeMeshes[i].visible = on; });
+  dirty = true;
+}
+const hasShapes = data.shapes.some((s) => !s.static && !s.object) || visuals.length > 0;
 const jointRadius = hasShapes ? 0.004 * size : 0.012 * size;
 const skeletons = data.robots.map((r, i) => {
   const m = material(ROBOT_COLOURS[i % ROBOT_COLOURS.length]);
@@ -207,6 +236,7 @@ let highlighted = [];
 function showSample(k) {
   current = k;
   if (data.poses.length) data.shapes.forEach((s, i) => { if (!s.static) setPose(shapeMeshes[i], data.poses[k][i]); });
+  visualMeshes.forEach((m, i) => setPose(m, data.visual_poses[k][i]));
   data.robots.forEach((r, i) => {
     const pts = data.skeletons[k][i];
     skeletons[i].balls.forEach((b, j) => b.position.set(...pts[j]));
@@ -294,6 +324,12 @@ const extent = new THREE.Box3();
 for (const k of [0, K >> 1, K - 1]) { showSample(k); scene.updateMatrixWorld(true); extent.union(new THREE.Box3().setFromObject(moving)); }
 for (const m of shapeMeshes) if (m.parent === scene) extent.union(new THREE.Box3().setFromObject(m));
 grid.position.set(Math.round(centre.x * 10) / 10, Math.round(centre.y * 10) / 10, Math.min(0, extent.min.z - 0.02 * size));
+if (visuals.length) {
+  const toggle = el('show-collision');
+  el('collision-toggle').hidden = false;
+  toggle.addEventListener('change', () => showCollisionShapes(toggle.checked));
+  showCollisionShapes(false);
+}
 camera.position.copy(centre).add(new THREE.Vector3(1.1, -1.6, 0.9).normalize().multiplyScalar(1.25 * size));
 camera.near = size / 200;
 camera.far = size * 20;
