@@ -5,6 +5,7 @@ from __future__ import annotations
 import html
 import sys
 import types
+from pathlib import Path
 from typing import Any
 
 import httpx
@@ -12,6 +13,7 @@ import pytest
 
 from kdqp.viewer import show
 from kdqp.viewer.local import SERVED, stop_all
+from tests.viewer.conftest import Tab
 
 
 def test_show_serves_the_page_on_loopback(plans: Any, monkeypatch: pytest.MonkeyPatch) -> None:
@@ -28,7 +30,7 @@ def test_show_serves_the_page_on_loopback(plans: Any, monkeypatch: pytest.Monkey
         httpx.get(url, timeout=1.0)
 
 
-def test_show_in_a_notebook_returns_an_inline_display(plans: Any,
+def test_show_in_a_notebook_returns_an_inline_display(plans: Any, tab: Tab, tmp_path: Path,
                                                       monkeypatch: pytest.MonkeyPatch) -> None:
     class ZMQInteractiveShell:  # what Jupyter's kernel runs
         pass
@@ -49,3 +51,10 @@ def test_show_in_a_notebook_returns_an_inline_display(plans: Any,
     assert isinstance(out, HTML) and out.data.startswith("<iframe srcdoc=\"")
     inner = html.unescape(out.data.split('srcdoc="', 1)[1].split('" style=', 1)[0])
     assert inner.startswith("<!doctype html>") and "kdqp viewer — cell" in inner
+    cell = tmp_path / "notebook.html"  # the cell's output as a notebook page holds it
+    cell.write_text(f"<!doctype html><html><body><h1>notebook</h1>{out.data}</body></html>")
+    tab.page.goto(cell.as_uri())
+    frame = tab.page.frame_locator("iframe")
+    frame.locator("body[data-ready='1']").wait_for()
+    assert frame.locator("#time-readout").inner_text().startswith("t = 0.000 s")
+    assert tab.errors == [] and tab.blocked == []
