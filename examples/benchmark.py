@@ -9,6 +9,8 @@ Sections (each skipped with a note when its optional parts are missing):
 * ``collision``: ``examples/bench_collision.py`` (dual-arm step with 14 capsules).
 * ``http``: ``examples/bench_http.py`` (the paper plan through HTTP vs in process).
 * ``pink``: ``examples/bench_pink.py`` (single Panda: kdqp vs pink).
+* ``timing``: ``examples/bench_timing.py`` (given, scaled and optimal timing of the paper's
+  carry: plan times and durations).
 
 Run::
 
@@ -145,7 +147,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description="kdqp benchmark")
     parser.add_argument("--quick", action="store_true", help="fewer repeats")
     parser.add_argument("--json", type=Path, default=Path("benchmark.json"))
-    parser.add_argument("--only", default="core,collision,http,pink")
+    parser.add_argument("--only", default="core,collision,http,pink,timing")
     args = parser.parse_args(argv)
     wanted = {s.strip() for s in args.only.split(",") if s.strip()}
     report: dict[str, Any] = {
@@ -156,7 +158,7 @@ def main(argv: list[str] | None = None) -> int:
     if "core" in wanted:
         report["core"] = core(2 if args.quick else 5)
         print_core(report["core"])
-    for name in ("collision", "http", "pink"):
+    for name in ("collision", "http", "pink", "timing"):
         if name in wanted:
             report[name] = _section(name, args.quick)
             print_section(name, report[name])

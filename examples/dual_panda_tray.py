@@ -49,7 +49,7 @@ def _base(name: str) -> Array:
 def tray_path(t: float, duration: float, start: Array) -> Array:
     """Tray pose in the world at ``t`` [s] (4×4): sway, lift and yaw, at rest at both ends."""
     s = 0.5 * (1.0 - math.cos(2.0 * math.pi * t / duration))  # 0 → 1 → 0, zero speed at ends
-    w = math.sin(2.0 * math.pi * t / duration)
+    w = math.sin(2.0 * math.pi * t / duration) * s  # sway there and back, also from rest
     pose = start.copy()
     pose[:3, 3] += [0.15 * w, 0.0, 0.10 * s]
     pose[:3, :3] = rotation_about([0.0, 0.0, 1.0], 0.25 * w) @ start[:3, :3]

@@ -21,6 +21,13 @@ from kdqp.se3 import Array
 class PoseTrajectory:
     """A smooth pose trajectory through timed waypoints.
 
+    With ``boundary="clamped"`` the motion starts and stops at rest, orientation included:
+    the rotation spline (which has no end conditions of its own) is read through a time
+    warp on the first and last segments, ``τ = t_0 + h g((t − t_0)/h)`` with
+    ``g(u) = 6u³ − 8u⁴ + 3u⁵`` (``g = g' = g'' = 0`` at the end, ``g = g' = 1``, ``g'' = 0``
+    where it meets the next segment), so the angular speed is 0 at both ends and the
+    angular rate stays C¹.
+
     Args:
         times: Strictly increasing waypoint times (N,) [s], N ≥ 2.
         poses: Waypoint poses in the world (N×4×4).
@@ -41,6 +48,7 @@ class PoseTrajectory:
             bc = "natural"  # a straight line between two waypoints
         self._position = CubicSpline(self.times, stack[:, :3, 3], bc_type=bc)
         self._rotation = RotationSpline(self.times, Rotation.from_matrix(stack[:, :3, :3]))
+        self._clamped = boundary == "clamped"
 
     @property
     def start(self) -> float:
@@ -56,10 +64,27 @@ class PoseTrajectory:
         """Poses at times ``t`` (K,) within ``[start, end]``: K×4×4, world frame."""
         tt = np.clip(np.atleast_1d(np.asarray(t, dtype=float)), self.start, self.end)
         out = np.zeros((tt.size, 4, 4))
-        out[:, :3, :3] = self._rotation(tt).as_matrix()
+        out[:, :3, :3] = self._rotation(self._warp(tt)[0]).as_matrix()
         out[:, :3, 3] = self._position(tt)
         out[:, 3, 3] = 1.0
         return out
+
+    def _warp(self, t: Array) -> tuple[Array, Array]:
+        """Rotation time ``τ(t)`` and ``dτ/dt`` (identity unless clamped; class docstring)."""
+        if not self._clamped:
+            return t, np.ones_like(t)
+        tau, rate = t.copy(), np.ones_like(t)
+        t0, t1 = self.times[0], self.times[1]
+        tn, tm = self.times[-1], self.times[-2]
+        first = t < t1
+        u = (t[first] - t0) / (t1 - t0)
+        tau[first] = t0 + (t1 - t0) * u ** 3 * (6.0 - 8.0 * u + 3.0 * u * u)
+        rate[first] = u * u * (18.0 - 32.0 * u + 15.0 * u * u)
+        last = t > tm
+        u = (tn - t[last]) / (tn - tm)
+        tau[last] = tn - (tn - tm) * u ** 3 * (6.0 - 8.0 * u + 3.0 * u * u)
+        rate[last] = u * u * (18.0 - 32.0 * u + 15.0 * u * u)
+        return tau, rate
 
     def twists(self, t: ArrayLike) -> Array:
         """Exact world twists ``[ω; v_O]`` of the trajectory at times ``t``: K×6.
@@ -68,8 +93,9 @@ class PoseTrajectory:
         point at the world origin, in [rad/s] and [m/s].
         """
         tt = np.clip(np.atleast_1d(np.asarray(t, dtype=float)), self.start, self.end)
-        rot = self._rotation(tt).as_matrix()
-        omega = np.einsum("kij,kj->ki", rot, self._rotation(tt, 1))  # body → world
+        tau, rate = self._warp(tt)
+        rot = self._rotation(tau).as_matrix()
+        omega = np.einsum("kij,kj->ki", rot, self._rotation(tau, 1)) * rate[:, None]
         p = self._position(tt)
         pdot = self._position(tt, 1)
         return np.concatenate([omega, pdot - np.cross(omega, p)], axis=1)

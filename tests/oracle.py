@@ -39,13 +39,26 @@ def tool_in_world(robot: dict[str, Any], q: np.ndarray) -> np.ndarray:
     return pose @ _pose(robot.get("tool"))
 
 
+def _clamp_warp(t: np.ndarray, times: np.ndarray) -> np.ndarray:
+    """A clamped trajectory's rotation time: on the first and last waypoint intervals the
+    blend ``6u³ − 8u⁴ + 3u⁵`` brings the turn to rest at the ends (README, trajectories)."""
+    out = times.copy()
+    for a, b, sign in ((t[0], t[1], 1.0), (t[-1], t[-2], -1.0)):
+        inside = (times - a) * sign < (b - a) * sign
+        u = (times[inside] - a) / (b - a)
+        out[inside] = a + (b - a) * (6 * u**3 - 8 * u**4 + 3 * u**5)
+    return out
+
+
 def trajectory_at(spec: dict[str, Any], times: np.ndarray) -> np.ndarray:
     """Poses of a request trajectory at ``times`` (K×4×4), by scipy's splines."""
     t = np.asarray(spec["times"], dtype=float)
     poses = [_pose(p) for p in spec["poses"]]
     positions = CubicSpline(t, [p[:3, 3] for p in poses],
                             bc_type=_BC[spec.get("boundary", "not-a-knot")])(times)
-    rotations = RotationSpline(t, Rotation.from_matrix([p[:3, :3] for p in poses]))(times)
+    spline = RotationSpline(t, Rotation.from_matrix([p[:3, :3] for p in poses]))
+    rotations = spline(_clamp_warp(t, np.asarray(times, dtype=float))
+                       if spec.get("boundary") == "clamped" else times)
     out = np.tile(np.eye(4), (times.size, 1, 1))
     out[:, :3, :3] = rotations.as_matrix()
     out[:, :3, 3] = positions

@@ -32,3 +32,23 @@ def test_committed_paper_request_is_current() -> None:
 
     committed = json.loads((ROOT / "examples" / "paper_dual_roboturb.json").read_text())
     assert committed == json.loads(json.dumps(paper_request()))
+
+
+def test_time_optimal_example_runs_headless(tmp_path: Path) -> None:
+    """Both carries in every timing mode: the paper's feasible as given, the fast tray
+    only when scaled or optimal; the figures are written."""
+    sys.path.insert(0, str(ROOT / "examples"))
+    import time_optimal_carry
+
+    summary = time_optimal_carry.run(tmp_path, quick=True, verbose=False)
+    paper, tray = summary["paper"], summary["tray"]
+    assert {m["status"] for m in paper.values() if isinstance(m, dict)} == {"ok"}
+    assert paper["optimal"]["duration_s"] < paper["given"]["duration_s"]
+    assert tray["given"]["status"] == "infeasible"
+    assert tray["scaled"]["status"] == tray["optimal"]["status"] == "ok"
+    assert tray["optimal"]["duration_s"] <= tray["scaled"]["duration_s"]
+    for case in (paper, tray):
+        png = Path(case["path_speed_figure"])
+        assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+        for mode in ("given", "scaled", "optimal"):
+            assert Path(case[mode]["figure"]).stat().st_size > 10_000

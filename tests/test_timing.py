@@ -104,12 +104,12 @@ def test_optimal_duration_is_toppra_on_the_same_path(paper_modes) -> None:
 
 
 def test_fast_panda_tray_breaks_given_and_holds_scaled_and_optimal() -> None:
-    """Two Pandas (Franka's acceleration and jerk limits): at 1.5 s the given timing breaks
+    """Two Pandas (Franka's acceleration and jerk limits): at 1.3 s the given timing breaks
     them; scaled and optimal timing keep every limit."""
-    req, _ = build_request(duration=1.5, dt=0.01, collision=False, waypoints=16)
+    req, _ = build_request(duration=1.3, dt=0.01, collision=False, waypoints=16)
     given = kdqp.plan(req)
     assert given.status == "infeasible"
-    assert "limit of" in given.message  # names the binding joint limit
+    assert "binding: the acceleration limit of right" in given.message
     results = {}
     for mode in ("scaled", "optimal"):
         timed = copy.deepcopy(req)

@@ -1,0 +1,54 @@
+"""Timing modes: the paper's carry (acceleration limit 2 rad/s² or m/s² on every joint)
+planned with ``given``, ``scaled`` and ``optimal`` timing; plan time of each against the
+``given`` plan (target for ``optimal``: ≤ 2×) and the durations found.
+
+Run ``python examples/bench_timing.py``; ``run()`` returns the figures (a section of
+``examples/benchmark.py``).
+"""
+
+from __future__ import annotations
+
+import copy
+import statistics
+import time
+from typing import Any
+
+import kdqp
+from kdqp.paper import paper_request
+
+TARGET_RATIO = 2.0
+
+
+def _request(mode: str) -> dict[str, Any]:
+    req = paper_request()
+    req["task"]["timing"] = mode
+    for r in req["robots"]:
+        for j in r["joints"]:
+            j["max_acceleration"] = 2.0
+    return req
+
+
+def run(quick: bool = False) -> dict[str, Any]:
+    """Median plan time [ms] and duration [s] of each mode, and optimal/given."""
+    repeats = 2 if quick else 5
+    out: dict[str, Any] = {}
+    for mode in ("given", "scaled", "optimal"):
+        req = _request(mode)
+        kdqp.plan(copy.deepcopy(req))  # warm up (imports, caches)
+        times, result = [], None
+        for _ in range(repeats):
+            start = time.perf_counter()
+            result = kdqp.plan(copy.deepcopy(req))
+            times.append(time.perf_counter() - start)
+        assert result is not None
+        out[f"{mode}_status"] = result.status
+        out[f"{mode}_plan_ms"] = statistics.median(times) * 1e3
+        out[f"{mode}_duration_s"] = result.diagnostics.duration_s
+    out["optimal_over_given_plan_time"] = out["optimal_plan_ms"] / out["given_plan_ms"]
+    out["meets_ratio"] = out["optimal_over_given_plan_time"] <= TARGET_RATIO
+    return out
+
+
+if __name__ == "__main__":
+    for key, value in run().items():
+        print(f"{key:32s} {value}")
