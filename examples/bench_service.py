@@ -8,7 +8,8 @@ reports
 * for each attack load of issue 15 (the attack suite's, ``tests/service/attack``, at
   larger sizes): the peak resident memory of the server process and of one worker
   (psutil, sampled every 20 ms), the longest ``/v1/health`` answer (polled every 50 ms
-  over one keep-alive connection, from a thread of this process) and the answers;
+  over one keep-alive connection) and the answers, each load against a fresh server and
+  watched by the attack suite's watcher process (``tests/service/attack/monitor.py``);
 * the load held: small plans (the paper's, dt = 0.1 s, 64 samples) sent open loop at
   rising rates for a few seconds each; the held rate is the highest whose answers are
   all 200 and whose p99 latency is under the deadline (``--deadline``, 1 s).
@@ -24,14 +25,13 @@ from __future__ import annotations
 import argparse
 import asyncio
 import concurrent.futures
-import http.client
 import json
 import math
 import platform
 import selectors
 import socket
+import subprocess
 import sys
-import threading
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager, suppress
@@ -48,74 +48,37 @@ from kdqp.paper import paper_request
 from kdqp.service.testing import ServerProcess, serve
 
 WORKERS = 2
+#: Offered rates of the load-held steps [plans/s].
+RATES = (2.0, 5.0, 10.0, 15.0, 20.0, 30.0, 40.0, 50.0, 60.0, 80.0, 100.0)
 ENV = {"KDQP_LOG_LEVEL": "warning", "KDQP_HEADER_TIMEOUT_S": "2", "KDQP_BODY_TIMEOUT_S": "2",
        "KDQP_PLAN_TIMEOUT_S": "30"}
 JSON_HEADERS = {"Content-Type": "application/json"}
 
 
-class Watch:
-    """Peak memory of the server and its workers, and health latencies, while in use."""
+#: The attack suite's watcher (a separate process: its health polls share no GIL with
+#: the loads driven from this one).
+MONITOR = Path(__file__).resolve().parents[1] / "tests" / "service" / "attack" / "monitor.py"
 
-    def __init__(self, server: ServerProcess) -> None:
-        self.server = server
-        self.stop = threading.Event()
-        self.rss_server = self.rss_worker = 0.0
-        self.health: list[float] = []
-        self.health_failures = 0
 
-    def _rss(self) -> None:
-        proc = psutil.Process(self.server.pid)
-        while not self.stop.is_set():
-            with suppress(psutil.NoSuchProcess):
-                self.rss_server = max(self.rss_server, proc.memory_info().rss / 1e6)
-                for child in proc.children(recursive=True):
-                    with suppress(psutil.NoSuchProcess):
-                        self.rss_worker = max(self.rss_worker, child.memory_info().rss / 1e6)
-            self.stop.wait(0.02)
-
-    def _health(self) -> None:
-        host, port = _address(self.server)
-        conn = http.client.HTTPConnection(host, port, timeout=10)
-        while not self.stop.is_set():
-            start = time.perf_counter()
-            try:
-                conn.request("GET", "/v1/health")
-                response = conn.getresponse()
-                response.read()
-                ok = response.status == 200
-            except (OSError, http.client.HTTPException):
-                ok = False
-                conn.close()
-                conn = http.client.HTTPConnection(host, port, timeout=10)
-            self.health.append(time.perf_counter() - start)
-            self.health_failures += not ok
-            self.stop.wait(0.05)
-        conn.close()
-
-    @contextmanager
-    def watching(self) -> Iterator[Watch]:
-        """Watch for the duration of the block (at least 1 s)."""
-        threads = [threading.Thread(target=self._rss, daemon=True),
-                   threading.Thread(target=self._health, daemon=True)]
-        for thread in threads:
-            thread.start()
-        start = time.monotonic()
-        try:
-            yield self
-        finally:
-            time.sleep(max(0.0, start + 1.0 - time.monotonic()))
-            self.stop.set()
-            for thread in threads:
-                thread.join(15)
-
-    def figures(self) -> dict[str, Any]:
-        """Peaks [MB], longest and median health answer [ms], failed health polls."""
-        lat = sorted(self.health) or [math.nan]
-        return {"server_peak_mb": round(self.rss_server, 1),
-                "worker_peak_mb": round(self.rss_worker, 1),
-                "health_max_ms": round(1e3 * lat[-1], 1),
-                "health_p50_ms": round(1e3 * lat[len(lat) // 2], 1),
-                "health_failures": self.health_failures}
+@contextmanager
+def watching(server: ServerProcess, report: dict[str, Any]) -> Iterator[None]:
+    """Watch ``server`` during the block (at least 1 s); fills ``report`` with the peak
+    resident memory of the server and of one worker [MB] and the health latencies [ms]."""
+    host, port = _address(server)
+    proc = subprocess.Popen([sys.executable, str(MONITOR), host, str(port), str(server.pid)],
+                            stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    assert proc.stdout is not None and proc.stdout.readline().strip() == "ready"
+    start = time.monotonic()
+    try:
+        yield
+    finally:
+        time.sleep(max(0.0, start + 1.0 - time.monotonic()))
+        out, _ = proc.communicate("", timeout=60)
+        watch = json.loads(out.strip().splitlines()[-1])
+        report.update(server_peak_mb=watch["rss_server_mb"], worker_peak_mb=watch["rss_worker_mb"],
+                      health_max_ms=round(watch["health_max_ms"], 1),
+                      health_p50_ms=round(watch["health_p50_ms"], 1),
+                      health_failures=watch["health_n"] - watch["health_statuses"].get("200", 0))
 
 
 def _address(server: ServerProcess) -> tuple[str, int]:
@@ -278,19 +241,21 @@ LOADS: dict[str, Callable[[ServerProcess, bool], list[Any]]] = {
 }
 
 
-def attacks(server: ServerProcess, quick: bool) -> dict[str, Any]:
-    """Every load of :data:`LOADS` with its figures."""
-    out = {}
+def attacks(quick: bool) -> dict[str, Any]:
+    """Every load of :data:`LOADS`, each against a fresh server, with its figures."""
+    out: dict[str, Any] = {}
     for name, load in LOADS.items():
-        watch = Watch(server)
-        with watch.watching():
-            start = time.perf_counter()
-            statuses = load(server, quick)
-            seconds = time.perf_counter() - start
-        out[name] = watch.figures() | {"answers": _tally(statuses), "seconds": round(seconds, 1)}
-        print(f"  {name:38s} server {out[name]['server_peak_mb']:6.0f} MB  worker "
-              f"{out[name]['worker_peak_mb']:5.0f} MB  health max "
-              f"{out[name]['health_max_ms']:6.1f} ms  {out[name]['answers']}", flush=True)
+        row: dict[str, Any] = {}
+        with serve(ENV, workers=WORKERS) as server:
+            with watching(server, row):
+                start = time.perf_counter()
+                statuses = load(server, quick)
+                row["seconds"] = round(time.perf_counter() - start, 1)
+            row["answers"] = _tally(statuses)
+        out[name] = row
+        print(f"  {name:38s} server {row['server_peak_mb']:6.0f} MB  worker "
+              f"{row['worker_peak_mb']:5.0f} MB  health max {row['health_max_ms']:6.1f} ms  "
+              f"{row['answers']}", flush=True)
     return out
 
 
@@ -334,8 +299,7 @@ def load_held(server: ServerProcess, deadline_s: float, quick: bool) -> dict[str
     body = json.dumps(paper_request(dt=0.1)).encode()
     seconds = 3.0 if quick else 5.0
     steps, held = [], 0.0
-    rate = 10.0
-    while rate <= 200.0:
+    for rate in RATES:
         step = asyncio.run(_offered(server.url, body, rate, seconds))
         steps.append(step)
         good = step["ok_share"] == 1.0 and step["p99_ms"] < 1e3 * deadline_s
@@ -345,18 +309,18 @@ def load_held(server: ServerProcess, deadline_s: float, quick: bool) -> dict[str
         if not good:
             break
         held = step["done_per_s"]
-        rate += 10.0
     return {"deadline_s": deadline_s, "workers": WORKERS, "held_plans_per_s": held,
             "steps": steps}
 
 
 def run(quick: bool = False, deadline_s: float = 1.0) -> dict[str, Any]:
     """Measure the service under the attack loads and the load it holds."""
+    print("attack loads (2 workers, default limits, a fresh server each)")
+    loads = attacks(quick)
+    print(f"load held (small plans, p99 under {deadline_s:g} s, all 200)")
     with serve(ENV, workers=WORKERS) as server:
-        httpx.post(f"{server.url}/v1/plan", json=paper_request(dt=0.1), timeout=60)  # warm
-        print("attack loads (2 workers, default limits)")
-        loads = attacks(server, quick)
-        print(f"load held (small plans, p99 under {deadline_s:g} s, all 200)")
+        for _ in range(4):  # warm both workers
+            httpx.post(f"{server.url}/v1/plan", json=paper_request(dt=0.1), timeout=60)
         held = load_held(server, deadline_s, quick)
     return {"machine": {"python": platform.python_version(), "platform": platform.platform(),
                         "cpus": psutil.cpu_count()},
