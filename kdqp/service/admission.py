@@ -29,7 +29,7 @@ import math
 from collections.abc import Callable, Iterator
 from typing import Any
 
-from starlette.concurrency import run_in_threadpool
+from anyio import CapacityLimiter, to_thread
 from starlette.requests import Request
 
 from kdqp.compile import PlanProblem, compile_request
@@ -37,6 +37,9 @@ from kdqp.errors import LimitError
 from kdqp.service.errors import ApiError
 from kdqp.service.pool import Place
 from kdqp.service.settings import RESULT_BYTES_PER_VALUE, Settings
+
+#: Threads of one service compiling requests at once.
+COMPILE_THREADS = 2
 
 
 def limit_error(field: str, what: str, count: int, name: str, settings: Settings) -> ApiError:
@@ -217,8 +220,8 @@ async def read_body(request: Request, settings: Settings) -> bytes:
     return bytes(body)
 
 
-async def admit(request: Request, settings: Settings,
-                reserve: Callable[[], Place]) -> tuple[PlanProblem, Place]:
+async def admit(request: Request, settings: Settings, reserve: Callable[[], Place],
+                limiter: CapacityLimiter | None = None) -> tuple[PlanProblem, Place]:
     """Admit a plan request: body, overload check, then decoding and compiling in a thread.
 
     Args:
@@ -226,6 +229,9 @@ async def admit(request: Request, settings: Settings,
         settings: The limits.
         reserve: Takes the request's place in the pool, or raises the 503 (``Overloaded``,
             full job store); called once the body is read, before any parsing.
+        limiter: Bounds the threads compiling at once (:data:`COMPILE_THREADS` per
+            service): decoding and validation hold the GIL, so fewer threads keep the
+            event loop (``/v1/health``) responsive.
 
     Returns:
         What the worker plans (the compiled problem) and its place in the pool.
@@ -237,7 +243,8 @@ async def admit(request: Request, settings: Settings,
     body = await read_body(request, settings)
     place = reserve()
     try:
-        problem = await run_in_threadpool(validate_plan_request, body, settings)
+        problem = await to_thread.run_sync(validate_plan_request, body, settings,
+                                           limiter=limiter)
     except BaseException:
         place.release()
         raise

@@ -6,9 +6,11 @@ import asyncio
 import contextlib
 import logging
 
+from anyio import CapacityLimiter
 from starlette.requests import Request
 
 from kdqp.compile import PlanProblem
+from kdqp.service.admission import COMPILE_THREADS
 from kdqp.service.errors import ServiceError
 from kdqp.service.jobs import JobStore
 from kdqp.service.pool import Place, WorkerPool
@@ -41,6 +43,14 @@ class Service:
                              retry_after=settings.retry_after_s,
                              store_bytes=settings.job_store_mb * 2**20)
         self.started = False
+        self._compile_limiter: CapacityLimiter | None = None
+
+    @property
+    def compile_limiter(self) -> CapacityLimiter:
+        """Bounds the admission threads (made on first use, inside the event loop)."""
+        if self._compile_limiter is None:
+            self._compile_limiter = CapacityLimiter(COMPILE_THREADS)
+        return self._compile_limiter
 
     async def start(self) -> None:
         """Start the workers."""

@@ -690,6 +690,39 @@ def test_compile_runs_off_the_event_loop(harness: LoopThread,
     assert len(threads) == 2 and loop_thread not in threads
 
 
+def test_compile_threads_bounded(harness: LoopThread, monkeypatch: pytest.MonkeyPatch) -> None:
+    """At most COMPILE_THREADS requests are decoded and compiled at once (GIL holders)."""
+    running, peak = [0], [0]
+    lock = threading.Lock()
+    real = admission.validate_plan_request
+
+    def slow(body: bytes, settings: Settings) -> Any:
+        with lock:
+            running[0] += 1
+            peak[0] = max(peak[0], running[0])
+        try:
+            time.sleep(0.2)
+            return real(body, settings)
+        finally:
+            with lock:
+                running[0] -= 1
+
+    monkeypatch.setattr(admission, "validate_plan_request", slow)
+    for _ in range(300):  # earlier jobs may still hold their places
+        health = call(harness, "GET", "/v1/health").json()
+        if health["busy"] == 0 and health["queued"] == 0:
+            break
+        time.sleep(0.05)
+
+    async def go() -> list[httpx.Response]:
+        async with harness.client() as client:
+            return list(await asyncio.gather(*(
+                client.post("/v1/plan", json=small_request(dt=0.5)) for _ in range(4))))
+
+    assert [r.status_code for r in harness.run(go())] == [200] * 4
+    assert peak[0] == admission.COMPILE_THREADS
+
+
 async def _thread_ident() -> int:
     return threading.get_ident()
 
@@ -796,13 +829,16 @@ def test_job_cap_full_of_unfinished_is_503() -> None:
 def test_job_results_bounded_store() -> None:
     """Results live on disk within KDQP_JOB_STORE_MB: oldest evicted, too large a 413."""
     with LoopThread(Settings(workers=1, job_store_mb=1)) as h:
+        store = h.app.state.service.jobs.results
+        assert store.budget == 2**20
         ids = []
-        for _ in range(3):  # ≈ 0.4 MB each: the third evicts the first
+        for _ in range(3):  # room for two results: the third evicts the first
             job = call(h, "POST", "/v1/plans", json=paper_request()).json()
             assert wait_job(h, job["id"])[-1]["state"] == "done"
             ids.append(job["id"])
-        store = h.app.state.service.jobs.results
-        assert store.used <= 2**20 and len(store) == 2
+            if len(ids) == 1:
+                store.budget = int(2.5 * store.used)
+        assert store.used <= store.budget and len(store) == 2
         assert call(h, "GET", f"/v1/plans/{ids[0]}").status_code == 404
         r = call(h, "GET", f"/v1/plans/{ids[2]}")
         assert r.status_code == 200 and int(r.headers["Content-Length"]) == len(r.content)
