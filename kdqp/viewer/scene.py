@@ -8,7 +8,8 @@ frame [m]:
 * the pose of every collision shape (robot links, carried-object shapes, obstacles);
 * every robot's tool frame and joint "skeleton" (base, joint points, tool);
 * the carried object's frame (carry task) and the path of the object or tools;
-* the closest checked pair, its witness points and its exact clearance.
+* the closest checked pair, its witness points and its exact clearance;
+* with :class:`MeshFiles`, the pose of every ``<visual>`` shape of inline URDF robots.
 
 Poses are ``[x, y, z, qx, qy, qz, qw]`` (quaternion scalar last), rounded to 1 µm.
 """

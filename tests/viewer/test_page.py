@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import io
 from pathlib import Path
 from typing import Any
@@ -147,3 +148,18 @@ def test_urdf_visuals_with_collision_shapes_on_demand(urdf_arm: Any, tab: Tab,
     plain = write_html(request, result, tmp_path / "plain.html")  # no leave to read files
     open_page(tab, plain)
     assert not tab.page.locator("#show-collision").is_visible()
+
+
+def test_names_are_text_not_markup(plans: Any, tab: Tab, tmp_path: Path) -> None:
+    request, result = copy.deepcopy(plans["paper"])
+    evil = '<img src="x" id="injected">'
+    request["robots"][0]["name"] = evil
+    for grasp in request["task"]["grasps"]:
+        if grasp["robot"] == "left":
+            grasp["robot"] = evil
+    result["robots"][0]["name"] = evil
+    request["robots"][0]["joints"][0]["name"] = evil
+    open_page(tab, write_html(request, result, tmp_path / "names.html"))
+    assert tab.page.locator("#injected").count() == 0
+    assert evil in tab.page.locator("#robots").inner_text()
+    assert tab.errors == [] and tab.blocked == []

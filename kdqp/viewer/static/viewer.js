@@ -177,16 +177,20 @@ function bar(value, lo, hi) {
 
 const jointRows = data.robots.map((r, i) => {
   const section = document.createElement('section');
-  section.innerHTML = `<h3 style="color:#${ROBOT_COLOURS[i % ROBOT_COLOURS.length].toString(16).padStart(6, '0')}">${r.name}</h3>`;
+  const heading = document.createElement('h3'); // names are user input: text, never HTML
+  heading.style.color = `#${ROBOT_COLOURS[i % ROBOT_COLOURS.length].toString(16).padStart(6, '0')}`;
+  heading.textContent = r.name;
+  section.appendChild(heading);
   const table = document.createElement('table');
   table.className = 'joints';
   const hasQdd = Array.isArray(r.qdd);
   table.innerHTML = `<tr><th>joint</th><th>q</th><th>in limits</th><th>q̇</th><th>in ± limit</th>${hasQdd ? '<th>q̈</th><th>in ± limit</th>' : ''}</tr>`;
   const rows = r.joints.map((j) => {
     const tr = document.createElement('tr');
-    tr.innerHTML = `<td>${j.name}</td><td class="num q"></td><td><div class="bar"><i></i></div></td>` +
+    tr.innerHTML = `<td class="joint-name"></td><td class="num q"></td><td><div class="bar"><i></i></div></td>` +
       `<td class="num qd"></td><td><div class="bar speed"><i></i></div></td>` +
       (hasQdd ? '<td class="num qdd"></td><td><div class="bar accel"><i></i></div></td>' : '');
+    tr.querySelector('.joint-name').textContent = j.name;
     table.appendChild(tr);
     return tr;
   });
