@@ -65,6 +65,8 @@ H11_SLACK_BYTES = 1024 * 1024
 #: reading (and dropping) what the client still sends, so that the client reads the
 #: answer instead of a reset [s].
 LINGER_S = 0.5
+#: Most bytes read (and dropped) from a lingering connection; then reading pauses.
+LINGER_BYTES = 1024 * 1024
 
 #: Paths not counted by the concurrency limit (cheap, and what monitoring polls).
 EXEMPT_PATHS = frozenset({"/v1/health"})
@@ -224,6 +226,7 @@ class GuardedH11Protocol(H11Protocol):
         self._header_timer: asyncio.TimerHandle | None = None
         self._body = BodyClock(self.loop, self.limits.body_timeout_s, self._body_timeout)
         self._pending = 0  # bytes of headers received and not yet parsed into a request
+        self._drop_left = 0  # bytes a lingering connection may still read and drop
 
     def connection_made(self, transport: asyncio.Transport) -> None:  # type: ignore[override]
         """Refuse a connection beyond the cap (503), else serve it with a header timer."""
@@ -249,6 +252,7 @@ class GuardedH11Protocol(H11Protocol):
     def _linger(self, answer: bytes | None) -> None:
         """Send ``answer``, shut the writing side, drop further input, close soon."""
         self._lingering = True
+        self._drop_left = LINGER_BYTES
         if answer is not None:
             self.transport.write(answer)
         if self.transport.can_write_eof():
@@ -258,6 +262,9 @@ class GuardedH11Protocol(H11Protocol):
     def data_received(self, data: bytes) -> None:
         """Feed h11, then check the header size and (re)arm or stop the timers."""
         if self._lingering:
+            self._drop_left -= len(data)
+            if self._drop_left < 0:
+                self.transport.pause_reading()
             return
         super().data_received(data)
         if self.transport.is_closing():
