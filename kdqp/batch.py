@@ -53,7 +53,7 @@ COLLISION_FACTOR = 2.0
 #: Longest accepted request id (characters).
 MAX_ID_LENGTH = 200
 
-Status = Literal["ok", "infeasible", "solver_failed", "error"]
+Status = Literal["ok", "relaxed", "infeasible", "solver_failed", "error"]
 RequestId = str | int | None
 
 

@@ -98,8 +98,8 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _summary(counts: dict[str, int], done: int, wall: float) -> int:
-    parts = ", ".join(f"{counts[k]} {k}" for k in ("ok", "infeasible", "solver_failed", "error")
-                      if counts.get(k))
+    parts = ", ".join(f"{counts[k]} {k}" for k in ("ok", "relaxed", "infeasible",
+                                                   "solver_failed", "error") if counts.get(k))
     rate = done / wall if wall > 0 else 0.0
     print(f"kdqp plan --batch: {done} requests in {wall:.2f} s ({rate:.1f}/s): "
           f"{parts or 'nothing to plan'}", file=sys.stderr)

@@ -149,6 +149,8 @@ def compile_request(request: PlanRequest | dict[str, Any], *,
         raise RequestError("solver.backend", f"unknown QP backend {req.solver.backend!r}; "
                            f"installed: {available_backends()}")
     system = build_system(req)
+    if system.planar:
+        _check_in_plane(system)
     count = sample_count(system.start, system.end, req.dt)
     limits.check("max_samples", count, "dt", "samples")
     limits.check("max_result_values", 2 * count * sum(r.dof for r in system.robots), "dt",
@@ -159,6 +161,36 @@ def compile_request(request: PlanRequest | dict[str, Any], *,
                        _scene(req, system, collision, limits),
                        sample_times(system.start, system.end, req.dt), _weights(req, system),
                        _starts(req, system), _timing(req), limits)
+
+
+#: How far a planar task may leave its arms' plane [m] / tilt out of it [rad].
+PLANE_TOLERANCE = 1e-9
+
+
+def _check_in_plane(system: System) -> None:
+    """Every waypoint of a planar task keeps each tool in its arm's plane: the same height
+    and the same tilt as at ``q = 0`` (planar joints turn about z and slide in x-y only).
+
+    Raises:
+        RequestError: naming the waypoint, its height offset [m] and tilt [rad].
+    """
+    free = system.initial_free()
+    for c in system.chains:
+        if not isinstance(c.trajectory, PoseTrajectory):
+            continue
+        field = c.field.replace("virtual_chain", "trajectory") if "tools[" in c.field \
+            else "task.trajectory"
+        for i, t in enumerate(c.trajectory.times):
+            for robot, tool in zip(system.robots, system.desired_tools(float(t), free),
+                                   strict=True):
+                home = robot.tool_at_zero_in_world
+                offset = abs(float(tool[2, 3] - home[2, 3]))
+                tilt = float(np.abs(tool[2, :3] - home[2, :3]).max())
+                if offset > PLANE_TOLERANCE or tilt > PLANE_TOLERANCE:
+                    raise RequestError(f"{field}.poses[{i}]", f"puts {robot.name}'s tool "
+                                       f"{offset:.3g} m off its plane and tilts it by "
+                                       f"{tilt:.3g} rad out of it; a planar task stays in "
+                                       "the arms' plane (z and the tilt of q = 0)")
 
 
 def _check_timing(req: PlanRequest, system: System) -> None:
@@ -448,10 +480,13 @@ def _starts(req: PlanRequest, system: System) -> tuple[Array | None, ...]:
         if q.size != robot.dof:
             raise RequestError(field, f"has {q.size} values for {robot.dof} joints")
         for j in range(robot.dof):
+            name = robot.joints[j].name
             if q[j] < robot.lower[j]:
-                raise JointLimitError(f"{field}[{j}]", j, float(q[j]), float(robot.lower[j]))
+                raise JointLimitError(f"{field}[{j}]", j, float(q[j]), float(robot.lower[j]),
+                                      name)
             if q[j] > robot.upper[j]:
-                raise JointLimitError(f"{field}[{j}]", j, float(q[j]), float(robot.upper[j]))
+                raise JointLimitError(f"{field}[{j}]", j, float(q[j]), float(robot.upper[j]),
+                                      name)
         dist, ang = (float(x) for x in pose_gaps(system.planar, desired[i],
                                                  robot.tool_in_world(q)))
         if dist > START_TOLERANCE or ang > START_TOLERANCE:

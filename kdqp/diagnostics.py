@@ -204,10 +204,15 @@ def to_result(problem: PlanProblem, out: PlanOutput, task_time: Array | None = N
         robots.append(RobotTrajectory(name=robot.name, joint_names=names,
                                       q=out.q[:, sl].tolist(), qd=out.qd[:, sl].tolist(),
                                       qdd=qdd[:, sl].tolist()))
-    relaxed = any(r.status == "relaxed" for r in out.records)
-    message = out.message or ("relaxed at some steps" if relaxed else "")
+    relaxed = sum(r.status == "relaxed" for r in out.records)
+    status, message = out.status, out.message
+    if relaxed and status == "ok":
+        status = "relaxed"
+        message = (f"relaxed at {relaxed} of {len(out.records)} steps: the task is missed by "
+                   f"up to {figures['max_task_error_m']:.3g} m and "
+                   f"{figures['max_task_error_rad']:.3g} rad")
     task = out.times if task_time is None else task_time
-    return PlanResult(status=out.status, message=message, t=out.times.tolist(), robots=robots,
+    return PlanResult(status=status, message=message, t=out.times.tolist(), robots=robots,
                       task_time=task.tolist(), failed_step=out.failed_step,
                       diagnostics=Diagnostics(**figures))
 

@@ -49,9 +49,11 @@ class JointLimitError(RequestError):
         bound: The bound it breaks [rad] or [m].
     """
 
-    def __init__(self, field: str, joint: int, value: float, bound: float) -> None:
+    def __init__(self, field: str, joint: int, value: float, bound: float,
+                 name: str = "") -> None:
         side = "below the lower" if value < bound else "above the upper"
-        super().__init__(field, f"joint {joint} value {value:.6g} is {side} limit {bound:.6g}")
+        label = name or f"joint_{joint + 1}"  # 1-based, as in results and plots
+        super().__init__(field, f"{label} value {value:.6g} is {side} limit {bound:.6g}")
         self.joint = joint
         self.value = value
         self.bound = bound

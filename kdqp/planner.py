@@ -224,6 +224,10 @@ class Planner:
                       for c in system.chains]
         self._has_free = system.n_free > 0
         self._ends_at_rest = self._at_rest(float(self.times[-1]))
+        # The damped pseudo-inverse trades accuracy on purpose and open loop drifts: their
+        # samples are not corrected to the tolerance (their error is reported instead).
+        self._corrects = settings.feedback_gain > 0.0 and not (
+            settings.method == "pinv" and settings.damping > 0.0)
         if not self._has_free:
             self._desired_all = np.ascontiguousarray(self._desired_batch())
 
@@ -428,7 +432,7 @@ class Planner:
             self.desired_tools(state.k + 1, free_next)
         targets = None if self._has_free else nxt
         error = sample_error(kin[0], desired)
-        while (error > s.sample_tolerance and s.feedback_gain > 0.0 and record.status == "ok"
+        while (error > s.sample_tolerance and self._corrects and record.status == "ok"
                and record.corrections < MAX_CORRECTIONS):
             x, q_next, free_next = self._correct(context, x, state, h, targets)
             if self._has_free:

@@ -536,7 +536,10 @@ class PlanResult(BaseModel):
 
     model_config = ConfigDict(arbitrary_types_allowed=True)
 
-    status: Literal["ok", "infeasible", "solver_failed"]
+    status: Literal["ok", "relaxed", "infeasible", "solver_failed"] = Field(
+        description="ok: every sample meets the task and the limits; relaxed: the limits held "
+        "but the task was missed (solver.relax), by the message's figure; infeasible or "
+        "solver_failed: stopped at failed_step with the partial trajectory.")
     message: str = ""
     t: list[float] | Any
     robots: list[RobotTrajectory]

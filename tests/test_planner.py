@@ -144,8 +144,10 @@ def test_relaxed_task_keeps_limits_and_reports_the_miss() -> None:
     req = planar_line_request(upper)
     req["solver"].update(method="qp", relax=True)
     res = kdqp.plan(req)
-    assert res.status == "ok"
+    assert res.status == "relaxed"  # an "ok" would hide a miss of centimetres
     assert "relaxed" in res.diagnostics.step_status
+    miss = f"{res.diagnostics.max_task_error_m:.3g} m"
+    assert res.message.startswith("relaxed at ") and miss in res.message
     assert np.asarray(res.robots[0].q)[:, 0].max() <= upper + 1e-9
     assert res.diagnostics.max_task_slack > 1e-4
     assert res.diagnostics.max_task_error_m > 1e-3  # the task was missed, and said so
@@ -322,3 +324,45 @@ def test_oracle_sees_a_wrong_trajectory() -> None:
         r.q = r.q[1:] + r.q[-1:]
     dist, _ = oracle.task_errors(request, shifted)
     assert dist > 1e-4
+
+
+def test_damped_pseudo_inverse_reports_its_error_without_failing() -> None:
+    """damping trades accuracy on purpose: the plan ends ok, its error in the diagnostics."""
+    result = kdqp.plan(paper_request(method="pinv", damping=0.01))
+    assert result.status == "ok", result.message
+    d = result.diagnostics
+    assert d.corrections == 0
+    assert 1e-9 < d.max_task_error_m < 1e-3  # it drifts a little, and says so
+    exact = kdqp.plan(paper_request(method="pinv"))
+    assert exact.diagnostics.max_task_error_m < d.max_task_error_m
+
+
+def test_joint_limit_errors_count_joints_like_results() -> None:
+    """A q0 outside a limit names the joint as results and plots do (1-based / its name)."""
+    req = planar_line_request(None)
+    req["robots"][0]["joints"][2]["upper"] = 0.1
+    req["robots"][0]["q0"] = [0.0, 0.0, 0.5]
+    with pytest.raises(kdqp.JointLimitError) as info:
+        kdqp.plan(req)
+    assert info.value.field == "robots[0].q0[2]" and info.value.joint == 2
+    assert "joint_3 value 0.5" in info.value.message
+
+
+@pytest.mark.parametrize(("lift", "tilt"), [(2e-6, 0.0), (0.0, 1e-4)])
+def test_planar_request_off_the_plane_is_refused(lift: float, tilt: float) -> None:
+    """One meaning for planar requests: a waypoint off the arms' plane is refused with its
+    field and offset (it used to stop at step 0 with a false 'limits' message)."""
+    req = planar_line_request(None)
+    pose = req["task"]["tools"][0]["trajectory"]["poses"][2]
+    pose["position"][2] += lift
+    if tilt:
+        pose["quat_xyzw"] = [math.sin(tilt / 2), 0.0, 0.0, math.cos(tilt / 2)]
+    with pytest.raises(kdqp.RequestError) as info:
+        kdqp.plan(req)
+    assert info.value.field == "task.tools[0].trajectory.poses[2]"
+    assert "off its plane" in info.value.message
+
+
+def test_planar_requests_in_the_plane_still_plan() -> None:
+    assert kdqp.plan(planar_line_request(None)).status == "ok"
+    assert kdqp.plan(planar_bar_request(True)).status == "ok"
