@@ -64,7 +64,8 @@ class BatchResult:
     Attributes:
         index: Position of the request in the input (0-based).
         id: The request's ``"id"``, or ``None``.
-        status: The plan's status (``"ok"``, ``"infeasible"``, ``"solver_failed"``), or
+        status: The plan's status (``"ok"``, ``"relaxed"``, ``"infeasible"``,
+            ``"solver_failed"``), or
             ``"error"`` when no plan result exists (then see ``error``).
         body: The :class:`~kdqp.schemas.PlanResult` JSON bytes, or ``None``.
         error: ``{"type", "message", "field"}`` when ``status`` is ``"error"``: a
