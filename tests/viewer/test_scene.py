@@ -204,3 +204,13 @@ def test_urdf_visuals_are_drawn_when_their_files_may_be_read(urdf_arm: Any) -> N
     with pytest.raises(kdqp.RequestError) as info:  # the mesh file is not there
         scene_data(request, result, MeshFiles(base_dir=mesh_dir / "elsewhere"))
     assert info.value.field is not None and info.value.field.startswith("robots[0].urdf")
+
+
+def test_vendored_three_is_the_pinned_release() -> None:
+    from kdqp.viewer import THREE_VERSION
+    from kdqp.viewer.page import static_text
+
+    revision = THREE_VERSION.split(".")[1]
+    assert f'const t="{revision}"' in static_text("three/three.core.min.js")[:400]
+    assert "MIT License" in static_text("three/LICENSE")
+    assert f"three@{THREE_VERSION}" in static_text("VERSIONS.txt")
