@@ -9,10 +9,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from kdqp.compile import robot_from_spec
 from kdqp.errors import RequestError
 from kdqp.models import from_urdf
 from kdqp.models.dh import Convention, DHRow, dh_forward, dh_transform, from_dh
-from kdqp.system import robot_from_spec
 
 ROBOTS = Path(str(distribution("example-robot-data").locate_file(
     "cmeel.prefix/share/example-robot-data/robots")))

@@ -54,9 +54,9 @@ def test_bench_pink_agrees_with_kdqp() -> None:
 def test_pink_and_kdqp_resolve_the_redundancy_alike() -> None:
     """Both take the least-norm joint speeds of the same task: same joint path."""
     bench = _load("bench_pink")
+    from kdqp.compile import robot_from_spec
     from kdqp.interpolation import PoseTrajectory
     from kdqp.models.panda import Q_READY, panda
-    from kdqp.system import robot_from_spec
 
     robot = robot_from_spec(panda("panda"), "r")
     start = robot.tool_in_world(np.array(Q_READY))

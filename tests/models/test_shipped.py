@@ -10,13 +10,13 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
+from kdqp.compile import robot_from_spec
 from kdqp.errors import RequestError
 from kdqp.models import MODELS, from_urdf, load, names
 from kdqp.models.iiwa import iiwa7
 from kdqp.models.panda import panda
 from kdqp.schemas import RobotSpec
 from kdqp.se3 import adjoint, inverse
-from kdqp.system import robot_from_spec
 
 ROBOTS = Path(str(distribution("example-robot-data").locate_file(
     "cmeel.prefix/share/example-robot-data/robots")))
