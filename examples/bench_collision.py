@@ -41,8 +41,8 @@ from kdqp.collision.model import CollisionModel
 from kdqp.compile import compile_request
 from kdqp.diagnostics import clearance_along
 from kdqp.paper import paper_request
-from kdqp.qp.problem import StepContext
 from kdqp.scenes import bench_obstacles, scene_request
+from kdqp.terms import StepContext
 
 TARGET_US = 250.0
 
@@ -130,8 +130,8 @@ def run(quick: bool = False) -> dict[str, Any]:
     fcl_seconds = float(sum(fcl))
     with kernels.use("numpy"):  # the same steps with everything on numpy
         numpy_model = build_model(problem.scene, problem.system, problem.collision)
-        numpy_times, _, _ = _collision_steps(numpy_model, contexts, d_s, gain,
-                                             max(1, repeats - 2))
+        numpy_times, _, _ = _collision_steps(numpy_model, _contexts(request, result), d_s,
+                                             gain, max(1, repeats - 2))  # fresh contexts
     candidates = []
     for ctx in contexts[:: max(1, len(contexts) // 50)]:
         cand, _ = model.broad_phase(model.place(list(ctx.bodies), list(ctx.tools)))
