@@ -417,7 +417,8 @@ def build_config(app: ASGIApp, settings: Any) -> uvicorn.Config:
                            retry_after_s=settings.retry_after_s)
     return uvicorn.Config(
         guarded, host=settings.host, port=settings.port, log_level=settings.log_level,
-        http=protocol_class(limits),
+        # the service logs one line per request itself (with its request id)
+        access_log=False, http=protocol_class(limits),
         h11_max_incomplete_event_size=settings.max_header_bytes + H11_SLACK_BYTES,
         timeout_keep_alive=settings.keepalive_s, backlog=2048,
         # uvicorn's own cap (a plain-text 503) stays above ours, as a backstop
