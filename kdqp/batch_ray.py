@@ -112,10 +112,15 @@ def _remote(ray: Any) -> Any:
 def _init(ray: Any, options: RayOptions) -> None:
     if ray.is_initialized():
         return
-    if options.address is not None:
-        ray.init(address=options.address)
-    else:
-        ray.init(num_cpus=options.num_cpus, include_dashboard=False)
+    try:
+        if options.address is not None:
+            ray.init(address=options.address)
+        else:
+            ray.init(num_cpus=options.num_cpus, include_dashboard=False)
+    except Exception as exc:  # unreachable cluster, bad address, ...
+        where = f"the Ray cluster at {options.address[:100]!r}" if options.address else "Ray"
+        raise KdqpError(f"cannot start or join {where}: {type(exc).__name__}: "
+                        f"{str(exc)[:200]}", field="address") from None
 
 
 def _results(ray: Any, ref: Any, chunk: list[Item], retries: int) -> Iterator[BatchResult]:

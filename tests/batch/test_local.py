@@ -125,3 +125,10 @@ def test_keyboard_interrupt_stops_the_workers() -> None:
     finally:
         timer.cancel()
     assert not children_running(MARKER, os.getpid())
+
+
+def test_unreachable_ray_cluster_is_a_clear_error() -> None:
+    with pytest.raises(KdqpError, match="cannot start or join the Ray cluster") as err:
+        list(kdqp.batch([short_request()], executor="ray", address="ray://127.0.0.1:1",
+                        progress=False))
+    assert err.value.field == "address"
