@@ -24,9 +24,11 @@ from collections.abc import AsyncIterator
 from dataclasses import dataclass, field
 from typing import Any
 
+from anyio import to_thread
 from fastapi.responses import Response, StreamingResponse
 
 from kdqp.compile import PlanProblem
+from kdqp.schemas import PlanRequest
 from kdqp.service.errors import ServiceError, envelope, internal_answer
 from kdqp.service.pool import Place, WorkerPool
 from kdqp.service.results import ResultReader, ResultStore, ResultTooLargeError
@@ -50,13 +52,26 @@ class Job:
     task: asyncio.Task[None] | None = field(default=None, repr=False)
     entered: bool = False
     place: Place | None = field(default=None, repr=False)
-    problem: PlanProblem | None = field(default=None, repr=False)  # shown by .../view
+    compiled: PlanProblem | None = field(default=None, repr=False)  # until the job ends
     results: ResultStore | None = field(default=None, repr=False)
 
     @property
     def finished(self) -> bool:
         """Whether the job ended (done, failed or cancelled)."""
         return self.state in ("done", "failed", "cancelled")
+
+    @property
+    def problem(self) -> PlanProblem | StoredRequest | None:
+        """What the job plans: the compiled problem while it runs; once done, its request
+        read back from the store (``.request``, for the viewer page); else ``None``.
+
+        A finished job keeps nothing of its problem in memory.
+        """
+        if self.compiled is not None:
+            return self.compiled
+        if self.state == "done" and self.results is not None and self.id in self.results:
+            return StoredRequest(self.results, self.id)
+        return None
 
     @property
     def body(self) -> bytes | None:
@@ -77,6 +92,25 @@ class Job:
         """The :class:`JobView` JSON (the result is spliced in without re-encoding)."""
         body = self.body
         return self.head() + (b"null" if body is None else body) + b"}"
+
+
+class StoredRequest:
+    """The request of a done job, kept on disk beside its result.
+
+    Args:
+        results: The store.
+        key: The job's id.
+    """
+
+    def __init__(self, results: ResultStore, key: str) -> None:
+        self._results = results
+        self._key = key
+
+    @property
+    def request(self) -> PlanRequest | None:
+        """The validated request (read and parsed on each access), or ``None`` if evicted."""
+        data = self._results.read_extra(self._key)
+        return None if not data else PlanRequest.model_validate_json(data)
 
 
 async def _stream(head: bytes, reader: ResultReader) -> AsyncIterator[bytes]:
@@ -150,7 +184,7 @@ class JobStore:
             ServiceError: 503 when the cap holds only unfinished jobs or the pool is full.
         """
         place = self.reserve() if place is None else place
-        job = Job(id=uuid.uuid4().hex, created_at=time.time(), problem=payload, place=place,
+        job = Job(id=uuid.uuid4().hex, created_at=time.time(), compiled=payload, place=place,
                   results=self.results)
         self._jobs[job.id] = job
         job.task = asyncio.get_running_loop().create_task(
@@ -234,12 +268,17 @@ class JobStore:
             job.error_status, answer = internal_answer(request_id)
             job.error, job.state = answer["error"], "failed"
         finally:
+            job.compiled = None  # a finished job holds no problem in memory
             job.finished_at = time.time()
             job.finished_mono = time.monotonic()
 
     async def _keep(self, job: Job, body: bytes) -> None:
-        """Store a job's result (evicting the oldest results and their jobs) and end it."""
-        for key in await self.results.put(job.id, body):
+        """Store a job's result and request (evicting the oldest results and their jobs)
+        and end it."""
+        problem = job.compiled
+        request = b"" if problem is None else (
+            await to_thread.run_sync(problem.request.model_dump_json)).encode()
+        for key in await self.results.put(job.id, body, request):
             log.info("job %s evicted: its result made room (KDQP_JOB_STORE_MB)", key)
             self._jobs.pop(key, None)
         job.state = "done"

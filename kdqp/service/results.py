@@ -1,7 +1,8 @@
 """Job results on disk, within a byte budget, evicted oldest first, read in chunks.
 
-A finished job's result (its JSON, as the worker answered it) is written to an
-anonymous temporary file (unlinked at once, so nothing is left behind even if the
+A finished job's result (its JSON, as the worker answered it), with optional extra bytes
+after it (the job's request, for its viewer page), is written to an anonymous temporary
+file (unlinked at once, so nothing is left behind even if the
 service is killed) and only its size is kept in memory. The results together hold at
 most ``budget`` bytes (``KDQP_JOB_STORE_MB``): storing one more evicts the oldest ones
 first; a result larger than the whole budget is refused. Readers get their own
@@ -79,7 +80,8 @@ class ResultStore:
 
     def __init__(self, budget: int) -> None:
         self.budget = budget
-        self._files: OrderedDict[str, tuple[int, int]] = OrderedDict()  # key -> (fd, size)
+        # key -> (fd, size of the result, size of the extra bytes after it)
+        self._files: OrderedDict[str, tuple[int, int, int]] = OrderedDict()
         self.used = 0
 
     def __len__(self) -> int:
@@ -88,8 +90,13 @@ class ResultStore:
     def __contains__(self, key: object) -> bool:
         return key in self._files
 
-    async def put(self, key: str, body: bytes) -> list[str]:
-        """Store ``body`` under ``key`` (written in a thread).
+    async def put(self, key: str, body: bytes, extra: bytes = b"") -> list[str]:
+        """Store ``body`` (and ``extra`` after it) under ``key`` (written in a thread).
+
+        Args:
+            key: Its key.
+            body: The result.
+            extra: Bytes kept with it (:meth:`read_extra`), counted in the budget.
 
         Returns:
             The keys evicted to make room (oldest first).
@@ -98,7 +105,7 @@ class ResultStore:
             ResultTooLargeError: ``body`` is larger than the whole budget.
             OSError: the file could not be written (nothing is stored).
         """
-        size = len(body)
+        size = len(body) + len(extra)
         if size > self.budget:
             raise ResultTooLargeError(size, self.budget)
         evicted = []
@@ -113,18 +120,23 @@ class ResultStore:
             self.used -= size
             raise
         try:
-            await to_thread.run_sync(_write_all, fd, body)
+            await to_thread.run_sync(_write_all, fd, body, extra)
         except BaseException:
             os.close(fd)
             self.used -= size
             raise
-        self._files[key] = (fd, size)
+        self._files[key] = (fd, len(body), len(extra))
         return evicted
 
     def reader(self, key: str) -> ResultReader | None:
         """A download of the result, or ``None`` when it is not (or no longer) stored."""
         entry = self._files.get(key)
         return None if entry is None else ResultReader(os.dup(entry[0]), entry[1])
+
+    def read_extra(self, key: str) -> bytes | None:
+        """The extra bytes stored with the result (blocking), or ``None``."""
+        entry = self._files.get(key)
+        return None if entry is None else os.pread(entry[0], entry[2], entry[1])
 
     def read(self, key: str) -> bytes | None:
         """The whole result (blocking; for small results and tests), or ``None``."""
@@ -136,7 +148,7 @@ class ResultStore:
         entry = self._files.pop(key, None)
         if entry is not None:
             os.close(entry[0])
-            self.used -= entry[1]
+            self.used -= entry[1] + entry[2]
 
     def close(self) -> None:
         """Forget every result."""
@@ -151,10 +163,11 @@ def _anonymous_file() -> int:
     return fd
 
 
-def _write_all(fd: int, body: bytes) -> None:
-    view = memoryview(body)
-    while view:
-        view = view[os.write(fd, view):]
+def _write_all(fd: int, *parts: bytes) -> None:
+    for part in parts:
+        view = memoryview(part)
+        while view:
+            view = view[os.write(fd, view):]
 
 
 __all__ = ["CHUNK_BYTES", "ResultReader", "ResultStore", "ResultTooLargeError"]

@@ -774,6 +774,10 @@ def test_job_progress_then_result(harness: LoopThread) -> None:
     assert [d for d, _ in seen] == sorted(d for d, _ in seen)
     result = kdqp.PlanResult.model_validate(job["result"]).arrays()
     assert result.status == "ok" and np.shape(result.robots[0].q) == (total, 7)
+    kept = harness.app.state.service.jobs.get(job["id"])
+    assert kept.compiled is None  # a finished job holds no problem in memory
+    stored = kept.problem.request  # its request is read back from the store
+    assert stored == kdqp.parse_request(request)
 
 
 def test_job_errors_unknown_and_cancel(harness: LoopThread) -> None:

@@ -76,3 +76,18 @@ def test_results_leave_no_files_behind() -> None:
         assert store.used == 0 and len(store) == 0
 
     asyncio.run(go())
+
+
+def test_extra_bytes_kept_beside_the_result() -> None:
+    async def go() -> None:
+        store = ResultStore(budget=100)
+        await store.put("a", b"r" * 30, b"q" * 20)
+        assert store.used == 50 and store.read("a") == b"r" * 30
+        assert store.read_extra("a") == b"q" * 20
+        assert await _download(store, "a") == b"r" * 30  # downloads stop at the result
+        assert await store.put("b", b"s" * 60) == ["a"]  # the extra bytes count
+        assert store.read_extra("a") is None and store.read_extra("b") == b""
+        with pytest.raises(ResultTooLargeError):
+            await store.put("c", b"t" * 60, b"u" * 41)
+
+    asyncio.run(go())
