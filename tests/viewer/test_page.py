@@ -91,6 +91,11 @@ def test_clearance_readout_is_the_plans_figure(name: str, plans: Any, tab: Tab,
     k = int(np.argmin(figures))
     assert figures[k] == pytest.approx(result["diagnostics"]["min_clearance_m"])
     open_page(tab, write_html(request, result, tmp_path / f"{name}.html"))
+    plot = tab.page.locator("#clearance-plot")  # a click on the clearance plot scrubs
+    box = plot.bounding_box()
+    assert box is not None
+    plot.click(position={"x": box["width"] * k / (len(figures) - 1), "y": box["height"] / 2})
+    assert abs(tab.page.evaluate("window.kdqpViewer.sample()") - k) <= 2
     set_sample(tab, k)
     readout = tab.page.locator("#clearance")
     assert float(readout.get_attribute("data-m") or "nan") == pytest.approx(figures[k],

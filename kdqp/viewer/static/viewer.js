@@ -227,6 +227,36 @@ function updatePanel(k) {
   }));
 }
 
+// Clearance over time: drawn once, with a marker at the current sample; a click scrubs.
+const plot = el('clearance-plot');
+const plotValues = data.closest.clearance;
+const finite = plotValues.filter((c) => c !== null);
+plot.hidden = finite.length === 0;
+function drawPlot(k) {
+  if (plot.hidden) return;
+  const g = plot.getContext('2d'), w = plot.width, h = plot.height;
+  const hi = Math.max(...finite, data.safety_distance), lo = Math.min(...finite, 0, data.safety_distance);
+  const y = (c) => h - 4 - (h - 8) * (c - lo) / Math.max(hi - lo, 1e-9);
+  const x = (i) => (K > 1 ? (w - 2) * i / (K - 1) + 1 : w / 2);
+  g.clearRect(0, 0, w, h);
+  g.strokeStyle = '#d62728'; g.setLineDash([4, 3]); g.beginPath();
+  g.moveTo(0, y(data.safety_distance)); g.lineTo(w, y(data.safety_distance)); g.stroke();
+  g.setLineDash([]); g.strokeStyle = '#1d2129'; g.beginPath();
+  plotValues.forEach((c, i) => { if (c !== null) g.lineTo(x(i), y(c)); });
+  g.stroke();
+  g.strokeStyle = '#4e79a7'; g.beginPath(); g.moveTo(x(k), 0); g.lineTo(x(k), h); g.stroke();
+  g.fillStyle = '#5b6270'; g.font = '10px sans-serif';
+  g.fillText(`${(1e3 * hi).toFixed(1)} mm`, 4, 11);
+  g.fillText(`${(1e3 * lo).toFixed(1)} mm`, 4, h - 3);
+}
+plot.addEventListener('click', (e) => {
+  const r = plot.getBoundingClientRect();
+  const k = Math.round(((e.clientX - r.left) / r.width) * (K - 1));
+  const kk = Math.min(K - 1, Math.max(0, k));
+  simTime = data.t[kk];
+  showSample(kk);
+});
+
 function clearanceClass(c) {
   if (c === null) return 'none';
   if (c < data.safety_distance) return 'danger';
@@ -271,6 +301,7 @@ function showSample(k) {
   el('time').value = String(k);
   el('time-readout').textContent = `t = ${data.t[k].toFixed(3)} s / ${data.t[K - 1].toFixed(3)} s · sample ${data.sample_index[k] + 1}/${data.sample_total}`;
   updatePanel(k);
+  drawPlot(k);
   dirty = true;
 }
 
