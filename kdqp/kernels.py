@@ -170,12 +170,16 @@ def resolve(kernels: str | None = None) -> Choice:
 
 def kinematics_extension(choice: Choice) -> ModuleType | None:
     """The C module ``kdqp._kinematics`` for ``native``, None for ``numpy``."""
-    return _loaded()[0] if choice == NATIVE else None
+    if choice != NATIVE:
+        return None
+    return (_extensions if _extensions is not None else _loaded())[0]
 
 
 def collision_extension(choice: Choice) -> ModuleType | None:
     """The C module ``kdqp.collision._native`` for ``native``, None for ``numpy``."""
-    return _loaded()[1] if choice == NATIVE else None
+    if choice != NATIVE:
+        return None
+    return (_extensions if _extensions is not None else _loaded())[1]
 
 
 # -- the kernel protocols ---------------------------------------------------------------
