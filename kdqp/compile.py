@@ -12,6 +12,7 @@ service can compile in one process and plan in another.
 from __future__ import annotations
 
 import dataclasses
+import inspect
 from dataclasses import dataclass, fields
 from typing import Any
 
@@ -19,8 +20,8 @@ import numpy as np
 
 from kdqp.collision.geometry import check_pose, make_shape
 from kdqp.collision.pairs import CollisionScene, ShapeInput, build_scene
-from kdqp.config import CollisionConfig, SolverConfig, TimingConfig
-from kdqp.errors import JointLimitError, LimitError, RequestError
+from kdqp.config import CollisionConfig, IKConfig, SolverConfig, TimingConfig
+from kdqp.errors import JointLimitError, LimitError, RequestError, abbreviate
 from kdqp.interpolation import PoseTrajectory, path_parameter, sample_count, sample_times
 from kdqp.network import Edge
 from kdqp.qp.solve import available_backends
@@ -40,7 +41,7 @@ from kdqp.system import GROUND, System, TaskChain, assemble_system, tool_node
 from kdqp.virtual_chains import CHAIN_KINDS, VirtualChain
 
 __all__ = ["MAX_SAMPLES", "START_TOLERANCE", "PlanProblem", "RequestLimits",
-           "compile_request", "resolve_urdf"]
+           "compile_request", "resolve_model", "resolve_urdf"]
 
 #: Largest number of samples a request may ask for without other limits (memory guard).
 MAX_SAMPLES = 2_000_000
@@ -99,6 +100,7 @@ class PlanProblem:
         q0: Per robot, the given start (n_i,) [rad] or [m], or ``None`` to solve it.
         timing: How the task is timed.
         limits: The limits it was compiled under (a retimed task is held to them too).
+        ik: Per robot, how a start that is not given is solved (empty: the defaults).
     """
 
     request: PlanRequest
@@ -111,6 +113,7 @@ class PlanProblem:
     q0: tuple[Array | None, ...]
     timing: TimingConfig = dataclasses.field(default_factory=TimingConfig)
     limits: RequestLimits = dataclasses.field(default_factory=lambda: RequestLimits())
+    ik: tuple[IKConfig, ...] = ()
 
     @property
     def sample_count(self) -> int:
@@ -141,9 +144,10 @@ def compile_request(request: PlanRequest | dict[str, Any], *,
     limits = RequestLimits() if limits is None else limits
     req = parse_request(request)
     limits.check("max_robots", len(req.robots), "robots", "robots")
-    if any(r.urdf is not None for r in req.robots):
-        req = req.model_copy(update={"robots": [resolve_urdf(r, f"robots[{i}]", limits)
-                                                for i, r in enumerate(req.robots)]})
+    if any(r.urdf is not None or r.model is not None for r in req.robots):
+        req = req.model_copy(update={"robots": [
+            resolve_urdf(resolve_model(r, f"robots[{i}]"), f"robots[{i}]", limits)
+            for i, r in enumerate(req.robots)]})
     _check_counts(req, limits)
     if req.solver.method == "qp" and req.solver.backend not in available_backends():
         raise RequestError("solver.backend", f"unknown QP backend {req.solver.backend!r}; "
@@ -160,7 +164,7 @@ def compile_request(request: PlanRequest | dict[str, Any], *,
     return PlanProblem(req, system, _plain(SolverConfig, req.solver.model_dump()), collision,
                        _scene(req, system, collision, limits),
                        sample_times(system.start, system.end, req.dt), _weights(req, system),
-                       _starts(req, system), _timing(req), limits)
+                       _starts(req, system), _timing(req), limits, _ik(req, system))
 
 
 #: How far a planar task may leave its arms' plane [m] / tilt out of it [rad].
@@ -287,9 +291,65 @@ def resolve_urdf(spec: RobotSpec, field: str, limits: RequestLimits | None = Non
                                    "links": spec.links or converted.links, "urdf": None})
 
 
+def resolve_model(spec: RobotSpec, field: str) -> RobotSpec:
+    """Replace a shipped model's name by its joints, tool and collision links.
+
+    The factory gets the spec's ``name``, ``base`` and ``options``; the spec's own
+    ``links`` (when given), ``q0``, ``weights`` and ``ik`` are kept.
+
+    Raises:
+        RequestError: unknown model (``{field}.model``), unknown option or one of the
+            wrong type (``{field}.options.<key>``), or ``model`` together with ``joints``
+            or ``urdf``.
+    """
+    if spec.model is None:
+        if spec.options is not None:
+            raise RequestError(f"{field}.options", "options need a model")
+        return spec
+    from kdqp.models import MODELS, names
+
+    if spec.joints or spec.urdf is not None:
+        raise RequestError(f"{field}.model", "give a model, joints or a urdf, not several")
+    factory = MODELS.get(spec.model)
+    if factory is None:
+        raise RequestError(f"{field}.model", f"unknown robot model "
+                           f"{abbreviate(spec.model)!r}; shipped: {names()}")
+    options = dict(spec.options or {})
+    _check_options(factory, options, f"{field}.options")
+    try:
+        built = factory(name=spec.name, base=spec.base, **options)
+    except ValueError as exc:  # pydantic's ValidationError and RequestError are ValueErrors
+        raise RequestError(f"{field}.options", abbreviate(str(exc))) from None
+    n = len(built.joints)
+    for name in ("q0", "weights"):
+        value = getattr(spec, name)
+        if value is not None and len(value) != n:
+            raise RequestError(f"{field}.{name}", f"has {len(value)} values for {n} joints")
+    return spec.model_copy(update={"joints": built.joints, "tool": built.tool,
+                                   "links": spec.links or built.links, "model": None,
+                                   "options": None})
+
+
+def _check_options(factory: Any, options: dict[str, Any], field: str) -> None:
+    """Each option is a keyword of the factory with a value of its default's type."""
+    params = {k: p for k, p in inspect.signature(factory).parameters.items()
+              if p.kind is inspect.Parameter.KEYWORD_ONLY}
+    for key, value in options.items():
+        if key not in params:
+            raise RequestError(f"{field}.{abbreviate(key)}", f"unknown option; the model "
+                               f"takes {sorted(params)}")
+        default = params[key].default
+        kind = (int, float) if isinstance(default, float) else type(default)
+        if isinstance(value, bool) != isinstance(default, bool) or not isinstance(value, kind):
+            raise RequestError(f"{field}.{key}", f"expected {type(default).__name__}, got "
+                               f"{type(value).__name__}")
+        if isinstance(value, float) and not np.isfinite(value):
+            raise RequestError(f"{field}.{key}", "must be finite")
+
+
 def robot_from_spec(spec: RobotSpec, field: str) -> Robot:
     """Build a :class:`~kdqp.robot.Robot` from its request entry (resolving an inline URDF)."""
-    spec = resolve_urdf(spec, field)
+    spec = resolve_urdf(resolve_model(spec, field), field)
     joints = []
     for j in spec.joints:
         joints.append(Joint(
@@ -460,6 +520,24 @@ def _scene(req: PlanRequest, system: System, config: CollisionConfig,
         _shape_input(link, f"task.object_links[{j}]")
         for j, link in enumerate(req.task.object_links)]
     return build_scene(system, links, obstacles, object_links, config, limits.max_pairs)
+
+
+def _ik(req: PlanRequest, system: System) -> tuple[IKConfig, ...]:
+    """Per robot, its IK settings; a seed has one value per joint, within the limits."""
+    out = []
+    for i, (robot, spec) in enumerate(zip(system.robots, req.robots, strict=True)):
+        seed = spec.ik.seed
+        if seed is not None:
+            field = f"robots[{i}].ik.seed"
+            if len(seed) != robot.dof:
+                raise RequestError(field, f"has {len(seed)} values for {robot.dof} joints")
+            for j, v in enumerate(seed):
+                if not robot.lower[j] <= v <= robot.upper[j]:
+                    bound = robot.lower[j] if v < robot.lower[j] else robot.upper[j]
+                    raise JointLimitError(f"{field}[{j}]", j, float(v), float(bound))
+        out.append(IKConfig(None if seed is None else tuple(seed), spec.ik.attempts,
+                            spec.ik.prefer))
+    return tuple(out)
 
 
 def _weights(req: PlanRequest, system: System) -> tuple[Array, ...]:

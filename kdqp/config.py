@@ -57,3 +57,23 @@ class TimingConfig:
     mode: str = "given"
     max_linear_speed: float = float("inf")
     max_angular_speed: float = float("inf")
+
+
+@dataclass(frozen=True)
+class IKConfig:
+    """How the start of one robot is solved when its ``q0`` is not given
+    (:class:`kdqp.schemas.IKSettings`, :mod:`kdqp.start`).
+
+    Attributes:
+        seed: Joint values to start the search from (n,) [rad] or [m]; ``None``: the
+            middle of the joint ranges.
+        attempts: Number of seeds tried (the seed, the middle of the ranges, then
+            deterministic pseudo-random ones).
+        prefer: Which collision-free solution wins: ``seed`` (the one reached from the
+            seed, else the closest to it), ``center`` (farthest from the joint limits) or
+            ``clearance`` (largest clearance).
+    """
+
+    seed: tuple[float, ...] | None = None
+    attempts: int = 12
+    prefer: str = "seed"

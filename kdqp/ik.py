@@ -1,10 +1,15 @@
 """Inverse kinematics of one robot to a tool pose, within its joint limits.
 
 Levenberg–Marquardt steps solved as box-constrained QPs (daqp), from several seeds:
-the middle of the joint ranges, the given seed, then deterministic pseudo-random ones.
+the given seed, the middle of the joint ranges, then deterministic pseudo-random ones.
+:func:`solve_ik` returns the first solution; :func:`ik_solutions` yields every distinct
+one, in seed order (the start chooses among them, :mod:`kdqp.start`).
 """
 
 from __future__ import annotations
+
+from collections.abc import Iterator
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -16,6 +21,17 @@ from kdqp.se3 import Array, pose_error
 
 #: Closure error norm accepted as reached.
 IK_TOLERANCE = 1e-12
+#: Closure error norm of a solution [twist units].
+SOLVED = 1e-9
+#: Two solutions closer than this (largest joint difference) are the same [rad] or [m].
+SAME_SOLUTION = 1e-4
+
+
+@dataclass
+class IKSearch:
+    """The state of a search over seeds: the best closure error seen so far."""
+
+    best_error: float = np.inf
 
 
 def _ranges(robot: Robot) -> tuple[Array, Array]:
@@ -71,6 +87,43 @@ def _descend(robot: Robot, tool_in_world: Array, rows: list[int], q: Array,
     return best, best_err
 
 
+def ik_solutions(robot: Robot, tool_in_world: Array, *, rows: list[int] | None = None,
+                 seed: Array | None = None, attempts: int = 12, iterations: int = 200,
+                 search: IKSearch | None = None) -> Iterator[Array]:
+    """Every distinct solution reached from the seeds, in seed order.
+
+    Args:
+        robot: The robot.
+        tool_in_world: Target tool pose (4×4, world frame).
+        rows: Twist rows to close (planar: ``PLANAR_ROWS``); all six by default.
+        seed: Preferred start configuration (n,) [rad] or [m], tried first.
+        attempts: Number of seeds (the seed, the middle of the ranges, random ones).
+        iterations: Levenberg–Marquardt steps per seed.
+        search: Receives the best closure error seen (to report when nothing converges).
+
+    Yields:
+        Joint values (n,) within the limits with closure error ≤ :data:`SOLVED`, each
+        differing from the earlier ones by more than :data:`SAME_SOLUTION` in a joint.
+    """
+    rows = list(range(6)) if rows is None else rows
+    search = IKSearch() if search is None else search
+    found: list[Array] = []
+    for q in _seeds(robot, seed, attempts):
+        q, err = _descend(robot, tool_in_world, rows, q, iterations)
+        search.best_error = min(search.best_error, err)
+        if err >= SOLVED or any(np.max(np.abs(q - f)) < SAME_SOLUTION for f in found):
+            continue
+        found.append(q)
+        yield q
+
+
+def unreachable(robot: Robot, best_error: float, field: str | None) -> UnreachableError:
+    """The error of a robot whose seeds all fail to reach the task pose."""
+    return UnreachableError(
+        f"no configuration of robot {robot.name!r} within its limits reaches the task pose "
+        f"at the start (best closure error {best_error:.3g})", residual=best_error, field=field)
+
+
 def solve_ik(robot: Robot, tool_in_world: Array, *, rows: list[int] | None = None,
              seed: Array | None = None, attempts: int = 12, iterations: int = 200,
              field: str | None = None) -> Array:
@@ -86,19 +139,13 @@ def solve_ik(robot: Robot, tool_in_world: Array, *, rows: list[int] | None = Non
         field: Request field to name in the error.
 
     Returns:
-        Joint values (n,) with closure error ≤ 1e-9.
+        Joint values (n,) with closure error ≤ 1e-9: the first seed's that converges.
 
     Raises:
         UnreachableError: no seed converges.
     """
-    rows = list(range(6)) if rows is None else rows
-    best, best_err = np.zeros(robot.dof), np.inf
-    for q in _seeds(robot, seed, attempts):
-        q, err = _descend(robot, tool_in_world, rows, q, iterations)
-        if err < best_err:
-            best, best_err = q, err
-        if best_err < 1e-9:
-            return best
-    raise UnreachableError(
-        f"no configuration of robot {robot.name!r} within its limits reaches the task pose "
-        f"at the start (best closure error {best_err:.3g})", residual=best_err, field=field)
+    search = IKSearch()
+    for q in ik_solutions(robot, tool_in_world, rows=rows, seed=seed, attempts=attempts,
+                          iterations=iterations, search=search):
+        return q
+    raise unreachable(robot, search.best_error, field)

@@ -229,8 +229,24 @@ class Obstacle(_Model):
     pose: Pose = Field(default_factory=Pose)
 
 
+class IKSettings(_Model):
+    """How the start of a robot without ``q0`` is solved by inverse kinematics."""
+
+    seed: list[JointValue] | None = Field(
+        None, description="Joint values [rad] or [m] to start the search from (one per "
+        "joint); default: the middle of the joint ranges.")
+    attempts: int = Field(12, strict=True, ge=1, le=200, description="Number of seeds "
+                          "tried: the seed, the middle of the ranges, then deterministic "
+                          "pseudo-random ones.")
+    prefer: Literal["seed", "center", "clearance"] = Field(
+        "seed", description="Which collision-free solution wins: 'seed' the first in seed "
+        "order (the seed's own if collision-free), 'center' the farthest from the joint "
+        "limits, 'clearance' the one with the largest clearance.")
+
+
 class RobotSpec(_Model):
-    """A serial robot (the paper's Table 1 form), or a URDF chain to be converted to it."""
+    """A serial robot (the paper's Table 1 form), a URDF chain to be converted to it, or a
+    shipped model by name."""
 
     name: Name = Field(min_length=1)
     base: Pose = Field(default_factory=Pose, description="Base frame in the world.")
@@ -245,6 +261,12 @@ class RobotSpec(_Model):
     urdf: str | None = Field(None, description="Inline URDF text; replaces `joints` and `tool`.")
     base_link: Name | None = None
     tool_link: Name | None = None
+    model: Name | None = Field(None, description="Name of a shipped model (GET /v1/robots); "
+                               "replaces `joints`, `tool` and `links`.")
+    options: dict[Name, Any] | None = Field(None, description="Options of the shipped "
+                                            "model's factory, e.g. {\"hand\": false}.")
+    ik: IKSettings = Field(default_factory=IKSettings, description="How the start is "
+                           "solved when q0 is null.")
 
     @field_validator("q0", "weights")
     @classmethod
@@ -257,8 +279,8 @@ class RobotSpec(_Model):
 
     @model_validator(mode="after")
     def _has_joints(self) -> RobotSpec:
-        if self.urdf is None and not self.joints:
-            raise ValueError("a robot needs at least one joint (or a urdf)")
+        if self.urdf is None and self.model is None and not self.joints:
+            raise ValueError("a robot needs at least one joint (or a urdf or a model)")
         return self
 
 
