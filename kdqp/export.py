@@ -13,19 +13,26 @@ controller wants the state *at* each sample, so every export carries, per sample
   ``½(qd[k−1] + qd[k])`` on a uniform grid);
 * acceleration ``a_k = (qd[k] − qd[k−1]) / (½(h_{k−1} + h_k))`` (interior samples).
 
-At the ends the velocity is the parabola through the first (last) three samples,
+The result's ``qdd`` is this acceleration, with its own end rows: ``qdd[0] = qd[0]/(½ h_0)``
+when the task starts at rest (else 0) and ``qdd[K−1] = (qd[K−1] − qd[K−2])/(½ h_{K−2})``
+from the end's exact speed ``qd[K−1]``. The export takes the accelerations from ``qdd``
+and every velocity from ``v_k = qd[k] − ½ h_k a_k`` (``v_{K−1} = qd[K−2] + ½ h_{K−2}
+a_{K−1}``): the interior formula above, ``v_0 = 0`` from rest or the first held speed,
+and ``v_{K−1} = qd[K−1]``, the end's exact speed (0 when the task ends at rest).
+
+For a result without ``qdd`` (older results, or hand-made ones) the ends are estimated
+instead: the velocity of the parabola through the first (last) three samples,
 ``v_0 = qd[0] − ½ h_0 a_1`` and ``v_{K−1} = qd[K−2] + ½ h_{K−2} a_{K−2}``, limited to lie
-between 0 and the adjacent held speed: a plan that starts (ends) at rest gets 0, one that
-starts (ends) at speed gets the held speed at most, never more than a speed the plan held.
-The end accelerations are the half-step differences ``a_0 = (qd[0] − v_0)/(½ h_0)`` and
-``a_{K−1} = (v_{K−1} − qd[K−2])/(½ h_{K−2})`` (equal to ``a_1``, ``a_{K−2}`` on a parabola).
-The last row of kdqp's ``qd`` (the speed at the end) is not used.
+between 0 and the adjacent held speed (0 from rest, never more than a speed the plan held),
+with the half-step accelerations ``a_0 = (qd[0] − v_0)/(½ h_0)`` and
+``a_{K−1} = (v_{K−1} − qd[K−2])/(½ h_{K−2})`` (``a_1`` and ``a_{K−2}`` on a parabola).
 
 With these, ``v_k = qd[k] − ½ h_k a_k`` and ``v_{k+1} = qd[k] + ½ h_k a_{k+1}`` on every
 step ``k``, and the samples of a motion of piecewise-constant acceleration lie exactly on its
 parabolas: a controller interpolating cubically (positions and velocities) or quintically
 (with accelerations) between the samples reproduces a constant-acceleration stretch
-exactly, and every exported velocity lies between speeds the plan held. Where the motion's
+exactly, and every exported velocity but the end's exact speed lies between speeds the plan
+held. Where the motion's
 acceleration switches from ``α`` to ``β`` at a sample, that sample gets the mean
 acceleration ``½(α + β)`` and a velocity ``¼ h (β − α)`` off the motion's. Where the
 exported acceleration changes (``a_k ≠ a_{k+1}``), the interpolated speed on step ``k``
@@ -36,11 +43,12 @@ passes the limit by ``Δ/6`` (the quintic by 0.21 ``Δ``); for a plan accelerati
 15 rad/s² with ``h`` = 0.01 s into a 2.5 rad/s limit, 1 %.
 The interpolated *acceleration* on step ``k`` spans ``2a_k − a_{k+1}`` to ``2a_{k+1} − a_k``
 (cubic) or passes ``a_k``, ``a_{k+1}`` by up to 1.27 ``|a_k − a_{k+1}|`` (quintic): where a
-plan's acceleration jumps, a controller's interpolation exceeds it by about the jump.
+plan's acceleration jumps, a controller's interpolation exceeds it by about the jump (a
+time-optimal plan switching between ± the limit: up to about twice the limit).
 :func:`check_limits` measures all of this on an export.
 
 Everything here reads the result by attribute (``t``; ``robots[i].name``, ``q``, ``qd``
-and, when present, ``joint_names``), so it works on a
+and, when present, ``qdd`` and ``joint_names``), so it works on a
 :class:`kdqp.schemas.PlanResult` with lists or numpy arrays and imports no wire schema.
 """
 
@@ -88,22 +96,27 @@ class RobotSamples:
     accelerations: Array
 
 
-def sample_derivatives(t: Array, qd: Array) -> tuple[Array, Array]:
+def sample_derivatives(t: Array, qd: Array, qdd: Array | None = None) -> tuple[Array, Array]:
     """Velocities and accelerations at the samples from the held speeds (module docstring).
 
     Args:
         t: (K,) sample times [s], increasing.
-        qd: (K, n) kdqp speeds, row ``k`` held over ``[t_k, t_{k+1})`` (the last row unused).
+        qd: (K, n) kdqp speeds, row ``k`` held over ``[t_k, t_{k+1})``, the last row the
+            end's exact speed.
+        qdd: (K, n) the result's accelerations, or ``None`` to estimate the ends.
 
     Returns:
         ``(v, a)``, both (K, n).
     """
     t = np.asarray(t, dtype=float)
     qd = np.asarray(qd, dtype=float).reshape(t.size, -1)
-    v, a = np.zeros_like(qd), np.zeros_like(qd)
     if t.size < 2:
-        return v, a
+        return np.zeros_like(qd), np.zeros_like(qd)
     u, h = qd[:-1], np.diff(t)[:, None]
+    if qdd is not None:
+        a = np.array(qdd, dtype=float).reshape(qd.shape)
+        return np.vstack([u - 0.5 * h * a[:-1], u[-1:] + 0.5 * h[-1:] * a[-1:]]), a
+    v, a = np.zeros_like(qd), np.zeros_like(qd)
     if t.size > 2:
         span = h[:-1] + h[1:]
         v[1:-1] = (h[1:] * u[:-1] + h[:-1] * u[1:]) / span
@@ -148,10 +161,9 @@ def _listing(names: Sequence[str]) -> str:
 def robot_samples(result: Any, robot: str | int | None = None) -> RobotSamples:
     """The exported samples of one robot of a plan.
 
-    Velocities and accelerations come from ``t`` and ``qd`` (:func:`sample_derivatives`),
-    never from the result's ``qdd`` (the changes of the held speeds: the same at interior
-    samples of a uniform grid, not at the ends, where the export's velocities need their own
-    accelerations). Joint names are the result's ``joint_names``, else ``joint_1…joint_n``.
+    Accelerations are the result's ``qdd`` and velocities follow from them and ``qd``
+    (:func:`sample_derivatives`; without ``qdd`` the ends are estimated). Joint names are
+    the result's ``joint_names``, else ``joint_1…joint_n``.
 
     Args:
         result: A :class:`kdqp.schemas.PlanResult` (lists or arrays).
@@ -163,7 +175,10 @@ def robot_samples(result: Any, robot: str | int | None = None) -> RobotSamples:
     _, traj = _pick(result, robot)
     t = np.asarray(result.t, dtype=float).reshape(-1)
     q = np.asarray(traj.q, dtype=float).reshape(t.size, -1)
-    v, a = sample_derivatives(t, np.asarray(traj.qd, dtype=float).reshape(q.shape))
+    qdd = getattr(traj, "qdd", None)
+    if qdd is not None and np.shape(qdd) != q.shape:
+        qdd = None
+    v, a = sample_derivatives(t, np.asarray(traj.qd, dtype=float).reshape(q.shape), qdd)
     names = getattr(traj, "joint_names", None)
     if not names or len(names) != q.shape[1]:
         names = [f"joint_{j + 1}" for j in range(q.shape[1])]

@@ -8,8 +8,10 @@ from typing import Any
 import numpy as np
 import pytest
 
+import kdqp
 from kdqp import export
 from kdqp.compile import compile_request
+from kdqp.paper import paper_request
 from kdqp.schemas import PlanResult
 
 #: Largest deviation of the interpolated speed from the line between two samples' speeds,
@@ -75,3 +77,55 @@ def test_check_limits_sees_a_breach() -> None:
     assert excess.velocity == pytest.approx(0.5)
     assert excess.position == pytest.approx(0.25)  # 1.5 over 1.0, range 2
     assert excess.acceleration == 0.0
+
+
+@pytest.fixture(scope="module")
+def optimal() -> tuple[dict[str, Any], PlanResult]:
+    """The paper's carry in time-optimal timing (TOPP-RA) under 2 rad/s² on every joint:
+    at rest at both ends, accelerations switching between ± the limit."""
+    req = paper_request()
+    req["task"]["timing"] = "optimal"
+    for robot in req["robots"]:
+        for joint in robot["joints"]:
+            joint["max_acceleration"] = 2.0
+    result = kdqp.plan(req)
+    assert result.status == "ok", result.message
+    return req, result
+
+
+def test_velocities_follow_the_results_accelerations(
+        capped: tuple[dict[str, Any], PlanResult],
+        optimal: tuple[dict[str, Any], PlanResult]) -> None:
+    for (_, result), at_rest in ((capped, False), (optimal, True)):
+        for i, traj in enumerate(result.robots):
+            s = export.robot_samples(result, i)
+            qd, qdd = np.asarray(traj.qd), np.asarray(traj.qdd)
+            h = np.diff(s.t)[:, None]
+            assert np.array_equal(s.accelerations, qdd)
+            assert np.allclose(s.velocities[:-1], qd[:-1] - 0.5 * h * qdd[:-1], atol=1e-14)
+            assert np.allclose(s.velocities[-1], qd[-1], atol=1e-12)  # the end's exact speed
+            centred = (qd[:-2] + qd[1:-1]) / 2  # interior, on the uniform part of the grid
+            assert np.allclose(s.velocities[1:-2], centred[:-1], atol=1e-12)
+            if at_rest:
+                assert np.abs(s.velocities[0]).max() < 1e-12
+                assert np.abs(s.velocities[-1]).max() < 1e-6
+            else:
+                assert np.allclose(s.velocities[0], qd[0], atol=1e-14)
+
+
+@pytest.mark.parametrize("kind", ["quintic", "cubic"])
+def test_time_optimal_accelerations_under_interpolation(
+        optimal: tuple[dict[str, Any], PlanResult], kind: str) -> None:
+    """Bang-bang accelerations: the samples keep the limit, a controller's interpolation
+    passes it by up to the documented share of the jumps (nearly the limit itself)."""
+    req, result = optimal
+    for i, robot in enumerate(compile_request(req).system.robots):
+        limits = export.JointLimits.of(robot)
+        samples = export.robot_samples(result, i)
+        assert np.all(np.abs(samples.accelerations) <= limits.max_acceleration * (1 + 1e-9))
+        excess = export.check_limits(_points(export.to_joint_trajectory(result, i), kind),
+                                     limits)
+        jump = np.abs(np.diff(samples.accelerations, axis=0)).max(axis=0)
+        assert excess.acceleration <= float(np.max(ACCEL_C[kind] * jump
+                                                   / limits.max_acceleration)) + 1e-9
+        assert excess.position == 0.0 and excess.velocity == 0.0
