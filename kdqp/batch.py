@@ -24,6 +24,9 @@ Executors:
   one, one task per chunk of about ``chunk_s`` of estimated work; needs
   ``pip install "kdqp[ray]"``.
 
+With ``reduce``, a function runs in the worker on each plan and only its JSON value
+comes back (for studies of many plans that keep a few numbers of each).
+
 Results are planned by :func:`kdqp.plan` in the worker and equal the in-process result
 bit for bit except the wall-clock fields :data:`TIMING_FIELDS` of ``diagnostics``
 (compare with :func:`strip_timing`).
@@ -55,6 +58,8 @@ MAX_ID_LENGTH = 200
 
 Status = Literal["ok", "relaxed", "infeasible", "solver_failed", "error"]
 RequestId = str | int | None
+#: A reduction run in the worker on each plan: ``(request, PlanResult) -> JSON value``.
+Reducer = Callable[[Any, Any], Any]
 
 
 @dataclass(frozen=True)
@@ -73,6 +78,7 @@ class BatchResult:
             ``PlanTimeout``, ``WorkerCrashed`` or ``PlanError`` (unexpected failure).
         attempts: How many times the request was started (> 1 after a worker died).
         elapsed_s: Wall time of the plan in its worker [s] (chunk share on Ray).
+        reduced: ``body`` is the JSON of the batch's ``reduce`` value, not a result.
     """
 
     index: int
@@ -82,6 +88,7 @@ class BatchResult:
     error: dict[str, Any] | None = None
     attempts: int = 1
     elapsed_s: float = 0.0
+    reduced: bool = False
 
     @property
     def ok(self) -> bool:
@@ -94,17 +101,24 @@ class BatchResult:
         Raises:
             KdqpError: the request has no result (``status == "error"``).
         """
-        if self.body is None:
-            err = self.error or {}
+        if self.body is None or self.reduced:
+            err = self.error or {"type": "reduced", "message": "the batch kept what its "
+                                 "reduce function returned: see value()"}
             raise KdqpError(f"request {self.index} has no result: {err.get('type')}: "
                             f"{err.get('message')}", field=err.get("field"))
         from kdqp.schemas import PlanResult
 
         return PlanResult.model_validate_json(self.body)
 
+    def value(self) -> Any:
+        """The parsed :attr:`body`: the ``reduce`` value, or the result document (a dict);
+        ``None`` without a body."""
+        return None if self.body is None else json.loads(self.body)
+
     def to_json(self) -> bytes:
         """One NDJSON line (without the newline): ``{"index", "id", "status", "attempts",
-        "elapsed_s", "error", "result"}``, the result spliced in without re-encoding."""
+        "elapsed_s", "error", "result"}``, the result (or the ``reduce`` value) spliced in
+        without re-encoding."""
         head = json.dumps({"index": self.index, "id": self.id, "status": self.status,
                            "attempts": self.attempts, "elapsed_s": round(self.elapsed_s, 6),
                            "error": self.error}).encode()
@@ -236,12 +250,14 @@ class DeadlineExceededError(Exception):
     """Raised inside a plan run past its deadline (Ray workers; internal)."""
 
 
-def plan_payload(payload: Any, deadline_s: float | None = None) -> tuple[Status, bytes]:
+def plan_payload(payload: Any, deadline_s: float | None = None,
+                 reduce: Reducer | None = None) -> tuple[Status, bytes]:
     """Plan one request in a worker: ``(status, body)``.
 
-    ``body`` is the :class:`~kdqp.schemas.PlanResult` JSON, or, with status
-    ``"error"``, the JSON error record. With ``deadline_s`` the plan is stopped between
-    samples once it runs longer (a ``PlanTimeout`` error).
+    ``body`` is the :class:`~kdqp.schemas.PlanResult` JSON (with ``reduce``: the JSON of
+    ``reduce(payload, result)``), or, with status ``"error"``, the JSON error record.
+    With ``deadline_s`` the plan is stopped between samples once it runs longer (a
+    ``PlanTimeout`` error).
     """
     from kdqp.api import plan, run_problem
 
@@ -257,6 +273,8 @@ def plan_payload(payload: Any, deadline_s: float | None = None) -> tuple[Status,
         problem = _problem(payload)
         result = (plan(payload, progress=check) if problem is None
                   else run_problem(problem, progress=check))
+        if reduce is not None:
+            return result.status, json.dumps(reduce(payload, result)).encode()
         return result.status, type(result).__pydantic_serializer__.to_json(result)
     except DeadlineExceededError:
         err = timeout_record(deadline_s or 0.0)
@@ -272,13 +290,14 @@ def timeout_record(deadline_s: float) -> dict[str, Any]:
     return error_record("PlanTimeout", f"the plan ran past its deadline of {deadline_s:g} s")
 
 
-def decode(item: Item, status: str, body: bytes, elapsed: float) -> BatchResult:
+def decode(item: Item, status: str, body: bytes, elapsed: float,
+           reduced: bool = False) -> BatchResult:
     """The :class:`BatchResult` of a worker's answer ``(status, body)``."""
     if status == "error":
         return BatchResult(item.index, item.id, "error", None, json.loads(body),
                            item.attempts, elapsed)
     return BatchResult(item.index, item.id, status, body, None,  # type: ignore[arg-type]
-                       item.attempts, elapsed)
+                       item.attempts, elapsed, reduced)
 
 
 def failed(item: Item, error: dict[str, Any], elapsed: float = 0.0) -> BatchResult:
@@ -369,11 +388,29 @@ def _bar(total: int | None) -> Any:
     return tqdm(total=total, unit="plan", desc="kdqp batch", leave=False)
 
 
+def _check_arguments(deadline_s: float | None, max_workers: int | None, max_retries: int,
+                     reduce: Reducer | None) -> None:
+    if deadline_s is not None and not deadline_s > 0:
+        raise KdqpError("deadline_s must be positive", field="deadline_s")
+    if max_workers is not None and max_workers < 1:
+        raise KdqpError("max_workers must be at least 1", field="max_workers")
+    if max_retries < 0:
+        raise KdqpError("max_retries must not be negative", field="max_retries")
+    if reduce is not None:
+        import pickle
+
+        try:
+            pickle.dumps(reduce)
+        except Exception:
+            raise KdqpError("reduce must be picklable: a module-level function or a "
+                            "functools.partial of one", field="reduce") from None
+
+
 def batch(requests: Iterable[Any], *, executor: Literal["local", "ray"] = "local",
           max_workers: int | None = None, progress: bool = True,
           deadline_s: float | None = None, address: str | None = None,
           ordered: bool = False, max_retries: int = 1, chunk_size: int | None = None,
-          chunk_s: float = 0.1) -> BatchRun:
+          chunk_s: float = 0.1, reduce: Reducer | None = None) -> BatchRun:
     """Plan many requests in parallel; iterate over the results as they finish.
 
     Args:
@@ -394,6 +431,10 @@ def batch(requests: Iterable[Any], *, executor: Literal["local", "ray"] = "local
             is reported as ``WorkerCrashed``.
         chunk_size: Ray: requests per task (default: about ``chunk_s`` of estimated work).
         chunk_s: Ray: estimated work per task [s].
+        reduce: Run in the worker on every plan result, ``reduce(request, result)``; its
+            JSON-compatible return value travels back instead of the result (``body``;
+            :meth:`BatchResult.value`). A picklable callable: a module-level function or
+            a :func:`functools.partial` of one.
 
     Returns:
         A :class:`BatchRun`: an iterator of :class:`BatchResult`, one per request.
@@ -401,12 +442,7 @@ def batch(requests: Iterable[Any], *, executor: Literal["local", "ray"] = "local
     Raises:
         KdqpError: ``executor="ray"`` without Ray installed, or an invalid argument.
     """
-    if deadline_s is not None and not deadline_s > 0:
-        raise KdqpError("deadline_s must be positive", field="deadline_s")
-    if max_workers is not None and max_workers < 1:
-        raise KdqpError("max_workers must be at least 1", field="max_workers")
-    if max_retries < 0:
-        raise KdqpError("max_retries must not be negative", field="max_retries")
+    _check_arguments(deadline_s, max_workers, max_retries, reduce)
     total = len(requests) if hasattr(requests, "__len__") else None  # type: ignore[arg-type]
     items = make_items(requests)
     if executor == "local":
@@ -414,12 +450,13 @@ def batch(requests: Iterable[Any], *, executor: Literal["local", "ray"] = "local
 
         def source(cancel: threading.Event) -> Generator[BatchResult, None, None]:
             return run_local(items, cancel, workers=max_workers, deadline_s=deadline_s,
-                             max_retries=max_retries, total=total)
+                             max_retries=max_retries, total=total, reduce=reduce)
     elif executor == "ray":
         from kdqp.batch_ray import RayOptions, import_ray, run_ray
 
         import_ray()  # fail here, not on the first next()
-        options = RayOptions(address, max_workers, deadline_s, max_retries, chunk_size, chunk_s)
+        options = RayOptions(address, max_workers, deadline_s, max_retries, chunk_size, chunk_s,
+                             reduce)
 
         def source(cancel: threading.Event) -> Generator[BatchResult, None, None]:
             return run_ray(items, cancel, options, total=total)

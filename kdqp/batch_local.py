@@ -3,7 +3,8 @@
 Each worker is a fresh interpreter (``python -c``, like multiprocessing's ``spawn`` but
 without re-running the caller's ``__main__``) with one BLAS thread, connected by a
 socket pair with :mod:`multiprocessing.connection` framing. The parent hands each idle
-worker one request (pickled: the parent trusts itself); the worker answers with plain
+worker one request and the batch's ``reduce`` function (pickled: the parent trusts
+itself); the worker answers with plain
 bytes, a JSON head ``[status, elapsed_s]``, a newline, then the result or error JSON.
 
 * A plan running longer than ``deadline_s`` gets its worker killed (SIGKILL) and
@@ -29,7 +30,15 @@ from collections import deque
 from collections.abc import Generator, Iterable, Iterator
 from multiprocessing.connection import Connection, wait
 
-from kdqp.batch import BatchResult, Item, decode, error_record, failed, timeout_record
+from kdqp.batch import (
+    BatchResult,
+    Item,
+    Reducer,
+    decode,
+    error_record,
+    failed,
+    timeout_record,
+)
 from kdqp.errors import KdqpError
 
 #: Longest start-up of a worker (interpreter, imports, warm-up plan) [s].
@@ -70,7 +79,8 @@ def worker_main(fd: int) -> None:
         except (EOFError, OSError):
             return
         tic = time.perf_counter()
-        status, body = plan_payload(pickle.loads(data))
+        payload, reduce = pickle.loads(data)
+        status, body = plan_payload(payload, reduce=reduce)
         head = json.dumps([status, time.perf_counter() - tic]).encode()
         try:
             conn.send_bytes(head + b"\n" + body)
@@ -128,8 +138,10 @@ class LocalPool:
         max_retries: Restarts of a request whose worker died.
     """
 
-    def __init__(self, size: int, deadline_s: float | None, max_retries: int) -> None:
+    def __init__(self, size: int, deadline_s: float | None, max_retries: int,
+                 reduce: Reducer | None = None) -> None:
         self.size = size
+        self.reduce = reduce
         self.deadline_s = deadline_s
         self.max_retries = max_retries
         self.workers: list[Worker] = []
@@ -175,7 +187,8 @@ class LocalPool:
                     yield failed(item, item.error)
                     continue
                 try:
-                    data = pickle.dumps(item.payload, protocol=pickle.HIGHEST_PROTOCOL)
+                    data = pickle.dumps((item.payload, self.reduce),
+                                        protocol=pickle.HIGHEST_PROTOCOL)
                 except Exception as exc:  # an object that cannot travel to a worker
                     yield failed(item, error_record("RequestError", "request: cannot be sent "
                                                     f"to a worker ({type(exc).__name__})",
@@ -207,7 +220,7 @@ class LocalPool:
             status, elapsed = json.loads(head)
             item, worker.item = worker.item, None
             assert item is not None
-            yield decode(item, status, body, float(elapsed))
+            yield decode(item, status, body, float(elapsed), self.reduce is not None)
         yield from self._overruns()
 
     def _replace(self, worker: Worker) -> str:
@@ -249,15 +262,15 @@ class LocalPool:
 
 
 def run_local(items: Iterable[Item], cancel: threading.Event, *, workers: int | None,
-              deadline_s: float | None, max_retries: int,
-              total: int | None) -> Generator[BatchResult, None, None]:
+              deadline_s: float | None, max_retries: int, total: int | None,
+              reduce: Reducer | None = None) -> Generator[BatchResult, None, None]:
     """Run a batch on local worker processes (see :func:`kdqp.batch.batch`)."""
     size = workers or usable_cpus()
     if total is not None:
         size = max(1, min(size, total))
     if total == 0:
         return
-    pool = LocalPool(size, deadline_s, max_retries)
+    pool = LocalPool(size, deadline_s, max_retries, reduce)
     try:
         yield from pool.run(items, cancel)
     finally:

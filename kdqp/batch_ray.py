@@ -27,7 +27,15 @@ from collections.abc import Generator, Iterable, Iterator
 from dataclasses import dataclass
 from typing import Any
 
-from kdqp.batch import BatchResult, Item, decode, error_record, failed, plan_payload
+from kdqp.batch import (
+    BatchResult,
+    Item,
+    Reducer,
+    decode,
+    error_record,
+    failed,
+    plan_payload,
+)
 from kdqp.errors import KdqpError
 
 #: Chunks in flight per cluster CPU.
@@ -49,6 +57,7 @@ class RayOptions:
     max_retries: int = 1
     chunk_size: int | None = None
     chunk_s: float = 0.1
+    reduce: Reducer | None = None
 
 
 def import_ray() -> Any:
@@ -65,12 +74,13 @@ def import_ray() -> Any:
     return ray
 
 
-def plan_chunk(payloads: list[Any], deadline_s: float | None) -> bytes:
+def plan_chunk(payloads: list[Any], deadline_s: float | None,
+               reduce: Reducer | None = None) -> bytes:
     """Body of a Ray task: plan each request of a chunk (see the module docstring)."""
     out = bytearray()
     for payload in payloads:
         tic = time.perf_counter()
-        status, body = plan_payload(payload, deadline_s)
+        status, body = plan_payload(payload, deadline_s, reduce)
         out += json.dumps([status, time.perf_counter() - tic, len(body)]).encode() + b"\n"
         out += body
     return bytes(out)
@@ -123,7 +133,8 @@ def _init(ray: Any, options: RayOptions) -> None:
                         f"{str(exc)[:200]}", field="address") from None
 
 
-def _results(ray: Any, ref: Any, chunk: list[Item], retries: int) -> Iterator[BatchResult]:
+def _results(ray: Any, ref: Any, chunk: list[Item], retries: int,
+             reduced: bool) -> Iterator[BatchResult]:
     try:
         blob = ray.get(ref)
     except ray.exceptions.RayTaskError as exc:  # an exception inside plan_chunk: a bug
@@ -142,7 +153,7 @@ def _results(ray: Any, ref: Any, chunk: list[Item], retries: int) -> Iterator[Ba
     if len(records) != len(chunk):  # pragma: no cover - plan_chunk answers every payload
         raise KdqpError(f"a Ray task answered {len(records)} of {len(chunk)} requests")
     for item, (status, elapsed, body) in zip(chunk, records, strict=True):
-        yield decode(item, status, body, elapsed)
+        yield decode(item, status, body, elapsed, reduced)
 
 
 class _Submitter:
@@ -172,7 +183,8 @@ class _Submitter:
             if chunk:
                 for item in chunk:
                     item.attempts = 1
-                ref = self.task.remote([item.payload for item in chunk], self.options.deadline_s)
+                ref = self.task.remote([item.payload for item in chunk],
+                                       self.options.deadline_s, self.options.reduce)
                 self.inflight[ref] = chunk
 
     def collect(self) -> Iterator[BatchResult]:
@@ -183,7 +195,8 @@ class _Submitter:
             more, _ = self.ray.wait(rest, num_returns=len(rest), timeout=0)
             done += more
         for ref in done:
-            yield from _results(self.ray, ref, self.inflight.pop(ref), self.options.max_retries)
+            yield from _results(self.ray, ref, self.inflight.pop(ref), self.options.max_retries,
+                                self.options.reduce is not None)
 
     def cancel(self) -> None:
         """Cancel every chunk in flight."""

@@ -21,6 +21,9 @@ NaN score): the weighted mean of three terms, each saturated to ``[0, 1]``:
 * **joint limits**: the smallest distance of a studied robot's joint to its nearest
   limit, as a share of the joint's range, over 0.5 (1: every joint stays mid-range).
 
+The measures are computed in the workers (:func:`plan_measures` as the batch's
+``reduce``): a few numbers come back per plan, not the 0.4 MB result.
+
 The time-optimal duration of the path is not part of the score yet: kdqp has no time
 scaling today; it joins the score once the time-scaling work lands.
 """
@@ -28,6 +31,7 @@ scaling today; it joins the score once the time-scaling work lands.
 from __future__ import annotations
 
 import copy
+import functools
 import itertools
 import math
 from collections.abc import Iterable, Iterator, Mapping, Sequence
@@ -227,6 +231,13 @@ def measures(robots: Sequence[Robot], studied: Iterable[str],
             "min_limit_margin": margin if math.isfinite(margin) else None}
 
 
+def plan_measures(request: Any, result: PlanResult,
+                  studied: tuple[str, ...]) -> dict[str, float | None]:
+    """:func:`measures` of a plan from its request: what the study's workers send back
+    (the ``reduce`` of :func:`kdqp.batch`; a few numbers instead of the 0.4 MB result)."""
+    return measures(_robots(parse_request(request)), studied, result)
+
+
 def score_of(values: Mapping[str, float | None], score: Score) -> float:
     """The weighted mean of the saturated terms (see the module docstring)."""
     terms = [(score.clearance_weight, values["min_clearance_m"], score.clearance_scale),
@@ -238,8 +249,7 @@ def score_of(values: Mapping[str, float | None], score: Score) -> float:
     return sum(w * t for w, t in used) / total if total > 0 else 0.0
 
 
-def _row(placement: dict[str, float], rec: Any, robots: Sequence[Robot],
-         studied: list[str], score: Score) -> dict[str, Any]:
+def _row(placement: dict[str, float], rec: Any, score: Score) -> dict[str, Any]:
     row: dict[str, Any] = {"index": rec.index, **placement, "status": rec.status,
                            "feasible": rec.status == "ok", "score": math.nan,
                            "min_clearance_m": None, "min_manipulability": None,
@@ -247,7 +257,7 @@ def _row(placement: dict[str, float], rec: Any, robots: Sequence[Robot],
     if rec.error is not None:
         row["error"] = f"{rec.error.get('type')}: {rec.error.get('message')}"[:200]
     if rec.body is not None:
-        values = measures(robots, studied, rec.result())
+        values = rec.value()
         row.update(values)
         if rec.status == "ok":
             row["score"] = score_of(values, score)
@@ -286,12 +296,12 @@ def base_placement(request: PlanRequest | dict[str, Any], regions: Sequence[Regi
             raise KdqpError(f"regions[{i}] names robot {region.robot[:40]!r}; the request "
                             f"has {names}", field=f"regions[{i}].robot")
     placements = candidates(regions, sampling=sampling, grid=grid, samples=samples, seed=seed)
-    robots = _robots(base)
     studied = [r.robot for r in regions]
     score = score or Score()
     doc = request if isinstance(request, dict) else base
-    rows = [_row(placements[rec.index], rec, robots, studied, score)
-            for rec in batch(_Requests(doc, placements), **batch_options)]
+    reduce = functools.partial(plan_measures, studied=tuple(studied))
+    rows = [_row(placements[rec.index], rec, score)
+            for rec in batch(_Requests(doc, placements), reduce=reduce, **batch_options)]
     rows.sort(key=lambda r: (not r["feasible"], -r["score"] if r["feasible"] else 0.0,
                              r["index"]))
     for rank, row in enumerate(rows):

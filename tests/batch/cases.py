@@ -91,3 +91,9 @@ def children_running(marker: str, parent: int | None = None) -> list[int]:
         if marker in cmdline and stat[0] != "Z":
             found.append(int(entry.name))
     return found
+
+
+def summary(request: Any, result: Any) -> dict[str, Any]:
+    """A ``reduce`` for the tests: a few numbers of a plan."""
+    return {"status": result.status, "samples": len(result.t),
+            "last_q": list(result.robots[0].q[-1]), "dt": request["dt"]}

@@ -16,8 +16,10 @@ from tests.batch.cases import (
     DEADLINE_S,
     check_mixed,
     children_running,
+    infeasible_request,
     mixed_requests,
     short_request,
+    summary,
 )
 
 MARKER = "kdqp.batch_local import worker_main"
@@ -132,3 +134,20 @@ def test_unreachable_ray_cluster_is_a_clear_error() -> None:
         list(kdqp.batch([short_request()], executor="ray", address="ray://127.0.0.1:1",
                         progress=False))
     assert err.value.field == "address"
+
+
+def test_reduce_runs_in_the_worker_and_returns_its_value() -> None:
+    requests = [short_request() | {"id": "a"}, infeasible_request(), {"robots": []}]
+    results = sorted(kdqp.batch(requests, max_workers=2, progress=False, reduce=summary),
+                     key=lambda r: r.index)
+    for req, rec in zip(requests[:2], results[:2], strict=True):
+        plan = kdqp.plan({k: v for k, v in req.items() if k != "id"})
+        assert rec.reduced and rec.status == plan.status
+        assert rec.value() == {"status": plan.status, "samples": len(plan.t),
+                               "last_q": plan.robots[0].q[-1], "dt": req["dt"]}
+        with pytest.raises(KdqpError, match="reduce"):
+            rec.result()
+    assert results[2].status == "error" and results[2].value() is None
+    with pytest.raises(KdqpError, match="picklable") as err:
+        kdqp.batch(requests, reduce=lambda req, res: 0)
+    assert err.value.field == "reduce"

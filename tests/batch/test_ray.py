@@ -93,3 +93,18 @@ def test_service_runs_batches_on_ray_when_told() -> None:
         records = sorted(h.run(go()), key=lambda r: int(str(r["index"])))
     assert [r["status"] for r in records] == ["ok", "error"]
     assert strip_timing(records[0]["result"]) == in_process(good)[1]  # type: ignore[arg-type]
+
+
+def test_reduce_on_ray_equals_the_measures_in_process() -> None:
+    import functools
+
+    from kdqp.compile import build_system
+    from kdqp.schemas import parse_request
+    from kdqp.studies.base_placement import measures, plan_measures
+
+    request = paper_request(dt=0.05)
+    reduce = functools.partial(plan_measures, studied=("right",))
+    (rec,) = list(kdqp.batch([request], executor="ray", progress=False, reduce=reduce))
+    robots = build_system(parse_request(request)).robots
+    expected = measures(robots, ["right"], kdqp.plan(request))
+    assert rec.reduced and rec.value() == expected
