@@ -250,7 +250,7 @@ class JobStore:
             if status == 200:
                 await self._keep(job, body)
             else:
-                job.error = json.loads(body)["error"]
+                job.error = json.loads(bytes(body))["error"]
                 job.error_status = status
                 job.state = "failed"
         except ResultTooLargeError as exc:
@@ -272,7 +272,7 @@ class JobStore:
             job.finished_at = time.time()
             job.finished_mono = time.monotonic()
 
-    async def _keep(self, job: Job, body: bytes) -> None:
+    async def _keep(self, job: Job, body: memoryview) -> None:
         """Store a job's result and request (evicting the oldest results and their jobs)
         and end it."""
         problem = job.compiled

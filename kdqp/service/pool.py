@@ -128,7 +128,7 @@ class WorkerPool:
 
     async def run(self, payload: PlanProblem, *, hook: str | None = None,
                   request_id: str | None = None, progress: Progress | None = None,
-                  place: Place | None = None) -> tuple[int, bytes]:
+                  place: Place | None = None) -> tuple[int, memoryview]:
         """Run a plan in a worker within the deadline.
 
         Args:
@@ -140,7 +140,8 @@ class WorkerPool:
                 ``None`` to take one now.
 
         Returns:
-            ``(HTTP status, JSON body)``: 200 and the result, or an error answer.
+            ``(HTTP status, JSON body)``: 200 and the result, or an error answer (the
+            body is a view of the worker's message, not a copy).
 
         Raises:
             OverloadedError, DeadlineError, WorkerCrashedError, ShuttingDownError.

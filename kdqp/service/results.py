@@ -90,7 +90,7 @@ class ResultStore:
     def __contains__(self, key: object) -> bool:
         return key in self._files
 
-    async def put(self, key: str, body: bytes, extra: bytes = b"") -> list[str]:
+    async def put(self, key: str, body: bytes | memoryview, extra: bytes = b"") -> list[str]:
         """Store ``body`` (and ``extra`` after it) under ``key`` (written in a thread).
 
         Args:
@@ -163,7 +163,7 @@ def _anonymous_file() -> int:
     return fd
 
 
-def _write_all(fd: int, *parts: bytes) -> None:
+def _write_all(fd: int, *parts: bytes | memoryview) -> None:
     for part in parts:
         view = memoryview(part)
         while view:

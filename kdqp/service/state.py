@@ -81,7 +81,7 @@ class Service:
 
     async def run_while_connected(self, request: Request, payload: PlanProblem,
                                   request_id: str | None = None,
-                                  place: Place | None = None) -> tuple[int, bytes] | None:
+                                  place: Place | None = None) -> tuple[int, memoryview] | None:
         """Run a plan in the pool, abandoning it if the client disconnects.
 
         A plan whose client has gone leaves the queue, or has its worker replaced, so

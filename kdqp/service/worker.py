@@ -293,14 +293,14 @@ class Worker:
         (size,) = struct.unpack("!i", await self._reader.readexactly(4))
         if size == -1:
             (size,) = struct.unpack("!Q", await self._reader.readexactly(8))
-        data = await self._reader.readexactly(size)
-        kind, payload = data[:1], data[1:]
+        data = memoryview(await self._reader.readexactly(size))  # no copies of a result
+        kind = bytes(data[:1])
         if kind == b"P":
-            return ("progress", *struct.unpack("!qq", payload))
+            return ("progress", *struct.unpack("!qq", data[1:]))
         if kind == b"R":
-            return ("ready", *struct.unpack("!q", payload))
+            return ("ready", *struct.unpack("!q", data[1:]))
         if kind in (b"D", b"X"):  # X: the answer, and the worker retires
-            return ("result", struct.unpack("!H", payload[:2])[0], payload[2:], kind == b"X")
+            return ("result", struct.unpack("!H", data[1:3])[0], data[3:], kind == b"X")
         raise ConnectionError(f"unknown message {kind!r} from a worker")
 
     async def _send(self, obj: Any) -> None:
@@ -314,11 +314,12 @@ class Worker:
         await self._writer.drain()
 
     async def run(self, payload: PlanProblem, hook: str | None, request_id: str | None,
-                  progress: Progress | None) -> tuple[int, bytes, bool]:
+                  progress: Progress | None) -> tuple[int, memoryview, bool]:
         """Send a plan and wait for its answer (no deadline here).
 
         Returns:
-            ``(HTTP status, JSON body, whether the worker retires)``.
+            ``(HTTP status, JSON body, whether the worker retires)``; the body is a view
+            of the message received (not copied).
         """
         await self._send((payload, hook, request_id))
         while True:
@@ -327,7 +328,7 @@ class Worker:
                 if progress is not None:
                     progress(message[1], message[2])
                 continue
-            return int(message[1]), bytes(message[2]), bool(message[3])
+            return int(message[1]), message[2], bool(message[3])
 
     async def kill(self) -> None:
         """SIGKILL the process, close the pipe and reap the process."""

@@ -42,5 +42,7 @@ async def plan(request: Request, service: ServiceDep, rid: RequestIdDep,
     if answer is None:  # the client left: nobody reads this
         return JSONResponse(envelope("ClientDisconnected", "the client disconnected"),
                             status_code=503)
-    status, body = answer
-    return await formats.answer(status, body, format, robot)  # as is, or ?format= exported
+    status, body = answer  # a view of the worker's message: sent as is, not copied
+    if format is None or status != 200:
+        return Response(body, status_code=status, media_type="application/json")
+    return await formats.answer(status, bytes(body), format, robot)  # ?format= exported
