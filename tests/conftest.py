@@ -80,8 +80,8 @@ def three_robot_request() -> dict[str, Any]:
 
 def step_context(robots: list[Any], q: Any, dt: float = 0.01, extra: int = 0) -> Any:
     """A :class:`kdqp.qp.problem.StepContext` for robots at concatenated joint values ``q``."""
-    from kdqp.qp.problem import StepContext
     from kdqp.robot import RobotGroup
+    from kdqp.terms import StepContext
 
     group = RobotGroup(robots)
     tools, screws, bodies = group.kinematics(q)

@@ -7,13 +7,12 @@ import math
 import numpy as np
 import pytest
 
-import kdqp
 from kdqp.api import planner_of
 from kdqp.compile import compile_request
 from kdqp.errors import RequestError
 from kdqp.network import pinv_speeds
-from kdqp.se3 import exp6
 from kdqp.paper import paper_request
+from kdqp.se3 import exp6
 from kdqp.start import start_configuration
 from kdqp.system import network_snapshot
 from tests.conftest import planar_bar_request, three_robot_request

@@ -15,7 +15,7 @@ import numpy as np
 from kdqp.se3 import Array
 from kdqp.terms import Constraint, Objective, StepContext
 
-__all__ = ["QPBuilder", "QuadraticProgram", "StepContext", "build_qp"]
+__all__ = ["QPBuilder", "QuadraticProgram", "build_qp"]
 
 
 @dataclass

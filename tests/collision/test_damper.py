@@ -16,13 +16,13 @@ from kdqp.collision import build_model, collision_terms
 from kdqp.collision.damper import Repulsion, VelocityDamper
 from kdqp.collision.geometry import CollisionError
 from kdqp.collision.model import SWEPT_BOX, CollisionModel, StepDistances
-from kdqp.scenes import PILLAR, Z_TO_X, scene_request
 from kdqp.compile import compile_request
 from kdqp.diagnostics import clearance_along
-from kdqp.qp.problem import StepContext
+from kdqp.scenes import PILLAR, Z_TO_X, scene_request
 from kdqp.schemas import parse_request
 from kdqp.se3 import Array
 from kdqp.system import System
+from kdqp.terms import StepContext
 from tests.collision.test_native import busy_request, kernel_path  # noqa: F401
 from tests.conftest import add_cost, scene_of
 
@@ -444,7 +444,7 @@ def test_relaxed_task_keeps_clearance_and_reports_the_miss() -> None:
                                     "shape": {"type": "box", "size": [0.3, 0.08, 0.04]}}]
     req["solver"]["relax"] = True
     result = kdqp.plan(req)
-    assert result.status == "ok"
+    assert result.status == "relaxed"
     d = result.diagnostics
     assert "relaxed" in d.step_status
     assert d.max_task_slack > 1e-3 and d.max_task_error_m > 1e-3

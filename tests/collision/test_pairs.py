@@ -10,9 +10,9 @@ import pytest
 
 from kdqp.collision import build_model
 from kdqp.collision.model import CollisionModel
-from kdqp.scenes import scene_request
 from kdqp.compile import compile_request
 from kdqp.errors import KdqpError
+from kdqp.scenes import scene_request
 from kdqp.schemas import parse_request
 from tests.collision.test_native import kernel_path  # noqa: F401
 from tests.conftest import scene_of

@@ -11,9 +11,9 @@ from kdqp.compile import robot_from_spec
 from kdqp.constraints import PositionLimit, VelocityLimit
 from kdqp.models.roboturb import roboturb
 from kdqp.objectives import SpeedNorm
-from kdqp.qp.problem import StepContext, build_qp
+from kdqp.qp.problem import build_qp
 from kdqp.robot import Joint, JointType, Robot
-from kdqp.terms import Constraint
+from kdqp.terms import Constraint, StepContext
 from tests.conftest import step_context
 
 solve_mod = importlib.import_module("kdqp.qp.solve")

@@ -16,9 +16,9 @@ from kdqp.objectives import (
     manipulability,
     manipulability_gradient,
 )
-from kdqp.qp.problem import StepContext
 from kdqp.robot import Joint, JointType, Robot
 from kdqp.schemas import Pose
+from kdqp.terms import StepContext
 from tests.conftest import add_cost, step_context
 
 

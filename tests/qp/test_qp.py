@@ -13,9 +13,9 @@ import scipy.optimize
 from kdqp.compile import robot_from_spec
 from kdqp.errors import InfeasibleError, KdqpError, SolverError
 from kdqp.models.roboturb import roboturb
-from kdqp.qp.problem import QPBuilder, QuadraticProgram, StepContext, build_qp
+from kdqp.qp.problem import QPBuilder, QuadraticProgram, build_qp
 from kdqp.schemas import Pose
-from kdqp.terms import Bounds, Constraint, Cost, Inequalities, Objective
+from kdqp.terms import Bounds, Constraint, Cost, Inequalities, Objective, StepContext
 
 solve_mod = importlib.import_module("kdqp.qp.solve")
 BACKENDS = solve_mod.available_backends()
