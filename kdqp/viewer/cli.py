@@ -4,6 +4,7 @@
 
     kdqp view REQUEST.json RESULT.json [--html FILE] [--mesh-dir DIR] [--no-browser] [--port P]
     kdqp view REQUEST.json --server URL --job ID [--token T] [--html FILE]
+    kdqp view --server URL --job ID [--token T] [--html FILE]   # the service's own page
 
 Without ``--html`` the page is served on 127.0.0.1 until Ctrl-C (or ``--timeout``).
 Exit codes as the rest of ``kdqp``: 0 shown or written, 2 bad input (unreadable or
@@ -20,6 +21,7 @@ import sys
 import time
 from pathlib import Path
 from typing import Any
+from urllib.parse import quote
 
 EXIT_OK, EXIT_INPUT, EXIT_SERVICE = 0, 2, 3
 
@@ -36,7 +38,8 @@ def register(subparsers: Any) -> None:
     """Add the ``view`` subcommand to ``kdqp``'s subparsers (sets ``run`` to :func:`run`)."""
     view = subparsers.add_parser("view", help="show a plan in 3D in the browser, or write "
                                  "it as one HTML file that works offline")
-    view.add_argument("request", help="request JSON file")
+    view.add_argument("request", nargs="?", help="request JSON file (without it, --server "
+                      "and --job show the service's own page of the job)")
     view.add_argument("result", nargs="?", help="result JSON file (or use --server/--job)")
     view.add_argument("--html", help="write the page to this file instead of serving it")
     view.add_argument("--server", help="fetch the result of --job from this service")
@@ -114,8 +117,21 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _run(args: argparse.Namespace) -> int:
+    text = _page(args) if args.request is not None else _service_page(args)
+    if args.html:
+        try:
+            Path(args.html).write_text(text, encoding="utf-8")
+        except OSError as exc:
+            raise ViewCliError(f"cannot write {args.html}: {exc.strerror or exc}") from None
+        print(f"kdqp view: wrote {args.html}", file=sys.stderr)
+        return EXIT_OK
+    return _serve(text, args)
+
+
+def _page(args: argparse.Namespace) -> str:
+    """The page built here from REQUEST.json and RESULT.json (or the job's result)."""
     from kdqp.errors import KdqpError
-    from kdqp.viewer import page_html
+    from kdqp.viewer import MeshFiles, page_html
 
     request = read_json(args.request, "request")
     if args.server or args.job:
@@ -126,21 +142,33 @@ def _run(args: argparse.Namespace) -> int:
         result = read_json(args.result, "result")
     else:
         raise ViewCliError("give RESULT.json, or --server URL --job ID")
-    from kdqp.viewer import MeshFiles
-
     files = MeshFiles(args.mesh_dir, args.mesh_dir[0]) if args.mesh_dir else None
     try:
-        text = page_html(request, result, title=Path(args.request).stem, mesh_files=files)
+        return page_html(request, result, title=Path(args.request).stem, mesh_files=files)
     except KdqpError as exc:
         raise ViewCliError(str(exc)) from None
-    if args.html:
-        try:
-            Path(args.html).write_text(text, encoding="utf-8")
-        except OSError as exc:
-            raise ViewCliError(f"cannot write {args.html}: {exc.strerror or exc}") from None
-        print(f"kdqp view: wrote {args.html}", file=sys.stderr)
-        return EXIT_OK
-    return _serve(text, args)
+
+
+def _service_page(args: argparse.Namespace) -> str:
+    """The service's own page of a job (``GET /v1/plans/{id}/view``)."""
+    import httpx
+
+    if not (args.server and args.job) or args.result:
+        raise ViewCliError("give REQUEST.json RESULT.json, or --server URL --job ID")
+    url = f"{args.server.rstrip('/')}/v1/plans/{quote(args.job, safe='')}/view"
+    headers = {"Authorization": f"Bearer {args.token}"} if args.token else {}
+    try:
+        answer = httpx.get(url, headers=headers, timeout=120.0)
+    except httpx.HTTPError as exc:
+        raise ViewCliError(f"cannot reach {args.server[:100]}: {exc}", EXIT_SERVICE) from None
+    if answer.status_code == 200:
+        return answer.text
+    try:
+        message = str(answer.json()["error"]["message"])
+    except (ValueError, KeyError, TypeError):
+        message = answer.text[:100]
+    code = EXIT_INPUT if answer.status_code in (401, 403, 404, 409, 422) else EXIT_SERVICE
+    raise ViewCliError(f"{message} (HTTP {answer.status_code})", code)
 
 
 def _serve(text: str, args: argparse.Namespace) -> int:

@@ -154,6 +154,17 @@ def test_kdqp_view_of_a_service_job(service: str, plans: Any, tmp_path: Any,
     assert "unknown or expired job" in capsys.readouterr().err
     assert main([*base, "--job", job_id, "--token", "wrong"]) == 2
     assert "token" in capsys.readouterr().err
+    own = tmp_path / "own.html"  # without REQUEST.json: the service's own page of the job
+    assert main(["view", "--server", service, "--job", job_id, "--token", TOKEN, "--html",
+                 str(own)]) == 0
+    assert 'id="kdqp-data"' in own.read_text()
+    assert main(["view", "--server", service, "--job", "nope", "--token", TOKEN]) == 2
+    assert "unknown or expired job (HTTP 404)" in capsys.readouterr().err
+    assert main(["view", "--server", service, "--job", job_id]) == 2  # no token
+    assert "(HTTP 401)" in capsys.readouterr().err
+    nobody = f"http://127.0.0.1:{free_port()}"
+    assert main(["view", "--server", nobody, "--job", job_id]) == 3
+    assert "cannot reach" in capsys.readouterr().err
     slow = httpx.post(f"{service}/v1/plans", json=request,
                       headers={**AUTH, TEST_HOOK_HEADER: "sleep:2"}, timeout=60).json()["id"]
     assert main([*base, "--job", slow, "--token", TOKEN]) == 2
