@@ -57,6 +57,8 @@ def test_page_loads_offline_and_draws(name: str, plans: Any, tab: Tab, shots: Pa
     assert float(pixels.std()) > 10.0
     colours = np.unique(pixels.reshape(-1, 3) // 16, axis=0)
     assert len(colours) > 30
+    legend = tab.page.locator("#segment-legend")
+    assert legend.is_visible() == (name != "paper")  # the paper carry checks no pair
     n_samples = len(result["t"])
     text = tab.page.locator("#time-readout").inner_text()
     assert f"sample 1/{n_samples}" in text and f"{result['t'][-1]:.3f} s" in text

@@ -166,6 +166,7 @@ const el = (id) => document.getElementById(id);
 el('status').textContent = data.status + (data.message ? ` — ${data.message}` : '');
 el('status').className = data.status === 'ok' ? 'ok' : 'bad';
 el('safety').textContent = `safety ${(1e3 * data.safety_distance).toFixed(1)} mm · influence ${(1e3 * data.influence_distance).toFixed(0)} mm · ${data.pair_count} pairs`;
+el('segment-legend').hidden = data.pair_count === 0;
 const fmt = (x, d = 3) => (x === null || x === undefined ? '—' : x.toFixed(d));
 
 function bar(value, lo, hi) {
