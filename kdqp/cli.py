@@ -39,6 +39,9 @@ class CliError(Exception):
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="kdqp", description="Redundancy resolution of "
                                      "cooperating robot arms (Kirchhoff–Davies networks + QPs).")
+    from kdqp import __version__
+
+    parser.add_argument("--version", action="version", version=f"kdqp {__version__}")
     sub = parser.add_subparsers(dest="command", required=True)
 
     serve = sub.add_parser("serve", help="run the HTTP planning service")
@@ -166,13 +169,13 @@ def _plan(args: argparse.Namespace) -> int:
                     result = client.plan(request, progress=show)
                 except RemoteError as exc:
                     code = EXIT_INPUT if exc.status in (413, 415, 422) else EXIT_SERVICE
-                    raise CliError(str(exc), code) from None
+                    raise CliError(_every_error(exc), code) from None
         else:
             from kdqp.api import plan
 
             result = _plan_locally(plan, request, show)
     except KdqpError as exc:
-        raise CliError(str(exc)) from None
+        raise CliError(_every_error(exc)) from None
     text = result.model_dump_json(fallback=_to_list)
     if args.export:  # kdqp plan --export FORMAT: the export replaces the result JSON
         from kdqp.export_cli import write as write_export
@@ -195,6 +198,15 @@ def _plan(args: argparse.Namespace) -> int:
           + (f", failed at step {result.failed_step}" if result.failed_step is not None else "")
           + (f" ({result.message})" if result.message else ""), file=sys.stderr)
     return EXIT_OK if result.status == "ok" else EXIT_PLAN
+
+
+def _every_error(exc: Exception) -> str:
+    """The error's text, then each invalid field of a request error on its own line."""
+    found = getattr(exc, "errors", None)
+    if not isinstance(found, list) or len(found) < 2:
+        return str(exc)
+    lines = [f"  {e.get('field')}: {e.get('reason')}" for e in found if isinstance(e, dict)]
+    return "\n".join([f"{len(lines)} invalid fields:", *lines])
 
 
 def _to_list(value: Any) -> Any:

@@ -132,9 +132,15 @@ def remote_error(status: int, body: Any, retry_after: float | None = None,
     elif status == 422 and kind in PLANNING_ERRORS:
         cls = RemoteError
     field, message = error.get("field"), error.get("message") or text[:500] or f"HTTP {status}"
-    return cls(str(message), status=status, body=body if error else None,
-               field=field if isinstance(field, str) else None, kind=kind,
-               retry_after=retry_after)
+    out = cls(str(message), status=status, body=body if error else None,
+              field=field if isinstance(field, str) else None, kind=kind,
+              retry_after=retry_after)
+    if isinstance(out, RequestError):  # every invalid field, as the library lists them
+        listed = error.get("errors")
+        out.errors = [{"field": str(e.get("field")), "reason": str(e.get("reason"))}
+                      for e in listed if isinstance(e, dict)] if isinstance(listed, list) else []
+        out.errors = out.errors or [{"field": str(out.field), "reason": out.message}]
+    return out
 
 
 def _retry_after(response: httpx.Response) -> float | None:

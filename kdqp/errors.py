@@ -33,11 +33,19 @@ class KdqpError(Exception):
 
 
 class RequestError(KdqpError, ValueError):
-    """The input is invalid; ``field`` names where and the message says why."""
+    """The input is invalid; ``field`` names where and the message says why.
 
-    def __init__(self, field: str, reason: str) -> None:
+    Attributes:
+        reason: Why ``field`` is invalid.
+        errors: Every invalid field found, ``[{"field": ..., "reason": ...}]``; the first
+            is ``field`` and ``reason``.
+    """
+
+    def __init__(self, field: str, reason: str, *,
+                 errors: list[dict[str, str]] | None = None) -> None:
         super().__init__(f"{field}: {reason}", field=field)
         self.reason = reason
+        self.errors = list(errors) if errors else [{"field": field, "reason": reason}]
 
 
 class JointLimitError(RequestError):

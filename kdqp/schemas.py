@@ -601,7 +601,8 @@ def parse_request(request: PlanRequest | dict[str, Any]) -> PlanRequest:
         The validated request.
 
     Raises:
-        RequestError: naming the first invalid field (``robots[0].joints[1].axis``).
+        RequestError: naming the first invalid field (``robots[0].joints[1].axis``), and
+            every one in ``errors``.
     """
     if isinstance(request, PlanRequest):
         return request
@@ -613,8 +614,13 @@ def parse_request(request: PlanRequest | dict[str, Any]) -> PlanRequest:
         raise request_error(exc) from None
 
 
+#: Most validation errors a :class:`~kdqp.errors.RequestError` lists in ``errors``.
+MAX_ERRORS = 20
+
+
 def request_error(exc: ValidationError, prefix: str = "") -> RequestError:
-    """The :class:`~kdqp.errors.RequestError` of a pydantic error (its first one).
+    """The :class:`~kdqp.errors.RequestError` of a pydantic error: its first one as
+    ``field`` and ``reason``, and up to :data:`MAX_ERRORS` of them in ``errors``.
 
     The field path and the reason are cut to :data:`kdqp.errors.ECHO_LIMIT` characters
     of input each, and never carry pydantic's version or documentation URL.
@@ -623,11 +629,13 @@ def request_error(exc: ValidationError, prefix: str = "") -> RequestError:
         exc: A pydantic validation error.
         prefix: Field path the error's locations are relative to (``urdf.joint[j1]``).
     """
-    err = exc.errors(include_url=False, include_input=False)[0]
-    where = field_path(err["loc"])
-    if prefix:
-        where = prefix if where == "request" else f"{prefix}.{where}"
-    return RequestError(where, _reason(err))
+    found = []
+    for err in exc.errors(include_url=False, include_input=False)[:MAX_ERRORS]:
+        where = field_path(err["loc"])
+        if prefix:
+            where = prefix if where == "request" else f"{prefix}.{where}"
+        found.append({"field": where, "reason": _reason(err)})
+    return RequestError(found[0]["field"], found[0]["reason"], errors=found)
 
 
 def field_path(loc: tuple[Any, ...] | list[Any]) -> str:

@@ -26,7 +26,7 @@ from fastapi import FastAPI
 import kdqp
 from kdqp.service import handlers
 from kdqp.service.middleware import GuardMiddleware
-from kdqp.service.routes import batches, jobs, meta, plan, robots, view
+from kdqp.service.routes import batches, jobs, kinematics, meta, plan, robots, view
 from kdqp.service.settings import Settings
 from kdqp.service.state import Service
 
@@ -78,6 +78,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                    view.router, view.assets):
         app.include_router(router)
     app.include_router(batches.router)  # /v1/batches (kdqp.batch in the service)
+    app.include_router(kinematics.router)  # /v1/fk, /v1/ik (kdqp.kinematics_api)
     if settings.test_hooks:
         app.include_router(meta.test_hooks)
     app.openapi = lambda: meta.openapi_document(app)  # type: ignore[method-assign]

@@ -4,6 +4,9 @@ Every error answer of the service is ::
 
     {"error": {"type": "LimitExceeded", "message": "...", "field": "robots", "limit": ...}}
 
+(a 422 about the request also lists every invalid field: ``"errors": [{"field",
+"reason"}, ...]``, the first being ``field``)
+
 built by :func:`envelope` only, which caps what of the input an answer can echo. The
 table :data:`STATUS_OF` gives the HTTP status of each ``error.type``; the server answers
 with it and :mod:`kdqp.client` reads it back. This module imports the standard library
@@ -192,7 +195,21 @@ def kdqp_error_answer(exc: KdqpError) -> tuple[int, dict[str, Any]]:
         return 413, envelope("LimitExceeded", message, exc.field, limit=limit)
     status = next((STATUS_OF[c.__name__] for c in type(exc).__mro__ if c.__name__ in STATUS_OF),
                   422)
-    return status, envelope(type(exc).__name__, exc.message, exc.field)
+    return status, envelope(type(exc).__name__, exc.message, exc.field, errors=_errors(exc))
+
+
+#: Most entries of ``error.errors`` in an answer.
+MAX_ERRORS = 20
+
+
+def _errors(exc: KdqpError) -> list[dict[str, str]] | None:
+    """``error.errors`` of a request error: every invalid field and why (each cut short)."""
+    found = getattr(exc, "errors", None)
+    if not isinstance(found, list):
+        return None
+    return [{"field": _shorten(str(e.get("field")), MAX_FIELD_CHARS),
+             "reason": _shorten(str(e.get("reason")), MAX_MESSAGE_CHARS)}
+            for e in found[:MAX_ERRORS] if isinstance(e, dict)]
 
 
 def internal_answer(request_id: str | None) -> tuple[int, dict[str, Any]]:
