@@ -11,6 +11,7 @@ from typing import TYPE_CHECKING, Any
 from kdqp.api import plan, run_problem
 from kdqp.batch import BatchResult, batch
 from kdqp.compile import PlanProblem, RequestLimits, compile_request
+from kdqp.controller import Controller
 from kdqp.diagnostics import clearance_along
 from kdqp.errors import (
     InfeasibleError,
@@ -21,6 +22,7 @@ from kdqp.errors import (
     SolverError,
     UnreachableError,
 )
+from kdqp.kinematics_api import fk, ik
 from kdqp.robot import Joint, JointType, Robot
 from kdqp.schemas import PlanRequest, PlanResult, parse_request
 
@@ -30,10 +32,32 @@ if TYPE_CHECKING:
     from kdqp.client import AsyncClient, Client
 
 __all__ = [
-    "AsyncClient", "BatchResult", "Client", "InfeasibleError", "Joint", "JointLimitError",
-    "JointType", "KdqpError", "LimitError", "PlanProblem", "PlanRequest", "PlanResult",
-    "RequestError", "RequestLimits", "Robot", "SolverError", "UnreachableError",
-    "__version__", "batch", "clearance_along", "compile_request", "parse_request", "plan",
+    "AsyncClient",
+    "BatchResult",
+    "Client",
+    "Controller",
+    "InfeasibleError",
+    "Joint",
+    "JointLimitError",
+    "JointType",
+    "KdqpError",
+    "LimitError",
+    "PlanProblem",
+    "PlanRequest",
+    "PlanResult",
+    "RequestError",
+    "RequestLimits",
+    "Robot",
+    "SolverError",
+    "UnreachableError",
+    "__version__",
+    "batch",
+    "clearance_along",
+    "compile_request",
+    "fk",
+    "ik",
+    "parse_request",
+    "plan",
     "run_problem",
 ]
 

@@ -367,28 +367,49 @@ class Planner:
 
     # -- one step ----------------------------------------------------------------------
     def step(self, state: StepState) -> StepRecord:
-        """Resolve the step from sample ``state.k`` to ``state.k + 1``.
+        """Resolve the step from sample ``state.k`` to ``state.k + 1`` of the task.
 
         Returns:
             The step's record; ``next_state`` is the state at ``k + 1`` unless it failed.
             An infeasible or failed step has zero speeds and a message (never raises for
             an infeasible step).
         """
+        k = state.k
+        nxt, nposes, nends = self.desired_tools(k + 1, state.free)
+        previous_dt = float(self.times[k] - self.times[k - 1]) if k else 0.0
+        return self.step_to(state, nxt, float(self.times[k + 1] - self.times[k]),
+                            previous_dt=previous_dt,
+                            stops=k == self.times.size - 2 and self._ends_at_rest,
+                            poses=nposes, ends=nends)
+
+    def step_to(self, state: StepState, nxt: Array, h: float, *, previous_dt: float = 0.0,
+                stops: bool = False, poses: dict[str, Array] | None = None,
+                ends: list[Array] | None = None, correct: bool = True) -> StepRecord:
+        """Resolve one step of ``h`` [s] that brings every tool to ``nxt`` (R×4×4, world):
+        the step of :meth:`step`, with the target given (the online controller's tick).
+
+        Args:
+            state: Where the step starts.
+            nxt: Desired tool poses at the step's end.
+            h: Step length [s].
+            previous_dt: Length of the previous step [s] (0: from rest).
+            stops: Whether the motion must end at rest after this step.
+            poses, ends: Body poses and chain ends of ``nxt`` (free joints only).
+            correct: Newton-correct the step while it misses ``nxt`` by more than the
+                sample tolerance (a plan does; a controller's tick leaves the rest to
+                the next tick's feedback).
+        """
         wall = time.perf_counter()
         k, s = state.k, self.settings
-        h = float(self.times[k + 1] - self.times[k])
-        nxt, nposes, nends = self.desired_tools(k + 1, state.free)
         tools, screws, bodies = state.kinematics
         targets = nxt if s.feedback_gain == 1.0 else self._partial_targets(nxt, state)
-        previous_dt = float(self.times[k] - self.times[k - 1]) if k else 0.0
-        stops = k == self.times.size - 2 and self._ends_at_rest
         context = StepContext(self.system.robots, state.q, screws, tools, h, self.n_vars,
                               self.slices, k, bodies, self.group.limits, *state.speeds,
                               previous_dt, stops)
         clearance = self._diagnose(context) if self._diagnosers else None
         tic = time.perf_counter()
         try:
-            solved = self._solve_first(context, state, targets, h, nposes, nends)
+            solved = self._solve_first(context, state, targets, h, poses or {}, ends or [])
         except _InfeasibleStepError as exc:
             return self._failed(state, "infeasible", self._explain(exc, context),
                                 tic, wall, clearance)
@@ -401,7 +422,7 @@ class Planner:
                                                  None if self._has_free else nxt)
         record = StepRecord(k, solved.status, "", x, solved.residual, solved.condition,
                             solved.slack, time.perf_counter() - tic, 0.0, 0, clearance)
-        self._finish(record, context, state, h, q_next, free_next, nxt)
+        self._finish(record, context, state, h, q_next, free_next, nxt, correct)
         record.wall_time = time.perf_counter() - wall
         return record
 
@@ -422,7 +443,7 @@ class Planner:
         return solved
 
     def _finish(self, record: StepRecord, context: StepContext, state: StepState, h: float,
-                q_next: Array, free_next: Array, nxt: Array) -> None:
+                q_next: Array, free_next: Array, nxt: Array, correct: bool = True) -> None:
         """Newton-correct the step while its next sample misses the task, then set the
         record's speeds and next state (or mark it infeasible)."""
         s = self.settings
@@ -432,7 +453,8 @@ class Planner:
             self.desired_tools(state.k + 1, free_next)
         targets = None if self._has_free else nxt
         error = sample_error(kin[0], desired)
-        while (error > s.sample_tolerance and self._corrects and record.status == "ok"
+        while (correct and error > s.sample_tolerance and self._corrects
+               and record.status == "ok"
                and record.corrections < MAX_CORRECTIONS):
             x, q_next, free_next = self._correct(context, x, state, h, targets)
             if self._has_free:
@@ -440,7 +462,7 @@ class Planner:
             kin = self.group.kinematics(q_next)
             record.corrections += 1
             error = sample_error(kin[0], desired)
-        if record.corrections and error > 10.0 * s.sample_tolerance:
+        if correct and record.corrections and error > 10.0 * s.sample_tolerance:
             # The limits do not let this step follow the task.
             record.status, record.x = "infeasible", np.zeros_like(x)
             record.message = (f"step {state.k}: the task cannot be followed within the limits "
@@ -488,7 +510,8 @@ class Planner:
             note = con.explain(context, x) if isinstance(con, Explains) else None
             return f"{failure}; binding: {note or type(con).__name__}"
         notes = [note for con in self._explainers if (note := con.explain(context, None))]
-        return "; ".join([str(failure), *notes])
+        families = ", ".join(_family(c) for c in self.constraints)
+        return "; ".join([str(failure), f"binding: no one family alone ({families})", *notes])
 
     def _correct(self, context: StepContext, x: Array, state: StepState, h: float,
                  targets: Array | None) -> tuple[Array, Array, Array]:
@@ -590,6 +613,12 @@ class Planner:
         except KdqpError:
             return np.zeros(self.n_joints), clearance
         return x[: self.n_joints], clearance
+
+
+def _family(term: Constraint) -> str:
+    """A constraint family's name for messages: ``VelocityLimit`` → ``velocity limit``."""
+    name = type(term).__name__
+    return "".join(f" {c.lower()}" if c.isupper() else c for c in name).strip()
 
 
 class _InfeasibleStepError(KdqpError):

@@ -1,0 +1,230 @@
+"""Online control: one Kirchhoff–Davies QP per control tick, from the measured joints.
+
+A :class:`Controller` is built once from the same description as a plan request, minus the
+trajectory (robots, grasps or tools, virtual chain, limits with acceleration and jerk,
+collision geometry and settings, solver settings). Each tick takes the measured joint
+values and the desired pose **and twist** of the object (carry) or of each tool (track),
+and returns the joint speeds to hold over the tick: the planner's own step
+(:meth:`kdqp.planner.Planner.step_to`) towards ``exp(dt · twist) · pose``, so the
+feedforward twist moves the target over the tick and the measured error is fed back
+(``solver.feedback_gain``; 1 removes it within the tick). An infeasible tick never raises:
+its :class:`Tick` says why, with zero speeds, and the controller stays usable.
+
+This is the Python tick (numpy and C kernels, daqp through its Python binding); free
+virtual joints are not taken yet.
+"""
+
+from __future__ import annotations
+
+import copy
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from kdqp.api import planner_of
+from kdqp.compile import PlanProblem, compile_request, robot_from_spec
+from kdqp.equality import sample_error
+from kdqp.errors import RequestError
+from kdqp.interpolation import PoseTrajectory
+from kdqp.planner import StepState
+from kdqp.schemas import PlanRequest, Pose, RobotSpec
+from kdqp.se3 import Array, exp6, inverse, log6
+
+__all__ = ["Controller", "Followed", "Tick"]
+
+
+@dataclass(frozen=True)
+class Tick:
+    """What one tick decided.
+
+    Attributes:
+        qd: Per robot, the joint speeds to hold over the tick (n_i,) [rad/s] or [m/s]
+            (zeros when the tick is not ``ok``).
+        status: ``ok``, ``relaxed``, ``infeasible`` or ``solver_failed``.
+        message: Why it is not ``ok`` (the binding limit or pair), else empty.
+        task_error: Largest position [m] or rotation [rad] gap between the measured tools
+            and the target at the tick's start.
+        clearance: Smallest clearance of the checked pairs at the tick's start [m], if any.
+        active: Joints at their speed limit in the answer (``robot joint`` labels).
+        time_s: Wall time of the tick [s].
+    """
+
+    qd: list[Array]
+    status: str
+    message: str
+    task_error: float
+    clearance: float | None
+    active: list[str] = field(default_factory=list)
+    time_s: float = 0.0
+
+
+@dataclass(frozen=True)
+class Followed:
+    """A controller run along a trajectory (:meth:`Controller.follow`).
+
+    Attributes:
+        t: Tick times (K,) [s]. q: Joint values at the ticks (K × n_joints).
+        qd: Speeds held from each tick (K × n_joints). ticks: One :class:`Tick` per tick.
+    """
+
+    t: Array
+    q: Array
+    qd: Array
+    ticks: list[Tick]
+
+
+def _with_placeholder(description: dict[str, Any]) -> dict[str, Any]:
+    """The description as a plan request: a constant trajectory at the tools' q = 0 poses
+    (only the system is built from it) and no ``q0`` (the controller measures the state)."""
+    req = copy.deepcopy(description)
+    robots = req.get("robots", [])
+    for r in robots:
+        r.pop("q0", None)
+    task = req.get("task", {})
+
+    def hold(robot_name: str, grasp: Any = None) -> dict[str, Any]:
+        spec = next((r for r in robots if r.get("name") == robot_name), None)
+        if spec is None:
+            raise RequestError("task", f"unknown robot {robot_name!r}")
+        robot = robot_from_spec(RobotSpec.model_validate(spec), "robots[0]")
+        pose = robot.tool_at_zero_in_world
+        if grasp is not None:
+            pose = pose @ inverse(Pose.model_validate(grasp).matrix())
+        doc = Pose.from_matrix(pose).model_dump()
+        return {"times": [0.0, 1.0], "poses": [doc, doc]}
+
+    if task.get("kind") == "carry" and "trajectory" not in task:
+        first = (task.get("grasps") or [{}])[0]
+        task["trajectory"] = hold(first.get("robot", ""), first.get("tool_in_object", {}))
+    for tool in task.get("tools", []) if task.get("kind") == "track" else []:
+        tool.setdefault("trajectory", hold(tool.get("robot", "")))
+    return req
+
+
+class Controller:
+    """Online redundancy resolution of a cooperative system (module docstring).
+
+    Args:
+        description: A plan request (dict or :class:`~kdqp.schemas.PlanRequest`) whose
+            trajectories may be left out; ``dt`` is the nominal tick [s].
+
+    Raises:
+        RequestError: invalid description, naming the field, or free virtual joints.
+    """
+
+    def __init__(self, description: dict[str, Any] | PlanRequest) -> None:
+        doc = description.model_dump(mode="json") if isinstance(description, PlanRequest) \
+            else description
+        self.problem: PlanProblem = compile_request(_with_placeholder(doc))
+        system = self.problem.system
+        if system.n_free:
+            raise RequestError("task.virtual_chain.free", "the controller does not take "
+                               "free virtual joints yet")
+        self.planner = planner_of(self.problem)
+        self._grasps = system.grasp_in_object if system.kind == "carry" else []
+        self.reset()
+
+    @property
+    def robots(self) -> list[str]:
+        """Robot names, in the order of :attr:`Tick.qd`."""
+        return [r.name for r in self.problem.system.robots]
+
+    def reset(self, *, at_rest: bool = True) -> None:
+        """Forget the previous ticks (a new start; ``at_rest``: the robots stand still)."""
+        rest = np.zeros(self.planner.n_joints) if at_rest else None
+        self._speeds: tuple[Array | None, Array | None] = (rest, rest)
+        self._predicted: Array | None = None
+        self._previous: Array | None = None
+        self._previous_dt = 0.0
+        self._k = 0
+        for con in self.planner.constraints:
+            reset = getattr(con, "reset", None)
+            if callable(reset):
+                reset()
+
+    def _tools(self, pose: Array | Sequence[Array]) -> Array:
+        """Per robot, the tool pose a target asks for (R×4×4)."""
+        if self._grasps:
+            obj = np.asarray(pose, dtype=float)
+            return np.stack([obj @ g for g in self._grasps])
+        return np.stack([np.asarray(p, dtype=float) for p in pose])
+
+    def step(self, q_measured: Array, target_pose: Array | Sequence[Array],
+             target_twist: Array | Sequence[Array], dt: float,
+             qd_previous: Array | None = None) -> Tick:
+        """One tick.
+
+        Args:
+            q_measured: Joint values of every robot, concatenated (n_joints,) [rad] or [m].
+            target_pose: Carry: the object's desired pose (4×4, world); track: one tool
+                pose per robot.
+            target_twist: Its desired world twist ``[ω; v_O]`` (6,), or one per tool.
+            dt: The tick [s].
+            qd_previous: The speeds actually held over the previous tick (n_joints,), if
+                measured; default: the previous tick's answer.
+
+        Returns:
+            The :class:`Tick`; never raises for an infeasible tick.
+        """
+        wall = time.perf_counter()
+        q = np.asarray(q_measured, dtype=float)
+        desired = self._tools(target_pose)
+        twists = [np.asarray(target_twist, dtype=float)] * len(desired) if self._grasps \
+            else [np.asarray(v, dtype=float) for v in target_twist]
+        nxt = np.stack([exp6(dt * v) @ d for v, d in zip(twists, desired, strict=True)])
+        speeds = self._speeds if qd_previous is None else (
+            np.asarray(qd_previous, dtype=float), self._speeds[1])
+        kinematics = self.planner.group.kinematics(q)
+        state = StepState(self._k, q, np.zeros(0), kinematics, desired,
+                          predicted=self._predicted, previous=self._previous, speeds=speeds)
+        record = self.planner.step_to(state, nxt, float(dt), previous_dt=self._previous_dt,
+                                      correct=False)
+        if record.next_state is not None:
+            nxt_state = record.next_state
+            self._predicted, self._previous = nxt_state.predicted, nxt_state.previous
+            self._speeds = nxt_state.speeds
+        self._previous_dt, self._k = float(dt), self._k + 1
+        return self._tick(record, kinematics[0], desired, wall)
+
+    def _tick(self, record: Any, tools: Array, desired: Array, wall: float) -> Tick:
+        x = record.x[: self.planner.n_joints]
+        vmax = self.planner.group.limits[2]
+        labels = [f"{r.name} {j.name or f'joint_{i + 1}'}" for r in self.problem.system.robots
+                  for i, j in enumerate(r.joints)]
+        active = [labels[i] for i in np.flatnonzero(np.abs(x) >= vmax * (1 - 1e-9))]
+        qd = [x[sl].copy() for sl in self.planner.slices]
+        clearance = None if record.clearance is None else record.clearance.clearance
+        return Tick(qd, record.status, record.message, sample_error(tools, desired),
+                    clearance, active, time.perf_counter() - wall)
+
+    def follow(self, trajectory: PoseTrajectory | Sequence[PoseTrajectory], q0: Array,
+               dt: float | None = None) -> Followed:
+        """Ticks along a trajectory (one per robot for track tasks) at ``dt`` on a perfect
+        robot (``q += dt · qd``): the target is the trajectory's pose at each tick and the
+        twist that reaches its next pose within the tick, so the run can be compared with
+        a plan of the same trajectory.
+        """
+        trajectories = [trajectory] if isinstance(trajectory, PoseTrajectory) \
+            else list(trajectory)
+        step = self.problem.dt if dt is None else dt
+        first = trajectories[0]
+        times = np.append(np.arange(first.start, first.end - 1e-9 * step, step), first.end)
+        poses = [tr.poses(times) for tr in trajectories]
+        q = np.asarray(q0, dtype=float).copy()
+        qs, qds, ticks = [q.copy()], [], []
+        for k in range(times.size - 1):
+            h = float(times[k + 1] - times[k])
+            now = [p[k] for p in poses]
+            twist = [log6(p[k + 1] @ inverse(p[k])) / h for p in poses]
+            tick = self.step(q, now[0] if self._grasps else now,
+                             twist[0] if self._grasps else twist, h)
+            x = np.concatenate(tick.qd)
+            q = q + h * x
+            qs.append(q.copy())
+            qds.append(x)
+            ticks.append(tick)
+        qds.append(np.zeros_like(q))
+        return Followed(times, np.asarray(qs), np.asarray(qds), ticks)
