@@ -16,6 +16,7 @@ and :mod:`kdqp.errors` only, so the client can use it without FastAPI.
 401   missing or wrong bearer token (``Unauthorized``)
 404   unknown route, robot model or job (``NotFound``)
 405   wrong method (``MethodNotAllowed``)
+409   the job is not done yet, for a route that needs its result (``Conflict``)
 413   body larger than ``max_body_bytes``, or a counted limit (``LimitExceeded``)
 415   body not JSON (``UnsupportedMediaType``)
 422   invalid request, non-finite number, or a :class:`kdqp.errors.KdqpError` of the
@@ -40,6 +41,7 @@ STATUS_OF: dict[str, int] = {
     "Unauthorized": 401,
     "NotFound": 404,
     "MethodNotAllowed": 405,
+    "Conflict": 409,
     "LimitExceeded": 413,
     "UnsupportedMediaType": 415,
     "RequestError": 422,
