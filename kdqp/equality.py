@@ -27,7 +27,6 @@ from __future__ import annotations
 import functools
 import math
 from collections.abc import Sequence
-from types import ModuleType
 
 import numpy as np
 
@@ -127,11 +126,8 @@ class NumpyEquality:
             if np.isfinite(diff).all() else math.nan
 
 
-class NativeEquality:
+class NativeEquality(_kernels.NativeKernels):
     """:class:`~kdqp.kernels.EqualityKernels` by the C extension ``kdqp._kinematics``."""
-
-    def __init__(self, lib: ModuleType) -> None:
-        self._lib = lib
 
     def equality(self, layout: EqualityLayout, screws: Sequence[Array], tools: Array,
                  targets: Array, h: float, step: Array | None

@@ -57,6 +57,7 @@ __all__ = [
     "EqualityLayout",
     "KernelsError",
     "KinematicsKernels",
+    "NativeKernels",
     "ShapeKernels",
     "StepKernels",
     "available",
@@ -180,6 +181,36 @@ def collision_extension(choice: Choice) -> ModuleType | None:
     if choice != NATIVE:
         return None
     return (_extensions if _extensions is not None else _loaded())[1]
+
+
+class NativeKernels:
+    """Base of the C implementations: holds its extension module as ``_lib``.
+
+    Pickles without the module (objects holding kernels travel to worker processes) and
+    imports it again where unpickled.
+
+    Args:
+        lib: The module (default: the extension of :attr:`family`).
+    """
+
+    #: ``"kinematics"`` (``kdqp._kinematics``) or ``"collision"`` (``kdqp.collision._native``).
+    family = "kinematics"
+
+    def __init__(self, lib: ModuleType | None = None) -> None:
+        self._lib = lib if lib is not None else self._extension()
+
+    def _extension(self) -> ModuleType:
+        ext = _loaded()[0 if self.family == "kinematics" else 1]
+        if ext is None:
+            raise KernelsError(f"the {self.family} C extension is not built", field="kernels")
+        return ext
+
+    def __getstate__(self) -> dict[str, Any]:
+        return {k: v for k, v in self.__dict__.items() if k != "_lib"}
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__dict__.update(state)
+        self._lib = self._extension()
 
 
 # -- the kernel protocols ---------------------------------------------------------------

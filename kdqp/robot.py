@@ -19,7 +19,6 @@ import itertools
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from enum import Enum
-from types import ModuleType
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -261,11 +260,8 @@ class NumpyKinematics:
         return np.matmul(prefix[n], tool0), screws, prefix
 
 
-class NativeKinematics:
+class NativeKinematics(_kernels.NativeKernels):
     """:class:`~kdqp.kernels.KinematicsKernels` by the C extension ``kdqp._kinematics``."""
-
-    def __init__(self, lib: ModuleType) -> None:
-        self._lib = lib
 
     def forward(self, basis: Array, s0: Array, tool0: Array, q: Array
                 ) -> tuple[Array, Array, Array]:

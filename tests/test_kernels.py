@@ -194,3 +194,31 @@ def test_kinematics_constants_are_se3_log6_branches() -> None:
         assert ok == usable
         if ok:
             np.testing.assert_allclose(raw[0, 2], theta, rtol=0, atol=1e-12)
+
+
+def test_objects_holding_c_kernels_pickle() -> None:
+    """Objects that resolved the C kernels travel to worker processes: they pickle without
+    the extension module, import it again and compute the same."""
+    import pickle
+
+    from kdqp.collision.model import CollisionModel
+    from kdqp.compile import compile_request
+    from kdqp.paper import paper_request
+    from kdqp.robot import NativeKinematics, RobotGroup
+    from kdqp.scenes import bench_obstacles, scene_request
+
+    problem = compile_request(paper_request())
+    robot = problem.system.robots[0]
+    robot.kinematics_with_bodies(np.zeros(robot.dof))  # caches a RobotGroup on the robot
+    again = pickle.loads(pickle.dumps(problem))
+    q = np.linspace(-0.5, 0.5, robot.dof)
+    np.testing.assert_array_equal(again.system.robots[0].tool_in_world(q),
+                                  robot.tool_in_world(q))
+    group = RobotGroup(problem.system.robots, kernels="native")
+    copy = pickle.loads(pickle.dumps(group))
+    assert isinstance(copy._kernels, NativeKinematics) and copy._kernels._lib is not None
+    bench = compile_request(scene_request("qp", bench_obstacles()))
+    assert bench.scene is not None
+    model = CollisionModel(bench.system.robots, list(bench.scene.elements),
+                           list(bench.scene.pairs), 0.3, kernels="native")
+    assert pickle.loads(pickle.dumps(model)).native is model.native is not None

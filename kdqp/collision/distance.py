@@ -48,7 +48,6 @@ import functools
 import math
 import time
 from dataclasses import dataclass
-from types import ModuleType
 
 import numpy as np
 
@@ -942,15 +941,14 @@ class NumpyShapes:
         return _mesh_closest(poly, p)
 
 
-class NativeShapes:
+class NativeShapes(_kernels.NativeKernels):
     """:class:`~kdqp.kernels.ShapeKernels` by the C extension ``kdqp.collision._native``.
 
     Inputs the kernels do not take (a radius broadcast over the batch, other ranks; the
     polish of a mesh) go to the numpy code, with this object's kernels inside.
     """
 
-    def __init__(self, lib: ModuleType) -> None:
-        self._lib = lib
+    family = "collision"
 
     def segments(self, a0: Array, a1: Array, ra: Array, b0: Array, b1: Array, rb: Array
                  ) -> tuple[Array, ...]:

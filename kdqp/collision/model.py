@@ -37,9 +37,9 @@ from kdqp.collision.distance import shape_distance, shape_kernels
 from kdqp.collision.geometry import CollisionError
 from kdqp.collision.pairs import STATIC, Element
 from kdqp.kernels import Index, StepKernels
-from kdqp.qp.problem import StepContext
 from kdqp.robot import Robot
 from kdqp.se3 import Array, inverse
+from kdqp.terms import StepContext
 
 #: Pair kinds of the exact phase (exported by the C extension as ``CONSTANTS``).
 SWEPT_SWEPT, SWEPT_BOX, GENERIC = 0, 1, 2
@@ -132,13 +132,15 @@ class CollisionModel:
         self._placement()
         #: The resolved kernels choice, ``"numpy"`` or ``"native"``.
         self.kernels = _kernels.resolve(kernels)
-        #: The C module of the collision kernels, or None on the numpy path.
-        self.native: ModuleType | None = _kernels.collision_extension(self.kernels)
-        self._step: StepKernels = NumpyStep(self) if self.native is None \
-            else NativeStep(self, self.native)
+        self._step: StepKernels = NumpyStep(self) if self.kernels == _kernels.NUMPY \
+            else NativeStep(self)
         self._c_kind = self.kind  # the damper's C kernel reads it (int64)
-        self._cache_key: tuple[int, bytes] | None = None
-        self._cache: StepDistances | None = None
+
+    @property
+    def native(self) -> ModuleType | None:
+        """The C module of the collision kernels (``kdqp.collision._native``), or None on
+        the numpy path."""
+        return _kernels.collision_extension(self.kernels)
 
     def _shape_arrays(self) -> None:
         """Per-element sizes and local bounding boxes (n…), capsule-row indices."""
@@ -209,14 +211,11 @@ class CollisionModel:
 
     # -- distances ---------------------------------------------------------------------
     def evaluate(self, context: StepContext) -> StepDistances:
-        """Distances and rows of the pairs inside ``d_i`` at this step (cached)."""
-        key = (context.step, context.q.tobytes())
-        if key == self._cache_key and self._cache is not None:
-            return self._cache
+        """Distances and rows of the pairs inside ``d_i`` at this step. The collision terms
+        evaluate it once per step context (:meth:`kdqp.terms.StepContext.shared`)."""
         bodies, screws, tools = self.kinematics(context)
         out = self.distances(bodies, tools)
         out.rows = self.rate_rows(out, screws, context.n_vars, context.robot_slices)
-        self._cache_key, self._cache = key, out
         return out
 
     def broad_phase(self, poses: Array) -> tuple[Index, Array]:
@@ -300,12 +299,14 @@ def _canonical_pairs(elements: list[Element], pairs: list[tuple[int, int]]
 
 
 # -- the two implementations of kdqp.kernels.StepKernels --------------------------------
-class NativeStep:
+class NativeStep(_kernels.NativeKernels):
     """:class:`~kdqp.kernels.StepKernels` by the C extension ``kdqp.collision._native``."""
 
-    def __init__(self, model: CollisionModel, lib: ModuleType) -> None:
+    family = "collision"
+
+    def __init__(self, model: CollisionModel) -> None:
+        super().__init__()
         self.model = model
-        self._lib = lib
         m = model
         # The model's constant arrays, in the order of the kernels' arguments.
         self._exact_args = (m.ia, m.ib, m.kind, m.radius, m.half_length, m.half_extents,
