@@ -575,6 +575,13 @@ class PlanResult(BaseModel):
     def _list(self, value: Any) -> Any:
         return value.tolist() if isinstance(value, np.ndarray) else value
 
+    def to_joint_trajectory(self, robot: str | int | None = None) -> dict[str, Any]:
+        """One robot's plan as a ROS 2 ``trajectory_msgs/JointTrajectory`` (plain JSON; see
+        :func:`kdqp.export.to_joint_trajectory`)."""
+        from kdqp.export import to_joint_trajectory
+
+        return to_joint_trajectory(self, robot)
+
     def arrays(self) -> PlanResult:
         """Copy with ``t``, ``q`` and ``qd`` as numpy arrays."""
         # The values are validated already: construct without re-validating (which would
