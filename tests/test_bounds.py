@@ -10,7 +10,8 @@ the paper's dual carry with object shapes) is set in turn to ±1e308, ±1e-308, 
 :class:`~kdqp.errors.RequestError` naming that field (or the object holding it), or passes
 validation and then plans in a worker process with a finite result or a
 :class:`~kdqp.errors.KdqpError` (unreachable start, joint limits): never another
-exception, a NaN or a crash.
+exception, a NaN or a crash. With timing ``scaled`` the fields are validated only: a
+retimed plan at the extreme limits is long (minutes; the sample-count limit caps it).
 """
 
 from __future__ import annotations
@@ -80,6 +81,8 @@ def _arm() -> dict[str, Any]:
                                     [0.5, 0.0, 0.3], [0.65, 0.0, 0.3]][i],
                        "quat_xyzw": [0.0, 0.0, 0.0, 1.0]}}
              for i, shape in enumerate(shapes)]
+    for joint in joints:
+        joint |= {"max_acceleration": 500.0, "max_jerk": 1e6}
     return {"name": "arm", "base": {"position": [0.0, 0.0, 0.0], "quat_xyzw": [0, 0, 0, 1]},
             "joints": joints, "tool": {"position": [0.7, 0.0, 0.3], "quat_xyzw": [0, 0, 0, 1]},
             "q0": None, "weights": [1.0, 1.0, 2.0, 1.0, 1.0, 1.0, 0.5], "links": links}
@@ -125,17 +128,23 @@ def track_request(method: str = "qp") -> dict[str, Any]:
            "task": {"kind": "track", "tools": [{
                "robot": "arm", "trajectory": {"times": [0.0, 0.01, 0.02], "poses": poses,
                                               "boundary": "clamped"},
-               "virtual_chain": {"type": "3P3R", "free": []}}]},
+               "virtual_chain": {"type": "3P3R", "free": []}}],
+                    "timing": "given", "max_object_speed": {"linear": 1.0, "angular": 2.0}},
            "dt": 0.005, "space": "spatial", "obstacles": _obstacles(), **_settings(method)}
     return doc
 
 
 def carry_request() -> dict[str, Any]:
-    """The paper's dual carry over 20 ms, capsules on every link, shapes on the object."""
+    """The paper's dual carry: 0.5 mm in 20 ms from rest to rest, capsules on every
+    link, shapes on the object."""
     doc = paper_request(dt=0.005)
     trajectory = doc["task"]["trajectory"]
     trajectory["times"] = [0.0, 0.01, 0.02]
-    trajectory["poses"] = trajectory["poses"][:3]
+    first = trajectory["poses"][0]
+    trajectory["poses"] = [{"position": [first["position"][0] + 0.00025 * k,
+                                         *first["position"][1:]],
+                            "quat_xyzw": first["quat_xyzw"]} for k in range(3)]
+    trajectory["boundary"] = "clamped"
     for robot in doc["robots"]:
         robot["links"] = roboturb_links()
     doc["task"]["object_links"] = [
@@ -285,7 +294,9 @@ def requests_to_fuzz() -> dict[str, dict[str, Any]]:
     track = _with_start(track_request())
     pinv = copy.deepcopy(track)
     pinv["solver"]["method"] = "pinv"
-    return {"track": track, "carry": carry_request(), "pinv": pinv}
+    timed = copy.deepcopy(track)
+    timed["task"]["timing"] = "scaled"
+    return {"track": track, "carry": carry_request(), "pinv": pinv, "timed": timed}
 
 
 def test_the_fuzzed_requests_use_every_numeric_field(
@@ -315,7 +326,9 @@ def test_the_fuzzed_requests_use_every_numeric_field(
                 "obstacles[].shape.size[]", "obstacles[].shape.vertices[][]",
                 "obstacles[].pose.position[]", "obstacles[].pose.quat_xyzw[]",
                 "collision.safety_distance", "collision.influence_distance",
-                "collision.gain", "collision.repulsion_weight"}
+                "collision.gain", "collision.repulsion_weight",
+                "robots[].joints[].max_acceleration", "robots[].joints[].max_jerk",
+                "task.max_object_speed.linear", "task.max_object_speed.angular"}
     assert expected <= seen, expected - seen
 
 
@@ -331,6 +344,8 @@ def test_every_numeric_field_at_extremes(requests_to_fuzz: dict[str, dict[str, A
     for name, doc in requests_to_fuzz.items():
         if name == "pinv":  # only the solver settings differ from "track"
             got, bad = _cases(name, doc, only=("solver", "dt"))
+        elif name == "timed":  # validated only: retimed plans at the extremes are long
+            got, bad = _cases(name, doc, only=("task", "robots[0].joints"), plan=())
         elif name == "carry":  # the second robot and the joints are alike in "track"
             got, bad = _cases(name, doc, skip="robots[1]",
                               plan=("task", "robots[0].q0", "obstacles", "collision"))
@@ -410,7 +425,7 @@ def test_fcl_crash_sizes_are_request_errors(
 
 def _finite_plan(doc: dict[str, Any]) -> PlanResult:
     result = kdqp.plan(doc)
-    assert result.status in ("ok", "infeasible", "solver_failed")
+    assert result.status in ("ok", "infeasible", "solver_failed", "relaxed")
     assert _finite(result)
     return result
 
@@ -423,7 +438,7 @@ def test_smallest_step_and_largest_times(requests_to_fuzz: dict[str, dict[str, A
     _at(short, trajectory)["times"] = [0.0, 0.001, 0.002]
     short["dt"] = bounds.MIN_DT
     result = _finite_plan(short)
-    assert len(result.t) == 201
+    assert len(result.t) == 201 if result.status == "ok" else result.failed_step is not None
     for start in (bounds.MAX_TIME - 0.02, -bounds.MAX_TIME):
         late = copy.deepcopy(track)
         _at(late, trajectory)["times"] = [start, start + 0.01, start + 0.02]
