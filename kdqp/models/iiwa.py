@@ -44,7 +44,10 @@ QD_MAX_DEG = (98.0, 98.0, 100.0, 130.0, 140.0, 180.0, 180.0)
 #: A comfortable configuration inside the limits [rad].
 Q_READY = (0.0, math.pi / 6.0, 0.0, -math.pi / 2.0, 0.0, math.pi / 3.0, 0.0)
 #: Capsules on the straight arm at q = 0: (moving joint index, z from [m], z to [m], radius [m]).
-CAPSULES = [(-1, 0.0, 0.15, 0.10), (0, 0.17, 0.34, 0.08), (1, 0.34, 0.55, 0.08),
+#: The base capsule ends 0.04 m below the upper arm's (0.34 − 0.12 − 0.10 − 0.08): the
+#: upper arm's capsule starts on joint 2's axis, so that gap holds at every q2, clear of
+#: the default safety distance (0.01 m).
+CAPSULES = [(-1, 0.0, 0.12, 0.10), (0, 0.17, 0.34, 0.08), (1, 0.34, 0.55, 0.08),
             (2, 0.57, 0.74, 0.075), (3, 0.74, 0.95, 0.075), (4, 0.97, 1.14, 0.07),
             (5, 1.14, 1.18, 0.07), (6, 1.20, 1.266, 0.05)]
 
