@@ -205,3 +205,9 @@ def test_infeasible_plan_exports_its_partial_trajectory() -> None:
     cap = req["robots"][0]["joints"][0]["max_velocity"]
     assert max(abs(p["velocities"][0]) for p in doc["points"]) <= cap * (1 + 1e-12)
     assert all(np.isfinite(p["accelerations"]).all() for p in doc["points"])
+
+
+def test_plan_result_method_delegates(capped: tuple[dict[str, Any], PlanResult]) -> None:
+    _, result = capped
+    assert result.to_joint_trajectory("left") == export.to_joint_trajectory(result, "left")
+    assert result.arrays().to_joint_trajectory(1) == export.to_joint_trajectory(result, 1)
