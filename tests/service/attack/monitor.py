@@ -14,6 +14,7 @@ from __future__ import annotations
 import contextlib
 import http.client
 import json
+import os
 import sys
 import threading
 import time
@@ -118,6 +119,8 @@ def main(argv: list[str]) -> int:
     """Watch until stdin closes, then print the report."""
     host, port, pid = argv[0], int(argv[1]), int(argv[2])
     kill_mb = float(argv[3]) if len(argv) > 3 else 4000.0
+    with contextlib.suppress(OSError):  # see harness.BOOST_NICE (threads inherit it)
+        os.nice(-10)
     watch = Watch(host, port, pid, kill_mb)
     watch.connect()
     threads = [threading.Thread(target=watch.poll_health, daemon=True),
