@@ -9,7 +9,8 @@ reports
   larger sizes): the peak resident memory of the server process and of one worker
   (psutil, sampled every 20 ms), the longest ``/v1/health`` answer (polled every 50 ms
   over one keep-alive connection) and the answers, each load against a fresh server and
-  watched by the attack suite's watcher process (``tests/service/attack/monitor.py``);
+  watched by the attack suite's watcher process (``tests/service/attack/monitor.py``;
+  it and the server's event loop run at a raised priority when allowed, as in the suite);
 * the load held: small plans (the paper's, dt = 0.1 s, 64 samples) sent open loop at
   rising rates for a few seconds each; the held rate is the highest whose answers are
   all 200 and whose p99 latency is under the deadline (``--deadline``, 1 s).
@@ -27,6 +28,7 @@ import asyncio
 import concurrent.futures
 import json
 import math
+import os
 import platform
 import selectors
 import socket
@@ -79,6 +81,13 @@ def watching(server: ServerProcess, report: dict[str, Any]) -> Iterator[None]:
                       health_max_ms=round(watch["health_max_ms"], 1),
                       health_p50_ms=round(watch["health_p50_ms"], 1),
                       health_failures=watch["health_n"] - watch["health_statuses"].get("200", 0))
+
+
+def _boost(pid: int) -> None:
+    """Raise the priority of the server's event loop (as the attack suite does, when
+    allowed), so other jobs on a shared machine do not count as its stalls."""
+    with suppress(OSError):
+        os.setpriority(os.PRIO_PROCESS, pid, -10)
 
 
 def _address(server: ServerProcess) -> tuple[str, int]:
@@ -247,6 +256,7 @@ def attacks(quick: bool) -> dict[str, Any]:
     for name, load in LOADS.items():
         row: dict[str, Any] = {}
         with serve(ENV, workers=WORKERS) as server:
+            _boost(server.pid)
             with watching(server, row):
                 start = time.perf_counter()
                 statuses = load(server, quick)
