@@ -85,7 +85,9 @@ def _arm() -> dict[str, Any]:
         joint |= {"max_acceleration": 500.0, "max_jerk": 1e6}
     return {"name": "arm", "base": {"position": [0.0, 0.0, 0.0], "quat_xyzw": [0, 0, 0, 1]},
             "joints": joints, "tool": {"position": [0.7, 0.0, 0.3], "quat_xyzw": [0, 0, 0, 1]},
-            "q0": None, "weights": [1.0, 1.0, 2.0, 1.0, 1.0, 1.0, 0.5], "links": links}
+            "q0": None, "weights": [1.0, 1.0, 2.0, 1.0, 1.0, 1.0, 0.5], "links": links,
+            "ik": {"seed": [0.0, 0.1, 0.0, 0.0, 0.0, -0.1, 0.0], "attempts": 4,
+                   "prefer": "seed"}}
 
 
 def _obstacles() -> list[dict[str, Any]]:
@@ -328,7 +330,8 @@ def test_the_fuzzed_requests_use_every_numeric_field(
                 "collision.safety_distance", "collision.influence_distance",
                 "collision.gain", "collision.repulsion_weight",
                 "robots[].joints[].max_acceleration", "robots[].joints[].max_jerk",
-                "task.max_object_speed.linear", "task.max_object_speed.angular"}
+                "task.max_object_speed.linear", "task.max_object_speed.angular",
+                "robots[].ik.seed[]", "robots[].ik.attempts"}
     assert expected <= seen, expected - seen
 
 
