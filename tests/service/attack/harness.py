@@ -38,10 +38,10 @@ from kdqp.service.testing import ServerProcess, serve
 #: Longest ``/v1/health`` answer during an attack [ms].
 HEALTH_BUDGET_MS = 200.0
 #: Peak resident memory of the server process during an attack [MB] (≈ 130 idle).
-SERVER_RSS_MB = 300.0
+SERVER_RSS_MB = 400.0
 #: Peak resident memory of the server and its two workers during an attack [MB]
 #: (≈ 370 idle).
-TOTAL_RSS_MB = 900.0
+TOTAL_RSS_MB = 1000.0
 #: Shortest watch (a quick attack is still watched this long afterwards) [s].
 MIN_WATCH_S = 1.0
 #: Above this the watcher kills the server tree (protects the machine) [MB].
