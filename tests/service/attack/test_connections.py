@@ -117,10 +117,10 @@ def test_connection_flood_above_cap() -> None:
     the cap is answered 503 ``Overloaded`` with ``Retry-After`` and closed; afterwards new
     connections are served again."""
     cap, count = 100, 300
-    with attack_server({"KDQP_MAX_CONNECTIONS": str(cap)}) as server:
+    # the served connections stay open (keep-alive 10 s) while the later ones arrive
+    with attack_server({"KDQP_MAX_CONNECTIONS": str(cap), "KDQP_KEEPALIVE_S": "10"}) as server:
         with Monitor(server) as mon:
             crowd = Crowd(server, count, b"GET /v1/health HTTP/1.1\r\nHost: 127.0.0.1\r\n\r\n")
-            # the served ones stay open (keep-alive) while the others are refused
             crowd.run(DRIVE_S, until="answered")
             statuses = crowd.statuses()
             refused = [a for a, s in zip(crowd.answers, statuses, strict=True) if s == 503]
