@@ -26,9 +26,6 @@ from tests.service.attack.harness import (
 
 pytestmark = [pytest.mark.attack, pytest.mark.slow, pytest.mark.timeout(120)]
 
-ROOT_TAG_ENDS = "</robot>"
-
-
 def chain_urdf(*, origin: str = "0 0 0.3", base_spheres: int = 0) -> str:
     """A 7-revolute-joint URDF chain ``l0`` … ``l7``; the first joint's origin is
     ``origin``; ``base_spheres`` collision spheres on ``l0``."""
@@ -41,7 +38,7 @@ def chain_urdf(*, origin: str = "0 0 0.3", base_spheres: int = 0) -> str:
               f'<child link="l{i}"/><origin xyz="{origin if i == 1 else "0 0 0.3"}"/>'
               '<axis xyz="0 1 0"/><limit lower="-3" upper="3" velocity="2" effort="1"/>'
               "</joint>" for i in range(1, 8)]
-    return '<robot name="chain">' + "".join(links + joints) + ROOT_TAG_ENDS
+    return '<robot name="chain">' + "".join(links + joints) + "</robot>"
 
 
 def urdf_robot(request: dict[str, Any], urdf: str) -> dict[str, Any]:
