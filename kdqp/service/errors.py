@@ -16,7 +16,8 @@ and :mod:`kdqp.errors` only, so the client can use it without FastAPI.
 401   missing or wrong bearer token (``Unauthorized``)
 404   unknown route, robot model or job (``NotFound``)
 405   wrong method (``MethodNotAllowed``)
-409   the job is not done yet, for a route that needs its result (``Conflict``)
+409   the job is not done yet, for a route that needs its result (``Conflict``,
+      ``JobNotDone``)
 413   body larger than ``max_body_bytes``, or a counted limit (``LimitExceeded``)
 415   body not JSON (``UnsupportedMediaType``)
 422   invalid request, non-finite number, or a :class:`kdqp.errors.KdqpError` of the
@@ -42,6 +43,7 @@ STATUS_OF: dict[str, int] = {
     "NotFound": 404,
     "MethodNotAllowed": 405,
     "Conflict": 409,
+    "JobNotDone": 409,
     "LimitExceeded": 413,
     "UnsupportedMediaType": 415,
     "RequestError": 422,
@@ -180,6 +182,20 @@ class ShuttingDownError(ServiceError):
     type = "ShuttingDown"
 
 
+class AnswerError(Exception):
+    """An error answer already built (by a worker): its status and JSON body.
+
+    Args:
+        status: HTTP status.
+        body: The envelope's JSON.
+    """
+
+    def __init__(self, status: int, body: bytes) -> None:
+        super().__init__(f"HTTP {status}")
+        self.status = status
+        self.body = body
+
+
 def kdqp_error_answer(exc: KdqpError) -> tuple[int, dict[str, Any]]:
     """Status and body for a :class:`~kdqp.errors.KdqpError` raised by kdqp.
 
@@ -229,7 +245,8 @@ def read_envelope(body: object) -> dict[str, Any] | None:
 
 
 __all__ = [
-    "INTERNAL_MESSAGE", "PLANNING_ERRORS", "STATUS_OF", "ApiError", "DeadlineError",
+    "INTERNAL_MESSAGE", "PLANNING_ERRORS", "STATUS_OF", "AnswerError", "ApiError",
+    "DeadlineError",
     "OverloadedError", "ServiceError", "ShuttingDownError", "WorkerCrashedError", "envelope",
     "internal_answer", "kdqp_error_answer", "read_envelope", "status_of",
 ]
