@@ -63,6 +63,7 @@ __all__ = [
     "available",
     "collision_extension",
     "default",
+    "default_collision_extension",
     "kinematics_extension",
     "resolve",
     "set_default",
@@ -86,6 +87,8 @@ class KernelsError(KdqpError, ValueError):
 
 _extensions: tuple[ModuleType | None, ModuleType | None] | None = None
 _default: Choice | None = None
+#: The collision C module of ``_default`` (None: numpy, or not chosen yet).
+_default_collision: ModuleType | None = None
 
 
 def _loaded() -> tuple[ModuleType | None, ModuleType | None]:
@@ -130,10 +133,16 @@ def _parse(value: str, source: str) -> Choice:
 def default() -> Choice:
     """The process-wide choice: ``KDQP_KERNELS`` (read at the first call), or the last
     :func:`set_default`."""
-    global _default
     if _default is None:
-        _default = _parse(os.environ.get(ENV, ""), ENV)
+        _set(_parse(os.environ.get(ENV, ""), ENV))
+    assert _default is not None
     return _default
+
+
+def _set(choice: Choice) -> None:
+    global _default, _default_collision
+    _default = choice
+    _default_collision = collision_extension(choice)
 
 
 def set_default(choice: str | None) -> Choice:
@@ -141,10 +150,9 @@ def set_default(choice: str | None) -> Choice:
 
     Objects already built keep the kernels they resolved.
     """
-    global _default
     old = default()
-    _default = _parse(os.environ.get(ENV, "") if choice is None else choice,
-                      ENV if choice is None else "kernels")
+    _set(_parse(os.environ.get(ENV, "") if choice is None else choice,
+                ENV if choice is None else "kernels"))
     return old
 
 
@@ -174,6 +182,11 @@ def kinematics_extension(choice: Choice) -> ModuleType | None:
     if choice != NATIVE:
         return None
     return (_extensions if _extensions is not None else _loaded())[0]
+
+
+def default_collision_extension() -> ModuleType | None:
+    """``collision_extension(default())``, without resolving again (for per-step callers)."""
+    return _default_collision if _default is not None else collision_extension(default())
 
 
 def collision_extension(choice: Choice) -> ModuleType | None:

@@ -22,4 +22,4 @@ def available() -> bool:
 def kernels() -> ModuleType | None:
     """The C module ``kdqp.collision._native`` when the process-wide choice is native,
     else None (the numpy path)."""
-    return _kernels.collision_extension(_kernels.resolve())
+    return _kernels.default_collision_extension()
