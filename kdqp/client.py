@@ -46,6 +46,10 @@ from kdqp.service.errors import PLANNING_ERRORS, read_envelope, status_of
 DEFAULT_TIMEOUT = 300.0
 #: Interval between two polls of a job [s].
 POLL_INTERVAL = 0.1
+#: Retries of an idempotent call answered 503 with ``Retry-After`` (``retries=``).
+DEFAULT_RETRIES = 3
+#: Longest wait before a retry [s], whatever ``Retry-After`` says.
+MAX_RETRY_WAIT = 30.0
 
 ProgressArg = bool | Callable[[int, int], None]
 T = TypeVar("T")
@@ -220,6 +224,7 @@ class _Call(Generic[T]):
     parse: Callable[[httpx.Response], T]
     content: bytes | None = None
     headers: dict[str, str] = field(default_factory=dict)
+    idempotent: bool = True  # safe to repeat after a 503 (every call of this client is)
 
 
 def _plan_call(path: str, request: PlanRequest | dict[str, Any],
@@ -228,24 +233,25 @@ def _plan_call(path: str, request: PlanRequest | dict[str, Any],
 
 
 class _Bar:
-    """A tqdm bar over samples, or a user callback."""
+    """A tqdm bar over samples (``progress=True``), a user callback, or nothing (``False``)."""
 
     def __init__(self, progress: ProgressArg) -> None:
         self.callback = progress if callable(progress) else None
+        self.enabled = progress is True
         self.bar: Any = None
 
     def update(self, done: int, total: int) -> None:
         if self.callback is not None:
             self.callback(done, total)
             return
-        if not total:
+        if not self.enabled or not total:
             return
         if self.bar is None:
             from tqdm import tqdm
 
             self.bar = tqdm(total=total, unit="sample", desc="planning", leave=False)
-        self.bar.n = done
-        self.bar.refresh()
+        if done > self.bar.n:
+            self.bar.update(done - self.bar.n)  # samples, so that the rate is samples/s
 
     def close(self) -> None:
         if self.bar is not None:
@@ -274,12 +280,25 @@ class _BaseClient:
 
     Args:
         token: Bearer token (the service's ``KDQP_API_TOKEN``), if any.
+        retries: How many times an idempotent call answered 503 with ``Retry-After`` is
+            repeated, after waiting that long (at most :data:`MAX_RETRY_WAIT`); 0: never.
     """
 
-    def __init__(self, token: str | None) -> None:
+    def __init__(self, token: str | None, retries: int = DEFAULT_RETRIES) -> None:
         self._headers = {"Accept": "application/json"}
         if token:
             self._headers["Authorization"] = f"Bearer {token}"
+        if isinstance(retries, bool) or not isinstance(retries, int) or retries < 0:
+            raise ValueError("retries must be an integer ≥ 0")
+        self._retries = retries
+
+    def _retry_wait(self, call: _Call[Any], response: httpx.Response, attempt: int
+                    ) -> float | None:
+        """How long to wait before repeating ``call`` [s], or ``None`` not to repeat it."""
+        if response.status_code != 503 or not call.idempotent or attempt >= self._retries:
+            return None
+        after = _retry_after(response)
+        return None if after is None else min(after, MAX_RETRY_WAIT)
 
     @staticmethod
     def _health() -> _Call[dict[str, Any]]:
@@ -328,12 +347,15 @@ class Client(_BaseClient):
         token: Bearer token (the service's ``KDQP_API_TOKEN``), if any.
         timeout: Timeout of one HTTP exchange [s], a whole ``POST /v1/plan`` included.
         transport: An httpx transport (tests: a transport over the app in process).
+        retries: Retries of a call answered 503 with ``Retry-After`` (every call of the
+            client is idempotent: reads, plans and cancels); 0 turns them off.
     """
 
     def __init__(self, base_url: str = "http://127.0.0.1:8000", token: str | None = None,
                  timeout: float = DEFAULT_TIMEOUT,
-                 transport: httpx.BaseTransport | None = None) -> None:
-        super().__init__(token)
+                 transport: httpx.BaseTransport | None = None,
+                 retries: int = DEFAULT_RETRIES) -> None:
+        super().__init__(token, retries)
         self._http = httpx.Client(base_url=base_url, headers=self._headers, timeout=timeout,
                                   transport=transport)
 
@@ -348,10 +370,15 @@ class Client(_BaseClient):
         self._http.close()
 
     def _do(self, call: _Call[T]) -> T:
-        try:
-            response = self._http.request(call.method, call.path, **self._arguments(call))
-        except httpx.TransportError as exc:
-            raise _transport_error(exc) from None
+        for attempt in range(self._retries + 1):
+            try:
+                response = self._http.request(call.method, call.path, **self._arguments(call))
+            except httpx.TransportError as exc:
+                raise _transport_error(exc) from None
+            wait = self._retry_wait(call, response, attempt)
+            if wait is None:
+                break
+            time.sleep(wait)
         return call.parse(response)
 
     def health(self) -> dict[str, Any]:
@@ -428,12 +455,14 @@ class AsyncClient(_BaseClient):
         token: Bearer token, if any.
         timeout: Timeout of one HTTP exchange [s].
         transport: An httpx async transport (tests: ``httpx.ASGITransport(app=app)``).
+        retries: Retries of a call answered 503 with ``Retry-After`` (see :class:`Client`).
     """
 
     def __init__(self, base_url: str = "http://127.0.0.1:8000", token: str | None = None,
                  timeout: float = DEFAULT_TIMEOUT,
-                 transport: httpx.AsyncBaseTransport | None = None) -> None:
-        super().__init__(token)
+                 transport: httpx.AsyncBaseTransport | None = None,
+                 retries: int = DEFAULT_RETRIES) -> None:
+        super().__init__(token, retries)
         self._http = httpx.AsyncClient(base_url=base_url, headers=self._headers,
                                        timeout=timeout, transport=transport)
 
@@ -448,11 +477,16 @@ class AsyncClient(_BaseClient):
         await self._http.aclose()
 
     async def _do(self, call: _Call[T]) -> T:
-        try:
-            response = await self._http.request(call.method, call.path,
-                                                **self._arguments(call))
-        except httpx.TransportError as exc:
-            raise _transport_error(exc) from None
+        for attempt in range(self._retries + 1):
+            try:
+                response = await self._http.request(call.method, call.path,
+                                                    **self._arguments(call))
+            except httpx.TransportError as exc:
+                raise _transport_error(exc) from None
+            wait = self._retry_wait(call, response, attempt)
+            if wait is None:
+                break
+            await asyncio.sleep(wait)
         return call.parse(response)
 
     async def health(self) -> dict[str, Any]:

@@ -38,9 +38,9 @@ def harness() -> Iterator[LoopThread]:
         yield h
 
 
-def client(h: LoopThread, token: str | None = "tkn") -> AsyncClient:
+def client(h: LoopThread, token: str | None = "tkn", retries: int = 3) -> AsyncClient:
     return AsyncClient("http://127.0.0.1", token=token,
-                       transport=httpx.ASGITransport(app=h.app))
+                       transport=httpx.ASGITransport(app=h.app), retries=retries)
 
 
 def test_lazy_exports() -> None:
@@ -114,7 +114,7 @@ def test_errors_carry_status_and_body(harness: LoopThread) -> None:
 
 def test_timeout_and_crash_map_to_exceptions(harness: LoopThread) -> None:
     async def go(hook: str) -> BaseException:
-        async with client(harness) as c:
+        async with client(harness, retries=0) as c:  # the answers themselves, not retried
             c._http.headers["X-Kdqp-Test-Hook"] = hook
             try:
                 await c.plan(paper_request(dt=0.1))
@@ -131,7 +131,7 @@ def test_timeout_and_crash_map_to_exceptions(harness: LoopThread) -> None:
 
 def test_overload_is_service_unavailable(harness: LoopThread) -> None:
     async def go() -> list[Any]:
-        async with client(harness) as c:
+        async with client(harness, retries=0) as c:  # the answers themselves, not retried
             c._http.headers["X-Kdqp-Test-Hook"] = "sleep:0.3"
             return list(await asyncio.gather(*(c.plan(paper_request(dt=0.1))
                                                for _ in range(4)), return_exceptions=True))
