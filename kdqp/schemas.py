@@ -72,10 +72,13 @@ class _Model(BaseModel):
 class Pose(_Model):
     """A rigid pose: position [m] and unit quaternion ``[x, y, z, w]``."""
 
-    position: Vec3 = Field(default_factory=lambda: [0.0, 0.0, 0.0])
+    position: Vec3 = Field(default_factory=lambda: [0.0, 0.0, 0.0],
+                           description="Origin [m] in the parent frame (the world unless the "
+                           "field says otherwise).")
     quat_xyzw: Annotated[list[Real], Field(min_length=4, max_length=4)] = Field(
-        default_factory=lambda: [0.0, 0.0, 0.0, 1.0]
-    )
+        default_factory=lambda: [0.0, 0.0, 0.0, 1.0],
+        description="Orientation in the parent frame as a unit quaternion [x, y, z, w] "
+        "(scalar last).")
 
     @field_validator("quat_xyzw")
     @classmethod
@@ -102,7 +105,9 @@ class Pose(_Model):
 class JointSpec(_Model):
     """One joint at the reference configuration ``q = 0``, in the robot base frame."""
 
-    type: Literal["revolute", "prismatic", "helical"]
+    type: Literal["revolute", "prismatic", "helical"] = Field(
+        description="Joint kind: revolute q [rad], prismatic q [m], helical q [rad] "
+        "(turns and slides pitch · q [m]).")
     axis: Annotated[list[AxisComponent], Field(min_length=3, max_length=3)] = Field(
         description="Joint axis direction s (normalised).")
     point: Vec3 = Field(default_factory=lambda: [0.0, 0.0, 0.0],
@@ -114,7 +119,8 @@ class JointSpec(_Model):
     max_velocity: float | None = Field(None, strict=True, ge=bounds.MIN_JOINT_SPEED,
                                        le=bounds.MAX_JOINT_SPEED,
                                        description="Speed limit [rad/s] or [m/s].")
-    name: Name = ""
+    name: Name = Field("", description="Joint name (results' joint_names; default "
+                       "joint_1… 1-based).")
     max_acceleration: float | None = Field(
         None, strict=True, ge=bounds.MIN_JOINT_ACCELERATION, le=bounds.MAX_JOINT_ACCELERATION,
         description="Acceleration limit [rad/s²] or [m/s²]; none if unset.")
@@ -148,40 +154,45 @@ class JointSpec(_Model):
 class ShapeSphere(_Model):
     """Sphere of radius [m] centred on its pose."""
 
-    type: Literal["sphere"]
-    radius: Size
+    type: Literal["sphere"] = Field(description="Shape kind.")
+    radius: Size = Field(description="Radius [m].")
 
 
 class ShapeCapsule(_Model):
     """Capsule along its local z axis: cylinder of ``length`` [m] plus hemispherical caps."""
 
-    type: Literal["capsule"]
-    radius: Size
-    length: Size
+    type: Literal["capsule"] = Field(description="Shape kind.")
+    radius: Size = Field(description="Radius [m] of the cylinder and its caps.")
+    length: Size = Field(description="Length [m] of the axis segment (without the caps), "
+                         "centred on the shape origin along its z axis.")
 
 
 class ShapeCylinder(_Model):
     """Cylinder along its local z axis, centred on its pose."""
 
-    type: Literal["cylinder"]
-    radius: Size
-    length: Size
+    type: Literal["cylinder"] = Field(description="Shape kind.")
+    radius: Size = Field(description="Radius [m].")
+    length: Size = Field(description="Length [m] along the shape's z axis.")
 
 
 class ShapeBox(_Model):
     """Box of full side lengths ``size`` [m], centred on its pose."""
 
-    type: Literal["box"]
-    size: Annotated[list[Size], Field(min_length=3, max_length=3)]
+    type: Literal["box"] = Field(description="Shape kind.")
+    size: Annotated[list[Size], Field(min_length=3, max_length=3)] = Field(
+        description="Full side lengths [m] along the shape's x, y and z axes.")
 
 
 class ShapeMesh(_Model):
     """Convex mesh: the convex hull of ``vertices`` [m] in the shape frame."""
 
-    type: Literal["mesh"]
+    type: Literal["mesh"] = Field(description="Shape kind.")
     vertices: Annotated[list[Annotated[list[MeshCoordinate], Field(min_length=3, max_length=3)]],
-                        Field(min_length=4)]
-    faces: list[Annotated[list[Int], Field(min_length=3, max_length=3)]] | None = None
+                        Field(min_length=4)] = Field(description="Vertices [m] in the shape "
+                                                     "frame; the shape is their convex hull.")
+    faces: list[Annotated[list[Int], Field(min_length=3, max_length=3)]] | None = Field(
+        None, description="Triangles as vertex indices (0-based); optional, the hull is "
+        "computed from the vertices.")
 
     @field_validator("vertices")
     @classmethod
@@ -215,18 +226,22 @@ class LinkShape(_Model):
     ``pose`` is its placement at the reference configuration, in the robot base frame.
     """
 
-    name: Name = Field(min_length=1)
-    after_joint: Int = Field(ge=-1, le=bounds.MAX_JOINT_INDEX)
-    shape: Shape
-    pose: Pose = Field(default_factory=Pose)
+    name: Name = Field(min_length=1, description="Link name (pairs are named "
+                       "'robot/link').")
+    after_joint: Int = Field(ge=-1, le=bounds.MAX_JOINT_INDEX, description="Index (0-based) "
+                             "of the last joint moving the shape; -1: the base.")
+    shape: Shape = Field(description="The collision shape.")
+    pose: Pose = Field(default_factory=Pose, description="Shape frame at q = 0, in the "
+                       "robot base frame [m].")
 
 
 class Obstacle(_Model):
     """A static obstacle in the world."""
 
-    name: Name = Field(min_length=1)
-    shape: Shape
-    pose: Pose = Field(default_factory=Pose)
+    name: Name = Field(min_length=1, description="Obstacle name (used in pair names and "
+                       "collision.ignore).")
+    shape: Shape = Field(description="The collision shape.")
+    pose: Pose = Field(default_factory=Pose, description="Shape frame in the world [m].")
 
 
 class IKSettings(_Model):
@@ -248,19 +263,23 @@ class RobotSpec(_Model):
     """A serial robot (the paper's Table 1 form), a URDF chain to be converted to it, or a
     shipped model by name."""
 
-    name: Name = Field(min_length=1)
+    name: Name = Field(min_length=1, description="Robot name, unique in the request.")
     base: Pose = Field(default_factory=Pose, description="Base frame in the world.")
-    joints: list[JointSpec] = Field(default_factory=list)
+    joints: list[JointSpec] = Field(default_factory=list, description="Joints base to tool "
+                                    "(the paper's Table 1), in the base frame at q = 0.")
     tool: Pose = Field(default_factory=Pose, description="Tool frame at q = 0 in the base frame.")
     q0: list[JointValue] | None = Field(None, description="Start configuration; IK at t = 0 "
                                         "if null.")
     weights: list[Annotated[float, Field(strict=True, ge=bounds.MIN_JOINT_WEIGHT,
                                          le=bounds.MAX_JOINT_WEIGHT)]] | None = Field(
         None, description="Per-joint weights of the speed norm (default 1).")
-    links: list[LinkShape] = Field(default_factory=list)
+    links: list[LinkShape] = Field(default_factory=list, description="Collision shapes on "
+                                   "the robot's bodies.")
     urdf: str | None = Field(None, description="Inline URDF text; replaces `joints` and `tool`.")
-    base_link: Name | None = None
-    tool_link: Name | None = None
+    base_link: Name | None = Field(None, description="URDF link the chain starts at (with "
+                                   "urdf).")
+    tool_link: Name | None = Field(None, description="URDF link holding the tool frame (with "
+                                   "urdf).")
     model: Name | None = Field(None, description="Name of a shipped model (GET /v1/robots); "
                                "replaces `joints`, `tool` and `links`.")
     options: dict[Name, Any] | None = Field(None, description="Options of the shipped "
@@ -291,7 +310,8 @@ class Trajectory(_Model):
     times: Annotated[list[Time], Field(min_length=2)] | None = Field(
         None, description="Waypoint times [s], strictly increasing; optional only with "
         "task.timing 'optimal' (then only the waypoints' order matters).")
-    poses: Annotated[list[Pose], Field(min_length=2)]
+    poses: Annotated[list[Pose], Field(min_length=2)] = Field(
+        description="Waypoint poses in the world frame [m], quaternion [x, y, z, w].")
     boundary: Literal["not-a-knot", "clamped", "natural"] = Field(
         "not-a-knot", description="End conditions of the position spline; 'clamped' starts "
         "and stops at rest.")
@@ -317,15 +337,17 @@ ChainType = Literal["3P3R", "PPPS", "RPPS", "RRPS", "PPR", "RPR"]
 class VirtualChainSpec(_Model):
     """The Assur virtual chain closing a task loop; ``free`` joints are solved for."""
 
-    type: ChainType = "3P3R"
+    type: ChainType = Field("3P3R", description="Assur virtual chain (paper Table 2): "
+                            "spatial 3P3R, PPPS, RPPS, RRPS; planar PPR, RPR.")
     free: list[Name] = Field(default_factory=list, description="Names of free virtual joints.")
 
 
 class Grasp(_Model):
     """A robot holding the carried object rigidly."""
 
-    robot: Name
-    tool_in_object: Pose = Field(default_factory=Pose)
+    robot: Name = Field(description="Name of the holding robot.")
+    tool_in_object: Pose = Field(default_factory=Pose, description="The robot's tool frame "
+                                 "in the object frame [m].")
 
 
 Timing = Literal["given", "optimal", "scaled"]
@@ -347,13 +369,15 @@ class ObjectSpeed(_Model):
 class CarryTask(_Model):
     """One object held rigidly by every robot in ``grasps`` follows ``trajectory``."""
 
-    kind: Literal["carry"]
+    kind: Literal["carry"] = Field(description="Task kind.")
     timing: Timing = Field("given", description=_TIMING)
     max_object_speed: ObjectSpeed | None = Field(
         None, description="Speed limit of the object in 'optimal' and 'scaled' timing.")
-    trajectory: Trajectory
-    grasps: Annotated[list[Grasp], Field(min_length=1)]
-    virtual_chain: VirtualChainSpec = Field(default_factory=VirtualChainSpec)
+    trajectory: Trajectory = Field(description="Object frame in the world along time.")
+    grasps: Annotated[list[Grasp], Field(min_length=1)] = Field(
+        description="Robots holding the object; the first closes the task chain.")
+    virtual_chain: VirtualChainSpec = Field(default_factory=VirtualChainSpec,
+                                            description="Chain from the ground to the object.")
     object_links: list[LinkShape] = Field(
         default_factory=list, description="Collision shapes of the object (pose in the object "
         "frame; after_joint is ignored).")
@@ -362,19 +386,21 @@ class CarryTask(_Model):
 class ToolTask(_Model):
     """One robot's tool frame follows ``trajectory``."""
 
-    robot: Name
-    trajectory: Trajectory
-    virtual_chain: VirtualChainSpec = Field(default_factory=VirtualChainSpec)
+    robot: Name = Field(description="Name of the robot.")
+    trajectory: Trajectory = Field(description="Tool frame in the world along time.")
+    virtual_chain: VirtualChainSpec = Field(default_factory=VirtualChainSpec,
+                                            description="Chain from the ground to the tool.")
 
 
 class TrackTask(_Model):
     """Each listed robot's tool follows its own trajectory."""
 
-    kind: Literal["track"]
+    kind: Literal["track"] = Field(description="Task kind.")
     timing: Timing = Field("given", description=_TIMING)
     max_object_speed: ObjectSpeed | None = Field(
         None, description="Speed limit of each tool in 'optimal' and 'scaled' timing.")
-    tools: Annotated[list[ToolTask], Field(min_length=1)]
+    tools: Annotated[list[ToolTask], Field(min_length=1)] = Field(
+        description="One tool task per robot.")
 
 
 Task = Annotated[CarryTask | TrackTask, Field(discriminator="kind")]
@@ -383,7 +409,9 @@ Task = Annotated[CarryTask | TrackTask, Field(discriminator="kind")]
 class SolverSettings(_Model):
     """How each step is resolved."""
 
-    method: Literal["qp", "pinv"] = "qp"
+    method: Literal["qp", "pinv"] = Field("qp", description="'qp': a QP per step with the "
+                                          "limits; 'pinv': the paper's (damped) "
+                                          "pseudo-inverse, limits ignored.")
     backend: str = Field("daqp", max_length=bounds.MAX_NAME_LENGTH,
                          description="qpsolvers backend name (method 'qp').")
     damping: float = Field(0.0, strict=True, ge=0.0, le=bounds.MAX_DAMPING,
@@ -427,7 +455,8 @@ class CollisionSettings(_Model):
     at the samples never drops below ``d_s`` (see :mod:`kdqp.collision.damper`).
     """
 
-    enabled: Flag = True
+    enabled: Flag = Field(True, description="Check the collision pairs (false: plan "
+                          "without them).")
     safety_distance: float = Field(0.01, strict=True, ge=0.0, le=bounds.MAX_DISTANCE,
                                    description="d_s [m]: smallest clearance.")
     influence_distance: float = Field(0.10, strict=True, gt=0.0, le=bounds.MAX_DISTANCE,
@@ -461,14 +490,20 @@ class CollisionSettings(_Model):
 class PlanRequest(_Model):
     """A planning request: robots, a task, a step and solver settings."""
 
-    robots: Annotated[list[RobotSpec], Field(min_length=1)]
-    task: Task
+    robots: Annotated[list[RobotSpec], Field(min_length=1)] = Field(
+        description="The robots (names unique).")
+    task: Task = Field(description="What the robots do: carry one object, or track one "
+                       "tool trajectory each.")
     dt: float = Field(0.01, strict=True, ge=bounds.MIN_DT, le=bounds.MAX_DT,
                       description="Step [s].")
     space: Literal["spatial", "planar"] = Field("spatial", description="λ = 6 or λ = 3.")
-    solver: SolverSettings = Field(default_factory=SolverSettings)
-    obstacles: list[Obstacle] = Field(default_factory=list)
-    collision: CollisionSettings = Field(default_factory=CollisionSettings)
+    solver: SolverSettings = Field(default_factory=SolverSettings,
+                                   description="Solver settings: method, backend, "
+                                   "tolerances, objectives.")
+    obstacles: list[Obstacle] = Field(default_factory=list, description="Static obstacles "
+                                      "in the world.")
+    collision: CollisionSettings = Field(default_factory=CollisionSettings,
+                                         description="Collision avoidance settings.")
 
     @model_validator(mode="after")
     def _names(self) -> PlanRequest:
@@ -491,7 +526,7 @@ class RobotTrajectory(BaseModel):
 
     model_config = ConfigDict(arbitrary_types_allowed=True)
 
-    name: str
+    name: str = Field(description="Robot name.")
     joint_names: list[str] = Field(default_factory=list, description="One name per joint "
                                    "(the URDF's, the request's, or joint_1… 1-based).")
     q: list[list[float]] | Any = Field(description="Joint positions K×n [rad] or [m].")
@@ -508,34 +543,53 @@ class RobotTrajectory(BaseModel):
 class Diagnostics(BaseModel):
     """Figures of merit of a plan (maxima over the returned samples)."""
 
-    max_task_error_m: float = 0.0
-    max_task_error_rad: float = 0.0
-    max_closure_error_m: float = 0.0
-    max_closure_error_rad: float = 0.0
-    max_joint_limit_violation: float = 0.0
-    max_speed_violation: float = 0.0
-    max_equality_residual: float = 0.0
-    max_condition_number: float = 0.0
-    max_task_slack: float = 0.0
-    max_joint_acceleration: float = 0.0
-    min_clearance_m: float | None = None
-    closest_pair: list[str] | None = None
-    active_collision_rows: int = 0
-    steps: int = 0
+    max_task_error_m: float = Field(0.0, description="Largest tool (track) or object "
+                                    "(carry) position error [m], world frame.")
+    max_task_error_rad: float = Field(0.0, description="Largest task orientation error "
+                                      "[rad].")
+    max_closure_error_m: float = Field(0.0, description="Largest position error [m] between "
+                                       "the object poses implied by the grasps (carry).")
+    max_closure_error_rad: float = Field(0.0, description="Largest orientation error [rad] "
+                                         "between the grasps' object poses (carry).")
+    max_joint_limit_violation: float = Field(0.0, description="Largest excess over a "
+                                             "position limit [rad] or [m].")
+    max_speed_violation: float = Field(0.0, description="Largest excess over a speed limit "
+                                       "[rad/s] or [m/s].")
+    max_equality_residual: float = Field(0.0, description="Largest residual of the "
+                                         "Kirchhoff–Davies equality in a solution (twist "
+                                         "units: [rad/s], [m/s]).")
+    max_condition_number: float = Field(0.0, description="Largest condition number of the "
+                                        "network's secondary block N_s (dimensionless).")
+    max_task_slack: float = Field(0.0, description="Largest task slack used (solver.relax; "
+                                  "twist units per step: [rad], [m]).")
+    max_joint_acceleration: float = Field(0.0, description="Largest norm of a step's joint "
+                                          "speed change per second [rad/s²] or [m/s²].")
+    min_clearance_m: float | None = Field(None, description="Smallest distance [m] over the "
+                                          "checked pairs and samples (null: no pairs).")
+    closest_pair: list[str] | None = Field(None, description="The two shapes at "
+                                           "min_clearance_m ('robot/link', obstacle, "
+                                           "'object/name').")
+    active_collision_rows: int = Field(0, description="Damper rows held tight, summed over "
+                                       "the steps.")
+    steps: int = Field(0, description="Steps planned.")
     corrections: int = Field(0, description="Newton corrections made (samples whose error "
                              "exceeded solver.sample_tolerance).")
-    solve_time_s: float = 0.0
-    plan_time_s: float = 0.0
+    solve_time_s: float = Field(0.0, description="Wall time of the QP builds and solves, "
+                                "summed [s].")
+    plan_time_s: float = Field(0.0, description="Wall time of the whole plan [s].")
     sample_task_error_m: list[float] = Field(default_factory=list,
                                              description="Task position error per sample [m].")
     sample_closure_error_m: list[float] = Field(default_factory=list, description="Closure "
                                                 "position error per sample [m].")
-    step_status: list[str] = Field(default_factory=list)
+    step_status: list[str] = Field(default_factory=list, description="Solver status of "
+                                   "each step.")
     step_solve_time_s: list[float] = Field(default_factory=list, description="Wall time of "
                                            "each step's QP build and solve [s].")
     step_time_s: list[float] = Field(default_factory=list, description="Wall time of each "
                                      "whole step: kinematics, network, solve, integration [s].")
-    step_min_clearance_m: list[float] | None = None
+    step_min_clearance_m: list[float] | None = Field(None, description="Clearance [m] at "
+                                                     "each sample: exact inside the influence "
+                                                     "distance, else a lower bound above it.")
     duration_s: float = Field(0.0, description="Duration of the returned trajectory [s].")
     delay_s: float | None = Field(None, description="Timing 'scaled': how much longer than "
                                   "the given times the trajectory takes [s].")
@@ -562,14 +616,19 @@ class PlanResult(BaseModel):
         description="ok: every sample meets the task and the limits; relaxed: the limits held "
         "but the task was missed (solver.relax), by the message's figure; infeasible or "
         "solver_failed: stopped at failed_step with the partial trajectory.")
-    message: str = ""
-    t: list[float] | Any
-    robots: list[RobotTrajectory]
+    message: str = Field("", description="Why the plan stopped or was relaxed (empty "
+                         "when ok).")
+    t: list[float] | Any = Field(description="Sample times K [s] (the last step may be "
+                                 "shorter than dt).")
+    robots: list[RobotTrajectory] = Field(description="One joint trajectory per robot, in "
+                                          "request order.")
     task_time: list[float] | Any = Field(None, description="Where on the requested "
                                          "trajectory each sample is [s] (equal to t with "
                                          "timing 'given').")
-    failed_step: int | None = None
-    diagnostics: Diagnostics = Field(default_factory=Diagnostics)
+    failed_step: int | None = Field(None, description="Index of the step that failed "
+                                    "(0-based), or null.")
+    diagnostics: Diagnostics = Field(default_factory=Diagnostics,
+                                     description="Figures of merit of the plan.")
 
     @field_serializer("t", "task_time")
     def _list(self, value: Any) -> Any:
