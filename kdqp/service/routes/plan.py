@@ -13,6 +13,7 @@ from kdqp.service import formats
 from kdqp.service.admission import admit
 from kdqp.service.deps import RequestIdDep, ServiceDep, require_token
 from kdqp.service.errors import envelope
+from kdqp.service.examples import with_examples
 from kdqp.service.views import PLAN_ERRORS
 
 router = APIRouter(prefix="/v1", tags=["plan"], dependencies=[Depends(require_token)])
@@ -30,7 +31,7 @@ def plan_body(description: str) -> dict[str, Any]:
 
 
 @router.post("/plan", response_model=PlanResult | formats.ExportView,
-             responses={**PLAN_ERRORS, **formats.RESPONSES},
+             responses=with_examples({**PLAN_ERRORS, **formats.RESPONSES}),
              openapi_extra=plan_body("A plan request (kdqp.schemas.PlanRequest)."))
 async def plan(request: Request, service: ServiceDep, rid: RequestIdDep,
                format: formats.FormatQuery = None, robot: formats.RobotQuery = None
