@@ -107,6 +107,52 @@ def closure_errors(req: dict[str, Any], q: dict[str, Array], grasps: dict[str, A
     return pos, err_m, err_rad
 
 
+#: Line styles cycled over the joints of one axis (with their colours C0…C6).
+STYLES = ("-", "--", "-.", ":")
+
+
+def figures(t: Array, q: dict[str, Array], qd: dict[str, Array], pos: Array, err_m: Array,
+            err_rad: Array) -> dict[str, Any]:
+    """The two figures by file name (matplotlib figures, not yet saved)."""
+    import matplotlib.pyplot as plt
+
+    from kdqp.models.panda import Q_MAX, Q_MIN, QD_MAX
+
+    fig, axes = plt.subplots(2, 2, figsize=(13, 7), sharex=True)
+    for c, name in enumerate(q):
+        for j in range(7):
+            style = {"color": f"C{j}", "ls": STYLES[j % len(STYLES)]}
+            axes[0, c].plot(t, q[name][:, j], label=f"q{j + 1}", **style)
+            for bound in (Q_MIN[j], Q_MAX[j]):  # the joint's limits, in its colour
+                axes[0, c].axhline(bound, color=f"C{j}", lw=1.2, ls=(0, (1, 3)), alpha=0.9)
+            axes[1, c].plot(t, qd[name][:, j] / QD_MAX[j], label=f"q{j + 1}", **style)
+        axes[0, c].set_title(f"{name}: joint positions (dotted, same colour: that joint's "
+                             "limits)", fontsize=9)
+        axes[0, c].set_ylabel("q [rad]")
+        axes[1, c].set_title(f"{name}: joint speed / speed limit", fontsize=9)
+        axes[1, c].set_ylabel("q̇ / q̇_max [1]")
+        axes[1, c].set_xlabel("t [s]")
+        for bound in (1.0, -1.0):
+            axes[1, c].axhline(bound, color="k", lw=0.8)
+    for row in axes:
+        row[-1].legend(ncol=1, fontsize=7, loc="upper left", bbox_to_anchor=(1.0, 1.0))
+    joints = fig
+    fig, axes = plt.subplots(1, 3, figsize=(14, 4))
+    axes[0].plot(pos[:, 0], pos[:, 2])
+    axes[0].set_xlabel("tray x [m]")
+    axes[0].set_ylabel("tray z [m]")
+    axes[0].set_title("tray path (side view)")
+    axes[0].axis("equal")
+    axes[1].semilogy(t, np.maximum(err_m, 1e-17), color="C0")
+    axes[1].set_ylabel("closure position error [m]")
+    axes[2].semilogy(t, np.maximum(err_rad, 1e-17), color="C1", ls="--")
+    axes[2].set_ylabel("closure orientation error [rad]")
+    for ax in axes[1:]:
+        ax.set_xlabel("t [s]")
+        ax.set_title("closure error between the two grasps", fontsize=9)
+    return {"dual_panda_tray_joints.png": joints, "dual_panda_tray_task.png": fig}
+
+
 def plot(out_dir: Path, t: Array, q: dict[str, Array], qd: dict[str, Array],
          pos: Array, err_m: Array, err_rad: Array) -> list[Path]:
     """Write the two figures; returns their paths."""
@@ -115,42 +161,14 @@ def plot(out_dir: Path, t: Array, q: dict[str, Array], qd: dict[str, Array],
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from kdqp.models.panda import Q_MAX, Q_MIN, QD_MAX
-
     out_dir.mkdir(parents=True, exist_ok=True)
-    fig, axes = plt.subplots(2, 2, figsize=(12, 7), sharex=True)
-    for c, name in enumerate(q):
-        for j in range(7):
-            line = axes[0, c].plot(t, q[name][:, j], label=f"q{j + 1}")[0]
-            axes[0, c].axhline(Q_MIN[j], color=line.get_color(), lw=0.5, ls=":")
-            axes[0, c].axhline(Q_MAX[j], color=line.get_color(), lw=0.5, ls=":")
-            axes[1, c].plot(t, qd[name][:, j] / QD_MAX[j], color=line.get_color())
-        axes[0, c].set_title(f"{name}: joint positions [rad] (dotted: limits)")
-        axes[1, c].set_title(f"{name}: joint speed / speed limit")
-        axes[1, c].set_xlabel("t [s]")
-        axes[1, c].axhline(1.0, color="k", lw=0.5)
-        axes[1, c].axhline(-1.0, color="k", lw=0.5)
-    axes[0, 0].legend(ncol=4, fontsize=7)
-    fig.tight_layout()
-    joints = out_dir / "dual_panda_tray_joints.png"
-    fig.savefig(joints, dpi=100)
-    plt.close(fig)
-    fig, axes = plt.subplots(1, 2, figsize=(12, 4))
-    axes[0].plot(pos[:, 0], pos[:, 2])
-    axes[0].set_xlabel("tray x [m]")
-    axes[0].set_ylabel("tray z [m]")
-    axes[0].set_title("tray path (side view)")
-    axes[0].axis("equal")
-    axes[1].semilogy(t, np.maximum(err_m, 1e-17), label="position [m]")
-    axes[1].semilogy(t, np.maximum(err_rad, 1e-17), label="orientation [rad]")
-    axes[1].set_xlabel("t [s]")
-    axes[1].set_title("closure error between the two grasps")
-    axes[1].legend()
-    fig.tight_layout()
-    task = out_dir / "dual_panda_tray_task.png"
-    fig.savefig(task, dpi=100)
-    plt.close(fig)
-    return [joints, task]
+    paths = []
+    for name, fig in figures(t, q, qd, pos, err_m, err_rad).items():
+        fig.tight_layout()
+        fig.savefig(out_dir / name, dpi=100)
+        plt.close(fig)
+        paths.append(out_dir / name)
+    return paths
 
 
 def run(out_dir: Path | str = DEFAULT_OUT, duration: float = 6.0, dt: float = 0.01, *,

@@ -192,7 +192,7 @@ def _plan(args: argparse.Namespace) -> int:
     else:
         sys.stdout.write(text + "\n")
     if args.plot:
-        _plot(result, args.plot)
+        _plot(result, args.plot, request)
     steps = len(result.t)
     print(f"kdqp plan: {result.status}: {steps} samples, {len(result.robots)} robots"
           + (f", failed at step {result.failed_step}" if result.failed_step is not None else "")
@@ -237,7 +237,7 @@ def _plan_locally(plan: Any, request: dict[str, Any], show: bool) -> Any:
             bar.close()
 
 
-def _plot(result: Any, path: str) -> None:
+def _plot(result: Any, path: str, request: dict[str, Any] | None = None) -> None:
     try:
         import matplotlib
 
@@ -245,19 +245,7 @@ def _plot(result: Any, path: str) -> None:
         import matplotlib.pyplot as plt
     except ImportError:
         raise CliError("--plot needs matplotlib: pip install 'kdqp[plot]'") from None
-    import numpy as np
-
-    res = result.arrays()
-    fig, axes = plt.subplots(len(res.robots), 1, squeeze=False, sharex=True,
-                             figsize=(8, 2.5 * len(res.robots)))
-    for ax, robot in zip(axes[:, 0], res.robots, strict=True):
-        q = np.atleast_2d(robot.q)
-        for j in range(q.shape[1] if q.size else 0):
-            ax.plot(res.t, q[:, j], label=f"q{j + 1}")
-        ax.set_title(robot.name)
-        ax.set_ylabel("q [rad] / [m]")
-        ax.legend(fontsize="x-small", ncol=4, loc="upper right")
-    axes[-1, 0].set_xlabel("t [s]")
+    fig = plot_figure(result, _joint_units(request))
     fig.tight_layout()
     try:
         fig.savefig(path)
@@ -265,6 +253,56 @@ def _plot(result: Any, path: str) -> None:
         raise CliError(f"cannot write {path}: {exc.strerror or exc}") from None
     finally:
         plt.close(fig)
+
+
+def _joint_units(request: dict[str, Any] | None) -> list[list[str]] | None:
+    """Per robot and joint, ``"m"`` (prismatic) or ``"rad"``, or ``None`` if unknown."""
+    if request is None:
+        return None
+    try:
+        from kdqp.compile import compile_request
+
+        robots = compile_request(request).system.robots
+    except Exception:  # the plan ran, so this does not fail; if it does, units stay open
+        return None
+    return [["m" if j.type.value == "prismatic" else "rad" for j in r.joints] for r in robots]
+
+
+def plot_figure(result: Any, units: list[list[str]] | None = None) -> Any:
+    """Joint positions over time: a row per robot and unit ([m], [rad]), the legend
+    outside the curves, line styles cycled with the colours.
+
+    Args:
+        result: A plan result.
+        units: Per robot and joint, ``"m"`` or ``"rad"`` (``None``: one axis per robot
+            labelled ``q [rad] / [m]``).
+    """
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    res = result.arrays()
+    rows: list[tuple[Any, list[int], str]] = []
+    for i, robot in enumerate(res.robots):
+        q = np.atleast_2d(robot.q)
+        n = q.shape[1] if q.size else 0
+        kinds = ["rad / m"] if units is None else [u for u in ("m", "rad") if u in units[i]]
+        for unit in kinds:
+            joints = [j for j in range(n) if units is None or units[i][j] == unit]
+            rows.append((robot, joints, unit))
+    fig, axes = plt.subplots(max(len(rows), 1), 1, squeeze=False, sharex=True,
+                             figsize=(9, 2.5 * max(len(rows), 1)))
+    styles = ("-", "--", "-.", ":")
+    for ax, (robot, joints, unit) in zip(axes[:, 0], rows, strict=False):
+        q = np.atleast_2d(robot.q)
+        for k, j in enumerate(joints):
+            ax.plot(res.t, q[:, j], color=f"C{j % 10}", ls=styles[k % len(styles)],
+                    label=f"q{j + 1}")
+        ax.set_title(robot.name)
+        ax.set_ylabel("q [rad] / [m]" if unit == "rad / m" else f"q [{unit}]")
+        if joints:
+            ax.legend(fontsize="x-small", loc="upper left", bbox_to_anchor=(1.01, 1.0))
+    axes[-1, 0].set_xlabel("t [s]")
+    return fig
 
 
 def _robots(args: argparse.Namespace) -> int:
