@@ -4,8 +4,9 @@ On ``--plans`` (default 200) paper-sized plans (the seed paper's two-Roboturb ca
 630 samples at dt = 0.01 s), measures:
 
 * the per-plan cost in this process (:func:`kdqp.plan`, one after the other);
-* the local pool with 1 and 2 worker processes: wall time of the whole batch (worker
-  start included) and the steady throughput between the first and the last result;
+* the local pool with 1 and 2 worker processes, alternating in ``--rounds`` batches
+  (default 4 of 50 plans) so that both see the same share of the machine's other load:
+  the steady throughput between the first and the last result of each batch, pooled;
   the target is a 2-worker speed-up ≥ 1.8 on 2 cores;
 * Ray on a local 2-CPU cluster: the round trip of an empty task (Ray's own overhead per
   task), then the batch with 1 plan per task, with chunks of ≈100 ms (the default) and
@@ -79,6 +80,7 @@ def run_batch(reqs: list[dict[str, Any]], slots: int, **options: Any) -> dict[st
     steady = (len(stamps) - 1) / span if len(stamps) > 1 else 0.0
     idle = slots * span / max(len(stamps) - 1, 1) - statistics.fmean(planning)
     return {"wall_s": wall, "plans_per_s": len(reqs) / wall, "steady_plans_per_s": steady,
+            "span_s": span, "results": len(stamps),
             "plan_in_worker_s": statistics.fmean(planning), "slot_idle_per_plan_s": idle,
             "first_result_s": stamps[0] - tic, "result_bytes": statistics.fmean(sizes),
             # local workers are reaped at the end: their CPU time, start-up included
@@ -127,7 +129,31 @@ def bench_ray(reqs: list[dict[str, Any]]) -> dict[str, Any]:
     return out
 
 
-def measure(count: int, dt: float, with_ray: bool) -> dict[str, Any]:
+def interleaved(reqs: list[dict[str, Any]], rounds: int) -> dict[str, Any]:
+    """The local pool with 1 and 2 workers, alternating in ``rounds`` batches of
+    ``len(reqs) / rounds`` plans each, so that both see the same share of the machine's
+    other load; the figures of each are pooled over its rounds."""
+    size = max(2, len(reqs) // rounds)
+    runs: dict[int, list[dict[str, float]]] = {1: [], 2: []}
+    for _ in range(rounds):
+        for workers in (1, 2):
+            runs[workers].append(run_batch(reqs[:size], workers, max_workers=workers))
+    out = {}
+    for workers, parts in runs.items():
+        gaps = sum(p["results"] - 1 for p in parts)
+        span = sum(p["span_s"] for p in parts)
+        planning = statistics.fmean(p["plan_in_worker_s"] for p in parts)
+        out[f"local_{workers}"] = {
+            "wall_s": sum(p["wall_s"] for p in parts), "rounds": rounds, "plans_per_round": size,
+            "steady_plans_per_s": gaps / span, "plan_in_worker_s": planning,
+            "slot_idle_per_plan_s": workers * span / gaps - planning,
+            "first_result_s": statistics.fmean(p["first_result_s"] for p in parts),
+            "worker_cpu_per_plan_s": statistics.fmean(p["worker_cpu_per_plan_s"] for p in parts),
+            "result_bytes": parts[0]["result_bytes"]}
+    return out
+
+
+def measure(count: int, dt: float, with_ray: bool, rounds: int = 4) -> dict[str, Any]:
     """Every figure of one run."""
     reqs = requests(count, dt)
     load = os.getloadavg()[0]
@@ -135,8 +161,7 @@ def measure(count: int, dt: float, with_ray: bool) -> dict[str, Any]:
         paper_request(dt=dt)).t), "python": platform.python_version(),
         "estimated_plan_s": 2 * len(kdqp.plan(paper_request(dt=dt)).t) * SAMPLE_COST_S}
     out["in_process"] = in_process(reqs[: min(count, 50)])
-    out["local_1"] = run_batch(reqs, 1, max_workers=1)
-    out["local_2"] = run_batch(reqs, 2, max_workers=2)
+    out.update(interleaved(reqs, rounds))
     out["speedup_2"] = out["local_2"]["steady_plans_per_s"] / out["local_1"][
         "steady_plans_per_s"]
     if with_ray:
@@ -212,9 +237,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--dt", type=float, default=0.01, help="plan step [s] (0.01: paper)")
     parser.add_argument("--no-ray", action="store_true", help="skip the Ray figures")
     parser.add_argument("--repeat", type=int, default=1)
+    parser.add_argument("--rounds", type=int, default=4, help="alternating 1- and 2-worker "
+                        "batches (plans / rounds each)")
     parser.add_argument("--json", type=Path, default=HERE / "out" / "bench_batch.json")
     args = parser.parse_args(argv)
-    runs = [measure(args.plans, args.dt, not args.no_ray) for _ in range(args.repeat)]
+    runs = [measure(args.plans, args.dt, not args.no_ray, args.rounds)
+            for _ in range(args.repeat)]
     best = best_of(runs)
     print(table(best))
     args.json.parent.mkdir(parents=True, exist_ok=True)
