@@ -1,7 +1,9 @@
 """Admission of a plan request: size cap, strict JSON, the request limits, validation.
 
 Order of the checks (each answers with a structured error, never a 500); the first
-three cost no parsing and run in the event loop, the rest in a thread:
+three cost no parsing and run in the event loop, the rest in a compiling worker process
+(:func:`admit`; decoding and validation hold the GIL for long, so a thread would still
+stall the event loop):
 
 1. A too large ``Content-Length`` is refused before any read (413, by
    :class:`kdqp.service.middleware.GuardMiddleware`); ``Content-Type`` must be JSON (415).
@@ -17,9 +19,9 @@ three cost no parsing and run in the event loop, the rest in a thread:
 6. :func:`kdqp.compile.compile_request` with the settings' limits
    (:meth:`~kdqp.service.settings.Settings.request_limits`): validation (422 naming the
    field), inline URDF conversion (its chain's joints held to ``max_joints``), samples,
-   and every other count (413 ``LimitExceeded`` naming the field and the setting). It
-   runs in a thread, off the event loop. The worker gets the compiled
-   :class:`~kdqp.compile.PlanProblem`: the request is parsed once.
+   and every other count (413 ``LimitExceeded`` naming the field and the setting). The
+   compiling worker answers the pickled :class:`~kdqp.compile.PlanProblem`, which the
+   server forwards unopened to a planning worker: the request is parsed once.
 """
 
 from __future__ import annotations
@@ -27,19 +29,17 @@ from __future__ import annotations
 import json
 import math
 from collections.abc import Callable, Iterator
+from dataclasses import dataclass
 from typing import Any
 
-from anyio import CapacityLimiter, to_thread
 from starlette.requests import Request
 
 from kdqp.compile import PlanProblem, compile_request
 from kdqp.errors import LimitError
-from kdqp.service.errors import ApiError
-from kdqp.service.pool import Place
+from kdqp.service.errors import AnswerError, ApiError
+from kdqp.service.pool import Place, WorkerPool
 from kdqp.service.settings import RESULT_BYTES_PER_VALUE, Settings
-
-#: Threads of one service compiling requests at once.
-COMPILE_THREADS = 2
+from kdqp.service.worker import compile_message, split_compiled
 
 
 def limit_error(field: str, what: str, count: int, name: str, settings: Settings) -> ApiError:
@@ -220,32 +220,53 @@ async def read_body(request: Request, settings: Settings) -> bytes:
     return bytes(body)
 
 
+@dataclass(frozen=True)
+class Admitted:
+    """An admitted request.
+
+    Attributes:
+        blob: The pickled :class:`~kdqp.compile.PlanProblem`, as the compiling worker
+            answered it; the server never opens it, a planning worker does.
+        request: The validated request's JSON (for a job's viewer page), or ``b""``.
+    """
+
+    blob: bytes
+    request: bytes = b""
+
+
 async def admit(request: Request, settings: Settings, reserve: Callable[[], Place],
-                limiter: CapacityLimiter | None = None) -> tuple[PlanProblem, Place]:
-    """Admit a plan request: body, overload check, then decoding and compiling in a thread.
+                compilers: WorkerPool, *, want_request: bool = False,
+                request_id: str | None = None) -> tuple[Admitted, Place]:
+    """Admit a plan request: body, overload check, then decoding and compiling in a worker.
 
     Args:
         request: The HTTP request.
         settings: The limits.
         reserve: Takes the request's place in the pool, or raises the 503 (``Overloaded``,
             full job store); called once the body is read, before any parsing.
-        limiter: Bounds the threads compiling at once (:data:`COMPILE_THREADS` per
-            service): decoding and validation hold the GIL, so fewer threads keep the
-            event loop (``/v1/health``) responsive.
+        compilers: The workers that run :func:`validate_plan_request` (decoding and
+            validation hold the GIL for long: in the server they would stall the event
+            loop, ``/v1/health`` included).
+        want_request: Also return the validated request's JSON.
+        request_id: Id of the request (logged on an unexpected error).
 
     Returns:
-        What the worker plans (the compiled problem) and its place in the pool.
+        What a planning worker plans, and the request's place in the pool.
 
     Raises:
-        ApiError: 413, 415 or 422 (see the module docstring); 503 from ``reserve``.
-        RequestError: 422 naming the invalid field; ``LimitError`` (413) beyond a limit.
+        ApiError: 413 or 415 (see the module docstring); 503 from ``reserve``.
+        AnswerError: the compiling worker's refusal (413, 422) or failure (503).
+        ServiceError: the compiling worker died or passed the deadline.
     """
     body = await read_body(request, settings)
     place = reserve()
     try:
-        problem = await to_thread.run_sync(validate_plan_request, body, settings,
-                                           limiter=limiter)
+        status, answer = await compilers.run(
+            compile_message(body, settings, want_request, request_id))
+        if status != 200:
+            raise AnswerError(status, bytes(answer))
     except BaseException:
         place.release()
         raise
-    return problem, place
+    blob, validated = split_compiled(answer)
+    return Admitted(blob, validated), place

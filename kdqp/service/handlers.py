@@ -15,9 +15,15 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, Response
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
-from kdqp.errors import KdqpError
+from kdqp.errors import ECHO_LIMIT, KdqpError, abbreviate
 from kdqp.schemas import field_path
-from kdqp.service.errors import ApiError, envelope, internal_answer, kdqp_error_answer
+from kdqp.service.errors import (
+    AnswerError,
+    ApiError,
+    envelope,
+    internal_answer,
+    kdqp_error_answer,
+)
 from kdqp.service.middleware import request_id
 
 log = logging.getLogger("kdqp.service")
@@ -36,6 +42,12 @@ async def kdqp_error(_request: Request, exc: Exception) -> Response:
     return JSONResponse(body, status_code=status, headers=headers or None)
 
 
+async def answer_error(_request: Request, exc: Exception) -> Response:
+    """An error answer a worker built (its envelope as is)."""
+    assert isinstance(exc, AnswerError)
+    return Response(exc.body, status_code=exc.status, media_type="application/json")
+
+
 async def validation_error(_request: Request, exc: Exception) -> Response:
     """A FastAPI parameter error (its own handler echoes the input, even non-finite)."""
     assert isinstance(exc, RequestValidationError)
@@ -43,7 +55,7 @@ async def validation_error(_request: Request, exc: Exception) -> Response:
     first = errors[0] if errors else {}
     loc = [p for p in first.get("loc", ()) if p not in ("body", "path", "query", "header")]
     where = field_path(loc)
-    message = str(first.get("msg", "invalid request"))
+    message = abbreviate(first.get("msg", "invalid request"), 2 * ECHO_LIMIT)
     return JSONResponse(envelope("RequestError", f"{where}: {message}", where), status_code=422)
 
 
@@ -66,7 +78,8 @@ async def unexpected(request: Request, exc: Exception) -> Response:
 def install(app: FastAPI) -> None:
     """Register the handlers on ``app``."""
     handlers: list[tuple[type[Exception], Handler]] = [
-        (KdqpError, kdqp_error), (RequestValidationError, validation_error),
+        (KdqpError, kdqp_error), (AnswerError, answer_error),
+        (RequestValidationError, validation_error),
         (StarletteHTTPException, http_error), (Exception, unexpected),
     ]
     for cls, handler in handlers:

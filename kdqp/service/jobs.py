@@ -24,15 +24,15 @@ from collections.abc import AsyncIterator
 from dataclasses import dataclass, field
 from typing import Any
 
-from anyio import to_thread
 from fastapi.responses import Response, StreamingResponse
 
-from kdqp.compile import PlanProblem
 from kdqp.schemas import PlanRequest
+from kdqp.service.admission import Admitted
 from kdqp.service.errors import ServiceError, envelope, internal_answer
 from kdqp.service.pool import Place, WorkerPool
 from kdqp.service.results import ResultReader, ResultStore, ResultTooLargeError
 from kdqp.service.views import JobState
+from kdqp.service.worker import plan_message
 
 log = logging.getLogger("kdqp.service")
 
@@ -52,7 +52,7 @@ class Job:
     task: asyncio.Task[None] | None = field(default=None, repr=False)
     entered: bool = False
     place: Place | None = field(default=None, repr=False)
-    compiled: PlanProblem | None = field(default=None, repr=False)  # until the job ends
+    request: bytes | None = field(default=None, repr=False)  # its JSON, until the job ends
     results: ResultStore | None = field(default=None, repr=False)
 
     @property
@@ -61,14 +61,10 @@ class Job:
         return self.state in ("done", "failed", "cancelled")
 
     @property
-    def problem(self) -> PlanProblem | StoredRequest | None:
-        """What the job plans: the compiled problem while it runs; once done, its request
-        read back from the store (``.request``, for the viewer page); else ``None``.
-
-        A finished job keeps nothing of its problem in memory.
+    def problem(self) -> StoredRequest | None:
+        """Once done, the job's request read back from the store (``.request``, for the
+        viewer page); else ``None``. A finished job keeps nothing of it in memory.
         """
-        if self.compiled is not None:
-            return self.compiled
         if self.state == "done" and self.results is not None and self.id in self.results:
             return StoredRequest(self.results, self.id)
         return None
@@ -170,7 +166,7 @@ class JobStore:
             self._drop(finished[0].id)
         return self.pool.reserve()
 
-    def create(self, payload: PlanProblem, place: Place | None = None, hook: str | None = None,
+    def create(self, payload: Admitted, place: Place | None = None, hook: str | None = None,
                request_id: str | None = None) -> Job:
         """Start a job for an admitted request.
 
@@ -184,11 +180,12 @@ class JobStore:
             ServiceError: 503 when the cap holds only unfinished jobs or the pool is full.
         """
         place = self.reserve() if place is None else place
-        job = Job(id=uuid.uuid4().hex, created_at=time.time(), compiled=payload, place=place,
+        job = Job(id=uuid.uuid4().hex, created_at=time.time(), request=payload.request,
+                  place=place,
                   results=self.results)
         self._jobs[job.id] = job
         job.task = asyncio.get_running_loop().create_task(
-            self._run(job, payload, hook, request_id))
+            self._run(job, plan_message(payload.blob, hook, request_id), request_id))
         return job
 
     def get(self, job_id: str) -> Job | None:
@@ -236,8 +233,7 @@ class JobStore:
                 job.task.cancel()
         self.results.close()
 
-    async def _run(self, job: Job, payload: PlanProblem, hook: str | None,
-                   request_id: str | None) -> None:
+    async def _run(self, job: Job, message: tuple[Any, ...], request_id: str | None) -> None:
         job.entered = True
 
         def progress(done: int, total: int) -> None:
@@ -245,8 +241,8 @@ class JobStore:
             job.done_samples, job.total_samples = done, total
 
         try:
-            status, body = await self.pool.run(payload, hook=hook, request_id=request_id,
-                                               progress=progress, place=job.place)
+            status, body = await self.pool.run(message, progress=progress, place=job.place)
+            del message
             if status == 200:
                 await self._keep(job, body)
             else:
@@ -268,17 +264,14 @@ class JobStore:
             job.error_status, answer = internal_answer(request_id)
             job.error, job.state = answer["error"], "failed"
         finally:
-            job.compiled = None  # a finished job holds no problem in memory
+            job.request = None  # a finished job holds nothing of its request in memory
             job.finished_at = time.time()
             job.finished_mono = time.monotonic()
 
     async def _keep(self, job: Job, body: memoryview) -> None:
         """Store a job's result and request (evicting the oldest results and their jobs)
         and end it."""
-        problem = job.compiled
-        request = b"" if problem is None else (
-            await to_thread.run_sync(problem.request.model_dump_json)).encode()
-        for key in await self.results.put(job.id, body, request):
+        for key in await self.results.put(job.id, body, job.request or b""):
             log.info("job %s evicted: its result made room (KDQP_JOB_STORE_MB)", key)
             self._jobs.pop(key, None)
         job.state = "done"

@@ -11,8 +11,8 @@ from __future__ import annotations
 import asyncio
 import logging
 import struct
+from typing import Any
 
-from kdqp.compile import PlanProblem
 from kdqp.service.errors import (
     DeadlineError,
     OverloadedError,
@@ -60,11 +60,12 @@ class WorkerPool:
         start_timeout: Longest start-up of a worker [s].
         warm_up: Workers plan a tiny request before reporting ready.
         memory_mb: Address-space cap of each worker [MB] (0: none).
+        role: What the workers are for (``"plan"``, ``"compile"``), in their command line.
     """
 
     def __init__(self, size: int, *, queue_size: int, timeout: float,
                  retry_after: int = 1, start_timeout: float = 120.0, warm_up: bool = True,
-                 memory_mb: int = 0) -> None:
+                 memory_mb: int = 0, role: str = "plan") -> None:
         self.size = size
         self.queue_size = queue_size
         self.timeout = timeout
@@ -72,6 +73,8 @@ class WorkerPool:
         self.start_timeout = start_timeout
         self.warm_up = warm_up
         self.memory_mb = memory_mb
+        self.role = role
+        self.runs = 0
         self._idle: asyncio.Queue[Worker] = asyncio.Queue()
         self._workers: set[Worker] = set()
         self._pending = 0
@@ -91,7 +94,7 @@ class WorkerPool:
             self._idle.put_nowait(worker)
 
     def _new_worker(self) -> Worker:
-        return Worker(warm_up=self.warm_up, memory_mb=self.memory_mb)
+        return Worker(warm_up=self.warm_up, memory_mb=self.memory_mb, role=self.role)
 
     async def close(self) -> None:
         """Stop every worker (running plans fail with :class:`ShuttingDownError`)."""
@@ -126,22 +129,20 @@ class WorkerPool:
         self._pending += 1
         return Place(self)
 
-    async def run(self, payload: PlanProblem, *, hook: str | None = None,
-                  request_id: str | None = None, progress: Progress | None = None,
+    async def run(self, message: tuple[Any, ...], *, progress: Progress | None = None,
                   place: Place | None = None) -> tuple[int, memoryview]:
-        """Run a plan in a worker within the deadline.
+        """Run a message in a worker within the deadline.
 
         Args:
-            payload: An admitted request (:func:`kdqp.service.admission.admit`).
-            hook: Test hook name (see :func:`kdqp.service.worker._apply_hook`), or ``None``.
-            request_id: Id of the HTTP request, logged by the worker on an unexpected error.
-            progress: Called with ``(done_samples, total_samples)`` as the plan runs.
+            message: What to do (:func:`kdqp.service.worker.plan_message` or
+                :func:`~kdqp.service.worker.compile_message`).
+            progress: Called with ``(done_samples, total_samples)`` as a plan runs.
             place: A place the caller took with :meth:`reserve` (released here), or
                 ``None`` to take one now.
 
         Returns:
-            ``(HTTP status, JSON body)``: 200 and the result, or an error answer (the
-            body is a view of the worker's message, not a copy).
+            ``(HTTP status, body)``: 200 and the result, or an error answer (the body is a
+            view of the worker's message, not a copy).
 
         Raises:
             OverloadedError, DeadlineError, WorkerCrashedError, ShuttingDownError.
@@ -151,12 +152,14 @@ class WorkerPool:
             worker = await self._acquire()
             self._busy += 1
             try:
-                status, body, retire = await asyncio.wait_for(
-                    worker.run(payload, hook, request_id, progress), self.timeout)
+                self.runs += 1
+                status, body, retire = await asyncio.wait_for(worker.run(message, progress),
+                                                              self.timeout)
             except asyncio.TimeoutError:
                 self.timeouts += 1
                 await self._replace(worker)
-                raise DeadlineError(f"the plan did not finish within {self.timeout:g} s "
+                what = "plan" if self.role == "plan" else "check of the request"
+                raise DeadlineError(f"the {what} did not finish within {self.timeout:g} s "
                                     "(KDQP_PLAN_TIMEOUT_S); its worker was replaced") from None
             except _PIPE_ERRORS:
                 self.crashes += 1

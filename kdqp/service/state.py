@@ -6,17 +6,19 @@ import asyncio
 import contextlib
 import logging
 
-from anyio import CapacityLimiter
 from starlette.requests import Request
 
-from kdqp.compile import PlanProblem
-from kdqp.service.admission import COMPILE_THREADS
+from kdqp.service.admission import Admitted
 from kdqp.service.errors import ServiceError
 from kdqp.service.jobs import JobStore
 from kdqp.service.pool import Place, WorkerPool
 from kdqp.service.settings import Settings
+from kdqp.service.worker import plan_message
 
 log = logging.getLogger("kdqp.service")
+
+#: Worker processes admitting requests (decoding, counting, compiling).
+COMPILE_WORKERS = 1
 
 #: Interval between two checks that the client of a running plan is still there [s].
 DISCONNECT_POLL_S = 0.5
@@ -39,28 +41,31 @@ class Service:
                                timeout=settings.plan_timeout_s,
                                retry_after=settings.retry_after_s,
                                memory_mb=settings.worker_memory_mb)
+        # admission runs in its own workers: validation holds the GIL for long
+        self.compilers = WorkerPool(COMPILE_WORKERS, queue_size=1 << 20,
+                                    timeout=settings.plan_timeout_s,
+                                    retry_after=settings.retry_after_s,
+                                    memory_mb=settings.worker_memory_mb, role="compile")
         self.jobs = JobStore(self.pool, max_jobs=settings.max_jobs, ttl=settings.job_ttl_s,
                              retry_after=settings.retry_after_s,
                              store_bytes=settings.job_store_mb * 2**20)
         self.started = False
-        self._compile_limiter: CapacityLimiter | None = None
 
     @property
-    def compile_limiter(self) -> CapacityLimiter:
-        """Bounds the admission threads (made on first use, inside the event loop)."""
-        if self._compile_limiter is None:
-            self._compile_limiter = CapacityLimiter(COMPILE_THREADS)
-        return self._compile_limiter
+    def compile_limiter(self) -> WorkerPool:
+        """Former name of :attr:`compilers` (admission ran in threads), kept for callers of
+        :func:`~kdqp.service.admission.admit` not yet updated."""
+        return self.compilers
 
     async def start(self) -> None:
         """Start the workers."""
-        await self.pool.start()
+        await asyncio.gather(self.pool.start(), self.compilers.start())
         self.started = True
 
     async def stop(self) -> None:
         """Cancel jobs and stop the workers."""
         await self.jobs.close()
-        await self.pool.close()
+        await asyncio.gather(self.pool.close(), self.compilers.close())
 
     def hook(self, request: Request) -> str | None:
         """The test hook of a request (``None`` unless ``KDQP_TEST_HOOKS=1``)."""
@@ -79,7 +84,7 @@ class Service:
             return value
         return None
 
-    async def run_while_connected(self, request: Request, payload: PlanProblem,
+    async def run_while_connected(self, request: Request, payload: Admitted,
                                   request_id: str | None = None,
                                   place: Place | None = None) -> tuple[int, memoryview] | None:
         """Run a plan in the pool, abandoning it if the client disconnects.
@@ -97,8 +102,8 @@ class Service:
             ``(status, body)``, or ``None`` when the client disconnected first.
         """
         place = self.pool.reserve() if place is None else place
-        task = asyncio.ensure_future(self.pool.run(payload, hook=self.hook(request),
-                                                   request_id=request_id, place=place))
+        message = plan_message(payload.blob, self.hook(request), request_id)
+        task = asyncio.ensure_future(self.pool.run(message, place=place))
         try:
             while True:
                 done, _ = await asyncio.wait({task}, timeout=DISCONNECT_POLL_S)

@@ -89,11 +89,22 @@ class ServerProcess:
         with open(self.log_path, "rb") as f:
             return f.read().decode(errors="replace")
 
-    def worker_pids(self) -> list[int]:
-        """Process ids of the server's children (its planning workers; Linux only)."""
+    def worker_pids(self, role: str = "plan") -> list[int]:
+        """Process ids of the server's workers of ``role`` (``"plan"``: planning,
+        ``"compile"``: admitting requests; Linux only)."""
         path = f"/proc/{self.pid}/task/{self.pid}/children"
         with open(path) as f:
-            return [int(p) for p in f.read().split()]
+            children = [int(p) for p in f.read().split()]
+        out = []
+        for pid in children:
+            try:
+                with open(f"/proc/{pid}/cmdline", "rb") as f:
+                    cmdline = f.read()
+            except FileNotFoundError:
+                continue
+            if f", {role!r})".encode() in cmdline:
+                out.append(pid)
+        return out
 
     def wait_ready(self, timeout: float) -> None:
         """Wait until ``/v1/health`` answers ``ok`` [s]."""

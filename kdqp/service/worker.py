@@ -10,8 +10,13 @@ on a worker. The server sends a worker pickled requests; a worker answers with p
 bytes (a one-letter kind, packed integers, the JSON body), never a pickle, so even a
 worker subverted through native code cannot run code in the server.
 
-An unexpected exception inside a plan is logged by the worker with the request id and
-its traceback, and answered as 503 ``InternalError`` carrying only that id.
+A worker does one of two jobs per message: admit a request body (decode, count and
+:func:`~kdqp.compile.compile_request`; the service keeps a small pool of such workers, so
+that validation, which holds the GIL for long, never runs in the server) and answer the
+pickled problem, which the server forwards unopened; or plan such a problem.
+
+An unexpected exception is logged by the worker with the request id and its traceback,
+and answered as 503 ``InternalError`` carrying only that id.
 
 Each worker may have an address-space cap (``RLIMIT_AS``, ``KDQP_WORKER_MEMORY_MB``), set
 first thing in its interpreter. A plan that needs more (``MemoryError``) is answered 413
@@ -135,24 +140,68 @@ def memory_answer(cap_mb: int | None) -> tuple[int, dict[str, Any]]:
                          limit="worker_memory_mb")
 
 
-def _plan(payload: PlanProblem, hook: str | None, request_id: str | None,
-          conn: Connection) -> tuple[int, bytes, bool]:
-    """Run one plan: ``(HTTP status, JSON body, whether this worker must retire)``."""
+def _answer_of_failure(what: str, request_id: str | None) -> tuple[int, bytes, bool]:
+    """The answer for the exception being handled: ``(status, JSON body, retire)``."""
     from kdqp.errors import KdqpError
 
+    exc = sys.exc_info()[1]
     retire = False
-    try:
-        _apply_hook(hook)
-        return 200, run_plan(payload, _progress_sender(conn)), False
-    except MemoryError:
-        log.warning("a plan ran out of memory (request_id %s); this worker retires", request_id)
-        status, body, retire = *memory_answer(_memory_cap_mb()), True
-    except KdqpError as exc:
+    if isinstance(exc, MemoryError):
+        log.warning("%s ran out of memory (request_id %s); this worker retires", what,
+                    request_id)
+        (status, body), retire = memory_answer(_memory_cap_mb()), True
+    elif isinstance(exc, KdqpError):
         status, body = kdqp_error_answer(exc)
-    except Exception:  # a bug, or an input the core did not foresee
-        log.exception("unexpected error in a plan (request_id %s)", request_id)
+    else:  # a bug, or an input the core did not foresee
+        log.exception("unexpected error in %s (request_id %s)", what, request_id)
         status, body = internal_answer(request_id)
     return status, json.dumps(body).encode(), retire
+
+
+def _plan(blob: bytes, hook: str | None, request_id: str | None,
+          conn: Connection) -> tuple[int, bytes, bool]:
+    """Run one plan: ``(HTTP status, JSON body, whether this worker must retire)``."""
+    try:
+        _apply_hook(hook)
+        return 200, run_plan(pickle.loads(blob), _progress_sender(conn)), False
+    except Exception:
+        return _answer_of_failure("a plan", request_id)
+
+
+def _compile(body: bytes, settings: Any, want_request: bool,
+             request_id: str | None) -> tuple[int, bytes, bool]:
+    """Admit one request body: ``(status, answer, retire)``.
+
+    The answer of a 200 is :func:`compiled_answer`'s layout: the pickled
+    :class:`~kdqp.compile.PlanProblem` (opaque to the server, which forwards it to a
+    planning worker) and, if ``want_request``, the validated request's JSON.
+    """
+    from kdqp.service.admission import validate_plan_request
+
+    try:
+        problem = validate_plan_request(body, settings)
+        blob = dumps(problem)
+        request = problem.request.model_dump_json().encode() if want_request else b""
+        return 200, struct.pack("!Q", len(blob)) + blob + request, False
+    except Exception:
+        return _answer_of_failure("checking a request", request_id)
+
+
+def split_compiled(answer: memoryview) -> tuple[bytes, bytes]:
+    """The pickled problem and the request JSON of a compile answer."""
+    (size,) = struct.unpack("!Q", answer[:8])
+    return bytes(answer[8:8 + size]), bytes(answer[8 + size:])
+
+
+def plan_message(blob: bytes, hook: str | None, request_id: str | None) -> tuple[Any, ...]:
+    """The message asking a worker to plan a compiled problem."""
+    return ("plan", blob, hook, request_id)
+
+
+def compile_message(body: bytes, settings: Any, want_request: bool,
+                    request_id: str | None) -> tuple[Any, ...]:
+    """The message asking a worker to admit a request body (decode, count, compile)."""
+    return ("compile", body, settings, want_request, request_id)
 
 
 def _memory_cap_mb() -> int | None:
@@ -179,13 +228,16 @@ def limit_memory(cap_mb: int) -> None:
     resource.setrlimit(resource.RLIMIT_AS, (size, hard))
 
 
-def worker_main_fd(fd: int, warm_up: bool = True) -> None:
-    """Entry point of a worker interpreter: :func:`worker_main` on socket ``fd``."""
+def worker_main_fd(fd: int, warm_up: bool = True, role: str = "plan") -> None:
+    """Entry point of a worker interpreter: :func:`worker_main` on socket ``fd``.
+
+    ``role`` (``"plan"`` or ``"compile"``) only names the process (in its command line).
+    """
     worker_main(Connection(fd), warm_up)
 
 
 def worker_main(conn: Connection, warm_up: bool = True) -> None:
-    """Entry point of a worker process: plan requests until the pipe closes.
+    """Entry point of a worker process: admit or plan requests until the pipe closes.
 
     Args:
         conn: The worker's end of the pipe.
@@ -211,9 +263,17 @@ def worker_main(conn: Connection, warm_up: bool = True) -> None:
             return
         if message is None:
             return
-        payload, hook, request_id = message
+        kind, *args = message
         del message
-        status, body, retire = _plan(payload, hook, request_id, conn)
+        if kind == "compile":
+            body_in, settings, want_request, request_id = args
+            status, body, retire = _compile(body_in, settings, want_request, request_id)
+            del body_in
+        else:
+            blob, hook, request_id = args
+            status, body, retire = _plan(blob, hook, request_id, conn)
+            del blob
+        del args
         try:
             conn.send_bytes((b"X" if retire else b"D") + struct.pack("!H", status) + body)
         except OSError:
@@ -256,13 +316,15 @@ class Worker:
         warm_up: Forwarded to :func:`worker_main`.
         memory_mb: Address-space cap of the process [MB] (0: none), set before it reports
             ready.
+        role: ``"plan"`` or ``"compile"`` (shown in the process's command line).
     """
 
-    def __init__(self, *, warm_up: bool = True, memory_mb: int = 0) -> None:
+    def __init__(self, *, warm_up: bool = True, memory_mb: int = 0,
+                 role: str = "plan") -> None:
         parent, child = socket.socketpair()
         code = (f"from kdqp.service.worker import limit_memory, worker_main_fd; "
                 f"limit_memory({int(memory_mb)}); "
-                f"worker_main_fd({child.fileno()}, {warm_up!r})")
+                f"worker_main_fd({child.fileno()}, {warm_up!r}, {role!r})")
         self.process = subprocess.Popen([sys.executable, "-c", code], pass_fds=[child.fileno()],
                                         env=_worker_env(), stdin=subprocess.DEVNULL,
                                         start_new_session=False)
@@ -313,15 +375,16 @@ class Worker:
         self._writer.write(header + data)
         await self._writer.drain()
 
-    async def run(self, payload: PlanProblem, hook: str | None, request_id: str | None,
+    async def run(self, message: tuple[Any, ...],
                   progress: Progress | None) -> tuple[int, memoryview, bool]:
-        """Send a plan and wait for its answer (no deadline here).
+        """Send a message (:func:`plan_message`, :func:`compile_message`) and wait for its
+        answer (no deadline here).
 
         Returns:
             ``(HTTP status, JSON body, whether the worker retires)``; the body is a view
             of the message received (not copied).
         """
-        await self._send((payload, hook, request_id))
+        await self._send(message)
         while True:
             message = await self._recv()
             if message[0] == "progress":
@@ -359,4 +422,5 @@ class Worker:
         return f"signal {-code}, {name}{cause}"
 
 
-__all__ = ["Progress", "Worker", "run_plan", "worker_main", "worker_main_fd"]
+__all__ = ["Progress", "Worker", "compile_message", "plan_message", "run_plan",
+           "split_compiled", "worker_main", "worker_main_fd"]

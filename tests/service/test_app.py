@@ -8,7 +8,6 @@ import json
 import logging
 import math
 import re
-import threading
 import time
 from collections.abc import Coroutine, Iterator
 from typing import Any, cast
@@ -624,25 +623,18 @@ def test_queue_full_is_503_with_retry_after(harness: LoopThread) -> None:
             assert r.headers["Retry-After"] == "1" and error_of(r)["type"] == "Overloaded"
 
 
-def test_overload_answered_before_parsing(harness: LoopThread,
-                                          monkeypatch: pytest.MonkeyPatch) -> None:
+def test_overload_answered_before_parsing(harness: LoopThread) -> None:
     """With every place taken, a request is 503 before it is parsed; cheaper checks first."""
-    compiled: list[int] = []
-    real = admission.validate_plan_request
-
-    def counting(body: bytes, settings: Settings) -> Any:
-        compiled.append(len(body))
-        return real(body, settings)
-
-    monkeypatch.setattr(admission, "validate_plan_request", counting)
+    compilers = harness.app.state.service.compilers
+    before = compilers.runs
 
     async def go() -> tuple[list[httpx.Response], list[httpx.Response]]:
         async with harness.client() as client:
             busy = [asyncio.ensure_future(client.post(
                 "/v1/plan", json=small_request(), headers={"X-Kdqp-Test-Hook": "sleep:1.5"}))
                 for _ in range(4)]  # 2 workers + 2 queued: the pool is full
-            for _ in range(100):
-                if len(compiled) == 4:
+            for _ in range(200):
+                if compilers.runs - before == 4 and compilers.stats()["busy"] == 0:
                     break
                 await asyncio.sleep(0.02)
             refused = [
@@ -659,7 +651,7 @@ def test_overload_answered_before_parsing(harness: LoopThread,
         assert r.status_code == 503 and error_of(r)["type"] == "Overloaded"
         assert r.headers["Retry-After"] == "1"
     assert media.status_code == 415 and big.status_code == 413
-    assert len(compiled) == 4  # the refused requests were never decoded nor compiled
+    assert compilers.runs - before == 4  # the refused requests were never decoded nor compiled
     health = call(harness, "GET", "/v1/health").json()
     assert health["busy"] == 0 and health["queued"] == 0  # every place was given back
 
@@ -674,57 +666,27 @@ def test_refused_admissions_give_their_place_back(harness: LoopThread) -> None:
     assert harness.app.state.service.pool._pending == 0
 
 
-def test_compile_runs_off_the_event_loop(harness: LoopThread,
-                                         monkeypatch: pytest.MonkeyPatch) -> None:
-    threads: list[int] = []
-    real = admission.validate_plan_request
+def test_requests_are_compiled_in_a_worker_process(harness: LoopThread,
+                                                   monkeypatch: pytest.MonkeyPatch) -> None:
+    """Decoding and validation never run in the server (they hold the GIL for long)."""
+    def in_the_server(*_args: Any) -> Any:
+        raise AssertionError("validation ran in the server process")
 
-    def recording(body: bytes, settings: Settings) -> Any:
-        threads.append(threading.get_ident())
-        return real(body, settings)
-
-    monkeypatch.setattr(admission, "validate_plan_request", recording)
+    monkeypatch.setattr(admission, "validate_plan_request", in_the_server)
+    compilers = harness.app.state.service.compilers
+    before = compilers.runs
     assert call(harness, "POST", "/v1/plan", json=small_request(dt=0.5)).status_code == 200
-    assert call(harness, "POST", "/v1/plans", json=small_request(dt=0.5)).status_code == 202
-    loop_thread = harness.run(_thread_ident())
-    assert len(threads) == 2 and loop_thread not in threads
-
-
-def test_compile_threads_bounded(harness: LoopThread, monkeypatch: pytest.MonkeyPatch) -> None:
-    """At most COMPILE_THREADS requests are decoded and compiled at once (GIL holders)."""
-    running, peak = [0], [0]
-    lock = threading.Lock()
-    real = admission.validate_plan_request
-
-    def slow(body: bytes, settings: Settings) -> Any:
-        with lock:
-            running[0] += 1
-            peak[0] = max(peak[0], running[0])
-        try:
-            time.sleep(0.2)
-            return real(body, settings)
-        finally:
-            with lock:
-                running[0] -= 1
-
-    monkeypatch.setattr(admission, "validate_plan_request", slow)
-    for _ in range(300):  # earlier jobs may still hold their places
-        health = call(harness, "GET", "/v1/health").json()
-        if health["busy"] == 0 and health["queued"] == 0:
-            break
-        time.sleep(0.05)
-
-    async def go() -> list[httpx.Response]:
-        async with harness.client() as client:
-            return list(await asyncio.gather(*(
-                client.post("/v1/plan", json=small_request(dt=0.5)) for _ in range(4))))
-
-    assert [r.status_code for r in harness.run(go())] == [200] * 4
-    assert peak[0] == admission.COMPILE_THREADS
-
-
-async def _thread_ident() -> int:
-    return threading.get_ident()
+    job = call(harness, "POST", "/v1/plans", json=small_request(dt=0.5))
+    assert job.status_code == 202
+    bad = small_request()
+    bad["dt"] = -1
+    refused = call(harness, "POST", "/v1/plan", json=bad)
+    assert refused.status_code == 422 and error_of(refused)["field"] == "dt"
+    assert compilers.runs - before == 3
+    (pid,) = [w.pid for w in compilers._workers]
+    with open(f"/proc/{pid}/cmdline", "rb") as f:
+        assert b"'compile')" in f.read()
+    assert wait_job(harness, job.json()["id"])[-1]["state"] == "done"
 
 
 def test_worker_memory_cap() -> None:
@@ -775,7 +737,7 @@ def test_job_progress_then_result(harness: LoopThread) -> None:
     result = kdqp.PlanResult.model_validate(job["result"]).arrays()
     assert result.status == "ok" and np.shape(result.robots[0].q) == (total, 7)
     kept = harness.app.state.service.jobs.get(job["id"])
-    assert kept.compiled is None  # a finished job holds no problem in memory
+    assert kept.request is None  # a finished job holds nothing of its request in memory
     stored = kept.problem.request  # its request is read back from the store
     assert stored == kdqp.parse_request(request)
 

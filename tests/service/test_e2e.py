@@ -165,7 +165,9 @@ def test_hang_killed_at_deadline_while_health_answers(server: ServerProcess) -> 
 def test_killed_worker_is_replaced(server: ServerProcess) -> None:
     before = server.worker_pids()
     assert len(before) == WORKERS
-    for pid in before:
+    compilers = server.worker_pids("compile")  # the process that admits requests
+    assert len(compilers) == 1 and not set(compilers) & set(before)
+    for pid in before + compilers:
         os.kill(pid, signal.SIGKILL)
     time.sleep(0.2)
     with Client(server.url) as client:
@@ -178,6 +180,8 @@ def test_killed_worker_is_replaced(server: ServerProcess) -> None:
         assert client.health()["alive"] == WORKERS
     after = server.worker_pids()
     assert len(after) == WORKERS and not set(after) & set(before)
+    assert len(server.worker_pids("compile")) == 1
+    assert server.worker_pids("compile") != compilers
 
 
 def test_crash_gives_structured_503_then_next_plan_succeeds(server: ServerProcess) -> None:

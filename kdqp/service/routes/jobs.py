@@ -23,9 +23,9 @@ def _unknown() -> ApiError:
              openapi_extra=plan_body("A plan request; the plan runs as a job."))
 async def create_job(request: Request, service: ServiceDep, rid: RequestIdDep) -> Response:
     """Start a planning job; follow it with ``GET /v1/plans/{id}``."""
-    problem, place = await admit(request, service.settings, service.jobs.reserve,
-                                 service.compile_limiter)
-    job = service.jobs.create(problem, place, hook=service.hook(request), request_id=rid)
+    admitted, place = await admit(request, service.settings, service.jobs.reserve,
+                                  service.compilers, want_request=True, request_id=rid)
+    job = service.jobs.create(admitted, place, hook=service.hook(request), request_id=rid)
     return Response(job.to_json(), status_code=202, media_type="application/json",
                     headers={"Location": f"/v1/plans/{job.id}"})
 
