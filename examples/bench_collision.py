@@ -154,14 +154,16 @@ def run(quick: bool = False) -> dict[str, Any]:
         "collision_step_p90_us": float(np.percentile(step_times, 90) * 1e6),
         "collision_step_numpy_median_us": statistics.median(numpy_times) * 1e6,
         "fcl_share": fcl_seconds / sum(step_times),
-        "qp_step_with_collision_median_us": statistics.median(
-            result.diagnostics.step_solve_time_s) * 1e6,
-        "qp_step_without_collision_median_us": statistics.median(
-            plain.diagnostics.step_solve_time_s) * 1e6,
         # Whole planner steps (kinematics, network, collision, QP, integration), default
         # settings (no forced Newton corrections): the figure to hold against 250 µs.
         "whole_step_with_collision_median_us": whole_us,
         "whole_step_without_collision_median_us": _whole_step_us(paper_request()),
+        # QP builds and solves of a step with 2 forced Newton corrections (three solves
+        # per step: corrector_iterations = 2), with and without the collision terms.
+        "qp_solves_3_per_step_with_collision_median_us": statistics.median(
+            result.diagnostics.step_solve_time_s) * 1e6,
+        "qp_solves_3_per_step_without_collision_median_us": statistics.median(
+            plain.diagnostics.step_solve_time_s) * 1e6,
         "target_us": TARGET_US,
         "whole_step_within_target": whole_us <= TARGET_US,
         "plan_status": result.status,
@@ -175,7 +177,7 @@ def run(quick: bool = False) -> dict[str, Any]:
 def main() -> None:
     """Print the figures."""
     for key, value in run().items():
-        print(f"{key:40s} {value:.4g}" if isinstance(value, float) else f"{key:40s} {value}")
+        print(f"{key:50s} {value:.4g}" if isinstance(value, float) else f"{key:50s} {value}")
 
 
 if __name__ == "__main__":

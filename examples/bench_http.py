@@ -4,8 +4,8 @@ Starts its own ``kdqp serve`` (2 workers) on a free 127.0.0.1 port and measures
 
 * the paper plan (dt = 0.01 s, 630 samples) end to end through HTTP with
   :class:`kdqp.Client` (request JSON, validation, worker IPC, result JSON, client
-  parsing into numpy arrays included) against :func:`kdqp.plan` in process: the target
-  is a ratio ≤ 2;
+  parsing into numpy arrays included) against :func:`kdqp.plan` in process, timed
+  alternately in one run (medians of each): the target is a ratio ≤ 2;
 * the throughput of small plans (the paper request at dt = 0.1 s, 64 samples) sent by
   4 concurrent clients to 2 workers [plans/s], next to the in-process rate on one core.
 
@@ -72,13 +72,18 @@ def run(quick: bool = False) -> dict[str, Any]:
     paper = paper_request()
     small = paper_request(dt=0.1)
     kdqp.plan(paper)  # warm up
-    local_s = _median_s(lambda: kdqp.plan(paper), repeats)
-    local_small_s = _median_s(lambda: kdqp.plan(small), repeats * 3)
     with serve({"KDQP_LOG_LEVEL": "warning"}, workers=WORKERS) as server, \
             Client(server.url) as client:
         client.plan(paper)  # warm up both workers and the connection
         client.plan(paper)
-        http_s = _median_s(lambda: client.plan(paper), repeats)
+        # Like with like: the two are timed alternately, under the same load of the
+        # shared cores (the idle server's workers wait on a pipe meanwhile).
+        local, http = [], []
+        for _ in range(repeats):
+            local.append(_median_s(lambda: kdqp.plan(paper), 1))
+            http.append(_median_s(lambda: client.plan(paper), 1))
+        local_s, http_s = statistics.median(local), statistics.median(http)
+        local_small_s = _median_s(lambda: kdqp.plan(small), repeats * 3)
         rate = asyncio.run(_throughput(server.url, small, count))
     ratio = http_s / local_s
     return {
