@@ -147,3 +147,21 @@ def test_score_counts_the_preferred_criterion_first() -> None:
             robot, near, rows, prefer, seed=None, clearance=0.05, cap=0.1)
     assert score(robot, near, rows, "clearance", seed=None, clearance=0.1, cap=0.1) > score(
         robot, mid, rows, "clearance", seed=None, clearance=0.0, cap=0.1)
+
+
+def test_pairs_of_robots_not_yet_chosen_are_left_out() -> None:
+    """Choosing robot by robot: a pair counts once both its robots are placed."""
+    from kdqp.start import _Clearance
+
+    problem = compile_request(_request(FAR))
+    q = start_configuration(problem.system, problem.q0)
+    robots = problem.system.robots
+    qs = [q[:robots[0].dof], q[robots[0].dof:]]
+    clearance = _Clearance.of(problem.system, problem.scene, problem.collision)
+    assert clearance is not None
+    _, alone = clearance.closest(qs, {0}, robots)
+    assert alone is not None and not any(name.startswith("right/") for name in alone)
+    both, pair = clearance.closest(qs, {0, 1}, robots)
+    everything = exact_clearance(problem, q[None])
+    assert both == pytest.approx(float(everything.clearance[0]))
+    assert pair == everything.pairs[0]
