@@ -98,8 +98,13 @@ class Worker:
         for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
             env.setdefault(var, "1")
         code = f"from kdqp.batch_local import worker_main; worker_main({child.fileno()})"
+        # A session of its own, like Ray's workers: with the kernel's autogroup
+        # scheduling, workers left in the caller's session share that one session's CPU
+        # share, so on a busy machine 2 workers ran no faster than 1. Ctrl-C still stops
+        # them: the parent kills its workers, and they die with it (PR_SET_PDEATHSIG).
         self.process = subprocess.Popen([sys.executable, "-c", code], pass_fds=[child.fileno()],
-                                        env=env, stdin=subprocess.DEVNULL)
+                                        env=env, stdin=subprocess.DEVNULL,
+                                        start_new_session=True)
         child.close()
         self.conn = Connection(parent.detach())
         self.spawned = time.monotonic()
