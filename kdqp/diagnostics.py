@@ -201,10 +201,11 @@ def to_result(problem: PlanProblem, out: PlanOutput, task_time: Array | None = N
         sl = slice(start, start + robot.dof)
         start += robot.dof
         names = [j.name or f"joint_{i + 1}" for i, j in enumerate(robot.joints)]
-        robots.append(RobotTrajectory(name=robot.name, joint_names=names,
-                                      q=out.q[:, sl].tolist(), qd=out.qd[:, sl].tolist(),
-                                      qdd=qdd[:, sl].tolist()))
-    relaxed = sum(r.status == "relaxed" for r in out.records)
+        # Built from the planner's own arrays: no validation needed (nor paid for).
+        robots.append(RobotTrajectory.model_construct(
+            name=robot.name, joint_names=names, q=out.q[:, sl].tolist(),
+            qd=out.qd[:, sl].tolist(), qdd=qdd[:, sl].tolist()))
+    relaxed = figures["step_status"].count("relaxed")
     status, message = out.status, out.message
     if relaxed and status == "ok":
         status = "relaxed"
