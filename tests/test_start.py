@@ -165,3 +165,17 @@ def test_pairs_of_robots_not_yet_chosen_are_left_out() -> None:
     everything = exact_clearance(problem, q[None])
     assert both == pytest.approx(float(everything.clearance[0]))
     assert pair == everything.pairs[0]
+
+
+def test_the_plan_runs_from_the_collision_free_start(blocked: dict[str, Any]) -> None:
+    """The issue's failure: from the old start the plan stops at step 0; not from the new."""
+    from kdqp.api import planner_of
+    from kdqp.diagnostics import to_result
+
+    problem = compile_request(_request(blocked["ball"]))
+    stuck = to_result(problem, planner_of(problem).run(blocked["q_old"]))
+    assert stuck.status == "infeasible" and stuck.failed_step == 0
+    result = to_result(problem, planner_of(problem).run(solve_start(problem)))
+    assert result.status == "ok"
+    assert result.diagnostics.min_clearance_m is not None
+    assert result.diagnostics.min_clearance_m >= problem.collision.safety_distance - 1e-9
