@@ -19,6 +19,9 @@ LIMIT_FIELDS = (
     "max_obstacles", "max_mesh_vertices", "plan_timeout_s", "workers", "queue_size",
     "max_jobs", "job_ttl_s", "max_batch", "max_batches", "worker_memory_mb",
     "job_store_mb", "max_shapes", "max_pairs", "max_result_mb",
+    # connection limits (kdqp.service.connection)
+    "max_header_bytes", "max_headers", "header_timeout_s", "body_timeout_s", "keepalive_s",
+    "max_connections", "max_concurrency",
 )
 
 #: Bytes of result JSON per trajectory value (``q`` and ``qd``), for ``max_result_mb``: a
