@@ -126,8 +126,16 @@ def figures(t: Array, q: dict[str, Array], qd: dict[str, Array], pos: Array, err
             for bound in (Q_MIN[j], Q_MAX[j]):  # the joint's limits, in its colour
                 axes[0, c].axhline(bound, color=f"C{j}", lw=1.2, ls=(0, (1, 3)), alpha=0.9)
             axes[1, c].plot(t, qd[name][:, j] / QD_MAX[j], label=f"q{j + 1}", **style)
+        shared: dict[float, list[int]] = {}  # joints sharing a limit value
+        for j in range(7):
+            for bound in (Q_MIN[j], Q_MAX[j]):
+                shared.setdefault(round(float(bound), 4), []).append(j)
+        for bound, joints in shared.items():
+            axes[0, c].annotate(" ".join(f"q{j + 1}" for j in joints), (1.0, bound),
+                                xycoords=("axes fraction", "data"), ha="right", va="bottom",
+                                fontsize=6, color=f"C{joints[0]}" if len(joints) == 1 else "k")
         axes[0, c].set_title(f"{name}: joint positions (dotted, same colour: that joint's "
-                             "limits)", fontsize=9)
+                             "limits, named at the right)", fontsize=9)
         axes[0, c].set_ylabel("q [rad]")
         axes[1, c].set_title(f"{name}: joint speed / speed limit", fontsize=9)
         axes[1, c].set_ylabel("q̇ / q̇_max [1]")
