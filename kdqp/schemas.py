@@ -8,8 +8,9 @@ strict: a boolean or a string is never read as a number (``"dt": true`` and ``"d
 "0.01"`` are refused), while an integer is accepted where a float is expected.
 
 :func:`parse_request` turns a JSON-compatible dict into a :class:`PlanRequest` and raises
-:class:`kdqp.errors.RequestError` naming the first offending field; it never repeats more
-than :data:`kdqp.errors.ECHO_LIMIT` characters of the input.
+:class:`kdqp.errors.RequestError` naming the first offending field (and listing every one
+in ``errors``); it never repeats more than :data:`kdqp.errors.ECHO_LIMIT` characters of
+the input.
 """
 
 from __future__ import annotations
