@@ -22,7 +22,7 @@ NaN score): the weighted mean of three terms, each saturated to ``[0, 1]``:
   limit, as a share of the joint's range, over 0.5 (1: every joint stays mid-range).
 
 The measures are computed in the workers (:func:`plan_measures` as the batch's
-``reduce``): a few numbers come back per plan, not the 0.4 MB result.
+``reduce``): a few numbers come back per plan, not the 0.6 MB result.
 
 The time-optimal duration of the path is not part of the score yet: kdqp has no time
 scaling today; it joins the score once the time-scaling work lands.
@@ -234,7 +234,7 @@ def measures(robots: Sequence[Robot], studied: Iterable[str],
 def plan_measures(request: Any, result: PlanResult,
                   studied: tuple[str, ...]) -> dict[str, float | None]:
     """:func:`measures` of a plan from its request: what the study's workers send back
-    (the ``reduce`` of :func:`kdqp.batch`; a few numbers instead of the 0.4 MB result)."""
+    (the ``reduce`` of :func:`kdqp.batch`; a few numbers instead of the 0.6 MB result)."""
     return measures(_robots(parse_request(request)), studied, result)
 
 
