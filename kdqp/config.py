@@ -69,9 +69,10 @@ class IKConfig:
             middle of the joint ranges.
         attempts: Number of seeds tried (the seed, the middle of the ranges, then
             deterministic pseudo-random ones).
-        prefer: Which collision-free solution wins: ``seed`` (the one reached from the
-            seed, else the closest to it), ``center`` (farthest from the joint limits) or
-            ``clearance`` (largest clearance).
+        prefer: Which collision-free solution wins: ``seed`` (the first in seed order,
+            so the seed's own when it is collision-free), ``center`` (farthest from the
+            joint limits) or ``clearance`` (largest clearance); see
+            :func:`kdqp.start.score`.
     """
 
     seed: tuple[float, ...] | None = None
