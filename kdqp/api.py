@@ -15,7 +15,7 @@ from kdqp.objectives import PathReference
 from kdqp.planner import Planner, PlanOutput, ProgressCallback
 from kdqp.schemas import PlanRequest, PlanResult
 from kdqp.se3 import Array
-from kdqp.start import start_configuration
+from kdqp.start import solve_start
 from kdqp.terms import Objective
 from kdqp.timing import LIMIT_SHARES, TimingError, keeps_pace, path_of, retime, time_path
 
@@ -62,7 +62,7 @@ def run_problem(problem: PlanProblem, *, progress: ProgressCallback | None = Non
         LimitError: a retimed task (timing ``optimal`` or ``scaled``) needs more samples
             than the problem's ``max_samples``.
     """
-    q0 = start_configuration(problem.system, problem.q0)
+    q0 = solve_start(problem)
     if problem.timing.mode == "given":
         return to_result(problem, planner_of(problem).run(q0, progress))
     return _run_timed(problem, q0, progress)

@@ -179,3 +179,14 @@ def test_the_plan_runs_from_the_collision_free_start(blocked: dict[str, Any]) ->
     assert result.status == "ok"
     assert result.diagnostics.min_clearance_m is not None
     assert result.diagnostics.min_clearance_m >= problem.collision.safety_distance - 1e-9
+
+
+def test_plan_starts_clear_of_the_obstacles(blocked: dict[str, Any]) -> None:
+    """Through kdqp.plan: the old start sat inside the ball and stopped at step 0; the
+    collision-free start plans the whole task, clear at every sample."""
+    import kdqp
+
+    result = kdqp.plan(_request(blocked["ball"]))
+    assert result.status == "ok", result.message
+    assert result.diagnostics.min_clearance_m is not None
+    assert result.diagnostics.min_clearance_m >= 0.01 - 1e-6
