@@ -98,10 +98,10 @@ class StepContext:
             owner: The object the evaluation belongs to (e.g. a collision model).
             compute: The evaluation.
         """
-        key = id(owner)
-        if key not in self._shared:
-            self._shared[key] = compute(self)
-        value: T = self._shared[key]
+        entry = self._shared.get(id(owner))
+        if entry is None or entry[0] is not owner:  # (an id may be reused after a del)
+            entry = self._shared[id(owner)] = (owner, compute(self))
+        value: T = entry[1]
         return value
 
     def widened(self, n_vars: int) -> StepContext:

@@ -33,8 +33,8 @@ switches on without a kick. Only each pair's closest-point row takes part (the e
 feature rows appear already inside ``d_i``; they serve the hard constraint).
 
 The bounds ``h`` (with ``ê``) and the count of tight rows are computed by the C kernel
-``damper_terms`` of ``kdqp.collision._native`` when it is enabled
-(:mod:`kdqp.collision.native`), else by the numpy code of this module.
+``damper_terms`` of ``kdqp.collision._native`` when the model runs on the C kernels
+(:mod:`kdqp.kernels`), else by the numpy code of this module.
 """
 
 from __future__ import annotations
@@ -43,7 +43,6 @@ from typing import Any
 
 import numpy as np
 
-from kdqp.collision import native
 from kdqp.collision.model import SWEPT_BOX, CollisionModel, StepDistances
 from kdqp.se3 import Array
 from kdqp.terms import (
@@ -146,7 +145,7 @@ class VelocityDamper(Constraint):
         held tight; once per step context (the Newton corrections reuse them)."""
         dist = distances(self.model, context)
         keys = _keys(dist)
-        lib = native.kernels()
+        lib = self.model.native
         if lib is not None:
             h, held = self._native_bounds(lib, context, dist, keys)
         else:

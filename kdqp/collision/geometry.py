@@ -233,21 +233,30 @@ def mesh_polytope(vertices: Array, field: str) -> Polytope:
 
 
 def _unique_planes(normals: Array, offsets: Array) -> tuple[Array, Array]:
-    keep_n: list[Array] = []
-    keep_o: list[float] = []
-    for n, o in zip(normals, offsets, strict=True):
-        if not any(float(n @ m) > 1.0 - 1e-9 for m in keep_n):
-            keep_n.append(n / np.linalg.norm(n))
-            keep_o.append(float(o))
-    return np.array(keep_n), np.array(keep_o)
+    """The facet planes, each kept once (coplanar facets of the hull share one)."""
+    unit = normals / np.linalg.norm(normals, axis=1, keepdims=True)
+    kept = _first_unique(unit, signed=True)
+    return unit[kept], np.asarray(offsets, dtype=float)[kept]
 
 
 def _unique_dirs(dirs: Array) -> Array:
-    keep: list[Array] = []
-    for d in dirs:
-        if not any(abs(float(d @ m)) > 1.0 - 1e-9 for m in keep):
-            keep.append(d)
-    return np.array(keep)
+    """The edge directions, each kept once up to sign."""
+    return np.asarray(dirs)[_first_unique(np.asarray(dirs), signed=False)]
+
+
+def _first_unique(units: Array, *, signed: bool) -> Array:
+    """Indices of the unit vectors that are not within ``1e-9`` (in ``cos``) of an earlier
+    kept one (up to sign unless ``signed``), in order: one vector product per row."""
+    kept = np.empty((len(units), 3))
+    index: list[int] = []
+    for i, u in enumerate(units):
+        if index:
+            dots = kept[: len(index)] @ u
+            if (dots if signed else np.abs(dots)).max() > 1.0 - 1e-9:
+                continue
+        kept[len(index)] = u
+        index.append(i)
+    return np.asarray(index, dtype=np.int64)
 
 
 def make_shape(spec: Any, field: str) -> CollisionShape:

@@ -38,11 +38,11 @@ from kdqp.collision.model import (
 )
 from kdqp.compile import compile_request
 from kdqp.diagnostics import clearance_along
-from kdqp.qp.problem import StepContext
 from kdqp.scenes import bench_obstacles, scene_request
 from kdqp.schemas import parse_request
 from kdqp.se3 import Array, rotation_about
 from kdqp.system import System
+from kdqp.terms import StepContext
 from tests.conftest import scene_of
 
 TOL = 1e-12
