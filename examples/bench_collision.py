@@ -25,6 +25,7 @@ Run ``python examples/bench_collision.py``; ``run()`` returns the figures as a d
 
 from __future__ import annotations
 
+import dataclasses
 import statistics
 import time
 from typing import Any
@@ -94,10 +95,10 @@ def _collision_steps(model: CollisionModel, contexts: list[StepContext], d_s: fl
     for rep in range(repeats):
         damper = VelocityDamper(model, d_s, gain)
         for k, ctx in enumerate(contexts):
-            model._cache_key = None
+            fresh = dataclasses.replace(ctx, _shared={})  # nothing evaluated yet
             fcl_before = cdist.FCL_STATS["seconds"]
             tic = time.perf_counter()
-            g, _h = damper.inequalities(ctx)
+            g, _h = damper.inequalities(fresh)
             elapsed = time.perf_counter() - tic
             if elapsed < best[k]:
                 best[k] = elapsed
