@@ -53,6 +53,8 @@ async def validation_error(_request: Request, exc: Exception) -> Response:
     assert isinstance(exc, RequestValidationError)
     errors = list(exc.errors())
     first = errors[0] if errors else {}
+    if first.get("type") == "json_invalid":  # a declared body that is not JSON
+        return _invalid_json()
     loc = [p for p in first.get("loc", ()) if p not in ("body", "path", "query", "header")]
     where = field_path(loc)
     message = abbreviate(first.get("msg", "invalid request"), 2 * ECHO_LIMIT)
@@ -60,11 +62,22 @@ async def validation_error(_request: Request, exc: Exception) -> Response:
 
 
 async def http_error(_request: Request, exc: Exception) -> Response:
-    """Starlette's 404 and 405 (and any other ``HTTPException``)."""
+    """Starlette's 404 and 405 (and any other ``HTTPException``).
+
+    FastAPI's 400 for a body it cannot parse (routes with a declared body) is the
+    service's 422 ``RequestError`` for malformed JSON, as on the plan routes.
+    """
     assert isinstance(exc, StarletteHTTPException)
+    if exc.status_code == 400:
+        return _invalid_json()
     kind = _HTTP_KINDS.get(exc.status_code, "HTTPError")
     return JSONResponse(envelope(kind, str(exc.detail)), status_code=exc.status_code,
                         headers=dict(exc.headers or {}) or None)
+
+
+def _invalid_json() -> Response:
+    return JSONResponse(envelope("RequestError", "request: invalid JSON body", "request"),
+                        status_code=422)
 
 
 async def unexpected(request: Request, exc: Exception) -> Response:

@@ -283,6 +283,28 @@ def test_json_charset_accepted(harness: LoopThread) -> None:
     assert r.status_code == 200 and r.json()["status"] == "ok"
 
 
+def test_unparsable_declared_body_is_422() -> None:
+    """A route with a FastAPI-parsed body answers malformed JSON like the plan routes."""
+    from fastapi import Body
+
+    app = create_app(Settings())
+
+    @app.post("/v1/_echo")
+    async def echo(doc: dict[str, Any] = Body(...)) -> dict[str, Any]:  # noqa: B008
+        return doc
+
+    async def go(body: bytes) -> httpx.Response:
+        async with httpx.AsyncClient(transport=httpx.ASGITransport(app=app),
+                                     base_url="http://127.0.0.1") as client:
+            return await client.post("/v1/_echo", content=body, headers=JSON)
+
+    for body in (b"{not json", b"q\xff\xfeX\x07"):  # FastAPI: a 422, and a 400
+        r = asyncio.run(go(body))
+        assert r.status_code == 422, (body, r.text)
+        assert error_of(r) == {"type": "RequestError", "message": "request: invalid JSON body",
+                               "field": "request"}
+
+
 def test_method_not_allowed_and_unknown_route(harness: LoopThread) -> None:
     r = call(harness, "GET", "/v1/plan")
     assert r.status_code == 405 and error_of(r)["type"] == "MethodNotAllowed"
