@@ -90,7 +90,7 @@ def _step_figures(records: Sequence[StepRecord], out: PlanOutput) -> dict[str, A
     walls: list[float] = []
     for r in records:
         corrections += r.corrections
-        if r.next_state is not None:
+        if r.solved:
             residual, condition = max(residual, r.residual), max(condition, r.condition)
             slack = max(slack, r.slack)
             walls.append(r.wall_time)

@@ -35,7 +35,7 @@ import numpy as np
 
 from kdqp.config import SolverConfig
 from kdqp.constraints import AccelerationLimit, JerkLimit, PositionLimit, VelocityLimit
-from kdqp.equality import StepEquality, sample_error
+from kdqp.equality import StepEquality
 from kdqp.errors import InfeasibleError, KdqpError, SolverError
 from kdqp.interpolation import sample_times
 from kdqp.network import pinv_speeds
@@ -117,7 +117,8 @@ class StepRecord:
         wall_time: Wall time of the whole step [s].
         corrections: Newton corrections made.
         clearance: The collision terms' record at the step's start, if any.
-        next_state: The state at sample ``k + 1`` (``None`` when the step failed).
+        next_state: The state at sample ``k + 1`` (``None`` when the step failed; a plan
+            run hands it on and drops it from the record it keeps).
     """
 
     k: int
@@ -132,6 +133,11 @@ class StepRecord:
     corrections: int = 0
     clearance: ClearanceRecord | None = None
     next_state: StepState | None = None
+
+    @property
+    def solved(self) -> bool:
+        """Whether the step reached its next sample (``ok`` or ``relaxed``)."""
+        return self.status in ("ok", "relaxed")
 
 
 @dataclass
@@ -452,7 +458,8 @@ class Planner:
         desired, poses, ends = (nxt, {}, []) if not self._has_free else \
             self.desired_tools(state.k + 1, free_next)
         targets = None if self._has_free else nxt
-        error = sample_error(kin[0], desired)
+        gap = self.equality._kernels.pose_gap
+        error = gap(kin[0], desired)
         while (correct and error > s.sample_tolerance and self._corrects
                and record.status == "ok"
                and record.corrections < MAX_CORRECTIONS):
@@ -461,7 +468,7 @@ class Planner:
                 desired, poses, ends = self.desired_tools(state.k + 1, free_next)
             kin = self.group.kinematics(q_next)
             record.corrections += 1
-            error = sample_error(kin[0], desired)
+            error = gap(kin[0], desired)
         if correct and record.corrections and error > 10.0 * s.sample_tolerance:
             # The limits do not let this step follow the task.
             record.status, record.x = "infeasible", np.zeros_like(x)
@@ -557,7 +564,8 @@ class Planner:
             if record.next_state is None:
                 failed = record
                 break
-            state = record.next_state
+            # The plan keeps the records, not every state (their kinematics) they lead to.
+            state, record.next_state = record.next_state, None
             if progress is not None and k % 25 == 0:
                 progress(k + 1, k_total)
         final: ClearanceRecord | None = None

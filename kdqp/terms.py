@@ -76,7 +76,7 @@ class StepContext:
     earlier: Array | None = None
     previous_dt: float = 0.0
     stops: bool = False
-    _shared: dict[int, Any] = field(default_factory=dict, repr=False, compare=False)
+    _shared: dict[int, Any] | None = field(default=None, repr=False, compare=False)
 
     def joint_limits(self) -> tuple[Array, Array, Array]:
         """``(lower, upper, max_velocity)`` of every robot joint (n_joints,) each."""
@@ -98,6 +98,8 @@ class StepContext:
             owner: The object the evaluation belongs to (e.g. a collision model).
             compute: The evaluation.
         """
+        if self._shared is None:
+            self._shared = {}
         entry = self._shared.get(id(owner))
         if entry is None or entry[0] is not owner:  # (an id may be reused after a del)
             entry = self._shared[id(owner)] = (owner, compute(self))
@@ -107,6 +109,8 @@ class StepContext:
     def widened(self, n_vars: int) -> StepContext:
         """The same state over ``n_vars`` variables (e.g. with task slacks), sharing the
         evaluations already made."""
+        if self._shared is None:
+            self._shared = {}
         return StepContext(self.robots, self.q, self.screws, self.tools, self.dt, n_vars,
                            self.robot_slices, self.step, self.bodies, self.limits,
                            self.previous, self.earlier, self.previous_dt, self.stops,
