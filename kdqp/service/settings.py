@@ -18,7 +18,7 @@ LIMIT_FIELDS = (
     "max_body_bytes", "max_robots", "max_joints", "max_waypoints", "max_samples",
     "max_obstacles", "max_mesh_vertices", "plan_timeout_s", "workers", "queue_size",
     "max_jobs", "job_ttl_s", "max_batch", "max_batches", "worker_memory_mb",
-    "job_store_mb", "max_shapes", "max_pairs", "max_result_mb",
+    "job_store_mb", "max_shapes", "max_pairs", "max_result_mb", "compile_workers",
     # connection limits (kdqp.service.connection)
     "max_header_bytes", "max_headers", "header_timeout_s", "body_timeout_s", "keepalive_s",
     "max_connections", "max_concurrency",
@@ -38,6 +38,9 @@ class Settings(BaseSettings):
     port: int = Field(default=8000, ge=0, le=65535, description="TCP port.")
     workers: int = Field(default=2, ge=1, le=64,
                          description="Planning worker processes; one plan each at a time.")
+    compile_workers: int = Field(default=1, ge=1, le=16,
+                                 description="Worker processes admitting requests (decoding, "
+                                 "counting, compiling), one request each at a time.")
     queue_size: int = Field(default=8, ge=0,
                             description="Plans allowed to wait for a free worker; beyond, "
                             "503 with Retry-After.")

@@ -17,9 +17,6 @@ from kdqp.service.worker import plan_message
 
 log = logging.getLogger("kdqp.service")
 
-#: Worker processes admitting requests (decoding, counting, compiling).
-COMPILE_WORKERS = 1
-
 #: Interval between two checks that the client of a running plan is still there [s].
 DISCONNECT_POLL_S = 0.5
 
@@ -42,7 +39,7 @@ class Service:
                                retry_after=settings.retry_after_s,
                                memory_mb=settings.worker_memory_mb)
         # admission runs in its own workers: validation holds the GIL for long
-        self.compilers = WorkerPool(COMPILE_WORKERS, queue_size=1 << 20,
+        self.compilers = WorkerPool(settings.compile_workers, queue_size=1 << 20,
                                     timeout=settings.plan_timeout_s,
                                     retry_after=settings.retry_after_s,
                                     memory_mb=settings.worker_memory_mb, role="compile")

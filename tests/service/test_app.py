@@ -96,6 +96,7 @@ def test_health_info_robots(harness: LoopThread) -> None:
     assert info["limits"]["max_shapes"] == 8 and info["limits"]["max_pairs"] == 20_000
     assert info["limits"]["max_result_mb"] == 64 and info["limits"]["job_store_mb"] == 1024
     assert info["limits"]["worker_memory_mb"] == 2048
+    assert info["limits"]["compile_workers"] == 1
     assert info["auth"] is False
     names = call(harness, "GET", "/v1/robots").json()["robots"]
     assert "roboturb" in names
@@ -844,8 +845,9 @@ def test_job_results_bounded_store() -> None:
 
 
 def test_job_ttl_expires() -> None:
-    settings = Settings(workers=1, job_ttl_s=1.0)
+    settings = Settings(workers=1, job_ttl_s=1.0, compile_workers=2)
     with LoopThread(settings) as h:
+        assert len(h.app.state.service.compilers._workers) == 2
         job = call(h, "POST", "/v1/plans", json=small_request(dt=0.5)).json()
         assert wait_job(h, job["id"])[-1]["state"] == "done"
         time.sleep(1.3)
