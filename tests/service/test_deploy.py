@@ -7,6 +7,7 @@ import re
 import subprocess
 import sys
 from pathlib import Path
+from typing import Any
 
 from fastapi import FastAPI
 from uvicorn.importer import import_from_string
@@ -46,3 +47,20 @@ def test_server_is_not_an_installed_package(tmp_path: Path) -> None:
     run = _python("import importlib.util; print(importlib.util.find_spec('server'))",
                   tmp_path, PATH=os.environ.get("PATH", ""))
     assert run.returncode == 0 and run.stdout.strip() == "None", run.stdout + run.stderr
+
+
+def test_env_example_names_real_settings(monkeypatch: Any) -> None:
+    """Every variable of ``server/kdqp.env.example`` is a setting, and the file loads."""
+    from kdqp.service.settings import Settings
+
+    names = set()
+    for raw in (ROOT / "server" / "kdqp.env.example").read_text().splitlines():
+        line = raw.strip().lstrip("# ").strip()  # commented-out ones are settings too
+        if line.startswith("KDQP_") and "=" in line:
+            key, value = line.split("=", 1)
+            names.add(key)
+            if not raw.lstrip().startswith("#"):
+                monkeypatch.setenv(key, value)
+    fields = {f"KDQP_{name.upper()}" for name in Settings.model_fields}
+    assert names and names <= fields, names - fields
+    assert Settings().max_result_mb == 64
