@@ -115,6 +115,7 @@ def test_usage_errors_exit_2() -> None:
     assert bad.returncode == 2 and "invalid settings" in bad.stderr
 
 
+@pytest.mark.slow  # a real kdqp serve
 def test_plan_through_server(server: ServerProcess, request_file: Path, tmp_path: Path) -> None:
     out = tmp_path / "result.json"
     run = kdqp_cli("plan", str(request_file), "--server", server.url, "-o", str(out))
@@ -127,6 +128,7 @@ def test_plan_through_server(server: ServerProcess, request_file: Path, tmp_path
     assert robots.returncode == 0 and "roboturb" in robots.stdout.split()
 
 
+@pytest.mark.slow  # a real kdqp serve
 def test_plan_through_server_errors(server: ServerProcess, tmp_path: Path) -> None:
     path = tmp_path / "bad.json"
     request = paper_request(dt=0.1)
