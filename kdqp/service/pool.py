@@ -158,9 +158,10 @@ class WorkerPool:
             except asyncio.TimeoutError:
                 self.timeouts += 1
                 await self._replace(worker)
-                what = "plan" if self.role == "plan" else "check of the request"
+                what, setting = (("plan", "KDQP_PLAN_TIMEOUT_S") if self.role == "plan" else
+                                 ("check of the request", "KDQP_COMPILE_TIMEOUT_S"))
                 raise DeadlineError(f"the {what} did not finish within {self.timeout:g} s "
-                                    "(KDQP_PLAN_TIMEOUT_S); its worker was replaced") from None
+                                    f"({setting}); its worker was replaced") from None
             except _PIPE_ERRORS:
                 self.crashes += 1
                 await self._replace(worker)

@@ -19,6 +19,7 @@ LIMIT_FIELDS = (
     "max_obstacles", "max_mesh_vertices", "plan_timeout_s", "workers", "queue_size",
     "max_jobs", "job_ttl_s", "max_batch", "max_batches", "worker_memory_mb",
     "job_store_mb", "max_shapes", "max_pairs", "max_result_mb", "compile_workers",
+    "compile_timeout_s",
     # connection limits (kdqp.service.connection)
     "max_header_bytes", "max_headers", "header_timeout_s", "body_timeout_s", "keepalive_s",
     "max_connections", "max_concurrency",
@@ -41,6 +42,9 @@ class Settings(BaseSettings):
     compile_workers: int = Field(default=1, ge=1, le=16,
                                  description="Worker processes admitting requests (decoding, "
                                  "counting, compiling), one request each at a time.")
+    compile_timeout_s: float = Field(default=10.0, gt=0.0, le=3600.0,
+                                     description="Deadline of admitting one request in its "
+                                     "worker [s]; the worker is then replaced (504).")
     queue_size: int = Field(default=8, ge=0,
                             description="Plans allowed to wait for a free worker; beyond, "
                             "503 with Retry-After.")

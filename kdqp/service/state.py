@@ -40,7 +40,7 @@ class Service:
                                memory_mb=settings.worker_memory_mb)
         # admission runs in its own workers: validation holds the GIL for long
         self.compilers = WorkerPool(settings.compile_workers, queue_size=1 << 20,
-                                    timeout=settings.plan_timeout_s,
+                                    timeout=settings.compile_timeout_s,
                                     retry_after=settings.retry_after_s,
                                     memory_mb=settings.worker_memory_mb, role="compile")
         self.jobs = JobStore(self.pool, max_jobs=settings.max_jobs, ttl=settings.job_ttl_s,

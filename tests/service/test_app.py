@@ -712,6 +712,17 @@ def test_requests_are_compiled_in_a_worker_process(harness: LoopThread,
     assert wait_job(harness, job.json()["id"])[-1]["state"] == "done"
 
 
+def test_admission_deadline() -> None:
+    """A request whose check outlives KDQP_COMPILE_TIMEOUT_S is a 504 naming it."""
+    with LoopThread(Settings(workers=1, compile_timeout_s=0.001)) as h:
+        r = call(h, "POST", "/v1/plan", json=small_request())
+        assert r.status_code == 504, r.text
+        err = error_of(r)
+        assert err["type"] == "PlanTimeout" and "KDQP_COMPILE_TIMEOUT_S" in err["message"]
+        assert h.app.state.service.compilers.timeouts == 1
+        assert h.app.state.service.pool.stats()["queued"] == 0  # its place was given back
+
+
 def test_worker_memory_cap() -> None:
     """Beyond KDQP_WORKER_MEMORY_MB a plan is a 413 naming the cap; its worker is replaced."""
     settings = Settings(workers=1, queue_size=2, test_hooks=True, worker_memory_mb=900)
