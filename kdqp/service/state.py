@@ -48,12 +48,6 @@ class Service:
                              store_bytes=settings.job_store_mb * 2**20)
         self.started = False
 
-    @property
-    def compile_limiter(self) -> WorkerPool:
-        """Former name of :attr:`compilers` (admission ran in threads), kept for callers of
-        :func:`~kdqp.service.admission.admit` not yet updated."""
-        return self.compilers
-
     async def start(self) -> None:
         """Start the workers."""
         await asyncio.gather(self.pool.start(), self.compilers.start())

@@ -37,9 +37,9 @@ async def plan(request: Request, service: ServiceDep, rid: RequestIdDep,
                format: formats.FormatQuery = None, robot: formats.RobotQuery = None
                ) -> Response:
     """Plan joint trajectories (blocking until the plan is done)."""
-    problem, place = await admit(request, service.settings, service.pool.reserve,
-                                 service.compile_limiter)
-    answer = await service.run_while_connected(request, problem, rid, place)
+    admitted, place = await admit(request, service.settings, service.pool.reserve,
+                                  service.compilers, request_id=rid)
+    answer = await service.run_while_connected(request, admitted, rid, place)
     if answer is None:  # the client left: nobody reads this
         return JSONResponse(envelope("ClientDisconnected", "the client disconnected"),
                             status_code=503)
