@@ -13,7 +13,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Literal, cast
 
 import numpy as np
 
@@ -27,6 +27,8 @@ from kdqp.terms import ClearanceRecord
 
 __all__ = ["Witnesses", "clearance_along", "exact_clearance", "to_result", "witnesses_along"]
 
+#: The statuses of a result (:class:`kdqp.schemas.PlanResult`).
+PlanStatus = Literal["ok", "relaxed", "infeasible", "solver_failed"]
 #: Stand-in for an infinite clearance in JSON (no pair ever inside the influence distance).
 FAR = 1e300
 
@@ -213,9 +215,11 @@ def to_result(problem: PlanProblem, out: PlanOutput, task_time: Array | None = N
                    f"up to {figures['max_task_error_m']:.3g} m and "
                    f"{figures['max_task_error_rad']:.3g} rad")
     task = out.times if task_time is None else task_time
-    return PlanResult(status=status, message=message, t=out.times.tolist(), robots=robots,
-                      task_time=task.tolist(), failed_step=out.failed_step,
-                      diagnostics=Diagnostics(**figures))
+    # Built from records and arrays of the planner: constructed without re-validation.
+    return PlanResult.model_construct(
+        status=cast(PlanStatus, status), message=message, t=out.times.tolist(), robots=robots,
+        task_time=task.tolist(), failed_step=out.failed_step,
+        diagnostics=Diagnostics.model_construct(**figures))
 
 
 def _pinv_clearance(problem: PlanProblem, q: Array) -> dict[str, Any]:

@@ -229,6 +229,11 @@ class Planner:
         self._task = [c.trajectory.poses(self.times) if c.trajectory is not None else None
                       for c in system.chains]
         self._has_free = system.n_free > 0
+        # Step lengths [s] as floats, the one before each (0 at the start), the last index.
+        self._steps: list[float] = np.diff(self.times).tolist()
+        self._steps_before = [0.0, *self._steps[:-1]]
+        self._last_step = self.times.size - 2
+        self._starts_at_rest = self._at_rest(float(self.times[0]))
         self._ends_at_rest = self._at_rest(float(self.times[-1]))
         # The damped pseudo-inverse trades accuracy on purpose and open loop drifts: their
         # samples are not corrected to the tolerance (their error is reported instead).
@@ -303,7 +308,7 @@ class Planner:
 
     def starts_at_rest(self) -> bool:
         """Whether every task trajectory starts at rest (e.g. a ``clamped`` boundary)."""
-        return self._at_rest(float(self.times[0]))
+        return self._starts_at_rest
 
     def _at_rest(self, t: float) -> bool:
         return all(c.trajectory is None or
@@ -382,10 +387,8 @@ class Planner:
         """
         k = state.k
         nxt, nposes, nends = self.desired_tools(k + 1, state.free)
-        previous_dt = float(self.times[k] - self.times[k - 1]) if k else 0.0
-        return self.step_to(state, nxt, float(self.times[k + 1] - self.times[k]),
-                            previous_dt=previous_dt,
-                            stops=k == self.times.size - 2 and self._ends_at_rest,
+        return self.step_to(state, nxt, self._steps[k], previous_dt=self._steps_before[k],
+                            stops=k == self._last_step and self._ends_at_rest,
                             poses=nposes, ends=nends)
 
     def step_to(self, state: StepState, nxt: Array, h: float, *, previous_dt: float = 0.0,

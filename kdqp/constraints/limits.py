@@ -82,17 +82,13 @@ class PositionLimit(Constraint):
         self.max_acceleration = max_acceleration
         self._braking = max_acceleration is not None and bool(
             np.isfinite(max_acceleration).any())
-        self._stack_key: tuple[int, int] | None = None
-        self._stack = np.zeros((2, 0))
-        self._stack_refs: tuple[Array, Array] | None = None
 
     def bounds(self, context: StepContext) -> Bounds:
         """Speed bounds keeping the joints inside their position limits over the step."""
         lower, upper, _ = context.joint_limits()
-        margins = (self._stacked(lower, upper) - context.q) * (self.gain / context.dt)
-        lb, ub = margins  # views of one fresh array (two array operations for both)
-        np.minimum(lb, 0.0, out=lb)
-        np.maximum(ub, 0.0, out=ub)
+        scale = self.gain / context.dt
+        lb = np.minimum((lower - context.q) * scale, 0.0)
+        ub = np.maximum((upper - context.q) * scale, 0.0)
         if self._braking:
             assert self.max_acceleration is not None
             ub = np.minimum(ub, _braking_speed(upper - context.q, self.max_acceleration,
@@ -100,14 +96,6 @@ class PositionLimit(Constraint):
             lb = np.maximum(lb, -_braking_speed(context.q - lower, self.max_acceleration,
                                                 context.dt))
         return _padded(lb, ub, context.n_vars)
-
-    def _stacked(self, lower: Array, upper: Array) -> Array:
-        """``[lower; upper]`` (2 × n_joints), kept while the limits are the same arrays."""
-        key = (id(lower), id(upper))
-        if self._stack_key != key:
-            self._stack_key, self._stack = key, np.stack([lower, upper])
-            self._stack_refs = (lower, upper)  # keep them alive: the ids stay theirs
-        return self._stack
 
     def explain(self, context: StepContext, x: Array | None) -> str | None:
         """The joint the step without this term drives furthest past a position bound."""
