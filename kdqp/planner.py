@@ -391,6 +391,13 @@ class Planner:
                             stops=k == self._last_step and self._ends_at_rest,
                             poses=nposes, ends=nends)
 
+    def _fixed_step(self, state: StepState) -> StepRecord:
+        """:meth:`step` of a task without free joints (its targets are tabulated)."""
+        k = state.k
+        return self.step_to(state, self._desired_all[k + 1], self._steps[k],
+                            previous_dt=self._steps_before[k],
+                            stops=k == self._last_step and self._ends_at_rest)
+
     def step_to(self, state: StepState, nxt: Array, h: float, *, previous_dt: float = 0.0,
                 stops: bool = False, poses: dict[str, Array] | None = None,
                 ends: list[Array] | None = None, correct: bool = True) -> StepRecord:
@@ -558,10 +565,11 @@ class Planner:
         records: list[StepRecord] = []
         failed: StepRecord | None = None
         q_trace, tools_trace, desired_trace = trace.q, trace.tools, trace.desired
+        step = self.step if self._has_free else self._fixed_step
         for k in range(k_total - 1):
             q_trace[k], tools_trace[k], desired_trace[k] = (state.q, state.kinematics[0],
                                                             state.desired)
-            record = self.step(state)
+            record = step(state)
             records.append(record)
             trace.qd[k] = record.x[: self.n_joints]
             if record.next_state is None:
