@@ -18,12 +18,13 @@ planning error); 3 the service failed or could not be reached.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import subprocess
 import sys
 from pathlib import Path
 from typing import Any
+
+from kdqp.jsonfile import JsonFileError, read_json_object
 
 EXIT_OK, EXIT_PLAN, EXIT_INPUT, EXIT_SERVICE = 0, 1, 2, 3
 
@@ -128,25 +129,9 @@ def _serve(args: argparse.Namespace) -> int:
 
 def _read_request(path: str) -> dict[str, Any]:
     try:
-        text = sys.stdin.read() if path == "-" else Path(path).read_text(encoding="utf-8")
-    except OSError as exc:
-        raise CliError(f"cannot read {path}: {exc.strerror or exc}") from None
-    except UnicodeDecodeError:
-        raise CliError(f"{path} is not UTF-8 text") from None
-
-    def refuse(name: str) -> Any:
-        raise CliError(f"{path}: non-finite number {name} (JSON allows finite numbers only)")
-
-    try:
-        doc = json.loads(text, parse_constant=refuse)
-    except json.JSONDecodeError as exc:
-        raise CliError(f"{path} is not valid JSON: {exc.msg} (line {exc.lineno}, column "
-                       f"{exc.colno})") from None
-    except RecursionError:
-        raise CliError(f"{path}: JSON nesting too deep") from None
-    if not isinstance(doc, dict):
-        raise CliError(f"{path}: a request is a JSON object, not {type(doc).__name__}")
-    return doc
+        return read_json_object(path, noun="a request")
+    except JsonFileError as exc:
+        raise CliError(str(exc)) from None
 
 
 def _plan(args: argparse.Namespace) -> int:

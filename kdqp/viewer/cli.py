@@ -15,13 +15,14 @@ truncated file, invalid request, result of another request, job not done or unkn
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 import time
 from pathlib import Path
 from typing import Any
 from urllib.parse import quote
+
+from kdqp.jsonfile import JsonFileError, read_json_object
 
 EXIT_OK, EXIT_INPUT, EXIT_SERVICE = 0, 2, 3
 
@@ -58,28 +59,15 @@ def register(subparsers: Any) -> None:
 
 
 def read_json(path: str, what: str) -> dict[str, Any]:
-    """A JSON object from a file.
+    """A JSON object from a file (:func:`kdqp.jsonfile.read_json_object`).
 
     Raises:
         ViewCliError: unreadable, not UTF-8, not JSON (e.g. truncated), not an object.
     """
     try:
-        text = Path(path).read_text(encoding="utf-8")
-    except OSError as exc:
-        raise ViewCliError(f"cannot read {what} {path}: {exc.strerror or exc}") from None
-    except UnicodeDecodeError:
-        raise ViewCliError(f"{what} {path} is not UTF-8 text") from None
-    try:
-        doc = json.loads(text)
-    except json.JSONDecodeError as exc:
-        end = " (the file ends early: truncated?)" if exc.pos >= len(text.rstrip()) else ""
-        raise ViewCliError(f"{what} {path} is not valid JSON: {exc.msg} (line {exc.lineno}, "
-                           f"column {exc.colno}){end}") from None
-    except RecursionError:
-        raise ViewCliError(f"{what} {path}: JSON nesting too deep") from None
-    if not isinstance(doc, dict):
-        raise ViewCliError(f"{what} {path}: expected a JSON object, not {type(doc).__name__}")
-    return doc
+        return read_json_object(path, what)
+    except JsonFileError as exc:
+        raise ViewCliError(str(exc)) from None
 
 
 def _job_result(args: argparse.Namespace) -> dict[str, Any]:
