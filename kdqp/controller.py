@@ -32,6 +32,7 @@ from kdqp.interpolation import PoseTrajectory
 from kdqp.planner import StepState
 from kdqp.schemas import PlanRequest, Pose, RobotSpec
 from kdqp.se3 import Array, exp6, inverse, log6
+from kdqp.terms import Remembers
 
 __all__ = ["Controller", "Followed", "Tick"]
 
@@ -125,6 +126,7 @@ class Controller:
                                "free virtual joints yet")
         self.planner = planner_of(self.problem)
         self._grasps = system.grasp_in_object if system.kind == "carry" else []
+        self._labels = [f"{r.name} {name}" for r in system.robots for name in r.joint_names]
         self.reset()
 
     @property
@@ -141,9 +143,8 @@ class Controller:
         self._previous_dt = 0.0
         self._k = 0
         for con in self.planner.constraints:
-            reset = getattr(con, "reset", None)
-            if callable(reset):
-                reset()
+            if isinstance(con, Remembers):
+                con.reset()
 
     def _tools(self, pose: Array | Sequence[Array]) -> Array:
         """Per robot, the tool pose a target asks for (R×4×4)."""
@@ -192,9 +193,7 @@ class Controller:
     def _tick(self, record: Any, tools: Array, desired: Array, wall: float) -> Tick:
         x = record.x[: self.planner.n_joints]
         vmax = self.planner.group.limits[2]
-        labels = [f"{r.name} {j.name or f'joint_{i + 1}'}" for r in self.problem.system.robots
-                  for i, j in enumerate(r.joints)]
-        active = [labels[i] for i in np.flatnonzero(np.abs(x) >= vmax * (1 - 1e-9))]
+        active = [self._labels[i] for i in np.flatnonzero(np.abs(x) >= vmax * (1 - 1e-9))]
         qd = [x[sl].copy() for sl in self.planner.slices]
         clearance = None if record.clearance is None else record.clearance.clearance
         return Tick(qd, record.status, record.message, sample_error(tools, desired),

@@ -138,10 +138,7 @@ def _motion_figures(system: System, out: PlanOutput, qdd: Array, jerk: Array
     peaks_a = np.abs(qdd[held]).max(axis=0) if out.times.size else np.zeros(qdd.shape[1])
     peaks_j = np.abs(jerk[held]).max(axis=0) if out.times.size else np.zeros(qdd.shape[1])
     out_a, out_j, ratio_a, ratio_j = [], [], [], []
-    start = 0
-    for r in system.robots:
-        sl = slice(start, start + r.dof)
-        start += r.dof
+    for r, sl in zip(system.robots, system.joint_slices, strict=True):
         out_a.append(peaks_a[sl].tolist())
         out_j.append(peaks_j[sl].tolist())
         ratio_a.append([float(p / m) if np.isfinite(m) else None
@@ -198,14 +195,11 @@ def to_result(problem: PlanProblem, out: PlanOutput, task_time: Array | None = N
         figures.update(_recorded_clearance(out.records, out))
     elif problem.scene is not None and problem.scene.pairs:
         figures.update(_pinv_clearance(problem, out.q))
-    robots, start = [], 0
-    for robot in system.robots:
-        sl = slice(start, start + robot.dof)
-        start += robot.dof
-        names = [j.name or f"joint_{i + 1}" for i, j in enumerate(robot.joints)]
+    robots = []
+    for robot, sl in zip(system.robots, system.joint_slices, strict=True):
         # Built from the planner's own arrays: no validation needed (nor paid for).
         robots.append(RobotTrajectory.model_construct(
-            name=robot.name, joint_names=names, q=out.q[:, sl].tolist(),
+            name=robot.name, joint_names=robot.joint_names, q=out.q[:, sl].tolist(),
             qd=out.qd[:, sl].tolist(), qdd=qdd[:, sl].tolist()))
     relaxed = figures["step_status"].count("relaxed")
     status, message = out.status, out.message
@@ -244,10 +238,7 @@ def exact_clearance(problem: PlanProblem, q: Array) -> Witnesses:
     if scene is None or not scene.pairs:
         return out
     model = build_model(scene, system, problem.collision, influence_distance=np.inf)
-    slices, start = [], 0
-    for r in system.robots:
-        slices.append(slice(start, start + r.dof))
-        start += r.dof
+    slices = system.joint_slices
     for k in range(k_total):
         kin = [r.kinematics_with_bodies(q[k, sl]) for r, sl in zip(system.robots, slices,
                                                                     strict=True)]

@@ -223,7 +223,11 @@ class Planner:
         self._correction_builder = QPBuilder([SpeedNorm(self.weights), self._reference],
                                              self.constraints)
         self._explainers = [c for c in self.constraints if isinstance(c, Explains)]
-        self._diagnosers = [c for c in self.constraints if isinstance(c, Diagnoses)]
+        # The collision term that records each QP step's clearance (the pseudo-inverse asks
+        # no term: its clearance is measured after the plan).
+        diagnosers = [c for c in self.constraints if isinstance(c, Diagnoses)]
+        self._diagnoser: Diagnoses | None = diagnosers[0] if diagnosers and \
+            settings.method == "qp" else None
         self._slack = self._slack_columns()
         # Task poses of every chain at every sample, evaluated once (vectorised).
         self._task = [c.trajectory.poses(self.times) if c.trajectory is not None else None
@@ -386,17 +390,15 @@ class Planner:
             an infeasible step).
         """
         k = state.k
-        nxt, nposes, nends = self.desired_tools(k + 1, state.free)
+        poses: dict[str, Array] | None = None
+        ends: list[Array] | None = None
+        if self._has_free:
+            nxt, poses, ends = self.desired_tools(k + 1, state.free)
+        else:  # tabulated targets
+            nxt = self._desired_all[k + 1]
         return self.step_to(state, nxt, self._steps[k], previous_dt=self._steps_before[k],
                             stops=k == self._last_step and self._ends_at_rest,
-                            poses=nposes, ends=nends)
-
-    def _fixed_step(self, state: StepState) -> StepRecord:
-        """:meth:`step` of a task without free joints (its targets are tabulated)."""
-        k = state.k
-        return self.step_to(state, self._desired_all[k + 1], self._steps[k],
-                            previous_dt=self._steps_before[k],
-                            stops=k == self._last_step and self._ends_at_rest)
+                            poses=poses, ends=ends)
 
     def step_to(self, state: StepState, nxt: Array, h: float, *, previous_dt: float = 0.0,
                 stops: bool = False, poses: dict[str, Array] | None = None,
@@ -422,7 +424,7 @@ class Planner:
         context = StepContext(self.system.robots, state.q, screws, tools, h, self.n_vars,
                               self.slices, k, bodies, self.group.limits, *state.speeds,
                               previous_dt, stops)
-        clearance = self._diagnose(context) if self._diagnosers else None
+        clearance = None if self._diagnoser is None else self._diagnoser.diagnose(context)
         tic = time.perf_counter()
         try:
             solved = self._solve_first(context, state, targets, h, poses or {}, ends or [])
@@ -507,12 +509,6 @@ class Planner:
                          for n_, d, t in zip(nxt, state.desired, state.kinematics[0],
                                              strict=True)])
 
-    def _diagnose(self, context: StepContext) -> ClearanceRecord | None:
-        """The collision record of a QP step's start (the pseudo-inverse asks no term)."""
-        if self.settings.method != "qp" or not self._diagnosers:
-            return None
-        return self._diagnosers[0].diagnose(context)
-
     def _explain(self, failure: _InfeasibleStepError, context: StepContext) -> str:
         """Name the binding constraint family and member of an infeasible step: the first
         family without which the step is feasible names the member that solution breaks."""
@@ -525,7 +521,7 @@ class Planner:
             except KdqpError:
                 continue
             note = con.explain(context, x) if isinstance(con, Explains) else None
-            return f"{failure}; binding: {note or type(con).__name__}"
+            return f"{failure}; binding: {note or _family(con)}"
         notes = [note for con in self._explainers if (note := con.explain(context, None))]
         families = ", ".join(_family(c) for c in self.constraints)
         return "; ".join([str(failure), f"binding: no one family alone ({families})", *notes])
@@ -565,11 +561,10 @@ class Planner:
         records: list[StepRecord] = []
         failed: StepRecord | None = None
         q_trace, tools_trace, desired_trace = trace.q, trace.tools, trace.desired
-        step = self.step if self._has_free else self._fixed_step
         for k in range(k_total - 1):
             q_trace[k], tools_trace[k], desired_trace[k] = (state.q, state.kinematics[0],
                                                             state.desired)
-            record = step(state)
+            record = self.step(state)
             records.append(record)
             trace.qd[k] = record.x[: self.n_joints]
             if record.next_state is None:
@@ -626,7 +621,7 @@ class Planner:
                              None)
         context = StepContext(self.system.robots, state.q, screws, tools, h, self.n_vars,
                               self.slices, state.k, bodies, self.group.limits)
-        clearance = self._diagnose(context)
+        clearance = None if self._diagnoser is None else self._diagnoser.diagnose(context)
         try:
             x = self.resolve(context, a, b, state.k).x
         except KdqpError:

@@ -175,6 +175,11 @@ class Robot:
         """Number of joints."""
         return len(self.joints)
 
+    @property
+    def joint_names(self) -> list[str]:
+        """Each joint's name, else ``joint_<j>`` (1-based, as in results, plots, messages)."""
+        return [j.name or f"joint_{i + 1}" for i, j in enumerate(self.joints)]
+
     def joint_displacements(self, q: ArrayLike) -> Array:
         """Screw displacements ``A_i(q_i)`` of every joint in the world frame, n×4×4."""
         return screw_displacements(self._basis, np.asarray(q, dtype=float))

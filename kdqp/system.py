@@ -106,6 +106,15 @@ class System:
     carrier: int = -1  # carry: the first grasping robot (the object rides on its tool)
 
     @property
+    def joint_slices(self) -> list[slice]:
+        """Each robot's slice of the concatenated joint vector."""
+        out, start = [], 0
+        for r in self.robots:
+            out.append(slice(start, start + r.dof))
+            start += r.dof
+        return out
+
+    @property
     def rows(self) -> list[int]:
         """Twist rows in use: all six, or :data:`PLANAR_ROWS`."""
         return list(PLANAR_ROWS) if self.planar else list(range(6))

@@ -15,8 +15,9 @@ collision damper of :mod:`kdqp.collision`) returns :class:`Bounds` and/or
 :class:`StepContext`, where the kinematics is evaluated once and shared; a term that needs
 a costly evaluation of its own (the collision distances) stores it in the context with
 :meth:`StepContext.shared`, so the other terms and the Newton corrections of that step
-reuse it. Two optional protocols: :class:`Explains` (a note on why a step was infeasible)
-and :class:`Diagnoses` (a :class:`ClearanceRecord` per step for the diagnostics).
+reuse it. Optional protocols: :class:`Explains` (a note on why a step was infeasible),
+:class:`Diagnoses` (a :class:`ClearanceRecord` per step for the diagnostics) and
+:class:`Remembers` (memory across steps, which a new start resets).
 
 :mod:`kdqp.qp.problem` stacks the records into a QP; :mod:`kdqp.qp.solve` solves it.
 """
@@ -123,7 +124,7 @@ class StepContext:
         for robot, sl in zip(self.robots, self.robot_slices, strict=True):
             if sl.start <= index < sl.stop:
                 joint = robot.joints[index - sl.start]
-                name = joint.name or f"joint_{index - sl.start + 1}"
+                name = robot.joint_names[index - sl.start]
                 return f"{robot.name} {name}", "m" if joint.type.value == "prismatic" else "rad"
         return f"variable {index}", ""
 
@@ -227,6 +228,14 @@ class Explains(Protocol):
             x: The step's solution without this term (so the member it breaks most is the
                 binding one), or ``None`` when the step is infeasible without it too.
         """
+
+
+@runtime_checkable
+class Remembers(Protocol):
+    """A term that carries memory from step to step (the damper's previous rows)."""
+
+    def reset(self) -> None:
+        """Forget the previous steps (a new start)."""
 
 
 @runtime_checkable
