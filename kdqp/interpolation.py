@@ -15,6 +15,7 @@ from numpy.typing import ArrayLike
 from scipy.interpolate import CubicSpline
 from scipy.spatial.transform import Rotation, RotationSpline
 
+from kdqp.errors import RequestError
 from kdqp.se3 import Array
 
 
@@ -138,8 +139,6 @@ def path_parameter(poses: Sequence[Array], field: str) -> Array:
     Raises:
         RequestError: two consecutive waypoints are the same pose (``field[i]``).
     """
-    from kdqp.errors import RequestError
-
     for i in range(1, len(poses)):
         a, b = np.asarray(poses[i - 1]), np.asarray(poses[i])
         if np.abs(b - a).max() <= 1e-12:
