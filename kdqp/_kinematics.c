@@ -1,7 +1,8 @@
 /*
  * Batched forward kinematics and current screws of serial robots (kdqp.robot.RobotGroup),
  *
- * The same computation as the numpy path of RobotGroup.kinematics, without numpy's
+ * The same computation as the numpy path of RobotGroup.kinematics (the C core is in
+ * _kdcore.h, shared with the compiled step _tick.c), without numpy's
  * per-call overhead on 4x4 arrays: for each robot r and joint j (joint axis first),
  *
  *   [R | p]_j = sum_c coef_c(q) basis[j, r, c]      coef = [1, sin q, 1 - cos q, q]
@@ -15,7 +16,7 @@
  *
  * Twists are [w; v_O] (kdqp.se3). Buffers are C-contiguous float64 (index buffers int64,
  * screws of the equality strided views), checked by size. The tolerances are the
- * LOG_* macros below, exported as CONSTANTS and tested equal to kdqp.se3.log6's.
+ * LOG_* macros of _kdcore.h, exported as CONSTANTS and tested equal to kdqp.se3.log6's.
  * Built as an optional extension: kdqp falls back to numpy when it is missing.
  */
 #define PY_SSIZE_T_CLEAN
@@ -24,6 +25,8 @@
 #include <stdint.h>
 #include <string.h>
 
+#include "_kdcore.h"
+
 static int check_size(Py_buffer *b, Py_ssize_t count, const char *name) {
     if (b->len != count * (Py_ssize_t)sizeof(double)) {
         PyErr_Format(PyExc_ValueError, "%s has %zd bytes, expected %zd", name, b->len,
@@ -31,15 +34,6 @@ static int check_size(Py_buffer *b, Py_ssize_t count, const char *name) {
         return 0;
     }
     return 1;
-}
-
-static void matmul44(const double *a, const double *b, double *out) {
-    for (int i = 0; i < 4; i++) {
-        for (int k = 0; k < 4; k++) {
-            out[4 * i + k] = a[4 * i] * b[k] + a[4 * i + 1] * b[4 + k] +
-                             a[4 * i + 2] * b[8 + k] + a[4 * i + 3] * b[12 + k];
-        }
-    }
 }
 
 static PyObject *forward(PyObject *self, PyObject *args) {
@@ -62,53 +56,9 @@ static PyObject *forward(PyObject *self, PyObject *args) {
         !check_size(&tools, (Py_ssize_t)n_r * 16, "tools")) {
         goto done;
     }
-    {
-        const double *B = (const double *)basis.buf, *S0 = (const double *)s0.buf;
-        const double *T0 = (const double *)tool0.buf, *Q = (const double *)q.buf;
-        double *P = (double *)prefix.buf, *S = (double *)screws.buf, *T = (double *)tools.buf;
-        for (int r = 0; r < n_r; r++) {
-            double *p0 = P + 16 * r;
-            memset(p0, 0, 16 * sizeof(double));
-            p0[0] = p0[5] = p0[10] = p0[15] = 1.0;
-        }
-        for (int j = 0; j < n; j++) {
-            for (int r = 0; r < n_r; r++) {
-                const Py_ssize_t jr = (Py_ssize_t)j * n_r + r;
-                const double *pre = P + 16 * jr;
-                double *next = P + 16 * (jr + n_r);
-                /* current screw of joint j: Ad(prefix_j) applied to its screw at q = 0 */
-                const double *w0 = S0 + 6 * jr, *v0 = w0 + 3;
-                double *sc = S + 6 * jr;
-                double w[3], v[3];
-                for (int i = 0; i < 3; i++) {
-                    w[i] = pre[4 * i] * w0[0] + pre[4 * i + 1] * w0[1] + pre[4 * i + 2] * w0[2];
-                    v[i] = pre[4 * i] * v0[0] + pre[4 * i + 1] * v0[1] + pre[4 * i + 2] * v0[2];
-                }
-                const double px = pre[3], py = pre[7], pz = pre[11];
-                sc[0] = w[0];
-                sc[1] = w[1];
-                sc[2] = w[2];
-                sc[3] = v[0] + py * w[2] - pz * w[1];
-                sc[4] = v[1] + pz * w[0] - px * w[2];
-                sc[5] = v[2] + px * w[1] - py * w[0];
-                /* displacement A_j(q_j) from the Rodrigues basis */
-                const double qj = Q[jr];
-                const double coef[4] = {1.0, sin(qj), 1.0 - cos(qj), qj};
-                const double *b = B + 48 * jr;
-                double a[16];
-                for (int e = 0; e < 12; e++) {
-                    a[e] = coef[0] * b[e] + coef[1] * b[12 + e] + coef[2] * b[24 + e] +
-                           coef[3] * b[36 + e];
-                }
-                a[12] = a[13] = a[14] = 0.0;
-                a[15] = 1.0;
-                matmul44(pre, a, next);
-            }
-        }
-        for (int r = 0; r < n_r; r++) {
-            matmul44(P + 16 * ((Py_ssize_t)n * n_r + r), T0 + 16 * r, T + 16 * r);
-        }
-    }
+    kd_forward(n_r, n, (const double *)basis.buf, (const double *)s0.buf,
+               (const double *)tool0.buf, (const double *)q.buf, (double *)prefix.buf,
+               (double *)screws.buf, (double *)tools.buf);
     Py_INCREF(Py_None);
     result = Py_None;
 done:
@@ -123,80 +73,6 @@ done:
 }
 
 /* ---- the step's Kirchhoff-Davies equality (kdqp.equality.StepEquality) ---------------- */
-
-static void cross3(const double *a, const double *b, double *out) {
-    out[0] = a[1] * b[2] - a[2] * b[1];
-    out[1] = a[2] * b[0] - a[0] * b[2];
-    out[2] = a[0] * b[1] - a[1] * b[0];
-}
-
-/* Lie bracket of twists [w; v]: [wa x wb; wa x vb - wb x va] */
-static void bracket6(const double *a, const double *b, double *out) {
-    double t1[3], t2[3];
-    cross3(a, b, out);
-    cross3(a, b + 3, t1);
-    cross3(b, a + 3, t2);
-    out[3] = t1[0] - t2[0];
-    out[4] = t1[1] - t2[1];
-    out[5] = t1[2] - t2[2];
-}
-
-/* log6's branches: the numpy path below this cos(theta) (near pi), series below this angle */
-#define LOG_NEAR_PI_COS (-0.99)
-#define LOG_SMALL_ANGLE 1e-6
-
-/*
- * log of the rigid displacement D A^-1 (D, A: 4x4 row-major) into xi = [w; v_O].
- * Returns 0 when the rotation angle is near pi (cos < -0.99): the caller then takes
- * the numpy path (kdqp.se3.log6), which handles that branch.
- */
-static int log_relative(const double *d, const double *a, double *xi) {
-    double r[9], p[3];
-    for (int i = 0; i < 3; i++) {
-        for (int k = 0; k < 3; k++) {
-            r[3 * i + k] = d[4 * i] * a[4 * k] + d[4 * i + 1] * a[4 * k + 1] +
-                           d[4 * i + 2] * a[4 * k + 2];
-        }
-    }
-    for (int i = 0; i < 3; i++) {
-        p[i] = d[4 * i + 3] -
-               (r[3 * i] * a[3] + r[3 * i + 1] * a[7] + r[3 * i + 2] * a[11]);
-    }
-    double cos_theta = 0.5 * (r[0] + r[4] + r[8] - 1.0);
-    if (!(cos_theta > LOG_NEAR_PI_COS)) {
-        return 0;
-    }
-    if (cos_theta > 1.0) {
-        cos_theta = 1.0;
-    }
-    double x = 0.5 * (r[7] - r[5]), y = 0.5 * (r[2] - r[6]), z = 0.5 * (r[3] - r[1]);
-    const double sin_theta = sqrt(x * x + y * y + z * z);
-    const double theta = atan2(sin_theta, cos_theta);
-    double scale, c;
-    if (theta < LOG_SMALL_ANGLE) {
-        scale = 1.0 + theta * theta / 6.0;
-        c = 1.0 / 12.0 + theta * theta / 720.0;
-    } else {
-        const double half = 0.5 * theta;
-        scale = theta / sin_theta;
-        c = (1.0 - half * cos(half) / sin(half)) / (theta * theta);
-    }
-    x *= scale;
-    y *= scale;
-    z *= scale;
-    /* V^-1 p = p - w x p / 2 + c w x (w x p) */
-    const double w[3] = {x, y, z};
-    double cp[3], dp[3];
-    cross3(w, p, cp);
-    cross3(w, cp, dp);
-    xi[0] = x;
-    xi[1] = y;
-    xi[2] = z;
-    for (int i = 0; i < 3; i++) {
-        xi[3 + i] = p[i] - 0.5 * cp[i] + c * dp[i];
-    }
-    return 1;
-}
 
 /* One robot's current screws: a strided float64 view of shape 6 x dof (or NULL). */
 static int get_screws(PyObject *obj, Py_buffer *view, int n) {
@@ -404,22 +280,8 @@ static PyObject *pose_gap(PyObject *self, PyObject *args) {
         goto done;
     }
     {
-        const double *a = (const double *)actual.buf, *d = (const double *)desired.buf;
-        double worst = 0.0;
-        for (int r = 0; r < n_r; r++) {
-            double rot = 0.0;
-            for (int i = 0; i < 3; i++) {
-                for (int k = 0; k < 3; k++) {
-                    const double e = d[16 * r + 4 * i + k] - a[16 * r + 4 * i + k];
-                    rot += e * e;
-                }
-                const double gap = fabs(d[16 * r + 4 * i + 3] - a[16 * r + 4 * i + 3]);
-                /* written so that NaN propagates (a NaN gap is never "small") */
-                worst = (gap > worst || gap != gap) ? gap : worst;
-            }
-            const double g = sqrt(0.5 * rot);
-            worst = (g > worst || g != g) ? g : worst;
-        }
+        const double worst = kd_pose_gap(n_r, (const double *)actual.buf,
+                                         (const double *)desired.buf);
         result = PyFloat_FromDouble(worst);
     }
 done:

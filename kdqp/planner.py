@@ -55,6 +55,7 @@ from kdqp.terms import (
     StepContext,
     zero_cost,
 )
+from kdqp.tick import CompiledStep, unsupported
 
 __all__ = ["MAX_CORRECTIONS", "PlanOutput", "Planner", "ProgressCallback", "StepRecord",
            "StepState", "sample_times"]
@@ -245,6 +246,13 @@ class Planner:
             settings.method == "pinv" and settings.damping > 0.0)
         if not self._has_free:
             self._desired_all = np.ascontiguousarray(self._desired_batch())
+        #: Why the compiled step (:mod:`kdqp.tick`) does not run this planner's steps
+        #: (``None``: it does, and the Python step redoes only the steps it cannot solve).
+        self.compiled_reason = unsupported(settings, system.n_free, self.equality.kernels,
+                                           self.constraints, self.objectives, self.n_vars)
+        self._compiled = None if self.compiled_reason is not None else CompiledStep(
+            self.group, self.equality.layout, settings, self.constraints, self.objectives,
+            MAX_CORRECTIONS)
 
     def _limits(self) -> list[Constraint]:
         """Speed and position limits, and acceleration and jerk limits where joints have
@@ -421,6 +429,11 @@ class Planner:
         k, s = state.k, self.settings
         tools, screws, bodies = state.kinematics
         targets = nxt if s.feedback_gain == 1.0 else self._partial_targets(nxt, state)
+        if self._compiled is not None:
+            record = self._compiled_step(state, targets, nxt, h, previous_dt, stops, correct)
+            if record is not None:
+                record.wall_time = time.perf_counter() - wall
+                return record
         context = StepContext(self.system.robots, state.q, screws, tools, h, self.n_vars,
                               self.slices, k, bodies, self.group.limits, *state.speeds,
                               previous_dt, stops)
@@ -442,6 +455,26 @@ class Planner:
                             solved.slack, time.perf_counter() - tic, 0.0, 0, clearance)
         self._finish(record, context, state, h, q_next, free_next, nxt, correct)
         record.wall_time = time.perf_counter() - wall
+        return record
+
+    def _compiled_step(self, state: StepState, targets: Array, nxt: Array, h: float,
+                       previous_dt: float, stops: bool, correct: bool) -> StepRecord | None:
+        """The step by :class:`kdqp.tick.CompiledStep`, or ``None`` (redo it in Python)."""
+        assert self._compiled is not None
+        done = self._compiled.step(state.q, targets, nxt, h, previous_dt=previous_dt,
+                                   stops=stops, correct=correct, previous=state.speeds[0],
+                                   earlier=state.speeds[1], predicted=state.predicted)
+        if done is None or done.kinematics is None:
+            return None
+        x = done.x
+        record = StepRecord(state.k, "ok", "", x, done.residual, solve_time=done.solve_time,
+                            corrections=done.corrections)
+        if done.corrections:
+            predicted = previous = x
+        else:
+            predicted, previous = (x if state.previous is None else 2.0 * x - state.previous), x
+        record.next_state = StepState(state.k + 1, done.q_next, state.free, done.kinematics,
+                                      nxt, {}, [], predicted, previous, (x, state.speeds[0]))
         return record
 
     def _solve_first(self, context: StepContext, state: StepState, targets: Array,

@@ -348,7 +348,42 @@ class RobotGroup:
             flat = np.zeros(n * n_r)
             flat[self._flat] = q
             qq = flat.reshape(n, n_r)
-        tools, screws, prefix = self._kernels.forward(self._basis, self._s0, self._tool0, qq)
-        out_screws = [screws[i, :, :d] for i, d in enumerate(self.dofs)]
-        out_bodies = [prefix[: d + 1, i] for i, d in enumerate(self.dofs)]
-        return tools, out_screws, out_bodies
+        return self._split(*self._kernels.forward(self._basis, self._s0, self._tool0, qq))
+
+    def unpack(self, tools: Array, screws: Array, prefix: Array
+               ) -> tuple[Array, list[Array], list[Array]]:
+        """:meth:`kinematics`' result from the C kernels' buffers (joint axis first).
+
+        Args:
+            tools: R×4×4 tool poses. screws: n_max×R×6 screws. prefix: (n_max+1)×R×4×4.
+        """
+        return self._split(tools, screws.transpose(1, 2, 0), prefix)
+
+    def _split(self, tools: Array, screws: Array, prefix: Array
+               ) -> tuple[Array, list[Array], list[Array]]:
+        """Per-robot views of padded screws (R×6×n_max) and bodies ((n_max+1)×R×4×4)."""
+        return tools, [screws[i, :, :d] for i, d in enumerate(self.dofs)], \
+            [prefix[: d + 1, i] for i, d in enumerate(self.dofs)]
+
+    # The arrays the compiled step (kdqp.tick) copies: padded Rodrigues bases (n×R×4×3×4
+    # as 48 numbers per joint), screws at q = 0 (n×R×6), tools at q = 0 (R×4×4), and the
+    # index of each concatenated joint in the padded n×R grid.
+    @property
+    def basis(self) -> Array:
+        """Padded Rodrigues bases, joint axis first (n_max×R×…; C-contiguous)."""
+        return self._basis
+
+    @property
+    def screws_at_zero(self) -> Array:
+        """Padded screws at q = 0, joint axis first (n_max×R×6; world frame)."""
+        return self._s0
+
+    @property
+    def tools_at_zero(self) -> Array:
+        """Tool poses at q = 0 (R×4×4, world frame)."""
+        return self._tool0
+
+    @property
+    def flat_index(self) -> Array:
+        """Index of each concatenated joint in the padded n_max×R grid (int64)."""
+        return self._flat

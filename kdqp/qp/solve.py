@@ -44,6 +44,11 @@ _SETTINGS: dict[str, dict[str, Any]] = {
 }
 
 
+def daqp_settings() -> dict[str, Any]:
+    """The settings kdqp gives daqp (beyond its defaults), also used by the compiled step."""
+    return dict(_SETTINGS["daqp"])
+
+
 def available_backends() -> list[str]:
     """qpsolvers backends installed here (names accepted as ``solver.backend``)."""
     return sorted(qpsolvers.available_solvers)

@@ -1,0 +1,715 @@
+/*
+ * The planner's step compiled in C (kdqp.tick.CompiledStep): one call does what
+ * kdqp.planner.Planner.step_to does for a system without free joints or collision terms,
+ *
+ *   1. kinematics at q (tool poses, current screws; kd_forward of _kdcore.h);
+ *   2. the speed bounds of the limit terms (kdqp.constraints.limits: speed, position with
+ *      the braking bound, acceleration, jerk) and the cost (kdqp.objectives: speed norm
+ *      diag(w), joint centering k grad H);
+ *   3. the Kirchhoff-Davies equality A x = b of every circuit (kdqp.equality, with the
+ *      predicted second-order BCH term), solved as the QP
+ *         min 1/2 x'Hx + f'x  s.t.  A x = b,  lb <= x <= ub
+ *      by daqp's C entry point daqp_quadprog (bound once by bind_daqp from the installed
+ *      daqp package, the solver kdqp.qp.solve calls through Python), checked as
+ *      kdqp.qp.solve.check does (finite, equality residual, bounds);
+ *   4. q_next = q + h x, kinematics at q_next and the sample's pose gap, with the Newton
+ *      corrections of Planner._finish (speeds nearest the step's previous ones, A x' =
+ *      A x + eps / h) while the gap exceeds the sample tolerance.
+ *
+ * Every arithmetic expression follows the numpy reference term by term, so both paths
+ * agree to rounding (tests/test_tick.py). Any outcome but a solved step (infeasible QP,
+ * a failed check, a rotation error near pi, a step the corrections cannot bring to the
+ * task) returns STEP_FALLBACK and writes nothing: the Python step then redoes it and
+ * explains it. Nothing is allocated per call but daqp's own workspace.
+ */
+#define PY_SSIZE_T_CLEAN
+#include <Python.h>
+#include <dlfcn.h>
+#include <math.h>
+#include <stdint.h>
+#include <string.h>
+#include <time.h>
+
+#include "_kdcore.h"
+
+/* ---- daqp's C API (daqp 0.11: types.h and api.h), the three records the step uses ---- */
+typedef struct {
+    int n, m, ms;
+    double *H, *f, *A, *bupper, *blower;
+    int *sense;
+    int *break_points;
+    int nh;
+    int problem_type;
+} DAQPProblem;
+
+typedef struct {
+    double primal_tol, dual_tol, zero_tol, pivot_tol, progress_tol;
+    int cycle_tol, iter_limit;
+    double fval_bound, eps_prox, eta_prox, rho_soft, rel_subopt, abs_subopt, sing_tol,
+        refactor_tol, time_limit, w_soft;
+    int eq_reduction, presolve;
+} DAQPSettings;
+
+typedef struct {
+    double *x, *lam;
+    double fval, soft_slack;
+    int exitflag, iter, nodes;
+    double solve_time, setup_time;
+} DAQPResult;
+
+typedef void (*quadprog_fn)(DAQPResult *, DAQPProblem *, DAQPSettings *);
+typedef void (*default_settings_fn)(DAQPSettings *);
+
+static quadprog_fn daqp_quadprog_entry = NULL;
+static DAQPSettings daqp_settings;
+
+/* daqp's sense flag of an equality row (ACTIVE | IMMUTABLE) */
+#define DAQP_EQUALITY 5
+/* kdqp.qp.solve.BOUND_TOLERANCE */
+#define BOUND_TOLERANCE 1e-9
+/* kdqp.planner.MAX_CORRECTIONS (passed in, checked here) */
+#define MAX_CORRECTIONS_CAP 64
+
+enum { STEP_OK = 0, STEP_FALLBACK = 1 };
+
+/* ---- the step object ---------------------------------------------------------------- */
+typedef struct {
+    PyObject_HEAD
+    int n_r, n, nj, lam, n_c, n_eq;
+    int rows[6];
+    int64_t *flat;       /* nj: index of each joint in the padded n x n_r grid */
+    int *col, *dof;      /* n_r: first column and joint count of each robot */
+    int *c_robot;        /* n_c */
+    double *c_sign;      /* n_c */
+    double *basis, *s0, *tool0;
+    double *lower, *upper, *vmax, *amax, *jmax, *weights;
+    double gain, centering, eq_tol, sample_tol;
+    int braking, accel, jerk, second_order, corrects, corrector_iterations, max_corrections;
+    /* workspace */
+    double *qq, *prefix, *screws, *tools;       /* kinematics at the step's start */
+    double *prefix_n, *screws_n, *tools_n;      /* at q_next */
+    double *A, *b, *raw, *eps, *delta, *H0, *H, *f, *lb, *ub, *bu, *bl, *lam_out, *x, *xs, *qn;
+    int *sense;
+    double residual;
+    void *block;         /* one allocation holding every buffer above */
+} Step;
+
+static double now_seconds(void) {
+    struct timespec ts;
+    clock_gettime(CLOCK_MONOTONIC, &ts);
+    return (double)ts.tv_sec + 1e-9 * (double)ts.tv_nsec;
+}
+
+static void kinematics(const Step *s, const double *q, double *prefix, double *screws,
+                       double *tools, double *qq) {
+    memset(qq, 0, (size_t)s->n * s->n_r * sizeof(double));
+    for (int c = 0; c < s->nj; c++) {
+        qq[s->flat[c]] = q[c];
+    }
+    kd_forward(s->n_r, s->n, s->basis, s->s0, s->tool0, qq, prefix, screws, tools);
+}
+
+/* eps_r -= 1/2 sum_j [C_j, a_j] over robot r's joints (kdqp.equality.second_order_term) */
+static void second_order(const Step *s, const double *screws, int r, const double *step,
+                         double *eps) {
+    double acc[6] = {0.0, 0.0, 0.0, 0.0, 0.0, 0.0}, sum[6] = {0.0, 0.0, 0.0, 0.0, 0.0, 0.0};
+    for (int j = 0; j < s->dof[r]; j++) {
+        const double *sc = screws + 6 * ((ptrdiff_t)j * s->n_r + r);
+        double aj[6], br[6];
+        for (int k = 0; k < 6; k++) {
+            aj[k] = sc[k] * step[j];
+        }
+        bracket6(acc, aj, br);
+        for (int k = 0; k < 6; k++) {
+            sum[k] += br[k];
+            acc[k] += aj[k];
+        }
+    }
+    for (int k = 0; k < 6; k++) {
+        eps[k] -= 0.5 * sum[k];
+    }
+}
+
+/* The equality A x = b (kdqp.equality.StepEquality); 0 when a rotation error is near pi. */
+static int equality(Step *s, const double *screws, const double *tools, const double *targets,
+                    double h, const double *predicted) {
+    for (int r = 0; r < s->n_r; r++) {
+        if (!log_relative(targets + 16 * r, tools + 16 * r, s->raw + 6 * r)) {
+            return 0;
+        }
+        memcpy(s->eps + 6 * r, s->raw + 6 * r, 6 * sizeof(double));
+        if (predicted != NULL) {
+            for (int j = 0; j < s->dof[r]; j++) {
+                s->delta[j] = predicted[s->col[r] + j] * h;
+            }
+            second_order(s, screws, r, s->delta, s->eps + 6 * r);
+        }
+    }
+    memset(s->A, 0, (size_t)s->n_eq * s->nj * sizeof(double));
+    for (int c = 0; c < s->n_c; c++) {
+        const int r = s->c_robot[c];
+        for (int i = 0; i < s->lam; i++) {
+            double *arow = s->A + (ptrdiff_t)(c * s->lam + i) * s->nj + s->col[r];
+            for (int j = 0; j < s->dof[r]; j++) {
+                arow[j] = s->c_sign[c] * screws[6 * ((ptrdiff_t)j * s->n_r + r) + s->rows[i]];
+            }
+            s->b[c * s->lam + i] = s->c_sign[c] / h * s->eps[6 * r + s->rows[i]];
+        }
+    }
+    return 1;
+}
+
+/* Largest speed held over dt after which a joint at distance d can still stop at a. */
+static double braking_speed(double d, double a, double dt) {
+    if (!isfinite(a)) {
+        return INFINITY;
+    }
+    d = d > 0.0 ? d : 0.0;
+    return -a * dt + sqrt((a * dt) * (a * dt) + 2.0 * a * d);
+}
+
+/* The limit terms' bounds, in the planner's order (speed, position, acceleration, jerk). */
+static void bounds(Step *s, const double *q, double dt, double previous_dt, int stops,
+                   const double *previous, const double *earlier) {
+    const double scale = s->gain / dt;
+    for (int i = 0; i < s->nj; i++) {
+        double lb = -s->vmax[i], ub = s->vmax[i];
+        double plb = fmin((s->lower[i] - q[i]) * scale, 0.0);
+        double pub = fmax((s->upper[i] - q[i]) * scale, 0.0);
+        if (s->braking) {
+            pub = fmin(pub, braking_speed(s->upper[i] - q[i], s->amax[i], dt));
+            plb = fmax(plb, -braking_speed(q[i] - s->lower[i], s->amax[i], dt));
+        }
+        lb = fmax(lb, plb);
+        ub = fmin(ub, pub);
+        if (s->accel) {
+            const double half = 0.5 * s->amax[i] * dt;
+            if (previous != NULL) {
+                const double step = 0.5 * s->amax[i] * (previous_dt + dt);
+                double alb = previous[i] - step, aub = previous[i] + step;
+                if (stops) {
+                    alb = fmax(alb, -half);
+                    aub = fmin(aub, half);
+                }
+                lb = fmax(lb, alb);
+                ub = fmin(ub, aub);
+            } else if (stops) {
+                lb = fmax(lb, -half);
+                ub = fmin(ub, half);
+            }
+        }
+        if (s->jerk && previous != NULL && earlier != NULL) {
+            const double centre = 2.0 * previous[i] - earlier[i];
+            const double step = s->jmax[i] * (dt * dt);
+            lb = fmax(lb, centre - step);
+            ub = fmin(ub, centre + step);
+        }
+        s->lb[i] = lb;
+        s->ub[i] = ub;
+    }
+}
+
+/* daqp on the step's QP into x; 1 when solved and the solution passes kdqp's checks. */
+static int solve_qp(Step *s, double *x) {
+    const int n = s->nj, m = n + s->n_eq;
+    for (int i = 0; i < n; i++) {
+        s->bu[i] = s->ub[i];
+        s->bl[i] = s->lb[i];
+        s->sense[i] = 0;
+    }
+    for (int i = 0; i < s->n_eq; i++) {
+        s->bu[n + i] = s->bl[n + i] = s->b[i];
+        s->sense[n + i] = DAQP_EQUALITY;
+    }
+    memcpy(s->H, s->H0, (size_t)n * n * sizeof(double));
+    DAQPProblem qp = {n, m, n, s->H, s->f, s->A, s->bu, s->bl, s->sense, NULL, 0, 0};
+    DAQPResult res = {x, s->lam_out, 0.0, 0.0, 0, 0, 0, 0.0, 0.0};
+    DAQPSettings settings = daqp_settings;
+    daqp_quadprog_entry(&res, &qp, &settings);
+    if (res.exitflag <= 0) {
+        return 0;
+    }
+    double residual = 0.0, total = 0.0;
+    for (int i = 0; i < s->n_eq; i++) {
+        double ax = 0.0;
+        for (int j = 0; j < n; j++) {
+            ax += s->A[(ptrdiff_t)i * n + j] * x[j];
+        }
+        const double e = fabs(ax - s->b[i]);
+        residual = (e > residual || e != e) ? e : residual;
+    }
+    for (int j = 0; j < n; j++) {
+        total += x[j];
+        if (s->lb[j] - x[j] > BOUND_TOLERANCE || x[j] - s->ub[j] > BOUND_TOLERANCE) {
+            return 0;
+        }
+    }
+    if (!isfinite(residual) || !isfinite(total) || residual > s->eq_tol) {
+        return 0;
+    }
+    s->residual = residual;
+    return 1;
+}
+
+/* One Newton correction (Planner._correct): the speeds nearest x meeting the equality
+ * linearised at q + h x; x unchanged when that QP fails. Leaves q_next in s->qn.
+ * Returns 0 (redo the step in Python) when a rotation error is near pi. */
+static int correct(Step *s, const double *q, double *x, const double *nxt, double h) {
+    for (int i = 0; i < s->nj; i++) {
+        s->qn[i] = q[i] + h * x[i];
+    }
+    kinematics(s, s->qn, s->prefix_n, s->screws_n, s->tools_n, s->qq);
+    if (!equality(s, s->screws_n, s->tools_n, nxt, h, NULL)) {
+        return 0;
+    }
+    for (int i = 0; i < s->n_eq; i++) {
+        double ax = 0.0;
+        for (int j = 0; j < s->nj; j++) {
+            ax += s->A[(ptrdiff_t)i * s->nj + j] * x[j];
+        }
+        s->b[i] = ax + s->b[i];
+    }
+    for (int j = 0; j < s->nj; j++) {
+        s->f[j] = -(s->weights[j] * x[j]);
+    }
+    const double kept = s->residual;
+    if (solve_qp(s, s->xs)) {
+        memcpy(x, s->xs, (size_t)s->nj * sizeof(double));
+        for (int i = 0; i < s->nj; i++) {
+            s->qn[i] = q[i] + h * x[i];
+        }
+    }
+    s->residual = kept;
+    return 1;
+}
+
+/* The cost's linear part at q: joint centering k (q - m) / r^2 (0 where unlimited). */
+static void centering_cost(Step *s, const double *q) {
+    for (int i = 0; i < s->nj; i++) {
+        const double lo = s->lower[i], hi = s->upper[i];
+        double grad = 0.0;
+        if (s->centering != 0.0 && isfinite(lo) && isfinite(hi) && hi > lo) {
+            const double mid = 0.5 * (lo + hi), half = 0.5 * (hi - lo);
+            grad = (q[i] - mid) / (half * half);
+        }
+        s->f[i] = 0.0 + s->centering * grad;
+    }
+}
+
+/* The first solve (Planner._solve_first): with the predicted BCH term, or solved twice. */
+static int first_solve(Step *s, const double *targets, double h, const double *predicted,
+                       double *x) {
+    const double *pred = s->second_order ? predicted : NULL;
+    if (!equality(s, s->screws, s->tools, targets, h, pred) || !solve_qp(s, x)) {
+        return 0;
+    }
+    if (s->second_order && predicted == NULL) {
+        if (!equality(s, s->screws, s->tools, targets, h, x) || !solve_qp(s, x)) {
+            return 0;
+        }
+    }
+    return 1;
+}
+
+typedef struct {
+    const double *q, *targets, *nxt, *previous, *earlier, *predicted;
+    double h, previous_dt;
+    int stops, correct;
+} StepInput;
+
+/* The whole step; STEP_OK with x, q_next (s->qn) and the kinematics at q_next. */
+static int run_step(Step *s, const StepInput *in, int *corrections, double *error,
+                    double *solve_time) {
+    kinematics(s, in->q, s->prefix, s->screws, s->tools, s->qq);
+    bounds(s, in->q, in->h, in->previous_dt, in->stops, in->previous, in->earlier);
+    const double tic = now_seconds();
+    centering_cost(s, in->q);
+    if (!first_solve(s, in->targets, in->h, in->predicted, s->x)) {
+        return STEP_FALLBACK;
+    }
+    for (int i = 0; i < s->nj; i++) {
+        s->qn[i] = in->q[i] + in->h * s->x[i];
+    }
+    for (int it = 0; it < s->corrector_iterations; it++) {
+        if (!correct(s, in->q, s->x, in->nxt, in->h)) {
+            return STEP_FALLBACK;
+        }
+    }
+    *solve_time = now_seconds() - tic;
+    kinematics(s, s->qn, s->prefix_n, s->screws_n, s->tools_n, s->qq);
+    double gap = kd_pose_gap(s->n_r, s->tools_n, in->nxt);
+    int count = 0;
+    while (in->correct && gap > s->sample_tol && s->corrects && count < s->max_corrections) {
+        if (!correct(s, in->q, s->x, in->nxt, in->h)) {
+            return STEP_FALLBACK;
+        }
+        kinematics(s, s->qn, s->prefix_n, s->screws_n, s->tools_n, s->qq);
+        count++;
+        gap = kd_pose_gap(s->n_r, s->tools_n, in->nxt);
+    }
+    *corrections = count;
+    *error = gap;
+    if (in->correct && count && !(gap <= 10.0 * s->sample_tol)) {
+        return STEP_FALLBACK;
+    }
+    return STEP_OK;
+}
+
+/* ---- Python interface ---------------------------------------------------------------- */
+static int need(const Py_buffer *b, Py_ssize_t count, Py_ssize_t item, const char *name) {
+    if (b->len != count * item) {
+        PyErr_Format(PyExc_ValueError, "%s has %zd bytes, expected %zd", name, b->len,
+                     count * item);
+        return 0;
+    }
+    return 1;
+}
+
+/* Carve every buffer of the step out of one allocation. */
+static int allocate(Step *s) {
+    const size_t n = (size_t)s->n, nr = (size_t)s->n_r, nj = (size_t)s->nj;
+    const size_t ne = (size_t)s->n_eq, m = nj + ne;
+    const size_t doubles = (size_t)s->n_c + n * nr * (48 + 6 + 1) + nr * 16 +
+                           6 * nj + 2 * ((n + 1) * nr * 16 + n * nr * 6 + nr * 16) +
+                           ne * nj + ne + 2 * nr * 6 + n + 2 * nj * nj + 3 * nj + 3 * m +
+                           3 * nj;
+    const size_t ints = nj * 2 + 3 * nr + (size_t)s->n_c + m;
+    s->block = PyMem_Calloc(doubles * sizeof(double) + ints * sizeof(int64_t), 1);
+    if (s->block == NULL) {
+        PyErr_NoMemory();
+        return 0;
+    }
+    double *d = (double *)s->block;
+#define TAKE(field, count) do { s->field = d; d += (count); } while (0)
+    TAKE(c_sign, (size_t)s->n_c);
+    TAKE(basis, n * nr * 48);
+    TAKE(s0, n * nr * 6);
+    TAKE(qq, n * nr);
+    TAKE(tool0, nr * 16);
+    TAKE(lower, nj); TAKE(upper, nj); TAKE(vmax, nj); TAKE(amax, nj); TAKE(jmax, nj);
+    TAKE(weights, nj);
+    TAKE(prefix, (n + 1) * nr * 16); TAKE(screws, n * nr * 6); TAKE(tools, nr * 16);
+    TAKE(prefix_n, (n + 1) * nr * 16); TAKE(screws_n, n * nr * 6); TAKE(tools_n, nr * 16);
+    TAKE(A, ne * nj); TAKE(b, ne); TAKE(raw, nr * 6); TAKE(eps, nr * 6); TAKE(delta, n);
+    TAKE(H0, nj * nj); TAKE(H, nj * nj); TAKE(f, nj); TAKE(lb, nj); TAKE(ub, nj);
+    TAKE(bu, m); TAKE(bl, m); TAKE(lam_out, m); TAKE(x, nj); TAKE(xs, nj); TAKE(qn, nj);
+#undef TAKE
+    int64_t *flat = (int64_t *)d;
+    s->flat = flat;
+    int *ip = (int *)(flat + nj);
+    s->col = ip; ip += nr;
+    s->dof = ip; ip += nr;
+    s->c_robot = ip; ip += s->n_c;
+    s->sense = ip;
+    return 1;
+}
+
+/* Copy and check the index layout (flat, col, dof, c_robot, rows). */
+static int set_layout(Step *s, const Py_buffer *rows, const Py_buffer *flat,
+                      const Py_buffer *col, const Py_buffer *dof, const Py_buffer *c_robot) {
+    const int64_t *rw = rows->buf, *fl = flat->buf, *cl = col->buf, *df = dof->buf,
+                  *cr = c_robot->buf;
+    for (int i = 0; i < s->lam; i++) {
+        if (rw[i] < 0 || rw[i] > 5) {
+            PyErr_SetString(PyExc_ValueError, "row index out of range");
+            return 0;
+        }
+        s->rows[i] = (int)rw[i];
+    }
+    for (int c = 0; c < s->nj; c++) {
+        if (fl[c] < 0 || fl[c] >= (int64_t)s->n * s->n_r) {
+            PyErr_SetString(PyExc_ValueError, "flat index out of range");
+            return 0;
+        }
+        s->flat[c] = fl[c];
+    }
+    for (int r = 0; r < s->n_r; r++) {
+        if (df[r] < 0 || df[r] > s->n || cl[r] < 0 || cl[r] + df[r] > s->nj) {
+            PyErr_SetString(PyExc_ValueError, "robot columns out of range");
+            return 0;
+        }
+        s->col[r] = (int)cl[r];
+        s->dof[r] = (int)df[r];
+    }
+    for (int c = 0; c < s->n_c; c++) {
+        if (cr[c] < 0 || cr[c] >= s->n_r) {
+            PyErr_SetString(PyExc_ValueError, "circuit robot out of range");
+            return 0;
+        }
+        s->c_robot[c] = (int)cr[c];
+    }
+    return 1;
+}
+
+static void copy_doubles(double *to, const Py_buffer *from) {
+    memcpy(to, from->buf, (size_t)from->len);
+}
+
+static int step_init(Step *s, PyObject *args, PyObject *kwds) {
+    static char *kw[] = {"n_r", "n", "lam", "rows", "flat", "col", "dof", "c_robot",
+                         "c_sign", "basis", "s0", "tool0", "lower", "upper", "vmax",
+                         "amax", "jmax", "weights", "gain", "centering", "eq_tol",
+                         "sample_tol", "braking", "accel", "jerk", "second_order",
+                         "corrects", "corrector_iterations", "max_corrections", NULL};
+    Py_buffer bf[15];
+    memset(bf, 0, sizeof(bf));
+    int ok = 0;
+    if (!PyArg_ParseTupleAndKeywords(
+            args, kwds, "iiiy*y*y*y*y*y*y*y*y*y*y*y*y*y*y*ddddpppppii", kw, &s->n_r, &s->n,
+            &s->lam, &bf[0], &bf[1], &bf[2], &bf[3], &bf[4], &bf[5], &bf[6], &bf[7], &bf[8],
+            &bf[9], &bf[10], &bf[11], &bf[12], &bf[13], &bf[14], &s->gain, &s->centering,
+            &s->eq_tol, &s->sample_tol, &s->braking, &s->accel, &s->jerk, &s->second_order,
+            &s->corrects, &s->corrector_iterations, &s->max_corrections)) {
+        return -1;
+    }
+    s->nj = (int)(bf[1].len / 8);
+    s->n_c = (int)(bf[4].len / 8);
+    s->n_eq = s->n_c * s->lam;
+    const Py_ssize_t nn = (Py_ssize_t)s->n * s->n_r, nj = s->nj;
+    if (s->block != NULL || s->n_r < 1 || s->n < 1 || s->lam < 1 || s->lam > 6 ||
+        s->max_corrections < 0 || s->max_corrections > MAX_CORRECTIONS_CAP ||
+        s->corrector_iterations < 0 || s->corrector_iterations > MAX_CORRECTIONS_CAP) {
+        PyErr_SetString(PyExc_ValueError, "bad sizes or counts");
+        goto done;
+    }
+    if (!need(&bf[0], s->lam, 8, "rows") || !need(&bf[2], s->n_r, 8, "col") ||
+        !need(&bf[3], s->n_r, 8, "dof") || !need(&bf[5], s->n_c, 8, "c_sign") ||
+        !need(&bf[6], nn * 48, 8, "basis") || !need(&bf[7], nn * 6, 8, "s0") ||
+        !need(&bf[8], (Py_ssize_t)s->n_r * 16, 8, "tool0")) {
+        goto done;
+    }
+    for (int i = 9; i < 15; i++) {
+        if (!need(&bf[i], nj, 8, kw[i + 3])) {
+            goto done;
+        }
+    }
+    if (!allocate(s) || !set_layout(s, &bf[0], &bf[1], &bf[2], &bf[3], &bf[4])) {
+        goto done;
+    }
+    copy_doubles(s->c_sign, &bf[5]);
+    copy_doubles(s->basis, &bf[6]);
+    copy_doubles(s->s0, &bf[7]);
+    copy_doubles(s->tool0, &bf[8]);
+    double *limits[6] = {s->lower, s->upper, s->vmax, s->amax, s->jmax, s->weights};
+    for (int i = 0; i < 6; i++) {
+        copy_doubles(limits[i], &bf[9 + i]);
+    }
+    for (int j = 0; j < s->nj; j++) {
+        s->H0[(ptrdiff_t)j * s->nj + j] = s->weights[j];
+    }
+    ok = 1;
+done:
+    for (int i = 0; i < 15; i++) {
+        if (bf[i].obj != NULL) {
+            PyBuffer_Release(&bf[i]);
+        }
+    }
+    return ok ? 0 : -1;
+}
+
+static void step_dealloc(Step *s) {
+    PyMem_Free(s->block);
+    Py_TYPE(s)->tp_free((PyObject *)s);
+}
+
+/* An optional input: empty (None) or nj doubles. */
+static int optional(const Py_buffer *b, int nj, const double **out, const char *name) {
+    if (b->len == 0) {
+        *out = NULL;
+        return 1;
+    }
+    *out = b->buf;
+    return need(b, nj, 8, name);
+}
+
+/* Copy the step's results to the caller's buffers (empty kinematics buffers: skipped). */
+static int write_out(const Step *s, Py_buffer *out) {
+    const Py_ssize_t nn = (Py_ssize_t)s->n * s->n_r;
+    if (!need(&out[0], s->nj, 8, "x_out") || !need(&out[1], s->nj, 8, "q_out")) {
+        return 0;
+    }
+    memcpy(out[0].buf, s->x, (size_t)s->nj * sizeof(double));
+    memcpy(out[1].buf, s->qn, (size_t)s->nj * sizeof(double));
+    if (out[2].len == 0) {
+        return 1;
+    }
+    if (!need(&out[2], (Py_ssize_t)s->n_r * 16, 8, "tools_out") ||
+        !need(&out[3], nn * 6, 8, "screws_out") ||
+        !need(&out[4], nn * 16 + (Py_ssize_t)s->n_r * 16, 8, "prefix_out")) {
+        return 0;
+    }
+    memcpy(out[2].buf, s->tools_n, (size_t)out[2].len);
+    memcpy(out[3].buf, s->screws_n, (size_t)out[3].len);
+    memcpy(out[4].buf, s->prefix_n, (size_t)out[4].len);
+    return 1;
+}
+
+/*
+ * step(q, targets, nxt, h, previous_dt, stops, correct, previous, earlier, predicted,
+ *      x_out, q_out, tools_out, screws_out, prefix_out)
+ *   -> (code, residual, corrections, error, solve_time)
+ */
+static PyObject *step_call(Step *s, PyObject *args) {
+    Py_buffer in[6], out[5];
+    StepInput si;
+    memset(in, 0, sizeof(in));
+    memset(out, 0, sizeof(out));
+    if (!PyArg_ParseTuple(args, "y*y*y*ddppy*y*y*w*w*w*w*w*", &in[0], &in[1], &in[2], &si.h,
+                          &si.previous_dt, &si.stops, &si.correct, &in[3], &in[4], &in[5],
+                          &out[0], &out[1], &out[2], &out[3], &out[4])) {
+        return NULL;
+    }
+    PyObject *result = NULL;
+    if (daqp_quadprog_entry == NULL) {
+        PyErr_SetString(PyExc_RuntimeError, "daqp is not bound (bind_daqp)");
+        goto done;
+    }
+    if (!need(&in[0], s->nj, 8, "q") || !need(&in[1], (Py_ssize_t)s->n_r * 16, 8, "targets") ||
+        !need(&in[2], (Py_ssize_t)s->n_r * 16, 8, "nxt") ||
+        !optional(&in[3], s->nj, &si.previous, "previous") ||
+        !optional(&in[4], s->nj, &si.earlier, "earlier") ||
+        !optional(&in[5], s->nj, &si.predicted, "predicted")) {
+        goto done;
+    }
+    if (!(si.h > 0.0) || !isfinite(si.h)) {
+        PyErr_SetString(PyExc_ValueError, "h must be positive and finite");
+        goto done;
+    }
+    si.q = in[0].buf;
+    si.targets = in[1].buf;
+    si.nxt = in[2].buf;
+    int corrections = 0;
+    double error = 0.0, solve_time = 0.0;
+    s->residual = 0.0;
+    const int code = run_step(s, &si, &corrections, &error, &solve_time);
+    if (code == STEP_OK && !write_out(s, out)) {
+        goto done;
+    }
+    result = Py_BuildValue("(ididd)", code, s->residual, corrections, error, solve_time);
+done:
+    for (int i = 0; i < 6; i++) {
+        PyBuffer_Release(&in[i]);
+    }
+    for (int i = 0; i < 5; i++) {
+        PyBuffer_Release(&out[i]);
+    }
+    return result;
+}
+
+static PyMethodDef step_methods[] = {
+    {"step", (PyCFunction)step_call, METH_VARARGS,
+     "step(q, targets, nxt, h, previous_dt, stops, correct, previous, earlier, predicted, "
+     "x_out, q_out, tools_out, screws_out, prefix_out) -> (code, residual, corrections, "
+     "error, solve_time): one planner step; code 0 = solved, 1 = redo it in Python."},
+    {NULL, NULL, 0, NULL},
+};
+
+static PyTypeObject StepType = {
+    PyVarObject_HEAD_INIT(NULL, 0).tp_name = "kdqp._tick.Step",
+    .tp_basicsize = sizeof(Step),
+    .tp_flags = Py_TPFLAGS_DEFAULT,
+    .tp_doc = "The compiled planner step of one system (kdqp.tick.CompiledStep).",
+    .tp_new = PyType_GenericNew,
+    .tp_init = (initproc)step_init,
+    .tp_dealloc = (destructor)step_dealloc,
+    .tp_methods = step_methods,
+};
+
+/* bind_daqp(path, primal_tol) -> bool: find daqp_quadprog in the installed daqp module. */
+static PyObject *bind_daqp(PyObject *self, PyObject *args) {
+    (void)self;
+    const char *path;
+    double primal_tol;
+    if (!PyArg_ParseTuple(args, "sd", &path, &primal_tol)) {
+        return NULL;
+    }
+    void *handle = dlopen(path, RTLD_NOW | RTLD_LOCAL);
+    if (handle == NULL) {
+        Py_RETURN_FALSE;
+    }
+    quadprog_fn solve = (quadprog_fn)dlsym(handle, "daqp_quadprog");
+    default_settings_fn defaults = (default_settings_fn)dlsym(handle, "daqp_default_settings");
+    if (solve == NULL || defaults == NULL) {
+        Py_RETURN_FALSE;
+    }
+    defaults(&daqp_settings);
+    daqp_settings.primal_tol = primal_tol;
+    daqp_quadprog_entry = solve;
+    Py_RETURN_TRUE;
+}
+
+/*
+ * quadprog(H, f, A, bupper, blower, sense, x_out) -> exit flag: daqp_quadprog on raw
+ * buffers (n = len(f), ms = len(bupper) - rows of A), for the binding's self-check.
+ */
+static PyObject *quadprog(PyObject *self, PyObject *args) {
+    (void)self;
+    Py_buffer b[7];
+    memset(b, 0, sizeof(b));
+    if (!PyArg_ParseTuple(args, "w*y*y*y*y*w*w*", &b[0], &b[1], &b[2], &b[3], &b[4], &b[5],
+                          &b[6])) {
+        return NULL;
+    }
+    PyObject *result = NULL;
+    const Py_ssize_t n = b[1].len / 8, m = b[3].len / 8;
+    const Py_ssize_t rows = n ? b[2].len / 8 / n : 0;
+    if (daqp_quadprog_entry == NULL) {
+        PyErr_SetString(PyExc_RuntimeError, "daqp is not bound (bind_daqp)");
+    } else if (!need(&b[0], n * n, 8, "H") || !need(&b[4], m, 8, "blower") ||
+               !need(&b[5], m, 4, "sense") || !need(&b[6], n, 8, "x_out") || rows > m ||
+               b[2].len != rows * n * 8) {
+        if (!PyErr_Occurred()) {
+            PyErr_SetString(PyExc_ValueError, "inconsistent QP sizes");
+        }
+    } else {
+        double *lam = PyMem_Calloc((size_t)(m ? m : 1), sizeof(double));
+        if (lam == NULL) {
+            PyErr_NoMemory();
+        } else {
+            DAQPProblem qp = {(int)n, (int)m, (int)(m - rows), b[0].buf, (double *)b[1].buf,
+                              (double *)b[2].buf, (double *)b[3].buf, (double *)b[4].buf,
+                              b[5].buf, NULL, 0, 0};
+            DAQPResult res = {b[6].buf, lam, 0.0, 0.0, 0, 0, 0, 0.0, 0.0};
+            DAQPSettings settings = daqp_settings;
+            daqp_quadprog_entry(&res, &qp, &settings);
+            PyMem_Free(lam);
+            result = PyLong_FromLong(res.exitflag);
+        }
+    }
+    for (int i = 0; i < 7; i++) {
+        PyBuffer_Release(&b[i]);
+    }
+    return result;
+}
+
+static PyMethodDef methods[] = {
+    {"bind_daqp", bind_daqp, METH_VARARGS,
+     "bind_daqp(path, primal_tol) -> bool: bind daqp_quadprog of the daqp module at path."},
+    {"quadprog", quadprog, METH_VARARGS,
+     "quadprog(H, f, A, bupper, blower, sense, x_out) -> exit flag (self-check)."},
+    {NULL, NULL, 0, NULL},
+};
+
+static struct PyModuleDef module = {PyModuleDef_HEAD_INIT, "_tick",
+                                    "The planner's step compiled in C (optional).", -1,
+                                    methods};
+
+PyMODINIT_FUNC PyInit__tick(void) {
+    if (PyType_Ready(&StepType) < 0) {
+        return NULL;
+    }
+    PyObject *m = PyModule_Create(&module);
+    if (m == NULL) {
+        return NULL;
+    }
+    Py_INCREF(&StepType);
+    PyObject *consts = Py_BuildValue("{s:d,s:i}", "BOUND_TOLERANCE", BOUND_TOLERANCE,
+                                     "DAQP_EQUALITY", DAQP_EQUALITY);
+    if (PyModule_AddObject(m, "Step", (PyObject *)&StepType) < 0 || consts == NULL ||
+        PyModule_AddObject(m, "CONSTANTS", consts) < 0) {
+        Py_XDECREF(consts);
+        Py_DECREF(m);
+        return NULL;
+    }
+    return m;
+}

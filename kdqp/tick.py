@@ -1,0 +1,252 @@
+"""The planner's step compiled in C (``kdqp._tick``), and when it applies.
+
+:class:`CompiledStep` does in one C call what :meth:`kdqp.planner.Planner.step_to` does in
+Python for one system: kinematics at ``q``, the limit terms' bounds
+(:mod:`kdqp.constraints.limits`), the cost (speed norm, joint centering), the
+Kirchhoff–Davies equality of every circuit (:mod:`kdqp.equality`, with its second-order
+term), daqp on the step QP with kdqp's checks (:mod:`kdqp.qp.solve`), and the Newton
+corrections of the sample (``kdqp/_tick.c`` states each part). daqp is called through its
+C entry point ``daqp_quadprog``, found in the installed ``daqp`` module (the same solver,
+settings and problem as :func:`kdqp.qp.solve.call_daqp`), so the two paths give the same
+speeds to rounding; ``tests/test_tick.py`` holds them to 1e-12.
+
+It applies (:func:`unsupported` returns ``None``) to a QP step with the ``daqp`` backend
+on the ``native`` kernels (:mod:`kdqp.kernels`) of a system without free virtual joints,
+whose terms are the planner's own limits (speed, position, acceleration, jerk) and
+objectives (speed norm, joint centering): no collision, manipulability or reference
+terms. A step it cannot finish as solved (infeasible, a failed check, a rotation error
+near π, a sample the corrections cannot reach) returns ``None`` and writes nothing: the
+Python step redoes it and explains it. The numpy/Python step stays the tested reference.
+"""
+
+from __future__ import annotations
+
+import importlib
+import importlib.metadata
+from collections.abc import Sequence
+from dataclasses import dataclass
+from types import ModuleType
+
+import numpy as np
+
+from kdqp import kernels as _kernels
+from kdqp.config import SolverConfig
+from kdqp.constraints import AccelerationLimit, JerkLimit, PositionLimit, VelocityLimit
+from kdqp.kernels import EqualityLayout
+from kdqp.objectives import JointCentering, SpeedNorm
+from kdqp.qp.solve import daqp_settings
+from kdqp.robot import RobotGroup
+from kdqp.se3 import Array
+from kdqp.terms import Constraint, Objective
+
+__all__ = ["CompiledStep", "Stepped", "available", "unsupported"]
+
+#: The daqp release whose C records ``kdqp/_tick.c`` declares (major, minor).
+DAQP_ABI = (0, 11)
+_EMPTY = np.zeros(0)
+
+_extension: ModuleType | bool | None = False  # False: not looked up yet
+
+
+def _daqp_version() -> tuple[int, int] | None:
+    try:
+        parts = importlib.metadata.version("daqp").split(".")
+        return int(parts[0]), int(parts[1])
+    except (importlib.metadata.PackageNotFoundError, ValueError, IndexError):
+        return None
+
+
+def _self_check(lib: ModuleType) -> bool:
+    """Whether the bound daqp solves a small QP as its Python binding does (same ABI)."""
+    import daqp
+
+    h = np.diag([2.0, 1.0, 3.0])
+    f = np.array([1.0, -1.0, 0.5])
+    a = np.array([[1.0, 1.0, 1.0]])
+    upper = np.array([0.2, 1.0, 1.0, 1.0])
+    lower = np.array([-1.0, -1.0, -1.0, 1.0])
+    sense = np.array([0, 0, 0, 5], dtype=np.intc)
+    x_c = np.zeros(3)
+    flag = lib.quadprog(h.copy(), f, a, upper, lower, sense.copy(), x_c)
+    x_py, _, flag_py, _ = daqp.solve(h, f, a, upper, lower, sense.copy(), **daqp_settings())
+    return bool(flag == flag_py and flag > 0 and np.array_equal(x_c, np.asarray(x_py)))
+
+
+def _load() -> ModuleType | None:
+    """``kdqp._tick`` with daqp bound, or None (not built, another daqp ABI, no symbol)."""
+    global _extension
+    if _extension is False:
+        _extension = None
+        try:
+            lib = importlib.import_module("kdqp._tick")
+            import daqp
+        except ImportError:
+            return None
+        path = getattr(daqp, "__file__", None)
+        if (_daqp_version() == DAQP_ABI and path and
+                lib.bind_daqp(path, daqp_settings()["primal_tol"]) and _self_check(lib)):
+            _extension = lib
+    return _extension if isinstance(_extension, ModuleType) else None
+
+
+def available() -> bool:
+    """Whether the compiled step is built and bound to the installed daqp."""
+    return _load() is not None
+
+
+@dataclass(frozen=True)
+class _Terms:
+    """The limit and cost terms the compiled step reproduces."""
+
+    gain: float
+    acceleration: Array | None  # the acceleration limit term's (and braking bound's)
+    jerk: Array | None
+    braking: bool
+    weights: Array
+    centering: float
+
+
+def _terms(constraints: Sequence[Constraint], objectives: Sequence[Objective],
+           n_vars: int) -> _Terms | str:
+    """The terms' parameters, or why the compiled step cannot reproduce them."""
+    kinds = [type(c) for c in constraints]
+    if kinds[:2] != [VelocityLimit, PositionLimit] or any(
+            k not in (AccelerationLimit, JerkLimit) for k in kinds[2:]) or \
+            len(set(kinds)) != len(kinds):
+        return "constraint terms beyond the joint limits (e.g. collision)"
+    position = constraints[1]
+    assert isinstance(position, PositionLimit)
+    accel = next((c.max_acceleration for c in constraints if isinstance(c, AccelerationLimit)),
+                 None)
+    jerk = next((c.max_jerk for c in constraints if isinstance(c, JerkLimit)), None)
+    braking_accel = position.max_acceleration
+    braking = braking_accel is not None and bool(np.isfinite(braking_accel).any())
+    if braking and (accel is None or braking_accel is None or
+                    not np.array_equal(accel, braking_accel)):
+        return "a braking bound without the same acceleration limit"
+    speed = objectives[0] if objectives else None
+    rest = list(objectives[1:])
+    if not isinstance(speed, SpeedNorm) or speed.offset or speed.weights.size != n_vars or \
+            any(type(o) is not JointCentering for o in rest) or len(rest) > 1:
+        return "objective terms beyond the speed norm and joint centering"
+    centering = rest[0].gain if rest and isinstance(rest[0], JointCentering) else 0.0
+    return _Terms(position.gain, accel, jerk, braking, speed.weights.copy(), centering)
+
+
+def unsupported(settings: SolverConfig, n_free: int, kernels: str,
+                constraints: Sequence[Constraint], objectives: Sequence[Objective],
+                n_vars: int) -> str | None:
+    """Why the compiled step does not apply to a planner's step (``None``: it does)."""
+    if settings.method != "qp" or settings.backend != "daqp":
+        return "only the QP with the daqp backend is compiled"
+    if n_free:
+        return "free virtual joints are not compiled"
+    if kernels != _kernels.NATIVE:
+        return "the numpy kernels were chosen"
+    if not available():
+        return "the compiled step is not built, or daqp is not the release it binds"
+    terms = _terms(constraints, objectives, n_vars)
+    return terms if isinstance(terms, str) else None
+
+
+@dataclass(slots=True)
+class Stepped:
+    """A solved compiled step.
+
+    Attributes:
+        x: Joint speeds held over the step (n_joints,) [rad/s] or [m/s].
+        q_next: Joint values at the step's end (n_joints,).
+        kinematics: Tool poses, screws and bodies at ``q_next`` (as
+            :meth:`kdqp.robot.RobotGroup.kinematics`), or ``None`` when not asked for.
+        residual: Equality residual ``‖A x − b‖∞`` of the first solve.
+        corrections: Newton corrections made.
+        error: The sample's pose gap at ``q_next`` [m] or [rad].
+        solve_time: Wall time of the solves and ``corrector_iterations`` corrections [s].
+    """
+
+    x: Array
+    q_next: Array
+    kinematics: tuple[Array, list[Array], list[Array]] | None
+    residual: float
+    corrections: int
+    error: float
+    solve_time: float
+
+
+class CompiledStep:
+    """One system's compiled planner step (check :func:`unsupported` first).
+
+    Args:
+        group: The robots' batched kinematics (native kernels).
+        layout: The step equality's layout (:attr:`kdqp.equality.StepEquality.layout`).
+        settings: Solver settings.
+        constraints, objectives: The planner's terms (:func:`unsupported` accepted them).
+        max_corrections: Newton corrections allowed per step.
+    """
+
+    def __init__(self, group: RobotGroup, layout: EqualityLayout, settings: SolverConfig,
+                 constraints: Sequence[Constraint], objectives: Sequence[Objective],
+                 max_corrections: int) -> None:
+        lib = _load()
+        terms = _terms(constraints, objectives, layout.n_vars)
+        if lib is None or isinstance(terms, str):
+            raise ValueError(f"the compiled step does not apply: {terms or 'not built'}")
+        self.group = group
+        n_j = layout.n_vars
+        inf = np.full(n_j, np.inf)
+        lower, upper, vmax = group.limits
+        self._step = lib.Step(
+            n_r=len(group.robots), n=group.n_max, lam=layout.lam, rows=layout.rows,
+            flat=group.flat_index, col=layout.col_start,
+            dof=np.array(group.dofs, dtype=np.int64), c_robot=layout.circuit_robot,
+            c_sign=layout.circuit_sign, basis=group.basis, s0=group.screws_at_zero,
+            tool0=group.tools_at_zero, lower=lower, upper=upper, vmax=vmax,
+            amax=inf if terms.acceleration is None else terms.acceleration,
+            jmax=inf if terms.jerk is None else terms.jerk, weights=terms.weights,
+            gain=terms.gain, centering=terms.centering,
+            eq_tol=settings.equality_tolerance, sample_tol=settings.sample_tolerance,
+            braking=terms.braking, accel=terms.acceleration is not None,
+            jerk=terms.jerk is not None, second_order=settings.second_order,
+            corrects=settings.feedback_gain > 0.0,
+            corrector_iterations=settings.corrector_iterations,
+            max_corrections=max_corrections)
+        self._n_joints = n_j
+        n, n_r = group.n_max, len(group.robots)
+        self._shapes = ((n_r, 4, 4), (n, n_r, 6), (n + 1, n_r, 4, 4))
+
+    def step(self, q: Array, targets: Array, nxt: Array, h: float, *,
+             previous_dt: float = 0.0, stops: bool = False, correct: bool = True,
+             previous: Array | None = None, earlier: Array | None = None,
+             predicted: Array | None = None, kinematics: bool = True) -> Stepped | None:
+        """One step of ``h`` [s] from ``q`` (n_joints,) towards ``nxt`` (R×4×4, world).
+
+        Args:
+            q: Joint values at the step's start.
+            targets: The tool poses the equality aims at (``nxt``, or a share of the error
+                fed back when ``feedback_gain < 1``), R×4×4.
+            nxt: The desired tool poses at the step's end, R×4×4.
+            h: Step length [s].
+            previous_dt: Length of the previous step [s] (0 from rest).
+            stops: Whether the motion must end at rest after this step.
+            correct: Newton-correct the sample (a plan does, a controller tick not).
+            previous, earlier: The two previous steps' speeds (n_joints,), or ``None``.
+            predicted: Speeds predicting the second-order term (n_joints,), or ``None``.
+            kinematics: Return the kinematics at ``q_next`` too.
+
+        Returns:
+            The solved step, or ``None``: the Python step must redo it.
+        """
+        x, q_next = np.empty(self._n_joints), np.empty(self._n_joints)
+        if kinematics:
+            outs = tuple(np.empty(shape) for shape in self._shapes)
+        else:
+            outs = (_EMPTY, _EMPTY, _EMPTY)
+        code, residual, corrections, error, solve_time = self._step.step(
+            q, targets, nxt, h, previous_dt, stops, correct,
+            _EMPTY if previous is None else previous, _EMPTY if earlier is None else earlier,
+            _EMPTY if predicted is None else predicted, x, q_next, *outs)
+        if code:
+            return None
+        kin = self.group.unpack(*outs) if kinematics else None
+        return Stepped(x, q_next, kin, residual, corrections, error, solve_time)
+
