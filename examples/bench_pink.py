@@ -32,8 +32,8 @@ from __future__ import annotations
 import argparse
 import math
 import statistics
+import sys
 import time
-from importlib.metadata import distribution
 from pathlib import Path
 from typing import Any
 
@@ -45,14 +45,8 @@ from kdqp.models.panda import Q_READY, panda
 from kdqp.schemas import Pose
 from kdqp.se3 import Array, pose_distance, rotation_about
 
-TOOL_FRAME = "panda_hand_tcp"
-
-
-def panda_urdf() -> Path:
-    """Franka's panda.urdf shipped by example-robot-data."""
-    root = distribution("example-robot-data").locate_file(
-        "cmeel.prefix/share/example-robot-data/robots")
-    return Path(str(root)) / "panda_description/urdf/panda.urdf"
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _peers import TOOL_FRAME, panda_urdf
 
 
 def trajectory_waypoints(duration: float, start: Array, count: int = 41
