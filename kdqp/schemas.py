@@ -194,6 +194,12 @@ class ShapeMesh(_Model):
     faces: list[Annotated[list[Int], Field(min_length=3, max_length=3)]] | None = Field(
         None, description="Triangles as vertex indices (0-based); optional, the hull is "
         "computed from the vertices.")
+    hull_error_m: Annotated[float, Field(strict=True, ge=0.0, le=bounds.MAX_SIZE)] | None = \
+        Field(None, description="Added distance error [m] of a simplified hull (URDF "
+              "conversion, max_hull_vertices): the Hausdorff distance to the mesh's full "
+              "convex hull, which this one encloses, so clearances are underestimated by "
+              "at most this much. Informational (reported as diagnostics.max_hull_error_m); "
+              "null: not known (not from a URDF conversion).")
 
     @field_validator("vertices")
     @classmethod
@@ -578,6 +584,14 @@ class Diagnostics(BaseModel):
     solve_time_s: float = Field(0.0, description="Wall time of the QP builds and solves, "
                                 "summed [s].")
     plan_time_s: float = Field(0.0, description="Wall time of the whole plan [s].")
+    setup_time_s: float = Field(0.0, description="Wall time of the set-up before planning "
+                                "[s]: parsing and checking the request, URDF conversion, "
+                                "system and collision scene build; through kdqp.Client also "
+                                "its local URDF conversion (mesh hulls). Not in plan_time_s.")
+    max_hull_error_m: float | None = Field(None, description="Largest hull_error_m of the "
+                                           "request's mesh shapes [m]: clearances are "
+                                           "underestimated by at most this much (null: no "
+                                           "simplified hull).")
     sample_task_error_m: list[float] = Field(default_factory=list,
                                              description="Task position error per sample [m].")
     sample_closure_error_m: list[float] = Field(default_factory=list, description="Closure "

@@ -23,8 +23,12 @@ axis ``s`` and a point ``s_o`` (the joint frame origin) **in the base-link frame
   ``after_joint`` the index of the last chain joint that moves them (``-1``: the base):
   ``box``, ``cylinder`` (along z, as in URDF), ``sphere`` and ``capsule``; ``mesh``
   elements become the convex hull of the mesh vertices (through ``trimesh``, the
-  ``mesh`` extra) **only when files may be opened** (below). Links moved by joints off
-  the chain (e.g. gripper fingers) are left out.
+  ``mesh`` extra) **only when files may be opened** (below), simplified to at most
+  ``max_hull_vertices`` vertices (default
+  :data:`~kdqp.models.hulls.DEFAULT_MAX_HULL_VERTICES`) as a hull enclosing the full one,
+  with its added distance error in the shape's ``hull_error_m`` [m]
+  (:mod:`kdqp.models.hulls`). Links moved by joints off the chain (e.g. gripper
+  fingers) are left out.
 
 Files: the HTTP service passes the URDF inline, and must never open a path a request
 names. :func:`from_urdf` therefore accepts **text only** (a string whose first
@@ -32,7 +36,9 @@ non-blank character is ``<``) unless the caller passes ``allow_files=True``; onl
 does it read a file path and mesh files (``package://`` URIs through ``package_dirs``,
 ``file://`` URIs and paths relative to the URDF's folder). :func:`load_urdf` is the
 file-reading entry point for user code. Without ``allow_files`` mesh collision elements
-are skipped.
+are skipped (``on_mesh="skip"``, the default) or refused (``on_mesh="refuse"``: what the
+request compiler asks for, so that a server never drops a robot's mesh collision
+geometry silently; :class:`kdqp.Client` converts such URDFs locally instead).
 
 The XML is parsed with the standard library parser after a guard: at most
 :data:`MAX_URDF_BYTES`, and no ``<!DOCTYPE``/``<!ENTITY`` declarations (a URDF needs
@@ -61,20 +67,26 @@ import xml.etree.ElementTree as ET
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 from pydantic import ValidationError
 
 from kdqp import bounds
 from kdqp.errors import RequestError, abbreviate
+from kdqp.models.hulls import (
+    DEFAULT_MAX_HULL_VERTICES,
+    MAX_HULL_VERTICES,
+    MIN_HULL_VERTICES,
+    Hull,
+    HullError,
+    simplify_hull,
+)
 from kdqp.schemas import JointSpec, LinkShape, Pose, RobotSpec, request_error
 from kdqp.se3 import Array
 
 #: Largest URDF text accepted [bytes].
 MAX_URDF_BYTES = 20_000_000
-#: Largest number of vertices kept from a mesh's convex hull.
-MAX_HULL_VERTICES = 256
 
 #: Where ``package://`` URIs resolve: ``{package: folder}`` or folders holding packages.
 PackageDirs = Mapping[str, "str | os.PathLike[str]"] | Sequence["str | os.PathLike[str]"]
@@ -398,63 +410,56 @@ def _resolve_mesh(filename: str, base_dir: Path | None,
     return path
 
 
-def mesh_hull_vertices(path: str | os.PathLike[str], scale: Sequence[float] = (1.0, 1.0, 1.0),
-                       max_vertices: int = MAX_HULL_VERTICES) -> Array:
-    """Vertices of the convex hull of a mesh file (STL, OBJ, DAE, ...), in its frame [m].
+def mesh_hull(path: str | os.PathLike[str], scale: Sequence[float] = (1.0, 1.0, 1.0),
+              max_vertices: int = DEFAULT_MAX_HULL_VERTICES) -> Hull:
+    """Convex hull of a mesh file (STL, OBJ, DAE, ...) within a vertex budget, in its frame.
 
     Args:
         path: Mesh file read by ``trimesh`` (the ``mesh`` extra).
         scale: Per-axis scale applied to the vertices (URDF ``scale``).
-        max_vertices: Upper bound on the number of returned vertices.
+        max_vertices: Vertex budget of the hull (:func:`kdqp.models.hulls.simplify_hull`).
 
     Returns:
-        m×3 hull vertices. Beyond ``max_vertices`` the hull is subsampled (farthest
-        points) and then scaled about its centroid just enough to enclose the full hull,
-        so the result never under-approximates the mesh.
+        The :class:`~kdqp.models.hulls.Hull`: at most ``max_vertices`` vertices [m],
+        enclosing the mesh, and its added distance error ``error_m`` [m].
+
+    Raises:
+        RequestError: on ``urdf``: trimesh missing, unreadable file, no solid hull.
     """
     try:
         import trimesh
     except ImportError:  # pragma: no cover - depends on the environment
         raise RequestError("urdf", "mesh collision needs trimesh (pip install "
                            "kdqp[mesh])") from None
+    shown = repr(abbreviate(str(path)))
     try:
         loaded: Any = trimesh.load(str(path), force="mesh")
     except Exception as exc:  # trimesh raises many types (ImportError: DAE without pycollada)
-        raise RequestError("urdf", f"cannot read mesh {str(path)!r}: {exc}") from None
+        raise RequestError("urdf", f"cannot read mesh {shown}: {abbreviate(str(exc))}") from None
     vertices = np.asarray(loaded.vertices, dtype=np.float64) * np.asarray(scale, dtype=np.float64)
     if vertices.shape[0] < 4:
-        raise RequestError("urdf", f"mesh {str(path)!r} has fewer than 4 vertices")
+        raise RequestError("urdf", f"mesh {shown} has fewer than 4 vertices")
     try:
-        hull = trimesh.convex.convex_hull(vertices)
-    except Exception as exc:  # coplanar or degenerate points (qhull errors)
-        raise RequestError("urdf", f"mesh {str(path)!r} has no solid convex hull: {exc}") from None
-    out = np.asarray(hull.vertices, dtype=np.float64)
-    if out.shape[0] < 4 or float(hull.volume) <= 0.0:
-        raise RequestError("urdf", f"mesh {str(path)!r} has no solid convex hull (flat)")
-    if out.shape[0] > max_vertices:
-        keep = [int(np.argmax(np.linalg.norm(out - out.mean(axis=0), axis=1)))]
-        dist = np.linalg.norm(out - out[keep[0]], axis=1)
-        while len(keep) < max_vertices:
-            k = int(np.argmax(dist))
-            keep.append(k)
-            dist = np.minimum(dist, np.linalg.norm(out - out[k], axis=1))
-        sub = out[keep]
-        # Scale the subsampled hull about its centroid until it encloses the full hull
-        # (conservative for collision): s = max over vertices and facets of the gauge.
-        from scipy.spatial import ConvexHull
+        return simplify_hull(vertices, max_vertices)
+    except HullError as exc:
+        raise RequestError("urdf", f"mesh {shown} has {exc}") from None
 
-        eq = ConvexHull(sub).equations  # n·y + d ≤ 0 inside
-        centre = sub.mean(axis=0)
-        depth = -(eq[:, :3] @ centre + eq[:, 3])  # > 0: centre inside
-        gauge = ((out - centre) @ eq[:, :3].T) / depth
-        grow = max(1.0, float(gauge.max()))
-        out = centre + grow * (sub - centre)
-    return out
+
+def mesh_hull_vertices(path: str | os.PathLike[str], scale: Sequence[float] = (1.0, 1.0, 1.0),
+                       max_vertices: int = DEFAULT_MAX_HULL_VERTICES) -> Array:
+    """Vertices (m×3) [m] of :func:`mesh_hull`: at most ``max_vertices``, enclosing the mesh."""
+    return mesh_hull(path, scale, max_vertices).vertices
 
 
 def _mesh_shape(element: ET.Element, where: str, files: dict[str, Any]) -> dict[str, Any] | None:
-    """Shape document of a ``<mesh>`` (its convex hull), ``None`` when files are closed."""
+    """Shape document of a ``<mesh>`` (its convex hull); ``None`` when files are closed and
+    meshes are skipped."""
     if not files["allow"]:
+        if files["on_mesh"] == "refuse":
+            raise URDFError(where, "has a mesh collision shape, and mesh files cannot be "
+                            "read on the server: convert the URDF where its meshes are "
+                            "(kdqp.Client does, or kdqp.models.load_urdf), or disable "
+                            "collision")
         return None
     filename = element.get("filename")
     if not filename:
@@ -465,12 +470,14 @@ def _mesh_shape(element: ET.Element, where: str, files: dict[str, Any]) -> dict[
     key = (str(path), tuple(scale))
     if key not in files["cache"]:
         try:
-            files["cache"][key] = mesh_hull_vertices(path, scale)
+            files["cache"][key] = mesh_hull(path, scale, files["max_vertices"])
         except URDFError:
             raise
         except RequestError as exc:
             raise URDFError(where, exc.reason) from None
-    return {"type": "mesh", "vertices": files["cache"][key].tolist()}
+    hull: Hull = files["cache"][key]
+    return {"type": "mesh", "vertices": hull.vertices.tolist(),
+            "hull_error_m": hull.error_m}
 
 
 def _shape(geometry: ET.Element, where: str, files: dict[str, Any]) -> dict[str, Any] | None:
@@ -586,7 +593,10 @@ class _Conversion:
 def from_urdf(text_or_path: str, base_link: str, tool_link: str, name: str | None = None, *,
               allow_files: bool = False,
               package_dirs: PackageDirs = (),
-              collision: bool = True) -> RobotSpec:
+              collision: bool = True,
+              mesh_dir: str | os.PathLike[str] | None = None,
+              max_hull_vertices: int = DEFAULT_MAX_HULL_VERTICES,
+              on_mesh: Literal["skip", "refuse"] = "skip") -> RobotSpec:
     """Convert the URDF chain from ``base_link`` to ``tool_link`` to a robot model.
 
     Args:
@@ -601,6 +611,12 @@ def from_urdf(text_or_path: str, base_link: str, tool_link: str, name: str | Non
         package_dirs: Where ``package://`` URIs resolve: ``{package: folder}`` or a
             list of folders holding packages.
         collision: Whether to import ``<collision>`` shapes.
+        mesh_dir: Folder relative mesh paths resolve from (with ``allow_files``;
+            default: the URDF file's folder, or the working directory for text).
+        max_hull_vertices: Vertex budget of each mesh's convex hull (4 … 4096; see
+            :mod:`kdqp.models.hulls`); the shape's ``hull_error_m`` reports its error.
+        on_mesh: Without ``allow_files``: ``"skip"`` mesh collision elements, or
+            ``"refuse"`` them (a :class:`URDFError` naming the link).
 
     Returns:
         The robot as a :class:`~kdqp.schemas.RobotSpec` (joints in the base-link frame
@@ -608,13 +624,19 @@ def from_urdf(text_or_path: str, base_link: str, tool_link: str, name: str | Non
 
     Raises:
         URDFError: naming the field at fault (``urdf``, ``base_link``, ``tool_link``,
-            ``urdf.joint[NAME]``, ``urdf.link[NAME]``).
+            ``urdf.joint[NAME]``, ``urdf.link[NAME]``, ``max_hull_vertices``).
     """
+    if isinstance(max_hull_vertices, bool) or not isinstance(max_hull_vertices, int) or \
+            not MIN_HULL_VERTICES <= max_hull_vertices <= MAX_HULL_VERTICES:
+        raise URDFError("max_hull_vertices", f"must be an integer in [{MIN_HULL_VERTICES}, "
+                        f"{MAX_HULL_VERTICES}]")
     text, base_dir = _read_source(text_or_path, allow_files)
+    if mesh_dir is not None:
+        base_dir = Path(mesh_dir).resolve()
     tree = _read_tree(_parse_text(text))
     chain = _path_to(tree, base_link, tool_link)
     files = {"allow": allow_files, "base_dir": base_dir, "package_dirs": package_dirs,
-             "cache": {}}
+             "cache": {}, "max_vertices": max_hull_vertices, "on_mesh": on_mesh}
     work = _Conversion(tree, files if collision else None,
                        {base_link} | {j.child for j in chain},
                        _fixed_children(tree) if collision else {})
@@ -634,7 +656,8 @@ def from_urdf(text_or_path: str, base_link: str, tool_link: str, name: str | Non
 def load_urdf(path: str | os.PathLike[str], base_link: str, tool_link: str,
               name: str | None = None, *,
               package_dirs: PackageDirs = (),
-              collision: bool = True) -> RobotSpec:
+              collision: bool = True,
+              max_hull_vertices: int = DEFAULT_MAX_HULL_VERTICES) -> RobotSpec:
     """Read a URDF file (and its collision meshes) into a robot model (user code only).
 
     Args:
@@ -644,6 +667,8 @@ def load_urdf(path: str | os.PathLike[str], base_link: str, tool_link: str,
         name: Robot name (default: the URDF's).
         package_dirs: Where ``package://`` mesh URIs resolve (see :func:`from_urdf`).
         collision: Whether to import collision shapes.
+        max_hull_vertices: Vertex budget of each mesh hull (see :func:`from_urdf`);
+            :func:`max_hull_error` gives the largest added error [m].
 
     Returns:
         The :class:`~kdqp.schemas.RobotSpec` (see :func:`from_urdf`).
@@ -652,7 +677,15 @@ def load_urdf(path: str | os.PathLike[str], base_link: str, tool_link: str,
     if not p.is_file():
         raise URDFError("urdf", f"file {str(p)!r} not found")
     return from_urdf(str(p), base_link, tool_link, name, allow_files=True,
-                     package_dirs=package_dirs, collision=collision)
+                     package_dirs=package_dirs, collision=collision,
+                     max_hull_vertices=max_hull_vertices)
+
+
+def max_hull_error(spec: RobotSpec) -> float | None:
+    """Largest ``hull_error_m`` [m] of a robot's mesh shapes (``None``: none reported)."""
+    errors = [s.shape.hull_error_m for s in spec.links
+              if s.shape.type == "mesh" and s.shape.hull_error_m is not None]
+    return max(errors) if errors else None
 
 
 def link_names(text: str) -> list[str]:
@@ -660,5 +693,6 @@ def link_names(text: str) -> list[str]:
     return list(_read_tree(_parse_text(text)).links)
 
 
-__all__ = ["MAX_URDF_BYTES", "URDFError", "from_urdf", "link_names", "load_urdf",
-           "mesh_hull_vertices", "rpy_matrix"]
+__all__ = ["DEFAULT_MAX_HULL_VERTICES", "MAX_URDF_BYTES", "URDFError", "from_urdf",
+           "link_names", "load_urdf", "max_hull_error", "mesh_hull", "mesh_hull_vertices",
+           "rpy_matrix"]

@@ -259,7 +259,7 @@ def test_box_collision_and_fixed_children() -> None:
 def test_meshes_are_skipped_from_text_and_hulled_from_files() -> None:
     text = PANDA.read_text()
     assert from_urdf(text, "panda_link0", "panda_hand").links == []  # no file access
-    spec = load_urdf(PANDA, "panda_link0", "panda_hand",
+    spec = load_urdf(PANDA, "panda_link0", "panda_hand", max_hull_vertices=256,
                      package_dirs={"example-robot-data": ROBOTS.parent})
     assert [s.name for s in spec.links] == [f"panda_link{i}" for i in range(8)] + ["panda_hand"]
     import trimesh
@@ -399,7 +399,7 @@ def test_obj_relative_path_with_scale(tmp_path: Path) -> None:
     stl.export(tmp_path / "meshes" / "link2.obj")
     urdf = tmp_path / "arm.urdf"
     urdf.write_text(_mesh_urdf("meshes/link2.obj", "2 2 2"))
-    spec = load_urdf(urdf, "a", "b")
+    spec = load_urdf(urdf, "a", "b", max_hull_vertices=4096)  # the exact hull
     (shape,) = spec.links
     assert shape.shape.type == "mesh" and shape.after_joint == 0
     ours = ConvexHull(np.asarray(shape.shape.vertices)).volume
@@ -415,7 +415,8 @@ def test_dae_through_file_uri_is_hulled_conservatively() -> None:
     import trimesh
 
     dae = ROBOTS / "panda_description/meshes/visual/link1.dae"
-    spec = from_urdf(_mesh_urdf(f"file://{dae}"), "a", "b", allow_files=True)
+    spec = from_urdf(_mesh_urdf(f"file://{dae}"), "a", "b", allow_files=True,
+                     max_hull_vertices=256)
     vertices = np.asarray(spec.links[0].shape.vertices)  # type: ignore[union-attr]
     assert 4 <= vertices.shape[0] <= 256
     mesh: Any = trimesh.load(dae, force="mesh")

@@ -1,0 +1,184 @@
+"""Convex hulls of mesh vertices, simplified to a vertex budget with their added error.
+
+A link mesh's convex hull can have hundreds of vertices; the collision terms' cost per
+step grows with the vertices, facets and edge directions of each hull, and the README's
+step figures are for hulls of about 30 vertices. :func:`simplify_hull` keeps at most
+``max_vertices`` vertices and stays **conservative** (a superset of the original hull):
+
+1. the full hull's vertices (Qhull);
+2. if there are more than the budget, a subset chosen greedily: four spread-out vertices
+   (farthest-point sampling), then repeatedly the vertex farthest outside the hull of
+   those kept (by plane distance), until the budget is reached;
+3. that inner hull scaled about its centroid just enough to enclose every original
+   vertex (so the simplified hull contains the original one).
+
+Its **added distance error** ``error_m`` is the Hausdorff distance between the two
+hulls, computed exactly from their vertices (the distance to a convex set is convex, so
+its largest value over a polytope is at a vertex): the largest distance of a simplified
+vertex from the original hull, and of an original vertex from the simplified hull (0 up
+to rounding, as it encloses them). A clearance computed with the simplified hull is
+never larger than the true one, and smaller by at most ``error_m``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import ConvexHull, QhullError
+
+from kdqp.collision.distance import closest_on_triangles
+from kdqp.se3 import Array
+
+__all__ = ["DEFAULT_MAX_HULL_VERTICES", "MAX_HULL_VERTICES", "MIN_HULL_VERTICES", "Hull",
+           "HullError", "distance_to_hull", "simplify_hull"]
+
+#: Default vertex budget of a mesh's convex hull (``max_hull_vertices``).
+DEFAULT_MAX_HULL_VERTICES = 32
+#: Smallest vertex budget (a tetrahedron).
+MIN_HULL_VERTICES = 4
+#: Largest vertex budget accepted.
+MAX_HULL_VERTICES = 4096
+#: Points per block in :func:`distance_to_hull` (bounds its temporary arrays).
+_BLOCK = 64
+
+
+class HullError(ValueError):
+    """Points without a solid convex hull (fewer than 4, coplanar, non-finite)."""
+
+
+@dataclass(frozen=True)
+class Hull:
+    """A (possibly simplified) convex hull.
+
+    Attributes:
+        vertices: Its vertices (m×3) [m], in the frame of the input points.
+        original_vertices: Number of vertices of the full convex hull.
+        error_m: Hausdorff distance between this hull and the full one [m]; 0 when
+            nothing was simplified. This hull contains the full one.
+    """
+
+    vertices: Array
+    original_vertices: int
+    error_m: float
+
+    @property
+    def simplified(self) -> bool:
+        """Whether vertices were dropped."""
+        return len(self.vertices) < self.original_vertices
+
+
+def _hull(points: Array) -> ConvexHull:
+    try:
+        hull = ConvexHull(points)
+    except (QhullError, ValueError) as exc:
+        raise HullError(f"no solid convex hull: {str(exc).splitlines()[0][:80]}") from None
+    if len(hull.vertices) < 4 or float(hull.volume) <= 0.0:
+        raise HullError("no solid convex hull (flat)")
+    return hull
+
+
+def distance_to_hull(points: Array, hull_vertices: Array) -> Array:
+    """Euclidean distance of points to the solid convex hull of ``hull_vertices``.
+
+    Args:
+        points: P×3 [m].
+        hull_vertices: m×3 [m] (m ≥ 4, not coplanar).
+
+    Returns:
+        (P,) distances [m]: 0 inside, else the distance to the nearest hull triangle.
+    """
+    pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    hull = _hull(np.asarray(hull_vertices, dtype=np.float64))
+    eq = hull.equations
+    outside = (pts @ eq[:, :3].T + eq[:, 3]).max(axis=1) > 0.0
+    out = np.zeros(len(pts))
+    tri = hull.points[hull.simplices]
+    idx = np.flatnonzero(outside)
+    for start in range(0, idx.size, _BLOCK):
+        block = idx[start:start + _BLOCK]
+        _, dist = closest_on_triangles(pts[block], tri)
+        out[block] = dist.min(axis=1)
+    return out
+
+
+def _spread(points: Array, count: int) -> list[int]:
+    """``count`` indices of far-apart points (farthest-point sampling)."""
+    keep = [int(np.argmax(np.linalg.norm(points - points.mean(axis=0), axis=1)))]
+    dist = np.linalg.norm(points - points[keep[0]], axis=1)
+    while len(keep) < count:
+        k = int(np.argmax(dist))
+        keep.append(k)
+        dist = np.minimum(dist, np.linalg.norm(points - points[k], axis=1))
+    return keep
+
+
+def _greedy_subset(points: Array, budget: int) -> Array:
+    """Indices of at most ``budget`` hull vertices: each next one the farthest outside
+    (largest plane distance) the hull of those kept. Past 8 kept, a round adds up to one
+    in 8 more at once, each the farthest beyond a different facet (so that a large budget
+    takes O(log budget) hull builds, not O(budget))."""
+    keep = _spread(points, MIN_HULL_VERTICES)
+    while len(keep) < budget:
+        try:
+            eq = ConvexHull(points[keep]).equations
+        except QhullError:  # the first four are coplanar: add the next spread-out one
+            keep = _spread(points, len(keep) + 1)
+            continue
+        plane = points @ eq[:, :3].T + eq[:, 3]  # V×F plane distances
+        facet = plane.argmax(axis=1)
+        excess = plane[np.arange(len(points)), facet]
+        order = np.argsort(-excess)
+        order = order[excess[order] > 0.0]
+        if order.size == 0:
+            break
+        _, first = np.unique(facet[order], return_index=True)  # farthest per facet
+        best = order[np.sort(first)]  # by excess, descending
+        room = min(budget - len(keep), max(1, len(keep) // 8))
+        keep.extend(int(k) for k in best[:room])
+    return np.asarray(keep)
+
+
+def _enclosing(sub: Array, points: Array) -> Array:
+    """``sub`` scaled about its centroid until its hull holds every one of ``points``."""
+    eq = _hull(sub).equations  # n·y + d ≤ 0 inside
+    centre = sub.mean(axis=0)
+    depth = -(eq[:, :3] @ centre + eq[:, 3])  # > 0: the centroid is inside
+    gauge = ((points - centre) @ eq[:, :3].T) / depth
+    # A hair more than needed, so that rounding leaves no original vertex outside.
+    grow = max(1.0, float(gauge.max())) * (1.0 + 4.0 * np.finfo(float).eps)
+    return centre + grow * (sub - centre)
+
+
+def simplify_hull(points: Array, max_vertices: int = DEFAULT_MAX_HULL_VERTICES) -> Hull:
+    """Convex hull of ``points`` with at most ``max_vertices`` vertices, enclosing them.
+
+    Args:
+        points: N×3 points [m] (N ≥ 4, not coplanar, finite).
+        max_vertices: Vertex budget, in ``[MIN_HULL_VERTICES, MAX_HULL_VERTICES]``.
+
+    Returns:
+        The :class:`Hull`: the full hull when it fits the budget (``error_m`` 0), else
+        the simplified superset (see the module notes) and its Hausdorff error [m].
+
+    Raises:
+        HullError: the points have no solid hull.
+        ValueError: ``max_vertices`` out of range.
+    """
+    if isinstance(max_vertices, bool) or not isinstance(max_vertices, int | np.integer) or \
+            not MIN_HULL_VERTICES <= max_vertices <= MAX_HULL_VERTICES:
+        raise ValueError(f"max_hull_vertices must be an integer in [{MIN_HULL_VERTICES}, "
+                         f"{MAX_HULL_VERTICES}]")
+    pts = np.asarray(points, dtype=np.float64)
+    if pts.ndim != 2 or pts.shape[1] != 3 or pts.shape[0] < 4:
+        raise HullError("needs at least 4 points [x, y, z]")
+    if not np.all(np.isfinite(pts)):
+        raise HullError("points must be finite")
+    full = pts[_hull(pts).vertices]
+    if len(full) <= max_vertices:
+        return Hull(full, len(full), 0.0)
+    out = _enclosing(full[_greedy_subset(full, int(max_vertices))], full)
+    out = out[_hull(out).vertices]
+    error = max(float(distance_to_hull(out, full).max()),
+                float(distance_to_hull(full, out).max()))
+    return Hull(out, len(full), error)
