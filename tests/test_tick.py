@@ -1,0 +1,185 @@
+"""The compiled step (kdqp.tick, kdqp/_tick.c) against the Python step it compiles."""
+
+from __future__ import annotations
+
+import copy
+import sys
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import daqp
+import numpy as np
+import pytest
+
+import kdqp
+from kdqp import kernels, tick
+from kdqp.api import planner_of
+from kdqp.paper import paper_request
+from kdqp.planner import PlanOutput, Planner
+from kdqp.qp.solve import BOUND_TOLERANCE, daqp_settings
+from kdqp.start import solve_start
+from tests.conftest import planar_bar_request, three_robot_request
+from tests.test_planner import planar_line_request
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "examples"))
+from dual_panda_tray import build_request  # noqa: E402
+
+
+def _unequal_dofs() -> dict[str, Any]:
+    """The paper's carry with the left arm's last joint doubled (8 and 7 joints)."""
+    req = paper_request(dt=0.05)
+    left = req["robots"][0]
+    left["joints"] = [*left["joints"], copy.deepcopy(left["joints"][-1])]
+    left.pop("q0", None)
+    return req
+
+
+def _narrow_limit() -> dict[str, Any]:
+    """A non-redundant planar track whose first joint meets its upper limit: infeasible."""
+    free = kdqp.plan(planar_line_request(None)).arrays()
+    q1 = free.robots[0].q[:, 0]
+    req = planar_line_request(float(0.5 * (q1[0] + q1[-1])))
+    req["solver"]["method"] = "qp"
+    return req
+
+
+SCENES: dict[str, Callable[[], dict[str, Any]]] = {
+    "paper carry": lambda: paper_request(dt=0.02),
+    "paper, centering and a corrector": lambda: paper_request(
+        dt=0.02, joint_centering_weight=0.5, corrector_iterations=1),
+    "paper, partial feedback": lambda: paper_request(dt=0.02, feedback_gain=0.5),
+    "paper, first order, 1e-10": lambda: paper_request(dt=0.02, second_order=False,
+                                                       sample_tolerance=1e-10),
+    "three robots": lambda: three_robot_request() | {"dt": 0.05},
+    "planar bar": lambda: planar_bar_request(False),
+    "8 and 7 joints": _unequal_dofs,
+    "dual Panda tray (acceleration, jerk, clamped)": lambda: build_request(
+        duration=1.0, collision=False)[0],
+    "a limit the task crosses (redone in Python)": _narrow_limit,
+}
+
+
+def _runs(request: dict[str, Any]) -> tuple[Planner, PlanOutput, PlanOutput, int]:
+    """The plan with the compiled step and without it, and how many steps it solved."""
+    problem = kdqp.compile_request(request)
+    q0 = solve_start(problem)
+    compiled = planner_of(problem)
+    assert compiled.compiled_reason is None, compiled.compiled_reason
+    assert compiled._compiled is not None
+    solved = 0
+    step = compiled._compiled.step
+
+    def counting(*args: Any, **kwargs: Any) -> Any:
+        nonlocal solved
+        out = step(*args, **kwargs)
+        solved += out is not None
+        return out
+
+    compiled._compiled.step = counting  # type: ignore[method-assign]
+    reference = planner_of(problem)
+    reference._compiled = None
+    return compiled, compiled.run(q0), reference.run(q0), solved
+
+
+@pytest.mark.parametrize("name", list(SCENES))
+def test_compiled_and_python_steps_agree(name: str) -> None:
+    """Same status, message, corrections and trajectory (≤ 1e-12 of the speed scale)."""
+    _, fast, slow, solved = _runs(SCENES[name]())
+    assert solved > 0, "the compiled step never ran"
+    assert (fast.status, fast.message, fast.failed_step) == \
+        (slow.status, slow.message, slow.failed_step)
+    scale = max(1.0, float(np.abs(slow.qd).max()))
+    assert fast.q.shape == slow.q.shape
+    assert np.abs(fast.q - slow.q).max() <= 1e-12 * scale
+    assert np.abs(fast.qd - slow.qd).max() <= 1e-12 * scale
+    assert [r.corrections for r in fast.records] == [r.corrections for r in slow.records]
+    assert [r.status for r in fast.records] == [r.status for r in slow.records]
+    assert max(abs(a.residual - b.residual) for a, b in
+               zip(fast.records, slow.records, strict=True)) <= 1e-12
+
+
+def test_the_infeasible_step_is_redone_and_explained_in_python() -> None:
+    _, fast, _, solved = _runs(_narrow_limit())
+    assert fast.status == "infeasible" and "binding: the position limit" in fast.message
+    assert solved == fast.failed_step  # every step before it was compiled
+
+
+def test_the_next_state_carries_the_kinematics_of_q_next() -> None:
+    problem = kdqp.compile_request(paper_request(dt=0.02))
+    planner = planner_of(problem)
+    state = planner.initial_state(solve_start(problem))
+    record = planner.step(state)
+    assert record.next_state is not None
+    tools, screws, bodies = record.next_state.kinematics
+    ref_tools, ref_screws, ref_bodies = planner.group.kinematics(record.next_state.q)
+    assert np.array_equal(tools, ref_tools)
+    assert all(np.array_equal(a, b) for a, b in zip(screws, ref_screws, strict=True))
+    assert all(np.array_equal(a, b) for a, b in zip(bodies, ref_bodies, strict=True))
+
+
+@pytest.mark.parametrize(("change", "reason"), [
+    ({"solver": {"method": "pinv"}}, "only the QP"),
+    ({"solver": {"backend": "osqp"}}, "only the QP"),
+    ({"solver": {"manipulability_weight": 0.1}}, "objective terms"),
+])
+def test_what_is_not_compiled_says_why(change: dict[str, Any], reason: str) -> None:
+    request = paper_request(dt=0.05)
+    request["solver"].update(change["solver"])
+    planner = planner_of(kdqp.compile_request(request))
+    assert planner._compiled is None and reason in str(planner.compiled_reason)
+
+
+def test_collision_terms_and_free_joints_and_numpy_kernels_are_not_compiled() -> None:
+    with_collision = planner_of(kdqp.compile_request(build_request(duration=1.0)[0]))
+    assert "collision" in str(with_collision.compiled_reason)
+    free = planner_of(kdqp.compile_request(planar_bar_request(True)))
+    assert "free virtual joints" in str(free.compiled_reason)
+    with kernels.use("numpy"):
+        numpy_planner = planner_of(kdqp.compile_request(paper_request(dt=0.05)))
+    assert "numpy" in str(numpy_planner.compiled_reason)
+
+
+def test_daqp_is_bound_and_solves_as_its_python_binding() -> None:
+    """The C entry point gives bit-identical answers to daqp.solve on random QPs."""
+    assert tick.available()
+    lib = tick._load()
+    assert lib is not None
+    rng = np.random.default_rng(7)
+    for _ in range(20):
+        n, m_eq = 8, 3
+        root = rng.normal(size=(n, n))
+        h = root @ root.T + n * np.eye(n)
+        f, a = rng.normal(size=n), rng.normal(size=(m_eq, n))
+        b = rng.normal(size=m_eq)
+        upper = np.concatenate([np.full(n, 0.5), b])
+        lower = np.concatenate([np.full(n, -0.5), b])
+        sense = np.array([0] * n + [5] * m_eq, dtype=np.intc)
+        x_c = np.zeros(n)
+        flag = lib.quadprog(h.copy(), f, a, upper, lower, sense.copy(), x_c)
+        x_py, _, flag_py, _ = daqp.solve(h, f, a, upper, lower, sense.copy(),
+                                         **daqp_settings())
+        assert flag == flag_py
+        if flag > 0:
+            assert np.array_equal(x_c, x_py)
+
+
+def test_constants_match_the_python_checks() -> None:
+    lib = tick._load()
+    assert lib is not None
+    assert lib.CONSTANTS["BOUND_TOLERANCE"] == BOUND_TOLERANCE
+    assert lib.CONSTANTS["DAQP_EQUALITY"] == 5  # kdqp.qp.solve's equality sense
+
+
+def test_bad_buffers_are_refused_not_read() -> None:
+    problem = kdqp.compile_request(paper_request(dt=0.05))
+    planner = planner_of(problem)
+    assert planner._compiled is not None
+    q = solve_start(problem)
+    nxt = copy.deepcopy(planner._desired_all[1])
+    with pytest.raises(ValueError, match="q has"):
+        planner._compiled.step(q[:-1], nxt, nxt, 0.05)
+    with pytest.raises(ValueError, match="h must be positive"):
+        planner._compiled.step(q, nxt, nxt, 0.0)
+    with pytest.raises(ValueError, match="previous has"):
+        planner._compiled.step(q, nxt, nxt, 0.05, previous=np.zeros(3))
