@@ -16,14 +16,14 @@ import kdqp
 from kdqp import kernels, tick
 from kdqp.api import planner_of
 from kdqp.paper import paper_request
-from kdqp.planner import PlanOutput, Planner
+from kdqp.planner import Planner, PlanOutput
 from kdqp.qp.solve import BOUND_TOLERANCE, daqp_settings
 from kdqp.start import solve_start
 from tests.conftest import planar_bar_request, three_robot_request
 from tests.test_planner import planar_line_request
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "examples"))
-from dual_panda_tray import build_request  # noqa: E402
+from dual_panda_tray import build_request
 
 
 def _unequal_dofs() -> dict[str, Any]:
