@@ -91,6 +91,13 @@ typedef struct {
     double *A, *b, *raw, *eps, *delta, *H0, *H, *f, *lb, *ub, *bu, *bl, *lam_out, *x, *xs, *qn;
     int *sense;
     double residual;
+    /* the online controller's tick (kdqp.controller.Controller) */
+    double alpha;                  /* feedback gain (1: the whole error fed back) */
+    int n_grasps;                  /* carry: tool in object per robot; track: 0 */
+    double *grasps, *desired, *nxt, *targets, *tmp44;
+    double *speed0, *speed1, *pred, *prevx; /* the two previous speeds, prediction, x */
+    int has_speed0, has_speed1, has_pred, has_prevx;
+    double previous_dt;
     void *block;         /* one allocation holding every buffer above */
 } Step;
 
@@ -372,7 +379,7 @@ static int allocate(Step *s) {
     const size_t doubles = (size_t)s->n_c + n * nr * (48 + 6 + 1) + nr * 16 +
                            6 * nj + 2 * ((n + 1) * nr * 16 + n * nr * 6 + nr * 16) +
                            ne * nj + ne + 2 * nr * 6 + n + 2 * nj * nj + 3 * nj + 3 * m +
-                           3 * nj;
+                           3 * nj + 4 * nr * 16 + 16 + 4 * nj;
     const size_t ints = nj * 2 + 3 * nr + (size_t)s->n_c + m;
     s->block = PyMem_Calloc(doubles * sizeof(double) + ints * sizeof(int64_t), 1);
     if (s->block == NULL) {
@@ -393,6 +400,9 @@ static int allocate(Step *s) {
     TAKE(A, ne * nj); TAKE(b, ne); TAKE(raw, nr * 6); TAKE(eps, nr * 6); TAKE(delta, n);
     TAKE(H0, nj * nj); TAKE(H, nj * nj); TAKE(f, nj); TAKE(lb, nj); TAKE(ub, nj);
     TAKE(bu, m); TAKE(bl, m); TAKE(lam_out, m); TAKE(x, nj); TAKE(xs, nj); TAKE(qn, nj);
+    TAKE(grasps, nr * 16); TAKE(desired, nr * 16); TAKE(nxt, nr * 16); TAKE(targets, nr * 16);
+    TAKE(tmp44, 16);
+    TAKE(speed0, nj); TAKE(speed1, nj); TAKE(pred, nj); TAKE(prevx, nj);
 #undef TAKE
     int64_t *flat = (int64_t *)d;
     s->flat = flat;
@@ -450,16 +460,18 @@ static int step_init(Step *s, PyObject *args, PyObject *kwds) {
                          "c_sign", "basis", "s0", "tool0", "lower", "upper", "vmax",
                          "amax", "jmax", "weights", "gain", "centering", "eq_tol",
                          "sample_tol", "braking", "accel", "jerk", "second_order",
-                         "corrects", "corrector_iterations", "max_corrections", NULL};
-    Py_buffer bf[15];
+                         "corrects", "corrector_iterations", "max_corrections", "grasps",
+                         "alpha", NULL};
+    Py_buffer bf[16];
     memset(bf, 0, sizeof(bf));
     int ok = 0;
     if (!PyArg_ParseTupleAndKeywords(
-            args, kwds, "iiiy*y*y*y*y*y*y*y*y*y*y*y*y*y*y*ddddpppppii", kw, &s->n_r, &s->n,
+            args, kwds, "iiiy*y*y*y*y*y*y*y*y*y*y*y*y*y*y*ddddpppppiiy*d", kw, &s->n_r, &s->n,
             &s->lam, &bf[0], &bf[1], &bf[2], &bf[3], &bf[4], &bf[5], &bf[6], &bf[7], &bf[8],
             &bf[9], &bf[10], &bf[11], &bf[12], &bf[13], &bf[14], &s->gain, &s->centering,
             &s->eq_tol, &s->sample_tol, &s->braking, &s->accel, &s->jerk, &s->second_order,
-            &s->corrects, &s->corrector_iterations, &s->max_corrections)) {
+            &s->corrects, &s->corrector_iterations, &s->max_corrections, &bf[15],
+            &s->alpha)) {
         return -1;
     }
     s->nj = (int)(bf[1].len / 8);
@@ -483,6 +495,10 @@ static int step_init(Step *s, PyObject *args, PyObject *kwds) {
             goto done;
         }
     }
+    if (bf[15].len != 0 && !need(&bf[15], (Py_ssize_t)s->n_r * 16, 8, "grasps")) {
+        goto done;
+    }
+    s->n_grasps = bf[15].len ? s->n_r : 0;
     if (!allocate(s) || !set_layout(s, &bf[0], &bf[1], &bf[2], &bf[3], &bf[4])) {
         goto done;
     }
@@ -497,9 +513,12 @@ static int step_init(Step *s, PyObject *args, PyObject *kwds) {
     for (int j = 0; j < s->nj; j++) {
         s->H0[(ptrdiff_t)j * s->nj + j] = s->weights[j];
     }
+    if (s->n_grasps) {
+        copy_doubles(s->grasps, &bf[15]);
+    }
     ok = 1;
 done:
-    for (int i = 0; i < 15; i++) {
+    for (int i = 0; i < 16; i++) {
         if (bf[i].obj != NULL) {
             PyBuffer_Release(&bf[i]);
         }
@@ -596,11 +615,279 @@ done:
     return result;
 }
 
+/* ---- the online controller's tick ---------------------------------------------------- */
+
+/* exp of a twist xi = [w; v] to a 4x4 pose (kdqp.se3.exp6). */
+static void exp_twist(const double *xi, double *out) {
+    const double *w = xi, *v = xi + 3;
+    const double theta = sqrt(w[0] * w[0] + w[1] * w[1] + w[2] * w[2]);
+    double a, b, c;
+    if (theta < 1e-6) {
+        a = 1.0 - theta * theta / 6.0;
+        b = 0.5 - theta * theta / 24.0;
+        c = 1.0 / 6.0 - theta * theta / 120.0;
+    } else {
+        a = sin(theta) / theta;
+        const double half = sin(0.5 * theta) / theta;
+        b = 2.0 * half * half;
+        c = (theta - sin(theta)) / (theta * theta * theta);
+    }
+    const double k[9] = {0.0, -w[2], w[1], w[2], 0.0, -w[0], -w[1], w[0], 0.0};
+    double k2[9];
+    for (int i = 0; i < 3; i++) {
+        for (int j = 0; j < 3; j++) {
+            k2[3 * i + j] = k[3 * i] * k[j] + k[3 * i + 1] * k[3 + j] + k[3 * i + 2] * k[6 + j];
+        }
+    }
+    memset(out, 0, 16 * sizeof(double));
+    out[15] = 1.0;
+    for (int i = 0; i < 3; i++) {
+        double p = 0.0;
+        for (int j = 0; j < 3; j++) {
+            const double eye = i == j ? 1.0 : 0.0;
+            out[4 * i + j] = eye + a * k[3 * i + j] + b * k2[3 * i + j];
+            p += (eye + b * k[3 * i + j] + c * k2[3 * i + j]) * v[j];
+        }
+        out[4 * i + 3] = p;
+    }
+}
+
+/* out = a b^-1 for rigid 4x4 poses. */
+static void times_inverse(const double *a, const double *b, double *out) {
+    double inv[16];
+    memset(inv, 0, sizeof(inv));
+    for (int i = 0; i < 3; i++) {
+        for (int j = 0; j < 3; j++) {
+            inv[4 * i + j] = b[4 * j + i];
+        }
+        inv[4 * i + 3] = -(b[i] * b[3] + b[4 + i] * b[7] + b[8 + i] * b[11]);
+    }
+    inv[15] = 1.0;
+    matmul44(a, inv, out);
+}
+
+/* The tick's poses: desired tools (pose grasp_r, or the given tool poses), where they
+ * are wanted after dt (exp(dt twist_r) desired_r), and the equality's targets (with a
+ * share alpha of the error fed back: nxt_r desired_r^-1 exp(alpha log(desired_r tools_r^-1))
+ * tools_r, Planner._partial_targets). 0 when a rotation error is near pi. */
+static int tick_poses(Step *s, const double *pose, const double *twist, int per_tool,
+                      double dt) {
+    for (int r = 0; r < s->n_r; r++) {
+        double *d = s->desired + 16 * r, *nx = s->nxt + 16 * r, step[6], e[16];
+        if (s->n_grasps) {
+            matmul44(pose, s->grasps + 16 * r, d);
+        } else {
+            memcpy(d, pose + 16 * r, 16 * sizeof(double));
+        }
+        const double *tw = twist + (per_tool ? 6 * r : 0);
+        for (int k = 0; k < 6; k++) {
+            step[k] = dt * tw[k];
+        }
+        exp_twist(step, e);
+        matmul44(e, d, nx);
+        if (s->alpha == 1.0) {
+            memcpy(s->targets + 16 * r, nx, 16 * sizeof(double));
+            continue;
+        }
+        double err[6], share[16], left[16];
+        if (!log_relative(d, s->tools + 16 * r, err)) {
+            return 0;
+        }
+        for (int k = 0; k < 6; k++) {
+            err[k] *= s->alpha;
+        }
+        exp_twist(err, share);
+        times_inverse(nx, d, left);
+        matmul44(left, share, s->tmp44);
+        matmul44(s->tmp44, s->tools + 16 * r, s->targets + 16 * r);
+    }
+    return 1;
+}
+
+/* After a solved tick: the prediction, the previous speeds (Planner._finish), dt.
+ * used_speed0 may be s->speed0 itself: it is copied before speed0 is overwritten. */
+static void tick_remember(Step *s, const double *used_speed0, int has_used0, double dt) {
+    for (int i = 0; i < s->nj; i++) {
+        s->pred[i] = s->has_prevx ? 2.0 * s->x[i] - s->prevx[i] : s->x[i];
+        s->prevx[i] = s->x[i];
+    }
+    if (has_used0) {
+        memcpy(s->speed1, used_speed0, (size_t)s->nj * sizeof(double));
+    }
+    memcpy(s->speed0, s->x, (size_t)s->nj * sizeof(double));
+    s->has_speed1 = has_used0;
+    s->has_speed0 = s->has_pred = s->has_prevx = 1;
+    s->previous_dt = dt;
+}
+
+static int all_finite(const double *v, Py_ssize_t count) {
+    for (Py_ssize_t i = 0; i < count; i++) {
+        if (!isfinite(v[i])) {
+            return 0;
+        }
+    }
+    return 1;
+}
+
+/*
+ * tick(q, pose, twist, dt, qd_previous, qd_out) -> (code, task_error, active)
+ *   pose: carry 4x4 (object), track R x 4 x 4; twist: 6, or R x 6 (one per tool);
+ *   qd_previous: empty (the previous tick's answer) or nj; active: joints at their speed
+ *   limit. On code 1 (also for a non-finite input) nothing is written or remembered: the
+ *   Python tick redoes it.
+ */
+static PyObject *tick_call(Step *s, PyObject *args) {
+    Py_buffer b[5], out;
+    double dt;
+    memset(b, 0, sizeof(b));
+    if (!PyArg_ParseTuple(args, "y*y*y*dy*w*", &b[0], &b[1], &b[2], &dt, &b[3], &out)) {
+        return NULL;
+    }
+    PyObject *result = NULL;
+    const Py_ssize_t n_pose = s->n_grasps ? 16 : (Py_ssize_t)s->n_r * 16;
+    const int per_tool = b[2].len == (Py_ssize_t)s->n_r * 48 && !s->n_grasps;
+    const double *qd_prev = NULL;
+    if (daqp_quadprog_entry == NULL) {
+        PyErr_SetString(PyExc_RuntimeError, "daqp is not bound (bind_daqp)");
+        goto done;
+    }
+    if (!need(&b[0], s->nj, 8, "q") || !need(&b[1], n_pose, 8, "pose") ||
+        (!per_tool && !need(&b[2], 6, 8, "twist")) ||
+        !optional(&b[3], s->nj, &qd_prev, "qd_previous") || !need(&out, s->nj, 8, "qd_out")) {
+        goto done;
+    }
+    if (!(dt > 0.0) || !isfinite(dt)) {
+        PyErr_SetString(PyExc_ValueError, "dt must be positive and finite");
+        goto done;
+    }
+    const double *q = b[0].buf;
+    int code = STEP_FALLBACK, active = 0;
+    double task_error = NAN;
+    const int finite = all_finite(b[0].buf, b[0].len / 8) && all_finite(b[1].buf, b[1].len / 8)
+                       && all_finite(b[2].buf, b[2].len / 8) && all_finite(b[3].buf, b[3].len / 8);
+    if (finite) {
+        kinematics(s, q, s->prefix, s->screws, s->tools, s->qq);
+    }
+    if (finite && tick_poses(s, b[1].buf, b[2].buf, per_tool, dt)) {
+        task_error = kd_pose_gap(s->n_r, s->tools, s->desired);
+        const double *speed0 = qd_prev != NULL ? qd_prev : (s->has_speed0 ? s->speed0 : NULL);
+        StepInput in = {q, s->targets, s->nxt, speed0, s->has_speed1 ? s->speed1 : NULL,
+                        s->has_pred ? s->pred : NULL, dt, s->previous_dt, 0, 0};
+        int corrections = 0;
+        double error = 0.0, solve_time = 0.0;
+        code = run_step(s, &in, &corrections, &error, &solve_time);
+    }
+    if (code == STEP_OK) {
+        /* the speed the tick used as its previous one becomes the one before */
+        tick_remember(s, qd_prev != NULL ? qd_prev : s->speed0,
+                      qd_prev != NULL || s->has_speed0, dt);
+        memcpy(out.buf, s->x, (size_t)s->nj * sizeof(double));
+        for (int i = 0; i < s->nj; i++) {
+            active += fabs(s->x[i]) >= s->vmax[i] * (1.0 - 1e-9);
+        }
+    }
+    result = Py_BuildValue("(idi)", code, task_error, active);
+done:
+    for (int i = 0; i < 4; i++) {
+        PyBuffer_Release(&b[i]);
+    }
+    PyBuffer_Release(&out);
+    return result;
+}
+
+/* reset(at_rest): forget the previous ticks (at rest: the previous speeds are zero). */
+static PyObject *reset_call(Step *s, PyObject *args) {
+    int at_rest;
+    if (!PyArg_ParseTuple(args, "p", &at_rest)) {
+        return NULL;
+    }
+    memset(s->speed0, 0, (size_t)s->nj * sizeof(double));
+    memset(s->speed1, 0, (size_t)s->nj * sizeof(double));
+    s->has_speed0 = s->has_speed1 = at_rest;
+    s->has_pred = s->has_prevx = 0;
+    s->previous_dt = 0.0;
+    Py_RETURN_NONE;
+}
+
+/* state() -> (speed0, speed1, predicted, previous, previous_dt): None where unset. */
+static PyObject *state_get(Step *s, PyObject *noargs) {
+    (void)noargs;
+    const double *bufs[4] = {s->speed0, s->speed1, s->pred, s->prevx};
+    const int has[4] = {s->has_speed0, s->has_speed1, s->has_pred, s->has_prevx};
+    PyObject *t = PyTuple_New(5);
+    if (t == NULL) {
+        return NULL;
+    }
+    for (int i = 0; i < 4; i++) {
+        PyObject *item;
+        if (has[i]) {
+            item = PyBytes_FromStringAndSize((const char *)bufs[i],
+                                             (Py_ssize_t)s->nj * (Py_ssize_t)sizeof(double));
+        } else {
+            item = Py_NewRef(Py_None);
+        }
+        if (item == NULL) {
+            Py_DECREF(t);
+            return NULL;
+        }
+        PyTuple_SET_ITEM(t, i, item);
+    }
+    PyObject *dt = PyFloat_FromDouble(s->previous_dt);
+    if (dt == NULL) {
+        Py_DECREF(t);
+        return NULL;
+    }
+    PyTuple_SET_ITEM(t, 4, dt);
+    return t;
+}
+
+/* set_state(speed0, speed1, predicted, previous, previous_dt): empty buffers for None. */
+static PyObject *state_set(Step *s, PyObject *args) {
+    Py_buffer b[4];
+    double previous_dt;
+    memset(b, 0, sizeof(b));
+    if (!PyArg_ParseTuple(args, "y*y*y*y*d", &b[0], &b[1], &b[2], &b[3], &previous_dt)) {
+        return NULL;
+    }
+    double *bufs[4] = {s->speed0, s->speed1, s->pred, s->prevx};
+    int *has[4] = {&s->has_speed0, &s->has_speed1, &s->has_pred, &s->has_prevx};
+    const char *names[4] = {"speed0", "speed1", "predicted", "previous"};
+    int ok = 1;
+    for (int i = 0; i < 4 && ok; i++) {
+        ok = b[i].len == 0 || need(&b[i], s->nj, 8, names[i]);
+    }
+    for (int i = 0; i < 4 && ok; i++) {
+        *has[i] = b[i].len != 0;
+        if (*has[i]) {
+            memcpy(bufs[i], b[i].buf, (size_t)b[i].len);
+        }
+    }
+    if (ok) {
+        s->previous_dt = previous_dt;
+    }
+    for (int i = 0; i < 4; i++) {
+        PyBuffer_Release(&b[i]);
+    }
+    if (!ok) {
+        return NULL;
+    }
+    Py_RETURN_NONE;
+}
+
 static PyMethodDef step_methods[] = {
     {"step", (PyCFunction)step_call, METH_VARARGS,
      "step(q, targets, nxt, h, previous_dt, stops, correct, previous, earlier, predicted, "
      "x_out, q_out, tools_out, screws_out, prefix_out) -> (code, residual, corrections, "
      "error, solve_time): one planner step; code 0 = solved, 1 = redo it in Python."},
+    {"tick", (PyCFunction)tick_call, METH_VARARGS,
+     "tick(q, pose, twist, dt, qd_previous, qd_out) -> (code, task_error, active): one "
+     "controller tick from the state it remembers; code 1 = redo it in Python."},
+    {"reset", (PyCFunction)reset_call, METH_VARARGS,
+     "reset(at_rest): forget the previous ticks."},
+    {"state", (PyCFunction)state_get, METH_NOARGS,
+     "state() -> (speed0, speed1, predicted, previous, previous_dt) as bytes or None."},
+    {"set_state", (PyCFunction)state_set, METH_VARARGS,
+     "set_state(speed0, speed1, predicted, previous, previous_dt); empty buffer: None."},
     {NULL, NULL, 0, NULL},
 };
 

@@ -10,8 +10,11 @@ feedforward twist moves the target over the tick and the measured error is fed b
 (``solver.feedback_gain``; 1 removes it within the tick). An infeasible tick never raises:
 its :class:`Tick` says why, with zero speeds, and the controller stays usable.
 
-This is the Python tick (numpy and C kernels, daqp through its Python binding); free
-virtual joints are not taken yet.
+The tick is compiled (:class:`kdqp.tick.CompiledStep`: kinematics, bounds, equality, daqp
+and checks in one C call, the previous ticks remembered in C) whenever the planner's step
+is (:func:`kdqp.tick.unsupported`: no collision terms, no free joints, daqp, the native
+kernels); a tick the compiled code cannot solve is redone by the Python step, which also
+explains it. Free virtual joints are not taken yet.
 """
 
 from __future__ import annotations
@@ -29,12 +32,15 @@ from kdqp.compile import PlanProblem, compile_request, robot_from_spec
 from kdqp.equality import sample_error
 from kdqp.errors import RequestError
 from kdqp.interpolation import PoseTrajectory
-from kdqp.planner import StepState
+from kdqp.planner import MAX_CORRECTIONS, StepState
 from kdqp.schemas import PlanRequest, Pose, RobotSpec
 from kdqp.se3 import Array, exp6, inverse, log6
 from kdqp.terms import Remembers
+from kdqp.tick import CompiledStep
 
 __all__ = ["Controller", "Followed", "Tick"]
+
+_EMPTY = np.zeros(0)
 
 
 @dataclass(frozen=True)
@@ -127,6 +133,13 @@ class Controller:
         self.planner = planner_of(self.problem)
         self._grasps = system.grasp_in_object if system.kind == "carry" else []
         self._labels = [f"{r.name} {name}" for r in system.robots for name in r.joint_names]
+        planner = self.planner
+        #: The compiled tick, or ``None`` (``planner.compiled_reason`` says why).
+        self.compiled: CompiledStep | None = None if planner.compiled_reason is not None \
+            else CompiledStep(planner.group, planner.equality.layout, self.problem.solver,
+                              planner.constraints, planner.objectives, MAX_CORRECTIONS,
+                              self._grasps)
+        self._vmax = planner.group.limits[2]
         self.reset()
 
     @property
@@ -145,6 +158,8 @@ class Controller:
         for con in self.planner.constraints:
             if isinstance(con, Remembers):
                 con.reset()
+        if self.compiled is not None:
+            self.compiled.reset(at_rest)
 
     def _tools(self, pose: Array | Sequence[Array]) -> Array:
         """Per robot, the tool pose a target asks for (R×4×4)."""
@@ -171,6 +186,49 @@ class Controller:
             The :class:`Tick`; never raises for an infeasible tick.
         """
         wall = time.perf_counter()
+        if self.compiled is not None:
+            tick = self._compiled_tick(q_measured, target_pose, target_twist, dt,
+                                       qd_previous, wall)
+            if tick is not None:
+                return tick
+            self._recall()
+        tick = self._python_tick(q_measured, target_pose, target_twist, dt, qd_previous, wall)
+        if self.compiled is not None:
+            self.compiled.set_state(*self._speeds, self._predicted, self._previous,
+                                    self._previous_dt)
+        return tick
+
+    def _compiled_tick(self, q_measured: Array, target_pose: Array | Sequence[Array],
+                       target_twist: Array | Sequence[Array], dt: float,
+                       qd_previous: Array | None, wall: float) -> Tick | None:
+        """The tick in C, or ``None`` (redo it in Python)."""
+        assert self.compiled is not None
+        qd = np.empty(self.planner.n_joints)
+        code, error, active = self.compiled.tick(
+            np.ascontiguousarray(q_measured, dtype=float),
+            np.ascontiguousarray(target_pose, dtype=float),
+            np.ascontiguousarray(target_twist, dtype=float), float(dt),
+            _EMPTY if qd_previous is None else np.ascontiguousarray(qd_previous, dtype=float),
+            qd)
+        if code:
+            return None
+        self._k += 1
+        labels = [self._labels[i] for i in np.flatnonzero(
+            np.abs(qd) >= self._vmax * (1 - 1e-9))] if active else []
+        return Tick([qd[sl] for sl in self.planner.slices], "ok", "", error, None, labels,
+                    time.perf_counter() - wall)
+
+    def _recall(self) -> None:
+        """Take the compiled tick's memory for a tick redone in Python."""
+        assert self.compiled is not None
+        speed0, speed1, self._predicted, self._previous, self._previous_dt = \
+            self.compiled.state()
+        self._speeds = (speed0, speed1)
+
+    def _python_tick(self, q_measured: Array, target_pose: Array | Sequence[Array],
+                     target_twist: Array | Sequence[Array], dt: float,
+                     qd_previous: Array | None, wall: float) -> Tick:
+        """The tick by the planner's Python step."""
         q = np.asarray(q_measured, dtype=float)
         desired = self._tools(target_pose)
         twists = [np.asarray(target_twist, dtype=float)] * len(desired) if self._grasps \

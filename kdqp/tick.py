@@ -182,11 +182,25 @@ class CompiledStep:
         settings: Solver settings.
         constraints, objectives: The planner's terms (:func:`unsupported` accepted them).
         max_corrections: Newton corrections allowed per step.
+        grasps: For the controller's tick of a carry task: per robot, the tool pose in the
+            object frame (4×4); empty for a track task or a plan.
+
+    Attributes:
+        tick: The controller's tick, ``tick(q, pose, twist, dt, qd_previous, qd_out) ->
+            (code, task_error, active)``: the step from ``q`` (n_joints,) towards
+            ``exp(dt · twist) · pose · grasp_r`` (carry: ``pose`` 4×4 and ``twist`` (6,);
+            track: one pose (R×4×4) and twist (R×6) per tool), with the previous speeds,
+            the prediction and the previous tick's length remembered in C; ``qd_previous``
+            (n_joints,) or empty: the speeds actually held over the previous tick. Writes
+            the speeds to ``qd_out`` and returns code 0, the task error at ``q`` and the
+            count of joints at their speed limit; code 1 (nothing written or remembered):
+            redo the tick in Python (:meth:`state` and :meth:`set_state` carry the memory
+            across). Bound to the C method itself, so a tick costs one call.
     """
 
     def __init__(self, group: RobotGroup, layout: EqualityLayout, settings: SolverConfig,
                  constraints: Sequence[Constraint], objectives: Sequence[Objective],
-                 max_corrections: int) -> None:
+                 max_corrections: int, grasps: Sequence[Array] = ()) -> None:
         lib = _load()
         terms = _terms(constraints, objectives, layout.n_vars)
         if lib is None or isinstance(terms, str):
@@ -209,7 +223,10 @@ class CompiledStep:
             jerk=terms.jerk is not None, second_order=settings.second_order,
             corrects=settings.feedback_gain > 0.0,
             corrector_iterations=settings.corrector_iterations,
-            max_corrections=max_corrections)
+            max_corrections=max_corrections,
+            grasps=np.ascontiguousarray(np.stack(grasps), dtype=float) if len(grasps)
+            else _EMPTY, alpha=settings.feedback_gain)
+        self.tick = self._step.tick
         self._n_joints = n_j
         n, n_r = group.n_max, len(group.robots)
         self._shapes = ((n_r, 4, 4), (n, n_r, 6), (n + 1, n_r, 4, 4))
@@ -250,3 +267,21 @@ class CompiledStep:
         kin = self.group.unpack(*outs) if kinematics else None
         return Stepped(x, q_next, kin, residual, corrections, error, solve_time)
 
+
+    def reset(self, at_rest: bool) -> None:
+        """Forget the ticks' memory (``at_rest``: the previous speeds are zero)."""
+        self._step.reset(at_rest)
+
+    def state(self) -> tuple[Array | None, Array | None, Array | None, Array | None, float]:
+        """The ticks' memory: the previous speeds and the one before, the prediction and
+        the previous speeds of the step (each (n_joints,) or ``None``), and the previous
+        tick's length [s]."""
+        *arrays, previous_dt = self._step.state()
+        a, b, c, d = (None if v is None else np.frombuffer(v).copy() for v in arrays)
+        return a, b, c, d, float(previous_dt)
+
+    def set_state(self, speed0: Array | None, speed1: Array | None, predicted: Array | None,
+                  previous: Array | None, previous_dt: float) -> None:
+        """Set the ticks' memory (as :meth:`state` returns it)."""
+        self._step.set_state(*(_EMPTY if v is None else np.ascontiguousarray(v, dtype=float)
+                               for v in (speed0, speed1, predicted, previous)), previous_dt)

@@ -15,6 +15,7 @@ import pytest
 import kdqp
 from kdqp import kernels, tick
 from kdqp.api import planner_of
+from kdqp.controller import Controller
 from kdqp.paper import paper_request
 from kdqp.planner import Planner, PlanOutput
 from kdqp.qp.solve import BOUND_TOLERANCE, daqp_settings
@@ -183,3 +184,98 @@ def test_bad_buffers_are_refused_not_read() -> None:
         planner._compiled.step(q, nxt, nxt, 0.0)
     with pytest.raises(ValueError, match="previous has"):
         planner._compiled.step(q, nxt, nxt, 0.05, previous=np.zeros(3))
+
+
+# -- the controller's compiled tick -------------------------------------------------------
+def _controllers(description: dict[str, Any]) -> tuple[Controller, Controller]:
+    """The same controller with its tick compiled and with the Python tick."""
+    fast, slow = Controller(copy.deepcopy(description)), Controller(copy.deepcopy(description))
+    assert fast.compiled is not None
+    slow.compiled = None
+    return fast, slow
+
+
+def _tray() -> tuple[dict[str, Any], Any]:
+    request = build_request(duration=2.0, collision=False)[0]
+    problem = kdqp.compile_request(request)
+    description = copy.deepcopy(request)
+    del description["task"]["trajectory"]
+    return description, problem
+
+
+def _paper() -> tuple[dict[str, Any], Any]:
+    request = paper_request()
+    description = copy.deepcopy(request)
+    del description["task"]["trajectory"]
+    return description, kdqp.compile_request(request)
+
+
+@pytest.mark.parametrize("scene", [_tray, _paper])
+def test_compiled_and_python_ticks_agree_from_a_perturbed_start(scene: Any) -> None:
+    """Ticks along the trajectory from a perturbed start, with measured previous speeds
+    every third tick: the same speeds (≤ 1e-12), statuses and task errors."""
+    description, problem = scene()
+    description["solver"]["feedback_gain"] = 0.05  # within the acceleration limits
+    traj = next(c.trajectory for c in problem.system.chains if c.trajectory is not None)
+    fast, slow = _controllers(description)
+    q = solve_start(problem) + 1e-4
+    dt = 0.004
+    held = np.zeros(q.size)
+    for k in range(150):
+        t = k * dt
+        pose, twist = traj.poses(t)[0], traj.twists(t)[0]
+        a = fast.step(q, pose, twist, dt, qd_previous=None if k % 3 else held + 1e-4)
+        b = slow.step(q, pose, twist, dt, qd_previous=None if k % 3 else held + 1e-4)
+        assert (a.status, a.active) == (b.status, b.active)
+        assert a.status == "ok", a.message
+        assert abs(a.task_error - b.task_error) <= 1e-12
+        qd_a, qd_b = np.concatenate(a.qd), np.concatenate(b.qd)
+        assert np.abs(qd_a - qd_b).max() <= 1e-12 * max(1.0, np.abs(qd_b).max())
+        q, held = q + dt * qd_b, qd_b
+
+
+def test_a_track_task_ticks_the_same_compiled() -> None:
+    request = paper_request()
+    robot = request["robots"][0]
+    description = {"robots": [robot], "dt": 0.01, "solver": {"method": "qp"},
+                   "task": {"kind": "track", "tools": [{"robot": robot["name"],
+                                                        "virtual_chain": {"type": "3P3R"}}]}}
+    fast, slow = _controllers(description)
+    q = np.array([0.1, 0.2, 0.3, 0.4, -0.2, 0.3, 0.1])
+    pose = fast.planner.group.kinematics(q)[0]
+    twist = np.array([[0.0, 0.0, 0.1, 0.02, -0.01, 0.0]])
+    for _ in range(20):
+        a, b = fast.step(q, pose, twist, 0.01), slow.step(q, pose, twist, 0.01)
+        assert a.status == b.status == "ok"
+        qd = np.concatenate(b.qd)
+        assert np.abs(np.concatenate(a.qd) - qd).max() <= 1e-12 * max(1.0, np.abs(qd).max())
+        q = q + 0.01 * qd
+
+
+def test_an_infeasible_tick_is_redone_in_python_and_the_memory_carries_on() -> None:
+    description, problem = _tray()
+    traj = next(c.trajectory for c in problem.system.chains if c.trajectory is not None)
+    fast, slow = _controllers(description)
+    q = solve_start(problem)
+    pose, twist = traj.poses(0.0)[0], traj.twists(0.0)[0]
+    far = pose.copy()
+    far[:3, 3] += [3.0, 0.0, 0.0]
+    for k in range(12):
+        target = far if k == 5 else pose
+        a, b = fast.step(q, target, twist, 0.01), slow.step(q, target, twist, 0.01)
+        assert (a.status, a.message) == (b.status, b.message)
+        assert a.status == ("infeasible" if k == 5 else "ok")
+        assert np.abs(np.concatenate(a.qd) - np.concatenate(b.qd)).max() <= 1e-12
+        q = q + 0.01 * np.concatenate(b.qd)
+
+
+def test_non_finite_measurements_take_the_python_tick() -> None:
+    description, problem = _tray()
+    traj = next(c.trajectory for c in problem.system.chains if c.trajectory is not None)
+    fast, slow = _controllers(description)
+    q = solve_start(problem)
+    q[3] = np.nan
+    a = fast.step(q, traj.poses(0.0)[0], traj.twists(0.0)[0], 0.01)
+    b = slow.step(q, traj.poses(0.0)[0], traj.twists(0.0)[0], 0.01)
+    assert a.status == b.status != "ok"
+    assert all(np.all(np.isfinite(v)) for v in a.qd)
