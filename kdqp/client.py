@@ -33,7 +33,7 @@ import json
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, Generic, TypeVar
+from typing import TYPE_CHECKING, Any, Generic, TypeVar
 
 import httpx
 from pydantic import ValidationError
@@ -41,6 +41,9 @@ from pydantic import ValidationError
 from kdqp.errors import KdqpError, RequestError, UnreachableError
 from kdqp.schemas import PlanRequest, PlanResult, RobotSpec
 from kdqp.service.errors import PLANNING_ERRORS, read_envelope, status_of
+
+if TYPE_CHECKING:
+    from kdqp.control_client import AsyncControlSession, ControlSession
 
 #: Default timeout of one HTTP exchange [s] (a plan through ``POST /v1/plan`` included).
 DEFAULT_TIMEOUT = 300.0
@@ -333,6 +336,10 @@ class _BaseClient:
     def _cancel(job_id: str) -> _Call[dict[str, Any]]:
         return _Call("DELETE", f"/v1/plans/{job_id}", _json_object)
 
+    def _control_headers(self) -> dict[str, str]:
+        """Handshake headers of a control session (the token only)."""
+        return {k: v for k, v in self._headers.items() if k == "Authorization"}
+
     @staticmethod
     def _arguments(call: _Call[Any]) -> dict[str, Any]:
         """Keyword arguments of ``httpx.(Async)Client.request`` for ``call``."""
@@ -419,6 +426,25 @@ class Client(_BaseClient):
     def submit(self, request: PlanRequest | dict[str, Any]) -> str:
         """Start a planning job; returns its id."""
         return self._do(self._submit(request))
+
+    def control(self, description: PlanRequest | dict[str, Any], *, framing: str = "json",
+                timeout: float = 10.0) -> ControlSession:
+        """Open an online control session (WebSocket ``/v1/control``): one
+        :class:`kdqp.Controller` in the service, a tick per ``session.step(...)``.
+
+        Args:
+            description: The controller description (a plan request without trajectories).
+            framing: ``"json"`` or ``"binary"`` messages.
+            timeout: Longest wait for the session to open and for each answer [s].
+
+        Returns:
+            The session (:class:`kdqp.control_client.ControlSession`; a context manager).
+        """
+        from kdqp.control_client import ControlSession, control_url
+
+        return ControlSession(control_url(str(self._http.base_url)), description,
+                              headers=self._control_headers(), framing=framing,
+                              timeout=timeout)
 
     def job(self, job_id: str) -> dict[str, Any]:
         """State of a job (``JobView`` JSON)."""
@@ -515,6 +541,15 @@ class AsyncClient(_BaseClient):
     async def submit(self, request: PlanRequest | dict[str, Any]) -> str:
         """Start a planning job; returns its id."""
         return await self._do(self._submit(request))
+
+    async def control(self, description: PlanRequest | dict[str, Any], *,
+                      framing: str = "json", timeout: float = 10.0) -> AsyncControlSession:
+        """Open an online control session (see :meth:`Client.control`)."""
+        from kdqp.control_client import AsyncControlSession, control_url
+
+        return await AsyncControlSession.open(
+            control_url(str(self._http.base_url)), description,
+            headers=self._control_headers(), framing=framing, timeout=timeout)
 
     async def job(self, job_id: str) -> dict[str, Any]:
         """State of a job."""

@@ -9,6 +9,8 @@ Routes (all under ``/v1``; every route but ``/v1/health`` needs the bearer token
   result; ``DELETE /v1/plans/{id}``: cancel it.
 * ``GET /v1/health``, ``GET /v1/info`` (version, QP backends, limits in force),
   ``GET /v1/robots``, ``GET /v1/robots/{name}`` (shipped models as request fragments).
+* ``/v1/control`` (WebSocket): one :class:`kdqp.Controller` per session, a tick per
+  message (:mod:`kdqp.service.routes.control`).
 
 Errors are one envelope with one status table (:mod:`kdqp.service.errors`); no answer is
 a 500. Run with ``kdqp serve``, ``uvicorn --factory kdqp.service.app:create_app`` or
@@ -26,7 +28,7 @@ from fastapi import FastAPI
 import kdqp
 from kdqp.service import handlers
 from kdqp.service.middleware import GuardMiddleware
-from kdqp.service.routes import batches, jobs, kinematics, meta, plan, robots, view
+from kdqp.service.routes import batches, control, jobs, kinematics, meta, plan, robots, view
 from kdqp.service.settings import Settings
 from kdqp.service.state import Service
 
@@ -79,6 +81,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         app.include_router(router)
     app.include_router(batches.router)  # /v1/batches (kdqp.batch in the service)
     app.include_router(kinematics.router)  # /v1/fk, /v1/ik (kdqp.kinematics_api)
+    app.include_router(control.router)  # WebSocket /v1/control (kdqp.Controller sessions)
     if settings.test_hooks:
         app.include_router(meta.test_hooks)
     app.openapi = lambda: meta.openapi_document(app)  # type: ignore[method-assign]

@@ -22,6 +22,8 @@ and :mod:`kdqp.errors` only, so the client can use it without FastAPI.
 415   body not JSON (``UnsupportedMediaType``)
 422   invalid request, non-finite number, or a :class:`kdqp.errors.KdqpError` of the
       planner (``RequestError``, ``JointLimitError``, ``UnreachableError``, ...)
+429   more control ticks per second than ``control_max_rate_hz`` (``RateLimited``;
+      a WebSocket close code 4429, see :mod:`kdqp.service.routes.control`)
 503   queue full (``Overloaded``), worker crashed (``WorkerCrashed``, replaced),
       shutting down, or an unexpected error (``InternalError``, logged with its
       ``request_id``); with ``Retry-After`` except for ``InternalError``
@@ -46,6 +48,7 @@ STATUS_OF: dict[str, int] = {
     "Conflict": 409,
     "JobNotDone": 409,
     "LimitExceeded": 413,
+    "RateLimited": 429,
     "HeadersTooLarge": 431,
     "UnsupportedMediaType": 415,
     "RequestError": 422,

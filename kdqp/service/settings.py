@@ -23,6 +23,9 @@ LIMIT_FIELDS = (
     # connection limits (kdqp.service.connection)
     "max_header_bytes", "max_headers", "header_timeout_s", "body_timeout_s", "keepalive_s",
     "max_connections", "max_concurrency",
+    # online control sessions (kdqp.service.routes.control)
+    "control_max_sessions", "control_max_rate_hz", "control_max_message_bytes",
+    "control_idle_timeout_s",
 )
 
 #: Bytes of result JSON per trajectory value (``q`` and ``qd``), for ``max_result_mb``: a
@@ -131,6 +134,19 @@ class Settings(BaseSettings):
     ray_address: str | None = Field(default=None, description="Run batches on this Ray "
                                     "cluster ('auto', 'ray://host:10001'; 'local' starts "
                                     "one in the service); unset: local worker processes.")
+    # online control (kdqp.service.routes.control): the WebSocket /v1/control
+    control_max_sessions: int = Field(default=8, ge=1, description="Control sessions open "
+                                      "at once; beyond, a new one is closed with 4503.")
+    control_max_rate_hz: float = Field(default=2000.0, gt=0.0, description="Ticks per "
+                                       "second of one control session (bursts of one "
+                                       "second's worth); beyond, closed with 4429.")
+    control_max_message_bytes: int = Field(default=64 * 1024, ge=1024, description="Largest "
+                                           "tick message of a control session [bytes] (the "
+                                           "description: max_body_bytes); beyond, closed "
+                                           "with 4413.")
+    control_idle_timeout_s: float = Field(default=10.0, gt=0.0, le=3600.0, description="Longest "
+                                          "wait for the next message of a control session "
+                                          "[s]; beyond, closed with 4408.")
 
     def request_limits(self) -> RequestLimits:
         """The counted limits of one request, for :func:`kdqp.compile.compile_request`."""

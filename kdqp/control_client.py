@@ -1,0 +1,353 @@
+"""Online control through the service: a :class:`kdqp.Controller` session over its WebSocket.
+
+Example::
+
+    import kdqp
+
+    with kdqp.Client("http://127.0.0.1:8000") as client, \\
+            client.control(description, framing="binary") as session:
+        tick = session.step(q, object_pose, object_twist, 0.002)   # a kdqp.controller.Tick
+        q_command = np.concatenate(tick.qd)
+
+A session speaks the protocol of :mod:`kdqp.service.routes.control` (``/v1/control``):
+the description first (answered ``ready``), then one tick per message, JSON or binary
+(``framing``). :class:`ControlSession` is synchronous (the ``websockets`` library's sync
+client); :class:`AsyncControlSession` has the same methods as coroutines. Both build and
+read every message in :class:`_Protocol` and only add the transport.
+
+Errors are the client's (:mod:`kdqp.client`), read from the service's error message or
+close code (4000 + the HTTP status): an invalid tick raises
+:class:`~kdqp.client.RemoteRequestError` naming the field and the session stays usable;
+a refused description, a wrong token (:class:`~kdqp.client.AuthError`), too many sessions
+(:class:`~kdqp.client.ServiceUnavailableError`), the idle timeout or the rate limit end the
+session.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import socket
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+from websockets.asyncio.client import ClientConnection as AsyncConnection
+from websockets.asyncio.client import connect as connect_async
+from websockets.exceptions import ConnectionClosed, InvalidHandshake, InvalidStatus
+from websockets.sync.client import ClientConnection, connect
+
+from kdqp.client import RemoteError, ServiceUnreachableError, remote_error
+from kdqp.controller import Tick
+from kdqp.errors import RequestError
+from kdqp.schemas import PlanRequest
+from kdqp.se3 import Array, matrix_to_quat
+from kdqp.service.errors import read_envelope, status_of
+from kdqp.service.routes.control import CLOSE_BASE, pack_tick, unpack_answer
+
+#: Default timeout of opening a session and of one tick's answer [s].
+DEFAULT_TIMEOUT = 10.0
+#: Largest message read from the service [bytes].
+MAX_MESSAGE_BYTES = 16 * 2**20
+
+Pose = Array | Sequence[float]
+
+
+def control_url(base_url: str) -> str:
+    """The WebSocket address of ``/v1/control`` from the service's base address."""
+    url = str(base_url).rstrip("/")
+    for http, ws in (("https://", "wss://"), ("http://", "ws://")):
+        if url.startswith(http):
+            url = ws + url[len(http):]
+    return f"{url}/v1/control"
+
+
+def _description_json(description: PlanRequest | dict[str, Any]) -> str:
+    doc = description.model_dump(mode="json", exclude_unset=True) if isinstance(
+        description, PlanRequest) else description
+    try:
+        return json.dumps(doc, separators=(",", ":"), allow_nan=False)
+    except (TypeError, ValueError) as exc:
+        raise RequestError("request", f"the description is not finite JSON: {exc}") from None
+
+
+def _position_quat(pose: Pose, field: str) -> tuple[Array, Array]:
+    """``(position, quat_xyzw)`` of a 4×4 pose, or of ``[x, y, z, qx, qy, qz, qw]``."""
+    a = np.asarray(pose, dtype=float)
+    if a.shape == (4, 4):
+        return a[:3, 3].copy(), matrix_to_quat(a[:3, :3])
+    if a.shape == (7,):
+        return a[:3].copy(), a[3:].copy()
+    raise RequestError(field, f"a pose is 4×4 or (position, quat_xyzw) (7,), not {a.shape}")
+
+
+def _closed_error(code: int | None, reason: str | None) -> RemoteError:
+    """The error of a session the service closed without an error message."""
+    if code is not None and code >= CLOSE_BASE:
+        kind = reason or "Error"
+        return remote_error(code - CLOSE_BASE, {"error": {
+            "type": kind, "message": f"the service closed the session ({code} {kind})"}})
+    return ServiceUnreachableError(f"the control session closed ({code} {reason or ''})",
+                                   status=None)
+
+
+def _handshake_error(exc: Exception, url: str) -> RemoteError:
+    if isinstance(exc, InvalidStatus):
+        status = exc.response.status_code
+        try:
+            body = json.loads(exc.response.body or b"")
+        except ValueError:
+            body = None
+        return remote_error(status, body, text=f"WebSocket handshake refused ({status})")
+    return ServiceUnreachableError(f"cannot open a control session at {url}: {exc}",
+                                   status=None)
+
+
+class _Protocol:
+    """What both sessions share: the messages they send and how they read the answers.
+
+    Args:
+        framing: ``"json"`` or ``"binary"`` (module docstring of
+            :mod:`kdqp.service.routes.control`).
+    """
+
+    def __init__(self, framing: str) -> None:
+        if framing not in ("json", "binary"):
+            raise ValueError("framing is 'json' or 'binary'")
+        self.framing = framing
+        self.ready: dict[str, Any] = {}
+        self._seq = 0
+
+    def _read_ready(self, message: str | bytes) -> None:
+        doc = json.loads(message)
+        if not isinstance(doc, dict) or doc.get("type") != "ready":
+            raise self._error(doc)
+        self.ready = doc
+        self.carry = doc["kind"] == "carry"
+        self.joints = [int(r["joints"]) for r in doc["robots"]]
+        self.labels = [f"{r['name']} {j}" for r in doc["robots"] for j in r["joint_names"]]
+
+    @property
+    def robots(self) -> list[str]:
+        """Robot names, in the order of :attr:`Tick.qd`."""
+        return [str(r["name"]) for r in self.ready.get("robots", [])]
+
+    @staticmethod
+    def _error(doc: Any) -> RemoteError:
+        error = read_envelope(doc)
+        if error is None:
+            return RemoteError("the service answered an unknown message", status=None,
+                               kind="InvalidAnswer")
+        return remote_error(status_of(error["type"], 422), doc)
+
+    def _targets(self, target_pose: Any, target_twist: Any) -> list[tuple[Array, Array, Array]]:
+        """Per target ``(position, quat_xyzw, twist)``."""
+        if self.carry:
+            pairs = [(target_pose, target_twist)]
+        else:
+            poses = list(target_pose)
+            twists = [None] * len(poses) if target_twist is None else list(target_twist)
+            if len(twists) != len(poses):
+                raise RequestError("target_twist", f"{len(twists)} twists for {len(poses)} "
+                                   "poses")
+            pairs = list(zip(poses, twists, strict=True))
+        out = []
+        for pose, twist in pairs:
+            position, quat = _position_quat(pose, "target_pose")
+            v = np.zeros(6) if twist is None else np.asarray(twist, dtype=float).reshape(6)
+            out.append((position, quat, v))
+        return out
+
+    def _encode(self, q: Array, target_pose: Any, target_twist: Any, dt: float,
+                qd_previous: Array | None) -> str | bytes:
+        """The tick request (one sequence number more)."""
+        self._seq = (self._seq + 1) % 2**32
+        targets = self._targets(target_pose, target_twist)
+        q = np.asarray(q, dtype=float)
+        if self.framing == "binary":
+            return pack_tick(q, targets, float(dt), qd_previous, self._seq)
+        docs = [{"pose": {"position": p.tolist(), "quat_xyzw": o.tolist()}, "twist": v.tolist()}
+                for p, o, v in targets]
+        doc: dict[str, Any] = {"q": q.tolist(), "dt": float(dt),
+                               "target": docs[0] if self.carry else docs, "seq": self._seq}
+        if qd_previous is not None:
+            doc["qd_previous"] = np.asarray(qd_previous, dtype=float).tolist()
+        return json.dumps(doc)
+
+    def _decode(self, message: str | bytes) -> Tick:
+        """The tick of an answer (an error message raised)."""
+        if isinstance(message, bytes):
+            tick, seq = unpack_answer(message, self.joints, self.labels)
+        else:
+            doc = json.loads(message)
+            if not isinstance(doc, dict) or doc.get("type") != "tick":
+                raise self._error(doc)
+            seq = int(doc["seq"])
+            clearance = doc.get("clearance")
+            tick = Tick([np.asarray(v, dtype=float) for v in doc["qd"]], str(doc["status"]),
+                        str(doc["message"]), float(doc["task_error"] or 0.0),
+                        None if clearance is None else float(clearance),
+                        [str(a) for a in doc["active"]], float(doc["time_s"]))
+        if seq != self._seq:
+            raise RemoteError(f"answer {seq} to tick {self._seq}", status=None,
+                              kind="InvalidAnswer")
+        return tick
+
+
+class ControlSession(_Protocol):
+    """A synchronous control session (``/v1/control``); :meth:`kdqp.Client.control` opens it.
+
+    Args:
+        url: ``ws://`` or ``wss://`` address of ``/v1/control`` (:func:`control_url`).
+        description: The controller description (what :class:`kdqp.Controller` takes).
+        headers: Handshake headers (``Authorization: Bearer <token>``).
+        framing: ``"json"`` or ``"binary"``.
+        timeout: Longest wait for the session to open and for each answer [s].
+
+    Raises:
+        RemoteError: the service refused the description (:class:`RemoteRequestError`),
+            the token (:class:`AuthError`) or the session (:class:`ServiceUnavailableError`).
+    """
+
+    def __init__(self, url: str, description: PlanRequest | dict[str, Any], *,
+                 headers: dict[str, str] | None = None, framing: str = "json",
+                 timeout: float = DEFAULT_TIMEOUT) -> None:
+        super().__init__(framing)
+        text = _description_json(description)
+        self.timeout = timeout
+        try:
+            self._ws: ClientConnection = connect(url, additional_headers=headers,
+                                                 compression=None, open_timeout=timeout,
+                                                 max_size=MAX_MESSAGE_BYTES, proxy=None)
+        except (InvalidHandshake, OSError, TimeoutError) as exc:
+            raise _handshake_error(exc, url) from None
+        self._ws.socket.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        try:
+            self._send(text)
+            self._read_ready(self._recv())
+        except BaseException:
+            self.close()
+            raise
+
+    def _send(self, message: str | bytes) -> None:
+        """Send; if the service closed the session, its error is read by :meth:`_recv`."""
+        with contextlib.suppress(ConnectionClosed):
+            self._ws.send(message)
+
+    def _recv(self) -> str | bytes:
+        try:
+            return self._ws.recv(timeout=self.timeout)
+        except ConnectionClosed:
+            raise _closed_error(self._ws.close_code, self._ws.close_reason) from None
+        except TimeoutError:
+            raise RemoteError(f"no answer within {self.timeout:g} s", status=None,
+                              kind="Timeout") from None
+
+    def step(self, q_measured: Array, target_pose: Pose | Sequence[Pose],
+             target_twist: Any, dt: float, qd_previous: Array | None = None) -> Tick:
+        """One tick through the service (the arguments of :meth:`kdqp.Controller.step`).
+
+        Args:
+            q_measured: Joints of every robot, concatenated (n,) [rad] or [m].
+            target_pose: Carry: the object's desired pose (4×4, world, or ``[x, y, z, qx,
+                qy, qz, qw]``); track: one per robot.
+            target_twist: Its world twist ``[ω; v_O]`` (6,), or one per robot (``None``:
+                zeros).
+            dt: The tick [s].
+            qd_previous: Speeds held over the previous tick (n,), if measured.
+
+        Returns:
+            The :class:`~kdqp.controller.Tick` the service's controller answered.
+
+        Raises:
+            RemoteRequestError: an invalid tick (the session stays usable).
+            RemoteError: the session ended (idle timeout, rate limit, ...).
+        """
+        self._send(self._encode(q_measured, target_pose, target_twist, dt, qd_previous))
+        return self._decode(self._recv())
+
+    def close(self) -> None:
+        """End the session (close code 1000)."""
+        self._ws.close()
+
+    def __enter__(self) -> ControlSession:
+        return self
+
+    def __exit__(self, *_exc: object) -> None:
+        self.close()
+
+
+class AsyncControlSession(_Protocol):
+    """An asynchronous control session: :meth:`open`, then ``await session.step(...)``.
+
+    Args:
+        framing: ``"json"`` or ``"binary"``.
+        timeout: Longest wait for each answer [s].
+    """
+
+    def __init__(self, framing: str = "json", timeout: float = DEFAULT_TIMEOUT) -> None:
+        super().__init__(framing)
+        self.timeout = timeout
+        self._ws: AsyncConnection | None = None
+
+    @classmethod
+    async def open(cls, url: str, description: PlanRequest | dict[str, Any], *,
+                   headers: dict[str, str] | None = None, framing: str = "json",
+                   timeout: float = DEFAULT_TIMEOUT) -> AsyncControlSession:
+        """Open a session (the arguments of :class:`ControlSession`)."""
+        session = cls(framing, timeout)
+        text = _description_json(description)
+        try:
+            session._ws = await connect_async(url, additional_headers=headers,
+                                              compression=None, open_timeout=timeout,
+                                              max_size=MAX_MESSAGE_BYTES, proxy=None)
+        except (InvalidHandshake, OSError, TimeoutError) as exc:
+            raise _handshake_error(exc, url) from None
+        try:
+            await session._send(text)
+            session._read_ready(await session._recv())
+        except BaseException:
+            await session.close()
+            raise
+        return session
+
+    def _connection(self) -> AsyncConnection:
+        if self._ws is None:
+            raise RemoteError("the session is not open", status=None, kind="NotOpen")
+        return self._ws
+
+    async def _send(self, message: str | bytes) -> None:
+        """Send; if the service closed the session, its error is read by :meth:`_recv`."""
+        with contextlib.suppress(ConnectionClosed):
+            await self._connection().send(message)
+
+    async def _recv(self) -> str | bytes:
+        ws = self._connection()
+        try:
+            return await asyncio.wait_for(ws.recv(), self.timeout)
+        except ConnectionClosed:
+            raise _closed_error(ws.close_code, ws.close_reason) from None
+        except asyncio.TimeoutError:
+            raise RemoteError(f"no answer within {self.timeout:g} s", status=None,
+                              kind="Timeout") from None
+
+    async def step(self, q_measured: Array, target_pose: Pose | Sequence[Pose],
+                   target_twist: Any, dt: float, qd_previous: Array | None = None) -> Tick:
+        """One tick through the service (see :meth:`ControlSession.step`)."""
+        await self._send(self._encode(q_measured, target_pose, target_twist, dt, qd_previous))
+        return self._decode(await self._recv())
+
+    async def close(self) -> None:
+        """End the session (close code 1000)."""
+        if self._ws is not None:
+            await self._ws.close()
+
+    async def __aenter__(self) -> AsyncControlSession:
+        return self
+
+    async def __aexit__(self, *_exc: object) -> None:
+        await self.close()
+
+
+__all__ = ["AsyncControlSession", "ControlSession", "control_url"]

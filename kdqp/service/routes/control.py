@@ -1,0 +1,677 @@
+"""``/v1/control``: online control over a WebSocket, one :class:`kdqp.Controller` per session.
+
+A session is one WebSocket connection to ``ws://<host>:<port>/v1/control``. When
+``KDQP_API_TOKEN`` is set, the handshake carries ``Authorization: Bearer <token>`` (as on
+the HTTP routes); a missing or wrong token is answered by the error message and close
+code 4401.
+
+**First message** (a text frame, or a binary frame holding UTF-8 JSON): the controller
+description, a JSON object: a plan request without trajectories, exactly what
+:class:`kdqp.Controller` accepts (trajectories and ``q0`` given are ignored). It is checked
+like a plan request (strict JSON, the counted limits, full validation through
+:func:`kdqp.compile.compile_request` with the service's limits), in a compiling worker
+process, never in the event loop, within ``KDQP_COMPILE_TIMEOUT_S``; the controller of a
+description that passed is then built in a thread. The description may be
+``KDQP_MAX_BODY_BYTES`` long. The answer is one text message::
+
+    {"type": "ready", "protocol": 1, "kind": "carry",
+     "robots": [{"name": "left", "joints": 7, "joint_names": ["joint_1", ...]}, ...],
+     "n_joints": 14, "targets": 1, "dt": 0.01, "framing": ["json", "binary"],
+     "limits": {"max_rate_hz": 2000.0, "max_message_bytes": 65536, "idle_timeout_s": 10.0}}
+
+``targets`` is 1 for a carry task (the object's pose) and the number of robots for a track
+task (one tool pose per robot, in the order of ``robots``).
+
+**Then each message is one tick** (:meth:`kdqp.Controller.step`), answered by one message
+in the framing of the request (a text frame is JSON, a binary frame the binary layout).
+JSON request::
+
+    {"q": [n values], "dt": 0.002, "seq": 17,
+     "target": {"pose": {"position": [x, y, z], "quat_xyzw": [x, y, z, w]},
+                "twist": [wx, wy, wz, vx, vy, vz]},
+     "qd_previous": [n values]}
+
+``q``: the measured joints of every robot, concatenated in the order of ``robots`` [rad]
+or [m]; ``dt``: the tick (0 < dt ≤ 60) [s]; ``target``: for a carry task one object
+``{pose, twist}`` (the object's desired world pose and its world twist ``[ω; v_O]`` [rad/s,
+m/s], ``twist`` zeros when left out), for a track task a list of them, one per robot;
+``qd_previous`` (optional, or ``null``): the speeds actually held over the previous tick;
+``seq`` (optional integer): echoed in the answer (default: the number of ticks answered
+before). JSON answer::
+
+    {"type": "tick", "seq": 17, "qd": [[n_1 values], [n_2 values]], "status": "ok",
+     "message": "", "task_error": 1.2e-9, "clearance": 0.031, "active": ["left joint_4"],
+     "time_s": 4.1e-5}
+
+(:class:`kdqp.controller.Tick`: speeds per robot [rad/s] or [m/s], ``status`` ``ok``,
+``relaxed``, ``infeasible`` or ``solver_failed`` (an infeasible tick is a normal answer,
+with zero speeds), ``clearance`` ``null`` without collision pairs; ``time_s`` is the
+controller's own time [s]).
+
+**Binary framing** (little-endian). Every binary message starts with the 16-byte header
+``struct.Struct("<4sBBHHHI")``:
+
+======  =====  ==============================================================
+offset  type   field
+======  =====  ==============================================================
+0       4s     magic ``b"KDQP"``
+4       u8     version, 1
+5       u8     kind: 1 tick request, 2 tick answer
+6       u16    request: flags (bit 0: ``qd_previous`` follows); answer: status
+               (0 ok, 1 relaxed, 2 infeasible, 3 solver_failed, 255 other)
+8       u16    n: joints of all robots
+10      u16    request: T, targets (1 for carry, robots for track); answer: A,
+               active joints
+12      u32    seq (the answer echoes the request's)
+======  =====  ==============================================================
+
+then float64 values: a request holds ``dt, q[n]``, then per target ``position[3],
+quat_xyzw[4], twist[6]`` (13 values), then ``qd_previous[n]`` if flag bit 0 is set:
+exactly ``16 + 8 (1 + n + 13 T (+ n))`` bytes. An answer holds ``task_error,
+clearance`` (NaN: none), ``time_s, qd[n]`` (all robots, concatenated), the indices of the
+A active joints (into ``qd``, as float64), and then the status message as UTF-8 to the
+end of the frame: ``16 + 8 (3 + n + A) + len(message)`` bytes.
+
+**Errors.** Every error is one text message, the service's error envelope
+(:mod:`kdqp.service.errors`): ``{"error": {"type", "message", "field", "errors"?,
+"limit"?}, "seq"?}``. An invalid tick (wrong size, NaN or infinite value, malformed JSON or
+header, a quaternion that is not unit, dt out of range) is answered so, naming the field
+(``q[3]``, ``target.twist[2]``, ``header.n``), with the tick's ``seq`` when known; **the
+session stays open** and the controller is unchanged. Anything else ends the session: the
+error message, then a close whose code is 4000 + the HTTP status of the error's type
+(:data:`kdqp.service.errors.STATUS_OF`) and whose reason is the type:
+
+=====  ====================  ====================================================
+code   error.type            when
+=====  ====================  ====================================================
+1000                         the client closed the session
+4401   Unauthorized          missing or wrong bearer token
+4408   RequestTimeout        no message within ``KDQP_CONTROL_IDLE_TIMEOUT_S``
+                             (the first one included)
+4413   LimitExceeded         a message larger than ``KDQP_CONTROL_MAX_MESSAGE_BYTES``
+                             (the description: ``KDQP_MAX_BODY_BYTES``), or a
+                             description beyond a counted limit (``limit`` names it)
+4422   RequestError, ...     invalid description (``errors`` lists every field)
+4429   RateLimited           more ticks than ``KDQP_CONTROL_MAX_RATE_HZ``
+4503   Overloaded            ``KDQP_CONTROL_MAX_SESSIONS`` sessions already open
+4503   WorkerCrashed,        the description's check failed, the service is
+       ShuttingDown,         stopping, or an unexpected error (logged with the
+       InternalError         session id)
+4504   PlanTimeout           the description's check passed ``KDQP_COMPILE_TIMEOUT_S``
+=====  ====================  ====================================================
+
+**Limits** (:class:`~kdqp.service.settings.Settings`): ``control_max_sessions`` open
+sessions; ``control_max_rate_hz`` ticks per second per session (a token bucket holding
+one second's worth: bursts up to that many); ``control_max_message_bytes`` per tick
+message; ``control_idle_timeout_s`` between two messages. A tick runs in the event loop
+(tens of µs): sessions share the server's event loop with the HTTP routes.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import logging
+import math
+import struct
+import time
+import uuid
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any, cast
+
+import numpy as np
+from fastapi import APIRouter, WebSocket
+from starlette.requests import Request
+from starlette.websockets import WebSocketDisconnect
+
+from kdqp.controller import Controller, Tick
+from kdqp.errors import KdqpError, RequestError
+from kdqp.schemas import QUAT_NORM_TOLERANCE
+from kdqp.se3 import Array, pose_from
+from kdqp.service.admission import check_counts, decode_json, limit_error
+from kdqp.service.deps import require_token
+from kdqp.service.errors import AnswerError, ApiError, internal_answer, kdqp_error_answer
+from kdqp.service.settings import Settings
+from kdqp.service.state import Service
+from kdqp.service.worker import compile_message
+
+log = logging.getLogger("kdqp.service")
+
+router = APIRouter(prefix="/v1", tags=["control"])
+
+#: Version of the message formats (``protocol`` of the ready message, binary header byte 4).
+PROTOCOL = 1
+#: First bytes of every binary message.
+MAGIC = b"KDQP"
+#: The binary header: magic, version, kind, flags/status, n, T/A, seq.
+HEADER = struct.Struct("<4sBBHHHI")
+#: Binary message kinds.
+KIND_TICK, KIND_ANSWER = 1, 2
+#: Request flag: ``qd_previous`` follows the targets.
+FLAG_QD_PREVIOUS = 1
+#: Tick statuses by their binary code (255: another status, named in the message).
+STATUSES = ("ok", "relaxed", "infeasible", "solver_failed")
+OTHER_STATUS = 255
+#: float64 values per target in a binary request: position, quaternion, twist.
+TARGET_VALUES = 13
+#: Longest tick accepted [s].
+MAX_TICK_S = 60.0
+#: Close code of an error: this plus the HTTP status of its type.
+CLOSE_BASE = 4000
+
+_TARGET_PARTS = (("pose.position", 3), ("pose.quat_xyzw", 4), ("twist", 6))
+_ZERO_TWIST = [0.0] * 6
+
+
+# --------------------------------------------------------------------------- messages
+
+
+@dataclass(frozen=True)
+class TickInput:
+    """One decoded tick request (the arguments of :meth:`kdqp.Controller.step`).
+
+    Attributes:
+        q: Measured joints (n,). poses: Target poses (T × 4×4, world). twists: Their
+        twists (T × 6). dt: The tick [s]. qd_previous: Speeds held (n,) or ``None``.
+        seq: The request's sequence number, or ``None``.
+    """
+
+    q: Array
+    poses: list[Array]
+    twists: list[Array]
+    dt: float
+    qd_previous: Array | None
+    seq: int | None
+
+
+def _target_field(index: int, count: int, carry: bool) -> str:
+    return "target" if carry and count == 1 else f"target[{index}]"
+
+
+def _vector(value: Any, size: int, field: str) -> Array:
+    """A list of ``size`` finite numbers as an array (RequestError naming the field)."""
+    if not isinstance(value, list) or not all(type(x) is float or type(x) is int
+                                              for x in value):
+        raise RequestError(field, f"must be a list of {size} numbers")
+    if len(value) != size:
+        raise RequestError(field, f"has {len(value)} values, expected {size}")
+    out = np.array(value, dtype=float)
+    bad = np.flatnonzero(~np.isfinite(out))
+    if bad.size:
+        raise RequestError(f"{field}[{bad[0]}]", "is not finite (NaN or infinite)")
+    return out
+
+
+def _pose(position: Array, quat: Array, field: str) -> Array:
+    norm = math.sqrt(float(quat @ quat))
+    if abs(norm - 1.0) > QUAT_NORM_TOLERANCE:
+        raise RequestError(f"{field}.pose.quat_xyzw", f"quaternion norm {norm:.6g} is not 1 "
+                           f"(tolerance {QUAT_NORM_TOLERANCE})")
+    return pose_from(position, quat)
+
+
+def _dt(value: Any) -> float:
+    if type(value) is not float and type(value) is not int:
+        raise RequestError("dt", "must be a number [s]")
+    if not 0.0 < value <= MAX_TICK_S:  # NaN fails too
+        raise RequestError("dt", f"must lie in (0, {MAX_TICK_S:g}] s")
+    return float(value)
+
+
+def _json_target(node: Any, field: str) -> tuple[Array, Array]:
+    if not isinstance(node, dict):
+        raise RequestError(field, "must be an object {pose, twist}")
+    pose = node.get("pose")
+    if not isinstance(pose, dict):
+        raise RequestError(f"{field}.pose", "must be an object {position, quat_xyzw}")
+    position = _vector(pose.get("position"), 3, f"{field}.pose.position")
+    quat = _vector(pose.get("quat_xyzw", [0.0, 0.0, 0.0, 1.0]), 4, f"{field}.pose.quat_xyzw")
+    twist = _vector(node.get("twist", _ZERO_TWIST), 6, f"{field}.twist")
+    return _pose(position, quat, field), twist
+
+
+def parse_json_tick(text: str | bytes, n: int, count: int, carry: bool) -> TickInput:
+    """Decode a JSON tick request (module docstring).
+
+    Args:
+        text: The message.
+        n: Joints of all robots. count: Targets (1 for carry, robots for track).
+        carry: Whether ``target`` is one object (else a list of ``count``).
+
+    Raises:
+        RequestError: naming the first invalid field.
+    """
+    try:
+        doc = json.loads(text)
+    except (ValueError, RecursionError) as exc:
+        reason = exc.msg if isinstance(exc, json.JSONDecodeError) else "not JSON"
+        raise RequestError("message", f"invalid JSON: {reason}") from None
+    if not isinstance(doc, dict):
+        raise RequestError("message", "a tick is a JSON object {q, target, dt}")
+    seq = doc.get("seq")
+    if seq is not None and (type(seq) is not int or not 0 <= seq < 2**32):
+        raise RequestError("seq", "must be an integer in [0, 2^32)")
+    q = _vector(doc.get("q"), n, "q")
+    targets = doc.get("target")
+    nodes = [targets] if carry else targets
+    if not carry and (not isinstance(nodes, list) or len(nodes) != count):
+        raise RequestError("target", f"must be a list of {count} objects {{pose, twist}}, "
+                           "one per robot")
+    pairs = [_json_target(node, _target_field(i, count, carry))
+             for i, node in enumerate(cast(list[Any], nodes))]
+    previous = doc.get("qd_previous")
+    return TickInput(q, [p for p, _ in pairs], [t for _, t in pairs], _dt(doc.get("dt")),
+                     None if previous is None else _vector(previous, n, "qd_previous"), seq)
+
+
+def _binary_field(index: int, n: int, count: int, carry: bool) -> str:
+    """Name of the float64 value ``index`` of a binary request's payload."""
+    if index == 0:
+        return "dt"
+    if index <= n:
+        return f"q[{index - 1}]"
+    rest = index - 1 - n
+    if rest >= TARGET_VALUES * count:
+        return f"qd_previous[{rest - TARGET_VALUES * count}]"
+    target, part = divmod(rest, TARGET_VALUES)
+    for name, size in _TARGET_PARTS:
+        if part < size:
+            return f"{_target_field(target, count, carry)}.{name}[{part}]"
+        part -= size
+    raise AssertionError("unreachable")  # pragma: no cover
+
+
+def _binary_header(data: bytes, n: int, count: int) -> tuple[int, int]:
+    """Check a binary request's header; its ``(flags, seq)``."""
+    if len(data) < HEADER.size:
+        raise RequestError("header", f"a binary message starts with a {HEADER.size}-byte "
+                           "header")
+    magic, version, kind, flags, joints, targets, seq = HEADER.unpack_from(data)
+    checks = ((magic == MAGIC, "header.magic", f"must be {MAGIC!r}"),
+              (version == PROTOCOL, "header.version", f"must be {PROTOCOL}"),
+              (kind == KIND_TICK, "header.kind", f"must be {KIND_TICK} (tick request)"),
+              (flags & ~FLAG_QD_PREVIOUS == 0, "header.flags", "unknown flag bits"),
+              (joints == n, "header.n", f"is {joints}, the session has {n} joints"),
+              (targets == count, "header.targets", f"is {targets}, the session takes "
+               f"{count}"))
+    for ok, field, reason in checks:
+        if not ok:
+            raise RequestError(field, reason)
+    return flags, seq
+
+
+def parse_binary_tick(data: bytes, n: int, count: int, carry: bool) -> TickInput:
+    """Decode a binary tick request (layout in the module docstring).
+
+    Raises:
+        RequestError: naming the header field or the first non-finite value.
+    """
+    flags, seq = _binary_header(data, n, count)
+    previous = bool(flags & FLAG_QD_PREVIOUS)
+    values = 1 + n + TARGET_VALUES * count + (n if previous else 0)
+    if len(data) != HEADER.size + 8 * values:
+        raise RequestError("message", f"{len(data)} bytes; this header announces "
+                           f"{HEADER.size + 8 * values}")
+    payload = np.frombuffer(data, dtype="<f8", offset=HEADER.size)
+    bad = np.flatnonzero(~np.isfinite(payload))
+    if bad.size:
+        raise RequestError(_binary_field(int(bad[0]), n, count, carry),
+                           "is not finite (NaN or infinite)")
+    dt = _dt(float(payload[0]))
+    q = payload[1:1 + n].copy()
+    blocks = payload[1 + n:1 + n + TARGET_VALUES * count].reshape(count, TARGET_VALUES)
+    poses = [_pose(b[:3], b[3:7], _target_field(i, count, carry)) for i, b in enumerate(blocks)]
+    twists = [b[7:].copy() for b in blocks]
+    qd_previous = payload[values - n:].copy() if previous else None
+    return TickInput(q, poses, twists, dt, qd_previous, seq)
+
+
+def _number(value: float | None) -> float | None:
+    return None if value is None or not math.isfinite(value) else float(value)
+
+
+def json_answer(tick: Tick, seq: int) -> str:
+    """The JSON answer of a tick."""
+    return json.dumps({"type": "tick", "seq": seq, "qd": [v.tolist() for v in tick.qd],
+                       "status": tick.status, "message": tick.message,
+                       "task_error": _number(tick.task_error),
+                       "clearance": _number(tick.clearance), "active": tick.active,
+                       "time_s": tick.time_s}, allow_nan=False)
+
+
+def binary_answer(tick: Tick, seq: int, labels: Sequence[str]) -> bytes:
+    """The binary answer of a tick (``labels``: the ``robot joint`` label of each joint)."""
+    status = STATUSES.index(tick.status) if tick.status in STATUSES else OTHER_STATUS
+    index = {label: i for i, label in enumerate(labels)}
+    active = [float(index[a]) for a in tick.active if a in index]
+    qd = np.concatenate(tick.qd) if tick.qd else np.zeros(0)
+    clearance = math.nan if tick.clearance is None else tick.clearance
+    head = HEADER.pack(MAGIC, PROTOCOL, KIND_ANSWER, status, qd.size, len(active), seq)
+    values = np.concatenate([[tick.task_error, clearance, tick.time_s], qd, active])
+    return head + values.astype("<f8").tobytes() + tick.message.encode()
+
+
+def pack_tick(q: Array, targets: Sequence[tuple[Array, Array, Array]], dt: float,
+              qd_previous: Array | None = None, seq: int = 0) -> bytes:
+    """A binary tick request.
+
+    Args:
+        q: Measured joints (n,). targets: Per target ``(position (3,), quat_xyzw (4,),
+        twist (6,))``. dt: The tick [s]. qd_previous: Speeds held (n,), or ``None``.
+        seq: Sequence number (< 2^32).
+    """
+    q = np.asarray(q, dtype=float)
+    flags = 0 if qd_previous is None else FLAG_QD_PREVIOUS
+    parts: list[Array] = [np.array([dt], dtype=float), q,
+                          *(np.concatenate([p, o, v]) for p, o, v in targets)]
+    if qd_previous is not None:
+        parts.append(np.asarray(qd_previous, dtype=float))
+    head = HEADER.pack(MAGIC, PROTOCOL, KIND_TICK, flags, q.size, len(targets), seq)
+    return head + np.concatenate(parts).astype("<f8").tobytes()
+
+
+def unpack_answer(data: bytes, robot_joints: Sequence[int], labels: Sequence[str]
+                  ) -> tuple[Tick, int]:
+    """A binary tick answer as a :class:`~kdqp.controller.Tick` and its ``seq``.
+
+    Args:
+        data: The message. robot_joints: Joints per robot (to split ``qd``).
+        labels: The ``robot joint`` label of each joint (to name the active ones).
+
+    Raises:
+        ValueError: not a binary answer of this protocol.
+    """
+    magic, version, kind, status, n, active, seq = HEADER.unpack_from(data)
+    if magic != MAGIC or version != PROTOCOL or kind != KIND_ANSWER:
+        raise ValueError("not a kdqp control answer")
+    end = HEADER.size + 8 * (3 + n + active)
+    values = np.frombuffer(data[:end], dtype="<f8", offset=HEADER.size)
+    message = bytes(data[end:]).decode(errors="replace")
+    qd = [v.copy() for v in np.split(values[3:3 + n], np.cumsum(robot_joints)[:-1])]
+    clearance = None if math.isnan(values[1]) else float(values[1])
+    names = [labels[int(i)] for i in values[3 + n:]]
+    name = STATUSES[status] if status < len(STATUSES) else (message.split(":")[0] or "other")
+    return Tick(qd, name, message, float(values[0]), clearance, names, float(values[2])), seq
+
+
+# --------------------------------------------------------------------------- sessions
+
+
+class _Sessions:
+    """Count of the open sessions of one app."""
+
+    def __init__(self) -> None:
+        self.open = 0
+
+    def take(self, maximum: int) -> None:
+        if self.open >= maximum:
+            raise ApiError(503, "Overloaded", f"all {maximum} control sessions are in use "
+                           "(KDQP_CONTROL_MAX_SESSIONS); retry later",
+                           limit="control_max_sessions")
+        self.open += 1
+
+
+def sessions_of(websocket: WebSocket) -> _Sessions:
+    """The session count of the websocket's app (made on first use)."""
+    state = websocket.app.state
+    found = getattr(state, "control_sessions", None)
+    if not isinstance(found, _Sessions):
+        found = _Sessions()
+        state.control_sessions = found
+    return found
+
+
+class _Bucket:
+    """Token bucket of one session: ``rate`` ticks per second, bursts of ``rate``."""
+
+    def __init__(self, rate: float) -> None:
+        self.rate = rate
+        self.tokens = max(rate, 1.0)
+        self.last = time.monotonic()
+
+    def take(self) -> None:
+        now = time.monotonic()
+        self.tokens = min(max(self.rate, 1.0), self.tokens + (now - self.last) * self.rate)
+        self.last = now
+        if self.tokens < 1.0:
+            raise ApiError(429, "RateLimited", f"more than control_max_rate_hz = "
+                           f"{self.rate:g} ticks per second (KDQP_CONTROL_MAX_RATE_HZ)",
+                           limit="control_max_rate_hz")
+        self.tokens -= 1.0
+
+
+class Session:
+    """One controller and what its messages need (joint counts, labels, tick count).
+
+    Args:
+        controller: The session's controller.
+    """
+
+    def __init__(self, controller: Controller) -> None:
+        self.controller = controller
+        system = controller.problem.system
+        self.carry = system.kind == "carry"
+        self.robots = [(r.name, r.joint_names) for r in system.robots]
+        self.labels = [f"{name} {joint}" for name, joints in self.robots for joint in joints]
+        self.n = len(self.labels)
+        self.count = 1 if self.carry else len(self.robots)
+        self.ticks = 0
+
+    def ready(self, settings: Settings) -> dict[str, Any]:
+        """The ready message."""
+        return {"type": "ready", "protocol": PROTOCOL, "kind": "carry" if self.carry
+                else "track",
+                "robots": [{"name": name, "joints": len(joints), "joint_names": joints}
+                           for name, joints in self.robots],
+                "n_joints": self.n, "targets": self.count, "dt": self.controller.problem.dt,
+                "framing": ["json", "binary"],
+                "limits": {"max_rate_hz": settings.control_max_rate_hz,
+                           "max_message_bytes": settings.control_max_message_bytes,
+                           "idle_timeout_s": settings.control_idle_timeout_s}}
+
+    def parse(self, data: str | bytes) -> TickInput:
+        """Decode a tick request in its framing (``bytes``: binary)."""
+        if isinstance(data, bytes):
+            return parse_binary_tick(data, self.n, self.count, self.carry)
+        return parse_json_tick(data, self.n, self.count, self.carry)
+
+    def step(self, given: TickInput) -> Tick:
+        """Run the tick."""
+        self.ticks += 1
+        if self.carry:
+            return self.controller.step(given.q, given.poses[0], given.twists[0], given.dt,
+                                        given.qd_previous)
+        return self.controller.step(given.q, given.poses, given.twists, given.dt,
+                                    given.qd_previous)
+
+
+def _description(doc: dict[str, Any]) -> dict[str, Any]:
+    """The description without trajectories and ``q0`` (the controller ignores them)."""
+    out = dict(doc)
+    robots = out.get("robots")
+    if isinstance(robots, list):
+        out["robots"] = [{k: v for k, v in r.items() if k != "q0"} if isinstance(r, dict)
+                         else r for r in robots]
+    task = out.get("task")
+    if isinstance(task, dict):
+        task = {k: v for k, v in task.items() if k != "trajectory"}
+        tools = task.get("tools")
+        if isinstance(tools, list):
+            task["tools"] = [{k: v for k, v in t.items() if k != "trajectory"}
+                             if isinstance(t, dict) else t for t in tools]
+        out["task"] = task
+    return out
+
+
+def _probe(description: dict[str, Any]) -> dict[str, Any]:
+    """A plan request checking the description: two samples of a constant identity pose."""
+    dt: Any = description.get("dt")
+    span = float(dt) if isinstance(dt, int | float) and 0 < dt <= MAX_TICK_S else 1.0
+    pose = {"position": [0.0, 0.0, 0.0], "quat_xyzw": [0.0, 0.0, 0.0, 1.0]}
+    hold = {"times": [0.0, span], "poses": [pose, pose]}
+    out = json.loads(json.dumps(description))
+    task = out.get("task")
+    if isinstance(task, dict):
+        if task.get("kind") == "carry":
+            task["trajectory"] = hold
+        for tool in task.get("tools") or []:
+            if isinstance(tool, dict):
+                tool["trajectory"] = hold
+    return cast(dict[str, Any], out)
+
+
+async def open_session(raw: str | bytes, service: Service, sid: str) -> Session:
+    """Check a description in a compiling worker, then build its controller in a thread.
+
+    Raises:
+        ApiError, KdqpError: 413, 422 (see the module docstring).
+        AnswerError: the compiling worker's refusal (413, 422) or failure (503).
+        ServiceError: the worker died or passed ``KDQP_COMPILE_TIMEOUT_S``.
+    """
+    settings = service.settings
+    doc = decode_json(raw.encode() if isinstance(raw, str) else raw)
+    if not isinstance(doc, dict):
+        raise RequestError("request", "the description must be a JSON object")
+    description = _description(doc)
+    check_counts(description, settings)
+    body = json.dumps(_probe(description)).encode()
+    status, answer = await service.compilers.run(compile_message(body, settings, False, sid))
+    if status != 200:
+        raise AnswerError(status, bytes(answer))
+    controller = await asyncio.to_thread(Controller, description)
+    return Session(controller)
+
+
+# --------------------------------------------------------------------------- the route
+
+
+class _GoneError(Exception):
+    """The client left."""
+
+
+async def _send(websocket: WebSocket, data: str | bytes) -> None:
+    try:
+        if isinstance(data, bytes):
+            await websocket.send_bytes(data)
+        else:
+            await websocket.send_text(data)
+    except (WebSocketDisconnect, RuntimeError, OSError):
+        raise _GoneError from None
+
+
+async def _refuse(websocket: WebSocket, status: int, body: dict[str, Any]) -> None:
+    """The error message, then the close ``4000 + status`` (nothing if the client left)."""
+    kind = str(body.get("error", {}).get("type", "Error"))
+    try:
+        await websocket.send_text(json.dumps(body))
+        await websocket.close(CLOSE_BASE + status, kind[:100])
+    except (WebSocketDisconnect, RuntimeError, OSError):
+        pass
+
+
+async def _receive(websocket: WebSocket, settings: Settings, *, first: bool
+                   ) -> str | bytes | None:
+    """The next message (``None``: the client left), within the idle timeout and size."""
+    timeout = settings.control_idle_timeout_s
+    try:
+        message = await asyncio.wait_for(websocket.receive(), timeout)
+    except asyncio.TimeoutError:
+        raise ApiError(408, "RequestTimeout", f"no message within control_idle_timeout_s = "
+                       f"{timeout:g} s (KDQP_CONTROL_IDLE_TIMEOUT_S)",
+                       limit="control_idle_timeout_s") from None
+    if message["type"] == "websocket.disconnect":
+        return None
+    text = message.get("text")
+    data: str | bytes = text if text is not None else (message.get("bytes") or b"")
+    size = len(data) if isinstance(data, bytes) else len(data.encode())
+    name, field = ("max_body_bytes", "description") if first else \
+        ("control_max_message_bytes", "message")
+    if size > getattr(settings, name):
+        raise limit_error(field, "bytes", size, name, settings)
+    return data
+
+
+async def _answer(websocket: WebSocket, session: Session, data: str | bytes) -> None:
+    """Answer one tick request (an invalid one with an error message)."""
+    try:
+        given = session.parse(data)
+        seq = session.ticks if given.seq is None else given.seq
+        tick = session.step(given)
+    except KdqpError as exc:
+        _, body = kdqp_error_answer(exc)
+        known = _seq_of(data)
+        await _send(websocket, json.dumps(body if known is None else {**body, "seq": known}))
+        return
+    if not all(np.all(np.isfinite(v)) for v in tick.qd):
+        session.controller.reset()
+        await _send(websocket, json.dumps({**kdqp_error_answer(RequestError(
+            "q", "the tick's speeds are not finite (the state or target is out of range); "
+            "the controller was reset"))[1], "seq": seq}))
+        return
+    if isinstance(data, bytes):
+        await _send(websocket, binary_answer(tick, seq % 2**32, session.labels))
+    else:
+        await _send(websocket, json_answer(tick, seq))
+
+
+def _seq_of(data: str | bytes) -> int | None:
+    """The ``seq`` of an invalid request, when it has one."""
+    if isinstance(data, bytes):
+        has = len(data) >= HEADER.size and data[:4] == MAGIC
+        return int(HEADER.unpack_from(data)[-1]) if has else None
+    try:
+        doc = json.loads(data)
+    except (ValueError, RecursionError):
+        return None
+    seq = doc.get("seq") if isinstance(doc, dict) else None
+    return seq if type(seq) is int else None
+
+
+async def _serve(websocket: WebSocket, session: Session, settings: Settings) -> None:
+    """Answer ticks until the client leaves (or an error ends the session)."""
+    bucket = _Bucket(settings.control_max_rate_hz)
+    while (data := await _receive(websocket, settings, first=False)) is not None:
+        bucket.take()
+        await _answer(websocket, session, data)
+
+
+@router.websocket("/control")
+async def control(websocket: WebSocket) -> None:
+    """A control session (module docstring): description, ready, then ticks."""
+    service: Service = websocket.app.state.service
+    settings = service.settings
+    sid = uuid.uuid4().hex
+    sessions = sessions_of(websocket)
+    held = False
+    await websocket.accept()
+    try:
+        require_token(cast(Request, websocket), settings)  # reads .headers only
+        sessions.take(settings.control_max_sessions)
+        held = True
+        raw = await _receive(websocket, settings, first=True)
+        if raw is None:
+            return
+        session = await open_session(raw, service, sid)
+        log.info("control session %s open (%d joints)", sid, session.n)
+        await _send(websocket, json.dumps(session.ready(settings)))
+        await _serve(websocket, session, settings)
+        log.info("control session %s closed by the client after %d ticks", sid,
+                 session.ticks)
+    except _GoneError:
+        log.info("control session %s: the client left", sid)
+    except AnswerError as exc:
+        await _refuse(websocket, exc.status, json.loads(exc.body))
+    except KdqpError as exc:
+        await _refuse(websocket, *kdqp_error_answer(exc))
+    except Exception:
+        log.exception("unexpected error in control session %s", sid)
+        await _refuse(websocket, *internal_answer(sid))
+    finally:
+        if held:
+            sessions.open -= 1
+
+
+__all__ = ["CLOSE_BASE", "HEADER", "MAGIC", "PROTOCOL", "STATUSES", "Session", "TickInput",
+           "binary_answer", "json_answer", "open_session", "pack_tick", "parse_binary_tick",
+           "parse_json_tick", "router", "unpack_answer"]

@@ -1,0 +1,378 @@
+"""``/v1/control``: controller sessions over a WebSocket (starlette's TestClient in process,
+and one real ``kdqp serve`` driven through ``kdqp.Client.control``)."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import socket
+import struct
+import time
+import warnings
+from collections.abc import Iterator
+from typing import Any
+
+import numpy as np
+import pytest
+from websockets.sync.client import connect
+
+import kdqp
+from kdqp.client import AuthError, RemoteRequestError, ServiceUnavailableError
+from kdqp.control_client import ControlSession, control_url
+from kdqp.controller import Controller
+from kdqp.paper import paper_request
+from kdqp.se3 import matrix_to_quat, pose_from
+from kdqp.service.app import create_app
+from kdqp.service.routes.control import HEADER, pack_tick, unpack_answer
+from kdqp.service.settings import Settings
+from kdqp.service.testing import serve
+
+with warnings.catch_warnings():  # starlette prefers httpx2 for its TestClient
+    warnings.simplefilter("ignore")
+    from starlette.testclient import TestClient
+
+pytestmark = pytest.mark.filterwarnings("ignore::DeprecationWarning")
+
+TOKEN = "s3cret"
+AUTH = {"Authorization": f"Bearer {TOKEN}"}
+DT = 0.01
+
+
+def description() -> dict[str, Any]:
+    """The paper's two Roboturbs carrying one part, without the trajectory."""
+    req = paper_request()
+    del req["task"]["trajectory"]
+    return req
+
+
+@pytest.fixture(scope="module")
+def start() -> dict[str, Any]:
+    """A feasible first state and target: the paper plan's first sample."""
+    request = paper_request()
+    plan = kdqp.plan(request).arrays()
+    problem = kdqp.compile_request(request)
+    traj = next(c.trajectory for c in problem.system.chains if c.trajectory is not None)
+    pose = traj.poses(0.0)[0]
+    return {"q": np.hstack([r.q[0] for r in plan.robots]), "twist": traj.twists(0.0)[0],
+            "position": pose[:3, 3].copy(), "quat": matrix_to_quat(pose[:3, :3])}
+
+
+@pytest.fixture(scope="module")
+def client() -> Iterator[TestClient]:
+    settings = Settings(workers=1, compile_workers=1, api_token=TOKEN, max_robots=3,
+                        control_max_sessions=2, control_max_rate_hz=100.0,
+                        control_max_message_bytes=4096, control_idle_timeout_s=1.5)
+    with TestClient(create_app(settings)) as c:
+        yield c
+
+
+def tick_json(start: dict[str, Any], q: np.ndarray | None = None, **extra: Any) -> dict[str, Any]:
+    q = start["q"] if q is None else q
+    return {"q": q.tolist(), "dt": DT, **extra,
+            "target": {"pose": {"position": start["position"].tolist(),
+                                "quat_xyzw": start["quat"].tolist()},
+                       "twist": start["twist"].tolist()}}
+
+
+def tick_binary(start: dict[str, Any], q: np.ndarray | None = None, seq: int = 0) -> bytes:
+    q = start["q"] if q is None else q
+    return pack_tick(q, [(start["position"], start["quat"], start["twist"])], DT, seq=seq)
+
+
+def opened(c: TestClient, desc: dict[str, Any] | None = None) -> Any:
+    """A session past its ready message (a context manager)."""
+    ws = c.websocket_connect("/v1/control", headers=AUTH)
+    session = ws.__enter__()
+    session.send_text(json.dumps(description() if desc is None else desc))
+    ready = session.receive_json()
+    assert ready["type"] == "ready", ready
+    return ws, session
+
+
+def refused(c: TestClient, first: str | None, headers: dict[str, str] | None = None
+            ) -> tuple[dict[str, Any], int]:
+    """The error message and the close code answering ``first``."""
+    with c.websocket_connect("/v1/control", headers=AUTH if headers is None else headers) as ws:
+        if first is not None:
+            ws.send_text(first)
+        error = ws.receive_json()
+        closing = ws.receive()
+    assert closing["type"] == "websocket.close"
+    return error["error"], closing["code"]
+
+
+def works(c: TestClient, start: dict[str, Any]) -> None:
+    """A following session answers a tick (the server keeps serving)."""
+    ws, session = opened(c)
+    try:
+        session.send_text(json.dumps(tick_json(start)))
+        assert session.receive_json()["status"] == "ok"
+    finally:
+        ws.__exit__(None, None, None)
+
+
+def in_process(start: dict[str, Any], qs: list[np.ndarray]) -> list[np.ndarray]:
+    """The speeds of kdqp.Controller in process for the ticks at ``qs``."""
+    controller = Controller(description())
+    pose = pose_from(start["position"], start["quat"])
+    return [np.concatenate(controller.step(q, pose, start["twist"], DT).qd) for q in qs]
+
+
+def test_ready_message_and_speeds_equal_the_controller_in_process(client, start) -> None:
+    ws, session = opened(client)
+    qs, got = [start["q"]], []
+    try:
+        for k in range(4):
+            session.send_text(json.dumps(tick_json(start, qs[-1], seq=10 + k)))
+            answer = session.receive_json()
+            assert answer["type"] == "tick" and answer["seq"] == 10 + k
+            assert answer["status"] == "ok", answer["message"]
+            assert [len(v) for v in answer["qd"]] == [7, 7]
+            got.append(np.concatenate(answer["qd"]))
+            qs.append(qs[-1] + DT * got[-1])
+    finally:
+        ws.__exit__(None, None, None)
+    want = in_process(start, qs[:-1])
+    assert max(np.abs(g - w).max() for g, w in zip(got, want, strict=True)) <= 1e-12
+    assert np.abs(got[0]).max() > 1e-3  # the part moves: speeds are not trivially zero
+
+
+def test_binary_and_json_framings_give_identical_speeds(client, start) -> None:
+    answers: dict[str, list[Any]] = {"json": [], "binary": []}
+    for framing in answers:
+        ws, session = opened(client)
+        q = start["q"]
+        try:
+            for k in range(3):
+                if framing == "json":
+                    session.send_text(json.dumps(tick_json(start, q, seq=k)))
+                    doc = session.receive_json()
+                    qd, status = [np.asarray(v) for v in doc["qd"]], doc["status"]
+                else:
+                    session.send_bytes(tick_binary(start, q, seq=k))
+                    data = session.receive_bytes()
+                    tick, seq = unpack_answer(data, [7, 7], [f"r {j}" for j in range(14)])
+                    assert seq == k and len(data) >= HEADER.size
+                    qd, status = tick.qd, tick.status
+                assert status == "ok"
+                answers[framing].append(np.concatenate(qd))
+                q = q + DT * answers[framing][-1]
+        finally:
+            ws.__exit__(None, None, None)
+    for a, b in zip(answers["json"], answers["binary"], strict=True):
+        assert np.array_equal(a, b)
+
+
+def test_bad_first_message_is_refused_and_the_server_goes_on(client, start) -> None:
+    error, code = refused(client, "{not json")
+    assert code == 4422 and error["type"] == "RequestError" and error["field"] == "request"
+    bad = description()
+    bad["robots"][0]["joints"][0]["type"] = "spherical"
+    bad["dt"] = -1.0
+    error, code = refused(client, json.dumps(bad))
+    assert code == 4422
+    fields = {e["field"] for e in error["errors"]}
+    assert "dt" in fields and any(f.startswith("robots[0].joints[0]") for f in fields)
+    huge = description()
+    huge["robots"] = huge["robots"] * 2  # 4 robots, max_robots = 3
+    error, code = refused(client, json.dumps(huge))
+    assert code == 4413 and error["limit"] == "max_robots"
+    works(client, start)
+
+
+def test_bad_state_size_is_an_error_naming_the_field_and_the_session_goes_on(
+        client, start) -> None:
+    ws, session = opened(client)
+    try:
+        session.send_text(json.dumps(tick_json(start, start["q"][:13], seq=5)))
+        error = session.receive_json()
+        assert error["error"]["field"] == "q" and error["seq"] == 5
+        assert "expected 14" in error["error"]["message"]
+        wrong = bytearray(tick_binary(start))
+        struct.pack_into("<H", wrong, 8, 13)  # header.n
+        session.send_bytes(bytes(wrong))
+        assert session.receive_json()["error"]["field"] == "header.n"
+        session.send_bytes(tick_binary(start)[:-8])  # one value short
+        assert session.receive_json()["error"]["field"] == "message"
+        session.send_text(json.dumps(tick_json(start)))
+        assert session.receive_json()["status"] == "ok"
+    finally:
+        ws.__exit__(None, None, None)
+
+
+def test_nan_in_a_state_is_an_error_naming_the_field(client, start) -> None:
+    ws, session = opened(client)
+    try:
+        q = start["q"].copy()
+        q[3] = np.nan
+        session.send_text(json.dumps(tick_json(start, q)))  # json writes NaN
+        assert session.receive_json()["error"]["field"] == "q[3]"
+        doc = tick_json(start)
+        doc["target"]["twist"][1] = 123456.5
+        text = json.dumps(doc).replace("123456.5", "1e400")  # overflows to inf
+        session.send_text(text)
+        assert session.receive_json()["error"]["field"] == "target.twist[1]"
+        values = bytearray(tick_binary(start, seq=9))
+        struct.pack_into("<d", values, HEADER.size + 8 * (1 + 14), float("inf"))
+        session.send_bytes(bytes(values))
+        error = session.receive_json()
+        assert error["error"]["field"] == "target.pose.position[0]" and error["seq"] == 9
+        session.send_bytes(tick_binary(start, seq=10))
+        tick, seq = unpack_answer(session.receive_bytes(), [7, 7], ["x"] * 14)
+        assert tick.status == "ok" and seq == 10
+    finally:
+        ws.__exit__(None, None, None)
+
+
+def test_an_infeasible_tick_is_a_normal_answer(client, start) -> None:
+    ws, session = opened(client)
+    try:
+        far = tick_json(start)
+        far["target"]["pose"]["position"][0] += 5.0
+        far["target"]["twist"] = [0.0] * 6
+        session.send_text(json.dumps(far))
+        answer = session.receive_json()
+        assert answer["type"] == "tick" and answer["status"] == "infeasible"
+        assert all(v == 0.0 for qd in answer["qd"] for v in qd)
+        session.send_text(json.dumps(tick_json(start)))
+        assert session.receive_json()["status"] == "ok"
+    finally:
+        ws.__exit__(None, None, None)
+
+
+def test_an_oversize_message_closes_with_4413(client, start) -> None:
+    ws, session = opened(client)
+    try:
+        session.send_text(json.dumps(tick_json(start, pad="x" * 5000)))
+        error = session.receive_json()["error"]
+        closing = session.receive()
+    finally:
+        ws.__exit__(None, None, None)
+    assert closing["code"] == 4413 and error["limit"] == "control_max_message_bytes"
+    works(client, start)
+
+
+def test_too_many_sessions_are_refused_with_4503(client, start) -> None:
+    held = [opened(client), opened(client)]  # control_max_sessions = 2
+    try:
+        error, code = refused(client, None)
+        assert code == 4503 and error["type"] == "Overloaded"
+        assert error["limit"] == "control_max_sessions"
+    finally:
+        held.pop()[0].__exit__(None, None, None)
+    works(client, start)  # a freed place is taken again
+    held.pop()[0].__exit__(None, None, None)
+
+
+def test_a_wrong_or_missing_token_closes_with_4401(client, start) -> None:
+    for headers in ({}, {"Authorization": "Bearer wrong"}, {"Authorization": TOKEN}):
+        error, code = refused(client, json.dumps(description()), headers=headers)
+        assert code == 4401 and error["type"] == "Unauthorized"
+    works(client, start)
+
+
+def test_an_idle_session_closes_with_4408(client, start) -> None:
+    ws, session = opened(client)
+    try:
+        error = session.receive_json()  # nothing sent for control_idle_timeout_s = 1.5 s
+        closing = session.receive()
+    finally:
+        ws.__exit__(None, None, None)
+    assert error["error"]["type"] == "RequestTimeout" and closing["code"] == 4408
+    works(client, start)
+
+
+def test_too_fast_ticks_close_with_4429(client, start) -> None:
+    ws, session = opened(client)
+    try:
+        for _ in range(300):  # control_max_rate_hz = 100: a burst of 100 at most
+            session.send_text("{}")
+        codes = []
+        for _ in range(301):
+            message = session.receive()
+            if message["type"] == "websocket.close":
+                codes.append(message["code"])
+                break
+            doc = json.loads(message["text"])
+            if doc["error"]["type"] == "RateLimited":
+                assert doc["error"]["limit"] == "control_max_rate_hz"
+    finally:
+        ws.__exit__(None, None, None)
+    assert codes == [4429]
+    works(client, start)
+
+
+# --------------------------------------------------------------------------- real server
+
+
+def _vanish(url: str, tick: bytes | None) -> None:
+    """Open a session and drop the TCP connection without a close frame."""
+    ws = connect(control_url(url), additional_headers=AUTH, proxy=None)
+    ws.send(json.dumps(description()))
+    assert json.loads(ws.recv(timeout=30))["type"] == "ready"
+    if tick is not None:
+        ws.send(tick)
+    ws.socket.setsockopt(socket.SOL_SOCKET, socket.SO_LINGER, struct.pack("ii", 1, 0))
+    ws.socket.close()  # RST: no close handshake
+
+
+def _session_after_vanishing(client: kdqp.Client) -> ControlSession:
+    """The one session place is free again once the server saw the client vanish."""
+    deadline = time.monotonic() + 20.0
+    while True:
+        try:
+            return client.control(description())
+        except ServiceUnavailableError:
+            if time.monotonic() > deadline:
+                raise
+            time.sleep(0.1)
+
+
+def test_client_control_through_a_real_server(start) -> None:
+    env = {"KDQP_API_TOKEN": TOKEN, "KDQP_CONTROL_MAX_SESSIONS": "1",
+           "KDQP_HEADER_TIMEOUT_S": "1", "KDQP_LOG_LEVEL": "warning"}
+    want = in_process(start, [start["q"]])[0]
+    pose = pose_from(start["position"], start["quat"])
+    with serve(env, workers=1) as server, kdqp.Client(server.url, token=TOKEN) as client:
+        for framing in ("json", "binary"):
+            with client.control(description(), framing=framing) as session:
+                assert session.robots == ["left", "right"]
+                tick = session.step(start["q"], pose, start["twist"], DT)
+                assert tick.status == "ok"
+                assert np.abs(np.concatenate(tick.qd) - want).max() <= 1e-12
+                with pytest.raises(RemoteRequestError) as info:
+                    session.step(start["q"][:3], pose, start["twist"], DT)
+                assert info.value.field == ("q" if framing == "json" else "header.n")
+                time.sleep(1.5)  # past the HTTP header/body timeouts: the session lives on
+                assert session.step(start["q"], pose, start["twist"], DT).status == "ok"
+        with kdqp.Client(server.url, token="wrong") as bad, pytest.raises(AuthError):
+            bad.control(description())
+        _vanish(server.url, None)  # between ticks
+        with _session_after_vanishing(client) as session:
+            assert session.step(start["q"], pose, start["twist"], DT).status == "ok"
+        _vanish(server.url, tick_binary(start))  # with a tick in flight
+        with _session_after_vanishing(client) as session:
+            assert session.step(start["q"], pose, start["twist"], DT).status == "ok"
+
+        async def one_tick() -> np.ndarray:
+            async with kdqp.AsyncClient(server.url, token=TOKEN) as aclient:
+                s = await aclient.control(description(), framing="binary")
+                async with s:
+                    tick = await s.step(start["q"], pose, start["twist"], DT)
+                return np.concatenate(tick.qd)
+
+        assert np.abs(asyncio.run(one_tick()) - want).max() <= 1e-12
+        assert server.process.poll() is None
+
+
+def test_a_full_plan_request_opens_the_same_session(client, start) -> None:
+    """Trajectories and q0 in a description are ignored (as by kdqp.Controller)."""
+    speeds = []
+    for desc in (paper_request(), description()):
+        ws, session = opened(client, desc)
+        try:
+            session.send_text(json.dumps(tick_json(start)))
+            speeds.append(np.concatenate(session.receive_json()["qd"]))
+        finally:
+            ws.__exit__(None, None, None)
+    assert np.array_equal(speeds[0], speeds[1]) and np.abs(speeds[0]).max() > 0
