@@ -46,7 +46,8 @@ from kdqp.errors import KdqpError
 
 #: Wall-clock fields of ``PlanResult.diagnostics``: they differ from run to run; every
 #: other byte of a result is reproducible.
-TIMING_FIELDS = ("plan_time_s", "solve_time_s", "step_time_s", "step_solve_time_s")
+TIMING_FIELDS = ("plan_time_s", "solve_time_s", "step_time_s", "step_solve_time_s",
+                 "setup_time_s")
 
 #: Estimated planning cost of one sample of one robot [s] (paper plan: 35 ms for
 #: 630 samples × 2 robots on this project's 2-core machine; see examples/bench_batch.py).

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import dataclasses
 import inspect
+import time
 from dataclasses import dataclass, fields
 from typing import Any
 
@@ -101,6 +102,7 @@ class PlanProblem:
         timing: How the task is timed.
         limits: The limits it was compiled under (a retimed task is held to them too).
         ik: Per robot, how a start that is not given is solved (empty: the defaults).
+        setup_time: Wall time of compiling it [s] (``diagnostics.setup_time_s``).
     """
 
     request: PlanRequest
@@ -114,6 +116,7 @@ class PlanProblem:
     timing: TimingConfig = dataclasses.field(default_factory=TimingConfig)
     limits: RequestLimits = dataclasses.field(default_factory=lambda: RequestLimits())
     ik: tuple[IKConfig, ...] = ()
+    setup_time: float = 0.0
 
     @property
     def sample_count(self) -> int:
@@ -141,12 +144,14 @@ def compile_request(request: PlanRequest | dict[str, Any], *,
         RequestError: invalid input, naming the field (``JointLimitError`` for a ``q0``
             outside the limits, ``LimitError`` beyond a limit).
     """
+    tic = time.perf_counter()
     limits = RequestLimits() if limits is None else limits
     req = parse_request(request)
     limits.check("max_robots", len(req.robots), "robots", "robots")
     if any(r.urdf is not None or r.model is not None for r in req.robots):
         req = req.model_copy(update={"robots": [
-            resolve_urdf(resolve_model(r, f"robots[{i}]"), f"robots[{i}]", limits)
+            resolve_urdf(resolve_model(r, f"robots[{i}]"), f"robots[{i}]", limits,
+                         refuse_meshes=req.collision.enabled)
             for i, r in enumerate(req.robots)]})
     _check_counts(req, limits)
     if req.solver.method == "qp" and req.solver.backend not in available_backends():
@@ -164,7 +169,8 @@ def compile_request(request: PlanRequest | dict[str, Any], *,
     return PlanProblem(req, system, _plain(SolverConfig, req.solver.model_dump()), collision,
                        _scene(req, system, collision, limits),
                        sample_times(system.start, system.end, req.dt), _weights(req, system),
-                       _starts(req, system), _timing(req), limits, _ik(req, system))
+                       _starts(req, system), _timing(req), limits, _ik(req, system),
+                       time.perf_counter() - tic)
 
 
 #: How far a planar task may leave its arms' plane [m] / tilt out of it [rad].
@@ -260,15 +266,19 @@ def _check_counts(req: PlanRequest, limits: RequestLimits) -> None:
 
 
 # -- robots --------------------------------------------------------------------------------
-def resolve_urdf(spec: RobotSpec, field: str, limits: RequestLimits | None = None
-                 ) -> RobotSpec:
+def resolve_urdf(spec: RobotSpec, field: str, limits: RequestLimits | None = None, *,
+                 refuse_meshes: bool = True) -> RobotSpec:
     """Replace an inline URDF by the joints, tool and collision links it describes.
 
     The URDF comes as text only; no file or URL it names is opened. Its chain's joints
-    count against ``max_joints``.
+    count against ``max_joints``. A ``<collision>`` mesh on the chain is refused
+    (``refuse_meshes``, unless the spec gives its own ``links``): its file cannot be read
+    here, and dropping it would plan without that shape (``kdqp.Client`` converts such a
+    URDF where its meshes are; the request compiler passes ``collision.enabled``).
 
     Raises:
-        RequestError: the URDF is invalid, under ``{field}.…``; LimitError beyond a limit.
+        RequestError: the URDF is invalid, under ``{field}.…`` (a mesh collision shape:
+            ``{field}.urdf.link[NAME]``); LimitError beyond a limit.
     """
     if spec.urdf is None:
         return spec
@@ -277,7 +287,8 @@ def resolve_urdf(spec: RobotSpec, field: str, limits: RequestLimits | None = Non
     if not spec.base_link or not spec.tool_link:
         raise RequestError(f"{field}.urdf", "base_link and tool_link are required with urdf")
     try:
-        converted = from_urdf(spec.urdf, spec.base_link, spec.tool_link)
+        converted = from_urdf(spec.urdf, spec.base_link, spec.tool_link,
+                              on_mesh="refuse" if refuse_meshes and not spec.links else "skip")
     except RequestError as exc:
         raise RequestError(f"{field}.{exc.field}", exc.reason) from None
     n = len(converted.joints)
@@ -348,8 +359,9 @@ def _check_options(factory: Any, options: dict[str, Any], field: str) -> None:
 
 
 def robot_from_spec(spec: RobotSpec, field: str) -> Robot:
-    """Build a :class:`~kdqp.robot.Robot` from its request entry (resolving an inline URDF)."""
-    spec = resolve_urdf(resolve_model(spec, field), field)
+    """Build a :class:`~kdqp.robot.Robot` from its request entry (resolving an inline URDF;
+    its kinematics only, so collision meshes are not needed)."""
+    spec = resolve_urdf(resolve_model(spec, field), field, refuse_meshes=False)
     joints = []
     for j in spec.joints:
         joints.append(Joint(

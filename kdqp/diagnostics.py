@@ -170,6 +170,15 @@ def _recorded_clearance(records: Sequence[StepRecord], out: PlanOutput) -> dict[
     return _clearance_figures(clearances, sum(c.held for c in clearances))
 
 
+def _hull_error(request: PlanRequest) -> float | None:
+    """Largest ``hull_error_m`` of the request's mesh shapes [m] (``None``: none given)."""
+    shapes = [link.shape for r in request.robots for link in r.links]
+    shapes += [o.shape for o in request.obstacles]
+    shapes += [link.shape for link in getattr(request.task, "object_links", [])]
+    errors = [s.hull_error_m for s in shapes if s.type == "mesh" and s.hull_error_m is not None]
+    return max(errors) if errors else None
+
+
 def to_result(problem: PlanProblem, out: PlanOutput, task_time: Array | None = None,
               delay: float | None = None) -> PlanResult:
     """The result document of a planner run on ``problem``.
@@ -190,7 +199,8 @@ def to_result(problem: PlanProblem, out: PlanOutput, task_time: Array | None = N
         "max_closure_error_rad": float(clo_rad.max()),
         "sample_task_error_m": task_m.tolist(), "sample_closure_error_m": clo_m.tolist(),
         "delay_s": delay, **_limit_figures(system, out), **_step_figures(out.records, out),
-        **_motion_figures(system, out, qdd, jerk)}
+        **_motion_figures(system, out, qdd, jerk), "setup_time_s": problem.setup_time,
+        "max_hull_error_m": _hull_error(problem.request)}
     if problem.solver.method == "qp":
         figures.update(_recorded_clearance(out.records, out))
     elif problem.scene is not None and problem.scene.pairs:

@@ -465,7 +465,12 @@ def test_plan_with_inline_urdf_matches_plan_with_joints() -> None:
     start = robot_from_spec(spec, "r").tool_in_world(q0)
     inline = {"name": "arm", "urdf": text, "base_link": "panda_link0",
               "tool_link": "panda_hand_tcp", "q0": q0}
-    a = kdqp.plan(_track_request(inline, start)).arrays()
+    # Its collision meshes cannot be read from the text: refused, never dropped silently.
+    with pytest.raises(RequestError) as info:
+        kdqp.plan(_track_request(inline, start))
+    assert info.value.field == "robots[0].urdf.link[panda_link0]"
+    assert "kdqp.Client" in info.value.reason
+    a = kdqp.plan(_track_request(inline, start) | {"collision": {"enabled": False}}).arrays()
     b = kdqp.plan(_track_request(spec.model_dump(exclude_defaults=True) | {"q0": q0},
                                  start)).arrays()
     assert a.status == b.status == "ok"
@@ -473,7 +478,8 @@ def test_plan_with_inline_urdf_matches_plan_with_joints() -> None:
     assert np.ptp(a.robots[0].q, axis=0).max() > 0.01
     # The same request with a path instead of text is refused, the file is never read.
     with pytest.raises(RequestError) as info:
-        kdqp.plan(_track_request(inline | {"urdf": str(PANDA)}, start))
+        kdqp.plan(_track_request(inline | {"urdf": str(PANDA)}, start)
+                  | {"collision": {"enabled": False}})
     assert str(info.value.field).endswith("urdf") and "allow_files" in str(info.value)
 
 
