@@ -24,6 +24,13 @@ Exceptions (all :class:`~kdqp.errors.KdqpError`)::
         └── ServiceUnreachableError  no connection (refused, DNS, connect timeout)
 
 so code written for :func:`kdqp.plan` keeps working.
+
+URDF robots are converted here, before a plan is sent: the service reads URDF text only
+and refuses collision meshes it cannot read, so every ``robots[i].urdf`` (text or a
+file path) becomes its joints, tool and collision links on this machine, meshes read
+through ``package_dirs``/``mesh_dir`` and their hulls simplified to
+``max_hull_vertices`` (:func:`kdqp.models.convert.convert_request`). The conversion's
+wall time is added to the result's ``diagnostics.setup_time_s``.
 """
 
 from __future__ import annotations
@@ -39,6 +46,9 @@ import httpx
 from pydantic import ValidationError
 
 from kdqp.errors import KdqpError, RequestError, UnreachableError
+from kdqp.models.convert import Converted, convert_request
+from kdqp.models.hulls import DEFAULT_MAX_HULL_VERTICES, check_budget
+from kdqp.models.urdf import PackageDirs
 from kdqp.schemas import PlanRequest, PlanResult, RobotSpec
 from kdqp.service.errors import PLANNING_ERRORS, read_envelope, status_of
 
@@ -206,6 +216,12 @@ def _result(content: bytes | dict[str, Any], status: int = 200) -> PlanResult:
                           kind="InvalidResult") from None
 
 
+def _with_setup(result: PlanResult, local: Converted) -> PlanResult:
+    """``result`` with the local conversion's time added to its ``setup_time_s``."""
+    result.diagnostics.setup_time_s += local.setup_time_s
+    return result
+
+
 def _job_result(job: dict[str, Any]) -> PlanResult:
     """Result of a finished job, or its error raised."""
     if job["state"] == "done":
@@ -285,15 +301,24 @@ class _BaseClient:
         token: Bearer token (the service's ``KDQP_API_TOKEN``), if any.
         retries: How many times an idempotent call answered 503 with ``Retry-After`` is
             repeated, after waiting that long (at most :data:`MAX_RETRY_WAIT`); 0: never.
+        urdf: Options of the local URDF conversion (``package_dirs``, ``mesh_dir``,
+            ``max_hull_vertices``; see :func:`kdqp.models.convert.convert_request`).
     """
 
-    def __init__(self, token: str | None, retries: int = DEFAULT_RETRIES) -> None:
+    def __init__(self, token: str | None, retries: int = DEFAULT_RETRIES,
+                 urdf: dict[str, Any] | None = None) -> None:
         self._headers = {"Accept": "application/json"}
         if token:
             self._headers["Authorization"] = f"Bearer {token}"
         if isinstance(retries, bool) or not isinstance(retries, int) or retries < 0:
             raise ValueError("retries must be an integer ≥ 0")
         self._retries = retries
+        self._urdf = dict(urdf or {})
+        check_budget(self._urdf.get("max_hull_vertices", DEFAULT_MAX_HULL_VERTICES))
+
+    def _local(self, request: PlanRequest | dict[str, Any]) -> Converted:
+        """The request with its URDF robots converted here (meshes read, hulls built)."""
+        return convert_request(request, **self._urdf)
 
     def _retry_wait(self, call: _Call[Any], response: httpx.Response, attempt: int
                     ) -> float | None:
@@ -321,12 +346,13 @@ class _BaseClient:
                      lambda r: RobotSpec.model_validate(_json_object(r)))
 
     @staticmethod
-    def _plan(request: PlanRequest | dict[str, Any]) -> _Call[PlanResult]:
-        return _plan_call("/v1/plan", request, lambda r: _result(_checked(r).content))
+    def _plan(local: Converted) -> _Call[PlanResult]:
+        return _plan_call("/v1/plan", local.request, lambda r: _with_setup(
+            _result(_checked(r).content), local))
 
     @staticmethod
-    def _submit(request: PlanRequest | dict[str, Any]) -> _Call[str]:
-        return _plan_call("/v1/plans", request, lambda r: str(_json_object(r)["id"]))
+    def _submit(local: Converted) -> _Call[str]:
+        return _plan_call("/v1/plans", local.request, lambda r: str(_json_object(r)["id"]))
 
     @staticmethod
     def _job(job_id: str) -> _Call[dict[str, Any]]:
@@ -356,13 +382,22 @@ class Client(_BaseClient):
         transport: An httpx transport (tests: a transport over the app in process).
         retries: Retries of a call answered 503 with ``Retry-After`` (every call of the
             client is idempotent: reads, plans and cancels); 0 turns them off.
+        package_dirs: Where ``package://`` mesh URIs of a robot's URDF resolve
+            (``{package: folder}`` or folders holding packages).
+        mesh_dir: Folder relative mesh paths of URDF *text* resolve from (a URDF file's
+            own folder otherwise).
+        max_hull_vertices: Vertex budget of each mesh's convex hull (default
+            :data:`~kdqp.models.hulls.DEFAULT_MAX_HULL_VERTICES`; 4 … 4096).
     """
 
     def __init__(self, base_url: str = "http://127.0.0.1:8000", token: str | None = None,
                  timeout: float = DEFAULT_TIMEOUT,
                  transport: httpx.BaseTransport | None = None,
-                 retries: int = DEFAULT_RETRIES) -> None:
-        super().__init__(token, retries)
+                 retries: int = DEFAULT_RETRIES, *,
+                 package_dirs: PackageDirs = (), mesh_dir: str | None = None,
+                 max_hull_vertices: int = DEFAULT_MAX_HULL_VERTICES) -> None:
+        super().__init__(token, retries, {"package_dirs": package_dirs, "mesh_dir": mesh_dir,
+                                          "max_hull_vertices": max_hull_vertices})
         self._http = httpx.Client(base_url=base_url, headers=self._headers, timeout=timeout,
                                   transport=transport)
 
@@ -409,7 +444,8 @@ class Client(_BaseClient):
         """Plan through the service.
 
         Args:
-            request: The plan request.
+            request: The plan request; a robot's ``urdf`` (text or a file path) is
+                converted here, meshes included (see the module notes).
             progress: ``True`` for a tqdm bar, or a callback ``(done, total)``; then the
                 plan runs as a job (``POST /v1/plans``) polled until done.
 
@@ -419,13 +455,15 @@ class Client(_BaseClient):
         Raises:
             RemoteError: an error answer (a subclass per status), or no answer.
         """
+        local = self._local(request)
         if progress:
-            return self.wait(self.submit(request), progress=progress)
-        return self._do(self._plan(request))
+            return _with_setup(self.wait(self._do(self._submit(local)), progress=progress),
+                               local)
+        return self._do(self._plan(local))
 
     def submit(self, request: PlanRequest | dict[str, Any]) -> str:
-        """Start a planning job; returns its id."""
-        return self._do(self._submit(request))
+        """Start a planning job (URDF robots converted here first); returns its id."""
+        return self._do(self._submit(self._local(request)))
 
     def control(self, description: PlanRequest | dict[str, Any], *, framing: str = "json",
                 timeout: float = 10.0) -> ControlSession:
@@ -482,13 +520,19 @@ class AsyncClient(_BaseClient):
         timeout: Timeout of one HTTP exchange [s].
         transport: An httpx async transport (tests: ``httpx.ASGITransport(app=app)``).
         retries: Retries of a call answered 503 with ``Retry-After`` (see :class:`Client`).
+        package_dirs: Where ``package://`` mesh URIs resolve (see :class:`Client`).
+        mesh_dir: Folder relative mesh paths of URDF text resolve from.
+        max_hull_vertices: Vertex budget of each mesh's convex hull.
     """
 
     def __init__(self, base_url: str = "http://127.0.0.1:8000", token: str | None = None,
                  timeout: float = DEFAULT_TIMEOUT,
                  transport: httpx.AsyncBaseTransport | None = None,
-                 retries: int = DEFAULT_RETRIES) -> None:
-        super().__init__(token, retries)
+                 retries: int = DEFAULT_RETRIES, *,
+                 package_dirs: PackageDirs = (), mesh_dir: str | None = None,
+                 max_hull_vertices: int = DEFAULT_MAX_HULL_VERTICES) -> None:
+        super().__init__(token, retries, {"package_dirs": package_dirs, "mesh_dir": mesh_dir,
+                                          "max_hull_vertices": max_hull_vertices})
         self._http = httpx.AsyncClient(base_url=base_url, headers=self._headers,
                                        timeout=timeout, transport=transport)
 
@@ -533,14 +577,17 @@ class AsyncClient(_BaseClient):
 
     async def plan(self, request: PlanRequest | dict[str, Any], *,
                    progress: ProgressArg = False) -> PlanResult:
-        """Plan through the service (see :meth:`Client.plan`)."""
+        """Plan through the service (see :meth:`Client.plan`; URDF robots are converted
+        in a worker thread)."""
+        local = await asyncio.to_thread(self._local, request)
         if progress:
-            return await self.wait(await self.submit(request), progress=progress)
-        return await self._do(self._plan(request))
+            job_id = await self._do(self._submit(local))
+            return _with_setup(await self.wait(job_id, progress=progress), local)
+        return await self._do(self._plan(local))
 
     async def submit(self, request: PlanRequest | dict[str, Any]) -> str:
-        """Start a planning job; returns its id."""
-        return await self._do(self._submit(request))
+        """Start a planning job (URDF robots converted here first); returns its id."""
+        return await self._do(self._submit(await asyncio.to_thread(self._local, request)))
 
     async def control(self, description: PlanRequest | dict[str, Any], *,
                       framing: str = "json", timeout: float = 10.0) -> AsyncControlSession:

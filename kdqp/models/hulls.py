@@ -23,6 +23,7 @@ never larger than the true one, and smaller by at most ``error_m``.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from scipy.spatial import ConvexHull, QhullError
@@ -31,7 +32,7 @@ from kdqp.collision.distance import closest_on_triangles
 from kdqp.se3 import Array
 
 __all__ = ["DEFAULT_MAX_HULL_VERTICES", "MAX_HULL_VERTICES", "MIN_HULL_VERTICES", "Hull",
-           "HullError", "distance_to_hull", "simplify_hull"]
+           "HullError", "check_budget", "distance_to_hull", "simplify_hull"]
 
 #: Default vertex budget of a mesh's convex hull (``max_hull_vertices``).
 DEFAULT_MAX_HULL_VERTICES = 32
@@ -150,6 +151,19 @@ def _enclosing(sub: Array, points: Array) -> Array:
     return centre + grow * (sub - centre)
 
 
+def check_budget(max_vertices: Any) -> int:
+    """``max_vertices`` as a vertex budget.
+
+    Raises:
+        ValueError: not an integer in ``[MIN_HULL_VERTICES, MAX_HULL_VERTICES]``.
+    """
+    if isinstance(max_vertices, bool) or not isinstance(max_vertices, int | np.integer) or \
+            not MIN_HULL_VERTICES <= max_vertices <= MAX_HULL_VERTICES:
+        raise ValueError(f"max_hull_vertices must be an integer in [{MIN_HULL_VERTICES}, "
+                         f"{MAX_HULL_VERTICES}]")
+    return int(max_vertices)
+
+
 def simplify_hull(points: Array, max_vertices: int = DEFAULT_MAX_HULL_VERTICES) -> Hull:
     """Convex hull of ``points`` with at most ``max_vertices`` vertices, enclosing them.
 
@@ -165,19 +179,16 @@ def simplify_hull(points: Array, max_vertices: int = DEFAULT_MAX_HULL_VERTICES) 
         HullError: the points have no solid hull.
         ValueError: ``max_vertices`` out of range.
     """
-    if isinstance(max_vertices, bool) or not isinstance(max_vertices, int | np.integer) or \
-            not MIN_HULL_VERTICES <= max_vertices <= MAX_HULL_VERTICES:
-        raise ValueError(f"max_hull_vertices must be an integer in [{MIN_HULL_VERTICES}, "
-                         f"{MAX_HULL_VERTICES}]")
+    budget = check_budget(max_vertices)
     pts = np.asarray(points, dtype=np.float64)
     if pts.ndim != 2 or pts.shape[1] != 3 or pts.shape[0] < 4:
         raise HullError("needs at least 4 points [x, y, z]")
     if not np.all(np.isfinite(pts)):
         raise HullError("points must be finite")
     full = pts[_hull(pts).vertices]
-    if len(full) <= max_vertices:
+    if len(full) <= budget:
         return Hull(full, len(full), 0.0)
-    out = _enclosing(full[_greedy_subset(full, int(max_vertices))], full)
+    out = _enclosing(full[_greedy_subset(full, budget)], full)
     out = out[_hull(out).vertices]
     error = max(float(distance_to_hull(out, full).max()),
                 float(distance_to_hull(full, out).max()))

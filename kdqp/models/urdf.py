@@ -76,10 +76,9 @@ from kdqp import bounds
 from kdqp.errors import RequestError, abbreviate
 from kdqp.models.hulls import (
     DEFAULT_MAX_HULL_VERTICES,
-    MAX_HULL_VERTICES,
-    MIN_HULL_VERTICES,
     Hull,
     HullError,
+    check_budget,
     simplify_hull,
 )
 from kdqp.schemas import JointSpec, LinkShape, Pose, RobotSpec, request_error
@@ -626,10 +625,10 @@ def from_urdf(text_or_path: str, base_link: str, tool_link: str, name: str | Non
         URDFError: naming the field at fault (``urdf``, ``base_link``, ``tool_link``,
             ``urdf.joint[NAME]``, ``urdf.link[NAME]``, ``max_hull_vertices``).
     """
-    if isinstance(max_hull_vertices, bool) or not isinstance(max_hull_vertices, int) or \
-            not MIN_HULL_VERTICES <= max_hull_vertices <= MAX_HULL_VERTICES:
-        raise URDFError("max_hull_vertices", f"must be an integer in [{MIN_HULL_VERTICES}, "
-                        f"{MAX_HULL_VERTICES}]")
+    try:
+        check_budget(max_hull_vertices)
+    except ValueError as exc:
+        raise URDFError("max_hull_vertices", str(exc)) from None
     text, base_dir = _read_source(text_or_path, allow_files)
     if mesh_dir is not None:
         base_dir = Path(mesh_dir).resolve()
