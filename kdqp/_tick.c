@@ -321,7 +321,7 @@ static int first_solve(Step *s, const double *targets, double h, const double *p
 typedef struct {
     const double *q, *targets, *nxt, *previous, *earlier, *predicted;
     double h, previous_dt;
-    int stops, correct;
+    int stops, correct, want_kinematics;
 } StepInput;
 
 /* The whole step; STEP_OK with x, q_next (s->qn) and the kinematics at q_next. */
@@ -343,6 +343,11 @@ static int run_step(Step *s, const StepInput *in, int *corrections, double *erro
         }
     }
     *solve_time = now_seconds() - tic;
+    if (!in->correct && !in->want_kinematics) {  /* a controller's tick: nothing to check */
+        *corrections = 0;
+        *error = NAN;
+        return STEP_OK;
+    }
     kinematics(s, s->qn, s->prefix_n, s->screws_n, s->tools_n, s->qq);
     double gap = kd_pose_gap(s->n_r, s->tools_n, in->nxt);
     int count = 0;
@@ -595,6 +600,7 @@ static PyObject *step_call(Step *s, PyObject *args) {
         goto done;
     }
     si.q = in[0].buf;
+    si.want_kinematics = out[2].len != 0;
     si.targets = in[1].buf;
     si.nxt = in[2].buf;
     int corrections = 0;
@@ -720,6 +726,23 @@ static void tick_remember(Step *s, const double *used_speed0, int has_used0, dou
     s->previous_dt = dt;
 }
 
+/* A C-contiguous float64 buffer of obj (writable when asked); TypeError otherwise. */
+static int get_doubles(PyObject *obj, Py_buffer *view, const char *name, int writable) {
+    const int flags = PyBUF_C_CONTIGUOUS | PyBUF_FORMAT | (writable ? PyBUF_WRITABLE : 0);
+    if (PyObject_GetBuffer(obj, view, flags) < 0) {
+        return 0;
+    }
+    const char *f = view->format;
+    if (view->itemsize != 8 || f == NULL ||
+        !(strcmp(f, "d") == 0 || strcmp(f, "<d") == 0 || strcmp(f, "=d") == 0)) {
+        PyBuffer_Release(view);
+        memset(view, 0, sizeof(*view));
+        PyErr_Format(PyExc_TypeError, "%s must be a C-contiguous float64 array", name);
+        return 0;
+    }
+    return 1;
+}
+
 static int all_finite(const double *v, Py_ssize_t count) {
     for (Py_ssize_t i = 0; i < count; i++) {
         if (!isfinite(v[i])) {
@@ -734,16 +757,24 @@ static int all_finite(const double *v, Py_ssize_t count) {
  *   pose: carry 4x4 (object), track R x 4 x 4; twist: 6, or R x 6 (one per tool);
  *   qd_previous: empty (the previous tick's answer) or nj; active: joints at their speed
  *   limit. On code 1 (also for a non-finite input) nothing is written or remembered: the
- *   Python tick redoes it.
+ *   Python tick redoes it. Every array must be C-contiguous float64 (TypeError otherwise).
  */
 static PyObject *tick_call(Step *s, PyObject *args) {
     Py_buffer b[5], out;
+    PyObject *obj[5];
     double dt;
     memset(b, 0, sizeof(b));
-    if (!PyArg_ParseTuple(args, "y*y*y*dy*w*", &b[0], &b[1], &b[2], &dt, &b[3], &out)) {
+    memset(&out, 0, sizeof(out));
+    if (!PyArg_ParseTuple(args, "OOOdOO", &obj[0], &obj[1], &obj[2], &dt, &obj[3], &obj[4])) {
         return NULL;
     }
     PyObject *result = NULL;
+    const char *names[5] = {"q", "pose", "twist", "qd_previous", "qd_out"};
+    for (int i = 0; i < 5; i++) {
+        if (!get_doubles(obj[i], i == 4 ? &out : &b[i], names[i], i == 4)) {
+            goto done;
+        }
+    }
     const Py_ssize_t n_pose = s->n_grasps ? 16 : (Py_ssize_t)s->n_r * 16;
     const int per_tool = b[2].len == (Py_ssize_t)s->n_r * 48 && !s->n_grasps;
     const double *qd_prev = NULL;
@@ -772,7 +803,7 @@ static PyObject *tick_call(Step *s, PyObject *args) {
         task_error = kd_pose_gap(s->n_r, s->tools, s->desired);
         const double *speed0 = qd_prev != NULL ? qd_prev : (s->has_speed0 ? s->speed0 : NULL);
         StepInput in = {q, s->targets, s->nxt, speed0, s->has_speed1 ? s->speed1 : NULL,
-                        s->has_pred ? s->pred : NULL, dt, s->previous_dt, 0, 0};
+                        s->has_pred ? s->pred : NULL, dt, s->previous_dt, 0, 0, 0};
         int corrections = 0;
         double error = 0.0, solve_time = 0.0;
         code = run_step(s, &in, &corrections, &error, &solve_time);
@@ -789,9 +820,13 @@ static PyObject *tick_call(Step *s, PyObject *args) {
     result = Py_BuildValue("(idi)", code, task_error, active);
 done:
     for (int i = 0; i < 4; i++) {
-        PyBuffer_Release(&b[i]);
+        if (b[i].obj != NULL) {
+            PyBuffer_Release(&b[i]);
+        }
     }
-    PyBuffer_Release(&out);
+    if (out.obj != NULL) {
+        PyBuffer_Release(&out);
+    }
     return result;
 }
 

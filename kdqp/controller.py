@@ -22,8 +22,8 @@ from __future__ import annotations
 import copy
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass, field
-from typing import Any
+from dataclasses import dataclass
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -43,9 +43,8 @@ __all__ = ["Controller", "Followed", "Tick"]
 _EMPTY = np.zeros(0)
 
 
-@dataclass(frozen=True)
-class Tick:
-    """What one tick decided.
+class Tick(NamedTuple):
+    """What one tick decided (a named tuple: cheap to make at every tick).
 
     Attributes:
         qd: Per robot, the joint speeds to hold over the tick (n_i,) [rad/s] or [m/s]
@@ -64,7 +63,7 @@ class Tick:
     message: str
     task_error: float
     clearance: float | None
-    active: list[str] = field(default_factory=list)
+    active: Sequence[str] = ()
     time_s: float = 0.0
 
 
@@ -204,12 +203,15 @@ class Controller:
         """The tick in C, or ``None`` (redo it in Python)."""
         assert self.compiled is not None
         qd = np.empty(self.planner.n_joints)
-        code, error, active = self.compiled.tick(
-            np.ascontiguousarray(q_measured, dtype=float),
-            np.ascontiguousarray(target_pose, dtype=float),
-            np.ascontiguousarray(target_twist, dtype=float), float(dt),
-            _EMPTY if qd_previous is None else np.ascontiguousarray(qd_previous, dtype=float),
-            qd)
+        held = _EMPTY if qd_previous is None else qd_previous
+        try:  # float64 arrays go in as they are
+            code, error, active = self.compiled.tick(q_measured, target_pose, target_twist,
+                                                     dt, held, qd)
+        except TypeError:
+            code, error, active = self.compiled.tick(*(
+                np.ascontiguousarray(v, dtype=float) for v in (q_measured, target_pose,
+                                                               target_twist)), float(dt),
+                np.ascontiguousarray(held, dtype=float), qd)
         if code:
             return None
         self._k += 1

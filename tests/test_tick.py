@@ -279,3 +279,19 @@ def test_non_finite_measurements_take_the_python_tick() -> None:
     b = slow.step(q, traj.poses(0.0)[0], traj.twists(0.0)[0], 0.01)
     assert a.status == b.status != "ok"
     assert all(np.all(np.isfinite(v)) for v in a.qd)
+
+
+def test_a_tick_takes_lists_too() -> None:
+    description, problem = _tray()
+    traj = next(c.trajectory for c in problem.system.chains if c.trajectory is not None)
+    first, second = _controllers(description)
+    second.compiled = first.compiled.__class__(  # a second compiled controller
+        first.planner.group, first.planner.equality.layout, first.problem.solver,
+        first.planner.constraints, first.planner.objectives, 3, first._grasps)
+    second.reset()
+    q = solve_start(problem)
+    pose, twist = traj.poses(0.0)[0], traj.twists(0.0)[0]
+    a = first.step(q, pose, twist, 0.01)
+    b = second.step(q.tolist(), pose.tolist(), list(twist), 0.01)  # lists, converted
+    assert a.status == b.status == "ok"
+    assert np.array_equal(np.concatenate(a.qd), np.concatenate(b.qd))
