@@ -392,7 +392,7 @@ def report(results: dict[str, dict[str, Any]], dt: float) -> None:
                   f"{r['max_task_error_m']:>12.1e}{closure:>12}{r['failed_ticks']:>8d}")
 
 
-def run(duration: float = 3.0, dt: float = 1e-3, *, repeat: int = 3,
+def run(duration: float = 4.0, dt: float = 1e-3, *, repeat: int = 3,
         libraries: tuple[str, ...] = LIBRARIES, verbose: bool = True) -> dict[str, Any]:
     """Every library on both tasks.
 
@@ -420,7 +420,7 @@ def run(duration: float = 3.0, dt: float = 1e-3, *, repeat: int = 3,
 def main(argv: list[str] | None = None) -> int:
     """Command line entry point: print the table and write the JSON."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--duration", type=float, default=3.0, help="motion length [s]")
+    parser.add_argument("--duration", type=float, default=4.0, help="motion length [s]")
     parser.add_argument("--dt", type=float, default=1e-3, help="tick [s]")
     parser.add_argument("--repeat", type=int, default=3)
     parser.add_argument("--only", default=",".join(LIBRARIES))

@@ -18,10 +18,12 @@ The closure error (the two grasps' disagreement on the tray pose) and the task e
 (tool poses against their targets) are measured on the true joints: the lag, not the
 noise, dominates them (≈1e-5 m with τ = 3 ms).
 
-The defaults (σ = 1e-6 rad, gain 0.2) keep every tick ``ok``. Larger noise with the same
-gain asks for speed corrections whose jerk exceeds Franka's jerk limits (e.g. σ = 1e-5
-rad, gain 0.2: most ticks infeasible, answered with zero speeds); a smaller gain
-tolerates more noise (σ = 1e-5 rad, gain 0.05: about 2 infeasible ticks in 500).
+The defaults (σ = 1e-6 rad, gain 0.2) keep every tick ``ok``. More noise asks, sooner or
+later, for a correction whose jerk exceeds Franka's jerk limits (3750 rad/s³ on joint
+2): that tick is ``infeasible`` and answered with zero speeds, the robot falls behind the
+moving tray and the following ticks stay infeasible (measured over the 4 s: σ = 3e-6 rad,
+gain 0.2: 3945 of 4000 ticks not ok; σ = 1e-5 rad, gain 0.05: 2766). The summary's
+"not ok" count shows it.
 
 Figures (headless, matplotlib Agg) go to ``--out`` (default ``examples/out/``):
 ``online_tray_closure.png`` (closure and task error against time) and
