@@ -18,7 +18,11 @@ Measured over the planned states of the whole task:
   (fcl query + exact polish) with its fcl share;
 * the QP step with and without collision avoidance (median, from the planner), and the
   whole planner step with and without it: the target of the issue is the whole step
-  with collision ≤ 250 µs median on 2 cores (``whole_step_within_target``).
+  with collision ≤ 250 µs median on 2 cores (``whole_step_within_target``);
+* ``mesh_robot_*``: an xArm7 loaded from its URDF with mesh collision shapes
+  (example-robot-data), tracking a line past a ball, at the default hull budget
+  (``max_hull_vertices`` 32) and with the full hulls: the load time, the largest hull's
+  vertices, the reported hull error and the median whole step (:func:`mesh_robot`).
 
 Run ``python examples/bench_collision.py``; ``run()`` returns the figures as a dict.
 """
@@ -46,6 +50,8 @@ from kdqp.scenes import bench_obstacles, scene_request
 from kdqp.terms import StepContext
 
 TARGET_US = 250.0
+#: The xArm7's start for the mesh-robot figures [rad].
+XARM_Q0 = [0.0, -0.3, 0.0, 0.9, 0.0, 1.2, 0.0]
 
 
 def _contexts(request: dict[str, Any], result: kdqp.PlanResult) -> list[StepContext]:
@@ -114,6 +120,61 @@ def _whole_step_us(request: dict[str, Any]) -> float:
                for _ in range(3)) * 1e6
 
 
+def _xarm_request(budget: int, dt: float) -> tuple[dict[str, Any], float]:
+    """The xArm7 track request with hulls of at most ``budget`` vertices, and its load
+    time [s]."""
+    from importlib.metadata import distribution
+    from pathlib import Path
+
+    from kdqp.compile import robot_from_spec
+    from kdqp.models import load_urdf
+
+    robots = Path(str(distribution("example-robot-data").locate_file(
+        "cmeel.prefix/share/example-robot-data/robots")))
+    tic = time.perf_counter()
+    spec = load_urdf(robots / "xarm_description/urdf/xarm7.urdf", "link_base", "link_eef",
+                     name="arm", package_dirs={"example-robot-data": robots.parent},
+                     max_hull_vertices=budget)
+    load_s = time.perf_counter() - tic
+    start = robot_from_spec(spec, "arm").tool_in_world(XARM_Q0)
+    end = start.copy()
+    end[:3, 3] += [0.0, 0.1, 0.05]
+    poses = [kdqp.schemas.Pose.from_matrix(m).model_dump() for m in (start, end)]
+    ball = {"name": "ball", "shape": {"type": "sphere", "radius": 0.05},
+            "pose": {"position": [start[0, 3], start[1, 3] + 0.25, start[2, 3]]}}
+    return {"robots": [spec.model_dump(mode="json", exclude_none=True) | {"q0": XARM_Q0}],
+            "obstacles": [ball], "dt": dt,
+            "task": {"kind": "track", "tools": [{"robot": "arm", "trajectory": {
+                "times": [0.0, 1.0], "poses": poses}}]}}, load_s
+
+
+def mesh_robot(quick: bool = False) -> dict[str, Any]:
+    """The xArm7 with mesh collision shapes at the default hull budget and unsimplified.
+
+    Returns:
+        Per case (``default``: :data:`~kdqp.models.hulls.DEFAULT_MAX_HULL_VERTICES`,
+        ``full``: the whole hulls), keys ``mesh_robot_<case>_...``: load time [s], largest
+        hull [vertices], ``max_hull_error_m`` [m], median whole step [µs], status.
+    """
+    from kdqp.models.hulls import DEFAULT_MAX_HULL_VERTICES, MAX_HULL_VERTICES
+
+    out: dict[str, Any] = {}
+    for case, budget in (("default", DEFAULT_MAX_HULL_VERTICES), ("full", MAX_HULL_VERTICES)):
+        request, load_s = _xarm_request(budget, 0.1 if quick else 0.02)
+        result = kdqp.plan(request)
+        d = result.diagnostics
+        key = f"mesh_robot_{case}"
+        out.update({
+            f"{key}_load_s": load_s,
+            f"{key}_hull_vertices_max": max(len(link["shape"].get("vertices", ()))
+                                            for link in request["robots"][0]["links"]),
+            f"{key}_max_hull_error_m": d.max_hull_error_m,
+            f"{key}_whole_step_median_us": statistics.median(d.step_time_s) * 1e6,
+            f"{key}_min_clearance_m": d.min_clearance_m,
+            f"{key}_status": result.status})
+    return out
+
+
 def run(quick: bool = False) -> dict[str, Any]:
     """Run the benchmark and return its figures."""
     request = scene_request("qp", bench_obstacles(), corrector_iterations=2)
@@ -172,6 +233,7 @@ def run(quick: bool = False) -> dict[str, Any]:
         "max_task_error_m": result.diagnostics.max_task_error_m,
     }
     out.update(_cylinder_pair(50 if quick else 200))
+    out.update(mesh_robot(quick))
     return out
 
 
