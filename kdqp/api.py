@@ -17,7 +17,18 @@ from kdqp.schemas import PlanRequest, PlanResult
 from kdqp.se3 import Array
 from kdqp.start import solve_start
 from kdqp.terms import Objective
-from kdqp.timing import LIMIT_SHARES, TimingError, keeps_pace, path_of, retime, time_path
+from kdqp.timing import (
+    LIMIT_SHARES,
+    MAX_TIMINGS,
+    TimingError,
+    export_ratio,
+    fitted_timing,
+    keeps_pace,
+    next_share,
+    path_of,
+    retime,
+    time_path,
+)
 
 __all__ = ["REFERENCE_WEIGHT", "plan", "planner_of", "run_problem"]
 
@@ -86,18 +97,24 @@ def _run_timed(problem: PlanProblem, q0: Array, progress: ProgressCallback | Non
         out = dataclasses.replace(path.output, message=f"on the path ({mode} timing): "
                                   f"{path.output.message}")
         return to_result(problem, out)
-    for share in LIMIT_SHARES:
+    share = LIMIT_SHARES[0]
+    for _ in range(MAX_TIMINGS):
         try:
-            timing = time_path(problem, path, share)
+            bang = time_path(problem, path, share)
         except TimingError as exc:
             return to_result(problem, _stopped_at_start(path.output, str(exc)))
-        if mode == "scaled" and keeps_pace(timing):  # no limit binds: the given plan
+        if mode == "scaled" and keeps_pace(bang):  # no limit binds: the given plan
             out = planner_of(problem).run(q0, progress)
             return to_result(problem, out, delay=0.0)
-        timed = retime(problem, timing, problem.limits.max_samples)
-        follow = PathReference(path.along(timing), timed.problem.times,
+        timed = retime(problem, fitted_timing(problem, path, bang, share),
+                       problem.limits.max_samples)
+        follow = PathReference(path.along(timed.timing), timed.problem.times,
                                np.concatenate(problem.weights), REFERENCE_WEIGHT)
         out = planner_of(timed.problem, [follow]).run(q0, progress)
-        if out.status != "infeasible":
+        result = to_result(timed.problem, out, timed.task_time, timed.delay)
+        ratio = export_ratio(timed.problem, result) if out.status == "ok" else 0.0
+        lower = next_share(share, out.status, ratio)
+        if lower is None:
             break
-    return to_result(timed.problem, out, timed.task_time, timed.delay)
+        share = lower
+    return result

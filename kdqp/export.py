@@ -4,48 +4,38 @@ Sample semantics
 ================
 
 kdqp's ``qd[k]`` (``k < K−1``) is the speed *held* over ``[t_k, t_{k+1})``, so
-``q[k+1] = q[k] + h_k qd[k]`` with ``h_k = t_{k+1} − t_k``: it is the mean speed of the
-step, the exact speed at the step's middle for any motion of constant acceleration. A
-controller wants the state *at* each sample, so every export carries, per sample ``k``:
+``q[k+1] = q[k] + h_k qd[k]``: the plan is exact at its samples, and between them a
+controller interpolates. A controller wants positions, velocities and accelerations *at*
+each sample, and interpolates between consecutive points by cubic Hermite polynomials (on
+positions and velocities) or quintic ones (with accelerations), as ros2_control's
+``joint_trajectory_controller`` does. The export gives, per sample ``k``:
 
-* position ``q_k = q[k]``;
-* velocity ``v_k = (h_k qd[k−1] + h_{k−1} qd[k]) / (h_{k−1} + h_k)`` (interior samples;
-  ``½(qd[k−1] + qd[k])`` on a uniform grid);
-* acceleration ``a_k = (qd[k] − qd[k−1]) / (½(h_{k−1} + h_k))`` (interior samples).
+* position ``q_k = q[k]`` (the plan's, exact at its sample);
+* velocity ``v_k = c'(τ_k)`` and acceleration ``a_k = c''(τ_k)`` of the **C² cubic
+  spline** ``c`` through the positions at the exported times ``τ_k`` (``t_0`` plus
+  ``time_from_start`` rounded to the nanosecond, what a controller reads), scipy's
+  ``CubicSpline``. Its ends: ``v_0 = 0`` when the plan starts at rest (its ``qdd[0]`` is
+  the rest start's ``qd[0] / (½ h_0)``), ``v_{K−1} = 0`` when the end's exact speed
+  ``qd[K−1]`` is below :data:`REST_SPEED` on every joint; else not-a-knot.
 
-The result's ``qdd`` is this acceleration, with its own end rows: ``qdd[0] = qd[0]/(½ h_0)``
-when the task starts at rest (else 0) and ``qdd[K−1] = (qd[K−1] − qd[K−2])/(½ h_{K−2})``
-from the end's exact speed ``qd[K−1]``. The export takes the accelerations from ``qdd``
-and every velocity from ``v_k = qd[k] − ½ h_k a_k`` (``v_{K−1} = qd[K−2] + ½ h_{K−2}
-a_{K−1}``): the interior formula above, ``v_0 = 0`` from rest or the first held speed,
-and ``v_{K−1} = qd[K−1]``, the end's exact speed (0 when the task ends at rest).
+Between two samples, the cubic Hermite polynomial through ``(q_k, v_k)``, ``(q_{k+1},
+v_{k+1})`` *is* the spline's piece (a cubic is fixed by those four values), and so is the
+quintic through ``(q, v, a)`` at both ends (the piece meets all six). Both interpolants
+therefore run the same C² motion: the spline, with acceleration linear and jerk constant
+on each interval. Its peak acceleration is at the samples (``max |a_k|``), its speed peaks
+at the samples or where the acceleration crosses zero: the limits of what a controller
+runs are the limits of these numbers, which :func:`check_limits` measures (densely and at
+every interval's analytic extrema) and the planner keeps (:mod:`kdqp.timing`).
 
-For a result without ``qdd`` (older results, or hand-made ones) the ends are estimated
-instead: the velocity of the parabola through the first (last) three samples,
-``v_0 = qd[0] − ½ h_0 a_1`` and ``v_{K−1} = qd[K−2] + ½ h_{K−2} a_{K−2}``, limited to lie
-between 0 and the adjacent held speed (0 from rest, never more than a speed the plan held),
-with the half-step accelerations ``a_0 = (qd[0] − v_0)/(½ h_0)`` and
-``a_{K−1} = (v_{K−1} − qd[K−2])/(½ h_{K−2})`` (``a_1`` and ``a_{K−2}`` on a parabola).
-
-With these, ``v_k = qd[k] − ½ h_k a_k`` and ``v_{k+1} = qd[k] + ½ h_k a_{k+1}`` on every
-step ``k``, and the samples of a motion of piecewise-constant acceleration lie exactly on its
-parabolas: a controller interpolating cubically (positions and velocities) or quintically
-(with accelerations) between the samples reproduces a constant-acceleration stretch
-exactly, and every exported velocity but the end's exact speed lies between speeds the plan
-held. Where the motion's
-acceleration switches from ``α`` to ``β`` at a sample, that sample gets the mean
-acceleration ``½(α + β)`` and a velocity ``¼ h (β − α)`` off the motion's. Where the
-exported acceleration changes (``a_k ≠ a_{k+1}``), the interpolated speed on step ``k``
-leaves the straight line from ``v_k`` to ``v_{k+1}`` by at most ``C h_k |a_k − a_{k+1}|``
-(``C`` = 3/8 cubic, 7/16 quintic), so it can pass a speed limit by that much: when the held
-speeds reach a limit with a last rise ``Δ = qd[k] − qd[k−1]`` and stay there, the cubic
-passes the limit by ``Δ/6`` (the quintic by 0.21 ``Δ``); for a plan accelerating at
-15 rad/s² with ``h`` = 0.01 s into a 2.5 rad/s limit, 1 %.
-The interpolated *acceleration* on step ``k`` spans ``2a_k − a_{k+1}`` to ``2a_{k+1} − a_k``
-(cubic) or passes ``a_k``, ``a_{k+1}`` by up to 1.27 ``|a_k − a_{k+1}|`` (quintic): where a
-plan's acceleration jumps, a controller's interpolation exceeds it by about the jump (a
-time-optimal plan switching between ± the limit: up to about twice the limit).
-:func:`check_limits` measures all of this on an export.
+The spline passes through the plan's positions, so no interpolation can keep a limit the
+positions themselves rule out: positions whose second differences jump from ``−A`` to
+``+A`` (a bang-bang switch between two samples) are passed by no motion within ``±A``, and
+the spline's acceleration then rings past the limit by up to about a quarter of it. The
+timing modes ``optimal`` and ``scaled`` therefore plan along a timing whose path
+acceleration changes continuously (:class:`kdqp.interpolation.SmoothTiming`) and check
+the export (:func:`kdqp.timing.export_ratio`). A ``given`` plan whose acceleration runs at
+its limit with a sudden change of acceleration can still pass a limit when interpolated:
+:func:`check_limits` tells by how much.
 
 Everything here reads the result by attribute (``t``; ``robots[i].name``, ``q``, ``qd``
 and, when present, ``qdd`` and ``joint_names``), so it works on a
@@ -96,43 +86,63 @@ class RobotSamples:
     accelerations: Array
 
 
-def sample_derivatives(t: Array, qd: Array, qdd: Array | None = None) -> tuple[Array, Array]:
-    """Velocities and accelerations at the samples from the held speeds (module docstring).
+def export_times(t: Array) -> Array:
+    """The sample times a controller reads: ``t_0`` plus each ``time_from_start`` rounded
+    to the nanosecond (:func:`duration`), read back as ``nanoseconds · 1e-9`` [s] (K,)."""
+    t = np.asarray(t, dtype=float).reshape(-1)
+    if t.size == 0:
+        return t
+    return np.asarray(t[0] + np.round((t - t[0]) * 1e9) * 1e-9, dtype=float)
+
+
+def sample_derivatives(t: Array, q: Array, start_speed: Array | None = None,
+                       end_speed: Array | None = None) -> tuple[Array, Array]:
+    """Velocities and accelerations at the samples of the C² cubic spline through ``q``.
 
     Args:
         t: (K,) sample times [s], increasing.
-        qd: (K, n) kdqp speeds, row ``k`` held over ``[t_k, t_{k+1})``, the last row the
-            end's exact speed.
-        qdd: (K, n) the result's accelerations, or ``None`` to estimate the ends.
+        q: (K, n) positions [rad] or [m].
+        start_speed: (n,) velocity at the first sample, or ``None`` (not-a-knot).
+        end_speed: (n,) velocity at the last sample, or ``None`` (not-a-knot).
 
     Returns:
-        ``(v, a)``, both (K, n).
+        ``(v, a)``, both (K, n): the spline's first and second derivatives at ``t``.
     """
-    t = np.asarray(t, dtype=float)
-    qd = np.asarray(qd, dtype=float).reshape(t.size, -1)
+    from scipy.interpolate import CubicSpline
+
+    t = np.asarray(t, dtype=float).reshape(-1)
+    q = np.asarray(q, dtype=float).reshape(t.size, -1)
     if t.size < 2:
-        return np.zeros_like(qd), np.zeros_like(qd)
-    u, h = qd[:-1], np.diff(t)[:, None]
-    if qdd is not None:
-        a = np.array(qdd, dtype=float).reshape(qd.shape)
-        return np.vstack([u - 0.5 * h * a[:-1], u[-1:] + 0.5 * h[-1:] * a[-1:]]), a
-    v, a = np.zeros_like(qd), np.zeros_like(qd)
-    if t.size > 2:
-        span = h[:-1] + h[1:]
-        v[1:-1] = (h[1:] * u[:-1] + h[:-1] * u[1:]) / span
-        a[1:-1] = (u[1:] - u[:-1]) / (0.5 * span)
-    first = a[1] if t.size > 2 else np.zeros_like(u[0])
-    last = a[-2] if t.size > 2 else np.zeros_like(u[0])
-    v[0] = _between_rest_and(u[0] - 0.5 * h[0] * first, u[0])
-    v[-1] = _between_rest_and(u[-1] + 0.5 * h[-1] * last, u[-1])
-    a[0] = (u[0] - v[0]) / (0.5 * h[0])
-    a[-1] = (v[-1] - u[-1]) / (0.5 * h[-1])
-    return v, a
+        return np.zeros_like(q), np.zeros_like(q)
+    if t.size == 2 and (start_speed is None) != (end_speed is None):
+        start_speed = end_speed = None  # a line: two points fix no spline end
+    ends = tuple("not-a-knot" if v is None else (1, np.asarray(v, dtype=float).reshape(-1))
+                 for v in (start_speed, end_speed))
+    spline = CubicSpline(t, q, axis=0, bc_type=ends)
+    v = np.asarray(spline(t, 1))
+    for row, speed in ((0, start_speed), (-1, end_speed)):
+        if speed is not None:  # exactly the end condition (the spline rounds it)
+            v[row] = speed
+    return v, np.asarray(spline(t, 2))
 
 
-def _between_rest_and(value: Array, held: Array) -> Array:
-    """``value`` limited to the interval between 0 and ``held`` (per joint)."""
-    return np.clip(value, np.minimum(held, 0.0), np.maximum(held, 0.0))
+#: An end whose exact speed is below this on every joint is at rest [rad/s] or [m/s] (the
+#: planner's rest ends hold about 1e-6, the closure feedback): its exported velocity is 0.
+REST_SPEED = 1e-5
+
+
+def _end_speeds(t: Array, qd: Array, qdd: Any) -> tuple[Array | None, Array | None]:
+    """Spline end velocities of a result (module docstring): 0 at a rest end, else
+    ``None`` (not-a-knot). Without ``qdd`` both ends are not-a-knot."""
+    if qdd is None or t.size < 2:
+        return None, None
+    first = np.asarray(qdd, dtype=float).reshape(qd.shape)[0]
+    h0 = float(t[1] - t[0])
+    start_rest = bool(np.all(np.abs(qd[0] - 0.5 * h0 * first)
+                             <= 1e-12 * (1.0 + np.abs(qd[0]))))
+    end_rest = bool(np.all(np.abs(qd[-1]) <= REST_SPEED))
+    zero = np.zeros(qd.shape[1])
+    return (zero if start_rest else None), (zero if end_rest else None)
 
 
 def _pick(result: Any, robot: str | int | None) -> tuple[int, Any]:
@@ -161,9 +171,9 @@ def _listing(names: Sequence[str]) -> str:
 def robot_samples(result: Any, robot: str | int | None = None) -> RobotSamples:
     """The exported samples of one robot of a plan.
 
-    Accelerations are the result's ``qdd`` and velocities follow from them and ``qd``
-    (:func:`sample_derivatives`; without ``qdd`` the ends are estimated). Joint names are
-    the result's ``joint_names``, else ``joint_1…joint_n``.
+    Velocities and accelerations are the C² spline's at the exported times
+    (:func:`sample_derivatives`, ends from :func:`_end_speeds`). Joint names are the
+    result's ``joint_names``, else ``joint_1…joint_n``.
 
     Args:
         result: A :class:`kdqp.schemas.PlanResult` (lists or arrays).
@@ -175,14 +185,15 @@ def robot_samples(result: Any, robot: str | int | None = None) -> RobotSamples:
     _, traj = _pick(result, robot)
     t = np.asarray(result.t, dtype=float).reshape(-1)
     q = np.asarray(traj.q, dtype=float).reshape(t.size, -1)
+    qd = np.asarray(traj.qd, dtype=float).reshape(q.shape)
     qdd = getattr(traj, "qdd", None)
     if qdd is not None and np.shape(qdd) != q.shape:
         qdd = None
-    v, a = sample_derivatives(t, np.asarray(traj.qd, dtype=float).reshape(q.shape), qdd)
+    v, a = sample_derivatives(export_times(t), q, *_end_speeds(t, qd, qdd))
     names = getattr(traj, "joint_names", None)
     if not names or len(names) != q.shape[1]:
         names = [f"joint_{j + 1}" for j in range(q.shape[1])]
-    return RobotSamples(str(traj.name), [str(n) for n in names], t, q, v, a)
+    return RobotSamples(str(traj.name), [str(n) for n in names], export_times(t), q, v, a)
 
 
 def duration(seconds: float) -> dict[str, int]:
@@ -361,12 +372,14 @@ class JointLimits:
         lower, upper: (n,) position limits [rad] or [m].
         max_velocity: (n,) speed limits [rad/s] or [m/s].
         max_acceleration: (n,) acceleration limits [rad/s²] or [m/s²].
+        max_jerk: (n,) jerk limits [rad/s³] or [m/s³]; ``None``: none.
     """
 
     lower: Array
     upper: Array
     max_velocity: Array
     max_acceleration: Array
+    max_jerk: Array | None = None
 
     @classmethod
     def of(cls, robot: Any) -> JointLimits:
@@ -378,7 +391,8 @@ class JointLimits:
             return np.full(n, default) if value is None else np.asarray(value, dtype=float)
 
         return cls(get("lower", -math.inf), get("upper", math.inf),
-                   get("max_velocity", math.inf), get("max_acceleration", math.inf))
+                   get("max_velocity", math.inf), get("max_acceleration", math.inf),
+                   get("max_jerk", math.inf))
 
 
 @dataclass(frozen=True)
@@ -389,47 +403,95 @@ class LimitExcess:
         position: ``max(lower − q, q − upper) / (upper − lower)`` (joints with both limits).
         velocity: ``(|q̇| − max_velocity) / max_velocity``.
         acceleration: ``(|q̈| − max_acceleration) / max_acceleration``.
+        jerk: ``(|q⃛| − max_jerk) / max_jerk`` inside the intervals (0 without limits).
         worst: Per quantity, ``(joint index, time [s])`` of the largest value.
     """
 
     position: float
     velocity: float
     acceleration: float
+    jerk: float = 0.0
     worst: dict[str, tuple[int, float]] = field(default_factory=dict)
 
+    @property
+    def ratio(self) -> float:
+        """The largest of ``1 +`` each excess: how far past its limits the motion runs."""
+        return 1.0 + max(self.position, self.velocity, self.acceleration, self.jerk)
 
-def interpolate(points: Sequence[dict[str, Any]], times: Array) -> tuple[Array, Array, Array]:
-    """Evaluate the trajectory a ROS controller runs through ``points``.
+
+def _point_times(points: Sequence[dict[str, Any]]) -> Array:
+    """``time_from_start`` of the points as a controller reads it [s] (K,)."""
+    ns = [p["time_from_start"]["sec"] * 1_000_000_000 + p["time_from_start"]["nanosec"]
+          for p in points]
+    return np.asarray(ns, dtype=float) * 1e-9
+
+
+def interpolants(points: Sequence[dict[str, Any]]) -> list[Any]:
+    """The piecewise polynomials a ROS controller runs through ``points``, one per joint.
 
     Cubic Hermite on positions and velocities, or quintic Hermite when every point has
     accelerations (as ros2_control's ``joint_trajectory_controller`` interpolates).
 
     Args:
         points: JointTrajectory points (:func:`to_joint_trajectory`'s ``points``), ≥ 2.
-        times: (M,) times from start [s] within the points' span.
 
     Returns:
-        ``(q, q̇, q̈)``, each (M, n).
+        scipy ``PPoly`` per joint, over the points' ``time_from_start`` [s].
     """
-    from scipy.interpolate import BPoly, CubicHermiteSpline
+    from scipy.interpolate import BPoly, CubicHermiteSpline, PPoly
 
-    t = np.array([p["time_from_start"]["sec"] + 1e-9 * p["time_from_start"]["nanosec"]
-                  for p in points])
+    t = _point_times(points)
     q = np.array([p["positions"] for p in points], dtype=float)
     v = np.array([p["velocities"] for p in points], dtype=float)
     if all(len(p.get("accelerations") or []) == q.shape[1] for p in points):
         a = np.array([p["accelerations"] for p in points], dtype=float)
-        splines = [BPoly.from_derivatives(t, np.stack([q[:, j], v[:, j], a[:, j]], axis=1))
-                   for j in range(q.shape[1])]
-        cols = [[s(times, nu) for s in splines] for nu in range(3)]
-        return tuple(np.column_stack(c) for c in cols)  # type: ignore[return-value]
-    cubic = CubicHermiteSpline(t, q, v, axis=0)
-    return cubic(times), cubic(times, 1), cubic(times, 2)
+        return [PPoly.from_bernstein_basis(BPoly.from_derivatives(
+            t, np.stack([q[:, j], v[:, j], a[:, j]], axis=1))) for j in range(q.shape[1])]
+    return [CubicHermiteSpline(t, q[:, j], v[:, j]) for j in range(q.shape[1])]
+
+
+def interpolate(points: Sequence[dict[str, Any]], times: Array) -> tuple[Array, Array, Array]:
+    """Evaluate the trajectory a ROS controller runs through ``points``
+    (:func:`interpolants`) at ``times`` (M,) within the points' span [s].
+
+    Returns:
+        ``(q, q̇, q̈)``, each (M, n).
+    """
+    pieces = interpolants(points)
+    cols = [np.column_stack([p(times, nu) for p in pieces]) for nu in range(3)]
+    return cols[0], cols[1], cols[2]
+
+
+def _extrema(poly: Any, dense: Array) -> Array:
+    """``dense`` and every interior critical point of ``poly`` and its first three
+    derivatives (the extrema of position, speed, acceleration and jerk) [s]."""
+    found = [dense]
+    for nu in range(1, 5):
+        deriv = poly.derivative(nu)
+        if deriv.c.shape[0] == 0 or not np.any(deriv.c):
+            continue
+        roots = np.asarray(deriv.roots(discontinuity=False, extrapolate=False))
+        found.append(roots[np.isfinite(roots)])
+    return np.concatenate(found)
+
+
+def _values(poly: Any, nu: int, times: Array) -> Array:
+    """Derivative ``nu`` of ``poly`` at ``times``, whose last ``m`` entries are the knots
+    ``x[1:]`` read as *left* limits (each piece at its own right end, where the
+    interpolant's higher derivatives may jump)."""
+    deriv = poly.derivative(nu) if nu else poly
+    m = poly.x.size - 1
+    h = np.diff(poly.x)
+    powers = h[None, :] ** np.arange(deriv.c.shape[0] - 1, -1, -1)[:, None]
+    left = np.sum(deriv.c * powers, axis=0) if deriv.c.shape[0] else np.zeros(m)
+    return np.concatenate([np.asarray(deriv(times[:-m])), left])
 
 
 def check_limits(points: Sequence[dict[str, Any]], limits: JointLimits, *,
                  per_step: int = 24) -> LimitExcess:
-    """Interpolate exported points like a controller, densely, and measure the limits.
+    """Interpolate exported points like a controller and measure the limits, at
+    ``per_step + 1`` evenly spread times per interval and at every interval's analytic
+    extrema of position, speed, acceleration and jerk (so the figures are the peaks).
 
     Args:
         points: JointTrajectory points (≥ 2).
@@ -437,31 +499,39 @@ def check_limits(points: Sequence[dict[str, Any]], limits: JointLimits, *,
         per_step: Evaluations per interval between points (ends included).
 
     Returns:
-        The largest relative excess over position, speed and acceleration limits.
+        The largest relative excess over position, speed, acceleration and jerk limits
+        (jerk inside the intervals, where the interpolant has one).
     """
-    t = np.array([p["time_from_start"]["sec"] + 1e-9 * p["time_from_start"]["nanosec"]
-                  for p in points])
-    s = np.linspace(0.0, 1.0, per_step + 1)
-    dense = (t[:-1, None] + np.diff(t)[:, None] * s[None, :]).reshape(-1)
-    q, qd, qdd = interpolate(points, dense)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        width = limits.upper - limits.lower
-        pos = np.maximum(limits.lower - q, q - limits.upper) / width
-        pos = np.where(np.isfinite(width), pos, -np.inf)
-        vel = (np.abs(qd) - limits.max_velocity) / limits.max_velocity
-        acc = (np.abs(qdd) - limits.max_acceleration) / limits.max_acceleration
-    figures, worst = {}, {}
-    for name, rel in (("position", pos), ("velocity", vel), ("acceleration", acc)):
-        rel = np.nan_to_num(rel, nan=-np.inf)
-        k, j = np.unravel_index(int(np.argmax(rel)), rel.shape)
-        figures[name] = max(float(rel[k, j]), 0.0)
-        worst[name] = (int(j), float(dense[k]))
-    return LimitExcess(figures["position"], figures["velocity"], figures["acceleration"], worst)
+    t = _point_times(points)
+    u = np.linspace(0.0, 1.0, per_step + 1)
+    dense = (t[:-1, None] + np.diff(t)[:, None] * u[None, :]).reshape(-1)
+    jerk_limit = (np.full(len(limits.lower), math.inf) if limits.max_jerk is None
+                  else limits.max_jerk)
+    figures = {"position": 0.0, "velocity": 0.0, "acceleration": 0.0, "jerk": 0.0}
+    worst = {name: (0, float(t[0])) for name in figures}
+    for j, poly in enumerate(interpolants(points)):
+        times = np.concatenate([np.clip(_extrema(poly, dense), t[0], t[-1]), t[1:]])
+        width = limits.upper[j] - limits.lower[j]
+        bounds = [width, limits.max_velocity[j], limits.max_acceleration[j], jerk_limit[j]]
+        for nu, name in enumerate(figures):
+            if not np.isfinite(bounds[nu]):
+                continue
+            values = _values(poly, nu, times)
+            if nu == 0:
+                rel = np.maximum(limits.lower[j] - values, values - limits.upper[j]) / width
+            else:
+                rel = (np.abs(values) - bounds[nu]) / bounds[nu]
+            k = int(np.argmax(rel))
+            if rel[k] > figures[name]:
+                figures[name], worst[name] = float(rel[k]), (j, float(times[k]))
+    return LimitExcess(figures["position"], figures["velocity"], figures["acceleration"],
+                       figures["jerk"], worst)
 
 
 __all__ = [
-    "MSGTYPE", "JointLimits", "LimitExcess", "RobotSamples", "check_limits", "duration",
-    "from_ros_message", "interpolate", "robot_samples", "sample_derivatives", "to_csv",
+    "MSGTYPE", "REST_SPEED", "JointLimits", "LimitExcess", "RobotSamples", "check_limits",
+    "duration", "export_times", "from_ros_message", "interpolants", "interpolate",
+    "robot_samples", "sample_derivatives", "to_csv",
     "to_joint_trajectories", "to_joint_trajectory", "to_ros_message", "topic_name",
     "write_rosbag",
 ]

@@ -9,6 +9,7 @@ derivatives, returned as world twists ``[ω; v_O]`` (see :mod:`kdqp.se3`).
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import Protocol
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -184,8 +185,108 @@ class PathTiming:
         return np.minimum(s, self.grid[i + 1]), np.maximum(speed, 0.0), acc
 
 
+class SmoothTiming:
+    """A timing ``s(t)`` with continuous path acceleration: a :class:`PathTiming`'s mean
+    over a sliding window of ``window`` seconds.
+
+    With ``s(t)`` extended beyond its ends at its end speeds (``s = s_0 + ṡ_0 t`` before
+    the start, likewise after the end), the smooth timing is
+
+        ``s̃(t) = (1/τ) ∫_{t−τ/2}^{t+τ/2} s(t') dt'``,  ``τ = window``,
+
+    read from where ``s̃`` leaves ``s_0`` to where it reaches the path's end. So
+    ``s̃̇`` and ``s̃̈`` are the window means of ``ṡ`` and ``s̈``: the path speed stays
+    within any constant bound of ``ṡ`` (``ṡ ≤ 1``), the path acceleration within
+    ``[min s̈, max s̈]``, and it changes continuously, at most by the largest jump of
+    ``s̈`` per ``τ`` (path jerk ``|s⃛| ≤ max |Δs̈| / τ``). Away from the switches of
+    ``s̈`` (farther than ``τ/2``) speed and acceleration are the base timing's, at a
+    shift of ``s`` of at most ``τ² max |s̈| / 24``. From rest to rest the duration is the
+    base timing's plus exactly ``τ``; from and to a given pace, plus at most ``τ``.
+
+    Args:
+        base: The timing to smooth (e.g. TOPP-RA's, bang-bang).
+        window: ``τ`` [s], > 0.
+    """
+
+    def __init__(self, base: PathTiming, window: float) -> None:
+        from scipy.interpolate import PPoly
+
+        if not window > 0.0:
+            raise ValueError("the window must be positive")
+        self.base, self.window = base, float(window)
+        pad = self.window + 1.0
+        breaks = np.concatenate([[-pad], base.times, [base.duration + pad]])
+        accel = PPoly(np.concatenate([[0.0], base.accelerations, [0.0]])[None, :], breaks)
+        speed = accel.antiderivative()
+        speed.c[-1] += base.speeds[0]
+        position = speed.antiderivative()
+        position.c[-1] += base.grid[0] - base.speeds[0] * pad
+        #: ``s̈, ṡ, s`` and ``∫s`` of the extended base timing (scipy ``PPoly``).
+        self._pieces = (accel, speed, position, position.antiderivative())
+        half = 0.5 * self.window
+        # at rest, s̃ leaves s_0 exactly at −τ/2 (and reaches the end at T + τ/2)
+        self._start = -half if base.speeds[0] == 0.0 else self._crossing(
+            float(base.grid[0]), -half, half)
+        self._end = base.duration + half if base.speeds[-1] == 0.0 else self._crossing(
+            float(base.grid[-1]), base.duration - half, base.duration + half)
+
+    def _mean(self, order: int, t: Array) -> Array:
+        """Window mean of the base's ``s`` (0), ``ṡ`` (1) or ``s̈`` (2) at times ``t``."""
+        integral = self._pieces[3 - order]
+        half = 0.5 * self.window
+        return np.asarray((integral(t + half) - integral(t - half)) / self.window)
+
+    def _crossing(self, s: float, lo: float, hi: float) -> float:
+        """The time in ``[lo, hi]`` where ``s̃`` first reaches ``s``."""
+        from scipy.optimize import brentq
+
+        def gap(t: float) -> float:
+            return float(self._mean(0, np.array([t]))[0]) - s
+
+        if gap(lo) >= 0.0:
+            return lo
+        if gap(hi) <= 0.0:
+            return hi
+        return float(brentq(gap, lo, hi, xtol=1e-15, rtol=1e-15, maxiter=200))
+
+    @property
+    def duration(self) -> float:
+        """Total time [s]."""
+        return self._end - self._start
+
+    def at(self, t: ArrayLike) -> tuple[Array, Array, Array]:
+        """``(s, ṡ, s̈)`` at times ``t`` (K,) within ``[0, duration]``."""
+        tt = np.clip(np.atleast_1d(np.asarray(t, dtype=float)), 0.0, self.duration)
+        s = np.clip(self._mean(0, tt + self._start), self.base.grid[0], self.base.grid[-1])
+        s[tt == 0.0], s[tt == self.duration] = self.base.grid[0], self.base.grid[-1]
+        tt = tt + self._start
+        return s, np.maximum(self._mean(1, tt), 0.0), self._mean(2, tt)
+
+    def jerk(self, t: ArrayLike) -> Array:
+        """Path jerk ``s⃛`` at times ``t`` (K,): the base's change of ``s̈`` across the
+        window, divided by ``τ``."""
+        tt = np.clip(np.atleast_1d(np.asarray(t, dtype=float)), 0.0, self.duration)
+        tt = tt + self._start
+        accel, half = self._pieces[0], 0.5 * self.window
+        return np.asarray((accel(tt + half) - accel(tt - half)) / self.window)
+
+
+class TimeLaw(Protocol):
+    """What :class:`RetimedTrajectory` reads of a timing (:class:`PathTiming`,
+    :class:`SmoothTiming`)."""
+
+    @property
+    def duration(self) -> float:
+        """Total time [s]."""
+        ...
+
+    def at(self, t: ArrayLike) -> tuple[Array, Array, Array]:
+        """``(s, ṡ, s̈)`` at times ``t``."""
+        ...
+
+
 class RetimedTrajectory:
-    """A pose trajectory moved along at a new pace: ``D(s(t))`` for a :class:`PathTiming`.
+    """A pose trajectory moved along at a new pace: ``D(s(t))`` for a :class:`TimeLaw`.
 
     It reads like :class:`PoseTrajectory` (``start``, ``end``, ``poses``, ``twists``) with
     time running from 0 to the timing's duration.
@@ -195,7 +296,7 @@ class RetimedTrajectory:
         timing: ``s(t)``, with ``s`` in ``path``'s time units.
     """
 
-    def __init__(self, path: PoseTrajectory, timing: PathTiming) -> None:
+    def __init__(self, path: PoseTrajectory, timing: TimeLaw) -> None:
         self.path = path
         self.timing = timing
 

@@ -34,10 +34,13 @@ import numpy as np
 from kdqp.collision import collision_terms
 from kdqp.compile import PlanProblem
 from kdqp.errors import KdqpError, LimitError
+from kdqp.export import JointLimits, check_limits, to_joint_trajectory
 from kdqp.interpolation import (
     PathTiming,
     PoseTrajectory,
     RetimedTrajectory,
+    SmoothTiming,
+    TimeLaw,
     sample_count,
     sample_times,
 )
@@ -46,12 +49,23 @@ from kdqp.robot import Robot
 from kdqp.se3 import Array, rotation_angle
 from kdqp.system import System
 
-__all__ = ["LIMIT_SHARES", "PathSamples", "Timed", "TimingError", "path_of", "retime"]
+__all__ = ["LIMIT_SHARES", "MAX_TIMINGS", "WINDOW_STEPS", "PathSamples", "Timed",
+           "TimingError", "export_ratio", "fitted_timing", "next_share", "path_of", "retime",
+           "smooth"]
 
 #: Shares of each speed and acceleration limit TOPP-RA may use, tried in turn; the rest is
 #: the discrete step's room (held speeds differ from the continuous profile by O(dt)). A
 #: plan that the next share would make feasible is retimed with it.
 LIMIT_SHARES = (0.995, 0.98, 0.95, 0.9)
+#: Width of the window TOPP-RA's path acceleration is averaged over, in samples of ``dt``
+#: (:class:`~kdqp.interpolation.SmoothTiming`): the duration grows by this many ``dt``.
+WINDOW_STEPS = 4
+#: The continuous check of a smooth timing: evaluations per ``dt``, rounds of lowering
+#: TOPP-RA's share, and the relative excess over the share it accepts.
+CHECKS_PER_STEP, FIT_ROUNDS, FIT_SLACK = 4, 4, 2e-3
+#: Margin of a share lowered because the export ran past a limit (:func:`next_share`), the
+#: smallest share it goes to, and how many timings a plan tries at most.
+RATIO_MARGIN, MIN_SHARE, MAX_TIMINGS = 0.995, 0.5, 8
 #: Stand-in for "no limit" in TOPP-RA's constraint arrays.
 UNLIMITED = 1e9
 #: Path grid: one point per this many samples of ``dt`` and at least this many points per
@@ -97,7 +111,7 @@ class PathSamples:
 
         return np.asarray(CubicSpline(self.grid, self.q, axis=0)(np.asarray(s)))
 
-    def along(self, timing: PathTiming) -> Callable[[Array], Array]:
+    def along(self, timing: TimeLaw) -> Callable[[Array], Array]:
         """``q(s(t))``: the joint path as a function of time under ``timing``."""
         return lambda t: self.joints(timing.at(t)[0])
 
@@ -116,7 +130,7 @@ class Timed:
     problem: PlanProblem
     task_time: Array
     delay: float | None
-    timing: PathTiming
+    timing: TimeLaw
 
 
 def _unlimited(robot: Robot) -> Robot:
@@ -225,7 +239,84 @@ def keeps_pace(timing: PathTiming) -> bool:
     return bool(inner.size == 0 or np.abs(inner - 1.0).max() <= 1e-6)
 
 
-def retime(problem: PlanProblem, timing: PathTiming, max_samples: int | None) -> Timed:
+def smooth(timing: PathTiming, dt: float) -> SmoothTiming:
+    """TOPP-RA's timing with its path acceleration averaged over :data:`WINDOW_STEPS`
+    samples (step 2 of the module docstring): continuous, so the planned positions can be
+    interpolated within the limits."""
+    return SmoothTiming(timing, WINDOW_STEPS * dt)
+
+
+def peak_ratio(problem: PlanProblem, path: PathSamples, timing: TimeLaw) -> float:
+    """Largest speed or acceleration of TOPP-RA's coordinates (every joint, and the object
+    speeds) along the continuous timed path, relative to its full limit: evaluated at
+    :data:`CHECKS_PER_STEP` times per ``dt`` from the path spline,
+    ``q̇ = q' ṡ`` and ``q̈ = q' s̈ + q'' ṡ²``."""
+    from scipy.interpolate import CubicSpline
+
+    coords, vmax, amax = _coordinates(problem, path, 1.0)
+    spline = CubicSpline(path.grid, coords, axis=0)
+    count = CHECKS_PER_STEP * sample_count(0.0, timing.duration, problem.dt)
+    s, sd, sdd = timing.at(np.linspace(0.0, timing.duration, count))
+    first, second = spline(s, 1), spline(s, 2)
+    speed = np.abs(first * sd[:, None]) / vmax
+    accel = np.abs(first * sdd[:, None] + second * (sd * sd)[:, None]) / amax
+    return float(max(speed.max(), accel.max()))
+
+
+def fitted_timing(problem: PlanProblem, path: PathSamples, first: PathTiming, share: float
+                  ) -> SmoothTiming:
+    """The smooth timing (:func:`smooth`) whose continuous motion keeps ``share`` of the
+    limits (:func:`peak_ratio`): TOPP-RA is rerun with its share lowered by the excess the
+    averaging adds (at most :data:`FIT_ROUNDS` times; the last one is returned).
+
+    Args:
+        first: TOPP-RA's timing at ``share``.
+    """
+    timing, used = smooth(first, problem.dt), share
+    for _ in range(FIT_ROUNDS):
+        peak = peak_ratio(problem, path, timing)
+        if peak <= share * (1.0 + FIT_SLACK):
+            break
+        used = used * share / peak
+        timing = smooth(time_path(problem, path, used), problem.dt)
+    return timing
+
+
+def export_ratio(problem: PlanProblem, result: Any) -> float:
+    """How far past its limits the export of a plan runs when a controller interpolates it
+    (step 4): the largest ``1 +`` relative excess of position, speed, acceleration and
+    jerk over every robot's joints (:func:`kdqp.export.check_limits` on the
+    JointTrajectory; the quintic and the cubic interpolants run the same spline)."""
+    worst = 0.0
+    for i, robot in enumerate(problem.system.robots):
+        points = to_joint_trajectory(result, i)["points"]
+        if len(points) >= 2:
+            worst = max(worst, check_limits(points, JointLimits.of(robot)).ratio)
+    return worst
+
+
+def next_share(share: float, status: str, ratio: float) -> float | None:
+    """The share of the limits to retime with after a plan at ``share`` (step 4), or
+    ``None`` to keep that plan.
+
+    An ``infeasible`` plan takes the next of :data:`LIMIT_SHARES`; an ``ok`` plan whose
+    export runs past a limit by ``ratio`` (> 1) takes ``share / ratio`` with a margin of
+    :data:`RATIO_MARGIN` (joint speeds scale with the share, accelerations and jerks
+    faster), at least one step down the list while it lasts; never below
+    :data:`MIN_SHARE`.
+    """
+    below = [s for s in LIMIT_SHARES if s < share * (1.0 - 1e-12)]
+    if status == "infeasible":
+        return below[0] if below else None
+    if status != "ok" or ratio <= 1.0:
+        return None
+    lower = share * RATIO_MARGIN / ratio
+    if below:
+        lower = min(lower, below[0])
+    return lower if lower >= MIN_SHARE else None
+
+
+def retime(problem: PlanProblem, timing: TimeLaw, max_samples: int | None) -> Timed:
     """The problem moved along its path by ``timing`` (step 3's input).
 
     Raises:

@@ -151,3 +151,82 @@ def limit_excess(request: dict[str, Any], result: Any, *, at_rest: bool = False
             if hi is not None:
                 worst["position"] = max(worst["position"], float((q[:, j] - hi).max()))
     return worst
+
+
+# -- a controller's interpolation of exported JointTrajectory points ---------------------------
+def _hermite_inverse(order: int) -> np.ndarray:
+    """Inverse of the map from ascending power coefficients on x ∈ [0, 1] to the values of
+    the first ``order`` derivatives (0 included) at x = 0 and x = 1."""
+    degree = 2 * order - 1
+    rows = []
+    for x in (0.0, 1.0):
+        for nu in range(order):
+            rows.append([float(np.prod(np.arange(i - nu + 1, i + 1))) * x ** (i - nu)
+                         if i >= nu else 0.0 for i in range(degree + 1)])
+    return np.linalg.inv(np.array(rows))
+
+
+def _real_roots_in_unit(coeffs: np.ndarray) -> np.ndarray:
+    """Real roots in [0, 1] of polynomials with ascending coefficients (M × (d+1)), as an
+    M × d array padded with NaN (batched companion-matrix eigenvalues)."""
+    m, d = coeffs.shape[0], coeffs.shape[1] - 1
+    if d < 1:
+        return np.full((m, 0), np.nan)
+    lead = coeffs[:, -1].copy()
+    scale = np.abs(coeffs).max(axis=1) + 1e-300
+    lead = np.where(np.abs(lead) <= 1e-15 * scale, 1e-15 * scale, lead)
+    companion = np.zeros((m, d, d))
+    companion[:, 1:, :-1] = np.eye(d - 1)
+    companion[:, :, -1] = -coeffs[:, :-1] / lead[:, None]
+    roots = np.linalg.eigvals(companion)
+    real = (np.abs(roots.imag) <= 1e-9) & (roots.real >= 0.0) & (roots.real <= 1.0)
+    return np.where(real, roots.real, np.nan)
+
+
+def interpolation_excess(points: list[dict[str, Any]], joints: list[dict[str, Any]], *,
+                         quintic: bool, per_step: int = 20) -> dict[str, float]:
+    """Largest relative excess over the joints' limits of the motion a ROS controller runs
+    through JointTrajectory points: per interval, the cubic Hermite polynomial on positions
+    and velocities, or the quintic one with accelerations, built here from its boundary
+    values (power basis, not scipy's splines), evaluated at ``per_step + 1`` evenly spread
+    times and at the real roots of its first four derivatives (the analytic extrema of
+    position, speed, acceleration and jerk).
+
+    Returns ``{"position", "speed", "acceleration", "jerk"}``: ``max(|x| / limit) − 1``
+    (position: distance outside ``[lower, upper]`` over the range); jerk only ``quintic``.
+    """
+    t = np.array([p["time_from_start"]["sec"] + 1e-9 * p["time_from_start"]["nanosec"]
+                  for p in points])
+    h = np.diff(t)
+    order = 3 if quintic else 2
+    inverse = _hermite_inverse(order)
+    worst = {"position": -1.0, "speed": -1.0, "acceleration": -1.0, "jerk": -1.0}
+    for j, joint in enumerate(joints):
+        values = [np.array([p[key][j] for p in points], dtype=float)
+                  for key in ("positions", "velocities", "accelerations")[:order]]
+        rhs = np.column_stack([values[nu][:-1] * h ** nu for nu in range(order)]
+                              + [values[nu][1:] * h ** nu for nu in range(order)])
+        coeffs = rhs @ inverse.T  # (intervals, degree + 1), in x = (t − t_k) / h
+        derivs = [coeffs]
+        for _ in range(4):
+            c = derivs[-1]
+            derivs.append(c[:, 1:] * np.arange(1, c.shape[1]) if c.shape[1] > 1
+                          else np.zeros((c.shape[0], 1)))
+        xs = [np.tile(np.linspace(0.0, 1.0, per_step + 1), (coeffs.shape[0], 1))]
+        xs += [_real_roots_in_unit(derivs[nu]) for nu in range(1, 5)]
+        x = np.nan_to_num(np.hstack(xs), nan=0.0)
+        for nu, (key, name) in enumerate((("position", None), ("speed", "max_velocity"),
+                                          ("acceleration", "max_acceleration"),
+                                          ("jerk", "max_jerk"))):
+            if key == "jerk" and not quintic:
+                continue
+            c = derivs[nu]
+            value = sum(c[:, i, None] * x ** i for i in range(c.shape[1])) / h[:, None] ** nu
+            if key == "position":
+                lo, hi = joint.get("lower"), joint.get("upper")
+                if lo is not None and hi is not None:
+                    out = np.maximum(lo - value, value - hi).max() / (hi - lo)
+                    worst[key] = max(worst[key], float(out))
+            elif joint.get(name) is not None:
+                worst[key] = max(worst[key], float(np.abs(value).max() / joint[name] - 1.0))
+    return worst

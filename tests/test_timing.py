@@ -86,7 +86,11 @@ def test_optimal_is_faster_than_a_feasible_given(paper_modes) -> None:
 
 
 def test_optimal_duration_is_toppra_on_the_same_path(paper_modes) -> None:
-    """TOPP-RA run directly (toppra, full limits) on the joint path kdqp resolved."""
+    """TOPP-RA run directly (toppra, full limits) on the joint path kdqp resolved: kdqp's
+    ``optimal`` is never faster, and slower by at most 5 %, the price of an export a
+    controller can interpolate within the limits (README, timing): the smooth timing's
+    window (``WINDOW_STEPS · dt`` = 0.04 s here, 1.8 %) and the share of the limits lowered
+    until the interpolated export keeps them (here 0.958 of them: 2.2 %); 3.9 % measured."""
     import toppra
     import toppra.algorithm as algo
     import toppra.constraint as constraint
@@ -100,7 +104,7 @@ def test_optimal_duration_is_toppra_on_the_same_path(paper_modes) -> None:
     spline = toppra.SplineInterpolator(path.grid, path.q)
     grid = np.linspace(path.grid[0], path.grid[-1], 2001)
     direct = algo.TOPPRA(limits, spline, gridpoints=grid).compute_trajectory(0.0, 0.0)
-    assert optimal.diagnostics.duration_s == pytest.approx(direct.duration, rel=0.01)
+    assert 0.999 * direct.duration <= optimal.diagnostics.duration_s <= 1.05 * direct.duration
 
 
 def test_fast_panda_tray_breaks_given_and_holds_scaled_and_optimal() -> None:
@@ -117,7 +121,11 @@ def test_fast_panda_tray_breaks_given_and_holds_scaled_and_optimal() -> None:
         results[mode] = kdqp.plan(timed)
         assert_follows(timed, results[mode], at_rest=mode == "optimal")
     assert results["scaled"].diagnostics.delay_s > 0.0
-    assert results["optimal"].diagnostics.duration_s <= results["scaled"].diagnostics.duration_s
+    # optimal starts and ends at rest along a path whose own ends are at rest (q' → 0 there):
+    # its TOPP-RA profile swings hard near the ends, and keeping the interpolated export
+    # within the limits costs it more share than scaled (measured 1.51 s against 1.41 s)
+    durations = {mode: r.diagnostics.duration_s for mode, r in results.items()}
+    assert durations["optimal"] <= 1.1 * durations["scaled"]
 
 
 def test_untimed_waypoints_are_for_optimal_only() -> None:

@@ -8,6 +8,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+from scipy.interpolate import CubicSpline
 
 import kdqp
 from kdqp import export
@@ -34,11 +35,21 @@ def trapezoid(t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return pos, vel, acc
 
 
-def result_of(t: np.ndarray, q: np.ndarray, name: str = "arm") -> PlanResult:
-    """A plan result whose held speeds are the exact step means of ``q``."""
+def result_of(t: np.ndarray, q: np.ndarray, name: str = "arm", *,
+              moving: bool = False) -> PlanResult:
+    """A plan result whose held speeds are the exact step means of ``q``, with the
+    diagnostics' ``qdd``: from rest and to rest, or (``moving``) a moving start and end."""
     qd = np.vstack([np.diff(q, axis=0) / np.diff(t)[:, None], np.zeros(q.shape[1])])
-    return PlanResult(status="ok", t=t.tolist(),
-                      robots=[RobotTrajectory(name=name, q=q.tolist(), qd=qd.tolist())])
+    if moving:
+        qd[-1] = qd[-2]
+    qdd = np.zeros_like(q)
+    spacing = np.concatenate([[0.5 * (t[1] - t[0])], 0.5 * (t[2:] - t[:-2]),
+                              [0.5 * (t[-1] - t[-2])]])
+    qdd[1:] = (qd[1:] - qd[:-1]) / spacing[1:, None]
+    if not moving:
+        qdd[0] = qd[0] / spacing[0]
+    return PlanResult(status="ok", t=t.tolist(), robots=[RobotTrajectory(
+        name=name, q=q.tolist(), qd=qd.tolist(), qdd=qdd.tolist())])
 
 
 @pytest.fixture(scope="module")
@@ -47,76 +58,62 @@ def trap() -> tuple[np.ndarray, PlanResult]:
     return t, result_of(t, trapezoid(t)[0])
 
 
-def test_samples_lie_on_the_motion_away_from_switches(trap: tuple[np.ndarray,
-                                                                   PlanResult]) -> None:
-    t, result = trap
-    s = export.robot_samples(result)
-    _, vel, acc = trapezoid(t)
-    switch = np.isin(np.round(t / H).astype(int), [round(T1 / H), round(T2 / H)])
-    assert np.abs(s.velocities[~switch] - vel[~switch]).max() < 1e-12
-    assert np.abs(s.accelerations[~switch] - acc[~switch]).max() < 1e-9
-    assert np.abs(s.velocities[0]).max() < 1e-12 and np.abs(s.velocities[-1]).max() < 1e-12
-    # at a switch from α to β: the mean acceleration, velocity off by h (β − α) / 4
-    k = round(T1 / H)
-    assert np.allclose(s.accelerations[k], ACCEL / 2, atol=1e-9)
-    assert np.allclose(s.velocities[k], ACCEL * T1 - H * ACCEL / 4, atol=1e-12)
+def cubic_motion(t: np.ndarray) -> np.ndarray:
+    """A cubic in time per joint (len(t) × 2)."""
+    t = np.asarray(t)[:, None]
+    return 0.3 + 0.5 * t - 1.2 * t**2 + np.array([0.8, -2.0]) * t**3
 
 
-@pytest.mark.parametrize("accelerations", [True, False], ids=["quintic", "cubic"])
-def test_interpolation_reproduces_constant_acceleration_stretches(
-        trap: tuple[np.ndarray, PlanResult], accelerations: bool) -> None:
-    _, result = trap
+def test_samples_are_the_c2_spline_through_the_positions() -> None:
+    """Velocities and accelerations are scipy's not-a-knot spline's: exact on a cubic, also
+    over kdqp's short last step."""
+    t = np.array([0.0, 0.02, 0.04, 0.06, 0.08, 0.0832])
+    q = cubic_motion(t)
+    s = export.robot_samples(result_of(t, q, moving=True))
+    exact_v = 0.5 - 2.4 * t[:, None] + 3 * np.array([0.8, -2.0]) * t[:, None] ** 2
+    exact_a = -2.4 + 6 * np.array([0.8, -2.0]) * t[:, None]
+    assert np.abs(s.velocities - exact_v).max() < 1e-9
+    assert np.abs(s.accelerations - exact_a).max() < 1e-6
+
+
+@pytest.mark.parametrize("moving", [True, False], ids=["moving", "at_rest"])
+def test_cubic_and_quintic_interpolants_run_the_same_spline(moving: bool) -> None:
+    t = np.round(np.arange(0.0, 0.5 + H / 2, H), 12)
+    q = np.column_stack([np.sin(3 * t) ** 2, 1 - np.cos(2 * t)])
+    result = result_of(t, q, moving=moving)
     points = export.to_joint_trajectory(result)["points"]
-    if not accelerations:
-        points = [{**p, "accelerations": []} for p in points]
-    # inside the first and last stretch, away from the switch samples' neighbours
-    dense = np.concatenate([np.linspace(0.0, T1 - 2 * H, 200),
-                            np.linspace(T2 + 2 * H, T3, 200)])
-    q, qd, qdd = export.interpolate(points, dense)
-    pos, vel, acc = trapezoid(dense)
-    assert np.abs(q - pos).max() < 1e-12
-    assert np.abs(qd - vel).max() < 1e-10
-    assert np.abs(qdd - acc).max() < 1e-7
+    dense = np.linspace(0.0, float(t[-1]), 997)
+    quintic = export.interpolate(points, dense)
+    cubic = export.interpolate([{**p, "accelerations": []} for p in points], dense)
+    ends = ("not-a-knot", "not-a-knot") if moving else ((1, np.zeros(2)), (1, np.zeros(2)))
+    spline = CubicSpline(t, q, axis=0, bc_type=ends)
+    for nu in range(3):
+        assert np.abs(quintic[nu] - spline(dense, nu)).max() < 1e-7 * 10**nu
+        assert np.abs(cubic[nu] - spline(dense, nu)).max() < 1e-7 * 10**nu
 
 
-def test_entering_a_speed_limit_passes_it_by_the_documented_amount(
+def test_rest_ends_export_zero_velocity() -> None:
+    """A plan from rest (its qdd[0] = qd[0] / (h_0/2)) to rest (end speed 0) exports
+    v = 0 at both ends; a moving start keeps its spline speed."""
+    t = np.round(np.arange(0.0, 0.3 + H / 2, H), 12)
+    q = (0.5 * 4.0 * t**2 * (0.3 - t) ** 2)[:, None]
+    rest = export.robot_samples(result_of(t, q))
+    assert rest.velocities[0, 0] == 0.0 and rest.velocities[-1, 0] == 0.0
+    moving = export.robot_samples(result_of(t, q + 0.1 * t[:, None], moving=True))
+    assert moving.velocities[0, 0] == pytest.approx(0.1, abs=1e-4)
+
+
+def test_a_bang_bang_switch_between_samples_cannot_be_interpolated_within(
         trap: tuple[np.ndarray, PlanResult]) -> None:
-    """Held speeds rising by Δ into the cruise speed: the cubic passes it by Δ/6."""
+    """Positions of a trapezoid switching from +α to −α between two samples: no motion
+    through them keeps |q̈| ≤ α, and the exported spline rings past it (why the timing modes
+    plan along a smooth timing)."""
     _, result = trap
-    cruise = np.abs(ACCEL) * T1
-    limits = export.JointLimits(np.full(2, -10.0), np.full(2, 10.0), cruise, np.abs(ACCEL))
-    points = export.to_joint_trajectory(result)["points"]
-    cubic = export.check_limits([{**p, "accelerations": []} for p in points], limits,
-                                per_step=600)
-    last_rise = np.abs(ACCEL) * H / 2  # the step straddling T1 on the continuous motion
-    assert cubic.velocity == pytest.approx(float(np.max(last_rise / 6 / cruise)), rel=1e-4)
-    quintic = export.check_limits(points, limits, per_step=600)
-    assert 0.0 < quintic.velocity <= float(np.max(7 / 16 * last_rise / cruise))
-    assert cubic.position == quintic.position == 0.0
-
-
-def test_ends_limited_between_rest_and_the_held_speed() -> None:
-    """A start at speed that slows down: v_0 is the held speed, never above it."""
-    t = np.arange(4) * 0.1
-    u = np.array([[1.0], [0.5], [0.25]])
-    q = np.vstack([[0.0], np.cumsum(0.1 * u, axis=0)])
-    v, a = export.sample_derivatives(t, np.vstack([u, [[0.0]]]))
-    assert v[0, 0] == 1.0 and a[0, 0] == 0.0
-    assert v[1, 0] == pytest.approx(0.75) and a[1, 0] == pytest.approx(-5.0)
-    assert v[-1, 0] == pytest.approx(0.125) and a[-1, 0] == pytest.approx(-2.5)
-    assert q.shape == (4, 1)
-
-
-def test_nonuniform_grid_is_exact_on_a_parabola() -> None:
-    t = np.array([0.0, 0.02, 0.04, 0.05, 0.0532])  # kdqp's short last step
-    q = (0.5 * 3.0 * (t + 0.1) ** 2)[:, None]
-    s = export.robot_samples(result_of(t, q))
-    assert np.abs(s.velocities[:-1, 0] - 3.0 * (t[:-1] + 0.1)).max() < 1e-12
-    assert np.abs(s.accelerations[:-1, 0] - 3.0).max() < 1e-9
-    # an end still accelerating keeps the last held speed (never more than the plan held)
-    held = (q[-1, 0] - q[-2, 0]) / (t[-1] - t[-2])
-    assert s.velocities[-1, 0] == pytest.approx(held, abs=1e-12)
-    assert s.accelerations[-1, 0] == pytest.approx(0.0, abs=1e-9)
+    limits = export.JointLimits(np.full(2, -10.0), np.full(2, 10.0), np.full(2, 10.0),
+                                np.abs(ACCEL))
+    excess = export.check_limits(export.to_joint_trajectory(result)["points"], limits)
+    assert excess.acceleration > 0.1
+    assert excess.position == 0.0 and excess.velocity == 0.0
 
 
 def test_joint_trajectory_shape(capped: tuple[dict[str, Any], PlanResult]) -> None:
@@ -157,7 +154,8 @@ def test_csv_header_and_rows(capped: tuple[dict[str, Any], PlanResult]) -> None:
     s = export.robot_samples(result, "left")
     n = len(names)
     assert table.shape == (len(res.t), 1 + 3 * n)
-    assert np.array_equal(table[:, 0], res.t)  # shortest round-trip text: exact
+    assert np.array_equal(table[:, 0], s.t)  # shortest round-trip text: exact
+    assert np.abs(s.t - res.t).max() <= 5e-10  # the times rounded to the nanosecond
     assert np.array_equal(table[:, 1:1 + n], res.robots[0].q)
     assert np.array_equal(table[:, 1 + n:1 + 2 * n], s.velocities)
     assert np.array_equal(table[:, 1 + 2 * n:], s.accelerations)
