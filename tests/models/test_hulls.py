@@ -99,7 +99,7 @@ def test_load_urdf_keeps_the_budget_and_reports_the_error() -> None:
     assert max_hull_error(exact) == 0.0
     with pytest.raises(URDFError) as info:
         load_urdf(PANDA, "panda_link0", "panda_hand", package_dirs=dirs, max_hull_vertices=2)
-    assert info.value.field == "max_hull_vertices"
+    assert info.value.field == "max_hull_vertices" and "4096" in info.value.reason
 
 
 def test_text_meshes_refused_on_demand(tmp_path: Path) -> None:
@@ -122,3 +122,39 @@ def test_text_meshes_refused_on_demand(tmp_path: Path) -> None:
     (shape,) = from_urdf(urdf, "a", "b", allow_files=True, mesh_dir=tmp_path).links
     assert shape.shape.type == "mesh" and len(shape.shape.vertices) == 8
     assert shape.shape.hull_error_m == 0.0
+
+
+def test_clearance_with_simplified_hulls_is_conservative_within_the_error() -> None:
+    """Along a Panda plan, the clearance with 16-vertex hulls is never above the one with
+    the full hulls, and below it by at most twice the reported error (two shapes)."""
+    import kdqp
+    from kdqp.compile import robot_from_spec
+    from kdqp.diagnostics import clearance_along
+    from kdqp.schemas import Pose
+
+    dirs = {"example-robot-data": ROBOTS.parent}
+    q0 = [0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785]
+    specs = [load_urdf(PANDA, "panda_link0", "panda_hand", name="arm", package_dirs=dirs,
+                       max_hull_vertices=budget) for budget in (16, 4096)]
+    start = robot_from_spec(specs[0], "arm").tool_in_world(q0)
+    end = start.copy()
+    end[:3, 3] += [0.0, 0.1, 0.05]
+    poses = [Pose.from_matrix(m).model_dump() for m in (start, end)]
+
+    def request(spec: Any) -> dict[str, Any]:
+        return {"robots": [spec.model_dump(mode="json", exclude_none=True) | {"q0": q0}],
+                "obstacles": [{"name": "ball", "shape": {"type": "sphere", "radius": 0.05},
+                               "pose": {"position": [0.45, 0.2, 0.45]}}],
+                "task": {"kind": "track", "tools": [{"robot": "arm", "trajectory": {
+                    "times": [0.0, 0.5], "poses": poses}}]}, "dt": 0.05}
+
+    simple, full = request(specs[0]), request(specs[1])
+    result = kdqp.plan(simple)
+    assert result.status == "ok", result.message
+    error = result.diagnostics.max_hull_error_m
+    assert error is not None and error == max_hull_error(specs[0]) and error > 0.0
+    ours, _ = clearance_along(simple, result)
+    true, _ = clearance_along(full, result)
+    assert np.all(ours <= true + 1e-9)
+    assert np.all(true <= ours + 2.0 * error + 1e-9)
+    assert np.max(true - ours) > 0.0
