@@ -37,6 +37,7 @@ from __future__ import annotations
 
 import asyncio
 import json
+import os
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -394,7 +395,7 @@ class Client(_BaseClient):
                  timeout: float = DEFAULT_TIMEOUT,
                  transport: httpx.BaseTransport | None = None,
                  retries: int = DEFAULT_RETRIES, *,
-                 package_dirs: PackageDirs = (), mesh_dir: str | None = None,
+                 package_dirs: PackageDirs = (), mesh_dir: str | os.PathLike[str] | None = None,
                  max_hull_vertices: int = DEFAULT_MAX_HULL_VERTICES) -> None:
         super().__init__(token, retries, {"package_dirs": package_dirs, "mesh_dir": mesh_dir,
                                           "max_hull_vertices": max_hull_vertices})
@@ -529,7 +530,7 @@ class AsyncClient(_BaseClient):
                  timeout: float = DEFAULT_TIMEOUT,
                  transport: httpx.AsyncBaseTransport | None = None,
                  retries: int = DEFAULT_RETRIES, *,
-                 package_dirs: PackageDirs = (), mesh_dir: str | None = None,
+                 package_dirs: PackageDirs = (), mesh_dir: str | os.PathLike[str] | None = None,
                  max_hull_vertices: int = DEFAULT_MAX_HULL_VERTICES) -> None:
         super().__init__(token, retries, {"package_dirs": package_dirs, "mesh_dir": mesh_dir,
                                           "max_hull_vertices": max_hull_vertices})
