@@ -1,6 +1,7 @@
 """Timing modes: the paper's carry (acceleration limit 2 rad/s² or m/s² on every joint)
 planned with ``given``, ``scaled`` and ``optimal`` timing; plan time of each against the
-``given`` plan (target for ``optimal``: ≤ 2×) and the durations found.
+``given`` plan (target for ``optimal``: ≤ 2×), the durations found (and optimal/given), and
+the peak of each export interpolated as a controller does, relative to the limits (≤ 1).
 
 Run ``python examples/bench_timing.py``; ``run()`` returns the figures (a section of
 ``examples/benchmark.py``).
@@ -15,6 +16,7 @@ from typing import Any
 
 import kdqp
 from kdqp.paper import paper_request
+from kdqp.timing import export_ratio
 
 TARGET_RATIO = 2.0
 
@@ -44,6 +46,8 @@ def run(quick: bool = False) -> dict[str, Any]:
         out[f"{mode}_status"] = result.status
         out[f"{mode}_plan_ms"] = statistics.median(times) * 1e3
         out[f"{mode}_duration_s"] = result.diagnostics.duration_s
+        out[f"{mode}_export_ratio"] = export_ratio(kdqp.compile_request(req), result)
+    out["optimal_over_given_duration"] = out["optimal_duration_s"] / out["given_duration_s"]
     out["optimal_over_given_plan_time"] = out["optimal_plan_ms"] / out["given_plan_ms"]
     out["meets_ratio"] = out["optimal_over_given_plan_time"] <= TARGET_RATIO
     return out

@@ -3,7 +3,9 @@
 
 The paper's Roboturbs get an acceleration limit of 2 rad/s² (or m/s²) on every joint (the
 paper gives none); the Pandas carry Franka's own speed, acceleration and jerk limits, and
-the tray motion is given 1.3 s, faster than they allow. For each case the figures show:
+the tray motion is given 1.3 s, faster than they allow. Each plan's summary gives the peak
+of its JointTrajectory export, interpolated as a controller does, relative to the limits
+(``export_ratio``, ≤ 1 within every limit). For each case the figures show:
 
 * ``<case>_path_speed.png``: the path speed ``ṡ`` against the path parameter ``s`` for
   ``scaled`` and ``optimal``, the samples where a joint limit binds marked in red;
@@ -130,6 +132,14 @@ def plot_joints(out: Path, case: str, mode: str, request: dict[str, Any],
     return path
 
 
+def export_ratio(request: dict[str, Any], result: kdqp.PlanResult) -> float:
+    """The largest peak/limit ratio (position, speed, acceleration, jerk) of the plan's
+    JointTrajectory export as a controller interpolates it (≤ 1: within every limit)."""
+    from kdqp.timing import export_ratio as ratio
+
+    return ratio(kdqp.compile_request(request), result)
+
+
 def run(out_dir: Path | str = DEFAULT_OUT, *, quick: bool = False, verbose: bool = True
         ) -> dict[str, Any]:
     """Plan every case in every mode, plot, and return ``{case: {mode: summary}}``."""
@@ -150,11 +160,13 @@ def run(out_dir: Path | str = DEFAULT_OUT, *, quick: bool = False, verbose: bool
                 "status": results[mode].status, "duration_s": d.duration_s,
                 "delay_s": d.delay_s, "plan_time_s": d.plan_time_s,
                 "max_closure_error_m": d.max_closure_error_m,
+                "export_ratio": export_ratio(req, results[mode]),
                 "figure": str(plot_joints(out, case, mode, req, results[mode]))}
             if verbose:
                 print(f"{case:6s} {mode:8s} {results[mode].status:10s} duration "
                       f"{d.duration_s:7.3f} s  closure {d.max_closure_error_m:.1e} m  "
-                      f"{results[mode].message[:70]}")
+                      f"interpolated peak/limit {summary[case][mode]['export_ratio']:.4f}  "
+                      f"{results[mode].message[:60]}")
         summary[case]["path_speed_figure"] = str(plot_path_speed(out, case, request, results))
     return summary
 

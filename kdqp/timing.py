@@ -14,13 +14,27 @@ waypoints):
    ``max_object_speed`` (the speeds of the task frame's origin and of its turn, as two
    more path coordinates). ``scaled`` adds ``ṡ ≤ 1``: the given pace where the limits
    allow it, slower only where they bind. ``optimal`` starts and ends at rest.
+   TOPP-RA's path acceleration is bang-bang: it jumps between the limits' extremes, and
+   positions sampled across such a jump can be interpolated by no motion within the
+   limits. So the timing planned is :func:`fitted_timing`: TOPP-RA's path acceleration
+   averaged over :data:`WINDOW_STEPS` samples (:class:`~kdqp.interpolation.SmoothTiming`:
+   continuous path acceleration, path jerk ≤ its largest jump / the window, duration
+   longer by at most the window), rerun with a lower share where the averaging itself
+   takes the continuous motion past the share (:func:`peak_ratio`).
 3. **Plan.** The task trajectory retimed by ``s(t)``
    (:class:`~kdqp.interpolation.RetimedTrajectory`) is planned as usual at ``dt``, with
    every limit (jerk included) as a hard bound, so the accuracy promise holds at every
    returned sample, and the path's redundancy resolution is followed
    (:class:`~kdqp.objectives.PathReference`). Should a step not fit the limits, the path
-   is retimed with the next share. TOPP-RA bounds no jerk: a time-optimal profile that
-   needs more than a joint's jerk limit at ``dt`` ends ``infeasible`` naming the joint.
+   is retimed with the next share.
+4. **Export check.** The plan's export (:mod:`kdqp.export`: the C² spline through the
+   returned positions, which a controller's cubic and quintic interpolation both run) is
+   measured against every limit, densely and at its analytic extrema
+   (:func:`export_ratio`); while it passes one, the path is retimed with the share lowered
+   by the excess (:func:`next_share`; at most :data:`MAX_TIMINGS` timings, never below
+   :data:`MIN_SHARE`). So a returned ``ok`` plan's export keeps every limit when
+   interpolated, unless the lowest share still passes one (then the plan is returned as
+   it is and :func:`kdqp.export.check_limits` tells by how much).
 """
 
 from __future__ import annotations
