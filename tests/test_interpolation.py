@@ -149,3 +149,40 @@ def test_invalid_waypoints_raise():
         PoseTrajectory([0.0], [eye])
     with pytest.raises(ValueError):
         PoseTrajectory([0.0, 1.0], [eye, eye, eye])
+
+
+def test_smooth_timing_is_the_window_mean_of_a_bang_bang_one():
+    """Rest to rest: the duration grows by exactly the window, the path acceleration is
+    continuous, stays within the base's range and changes by at most its jump per window;
+    speeds and accelerations are the derivatives of s (finite differences)."""
+    from kdqp.interpolation import PathTiming, SmoothTiming
+
+    grid = np.linspace(0.0, 2.0, 5)
+    base = PathTiming(grid, [0.0, 1.0, np.sqrt(2.0), 1.0, 0.0])  # ±0.5 path units/s²
+    window = 0.05
+    smooth = SmoothTiming(base, window)
+    assert smooth.duration == pytest.approx(base.duration + window, rel=1e-12)
+    t = np.linspace(0.0, smooth.duration, 20001)
+    s, sd, sdd = smooth.at(t)
+    assert s[0] == 0.0 and s[-1] == 2.0 and sd[0] == 0.0 and abs(sd[-1]) < 1e-12
+    assert np.all(np.diff(s) >= 0.0)
+    jump = np.ptp(base.accelerations)
+    assert sdd.min() >= base.accelerations.min() - 1e-12
+    assert sdd.max() <= base.accelerations.max() + 1e-12
+    step = t[1] - t[0]
+    assert np.abs(np.diff(sdd)).max() <= jump / window * step * (1 + 1e-6)
+    assert np.abs(np.gradient(s, t)[1:-1] - sd[1:-1]).max() < 1e-6
+    assert np.abs(np.gradient(sd, t)[1:-1] - sdd[1:-1]).max() < 1e-3 * jump
+    assert np.abs(smooth.jerk(t)).max() <= jump / window * (1 + 1e-12)
+
+
+def test_smooth_timing_keeps_a_given_pace_at_its_ends():
+    from kdqp.interpolation import PathTiming, SmoothTiming
+
+    grid = np.linspace(0.0, 1.0, 11)
+    base = PathTiming(grid, [1, 1, 1, 0.8, 0.7, 0.8, 1, 1, 1, 1, 1])
+    smooth = SmoothTiming(base, 0.05)
+    s, sd, _ = smooth.at(np.array([0.0, smooth.duration]))
+    assert list(s) == [0.0, 1.0] and np.allclose(sd, 1.0, atol=1e-12)
+    assert base.duration <= smooth.duration <= base.duration + 0.05
+    assert smooth.at(np.linspace(0.0, smooth.duration, 999))[1].max() <= 1.0 + 1e-12
