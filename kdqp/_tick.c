@@ -25,6 +25,7 @@
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
 #include <dlfcn.h>
+#include <limits.h>
 #include <math.h>
 #include <stdint.h>
 #include <string.h>
@@ -98,6 +99,12 @@ typedef struct {
     double *speed0, *speed1, *pred, *prevx; /* the two previous speeds, prediction, x */
     int has_speed0, has_speed1, has_pred, has_prevx;
     double previous_dt;
+    /* rows G x <= h given by the caller for one step (collision terms), stacked above the
+     * equality for daqp; the stack grows when a step has more rows than any before */
+    const double *G, *h_in;
+    int m_in, cap_in;
+    double *stack, *stack_bu, *stack_bl, *stack_lam;
+    int *stack_sense;
     void *block;         /* one allocation holding every buffer above */
 } Step;
 
@@ -216,26 +223,64 @@ static void bounds(Step *s, const double *q, double dt, double previous_dt, int 
     }
 }
 
-/* daqp on the step's QP into x; 1 when solved and the solution passes kdqp's checks. */
-static int solve_qp(Step *s, double *x) {
-    const int n = s->nj, m = n + s->n_eq;
-    for (int i = 0; i < n; i++) {
-        s->bu[i] = s->ub[i];
-        s->bl[i] = s->lb[i];
-        s->sense[i] = 0;
+/* Room for m_in caller rows above the equality (grown, never shrunk). */
+static int ensure_rows(Step *s, int m_in) {
+    if (m_in <= s->cap_in) {
+        return 1;
     }
-    for (int i = 0; i < s->n_eq; i++) {
-        s->bu[n + i] = s->bl[n + i] = s->b[i];
-        s->sense[n + i] = DAQP_EQUALITY;
+    const size_t rows = (size_t)m_in + (size_t)s->n_eq, m = rows + (size_t)s->nj;
+    double *stack = PyMem_Realloc(s->stack, (rows * (size_t)s->nj + 3 * m) * sizeof(double));
+    int *sense = stack == NULL ? NULL : PyMem_Realloc(s->stack_sense, m * sizeof(int));
+    if (stack != NULL) {
+        s->stack = stack;
     }
-    memcpy(s->H, s->H0, (size_t)n * n * sizeof(double));
-    DAQPProblem qp = {n, m, n, s->H, s->f, s->A, s->bu, s->bl, s->sense, NULL, 0, 0};
-    DAQPResult res = {x, s->lam_out, 0.0, 0.0, 0, 0, 0, 0.0, 0.0};
-    DAQPSettings settings = daqp_settings;
-    daqp_quadprog_entry(&res, &qp, &settings);
-    if (res.exitflag <= 0) {
+    if (sense == NULL) {
+        PyErr_NoMemory();
         return 0;
     }
+    s->stack_sense = sense;
+    s->stack_bu = s->stack + rows * (size_t)s->nj;
+    s->stack_bl = s->stack_bu + m;
+    s->stack_lam = s->stack_bl + m;
+    s->cap_in = m_in;
+    return 1;
+}
+
+/* The daqp problem of the step: bounds, then the caller's rows (lower -1e30), then the
+ * equality (kdqp.qp.solve.call_daqp's layout). */
+static DAQPProblem daqp_problem(Step *s, double **lam) {
+    const int n = s->nj, m_in = s->m_in, m = n + m_in + s->n_eq;
+    double *bu = m_in ? s->stack_bu : s->bu, *bl = m_in ? s->stack_bl : s->bl;
+    int *sense = m_in ? s->stack_sense : s->sense;
+    for (int i = 0; i < n; i++) {
+        bu[i] = s->ub[i];
+        bl[i] = s->lb[i];
+        sense[i] = 0;
+    }
+    for (int i = 0; i < m_in; i++) {
+        bu[n + i] = s->h_in[i];
+        bl[n + i] = -1e30;
+        sense[n + i] = 0;
+    }
+    for (int i = 0; i < s->n_eq; i++) {
+        bu[n + m_in + i] = bl[n + m_in + i] = s->b[i];
+        sense[n + m_in + i] = DAQP_EQUALITY;
+    }
+    double *rows = s->A;
+    if (m_in) {
+        rows = s->stack;
+        memcpy(rows, s->G, (size_t)m_in * n * sizeof(double));
+        memcpy(rows + (ptrdiff_t)m_in * n, s->A, (size_t)s->n_eq * n * sizeof(double));
+    }
+    *lam = m_in ? s->stack_lam : s->lam_out;
+    memcpy(s->H, s->H0, (size_t)n * n * sizeof(double));
+    DAQPProblem qp = {n, m, n, s->H, s->f, rows, bu, bl, sense, NULL, 0, 0};
+    return qp;
+}
+
+/* kdqp.qp.solve.check: finite, equality residual, bounds, the caller's rows. */
+static int checked(Step *s, const double *x) {
+    const int n = s->nj;
     double residual = 0.0, total = 0.0;
     for (int i = 0; i < s->n_eq; i++) {
         double ax = 0.0;
@@ -254,8 +299,27 @@ static int solve_qp(Step *s, double *x) {
     if (!isfinite(residual) || !isfinite(total) || residual > s->eq_tol) {
         return 0;
     }
+    for (int i = 0; i < s->m_in; i++) {
+        double gx = 0.0;
+        for (int j = 0; j < n; j++) {
+            gx += s->G[(ptrdiff_t)i * n + j] * x[j];
+        }
+        if (gx > s->h_in[i] + BOUND_TOLERANCE) {
+            return 0;
+        }
+    }
     s->residual = residual;
     return 1;
+}
+
+/* daqp on the step's QP into x; 1 when solved and the solution passes kdqp's checks. */
+static int solve_qp(Step *s, double *x) {
+    double *lam;
+    DAQPProblem qp = daqp_problem(s, &lam);
+    DAQPResult res = {x, lam, 0.0, 0.0, 0, 0, 0, 0.0, 0.0};
+    DAQPSettings settings = daqp_settings;
+    daqp_quadprog_entry(&res, &qp, &settings);
+    return res.exitflag > 0 && checked(s, x);
 }
 
 /* One Newton correction (Planner._correct): the speeds nearest x meeting the equality
@@ -532,6 +596,8 @@ done:
 }
 
 static void step_dealloc(Step *s) {
+    PyMem_Free(s->stack);
+    PyMem_Free(s->stack_sense);
     PyMem_Free(s->block);
     Py_TYPE(s)->tp_free((PyObject *)s);
 }
@@ -568,19 +634,34 @@ static int write_out(const Step *s, Py_buffer *out) {
     return 1;
 }
 
+/* The caller's rows G (m_in x nj) and h (m_in) for this step (empty: none). */
+static int set_rows(Step *s, const Py_buffer *g, const Py_buffer *h) {
+    const Py_ssize_t m_in = h->len / 8;
+    if (h->len % 8 || !need(g, m_in * s->nj, 8, "G") || m_in > INT_MAX / 2 ||
+        !ensure_rows(s, (int)m_in)) {
+        return 0;
+    }
+    s->G = g->buf;
+    s->h_in = h->buf;
+    s->m_in = (int)m_in;
+    return 1;
+}
+
 /*
  * step(q, targets, nxt, h, previous_dt, stops, correct, previous, earlier, predicted,
- *      x_out, q_out, tools_out, screws_out, prefix_out)
+ *      G, h_rows, x_out, q_out, tools_out, screws_out, prefix_out)
  *   -> (code, residual, corrections, error, solve_time)
+ * G, h_rows: the step's rows G x <= h_rows from the collision terms (empty: none).
  */
 static PyObject *step_call(Step *s, PyObject *args) {
-    Py_buffer in[6], out[5];
+    Py_buffer in[8], out[5];
     StepInput si;
     memset(in, 0, sizeof(in));
     memset(out, 0, sizeof(out));
-    if (!PyArg_ParseTuple(args, "y*y*y*ddppy*y*y*w*w*w*w*w*", &in[0], &in[1], &in[2], &si.h,
-                          &si.previous_dt, &si.stops, &si.correct, &in[3], &in[4], &in[5],
-                          &out[0], &out[1], &out[2], &out[3], &out[4])) {
+    if (!PyArg_ParseTuple(args, "y*y*y*ddppy*y*y*y*y*w*w*w*w*w*", &in[0], &in[1], &in[2],
+                          &si.h, &si.previous_dt, &si.stops, &si.correct, &in[3], &in[4],
+                          &in[5], &in[6], &in[7], &out[0], &out[1], &out[2], &out[3],
+                          &out[4])) {
         return NULL;
     }
     PyObject *result = NULL;
@@ -592,7 +673,8 @@ static PyObject *step_call(Step *s, PyObject *args) {
         !need(&in[2], (Py_ssize_t)s->n_r * 16, 8, "nxt") ||
         !optional(&in[3], s->nj, &si.previous, "previous") ||
         !optional(&in[4], s->nj, &si.earlier, "earlier") ||
-        !optional(&in[5], s->nj, &si.predicted, "predicted")) {
+        !optional(&in[5], s->nj, &si.predicted, "predicted") ||
+        !set_rows(s, &in[6], &in[7])) {
         goto done;
     }
     if (!(si.h > 0.0) || !isfinite(si.h)) {
@@ -612,7 +694,8 @@ static PyObject *step_call(Step *s, PyObject *args) {
     }
     result = Py_BuildValue("(ididd)", code, s->residual, corrections, error, solve_time);
 done:
-    for (int i = 0; i < 6; i++) {
+    s->m_in = 0;
+    for (int i = 0; i < 8; i++) {
         PyBuffer_Release(&in[i]);
     }
     for (int i = 0; i < 5; i++) {
@@ -753,27 +836,31 @@ static int all_finite(const double *v, Py_ssize_t count) {
 }
 
 /*
- * tick(q, pose, twist, dt, qd_previous, qd_out) -> (code, task_error, active)
+ * tick(q, pose, twist, dt, qd_previous, qd_out, G, h_rows) -> (code, task_error, active)
  *   pose: carry 4x4 (object), track R x 4 x 4; twist: 6, or R x 6 (one per tool);
  *   qd_previous: empty (the previous tick's answer) or nj; active: joints at their speed
  *   limit. On code 1 (also for a non-finite input) nothing is written or remembered: the
  *   Python tick redoes it. Every array must be C-contiguous float64 (TypeError otherwise).
  */
 static PyObject *tick_call(Step *s, PyObject *args) {
-    Py_buffer b[5], out;
-    PyObject *obj[5];
+    Py_buffer b[6], out;
+    PyObject *obj[7];
     double dt;
     memset(b, 0, sizeof(b));
     memset(&out, 0, sizeof(out));
-    if (!PyArg_ParseTuple(args, "OOOdOO", &obj[0], &obj[1], &obj[2], &dt, &obj[3], &obj[4])) {
+    if (!PyArg_ParseTuple(args, "OOOdOOOO", &obj[0], &obj[1], &obj[2], &dt, &obj[3],
+                          &obj[4], &obj[5], &obj[6])) {
         return NULL;
     }
     PyObject *result = NULL;
-    const char *names[5] = {"q", "pose", "twist", "qd_previous", "qd_out"};
-    for (int i = 0; i < 5; i++) {
-        if (!get_doubles(obj[i], i == 4 ? &out : &b[i], names[i], i == 4)) {
+    const char *names[6] = {"q", "pose", "twist", "qd_previous", "G", "h_rows"};
+    for (int i = 0; i < 6; i++) {
+        if (!get_doubles(obj[i < 4 ? i : i + 1], &b[i], names[i], 0)) {
             goto done;
         }
+    }
+    if (!get_doubles(obj[4], &out, "qd_out", 1) || !set_rows(s, &b[4], &b[5])) {
+        goto done;
     }
     const Py_ssize_t n_pose = s->n_grasps ? 16 : (Py_ssize_t)s->n_r * 16;
     const int per_tool = b[2].len == (Py_ssize_t)s->n_r * 48 && !s->n_grasps;
@@ -795,7 +882,8 @@ static PyObject *tick_call(Step *s, PyObject *args) {
     int code = STEP_FALLBACK, active = 0;
     double task_error = NAN;
     const int finite = all_finite(b[0].buf, b[0].len / 8) && all_finite(b[1].buf, b[1].len / 8)
-                       && all_finite(b[2].buf, b[2].len / 8) && all_finite(b[3].buf, b[3].len / 8);
+                       && all_finite(b[2].buf, b[2].len / 8) && all_finite(b[3].buf, b[3].len / 8)
+                       && all_finite(b[4].buf, b[4].len / 8) && all_finite(b[5].buf, b[5].len / 8);
     if (finite) {
         kinematics(s, q, s->prefix, s->screws, s->tools, s->qq);
     }
@@ -819,7 +907,8 @@ static PyObject *tick_call(Step *s, PyObject *args) {
     }
     result = Py_BuildValue("(idi)", code, task_error, active);
 done:
-    for (int i = 0; i < 4; i++) {
+    s->m_in = 0;
+    for (int i = 0; i < 6; i++) {
         if (b[i].obj != NULL) {
             PyBuffer_Release(&b[i]);
         }
@@ -912,10 +1001,11 @@ static PyObject *state_set(Step *s, PyObject *args) {
 static PyMethodDef step_methods[] = {
     {"step", (PyCFunction)step_call, METH_VARARGS,
      "step(q, targets, nxt, h, previous_dt, stops, correct, previous, earlier, predicted, "
-     "x_out, q_out, tools_out, screws_out, prefix_out) -> (code, residual, corrections, "
+     "G, h_rows, x_out, q_out, tools_out, screws_out, prefix_out) -> (code, residual, corrections, "
      "error, solve_time): one planner step; code 0 = solved, 1 = redo it in Python."},
     {"tick", (PyCFunction)tick_call, METH_VARARGS,
-     "tick(q, pose, twist, dt, qd_previous, qd_out) -> (code, task_error, active): one "
+     "tick(q, pose, twist, dt, qd_previous, qd_out, G, h_rows) -> (code, task_error, "
+     "active): one "
      "controller tick from the state it remembers; code 1 = redo it in Python."},
     {"reset", (PyCFunction)reset_call, METH_VARARGS,
      "reset(at_rest): forget the previous ticks."},

@@ -32,11 +32,11 @@ from kdqp.compile import PlanProblem, compile_request, robot_from_spec
 from kdqp.equality import sample_error
 from kdqp.errors import RequestError
 from kdqp.interpolation import PoseTrajectory
-from kdqp.planner import MAX_CORRECTIONS, StepState
+from kdqp.planner import MAX_CORRECTIONS, Kinematics, StepState
 from kdqp.schemas import PlanRequest, Pose, RobotSpec
 from kdqp.se3 import Array, exp6, inverse, log6
-from kdqp.terms import Remembers
-from kdqp.tick import CompiledStep
+from kdqp.terms import Remembers, StepContext
+from kdqp.tick import CompiledStep, stacked_rows
 
 __all__ = ["Controller", "Followed", "Tick"]
 
@@ -185,40 +185,57 @@ class Controller:
             The :class:`Tick`; never raises for an infeasible tick.
         """
         wall = time.perf_counter()
-        if self.compiled is not None:
-            tick = self._compiled_tick(q_measured, target_pose, target_twist, dt,
-                                       qd_previous, wall)
-            if tick is not None:
-                return tick
-            self._recall()
-        tick = self._python_tick(q_measured, target_pose, target_twist, dt, qd_previous, wall)
-        if self.compiled is not None:
-            self.compiled.set_state(*self._speeds, self._predicted, self._previous,
-                                    self._previous_dt)
+        if self.compiled is None:
+            return self._python_tick(q_measured, target_pose, target_twist, dt, qd_previous,
+                                     wall)
+        context, kinematics = None, None
+        if self.compiled.row_terms:  # the collision rows need the kinematics in Python
+            context, kinematics = self._collision_context(q_measured, float(dt))
+        tick = self._compiled_tick(q_measured, target_pose, target_twist, dt, qd_previous,
+                                   wall, context)
+        if tick is not None:
+            return tick
+        self._recall()
+        state = self._state(q_measured, target_pose, qd_previous, kinematics)
+        if context is not None:  # the same context: the damper evaluated its rows once
+            context.previous, context.earlier = state.speeds
+            context.previous_dt = self._previous_dt
+        tick = self._python_tick(q_measured, target_pose, target_twist, dt, qd_previous,
+                                 wall, state, context)
+        self.compiled.set_state(*self._speeds, self._predicted, self._previous,
+                                self._previous_dt)
         return tick
 
     def _compiled_tick(self, q_measured: Array, target_pose: Array | Sequence[Array],
                        target_twist: Array | Sequence[Array], dt: float,
-                       qd_previous: Array | None, wall: float) -> Tick | None:
+                       qd_previous: Array | None, wall: float,
+                       context: StepContext | None) -> Tick | None:
         """The tick in C, or ``None`` (redo it in Python)."""
-        assert self.compiled is not None
+        compiled = self.compiled
+        assert compiled is not None
         qd = np.empty(self.planner.n_joints)
         held = _EMPTY if qd_previous is None else qd_previous
+        clearance = None
+        g, h = _EMPTY, _EMPTY
+        if context is not None:
+            record = self.planner.clearance_at(context)
+            clearance = None if record is None else record.clearance
+            g, h = stacked_rows(compiled.row_terms, context) or (_EMPTY, _EMPTY)
         try:  # float64 arrays go in as they are
-            code, error, active = self.compiled.tick(q_measured, target_pose, target_twist,
-                                                     dt, held, qd)
+            code, error, active = compiled.tick(q_measured, target_pose, target_twist, dt,
+                                                held, qd, g, h)
         except TypeError:
-            code, error, active = self.compiled.tick(*(
+            code, error, active = compiled.tick(*(
                 np.ascontiguousarray(v, dtype=float) for v in (q_measured, target_pose,
                                                                target_twist)), float(dt),
-                np.ascontiguousarray(held, dtype=float), qd)
+                np.ascontiguousarray(held, dtype=float), qd, g, h)
         if code:
             return None
         self._k += 1
         labels = [self._labels[i] for i in np.flatnonzero(
             np.abs(qd) >= self._vmax * (1 - 1e-9))] if active else []
-        return Tick([qd[sl] for sl in self.planner.slices], "ok", "", error, None, labels,
-                    time.perf_counter() - wall)
+        return Tick([qd[sl] for sl in self.planner.slices], "ok", "", error, clearance,
+                    labels, time.perf_counter() - wall)
 
     def _recall(self) -> None:
         """Take the compiled tick's memory for a tick redone in Python."""
@@ -227,28 +244,47 @@ class Controller:
             self.compiled.state()
         self._speeds = (speed0, speed1)
 
+    def _collision_context(self, q_measured: Array, dt: float
+                           ) -> tuple[StepContext, Kinematics]:
+        """The tick's context for the collision terms (their rows need no speeds: a tick
+        redone in Python sets them), and the kinematics at ``q``."""
+        planner = self.planner
+        q = np.asarray(q_measured, dtype=float)
+        kinematics = planner.group.kinematics(q)
+        tools, screws, bodies = kinematics
+        return StepContext(planner.system.robots, q, screws, tools, dt, planner.n_vars,
+                           planner.slices, self._k, bodies, planner.group.limits), kinematics
+
+    def _state(self, q_measured: Array, target_pose: Array | Sequence[Array],
+               qd_previous: Array | None, kinematics: Kinematics | None = None) -> StepState:
+        """The planner's state of this tick, from the memory of the Python tick."""
+        q = np.asarray(q_measured, dtype=float)
+        speeds = self._speeds if qd_previous is None else (
+            np.asarray(qd_previous, dtype=float), self._speeds[1])
+        kin = self.planner.group.kinematics(q) if kinematics is None else kinematics
+        return StepState(self._k, q, np.zeros(0), kin, self._tools(target_pose),
+                         predicted=self._predicted, previous=self._previous, speeds=speeds)
+
     def _python_tick(self, q_measured: Array, target_pose: Array | Sequence[Array],
                      target_twist: Array | Sequence[Array], dt: float,
-                     qd_previous: Array | None, wall: float) -> Tick:
-        """The tick by the planner's Python step."""
-        q = np.asarray(q_measured, dtype=float)
-        desired = self._tools(target_pose)
+                     qd_previous: Array | None, wall: float, state: StepState | None = None,
+                     context: StepContext | None = None) -> Tick:
+        """The tick by the planner's Python step (from ``state`` and ``context`` when the
+        compiled tick built them)."""
+        if state is None:
+            state = self._state(q_measured, target_pose, qd_previous)
+        desired = state.desired
         twists = [np.asarray(target_twist, dtype=float)] * len(desired) if self._grasps \
             else [np.asarray(v, dtype=float) for v in target_twist]
         nxt = np.stack([exp6(dt * v) @ d for v, d in zip(twists, desired, strict=True)])
-        speeds = self._speeds if qd_previous is None else (
-            np.asarray(qd_previous, dtype=float), self._speeds[1])
-        kinematics = self.planner.group.kinematics(q)
-        state = StepState(self._k, q, np.zeros(0), kinematics, desired,
-                          predicted=self._predicted, previous=self._previous, speeds=speeds)
         record = self.planner.step_to(state, nxt, float(dt), previous_dt=self._previous_dt,
-                                      correct=False)
+                                      correct=False, context=context)
         if record.next_state is not None:
             nxt_state = record.next_state
             self._predicted, self._previous = nxt_state.predicted, nxt_state.previous
             self._speeds = nxt_state.speeds
         self._previous_dt, self._k = float(dt), self._k + 1
-        return self._tick(record, kinematics[0], desired, wall)
+        return self._tick(record, state.kinematics[0], desired, wall)
 
     def _tick(self, record: Any, tools: Array, desired: Array, wall: float) -> Tick:
         x = record.x[: self.planner.n_joints]

@@ -55,7 +55,7 @@ from kdqp.terms import (
     StepContext,
     zero_cost,
 )
-from kdqp.tick import CompiledStep, unsupported
+from kdqp.tick import CompiledStep, stacked_rows, unsupported
 
 __all__ = ["MAX_CORRECTIONS", "PlanOutput", "Planner", "ProgressCallback", "StepRecord",
            "StepState", "sample_times"]
@@ -410,7 +410,8 @@ class Planner:
 
     def step_to(self, state: StepState, nxt: Array, h: float, *, previous_dt: float = 0.0,
                 stops: bool = False, poses: dict[str, Array] | None = None,
-                ends: list[Array] | None = None, correct: bool = True) -> StepRecord:
+                ends: list[Array] | None = None, correct: bool = True,
+                context: StepContext | None = None) -> StepRecord:
         """Resolve one step of ``h`` [s] that brings every tool to ``nxt`` (R×4×4, world):
         the step of :meth:`step`, with the target given (the online controller's tick).
 
@@ -424,20 +425,26 @@ class Planner:
             correct: Newton-correct the step while it misses ``nxt`` by more than the
                 sample tolerance (a plan does; a controller's tick leaves the rest to
                 the next tick's feedback).
+            context: The step's context (:meth:`context_of`) when the caller built it
+                already (its collision rows are evaluated once per context, and the
+                damper remembers them); default: built here.
         """
         wall = time.perf_counter()
         k, s = state.k, self.settings
-        tools, screws, bodies = state.kinematics
         targets = nxt if s.feedback_gain == 1.0 else self._partial_targets(nxt, state)
+        clearance: ClearanceRecord | None = None
+        if context is not None:
+            clearance = self.clearance_at(context)
         if self._compiled is not None:
-            record = self._compiled_step(state, targets, nxt, h, previous_dt, stops, correct)
+            if self._compiled.row_terms and context is None:  # evaluated once for both paths
+                context, clearance = self._context(state, h, previous_dt, stops)
+            record = self._compiled_step(state, targets, nxt, h, previous_dt, stops, correct,
+                                         context, clearance)
             if record is not None:
                 record.wall_time = time.perf_counter() - wall
                 return record
-        context = StepContext(self.system.robots, state.q, screws, tools, h, self.n_vars,
-                              self.slices, k, bodies, self.group.limits, *state.speeds,
-                              previous_dt, stops)
-        clearance = None if self._diagnoser is None else self._diagnoser.diagnose(context)
+        if context is None:
+            context, clearance = self._context(state, h, previous_dt, stops)
         tic = time.perf_counter()
         try:
             solved = self._solve_first(context, state, targets, h, poses or {}, ends or [])
@@ -457,18 +464,41 @@ class Planner:
         record.wall_time = time.perf_counter() - wall
         return record
 
+    def context_of(self, state: StepState, h: float, previous_dt: float = 0.0,
+                   stops: bool = False) -> StepContext:
+        """The context of a step of ``h`` [s] from ``state`` (the terms' view of it)."""
+        tools, screws, bodies = state.kinematics
+        return StepContext(self.system.robots, state.q, screws, tools, h, self.n_vars,
+                           self.slices, state.k, bodies, self.group.limits, *state.speeds,
+                           previous_dt, stops)
+
+    def clearance_at(self, context: StepContext) -> ClearanceRecord | None:
+        """The collision record of a step's context (``None`` without collision terms or
+        for the pseudo-inverse)."""
+        return None if self._diagnoser is None else self._diagnoser.diagnose(context)
+
+    def _context(self, state: StepState, h: float, previous_dt: float, stops: bool
+                 ) -> tuple[StepContext, ClearanceRecord | None]:
+        """The step's context and the collision record at its start."""
+        context = self.context_of(state, h, previous_dt, stops)
+        return context, self.clearance_at(context)
+
     def _compiled_step(self, state: StepState, targets: Array, nxt: Array, h: float,
-                       previous_dt: float, stops: bool, correct: bool) -> StepRecord | None:
+                       previous_dt: float, stops: bool, correct: bool,
+                       context: StepContext | None, clearance: ClearanceRecord | None
+                       ) -> StepRecord | None:
         """The step by :class:`kdqp.tick.CompiledStep`, or ``None`` (redo it in Python)."""
-        assert self._compiled is not None
-        done = self._compiled.step(state.q, targets, nxt, h, previous_dt=previous_dt,
-                                   stops=stops, correct=correct, previous=state.speeds[0],
-                                   earlier=state.speeds[1], predicted=state.predicted)
+        compiled = self._compiled
+        assert compiled is not None
+        rows = None if context is None else stacked_rows(compiled.row_terms, context)
+        done = compiled.step(state.q, targets, nxt, h, previous_dt=previous_dt, stops=stops,
+                             correct=correct, previous=state.speeds[0],
+                             earlier=state.speeds[1], predicted=state.predicted, rows=rows)
         if done is None or done.kinematics is None:
             return None
         x = done.x
         record = StepRecord(state.k, "ok", "", x, done.residual, solve_time=done.solve_time,
-                            corrections=done.corrections)
+                            corrections=done.corrections, clearance=clearance)
         if done.corrections:
             predicted = previous = x
         else:

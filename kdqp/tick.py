@@ -12,11 +12,15 @@ speeds to rounding; ``tests/test_tick.py`` holds them to 1e-12.
 
 It applies (:func:`unsupported` returns ``None``) to a QP step with the ``daqp`` backend
 on the ``native`` kernels (:mod:`kdqp.kernels`) of a system without free virtual joints,
-whose terms are the planner's own limits (speed, position, acceleration, jerk) and
-objectives (speed norm, joint centering): no collision, manipulability or reference
-terms. A step it cannot finish as solved (infeasible, a failed check, a rotation error
-near π, a sample the corrections cannot reach) returns ``None`` and writes nothing: the
-Python step redoes it and explains it. The numpy/Python step stays the tested reference.
+whose terms are the planner's own limits (speed, position, acceleration, jerk), the
+velocity damper of the collision terms, and the objectives speed norm and joint
+centering: no repulsion, manipulability or reference cost. The damper's rows ``G x ≤ h``
+come from the collision C kernels, called from Python before the step (their distances
+need the kinematics at ``q``, and the damper remembers the previous step's rows); the
+compiled step stacks them into the QP and checks them. A step it cannot finish as solved
+(infeasible, a failed check, a rotation error near π, a sample the corrections cannot
+reach) returns ``None`` and writes nothing: the Python step redoes it and explains it.
+The numpy/Python step stays the tested reference.
 """
 
 from __future__ import annotations
@@ -30,6 +34,7 @@ from types import ModuleType
 import numpy as np
 
 from kdqp import kernels as _kernels
+from kdqp.collision.damper import VelocityDamper
 from kdqp.config import SolverConfig
 from kdqp.constraints import AccelerationLimit, JerkLimit, PositionLimit, VelocityLimit
 from kdqp.kernels import EqualityLayout
@@ -37,9 +42,9 @@ from kdqp.objectives import JointCentering, SpeedNorm
 from kdqp.qp.solve import daqp_settings
 from kdqp.robot import RobotGroup
 from kdqp.se3 import Array
-from kdqp.terms import Constraint, Objective
+from kdqp.terms import Constraint, Objective, StepContext
 
-__all__ = ["CompiledStep", "Stepped", "available", "unsupported"]
+__all__ = ["CompiledStep", "Stepped", "available", "stacked_rows", "unsupported"]
 
 #: The daqp release whose C records ``kdqp/_tick.c`` declares (major, minor).
 DAQP_ABI = (0, 11)
@@ -96,7 +101,8 @@ def available() -> bool:
 
 @dataclass(frozen=True)
 class _Terms:
-    """The limit and cost terms the compiled step reproduces."""
+    """The limit and cost terms the compiled step reproduces, and the terms whose rows
+    the caller evaluates (collision)."""
 
     gain: float
     acceleration: Array | None  # the acceleration limit term's (and braking bound's)
@@ -104,16 +110,18 @@ class _Terms:
     braking: bool
     weights: Array
     centering: float
+    rows: tuple[Constraint, ...]
 
 
 def _terms(constraints: Sequence[Constraint], objectives: Sequence[Objective],
            n_vars: int) -> _Terms | str:
     """The terms' parameters, or why the compiled step cannot reproduce them."""
     kinds = [type(c) for c in constraints]
-    if kinds[:2] != [VelocityLimit, PositionLimit] or any(
-            k not in (AccelerationLimit, JerkLimit) for k in kinds[2:]) or \
-            len(set(kinds)) != len(kinds):
-        return "constraint terms beyond the joint limits (e.g. collision)"
+    limits = [k for k in kinds if k is not VelocityDamper]
+    if limits[:2] != [VelocityLimit, PositionLimit] or any(
+            k not in (AccelerationLimit, JerkLimit) for k in limits[2:]) or \
+            len(set(limits)) != len(limits) or kinds[:len(limits)] != limits:
+        return "constraint terms beyond the joint limits and the velocity damper"
     position = constraints[1]
     assert isinstance(position, PositionLimit)
     accel = next((c.max_acceleration for c in constraints if isinstance(c, AccelerationLimit)),
@@ -128,9 +136,10 @@ def _terms(constraints: Sequence[Constraint], objectives: Sequence[Objective],
     rest = list(objectives[1:])
     if not isinstance(speed, SpeedNorm) or speed.offset or speed.weights.size != n_vars or \
             any(type(o) is not JointCentering for o in rest) or len(rest) > 1:
-        return "objective terms beyond the speed norm and joint centering"
+        return "objective terms beyond the speed norm and joint centering (e.g. repulsion)"
     centering = rest[0].gain if rest and isinstance(rest[0], JointCentering) else 0.0
-    return _Terms(position.gain, accel, jerk, braking, speed.weights.copy(), centering)
+    return _Terms(position.gain, accel, jerk, braking, speed.weights.copy(), centering,
+                  tuple(constraints[len(limits):]))
 
 
 def unsupported(settings: SolverConfig, n_free: int, kernels: str,
@@ -147,6 +156,23 @@ def unsupported(settings: SolverConfig, n_free: int, kernels: str,
         return "the compiled step is not built, or daqp is not the release it binds"
     terms = _terms(constraints, objectives, n_vars)
     return terms if isinstance(terms, str) else None
+
+
+def stacked_rows(terms: Sequence[Constraint], context: StepContext
+                 ) -> tuple[Array, Array] | None:
+    """The rows ``(G, h)`` of ``terms`` at a step, stacked in order (as
+    :class:`kdqp.qp.problem.QPBuilder` stacks them), or ``None`` when there are none."""
+    gs, hs = [], []
+    for term in terms:
+        ineq = term.inequalities(context)
+        if ineq is not None and ineq.rows:
+            gs.append(ineq.G)
+            hs.append(ineq.h)
+    if not gs:
+        return None
+    g = gs[0] if len(gs) == 1 else np.vstack(gs)
+    h = hs[0] if len(hs) == 1 else np.concatenate(hs)
+    return np.ascontiguousarray(g, dtype=float), np.ascontiguousarray(h, dtype=float)
 
 
 @dataclass(slots=True)
@@ -186,12 +212,13 @@ class CompiledStep:
             object frame (4×4); empty for a track task or a plan.
 
     Attributes:
-        tick: The controller's tick, ``tick(q, pose, twist, dt, qd_previous, qd_out) ->
-            (code, task_error, active)``: the step from ``q`` (n_joints,) towards
+        tick: The controller's tick, ``tick(q, pose, twist, dt, qd_previous, qd_out, G,
+            h) -> (code, task_error, active)``: the step from ``q`` (n_joints,) towards
             ``exp(dt · twist) · pose · grasp_r`` (carry: ``pose`` 4×4 and ``twist`` (6,);
             track: one pose (R×4×4) and twist (R×6) per tool), with the previous speeds,
             the prediction and the previous tick's length remembered in C; ``qd_previous``
-            (n_joints,) or empty: the speeds actually held over the previous tick. Writes
+            (n_joints,) or empty: the speeds actually held over the previous tick; ``G``,
+            ``h``: the rows of :attr:`row_terms` (empty arrays: none). Writes
             the speeds to ``qd_out`` and returns code 0, the task error at ``q`` and the
             count of joints at their speed limit; code 1 (nothing written or remembered):
             redo the tick in Python (:meth:`state` and :meth:`set_state` carry the memory
@@ -227,6 +254,10 @@ class CompiledStep:
             grasps=np.ascontiguousarray(np.stack(grasps), dtype=float) if len(grasps)
             else _EMPTY, alpha=settings.feedback_gain)
         self.tick = self._step.tick
+        #: The constraint terms whose rows ``G x ≤ h`` the caller evaluates at each step
+        #: and passes in (the velocity damper: its distances come from the collision
+        #: kernels, called from Python before the step).
+        self.row_terms = terms.rows
         self._n_joints = n_j
         n, n_r = group.n_max, len(group.robots)
         self._shapes = ((n_r, 4, 4), (n, n_r, 6), (n + 1, n_r, 4, 4))
@@ -234,7 +265,8 @@ class CompiledStep:
     def step(self, q: Array, targets: Array, nxt: Array, h: float, *,
              previous_dt: float = 0.0, stops: bool = False, correct: bool = True,
              previous: Array | None = None, earlier: Array | None = None,
-             predicted: Array | None = None, kinematics: bool = True) -> Stepped | None:
+             predicted: Array | None = None, rows: tuple[Array, Array] | None = None,
+             kinematics: bool = True) -> Stepped | None:
         """One step of ``h`` [s] from ``q`` (n_joints,) towards ``nxt`` (R×4×4, world).
 
         Args:
@@ -248,6 +280,8 @@ class CompiledStep:
             correct: Newton-correct the sample (a plan does, a controller tick not).
             previous, earlier: The two previous steps' speeds (n_joints,), or ``None``.
             predicted: Speeds predicting the second-order term (n_joints,), or ``None``.
+            rows: The step's rows ``(G, h)`` with ``G x ≤ h`` of :attr:`row_terms`
+                (m × n_joints, m), evaluated by the caller; ``None``: none.
             kinematics: Return the kinematics at ``q_next`` too.
 
         Returns:
@@ -261,7 +295,8 @@ class CompiledStep:
         code, residual, corrections, error, solve_time = self._step.step(
             q, targets, nxt, h, previous_dt, stops, correct,
             _EMPTY if previous is None else previous, _EMPTY if earlier is None else earlier,
-            _EMPTY if predicted is None else predicted, x, q_next, *outs)
+            _EMPTY if predicted is None else predicted, *(rows or (_EMPTY, _EMPTY)), x,
+            q_next, *outs)
         if code:
             return None
         kin = self.group.unpack(*outs) if kinematics else None

@@ -19,6 +19,7 @@ from kdqp.controller import Controller
 from kdqp.paper import paper_request
 from kdqp.planner import Planner, PlanOutput
 from kdqp.qp.solve import BOUND_TOLERANCE, daqp_settings
+from kdqp.scenes import bench_obstacles, scene_request
 from kdqp.start import solve_start
 from tests.conftest import planar_bar_request, three_robot_request
 from tests.test_planner import planar_line_request
@@ -58,6 +59,10 @@ SCENES: dict[str, Callable[[], dict[str, Any]]] = {
     "dual Panda tray (acceleration, jerk, clamped)": lambda: build_request(
         duration=1.0, collision=False)[0],
     "a limit the task crosses (redone in Python)": _narrow_limit,
+    "paper carry past a pillar (collision rows)": lambda: scene_request(dt=0.02),
+    "paper carry, five obstacles": lambda: scene_request(obstacles=bench_obstacles(),
+                                                         dt=0.02),
+    "dual Panda tray with collision": lambda: build_request(duration=1.0)[0],
 }
 
 
@@ -98,6 +103,13 @@ def test_compiled_and_python_steps_agree(name: str) -> None:
     assert [r.status for r in fast.records] == [r.status for r in slow.records]
     assert max(abs(a.residual - b.residual) for a, b in
                zip(fast.records, slow.records, strict=True)) <= 1e-12
+    for a, b in zip(fast.records, slow.records, strict=True):  # the collision records
+        assert (a.clearance is None) == (b.clearance is None)
+        if a.clearance is not None and b.clearance is not None:
+            # (the closest pair itself may differ where two pairs tie at the safety distance)
+            assert a.clearance.rows == b.clearance.rows
+            assert a.clearance.held == b.clearance.held
+            assert abs(a.clearance.clearance - b.clearance.clearance) <= 1e-12
 
 
 def test_the_infeasible_step_is_redone_and_explained_in_python() -> None:
@@ -131,9 +143,13 @@ def test_what_is_not_compiled_says_why(change: dict[str, Any], reason: str) -> N
     assert planner._compiled is None and reason in str(planner.compiled_reason)
 
 
-def test_collision_terms_and_free_joints_and_numpy_kernels_are_not_compiled() -> None:
+def test_the_collision_rows_are_compiled_but_not_repulsion_free_joints_or_numpy() -> None:
     with_collision = planner_of(kdqp.compile_request(build_request(duration=1.0)[0]))
-    assert "collision" in str(with_collision.compiled_reason)
+    assert with_collision._compiled is not None and with_collision._compiled.row_terms
+    request = scene_request(dt=0.05)
+    request["collision"] = {"repulsion_weight": 0.1}
+    repulsion = planner_of(kdqp.compile_request(request))
+    assert "repulsion" in str(repulsion.compiled_reason)
     free = planner_of(kdqp.compile_request(planar_bar_request(True)))
     assert "free virtual joints" in str(free.compiled_reason)
     with kernels.use("numpy"):
@@ -195,8 +211,8 @@ def _controllers(description: dict[str, Any]) -> tuple[Controller, Controller]:
     return fast, slow
 
 
-def _tray() -> tuple[dict[str, Any], Any]:
-    request = build_request(duration=2.0, collision=False)[0]
+def _tray(collision: bool = False) -> tuple[dict[str, Any], Any]:
+    request = build_request(duration=2.0, collision=collision)[0]
     problem = kdqp.compile_request(request)
     description = copy.deepcopy(request)
     del description["task"]["trajectory"]
@@ -210,7 +226,18 @@ def _paper() -> tuple[dict[str, Any], Any]:
     return description, kdqp.compile_request(request)
 
 
-@pytest.mark.parametrize("scene", [_tray, _paper])
+def _tray_collision() -> tuple[dict[str, Any], Any]:
+    return _tray(collision=True)
+
+
+def _paper_pillar() -> tuple[dict[str, Any], Any]:
+    request = scene_request()
+    description = copy.deepcopy(request)
+    del description["task"]["trajectory"]
+    return description, kdqp.compile_request(request)
+
+
+@pytest.mark.parametrize("scene", [_tray, _paper, _tray_collision, _paper_pillar])
 def test_compiled_and_python_ticks_agree_from_a_perturbed_start(scene: Any) -> None:
     """Ticks along the trajectory from a perturbed start, with measured previous speeds
     every third tick: the same speeds (≤ 1e-12), statuses and task errors."""
@@ -229,6 +256,9 @@ def test_compiled_and_python_ticks_agree_from_a_perturbed_start(scene: Any) -> N
         assert (a.status, a.active) == (b.status, b.active)
         assert a.status == "ok", a.message
         assert abs(a.task_error - b.task_error) <= 1e-12
+        assert (a.clearance is None) == (b.clearance is None)
+        if a.clearance is not None and b.clearance is not None:
+            assert abs(a.clearance - b.clearance) <= 1e-12
         qd_a, qd_b = np.concatenate(a.qd), np.concatenate(b.qd)
         assert np.abs(qd_a - qd_b).max() <= 1e-12 * max(1.0, np.abs(qd_b).max())
         q, held = q + dt * qd_b, qd_b
