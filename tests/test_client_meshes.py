@@ -164,6 +164,12 @@ def test_conversion_errors_name_the_robot(tmp_path: Path) -> None:
     assert isinstance(off.request, dict)
     (robot,) = off.request["robots"]
     assert robot["links"] == [] and len(robot["joints"]) == 7
+    # A robot with its own links keeps them; the URDF's meshes are not read.
+    own = panda_request(str(copy))
+    ball = {"name": "hand", "after_joint": 6, "shape": {"type": "sphere", "radius": 0.05}}
+    own["robots"][0]["links"] = [ball]
+    kept = convert_request(own).request
+    assert isinstance(kept, dict) and kept["robots"][0]["links"] == [ball]
     # Robots without urdf: the request is sent unchanged.
     plain = kdqp.paper.paper_request()
     assert convert_request(plain).request is plain

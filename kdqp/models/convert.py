@@ -60,14 +60,16 @@ def _convert_robot(robot: dict[str, Any], field: str, collision: bool,
         raise RequestError(f"{field}.urdf", "must be URDF text or a file path")
     if not isinstance(base, str) or not isinstance(tool, str) or not base or not tool:
         raise RequestError(f"{field}.urdf", "base_link and tool_link are required with urdf")
+    own_links = bool(robot.get("links"))
     try:
-        spec = from_urdf(urdf, base, tool, allow_files=True, collision=collision, **options)
+        spec = from_urdf(urdf, base, tool, allow_files=True,
+                         collision=collision and not own_links, **options)
     except RequestError as exc:
         raise RequestError(f"{field}.{exc.field}", exc.reason) from None
     out = {k: v for k, v in robot.items() if k not in _URDF_KEYS}
     out["joints"] = [j.model_dump(mode="json", exclude_none=True) for j in spec.joints]
     out["tool"] = spec.tool.model_dump(mode="json")
-    if not robot.get("links"):
+    if not own_links:
         out["links"] = [s.model_dump(mode="json", exclude_none=True) for s in spec.links]
         return out, max_hull_error(spec)
     return out, None
