@@ -217,9 +217,9 @@ class ControlSession(_Protocol):
         text = _description_json(description)
         self.timeout = timeout
         try:
-            self._ws: ClientConnection = connect(url, additional_headers=headers,
-                                                 compression=None, open_timeout=timeout,
-                                                 max_size=MAX_MESSAGE_BYTES, proxy=None)
+            self._ws: ClientConnection = connect(  # its context: closed by close()
+                url, additional_headers=headers, compression=None, open_timeout=timeout,
+                max_size=MAX_MESSAGE_BYTES, proxy=None).__enter__()
         except (InvalidHandshake, OSError, TimeoutError) as exc:
             raise _handshake_error(exc, url) from None
         self._ws.socket.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)

@@ -5,8 +5,9 @@ from __future__ import annotations
 
 import asyncio
 import json
-import socket
 import struct
+import subprocess
+import sys
 import time
 import warnings
 from collections.abc import Iterator
@@ -14,7 +15,6 @@ from typing import Any
 
 import numpy as np
 import pytest
-from websockets.sync.client import connect
 
 import kdqp
 from kdqp.client import AuthError, RemoteRequestError, ServiceUnavailableError
@@ -305,15 +305,40 @@ def test_too_fast_ticks_close_with_4429(client, start) -> None:
 # --------------------------------------------------------------------------- real server
 
 
-def _vanish(url: str, tick: bytes | None) -> None:
-    """Open a session and drop the TCP connection without a close frame."""
-    ws = connect(control_url(url), additional_headers=AUTH, proxy=None)
-    ws.send(json.dumps(description()))
-    assert json.loads(ws.recv(timeout=30))["type"] == "ready"
-    if tick is not None:
-        ws.send(tick)
-    ws.socket.setsockopt(socket.SOL_SOCKET, socket.SO_LINGER, struct.pack("ii", 1, 0))
-    ws.socket.close()  # RST: no close handshake
+#: A client process that opens a session, says so, sends a tick if asked, then waits to be
+#: killed (its socket is then closed by the kernel, without a WebSocket close).
+VANISHING = """
+import json, sys, time
+from websockets.sync.client import connect
+description = sys.stdin.readline()
+for _ in range(200):  # the one session place is free once the last session's end is seen
+    ws = connect(sys.argv[1], additional_headers={"Authorization": sys.argv[2]},
+                 proxy=None).__enter__()
+    ws.send(description)
+    if json.loads(ws.recv(timeout=30)).get("type") == "ready":
+        break
+    ws.close()
+    time.sleep(0.1)
+if sys.argv[3] == "tick":
+    ws.send(sys.stdin.readline())
+print("ready", flush=True)
+time.sleep(60)
+"""
+
+
+def _vanish(url: str, tick: dict[str, Any] | None) -> None:
+    """A client opens a session (and sends a tick) and is killed."""
+    proc = subprocess.Popen([sys.executable, "-c", VANISHING, control_url(url),
+                             AUTH["Authorization"], "tick" if tick else "none"],
+                            stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdin is not None and proc.stdout is not None
+        proc.stdin.write(json.dumps(description()) + "\n" + json.dumps(tick or {}) + "\n")
+        proc.stdin.flush()
+        assert proc.stdout.readline().strip() == "ready"
+    finally:
+        proc.kill()
+        proc.wait(10)
 
 
 def _session_after_vanishing(client: kdqp.Client) -> ControlSession:
@@ -328,6 +353,7 @@ def _session_after_vanishing(client: kdqp.Client) -> ControlSession:
             time.sleep(0.1)
 
 
+@pytest.mark.slow
 def test_client_control_through_a_real_server(start) -> None:
     env = {"KDQP_API_TOKEN": TOKEN, "KDQP_CONTROL_MAX_SESSIONS": "1",
            "KDQP_HEADER_TIMEOUT_S": "1", "KDQP_LOG_LEVEL": "warning"}
@@ -350,7 +376,7 @@ def test_client_control_through_a_real_server(start) -> None:
         _vanish(server.url, None)  # between ticks
         with _session_after_vanishing(client) as session:
             assert session.step(start["q"], pose, start["twist"], DT).status == "ok"
-        _vanish(server.url, tick_binary(start))  # with a tick in flight
+        _vanish(server.url, tick_json(start))  # with a tick in flight
         with _session_after_vanishing(client) as session:
             assert session.step(start["q"], pose, start["twist"], DT).status == "ok"
 
