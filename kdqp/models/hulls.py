@@ -40,8 +40,6 @@ DEFAULT_MAX_HULL_VERTICES = 32
 MIN_HULL_VERTICES = 4
 #: Largest vertex budget accepted.
 MAX_HULL_VERTICES = 4096
-#: Points per block in :func:`distance_to_hull` (bounds its temporary arrays).
-_BLOCK = 64
 
 
 class HullError(ValueError):
@@ -82,6 +80,9 @@ def _hull(points: Array) -> ConvexHull:
 def distance_to_hull(points: Array, hull_vertices: Array) -> Array:
     """Euclidean distance of points to the solid convex hull of ``hull_vertices``.
 
+    The closest point of a convex polytope to an outside point lies on a facet whose
+    plane has the point on its outer side, so only those triangles are searched.
+
     Args:
         points: P×3 [m].
         hull_vertices: m×3 [m] (m ≥ 4, not coplanar).
@@ -91,15 +92,13 @@ def distance_to_hull(points: Array, hull_vertices: Array) -> Array:
     """
     pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     hull = _hull(np.asarray(hull_vertices, dtype=np.float64))
-    eq = hull.equations
-    outside = (pts @ eq[:, :3].T + eq[:, 3]).max(axis=1) > 0.0
+    eq = hull.equations  # one plane per triangle of hull.simplices
+    plane = pts @ eq[:, :3].T + eq[:, 3]
     out = np.zeros(len(pts))
     tri = hull.points[hull.simplices]
-    idx = np.flatnonzero(outside)
-    for start in range(0, idx.size, _BLOCK):
-        block = idx[start:start + _BLOCK]
-        _, dist = closest_on_triangles(pts[block], tri)
-        out[block] = dist.min(axis=1)
+    for i in np.flatnonzero(plane.max(axis=1) > 0.0):
+        _, dist = closest_on_triangles(pts[i:i + 1], tri[plane[i] > 0.0])
+        out[i] = dist.min()
     return out
 
 
