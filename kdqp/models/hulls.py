@@ -6,9 +6,9 @@ step figures are for hulls of about 30 vertices. :func:`simplify_hull` keeps at 
 ``max_vertices`` vertices and stays **conservative** (a superset of the original hull):
 
 1. the full hull's vertices (Qhull);
-2. if there are more than the budget, a subset chosen greedily: four spread-out vertices
-   (farthest-point sampling), then repeatedly the vertex farthest outside the hull of
-   those kept (by plane distance), until the budget is reached;
+2. if there are more than the budget, a subset chosen greedily: a spread-out
+   tetrahedron (as Quickhull starts), then repeatedly the vertex farthest outside the
+   hull of those kept (by plane distance), until the budget is reached;
 3. that inner hull scaled about its centroid just enough to enclose every original
    vertex (so the simplified hull contains the original one).
 
@@ -102,15 +102,18 @@ def distance_to_hull(points: Array, hull_vertices: Array) -> Array:
     return out
 
 
-def _spread(points: Array, count: int) -> list[int]:
-    """``count`` indices of far-apart points (farthest-point sampling)."""
-    keep = [int(np.argmax(np.linalg.norm(points - points.mean(axis=0), axis=1)))]
-    dist = np.linalg.norm(points - points[keep[0]], axis=1)
-    while len(keep) < count:
-        k = int(np.argmax(dist))
-        keep.append(k)
-        dist = np.minimum(dist, np.linalg.norm(points - points[k], axis=1))
-    return keep
+def _tetrahedron(points: Array) -> list[int]:
+    """Indices of 4 spread-out, non-coplanar points (as Quickhull starts): the farthest
+    from the centroid, the farthest from it, the farthest from their line, the farthest
+    from the plane of the three."""
+    a = int(np.argmax(np.linalg.norm(points - points.mean(axis=0), axis=1)))
+    b = int(np.argmax(np.linalg.norm(points - points[a], axis=1)))
+    u = (points[b] - points[a]) / np.linalg.norm(points[b] - points[a])
+    rel = points - points[a]
+    c = int(np.argmax(np.linalg.norm(rel - np.outer(rel @ u, u), axis=1)))
+    normal = np.cross(points[b] - points[a], points[c] - points[a])
+    d = int(np.argmax(np.abs(rel @ normal)))
+    return [a, b, c, d]
 
 
 def _greedy_subset(points: Array, budget: int) -> Array:
@@ -118,13 +121,9 @@ def _greedy_subset(points: Array, budget: int) -> Array:
     (largest plane distance) the hull of those kept. Past 8 kept, a round adds up to one
     in 8 more at once, each the farthest beyond a different facet (so that a large budget
     takes O(log budget) hull builds, not O(budget))."""
-    keep = _spread(points, MIN_HULL_VERTICES)
+    keep = _tetrahedron(points)
     while len(keep) < budget:
-        try:
-            eq = ConvexHull(points[keep]).equations
-        except QhullError:  # the first four are coplanar: add the next spread-out one
-            keep = _spread(points, len(keep) + 1)
-            continue
+        eq = _hull(points[keep]).equations
         plane = points @ eq[:, :3].T + eq[:, 3]  # V×F plane distances
         facet = plane.argmax(axis=1)
         excess = plane[np.arange(len(points)), facet]
