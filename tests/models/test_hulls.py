@@ -45,7 +45,7 @@ def _cloud() -> np.ndarray:
 
 
 @pytest.mark.parametrize("points", [_xarm_vertices(), _cloud()], ids=["xarm-link2", "cloud"])
-@pytest.mark.parametrize("budget", [8, DEFAULT_MAX_HULL_VERTICES])
+@pytest.mark.parametrize("budget", [4, 8, DEFAULT_MAX_HULL_VERTICES])
 def test_budget_enclosure_and_error_bound(points: np.ndarray, budget: int) -> None:
     full = points[ConvexHull(points).vertices]
     assert len(full) > budget
