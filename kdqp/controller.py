@@ -14,7 +14,9 @@ The tick is compiled (:class:`kdqp.tick.CompiledStep`: kinematics, bounds, equal
 and checks in one C call, the previous ticks remembered in C) whenever the planner's step
 is (:func:`kdqp.tick.unsupported`: no collision terms, no free joints, daqp, the native
 kernels); a tick the compiled code cannot solve is redone by the Python step, which also
-explains it. Free virtual joints are not taken yet.
+explains it. Free virtual joints (e.g. a carried part free to turn about its axis) are
+variables of each tick, remembered from tick to tick (:attr:`Controller.free_joints`;
+they start where the first target puts them), on the Python step.
 """
 
 from __future__ import annotations
@@ -35,6 +37,7 @@ from kdqp.interpolation import PoseTrajectory
 from kdqp.planner import MAX_CORRECTIONS, Kinematics, StepState
 from kdqp.schemas import PlanRequest, Pose, RobotSpec
 from kdqp.se3 import Array, exp6, inverse, log6
+from kdqp.system import tool_node
 from kdqp.terms import Remembers, StepContext
 from kdqp.tick import CompiledStep, stacked_rows
 
@@ -118,7 +121,7 @@ class Controller:
             trajectories may be left out; ``dt`` is the nominal tick [s].
 
     Raises:
-        RequestError: invalid description, naming the field, or free virtual joints.
+        RequestError: invalid description, naming the field.
     """
 
     def __init__(self, description: dict[str, Any] | PlanRequest) -> None:
@@ -126,10 +129,14 @@ class Controller:
             else description
         self.problem: PlanProblem = compile_request(_with_placeholder(doc))
         system = self.problem.system
-        if system.n_free:
-            raise RequestError("task.virtual_chain.free", "the controller does not take "
-                               "free virtual joints yet")
         self.planner = planner_of(self.problem)
+        tools = [tool_node(r.name) for r in system.robots]
+        # Per virtual chain, which target sets its pose (carry: the object's; track: its
+        # robot's tool), or None for a chain of constant pose (a grasp).
+        self._target_of = [None if c.trajectory is None else
+                           0 if system.kind == "carry" else tools.index(c.head)
+                           for c in system.chains]
+        self._free: Array | None = None
         self._grasps = system.grasp_in_object if system.kind == "carry" else []
         self._labels = [f"{r.name} {name}" for r in system.robots for name in r.joint_names]
         planner = self.planner
@@ -154,6 +161,7 @@ class Controller:
         self._previous: Array | None = None
         self._previous_dt = 0.0
         self._k = 0
+        self._free = None  # the free joints start where the first target puts them
         for con in self.planner.constraints:
             if isinstance(con, Remembers):
                 con.reset()
@@ -271,6 +279,9 @@ class Controller:
                      context: StepContext | None = None) -> Tick:
         """The tick by the planner's Python step (from ``state`` and ``context`` when the
         compiled tick built them)."""
+        if self.planner.system.n_free:
+            return self._free_tick(q_measured, target_pose, target_twist, dt, qd_previous,
+                                   wall)
         if state is None:
             state = self._state(q_measured, target_pose, qd_previous)
         desired = state.desired
@@ -285,6 +296,72 @@ class Controller:
             self._speeds = nxt_state.speeds
         self._previous_dt, self._k = float(dt), self._k + 1
         return self._tick(record, state.kinematics[0], desired, wall)
+
+    def _chain_targets(self, target_pose: Array | Sequence[Array],
+                       target_twist: Array | Sequence[Array], dt: float
+                       ) -> tuple[list[Array | None], list[Array | None]]:
+        """Per virtual chain, its task pose now and after ``dt`` (None: constant)."""
+        carry = self.planner.system.kind == "carry"
+        poses = [np.asarray(target_pose, dtype=float)] if carry else \
+            [np.asarray(p, dtype=float) for p in target_pose]
+        twists = [np.asarray(target_twist, dtype=float)] if carry else \
+            [np.asarray(v, dtype=float) for v in target_twist]
+        now = [None if i is None else poses[i] for i in self._target_of]
+        after = [None if i is None else exp6(dt * twists[i]) @ poses[i]
+                 for i in self._target_of]
+        return now, after
+
+    def _desired(self, chain_poses: Sequence[Array | None], free: Array
+                 ) -> tuple[Array, dict[str, Array], list[Array]]:
+        """Desired tool poses (R×4×4), body poses and chain ends for the chains' task
+        poses and the free joint values (as :meth:`Planner.desired_tools`)."""
+        system = self.planner.system
+        ends = []
+        for c, pose in zip(system.chains, chain_poses, strict=True):
+            task = c.constant if pose is None else pose
+            assert task is not None
+            ends.append(c.chain.end_pose(task, free[c.free_offset:
+                                                    c.free_offset + c.chain.n_free]))
+        poses = system.node_poses(ends)
+        return np.stack([poses[tool_node(r.name)] for r in system.robots]), poses, ends
+
+    def _free_tick(self, q_measured: Array, target_pose: Array | Sequence[Array],
+                   target_twist: Array | Sequence[Array], dt: float,
+                   qd_previous: Array | None, wall: float) -> Tick:
+        """A tick of a system with free virtual joints: they move with the robots (their
+        speeds are variables of the step) and are remembered from tick to tick."""
+        system = self.planner.system
+        now, after = self._chain_targets(target_pose, target_twist, float(dt))
+        if self._free is None:
+            parts = []
+            for c, p in zip(system.chains, now, strict=True):
+                task = c.constant if p is None else p
+                assert task is not None
+                parts.append(c.chain.initial_free(task))
+            self._free = np.concatenate(parts) if parts else np.zeros(0)
+        free = self._free
+        q = np.asarray(q_measured, dtype=float)
+        speeds = self._speeds if qd_previous is None else (
+            np.asarray(qd_previous, dtype=float), self._speeds[1])
+        desired, poses, ends = self._desired(now, free)
+        nxt, poses_next, ends_next = self._desired(after, free)
+        kinematics = self.planner.group.kinematics(q)
+        state = StepState(self._k, q, free, kinematics, desired, poses, ends,
+                          self._predicted, self._previous, speeds)
+        record = self.planner.step_to(
+            state, nxt, float(dt), previous_dt=self._previous_dt, poses=poses_next,
+            ends=ends_next, correct=False, desired_at=lambda f: self._desired(after, f))
+        if record.next_state is not None:
+            nxt_state = record.next_state
+            self._predicted, self._previous = nxt_state.predicted, nxt_state.previous
+            self._speeds, self._free = nxt_state.speeds, nxt_state.free
+        self._previous_dt, self._k = float(dt), self._k + 1
+        return self._tick(record, kinematics[0], desired, wall)
+
+    @property
+    def free_joints(self) -> Array | None:
+        """The free virtual joints' values (n_free,), ``None`` before the first tick."""
+        return None if self._free is None else self._free.copy()
 
     def _tick(self, record: Any, tools: Array, desired: Array, wall: float) -> Tick:
         x = record.x[: self.planner.n_joints]

@@ -27,6 +27,7 @@ step, and the last sample's speed follows the trajectory's exact derivative.
 
 from __future__ import annotations
 
+import functools
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -66,6 +67,8 @@ ProgressCallback = Callable[[int, int], None]
 MAX_CORRECTIONS = 3
 #: Kinematics of the robots at one state: tool poses (R×4×4), screws and bodies per robot.
 Kinematics = tuple[Array, list[Array], list[Array]]
+#: Desired tool poses (R×4×4), body poses and chain ends for given free joint values.
+DesiredAt = Callable[[Array], tuple[Array, dict[str, Array], list[Array]]]
 
 
 @dataclass(slots=True)
@@ -411,7 +414,8 @@ class Planner:
     def step_to(self, state: StepState, nxt: Array, h: float, *, previous_dt: float = 0.0,
                 stops: bool = False, poses: dict[str, Array] | None = None,
                 ends: list[Array] | None = None, correct: bool = True,
-                context: StepContext | None = None) -> StepRecord:
+                context: StepContext | None = None,
+                desired_at: DesiredAt | None = None) -> StepRecord:
         """Resolve one step of ``h`` [s] that brings every tool to ``nxt`` (R×4×4, world):
         the step of :meth:`step`, with the target given (the online controller's tick).
 
@@ -428,6 +432,9 @@ class Planner:
             context: The step's context (:meth:`context_of`) when the caller built it
                 already (its collision rows are evaluated once per context, and the
                 damper remembers them); default: built here.
+            desired_at: With free joints, the desired tool poses, body poses and chain
+                ends at the step's end for given free joint values (the controller's
+                target); default: the task's next sample (:meth:`desired_tools`).
         """
         wall = time.perf_counter()
         k, s = state.k, self.settings
@@ -455,12 +462,14 @@ class Planner:
             return self._failed(state, "solver_failed", str(exc), tic, wall, clearance)
         x, q_next, free_next = solved.x, state.q + h * solved.x[: self.n_joints], \
             state.free + h * solved.x[self.n_joints:]
+        ends_at = desired_at if desired_at is not None else \
+            functools.partial(self.desired_tools, state.k + 1)
         for _ in range(s.corrector_iterations):
             x, q_next, free_next = self._correct(context, x, state, h,
-                                                 None if self._has_free else nxt)
+                                                 None if self._has_free else nxt, ends_at)
         record = StepRecord(k, solved.status, "", x, solved.residual, solved.condition,
                             solved.slack, time.perf_counter() - tic, 0.0, 0, clearance)
-        self._finish(record, context, state, h, q_next, free_next, nxt, correct)
+        self._finish(record, context, state, h, q_next, free_next, nxt, correct, ends_at)
         record.wall_time = time.perf_counter() - wall
         return record
 
@@ -524,23 +533,23 @@ class Planner:
         return solved
 
     def _finish(self, record: StepRecord, context: StepContext, state: StepState, h: float,
-                q_next: Array, free_next: Array, nxt: Array, correct: bool = True) -> None:
+                q_next: Array, free_next: Array, nxt: Array, correct: bool,
+                ends_at: DesiredAt) -> None:
         """Newton-correct the step while its next sample misses the task, then set the
         record's speeds and next state (or mark it infeasible)."""
         s = self.settings
         x = record.x
         kin = self.group.kinematics(q_next)
-        desired, poses, ends = (nxt, {}, []) if not self._has_free else \
-            self.desired_tools(state.k + 1, free_next)
+        desired, poses, ends = (nxt, {}, []) if not self._has_free else ends_at(free_next)
         targets = None if self._has_free else nxt
         gap = self.equality._kernels.pose_gap
         error = gap(kin[0], desired)
         while (correct and error > s.sample_tolerance and self._corrects
                and record.status == "ok"
                and record.corrections < MAX_CORRECTIONS):
-            x, q_next, free_next = self._correct(context, x, state, h, targets)
+            x, q_next, free_next = self._correct(context, x, state, h, targets, ends_at)
             if self._has_free:
-                desired, poses, ends = self.desired_tools(state.k + 1, free_next)
+                desired, poses, ends = ends_at(free_next)
             kin = self.group.kinematics(q_next)
             record.corrections += 1
             error = gap(kin[0], desired)
@@ -590,12 +599,12 @@ class Planner:
         return "; ".join([str(failure), f"binding: no one family alone ({families})", *notes])
 
     def _correct(self, context: StepContext, x: Array, state: StepState, h: float,
-                 targets: Array | None) -> tuple[Array, Array, Array]:
+                 targets: Array | None, ends_at: DesiredAt) -> tuple[Array, Array, Array]:
         """One Newton correction of the step: re-solve its speeds at the new linearisation."""
         q_next = state.q + h * x[: self.n_joints]
         free_next = state.free + h * x[self.n_joints:]
         if targets is None:
-            targets, poses, ends = self.desired_tools(state.k + 1, free_next)
+            targets, poses, ends = ends_at(free_next)
         else:
             poses, ends = {}, []
         tools, screws, _ = self.group.kinematics(q_next)

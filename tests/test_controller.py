@@ -10,9 +10,9 @@ import pytest
 import kdqp
 from kdqp import kernels
 from kdqp.controller import Controller
-from kdqp.errors import RequestError
 from kdqp.paper import paper_request
 from kdqp.se3 import exp6
+from tests.conftest import planar_bar_request, single_roboturb_track
 
 
 def _description() -> dict:
@@ -93,9 +93,42 @@ def test_numpy_and_compiled_ticks_agree(paper_plan) -> None:
     assert np.abs(out["numpy"] - out["native"]).max() <= 1e-12
 
 
-def test_free_virtual_joints_are_refused() -> None:
-    desc = _description()
-    desc["task"]["virtual_chain"] = {"type": "3P3R", "free": ["Rz"]}
-    with pytest.raises(RequestError) as info:
-        Controller(copy.deepcopy(desc))
-    assert info.value.field == "task.virtual_chain.free"
+@pytest.mark.parametrize("request_of", [lambda: planar_bar_request(True),
+                                        lambda: single_roboturb_track(["Rz"])])
+def test_free_virtual_joints_move_with_the_ticks_as_in_a_plan(request_of) -> None:
+    """With free virtual joints (a bar free to turn, a tool free to spin) the ticks along
+    a plan reproduce its robot speeds, and the free joints end where the plan's do."""
+    request = request_of()
+    plan = kdqp.plan(request).arrays()
+    assert plan.status == "ok"
+    problem = kdqp.compile_request(request)
+    description = copy.deepcopy(request)
+    task = description["task"]
+    for part in ([task] if task["kind"] == "carry" else task["tools"]):
+        del part["trajectory"]
+    controller = Controller(description)
+    assert controller.planner.system.n_free == 1
+    controller.reset(at_rest=False)
+    trajectories = [c.trajectory for c in problem.system.chains if c.trajectory is not None]
+    q0 = np.hstack([r.q[0] for r in plan.robots])
+    run = controller.follow(trajectories[0] if task["kind"] == "carry" else trajectories, q0)
+    planned = np.hstack([r.qd for r in plan.robots])
+    assert all(t.status == "ok" for t in run.ticks)
+    scale = np.abs(planned).max()
+    assert np.abs(run.qd[:-1] - planned[:-1]).max() <= 1e-9 * scale
+    assert controller.free_joints is not None and controller.free_joints.size == 1
+
+
+def test_free_joints_start_from_the_first_target_after_a_reset() -> None:
+    request = planar_bar_request(True)
+    description = copy.deepcopy(request)
+    del description["task"]["trajectory"]
+    controller = Controller(description)
+    assert controller.free_joints is None
+    problem = kdqp.compile_request(request)
+    traj = _object_trajectory(problem)
+    q0 = np.hstack([r.q[0] for r in kdqp.plan(request).arrays().robots])
+    tick = controller.step(q0, traj.poses(0.0)[0], traj.twists(0.0)[0], 0.01)
+    assert tick.status == "ok" and controller.free_joints is not None
+    controller.reset()
+    assert controller.free_joints is None
