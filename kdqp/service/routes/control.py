@@ -114,6 +114,7 @@ import json
 import logging
 import math
 import struct
+import sys
 import time
 import uuid
 from collections.abc import Sequence
@@ -575,7 +576,11 @@ async def _receive(websocket: WebSocket, settings: Settings, *, first: bool
     """The next message (``None``: the client left), within the idle timeout and size."""
     timeout = settings.control_idle_timeout_s
     try:
-        message = await asyncio.wait_for(websocket.receive(), timeout)
+        if sys.version_info >= (3, 11):  # no task per message, unlike wait_for there
+            async with asyncio.timeout(timeout):
+                message = await websocket.receive()
+        else:  # pragma: no cover
+            message = await asyncio.wait_for(websocket.receive(), timeout)
     except asyncio.TimeoutError:
         raise ApiError(408, "RequestTimeout", f"no message within control_idle_timeout_s = "
                        f"{timeout:g} s (KDQP_CONTROL_IDLE_TIMEOUT_S)",
