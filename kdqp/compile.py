@@ -130,12 +130,16 @@ class PlanProblem:
 
 
 def compile_request(request: PlanRequest | dict[str, Any], *,
-                    limits: RequestLimits | None = None) -> PlanProblem:
+                    limits: RequestLimits | None = None,
+                    skip_urdf_meshes: bool = False) -> PlanProblem:
     """Validate, convert and check a request once.
 
     Args:
         request: A :class:`~kdqp.schemas.PlanRequest` or its JSON-compatible dict.
         limits: What the request may ask for (default: :data:`MAX_SAMPLES` samples only).
+        skip_urdf_meshes: Leave out the collision meshes of inline URDF text instead of
+            refusing them (refused when ``collision.enabled``: their files cannot be
+            read here); for a viewer drawing what it can, never for planning.
 
     Returns:
         The frozen :class:`PlanProblem`.
@@ -151,7 +155,7 @@ def compile_request(request: PlanRequest | dict[str, Any], *,
     if any(r.urdf is not None or r.model is not None for r in req.robots):
         req = req.model_copy(update={"robots": [
             resolve_urdf(resolve_model(r, f"robots[{i}]"), f"robots[{i}]", limits,
-                         refuse_meshes=req.collision.enabled)
+                         refuse_meshes=req.collision.enabled and not skip_urdf_meshes)
             for i, r in enumerate(req.robots)]})
     _check_counts(req, limits)
     if req.solver.method == "qp" and req.solver.backend not in available_backends():

@@ -470,6 +470,10 @@ def test_plan_with_inline_urdf_matches_plan_with_joints() -> None:
         kdqp.plan(_track_request(inline, start))
     assert info.value.field == "robots[0].urdf.link[panda_link0]"
     assert "kdqp.Client" in info.value.reason
+    from kdqp.compile import compile_request  # a viewer may leave them out instead
+
+    assert compile_request(_track_request(inline, start),
+                           skip_urdf_meshes=True).request.robots[0].links == []
     a = kdqp.plan(_track_request(inline, start) | {"collision": {"enabled": False}}).arrays()
     b = kdqp.plan(_track_request(spec.model_dump(exclude_defaults=True) | {"q0": q0},
                                  start)).arrays()
