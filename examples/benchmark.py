@@ -11,6 +11,9 @@ Sections (each skipped with a note when its optional parts are missing):
 * ``pink``: ``examples/bench_pink.py`` (single Panda: kdqp vs pink).
 * ``timing``: ``examples/bench_timing.py`` (given, scaled and optimal timing of the paper's
   carry: plan times and durations).
+* ``tick``: ``examples/bench_tick.py`` (the compiled step against the Python step:
+  controller ticks and planner steps, with and without collision, dual-arm and single
+  Panda).
 
 Run::
 
@@ -147,7 +150,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description="kdqp benchmark")
     parser.add_argument("--quick", action="store_true", help="fewer repeats")
     parser.add_argument("--json", type=Path, default=Path("benchmark.json"))
-    parser.add_argument("--only", default="core,collision,http,pink,timing")
+    parser.add_argument("--only", default="core,collision,http,pink,timing,tick")
     args = parser.parse_args(argv)
     wanted = {s.strip() for s in args.only.split(",") if s.strip()}
     report: dict[str, Any] = {
@@ -158,7 +161,7 @@ def main(argv: list[str] | None = None) -> int:
     if "core" in wanted:
         report["core"] = core(2 if args.quick else 5)
         print_core(report["core"])
-    for name in ("collision", "http", "pink", "timing"):
+    for name in ("collision", "http", "pink", "timing", "tick"):
         if name in wanted:
             report[name] = _section(name, args.quick)
             print_section(name, report[name])
