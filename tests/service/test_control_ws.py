@@ -74,9 +74,11 @@ def tick_json(start: dict[str, Any], q: np.ndarray | None = None, **extra: Any) 
                        "twist": start["twist"].tolist()}}
 
 
-def tick_binary(start: dict[str, Any], q: np.ndarray | None = None, seq: int = 0) -> bytes:
+def tick_binary(start: dict[str, Any], q: np.ndarray | None = None, seq: int = 0,
+                held: np.ndarray | None = None) -> bytes:
     q = start["q"] if q is None else q
-    return pack_tick(q, [(start["position"], start["quat"], start["twist"])], DT, seq=seq)
+    return pack_tick(q, [(start["position"], start["quat"], start["twist"])], DT, held,
+                     seq=seq)
 
 
 def opened(c: TestClient, desc: dict[str, Any] | None = None) -> Any:
@@ -111,19 +113,24 @@ def works(c: TestClient, start: dict[str, Any]) -> None:
         ws.__exit__(None, None, None)
 
 
-def in_process(start: dict[str, Any], qs: list[np.ndarray]) -> list[np.ndarray]:
-    """The speeds of kdqp.Controller in process for the ticks at ``qs``."""
+def in_process(start: dict[str, Any], qs: list[np.ndarray],
+               held: list[np.ndarray | None] | None = None) -> list[np.ndarray]:
+    """The speeds of kdqp.Controller in process for the ticks at ``qs`` (``held``: the
+    ``qd_previous`` of each)."""
     controller = Controller(description())
     pose = pose_from(start["position"], start["quat"])
-    return [np.concatenate(controller.step(q, pose, start["twist"], DT).qd) for q in qs]
+    return [np.concatenate(controller.step(q, pose, start["twist"], DT, h).qd)
+            for q, h in zip(qs, held or [None] * len(qs), strict=True)]
 
 
 def test_ready_message_and_speeds_equal_the_controller_in_process(client, start) -> None:
     ws, session = opened(client)
-    qs, got = [start["q"]], []
+    qs, got, held = [start["q"]], [], []
     try:
         for k in range(4):
-            session.send_text(json.dumps(tick_json(start, qs[-1], seq=10 + k)))
+            held.append(got[-1] + 1e-4 if k == 2 else None)  # measured speeds, once
+            extra = {} if held[-1] is None else {"qd_previous": held[-1].tolist()}
+            session.send_text(json.dumps(tick_json(start, qs[-1], seq=10 + k, **extra)))
             answer = session.receive_json()
             assert answer["type"] == "tick" and answer["seq"] == 10 + k
             assert answer["status"] == "ok", answer["message"]
@@ -132,7 +139,7 @@ def test_ready_message_and_speeds_equal_the_controller_in_process(client, start)
             qs.append(qs[-1] + DT * got[-1])
     finally:
         ws.__exit__(None, None, None)
-    want = in_process(start, qs[:-1])
+    want = in_process(start, qs[:-1], held)
     assert max(np.abs(g - w).max() for g, w in zip(got, want, strict=True)) <= 1e-12
     assert np.abs(got[0]).max() > 1e-3  # the part moves: speeds are not trivially zero
 
@@ -144,12 +151,14 @@ def test_binary_and_json_framings_give_identical_speeds(client, start) -> None:
         q = start["q"]
         try:
             for k in range(3):
+                held = answers[framing][-1] + 1e-4 if k == 2 else None
                 if framing == "json":
-                    session.send_text(json.dumps(tick_json(start, q, seq=k)))
+                    extra = {} if held is None else {"qd_previous": held.tolist()}
+                    session.send_text(json.dumps(tick_json(start, q, seq=k, **extra)))
                     doc = session.receive_json()
                     qd, status = [np.asarray(v) for v in doc["qd"]], doc["status"]
                 else:
-                    session.send_bytes(tick_binary(start, q, seq=k))
+                    session.send_bytes(tick_binary(start, q, seq=k, held=held))
                     data = session.receive_bytes()
                     tick, seq = unpack_answer(data, [7, 7], [f"r {j}" for j in range(14)])
                     assert seq == k and len(data) >= HEADER.size
@@ -178,6 +187,34 @@ def test_bad_first_message_is_refused_and_the_server_goes_on(client, start) -> N
     error, code = refused(client, json.dumps(huge))
     assert code == 4413 and error["limit"] == "max_robots"
     works(client, start)
+
+
+def test_a_track_session_takes_one_target_per_robot(client) -> None:
+    robot = paper_request()["robots"][0]
+    desc = {"robots": [robot], "dt": DT, "solver": {"method": "qp"},
+            "task": {"kind": "track", "tools": [{"robot": robot["name"],
+                                                 "virtual_chain": {"type": "3P3R"}}]}}
+    controller = Controller(desc)
+    q = np.array([0.1, 0.2, 0.3, 0.4, -0.2, 0.3, 0.1])
+    tool = controller.planner.group.kinematics(q)[0][0]
+    position, quat = tool[:3, 3], matrix_to_quat(tool[:3, :3])
+    twist = np.array([0.0, 0.0, 0.1, 0.02, -0.01, 0.0])
+    target = {"pose": {"position": position.tolist(), "quat_xyzw": quat.tolist()},
+              "twist": twist.tolist()}
+    ws, session = opened(client, desc)
+    try:
+        session.send_text(json.dumps({"q": q.tolist(), "dt": DT, "target": target}))
+        assert session.receive_json()["error"]["field"] == "target"  # a list is expected
+        session.send_text(json.dumps({"q": q.tolist(), "dt": DT, "target": [target]}))
+        answer = session.receive_json()
+        session.send_bytes(pack_tick(q, [(position, quat, twist)], DT, seq=3))
+        tick, seq = unpack_answer(session.receive_bytes(), [7], ["x"] * 7)
+    finally:
+        ws.__exit__(None, None, None)
+    want = controller.step(q, [pose_from(position, quat)], [twist], DT)
+    assert answer["status"] == want.status == "ok"
+    assert np.abs(np.asarray(answer["qd"][0]) - want.qd[0]).max() <= 1e-12
+    assert seq == 3 and tick.status == "ok" and np.abs(tick.qd[0]).max() > 0
 
 
 def test_bad_state_size_is_an_error_naming_the_field_and_the_session_goes_on(
