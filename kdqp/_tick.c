@@ -919,6 +919,36 @@ done:
     return result;
 }
 
+/* kinematics(q, tools_out, screws_out, prefix_out): the robots' kinematics at q into the
+ * caller's buffers (RobotGroup.kinematics' arrays, joint axis first). */
+static PyObject *kinematics_call(Step *s, PyObject *args) {
+    PyObject *obj[4];
+    Py_buffer b[4];
+    memset(b, 0, sizeof(b));
+    if (!PyArg_ParseTuple(args, "OOOO", &obj[0], &obj[1], &obj[2], &obj[3])) {
+        return NULL;
+    }
+    PyObject *result = NULL;
+    const char *names[4] = {"q", "tools_out", "screws_out", "prefix_out"};
+    const Py_ssize_t nn = (Py_ssize_t)s->n * s->n_r;
+    const Py_ssize_t sizes[4] = {s->nj, (Py_ssize_t)s->n_r * 16, nn * 6,
+                                 nn * 16 + (Py_ssize_t)s->n_r * 16};
+    for (int i = 0; i < 4; i++) {
+        if (!get_doubles(obj[i], &b[i], names[i], i > 0) || !need(&b[i], sizes[i], 8, names[i])) {
+            goto done;
+        }
+    }
+    kinematics(s, b[0].buf, b[3].buf, b[2].buf, b[1].buf, s->qq);
+    result = Py_NewRef(Py_None);
+done:
+    for (int i = 0; i < 4; i++) {
+        if (b[i].obj != NULL) {
+            PyBuffer_Release(&b[i]);
+        }
+    }
+    return result;
+}
+
 /* reset(at_rest): forget the previous ticks (at rest: the previous speeds are zero). */
 static PyObject *reset_call(Step *s, PyObject *args) {
     int at_rest;
@@ -1007,6 +1037,8 @@ static PyMethodDef step_methods[] = {
      "tick(q, pose, twist, dt, qd_previous, qd_out, G, h_rows) -> (code, task_error, "
      "active): one "
      "controller tick from the state it remembers; code 1 = redo it in Python."},
+    {"kinematics", (PyCFunction)kinematics_call, METH_VARARGS,
+     "kinematics(q, tools_out, screws_out, prefix_out): the kinematics at q."},
     {"reset", (PyCFunction)reset_call, METH_VARARGS,
      "reset(at_rest): forget the previous ticks."},
     {"state", (PyCFunction)state_get, METH_NOARGS,

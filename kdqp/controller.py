@@ -258,7 +258,8 @@ class Controller:
         redone in Python sets them), and the kinematics at ``q``."""
         planner = self.planner
         q = np.asarray(q_measured, dtype=float)
-        kinematics = planner.group.kinematics(q)
+        kinematics = planner.group.kinematics(q) if self.compiled is None or q.dtype != float \
+            or q.shape != (planner.n_joints,) else self.compiled.kinematics_at(q)
         tools, screws, bodies = kinematics
         return StepContext(planner.system.robots, q, screws, tools, dt, planner.n_vars,
                            planner.slices, self._k, bodies, planner.group.limits), kinematics

@@ -170,6 +170,8 @@ def stacked_rows(terms: Sequence[Constraint], context: StepContext
             hs.append(ineq.h)
     if not gs:
         return None
+    if len(gs) == 1 and gs[0].flags.c_contiguous and hs[0].flags.c_contiguous:
+        return gs[0], hs[0]
     g = gs[0] if len(gs) == 1 else np.vstack(gs)
     h = hs[0] if len(hs) == 1 else np.concatenate(hs)
     return np.ascontiguousarray(g, dtype=float), np.ascontiguousarray(h, dtype=float)
@@ -261,6 +263,8 @@ class CompiledStep:
         self._n_joints = n_j
         n, n_r = group.n_max, len(group.robots)
         self._shapes = ((n_r, 4, 4), (n, n_r, 6), (n + 1, n_r, 4, 4))
+        self._kinematics_buffers = tuple(np.zeros(shape) for shape in self._shapes)
+        self._kinematics_views = group.unpack(*self._kinematics_buffers)
 
     def step(self, q: Array, targets: Array, nxt: Array, h: float, *,
              previous_dt: float = 0.0, stops: bool = False, correct: bool = True,
@@ -302,6 +306,14 @@ class CompiledStep:
         kin = self.group.unpack(*outs) if kinematics else None
         return Stepped(x, q_next, kin, residual, corrections, error, solve_time)
 
+
+    def kinematics_at(self, q: Array) -> tuple[Array, list[Array], list[Array]]:
+        """The kinematics at ``q`` (n_joints,) as :meth:`kdqp.robot.RobotGroup.kinematics`
+        gives them, in buffers this object owns and overwrites at the next call (for a
+        tick's collision rows, which use them within the tick only)."""
+        buffers = self._kinematics_buffers
+        self._step.kinematics(q, *buffers)
+        return self._kinematics_views
 
     def reset(self, at_rest: bool) -> None:
         """Forget the ticks' memory (``at_rest``: the previous speeds are zero)."""
