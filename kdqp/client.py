@@ -472,7 +472,8 @@ class Client(_BaseClient):
         :class:`kdqp.Controller` in the service, a tick per ``session.step(...)``.
 
         Args:
-            description: The controller description (a plan request without trajectories).
+            description: The controller description (a plan request without trajectories;
+                its URDF robots are converted here, as for :meth:`plan`).
             framing: ``"json"`` or ``"binary"`` messages.
             timeout: Longest wait for the session to open and for each answer [s].
 
@@ -481,7 +482,8 @@ class Client(_BaseClient):
         """
         from kdqp.control_client import ControlSession, control_url
 
-        return ControlSession(control_url(str(self._http.base_url)), description,
+        return ControlSession(control_url(str(self._http.base_url)),
+                              self._local(description).request,
                               headers=self._control_headers(), framing=framing,
                               timeout=timeout)
 
@@ -595,8 +597,9 @@ class AsyncClient(_BaseClient):
         """Open an online control session (see :meth:`Client.control`)."""
         from kdqp.control_client import AsyncControlSession, control_url
 
+        local = await asyncio.to_thread(self._local, description)
         return await AsyncControlSession.open(
-            control_url(str(self._http.base_url)), description,
+            control_url(str(self._http.base_url)), local.request,
             headers=self._control_headers(), framing=framing, timeout=timeout)
 
     async def job(self, job_id: str) -> dict[str, Any]:
