@@ -89,10 +89,15 @@ def compile_for_view(request: PlanRequest | dict[str, Any]) -> Compiled:
     if not req.collision.enabled:
         req = req.model_copy(update={"collision": req.collision.model_copy(
             update={"enabled": True})})
-    problem = compile_request(req)
+    problem = compile_request(req, skip_urdf_meshes=True)  # draw what the request holds
     model = None if problem.scene is None else build_model(
         problem.scene, problem.system, problem.collision, influence_distance=np.inf)
     return Compiled(problem, model)
+
+
+#: Vertex budget of a visual mesh's hull (finer than the collision hulls' default: a hull
+#: drawn is not a hull queried at every step).
+VISUAL_HULL_VERTICES = 256
 
 
 @dataclass(frozen=True)
@@ -149,7 +154,8 @@ def visual_links(spec: RobotSpec, files: MeshFiles, field: str) -> list[LinkShap
     base = None if files.base_dir is None else Path(files.base_dir)
     try:
         visual = from_urdf(_visuals_as_collisions(spec.urdf, base), spec.base_link,
-                           spec.tool_link, allow_files=True, package_dirs=files.package_dirs)
+                           spec.tool_link, allow_files=True, package_dirs=files.package_dirs,
+                           max_hull_vertices=VISUAL_HULL_VERTICES)
     except RequestError as exc:
         raise RequestError(f"{field}.urdf (visual)", exc.message) from None
     return list(visual.links)

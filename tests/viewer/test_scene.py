@@ -214,3 +214,20 @@ def test_vendored_three_is_the_pinned_release() -> None:
     assert f'const t="{revision}"' in static_text("three/three.core.min.js")[:400]
     assert "MIT License" in static_text("three/LICENSE")
     assert f"three@{THREE_VERSION}" in static_text("VERSIONS.txt")
+
+
+def test_a_request_with_inline_urdf_meshes_is_drawn_not_refused() -> None:
+    """The service refuses inline URDF text with collision meshes (it cannot read them);
+    the viewer compiles it anyway, leaving the meshes out, as the request was planned
+    with collision off."""
+    from kdqp.errors import RequestError
+    from kdqp.viewer.scene import compile_for_view
+    from tests.test_client_meshes import PANDA, panda_request
+
+    request = panda_request(PANDA.read_text())
+    request["collision"] = {"enabled": False}
+    assert kdqp.plan(request).status == "ok"
+    with pytest.raises(RequestError):  # as the service sees it with collision on
+        kdqp.compile_request({**request, "collision": {"enabled": True}})
+    compiled = compile_for_view(request)
+    assert [r.name for r in compiled.system.robots] == ["arm"]
