@@ -59,6 +59,13 @@ def _parser() -> argparse.ArgumentParser:
     plan.add_argument("--token", default=os.environ.get("KDQP_API_TOKEN"),
                       help="bearer token of the service (default KDQP_API_TOKEN)")
     plan.add_argument("--plot", help="save a plot of the joint trajectories (PNG)")
+    urdf = plan.add_argument_group("URDF robots (converted here, meshes and hulls included)")
+    urdf.add_argument("--package-dir", action="append", default=[], metavar="[PKG=]DIR",
+                      help="where package:// mesh URIs resolve: a folder holding packages, "
+                           "or PKG=DIR for one package (repeatable)")
+    urdf.add_argument("--mesh-dir", help="folder relative mesh paths of URDF text resolve from")
+    urdf.add_argument("--max-hull-vertices", type=int, default=None,
+                      help="vertex budget of each mesh's convex hull (default 32)")
     bar = plan.add_mutually_exclusive_group()
     bar.add_argument("--progress", dest="progress", action="store_true", default=None,
                      help="show a progress bar (default: when stderr is a terminal)")
@@ -149,7 +156,7 @@ def _plan(args: argparse.Namespace) -> int:
         if args.server:
             from kdqp.client import Client, RemoteError
 
-            with Client(args.server, token=args.token) as client:
+            with Client(args.server, token=args.token, **_urdf_options(args)) as client:
                 try:
                     result = client.plan(request, progress=show)
                 except RemoteError as exc:
@@ -157,8 +164,11 @@ def _plan(args: argparse.Namespace) -> int:
                     raise CliError(_every_error(exc), code) from None
         else:
             from kdqp.api import plan
+            from kdqp.models.convert import convert_request
 
-            result = _plan_locally(plan, request, show)
+            local = convert_request(request, **_urdf_options(args))
+            result = _plan_locally(plan, local.request, show)
+            result.diagnostics.setup_time_s += local.setup_time_s
     except KdqpError as exc:
         raise CliError(_every_error(exc)) from None
     text = result.model_dump_json(fallback=_to_list)
@@ -201,7 +211,30 @@ def _to_list(value: Any) -> Any:
     raise TypeError(f"cannot serialise {type(value).__name__}")
 
 
-def _plan_locally(plan: Any, request: dict[str, Any], show: bool) -> Any:
+def _urdf_options(args: argparse.Namespace) -> dict[str, Any]:
+    """The URDF conversion options of ``kdqp plan`` (:func:`kdqp.models.convert_request`)."""
+    packages: dict[str, str] = {}
+    folders: list[str] = []
+    for item in args.package_dir:
+        name, sep, folder = item.partition("=")
+        if sep:
+            packages[name] = folder
+        else:
+            folders.append(item)
+    if packages and folders:
+        raise CliError("--package-dir: give either folders or PKG=DIR pairs, not both")
+    options: dict[str, Any] = {"package_dirs": packages or folders, "mesh_dir": args.mesh_dir}
+    if args.max_hull_vertices is not None:
+        from kdqp.models.hulls import check_budget
+
+        try:
+            options["max_hull_vertices"] = check_budget(args.max_hull_vertices)
+        except ValueError as exc:
+            raise CliError(f"--max-hull-vertices: {exc}") from None
+    return options
+
+
+def _plan_locally(plan: Any, request: Any, show: bool) -> Any:
     if not show:
         return plan(request)
     from tqdm import tqdm

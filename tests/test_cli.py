@@ -148,3 +148,23 @@ def test_bench_runs_script(tmp_path: Path) -> None:
     assert run.returncode == 4 and "ARGS ['--quick', 'x']" in run.stdout
     missing = kdqp_cli("bench", "--script", str(tmp_path / "none.py"))
     assert missing.returncode == 2 and "not found" in missing.stderr
+
+
+def test_plan_converts_a_mesh_urdf_file_here(tmp_path: Path) -> None:
+    """`kdqp plan` reads a URDF robot's meshes itself (hulls within --max-hull-vertices)
+    and plans with its collision shapes; a bad budget is a usage error."""
+    from tests.test_client_meshes import PACKAGES, PANDA, panda_request
+
+    request = panda_request(str(PANDA))
+    path = tmp_path / "mesh.json"
+    path.write_text(json.dumps(request))
+    package = next(iter(PACKAGES))
+    out = kdqp_cli("plan", str(path), "--package-dir", f"{package}={PACKAGES[package]}",
+                   "--max-hull-vertices", "12", "-o", str(tmp_path / "r.json"))
+    assert out.returncode == 0, out.stderr
+    result = json.loads((tmp_path / "r.json").read_text())
+    d = result["diagnostics"]
+    assert result["status"] == "ok" and d["min_clearance_m"] is not None
+    assert d["max_hull_error_m"] > 0.0 and d["setup_time_s"] > 0.0
+    bad = kdqp_cli("plan", str(path), "--max-hull-vertices", "2")
+    assert bad.returncode == 2 and "--max-hull-vertices" in bad.stderr
