@@ -11,9 +11,12 @@ Example::
 
 A session speaks the protocol of :mod:`kdqp.service.routes.control` (``/v1/control``):
 the description first (answered ``ready``), then one tick per message, JSON or binary
-(``framing``). :class:`ControlSession` is synchronous (the ``websockets`` library's sync
-client); :class:`AsyncControlSession` has the same methods as coroutines. Both build and
-read every message in :class:`_Protocol` and only add the transport.
+(``framing``). :class:`ControlSession` is synchronous: the ``websockets`` library's
+sans-I/O protocol driven over a blocking socket in the calling thread (:class:`_Wire`;
+its sync client would hand every message over from a reading thread, ≈ 0.15 ms more per
+round trip at 500 Hz on a busy 2-core machine); :class:`AsyncControlSession` has the same
+methods as coroutines (the ``websockets`` asyncio client). Both build and read every
+message in :class:`_Protocol` and only add the transport.
 
 Errors are the client's (:mod:`kdqp.client`), read from the service's error message or
 close code (4000 + the HTTP status): an invalid tick raises
@@ -29,14 +32,21 @@ import asyncio
 import contextlib
 import json
 import socket
+import ssl
+import time
+from collections import deque
 from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
 from websockets.asyncio.client import ClientConnection as AsyncConnection
 from websockets.asyncio.client import connect as connect_async
+from websockets.client import ClientProtocol
 from websockets.exceptions import ConnectionClosed, InvalidHandshake, InvalidStatus
-from websockets.sync.client import ClientConnection, connect
+from websockets.frames import Frame, Opcode
+from websockets.http11 import Response
+from websockets.protocol import State
+from websockets.uri import parse_uri
 
 from kdqp.client import RemoteError, ServiceUnreachableError, remote_error
 from kdqp.controller import Tick
@@ -50,6 +60,8 @@ from kdqp.service.routes.control import CLOSE_BASE, pack_tick, unpack_answer
 DEFAULT_TIMEOUT = 10.0
 #: Largest message read from the service [bytes].
 MAX_MESSAGE_BYTES = 16 * 2**20
+#: Longest wait for the service's side of the closing handshake [s].
+CLOSE_TIMEOUT = 2.0
 
 Pose = Array | Sequence[float]
 
@@ -102,6 +114,120 @@ def _handshake_error(exc: Exception, url: str) -> RemoteError:
         return remote_error(status, body, text=f"WebSocket handshake refused ({status})")
     return ServiceUnreachableError(f"cannot open a control session at {url}: {exc}",
                                    status=None)
+
+
+class _Wire:
+    """A WebSocket client connection driven in the calling thread: websockets' sans-I/O
+    :class:`~websockets.client.ClientProtocol` over a blocking socket (``TCP_NODELAY``).
+
+    Pings are answered whenever the connection reads (the service's idle timeout is
+    shorter than its ping timeout).
+
+    Args:
+        url: ``ws://`` or ``wss://`` address.
+        headers: Extra handshake headers.
+        timeout: Longest connect and handshake [s].
+
+    Raises:
+        InvalidHandshake: the service refused the upgrade (e.g. ``InvalidStatus``).
+        OSError, TimeoutError: no connection.
+    """
+
+    def __init__(self, url: str, headers: dict[str, str] | None, timeout: float) -> None:
+        uri = parse_uri(url)
+        sock = socket.create_connection((uri.host, uri.port), timeout)
+        sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        if uri.secure:
+            sock = ssl.create_default_context().wrap_socket(sock, server_hostname=uri.host)
+        self.sock = sock
+        self.protocol = ClientProtocol(uri, max_size=MAX_MESSAGE_BYTES)
+        self.messages: deque[str | bytes] = deque()
+        self._partial: tuple[Opcode, bytearray] | None = None
+        self._response: Response | None = None
+        request = self.protocol.connect()
+        for key, value in (headers or {}).items():
+            request.headers[key] = value
+        self.protocol.send_request(request)
+        try:
+            self._flush()
+            deadline = time.monotonic() + timeout
+            while self._response is None and self.protocol.state is State.CONNECTING:
+                self._read(deadline)
+        except BaseException:
+            sock.close()
+            raise
+        if self.protocol.handshake_exc is not None:
+            sock.close()
+            raise self.protocol.handshake_exc
+
+    def _flush(self) -> None:
+        for chunk in self.protocol.data_to_send():
+            if chunk:
+                self.sock.sendall(chunk)
+            else:  # end of stream
+                with contextlib.suppress(OSError):
+                    self.sock.shutdown(socket.SHUT_WR)
+
+    def _read(self, deadline: float) -> None:
+        """One read from the socket, its events handled (TimeoutError past ``deadline``)."""
+        self.sock.settimeout(max(deadline - time.monotonic(), 1e-4))
+        data = self.sock.recv(1 << 16)
+        if data:
+            self.protocol.receive_data(data)
+        else:
+            self.protocol.receive_eof()
+        for event in self.protocol.events_received():
+            if isinstance(event, Response):
+                self._response = event
+            elif isinstance(event, Frame):
+                self._frame(event)
+        self._flush()  # pongs, the closing handshake
+
+    def _frame(self, frame: Frame) -> None:
+        if frame.opcode is Opcode.TEXT or frame.opcode is Opcode.BINARY:
+            self._partial = (frame.opcode, bytearray(frame.data))
+        elif frame.opcode is Opcode.CONT and self._partial is not None:
+            self._partial[1].extend(frame.data)
+        else:
+            return
+        if frame.fin and self._partial is not None:
+            opcode, data = self._partial
+            self._partial = None
+            self.messages.append(data.decode() if opcode is Opcode.TEXT else bytes(data))
+
+    def send(self, message: str | bytes) -> None:
+        """Send one message (ConnectionError once the connection is closing)."""
+        if self.protocol.state is not State.OPEN:
+            raise ConnectionError("the WebSocket connection is closing")
+        if isinstance(message, str):
+            self.protocol.send_text(message.encode())
+        else:
+            self.protocol.send_binary(message)
+        self._flush()
+
+    def recv(self, timeout: float) -> str | bytes:
+        """The next message (ConnectionClosed once none is left and the connection closed;
+        TimeoutError after ``timeout`` [s])."""
+        deadline = time.monotonic() + timeout
+        while not self.messages:
+            if self.protocol.state is State.CLOSED:
+                raise self.protocol.close_exc
+            self._read(deadline)
+        return self.messages.popleft()
+
+    def close(self) -> None:
+        """The closing handshake (code 1000), then the socket closed."""
+        try:
+            if self.protocol.state is State.OPEN:
+                self.protocol.send_close(1000)
+                self._flush()
+            deadline = time.monotonic() + CLOSE_TIMEOUT
+            while self.protocol.state is not State.CLOSED and time.monotonic() < deadline:
+                self._read(deadline)
+        except (OSError, TimeoutError):
+            pass
+        finally:
+            self.sock.close()
 
 
 class _Protocol:
@@ -217,12 +343,9 @@ class ControlSession(_Protocol):
         text = _description_json(description)
         self.timeout = timeout
         try:
-            self._ws: ClientConnection = connect(  # its context: closed by close()
-                url, additional_headers=headers, compression=None, open_timeout=timeout,
-                max_size=MAX_MESSAGE_BYTES, proxy=None).__enter__()
+            self._ws = _Wire(url, headers, timeout)
         except (InvalidHandshake, OSError, TimeoutError) as exc:
             raise _handshake_error(exc, url) from None
-        self._ws.socket.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
         try:
             self._send(text)
             self._read_ready(self._recv())
@@ -232,17 +355,18 @@ class ControlSession(_Protocol):
 
     def _send(self, message: str | bytes) -> None:
         """Send; if the service closed the session, its error is read by :meth:`_recv`."""
-        with contextlib.suppress(ConnectionClosed):
+        with contextlib.suppress(ConnectionClosed, OSError):
             self._ws.send(message)
 
     def _recv(self) -> str | bytes:
         try:
-            return self._ws.recv(timeout=self.timeout)
-        except ConnectionClosed:
-            raise _closed_error(self._ws.close_code, self._ws.close_reason) from None
+            return self._ws.recv(self.timeout)
         except TimeoutError:
             raise RemoteError(f"no answer within {self.timeout:g} s", status=None,
                               kind="Timeout") from None
+        except (ConnectionClosed, OSError):
+            protocol = self._ws.protocol
+            raise _closed_error(protocol.close_code, protocol.close_reason) from None
 
     def step(self, q_measured: Array, target_pose: Pose | Sequence[Pose],
              target_twist: Any, dt: float, qd_previous: Array | None = None) -> Tick:

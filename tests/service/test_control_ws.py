@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 import kdqp
-from kdqp.client import AuthError, RemoteRequestError, ServiceUnavailableError
+from kdqp.client import AuthError, RemoteError, RemoteRequestError, ServiceUnavailableError
 from kdqp.control_client import ControlSession, control_url
 from kdqp.controller import Controller
 from kdqp.paper import paper_request
@@ -393,7 +393,8 @@ def _session_after_vanishing(client: kdqp.Client) -> ControlSession:
 @pytest.mark.slow
 def test_client_control_through_a_real_server(start) -> None:
     env = {"KDQP_API_TOKEN": TOKEN, "KDQP_CONTROL_MAX_SESSIONS": "1",
-           "KDQP_HEADER_TIMEOUT_S": "1", "KDQP_LOG_LEVEL": "warning"}
+           "KDQP_HEADER_TIMEOUT_S": "1", "KDQP_CONTROL_IDLE_TIMEOUT_S": "3",
+           "KDQP_LOG_LEVEL": "warning"}
     want = in_process(start, [start["q"]])[0]
     pose = pose_from(start["position"], start["quat"])
     with serve(env, workers=1) as server, kdqp.Client(server.url, token=TOKEN) as client:
@@ -410,6 +411,11 @@ def test_client_control_through_a_real_server(start) -> None:
                 assert session.step(start["q"], pose, start["twist"], DT).status == "ok"
         with kdqp.Client(server.url, token="wrong") as bad, pytest.raises(AuthError):
             bad.control(description())
+        with client.control(description(), framing="binary") as session:
+            time.sleep(3.5)  # past the idle timeout: the service closed the session
+            with pytest.raises(RemoteError) as ended:
+                session.step(start["q"], pose, start["twist"], DT)
+            assert ended.value.type == "RequestTimeout"
         _vanish(server.url, None)  # between ticks
         with _session_after_vanishing(client) as session:
             assert session.step(start["q"], pose, start["twist"], DT).status == "ok"
