@@ -86,6 +86,9 @@ typedef struct {
     double *lower, *upper, *vmax, *amax, *jmax, *weights;
     double gain, centering, eq_tol, sample_tol;
     int braking, accel, jerk, second_order, corrects, corrector_iterations, max_corrections;
+    int pinv;            /* the paper's pseudo-inverse (eq. 26) instead of the QP */
+    double damping, condition;
+    double *gram, *eig, *chol;  /* n_eq x n_eq workspaces of the pseudo-inverse */
     /* workspace */
     double *qq, *prefix, *screws, *tools;       /* kinematics at the step's start */
     double *prefix_n, *screws_n, *tools_n;      /* at q_next */
@@ -312,8 +315,134 @@ static int checked(Step *s, const double *x) {
     return 1;
 }
 
-/* daqp on the step's QP into x; 1 when solved and the solution passes kdqp's checks. */
+/* Eigenvalues of the symmetric m x m matrix a (overwritten) by cyclic Jacobi rotations,
+ * into values (unsorted). */
+static void jacobi_eigenvalues(double *a, int m, double *values) {
+    for (int sweep = 0; sweep < 60; sweep++) {
+        double off = 0.0, total = 0.0;
+        for (int i = 0; i < m; i++) {
+            for (int j = 0; j < m; j++) {
+                total += a[i * m + j] * a[i * m + j];
+                off += i != j ? a[i * m + j] * a[i * m + j] : 0.0;
+            }
+        }
+        if (!(off > 1e-32 * total)) {
+            break;
+        }
+        for (int p = 0; p < m - 1; p++) {
+            for (int q = p + 1; q < m; q++) {
+                const double apq = a[p * m + q];
+                if (apq == 0.0) {
+                    continue;
+                }
+                const double theta = (a[q * m + q] - a[p * m + p]) / (2.0 * apq);
+                const double t = (theta >= 0.0 ? 1.0 : -1.0) /
+                                 (fabs(theta) + sqrt(theta * theta + 1.0));
+                const double c = 1.0 / sqrt(t * t + 1.0), sn = t * c;
+                for (int k = 0; k < m; k++) {  /* columns p, q */
+                    const double akp = a[k * m + p], akq = a[k * m + q];
+                    a[k * m + p] = c * akp - sn * akq;
+                    a[k * m + q] = sn * akp + c * akq;
+                }
+                for (int k = 0; k < m; k++) {  /* rows p, q */
+                    const double apk = a[p * m + k], aqk = a[q * m + k];
+                    a[p * m + k] = c * apk - sn * aqk;
+                    a[q * m + k] = sn * apk + c * aqk;
+                }
+            }
+        }
+    }
+    for (int i = 0; i < m; i++) {
+        values[i] = a[i * m + i];
+    }
+}
+
+/* The paper's eq. 26 (kdqp.network.pinv_speeds): x = A'(A A' + d^2 I)^-1 b by Cholesky,
+ * and the condition number of A A'. 0 when A A' is singular (undamped) or x not finite:
+ * the Python step raises the solver error. */
+static int solve_pinv(Step *s, double *x) {
+    const int m = s->n_eq, n = s->nj;
+    for (int i = 0; i < m; i++) {
+        for (int j = 0; j <= i; j++) {
+            double g = 0.0;
+            for (int k = 0; k < n; k++) {
+                g += s->A[(ptrdiff_t)i * n + k] * s->A[(ptrdiff_t)j * n + k];
+            }
+            s->gram[i * m + j] = s->gram[j * m + i] = g;
+        }
+    }
+    memcpy(s->chol, s->gram, (size_t)m * m * sizeof(double));
+    jacobi_eigenvalues(s->chol, m, s->eig);
+    double lo = INFINITY, hi = -INFINITY;
+    for (int i = 0; i < m; i++) {
+        lo = fmin(lo, s->eig[i]);
+        hi = fmax(hi, s->eig[i]);
+    }
+    if (s->damping == 0.0 && !(lo > 1e-14 * fmax(hi, 1e-300))) {
+        return 0;
+    }
+    double *l = s->chol, *y = s->eig;  /* L L' = gram + d^2 I, then y = (L L')^-1 b */
+    for (int i = 0; i < m; i++) {
+        for (int j = 0; j <= i; j++) {
+            double v = s->gram[i * m + j] + (i == j ? s->damping * s->damping : 0.0);
+            for (int k = 0; k < j; k++) {
+                v -= l[i * m + k] * l[j * m + k];
+            }
+            if (i == j) {
+                if (!(v > 0.0)) {
+                    return 0;
+                }
+                l[i * m + i] = sqrt(v);
+            } else {
+                l[i * m + j] = v / l[j * m + j];
+            }
+        }
+    }
+    s->condition = hi / fmax(lo, 1e-300);
+    for (int i = 0; i < m; i++) {
+        double v = s->b[i];
+        for (int k = 0; k < i; k++) {
+            v -= l[i * m + k] * y[k];
+        }
+        y[i] = v / l[i * m + i];
+    }
+    for (int i = m - 1; i >= 0; i--) {
+        double v = y[i];
+        for (int k = i + 1; k < m; k++) {
+            v -= l[k * m + i] * y[k];
+        }
+        y[i] = v / l[i * m + i];
+    }
+    double residual = 0.0, total = 0.0;
+    for (int j = 0; j < n; j++) {
+        double v = 0.0;
+        for (int i = 0; i < m; i++) {
+            v += s->A[(ptrdiff_t)i * n + j] * y[i];
+        }
+        x[j] = v;
+        total += v;
+    }
+    for (int i = 0; i < m; i++) {
+        double ax = 0.0;
+        for (int j = 0; j < n; j++) {
+            ax += s->A[(ptrdiff_t)i * n + j] * x[j];
+        }
+        const double e = fabs(ax - s->b[i]);
+        residual = (e > residual || e != e) ? e : residual;
+    }
+    if (!isfinite(residual) || !isfinite(total)) {
+        return 0;
+    }
+    s->residual = residual;
+    return 1;
+}
+
+/* daqp on the step's QP into x; 1 when solved and the solution passes kdqp's checks
+ * (the pseudo-inverse instead when the step is the paper's). */
 static int solve_qp(Step *s, double *x) {
+    if (s->pinv) {
+        return solve_pinv(s, x);
+    }
     double *lam;
     DAQPProblem qp = daqp_problem(s, &lam);
     DAQPResult res = {x, lam, 0.0, 0.0, 0, 0, 0, 0.0, 0.0};
@@ -343,7 +472,7 @@ static int correct(Step *s, const double *q, double *x, const double *nxt, doubl
     for (int j = 0; j < s->nj; j++) {
         s->f[j] = -(s->weights[j] * x[j]);
     }
-    const double kept = s->residual;
+    const double kept = s->residual, kept_condition = s->condition;
     if (solve_qp(s, s->xs)) {
         memcpy(x, s->xs, (size_t)s->nj * sizeof(double));
         for (int i = 0; i < s->nj; i++) {
@@ -351,6 +480,7 @@ static int correct(Step *s, const double *q, double *x, const double *nxt, doubl
         }
     }
     s->residual = kept;
+    s->condition = kept_condition;
     return 1;
 }
 
@@ -448,7 +578,7 @@ static int allocate(Step *s) {
     const size_t doubles = (size_t)s->n_c + n * nr * (48 + 6 + 1) + nr * 16 +
                            6 * nj + 2 * ((n + 1) * nr * 16 + n * nr * 6 + nr * 16) +
                            ne * nj + ne + 2 * nr * 6 + n + 2 * nj * nj + 3 * nj + 3 * m +
-                           3 * nj + 4 * nr * 16 + 16 + 4 * nj;
+                           3 * nj + 4 * nr * 16 + 16 + 4 * nj + 2 * ne * ne + ne;
     const size_t ints = nj * 2 + 3 * nr + (size_t)s->n_c + m;
     s->block = PyMem_Calloc(doubles * sizeof(double) + ints * sizeof(int64_t), 1);
     if (s->block == NULL) {
@@ -472,6 +602,7 @@ static int allocate(Step *s) {
     TAKE(grasps, nr * 16); TAKE(desired, nr * 16); TAKE(nxt, nr * 16); TAKE(targets, nr * 16);
     TAKE(tmp44, 16);
     TAKE(speed0, nj); TAKE(speed1, nj); TAKE(pred, nj); TAKE(prevx, nj);
+    TAKE(gram, ne * ne); TAKE(chol, ne * ne); TAKE(eig, ne);
 #undef TAKE
     int64_t *flat = (int64_t *)d;
     s->flat = flat;
@@ -530,17 +661,17 @@ static int step_init(Step *s, PyObject *args, PyObject *kwds) {
                          "amax", "jmax", "weights", "gain", "centering", "eq_tol",
                          "sample_tol", "braking", "accel", "jerk", "second_order",
                          "corrects", "corrector_iterations", "max_corrections", "grasps",
-                         "alpha", NULL};
+                         "alpha", "pinv", "damping", NULL};
     Py_buffer bf[16];
     memset(bf, 0, sizeof(bf));
     int ok = 0;
     if (!PyArg_ParseTupleAndKeywords(
-            args, kwds, "iiiy*y*y*y*y*y*y*y*y*y*y*y*y*y*y*ddddpppppiiy*d", kw, &s->n_r, &s->n,
+            args, kwds, "iiiy*y*y*y*y*y*y*y*y*y*y*y*y*y*y*ddddpppppiiy*dpd", kw, &s->n_r, &s->n,
             &s->lam, &bf[0], &bf[1], &bf[2], &bf[3], &bf[4], &bf[5], &bf[6], &bf[7], &bf[8],
             &bf[9], &bf[10], &bf[11], &bf[12], &bf[13], &bf[14], &s->gain, &s->centering,
             &s->eq_tol, &s->sample_tol, &s->braking, &s->accel, &s->jerk, &s->second_order,
             &s->corrects, &s->corrector_iterations, &s->max_corrections, &bf[15],
-            &s->alpha)) {
+            &s->alpha, &s->pinv, &s->damping)) {
         return -1;
     }
     s->nj = (int)(bf[1].len / 8);
@@ -650,7 +781,8 @@ static int set_rows(Step *s, const Py_buffer *g, const Py_buffer *h) {
 /*
  * step(q, targets, nxt, h, previous_dt, stops, correct, previous, earlier, predicted,
  *      G, h_rows, x_out, q_out, tools_out, screws_out, prefix_out)
- *   -> (code, residual, corrections, error, solve_time)
+ *   -> (code, residual, corrections, error, solve_time, condition)
+ * (condition: of N_s N_s' for the pseudo-inverse, else 0)
  * G, h_rows: the step's rows G x <= h_rows from the collision terms (empty: none).
  */
 static PyObject *step_call(Step *s, PyObject *args) {
@@ -687,12 +819,13 @@ static PyObject *step_call(Step *s, PyObject *args) {
     si.nxt = in[2].buf;
     int corrections = 0;
     double error = 0.0, solve_time = 0.0;
-    s->residual = 0.0;
+    s->residual = s->condition = 0.0;
     const int code = run_step(s, &si, &corrections, &error, &solve_time);
     if (code == STEP_OK && !write_out(s, out)) {
         goto done;
     }
-    result = Py_BuildValue("(ididd)", code, s->residual, corrections, error, solve_time);
+    result = Py_BuildValue("(ididdd)", code, s->residual, corrections, error, solve_time,
+                           s->condition);
 done:
     s->m_in = 0;
     for (int i = 0; i < 8; i++) {
@@ -1032,7 +1165,7 @@ static PyMethodDef step_methods[] = {
     {"step", (PyCFunction)step_call, METH_VARARGS,
      "step(q, targets, nxt, h, previous_dt, stops, correct, previous, earlier, predicted, "
      "G, h_rows, x_out, q_out, tools_out, screws_out, prefix_out) -> (code, residual, corrections, "
-     "error, solve_time): one planner step; code 0 = solved, 1 = redo it in Python."},
+     "error, solve_time, condition): one planner step; code 0 = solved, 1 = redo it in Python."},
     {"tick", (PyCFunction)tick_call, METH_VARARGS,
      "tick(q, pose, twist, dt, qd_previous, qd_out, G, h_rows) -> (code, task_error, "
      "active): one "

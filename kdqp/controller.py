@@ -144,7 +144,7 @@ class Controller:
         self.compiled: CompiledStep | None = None if planner.compiled_reason is not None \
             else CompiledStep(planner.group, planner.equality.layout, self.problem.solver,
                               planner.constraints, planner.objectives, MAX_CORRECTIONS,
-                              self._grasps)
+                              self._grasps, corrects=planner.corrects)
         self._vmax = planner.group.limits[2]
         self.reset()
 

@@ -245,7 +245,8 @@ class Planner:
         self._ends_at_rest = self._at_rest(float(self.times[-1]))
         # The damped pseudo-inverse trades accuracy on purpose and open loop drifts: their
         # samples are not corrected to the tolerance (their error is reported instead).
-        self._corrects = settings.feedback_gain > 0.0 and not (
+        #: Whether samples are Newton-corrected to the tolerance.
+        self.corrects = settings.feedback_gain > 0.0 and not (
             settings.method == "pinv" and settings.damping > 0.0)
         if not self._has_free:
             self._desired_all = np.ascontiguousarray(self._desired_batch())
@@ -255,7 +256,7 @@ class Planner:
                                            self.constraints, self.objectives, self.n_vars)
         self._compiled = None if self.compiled_reason is not None else CompiledStep(
             self.group, self.equality.layout, settings, self.constraints, self.objectives,
-            MAX_CORRECTIONS)
+            MAX_CORRECTIONS, corrects=self.corrects)
 
     def _limits(self) -> list[Constraint]:
         """Speed and position limits, and acceleration and jerk limits where joints have
@@ -506,8 +507,9 @@ class Planner:
         if done is None or done.kinematics is None:
             return None
         x = done.x
-        record = StepRecord(state.k, "ok", "", x, done.residual, solve_time=done.solve_time,
-                            corrections=done.corrections, clearance=clearance)
+        record = StepRecord(state.k, "ok", "", x, done.residual, done.condition,
+                            solve_time=done.solve_time, corrections=done.corrections,
+                            clearance=clearance)
         if done.corrections:
             predicted = previous = x
         else:
@@ -544,7 +546,7 @@ class Planner:
         targets = None if self._has_free else nxt
         gap = self.equality._kernels.pose_gap
         error = gap(kin[0], desired)
-        while (correct and error > s.sample_tolerance and self._corrects
+        while (correct and error > s.sample_tolerance and self.corrects
                and record.status == "ok"
                and record.corrections < MAX_CORRECTIONS):
             x, q_next, free_next = self._correct(context, x, state, h, targets, ends_at)

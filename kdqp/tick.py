@@ -10,17 +10,19 @@ C entry point ``daqp_quadprog``, found in the installed ``daqp`` module (the sam
 settings and problem as :func:`kdqp.qp.solve.call_daqp`), so the two paths give the same
 speeds to rounding; ``tests/test_tick.py`` holds them to 1e-12.
 
-It applies (:func:`unsupported` returns ``None``) to a QP step with the ``daqp`` backend
-on the ``native`` kernels (:mod:`kdqp.kernels`) of a system without free virtual joints,
-whose terms are the planner's own limits (speed, position, acceleration, jerk), the
-velocity damper of the collision terms, and the objectives speed norm and joint
-centering: no repulsion, manipulability or reference cost. The damper's rows ``G x ≤ h``
-come from the collision C kernels, called from Python before the step (their distances
-need the kinematics at ``q``, and the damper remembers the previous step's rows); the
-compiled step stacks them into the QP and checks them. A step it cannot finish as solved
-(infeasible, a failed check, a rotation error near π, a sample the corrections cannot
-reach) returns ``None`` and writes nothing: the Python step redoes it and explains it.
-The numpy/Python step stays the tested reference.
+It applies (:func:`unsupported` returns ``None``) to a QP step with the ``daqp`` backend,
+or the paper's pseudo-inverse (eq. 26, by Cholesky, with the condition number of
+``N_s N_sᵀ`` from Jacobi eigenvalues), on the ``native`` kernels (:mod:`kdqp.kernels`)
+of a system without free virtual joints, whose terms are the planner's own limits
+(speed, position, acceleration, jerk), the velocity damper of the collision terms, and
+the objectives speed norm and joint centering: no repulsion, manipulability or
+reference cost. The damper's rows ``G x ≤ h`` come from the collision C kernels, called
+from Python before the step (their distances need the kinematics at ``q``, and the
+damper remembers the previous step's rows); the compiled step stacks them into the QP
+and checks them. A step it cannot finish as solved (infeasible, a failed check, a
+rotation error near π, a sample the corrections cannot reach) returns ``None`` and
+writes nothing: the Python step redoes it and explains it. The numpy/Python step stays
+the tested reference.
 """
 
 from __future__ import annotations
@@ -146,8 +148,8 @@ def unsupported(settings: SolverConfig, n_free: int, kernels: str,
                 constraints: Sequence[Constraint], objectives: Sequence[Objective],
                 n_vars: int) -> str | None:
     """Why the compiled step does not apply to a planner's step (``None``: it does)."""
-    if settings.method != "qp" or settings.backend != "daqp":
-        return "only the QP with the daqp backend is compiled"
+    if settings.method == "qp" and settings.backend != "daqp":
+        return "only the QP with the daqp backend (and the pseudo-inverse) is compiled"
     if n_free:
         return "free virtual joints are not compiled"
     if kernels != _kernels.NATIVE:
@@ -190,6 +192,7 @@ class Stepped:
         corrections: Newton corrections made.
         error: The sample's pose gap at ``q_next`` [m] or [rad].
         solve_time: Wall time of the solves and ``corrector_iterations`` corrections [s].
+        condition: Condition number of ``N_s N_sᵀ`` (pseudo-inverse only, else 0).
     """
 
     x: Array
@@ -199,6 +202,7 @@ class Stepped:
     corrections: int
     error: float
     solve_time: float
+    condition: float
 
 
 class CompiledStep:
@@ -210,6 +214,8 @@ class CompiledStep:
         settings: Solver settings.
         constraints, objectives: The planner's terms (:func:`unsupported` accepted them).
         max_corrections: Newton corrections allowed per step.
+        corrects: Whether the samples are corrected to the tolerance (not in open loop,
+            nor for the damped pseudo-inverse: :attr:`kdqp.planner.Planner.corrects`).
         grasps: For the controller's tick of a carry task: per robot, the tool pose in the
             object frame (4×4); empty for a track task or a plan.
 
@@ -229,7 +235,8 @@ class CompiledStep:
 
     def __init__(self, group: RobotGroup, layout: EqualityLayout, settings: SolverConfig,
                  constraints: Sequence[Constraint], objectives: Sequence[Objective],
-                 max_corrections: int, grasps: Sequence[Array] = ()) -> None:
+                 max_corrections: int, grasps: Sequence[Array] = (), *,
+                 corrects: bool = True) -> None:
         lib = _load()
         terms = _terms(constraints, objectives, layout.n_vars)
         if lib is None or isinstance(terms, str):
@@ -250,11 +257,12 @@ class CompiledStep:
             eq_tol=settings.equality_tolerance, sample_tol=settings.sample_tolerance,
             braking=terms.braking, accel=terms.acceleration is not None,
             jerk=terms.jerk is not None, second_order=settings.second_order,
-            corrects=settings.feedback_gain > 0.0,
+            corrects=corrects,
             corrector_iterations=settings.corrector_iterations,
             max_corrections=max_corrections,
             grasps=np.ascontiguousarray(np.stack(grasps), dtype=float) if len(grasps)
-            else _EMPTY, alpha=settings.feedback_gain)
+            else _EMPTY, alpha=settings.feedback_gain, pinv=settings.method == "pinv",
+            damping=settings.damping)
         self.tick = self._step.tick
         #: The constraint terms whose rows ``G x ≤ h`` the caller evaluates at each step
         #: and passes in (the velocity damper: its distances come from the collision
@@ -296,7 +304,7 @@ class CompiledStep:
             outs = tuple(np.empty(shape) for shape in self._shapes)
         else:
             outs = (_EMPTY, _EMPTY, _EMPTY)
-        code, residual, corrections, error, solve_time = self._step.step(
+        code, residual, corrections, error, solve_time, condition = self._step.step(
             q, targets, nxt, h, previous_dt, stops, correct,
             _EMPTY if previous is None else previous, _EMPTY if earlier is None else earlier,
             _EMPTY if predicted is None else predicted, *(rows or (_EMPTY, _EMPTY)), x,
@@ -304,7 +312,7 @@ class CompiledStep:
         if code:
             return None
         kin = self.group.unpack(*outs) if kinematics else None
-        return Stepped(x, q_next, kin, residual, corrections, error, solve_time)
+        return Stepped(x, q_next, kin, residual, corrections, error, solve_time, condition)
 
 
     def kinematics_at(self, q: Array) -> tuple[Array, list[Array], list[Array]]:

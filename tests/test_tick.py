@@ -59,6 +59,11 @@ SCENES: dict[str, Callable[[], dict[str, Any]]] = {
     "dual Panda tray (acceleration, jerk, clamped)": lambda: build_request(
         duration=1.0, collision=False)[0],
     "a limit the task crosses (redone in Python)": _narrow_limit,
+    "paper carry, pseudo-inverse": lambda: paper_request(dt=0.02, method="pinv"),
+    "paper carry, damped pseudo-inverse": lambda: paper_request(dt=0.02, method="pinv",
+                                                                damping=0.01),
+    "three robots, pseudo-inverse, 1e-10": lambda: three_robot_request() | {
+        "dt": 0.05, "solver": {"method": "pinv", "sample_tolerance": 1e-10}},
     "paper carry past a pillar (collision rows)": lambda: scene_request(dt=0.02),
     "paper carry, five obstacles": lambda: scene_request(obstacles=bench_obstacles(),
                                                          dt=0.02),
@@ -103,6 +108,8 @@ def test_compiled_and_python_steps_agree(name: str) -> None:
     assert [r.status for r in fast.records] == [r.status for r in slow.records]
     assert max(abs(a.residual - b.residual) for a, b in
                zip(fast.records, slow.records, strict=True)) <= 1e-12
+    assert max(abs(a.condition - b.condition) / max(b.condition, 1.0) for a, b in
+               zip(fast.records, slow.records, strict=True)) <= 1e-9
     for a, b in zip(fast.records, slow.records, strict=True):  # the collision records
         assert (a.clearance is None) == (b.clearance is None)
         if a.clearance is not None and b.clearance is not None:
@@ -132,7 +139,6 @@ def test_the_next_state_carries_the_kinematics_of_q_next() -> None:
 
 
 @pytest.mark.parametrize(("change", "reason"), [
-    ({"solver": {"method": "pinv"}}, "only the QP"),
     ({"solver": {"backend": "osqp"}}, "only the QP"),
     ({"solver": {"manipulability_weight": 0.1}}, "objective terms"),
 ])
