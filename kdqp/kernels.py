@@ -13,6 +13,9 @@ in C", lists them. This module alone decides which of the two runs:
   :class:`~kdqp.robot.RobotGroup`, :class:`~kdqp.equality.StepEquality` and
   :class:`~kdqp.collision.model.CollisionModel` overrides it for that object.
 
+The compiled step (:mod:`kdqp.tick`, a whole planner step or controller tick in one C
+call) follows the same choice: a planner built on ``numpy`` kernels never runs it.
+
 The choice is resolved once, when an object is built (:func:`resolve`); the object then
 holds the implementation of its kernel protocol: :class:`KinematicsKernels`,
 :class:`EqualityKernels`, :class:`ShapeKernels` and :class:`StepKernels`. Each protocol has
