@@ -21,6 +21,7 @@ from kdqp.timing import (
     LIMIT_SHARES,
     MAX_TIMINGS,
     TimingError,
+    export_note,
     export_ratio,
     fitted_timing,
     keeps_pace,
@@ -90,7 +91,9 @@ def _stopped_at_start(first: PlanOutput, message: str) -> PlanOutput:
 
 def _run_timed(problem: PlanProblem, q0: Array, progress: ProgressCallback | None
                ) -> PlanResult:
-    """Path, TOPP-RA timing, then the plan along the retimed task (:mod:`kdqp.timing`)."""
+    """Path, TOPP-RA timing, then the plan along the retimed task, retimed with lower
+    shares of the limits until its export keeps them (:mod:`kdqp.timing`). When no share
+    gets there, the last ``ok`` plan, its message naming the excess."""
     mode = problem.timing.mode
     path = path_of(problem, q0)
     if path.output.status != "ok":
@@ -98,6 +101,7 @@ def _run_timed(problem: PlanProblem, q0: Array, progress: ProgressCallback | Non
                                   f"{path.output.message}")
         return to_result(problem, out)
     share = LIMIT_SHARES[0]
+    kept: tuple[PlanResult, float] | None = None  # the last ok plan, its export's ratio
     for _ in range(MAX_TIMINGS):
         try:
             bang = time_path(problem, path, share)
@@ -113,8 +117,13 @@ def _run_timed(problem: PlanProblem, q0: Array, progress: ProgressCallback | Non
         out = planner_of(timed.problem, [follow]).run(q0, progress)
         result = to_result(timed.problem, out, timed.task_time, timed.delay)
         ratio = export_ratio(timed.problem, result) if out.status == "ok" else 0.0
+        if out.status == "ok":
+            kept = (result, ratio)
         lower = next_share(share, out.status, ratio)
         if lower is None:
             break
         share = lower
-    return result
+    if kept is None:
+        return result
+    best, ratio = kept
+    return best if ratio <= 1.0 else best.model_copy(update={"message": export_note(ratio)})

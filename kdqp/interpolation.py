@@ -273,7 +273,7 @@ class SmoothTiming:
 
 class TimeLaw(Protocol):
     """What :class:`RetimedTrajectory` reads of a timing (:class:`PathTiming`,
-    :class:`SmoothTiming`)."""
+    :class:`SmoothTiming`, :class:`ArcTiming`)."""
 
     @property
     def duration(self) -> float:
@@ -283,6 +283,52 @@ class TimeLaw(Protocol):
     def at(self, t: ArrayLike) -> tuple[Array, Array, Array]:
         """``(s, ṡ, s̈)`` at times ``t``."""
         ...
+
+
+class Reparameterisation(Protocol):
+    """A regular path parameter ``σ(s)``, increasing (:class:`ArcTiming`)."""
+
+    def inverse(self, sigma: Array) -> Array:
+        """``s(σ)`` (K,)."""
+        ...
+
+    def rate(self, s: Array) -> Array:
+        """``σ'(s)`` ≥ 0 (K,)."""
+        ...
+
+    def rate_slope(self, s: Array) -> Array:
+        """``σ''(s)`` (K,)."""
+        ...
+
+
+class ArcTiming:
+    """A timing of ``s`` read through a timing of another path parameter ``σ(s)``:
+    ``s(t) = s(σ(t))``, ``ṡ = σ̇ / σ'(s)``, ``s̈ = (σ̈ − σ''(s) ṡ²) / σ'(s)`` (0 where
+    ``σ' = 0``, a path at rest).
+
+    Args:
+        inner: The timing of ``σ`` (e.g. a :class:`SmoothTiming` of TOPP-RA's over ``σ``).
+        parameter: The map between ``s`` and ``σ``.
+    """
+
+    def __init__(self, inner: TimeLaw, parameter: Reparameterisation) -> None:
+        self.inner, self.parameter = inner, parameter
+
+    @property
+    def duration(self) -> float:
+        """Total time [s]."""
+        return self.inner.duration
+
+    def at(self, t: ArrayLike) -> tuple[Array, Array, Array]:
+        """``(s, ṡ, s̈)`` at times ``t`` (K,) within ``[0, duration]``."""
+        sigma, rate, accel = self.inner.at(t)
+        s = self.parameter.inverse(sigma)
+        slope = np.asarray(self.parameter.rate(s))
+        moving = (slope > 0.0) & (rate > 0.0)
+        safe = np.where(moving, slope, 1.0)
+        speed = np.where(moving, rate / safe, 0.0)
+        curve = np.asarray(self.parameter.rate_slope(s))
+        return s, speed, np.where(moving, (accel - curve * speed * speed) / safe, 0.0)
 
 
 class RetimedTrajectory:

@@ -33,8 +33,8 @@ waypoints):
    (:func:`export_ratio`); while it passes one, the path is retimed with the share lowered
    by the excess (:func:`next_share`; at most :data:`MAX_TIMINGS` timings, never below
    :data:`MIN_SHARE`). So a returned ``ok`` plan's export keeps every limit when
-   interpolated, unless the lowest share still passes one (then the plan is returned as
-   it is and :func:`kdqp.export.check_limits` tells by how much).
+   interpolated, unless no share gets there (then the last ``ok`` plan is returned, its
+   message naming the excess: :func:`export_note`).
 """
 
 from __future__ import annotations
@@ -50,6 +50,7 @@ from kdqp.compile import PlanProblem
 from kdqp.errors import KdqpError, LimitError
 from kdqp.export import JointLimits, check_limits, to_joint_trajectory
 from kdqp.interpolation import (
+    ArcTiming,
     PathTiming,
     PoseTrajectory,
     RetimedTrajectory,
@@ -63,17 +64,22 @@ from kdqp.robot import Robot
 from kdqp.se3 import Array, rotation_angle
 from kdqp.system import System
 
-__all__ = ["LIMIT_SHARES", "MAX_TIMINGS", "WINDOW_STEPS", "PathSamples", "Timed",
-           "TimingError", "export_ratio", "fitted_timing", "next_share", "path_of", "retime",
-           "smooth"]
+__all__ = ["LIMIT_SHARES", "MAX_TIMINGS", "WINDOW_STEPS", "ArcLength", "PathSamples", "Timed",
+           "TimingError", "export_note", "export_ratio", "fitted_timing", "next_share",
+           "path_of", "retime", "smooth"]
 
 #: Shares of each speed and acceleration limit TOPP-RA may use, tried in turn; the rest is
 #: the discrete step's room (held speeds differ from the continuous profile by O(dt)). A
 #: plan that the next share would make feasible is retimed with it.
 LIMIT_SHARES = (0.995, 0.98, 0.95, 0.9)
+#: Arc length of the joint path: quadrature nodes per path interval, and the inverse's
+#: Newton steps and tolerance (share of the path's span).
+GAUSS_NODES, INVERSE_STEPS, INVERSE_TOL = 8, 60, 1e-14
+#: An end of the joint path is at rest below this share of its mean rate ``|q'|``.
+REST_RATE = 0.01
 #: Width of the window TOPP-RA's path acceleration is averaged over, in samples of ``dt``
 #: (:class:`~kdqp.interpolation.SmoothTiming`): the duration grows by this many ``dt``.
-WINDOW_STEPS = 4
+WINDOW_STEPS = 3
 #: The continuous check of a smooth timing: evaluations per ``dt``, rounds of lowering
 #: TOPP-RA's share, and the relative excess over the share it accepts.
 CHECKS_PER_STEP, FIT_ROUNDS, FIT_SLACK = 4, 4, 2e-3
@@ -130,6 +136,122 @@ class PathSamples:
         return lambda t: self.joints(timing.at(t)[0])
 
 
+class ArcLength:
+    """A path parameter ``σ(s)`` regular where a task comes to rest: the joint path's arc
+    length on the first and last waypoint intervals of an end at rest, ``s`` itself
+    (scaled) elsewhere.
+
+    ``σ'(s) = b(s) |q'(s)| + (1 − b(s)) m`` [rad or m per path unit, all joints in one
+    Euclidean norm], ``m`` the mean ``|q'|`` of the path, ``b`` a C² blend
+    (``1 − 10u³ + 15u⁴ − 6u⁵``) from 1 at an end of the path at rest (``|q'|`` below
+    :data:`REST_RATE` of ``m``) to 0 at the next waypoint; 0 everywhere else. Where a
+    ``clamped`` task comes to rest, ``q' → 0`` and ``q(s)`` is degenerate
+    (``q − q_end ∝ (s − s_end)²``): TOPP-RA drives ``ṡ`` up and down there, and a timing
+    of ``s`` averaged in time moves the joints unevenly. Over the arc length the joint
+    path is regular there, so a timing of ``σ`` moves the joints as smoothly as it moves
+    ``σ`` (:class:`~kdqp.interpolation.ArcTiming`). Inside the path ``s`` stays the
+    parameter: where the joint path nearly stops and turns (a reversal of the task), the
+    bare arc length has a corner.
+
+    ``σ`` at the path's points by :data:`GAUSS_NODES`-point Gauss–Legendre quadrature per
+    interval; ``s(σ)`` by safeguarded Newton steps.
+
+    Args:
+        path: The joint path.
+        waypoints: The task's waypoint parameters (the blend's widths) [path units].
+    """
+
+    def __init__(self, path: PathSamples, waypoints: Array) -> None:
+        from scipy.interpolate import CubicSpline
+
+        spline = CubicSpline(path.grid, path.q, axis=0)
+        self.grid = path.grid
+        self._d1, self._d2 = spline.derivative(1), spline.derivative(2)
+        self._nodes, self._weights = np.polynomial.legendre.leggauss(GAUSS_NODES)
+        start, end = float(self.grid[0]), float(self.grid[-1])
+        inner = np.asarray(waypoints, dtype=float)
+        inner = inner[(inner > start) & (inner < end)]
+        self._widths = ((inner[0] if inner.size else end) - start,
+                        end - (inner[-1] if inner.size else start))
+        self._mean = 1.0
+        bare = self._integral(self.grid[:-1], self.grid[1:], bare=True)
+        self._mean = float(bare.sum() / (end - start)) or 1.0
+        ends = np.linalg.norm(self._d1(self.grid[[0, -1]]), axis=1)
+        #: Whether each end is at rest (its blend is on).
+        self._rest = tuple(bool(r <= REST_RATE * self._mean) for r in ends)
+        parts = self._integral(self.grid[:-1], self.grid[1:])
+        #: ``σ`` at the path's points (N+1,).
+        self.knots = np.concatenate([[0.0], np.cumsum(parts)])
+
+    def _blend(self, s: Array) -> tuple[Array, Array]:
+        """``b(s)`` and ``b'(s)``."""
+        b, slope = np.zeros_like(s), np.zeros_like(s)
+        for origin, width, sign, rest in ((self.grid[0], self._widths[0], 1.0, self._rest[0]),
+                                          (self.grid[-1], self._widths[1], -1.0,
+                                           self._rest[1])):
+            if not rest:
+                continue
+            u = sign * (s - origin) / width
+            near = (u >= 0.0) & (u < 1.0)
+            x = u[near]
+            b[near] += 1.0 - x**3 * (10.0 - 15.0 * x + 6.0 * x * x)
+            slope[near] -= sign / width * 30.0 * x * x * (1.0 - x) ** 2
+        return np.minimum(b, 1.0), slope
+
+    def _integral(self, a: Array, b: Array, bare: bool = False) -> Array:
+        """``∫_a^b σ'(s) ds`` elementwise (``bare``: of ``|q'|``)."""
+        half = 0.5 * (b - a)
+        x = (0.5 * (a + b))[:, None] + half[:, None] * self._nodes[None, :]
+        flat = x.reshape(-1)
+        speed = (np.linalg.norm(self._d1(flat), axis=1) if bare else self.rate(flat))
+        return np.asarray(half * (speed.reshape(x.shape) @ self._weights))
+
+    def rate(self, s: Array) -> Array:
+        """``σ'(s)`` (K,)."""
+        s = np.asarray(s, dtype=float)
+        blend, _ = self._blend(s)
+        return np.asarray(blend * np.linalg.norm(self._d1(s), axis=1)
+                          + (1.0 - blend) * self._mean)
+
+    def rate_slope(self, s: Array) -> Array:
+        """``σ''(s) = b' (|q'| − m) + b q'·q'' / |q'|`` (K,)."""
+        s = np.asarray(s, dtype=float)
+        blend, slope = self._blend(s)
+        d1, d2 = self._d1(s), self._d2(s)
+        norm = np.linalg.norm(d1, axis=1)
+        turn = np.sum(d1 * d2, axis=1) / np.where(norm > 0.0, norm, 1.0)
+        return np.asarray(slope * (norm - self._mean) + blend * turn)
+
+    def value(self, s: Array) -> Array:
+        """``σ(s)`` (K,)."""
+        s = np.clip(np.asarray(s, dtype=float), self.grid[0], self.grid[-1])
+        i = np.clip(np.searchsorted(self.grid, s, side="right") - 1, 0, self.grid.size - 2)
+        return np.asarray(self.knots[i] + self._integral(self.grid[i], s))
+
+    def inverse(self, sigma: Array) -> Array:
+        """``s(σ)`` (K,), to :data:`INVERSE_TOL` of the path's span."""
+        sigma = np.clip(np.atleast_1d(np.asarray(sigma, dtype=float)), 0.0, self.knots[-1])
+        i = np.clip(np.searchsorted(self.knots, sigma, side="right") - 1, 0,
+                    self.grid.size - 2)
+        lo, hi = self.grid[i].copy(), self.grid[i + 1].copy()
+        span = np.maximum(self.knots[i + 1] - self.knots[i], 1e-300)
+        s = lo + (hi - lo) * np.clip((sigma - self.knots[i]) / span, 0.0, 1.0)
+        tol = INVERSE_TOL * float(self.grid[-1] - self.grid[0])
+        for _ in range(INVERSE_STEPS):
+            gap = self.value(s) - sigma
+            lo, hi = np.where(gap < 0.0, s, lo), np.where(gap > 0.0, s, hi)
+            rate = self.rate(s)
+            step = s - gap / np.where(rate > 0.0, rate, 1.0)
+            inside = (rate > 0.0) & (step > lo) & (step < hi)
+            new = np.where(inside, step, 0.5 * (lo + hi))
+            done = np.abs(new - s) <= tol
+            s = new
+            if done.all():
+                break
+        s[sigma <= 0.0], s[sigma >= self.knots[-1]] = self.grid[0], self.grid[-1]
+        return s
+
+
 @dataclasses.dataclass(frozen=True)
 class Timed:
     """A problem retimed along its path.
@@ -170,6 +292,12 @@ def path_of(problem: PlanProblem, q0: Array) -> PathSamples:
     return PathSamples(grid[: out.times.size], out.q, out)
 
 
+def _waypoints(system: System) -> Array:
+    """Waypoint parameters of the first task chain's trajectory [path units]."""
+    chain = next(c for c in system.chains if c.trajectory is not None)
+    return np.asarray(_as_path(chain.trajectory).times)
+
+
 def _task_lengths(system: System, grid: Array) -> tuple[Array, Array]:
     """Cumulated distance [m] and turn [rad] of the first task chain's frame over the grid."""
     chain = next(c for c in system.chains if c.trajectory is not None)
@@ -207,9 +335,11 @@ def _coordinates(problem: PlanProblem, path: PathSamples, share: float
     return q, v, a
 
 
-def time_path(problem: PlanProblem, path: PathSamples, share: float = LIMIT_SHARES[0]
-              ) -> PathTiming:
-    """The fastest timing ``s(t)`` of a joint path within ``share`` of the limits (step 2).
+def time_path(problem: PlanProblem, path: PathSamples, share: float = LIMIT_SHARES[0],
+              arc: ArcLength | None = None) -> PathTiming:
+    """The fastest timing ``s(t)`` of a joint path within ``share`` of the limits (step 2);
+    with ``arc``, the timing of the arc length ``σ`` instead (a :class:`PathTiming` in
+    ``σ``; read it through :class:`~kdqp.interpolation.ArcTiming`).
 
     Raises:
         TimingError: TOPP-RA finds no parameterisation; the place on the path is named.
@@ -219,21 +349,25 @@ def time_path(problem: PlanProblem, path: PathSamples, share: float = LIMIT_SHAR
     import toppra.constraint as constraint
 
     q, vmax, amax = _coordinates(problem, path, share)
+    knots = path.grid if arc is None else arc.knots
     # TOPP-RA over u = (s − s_0)/L ∈ [0, 1] (its solver is sensitive to the scale of s).
-    length = float(path.grid[-1] - path.grid[0])
-    spline = toppra.SplineInterpolator((path.grid - path.grid[0]) / length, q)
+    length = float(knots[-1] - knots[0])
+    spline = toppra.SplineInterpolator((knots - knots[0]) / length, q)
     limits = [constraint.JointVelocityConstraint(np.column_stack([-vmax, vmax])),
               constraint.JointAccelerationConstraint(np.column_stack([-amax, amax]))]
     grid = np.linspace(0.0, 1.0, TOPPRA_REFINE * (path.grid.size - 1) + 1)
     solver = algo.TOPPRA(limits, spline, gridpoints=grid, solver_wrapper="seidel")
+    ends = (1.0, 1.0) if arc is None else tuple(arc.rate(path.grid[[0, -1]]))
     sd = None
     for start, end in _boundary_speeds(problem):
-        _sdd, sd, _v, sets = solver.compute_parameterization(start / length, end / length,
-                                                             return_data=True)
+        _sdd, sd, _v, sets = solver.compute_parameterization(
+            start * ends[0] / length, end * ends[1] / length, return_data=True)
         if sd is not None and np.all(np.isfinite(sd)):
-            return PathTiming(path.grid[0] + length * grid, length * np.asarray(sd))
+            return PathTiming(knots[0] + length * grid, length * np.asarray(sd))
     bad = np.flatnonzero(~np.all(np.isfinite(np.asarray(sets, dtype=float)), axis=1))
-    place = float(path.grid[0] + length * grid[bad[0] if bad.size else 0])
+    place = float(knots[0] + length * grid[bad[0] if bad.size else 0])
+    if arc is not None:
+        place = float(arc.inverse(np.array([place]))[0])
     raise TimingError(f"no timing of the path keeps the joint speed and acceleration "
                       f"limits near task time {place:.6g} s (TOPP-RA)", path_time=place)
 
@@ -262,37 +396,49 @@ def smooth(timing: PathTiming, dt: float) -> SmoothTiming:
 
 def peak_ratio(problem: PlanProblem, path: PathSamples, timing: TimeLaw) -> float:
     """Largest speed or acceleration of TOPP-RA's coordinates (every joint, and the object
-    speeds) along the continuous timed path, relative to its full limit: evaluated at
-    :data:`CHECKS_PER_STEP` times per ``dt`` from the path spline,
-    ``q̇ = q' ṡ`` and ``q̈ = q' s̈ + q'' ṡ²``."""
+    speeds) along the continuous timed path, relative to its full limit: first and second
+    differences of the path spline at ``s(t)``, :data:`CHECKS_PER_STEP` times per ``dt``."""
     from scipy.interpolate import CubicSpline
 
     coords, vmax, amax = _coordinates(problem, path, 1.0)
     spline = CubicSpline(path.grid, coords, axis=0)
     count = CHECKS_PER_STEP * sample_count(0.0, timing.duration, problem.dt)
-    s, sd, sdd = timing.at(np.linspace(0.0, timing.duration, count))
-    first, second = spline(s, 1), spline(s, 2)
-    speed = np.abs(first * sd[:, None]) / vmax
-    accel = np.abs(first * sdd[:, None] + second * (sd * sd)[:, None]) / amax
+    t = np.linspace(0.0, timing.duration, count)
+    values = spline(timing.at(t)[0])
+    step = t[1] - t[0]
+    speed = np.abs(np.diff(values, axis=0)) / step / vmax
+    accel = np.abs(np.diff(values, 2, axis=0)) / step**2 / amax
     return float(max(speed.max(), accel.max()))
 
 
 def fitted_timing(problem: PlanProblem, path: PathSamples, first: PathTiming, share: float
-                  ) -> SmoothTiming:
+                  ) -> TimeLaw:
     """The smooth timing (:func:`smooth`) whose continuous motion keeps ``share`` of the
     limits (:func:`peak_ratio`): TOPP-RA is rerun with its share lowered by the excess the
     averaging adds (at most :data:`FIT_ROUNDS` times; the last one is returned).
+    ``optimal`` times and smooths the joint path's arc length (:class:`ArcLength`), which
+    stays regular where the task itself comes to rest; ``scaled`` times ``s`` (its pace).
 
     Args:
-        first: TOPP-RA's timing at ``share``.
+        first: TOPP-RA's timing of ``s`` at ``share``.
     """
-    timing, used = smooth(first, problem.dt), share
+    arc = (ArcLength(path, _waypoints(problem.system))
+           if problem.timing.mode == "optimal" else None)
+
+    def timed(used: float) -> TimeLaw:
+        if arc is None:
+            base = first if used == share else time_path(problem, path, used)
+            return smooth(base, problem.dt)
+        return ArcTiming(smooth(time_path(problem, path, used, arc), problem.dt), arc)
+
+    used = share
+    timing = timed(used)
     for _ in range(FIT_ROUNDS):
         peak = peak_ratio(problem, path, timing)
         if peak <= share * (1.0 + FIT_SLACK):
             break
         used = used * share / peak
-        timing = smooth(time_path(problem, path, used), problem.dt)
+        timing = timed(used)
     return timing
 
 
@@ -307,6 +453,13 @@ def export_ratio(problem: PlanProblem, result: Any) -> float:
         if len(points) >= 2:
             worst = max(worst, check_limits(points, JointLimits.of(robot)).ratio)
     return worst
+
+
+def export_note(ratio: float) -> str:
+    """The message of an ``ok`` plan whose export still passes a limit by ``ratio``."""
+    return (f"the plan keeps every limit at its samples, but its export interpolated as a "
+            f"controller does passes one by {100.0 * (ratio - 1.0):.3g} % (kdqp.export."
+            f"check_limits tells where)")
 
 
 def next_share(share: float, status: str, ratio: float) -> float | None:

@@ -89,8 +89,8 @@ def test_optimal_duration_is_toppra_on_the_same_path(paper_modes) -> None:
     """TOPP-RA run directly (toppra, full limits) on the joint path kdqp resolved: kdqp's
     ``optimal`` is never faster, and slower by at most 5 %, the price of an export a
     controller can interpolate within the limits (README, timing): the smooth timing's
-    window (``WINDOW_STEPS · dt`` = 0.04 s here, 1.8 %) and the share of the limits lowered
-    until the interpolated export keeps them (here 0.958 of them: 2.2 %); 3.9 % measured."""
+    window (``WINDOW_STEPS · dt`` = 0.03 s here, 1.3 %) and the share of the limits lowered
+    until the interpolated export keeps them (here 0.949 of them: 2.7 %); 4.0 % measured."""
     import toppra
     import toppra.algorithm as algo
     import toppra.constraint as constraint
@@ -121,11 +121,7 @@ def test_fast_panda_tray_breaks_given_and_holds_scaled_and_optimal() -> None:
         results[mode] = kdqp.plan(timed)
         assert_follows(timed, results[mode], at_rest=mode == "optimal")
     assert results["scaled"].diagnostics.delay_s > 0.0
-    # optimal starts and ends at rest along a path whose own ends are at rest (q' → 0 there):
-    # its TOPP-RA profile swings hard near the ends, and keeping the interpolated export
-    # within the limits costs it more share than scaled (measured 1.51 s against 1.41 s)
-    durations = {mode: r.diagnostics.duration_s for mode, r in results.items()}
-    assert durations["optimal"] <= 1.1 * durations["scaled"]
+    assert results["optimal"].diagnostics.duration_s <= results["scaled"].diagnostics.duration_s
 
 
 def test_untimed_waypoints_are_for_optimal_only() -> None:
@@ -253,3 +249,55 @@ def test_braking_starts_early_enough_near_a_position_limit() -> None:
     result = kdqp.plan(req)
     assert_follows(req, result, at_rest=True, spin_free=True)
     assert np.asarray(result.robots[0].q)[:, 1].max() <= upper + 1e-12
+
+
+# -- the arc-length parameter of optimal timing ----------------------------------------------
+def rest_path() -> timing.PathSamples:
+    """A joint path at rest at both ends (q' = 0 there), like a clamped task's."""
+    grid = np.linspace(0.0, 2.0, 41)
+    u = grid / 2.0
+    bump = u**2 * (3.0 - 2.0 * u)  # 0 → 1 with zero slope at both ends
+    q = np.column_stack([bump, 0.5 * bump**2, np.sin(np.pi * u) ** 2])
+    return timing.PathSamples(grid, q, None)  # type: ignore[arg-type]
+
+
+def test_arc_length_is_the_joint_arc_near_rest_ends_and_s_inside() -> None:
+    path = rest_path()
+    arc = timing.ArcLength(path, np.array([0.0, 0.5, 1.0, 1.5, 2.0]))
+    s = np.linspace(0.0, 2.0, 801)
+    sigma = arc.value(s)
+    assert sigma[0] == 0.0 and np.all(np.diff(sigma) > 0.0)
+    assert np.allclose(arc.inverse(sigma), s, atol=1e-12)
+    from scipy.interpolate import CubicSpline
+
+    speed = np.linalg.norm(CubicSpline(path.grid, path.q, axis=0)(s, 1), axis=1)
+    rate = arc.rate(s)
+    assert np.allclose(rate[s <= 0.0], speed[s <= 0.0]) and rate[-1] == pytest.approx(speed[-1])
+    inside = (s >= 0.5) & (s <= 1.5)
+    assert np.ptp(rate[inside]) < 1e-12  # s itself, scaled, between the end intervals
+    # σ' and σ'' are the derivatives of σ (central differences)
+    h = s[1] - s[0]
+    assert np.abs(np.gradient(sigma, h)[1:-1] - rate[1:-1]).max() < 1e-4
+    assert np.abs(np.gradient(rate, h)[2:-2] - arc.rate_slope(s)[2:-2]).max() < 1e-2
+
+
+def test_arc_timing_reads_s_through_sigma() -> None:
+    """ṡ and s̈ of an ArcTiming are the derivatives of its s(t), and it starts and ends at
+    the path's ends at rest."""
+    from kdqp.interpolation import ArcTiming, PathTiming, SmoothTiming
+
+    path = rest_path()
+    arc = timing.ArcLength(path, np.array([0.0, 0.5, 1.0, 1.5, 2.0]))
+    length = arc.knots[-1]
+    grid = np.linspace(0.0, length, 21)
+    speeds = np.sqrt(np.minimum(grid, length - grid) * 2.0)  # ±1 σ-units/s², rest ends
+    law = ArcTiming(SmoothTiming(PathTiming(grid, speeds), 0.05), arc)
+    t = np.linspace(0.0, law.duration, 4001)
+    s, sd, sdd = law.at(t)
+    assert s[0] == 0.0 and s[-1] == 2.0 and sd[0] == 0.0 and sd[-1] == 0.0
+    step = t[1] - t[0]
+    # (at the rest ends s − s_end ∝ |t − t_end|^{3/2}: differences are poor there)
+    middle = (t > 0.1 * law.duration) & (t < 0.9 * law.duration)
+    assert np.abs(np.gradient(s, step) - sd)[middle].max() < 1e-4
+    assert np.abs(np.gradient(sd, step) - sdd)[middle].max() < 1e-2
+    assert np.all(np.diff(s) >= 0.0)
