@@ -267,7 +267,7 @@ class CompiledStep:
         #: The constraint terms whose rows ``G x ≤ h`` the caller evaluates at each step
         #: and passes in (the velocity damper: its distances come from the collision
         #: kernels, called from Python before the step).
-        self.row_terms = terms.rows
+        self.row_terms = () if settings.method == "pinv" else terms.rows  # pinv: no limits
         self._n_joints = n_j
         n, n_r = group.n_max, len(group.robots)
         self._shapes = ((n_r, 4, 4), (n, n_r, 6), (n + 1, n_r, 4, 4))

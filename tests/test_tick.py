@@ -65,6 +65,7 @@ SCENES: dict[str, Callable[[], dict[str, Any]]] = {
     "three robots, pseudo-inverse, 1e-10": lambda: three_robot_request() | {
         "dt": 0.05, "solver": {"method": "pinv", "sample_tolerance": 1e-10}},
     "paper carry past a pillar (collision rows)": lambda: scene_request(dt=0.02),
+    "past the pillar, pseudo-inverse (no rows)": lambda: scene_request("pinv", dt=0.02),
     "paper carry, five obstacles": lambda: scene_request(obstacles=bench_obstacles(),
                                                          dt=0.02),
     "dual Panda tray with collision": lambda: build_request(duration=1.0)[0],
