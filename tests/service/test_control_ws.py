@@ -225,6 +225,14 @@ def test_bad_state_size_is_an_error_naming_the_field_and_the_session_goes_on(
         error = session.receive_json()
         assert error["error"]["field"] == "q" and error["seq"] == 5
         assert "expected 14" in error["error"]["message"]
+        words = tick_json(start)
+        words["q"][0] = "0.5"  # a string is not a number, nor is true
+        words["target"]["twist"][0] = True
+        session.send_text(json.dumps(words))
+        assert session.receive_json()["error"]["field"] == "q"
+        words["q"][0] = 0.5
+        session.send_text(json.dumps(words))
+        assert session.receive_json()["error"]["field"] == "target.twist"
         wrong = bytearray(tick_binary(start))
         struct.pack_into("<H", wrong, 8, 13)  # header.n
         session.send_bytes(bytes(wrong))

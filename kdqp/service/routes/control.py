@@ -163,6 +163,7 @@ CLOSE_BASE = 4000
 
 _TARGET_PARTS = (("pose.position", 3), ("pose.quat_xyzw", 4), ("twist", 6))
 _ZERO_TWIST = [0.0] * 6
+_NUMBERS = frozenset({float, int})  # JSON numbers (not bool, str, None, lists)
 
 
 # --------------------------------------------------------------------------- messages
@@ -192,8 +193,7 @@ def _target_field(index: int, count: int, carry: bool) -> str:
 
 def _vector(value: Any, size: int, field: str) -> Array:
     """A list of ``size`` finite numbers as an array (RequestError naming the field)."""
-    if not isinstance(value, list) or not all(type(x) is float or type(x) is int
-                                              for x in value):
+    if not isinstance(value, list) or not set(map(type, value)) <= _NUMBERS:
         raise RequestError(field, f"must be a list of {size} numbers")
     if len(value) != size:
         raise RequestError(field, f"has {len(value)} values, expected {size}")
