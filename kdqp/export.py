@@ -438,16 +438,29 @@ def interpolants(points: Sequence[dict[str, Any]]) -> list[Any]:
     Returns:
         scipy ``PPoly`` per joint, over the points' ``time_from_start`` [s].
     """
-    from scipy.interpolate import BPoly, CubicHermiteSpline, PPoly
+    from scipy.interpolate import CubicHermiteSpline, PPoly
 
     t = _point_times(points)
     q = np.array([p["positions"] for p in points], dtype=float)
     v = np.array([p["velocities"] for p in points], dtype=float)
     if all(len(p.get("accelerations") or []) == q.shape[1] for p in points):
         a = np.array([p["accelerations"] for p in points], dtype=float)
-        return [PPoly.from_bernstein_basis(BPoly.from_derivatives(
-            t, np.stack([q[:, j], v[:, j], a[:, j]], axis=1))) for j in range(q.shape[1])]
+        return [PPoly(_quintic_coefficients(np.diff(t), q[:, j], v[:, j], a[:, j]), t)
+                for j in range(q.shape[1])]
     return [CubicHermiteSpline(t, q[:, j], v[:, j]) for j in range(q.shape[1])]
+
+
+def _quintic_coefficients(h: Array, q: Array, v: Array, a: Array) -> Array:
+    """scipy ``PPoly`` coefficients (6 × intervals, highest power first, in ``t − t_k``)
+    of the quintic Hermite pieces through ``q, v, a`` at both ends of each interval."""
+    q0, q1, v0, v1, a0, a1 = q[:-1], q[1:], v[:-1] * h, v[1:] * h, a[:-1] * h * h, a[1:] * h * h
+    gap = q1 - q0
+    # the pieces in x = (t − t_k) / h: q0 + v0 x + a0/2 x² + c3 x³ + c4 x⁴ + c5 x⁵
+    c3 = 10.0 * gap - 6.0 * v0 - 4.0 * v1 - 1.5 * a0 + 0.5 * a1
+    c4 = -15.0 * gap + 8.0 * v0 + 7.0 * v1 + 1.5 * a0 - a1
+    c5 = 6.0 * gap - 3.0 * v0 - 3.0 * v1 - 0.5 * a0 + 0.5 * a1
+    powers = [c5 / h**5, c4 / h**4, c3 / h**3, 0.5 * a0 / (h * h), v0 / h, q0]
+    return np.vstack(powers)
 
 
 def interpolate(points: Sequence[dict[str, Any]], times: Array) -> tuple[Array, Array, Array]:

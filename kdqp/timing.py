@@ -75,6 +75,8 @@ LIMIT_SHARES = (0.995, 0.98, 0.95, 0.9)
 #: Arc length of the joint path: quadrature nodes per path interval, and the inverse's
 #: Newton steps and tolerance (share of the path's span).
 GAUSS_NODES, INVERSE_STEPS, INVERSE_TOL = 8, 60, 1e-14
+#: Points per path interval of the table the inverse starts from.
+TABLE_POINTS = 8
 #: An end of the joint path is at rest below this share of its mean rate ``|q'|``.
 REST_RATE = 0.01
 #: Width of the window TOPP-RA's path acceleration is averaged over, in samples of ``dt``
@@ -178,17 +180,20 @@ class ArcLength:
         self._mean = float(bare.sum() / (end - start)) or 1.0
         ends = np.linalg.norm(self._d1(self.grid[[0, -1]]), axis=1)
         #: Whether each end is at rest (its blend is on).
-        self._rest = tuple(bool(r <= REST_RATE * self._mean) for r in ends)
+        self.rest = tuple(bool(r <= REST_RATE * self._mean) for r in ends)
         parts = self._integral(self.grid[:-1], self.grid[1:])
         #: ``σ`` at the path's points (N+1,).
         self.knots = np.concatenate([[0.0], np.cumsum(parts)])
+        # a finer table of (σ, s): the inverse's first guesses
+        self._table_s = np.linspace(start, end, TABLE_POINTS * (self.grid.size - 1) + 1)
+        self._table_sigma = np.maximum.accumulate(self.value(self._table_s))
 
     def _blend(self, s: Array) -> tuple[Array, Array]:
         """``b(s)`` and ``b'(s)``."""
         b, slope = np.zeros_like(s), np.zeros_like(s)
-        for origin, width, sign, rest in ((self.grid[0], self._widths[0], 1.0, self._rest[0]),
+        for origin, width, sign, rest in ((self.grid[0], self._widths[0], 1.0, self.rest[0]),
                                           (self.grid[-1], self._widths[1], -1.0,
-                                           self._rest[1])):
+                                           self.rest[1])):
             if not rest:
                 continue
             u = sign * (s - origin) / width
@@ -231,18 +236,18 @@ class ArcLength:
     def inverse(self, sigma: Array) -> Array:
         """``s(σ)`` (K,), to :data:`INVERSE_TOL` of the path's span."""
         sigma = np.clip(np.atleast_1d(np.asarray(sigma, dtype=float)), 0.0, self.knots[-1])
-        i = np.clip(np.searchsorted(self.knots, sigma, side="right") - 1, 0,
-                    self.grid.size - 2)
-        lo, hi = self.grid[i].copy(), self.grid[i + 1].copy()
-        span = np.maximum(self.knots[i + 1] - self.knots[i], 1e-300)
-        s = lo + (hi - lo) * np.clip((sigma - self.knots[i]) / span, 0.0, 1.0)
+        table, values = self._table_s, self._table_sigma
+        i = np.clip(np.searchsorted(values, sigma, side="right") - 1, 0, table.size - 2)
+        lo, hi = table[i].copy(), table[i + 1].copy()
+        span = np.maximum(values[i + 1] - values[i], 1e-300)
+        s = lo + (hi - lo) * np.clip((sigma - values[i]) / span, 0.0, 1.0)
         tol = INVERSE_TOL * float(self.grid[-1] - self.grid[0])
         for _ in range(INVERSE_STEPS):
             gap = self.value(s) - sigma
             lo, hi = np.where(gap < 0.0, s, lo), np.where(gap > 0.0, s, hi)
             rate = self.rate(s)
             step = s - gap / np.where(rate > 0.0, rate, 1.0)
-            inside = (rate > 0.0) & (step > lo) & (step < hi)
+            inside = (rate > 0.0) & (step >= lo) & (step <= hi)
             new = np.where(inside, step, 0.5 * (lo + hi))
             done = np.abs(new - s) <= tol
             s = new
@@ -424,6 +429,8 @@ def fitted_timing(problem: PlanProblem, path: PathSamples, first: PathTiming, sh
     """
     arc = (ArcLength(path, _waypoints(problem.system))
            if problem.timing.mode == "optimal" else None)
+    if arc is not None and not any(arc.rest):
+        arc = None  # σ ∝ s: the timing of s is the same
 
     def timed(used: float) -> TimeLaw:
         if arc is None:
