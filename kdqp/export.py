@@ -72,7 +72,7 @@ class RobotSamples:
     Attributes:
         name: Robot name.
         joint_names: One name per joint (``joint_1…`` when the result has none).
-        t: (K,) sample times [s].
+        t: (K,) sample times as exported [s] (:func:`export_times`).
         positions: (K, n) joint positions [rad] or [m].
         velocities: (K, n) velocities at the samples [rad/s] or [m/s].
         accelerations: (K, n) accelerations at the samples [rad/s²] or [m/s²].
@@ -237,8 +237,10 @@ def to_csv(result: Any, robot: str | int | None = None) -> str:
     """One robot's exported samples as CSV.
 
     Columns ``t, <joint>.q…, <joint>.qd…, <joint>.qdd…`` (the header names the joints);
-    ``qd`` and ``qdd`` are the velocities and accelerations at the samples (module
-    docstring), as in :func:`to_joint_trajectory`. Values in shortest round-trip form.
+    ``t`` is the result's first time plus each ``time_from_start`` of
+    :func:`to_joint_trajectory` (the times rounded to the nanosecond, :func:`export_times`,
+    where the spline's derivatives are taken); ``qd`` and ``qdd`` are the velocities and
+    accelerations at the samples (module docstring). Values in shortest round-trip form.
 
     Args:
         result: A :class:`kdqp.schemas.PlanResult`.
