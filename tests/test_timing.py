@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 import kdqp
-from kdqp import timing
+from kdqp import export, timing
 from kdqp.errors import RequestError
 from kdqp.paper import paper_request
 from kdqp.start import start_configuration
@@ -301,3 +301,21 @@ def test_arc_timing_reads_s_through_sigma() -> None:
     assert np.abs(np.gradient(s, step) - sd)[middle].max() < 1e-4
     assert np.abs(np.gradient(sd, step) - sdd)[middle].max() < 1e-2
     assert np.all(np.diff(s) >= 0.0)
+
+
+@pytest.mark.parametrize("mode", ["optimal", "scaled"])
+def test_retimed_plans_keep_the_tight_accuracy_promise(mode: str) -> None:
+    """With sample_tolerance 1e-10 the smooth, retimed plan is on the task to 1e-9 at every
+    sample (forward kinematics at its task_time), and its export keeps the limits."""
+    req = limited_paper(mode, sample_tolerance=1e-10)
+    result = kdqp.plan(req)
+    assert result.status == "ok", result.message
+    retimed = result.model_copy(update={"t": result.task_time})
+    dist, ang = oracle.task_errors(copy.deepcopy(req), retimed)
+    assert dist <= 1e-9 and ang <= 1e-9
+    assert result.diagnostics.max_closure_error_m <= 1e-9
+    joints = {r["name"]: r["joints"] for r in req["robots"]}
+    for i, traj in enumerate(result.robots):
+        points = export.to_joint_trajectory(result, i)["points"]
+        excess = oracle.interpolation_excess(points, joints[traj.name], quintic=True)
+        assert max(excess.values()) <= EXCESS, excess
