@@ -104,14 +104,15 @@ def _run_timed(problem: PlanProblem, q0: Array, progress: ProgressCallback | Non
     kept: tuple[PlanResult, float] | None = None  # the last ok plan, its export's ratio
     for _ in range(MAX_TIMINGS):
         try:
-            bang = time_path(problem, path, share)
+            first = time_path(problem, path, share) if mode == "scaled" else None
+            if first is not None and keeps_pace(first):  # no limit binds: the given plan
+                return to_result(problem, planner_of(problem).run(q0, progress), delay=0.0)
+            law = fitted_timing(problem, path, share, first)
         except TimingError as exc:
+            if kept is not None:
+                break
             return to_result(problem, _stopped_at_start(path.output, str(exc)))
-        if mode == "scaled" and keeps_pace(bang):  # no limit binds: the given plan
-            out = planner_of(problem).run(q0, progress)
-            return to_result(problem, out, delay=0.0)
-        timed = retime(problem, fitted_timing(problem, path, bang, share),
-                       problem.limits.max_samples)
+        timed = retime(problem, law, problem.limits.max_samples)
         follow = PathReference(path.along(timed.timing), timed.problem.times,
                                np.concatenate(problem.weights), REFERENCE_WEIGHT)
         out = planner_of(timed.problem, [follow]).run(q0, progress)

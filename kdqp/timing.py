@@ -416,8 +416,8 @@ def peak_ratio(problem: PlanProblem, path: PathSamples, timing: TimeLaw) -> floa
     return float(max(speed.max(), accel.max()))
 
 
-def fitted_timing(problem: PlanProblem, path: PathSamples, first: PathTiming, share: float
-                  ) -> TimeLaw:
+def fitted_timing(problem: PlanProblem, path: PathSamples, share: float,
+                  first: PathTiming | None = None) -> TimeLaw:
     """The smooth timing (:func:`smooth`) whose continuous motion keeps ``share`` of the
     limits (:func:`peak_ratio`): TOPP-RA is rerun with its share lowered by the excess the
     averaging adds (at most :data:`FIT_ROUNDS` times; the last one is returned).
@@ -425,7 +425,10 @@ def fitted_timing(problem: PlanProblem, path: PathSamples, first: PathTiming, sh
     stays regular where the task itself comes to rest; ``scaled`` times ``s`` (its pace).
 
     Args:
-        first: TOPP-RA's timing of ``s`` at ``share``.
+        first: TOPP-RA's timing of ``s`` at ``share``, when already found.
+
+    Raises:
+        TimingError: TOPP-RA finds no parameterisation.
     """
     arc = (ArcLength(path, _waypoints(problem.system))
            if problem.timing.mode == "optimal" else None)
@@ -434,7 +437,8 @@ def fitted_timing(problem: PlanProblem, path: PathSamples, first: PathTiming, sh
 
     def timed(used: float) -> TimeLaw:
         if arc is None:
-            base = first if used == share else time_path(problem, path, used)
+            base = (first if first is not None and used == share
+                    else time_path(problem, path, used))
             return smooth(base, problem.dt)
         return ArcTiming(smooth(time_path(problem, path, used, arc), problem.dt), arc)
 
