@@ -319,3 +319,16 @@ def test_retimed_plans_keep_the_tight_accuracy_promise(mode: str) -> None:
         points = export.to_joint_trajectory(result, i)["points"]
         excess = oracle.interpolation_excess(points, joints[traj.name], quintic=True)
         assert max(excess.values()) <= EXCESS, excess
+
+
+def test_next_share_walks_down_the_shares_and_by_the_excess() -> None:
+    shares = timing.LIMIT_SHARES
+    assert timing.next_share(shares[0], "infeasible", 0.0) == shares[1]
+    assert timing.next_share(shares[-1], "infeasible", 0.0) is None
+    assert timing.next_share(shares[0], "ok", 1.0) is None  # within: keep it
+    assert timing.next_share(shares[0], "solver_failed", 2.0) is None
+    # a small excess: at least one step down the list; a large one: by the excess
+    assert timing.next_share(shares[0], "ok", 1.001) == shares[1]
+    assert timing.next_share(shares[0], "ok", 1.2) == pytest.approx(
+        shares[0] * timing.RATIO_MARGIN / 1.2)
+    assert timing.next_share(0.6, "ok", 1.5) is None  # never below MIN_SHARE
