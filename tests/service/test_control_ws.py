@@ -18,12 +18,20 @@ import pytest
 
 import kdqp
 from kdqp.client import AuthError, RemoteError, RemoteRequestError, ServiceUnavailableError
-from kdqp.control_client import ControlSession, control_url
-from kdqp.controller import Controller
+from kdqp.control_client import ControlSession, _Protocol, control_url
+from kdqp.controller import Controller, Tick
 from kdqp.paper import paper_request
 from kdqp.se3 import matrix_to_quat, pose_from
 from kdqp.service.app import create_app
-from kdqp.service.routes.control import HEADER, pack_tick, unpack_answer
+from kdqp.service.routes.control import (
+    HEADER,
+    binary_answer,
+    json_answer,
+    pack_tick,
+    parse_binary_tick,
+    parse_json_tick,
+    unpack_answer,
+)
 from kdqp.service.settings import Settings
 from kdqp.service.testing import serve
 
@@ -453,3 +461,35 @@ def test_a_full_plan_request_opens_the_same_session(client, start) -> None:
         finally:
             ws.__exit__(None, None, None)
     assert np.array_equal(speeds[0], speeds[1]) and np.abs(speeds[0]).max() > 0
+
+
+def test_the_client_and_server_codecs_agree_on_every_field() -> None:
+    """What a session sends is what the route reads; what the route answers is what the
+    session reads (both framings, a track task of two robots, every Tick field)."""
+    ready = {"type": "ready", "kind": "track", "robots": [
+        {"name": "a", "joints": 2, "joint_names": ["j1", "j2"]},
+        {"name": "b", "joints": 1, "joint_names": ["k"]}]}
+    labels = ["a j1", "a j2", "b k"]
+    poses = [pose_from([0.1, 0.2, 0.3], [0.0, 0.0, 0.6, 0.8]), np.eye(4)]
+    twists = [np.arange(6.0), -np.arange(6.0)]
+    q, held = np.array([0.1, -0.2, 0.3]), np.array([1.0, 2.0, 3.0])
+    for framing in ("json", "binary"):
+        codec = _Protocol(framing)
+        codec._read_ready(json.dumps(ready))
+        message = codec._encode(q, poses, twists, 0.004, held)
+        parse = parse_binary_tick if framing == "binary" else parse_json_tick
+        given = parse(message, 3, 2, False)
+        assert np.array_equal(given.q, q) and np.array_equal(given.qd_previous, held)
+        assert given.dt == 0.004 and given.seq == 1
+        for got, want in zip(given.poses, poses, strict=True):
+            assert np.abs(got - want).max() <= 1e-15
+        assert all(np.array_equal(a, b) for a, b in zip(given.twists, twists, strict=True))
+        for clearance in (None, 0.25):
+            tick = Tick([np.array([0.5, -0.5]), np.array([2.0])], "relaxed", "a j2 at its limit",
+                        1e-9, clearance, ["a j2"], 3e-5)
+            answer = binary_answer(tick, 1, labels) if framing == "binary" else json_answer(tick, 1)
+            back = codec._decode(answer)
+            assert (back.status, back.message, back.active) == (tick.status, tick.message,
+                                                                tick.active)
+            assert (back.task_error, back.clearance, back.time_s) == (1e-9, clearance, 3e-5)
+            assert all(np.array_equal(a, b) for a, b in zip(back.qd, tick.qd, strict=True))
