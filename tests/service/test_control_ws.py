@@ -11,6 +11,7 @@ import sys
 import time
 import warnings
 from collections.abc import Iterator
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -493,3 +494,16 @@ def test_the_client_and_server_codecs_agree_on_every_field() -> None:
                                                                 tick.active)
             assert (back.task_error, back.clearance, back.time_s) == (1e-9, clearance, 3e-5)
             assert all(np.array_equal(a, b) for a, b in zip(back.qd, tick.qd, strict=True))
+
+
+@pytest.mark.slow
+def test_the_benchmark_runs_every_case(tmp_path) -> None:
+    out = tmp_path / "bench.json"
+    script = Path(__file__).resolve().parents[2] / "examples" / "bench_control_ws.py"
+    done = subprocess.run([sys.executable, str(script), "--seconds", "0.2", "--json", str(out)],
+                          capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    cases = json.loads(out.read_text())["cases"]
+    assert [(c["collision"], c["framing"]) for c in cases] == [
+        (False, "json"), (False, "binary"), (True, "json"), (True, "binary")]
+    assert all(c["statuses"] == {"ok": 100} and c["rtt_p99_us"] > 0 for c in cases)
