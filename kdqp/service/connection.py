@@ -269,6 +269,10 @@ class GuardedH11Protocol(H11Protocol):
         super().data_received(data)
         if self.transport.is_closing():
             return
+        if self.transport.get_protocol() is not self:  # upgraded (a WebSocket): not HTTP now
+            self._header_timer = _cancel(self._header_timer)
+            self._body.stop()
+            return
         if self.conn.their_state is h11.IDLE:
             self._pending += len(data)
             if self._pending > self.limits.max_header_bytes:

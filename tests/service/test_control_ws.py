@@ -410,7 +410,8 @@ def _session_after_vanishing(client: kdqp.Client) -> ControlSession:
 @pytest.mark.slow
 def test_client_control_through_a_real_server(start) -> None:
     env = {"KDQP_API_TOKEN": TOKEN, "KDQP_CONTROL_MAX_SESSIONS": "1",
-           "KDQP_HEADER_TIMEOUT_S": "1", "KDQP_CONTROL_IDLE_TIMEOUT_S": "3",
+           "KDQP_HEADER_TIMEOUT_S": "1", "KDQP_BODY_TIMEOUT_S": "1",
+           "KDQP_CONTROL_IDLE_TIMEOUT_S": "3",
            "KDQP_LOG_LEVEL": "warning"}
     want = in_process(start, [start["q"]])[0]
     pose = pose_from(start["position"], start["quat"])
