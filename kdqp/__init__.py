@@ -11,7 +11,7 @@ from typing import TYPE_CHECKING, Any
 from kdqp.api import plan, run_problem
 from kdqp.batch import BatchResult, batch
 from kdqp.compile import PlanProblem, RequestLimits, compile_request
-from kdqp.controller import Controller
+from kdqp.controller import Controller, Tick
 from kdqp.diagnostics import clearance_along
 from kdqp.errors import (
     InfeasibleError,
@@ -49,6 +49,7 @@ __all__ = [
     "RequestLimits",
     "Robot",
     "SolverError",
+    "Tick",
     "UnreachableError",
     "__version__",
     "batch",

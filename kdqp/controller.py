@@ -34,7 +34,7 @@ from kdqp.compile import PlanProblem, compile_request, robot_from_spec
 from kdqp.equality import sample_error
 from kdqp.errors import RequestError
 from kdqp.interpolation import PoseTrajectory
-from kdqp.planner import MAX_CORRECTIONS, Kinematics, StepState
+from kdqp.planner import MAX_CORRECTIONS, Kinematics, StepRecord, StepState
 from kdqp.schemas import PlanRequest, Pose, RobotSpec
 from kdqp.se3 import Array, exp6, inverse, log6
 from kdqp.system import tool_node
@@ -119,14 +119,25 @@ class Controller:
     Args:
         description: A plan request (dict or :class:`~kdqp.schemas.PlanRequest`) whose
             trajectories may be left out; ``dt`` is the nominal tick [s].
+        relax: A tick the limits do not let follow the target is re-solved with the task
+            relaxed: the closure of a carry stays exact and the target is missed by the
+            least weighted slack (``solver.slack_weight``), status ``relaxed``. Without
+            it (or when even the closure cannot hold) the tick is ``infeasible`` with
+            zero speeds, and the next tick starts from those. Default: relaxed unless
+            the description sets ``solver.relax`` to false.
 
     Raises:
         RequestError: invalid description, naming the field.
     """
 
-    def __init__(self, description: dict[str, Any] | PlanRequest) -> None:
-        doc = description.model_dump(mode="json") if isinstance(description, PlanRequest) \
-            else description
+    def __init__(self, description: dict[str, Any] | PlanRequest, *,
+                 relax: bool | None = None) -> None:
+        doc = description.model_dump(mode="json", exclude_unset=True) \
+            if isinstance(description, PlanRequest) else description
+        solver = doc.get("solver") if isinstance(doc, dict) else None
+        given = solver.get("relax") if isinstance(solver, dict) else None
+        #: Whether a tick that cannot follow the target is relaxed (see the class).
+        self.relax = relax if relax is not None else given is not False
         self.problem: PlanProblem = compile_request(_with_placeholder(doc))
         system = self.problem.system
         self.planner = planner_of(self.problem)
@@ -290,13 +301,24 @@ class Controller:
             else [np.asarray(v, dtype=float) for v in target_twist]
         nxt = np.stack([exp6(dt * v) @ d for v, d in zip(twists, desired, strict=True)])
         record = self.planner.step_to(state, nxt, float(dt), previous_dt=self._previous_dt,
-                                      correct=False, context=context)
-        if record.next_state is not None:
-            nxt_state = record.next_state
+                                      correct=False, context=context, relax=self.relax)
+        self._remember(record, state.speeds, float(dt))
+        return self._tick(record, state.kinematics[0], desired, wall)
+
+    def _remember(self, record: StepRecord, speeds: tuple[Array | None, Array | None],
+                  dt: float) -> None:
+        """Carry a Python tick's state to the next tick: its speeds, or, after a tick
+        that failed, the zero speeds it answered (the robot was told to stop)."""
+        nxt_state = record.next_state
+        if nxt_state is not None:
             self._predicted, self._previous = nxt_state.predicted, nxt_state.previous
             self._speeds = nxt_state.speeds
-        self._previous_dt, self._k = float(dt), self._k + 1
-        return self._tick(record, state.kinematics[0], desired, wall)
+            if self.planner.system.n_free:
+                self._free = nxt_state.free
+        else:
+            self._speeds = (np.zeros(self.planner.n_joints), speeds[0])
+            self._predicted = self._previous = None
+        self._previous_dt, self._k = dt, self._k + 1
 
     def _chain_targets(self, target_pose: Array | Sequence[Array],
                        target_twist: Array | Sequence[Array], dt: float
@@ -351,12 +373,9 @@ class Controller:
                           self._predicted, self._previous, speeds)
         record = self.planner.step_to(
             state, nxt, float(dt), previous_dt=self._previous_dt, poses=poses_next,
-            ends=ends_next, correct=False, desired_at=lambda f: self._desired(after, f))
-        if record.next_state is not None:
-            nxt_state = record.next_state
-            self._predicted, self._previous = nxt_state.predicted, nxt_state.previous
-            self._speeds, self._free = nxt_state.speeds, nxt_state.free
-        self._previous_dt, self._k = float(dt), self._k + 1
+            ends=ends_next, correct=False, desired_at=lambda f: self._desired(after, f),
+            relax=self.relax)
+        self._remember(record, speeds, float(dt))
         return self._tick(record, kinematics[0], desired, wall)
 
     @property
@@ -370,8 +389,11 @@ class Controller:
         active = [self._labels[i] for i in np.flatnonzero(np.abs(x) >= vmax * (1 - 1e-9))]
         qd = [x[sl].copy() for sl in self.planner.slices]
         clearance = None if record.clearance is None else record.clearance.clearance
-        return Tick(qd, record.status, record.message, sample_error(tools, desired),
-                    clearance, active, time.perf_counter() - wall)
+        message = record.message if record.status != "relaxed" else (
+            f"relaxed: the limits do not let the tick follow the target; task slack "
+            f"{record.slack:.3g} (m, rad) over the tick, the closure kept")
+        return Tick(qd, record.status, message, sample_error(tools, desired), clearance,
+                    active, time.perf_counter() - wall)
 
     def follow(self, trajectory: PoseTrajectory | Sequence[PoseTrajectory], q0: Array,
                dt: float | None = None) -> Followed:

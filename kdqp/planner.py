@@ -358,8 +358,12 @@ class Planner:
         return _Solved(x, "ok", residual, cond)
 
     def resolve(self, context: StepContext, a: Array, b: Array, step: int,
-                reference: Array | None = None) -> _Solved:
+                reference: Array | None = None, relax: bool | None = None) -> _Solved:
         """Solve one step's equality ``a x = b`` under the terms.
+
+        Args:
+            relax: Re-solve an infeasible step with the task relaxed (default:
+                ``solver.relax``).
 
         Raises:
             InfeasibleError, SolverError: from the QP (only for method ``qp``).
@@ -376,7 +380,7 @@ class Planner:
         try:
             sol = solve(qp, s.backend, tolerance=s.equality_tolerance, step=step)
         except InfeasibleError:
-            if not s.relax:
+            if not (s.relax if relax is None else relax):
                 raise
             return self._relaxed(context, builder, a, b, step)
         return _Solved(sol.x, "ok", sol.equality_residual)
@@ -416,7 +420,8 @@ class Planner:
                 stops: bool = False, poses: dict[str, Array] | None = None,
                 ends: list[Array] | None = None, correct: bool = True,
                 context: StepContext | None = None,
-                desired_at: DesiredAt | None = None) -> StepRecord:
+                desired_at: DesiredAt | None = None, relax: bool | None = None
+                ) -> StepRecord:
         """Resolve one step of ``h`` [s] that brings every tool to ``nxt`` (R×4×4, world):
         the step of :meth:`step`, with the target given (the online controller's tick).
 
@@ -436,6 +441,8 @@ class Planner:
             desired_at: With free joints, the desired tool poses, body poses and chain
                 ends at the step's end for given free joint values (the controller's
                 target); default: the task's next sample (:meth:`desired_tools`).
+            relax: Re-solve an infeasible step with the task relaxed (the closure kept
+                exact; status ``relaxed``); default: ``solver.relax``.
         """
         wall = time.perf_counter()
         k, s = state.k, self.settings
@@ -455,7 +462,8 @@ class Planner:
             context, clearance = self._context(state, h, previous_dt, stops)
         tic = time.perf_counter()
         try:
-            solved = self._solve_first(context, state, targets, h, poses or {}, ends or [])
+            solved = self._solve_first(context, state, targets, h, poses or {}, ends or [],
+                                       relax)
         except _InfeasibleStepError as exc:
             return self._failed(state, "infeasible", self._explain(exc, context),
                                 tic, wall, clearance)
@@ -519,17 +527,18 @@ class Planner:
         return record
 
     def _solve_first(self, context: StepContext, state: StepState, targets: Array,
-                     h: float, poses: dict[str, Array], ends: list[Array]) -> _Solved:
+                     h: float, poses: dict[str, Array], ends: list[Array],
+                     relax: bool | None = None) -> _Solved:
         """The step's solution; the first step predicts its second-order term from itself."""
         predicted = state.predicted if self.settings.second_order else None
         tools, screws, _ = state.kinematics
         a, b = self.equality(screws, tools, targets, h, state.free, poses, ends, predicted)
         try:
-            solved = self.resolve(context, a, b, state.k)
+            solved = self.resolve(context, a, b, state.k, relax=relax)
             if state.predicted is None and self.settings.second_order:
                 a, b = self.equality(screws, tools, targets, h, state.free, poses, ends,
                                      solved.x)
-                solved = self.resolve(context, a, b, state.k)
+                solved = self.resolve(context, a, b, state.k, relax=relax)
         except InfeasibleError as exc:
             raise _InfeasibleStepError(str(exc), a, b) from exc
         return solved

@@ -67,7 +67,7 @@ def test_a_perturbed_start_converges(paper_plan) -> None:
 
 def test_an_unreachable_target_is_a_status_and_the_controller_goes_on(paper_plan) -> None:
     plan, problem = paper_plan
-    controller = Controller(_description())
+    controller = Controller(_description(), relax=False)
     q = np.hstack([r.q[0] for r in plan.robots])
     traj = _object_trajectory(problem)
     pose, twist = traj.poses(0.0)[0], traj.twists(0.0)[0]
@@ -132,3 +132,102 @@ def test_free_joints_start_from_the_first_target_after_a_reset() -> None:
     assert tick.status == "ok" and controller.free_joints is not None
     controller.reset()
     assert controller.free_joints is None
+
+
+def _object_poses(controller: Controller, q: np.ndarray) -> list[np.ndarray]:
+    """The object's pose as each robot's grasp puts it (4×4 each)."""
+    system = controller.planner.system
+    tools = controller.planner.group.kinematics(q)[0]
+    return [t @ np.linalg.inv(g) for t, g in zip(tools, system.grasp_in_object, strict=True)]
+
+
+def test_an_unreachable_target_is_relaxed_keeping_the_closure(paper_plan) -> None:
+    """By default a tick the limits cannot follow misses the target by the least slack,
+    the two grasps still holding one object, and says so."""
+    plan, problem = paper_plan
+    controller = Controller(_description())
+    q = np.hstack([r.q[0] for r in plan.robots])
+    traj = _object_trajectory(problem)
+    pose, twist = traj.poses(0.0)[0], traj.twists(0.0)[0]
+    far = pose.copy()
+    far[:3, 3] += [5.0, 0.0, 0.0]
+    tick = controller.step(q, far, np.zeros(6), 0.01)
+    assert tick.status == "relaxed" and "slack" in tick.message
+    speeds = np.concatenate(tick.qd)
+    assert np.abs(speeds).max() > 0.0
+    vmax = controller.planner.group.limits[2]
+    assert np.all(np.abs(speeds) <= vmax * (1 + 1e-9))
+    left, right = _object_poses(controller, q + 0.01 * speeds)
+    # the grasps still hold one object, to the second order of a step at the speed limits
+    assert np.abs(left - right).max() <= 1e-5
+    assert np.abs(left[:3, 3] - far[:3, 3]).max() > 1.0  # while the target is missed
+    assert controller.step(q + 0.01 * speeds, pose, twist, 0.01).status in ("ok", "relaxed")
+
+
+def test_after_a_failed_tick_the_next_starts_from_the_zero_speeds() -> None:
+    """A failed tick answers zero speeds: the next tick's acceleration limit is counted
+    from them, not from the speeds before the failure."""
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "examples"))
+    from dual_panda_tray import build_request
+
+    request = build_request(duration=2.0, collision=False)[0]
+    problem = kdqp.compile_request(request)
+    description = copy.deepcopy(request)
+    del description["task"]["trajectory"]
+    traj = _object_trajectory(problem)
+    amax = np.concatenate([r.max_acceleration for r in problem.system.robots])
+    plan = kdqp.plan(request).arrays()
+    k = int(np.searchsorted(plan.t, 0.5))
+    for compiled in (True, False):
+        controller = Controller(copy.deepcopy(description), relax=False)
+        if not compiled:
+            controller.compiled = None
+        controller.reset(at_rest=False)  # moving: no acceleration bound on the first tick
+        q = np.hstack([r.q[k] for r in plan.robots])
+        dt, t = 0.002, float(plan.t[k])
+        first = controller.step(q, traj.poses(t)[0], traj.twists(t)[0], dt)
+        assert first.status == "ok"
+        moving = np.concatenate(first.qd)
+        assert np.any(np.abs(moving) > amax * dt)  # a stale memory would allow these
+        q = q + dt * moving
+        far = traj.poses(t + dt)[0].copy()
+        far[:3, 3] += [3.0, 0.0, 0.0]
+        assert controller.step(q, far, np.zeros(6), dt).status == "infeasible"
+        nxt = controller.step(q, traj.poses(t + dt)[0], traj.twists(t + dt)[0], dt)
+        assert nxt.status == "infeasible" or np.all(
+            np.abs(np.concatenate(nxt.qd)) <= amax * dt * (1 + 1e-9))
+
+
+def test_one_unreachable_target_is_relaxed_and_the_ticks_recover() -> None:
+    """At 1 kHz with Franka's acceleration and jerk limits, one target 20 cm off the tray's
+    path: a few relaxed ticks, then the controller is back on the moving tray."""
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "examples"))
+    from dual_panda_tray import build_request
+
+    request = build_request(duration=2.0, collision=False)[0]
+    plan = kdqp.plan(request).arrays()
+    description = copy.deepcopy(request)
+    del description["task"]["trajectory"]
+    description["solver"]["feedback_gain"] = 0.2
+    traj = _object_trajectory(kdqp.compile_request(request))
+    controller = Controller(description)
+    q, dt = np.hstack([r.q[0] for r in plan.robots]), 1e-3
+    statuses, errors = [], []
+    for k in range(1000):
+        pose, twist = traj.poses(k * dt)[0], traj.twists(k * dt)[0]
+        if k == 300:
+            pose = pose.copy()
+            pose[:3, 3] += [0.2, 0.0, 0.0]
+        tick = controller.step(q, pose, twist, dt)
+        statuses.append(tick.status)
+        errors.append(tick.task_error)
+        q = q + dt * np.concatenate(tick.qd)
+    assert statuses[300] == "relaxed"
+    assert set(statuses[:300]) == {"ok"} and set(statuses[320:]) == {"ok"}
+    assert max(errors[400:]) <= 1e-4

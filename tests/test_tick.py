@@ -210,9 +210,11 @@ def test_bad_buffers_are_refused_not_read() -> None:
 
 
 # -- the controller's compiled tick -------------------------------------------------------
-def _controllers(description: dict[str, Any]) -> tuple[Controller, Controller]:
+def _controllers(description: dict[str, Any], relax: bool = True
+                 ) -> tuple[Controller, Controller]:
     """The same controller with its tick compiled and with the Python tick."""
-    fast, slow = Controller(copy.deepcopy(description)), Controller(copy.deepcopy(description))
+    fast = Controller(copy.deepcopy(description), relax=relax)
+    slow = Controller(copy.deepcopy(description), relax=relax)
     assert fast.compiled is not None
     slow.compiled = None
     return fast, slow
@@ -289,10 +291,12 @@ def test_a_track_task_ticks_the_same_compiled() -> None:
         q = q + 0.01 * qd
 
 
-def test_an_infeasible_tick_is_redone_in_python_and_the_memory_carries_on() -> None:
+@pytest.mark.parametrize(("relax", "failed"), [(True, "relaxed"), (False, "infeasible")])
+def test_an_infeasible_tick_is_redone_in_python_and_the_memory_carries_on(
+        relax: bool, failed: str) -> None:
     description, problem = _tray()
     traj = next(c.trajectory for c in problem.system.chains if c.trajectory is not None)
-    fast, slow = _controllers(description)
+    fast, slow = _controllers(description, relax)
     q = solve_start(problem)
     pose, twist = traj.poses(0.0)[0], traj.twists(0.0)[0]
     far = pose.copy()
@@ -301,7 +305,8 @@ def test_an_infeasible_tick_is_redone_in_python_and_the_memory_carries_on() -> N
         target = far if k == 5 else pose
         a, b = fast.step(q, target, twist, 0.01), slow.step(q, target, twist, 0.01)
         assert (a.status, a.message) == (b.status, b.message)
-        assert a.status == ("infeasible" if k == 5 else "ok")
+        if k <= 5:  # (the ticks after it may still be relaxed: both paths alike)
+            assert a.status == (failed if k == 5 else "ok")
         assert np.abs(np.concatenate(a.qd) - np.concatenate(b.qd)).max() <= 1e-12
         q = q + 0.01 * np.concatenate(b.qd)
 

@@ -278,18 +278,30 @@ def test_nan_in_a_state_is_an_error_naming_the_field(client, start) -> None:
         ws.__exit__(None, None, None)
 
 
-def test_an_infeasible_tick_is_a_normal_answer(client, start) -> None:
-    ws, session = opened(client)
+@pytest.mark.parametrize("relax", [None, False])
+def test_an_infeasible_tick_is_a_normal_answer(client, start, relax) -> None:
+    """A target out of reach: relaxed by default (the closure kept, the target missed,
+    speeds within the limits), infeasible with zero speeds when the description sets
+    solver.relax to false; the session goes on either way."""
+    desc = description()
+    if relax is not None:
+        desc.setdefault("solver", {})["relax"] = relax
+    ws, session = opened(client, desc)
     try:
         far = tick_json(start)
         far["target"]["pose"]["position"][0] += 5.0
         far["target"]["twist"] = [0.0] * 6
         session.send_text(json.dumps(far))
         answer = session.receive_json()
-        assert answer["type"] == "tick" and answer["status"] == "infeasible"
-        assert all(v == 0.0 for qd in answer["qd"] for v in qd)
+        assert answer["type"] == "tick"
+        if relax is None:
+            assert answer["status"] == "relaxed" and "slack" in answer["message"]
+            assert any(v != 0.0 for qd in answer["qd"] for v in qd)
+        else:
+            assert answer["status"] == "infeasible"
+            assert all(v == 0.0 for qd in answer["qd"] for v in qd)
         session.send_text(json.dumps(tick_json(start)))
-        assert session.receive_json()["status"] == "ok"
+        assert session.receive_json()["status"] in ("ok", "relaxed")
     finally:
         ws.__exit__(None, None, None)
 
