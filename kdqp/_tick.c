@@ -98,7 +98,7 @@ typedef struct {
     /* the online controller's tick (kdqp.controller.Controller) */
     double alpha;                  /* feedback gain (1: the whole error fed back) */
     int n_grasps;                  /* carry: tool in object per robot; track: 0 */
-    double *grasps, *desired, *nxt, *targets, *tmp44;
+    double *grasps, *desired, *nxt, *targets, *tmp44, *pose_in, *twist_in;
     double *speed0, *speed1, *pred, *prevx; /* the two previous speeds, prediction, x */
     int has_speed0, has_speed1, has_pred, has_prevx;
     double previous_dt;
@@ -578,7 +578,8 @@ static int allocate(Step *s) {
     const size_t doubles = (size_t)s->n_c + n * nr * (48 + 6 + 1) + nr * 16 +
                            6 * nj + 2 * ((n + 1) * nr * 16 + n * nr * 6 + nr * 16) +
                            ne * nj + ne + 2 * nr * 6 + n + 2 * nj * nj + 3 * nj + 3 * m +
-                           3 * nj + 4 * nr * 16 + 16 + 4 * nj + 2 * ne * ne + ne;
+                           3 * nj + 4 * nr * 16 + 16 + 4 * nj + 2 * ne * ne + ne +
+                           nr * 22;
     const size_t ints = nj * 2 + 3 * nr + (size_t)s->n_c + m;
     s->block = PyMem_Calloc(doubles * sizeof(double) + ints * sizeof(int64_t), 1);
     if (s->block == NULL) {
@@ -600,7 +601,7 @@ static int allocate(Step *s) {
     TAKE(H0, nj * nj); TAKE(H, nj * nj); TAKE(f, nj); TAKE(lb, nj); TAKE(ub, nj);
     TAKE(bu, m); TAKE(bl, m); TAKE(lam_out, m); TAKE(x, nj); TAKE(xs, nj); TAKE(qn, nj);
     TAKE(grasps, nr * 16); TAKE(desired, nr * 16); TAKE(nxt, nr * 16); TAKE(targets, nr * 16);
-    TAKE(tmp44, 16);
+    TAKE(tmp44, 16); TAKE(pose_in, nr * 16); TAKE(twist_in, nr * 6);
     TAKE(speed0, nj); TAKE(speed1, nj); TAKE(pred, nj); TAKE(prevx, nj);
     TAKE(gram, ne * ne); TAKE(chol, ne * ne); TAKE(eig, ne);
 #undef TAKE
@@ -959,6 +960,39 @@ static int get_doubles(PyObject *obj, Py_buffer *view, const char *name, int wri
     return 1;
 }
 
+/* A target array, or a list/tuple of up to cap arrays of width numbers each gathered into
+ * room (the view then describes room; view->obj stays NULL: nothing to release). */
+static int get_targets(PyObject *obj, Py_buffer *view, const char *name, int width,
+                       double *room, int cap) {
+    if (!PyList_Check(obj) && !PyTuple_Check(obj)) {
+        return get_doubles(obj, view, name, 0);
+    }
+    const Py_ssize_t count = PySequence_Fast_GET_SIZE(obj);
+    if (count > cap) {
+        PyErr_Format(PyExc_ValueError, "%s: %zd targets for %d robots", name, count, cap);
+        return 0;
+    }
+    for (Py_ssize_t i = 0; i < count; i++) {
+        Py_buffer item;
+        if (!get_doubles(PySequence_Fast_GET_ITEM(obj, i), &item, name, 0)) {
+            return 0;
+        }
+        const int fits = item.len == (Py_ssize_t)width * 8;
+        if (fits) {
+            memcpy(room + (ptrdiff_t)i * width, item.buf, (size_t)item.len);
+        }
+        PyBuffer_Release(&item);
+        if (!fits) {
+            PyErr_Format(PyExc_ValueError, "%s[%zd] must hold %d numbers", name, i, width);
+            return 0;
+        }
+    }
+    memset(view, 0, sizeof(*view));
+    view->buf = room;
+    view->len = count * width * 8;
+    return 1;
+}
+
 static int all_finite(const double *v, Py_ssize_t count) {
     for (Py_ssize_t i = 0; i < count; i++) {
         if (!isfinite(v[i])) {
@@ -988,7 +1022,14 @@ static PyObject *tick_call(Step *s, PyObject *args) {
     PyObject *result = NULL;
     const char *names[6] = {"q", "pose", "twist", "qd_previous", "G", "h_rows"};
     for (int i = 0; i < 6; i++) {
-        if (!get_doubles(obj[i < 4 ? i : i + 1], &b[i], names[i], 0)) {
+        int ok;
+        if (i == 1 || i == 2) {  /* one pose (twist) per tool may come as a list of arrays */
+            ok = get_targets(obj[i], &b[i], names[i], i == 1 ? 16 : 6,
+                             i == 1 ? s->pose_in : s->twist_in, s->n_r);
+        } else {
+            ok = get_doubles(obj[i < 4 ? i : i + 1], &b[i], names[i], 0);
+        }
+        if (!ok) {
             goto done;
         }
     }
