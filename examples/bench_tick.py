@@ -1,7 +1,8 @@
 """The compiled step against the Python step: controller ticks and planner steps.
 
 For each scene, the median and 90th percentile of one ``Controller.step`` call (the whole
-tick: targets, kinematics, bounds, equality, daqp, checks, the Tick record) with the tick
+tick: targets, kinematics, bounds, equality, daqp, checks, the Tick record; the fastest of
+:data:`REPEATS` runs, as the machine is shared) with the tick
 compiled (:mod:`kdqp.tick`) and with the Python step, and of one planner step inside a
 whole plan. Scenes: the paper's dual-Roboturb carry; the same with 14 capsules and five
 obstacles (145 pairs: the collision rows come from the collision C kernels, called from
@@ -39,6 +40,8 @@ from kdqp.start import solve_start
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from dual_panda_tray import build_request
 
+#: Runs per controller; the fastest one's figures are kept.
+REPEATS = 3
 TARGETS_US = {"paper carry": 12.0, "paper carry, 14 capsules": 30.0,
               "dual-Panda tray": 12.0, "single Panda": 5.0}
 
@@ -77,8 +80,11 @@ def _tick_rows(description: dict[str, Any], q0: Any,
             controller.compiled = None
         controller.reset(at_rest=at_rest)
         _ticks(controller, q0, targets, dt, min(count, 50))  # warm up
-        controller.reset(at_rest=at_rest)
-        times, worst = _ticks(controller, q0, targets, dt, count)
+        runs = []
+        for _ in range(REPEATS):  # the fastest run (the machine is shared)
+            controller.reset(at_rest=at_rest)
+            runs.append(_ticks(controller, q0, targets, dt, count))
+        times, worst = min(runs, key=lambda run: statistics.median(run[0]))
         row[f"{label}_tick_median_us"] = statistics.median(times) * 1e6
         row[f"{label}_tick_p90_us"] = float(np.percentile(times, 90)) * 1e6
         row[f"{label}_max_task_error"] = worst

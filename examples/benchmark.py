@@ -14,6 +14,9 @@ Sections (each skipped with a note when its optional parts are missing):
 * ``tick``: ``examples/bench_tick.py`` (the compiled step against the Python step:
   controller ticks and planner steps, with and without collision, dual-arm and single
   Panda).
+* ``online``: ``examples/bench_online.py`` (one control tick: kdqp, pink, PlaCo, mink).
+* ``control_ws``: ``examples/bench_control_ws.py`` (the tick through the service's
+  WebSocket at 500 Hz: loopback round trip).
 
 Run::
 
@@ -150,7 +153,8 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description="kdqp benchmark")
     parser.add_argument("--quick", action="store_true", help="fewer repeats")
     parser.add_argument("--json", type=Path, default=Path("benchmark.json"))
-    parser.add_argument("--only", default="core,collision,http,pink,timing,tick")
+    parser.add_argument("--only",
+                        default="core,collision,http,pink,timing,tick,online,control_ws")
     args = parser.parse_args(argv)
     wanted = {s.strip() for s in args.only.split(",") if s.strip()}
     report: dict[str, Any] = {
@@ -161,7 +165,7 @@ def main(argv: list[str] | None = None) -> int:
     if "core" in wanted:
         report["core"] = core(2 if args.quick else 5)
         print_core(report["core"])
-    for name in ("collision", "http", "pink", "timing", "tick"):
+    for name in ("collision", "http", "pink", "timing", "tick", "online", "control_ws"):
         if name in wanted:
             report[name] = _section(name, args.quick)
             print_section(name, report[name])
