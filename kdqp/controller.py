@@ -30,6 +30,7 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from kdqp.api import planner_of
+from kdqp.collision.damper import VelocityDamper
 from kdqp.compile import PlanProblem, compile_request, robot_from_spec
 from kdqp.equality import sample_error
 from kdqp.errors import RequestError
@@ -157,6 +158,11 @@ class Controller:
                               planner.constraints, planner.objectives, MAX_CORRECTIONS,
                               self._grasps, corrects=planner.corrects)
         self._vmax = planner.group.limits[2]
+        rows = () if self.compiled is None else self.compiled.row_terms
+        #: The compiled tick's one velocity damper (its rows and the clearance in one call).
+        self._damper = rows[0] if len(rows) == 1 and isinstance(rows[0], VelocityDamper) and \
+            isinstance(planner.clearance_source, VelocityDamper) and \
+            planner.clearance_source is rows[0] else None
         self.reset()
 
     @property
@@ -237,9 +243,12 @@ class Controller:
         clearance = None
         g, h = _EMPTY, _EMPTY
         if context is not None:
-            record = self.planner.clearance_at(context)
-            clearance = None if record is None else record.clearance
-            g, h = stacked_rows(compiled.row_terms, context) or (_EMPTY, _EMPTY)
+            if self._damper is not None:  # the usual single damper: its rows at once
+                g, h, clearance = self._damper.rows_and_clearance(context)
+            else:
+                record = self.planner.clearance_at(context)
+                clearance = None if record is None else record.clearance
+                g, h = stacked_rows(compiled.row_terms, context) or (_EMPTY, _EMPTY)
         try:  # float64 arrays go in as they are
             code, error, active = compiled.tick(q_measured, target_pose, target_twist, dt,
                                                 held, qd, g, h)

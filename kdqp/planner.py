@@ -490,6 +490,11 @@ class Planner:
                            self.slices, state.k, bodies, self.group.limits, *state.speeds,
                            previous_dt, stops)
 
+    @property
+    def clearance_source(self) -> Diagnoses | None:
+        """The collision term whose record each QP step keeps (``None``: none)."""
+        return self._diagnoser
+
     def clearance_at(self, context: StepContext) -> ClearanceRecord | None:
         """The collision record of a step's context (``None`` without collision terms or
         for the pseudo-inverse)."""

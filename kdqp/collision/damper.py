@@ -140,6 +140,15 @@ class VelocityDamper(Constraint):
         g, h, _held = context.shared(self, self._rows)
         return Inequalities(_widen(g, context.n_vars), h)
 
+    def rows_and_clearance(self, context: StepContext) -> tuple[Array, Array, float]:
+        """The step's rows ``G x ≤ h`` (m × n_vars, m) and its smallest clearance [m] (a
+        lower bound when no pair is inside ``d_i``): what a compiled tick needs, without
+        the records of :meth:`inequalities` and :meth:`diagnose` (the same evaluation)."""
+        g, h, _held = context.shared(self, self._rows)
+        dist = distances(self.model, context)
+        clearance = float(dist.distance.min()) if dist.pairs.size else float(dist.lower_bound)
+        return g, h, clearance
+
     def _rows(self, context: StepContext) -> tuple[Array, Array, int]:
         """The step's rows ``(G, h)``, and how many rows of the previous step its solution
         held tight; once per step context (the Newton corrections reuse them)."""
@@ -187,7 +196,8 @@ class VelocityDamper(Constraint):
         prev = self._prev
         linked = prev is not None and self._prev_step == context.step - 1 and prev[0].size > 0
         h = np.empty(dist.pairs.size)
-        f64 = np.ascontiguousarray
+        # Every array below is C-contiguous of the kernel's type by construction (the step
+        # kernels' outputs, their differences, and this method's own earlier ones).
         if linked:
             assert prev is not None
             keys_prev, d_prev, rows_prev, q_prev, h_prev, dt_prev, local_prev = prev
@@ -197,13 +207,10 @@ class VelocityDamper(Constraint):
             rows_prev = local_prev = dq = _EMPTY
             dt_prev = 1.0
         self._check_slot()
-        rows_prev = f64(rows_prev, dtype=float)
         held = lib.damper_terms(
-            linked, f64(keys, dtype=np.int64), f64(keys_prev, dtype=np.int64),
-            self.model._c_kind, self._slot, f64(dist.distance, dtype=float),
-            f64(d_prev, dtype=float), rows_prev, rows_prev.shape[1] if rows_prev.ndim == 2 else 0,
-            f64(dq, dtype=float), f64(dist.local_a, dtype=float), f64(local_prev, dtype=float),
-            f64(h_prev, dtype=float), float(dt_prev), SWITCH_LIMIT, WITNESS_JUMP,
+            linked, keys, keys_prev, self.model._c_kind, self._slot, dist.distance, d_prev,
+            rows_prev, rows_prev.shape[1] if rows_prev.ndim == 2 else 0, dq, dist.local_a,
+            local_prev, h_prev, float(dt_prev), SWITCH_LIMIT, WITNESS_JUMP,
             ACTIVE_TOLERANCE, self.share(context.dt), self.d_s, CURVATURE_SAFETY,
             float(context.dt), h)
         return h, int(held)
@@ -215,7 +222,7 @@ class VelocityDamper(Constraint):
         held = context.shared(self, self._rows)[2]
         if not dist.pairs.size:
             return ClearanceRecord(float(dist.lower_bound), None, 0, held)
-        i = int(np.argmin(dist.distance))
+        i = int(dist.distance.argmin())
         a, b = self.model.names[int(dist.pairs[i])]
         return ClearanceRecord(float(dist.distance[i]), (a, b), int(dist.pairs.size), held)
 

@@ -125,6 +125,9 @@ class CollisionModel:
         self.object_in_tool = inverse(grasp_in_object) if grasp_in_object is not None else None
         self.pairs, self.kind = _canonical_pairs(elements, pairs)
         self.names = [(elements[a].name, elements[b].name) for a, b in self.pairs]
+        # The joint-slice starts of the last rate_rows call, for the slices they come from.
+        self._starts_of: Sequence[slice] | None = None
+        self._starts = np.zeros(0, dtype=np.int64)
         #: Shapes a and b of each pair (element indices, int64 as every index array here).
         self.ia = np.array([a for a, _ in self.pairs], dtype=np.int64)
         self.ib = np.array([b for _, b in self.pairs], dtype=np.int64)
@@ -273,9 +276,11 @@ class CollisionModel:
         """
         if not dist.pairs.size:
             return np.zeros((0, n_vars))
-        starts = np.array([sl.start or 0 for sl in slices], dtype=np.int64)
+        if slices is not self._starts_of:  # the planner passes the same slices each step
+            self._starts_of = slices
+            self._starts = np.array([sl.start or 0 for sl in slices], dtype=np.int64)
         return self._step.rows(dist.pairs, dist.point_a, dist.point_b, dist.normal,
-                               list(screws), starts, n_vars)
+                               list(screws), self._starts, n_vars)
 
 
 def _canonical_pairs(elements: list[Element], pairs: list[tuple[int, int]]
