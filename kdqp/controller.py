@@ -7,16 +7,20 @@ values and the desired pose **and twist** of the object (carry) or of each tool 
 and returns the joint speeds to hold over the tick: the planner's own step
 (:meth:`kdqp.planner.Planner.step_to`) towards ``exp(dt · twist) · pose``, so the
 feedforward twist moves the target over the tick and the measured error is fed back
-(``solver.feedback_gain``; 1 removes it within the tick). An infeasible tick never raises:
-its :class:`Tick` says why, with zero speeds, and the controller stays usable.
+(``solver.feedback_gain``; 1 removes it within the tick). A tick never raises: one the
+limits do not let follow the target is relaxed (the closure exact, the target missed by
+the least slack; status ``relaxed``), or, with ``relax=False``, ``infeasible`` with zero
+speeds and the binding limit named; the controller stays usable.
 
-The tick is compiled (:class:`kdqp.tick.CompiledStep`: kinematics, bounds, equality, daqp
-and checks in one C call, the previous ticks remembered in C) whenever the planner's step
-is (:func:`kdqp.tick.unsupported`: no collision terms, no free joints, daqp, the native
-kernels); a tick the compiled code cannot solve is redone by the Python step, which also
-explains it. Free virtual joints (e.g. a carried part free to turn about its axis) are
-variables of each tick, remembered from tick to tick (:attr:`Controller.free_joints`;
-they start where the first target puts them), on the Python step.
+The tick is compiled (:class:`kdqp.tick.CompiledStep`: targets, kinematics, bounds, the
+equality, daqp and the checks in one C call, the previous ticks remembered in C)
+whenever the planner's step is (:func:`kdqp.tick.unsupported`: no free joints, no
+repulsion or manipulability cost, daqp, the native kernels); with collision geometry the
+velocity damper's rows are evaluated by the collision kernels just before that call. A
+tick the compiled code cannot solve is redone by the Python step, which also explains
+it. Free virtual joints (e.g. a carried part free to turn about its axis) are variables
+of each tick, remembered from tick to tick (:attr:`Controller.free_joints`; they start
+where the first target puts them), on the Python step.
 """
 
 from __future__ import annotations
