@@ -21,6 +21,9 @@ every step. ``feedback_gain = 0`` is the open-loop integration of the paper's eq
 
 :meth:`Planner.step` takes a :class:`StepState` and returns a :class:`StepRecord` (speeds,
 status, residual, times, clearance, and the next state); :meth:`Planner.run` loops over it.
+Where it applies (:attr:`Planner.compiled_reason` is ``None``), the step runs compiled in
+one C call (:mod:`kdqp.tick`) and the Python step here redoes only the steps that call
+cannot solve (and stays the tested reference).
 Joint values integrate exactly as ``q_{k+1} = q_k + h q̇_k``: ``q̇_k`` is held over the
 step, and the last sample's speed follows the trajectory's exact derivative.
 """
