@@ -66,6 +66,8 @@ static DAQPSettings daqp_settings;
 
 /* daqp's sense flag of an equality row (ACTIVE | IMMUTABLE) */
 #define DAQP_EQUALITY 5
+/* daqp's exit flag "primal infeasible" (kdqp.qp.solve.DAQP_INFEASIBLE) */
+#define DAQP_PRIMAL_INFEASIBLE (-1)
 /* kdqp.qp.solve.BOUND_TOLERANCE */
 #define BOUND_TOLERANCE 1e-9
 /* kdqp.planner.MAX_CORRECTIONS (passed in, checked here) */
@@ -87,6 +89,8 @@ typedef struct {
     double gain, centering, eq_tol, sample_tol;
     int braking, accel, jerk, second_order, corrects, corrector_iterations, max_corrections;
     int pinv;            /* the paper's pseudo-inverse (eq. 26) instead of the QP */
+    int relax;           /* solver.relax: an infeasible correction is relaxed in Python */
+    int flag;            /* daqp's exit flag of the last solve */
     double damping, condition;
     double *gram, *eig, *chol;  /* n_eq x n_eq workspaces of the pseudo-inverse */
     /* workspace */
@@ -441,6 +445,7 @@ static int solve_pinv(Step *s, double *x) {
  * (the pseudo-inverse instead when the step is the paper's). */
 static int solve_qp(Step *s, double *x) {
     if (s->pinv) {
+        s->flag = 1;
         return solve_pinv(s, x);
     }
     double *lam;
@@ -448,12 +453,14 @@ static int solve_qp(Step *s, double *x) {
     DAQPResult res = {x, lam, 0.0, 0.0, 0, 0, 0, 0.0, 0.0};
     DAQPSettings settings = daqp_settings;
     daqp_quadprog_entry(&res, &qp, &settings);
+    s->flag = res.exitflag;
     return res.exitflag > 0 && checked(s, x);
 }
 
 /* One Newton correction (Planner._correct): the speeds nearest x meeting the equality
  * linearised at q + h x; x unchanged when that QP fails. Leaves q_next in s->qn.
- * Returns 0 (redo the step in Python) when a rotation error is near pi. */
+ * Returns 0 (redo the step in Python) when a rotation error is near pi, or when the QP is
+ * infeasible and the step relaxes (the Python step relaxes it). */
 static int correct(Step *s, const double *q, double *x, const double *nxt, double h) {
     for (int i = 0; i < s->nj; i++) {
         s->qn[i] = q[i] + h * x[i];
@@ -473,7 +480,11 @@ static int correct(Step *s, const double *q, double *x, const double *nxt, doubl
         s->f[j] = -(s->weights[j] * x[j]);
     }
     const double kept = s->residual, kept_condition = s->condition;
-    if (solve_qp(s, s->xs)) {
+    const int solved = solve_qp(s, s->xs);
+    if (!solved && s->relax && s->flag == DAQP_PRIMAL_INFEASIBLE) {
+        return 0;  /* the Python step relaxes an infeasible correction */
+    }
+    if (solved) {
         memcpy(x, s->xs, (size_t)s->nj * sizeof(double));
         for (int i = 0; i < s->nj; i++) {
             s->qn[i] = q[i] + h * x[i];
@@ -662,17 +673,17 @@ static int step_init(Step *s, PyObject *args, PyObject *kwds) {
                          "amax", "jmax", "weights", "gain", "centering", "eq_tol",
                          "sample_tol", "braking", "accel", "jerk", "second_order",
                          "corrects", "corrector_iterations", "max_corrections", "grasps",
-                         "alpha", "pinv", "damping", NULL};
+                         "alpha", "pinv", "damping", "relax", NULL};
     Py_buffer bf[16];
     memset(bf, 0, sizeof(bf));
     int ok = 0;
     if (!PyArg_ParseTupleAndKeywords(
-            args, kwds, "iiiy*y*y*y*y*y*y*y*y*y*y*y*y*y*y*ddddpppppiiy*dpd", kw, &s->n_r, &s->n,
+            args, kwds, "iiiy*y*y*y*y*y*y*y*y*y*y*y*y*y*y*ddddpppppiiy*dpdp", kw, &s->n_r, &s->n,
             &s->lam, &bf[0], &bf[1], &bf[2], &bf[3], &bf[4], &bf[5], &bf[6], &bf[7], &bf[8],
             &bf[9], &bf[10], &bf[11], &bf[12], &bf[13], &bf[14], &s->gain, &s->centering,
             &s->eq_tol, &s->sample_tol, &s->braking, &s->accel, &s->jerk, &s->second_order,
             &s->corrects, &s->corrector_iterations, &s->max_corrections, &bf[15],
-            &s->alpha, &s->pinv, &s->damping)) {
+            &s->alpha, &s->pinv, &s->damping, &s->relax)) {
         return -1;
     }
     s->nj = (int)(bf[1].len / 8);
@@ -1321,8 +1332,9 @@ PyMODINIT_FUNC PyInit__tick(void) {
         return NULL;
     }
     Py_INCREF(&StepType);
-    PyObject *consts = Py_BuildValue("{s:d,s:i}", "BOUND_TOLERANCE", BOUND_TOLERANCE,
-                                     "DAQP_EQUALITY", DAQP_EQUALITY);
+    PyObject *consts = Py_BuildValue("{s:d,s:i,s:i}", "BOUND_TOLERANCE", BOUND_TOLERANCE,
+                                     "DAQP_EQUALITY", DAQP_EQUALITY, "DAQP_INFEASIBLE",
+                                     DAQP_PRIMAL_INFEASIBLE);
     if (PyModule_AddObject(m, "Step", (PyObject *)&StepType) < 0 || consts == NULL ||
         PyModule_AddObject(m, "CONSTANTS", consts) < 0) {
         Py_XDECREF(consts);

@@ -160,7 +160,7 @@ class Controller:
         self.compiled: CompiledStep | None = None if planner.compiled_reason is not None \
             else CompiledStep(planner.group, planner.equality.layout, self.problem.solver,
                               planner.constraints, planner.objectives, MAX_CORRECTIONS,
-                              self._grasps, corrects=planner.corrects)
+                              self._grasps, corrects=planner.corrects, relax=self.relax)
         self._vmax = planner.group.limits[2]
         rows = () if self.compiled is None else self.compiled.row_terms
         #: The compiled tick's one velocity damper (its rows and the clearance in one call).

@@ -216,6 +216,8 @@ class CompiledStep:
         max_corrections: Newton corrections allowed per step.
         corrects: Whether the samples are corrected to the tolerance (not in open loop,
             nor for the damped pseudo-inverse: :attr:`kdqp.planner.Planner.corrects`).
+        relax: Whether an infeasible step is relaxed (default ``solver.relax``): then an
+            infeasible correction is handed back too (the Python step relaxes it).
         grasps: For the controller's tick of a carry task: per robot, the tool pose in the
             object frame (4×4); empty for a track task or a plan.
 
@@ -236,7 +238,7 @@ class CompiledStep:
     def __init__(self, group: RobotGroup, layout: EqualityLayout, settings: SolverConfig,
                  constraints: Sequence[Constraint], objectives: Sequence[Objective],
                  max_corrections: int, grasps: Sequence[Array] = (), *,
-                 corrects: bool = True) -> None:
+                 corrects: bool = True, relax: bool | None = None) -> None:
         lib = _load()
         terms = _terms(constraints, objectives, layout.n_vars)
         if lib is None or isinstance(terms, str):
@@ -262,7 +264,7 @@ class CompiledStep:
             max_corrections=max_corrections,
             grasps=np.ascontiguousarray(np.stack(grasps), dtype=float) if len(grasps)
             else _EMPTY, alpha=settings.feedback_gain, pinv=settings.method == "pinv",
-            damping=settings.damping)
+            damping=settings.damping, relax=settings.relax if relax is None else relax)
         self.tick = self._step.tick
         #: The constraint terms whose rows ``G x ≤ h`` the caller evaluates at each step
         #: and passes in (the velocity damper: its distances come from the collision

@@ -18,7 +18,7 @@ from kdqp.api import planner_of
 from kdqp.controller import Controller
 from kdqp.paper import paper_request
 from kdqp.planner import Planner, PlanOutput
-from kdqp.qp.solve import BOUND_TOLERANCE, daqp_settings
+from kdqp.qp.solve import BOUND_TOLERANCE, DAQP_INFEASIBLE, daqp_settings
 from kdqp.scenes import bench_obstacles, scene_request
 from kdqp.start import solve_start
 from tests.conftest import planar_bar_request, three_robot_request
@@ -59,6 +59,10 @@ SCENES: dict[str, Callable[[], dict[str, Any]]] = {
     "dual Panda tray (acceleration, jerk, clamped)": lambda: build_request(
         duration=1.0, collision=False)[0],
     "a limit the task crosses (redone in Python)": _narrow_limit,
+    "a limit the task crosses, relaxed": lambda: _narrow_limit() | {
+        "solver": {"method": "qp", "relax": True}},
+    "a limit the task crosses, relaxed, a corrector": lambda: _narrow_limit() | {
+        "solver": {"method": "qp", "relax": True, "corrector_iterations": 1}},
     "paper carry, pseudo-inverse": lambda: paper_request(dt=0.02, method="pinv"),
     "paper carry, damped pseudo-inverse": lambda: paper_request(dt=0.02, method="pinv",
                                                                 damping=0.01),
@@ -193,6 +197,7 @@ def test_constants_match_the_python_checks() -> None:
     assert lib is not None
     assert lib.CONSTANTS["BOUND_TOLERANCE"] == BOUND_TOLERANCE
     assert lib.CONSTANTS["DAQP_EQUALITY"] == 5  # kdqp.qp.solve's equality sense
+    assert lib.CONSTANTS["DAQP_INFEASIBLE"] == DAQP_INFEASIBLE
 
 
 def test_bad_buffers_are_refused_not_read() -> None:
