@@ -89,7 +89,14 @@ typedef struct {
     double gain, centering, eq_tol, sample_tol;
     int braking, accel, jerk, second_order, corrects, corrector_iterations, max_corrections;
     int pinv;            /* the paper's pseudo-inverse (eq. 26) instead of the QP */
-    int relax;           /* solver.relax: an infeasible correction is relaxed in Python */
+    int relax;           /* solver.relax: an infeasible step is re-solved with task slacks */
+    int n_slack;         /* slack variables of a relaxed step (a twist per task chain) */
+    double slack_weight, slack;  /* rho of the slack penalty; |slack| dt of the last step */
+    int relaxed;         /* whether the step's solution is the relaxed one */
+    double *slack_cols;  /* n_eq x n_slack */
+    double *rx;          /* growable workspace of the relaxed QP */
+    int *rx_sense;
+    int rx_rows;         /* the caller rows it has room for (-1: none yet) */
     int flag;            /* daqp's exit flag of the last solve */
     double damping, condition;
     double *gram, *eig, *chol;  /* n_eq x n_eq workspaces of the pseudo-inverse */
@@ -457,6 +464,112 @@ static int solve_qp(Step *s, double *x) {
     return res.exitflag > 0 && checked(s, x);
 }
 
+/* Room for the relaxed QP with the step's caller rows (grown, never shrunk). */
+static int ensure_relaxed(Step *s) {
+    if (s->m_in <= s->rx_rows) {
+        return 1;
+    }
+    const size_t nn = (size_t)s->nj + (size_t)s->n_slack;
+    const size_t rows = (size_t)s->m_in + (size_t)s->n_eq, m = nn + rows;
+    double *rx = PyMem_Realloc(s->rx, (nn * nn + nn + rows * nn + 3 * m + nn) *
+                                          sizeof(double));
+    int *sense = rx == NULL ? NULL : PyMem_Realloc(s->rx_sense, m * sizeof(int));
+    if (rx != NULL) {
+        s->rx = rx;
+    }
+    if (sense == NULL) {
+        return 0;
+    }
+    s->rx_sense = sense;
+    s->rx_rows = s->m_in;
+    return 1;
+}
+
+/* Planner._relaxed: the QP over [x; slack] with the slack columns beside the equality and
+ * the penalty rho |slack|^2 / 2; x and s->slack = |slack| h, s->relaxed = 1 when solved
+ * and checked. */
+static int solve_relaxed(Step *s, double *x, double h) {
+    const int n = s->nj, ms = s->n_slack, nn = n + ms, m_in = s->m_in, ne = s->n_eq;
+    const int rows = m_in + ne, m = nn + rows;
+    if (!ensure_relaxed(s)) {
+        return 0;
+    }
+    double *H = s->rx, *f = H + (ptrdiff_t)nn * nn, *M = f + nn;
+    double *bu = M + (ptrdiff_t)rows * nn, *bl = bu + m, *lam = bl + m, *z = lam + m;
+    memset(H, 0, (size_t)nn * nn * sizeof(double));
+    memset(M, 0, (size_t)rows * nn * sizeof(double));
+    for (int j = 0; j < n; j++) {
+        H[(ptrdiff_t)j * nn + j] = s->weights[j];
+        f[j] = s->f[j];
+        bu[j] = s->ub[j];
+        bl[j] = s->lb[j];
+    }
+    for (int j = n; j < nn; j++) {
+        H[(ptrdiff_t)j * nn + j] = s->slack_weight;
+        f[j] = 0.0;
+        bu[j] = INFINITY;
+        bl[j] = -INFINITY;
+    }
+    for (int i = 0; i < m_in; i++) {
+        memcpy(M + (ptrdiff_t)i * nn, s->G + (ptrdiff_t)i * n, (size_t)n * sizeof(double));
+        bu[nn + i] = s->h_in[i];
+        bl[nn + i] = -1e30;
+    }
+    for (int i = 0; i < ne; i++) {
+        double *row = M + (ptrdiff_t)(m_in + i) * nn;
+        memcpy(row, s->A + (ptrdiff_t)i * n, (size_t)n * sizeof(double));
+        memcpy(row + n, s->slack_cols + (ptrdiff_t)i * ms, (size_t)ms * sizeof(double));
+        bu[nn + m_in + i] = bl[nn + m_in + i] = s->b[i];
+    }
+    for (int i = 0; i < m; i++) {
+        s->rx_sense[i] = i < nn + m_in ? 0 : DAQP_EQUALITY;
+    }
+    DAQPProblem qp = {nn, m, nn, H, f, M, bu, bl, s->rx_sense, NULL, 0, 0};
+    DAQPResult res = {z, lam, 0.0, 0.0, 0, 0, 0, 0.0, 0.0};
+    DAQPSettings settings = daqp_settings;
+    daqp_quadprog_entry(&res, &qp, &settings);
+    if (res.exitflag <= 0) {
+        return 0;
+    }
+    double residual = 0.0, total = 0.0, norm = 0.0;
+    for (int i = 0; i < rows; i++) {
+        double v = 0.0;
+        for (int j = 0; j < nn; j++) {
+            v += M[(ptrdiff_t)i * nn + j] * z[j];
+        }
+        if (i < m_in && v > bu[nn + i] + BOUND_TOLERANCE) {
+            return 0;
+        }
+        const double e = i < m_in ? 0.0 : fabs(v - bu[nn + i]);
+        residual = (e > residual || e != e) ? e : residual;
+    }
+    for (int j = 0; j < nn; j++) {
+        total += z[j];
+        if (bl[j] - z[j] > BOUND_TOLERANCE || z[j] - bu[j] > BOUND_TOLERANCE) {
+            return 0;
+        }
+        norm += j >= n ? z[j] * z[j] : 0.0;
+    }
+    if (!isfinite(residual) || !isfinite(total) || residual > s->eq_tol) {
+        return 0;
+    }
+    memcpy(x, z, (size_t)n * sizeof(double));
+    s->residual = residual;
+    s->slack = sqrt(norm) * h;
+    s->relaxed = 1;
+    return 1;
+}
+
+/* A solve of the step (Planner.resolve): the QP, relaxed when infeasible and allowed. */
+static int solve_step(Step *s, double *x, double h) {
+    if (solve_qp(s, x)) {
+        s->relaxed = 0;
+        return 1;
+    }
+    return s->relax && !s->pinv && s->n_slack > 0 && s->flag == DAQP_PRIMAL_INFEASIBLE &&
+           solve_relaxed(s, x, h);
+}
+
 /* One Newton correction (Planner._correct): the speeds nearest x meeting the equality
  * linearised at q + h x; x unchanged when that QP fails. Leaves q_next in s->qn.
  * Returns 0 (redo the step in Python) when a rotation error is near pi, or when the QP is
@@ -512,11 +625,11 @@ static void centering_cost(Step *s, const double *q) {
 static int first_solve(Step *s, const double *targets, double h, const double *predicted,
                        double *x) {
     const double *pred = s->second_order ? predicted : NULL;
-    if (!equality(s, s->screws, s->tools, targets, h, pred) || !solve_qp(s, x)) {
+    if (!equality(s, s->screws, s->tools, targets, h, pred) || !solve_step(s, x, h)) {
         return 0;
     }
     if (s->second_order && predicted == NULL) {
-        if (!equality(s, s->screws, s->tools, targets, h, x) || !solve_qp(s, x)) {
+        if (!equality(s, s->screws, s->tools, targets, h, x) || !solve_step(s, x, h)) {
             return 0;
         }
     }
@@ -556,7 +669,8 @@ static int run_step(Step *s, const StepInput *in, int *corrections, double *erro
     kinematics(s, s->qn, s->prefix_n, s->screws_n, s->tools_n, s->qq);
     double gap = kd_pose_gap(s->n_r, s->tools_n, in->nxt);
     int count = 0;
-    while (in->correct && gap > s->sample_tol && s->corrects && count < s->max_corrections) {
+    while (in->correct && gap > s->sample_tol && s->corrects && !s->relaxed &&
+           count < s->max_corrections) {
         if (!correct(s, in->q, s->x, in->nxt, in->h)) {
             return STEP_FALLBACK;
         }
@@ -673,17 +787,18 @@ static int step_init(Step *s, PyObject *args, PyObject *kwds) {
                          "amax", "jmax", "weights", "gain", "centering", "eq_tol",
                          "sample_tol", "braking", "accel", "jerk", "second_order",
                          "corrects", "corrector_iterations", "max_corrections", "grasps",
-                         "alpha", "pinv", "damping", "relax", NULL};
-    Py_buffer bf[16];
+                         "alpha", "pinv", "damping", "relax", "slack_cols", "slack_weight",
+                         NULL};
+    Py_buffer bf[17];
     memset(bf, 0, sizeof(bf));
     int ok = 0;
     if (!PyArg_ParseTupleAndKeywords(
-            args, kwds, "iiiy*y*y*y*y*y*y*y*y*y*y*y*y*y*y*ddddpppppiiy*dpdp", kw, &s->n_r, &s->n,
+            args, kwds, "iiiy*y*y*y*y*y*y*y*y*y*y*y*y*y*y*ddddpppppiiy*dpdpy*d", kw, &s->n_r, &s->n,
             &s->lam, &bf[0], &bf[1], &bf[2], &bf[3], &bf[4], &bf[5], &bf[6], &bf[7], &bf[8],
             &bf[9], &bf[10], &bf[11], &bf[12], &bf[13], &bf[14], &s->gain, &s->centering,
             &s->eq_tol, &s->sample_tol, &s->braking, &s->accel, &s->jerk, &s->second_order,
             &s->corrects, &s->corrector_iterations, &s->max_corrections, &bf[15],
-            &s->alpha, &s->pinv, &s->damping, &s->relax)) {
+            &s->alpha, &s->pinv, &s->damping, &s->relax, &bf[16], &s->slack_weight)) {
         return -1;
     }
     s->nj = (int)(bf[1].len / 8);
@@ -711,6 +826,12 @@ static int step_init(Step *s, PyObject *args, PyObject *kwds) {
         goto done;
     }
     s->n_grasps = bf[15].len ? s->n_r : 0;
+    s->n_slack = s->n_eq ? (int)(bf[16].len / 8 / s->n_eq) : 0;
+    if (bf[16].len != (Py_ssize_t)s->n_slack * s->n_eq * 8) {
+        PyErr_SetString(PyExc_ValueError, "slack_cols must be n_eq x n_slack");
+        goto done;
+    }
+    s->rx_rows = -1;
     if (!allocate(s) || !set_layout(s, &bf[0], &bf[1], &bf[2], &bf[3], &bf[4])) {
         goto done;
     }
@@ -728,9 +849,17 @@ static int step_init(Step *s, PyObject *args, PyObject *kwds) {
     if (s->n_grasps) {
         copy_doubles(s->grasps, &bf[15]);
     }
+    if (s->n_slack) {
+        s->slack_cols = PyMem_Malloc((size_t)bf[16].len);
+        if (s->slack_cols == NULL) {
+            PyErr_NoMemory();
+            goto done;
+        }
+        copy_doubles(s->slack_cols, &bf[16]);
+    }
     ok = 1;
 done:
-    for (int i = 0; i < 16; i++) {
+    for (int i = 0; i < 17; i++) {
         if (bf[i].obj != NULL) {
             PyBuffer_Release(&bf[i]);
         }
@@ -739,6 +868,9 @@ done:
 }
 
 static void step_dealloc(Step *s) {
+    PyMem_Free(s->slack_cols);
+    PyMem_Free(s->rx);
+    PyMem_Free(s->rx_sense);
     PyMem_Free(s->stack);
     PyMem_Free(s->stack_sense);
     PyMem_Free(s->block);
@@ -831,13 +963,14 @@ static PyObject *step_call(Step *s, PyObject *args) {
     si.nxt = in[2].buf;
     int corrections = 0;
     double error = 0.0, solve_time = 0.0;
-    s->residual = s->condition = 0.0;
+    s->residual = s->condition = s->slack = 0.0;
+    s->relaxed = 0;
     const int code = run_step(s, &si, &corrections, &error, &solve_time);
     if (code == STEP_OK && !write_out(s, out)) {
         goto done;
     }
-    result = Py_BuildValue("(ididdd)", code, s->residual, corrections, error, solve_time,
-                           s->condition);
+    result = Py_BuildValue("(ididddid)", code, s->residual, corrections, error, solve_time,
+                           s->condition, s->relaxed, s->slack);
 done:
     s->m_in = 0;
     for (int i = 0; i < 8; i++) {
@@ -1079,6 +1212,8 @@ static PyObject *tick_call(Step *s, PyObject *args) {
                         s->has_pred ? s->pred : NULL, dt, s->previous_dt, 0, 0, 0};
         int corrections = 0;
         double error = 0.0, solve_time = 0.0;
+        s->relaxed = 0;
+        s->slack = 0.0;
         code = run_step(s, &in, &corrections, &error, &solve_time);
     }
     if (code == STEP_OK) {
@@ -1090,7 +1225,7 @@ static PyObject *tick_call(Step *s, PyObject *args) {
             active += fabs(s->x[i]) >= s->vmax[i] * (1.0 - 1e-9);
         }
     }
-    result = Py_BuildValue("(idi)", code, task_error, active);
+    result = Py_BuildValue("(idiid)", code, task_error, active, s->relaxed, s->slack);
 done:
     s->m_in = 0;
     for (int i = 0; i < 6; i++) {

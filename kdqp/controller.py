@@ -90,6 +90,12 @@ class Followed:
     ticks: list[Tick]
 
 
+def _relaxed_message(slack: float) -> str:
+    """The message of a relaxed tick (task slack ``|σ| dt`` [m, rad])."""
+    return (f"relaxed: the limits do not let the tick follow the target; task slack "
+            f"{slack:.3g} (m, rad) over the tick, the closure kept")
+
+
 def _with_placeholder(description: dict[str, Any]) -> dict[str, Any]:
     """The description as a plan request: a constant trajectory at the tools' q = 0 poses
     (only the system is built from it) and no ``q0`` (the controller measures the state)."""
@@ -160,7 +166,8 @@ class Controller:
         self.compiled: CompiledStep | None = None if planner.compiled_reason is not None \
             else CompiledStep(planner.group, planner.equality.layout, self.problem.solver,
                               planner.constraints, planner.objectives, MAX_CORRECTIONS,
-                              self._grasps, corrects=planner.corrects, relax=self.relax)
+                              self._grasps, corrects=planner.corrects, relax=self.relax,
+                              slack_columns=planner.slack_columns)
         self._vmax = planner.group.limits[2]
         rows = () if self.compiled is None else self.compiled.row_terms
         #: The compiled tick's one velocity damper (its rows and the clearance in one call).
@@ -254,10 +261,10 @@ class Controller:
                 clearance = None if record is None else record.clearance
                 g, h = stacked_rows(compiled.row_terms, context) or (_EMPTY, _EMPTY)
         try:  # float64 arrays go in as they are
-            code, error, active = compiled.tick(q_measured, target_pose, target_twist, dt,
-                                                held, qd, g, h)
+            code, error, active, relaxed, slack = compiled.tick(
+                q_measured, target_pose, target_twist, dt, held, qd, g, h)
         except TypeError:
-            code, error, active = compiled.tick(*(
+            code, error, active, relaxed, slack = compiled.tick(*(
                 np.ascontiguousarray(v, dtype=float) for v in (q_measured, target_pose,
                                                                target_twist)), float(dt),
                 np.ascontiguousarray(held, dtype=float), qd, g, h)
@@ -266,8 +273,9 @@ class Controller:
         self._k += 1
         labels = [self._labels[i] for i in np.flatnonzero(
             np.abs(qd) >= self._vmax * (1 - 1e-9))] if active else []
-        return Tick([qd[sl] for sl in self.planner.slices], "ok", "", error, clearance,
-                    labels, time.perf_counter() - wall)
+        status, message = ("relaxed", _relaxed_message(slack)) if relaxed else ("ok", "")
+        return Tick([qd[sl] for sl in self.planner.slices], status, message, error,
+                    clearance, labels, time.perf_counter() - wall)
 
     def _recall(self) -> None:
         """Take the compiled tick's memory for a tick redone in Python."""
@@ -402,9 +410,8 @@ class Controller:
         active = [self._labels[i] for i in np.flatnonzero(np.abs(x) >= vmax * (1 - 1e-9))]
         qd = [x[sl].copy() for sl in self.planner.slices]
         clearance = None if record.clearance is None else record.clearance.clearance
-        message = record.message if record.status != "relaxed" else (
-            f"relaxed: the limits do not let the tick follow the target; task slack "
-            f"{record.slack:.3g} (m, rad) over the tick, the closure kept")
+        message = record.message if record.status != "relaxed" else \
+            _relaxed_message(record.slack)
         return Tick(qd, record.status, message, sample_error(tools, desired), clearance,
                     active, time.perf_counter() - wall)
 

@@ -259,7 +259,7 @@ class Planner:
                                            self.constraints, self.objectives, self.n_vars)
         self._compiled = None if self.compiled_reason is not None else CompiledStep(
             self.group, self.equality.layout, settings, self.constraints, self.objectives,
-            MAX_CORRECTIONS, corrects=self.corrects)
+            MAX_CORRECTIONS, corrects=self.corrects, slack_columns=self._slack)
 
     def _limits(self) -> list[Constraint]:
         """Speed and position limits, and acceleration and jerk limits where joints have
@@ -494,6 +494,11 @@ class Planner:
                            previous_dt, stops)
 
     @property
+    def slack_columns(self) -> Array:
+        """The task slacks' columns beside the equality of a relaxed step (λc × m)."""
+        return self._slack
+
+    @property
     def clearance_source(self) -> Diagnoses | None:
         """The collision term whose record each QP step keeps (``None``: none)."""
         return self._diagnoser
@@ -523,7 +528,8 @@ class Planner:
         if done is None or done.kinematics is None:
             return None
         x = done.x
-        record = StepRecord(state.k, "ok", "", x, done.residual, done.condition,
+        record = StepRecord(state.k, "relaxed" if done.relaxed else "ok", "", x,
+                            done.residual, done.condition, done.slack,
                             solve_time=done.solve_time, corrections=done.corrections,
                             clearance=clearance)
         if done.corrections:

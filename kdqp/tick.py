@@ -193,6 +193,8 @@ class Stepped:
         error: The sample's pose gap at ``q_next`` [m] or [rad].
         solve_time: Wall time of the solves and ``corrector_iterations`` corrections [s].
         condition: Condition number of ``N_s N_sᵀ`` (pseudo-inverse only, else 0).
+        relaxed: Whether the step is the relaxed one (the task missed by ``slack``).
+        slack: Task slack over the step ``|σ| h`` [m, rad] (relaxed steps).
     """
 
     x: Array
@@ -203,6 +205,8 @@ class Stepped:
     error: float
     solve_time: float
     condition: float
+    relaxed: bool
+    slack: float
 
 
 class CompiledStep:
@@ -216,14 +220,18 @@ class CompiledStep:
         max_corrections: Newton corrections allowed per step.
         corrects: Whether the samples are corrected to the tolerance (not in open loop,
             nor for the damped pseudo-inverse: :attr:`kdqp.planner.Planner.corrects`).
-        relax: Whether an infeasible step is relaxed (default ``solver.relax``): then an
-            infeasible correction is handed back too (the Python step relaxes it).
+        relax: Whether an infeasible step is relaxed (default ``solver.relax``): re-solved
+            over the speeds and task slacks (:meth:`kdqp.planner.Planner.resolve`); an
+            infeasible correction is handed back (the Python step relaxes it).
+        slack_columns: The task slacks' columns beside the equality (λc × m,
+            :attr:`kdqp.planner.Planner.slack_columns`); none: no relaxed step here.
         grasps: For the controller's tick of a carry task: per robot, the tool pose in the
             object frame (4×4); empty for a track task or a plan.
 
     Attributes:
         tick: The controller's tick, ``tick(q, pose, twist, dt, qd_previous, qd_out, G,
-            h) -> (code, task_error, active)``: the step from ``q`` (n_joints,) towards
+            h) -> (code, task_error, active, relaxed, slack)``: the step from ``q``
+            (n_joints,) towards
             ``exp(dt · twist) · pose · grasp_r`` (carry: ``pose`` 4×4 and ``twist`` (6,);
             track: one pose (R×4×4) and twist (R×6) per tool), with the previous speeds,
             the prediction and the previous tick's length remembered in C; ``qd_previous``
@@ -238,7 +246,8 @@ class CompiledStep:
     def __init__(self, group: RobotGroup, layout: EqualityLayout, settings: SolverConfig,
                  constraints: Sequence[Constraint], objectives: Sequence[Objective],
                  max_corrections: int, grasps: Sequence[Array] = (), *,
-                 corrects: bool = True, relax: bool | None = None) -> None:
+                 corrects: bool = True, relax: bool | None = None,
+                 slack_columns: Array | None = None) -> None:
         lib = _load()
         terms = _terms(constraints, objectives, layout.n_vars)
         if lib is None or isinstance(terms, str):
@@ -264,7 +273,10 @@ class CompiledStep:
             max_corrections=max_corrections,
             grasps=np.ascontiguousarray(np.stack(grasps), dtype=float) if len(grasps)
             else _EMPTY, alpha=settings.feedback_gain, pinv=settings.method == "pinv",
-            damping=settings.damping, relax=settings.relax if relax is None else relax)
+            damping=settings.damping, relax=settings.relax if relax is None else relax,
+            slack_cols=_EMPTY if slack_columns is None else
+            np.ascontiguousarray(slack_columns, dtype=float),
+            slack_weight=settings.slack_weight)
         self.tick = self._step.tick
         #: The constraint terms whose rows ``G x ≤ h`` the caller evaluates at each step
         #: and passes in (the velocity damper: its distances come from the collision
@@ -306,7 +318,8 @@ class CompiledStep:
             outs = tuple(np.empty(shape) for shape in self._shapes)
         else:
             outs = (_EMPTY, _EMPTY, _EMPTY)
-        code, residual, corrections, error, solve_time, condition = self._step.step(
+        code, residual, corrections, error, solve_time, condition, relaxed, slack = \
+            self._step.step(
             q, targets, nxt, h, previous_dt, stops, correct,
             _EMPTY if previous is None else previous, _EMPTY if earlier is None else earlier,
             _EMPTY if predicted is None else predicted, *(rows or (_EMPTY, _EMPTY)), x,
@@ -314,7 +327,8 @@ class CompiledStep:
         if code:
             return None
         kin = self.group.unpack(*outs) if kinematics else None
-        return Stepped(x, q_next, kin, residual, corrections, error, solve_time, condition)
+        return Stepped(x, q_next, kin, residual, corrections, error, solve_time, condition,
+                       bool(relaxed), slack)
 
 
     def kinematics_at(self, q: Array) -> tuple[Array, list[Array], list[Array]]:
