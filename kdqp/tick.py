@@ -19,9 +19,12 @@ the objectives speed norm and joint centering: no repulsion, manipulability or
 reference cost. The damper's rows ``G x ≤ h`` come from the collision C kernels, called
 from Python before the step (their distances need the kinematics at ``q``, and the
 damper remembers the previous step's rows); the compiled step stacks them into the QP
-and checks them. A step it cannot finish as solved (infeasible, a failed check, a
-rotation error near π, a sample the corrections cannot reach) returns ``None`` and
-writes nothing: the Python step redoes it and explains it. The numpy/Python step stays
+and checks them. With ``solver.relax`` (or a relaxing controller), an infeasible step is
+re-solved here over the speeds and the task slacks, as :meth:`Planner.resolve
+<kdqp.planner.Planner.resolve>` does. A step it cannot finish as solved (infeasible and
+not relaxed, a failed check, a rotation error near π, a sample the corrections cannot
+reach, an infeasible correction of a relaxing step) returns ``None`` and writes nothing:
+the Python step redoes it and explains it. The numpy/Python step stays
 the tested reference.
 """
 
