@@ -18,12 +18,14 @@ The closure error (the two grasps' disagreement on the tray pose) and the task e
 (tool poses against their targets) are measured on the true joints: the lag, not the
 noise, dominates them (≈1e-5 m with τ = 3 ms).
 
-The defaults (σ = 1e-6 rad, gain 0.2) keep every tick ``ok``. More noise asks, sooner or
-later, for a correction whose jerk exceeds Franka's jerk limits (3750 rad/s³ on joint
-2): that tick is ``infeasible`` and answered with zero speeds, the robot falls behind the
-moving tray and the following ticks stay infeasible (measured over the 4 s: σ = 3e-6 rad,
-gain 0.2: 3945 of 4000 ticks not ok; σ = 1e-5 rad, gain 0.05: 2766). The summary's
-"not ok" count shows it.
+The defaults (σ = 1e-6 rad, gain 0.2) keep every tick ``ok``. More noise asks, now and
+then, for a correction whose jerk exceeds Franka's jerk limits (3750 rad/s³ on joint 2):
+that tick is ``relaxed`` (the closure kept, the tray's target missed by the least slack)
+and the next ticks catch up (measured over the 4 s, gain 0.2: σ = 3e-6 rad, 60 of 4000
+ticks relaxed, largest task error 1.4e-5 m). At σ = 1e-5 rad the noise's share of every
+correction leaves too little of the jerk limit to follow the tray: 3992 ticks are
+relaxed and the tray lags by up to 0.18 m, the closure still within 2e-5 m. The
+summary's "not ok" count shows it.
 
 Figures (headless, matplotlib Agg) go to ``--out`` (default ``examples/out/``):
 ``online_tray_closure.png`` (closure and task error against time) and
