@@ -253,6 +253,8 @@ class _Protocol:
         self.carry = doc["kind"] == "carry"
         self.joints = [int(r["joints"]) for r in doc["robots"]]
         self.labels = [f"{r['name']} {j}" for r in doc["robots"] for j in r["joint_names"]]
+        #: Free virtual joints of the session (their values come with every tick).
+        self.free_joints = int(doc.get("free_joints", 0))
 
     @property
     def robots(self) -> list[str]:
@@ -304,7 +306,7 @@ class _Protocol:
     def _decode(self, message: str | bytes) -> Tick:
         """The tick of an answer (an error message raised)."""
         if isinstance(message, bytes):
-            tick, seq = unpack_answer(message, self.joints, self.labels)
+            tick, seq = unpack_answer(message, self.joints, self.labels, self.free_joints)
         else:
             doc = json.loads(message)
             if not isinstance(doc, dict) or doc.get("type") != "tick":
@@ -314,7 +316,8 @@ class _Protocol:
             tick = Tick([np.asarray(v, dtype=float) for v in doc["qd"]], str(doc["status"]),
                         str(doc["message"]), float(doc["task_error"] or 0.0),
                         None if clearance is None else float(clearance),
-                        [str(a) for a in doc["active"]], float(doc["time_s"]))
+                        [str(a) for a in doc["active"]], float(doc["time_s"]),
+                        None if doc.get("free") is None else np.asarray(doc["free"], dtype=float))
         if seq != self._seq:
             raise RemoteError(f"answer {seq} to tick {self._seq}", status=None,
                               kind="InvalidAnswer")

@@ -64,6 +64,8 @@ class Tick(NamedTuple):
         clearance: Smallest clearance of the checked pairs at the tick's start [m], if any.
         active: Joints at their speed limit in the answer (``robot joint`` labels).
         time_s: Wall time of the tick [s].
+        free: The free virtual joints' values after the tick (n_free,) [m] or [rad]
+            (chain order), or ``None`` without free joints.
     """
 
     qd: list[Array]
@@ -73,6 +75,7 @@ class Tick(NamedTuple):
     clearance: float | None
     active: Sequence[str] = ()
     time_s: float = 0.0
+    free: Array | None = None
 
 
 @dataclass(frozen=True)
@@ -397,7 +400,8 @@ class Controller:
             ends=ends_next, correct=False, desired_at=lambda f: self._desired(after, f),
             relax=self.relax)
         self._remember(record, speeds, float(dt))
-        return self._tick(record, kinematics[0], desired, wall)
+        return self._tick(record, kinematics[0], desired, wall)._replace(
+            free=None if self._free is None else self._free.copy())
 
     @property
     def free_joints(self) -> Array | None:

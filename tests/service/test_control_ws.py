@@ -4,6 +4,7 @@ and one real ``kdqp serve`` driven through ``kdqp.Client.control``)."""
 from __future__ import annotations
 
 import asyncio
+import copy
 import json
 import struct
 import subprocess
@@ -35,6 +36,7 @@ from kdqp.service.routes.control import (
 )
 from kdqp.service.settings import Settings
 from kdqp.service.testing import serve
+from tests.conftest import single_roboturb_track
 
 with warnings.catch_warnings():  # starlette prefers httpx2 for its TestClient
     warnings.simplefilter("ignore")
@@ -480,7 +482,7 @@ def test_a_full_plan_request_opens_the_same_session(client, start) -> None:
 def test_the_client_and_server_codecs_agree_on_every_field() -> None:
     """What a session sends is what the route reads; what the route answers is what the
     session reads (both framings, a track task of two robots, every Tick field)."""
-    ready = {"type": "ready", "kind": "track", "robots": [
+    ready = {"type": "ready", "kind": "track", "free_joints": 2, "robots": [
         {"name": "a", "joints": 2, "joint_names": ["j1", "j2"]},
         {"name": "b", "joints": 1, "joint_names": ["k"]}]}
     labels = ["a j1", "a j2", "b k"]
@@ -500,13 +502,14 @@ def test_the_client_and_server_codecs_agree_on_every_field() -> None:
         assert all(np.array_equal(a, b) for a, b in zip(given.twists, twists, strict=True))
         for clearance in (None, 0.25):
             tick = Tick([np.array([0.5, -0.5]), np.array([2.0])], "relaxed", "a j2 at its limit",
-                        1e-9, clearance, ["a j2"], 3e-5)
+                        1e-9, clearance, ["a j2"], 3e-5, np.array([0.7, -0.1]))
             answer = binary_answer(tick, 1, labels) if framing == "binary" else json_answer(tick, 1)
             back = codec._decode(answer)
             assert (back.status, back.message, back.active) == (tick.status, tick.message,
                                                                 tick.active)
             assert (back.task_error, back.clearance, back.time_s) == (1e-9, clearance, 3e-5)
             assert all(np.array_equal(a, b) for a, b in zip(back.qd, tick.qd, strict=True))
+            assert back.free is not None and np.array_equal(back.free, [0.7, -0.1])
 
 
 @pytest.mark.slow
@@ -520,3 +523,40 @@ def test_the_benchmark_runs_every_case(tmp_path) -> None:
     assert [(c["collision"], c["framing"]) for c in cases] == [
         (False, "json"), (False, "binary"), (True, "json"), (True, "binary")]
     assert all(c["statuses"] == {"ok": 100} and c["rtt_p99_us"] > 0 for c in cases)
+
+
+def test_a_session_with_free_joints_answers_their_values(client) -> None:
+    """A tool free to spin about its axis (free Rz): the ready message counts the free
+    joint, and every answer, JSON and binary, carries its value after the tick, as the
+    controller in process has it."""
+    request = single_roboturb_track(["Rz"])
+    desc = copy.deepcopy(request)
+    del desc["task"]["tools"][0]["trajectory"]
+    problem = kdqp.compile_request(request)
+    traj = next(c.trajectory for c in problem.system.chains if c.trajectory is not None)
+    q = np.hstack([r.q[0] for r in kdqp.plan(request).arrays().robots])
+    pose, twist = traj.poses(0.0)[0], traj.twists(0.0)[0]
+    position, quat = pose[:3, 3], matrix_to_quat(pose[:3, :3])
+    target = {"pose": {"position": position.tolist(), "quat_xyzw": quat.tolist()},
+              "twist": twist.tolist()}
+    want = Controller(copy.deepcopy(desc))
+    ws = client.websocket_connect("/v1/control", headers=AUTH)
+    session = ws.__enter__()
+    try:
+        session.send_text(json.dumps(desc))
+        ready = session.receive_json()
+        assert ready["type"] == "ready" and ready["free_joints"] == 1
+        session.send_text(json.dumps({"q": q.tolist(), "dt": DT, "target": [target]}))
+        answer = session.receive_json()
+        session.send_bytes(pack_tick(q, [(position, quat, twist)], DT, seq=4))
+        tick, seq = unpack_answer(session.receive_bytes(), [7], ["x"] * 7, n_free=1)
+    finally:
+        ws.__exit__(None, None, None)
+    first = want.step(q, [pose_from(position, quat)], [twist], DT)
+    second = want.step(q, [pose_from(position, quat)], [twist], DT)
+    assert first.free is not None and second.free is not None
+    assert answer["status"] == "ok" and np.abs(np.asarray(answer["free"]) - first.free).max() \
+        <= 1e-12
+    assert seq == 4 and tick.free is not None
+    assert np.abs(tick.free - second.free).max() <= 1e-12
+    assert np.abs(np.concatenate(tick.qd) - np.concatenate(second.qd)).max() <= 1e-12

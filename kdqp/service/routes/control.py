@@ -16,7 +16,8 @@ description that passed is then built in a thread. The description may be
 
     {"type": "ready", "protocol": 1, "kind": "carry",
      "robots": [{"name": "left", "joints": 7, "joint_names": ["joint_1", ...]}, ...],
-     "n_joints": 14, "targets": 1, "dt": 0.01, "framing": ["json", "binary"],
+     "n_joints": 14, "targets": 1, "dt": 0.01, "free_joints": 0,
+     "framing": ["json", "binary"],
      "limits": {"max_rate_hz": 2000.0, "max_message_bytes": 65536, "idle_timeout_s": 10.0}}
 
 ``targets`` is 1 for a carry task (the object's pose) and the number of robots for a track
@@ -44,9 +45,11 @@ before). JSON answer::
      "time_s": 4.1e-5}
 
 (:class:`kdqp.controller.Tick`: speeds per robot [rad/s] or [m/s], ``status`` ``ok``,
-``relaxed``, ``infeasible`` or ``solver_failed`` (an infeasible tick is a normal answer,
-with zero speeds), ``clearance`` ``null`` without collision pairs; ``time_s`` is the
-controller's own time [s]).
+``relaxed``, ``infeasible`` or ``solver_failed`` (a tick the limits cannot follow is a
+normal answer: relaxed, or infeasible with zero speeds), ``clearance`` ``null`` without
+collision pairs; ``time_s`` is the controller's own time [s]; with free virtual joints
+(``free_joints`` of the ready message > 0) also ``"free": [values]``, the free joints
+after the tick).
 
 **Binary framing** (little-endian). Every binary message starts with the 16-byte header
 ``struct.Struct("<4sBBHHHI")``:
@@ -68,9 +71,10 @@ offset  type   field
 then float64 values: a request holds ``dt, q[n]``, then per target ``position[3],
 quat_xyzw[4], twist[6]`` (13 values), then ``qd_previous[n]`` if flag bit 0 is set:
 exactly ``16 + 8 (1 + n + 13 T (+ n))`` bytes. An answer holds ``task_error,
-clearance`` (NaN: none), ``time_s, qd[n]`` (all robots, concatenated), the indices of the
-A active joints (into ``qd``, as float64), and then the status message as UTF-8 to the
-end of the frame: ``16 + 8 (3 + n + A) + len(message)`` bytes.
+clearance`` (NaN: none), ``time_s, qd[n]`` (all robots, concatenated), the F free joint
+values (F = ``free_joints`` of the ready message, usually 0), the indices of the A active
+joints (into ``qd``, as float64), and then the status message as UTF-8 to the end of the
+frame: ``16 + 8 (3 + n + F + A) + len(message)`` bytes.
 
 **Errors.** Every error is one text message, the service's error envelope
 (:mod:`kdqp.service.errors`): ``{"error": {"type", "message", "field", "errors"?,
@@ -333,12 +337,15 @@ def _number(value: float | None) -> float | None:
 
 
 def json_answer(tick: Tick, seq: int) -> str:
-    """The JSON answer of a tick."""
-    return json.dumps({"type": "tick", "seq": seq, "qd": [v.tolist() for v in tick.qd],
-                       "status": tick.status, "message": tick.message,
-                       "task_error": _number(tick.task_error),
-                       "clearance": _number(tick.clearance), "active": tick.active,
-                       "time_s": tick.time_s}, allow_nan=False)
+    """The JSON answer of a tick (``free``: with free virtual joints only)."""
+    doc: dict[str, Any] = {"type": "tick", "seq": seq, "qd": [v.tolist() for v in tick.qd],
+                           "status": tick.status, "message": tick.message,
+                           "task_error": _number(tick.task_error),
+                           "clearance": _number(tick.clearance), "active": list(tick.active),
+                           "time_s": tick.time_s}
+    if tick.free is not None:
+        doc["free"] = tick.free.tolist()
+    return json.dumps(doc, allow_nan=False)
 
 
 def binary_answer(tick: Tick, seq: int, labels: Sequence[str]) -> bytes:
@@ -349,7 +356,8 @@ def binary_answer(tick: Tick, seq: int, labels: Sequence[str]) -> bytes:
     qd = np.concatenate(tick.qd) if tick.qd else np.zeros(0)
     clearance = math.nan if tick.clearance is None else tick.clearance
     head = HEADER.pack(MAGIC, PROTOCOL, KIND_ANSWER, status, qd.size, len(active), seq)
-    values = np.concatenate([[tick.task_error, clearance, tick.time_s], qd, active])
+    free = np.zeros(0) if tick.free is None else tick.free
+    values = np.concatenate([[tick.task_error, clearance, tick.time_s], qd, free, active])
     return head + values.astype("<f8").tobytes() + tick.message.encode()
 
 
@@ -372,13 +380,14 @@ def pack_tick(q: Array, targets: Sequence[tuple[Array, Array, Array]], dt: float
     return head + np.concatenate(parts).astype("<f8").tobytes()
 
 
-def unpack_answer(data: bytes, robot_joints: Sequence[int], labels: Sequence[str]
-                  ) -> tuple[Tick, int]:
+def unpack_answer(data: bytes, robot_joints: Sequence[int], labels: Sequence[str],
+                  n_free: int = 0) -> tuple[Tick, int]:
     """A binary tick answer as a :class:`~kdqp.controller.Tick` and its ``seq``.
 
     Args:
         data: The message. robot_joints: Joints per robot (to split ``qd``).
         labels: The ``robot joint`` label of each joint (to name the active ones).
+        n_free: Free virtual joints of the session (the ready message's ``free_joints``).
 
     Raises:
         ValueError: not a binary answer of this protocol.
@@ -386,14 +395,16 @@ def unpack_answer(data: bytes, robot_joints: Sequence[int], labels: Sequence[str
     magic, version, kind, status, n, active, seq = HEADER.unpack_from(data)
     if magic != MAGIC or version != PROTOCOL or kind != KIND_ANSWER:
         raise ValueError("not a kdqp control answer")
-    end = HEADER.size + 8 * (3 + n + active)
+    end = HEADER.size + 8 * (3 + n + n_free + active)
     values = np.frombuffer(data[:end], dtype="<f8", offset=HEADER.size)
     message = bytes(data[end:]).decode(errors="replace")
     qd = [v.copy() for v in np.split(values[3:3 + n], np.cumsum(robot_joints)[:-1])]
+    free = values[3 + n:3 + n + n_free].copy() if n_free else None
     clearance = None if math.isnan(values[1]) else float(values[1])
-    names = [labels[int(i)] for i in values[3 + n:]]
+    names = [labels[int(i)] for i in values[3 + n + n_free:]]
     name = STATUSES[status] if status < len(STATUSES) else (message.split(":")[0] or "other")
-    return Tick(qd, name, message, float(values[0]), clearance, names, float(values[2])), seq
+    return Tick(qd, name, message, float(values[0]), clearance, names, float(values[2]),
+                free), seq
 
 
 # --------------------------------------------------------------------------- sessions
@@ -466,6 +477,7 @@ class Session:
                 "robots": [{"name": name, "joints": len(joints), "joint_names": joints}
                            for name, joints in self.robots],
                 "n_joints": self.n, "targets": self.count, "dt": self.controller.problem.dt,
+                "free_joints": self.controller.planner.system.n_free,
                 "framing": ["json", "binary"],
                 "limits": {"max_rate_hz": settings.control_max_rate_hz,
                            "max_message_bytes": settings.control_max_message_bytes,
