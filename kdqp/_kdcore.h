@@ -1,7 +1,8 @@
 /*
- * The C core shared by kdqp's kinematics extension (kdqp/_kinematics.c) and the compiled
- * step (kdqp/_tick.c): batched forward kinematics and current screws, the log of a
- * relative rigid displacement, the Lie bracket, and the sample's pose gap. Plain C on
+ * The C core shared by kdqp's extensions (kdqp/_kinematics.c, the compiled step
+ * kdqp/_tick.c, the collision kernels kdqp/collision/_native.c): batched forward
+ * kinematics and current screws, the log of a relative rigid displacement, the Lie
+ * bracket, the BCH second-order term, and the sample's pose gap. Plain C on
  * row-major float64 arrays; twists are [w; v_O] (kdqp.se3).
  */
 #ifndef KDQP_KDCORE_H
@@ -11,7 +12,7 @@
 #include <stddef.h>
 #include <string.h>
 
-static void matmul44(const double *a, const double *b, double *out) {
+static inline void matmul44(const double *a, const double *b, double *out) {
     for (int i = 0; i < 4; i++) {
         for (int k = 0; k < 4; k++) {
             out[4 * i + k] = a[4 * i] * b[k] + a[4 * i + 1] * b[4 + k] +
@@ -30,8 +31,8 @@ static void matmul44(const double *a, const double *b, double *out) {
  *
  * B: n n_r 48, S0: n n_r 6, T0: n_r 16, Q: n n_r; out P: (n + 1) n_r 16, S: n n_r 6, T: n_r 16.
  */
-static void kd_forward(int n_r, int n, const double *B, const double *S0, const double *T0,
-                       const double *Q, double *P, double *S, double *T) {
+static inline void kd_forward(int n_r, int n, const double *B, const double *S0,
+                              const double *T0, const double *Q, double *P, double *S, double *T) {
     for (int r = 0; r < n_r; r++) {
         double *p0 = P + 16 * r;
         memset(p0, 0, 16 * sizeof(double));
@@ -76,14 +77,14 @@ static void kd_forward(int n_r, int n, const double *B, const double *S0, const 
     }
 }
 
-static void cross3(const double *a, const double *b, double *out) {
+static inline void cross3(const double *a, const double *b, double *out) {
     out[0] = a[1] * b[2] - a[2] * b[1];
     out[1] = a[2] * b[0] - a[0] * b[2];
     out[2] = a[0] * b[1] - a[1] * b[0];
 }
 
 /* Lie bracket of twists [w; v]: [wa x wb; wa x vb - wb x va] */
-static void bracket6(const double *a, const double *b, double *out) {
+static inline void bracket6(const double *a, const double *b, double *out) {
     double t1[3], t2[3];
     cross3(a, b, out);
     cross3(a, b + 3, t1);
@@ -102,7 +103,7 @@ static void bracket6(const double *a, const double *b, double *out) {
  * Returns 0 when the rotation angle is near pi (cos < -0.99): the caller then takes
  * the numpy path (kdqp.se3.log6), which handles that branch.
  */
-static int log_relative(const double *d, const double *a, double *xi) {
+static inline int log_relative(const double *d, const double *a, double *xi) {
     double r[9], p[3];
     for (int i = 0; i < 3; i++) {
         for (int k = 0; k < 3; k++) {
@@ -151,10 +152,45 @@ static int log_relative(const double *d, const double *a, double *xi) {
 }
 
 /*
+ * eps -= 1/2 sum_j [C_j, a_j], C_j = sum_{i<j} a_i, a_j = screw_j step_j: the BCH
+ * second-order term of a joint step (kdqp.equality.second_order_term) over dof joints
+ * whose screws are screw[k * stride_k + j * stride_j] (k = 0..5, in doubles).
+ */
+static inline void kd_second_order(const double *screw, ptrdiff_t stride_k,
+                                   ptrdiff_t stride_j, int dof, const double *step,
+                                   double *eps) {
+    double acc[6] = {0.0, 0.0, 0.0, 0.0, 0.0, 0.0}, sum[6] = {0.0, 0.0, 0.0, 0.0, 0.0, 0.0};
+    for (int j = 0; j < dof; j++) {
+        double aj[6], br[6];
+        for (int k = 0; k < 6; k++) {
+            aj[k] = screw[k * stride_k + j * stride_j] * step[j];
+        }
+        bracket6(acc, aj, br);
+        for (int k = 0; k < 6; k++) {
+            sum[k] += br[k];
+            acc[k] += aj[k];
+        }
+    }
+    for (int k = 0; k < 6; k++) {
+        eps[k] -= 0.5 * sum[k];
+    }
+}
+
+/* Whether count doubles are all finite. */
+static inline int kd_all_finite(const double *v, ptrdiff_t count) {
+    for (ptrdiff_t i = 0; i < count; i++) {
+        if (!isfinite(v[i])) {
+            return 0;
+        }
+    }
+    return 1;
+}
+
+/*
  * The largest position gap [m] or rotation gap ||R_d - R_a||_F / sqrt(2) [rad] over n_r
  * pose pairs (a: actual, d: desired; n_r 4x4 each), as kdqp.equality.sample_error.
  */
-static double kd_pose_gap(int n_r, const double *a, const double *d) {
+static inline double kd_pose_gap(int n_r, const double *a, const double *d) {
     double worst = 0.0;
     for (int r = 0; r < n_r; r++) {
         double rot = 0.0;

@@ -80,7 +80,8 @@ static int get_screws(PyObject *obj, Py_buffer *view, int n) {
         return 0;
     }
     if (view->ndim != 2 || view->itemsize != 8 || view->format == NULL ||
-        strcmp(view->format, "d") != 0 || view->shape[0] != 6 || view->shape[1] > n) {
+        strcmp(view->format, "d") != 0 || view->shape[0] != 6 || view->shape[1] > n ||
+        view->strides[0] % 8 || view->strides[1] % 8) {
         PyErr_SetString(PyExc_ValueError,
                         "screws[i] must be a 6 x n_i float64 array with n_i <= n");
         PyBuffer_Release(view);
@@ -93,23 +94,10 @@ static inline double screw_at(const Py_buffer *v, Py_ssize_t k, Py_ssize_t j) {
     return *(const double *)((const char *)v->buf + k * v->strides[0] + j * v->strides[1]);
 }
 
-/* eps_r -= 1/2 sum_j [C_j, a_j], C_j = sum_{i<j} a_i, a_j = screw_j step_j (BCH term) */
+/* eps_r -= the BCH second-order term of robot r's step (its strided 6 x n_r screws). */
 static void subtract_second_order(const Py_buffer *sc, const double *step, double *eps) {
-    double acc[6] = {0.0, 0.0, 0.0, 0.0, 0.0, 0.0}, sum[6] = {0.0, 0.0, 0.0, 0.0, 0.0, 0.0};
-    for (Py_ssize_t j = 0; j < sc->shape[1]; j++) {
-        double aj[6], br[6];
-        for (int k = 0; k < 6; k++) {
-            aj[k] = screw_at(sc, k, j) * step[j];
-        }
-        bracket6(acc, aj, br);
-        for (int k = 0; k < 6; k++) {
-            sum[k] += br[k];
-            acc[k] += aj[k];
-        }
-    }
-    for (int k = 0; k < 6; k++) {
-        eps[k] -= 0.5 * sum[k];
-    }
+    kd_second_order(sc->buf, sc->strides[0] / 8, sc->strides[1] / 8, (int)sc->shape[1], step,
+                    eps);
 }
 
 /* Index buffers of the equality: in range for n_r robots, lam rows, n_vars columns. */

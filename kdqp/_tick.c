@@ -137,27 +137,6 @@ static void kinematics(const Step *s, const double *q, double *prefix, double *s
     kd_forward(s->n_r, s->n, s->basis, s->s0, s->tool0, qq, prefix, screws, tools);
 }
 
-/* eps_r -= 1/2 sum_j [C_j, a_j] over robot r's joints (kdqp.equality.second_order_term) */
-static void second_order(const Step *s, const double *screws, int r, const double *step,
-                         double *eps) {
-    double acc[6] = {0.0, 0.0, 0.0, 0.0, 0.0, 0.0}, sum[6] = {0.0, 0.0, 0.0, 0.0, 0.0, 0.0};
-    for (int j = 0; j < s->dof[r]; j++) {
-        const double *sc = screws + 6 * ((ptrdiff_t)j * s->n_r + r);
-        double aj[6], br[6];
-        for (int k = 0; k < 6; k++) {
-            aj[k] = sc[k] * step[j];
-        }
-        bracket6(acc, aj, br);
-        for (int k = 0; k < 6; k++) {
-            sum[k] += br[k];
-            acc[k] += aj[k];
-        }
-    }
-    for (int k = 0; k < 6; k++) {
-        eps[k] -= 0.5 * sum[k];
-    }
-}
-
 /* The equality A x = b (kdqp.equality.StepEquality); 0 when a rotation error is near pi. */
 static int equality(Step *s, const double *screws, const double *tools, const double *targets,
                     double h, const double *predicted) {
@@ -170,7 +149,8 @@ static int equality(Step *s, const double *screws, const double *tools, const do
             for (int j = 0; j < s->dof[r]; j++) {
                 s->delta[j] = predicted[s->col[r] + j] * h;
             }
-            second_order(s, screws, r, s->delta, s->eps + 6 * r);
+            kd_second_order(screws + 6 * r, 1, 6 * (ptrdiff_t)s->n_r, s->dof[r], s->delta,
+                            s->eps + 6 * r);
         }
     }
     memset(s->A, 0, (size_t)s->n_eq * s->nj * sizeof(double));
@@ -1137,15 +1117,6 @@ static int get_targets(PyObject *obj, Py_buffer *view, const char *name, int wid
     return 1;
 }
 
-static int all_finite(const double *v, Py_ssize_t count) {
-    for (Py_ssize_t i = 0; i < count; i++) {
-        if (!isfinite(v[i])) {
-            return 0;
-        }
-    }
-    return 1;
-}
-
 /*
  * tick(q, pose, twist, dt, qd_previous, qd_out, G, h_rows) -> (code, task_error, active)
  *   pose: carry 4x4 (object), track R x 4 x 4; twist: 6, or R x 6 (one per tool);
@@ -1199,9 +1170,9 @@ static PyObject *tick_call(Step *s, PyObject *args) {
     const double *q = b[0].buf;
     int code = STEP_FALLBACK, active = 0;
     double task_error = NAN;
-    const int finite = all_finite(b[0].buf, b[0].len / 8) && all_finite(b[1].buf, b[1].len / 8)
-                       && all_finite(b[2].buf, b[2].len / 8) && all_finite(b[3].buf, b[3].len / 8)
-                       && all_finite(b[4].buf, b[4].len / 8) && all_finite(b[5].buf, b[5].len / 8);
+    const int finite = kd_all_finite(b[0].buf, b[0].len / 8) && kd_all_finite(b[1].buf, b[1].len / 8)
+                       && kd_all_finite(b[2].buf, b[2].len / 8) && kd_all_finite(b[3].buf, b[3].len / 8)
+                       && kd_all_finite(b[4].buf, b[4].len / 8) && kd_all_finite(b[5].buf, b[5].len / 8);
     if (finite) {
         kinematics(s, q, s->prefix, s->screws, s->tools, s->qq);
     }

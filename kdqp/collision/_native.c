@@ -50,6 +50,8 @@
 #include <stdint.h>
 #include <string.h>
 
+#include "../_kdcore.h"
+
 /* The constants shared with the Python code: exported as CONSTANTS (and POLISH) and tested
  * equal to kdqp.collision.model's and kdqp.collision.distance's (tests/test_kernels.py).
  * Pair kinds (model.SWEPT_SWEPT, SWEPT_BOX, GENERIC) and their most rows at a step
@@ -134,12 +136,6 @@ static inline double dot3(const double *a, const double *b) {
     return a[0] * b[0] + a[1] * b[1] + a[2] * b[2];
 }
 
-static inline void cross3(const double *a, const double *b, double *out) {
-    out[0] = a[1] * b[2] - a[2] * b[1];
-    out[1] = a[2] * b[0] - a[0] * b[2];
-    out[2] = a[0] * b[1] - a[1] * b[0];
-}
-
 /* np.minimum(np.maximum(x, 0), 1), NaN propagating */
 static inline double clip01(double x) { return x < 0.0 ? 0.0 : (x > 1.0 ? 1.0 : x); }
 
@@ -147,15 +143,6 @@ static inline double clip01(double x) { return x < 0.0 ? 0.0 : (x > 1.0 ? 1.0 : 
 static inline double clamp(double x, double lo, double hi) {
     double y = (x >= lo || isnan(x)) ? x : lo;
     return (y <= hi || isnan(y)) ? y : hi;
-}
-
-static void matmul44(const double *a, const double *b, double *out) {
-    for (int i = 0; i < 4; i++) {
-        for (int k = 0; k < 4; k++) {
-            out[4 * i + k] = a[4 * i] * b[k] + a[4 * i + 1] * b[4 + k] +
-                             a[4 * i + 2] * b[8 + k] + a[4 * i + 3] * b[12 + k];
-        }
-    }
 }
 
 /* -- segment pairs ------------------------------------------------------------------- */
@@ -1215,15 +1202,6 @@ static int exact_check(Py_buffer *b, Py_ssize_t n, Py_ssize_t n_pairs, Py_ssize_
     return 1;
 }
 
-static int all_finite(const double *x, Py_ssize_t count) {
-    for (Py_ssize_t i = 0; i < count; i++) {
-        if (!isfinite(x[i])) {
-            return 0;
-        }
-    }
-    return 1;
-}
-
 /* exact(...) -> (rows, generic, lower): see the methods table. */
 static PyObject *py_exact(PyObject *self, PyObject *args) {
     Py_buffer b[16]; /* poses ia ib kind radius hl he bc bh | pairs sub d pa pb n local */
@@ -1247,7 +1225,7 @@ static PyObject *py_exact(PyObject *self, PyObject *args) {
     }
     in.P = b[0].buf, in.RAD = b[4].buf, in.HL = b[5].buf, in.HE = b[6].buf;
     in.IA = b[1].buf, in.IB = b[2].buf, in.KIND = b[3].buf;
-    if (!all_finite(in.P, 16 * in.n)) {
+    if (!kd_all_finite(in.P, 16 * in.n)) {
         result = Py_BuildValue("(nnd)", (Py_ssize_t)-1, (Py_ssize_t)0, 0.0);
         goto done;
     }
