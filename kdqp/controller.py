@@ -26,6 +26,7 @@ where the first target puts them), on the Python step.
 from __future__ import annotations
 
 import copy
+import functools
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -301,33 +302,52 @@ class Controller:
 
     def _state(self, q_measured: Array, target_pose: Array | Sequence[Array],
                qd_previous: Array | None, kinematics: Kinematics | None = None) -> StepState:
-        """The planner's state of this tick, from the memory of the Python tick."""
+        """The planner's state of this tick, from the memory of the Python tick (with free
+        joints: where they are, or where the first target puts them)."""
         q = np.asarray(q_measured, dtype=float)
         speeds = self._speeds if qd_previous is None else (
             np.asarray(qd_previous, dtype=float), self._speeds[1])
         kin = self.planner.group.kinematics(q) if kinematics is None else kinematics
-        return StepState(self._k, q, np.zeros(0), kin, self._tools(target_pose),
-                         predicted=self._predicted, previous=self._previous, speeds=speeds)
+        system = self.planner.system
+        if not system.n_free:
+            return StepState(self._k, q, np.zeros(0), kin, self._tools(target_pose),
+                             predicted=self._predicted, previous=self._previous,
+                             speeds=speeds)
+        now = self._chain_poses(target_pose)
+        if self._free is None:
+            self._free = system.initial_free(now)
+        desired, poses, ends = system.desired_for(now, self._free)
+        return StepState(self._k, q, self._free, kin, desired, poses, ends, self._predicted,
+                         self._previous, speeds)
 
     def _python_tick(self, q_measured: Array, target_pose: Array | Sequence[Array],
                      target_twist: Array | Sequence[Array], dt: float,
                      qd_previous: Array | None, wall: float, state: StepState | None = None,
                      context: StepContext | None = None) -> Tick:
         """The tick by the planner's Python step (from ``state`` and ``context`` when the
-        compiled tick built them)."""
-        if self.planner.system.n_free:
-            return self._free_tick(q_measured, target_pose, target_twist, dt, qd_previous,
-                                   wall)
+        compiled tick built them). Free virtual joints move with the robots (their speeds
+        are variables of the step) and are remembered from tick to tick."""
         if state is None:
             state = self._state(q_measured, target_pose, qd_previous)
-        desired = state.desired
-        twists = [np.asarray(target_twist, dtype=float)] * len(desired) if self._grasps \
-            else [np.asarray(v, dtype=float) for v in target_twist]
-        nxt = np.stack([exp6(dt * v) @ d for v, d in zip(twists, desired, strict=True)])
+        system = self.planner.system
+        extra: dict[str, Any] = {}
+        if system.n_free:
+            after = [None if p is None else exp6(dt * v) @ p for p, v in zip(
+                self._chain_poses(target_pose), self._chain_twists(target_twist),
+                strict=True)]
+            nxt, extra["poses"], extra["ends"] = system.desired_for(after, state.free)
+            extra["desired_at"] = functools.partial(system.desired_for, after)
+        else:
+            twists = [np.asarray(target_twist, dtype=float)] * len(state.desired) \
+                if self._grasps else [np.asarray(v, dtype=float) for v in target_twist]
+            nxt = np.stack([exp6(dt * v) @ d for v, d in zip(twists, state.desired,
+                                                             strict=True)])
         record = self.planner.step_to(state, nxt, float(dt), previous_dt=self._previous_dt,
-                                      correct=False, context=context, relax=self.relax)
+                                      correct=False, context=context, relax=self.relax,
+                                      **extra)
         self._remember(record, state.speeds, float(dt))
-        return self._tick(record, state.kinematics[0], desired, wall)
+        tick = self._tick(record, state.kinematics[0], state.desired, wall)
+        return tick if self._free is None else tick._replace(free=self._free.copy())
 
     def _remember(self, record: StepRecord, speeds: tuple[Array | None, Array | None],
                   dt: float) -> None:
@@ -344,64 +364,19 @@ class Controller:
             self._predicted = self._previous = None
         self._previous_dt, self._k = dt, self._k + 1
 
-    def _chain_targets(self, target_pose: Array | Sequence[Array],
-                       target_twist: Array | Sequence[Array], dt: float
-                       ) -> tuple[list[Array | None], list[Array | None]]:
-        """Per virtual chain, its task pose now and after ``dt`` (None: constant)."""
+    def _chain_poses(self, target_pose: Array | Sequence[Array]) -> list[Array | None]:
+        """Per virtual chain, the task pose its target sets (carry: the object's; track:
+        its robot's tool), or ``None`` for a chain of constant pose."""
+        poses = [np.asarray(target_pose, dtype=float)] if self.planner.system.kind == \
+            "carry" else [np.asarray(p, dtype=float) for p in target_pose]
+        return [None if i is None else poses[i] for i in self._target_of]
+
+    def _chain_twists(self, target_twist: Array | Sequence[Array]) -> list[Array]:
+        """Per virtual chain, the twist its target moves with (zero for a constant one)."""
         carry = self.planner.system.kind == "carry"
-        poses = [np.asarray(target_pose, dtype=float)] if carry else \
-            [np.asarray(p, dtype=float) for p in target_pose]
         twists = [np.asarray(target_twist, dtype=float)] if carry else \
             [np.asarray(v, dtype=float) for v in target_twist]
-        now = [None if i is None else poses[i] for i in self._target_of]
-        after = [None if i is None else exp6(dt * twists[i]) @ poses[i]
-                 for i in self._target_of]
-        return now, after
-
-    def _desired(self, chain_poses: Sequence[Array | None], free: Array
-                 ) -> tuple[Array, dict[str, Array], list[Array]]:
-        """Desired tool poses (R×4×4), body poses and chain ends for the chains' task
-        poses and the free joint values (as :meth:`Planner.desired_tools`)."""
-        system = self.planner.system
-        ends = []
-        for c, pose in zip(system.chains, chain_poses, strict=True):
-            task = c.constant if pose is None else pose
-            assert task is not None
-            ends.append(c.chain.end_pose(task, free[c.free_offset:
-                                                    c.free_offset + c.chain.n_free]))
-        poses = system.node_poses(ends)
-        return np.stack([poses[tool_node(r.name)] for r in system.robots]), poses, ends
-
-    def _free_tick(self, q_measured: Array, target_pose: Array | Sequence[Array],
-                   target_twist: Array | Sequence[Array], dt: float,
-                   qd_previous: Array | None, wall: float) -> Tick:
-        """A tick of a system with free virtual joints: they move with the robots (their
-        speeds are variables of the step) and are remembered from tick to tick."""
-        system = self.planner.system
-        now, after = self._chain_targets(target_pose, target_twist, float(dt))
-        if self._free is None:
-            parts = []
-            for c, p in zip(system.chains, now, strict=True):
-                task = c.constant if p is None else p
-                assert task is not None
-                parts.append(c.chain.initial_free(task))
-            self._free = np.concatenate(parts) if parts else np.zeros(0)
-        free = self._free
-        q = np.asarray(q_measured, dtype=float)
-        speeds = self._speeds if qd_previous is None else (
-            np.asarray(qd_previous, dtype=float), self._speeds[1])
-        desired, poses, ends = self._desired(now, free)
-        nxt, poses_next, ends_next = self._desired(after, free)
-        kinematics = self.planner.group.kinematics(q)
-        state = StepState(self._k, q, free, kinematics, desired, poses, ends,
-                          self._predicted, self._previous, speeds)
-        record = self.planner.step_to(
-            state, nxt, float(dt), previous_dt=self._previous_dt, poses=poses_next,
-            ends=ends_next, correct=False, desired_at=lambda f: self._desired(after, f),
-            relax=self.relax)
-        self._remember(record, speeds, float(dt))
-        return self._tick(record, kinematics[0], desired, wall)._replace(
-            free=None if self._free is None else self._free.copy())
+        return [np.zeros(6) if i is None else twists[i] for i in self._target_of]
 
     @property
     def free_joints(self) -> Array | None:

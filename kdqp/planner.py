@@ -298,23 +298,13 @@ class Planner:
         return np.stack([np.broadcast_to(poses[tool_node(r.name)], (k, 4, 4))
                          for r in self.system.robots], axis=1)
 
-    def _ends(self, k: int, free: Array) -> list[Array]:
-        out = []
-        for c, task in zip(self.system.chains, self._task, strict=True):
-            pose = task[k] if task is not None else c.constant
-            assert pose is not None
-            f = free[c.free_offset: c.free_offset + c.chain.n_free]
-            out.append(c.chain.end_pose(pose, f))
-        return out
-
     def desired_tools(self, k: int, free: Array) -> tuple[Array, dict[str, Array],
                                                           list[Array]]:
         """Desired tool poses at sample ``k`` (R×4×4), the body poses and the chain ends."""
         if not self._has_free:
             return self._desired_all[k], {}, []
-        ends = self._ends(k, free)
-        poses = self.system.node_poses(ends)
-        return np.stack([poses[tool_node(r.name)] for r in self.system.robots]), poses, ends
+        return self.system.desired_for([None if task is None else task[k]
+                                        for task in self._task], free)
 
     def initial_state(self, q0: Array) -> StepState:
         """The state at the first sample from joint values ``q0`` (n_joints,)."""
@@ -532,12 +522,10 @@ class Planner:
                             done.residual, done.condition, done.slack,
                             solve_time=done.solve_time, corrections=done.corrections,
                             clearance=clearance)
-        if done.corrections:
-            predicted = previous = x
-        else:
-            predicted, previous = (x if state.previous is None else 2.0 * x - state.previous), x
         record.next_state = StepState(state.k + 1, done.q_next, state.free, done.kinematics,
-                                      nxt, {}, [], predicted, previous, (x, state.speeds[0]))
+                                      nxt, {}, [],
+                                      _prediction(x, done.corrections, state.previous), x,
+                                      (x, state.speeds[0]))
         return record
 
     def _solve_first(self, context: StepContext, state: StepState, targets: Array,
@@ -585,12 +573,9 @@ class Planner:
                               f"(error {error:.3g} left after Newton corrections)")
             return
         record.x = x
-        if record.corrections:
-            predicted = previous = x
-        else:
-            predicted, previous = (x if state.previous is None else 2.0 * x - state.previous), x
+        predicted = _prediction(x, record.corrections, state.previous)
         record.next_state = StepState(state.k + 1, q_next, free_next, kin, desired, poses,
-                                      ends, predicted, previous,
+                                      ends, predicted, x,
                                       (x[: self.n_joints], state.speeds[0]))
 
     def _failed(self, state: StepState, status: str, message: str, tic: float, wall: float,
@@ -724,6 +709,12 @@ class Planner:
         except KdqpError:
             return np.zeros(self.n_joints), clearance
         return x[: self.n_joints], clearance
+
+
+def _prediction(x: Array, corrections: int, previous: Array | None) -> Array:
+    """The speeds predicting the next step's second-order term: linear extrapolation of
+    the last two steps, or the step itself after Newton corrections or at the start."""
+    return x if corrections or previous is None else 2.0 * x - previous
 
 
 def _family(term: Constraint) -> str:

@@ -16,6 +16,7 @@ matrix is the paper's eq. 19 and the network matrix eq. 22.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -124,18 +125,42 @@ class System:
         """Order λ of the screw system (6 spatial, 3 planar)."""
         return 3 if self.planar else 6
 
-    def initial_free(self) -> Array:
-        """Free joint values at the start (n_free,)."""
-        out = [c.chain.initial_free(c.task_pose(self.start)) for c in self.chains]
+    def initial_free(self, task_poses: Sequence[Array | None] | None = None) -> Array:
+        """Free joint values where the task poses put them (n_free,): per chain, its task
+        pose in the tail frame (4×4; ``None``: its constant pose); default: the start."""
+        poses = self._task_poses(self.start) if task_poses is None else task_poses
+        out = [c.chain.initial_free(self._task_or_constant(c, p))
+               for c, p in zip(self.chains, poses, strict=True)]
         return np.concatenate(out) if out else np.zeros(0)
+
+    def _task_poses(self, t: float) -> list[Array | None]:
+        return [None if c.trajectory is None else c.trajectory.poses(t)[0]
+                for c in self.chains]
+
+    @staticmethod
+    def _task_or_constant(chain: TaskChain, pose: Array | None) -> Array:
+        task = chain.constant if pose is None else pose
+        assert task is not None
+        return task
+
+    def ends_for(self, task_poses: Sequence[Array | None], free: Array) -> list[Array]:
+        """Desired end pose of every chain in its tail frame (4×4 each) for its task pose
+        (4×4 in the tail frame; ``None``: its constant pose) and the free joint values."""
+        return [c.chain.end_pose(self._task_or_constant(c, p),
+                                 free[c.free_offset: c.free_offset + c.chain.n_free])
+                for c, p in zip(self.chains, task_poses, strict=True)]
 
     def chain_ends(self, t: float, free: Array) -> list[Array]:
         """Desired end pose of every chain in its tail frame at ``t`` (4×4 each)."""
-        out = []
-        for c in self.chains:
-            f = free[c.free_offset: c.free_offset + c.chain.n_free]
-            out.append(c.chain.end_pose(c.task_pose(t), f))
-        return out
+        return self.ends_for(self._task_poses(t), free)
+
+    def desired_for(self, task_poses: Sequence[Array | None], free: Array
+                    ) -> tuple[Array, dict[str, Array], list[Array]]:
+        """Desired tool poses (R×4×4, world), every body's pose and the chain ends for the
+        chains' task poses (``None``: constant) and the free joint values."""
+        ends = self.ends_for(task_poses, free)
+        poses = self.node_poses(ends)
+        return np.stack([poses[tool_node(r.name)] for r in self.robots]), poses, ends
 
     def node_poses(self, ends: list[Array]) -> dict[str, Array]:
         """World pose of every body, composed along the tree of virtual chains."""
@@ -159,8 +184,7 @@ class System:
 
     def desired_tools(self, t: float, free: Array) -> list[Array]:
         """Desired tool pose of every robot at ``t`` for the given free values."""
-        poses = self.node_poses(self.chain_ends(t, free))
-        return [poses[tool_node(r.name)] for r in self.robots]
+        return list(self.desired_for(self._task_poses(t), free)[0])
 
     def tail_pose(self, chain: int, poses: dict[str, Array]) -> Array:
         """World pose of a chain's tail body."""
