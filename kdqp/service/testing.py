@@ -173,3 +173,11 @@ class LoopThread:
         """An httpx client over the app in process (create and use it on the loop)."""
         return httpx.AsyncClient(transport=httpx.ASGITransport(app=self.app),
                                  base_url="http://127.0.0.1", **kwargs)
+
+    def request(self, method: str, path: str, **kwargs: Any) -> httpx.Response:
+        """One request to the app in process, from this (calling) thread."""
+        async def go() -> httpx.Response:
+            async with self.client() as client:
+                return await client.request(method, path, **kwargs)
+
+        return self.run(go())

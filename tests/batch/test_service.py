@@ -27,17 +27,9 @@ def harness() -> Iterator[LoopThread]:
         yield h
 
 
-def call(h: LoopThread, method: str, path: str, **kwargs: Any) -> httpx.Response:
-    async def go() -> httpx.Response:
-        async with h.client() as client:
-            return await client.request(method, path, **kwargs)
-
-    return h.run(go())
-
-
 def wait_done(h: LoopThread, batch_id: str) -> dict[str, Any]:
     for _ in range(600):
-        view: dict[str, Any] = call(h, "GET", f"/v1/batches/{batch_id}").json()
+        view: dict[str, Any] = h.request("GET", f"/v1/batches/{batch_id}").json()
         if view["state"] != "running":
             return view
         time.sleep(0.1)
@@ -48,7 +40,7 @@ def test_batch_answers_every_request_like_the_plan_route(harness: LoopThread) ->
     good = short_request() | {"id": "good"}
     too_long = short_request() | {"dt": 1e-4, "id": "long"}  # 62833 samples > 5000
     bad = {"robots": [], "id": 3}
-    r = call(harness, "POST", "/v1/batches", json=[good, too_long, bad, [1]], headers=JSON)
+    r = harness.request("POST", "/v1/batches", json=[good, too_long, bad, [1]], headers=JSON)
     assert r.status_code == 202, r.text
     view = r.json()
     assert view["total"] == 4 and view["executor"] == "local"
@@ -56,7 +48,7 @@ def test_batch_answers_every_request_like_the_plan_route(harness: LoopThread) ->
     final = wait_done(harness, view["id"])
     assert final["state"] == "done" and final["done"] == 4
     assert final["counts"] == {"ok": 1, "error": 3}
-    lines = call(harness, "GET", view["results"]).text.splitlines()
+    lines = harness.request("GET", view["results"]).text.splitlines()
     records = {rec["index"]: rec for rec in map(json.loads, lines)}
     assert sorted(records) == [0, 1, 2, 3]
     assert [records[i]["id"] for i in range(4)] == ["good", "long", 3, None]
@@ -69,11 +61,11 @@ def test_batch_answers_every_request_like_the_plan_route(harness: LoopThread) ->
 
 def test_ndjson_body_and_bad_lines(harness: LoopThread) -> None:
     body = (json.dumps(short_request()) + "\n\n{oops\n").encode()
-    r = call(harness, "POST", "/v1/batches", content=body, headers=NDJSON)
+    r = harness.request("POST", "/v1/batches", content=body, headers=NDJSON)
     assert r.status_code == 202, r.text
     final = wait_done(harness, r.json()["id"])
     assert final["total"] == 2 and final["counts"] == {"ok": 1, "error": 1}
-    lines = call(harness, "GET", final["results"]).text.splitlines()
+    lines = harness.request("GET", final["results"]).text.splitlines()
     bad = next(rec for rec in map(json.loads, lines) if rec["status"] == "error")
     assert bad["index"] == 1 and bad["error"]["message"].startswith("line 3: invalid JSON")
 
@@ -88,16 +80,16 @@ def test_ndjson_body_and_bad_lines(harness: LoopThread) -> None:
 def test_bad_batches_are_refused_whole(harness: LoopThread, body: bytes,
                                        headers: dict[str, str], status: int,
                                        kind: str) -> None:
-    r = call(harness, "POST", "/v1/batches", content=body, headers=headers)
+    r = harness.request("POST", "/v1/batches", content=body, headers=headers)
     assert r.status_code == status and r.json()["error"]["type"] == kind
 
 
 def test_unknown_batch_is_404_and_cancel_stops_a_batch(harness: LoopThread) -> None:
-    assert call(harness, "GET", "/v1/batches/nope").status_code == 404
-    assert call(harness, "GET", "/v1/batches/nope/results").status_code == 404
+    assert harness.request("GET", "/v1/batches/nope").status_code == 404
+    assert harness.request("GET", "/v1/batches/nope/results").status_code == 404
     slow = [short_request() | {"dt": 2e-3}] * 5  # 3142 samples each
-    r = call(harness, "POST", "/v1/batches", json=slow, headers=JSON)
-    view = call(harness, "DELETE", f"/v1/batches/{r.json()['id']}").json()
+    r = harness.request("POST", "/v1/batches", json=slow, headers=JSON)
+    view = harness.request("DELETE", f"/v1/batches/{r.json()['id']}").json()
     assert view["state"] == "cancelled" and view["done"] < 5
 
 

@@ -8,7 +8,6 @@ import time
 from collections.abc import Iterator
 from typing import Any
 
-import httpx
 import pytest
 
 import kdqp
@@ -35,20 +34,12 @@ def expected() -> PlanResult:
     return kdqp.plan(REQUEST)
 
 
-def call(h: LoopThread, method: str, path: str, **kwargs: Any) -> httpx.Response:
-    async def go() -> httpx.Response:
-        async with h.client() as client:
-            return await client.request(method, path, **kwargs)
-
-    return h.run(go())
-
-
 def finished_job(h: LoopThread, hook: str | None = None) -> tuple[str, dict[str, Any]]:
     headers = {TEST_HOOK_HEADER: hook} if hook else {}
-    job_id = call(h, "POST", "/v1/plans", json=REQUEST, headers=headers).json()["id"]
+    job_id = h.request("POST", "/v1/plans", json=REQUEST, headers=headers).json()["id"]
     deadline = time.monotonic() + 60
     while time.monotonic() < deadline:
-        job = call(h, "GET", f"/v1/plans/{job_id}").json()
+        job = h.request("GET", f"/v1/plans/{job_id}").json()
         if job["state"] in ("done", "failed", "cancelled"):
             return job_id, job
         time.sleep(0.02)
@@ -56,14 +47,14 @@ def finished_job(h: LoopThread, hook: str | None = None) -> tuple[str, dict[str,
 
 
 def test_plan_as_joint_trajectories(harness: LoopThread, expected: PlanResult) -> None:
-    r = call(harness, "POST", "/v1/plan?format=joint_trajectory", json=REQUEST)
+    r = harness.request("POST", "/v1/plan?format=joint_trajectory", json=REQUEST)
     assert r.status_code == 200 and r.headers["content-type"] == "application/json"
     assert r.headers[STATUS_HEADER] == "ok"
     assert r.json() == export.to_joint_trajectories(expected)
 
 
 def test_plan_as_one_robots_csv(harness: LoopThread, expected: PlanResult) -> None:
-    r = call(harness, "POST", "/v1/plan?format=csv&robot=right", json=REQUEST)
+    r = harness.request("POST", "/v1/plan?format=csv&robot=right", json=REQUEST)
     assert r.status_code == 200 and r.headers["content-type"].startswith("text/csv")
     assert r.text == export.to_csv(expected, "right")
     rows = list(csv.reader(io.StringIO(r.text)))
@@ -71,7 +62,7 @@ def test_plan_as_one_robots_csv(harness: LoopThread, expected: PlanResult) -> No
 
 
 def test_plan_without_format_is_unchanged(harness: LoopThread, expected: PlanResult) -> None:
-    r = call(harness, "POST", "/v1/plan", json=REQUEST)
+    r = harness.request("POST", "/v1/plan", json=REQUEST)
     assert r.status_code == 200 and STATUS_HEADER not in r.headers
     assert r.json()["robots"][0]["q"] == expected.robots[0].q
 
@@ -81,7 +72,7 @@ def test_plan_without_format_is_unchanged(harness: LoopThread, expected: PlanRes
     ("format=joint_trajectory&robot=nope", "robot"), ("format=csv&robot=" + "x" * 200, "robot"),
 ])
 def test_plan_format_errors_are_422(harness: LoopThread, query: str, field: str) -> None:
-    r = call(harness, "POST", f"/v1/plan?{query}", json=REQUEST)
+    r = harness.request("POST", f"/v1/plan?{query}", json=REQUEST)
     assert r.status_code == 422, r.text
     error = r.json()["error"]
     assert error["field"] == field and error["type"] == "RequestError"
@@ -91,28 +82,28 @@ def test_plan_format_errors_are_422(harness: LoopThread, query: str, field: str)
 def test_job_result_formats(harness: LoopThread, expected: PlanResult) -> None:
     job_id, job = finished_job(harness)
     assert job["state"] == "done"
-    r = call(harness, "GET", f"/v1/plans/{job_id}?format=joint_trajectory&robot=left")
+    r = harness.request("GET", f"/v1/plans/{job_id}?format=joint_trajectory&robot=left")
     assert r.status_code == 200 and r.headers[STATUS_HEADER] == "ok"
     assert r.json() == export.to_joint_trajectory(expected, "left")
-    r = call(harness, "GET", f"/v1/plans/{job_id}", params={"format": "csv", "robot": "left"})
+    r = harness.request("GET", f"/v1/plans/{job_id}", params={"format": "csv", "robot": "left"})
     assert r.status_code == 200 and r.text == export.to_csv(expected, "left")
-    assert call(harness, "GET", f"/v1/plans/{job_id}").json()["result"]["status"] == "ok"
+    assert harness.request("GET", f"/v1/plans/{job_id}").json()["result"]["status"] == "ok"
 
 
 def test_job_format_errors(harness: LoopThread) -> None:
     job_id, _ = finished_job(harness)
-    r = call(harness, "GET", f"/v1/plans/{job_id}?format=pdf")
+    r = harness.request("GET", f"/v1/plans/{job_id}?format=pdf")
     assert r.status_code == 422 and r.json()["error"]["field"] == "format"
-    r = call(harness, "GET", f"/v1/plans/{job_id}?format=csv")
+    r = harness.request("GET", f"/v1/plans/{job_id}?format=csv")
     assert r.status_code == 422 and r.json()["error"]["field"] == "robot"
-    r = call(harness, "GET", "/v1/plans/0123456789abcdef?format=csv")
+    r = harness.request("GET", "/v1/plans/0123456789abcdef?format=csv")
     assert r.status_code == 404
 
 
 def test_running_job_with_format_is_409(harness: LoopThread) -> None:
     headers = {TEST_HOOK_HEADER: "sleep:1.5"}
-    job_id = call(harness, "POST", "/v1/plans", json=REQUEST, headers=headers).json()["id"]
-    r = call(harness, "GET", f"/v1/plans/{job_id}?format=joint_trajectory")
+    job_id = harness.request("POST", "/v1/plans", json=REQUEST, headers=headers).json()["id"]
+    r = harness.request("GET", f"/v1/plans/{job_id}?format=joint_trajectory")
     assert r.status_code == 409, r.text
     assert r.json()["error"]["type"] == "JobNotDone"
-    call(harness, "DELETE", f"/v1/plans/{job_id}")
+    harness.request("DELETE", f"/v1/plans/{job_id}")

@@ -50,17 +50,9 @@ def harness() -> Iterator[LoopThread]:
         yield h
 
 
-def call(h: LoopThread, method: str, path: str, **kwargs: Any) -> httpx.Response:
-    async def go() -> httpx.Response:
-        async with h.client() as client:
-            return await client.request(method, path, **kwargs)
-
-    return h.run(go())
-
-
 def post_raw(h: LoopThread, body: bytes, path: str = "/v1/plan",
              headers: dict[str, str] | None = None) -> httpx.Response:
-    return call(h, "POST", path, content=body, headers=JSON if headers is None else headers)
+    return h.request("POST", path, content=body, headers=JSON if headers is None else headers)
 
 
 def wait_job(h: LoopThread, job_id: str, timeout: float = 30.0) -> list[dict[str, Any]]:
@@ -68,7 +60,7 @@ def wait_job(h: LoopThread, job_id: str, timeout: float = 30.0) -> list[dict[str
     seen = []
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
-        job = call(h, "GET", f"/v1/plans/{job_id}").json()
+        job = h.request("GET", f"/v1/plans/{job_id}").json()
         seen.append(job)
         if job["state"] in ("done", "failed", "cancelled"):
             return seen
@@ -87,9 +79,9 @@ def error_of(response: httpx.Response) -> dict[str, Any]:
 
 
 def test_health_info_robots(harness: LoopThread) -> None:
-    health = call(harness, "GET", "/v1/health").json()
+    health = harness.request("GET", "/v1/health").json()
     assert health["status"] == "ok" and health["workers"] == 2 and health["alive"] == 2
-    info = call(harness, "GET", "/v1/info").json()
+    info = harness.request("GET", "/v1/info").json()
     assert info["version"] == kdqp.__version__
     assert "daqp" in info["backends"]
     assert info["limits"]["max_robots"] == 3 and info["limits"]["max_samples"] == 5000
@@ -98,20 +90,20 @@ def test_health_info_robots(harness: LoopThread) -> None:
     assert info["limits"]["worker_memory_mb"] == 2048
     assert info["limits"]["compile_workers"] == 1
     assert info["auth"] is False
-    names = call(harness, "GET", "/v1/robots").json()["robots"]
+    names = harness.request("GET", "/v1/robots").json()["robots"]
     assert "roboturb" in names
-    spec = call(harness, "GET", "/v1/robots/roboturb").json()
+    spec = harness.request("GET", "/v1/robots/roboturb").json()
     assert spec["name"] == "roboturb" and len(spec["joints"]) == 7
     # the fragment is usable as robots[i] of a request
     req = small_request()
     req["robots"][0] = {**spec, "name": "left", "base": req["robots"][0]["base"]}
     kdqp.parse_request(req)
-    missing = call(harness, "GET", "/v1/robots/nope")
+    missing = harness.request("GET", "/v1/robots/nope")
     assert missing.status_code == 404 and error_of(missing)["type"] == "NotFound"
 
 
 def test_openapi_has_paper_example(harness: LoopThread) -> None:
-    doc = call(harness, "GET", "/openapi.json").json()
+    doc = harness.request("GET", "/openapi.json").json()
     body = doc["paths"]["/v1/plan"]["post"]["requestBody"]["content"]["application/json"]
     assert body["schema"] == {"$ref": "#/components/schemas/PlanRequest"}
     assert body["examples"]["paper"]["value"] == paper_request()
@@ -123,7 +115,7 @@ def test_openapi_has_paper_example(harness: LoopThread) -> None:
 
 def test_plan_matches_in_process(harness: LoopThread) -> None:
     request = small_request(dt=0.05)
-    response = call(harness, "POST", "/v1/plan", json=request)
+    response = harness.request("POST", "/v1/plan", json=request)
     assert response.status_code == 200, response.text
     remote = kdqp.PlanResult.model_validate_json(response.content).arrays()
     local = kdqp.plan(request).arrays()
@@ -155,7 +147,7 @@ def _urdf_track_request(text: str) -> dict[str, Any]:
 def test_plan_with_inline_urdf(harness: LoopThread) -> None:
     """The URDF travels as text; the server converts it and plans as in process."""
     request = _urdf_track_request(_chain_urdf(7))
-    response = call(harness, "POST", "/v1/plan", json=request)
+    response = harness.request("POST", "/v1/plan", json=request)
     assert response.status_code == 200, response.text
     remote = kdqp.PlanResult.model_validate_json(response.content).arrays()
     local = kdqp.plan(request).arrays()
@@ -165,7 +157,7 @@ def test_plan_with_inline_urdf(harness: LoopThread) -> None:
     # A broken URDF or a path instead of text: 422 naming the field, no file is opened.
     for bad, part in (("<robot name='x'><link name='l0'/>", "robots[0].urdf"),
                       ("/etc/passwd", "robots[0].urdf")):
-        r = call(harness, "POST", "/v1/plan", json=request | {"robots": [
+        r = harness.request("POST", "/v1/plan", json=request | {"robots": [
             request["robots"][0] | {"urdf": bad}]})
         assert r.status_code == 422, r.text
         assert error_of(r)["field"].startswith(part)
@@ -176,7 +168,7 @@ def test_infeasible_is_200_with_partial_trajectory(harness: LoopThread) -> None:
     for robot in request["robots"]:
         for joint in robot["joints"]:
             joint["max_velocity"] = 1e-3
-    response = call(harness, "POST", "/v1/plan", json=request)
+    response = harness.request("POST", "/v1/plan", json=request)
     assert response.status_code == 200
     body = response.json()
     assert body["status"] == "infeasible" and body["failed_step"] == 0
@@ -186,12 +178,12 @@ def test_infeasible_is_200_with_partial_trajectory(harness: LoopThread) -> None:
 def test_planner_error_is_422(harness: LoopThread) -> None:
     request = small_request()
     request["solver"]["backend"] = "no-such-solver"
-    err = error_of(r := call(harness, "POST", "/v1/plan", json=request))
+    err = error_of(r := harness.request("POST", "/v1/plan", json=request))
     assert r.status_code == 422 and err["type"] == "RequestError"
     assert err["field"] == "solver.backend"
     request = small_request()
     request["robots"][0]["q0"] = [5.0] * 7  # outside the limits
-    err = error_of(r := call(harness, "POST", "/v1/plan", json=request))
+    err = error_of(r := harness.request("POST", "/v1/plan", json=request))
     assert r.status_code == 422 and err["type"] in ("JointLimitError", "RequestError")
     assert err["field"].startswith("robots[0].q0")
 
@@ -202,13 +194,13 @@ def test_planner_error_is_422(harness: LoopThread) -> None:
 def test_validation_error_names_field(harness: LoopThread) -> None:
     request = small_request()
     request["robots"][0]["joints"][1]["axis"] = [0.0, 0.0]
-    r = call(harness, "POST", "/v1/plan", json=request)
+    r = harness.request("POST", "/v1/plan", json=request)
     err = error_of(r)
     assert r.status_code == 422
     assert err["type"] == "RequestError" and err["field"] == "robots[0].joints[1].axis"
     request = small_request()
     request["surprise"] = 1
-    err = error_of(r := call(harness, "POST", "/v1/plan", json=request))
+    err = error_of(r := harness.request("POST", "/v1/plan", json=request))
     assert r.status_code == 422 and err["field"] == "surprise"
 
 
@@ -236,7 +228,7 @@ def test_non_finite_deep_field_is_named(harness: LoopThread) -> None:
 def test_non_finite_strings_rejected_without_echo(harness: LoopThread, value: str) -> None:
     request = small_request()
     request["robots"][1]["joints"][0]["upper"] = value
-    r = call(harness, "POST", "/v1/plan", json=request)
+    r = harness.request("POST", "/v1/plan", json=request)
     assert r.status_code == 422
     assert error_of(r)["field"] == "robots[1].joints[0].upper"
     assert value.lower() not in r.text.lower()
@@ -307,9 +299,9 @@ def test_unparsable_declared_body_is_422() -> None:
 
 
 def test_method_not_allowed_and_unknown_route(harness: LoopThread) -> None:
-    r = call(harness, "GET", "/v1/plan")
+    r = harness.request("GET", "/v1/plan")
     assert r.status_code == 405 and error_of(r)["type"] == "MethodNotAllowed"
-    r = call(harness, "GET", "/nowhere")
+    r = harness.request("GET", "/nowhere")
     assert r.status_code == 404 and error_of(r)["type"] == "NotFound"
 
 
@@ -328,7 +320,7 @@ def test_body_limit_when_streamed(harness: LoopThread) -> None:
         for _ in range(20):
             yield b" " * 100_000
 
-    r = call(harness, "POST", "/v1/plan", content=chunks(), headers=JSON)
+    r = harness.request("POST", "/v1/plan", content=chunks(), headers=JSON)
     assert r.status_code == 413 and error_of(r)["limit"] == "max_body_bytes"
 
 
@@ -376,7 +368,7 @@ def _mesh(n: int) -> dict[str, Any]:
 def test_count_limits(harness: LoopThread, mutate: Any, limit: str, field: str) -> None:
     request = small_request()
     mutate(request)
-    r = call(harness, "POST", "/v1/plan", json=request)
+    r = harness.request("POST", "/v1/plan", json=request)
     assert r.status_code == 413, r.text
     err = error_of(r)
     assert err["type"] == "LimitExceeded" and err["limit"] == limit and err["field"] == field
@@ -419,7 +411,7 @@ def test_track_task_waypoints_summed(harness: LoopThread) -> None:
     trajectory["poses"] = [trajectory["poses"][0]] * 300
     request["task"] = {"kind": "track", "tools": [{"robot": "left", "trajectory": trajectory},
                                                   {"robot": "right", "trajectory": trajectory}]}
-    r = call(harness, "POST", "/v1/plan", json=request)
+    r = harness.request("POST", "/v1/plan", json=request)
     assert r.status_code == 413
     assert error_of(r)["field"] == "task.tools[1].trajectory.times"
 
@@ -428,7 +420,7 @@ def test_jobs_share_the_limits(harness: LoopThread) -> None:
     r = post_raw(harness, b" " * 1_000_001, path="/v1/plans")
     assert r.status_code == 413 and error_of(r)["limit"] == "max_body_bytes"
     request = small_request(dt=0.001)
-    r = call(harness, "POST", "/v1/plans", json=request)
+    r = harness.request("POST", "/v1/plans", json=request)
     assert r.status_code == 413 and error_of(r)["limit"] == "max_samples"
     text = json.dumps(small_request()).replace('"dt": 0.1', '"dt": Infinity')
     r = post_raw(harness, text.encode(), path="/v1/plans")
@@ -465,7 +457,7 @@ def test_sample_limit_is_the_planners_count() -> None:
 def test_catch_all_returns_structured_503(harness: LoopThread,
                                          caplog: pytest.LogCaptureFixture) -> None:
     with caplog.at_level(logging.ERROR, logger="kdqp.service"):
-        r = call(harness, "GET", "/v1/_test/raise")
+        r = harness.request("GET", "/v1/_test/raise")
     assert r.status_code == 503
     rid = r.headers["X-Request-Id"]
     assert error_of(r) == {"type": "InternalError", "message": INTERNAL_MESSAGE,
@@ -479,11 +471,11 @@ def test_catch_all_returns_structured_503(harness: LoopThread,
 def test_request_id_given_or_made(harness: LoopThread,
                                   caplog: pytest.LogCaptureFixture) -> None:
     with caplog.at_level(logging.INFO, logger="kdqp.service"):
-        mine = call(harness, "GET", "/v1/health", headers={"X-Request-Id": "abc-123"})
+        mine = harness.request("GET", "/v1/health", headers={"X-Request-Id": "abc-123"})
     assert mine.headers["X-Request-Id"] == "abc-123"
     lines = [r.getMessage() for r in caplog.records if "abc-123" in r.getMessage()]
     assert len(lines) == 1 and "GET /v1/health 200" in lines[0]  # one line per request
-    made = [call(harness, "GET", "/v1/health", headers={"X-Request-Id": bad})
+    made = [harness.request("GET", "/v1/health", headers={"X-Request-Id": bad})
             .headers["X-Request-Id"] for bad in ("", "a b\n", "x" * 65)]
     assert len(set(made)) == 3 and all(re.fullmatch(r"[0-9a-f]{32}", m) for m in made)
     refused = post_raw(harness, b" " * 1_000_001)  # answered by the middleware itself
@@ -517,7 +509,7 @@ def test_client_disconnect_is_one_info_line(harness: LoopThread,
     assert "disconnected" in mine[0].getMessage()
     assert not [r for r in caplog.records if r.levelno >= logging.WARNING]
     assert sent == []
-    assert call(harness, "GET", "/v1/health").json()["queued"] == 0
+    assert harness.request("GET", "/v1/health").json()["queued"] == 0
 
 
 def test_errors_echo_little_input(harness: LoopThread) -> None:
@@ -527,7 +519,7 @@ def test_errors_echo_little_input(harness: LoopThread) -> None:
     value = small_request()
     value["solver"]["backend"] = "b" * 300_000
     for request in (key, value):
-        r = call(harness, "POST", "/v1/plan", json=request)
+        r = harness.request("POST", "/v1/plan", json=request)
         assert r.status_code == 422 and len(r.content) < 600, r.text[:300]
         err = error_of(r)
         assert len(err["field"]) <= 100 and len(err["message"]) <= 200
@@ -536,13 +528,13 @@ def test_errors_echo_little_input(harness: LoopThread) -> None:
 
 def test_unexpected_worker_exception_is_structured(harness: LoopThread) -> None:
     """The same 503 InternalError as the app's: the id only, never the exception text."""
-    r = call(harness, "POST", "/v1/plan", json=small_request(),
+    r = harness.request("POST", "/v1/plan", json=small_request(),
              headers={"X-Kdqp-Test-Hook": "raise", "X-Request-Id": "worker-raise-1"})
     assert r.status_code == 503 and "Retry-After" not in r.headers
     assert error_of(r) == {"type": "InternalError", "message": INTERNAL_MESSAGE,
                            "field": None, "request_id": "worker-raise-1"}
     assert "simulated" not in r.text and "RuntimeError" not in r.text
-    job = call(harness, "POST", "/v1/plans", json=small_request(),
+    job = harness.request("POST", "/v1/plans", json=small_request(),
                headers={"X-Kdqp-Test-Hook": "raise", "X-Request-Id": "job-raise-1"}).json()
     failed = wait_job(harness, job["id"])[-1]
     assert failed["state"] == "failed" and failed["error_status"] == 503
@@ -622,13 +614,13 @@ def test_test_hooks_off_by_default() -> None:
 
 
 def test_crash_is_structured_and_worker_replaced(harness: LoopThread) -> None:
-    r = call(harness, "POST", "/v1/plan", json=small_request(),
+    r = harness.request("POST", "/v1/plan", json=small_request(),
              headers={"X-Kdqp-Test-Hook": "crash"})
     assert r.status_code == 503 and r.headers["Retry-After"] == "1"
     assert error_of(r)["type"] == "WorkerCrashed"
-    r = call(harness, "POST", "/v1/plan", json=small_request())
+    r = harness.request("POST", "/v1/plan", json=small_request())
     assert r.status_code == 200 and r.json()["status"] == "ok"
-    assert call(harness, "GET", "/v1/health").json()["crashes"] >= 1
+    assert harness.request("GET", "/v1/health").json()["crashes"] >= 1
 
 
 def test_queue_full_is_503_with_retry_after(harness: LoopThread) -> None:
@@ -675,7 +667,7 @@ def test_overload_answered_before_parsing(harness: LoopThread) -> None:
         assert r.headers["Retry-After"] == "1"
     assert media.status_code == 415 and big.status_code == 413
     assert compilers.runs - before == 4  # the refused requests were never decoded nor compiled
-    health = call(harness, "GET", "/v1/health").json()
+    health = harness.request("GET", "/v1/health").json()
     assert health["busy"] == 0 and health["queued"] == 0  # every place was given back
 
 
@@ -684,7 +676,7 @@ def test_refused_admissions_give_their_place_back(harness: LoopThread) -> None:
     bad["dt"] = -1
     for body in (bad, small_request(dt=0.0001)):  # 422, then 413 (max_samples)
         for path in ("/v1/plan", "/v1/plans"):
-            assert call(harness, "POST", path, json=body).status_code in (413, 422)
+            assert harness.request("POST", path, json=body).status_code in (413, 422)
     assert harness.app.state.service.pool.stats()["queued"] == 0
     assert harness.app.state.service.pool._pending == 0
 
@@ -698,12 +690,12 @@ def test_requests_are_compiled_in_a_worker_process(harness: LoopThread,
     monkeypatch.setattr(admission, "validate_plan_request", in_the_server)
     compilers = harness.app.state.service.compilers
     before = compilers.runs
-    assert call(harness, "POST", "/v1/plan", json=small_request(dt=0.5)).status_code == 200
-    job = call(harness, "POST", "/v1/plans", json=small_request(dt=0.5))
+    assert harness.request("POST", "/v1/plan", json=small_request(dt=0.5)).status_code == 200
+    job = harness.request("POST", "/v1/plans", json=small_request(dt=0.5))
     assert job.status_code == 202
     bad = small_request()
     bad["dt"] = -1
-    refused = call(harness, "POST", "/v1/plan", json=bad)
+    refused = harness.request("POST", "/v1/plan", json=bad)
     assert refused.status_code == 422 and error_of(refused)["field"] == "dt"
     assert compilers.runs - before == 3
     (pid,) = [w.pid for w in compilers._workers]
@@ -715,7 +707,7 @@ def test_requests_are_compiled_in_a_worker_process(harness: LoopThread,
 def test_admission_deadline() -> None:
     """A request whose check outlives KDQP_COMPILE_TIMEOUT_S is a 504 naming it."""
     with LoopThread(Settings(workers=1, compile_timeout_s=0.001)) as h:
-        r = call(h, "POST", "/v1/plan", json=small_request())
+        r = h.request("POST", "/v1/plan", json=small_request())
         assert r.status_code == 504, r.text
         err = error_of(r)
         assert err["type"] == "PlanTimeout" and "KDQP_COMPILE_TIMEOUT_S" in err["message"]
@@ -732,21 +724,21 @@ def test_worker_memory_cap() -> None:
         with open(f"/proc/{worker.pid}/limits") as f:
             line = next(x for x in f if x.startswith("Max address space"))
         assert line.split()[3] == str(900 * 2**20)
-        fits = call(h, "POST", "/v1/plan", json=small_request(dt=0.5),
+        fits = h.request("POST", "/v1/plan", json=small_request(dt=0.5),
                     headers={"X-Kdqp-Test-Hook": "alloc:100"})
         assert fits.status_code == 200 and pool.replaced == 0
-        r = call(h, "POST", "/v1/plan", json=small_request(dt=0.5),
+        r = h.request("POST", "/v1/plan", json=small_request(dt=0.5),
                  headers={"X-Kdqp-Test-Hook": "alloc:4000"})
         assert r.status_code == 413, r.text
         err = error_of(r)
         assert err["type"] == "LimitExceeded" and err["limit"] == "worker_memory_mb"
         assert "KDQP_WORKER_MEMORY_MB" in err["message"] and "900" in err["message"]
         assert pool.replaced == 1 and pool.crashes == 0
-        job = call(h, "POST", "/v1/plans", json=small_request(dt=0.5),
+        job = h.request("POST", "/v1/plans", json=small_request(dt=0.5),
                    headers={"X-Kdqp-Test-Hook": "alloc:4000"}).json()
         failed = wait_job(h, job["id"])[-1]
         assert failed["error_status"] == 413 and failed["error"]["limit"] == "worker_memory_mb"
-        ok = call(h, "POST", "/v1/plan", json=small_request(dt=0.5))
+        ok = h.request("POST", "/v1/plan", json=small_request(dt=0.5))
         assert ok.status_code == 200 and ok.json()["status"] == "ok"
         assert pool.replaced == 2 and worker.pid not in {w.pid for w in pool._workers}
 
@@ -756,7 +748,7 @@ def test_worker_memory_cap() -> None:
 
 def test_job_progress_then_result(harness: LoopThread) -> None:
     request = small_request(dt=0.02)
-    r = call(harness, "POST", "/v1/plans", json=request)
+    r = harness.request("POST", "/v1/plans", json=request)
     assert r.status_code == 202
     job = r.json()
     assert r.headers["Location"] == f"/v1/plans/{job['id']}"
@@ -777,53 +769,53 @@ def test_job_progress_then_result(harness: LoopThread) -> None:
 
 
 def test_job_errors_unknown_and_cancel(harness: LoopThread) -> None:
-    r = call(harness, "GET", "/v1/plans/0123")
+    r = harness.request("GET", "/v1/plans/0123")
     assert r.status_code == 404 and error_of(r)["type"] == "NotFound"
     bad = small_request()
     bad["dt"] = -1
-    assert call(harness, "POST", "/v1/plans", json=bad).status_code == 422
+    assert harness.request("POST", "/v1/plans", json=bad).status_code == 422
     request = small_request()
     request["solver"]["backend"] = "no-such-solver"  # refused at admission
-    r = call(harness, "POST", "/v1/plans", json=request)
+    r = harness.request("POST", "/v1/plans", json=request)
     assert r.status_code == 422 and error_of(r)["field"] == "solver.backend"
     request = small_request()  # valid, but out of reach: fails in the worker
     for pose in request["task"]["trajectory"]["poses"]:
         pose["position"][0] += 5.0
-    job = wait_job(harness, call(harness, "POST", "/v1/plans", json=request).json()["id"])[-1]
+    job = wait_job(harness, harness.request("POST", "/v1/plans", json=request).json()["id"])[-1]
     assert job["state"] == "failed" and job["error_status"] == 422
     assert job["error"]["type"] == "UnreachableError"
-    slow = call(harness, "POST", "/v1/plans", json=small_request(),
+    slow = harness.request("POST", "/v1/plans", json=small_request(),
                 headers={"X-Kdqp-Test-Hook": "sleep:30"}).json()
     time.sleep(0.3)
-    cancelled = call(harness, "DELETE", f"/v1/plans/{slow['id']}").json()
+    cancelled = harness.request("DELETE", f"/v1/plans/{slow['id']}").json()
     assert cancelled["state"] == "cancelled"
-    r = call(harness, "POST", "/v1/plan", json=small_request())
+    r = harness.request("POST", "/v1/plan", json=small_request())
     assert r.status_code == 200
 
 
 def test_job_cap_evicts_finished_first(harness: LoopThread) -> None:
     ids = []
     for _ in range(4):
-        r = call(harness, "POST", "/v1/plans", json=small_request(dt=0.5))
+        r = harness.request("POST", "/v1/plans", json=small_request(dt=0.5))
         assert r.status_code == 202
         ids.append(r.json()["id"])
         assert wait_job(harness, ids[-1])[-1]["state"] == "done"
-    r = call(harness, "POST", "/v1/plans", json=small_request(dt=0.5))
+    r = harness.request("POST", "/v1/plans", json=small_request(dt=0.5))
     assert r.status_code == 202
-    assert call(harness, "GET", "/v1/health").json()["jobs"] <= 4
-    assert call(harness, "GET", f"/v1/plans/{ids[0]}").status_code == 404
+    assert harness.request("GET", "/v1/health").json()["jobs"] <= 4
+    assert harness.request("GET", f"/v1/plans/{ids[0]}").status_code == 404
 
 
 def test_job_cap_full_of_unfinished_is_503() -> None:
     settings = Settings(workers=1, queue_size=5, max_jobs=1, test_hooks=True)
     with LoopThread(settings) as h:
-        first = call(h, "POST", "/v1/plans", json=small_request(),
+        first = h.request("POST", "/v1/plans", json=small_request(),
                      headers={"X-Kdqp-Test-Hook": "sleep:5"})
         assert first.status_code == 202
-        r = call(h, "POST", "/v1/plans", json=small_request())
+        r = h.request("POST", "/v1/plans", json=small_request())
         assert r.status_code == 503 and "Retry-After" in r.headers
         assert "KDQP_MAX_JOBS" in error_of(r)["message"]
-        call(h, "DELETE", f"/v1/plans/{first.json()['id']}")
+        h.request("DELETE", f"/v1/plans/{first.json()['id']}")
 
 
 def test_job_results_bounded_store() -> None:
@@ -833,36 +825,36 @@ def test_job_results_bounded_store() -> None:
         assert store.budget == 2**20
         ids = []
         for _ in range(3):  # room for two results: the third evicts the first
-            job = call(h, "POST", "/v1/plans", json=paper_request()).json()
+            job = h.request("POST", "/v1/plans", json=paper_request()).json()
             assert wait_job(h, job["id"])[-1]["state"] == "done"
             ids.append(job["id"])
             if len(ids) == 1:
                 store.budget = int(2.5 * store.used)
         assert store.used <= store.budget and len(store) == 2
-        assert call(h, "GET", f"/v1/plans/{ids[0]}").status_code == 404
-        r = call(h, "GET", f"/v1/plans/{ids[2]}")
+        assert h.request("GET", f"/v1/plans/{ids[0]}").status_code == 404
+        r = h.request("GET", f"/v1/plans/{ids[2]}")
         assert r.status_code == 200 and int(r.headers["Content-Length"]) == len(r.content)
         view = r.json()
         assert view["id"] == ids[2] and view["state"] == "done" and view["error"] is None
         local = kdqp.plan(paper_request()).arrays()
         remote = kdqp.PlanResult.model_validate(view["result"]).arrays()
         np.testing.assert_allclose(remote.robots[0].q, local.robots[0].q, rtol=0, atol=1e-9)
-        big = call(h, "POST", "/v1/plans", json=paper_request(dt=0.002)).json()
+        big = h.request("POST", "/v1/plans", json=paper_request(dt=0.002)).json()
         failed = wait_job(h, big["id"])[-1]
         assert failed["state"] == "failed" and failed["error_status"] == 413
         assert failed["error"]["limit"] == "job_store_mb"
         assert "KDQP_JOB_STORE_MB" in failed["error"]["message"]
-        assert call(h, "GET", f"/v1/plans/{ids[2]}").status_code == 200  # nothing evicted
+        assert h.request("GET", f"/v1/plans/{ids[2]}").status_code == 200  # nothing evicted
 
 
 def test_job_ttl_expires() -> None:
     settings = Settings(workers=1, job_ttl_s=1.0, compile_workers=2)
     with LoopThread(settings) as h:
         assert len(h.app.state.service.compilers._workers) == 2
-        job = call(h, "POST", "/v1/plans", json=small_request(dt=0.5)).json()
+        job = h.request("POST", "/v1/plans", json=small_request(dt=0.5)).json()
         assert wait_job(h, job["id"])[-1]["state"] == "done"
         time.sleep(1.3)
-        assert call(h, "GET", f"/v1/plans/{job['id']}").status_code == 404
+        assert h.request("GET", f"/v1/plans/{job['id']}").status_code == 404
 
 
 # ------------------------------------------------------------------------- security / settings
@@ -871,27 +863,27 @@ def test_job_ttl_expires() -> None:
 def test_bearer_token() -> None:
     settings = Settings(workers=1, api_token=SecretStr("s3cret"))
     with LoopThread(settings) as h:
-        assert call(h, "GET", "/v1/health").status_code == 200
+        assert h.request("GET", "/v1/health").status_code == 200
         for method, path in [("GET", "/v1/info"), ("GET", "/v1/robots"),
                              ("GET", "/openapi.json"), ("POST", "/v1/plan"),
                              ("GET", "/v1/plans/x"), ("GET", "/docs")]:
-            r = call(h, method, path)
+            r = h.request(method, path)
             assert r.status_code == 401, path
             assert r.headers["WWW-Authenticate"] == "Bearer"
             assert error_of(r)["type"] == "Unauthorized"
-            wrong = call(h, method, path, headers={"Authorization": "Bearer nope"})
+            wrong = h.request(method, path, headers={"Authorization": "Bearer nope"})
             assert wrong.status_code == 401
         for wrong in ("Basic s3cret", "Bearers3cret", "s3cret", "Bearer s3cre",
                       "Bearer s3cret2", "Bearer", ""):
-            r = call(h, "GET", "/v1/info", headers={"Authorization": wrong})
+            r = h.request("GET", "/v1/info", headers={"Authorization": wrong})
             assert r.status_code == 401, wrong
         for right in ("bearer s3cret", "BEARER s3cret", "Bearer  s3cret"):  # RFC 7235
-            assert call(h, "GET", "/v1/info", headers={"Authorization": right}
+            assert h.request("GET", "/v1/info", headers={"Authorization": right}
                         ).status_code == 200, right
-        ok = call(h, "POST", "/v1/plan", json=small_request(dt=0.5),
+        ok = h.request("POST", "/v1/plan", json=small_request(dt=0.5),
                   headers={"Authorization": "Bearer s3cret"})
         assert ok.status_code == 200
-        assert call(h, "GET", "/v1/info", headers={"Authorization": "Bearer s3cret"}
+        assert h.request("GET", "/v1/info", headers={"Authorization": "Bearer s3cret"}
                     ).json()["auth"] is True
 
 
@@ -927,7 +919,7 @@ def test_service_logs_shown_at_the_log_level(monkeypatch: pytest.MonkeyPatch, le
 
 
 def test_cors_off_by_default_and_on_when_configured(harness: LoopThread) -> None:
-    r = call(harness, "GET", "/v1/health", headers={"Origin": "http://evil.example"})
+    r = harness.request("GET", "/v1/health", headers={"Origin": "http://evil.example"})
     assert "access-control-allow-origin" not in r.headers
     app = create_app(Settings(cors_origins=["http://localhost:3000"]))
 
