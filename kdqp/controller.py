@@ -174,10 +174,10 @@ class Controller:
                               slack_columns=planner.slack_columns)
         self._vmax = planner.group.limits[2]
         rows = () if self.compiled is None else self.compiled.row_terms
-        #: The compiled tick's one velocity damper (its rows and the clearance in one call).
-        self._damper = rows[0] if len(rows) == 1 and isinstance(rows[0], VelocityDamper) and \
-            isinstance(planner.clearance_source, VelocityDamper) and \
-            planner.clearance_source is rows[0] else None
+        #: The compiled tick's one velocity damper, also the source of the clearance (its
+        #: rows and the clearance in one call).
+        self._damper = rows[0] if len(rows) == 1 and rows[0] is planner.clearance_source \
+            and isinstance(rows[0], VelocityDamper) else None
         self.reset()
 
     @property
@@ -292,10 +292,11 @@ class Controller:
                            ) -> tuple[StepContext, Kinematics]:
         """The tick's context for the collision terms (their rows need no speeds: a tick
         redone in Python sets them), and the kinematics at ``q``."""
-        planner = self.planner
-        q = np.asarray(q_measured, dtype=float)
-        kinematics = planner.group.kinematics(q) if self.compiled is None or q.dtype != float \
-            or q.shape != (planner.n_joints,) else self.compiled.kinematics_at(q)
+        planner, compiled = self.planner, self.compiled
+        assert compiled is not None
+        q = np.ascontiguousarray(q_measured, dtype=float)
+        kinematics = compiled.kinematics_at(q) if q.shape == (planner.n_joints,) \
+            else planner.group.kinematics(q)  # (which names the wrong size)
         tools, screws, bodies = kinematics
         return StepContext(planner.system.robots, q, screws, tools, dt, planner.n_vars,
                            planner.slices, self._k, bodies, planner.group.limits), kinematics
