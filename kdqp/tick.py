@@ -44,6 +44,7 @@ from kdqp.config import SolverConfig
 from kdqp.constraints import AccelerationLimit, JerkLimit, PositionLimit, VelocityLimit
 from kdqp.kernels import EqualityLayout
 from kdqp.objectives import JointCentering, SpeedNorm
+from kdqp.qp.problem import stacked_inequalities
 from kdqp.qp.solve import daqp_settings
 from kdqp.robot import RobotGroup
 from kdqp.se3 import Array
@@ -165,20 +166,12 @@ def unsupported(settings: SolverConfig, n_free: int, kernels: str,
 
 def stacked_rows(terms: Sequence[Constraint], context: StepContext
                  ) -> tuple[Array, Array] | None:
-    """The rows ``(G, h)`` of ``terms`` at a step, stacked in order (as
-    :class:`kdqp.qp.problem.QPBuilder` stacks them), or ``None`` when there are none."""
-    gs, hs = [], []
-    for term in terms:
-        ineq = term.inequalities(context)
-        if ineq is not None and ineq.rows:
-            gs.append(ineq.G)
-            hs.append(ineq.h)
-    if not gs:
+    """The rows ``(G, h)`` of ``terms`` at a step as the QP stacks them
+    (:func:`kdqp.qp.problem.stacked_inequalities`), C-contiguous float64 for the compiled
+    step, or ``None`` when there are none."""
+    g, h, _ = stacked_inequalities(terms, context)
+    if g is None or h is None:
         return None
-    if len(gs) == 1 and gs[0].flags.c_contiguous and hs[0].flags.c_contiguous:
-        return gs[0], hs[0]
-    g = gs[0] if len(gs) == 1 else np.vstack(gs)
-    h = hs[0] if len(hs) == 1 else np.concatenate(hs)
     return np.ascontiguousarray(g, dtype=float), np.ascontiguousarray(h, dtype=float)
 
 

@@ -15,7 +15,7 @@ import numpy as np
 from kdqp.se3 import Array
 from kdqp.terms import Constraint, Objective, StepContext
 
-__all__ = ["QPBuilder", "QuadraticProgram", "build_qp"]
+__all__ = ["QPBuilder", "QuadraticProgram", "build_qp", "stacked_inequalities"]
 
 
 @dataclass
@@ -120,20 +120,30 @@ class QPBuilder:
                 cost = term.cost(context)
                 p += cost.P
                 c += cost.c
-        g_rows: list[Array] = []
-        h_rows: list[Array] = []
-        sources: list[tuple[Constraint, StepContext, int]] = []
         for con in self._varying_constraints:  # constant terms have no inequalities
             bounds = con.bounds(context)
             if bounds is not None:  # new arrays: the constant ones are shared
                 lb, ub = np.maximum(lb, bounds.lower), np.minimum(ub, bounds.upper)
-            ineq = con.inequalities(context)
-            if ineq is not None and ineq.rows:
-                g_rows.append(ineq.G)
-                h_rows.append(ineq.h)
-                sources.append((con, context, ineq.rows))
-        if not g_rows:
-            return QuadraticProgram(p, c, a_eq, b_eq, lb, ub, None, None, sources)
-        g = g_rows[0] if len(g_rows) == 1 else np.vstack(g_rows)
-        h = h_rows[0] if len(h_rows) == 1 else np.concatenate(h_rows)
+        g, h, sources = stacked_inequalities(self._varying_constraints, context)
         return QuadraticProgram(p, c, a_eq, b_eq, lb, ub, g, h, sources)
+
+
+def stacked_inequalities(constraints: Sequence[Constraint], context: StepContext
+                         ) -> tuple[Array | None, Array | None,
+                                    list[tuple[Constraint, StepContext, int]]]:
+    """The rows ``G x ≤ h`` of the terms at a step, stacked in their order
+    (``(None, None, [])`` when there are none), and which term gave how many rows."""
+    g_rows: list[Array] = []
+    h_rows: list[Array] = []
+    sources: list[tuple[Constraint, StepContext, int]] = []
+    for con in constraints:
+        ineq = con.inequalities(context)
+        if ineq is not None and ineq.rows:
+            g_rows.append(ineq.G)
+            h_rows.append(ineq.h)
+            sources.append((con, context, ineq.rows))
+    if not g_rows:
+        return None, None, sources
+    g = g_rows[0] if len(g_rows) == 1 else np.vstack(g_rows)
+    h = h_rows[0] if len(h_rows) == 1 else np.concatenate(h_rows)
+    return g, h, sources
