@@ -133,10 +133,8 @@ def _terms(constraints: Sequence[Constraint], objectives: Sequence[Objective],
     accel = next((c.max_acceleration for c in constraints if isinstance(c, AccelerationLimit)),
                  None)
     jerk = next((c.max_jerk for c in constraints if isinstance(c, JerkLimit)), None)
-    braking_accel = position.max_acceleration
-    braking = braking_accel is not None and bool(np.isfinite(braking_accel).any())
-    if braking and (accel is None or braking_accel is None or
-                    not np.array_equal(accel, braking_accel)):
+    if position.braking and (accel is None or position.max_acceleration is None or
+                             not np.array_equal(accel, position.max_acceleration)):
         return "a braking bound without the same acceleration limit"
     speed = objectives[0] if objectives else None
     rest = list(objectives[1:])
@@ -144,7 +142,7 @@ def _terms(constraints: Sequence[Constraint], objectives: Sequence[Objective],
             any(type(o) is not JointCentering for o in rest) or len(rest) > 1:
         return "objective terms beyond the speed norm and joint centering (e.g. repulsion)"
     centering = rest[0].gain if rest and isinstance(rest[0], JointCentering) else 0.0
-    return _Terms(position.gain, accel, jerk, braking, speed.weights.copy(), centering,
+    return _Terms(position.gain, accel, jerk, position.braking, speed.weights.copy(), centering,
                   tuple(constraints[len(limits):]))
 
 

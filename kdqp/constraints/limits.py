@@ -80,7 +80,8 @@ class PositionLimit(Constraint):
             raise ValueError("gain must lie in (0, 1]")
         self.gain = gain
         self.max_acceleration = max_acceleration
-        self._braking = max_acceleration is not None and bool(
+        #: Whether the braking (viability) bound applies: some joint has an acceleration limit.
+        self.braking = max_acceleration is not None and bool(
             np.isfinite(max_acceleration).any())
 
     def bounds(self, context: StepContext) -> Bounds:
@@ -89,7 +90,7 @@ class PositionLimit(Constraint):
         scale = self.gain / context.dt
         lb = np.minimum((lower - context.q) * scale, 0.0)
         ub = np.maximum((upper - context.q) * scale, 0.0)
-        if self._braking:
+        if self.braking:
             assert self.max_acceleration is not None
             ub = np.minimum(ub, _braking_speed(upper - context.q, self.max_acceleration,
                                                context.dt))
