@@ -86,6 +86,12 @@ typedef struct {
     double *c_sign;      /* n_c */
     double *basis, *s0, *tool0;
     double *lower, *upper, *vmax, *amax, *jmax, *weights;
+    /* a path reference cost (kdqp.objectives.PathReference): its Hessian diagonal, added to
+     * the speed norm's in the step's first solve (H1; the corrections keep H0), and the
+     * linear part given with each step (NULL: none) */
+    double *ref_diag, *H1;
+    int first_hessian;   /* whether the QP being solved is the first solve's (H1) */
+    const double *linear;
     double gain, centering, eq_tol, sample_tol;
     int braking, accel, jerk, second_order, corrects, corrector_iterations, max_corrections;
     int pinv;            /* the paper's pseudo-inverse (eq. 26) instead of the QP */
@@ -267,7 +273,7 @@ static DAQPProblem daqp_problem(Step *s, double **lam) {
         memcpy(rows + (ptrdiff_t)m_in * n, s->A, (size_t)s->n_eq * n * sizeof(double));
     }
     *lam = m_in ? s->stack_lam : s->lam_out;
-    memcpy(s->H, s->H0, (size_t)n * n * sizeof(double));
+    memcpy(s->H, s->first_hessian ? s->H1 : s->H0, (size_t)n * n * sizeof(double));
     DAQPProblem qp = {n, m, n, s->H, s->f, rows, bu, bl, sense, NULL, 0, 0};
     return qp;
 }
@@ -479,7 +485,7 @@ static int solve_relaxed(Step *s, double *x, double h) {
     memset(H, 0, (size_t)nn * nn * sizeof(double));
     memset(M, 0, (size_t)rows * nn * sizeof(double));
     for (int j = 0; j < n; j++) {
-        H[(ptrdiff_t)j * nn + j] = s->weights[j];
+        H[(ptrdiff_t)j * nn + j] = s->H1[(ptrdiff_t)j * n + j];
         f[j] = s->f[j];
         bu[j] = s->ub[j];
         bl[j] = s->lb[j];
@@ -598,6 +604,9 @@ static void centering_cost(Step *s, const double *q) {
             grad = (q[i] - mid) / (half * half);
         }
         s->f[i] = 0.0 + s->centering * grad;
+        if (s->linear != NULL) {
+            s->f[i] += s->linear[i];
+        }
     }
 }
 
@@ -605,15 +614,13 @@ static void centering_cost(Step *s, const double *q) {
 static int first_solve(Step *s, const double *targets, double h, const double *predicted,
                        double *x) {
     const double *pred = s->second_order ? predicted : NULL;
-    if (!equality(s, s->screws, s->tools, targets, h, pred) || !solve_step(s, x, h)) {
-        return 0;
+    s->first_hessian = 1;
+    int ok = equality(s, s->screws, s->tools, targets, h, pred) && solve_step(s, x, h);
+    if (ok && s->second_order && predicted == NULL) {
+        ok = equality(s, s->screws, s->tools, targets, h, x) && solve_step(s, x, h);
     }
-    if (s->second_order && predicted == NULL) {
-        if (!equality(s, s->screws, s->tools, targets, h, x) || !solve_step(s, x, h)) {
-            return 0;
-        }
-    }
-    return 1;
+    s->first_hessian = 0;
+    return ok;
 }
 
 typedef struct {
@@ -684,7 +691,7 @@ static int allocate(Step *s) {
                            6 * nj + 2 * ((n + 1) * nr * 16 + n * nr * 6 + nr * 16) +
                            ne * nj + ne + 2 * nr * 6 + n + 2 * nj * nj + 3 * nj + 3 * m +
                            3 * nj + 4 * nr * 16 + 16 + 4 * nj + 2 * ne * ne + ne +
-                           nr * 22;
+                           nr * 22 + nj + nj * nj;
     const size_t ints = nj * 2 + 3 * nr + (size_t)s->n_c + m;
     s->block = PyMem_Calloc(doubles * sizeof(double) + ints * sizeof(int64_t), 1);
     if (s->block == NULL) {
@@ -709,6 +716,7 @@ static int allocate(Step *s) {
     TAKE(tmp44, 16); TAKE(pose_in, nr * 16); TAKE(twist_in, nr * 6);
     TAKE(speed0, nj); TAKE(speed1, nj); TAKE(pred, nj); TAKE(prevx, nj);
     TAKE(gram, ne * ne); TAKE(chol, ne * ne); TAKE(eig, ne);
+    TAKE(ref_diag, nj); TAKE(H1, nj * nj);
 #undef TAKE
     int64_t *flat = (int64_t *)d;
     s->flat = flat;
@@ -825,6 +833,7 @@ static int step_init(Step *s, PyObject *args, PyObject *kwds) {
     }
     for (int j = 0; j < s->nj; j++) {
         s->H0[(ptrdiff_t)j * s->nj + j] = s->weights[j];
+        s->H1[(ptrdiff_t)j * s->nj + j] = s->weights[j];
     }
     if (s->n_grasps) {
         copy_doubles(s->grasps, &bf[15]);
@@ -910,14 +919,14 @@ static int set_rows(Step *s, const Py_buffer *g, const Py_buffer *h) {
  * G, h_rows: the step's rows G x <= h_rows from the collision terms (empty: none).
  */
 static PyObject *step_call(Step *s, PyObject *args) {
-    Py_buffer in[8], out[5];
+    Py_buffer in[9], out[5];
     StepInput si;
     memset(in, 0, sizeof(in));
     memset(out, 0, sizeof(out));
-    if (!PyArg_ParseTuple(args, "y*y*y*ddppy*y*y*y*y*w*w*w*w*w*", &in[0], &in[1], &in[2],
+    if (!PyArg_ParseTuple(args, "y*y*y*ddppy*y*y*y*y*y*w*w*w*w*w*", &in[0], &in[1], &in[2],
                           &si.h, &si.previous_dt, &si.stops, &si.correct, &in[3], &in[4],
-                          &in[5], &in[6], &in[7], &out[0], &out[1], &out[2], &out[3],
-                          &out[4])) {
+                          &in[5], &in[6], &in[7], &in[8], &out[0], &out[1], &out[2],
+                          &out[3], &out[4])) {
         return NULL;
     }
     PyObject *result = NULL;
@@ -930,6 +939,7 @@ static PyObject *step_call(Step *s, PyObject *args) {
         !optional(&in[3], s->nj, &si.previous, "previous") ||
         !optional(&in[4], s->nj, &si.earlier, "earlier") ||
         !optional(&in[5], s->nj, &si.predicted, "predicted") ||
+        !optional(&in[8], s->nj, &s->linear, "linear") ||
         !set_rows(s, &in[6], &in[7])) {
         goto done;
     }
@@ -953,7 +963,8 @@ static PyObject *step_call(Step *s, PyObject *args) {
                            s->condition, s->relaxed, s->slack);
 done:
     s->m_in = 0;
-    for (int i = 0; i < 8; i++) {
+    s->linear = NULL;
+    for (int i = 0; i < 9; i++) {
         PyBuffer_Release(&in[i]);
     }
     for (int i = 0; i < 5; i++) {
@@ -1254,6 +1265,26 @@ static PyObject *reset_call(Step *s, PyObject *args) {
     Py_RETURN_NONE;
 }
 
+/* set_reference(diag): the Hessian diagonal of a path reference cost (kdqp.objectives.
+ * PathReference), added to the speed norm's in each step's first solve. */
+static PyObject *set_reference_call(Step *s, PyObject *args) {
+    Py_buffer diag;
+    if (!PyArg_ParseTuple(args, "y*", &diag)) {
+        return NULL;
+    }
+    PyObject *result = NULL;
+    if (need(&diag, s->nj, 8, "diag")) {
+        copy_doubles(s->ref_diag, &diag);
+        for (int j = 0; j < s->nj; j++) {
+            s->H1[(ptrdiff_t)j * s->nj + j] = s->weights[j] + s->ref_diag[j];
+        }
+        result = Py_None;
+        Py_INCREF(result);
+    }
+    PyBuffer_Release(&diag);
+    return result;
+}
+
 /* state() -> (speed0, speed1, predicted, previous, previous_dt): None where unset. */
 static PyObject *state_get(Step *s, PyObject *noargs) {
     (void)noargs;
@@ -1322,7 +1353,7 @@ static PyObject *state_set(Step *s, PyObject *args) {
 static PyMethodDef step_methods[] = {
     {"step", (PyCFunction)step_call, METH_VARARGS,
      "step(q, targets, nxt, h, previous_dt, stops, correct, previous, earlier, predicted, "
-     "G, h_rows, x_out, q_out, tools_out, screws_out, prefix_out) -> (code, residual, corrections, "
+     "G, h_rows, linear, x_out, q_out, tools_out, screws_out, prefix_out) -> (code, residual, corrections, "
      "error, solve_time, condition): one planner step; code 0 = solved, 1 = redo it in Python."},
     {"tick", (PyCFunction)tick_call, METH_VARARGS,
      "tick(q, pose, twist, dt, qd_previous, qd_out, G, h_rows) -> (code, task_error, "
@@ -1330,6 +1361,8 @@ static PyMethodDef step_methods[] = {
      "controller tick from the state it remembers; code 1 = redo it in Python."},
     {"kinematics", (PyCFunction)kinematics_call, METH_VARARGS,
      "kinematics(q, tools_out, screws_out, prefix_out): the kinematics at q."},
+    {"set_reference", (PyCFunction)set_reference_call, METH_VARARGS,
+     "set_reference(diag): the Hessian diagonal of a path reference cost (first solves)."},
     {"reset", (PyCFunction)reset_call, METH_VARARGS,
      "reset(at_rest): forget the previous ticks."},
     {"state", (PyCFunction)state_get, METH_NOARGS,

@@ -512,9 +512,12 @@ class Planner:
         compiled = self._compiled
         assert compiled is not None
         rows = None if context is None else stacked_rows(compiled.row_terms, context)
+        reference = compiled.reference
+        linear = None if reference is None else reference.linear(state.k, state.q, h)
         done = compiled.step(state.q, targets, nxt, h, previous_dt=previous_dt, stops=stops,
                              correct=correct, previous=state.speeds[0],
-                             earlier=state.speeds[1], predicted=state.predicted, rows=rows)
+                             earlier=state.speeds[1], predicted=state.predicted, rows=rows,
+                             linear=linear)
         if done is None or done.kinematics is None:
             return None
         x = done.x

@@ -15,9 +15,11 @@ or the paper's pseudo-inverse (eq. 26, by Cholesky, with the condition number of
 ``N_s N_sᵀ`` from Jacobi eigenvalues), on the ``native`` kernels (:mod:`kdqp.kernels`)
 of a system without free virtual joints, whose terms are the planner's own limits
 (speed, position, acceleration, jerk), the velocity damper of the collision terms, and
-the objectives speed norm and joint centering: no repulsion, manipulability or
-reference cost. The damper's rows ``G x ≤ h`` come from the collision C kernels, called
-from Python before the step (their distances need the kinematics at ``q``, and the
+the objectives speed norm, joint centering and a path reference
+(:class:`~kdqp.objectives.PathReference`, whose Hessian joins the first solve's and whose
+linear part the caller gives with each step): no repulsion or manipulability cost. The
+damper's rows ``G x ≤ h`` come from the collision C kernels, called from Python before
+the step (their distances need the kinematics at ``q``, and the
 damper remembers the previous step's rows); the compiled step stacks them into the QP
 and checks them. With ``solver.relax`` (or a relaxing controller), an infeasible step is
 re-solved here over the speeds and the task slacks, as :meth:`Planner.resolve
@@ -43,7 +45,7 @@ from kdqp.collision.damper import VelocityDamper
 from kdqp.config import SolverConfig
 from kdqp.constraints import AccelerationLimit, JerkLimit, PositionLimit, VelocityLimit
 from kdqp.kernels import EqualityLayout
-from kdqp.objectives import JointCentering, SpeedNorm
+from kdqp.objectives import JointCentering, PathReference, SpeedNorm
 from kdqp.qp.problem import stacked_inequalities
 from kdqp.qp.solve import daqp_settings
 from kdqp.robot import RobotGroup
@@ -116,6 +118,7 @@ class _Terms:
     braking: bool
     weights: Array
     centering: float
+    reference: PathReference | None
     rows: tuple[Constraint, ...]
 
 
@@ -138,12 +141,18 @@ def _terms(constraints: Sequence[Constraint], objectives: Sequence[Objective],
         return "a braking bound without the same acceleration limit"
     speed = objectives[0] if objectives else None
     rest = list(objectives[1:])
+    kinds_rest = [type(o) for o in rest]
     if not isinstance(speed, SpeedNorm) or speed.offset or speed.weights.size != n_vars or \
-            any(type(o) is not JointCentering for o in rest) or len(rest) > 1:
-        return "objective terms beyond the speed norm and joint centering (e.g. repulsion)"
-    centering = rest[0].gain if rest and isinstance(rest[0], JointCentering) else 0.0
+            any(k not in (JointCentering, PathReference) for k in kinds_rest) or \
+            len(set(kinds_rest)) != len(kinds_rest):
+        return ("objective terms beyond the speed norm, joint centering and a path reference "
+                "(e.g. repulsion)")
+    centering = next((o.gain for o in rest if isinstance(o, JointCentering)), 0.0)
+    reference = next((o for o in rest if isinstance(o, PathReference)), None)
+    if reference is not None and reference.weights.size != n_vars:
+        return "a path reference over other variables than the joints"
     return _Terms(position.gain, accel, jerk, position.braking, speed.weights.copy(), centering,
-                  tuple(constraints[len(limits):]))
+                  reference, tuple(constraints[len(limits):]))
 
 
 def unsupported(settings: SolverConfig, n_free: int, kernels: str,
@@ -272,6 +281,10 @@ class CompiledStep:
             np.ascontiguousarray(slack_columns, dtype=float),
             slack_weight=settings.slack_weight)
         self.tick = self._step.tick
+        #: The path reference cost whose linear part each :meth:`step` takes (or ``None``).
+        self.reference = terms.reference
+        if terms.reference is not None:
+            self._step.set_reference(np.ascontiguousarray(terms.reference.weights, dtype=float))
         #: The constraint terms whose rows ``G x ≤ h`` the caller evaluates at each step
         #: and passes in (the velocity damper: its distances come from the collision
         #: kernels, called from Python before the step).
@@ -286,7 +299,7 @@ class CompiledStep:
              previous_dt: float = 0.0, stops: bool = False, correct: bool = True,
              previous: Array | None = None, earlier: Array | None = None,
              predicted: Array | None = None, rows: tuple[Array, Array] | None = None,
-             kinematics: bool = True) -> Stepped | None:
+             linear: Array | None = None, kinematics: bool = True) -> Stepped | None:
         """One step of ``h`` [s] from ``q`` (n_joints,) towards ``nxt`` (R×4×4, world).
 
         Args:
@@ -302,6 +315,8 @@ class CompiledStep:
             predicted: Speeds predicting the second-order term (n_joints,), or ``None``.
             rows: The step's rows ``(G, h)`` with ``G x ≤ h`` of :attr:`row_terms`
                 (m × n_joints, m), evaluated by the caller; ``None``: none.
+            linear: The linear part of the path reference cost at this step (n_joints,;
+                :meth:`kdqp.objectives.PathReference.linear`), ``None`` without one.
             kinematics: Return the kinematics at ``q_next`` too.
 
         Returns:
@@ -316,8 +331,8 @@ class CompiledStep:
             self._step.step(
             q, targets, nxt, h, previous_dt, stops, correct,
             _EMPTY if previous is None else previous, _EMPTY if earlier is None else earlier,
-            _EMPTY if predicted is None else predicted, *(rows or (_EMPTY, _EMPTY)), x,
-            q_next, *outs)
+            _EMPTY if predicted is None else predicted, *(rows or (_EMPTY, _EMPTY)),
+            _EMPTY if linear is None else linear, x, q_next, *outs)
         if code:
             return None
         kin = self.group.unpack(*outs) if kinematics else None

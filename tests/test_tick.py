@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import copy
 import sys
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -14,13 +14,16 @@ import pytest
 
 import kdqp
 from kdqp import kernels, tick
-from kdqp.api import planner_of
+from kdqp.api import REFERENCE_WEIGHT, planner_of
+from kdqp.compile import PlanProblem
 from kdqp.controller import Controller
+from kdqp.objectives import Objective, PathReference
 from kdqp.paper import paper_request
 from kdqp.planner import Planner, PlanOutput
 from kdqp.qp.solve import BOUND_TOLERANCE, DAQP_INFEASIBLE, daqp_settings
 from kdqp.scenes import bench_obstacles, scene_request
 from kdqp.start import solve_start
+from kdqp.timing import LIMIT_SHARES, fitted_timing, path_of, retime
 from tests.conftest import planar_bar_request, three_robot_request
 from tests.test_planner import planar_line_request
 
@@ -79,8 +82,14 @@ SCENES: dict[str, Callable[[], dict[str, Any]]] = {
 def _runs(request: dict[str, Any]) -> tuple[Planner, PlanOutput, PlanOutput, int]:
     """The plan with the compiled step and without it, and how many steps it solved."""
     problem = kdqp.compile_request(request)
-    q0 = solve_start(problem)
-    compiled = planner_of(problem)
+    return _runs_problem(problem, solve_start(problem))
+
+
+def _runs_problem(problem: PlanProblem, q0: Any, objectives: Sequence[Objective] = ()
+                  ) -> tuple[Planner, PlanOutput, PlanOutput, int]:
+    """``problem`` planned from ``q0`` with the compiled step and without it (with the extra
+    ``objectives``), and how many steps the compiled step solved."""
+    compiled = planner_of(problem, objectives)
     assert compiled.compiled_reason is None, compiled.compiled_reason
     assert compiled._compiled is not None
     solved = 0
@@ -93,7 +102,7 @@ def _runs(request: dict[str, Any]) -> tuple[Planner, PlanOutput, PlanOutput, int
         return out
 
     compiled._compiled.step = counting  # type: ignore[method-assign]
-    reference = planner_of(problem)
+    reference = planner_of(problem, objectives)
     reference._compiled = None
     return compiled, compiled.run(q0), reference.run(q0), solved
 
@@ -122,6 +131,39 @@ def test_compiled_and_python_steps_agree(name: str) -> None:
             assert a.clearance.rows == b.clearance.rows
             assert a.clearance.held == b.clearance.held
             assert abs(a.clearance.clearance - b.clearance.clearance) <= 1e-12
+
+
+def _timed_request(build: Callable[[], dict[str, Any]]) -> dict[str, Any]:
+    request = build()
+    request["task"]["timing"] = "optimal"
+    for robot in request["robots"]:
+        for joint in robot["joints"]:
+            joint["max_acceleration"] = 2.0
+    return request
+
+
+@pytest.mark.parametrize("build", [lambda: paper_request(dt=0.02),
+                                   lambda: scene_request(dt=0.02)])
+def test_a_path_reference_step_is_compiled_and_agrees(build: Any) -> None:
+    """The retimed plan of ``optimal`` timing follows its path (PathReference): compiled,
+    and equal to the Python step's plan (≤ 1e-12)."""
+    problem = kdqp.compile_request(_timed_request(build))
+    q0 = solve_start(problem)
+    path = path_of(problem, q0)
+    timed = retime(problem, fitted_timing(problem, path, LIMIT_SHARES[0]), None)
+    follow = PathReference(path.along(timed.timing), timed.problem.times,
+                           np.concatenate(problem.weights), REFERENCE_WEIGHT)
+    compiled, fast, slow, solved = _runs_problem(timed.problem, q0, [follow])
+    assert compiled._compiled is not None and compiled._compiled.reference is follow
+    assert solved == len(fast.records) and fast.status == slow.status == "ok"
+    scale = max(1.0, float(np.abs(slow.qd).max()))
+    assert np.abs(fast.qd - slow.qd).max() <= 1e-12 * scale
+    assert np.abs(fast.q - slow.q).max() <= 1e-12 * scale
+    assert [r.corrections for r in fast.records] == [r.corrections for r in slow.records]
+    # the reference pulls: without it the redundancy is resolved otherwise
+    _, free, _, _ = _runs_problem(timed.problem, q0)
+    common = min(free.qd.shape[0], fast.qd.shape[0])
+    assert np.abs(free.qd[:common] - fast.qd[:common]).max() > 1e-6
 
 
 def test_the_infeasible_step_is_redone_and_explained_in_python() -> None:

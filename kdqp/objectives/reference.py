@@ -34,9 +34,15 @@ class PathReference(Objective):
         """``P = w W``, ``c = −w W q̇_ref`` on the joint speeds."""
         p, c = zero_cost(context.n_vars)
         n = self.weights.size
-        k = min(context.step, len(self.targets) - 2)
-        here = self.targets[k]
-        goal = (self.targets[k + 1] - here) / context.dt + self.gain * (here - context.q)
         p.reshape(-1)[: n * (context.n_vars + 1): context.n_vars + 1] += self.weights
-        c[:n] -= self.weights * goal
+        c[:n] += self.linear(context.step, context.q, context.dt)
         return Cost(p, c)
+
+    def linear(self, step: int, q: Array, dt: float) -> Array:
+        """The cost's linear part ``c = −w W q̇_ref`` (n_joints,) of step ``step`` from
+        joint values ``q`` (n_joints,) over ``dt`` [s] (its Hessian is ``w W``,
+        :attr:`weights`)."""
+        k = min(step, len(self.targets) - 2)
+        here = self.targets[k]
+        goal = (self.targets[k + 1] - here) / dt + self.gain * (here - q[: self.weights.size])
+        return -(self.weights * goal)
