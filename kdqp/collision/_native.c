@@ -40,6 +40,9 @@
  *                within CORE_TIE resolved to the first in numpy's order
  *   mesh_project the closest point of a packed polytope to a point (distance._mesh_closest)
  *
+ * The step's kernels without Python API (segment pairs, segment-box pairs, the exact phase,
+ * the rows, the damper's bounds) are in _kernels.h, which the compiled tick (kdqp/_tick.c)
+ * includes too; this file checks the buffers and calls them.
  * Float buffers are C-contiguous float64 and index buffers C-contiguous int64, all checked
  * by size; body displacements and screws may be strided views (buffer strides are used).
  * Built as an optional extension: kdqp falls back to numpy when it is missing.
@@ -51,19 +54,10 @@
 #include <string.h>
 
 #include "../_kdcore.h"
+#include "_kernels.h"
 
-/* The constants shared with the Python code: exported as CONSTANTS (and POLISH) and tested
- * equal to kdqp.collision.model's and kdqp.collision.distance's (tests/test_kernels.py).
- * Pair kinds (model.SWEPT_SWEPT, SWEPT_BOX, GENERIC) and their most rows at a step
- * (model.ROWS_PER_KIND). */
-#define KIND_SS 0
-#define KIND_SB 1
-#define KIND_GENERIC 2
-#define ROWS_SS 5
-#define ROWS_SB 9
-/* distance._EPS and DEPTH_TIE */
-#define EPS 1e-12
-#define DEPTH_TIE 1e-12
+/* The pair kinds, row counts and tolerances shared with the Python code (KIND_SS, ROWS_SS,
+ * EPS, ...) are defined in _kernels.h, with the kernels of a step. */
 
 /* -- buffers ------------------------------------------------------------------------ */
 static int check_size(Py_buffer *b, Py_ssize_t count, const char *name) {
@@ -129,278 +123,6 @@ static inline double at2(const Py_buffer *v, Py_ssize_t i, Py_ssize_t j) {
 static inline double at3(const Py_buffer *v, Py_ssize_t i, Py_ssize_t j, Py_ssize_t k) {
     return *(const double *)((const char *)v->buf + i * v->strides[0] + j * v->strides[1] +
                              k * v->strides[2]);
-}
-
-/* -- small vector helpers (numpy's operation order) ------------------------------------ */
-static inline double dot3(const double *a, const double *b) {
-    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2];
-}
-
-/* np.minimum(np.maximum(x, 0), 1), NaN propagating */
-static inline double clip01(double x) { return x < 0.0 ? 0.0 : (x > 1.0 ? 1.0 : x); }
-
-/* np.maximum(x, lo) then np.minimum(., hi), NaN propagating */
-static inline double clamp(double x, double lo, double hi) {
-    double y = (x >= lo || isnan(x)) ? x : lo;
-    return (y <= hi || isnan(y)) ? y : hi;
-}
-
-/* -- segment pairs ------------------------------------------------------------------- */
-/* distance.closest_segment_params for one pair */
-static void segment_params(const double *p1, const double *d1, const double *p2,
-                           const double *d2, double *s_out, double *t_out) {
-    double r[3] = {p1[0] - p2[0], p1[1] - p2[1], p1[2] - p2[2]};
-    double a = dot3(d1, d1), e = dot3(d2, d2), b = dot3(d1, d2);
-    double c = dot3(d1, r), f = dot3(d2, r);
-    double a_safe = (a >= 1e-300 || isnan(a)) ? a : 1e-300;
-    double e_safe = (e >= 1e-300 || isnan(e)) ? e : 1e-300;
-    double denom = a * e - b * b;
-    double s;
-    if (denom > 1e-12 * a * e) {
-        s = clip01((b * f - c * e) / denom);
-    } else {
-        s = clip01(-c / a_safe);
-    }
-    double t = (b * s + f) / e_safe;
-    double tc = clip01(t);
-    if (t != tc) {
-        s = clip01((b * tc - c) / a_safe);
-    }
-    *s_out = s;
-    *t_out = tc;
-}
-
-/* distance._any_perpendicular for one vector */
-static void any_perpendicular(const double *d, double *out) {
-    const double x[3] = {1.0, 0.0, 0.0}, y[3] = {0.0, 1.0, 0.0};
-    double c[3];
-    cross3(d, fabs(d[0]) < 0.9 ? x : y, c);
-    double norm = sqrt(dot3(c, c));
-    if (norm > EPS) {
-        out[0] = c[0] / norm;
-        out[1] = c[1] / norm;
-        out[2] = c[2] / norm;
-    } else {
-        out[0] = 1.0;
-        out[1] = 0.0;
-        out[2] = 0.0;
-    }
-}
-
-/* distance.swept_segments for one pair */
-static void swept_segment_pair(const double *a0, const double *a1, double ra, const double *b0,
-                               const double *b1, double rb, double *d, double *pa, double *pb,
-                               double *n, double *s_out, double *t_out) {
-    double da[3], db[3], ca[3], cb[3], diff[3], s, t;
-    for (int k = 0; k < 3; k++) {
-        da[k] = a1[k] - a0[k];
-        db[k] = b1[k] - b0[k];
-    }
-    segment_params(a0, da, b0, db, &s, &t);
-    for (int k = 0; k < 3; k++) {
-        ca[k] = a0[k] + s * da[k];
-        cb[k] = b0[k] + t * db[k];
-        diff[k] = cb[k] - ca[k];
-    }
-    double core = sqrt(dot3(diff, diff));
-    if (core > 1e-12) {
-        for (int k = 0; k < 3; k++) {
-            n[k] = diff[k] / core;
-        }
-    } else { /* coincident cores: perpendicular to both segments */
-        double perp[3];
-        cross3(da, db, perp);
-        double pn = sqrt(dot3(perp, perp));
-        if (pn > EPS) {
-            for (int k = 0; k < 3; k++) {
-                n[k] = perp[k] / pn;
-            }
-        } else {
-            any_perpendicular(sqrt(dot3(da, da)) > EPS ? da : db, n);
-        }
-    }
-    *d = core - ra - rb;
-    for (int k = 0; k < 3; k++) {
-        pa[k] = ca[k] + ra * n[k];
-        pb[k] = cb[k] - rb * n[k];
-    }
-    *s_out = s;
-    *t_out = t;
-}
-
-/* -- segment against box (box frame) --------------------------------------------------- */
-/* distance._segment_box_depth: separating-axis depth of a segment meeting a box */
-static void segment_box_depth(const double *a0, const double *a1, double ra,
-                              const double *half, double *d_out, double *pa, double *pb,
-                              double *n_out) {
-    double axes[9][3];
-    int k_axes = 0;
-    for (int s = 0; s < 2; s++) { /* box normals: eye(3), then -eye(3) */
-        for (int i = 0; i < 3; i++) {
-            for (int k = 0; k < 3; k++) {
-                axes[k_axes][k] = (k == i) ? (s ? -1.0 : 1.0) : (s ? -0.0 : 0.0);
-            }
-            k_axes++;
-        }
-    }
-    double dir[3] = {a1[0] - a0[0], a1[1] - a0[1], a1[2] - a0[2]};
-    double len = sqrt(dot3(dir, dir));
-    if (len > EPS) { /* edge-edge axes: segment direction x box edge directions */
-        double u[3] = {dir[0] / len, dir[1] / len, dir[2] / len};
-        for (int i = 0; i < 3; i++) {
-            double e[3] = {0.0, 0.0, 0.0}, c[3];
-            e[i] = 1.0;
-            cross3(u, e, c);
-            double norm = sqrt(dot3(c, c));
-            if (norm > 1e-9) {
-                for (int k = 0; k < 3; k++) {
-                    axes[k_axes][k] = c[k] / norm;
-                }
-                k_axes++;
-            }
-        }
-    }
-    double amin[9], amax[9], bmin[9], bmax[9], gap_pos[9], gap_neg[9];
-    for (int j = 0; j < k_axes; j++) {
-        const double *u = axes[j];
-        double p0 = dot3(a0, u), p1 = dot3(a1, u);
-        amin[j] = p0 < p1 ? p0 : p1;
-        amax[j] = p0 > p1 ? p0 : p1;
-        double lo = INFINITY, hi = -INFINITY;
-        for (int v = 0; v < 8; v++) { /* vertices [x, y, z] for x, y, z in (-1, 1), * half */
-            double w[3] = {((v >> 2) & 1 ? 1.0 : -1.0) * half[0],
-                           ((v >> 1) & 1 ? 1.0 : -1.0) * half[1],
-                           (v & 1 ? 1.0 : -1.0) * half[2]};
-            double p = dot3(w, u);
-            lo = p < lo ? p : lo;
-            hi = p > hi ? p : hi;
-        }
-        bmin[j] = lo;
-        bmax[j] = hi;
-        gap_pos[j] = bmin[j] - amax[j];
-        gap_neg[j] = amin[j] - bmax[j];
-    }
-    int best = 0;
-    double best_gap = -INFINITY;
-    for (int j = 0; j < k_axes; j++) {
-        double g = gap_pos[j] > gap_neg[j] ? gap_pos[j] : gap_neg[j];
-        if (j == 0 || g > best_gap) {
-            best_gap = g;
-            best = j;
-        }
-    }
-    double depth, sign;
-    if (best_gap >= 0.0) { /* touching (to rounding): the core distance is zero */
-        sign = gap_pos[best] >= gap_neg[best] ? 1.0 : -1.0;
-        depth = 0.0;
-    } else {
-        double best_over = INFINITY;
-        for (int j = 0; j < k_axes; j++) {
-            double op = amax[j] - bmin[j], on = bmax[j] - amin[j];
-            double o = op < on ? op : on;
-            if (j == 0 || o < best_over) {
-                best_over = o;
-                best = j;
-            }
-        }
-        sign = (amax[best] - bmin[best]) <= (bmax[best] - amin[best]) ? 1.0 : -1.0;
-        depth = best_over;
-    }
-    double n[3] = {sign * axes[best][0], sign * axes[best][1], sign * axes[best][2]};
-    /* the deepest end; a0 unless a1 is deeper by more than DEPTH_TIE (for an edge-edge
-       axis both ends are equally deep) */
-    const double *core = dot3(a1, n) > dot3(a0, n) + DEPTH_TIE ? a1 : a0;
-    double d = -depth - ra;
-    for (int k = 0; k < 3; k++) {
-        n_out[k] = n[k];
-        pa[k] = core[k] + ra * n[k];
-        pb[k] = pa[k] + d * n[k];
-    }
-    *d_out = d;
-}
-
-/* distance.swept_box for one segment, with features: fd, fa, fb, fn (8 breakpoints) */
-static void swept_box_pair(const double *a0, const double *a1, double ra, const double *half,
-                           double *d, double *pa, double *pb, double *n, double *t_out,
-                           double *fd, double *fa, double *fb, double *fn, double *ts) {
-    double b[3], inv[3], bp[6];
-    for (int k = 0; k < 3; k++) {
-        b[k] = a1[k] - a0[k];
-        inv[k] = fabs(b[k]) > 1e-300 ? 1.0 / b[k] : 0.0;
-    }
-    for (int k = 0; k < 3; k++) {
-        bp[k] = (half[k] - a0[k]) * inv[k];
-        bp[3 + k] = (-half[k] - a0[k]) * inv[k];
-    }
-    ts[0] = 0.0;
-    ts[7] = 1.0;
-    for (int k = 0; k < 6; k++) { /* insertion sort of the clipped breakpoints */
-        double x = clip01(bp[k]);
-        int j = k;
-        while (j > 0 && ts[j] > x) {
-            ts[j + 1] = ts[j];
-            j--;
-        }
-        ts[j + 1] = x;
-    }
-    double res[8][3], grad[8];
-    double t_lo = -INFINITY, t_hi = INFINITY, g_lo = -INFINITY, g_hi = INFINITY;
-    for (int c = 0; c < 8; c++) {
-        for (int k = 0; k < 3; k++) {
-            double p = a0[k] + ts[c] * b[k];
-            double q = clamp(p, -half[k], half[k]);
-            fb[3 * c + k] = q;
-            res[c][k] = p - q;
-            fa[3 * c + k] = p; /* the point itself, shifted below */
-        }
-        grad[c] = dot3(res[c], b);
-        int neg = grad[c] < 0.0;
-        double tl = neg ? ts[c] : -1.0, th = neg ? 2.0 : ts[c];
-        double gl = neg ? grad[c] : -1e300, gh = neg ? 1e300 : grad[c];
-        t_lo = tl > t_lo ? tl : t_lo;
-        t_hi = th < t_hi ? th : t_hi;
-        g_lo = gl > g_lo ? gl : g_lo;
-        g_hi = gh < g_hi ? gh : g_hi;
-    }
-    double t;
-    if (t_lo < 0.0) {
-        t = 0.0;
-    } else if (t_hi > 1.0) {
-        t = 1.0;
-    } else {
-        double t_root = t_lo - g_lo * (t_hi - t_lo) / (g_hi - g_lo);
-        double y = (t_root >= t_lo || isnan(t_root)) ? t_root : t_lo;
-        t = (y <= t_hi || isnan(y)) ? y : t_hi;
-    }
-    double ca[3], cb[3], diff[3];
-    for (int k = 0; k < 3; k++) {
-        ca[k] = a0[k] + t * b[k];
-        cb[k] = clamp(ca[k], -half[k], half[k]);
-        diff[k] = cb[k] - ca[k];
-    }
-    double core = sqrt(dot3(diff, diff));
-    if (core > 1e-12) {
-        for (int k = 0; k < 3; k++) {
-            n[k] = diff[k] / core;
-            pa[k] = ca[k] + ra * n[k];
-            pb[k] = cb[k];
-        }
-        *d = core - ra;
-    } else { /* the segment meets the box */
-        segment_box_depth(a0, a1, ra, half, d, pa, pb, n);
-    }
-    *t_out = t;
-    for (int c = 0; c < 8; c++) {
-        double fcore = sqrt(dot3(res[c], res[c]));
-        int fok = fcore > 1e-12;
-        double div = fok ? fcore : 1.0;
-        for (int k = 0; k < 3; k++) {
-            double v = -res[c][k] / div;
-            fn[3 * c + k] = v;
-            fa[3 * c + k] = fa[3 * c + k] + ra * v;
-        }
-        fd[c] = fok ? fcore - ra : INFINITY;
-    }
 }
 
 /* -- cylinder pairs: certified Newton-accelerated alternating projections ------------------ */
@@ -864,32 +586,6 @@ done:
     return result;
 }
 
-/* World AABBs (centre, half sizes) of every element: n x 3 each. */
-static void world_boxes(Py_ssize_t n, const double *P, const double *C, const double *H,
-                        int offset, double *centre, double *halfw) {
-    for (Py_ssize_t e = 0; e < n; e++) {
-        const double *p = P + 16 * e;
-        for (int i = 0; i < 3; i++) {
-            const double *row = p + 4 * i;
-            const double *c = C + 3 * e, *h = H + 3 * e;
-            centre[3 * e + i] =
-                offset ? (row[0] * c[0] + row[1] * c[1] + row[2] * c[2]) + row[3] : row[3];
-            halfw[3 * e + i] = fabs(row[0]) * h[0] + fabs(row[1]) * h[1] + fabs(row[2]) * h[2];
-        }
-    }
-}
-
-static inline double pair_gap_sq(const double *centre, const double *halfw, int64_t a,
-                                 int64_t b) {
-    double sq = 0.0;
-    for (int k = 0; k < 3; k++) {
-        double g = fabs(centre[3 * a + k] - centre[3 * b + k]) - halfw[3 * a + k] -
-                   halfw[3 * b + k];
-        g = (g >= 0.0 || isnan(g)) ? g : 0.0;
-        sq += g * g;
-    }
-    return sq;
-}
 
 static int check_pairs(const int64_t *ia, const int64_t *ib, Py_ssize_t n_pairs, Py_ssize_t n) {
     for (Py_ssize_t p = 0; p < n_pairs; p++) {
@@ -943,240 +639,6 @@ done:
     return result;
 }
 
-/* One extra row of a pair, kept aside until the primary rows are written. */
-typedef struct {
-    double d, pa[3], pb[3], n[3];
-    int64_t pair, sub;
-    int keep;
-} extra_row;
-
-typedef struct {
-    Py_ssize_t cap, m;
-    int64_t *pairs, *sub;
-    double *d, *pa, *pb, *n;
-} rows_out;
-
-static int push_row(rows_out *o, int64_t pair, int64_t sub, double d, const double *pa,
-                    const double *pb, const double *n) {
-    if (o->m >= o->cap) {
-        PyErr_SetString(PyExc_ValueError, "row capacity exceeded");
-        return 0;
-    }
-    Py_ssize_t i = o->m++;
-    o->pairs[i] = pair;
-    o->sub[i] = sub;
-    o->d[i] = d;
-    for (int k = 0; k < 3; k++) {
-        o->pa[3 * i + k] = pa[k];
-        o->pb[3 * i + k] = pb[k];
-        o->n[3 * i + k] = n[k];
-    }
-    return 1;
-}
-
-/* R v + p (rotate a box-frame vector into the world; p = NULL: no translation) */
-static inline void to_world(const double *pose, const double *v, const double *add,
-                            double *out) {
-    for (int i = 0; i < 3; i++) {
-        const double *row = pose + 4 * i;
-        double x = v[0] * row[0] + v[1] * row[1] + v[2] * row[2];
-        out[i] = add ? x + add[i] : x;
-    }
-}
-
-/* The constant inputs of the exact phase and the segment ends of the step. */
-typedef struct {
-    Py_ssize_t n, n_pairs;
-    const double *P, *RAD, *HL, *HE;
-    const int64_t *IA, *IB, *KIND;
-    double d_i, feature_distance, band, dedup, cos2;
-    const double *e0, *e1;
-} exact_in;
-
-/* A capsule pair: closest points, and (near parallel, near d_s) each segment end against
- * the other segment into rec[j * stride], j = 0..3, kept unless they repeat a row. */
-static void exact_swept_swept(const exact_in *in, int64_t p, extra_row *rec, Py_ssize_t stride,
-                              double *d, double *pa, double *pb, double *nn) {
-    const int64_t a = in->IA[p], b = in->IB[p];
-    const double *a0 = in->e0 + 3 * a, *a1 = in->e1 + 3 * a;
-    const double *b0 = in->e0 + 3 * b, *b1 = in->e1 + 3 * b;
-    const double ra = in->RAD[a], rb = in->RAD[b];
-    double s0, t0, da[3], db[3];
-    swept_segment_pair(a0, a1, ra, b0, b1, rb, d, pa, pb, nn, &s0, &t0);
-    for (int k = 0; k < 3; k++) {
-        da[k] = a1[k] - a0[k];
-        db[k] = b1[k] - b0[k];
-    }
-    const double dot = dot3(da, db);
-    if (!(dot * dot > in->cos2 * dot3(da, da) * dot3(db, db) && *d <= in->feature_distance)) {
-        for (int j = 0; j < 4; j++) {
-            rec[j * stride].keep = 0;
-        }
-        return;
-    }
-    /* each end against the other segment: a0, a1 vs b; a vs b0, b1 */
-    const double *qa0[4] = {a0, a1, a0, a0}, *qa1[4] = {a0, a1, a1, a1};
-    const double *qb0[4] = {b0, b0, b0, b1}, *qb1[4] = {b1, b1, b0, b1};
-    double ps[5] = {s0, 0.0, 1.0, 0.0, 0.0}, pt[5] = {t0, 0.0, 0.0, 0.0, 1.0}, xd[4];
-    for (int j = 0; j < 4; j++) {
-        extra_row *r = rec + j * stride;
-        swept_segment_pair(qa0[j], qa1[j], ra, qb0[j], qb1[j], rb, &r->d, r->pa, r->pb, r->n,
-                           &ps[j + 1], &pt[j + 1]);
-        r->pair = p;
-        r->sub = j + 1;
-        xd[j] = r->d;
-    }
-    ps[1] = 0.0;
-    ps[2] = 1.0;
-    pt[3] = 0.0;
-    pt[4] = 1.0;
-    const double la = 2.0 * in->HL[a], lb = 2.0 * in->HL[b];
-    const double bound = *d + in->band < in->d_i ? *d + in->band : in->d_i;
-    for (int i = 1; i < 5; i++) {
-        int dup = 0;
-        for (int j = 0; j < i; j++) {
-            dup |= fabs(ps[i] - ps[j]) * la < in->dedup && fabs(pt[i] - pt[j]) * lb < in->dedup;
-        }
-        rec[(i - 1) * stride].keep = !dup && xd[i - 1] <= bound;
-    }
-}
-
-/* A capsule-box pair: closest points (world), and (near d_s) the 8 breakpoint rows into
- * rec[0..7] (returns how many rows it wrote: 0 or 8). */
-static int exact_swept_box(const exact_in *in, int64_t p, extra_row *rec, double *d,
-                           double *pa, double *pb, double *nn) {
-    const int64_t a = in->IA[p], b = in->IB[p];
-    const double *pose = in->P + 16 * b;
-    const double tb[3] = {pose[3], pose[7], pose[11]};
-    double la[3], lb[3];
-    for (int j = 0; j < 3; j++) { /* (e - t) @ R */
-        double u0 = 0.0, u1 = 0.0;
-        for (int i = 0; i < 3; i++) {
-            u0 += (in->e0[3 * a + i] - tb[i]) * pose[4 * i + j];
-            u1 += (in->e1[3 * a + i] - tb[i]) * pose[4 * i + j];
-        }
-        la[j] = u0;
-        lb[j] = u1;
-    }
-    double qa[3], qb[3], qn[3], tm, fd[8], fa[24], fb[24], fn[24], ts[8];
-    swept_box_pair(la, lb, in->RAD[a], in->HE + 3 * b, d, qa, qb, qn, &tm, fd, fa, fb, fn, ts);
-    to_world(pose, qa, tb, pa);
-    to_world(pose, qn, NULL, nn);
-    for (int k = 0; k < 3; k++) {
-        pb[k] = pa[k] + *d * nn[k];
-    }
-    if (!(*d <= in->feature_distance)) {
-        return 0;
-    }
-    const double seg_len = 2.0 * in->HL[a];
-    const double bound = *d + in->band < in->d_i ? *d + in->band : in->d_i;
-    for (int c8 = 0; c8 < 8; c8++) { /* the breakpoints near the pair's distance */
-        int fresh = fabs(ts[c8] - tm) * seg_len >= in->dedup;
-        if (c8 > 0) {
-            fresh = fresh && (ts[c8] - ts[c8 - 1]) * seg_len >= in->dedup;
-        }
-        extra_row *r = rec + c8;
-        r->keep = fd[c8] <= bound && fresh;
-        r->pair = p;
-        r->sub = c8 + 1;
-        r->d = fd[c8];
-        to_world(pose, fa + 3 * c8, tb, r->pa);
-        to_world(pose, fn + 3 * c8, NULL, r->n);
-        for (int k = 0; k < 3; k++) {
-            r->pb[k] = r->pa[k] + r->d * r->n[k];
-        }
-    }
-    return 8;
-}
-
-/* The rows of the candidates, in the numpy path's order: the closest points of each
- * candidate within d_i (generic ones as sub = -1 placeholders), then the capsule pairs'
- * extra rows sub-major, then the capsule-box pairs' extra rows. xs holds 4 rows per
- * capsule candidate and 8 per capsule-box candidate. Returns 0 with an exception set. */
-static int exact_rows(const exact_in *in, const int64_t *cand, Py_ssize_t n_cand,
-                      extra_row *xs, rows_out *out, double *lower_d, Py_ssize_t *n_generic) {
-    Py_ssize_t n_ss = 0, k_ss = 0, n_sb = 0;
-    for (Py_ssize_t c = 0; c < n_cand; c++) { /* capsule extras go sub-major: count first */
-        n_ss += in->KIND[cand[c]] == KIND_SS;
-    }
-    extra_row *x_sb = xs + (ROWS_SS - 1) * n_ss;
-    for (Py_ssize_t c = 0; c < n_cand; c++) {
-        const int64_t p = cand[c];
-        double d, pa[3], pb[3], nn[3];
-        if (in->KIND[p] == KIND_SS) {
-            exact_swept_swept(in, p, xs + k_ss++, n_ss, &d, pa, pb, nn);
-        } else if (in->KIND[p] == KIND_SB) {
-            n_sb += exact_swept_box(in, p, x_sb + n_sb, &d, pa, pb, nn);
-        } else { /* generic: filled in by Python */
-            const double nan3[3] = {NAN, NAN, NAN};
-            if (!push_row(out, p, -1, NAN, nan3, nan3, nan3)) {
-                return 0;
-            }
-            (*n_generic)++;
-            continue;
-        }
-        *lower_d = d < *lower_d ? d : *lower_d;
-        if (d <= in->d_i && !push_row(out, p, 0, d, pa, pb, nn)) {
-            return 0;
-        }
-    }
-    for (Py_ssize_t i = 0; i < (ROWS_SS - 1) * n_ss + n_sb; i++) {
-        const extra_row *r = xs + i;
-        if (r->keep && !push_row(out, r->pair, r->sub, r->d, r->pa, r->pb, r->n)) {
-            return 0;
-        }
-    }
-    return 1;
-}
-
-/* Witness a of every row in the frame of shape a: (p_a - t_a) @ R_a. */
-static void local_witnesses(const double *P, const int64_t *IA, const rows_out *out,
-                            double *L) {
-    for (Py_ssize_t i = 0; i < out->m; i++) {
-        const double *pose = P + 16 * IA[out->pairs[i]];
-        for (int j = 0; j < 3; j++) {
-            double u = 0.0;
-            for (int k = 0; k < 3; k++) {
-                u += (out->pa[3 * i + k] - pose[4 * k + 3]) * pose[4 * k + j];
-            }
-            L[3 * i + j] = u;
-        }
-    }
-}
-
-/* Element boxes (centre, half sizes) and segment ends e0 = p - R_z l, e1 = p + R_z l
- * (n x 3 each, into work: 12 n doubles). */
-static void exact_geometry(const exact_in *in, const double *bc, const double *bh, int offset,
-                           double *work) {
-    double *e0 = work + 6 * in->n, *e1 = work + 9 * in->n;
-    world_boxes(in->n, in->P, bc, bh, offset, work, work + 3 * in->n);
-    for (Py_ssize_t e = 0; e < in->n; e++) {
-        for (int i = 0; i < 3; i++) {
-            const double axis = in->P[16 * e + 4 * i + 2] * in->HL[e];
-            e0[3 * e + i] = in->P[16 * e + 4 * i + 3] - axis;
-            e1[3 * e + i] = in->P[16 * e + 4 * i + 3] + axis;
-        }
-    }
-}
-
-/* Broad phase into cand (returns the count); the smallest bound of the other pairs and
- * the number of extra rows the candidates may have. */
-static Py_ssize_t exact_candidates(const exact_in *in, const double *work, int64_t *cand,
-                                   double *lower_sq, Py_ssize_t *n_extra) {
-    const double d_i_sq = in->d_i * in->d_i;
-    Py_ssize_t n_cand = 0;
-    for (Py_ssize_t p = 0; p < in->n_pairs; p++) {
-        const double sq = pair_gap_sq(work, work + 3 * in->n, in->IA[p], in->IB[p]);
-        if (sq <= d_i_sq) {
-            cand[n_cand++] = p;
-            *n_extra += in->KIND[p] == KIND_SS ? ROWS_SS - 1
-                                               : (in->KIND[p] == KIND_SB ? ROWS_SB - 1 : 0);
-        } else {
-            *lower_sq = sq < *lower_sq ? sq : *lower_sq;
-        }
-    }
-    return n_cand;
-}
 
 /* 0 (exception set) unless the buffers have the sizes of n elements, n_pairs pairs and
  * cap rows and the pair kinds and indices are valid. */
@@ -1225,34 +687,31 @@ static PyObject *py_exact(PyObject *self, PyObject *args) {
     }
     in.P = b[0].buf, in.RAD = b[4].buf, in.HL = b[5].buf, in.HE = b[6].buf;
     in.IA = b[1].buf, in.IB = b[2].buf, in.KIND = b[3].buf;
-    if (!kd_all_finite(in.P, 16 * in.n)) {
-        result = Py_BuildValue("(nnd)", (Py_ssize_t)-1, (Py_ssize_t)0, 0.0);
-        goto done;
-    }
     work = PyMem_Malloc((12 * in.n + 1) * sizeof(double));
     cand = PyMem_Malloc((in.n_pairs + 1) * sizeof(int64_t));
     if (work == NULL || cand == NULL) {
         PyErr_NoMemory();
         goto done;
     }
-    exact_geometry(&in, b[7].buf, b[8].buf, offset, work);
-    in.e0 = work + 6 * in.n;
-    in.e1 = work + 9 * in.n;
-    double lower_sq = INFINITY, lower_d = INFINITY;
-    Py_ssize_t n_extra = 0, n_generic = 0;
-    const Py_ssize_t n_cand = exact_candidates(&in, work, cand, &lower_sq, &n_extra);
+    double lower_sq, lower;
+    ptrdiff_t n_extra, n_generic;
+    const ptrdiff_t n_cand = exact_prepare(&in, b[7].buf, b[8].buf, offset, work, cand,
+                                           &lower_sq, &n_extra);
+    if (n_cand < 0) {
+        result = Py_BuildValue("(nnd)", (Py_ssize_t)-1, (Py_ssize_t)0, 0.0);
+        goto done;
+    }
     xs = PyMem_Malloc((n_extra + 1) * sizeof(extra_row));
     if (xs == NULL) {
         PyErr_NoMemory();
         goto done;
     }
     rows_out out = {cap, 0, b[9].buf, b[10].buf, b[11].buf, b[12].buf, b[13].buf, b[14].buf};
-    if (!exact_rows(&in, cand, n_cand, xs, &out, &lower_d, &n_generic)) {
+    if (!exact_finish(&in, cand, n_cand, lower_sq, xs, &out, b[15].buf, &lower, &n_generic)) {
+        PyErr_SetString(PyExc_ValueError, "row capacity exceeded");
         goto done;
     }
-    local_witnesses(in.P, in.IA, &out, b[15].buf);
-    const double lower = sqrt(lower_sq);
-    result = Py_BuildValue("(nnd)", out.m, n_generic, lower_d < lower ? lower_d : lower);
+    result = Py_BuildValue("(nnd)", (Py_ssize_t)out.m, (Py_ssize_t)n_generic, lower);
 done:
     PyMem_Free(work);
     PyMem_Free(cand);
@@ -1273,6 +732,7 @@ static PyObject *py_rows(PyObject *self, PyObject *args) {
     }
     PyObject *result = NULL, *seq = NULL;
     Py_buffer *views = NULL;
+    screw_view *sv = NULL;
     Py_ssize_t n_views = 0;
     Py_ssize_t m = pairs.len / 8, n_pairs = ia.len / 8, n = mover.len / 8;
     Py_ssize_t n_r = starts.len / 8;
@@ -1316,42 +776,28 @@ static PyObject *py_rows(PyObject *self, PyObject *args) {
                 goto done;
             }
         }
-        const double *PA = pa.buf, *PB = pb.buf, *N = nrm.buf;
-        double *J = out.buf;
         for (Py_ssize_t i = 0; i < m; i++) {
             if (PR[i] < 0 || PR[i] >= n_pairs) {
                 PyErr_SetString(PyExc_IndexError, "pair index out of range");
                 goto done;
             }
-            double *row = J + i * (Py_ssize_t)n_vars;
-            memset(row, 0, (size_t)n_vars * sizeof(double));
-            const double *nn = N + 3 * i;
-            for (int side = 0; side < 2; side++) { /* + b, then - a */
-                int64_t e = side ? IA[PR[i]] : IB[PR[i]];
-                int64_t r = MV[e];
-                if (r < 0) {
-                    continue;
-                }
-                double w[6];
-                cross3(side ? PA + 3 * i : PB + 3 * i, nn, w);
-                w[3] = nn[0];
-                w[4] = nn[1];
-                w[5] = nn[2];
-                const Py_buffer *v = &views[r];
-                double *col = row + ST[r];
-                for (int64_t j = 0; j < BD[e]; j++) {
-                    double x = 0.0;
-                    for (int c = 0; c < 6; c++) {
-                        x += w[c] * at2(v, c, j);
-                    }
-                    col[j] = side ? col[j] - x : col[j] + x;
-                }
-            }
         }
+        sv = PyMem_Malloc((size_t)(n_r > 0 ? n_r : 1) * sizeof(screw_view));
+        if (sv == NULL) {
+            PyErr_NoMemory();
+            goto done;
+        }
+        for (Py_ssize_t r = 0; r < n_r; r++) {
+            sv[r].base = views[r].buf;
+            sv[r].stride_c = views[r].strides[0];
+            sv[r].stride_j = views[r].strides[1];
+        }
+        rate_rows(m, PR, pa.buf, pb.buf, nrm.buf, IA, IB, MV, BD, sv, ST, n_vars, out.buf);
     }
     Py_INCREF(Py_None);
     result = Py_None;
 done:
+    PyMem_Free(sv);
     release_views(views, n_views);
     Py_XDECREF(seq);
     PyBuffer_Release(&pairs);
@@ -1367,16 +813,8 @@ done:
     return result;
 }
 
-/* damper.VelocityDamper: the bounds h of a step's rows and the previous step's tight rows.
- *
- * Row i (key = 16 pair + sub) matches the previous step's row j with the same key. Its
- * second-order term is e = d_i - d_prev_j - J_prev_j dq when the row follows a material
- * point (not a capsule-box face-plane crossing: sub 0, 1, 8 or not a box pair), its witness
- * did not jump (max |local_a - local_prev| <= witness_jump) and e > -switch_limit; then
- * e_hat = min(e, 0), else 0, and h = (share (d - d_s) + curvature e_hat) / dt. linked = 0:
- * no previous step (e_hat = 0). Returns the number of the previous rows whose slack
- * h_prev + J_prev (dq / dt_prev) is at most active_tol.
- */
+/* damper.VelocityDamper: the bounds h of a step's rows and the previous step's tight rows
+ * (damper_bounds of _kernels.h; linked = 0: no previous step). */
 static PyObject *py_damper_terms(PyObject *self, PyObject *args) {
     Py_buffer keys, keys_prev, kind, slot, dist, d_prev, rows_prev, dq, local, local_prev,
         h_prev, h;
@@ -1415,47 +853,13 @@ static PyObject *py_damper_terms(PyObject *self, PyObject *args) {
         }
     }
     {
-        int64_t *SLOT = slot.buf;
-        const double *D = dist.buf, *DP = d_prev.buf, *JP = rows_prev.buf, *DQ = dq.buf;
-        const double *L = local.buf, *LP = local_prev.buf, *HP = h_prev.buf;
-        double *H = h.buf;
-        Py_ssize_t active = 0;
-        if (linked) {
-            for (Py_ssize_t j = 0; j < mp; j++) {
-                SLOT[KP[j]] = j;
-                double slack = 0.0;
-                for (Py_ssize_t c = 0; c < nq; c++) {
-                    slack += JP[j * n_prev + c] * (DQ[c] / dt_prev);
-                }
-                active += HP[j] + slack <= active_tol;
-            }
-        }
-        for (Py_ssize_t i = 0; i < m; i++) {
-            double e_hat = 0.0;
-            int64_t j = linked ? SLOT[K[i]] : -1;
-            int64_t sub = K[i] % 16;
-            int material = KIND[K[i] / 16] != KIND_SB || sub == 0 || sub == 1 || sub == 8;
-            if (j >= 0 && material) {
-                double pred = 0.0;
-                for (Py_ssize_t c = 0; c < nq; c++) {
-                    pred += JP[j * n_prev + c] * DQ[c];
-                }
-                double e = D[i] - DP[j] - pred;
-                double jump = 0.0;
-                for (int k = 0; k < 3; k++) {
-                    double v = fabs(L[3 * i + k] - LP[3 * j + k]);
-                    jump = v > jump ? v : jump;
-                }
-                if (!(jump > witness_jump) && e > -switch_limit) {
-                    e_hat = e < 0.0 ? e : 0.0;
-                }
-            }
-            H[i] = (share * (D[i] - d_s) + curvature * e_hat) / dt;
-        }
-        for (Py_ssize_t j = 0; linked && j < mp; j++) {
-            SLOT[KP[j]] = -1;
-        }
-        result = PyLong_FromSsize_t(active);
+        const damper_params par = {switch_limit, witness_jump, active_tol, d_s, curvature};
+        const damper_memory prev = {mp, n_prev, KP, d_prev.buf, rows_prev.buf, local_prev.buf,
+                                    h_prev.buf, dt_prev};
+        const ptrdiff_t active = damper_bounds(m, K, dist.buf, local.buf, KIND, slot.buf,
+                                               linked ? &prev : NULL, nq, dq.buf, &par, share,
+                                               dt, h.buf);
+        result = PyLong_FromSsize_t((Py_ssize_t)active);
     }
 done:
     PyBuffer_Release(&keys);
