@@ -28,6 +28,7 @@ from kdqp.timing import (
     next_share,
     path_of,
     retime,
+    slowed_to_export,
     time_path,
 )
 
@@ -108,6 +109,8 @@ def _run_timed(problem: PlanProblem, q0: Array, progress: ProgressCallback | Non
             if first is not None and keeps_pace(first):  # no limit binds: the given plan
                 return to_result(problem, planner_of(problem).run(q0, progress), delay=0.0)
             law = fitted_timing(problem, path, share, first)
+            if mode == "optimal":
+                law = slowed_to_export(problem, path, law)
         except TimingError as exc:
             if kept is not None:
                 break

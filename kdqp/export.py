@@ -543,10 +543,90 @@ def check_limits(points: Sequence[dict[str, Any]], limits: JointLimits, *,
                        figures["jerk"], worst)
 
 
+def _hermite_pieces(t: Array, q: Array, v: Array) -> tuple[Array, Array, Array]:
+    """Interval lengths (K−1, 1) and the coefficients ``c2, c3`` (K−1, n) of the cubic
+    Hermite pieces ``q_k + v_k τ + c2 τ² + c3 τ³`` through ``(q, v)`` at times ``t``."""
+    h = np.diff(t)[:, None]
+    slope = np.diff(q, axis=0) / h
+    c2 = (3.0 * slope - 2.0 * v[:-1] - v[1:]) / h
+    c3 = (v[:-1] + v[1:] - 2.0 * slope) / (h * h)
+    return h, c2, c3
+
+
+def _inside(tau: Array, h: Array) -> NDArray[np.bool_]:
+    """Where a piece's critical point ``τ`` lies strictly inside its interval (0, h)."""
+    return np.isfinite(tau) & (tau > 0.0) & (tau < h)
+
+
+def _piece_peaks(h: Array, q: Array, v: Array, c2: Array, c3: Array
+                 ) -> tuple[list[Array], list[Array], list[Array], Array]:
+    """Candidate positions and speeds of the pieces (each (K−1, n), NaN: none), the
+    accelerations at both ends and the jerk of each piece."""
+    q0, v0 = q[:-1], v[:-1]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        tau_v = -c2 / (3.0 * c3)  # speed extremum (acceleration zero)
+        disc = np.sqrt(c2 * c2 - 3.0 * c3 * v0)
+        roots = [(-c2 + disc) / (3.0 * c3), (-c2 - disc) / (3.0 * c3),
+                 np.where(c3 == 0.0, -v0 / (2.0 * c2), np.nan)]
+    speeds = [np.where(_inside(tau_v, h), v0 + 2.0 * c2 * tau_v + 3.0 * c3 * tau_v**2,
+                       np.nan)]
+    positions = [np.where(_inside(r, h), q0 + v0 * r + c2 * r**2 + c3 * r**3, np.nan)
+                 for r in roots]
+    accels = [2.0 * c2, 2.0 * c2 + 6.0 * c3 * h]
+    return positions, speeds, accels, 6.0 * c3
+
+
+def _relative(values: Array, limit: Array) -> Array:
+    """``(|values| − limit) / limit`` per joint (−inf where unlimited or NaN)."""
+    with np.errstate(invalid="ignore", divide="ignore"):
+        rel = (np.abs(values) - limit) / limit
+    return np.where(np.isfinite(rel), rel, -np.inf)
+
+
+def spline_excess(t: Array, q: Array, v: Array, limits: JointLimits) -> LimitExcess:
+    """The excess of :func:`check_limits` computed in closed form for samples whose
+    interpolation is the cubic through positions and velocities (the exported C² spline:
+    :func:`robot_samples`, whose quintic is the same cubic): a piece's acceleration is
+    linear (peaks at its ends), its jerk constant, its speed peaks at the ends or where the
+    acceleration is zero, its position where the speed is zero.
+
+    Args:
+        t: (K,) sample times [s] (≥ 2), e.g. :attr:`RobotSamples.t`.
+        q, v: (K, n) positions and velocities at them.
+        limits: The robot's limits.
+
+    Returns:
+        The figures of :func:`check_limits` (to rounding); ``worst`` gives the sample, or
+        the start of the interval, where each peaks.
+    """
+    h, c2, c3 = _hermite_pieces(t, q, v)
+    positions, speeds, accels, jerk = _piece_peaks(h, q, v, c2, c3)
+    width = limits.upper - limits.lower
+    with np.errstate(invalid="ignore"):
+        pos = [np.maximum(limits.lower - x, x - limits.upper) / width for x in [q, *positions]]
+    candidates = {
+        "position": [np.where(np.isfinite(x), x, -np.inf) for x in pos],
+        "velocity": [_relative(x, limits.max_velocity) for x in [v, *speeds]],
+        "acceleration": [_relative(x, limits.max_acceleration) for x in accels],
+        "jerk": [] if limits.max_jerk is None else [_relative(jerk, limits.max_jerk)],
+    }
+    figures: dict[str, float] = {}
+    worst: dict[str, tuple[int, float]] = {}
+    for name, arrays in candidates.items():
+        best, place = 0.0, (0, float(t[0]))
+        for values in arrays:
+            k = np.unravel_index(int(np.argmax(values)), values.shape)
+            if values[k] > best:
+                best, place = float(values[k]), (int(k[-1]), float(t[k[0]]))
+        figures[name], worst[name] = best, place
+    return LimitExcess(figures["position"], figures["velocity"], figures["acceleration"],
+                       figures["jerk"], worst)
+
+
 __all__ = [
     "MSGTYPE", "REST_SPEED", "JointLimits", "LimitExcess", "RobotSamples", "check_limits",
     "duration", "export_times", "from_ros_message", "interpolants", "interpolate",
-    "robot_samples", "sample_derivatives", "to_csv",
+    "robot_samples", "sample_derivatives", "spline_excess", "to_csv",
     "to_joint_trajectories", "to_joint_trajectory", "to_ros_message", "topic_name",
     "write_rosbag",
 ]

@@ -331,6 +331,33 @@ class ArcTiming:
         return s, speed, np.where(moving, (accel - curve * speed * speed) / safe, 0.0)
 
 
+class SlowedTiming:
+    """A timing run uniformly slower: ``s(t) = s_inner(k t)`` for ``0 < k ≤ 1``, so path
+    speed scales by ``k``, acceleration by ``k²`` and jerk by ``k³``.
+
+    Args:
+        inner: The timing to slow down.
+        factor: ``k`` in (0, 1].
+    """
+
+    def __init__(self, inner: TimeLaw, factor: float) -> None:
+        if not 0.0 < factor <= 1.0:
+            raise ValueError(f"the slowing factor {factor} is not in (0, 1]")
+        self.inner, self.factor = inner, factor
+
+    @property
+    def duration(self) -> float:
+        """Total time [s]: the inner one over ``k``."""
+        return self.inner.duration / self.factor
+
+    def at(self, t: ArrayLike) -> tuple[Array, Array, Array]:
+        """``(s, ṡ, s̈)`` at times ``t`` (K,) within ``[0, duration]``."""
+        k = self.factor
+        inner_t = np.minimum(np.asarray(t, dtype=float) * k, self.inner.duration)
+        s, speed, accel = self.inner.at(inner_t)
+        return s, k * speed, k * k * accel
+
+
 class RetimedTrajectory:
     """A pose trajectory moved along at a new pace: ``D(s(t))`` for a :class:`TimeLaw`.
 

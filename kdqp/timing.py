@@ -27,6 +27,12 @@ waypoints):
    returned sample, and the path's redundancy resolution is followed
    (:class:`~kdqp.objectives.PathReference`). Should a step not fit the limits, the path
    is retimed with the next share.
+   Before planning, ``optimal`` predicts the export of that motion: the joint path
+   sampled at ``dt`` along ``s(t)`` and splined as the export is (:func:`predicted_excess`);
+   where the spline through those samples would pass a speed, acceleration or jerk limit
+   (where TOPP-RA's path acceleration turns quickly, the spline rings past it), the
+   timing is run uniformly slower by just enough (:func:`slowed_to_export`,
+   :class:`~kdqp.interpolation.SlowedTiming`), which spares a second timing in step 4.
 4. **Export check.** The plan's export (:mod:`kdqp.export`: the C² spline through the
    returned positions, which a controller's cubic and quintic interpolation both run) is
    measured against every limit, densely and at its analytic extrema
@@ -48,12 +54,20 @@ import numpy as np
 from kdqp.collision import collision_terms
 from kdqp.compile import PlanProblem
 from kdqp.errors import KdqpError, LimitError
-from kdqp.export import JointLimits, check_limits, to_joint_trajectory
+from kdqp.export import (
+    JointLimits,
+    LimitExcess,
+    export_times,
+    robot_samples,
+    sample_derivatives,
+    spline_excess,
+)
 from kdqp.interpolation import (
     ArcTiming,
     PathTiming,
     PoseTrajectory,
     RetimedTrajectory,
+    SlowedTiming,
     SmoothTiming,
     TimeLaw,
     sample_count,
@@ -66,7 +80,7 @@ from kdqp.system import System
 
 __all__ = ["LIMIT_SHARES", "MAX_TIMINGS", "WINDOW_STEPS", "ArcLength", "PathSamples", "Timed",
            "TimingError", "export_note", "export_ratio", "fitted_timing", "next_share",
-           "path_of", "retime", "smooth"]
+           "path_of", "predicted_excess", "retime", "slowed_to_export", "smooth"]
 
 #: Shares of each speed and acceleration limit TOPP-RA may use, tried in turn; the rest is
 #: the discrete step's room (held speeds differ from the continuous profile by O(dt)). A
@@ -97,7 +111,7 @@ POINTS_PER_WAYPOINT = 4
 MIN_POINTS, MAX_POINTS = 50, 400
 #: TOPP-RA's grid is this many times finer than the path's (it keeps the limits at its grid
 #: points; between them the joint path's curvature may ask a little more).
-TOPPRA_REFINE = 4
+TOPPRA_REFINE = 2
 
 
 class TimingError(KdqpError):
@@ -456,14 +470,51 @@ def fitted_timing(problem: PlanProblem, path: PathSamples, share: float,
 def export_ratio(problem: PlanProblem, result: Any) -> float:
     """How far past its limits the export of a plan runs when a controller interpolates it
     (step 4): the largest ``1 +`` relative excess of position, speed, acceleration and
-    jerk over every robot's joints (:func:`kdqp.export.check_limits` on the
-    JointTrajectory; the quintic and the cubic interpolants run the same spline)."""
+    jerk over every robot's joints (:func:`kdqp.export.check_limits`' figures, computed
+    in closed form by :func:`kdqp.export.spline_excess`: the quintic and the cubic
+    interpolants run the same spline)."""
     worst = 0.0
     for i, robot in enumerate(problem.system.robots):
-        points = to_joint_trajectory(result, i)["points"]
-        if len(points) >= 2:
-            worst = max(worst, check_limits(points, JointLimits.of(robot)).ratio)
+        samples = robot_samples(result, i)
+        if samples.t.size >= 2:
+            excess = spline_excess(samples.t, samples.positions, samples.velocities,
+                                   JointLimits.of(robot))
+            worst = max(worst, excess.ratio)
     return worst
+
+
+def predicted_excess(problem: PlanProblem, path: PathSamples, timing: TimeLaw
+                     ) -> LimitExcess:
+    """The excess of the export of ``timing``'s motion before it is planned: the joint
+    path at ``s(t)`` on the samples of ``dt``, splined as the export is (at rest at both
+    ends, as ``optimal`` timing is) and measured by :func:`kdqp.export.spline_excess`;
+    the largest figure of each kind over every robot."""
+    t = sample_times(0.0, timing.duration, problem.dt)
+    if t.size < 2:
+        return LimitExcess(0.0, 0.0, 0.0)
+    q = path.joints(timing.at(t)[0])
+    exported = export_times(t)
+    figures = np.zeros(4)
+    for robot, cols in zip(problem.system.robots, problem.system.joint_slices, strict=True):
+        rest = np.zeros(cols.stop - cols.start)
+        v, _ = sample_derivatives(exported, q[:, cols], rest, rest)
+        e = spline_excess(exported, q[:, cols], v, JointLimits.of(robot))
+        figures = np.maximum(figures, [e.position, e.velocity, e.acceleration, e.jerk])
+    position, velocity, acceleration, jerk = (float(f) for f in figures)
+    return LimitExcess(position, velocity, acceleration, jerk)
+
+
+def slowed_to_export(problem: PlanProblem, path: PathSamples, timing: TimeLaw) -> TimeLaw:
+    """``timing`` run uniformly slower by the least factor ``k`` (with
+    :data:`RATIO_MARGIN`) under which its predicted export (:func:`predicted_excess`)
+    keeps the speed (``∝ k``), acceleration (``∝ k²``) and jerk (``∝ k³``) limits, or
+    ``timing`` itself when it keeps them (the plan's own export is checked after it)."""
+    e = predicted_excess(problem, path, timing)
+    if max(e.velocity, e.acceleration, e.jerk) <= 0.0:
+        return timing
+    factor = RATIO_MARGIN * min(1.0 / (1.0 + e.velocity), (1.0 + e.acceleration) ** -0.5,
+                                (1.0 + e.jerk) ** (-1.0 / 3.0))
+    return SlowedTiming(timing, factor)
 
 
 def export_note(ratio: float) -> str:

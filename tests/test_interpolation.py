@@ -186,3 +186,24 @@ def test_smooth_timing_keeps_a_given_pace_at_its_ends():
     assert list(s) == [0.0, 1.0] and np.allclose(sd, 1.0, atol=1e-12)
     assert base.duration <= smooth.duration <= base.duration + 0.05
     assert smooth.at(np.linspace(0.0, smooth.duration, 999))[1].max() <= 1.0 + 1e-12
+
+
+def test_slowed_timing_scales_speed_acceleration_and_duration():
+    """``s(k t)``: the same path, ``1/k`` the duration, speeds × k, accelerations × k²
+    (and the derivatives are those of s, by finite differences)."""
+    from kdqp.interpolation import PathTiming, SlowedTiming
+
+    base = PathTiming(np.linspace(0.0, 2.0, 5), [0.0, 1.0, np.sqrt(2.0), 1.0, 0.0])
+    slow = SlowedTiming(base, 0.8)
+    assert slow.duration == pytest.approx(base.duration / 0.8, rel=1e-15)
+    t = np.linspace(0.0, slow.duration, 4001)
+    s, sd, sdd = slow.at(t)
+    s0, sd0, sdd0 = base.at(0.8 * t)
+    np.testing.assert_array_equal(s, s0)
+    np.testing.assert_allclose(sd, 0.8 * sd0, rtol=1e-15, atol=0)
+    np.testing.assert_allclose(sdd, 0.64 * sdd0, rtol=1e-15, atol=0)
+    assert s[-1] == 2.0 and abs(sd[-1]) < 1e-12
+    assert np.abs(np.gradient(s, t)[1:-1] - sd[1:-1]).max() < 1e-3  # (kinks of s̈)
+    for bad in (0.0, -0.5, 1.5, float("nan")):
+        with pytest.raises(ValueError, match="slowing factor"):
+            SlowedTiming(base, bad)

@@ -89,8 +89,9 @@ def test_optimal_duration_is_toppra_on_the_same_path(paper_modes) -> None:
     """TOPP-RA run directly (toppra, full limits) on the joint path kdqp resolved: kdqp's
     ``optimal`` is never faster, and slower by at most 5 %, the price of an export a
     controller can interpolate within the limits (README, timing): the smooth timing's
-    window (``WINDOW_STEPS · dt`` = 0.03 s here, 1.3 %) and the share of the limits lowered
-    until the interpolated export keeps them (here 0.949 of them: 2.7 %); 4.0 % measured."""
+    window (``WINDOW_STEPS · dt`` = 0.03 s here, 1.3 %), TOPP-RA's share of the limits
+    (0.995) and the uniform slowing that keeps the splined export within them
+    (:func:`kdqp.timing.slowed_to_export`, here by 2.3 %); 3.9 % measured."""
     import toppra
     import toppra.algorithm as algo
     import toppra.constraint as constraint
@@ -332,3 +333,35 @@ def test_next_share_walks_down_the_shares_and_by_the_excess() -> None:
     assert timing.next_share(shares[0], "ok", 1.2) == pytest.approx(
         shares[0] * timing.RATIO_MARGIN / 1.2)
     assert timing.next_share(0.6, "ok", 1.5) is None  # never below MIN_SHARE
+
+
+def test_the_predicted_export_is_the_plans_and_slowing_keeps_it(paper_modes) -> None:
+    """``optimal`` predicts the export of its timing before planning it (the joint path
+    splined on the samples of dt): here TOPP-RA's smoothed timing would pass the 2 rad/s²
+    by about 4 % once splined; the prediction matches the export of the plan along that
+    timing, and the uniformly slowed timing keeps the limits, so one plan suffices."""
+    from kdqp.api import REFERENCE_WEIGHT, planner_of
+    from kdqp.diagnostics import to_result
+    from kdqp.interpolation import SlowedTiming
+    from kdqp.objectives import PathReference
+
+    req, optimal = paper_modes["optimal"]
+    problem = kdqp.compile_request(req)
+    q0 = start_configuration(problem.system, problem.q0)
+    path = timing.path_of(problem, q0)
+    law = timing.fitted_timing(problem, path, timing.LIMIT_SHARES[0])
+    predicted = timing.predicted_excess(problem, path, law)
+    assert predicted.acceleration > 0.01
+    timed = timing.retime(problem, law, None)
+    follow = PathReference(path.along(timed.timing), timed.problem.times,
+                           np.concatenate(problem.weights), REFERENCE_WEIGHT)
+    out = planner_of(timed.problem, [follow]).run(q0)
+    actual = timing.export_ratio(timed.problem, to_result(timed.problem, out,
+                                                          timed.task_time, timed.delay))
+    assert actual - 1.0 == pytest.approx(predicted.acceleration, rel=0.05)
+    slowed = timing.slowed_to_export(problem, path, law)
+    assert isinstance(slowed, SlowedTiming) and slowed.factor < 1.0
+    after = timing.predicted_excess(problem, path, slowed)
+    assert max(after.velocity, after.acceleration, after.jerk) <= 0.0
+    assert optimal.diagnostics.duration_s == pytest.approx(slowed.duration, abs=problem.dt)
+    assert timing.slowed_to_export(problem, path, slowed) is slowed  # nothing left to slow

@@ -209,3 +209,39 @@ def test_plan_result_method_delegates(capped: tuple[dict[str, Any], PlanResult])
     _, result = capped
     assert result.to_joint_trajectory("left") == export.to_joint_trajectory(result, "left")
     assert result.arrays().to_joint_trajectory(1) == export.to_joint_trajectory(result, 1)
+
+
+def _passed_by(samples: export.RobotSamples) -> export.JointLimits:
+    """Limits below the samples' own peaks (0.8 of them on the first joint, lower on each
+    next one; position ranges about their middles), so that the samples' interpolation
+    runs past every kind of them, by most on the last joint."""
+    q, v, a = samples.positions, samples.velocities, samples.accelerations
+    share = 0.8 - 0.05 * np.arange(q.shape[1])
+    middle, half = 0.5 * (q.max(axis=0) + q.min(axis=0)), 0.5 * np.ptp(q, axis=0)
+    jerk = np.abs(np.diff(a, axis=0) / np.diff(samples.t)[:, None]).max(axis=0)
+    return export.JointLimits(middle - share * half, middle + share * half,
+                              share * np.abs(v).max(axis=0), share * np.abs(a).max(axis=0),
+                              share * jerk)
+
+
+@pytest.mark.parametrize("mode", ["given", "optimal"])
+def test_the_closed_form_excess_is_the_measured_one(mode: str) -> None:
+    """``spline_excess`` (the timing loop's check) gives ``check_limits``' figures (dense
+    evaluation plus the interpolants' roots) on real exports, with limits narrowed so that
+    every figure is positive."""
+    req = paper_request()
+    req["task"]["timing"] = mode
+    for robot in req["robots"]:
+        for joint in robot["joints"]:
+            joint["max_acceleration"] = 2.0
+    result = kdqp.plan(req)
+    for i in range(len(result.robots)):
+        samples = export.robot_samples(result, i)
+        limits = _passed_by(samples)
+        closed = export.spline_excess(samples.t, samples.positions, samples.velocities, limits)
+        measured = export.check_limits(export.to_joint_trajectory(result, i)["points"], limits)
+        for kind in ("position", "velocity", "acceleration", "jerk"):
+            ours, theirs = getattr(closed, kind), getattr(measured, kind)
+            assert theirs > 0.0, kind
+            assert ours == pytest.approx(theirs, rel=1e-9, abs=1e-12), kind
+            assert closed.worst[kind][0] == measured.worst[kind][0]
