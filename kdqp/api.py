@@ -21,6 +21,7 @@ from kdqp.timing import (
     LIMIT_SHARES,
     MAX_TIMINGS,
     TimingError,
+    export_excess,
     export_note,
     export_ratio,
     fitted_timing,
@@ -29,6 +30,7 @@ from kdqp.timing import (
     path_of,
     retime,
     slowed_to_export,
+    tightened,
     time_path,
 )
 
@@ -37,6 +39,8 @@ __all__ = ["REFERENCE_WEIGHT", "plan", "planner_of", "run_problem"]
 #: Weight of the joint path a retimed task was timed on, against the speed norm [s²]: its
 #: plan keeps that path's redundancy resolution (and so the timing's joint motion).
 REFERENCE_WEIGHT = 1e3
+#: Plans of a ``given`` task with lowered limits at most, while its export passes them.
+GIVEN_RETRIES = 3
 
 
 def plan(request: PlanRequest | dict[str, Any], *,
@@ -77,8 +81,34 @@ def run_problem(problem: PlanProblem, *, progress: ProgressCallback | None = Non
     """
     q0 = solve_start(problem)
     if problem.timing.mode == "given":
-        return to_result(problem, planner_of(problem).run(q0, progress))
+        return _run_given(problem, q0, progress)
     return _run_timed(problem, q0, progress)
+
+
+def _run_given(problem: PlanProblem, q0: Array, progress: ProgressCallback | None,
+               delay: float | None = None) -> PlanResult:
+    """The plan at the given times; while its export, interpolated as a controller does,
+    passes a speed, acceleration or jerk limit, planned again with those limits lowered
+    by the excess (:func:`kdqp.timing.tightened`, at most :data:`GIVEN_RETRIES` times).
+    The result is measured against the problem's own limits. When no lowering gets
+    there (the lowered limits are infeasible), the first plan, its message naming the
+    excess."""
+    result = to_result(problem, planner_of(problem).run(q0, progress), delay=delay)
+    if result.status != "ok":
+        return result
+    first, planned = result, problem
+    for _ in range(GIVEN_RETRIES):
+        excess = export_excess(problem, result)
+        lower = tightened(planned, excess) if excess.ratio > 1.0 else None
+        if lower is None:
+            break
+        planned = lower
+        result = to_result(problem, planner_of(planned).run(q0, progress), delay=delay)
+        if result.status != "ok":
+            result = first
+            break
+    ratio = export_ratio(problem, result)
+    return result if ratio <= 1.0 else result.model_copy(update={"message": export_note(ratio)})
 
 
 def _stopped_at_start(first: PlanOutput, message: str) -> PlanOutput:
@@ -107,7 +137,7 @@ def _run_timed(problem: PlanProblem, q0: Array, progress: ProgressCallback | Non
         try:
             first = time_path(problem, path, share) if mode == "scaled" else None
             if first is not None and keeps_pace(first):  # no limit binds: the given plan
-                return to_result(problem, planner_of(problem).run(q0, progress), delay=0.0)
+                return _run_given(problem, q0, progress, delay=0.0)
             law = fitted_timing(problem, path, share, first)
             if mode == "optimal":
                 law = slowed_to_export(problem, path, law)

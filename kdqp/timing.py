@@ -79,8 +79,9 @@ from kdqp.se3 import Array, rotation_angle
 from kdqp.system import System
 
 __all__ = ["LIMIT_SHARES", "MAX_TIMINGS", "WINDOW_STEPS", "ArcLength", "PathSamples", "Timed",
-           "TimingError", "export_note", "export_ratio", "fitted_timing", "next_share",
-           "path_of", "predicted_excess", "retime", "slowed_to_export", "smooth"]
+           "TimingError", "export_excess", "export_note", "export_ratio", "fitted_timing",
+           "next_share", "path_of", "predicted_excess", "retime", "slowed_to_export",
+           "smooth", "tightened"]
 
 #: Shares of each speed and acceleration limit TOPP-RA may use, tried in turn; the rest is
 #: the discrete step's room (held speeds differ from the continuous profile by O(dt)). A
@@ -467,20 +468,54 @@ def fitted_timing(problem: PlanProblem, path: PathSamples, share: float,
     return timing
 
 
-def export_ratio(problem: PlanProblem, result: Any) -> float:
+def _worst(excesses: list[LimitExcess]) -> LimitExcess:
+    """The largest figure of each kind among ``excesses`` (zeros for none)."""
+    def worst(kind: str) -> float:
+        return max((float(getattr(e, kind)) for e in excesses), default=0.0)
+
+    return LimitExcess(worst("position"), worst("velocity"), worst("acceleration"),
+                       worst("jerk"))
+
+
+def export_excess(problem: PlanProblem, result: Any) -> LimitExcess:
     """How far past its limits the export of a plan runs when a controller interpolates it
-    (step 4): the largest ``1 +`` relative excess of position, speed, acceleration and
-    jerk over every robot's joints (:func:`kdqp.export.check_limits`' figures, computed
-    in closed form by :func:`kdqp.export.spline_excess`: the quintic and the cubic
-    interpolants run the same spline)."""
-    worst = 0.0
+    (step 4): the largest relative excess of position, speed, acceleration and jerk over
+    every robot's joints (:func:`kdqp.export.check_limits`' figures, computed in closed
+    form by :func:`kdqp.export.spline_excess`: the quintic and the cubic interpolants run
+    the same spline)."""
+    found = []
     for i, robot in enumerate(problem.system.robots):
         samples = robot_samples(result, i)
         if samples.t.size >= 2:
-            excess = spline_excess(samples.t, samples.positions, samples.velocities,
-                                   JointLimits.of(robot))
-            worst = max(worst, excess.ratio)
-    return worst
+            found.append(spline_excess(samples.t, samples.positions, samples.velocities,
+                                       JointLimits.of(robot)))
+    return _worst(found)
+
+
+def export_ratio(problem: PlanProblem, result: Any) -> float:
+    """``1 +`` the largest figure of :func:`export_excess`."""
+    return export_excess(problem, result).ratio
+
+
+def tightened(problem: PlanProblem, excess: LimitExcess) -> PlanProblem | None:
+    """``problem`` with every joint's speed, acceleration and jerk limit lowered by the
+    export's excess of that kind (``RATIO_MARGIN / (1 + excess)``), for a ``given`` plan
+    whose export passes them (where a controller's spline rings past a sudden change of
+    acceleration, lower limits change it less suddenly); ``None`` when no such excess is
+    left (a position excess is not the limits' to mend)."""
+    shares = [RATIO_MARGIN / (1.0 + e) if e > 0.0 else 1.0
+              for e in (excess.velocity, excess.acceleration, excess.jerk)]
+    if min(shares) == 1.0:
+        return None
+    robots = []
+    for robot in problem.system.robots:
+        joints = [dataclasses.replace(
+            j, max_velocity=j.max_velocity * shares[0],
+            max_acceleration=j.max_acceleration * shares[1],
+            max_jerk=j.max_jerk * shares[2]) for j in robot.joints]
+        robots.append(Robot(robot.name, joints, robot.tool_in_base, robot.base_in_world))
+    return dataclasses.replace(problem, system=dataclasses.replace(problem.system,
+                                                                   robots=robots))
 
 
 def predicted_excess(problem: PlanProblem, path: PathSamples, timing: TimeLaw
@@ -494,14 +529,12 @@ def predicted_excess(problem: PlanProblem, path: PathSamples, timing: TimeLaw
         return LimitExcess(0.0, 0.0, 0.0)
     q = path.joints(timing.at(t)[0])
     exported = export_times(t)
-    figures = np.zeros(4)
+    found = []
     for robot, cols in zip(problem.system.robots, problem.system.joint_slices, strict=True):
         rest = np.zeros(cols.stop - cols.start)
         v, _ = sample_derivatives(exported, q[:, cols], rest, rest)
-        e = spline_excess(exported, q[:, cols], v, JointLimits.of(robot))
-        figures = np.maximum(figures, [e.position, e.velocity, e.acceleration, e.jerk])
-    position, velocity, acceleration, jerk = (float(f) for f in figures)
-    return LimitExcess(position, velocity, acceleration, jerk)
+        found.append(spline_excess(exported, q[:, cols], v, JointLimits.of(robot)))
+    return _worst(found)
 
 
 def slowed_to_export(problem: PlanProblem, path: PathSamples, timing: TimeLaw) -> TimeLaw:

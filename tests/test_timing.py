@@ -216,7 +216,9 @@ def test_acceleration_limit_is_held_from_rest_to_rest() -> None:
     req = planar_sweep(0.9 * peak)
     result = kdqp.plan(req)
     assert_follows(req, result, at_rest=True, spin_free=True)
-    assert max(result.diagnostics.peak_acceleration_ratio[0]) > 0.99  # it binds
+    # it binds (a little below the limit: planned again with it lowered by the export's
+    # excess, test_a_given_export_past_a_limit_is_planned_again_within_it)
+    assert max(result.diagnostics.peak_acceleration_ratio[0]) > 0.94
     qd = np.asarray(result.robots[0].qd)
     assert np.abs(qd[-1]).max() <= 1e-5  # ends at rest (but for the closure feedback)
 
@@ -235,6 +237,48 @@ def test_jerk_limit_is_held() -> None:
     result = kdqp.plan(req)
     assert_follows(req, result, at_rest=True, spin_free=True)
     assert max(result.diagnostics.peak_jerk_ratio[0]) > 0.99
+
+
+def _interpolated_excess(req: dict, result: kdqp.PlanResult) -> float:
+    """The oracle's largest excess of the export interpolated cubic and quintic."""
+    points = export.to_joint_trajectory(result, 0)["points"]
+    joints = req["robots"][0]["joints"]
+    return max(max(oracle.interpolation_excess(points, joints, quintic=q).values())
+               for q in (False, True))
+
+
+def test_a_given_export_past_a_limit_is_planned_again_within_it() -> None:
+    """At the given times, with the acceleration limit binding: the plan at the limits
+    keeps them at its samples, but a controller's spline through them rings ~3 % past
+    one; kdqp plans again with the limit lowered by the excess, and returns that plan:
+    on the task, within the limits at its samples and when interpolated."""
+    from kdqp.api import planner_of
+    from kdqp.diagnostics import to_result
+
+    free = kdqp.plan(planar_sweep(None))
+    req = planar_sweep(0.95 * max(free.diagnostics.peak_joint_acceleration[0]))
+    problem = kdqp.compile_request(req)
+    at_limits = to_result(problem, planner_of(problem).run(
+        start_configuration(problem.system, problem.q0)))
+    assert at_limits.status == "ok" and timing.export_ratio(problem, at_limits) > 1.01
+    assert _interpolated_excess(req, at_limits) > 0.01  # the oracle agrees
+    result = kdqp.plan(req)
+    assert result.message == ""
+    assert_follows(req, result, at_rest=True, spin_free=True)
+    assert _interpolated_excess(req, result) <= EXCESS
+    assert max(result.diagnostics.peak_acceleration_ratio[0]) > 0.9  # still close to it
+
+
+def test_a_given_export_the_task_keeps_past_a_limit_is_named() -> None:
+    """Where lower limits cannot follow the task (the acceleration it needs is near the
+    limit), the plan at the limits is returned, its message naming the export's excess."""
+    free = kdqp.plan(planar_sweep(None))
+    req = planar_sweep(0.86 * max(free.diagnostics.peak_joint_acceleration[0]))
+    result = kdqp.plan(req)
+    assert_follows(req, result, at_rest=True, spin_free=True)
+    excess = _interpolated_excess(req, result)
+    assert excess > 0.0
+    assert f"passes one by {100.0 * excess:.3g} %" in result.message
 
 
 def test_braking_starts_early_enough_near_a_position_limit() -> None:
