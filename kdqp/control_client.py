@@ -31,14 +31,16 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import json
+import math
 import socket
 import ssl
 import time
 from collections import deque
 from collections.abc import Sequence
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
+import orjson
 from websockets.asyncio.client import ClientConnection as AsyncConnection
 from websockets.asyncio.client import connect as connect_async
 from websockets.client import ClientProtocol
@@ -52,9 +54,9 @@ from kdqp.client import RemoteError, ServiceUnreachableError, remote_error
 from kdqp.controller import Tick
 from kdqp.errors import RequestError
 from kdqp.schemas import PlanRequest
-from kdqp.se3 import Array, matrix_to_quat
+from kdqp.se3 import Array
 from kdqp.service.errors import read_envelope, status_of
-from kdqp.service.routes.control import CLOSE_BASE, pack_tick, unpack_answer
+from kdqp.service.routes.control import CLOSE_BASE, TARGET_VALUES, pack_values, unpack_answer
 
 #: Default timeout of opening a session and of one tick's answer [s].
 DEFAULT_TIMEOUT = 10.0
@@ -64,6 +66,8 @@ MAX_MESSAGE_BYTES = 16 * 2**20
 CLOSE_TIMEOUT = 2.0
 
 Pose = Array | Sequence[float]
+
+_ZERO_TWIST = [0.0] * 6
 
 
 def control_url(base_url: str) -> str:
@@ -84,13 +88,37 @@ def _description_json(description: PlanRequest | dict[str, Any]) -> str:
         raise RequestError("request", f"the description is not finite JSON: {exc}") from None
 
 
-def _position_quat(pose: Pose, field: str) -> tuple[Array, Array]:
-    """``(position, quat_xyzw)`` of a 4×4 pose, or of ``[x, y, z, qx, qy, qz, qw]``."""
+def _quat_xyzw(r: list[list[float]]) -> list[float]:
+    """The unit quaternion ``[x, y, z, w]`` (``w ≥ 0``) of a rotation matrix given as rows
+    of Python floats: :func:`kdqp.se3.matrix_to_quat` without a numpy call (encoding a tick
+    stays off numpy's per-call cost)."""
+    tr = r[0][0] + r[1][1] + r[2][2]
+    if tr > 0.0:
+        s = 2.0 * math.sqrt(tr + 1.0)
+        q = [(r[2][1] - r[1][2]) / s, (r[0][2] - r[2][0]) / s, (r[1][0] - r[0][1]) / s,
+             0.25 * s]
+    else:
+        diagonal = [r[0][0], r[1][1], r[2][2]]
+        i = diagonal.index(max(diagonal))
+        j, k = (i + 1) % 3, (i + 2) % 3
+        s = 2.0 * math.sqrt(max(1.0 + r[i][i] - r[j][j] - r[k][k], 1e-300))
+        q = [0.0, 0.0, 0.0, (r[k][j] - r[j][k]) / s]
+        q[i] = 0.25 * s
+        q[j] = (r[j][i] + r[i][j]) / s
+        q[k] = (r[k][i] + r[i][k]) / s
+    scale = (-1.0 if q[3] < 0.0 else 1.0) / math.sqrt(sum(v * v for v in q))
+    return [v * scale for v in q]
+
+
+def _position_quat(pose: Pose, field: str) -> list[float]:
+    """``position + quat_xyzw`` (7 floats) of a 4×4 pose, or of ``[x, y, z, qx, qy, qz,
+    qw]``."""
     a = np.asarray(pose, dtype=float)
     if a.shape == (4, 4):
-        return a[:3, 3].copy(), matrix_to_quat(a[:3, :3])
+        rows = a.tolist()
+        return [rows[0][3], rows[1][3], rows[2][3], *_quat_xyzw(rows)]
     if a.shape == (7,):
-        return a[:3].copy(), a[3:].copy()
+        return cast(list[float], a.tolist())
     raise RequestError(field, f"a pose is 4×4 or (position, quat_xyzw) (7,), not {a.shape}")
 
 
@@ -269,8 +297,8 @@ class _Protocol:
                                kind="InvalidAnswer")
         return remote_error(status_of(error["type"], 422), doc)
 
-    def _targets(self, target_pose: Any, target_twist: Any) -> list[tuple[Array, Array, Array]]:
-        """Per target ``(position, quat_xyzw, twist)``."""
+    def _targets(self, target_pose: Any, target_twist: Any) -> list[float]:
+        """Per target ``position[3], quat_xyzw[4], twist[6]``, as one list."""
         if self.carry:
             pairs = [(target_pose, target_twist)]
         else:
@@ -280,44 +308,50 @@ class _Protocol:
                 raise RequestError("target_twist", f"{len(twists)} twists for {len(poses)} "
                                    "poses")
             pairs = list(zip(poses, twists, strict=True))
-        out = []
+        out: list[float] = []
         for pose, twist in pairs:
-            position, quat = _position_quat(pose, "target_pose")
-            v = np.zeros(6) if twist is None else np.asarray(twist, dtype=float).reshape(6)
-            out.append((position, quat, v))
+            out += _position_quat(pose, "target_pose")
+            out += _ZERO_TWIST if twist is None else \
+                np.asarray(twist, dtype=float).reshape(6).tolist()
         return out
 
     def _encode(self, q: Array, target_pose: Any, target_twist: Any, dt: float,
                 qd_previous: Array | None) -> str | bytes:
         """The tick request (one sequence number more)."""
         self._seq = (self._seq + 1) % 2**32
-        targets = self._targets(target_pose, target_twist)
-        q = np.asarray(q, dtype=float)
+        blocks = self._targets(target_pose, target_twist)
+        joints = np.asarray(q, dtype=float).ravel().tolist()
+        held = None if qd_previous is None else \
+            np.asarray(qd_previous, dtype=float).ravel().tolist()
         if self.framing == "binary":
-            return pack_tick(q, targets, float(dt), qd_previous, self._seq)
-        docs = [{"pose": {"position": p.tolist(), "quat_xyzw": o.tolist()}, "twist": v.tolist()}
-                for p, o, v in targets]
-        doc: dict[str, Any] = {"q": q.tolist(), "dt": float(dt),
+            return pack_values([float(dt), *joints, *blocks, *(held or ())], len(joints),
+                               len(blocks) // TARGET_VALUES, held is not None, self._seq)
+        docs = [{"pose": {"position": blocks[i:i + 3], "quat_xyzw": blocks[i + 3:i + 7]},
+                 "twist": blocks[i + 7:i + 13]} for i in range(0, len(blocks), TARGET_VALUES)]
+        doc: dict[str, Any] = {"q": joints, "dt": float(dt),
                                "target": docs[0] if self.carry else docs, "seq": self._seq}
-        if qd_previous is not None:
-            doc["qd_previous"] = np.asarray(qd_previous, dtype=float).tolist()
-        return json.dumps(doc)
+        if held is not None:
+            doc["qd_previous"] = held
+        if math.isfinite(sum(joints) + sum(blocks) + sum(held or ())):
+            return orjson.dumps(doc).decode()
+        return json.dumps(doc)  # NaN and Infinity as such: the service names the field
 
     def _decode(self, message: str | bytes) -> Tick:
         """The tick of an answer (an error message raised)."""
         if isinstance(message, bytes):
             tick, seq = unpack_answer(message, self.joints, self.labels, self.free_joints)
         else:
-            doc = json.loads(message)
+            doc = orjson.loads(message)
             if not isinstance(doc, dict) or doc.get("type") != "tick":
                 raise self._error(doc)
             seq = int(doc["seq"])
             clearance = doc.get("clearance")
-            tick = Tick([np.asarray(v, dtype=float) for v in doc["qd"]], str(doc["status"]),
+            free = doc.get("free")
+            tick = Tick([np.array(v, dtype=float) for v in doc["qd"]], str(doc["status"]),
                         str(doc["message"]), float(doc["task_error"] or 0.0),
                         None if clearance is None else float(clearance),
                         [str(a) for a in doc["active"]], float(doc["time_s"]),
-                        None if doc.get("free") is None else np.asarray(doc["free"], dtype=float))
+                        None if free is None else np.array(free, dtype=float))
         if seq != self._seq:
             raise RemoteError(f"answer {seq} to tick {self._seq}", status=None,
                               kind="InvalidAnswer")

@@ -121,11 +121,11 @@ import struct
 import sys
 import time
 import uuid
-from collections.abc import Sequence
-from dataclasses import dataclass
-from typing import Any, cast
+from collections.abc import Mapping, Sequence
+from typing import Any, NamedTuple, cast
 
 import numpy as np
+import orjson
 from fastapi import APIRouter, WebSocket
 from starlette.requests import Request
 from starlette.websockets import WebSocketDisconnect
@@ -133,7 +133,7 @@ from starlette.websockets import WebSocketDisconnect
 from kdqp.controller import Controller, Tick
 from kdqp.errors import KdqpError, RequestError
 from kdqp.schemas import QUAT_NORM_TOLERANCE
-from kdqp.se3 import Array, pose_from
+from kdqp.se3 import Array
 from kdqp.service.admission import check_counts, decode_json, limit_error
 from kdqp.service.deps import require_token
 from kdqp.service.errors import AnswerError, ApiError, internal_answer, kdqp_error_answer
@@ -167,25 +167,28 @@ CLOSE_BASE = 4000
 
 _TARGET_PARTS = (("pose.position", 3), ("pose.quat_xyzw", 4), ("twist", 6))
 _ZERO_TWIST = [0.0] * 6
+_IDENTITY = [0.0, 0.0, 0.0, 1.0]
+_STATUS_CODES = {name: code for code, name in enumerate(STATUSES)}
+#: The float64 values that start a binary answer: task_error, clearance, time_s.
+_ANSWER_HEAD = struct.Struct("<3d")
 _NUMBERS = frozenset({float, int})  # JSON numbers (not bool, str, None, lists)
 
 
 # --------------------------------------------------------------------------- messages
 
 
-@dataclass(frozen=True)
-class TickInput:
+class TickInput(NamedTuple):
     """One decoded tick request (the arguments of :meth:`kdqp.Controller.step`).
 
     Attributes:
-        q: Measured joints (n,). poses: Target poses (T × 4×4, world). twists: Their
-        twists (T × 6). dt: The tick [s]. qd_previous: Speeds held (n,) or ``None``.
+        q: Measured joints (n,). poses: Target poses (T×4×4, world). twists: Their
+        twists (T×6). dt: The tick [s]. qd_previous: Speeds held (n,) or ``None``.
         seq: The request's sequence number, or ``None``.
     """
 
     q: Array
-    poses: list[Array]
-    twists: list[Array]
+    poses: Array
+    twists: Array
     dt: float
     qd_previous: Array | None
     seq: int | None
@@ -195,83 +198,8 @@ def _target_field(index: int, count: int, carry: bool) -> str:
     return "target" if carry and count == 1 else f"target[{index}]"
 
 
-def _vector(value: Any, size: int, field: str) -> Array:
-    """A list of ``size`` finite numbers as an array (RequestError naming the field)."""
-    if not isinstance(value, list) or not set(map(type, value)) <= _NUMBERS:
-        raise RequestError(field, f"must be a list of {size} numbers")
-    if len(value) != size:
-        raise RequestError(field, f"has {len(value)} values, expected {size}")
-    out = np.array(value, dtype=float)
-    bad = np.flatnonzero(~np.isfinite(out))
-    if bad.size:
-        raise RequestError(f"{field}[{bad[0]}]", "is not finite (NaN or infinite)")
-    return out
-
-
-def _pose(position: Array, quat: Array, field: str) -> Array:
-    norm = math.sqrt(float(quat @ quat))
-    if abs(norm - 1.0) > QUAT_NORM_TOLERANCE:
-        raise RequestError(f"{field}.pose.quat_xyzw", f"quaternion norm {norm:.6g} is not 1 "
-                           f"(tolerance {QUAT_NORM_TOLERANCE})")
-    return pose_from(position, quat)
-
-
-def _dt(value: Any) -> float:
-    if type(value) is not float and type(value) is not int:
-        raise RequestError("dt", "must be a number [s]")
-    if not 0.0 < value <= MAX_TICK_S:  # NaN fails too
-        raise RequestError("dt", f"must lie in (0, {MAX_TICK_S:g}] s")
-    return float(value)
-
-
-def _json_target(node: Any, field: str) -> tuple[Array, Array]:
-    if not isinstance(node, dict):
-        raise RequestError(field, "must be an object {pose, twist}")
-    pose = node.get("pose")
-    if not isinstance(pose, dict):
-        raise RequestError(f"{field}.pose", "must be an object {position, quat_xyzw}")
-    position = _vector(pose.get("position"), 3, f"{field}.pose.position")
-    quat = _vector(pose.get("quat_xyzw", [0.0, 0.0, 0.0, 1.0]), 4, f"{field}.pose.quat_xyzw")
-    twist = _vector(node.get("twist", _ZERO_TWIST), 6, f"{field}.twist")
-    return _pose(position, quat, field), twist
-
-
-def parse_json_tick(text: str | bytes, n: int, count: int, carry: bool) -> TickInput:
-    """Decode a JSON tick request (module docstring).
-
-    Args:
-        text: The message.
-        n: Joints of all robots. count: Targets (1 for carry, robots for track).
-        carry: Whether ``target`` is one object (else a list of ``count``).
-
-    Raises:
-        RequestError: naming the first invalid field.
-    """
-    try:
-        doc = json.loads(text)
-    except (ValueError, RecursionError) as exc:
-        reason = exc.msg if isinstance(exc, json.JSONDecodeError) else "not JSON"
-        raise RequestError("message", f"invalid JSON: {reason}") from None
-    if not isinstance(doc, dict):
-        raise RequestError("message", "a tick is a JSON object {q, target, dt}")
-    seq = doc.get("seq")
-    if seq is not None and (type(seq) is not int or not 0 <= seq < 2**32):
-        raise RequestError("seq", "must be an integer in [0, 2^32)")
-    q = _vector(doc.get("q"), n, "q")
-    targets = doc.get("target")
-    nodes = [targets] if carry else targets
-    if not carry and (not isinstance(nodes, list) or len(nodes) != count):
-        raise RequestError("target", f"must be a list of {count} objects {{pose, twist}}, "
-                           "one per robot")
-    pairs = [_json_target(node, _target_field(i, count, carry))
-             for i, node in enumerate(cast(list[Any], nodes))]
-    previous = doc.get("qd_previous")
-    return TickInput(q, [p for p, _ in pairs], [t for _, t in pairs], _dt(doc.get("dt")),
-                     None if previous is None else _vector(previous, n, "qd_previous"), seq)
-
-
-def _binary_field(index: int, n: int, count: int, carry: bool) -> str:
-    """Name of the float64 value ``index`` of a binary request's payload."""
+def _payload_field(index: int, n: int, count: int, carry: bool) -> str:
+    """Name of value ``index`` of a tick's payload ``dt, q[n], T × 13, qd_previous[n]``."""
     if index == 0:
         return "dt"
     if index <= n:
@@ -287,12 +215,152 @@ def _binary_field(index: int, n: int, count: int, carry: bool) -> str:
     raise AssertionError("unreachable")  # pragma: no cover
 
 
-def _binary_header(data: bytes, n: int, count: int) -> tuple[int, int]:
-    """Check a binary request's header; its ``(flags, seq)``."""
-    if len(data) < HEADER.size:
-        raise RequestError("header", f"a binary message starts with a {HEADER.size}-byte "
-                           "header")
-    magic, version, kind, flags, joints, targets, seq = HEADER.unpack_from(data)
+def _check_finite(payload: Array, n: int, count: int, carry: bool) -> None:
+    """RequestError naming the payload's first NaN or infinite value, if any."""
+    if not np.isfinite(payload).all():
+        bad = int(np.flatnonzero(~np.isfinite(payload))[0])
+        raise RequestError(_payload_field(bad, n, count, carry),
+                           "is not finite (NaN or infinite)")
+
+
+def poses_from_values(values: Sequence[float], count: int, carry: bool) -> Array:
+    """The target poses of a payload's target blocks, without a numpy call per target.
+
+    Args:
+        values: ``count`` blocks of 13 finite numbers, ``position[3] [m], quat_xyzw[4],
+            twist[6]`` (the first 7 of each are read).
+        count: Targets (T). carry: Whether the task is a carry (names the field).
+
+    Returns:
+        (T, 4, 4) world poses, each quaternion normalised (as :func:`kdqp.se3.pose_from`).
+
+    Raises:
+        RequestError: a quaternion whose norm is off 1 by more than
+            :data:`~kdqp.schemas.QUAT_NORM_TOLERANCE` (named ``target.pose.quat_xyzw``).
+    """
+    flat: list[float] = []
+    for i in range(count):
+        px, py, pz, x, y, z, w = values[TARGET_VALUES * i:TARGET_VALUES * i + 7]
+        squared = x * x + y * y + z * z + w * w
+        norm = math.sqrt(squared)
+        if abs(norm - 1.0) > QUAT_NORM_TOLERANCE:
+            raise RequestError(f"{_target_field(i, count, carry)}.pose.quat_xyzw",
+                               f"quaternion norm {norm:.6g} is not 1 "
+                               f"(tolerance {QUAT_NORM_TOLERANCE})")
+        s = 2.0 / squared  # the rotation of the normalised quaternion
+        xs, ys, zs = x * s, y * s, z * s
+        xx, yy, zz, xy, xz, yz = x * xs, y * ys, z * zs, x * ys, x * zs, y * zs
+        wx, wy, wz = w * xs, w * ys, w * zs
+        flat += (1.0 - (yy + zz), xy - wz, xz + wy, px,
+                 xy + wz, 1.0 - (xx + zz), yz - wx, py,
+                 xz - wy, yz + wx, 1.0 - (xx + yy), pz,
+                 0.0, 0.0, 0.0, 1.0)
+    return np.array(flat).reshape(count, 4, 4)
+
+
+def _dt(value: Any) -> float:
+    if type(value) is not float and type(value) is not int:
+        raise RequestError("dt", "must be a number [s]")
+    if not 0.0 < value <= MAX_TICK_S:  # NaN fails too
+        raise RequestError("dt", f"must lie in (0, {MAX_TICK_S:g}] s")
+    return float(value)
+
+
+def _tick_input(payload: Array, n: int, count: int, carry: bool, previous: bool,
+                seq: int | None) -> TickInput:
+    """The tick of a finite payload ``dt, q[n], T × 13 target values (, qd_previous[n])``."""
+    end = 1 + n + TARGET_VALUES * count
+    blocks = payload[1 + n:end]
+    poses = poses_from_values(blocks.tolist(), count, carry)
+    return TickInput(payload[1:1 + n].copy(), poses,
+                     blocks.reshape(count, TARGET_VALUES)[:, 7:].copy(),
+                     _dt(float(payload[0])), payload[end:].copy() if previous else None, seq)
+
+
+def _numbers(value: Any, size: int, field: str) -> list[Any]:
+    """A JSON list of ``size`` numbers, as it is (RequestError naming the field)."""
+    if not isinstance(value, list) or not set(map(type, value)) <= _NUMBERS:
+        raise RequestError(field, f"must be a list of {size} numbers")
+    if len(value) != size:
+        raise RequestError(field, f"has {len(value)} values, expected {size}")
+    return value
+
+
+def _json_target(node: Any, field: str) -> list[Any]:
+    """A JSON target's 13 numbers: position, quat_xyzw (identity when left out), twist
+    (zeros when left out)."""
+    if not isinstance(node, dict):
+        raise RequestError(field, "must be an object {pose, twist}")
+    pose = node.get("pose")
+    if not isinstance(pose, dict):
+        raise RequestError(f"{field}.pose", "must be an object {position, quat_xyzw}")
+    return [*_numbers(pose.get("position"), 3, f"{field}.pose.position"),
+            *_numbers(pose.get("quat_xyzw", _IDENTITY), 4, f"{field}.pose.quat_xyzw"),
+            *_numbers(node.get("twist", _ZERO_TWIST), 6, f"{field}.twist")]
+
+
+def _json_payload(values: list[Any], n: int, count: int, carry: bool) -> Array:
+    """The payload of a JSON tick as float64 (RequestError naming a finite number beyond
+    float64's range, or the first non-finite one)."""
+    try:
+        payload = np.array(values, dtype=float)
+    except OverflowError:  # an integer beyond float64
+        bad = next(i for i, v in enumerate(values) if abs(v) > sys.float_info.max)
+        raise RequestError(_payload_field(bad, n, count, carry),
+                           "is beyond the float64 range") from None
+    _check_finite(payload, n, count, carry)
+    return payload
+
+
+def _json_doc(text: str | bytes) -> dict[str, Any]:
+    """A JSON tick's object: orjson's, or for what orjson refuses (``NaN`` and
+    ``Infinity``, which name their field then, or invalid JSON) the standard library's."""
+    try:
+        doc = orjson.loads(text)
+    except orjson.JSONDecodeError:
+        try:
+            doc = json.loads(text)
+        except (ValueError, RecursionError) as exc:
+            reason = exc.msg if isinstance(exc, json.JSONDecodeError) else "not JSON"
+            raise RequestError("message", f"invalid JSON: {reason}") from None
+    if not isinstance(doc, dict):
+        raise RequestError("message", "a tick is a JSON object {q, target, dt}")
+    return doc
+
+
+def parse_json_tick(text: str | bytes, n: int, count: int, carry: bool) -> TickInput:
+    """Decode a JSON tick request (module docstring).
+
+    Args:
+        text: The message.
+        n: Joints of all robots. count: Targets (1 for carry, robots for track).
+        carry: Whether ``target`` is one object (else a list of ``count``).
+
+    Raises:
+        RequestError: naming the first invalid field.
+    """
+    doc = _json_doc(text)
+    seq = doc.get("seq")
+    if seq is not None and (type(seq) is not int or not 0 <= seq < 2**32):
+        raise RequestError("seq", "must be an integer in [0, 2^32)")
+    q = _numbers(doc.get("q"), n, "q")
+    targets = doc.get("target")
+    nodes = [targets] if carry else targets
+    if not carry and (not isinstance(nodes, list) or len(nodes) != count):
+        raise RequestError("target", f"must be a list of {count} objects {{pose, twist}}, "
+                           "one per robot")
+    blocks = [value for i, node in enumerate(cast(list[Any], nodes))
+              for value in _json_target(node, _target_field(i, count, carry))]
+    dt = _dt(doc.get("dt"))
+    previous = doc.get("qd_previous")
+    held = [] if previous is None else _numbers(previous, n, "qd_previous")
+    payload = _json_payload([dt, *q, *blocks, *held], n, count, carry)
+    return _tick_input(payload, n, count, carry, previous is not None, seq)
+
+
+def _header_error(fields: tuple[Any, ...], n: int, count: int) -> RequestError:
+    """The error of a binary request's header that is not this session's."""
+    magic, version, kind, flags, joints, targets, _ = fields
     checks = ((magic == MAGIC, "header.magic", f"must be {MAGIC!r}"),
               (version == PROTOCOL, "header.version", f"must be {PROTOCOL}"),
               (kind == KIND_TICK, "header.kind", f"must be {KIND_TICK} (tick request)"),
@@ -300,9 +368,20 @@ def _binary_header(data: bytes, n: int, count: int) -> tuple[int, int]:
               (joints == n, "header.n", f"is {joints}, the session has {n} joints"),
               (targets == count, "header.targets", f"is {targets}, the session takes "
                f"{count}"))
-    for ok, field, reason in checks:
-        if not ok:
-            raise RequestError(field, reason)
+    field, reason = next((f, r) for ok, f, r in checks if not ok)
+    return RequestError(field, reason)
+
+
+def _binary_header(data: bytes, n: int, count: int) -> tuple[int, int]:
+    """Check a binary request's header; its ``(flags, seq)``."""
+    if len(data) < HEADER.size:
+        raise RequestError("header", f"a binary message starts with a {HEADER.size}-byte "
+                           "header")
+    fields = HEADER.unpack_from(data)
+    magic, version, kind, flags, joints, targets, seq = fields
+    if magic != MAGIC or version != PROTOCOL or kind != KIND_TICK or \
+            flags & ~FLAG_QD_PREVIOUS or joints != n or targets != count:
+        raise _header_error(fields, n, count)
     return flags, seq
 
 
@@ -319,17 +398,8 @@ def parse_binary_tick(data: bytes, n: int, count: int, carry: bool) -> TickInput
         raise RequestError("message", f"{len(data)} bytes; this header announces "
                            f"{HEADER.size + 8 * values}")
     payload = np.frombuffer(data, dtype="<f8", offset=HEADER.size)
-    bad = np.flatnonzero(~np.isfinite(payload))
-    if bad.size:
-        raise RequestError(_binary_field(int(bad[0]), n, count, carry),
-                           "is not finite (NaN or infinite)")
-    dt = _dt(float(payload[0]))
-    q = payload[1:1 + n].copy()
-    blocks = payload[1 + n:1 + n + TARGET_VALUES * count].reshape(count, TARGET_VALUES)
-    poses = [_pose(b[:3], b[3:7], _target_field(i, count, carry)) for i, b in enumerate(blocks)]
-    twists = [b[7:].copy() for b in blocks]
-    qd_previous = payload[values - n:].copy() if previous else None
-    return TickInput(q, poses, twists, dt, qd_previous, seq)
+    _check_finite(payload, n, count, carry)
+    return _tick_input(payload, n, count, carry, previous, seq)
 
 
 def _number(value: float | None) -> float | None:
@@ -337,7 +407,8 @@ def _number(value: float | None) -> float | None:
 
 
 def json_answer(tick: Tick, seq: int) -> str:
-    """The JSON answer of a tick (``free``: with free virtual joints only)."""
+    """The JSON answer of a tick (``free``: with free virtual joints only; speeds checked
+    finite before)."""
     doc: dict[str, Any] = {"type": "tick", "seq": seq, "qd": [v.tolist() for v in tick.qd],
                            "status": tick.status, "message": tick.message,
                            "task_error": _number(tick.task_error),
@@ -345,20 +416,53 @@ def json_answer(tick: Tick, seq: int) -> str:
                            "time_s": tick.time_s}
     if tick.free is not None:
         doc["free"] = tick.free.tolist()
-    return json.dumps(doc, allow_nan=False)
+    return orjson.dumps(doc).decode()
 
 
-def binary_answer(tick: Tick, seq: int, labels: Sequence[str]) -> bytes:
-    """The binary answer of a tick (``labels``: the ``robot joint`` label of each joint)."""
-    status = STATUSES.index(tick.status) if tick.status in STATUSES else OTHER_STATUS
-    index = {label: i for i, label in enumerate(labels)}
-    active = [float(index[a]) for a in tick.active if a in index]
-    qd = np.concatenate(tick.qd) if tick.qd else np.zeros(0)
+def _le_bytes(values: Array) -> bytes:
+    """float64 values as little-endian bytes."""
+    return values.astype("<f8", copy=False).tobytes()
+
+
+def binary_answer(tick: Tick, seq: int, labels: Sequence[str],
+                  index: Mapping[str, int] | None = None, qd: Array | None = None) -> bytes:
+    """The binary answer of a tick.
+
+    Args:
+        tick: The tick. seq: Its sequence number (< 2^32).
+        labels: The ``robot joint`` label of each joint (to number the active ones).
+        index: The position of each label (made from ``labels`` when not given).
+        qd: The speeds of all robots, concatenated (made from ``tick.qd`` when not given).
+    """
+    where = {label: i for i, label in enumerate(labels)} if index is None else index
+    active = [float(where[a]) for a in tick.active if a in where]
+    qd = (np.concatenate(tick.qd) if tick.qd else np.zeros(0)) if qd is None else qd
     clearance = math.nan if tick.clearance is None else tick.clearance
-    head = HEADER.pack(MAGIC, PROTOCOL, KIND_ANSWER, status, qd.size, len(active), seq)
-    free = np.zeros(0) if tick.free is None else tick.free
-    values = np.concatenate([[tick.task_error, clearance, tick.time_s], qd, free, active])
-    return head + values.astype("<f8").tobytes() + tick.message.encode()
+    parts = [HEADER.pack(MAGIC, PROTOCOL, KIND_ANSWER, _STATUS_CODES.get(tick.status,
+                                                                         OTHER_STATUS),
+                         qd.size, len(active), seq),
+             _ANSWER_HEAD.pack(tick.task_error, clearance, tick.time_s), _le_bytes(qd)]
+    if tick.free is not None:
+        parts.append(_le_bytes(tick.free))
+    if active:
+        parts.append(struct.pack(f"<{len(active)}d", *active))
+    parts.append(tick.message.encode())
+    return b"".join(parts)
+
+
+def pack_values(values: Sequence[float], n: int, count: int, previous: bool,
+                seq: int) -> bytes:
+    """A binary tick request of its payload.
+
+    Args:
+        values: ``dt, q[n]``, per target ``position[3], quat_xyzw[4], twist[6]``, then
+            ``qd_previous[n]`` if ``previous`` (Python floats or numbers).
+        n: Joints. count: Targets. previous: Whether ``qd_previous`` ends the values.
+        seq: Sequence number (< 2^32).
+    """
+    head = HEADER.pack(MAGIC, PROTOCOL, KIND_TICK, FLAG_QD_PREVIOUS if previous else 0, n,
+                       count, seq)
+    return head + struct.pack(f"<{len(values)}d", *values)
 
 
 def pack_tick(q: Array, targets: Sequence[tuple[Array, Array, Array]], dt: float,
@@ -370,14 +474,13 @@ def pack_tick(q: Array, targets: Sequence[tuple[Array, Array, Array]], dt: float
         twist (6,))``. dt: The tick [s]. qd_previous: Speeds held (n,), or ``None``.
         seq: Sequence number (< 2^32).
     """
-    q = np.asarray(q, dtype=float)
-    flags = 0 if qd_previous is None else FLAG_QD_PREVIOUS
-    parts: list[Array] = [np.array([dt], dtype=float), q,
-                          *(np.concatenate([p, o, v]) for p, o, v in targets)]
+    joints = np.asarray(q, dtype=float).ravel().tolist()
+    values: list[float] = [float(dt), *joints]
+    for p, o, v in targets:
+        values += np.concatenate([p, o, v]).astype(float).tolist()
     if qd_previous is not None:
-        parts.append(np.asarray(qd_previous, dtype=float))
-    head = HEADER.pack(MAGIC, PROTOCOL, KIND_TICK, flags, q.size, len(targets), seq)
-    return head + np.concatenate(parts).astype("<f8").tobytes()
+        values += np.asarray(qd_previous, dtype=float).ravel().tolist()
+    return pack_values(values, len(joints), len(targets), qd_previous is not None, seq)
 
 
 def unpack_answer(data: bytes, robot_joints: Sequence[int], labels: Sequence[str],
@@ -392,19 +495,28 @@ def unpack_answer(data: bytes, robot_joints: Sequence[int], labels: Sequence[str
     Raises:
         ValueError: not a binary answer of this protocol.
     """
+    if len(data) < HEADER.size + _ANSWER_HEAD.size:
+        raise ValueError("not a kdqp control answer (too short)")
     magic, version, kind, status, n, active, seq = HEADER.unpack_from(data)
     if magic != MAGIC or version != PROTOCOL or kind != KIND_ANSWER:
         raise ValueError("not a kdqp control answer")
-    end = HEADER.size + 8 * (3 + n + n_free + active)
-    values = np.frombuffer(data[:end], dtype="<f8", offset=HEADER.size)
+    task_error, clearance, time_s = _ANSWER_HEAD.unpack_from(data, HEADER.size)
+    start = HEADER.size + _ANSWER_HEAD.size
+    end = start + 8 * (n + n_free + active)
+    if len(data) < end:
+        raise ValueError("a kdqp control answer cut short")
+    speeds = np.frombuffer(data, dtype="<f8", count=n + n_free, offset=start).astype(float)
+    qd, first = [], 0
+    for joints in robot_joints:
+        qd.append(speeds[first:first + joints])
+        first += joints
+    free = speeds[n:] if n_free else None
+    names = [labels[int(i)] for i in struct.unpack_from(f"<{active}d", data,
+                                                        start + 8 * (n + n_free))]
     message = bytes(data[end:]).decode(errors="replace")
-    qd = [v.copy() for v in np.split(values[3:3 + n], np.cumsum(robot_joints)[:-1])]
-    free = values[3 + n:3 + n + n_free].copy() if n_free else None
-    clearance = None if math.isnan(values[1]) else float(values[1])
-    names = [labels[int(i)] for i in values[3 + n + n_free:]]
     name = STATUSES[status] if status < len(STATUSES) else (message.split(":")[0] or "other")
-    return Tick(qd, name, message, float(values[0]), clearance, names, float(values[2]),
-                free), seq
+    return Tick(qd, name, message, task_error, None if math.isnan(clearance) else clearance,
+                names, time_s, free), seq
 
 
 # --------------------------------------------------------------------------- sessions
@@ -467,6 +579,8 @@ class Session:
         self.robots = [(r.name, r.joint_names) for r in system.robots]
         self.labels = [f"{name} {joint}" for name, joints in self.robots for joint in joints]
         self.n = len(self.labels)
+        #: Position of each label in ``qd`` (the binary answer's active joints).
+        self.index = {label: i for i, label in enumerate(self.labels)}
         self.count = 1 if self.carry else len(self.robots)
         self.ticks = 0
 
@@ -620,14 +734,16 @@ async def _answer(websocket: WebSocket, session: Session, data: str | bytes) -> 
         known = _seq_of(data)
         await _send(websocket, json.dumps(body if known is None else {**body, "seq": known}))
         return
-    if not all(np.all(np.isfinite(v)) for v in tick.qd):
+    qd = np.concatenate(tick.qd) if tick.qd else np.zeros(0)
+    if not np.isfinite(qd).all():
         session.controller.reset()
         await _send(websocket, json.dumps({**kdqp_error_answer(RequestError(
             "q", "the tick's speeds are not finite (the state or target is out of range); "
             "the controller was reset"))[1], "seq": seq}))
         return
     if isinstance(data, bytes):
-        await _send(websocket, binary_answer(tick, seq % 2**32, session.labels))
+        await _send(websocket, binary_answer(tick, seq % 2**32, session.labels,
+                                             session.index, qd))
     else:
         await _send(websocket, json_answer(tick, seq))
 
