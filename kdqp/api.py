@@ -90,25 +90,35 @@ def _run_given(problem: PlanProblem, q0: Array, progress: ProgressCallback | Non
     """The plan at the given times; while its export, interpolated as a controller does,
     passes a speed, acceleration or jerk limit, planned again with those limits lowered
     by the excess (:func:`kdqp.timing.tightened`, at most :data:`GIVEN_RETRIES` times).
-    The result is measured against the problem's own limits. When no lowering gets
-    there (the lowered limits are infeasible), the first plan, its message naming the
-    excess."""
+    Results are measured against the problem's own limits. When no lowering gets there
+    (the lowered limits cannot follow the task), the ``ok`` plan whose export passes them
+    least, its message naming the excess."""
     result = to_result(problem, planner_of(problem).run(q0, progress), delay=delay)
-    if result.status != "ok":
-        return result
-    first, planned = result, problem
+    excess = export_excess(problem, result)
+    best, planned = (result, excess), problem
     for _ in range(GIVEN_RETRIES):
-        excess = export_excess(problem, result)
-        lower = tightened(planned, excess) if excess.ratio > 1.0 else None
+        lower = tightened(planned, excess) if result.status == "ok" and excess.ratio > 1.0 \
+            else None
         if lower is None:
             break
-        planned = lower
-        result = to_result(problem, planner_of(planned).run(q0, progress), delay=delay)
+        result = to_result(problem, planner_of(lower).run(q0, progress), delay=delay)
         if result.status != "ok":
-            result = first
             break
-    ratio = export_ratio(problem, result)
-    return result if ratio <= 1.0 else result.model_copy(update={"message": export_note(ratio)})
+        planned, excess = lower, export_excess(problem, result)
+        if excess.ratio < best[1].ratio:
+            best = (result, excess)
+    return _with_export_excess(best[0], best[1].ratio)
+
+
+def _with_export_excess(result: PlanResult, ratio: float) -> PlanResult:
+    """``result`` with ``diagnostics.export_excess`` (``ratio − 1``: its export's excess
+    over the limits, interpolated as a controller does); an ``ok`` plan whose export passes
+    a limit says so in its message (:func:`kdqp.timing.export_note`)."""
+    update: dict[str, Any] = {"diagnostics": result.diagnostics.model_copy(
+        update={"export_excess": max(ratio - 1.0, 0.0)})}
+    if ratio > 1.0 and result.status == "ok":
+        update["message"] = export_note(ratio)
+    return result.model_copy(update=update)
 
 
 def _stopped_at_start(first: PlanOutput, message: str) -> PlanOutput:
@@ -158,6 +168,5 @@ def _run_timed(problem: PlanProblem, q0: Array, progress: ProgressCallback | Non
             break
         share = lower
     if kept is None:
-        return result
-    best, ratio = kept
-    return best if ratio <= 1.0 else best.model_copy(update={"message": export_note(ratio)})
+        return _with_export_excess(result, export_ratio(problem, result))
+    return _with_export_excess(*kept)

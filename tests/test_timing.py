@@ -266,6 +266,7 @@ def test_a_given_export_past_a_limit_is_planned_again_within_it() -> None:
     assert result.message == ""
     assert_follows(req, result, at_rest=True, spin_free=True)
     assert _interpolated_excess(req, result) <= EXCESS
+    assert result.diagnostics.export_excess == 0.0
     assert max(result.diagnostics.peak_acceleration_ratio[0]) > 0.9  # still close to it
 
 
@@ -279,6 +280,7 @@ def test_a_given_export_the_task_keeps_past_a_limit_is_named() -> None:
     excess = _interpolated_excess(req, result)
     assert excess > 0.0
     assert f"passes one by {100.0 * excess:.3g} %" in result.message
+    assert result.diagnostics.export_excess == pytest.approx(excess, rel=1e-6)
 
 
 def test_braking_starts_early_enough_near_a_position_limit() -> None:
