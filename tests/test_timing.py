@@ -106,6 +106,10 @@ def test_optimal_duration_is_toppra_on_the_same_path(paper_modes) -> None:
     grid = np.linspace(path.grid[0], path.grid[-1], 2001)
     direct = algo.TOPPRA(limits, spline, gridpoints=grid).compute_trajectory(0.0, 0.0)
     assert 0.999 * direct.duration <= optimal.diagnostics.duration_s <= 1.05 * direct.duration
+    # kdqp's own TOPP-RA timing of that path, at the full limits, is TOPP-RA's (within 1 %);
+    # the rest is the price of the interpolable export named above
+    ours = timing.time_path(problem, path, 1.0).duration
+    assert abs(ours - direct.duration) <= 0.01 * direct.duration
 
 
 def test_fast_panda_tray_breaks_given_and_holds_scaled_and_optimal() -> None:
