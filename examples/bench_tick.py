@@ -5,8 +5,9 @@ tick: targets, kinematics, bounds, equality, daqp, checks, the Tick record; the 
 :data:`REPEATS` runs, as the machine is shared) with the tick
 compiled (:mod:`kdqp.tick`) and with the Python step, and of one planner step inside a
 whole plan. Scenes: the paper's dual-Roboturb carry; the same with 14 capsules and five
-obstacles (145 pairs: the collision rows come from the collision C kernels, called from
-Python before the compiled step); the dual-Panda tray of ``examples/dual_panda_tray.py``
+obstacles (145 pairs: the compiled tick computes the damper's rows itself, in the same C
+call; a planner step is given them by the collision C kernels, called from Python); the
+dual-Panda tray of ``examples/dual_panda_tray.py``
 without collision geometry; a single Panda tracking a moving target. Targets (issue 11, 2
 cores): dual-arm tick ≤ 12 µs, ≤ 30 µs with the 14-capsule scene, single Panda ≤ 5 µs.
 

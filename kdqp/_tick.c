@@ -1,6 +1,6 @@
 /*
  * The planner's step compiled in C (kdqp.tick.CompiledStep): one call does what
- * kdqp.planner.Planner.step_to does for a system without free joints or collision terms,
+ * kdqp.planner.Planner.step_to does for a system without free joints,
  *
  *   1. kinematics at q (tool poses, current screws; kd_forward of _kdcore.h);
  *   2. the speed bounds of the limit terms (kdqp.constraints.limits: speed, position with
@@ -16,11 +16,21 @@
  *      corrections of Planner._finish (speeds nearest the step's previous ones, A x' =
  *      A x + eps / h) while the gap exceeds the sample tolerance.
  *
+ * The velocity damper's rows G x <= h (kdqp.collision.damper) join the QP above the
+ * equality. A planner step is given them; the controller's tick, once set_collision has
+ * given it the collision model's tables (capsules, spheres, boxes: pairs the C kernels
+ * handle whole), computes them itself between 1. and 2.: the shapes placed from the
+ * bodies at q, the broad phase and exact phase, the distance-rate rows and the damper's
+ * bounds (collision/_kernels.h, the kernels of kdqp.collision._native), with the damper's
+ * memory of the previous solved tick kept here (collision_state / set_collision_state
+ * carry it to and from the Python damper when a tick is redone in Python).
+ *
  * Every arithmetic expression follows the numpy reference term by term, so both paths
  * agree to rounding (tests/test_tick.py). Any outcome but a solved step (infeasible QP,
  * a failed check, a rotation error near pi, a step the corrections cannot bring to the
  * task) returns STEP_FALLBACK and writes nothing: the Python step then redoes it and
- * explains it. Nothing is allocated per call but daqp's own workspace.
+ * explains it. Nothing is allocated per call but daqp's own workspace (the rows' and
+ * the relaxed QP's room is sized once for the most rows a model can give).
  */
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
@@ -32,6 +42,7 @@
 #include <time.h>
 
 #include "_kdcore.h"
+#include "collision/_kernels.h"
 
 /* ---- daqp's C API (daqp 0.11: types.h and api.h), the three records the step uses ---- */
 typedef struct {
@@ -74,6 +85,39 @@ static DAQPSettings daqp_settings;
 #define MAX_CORRECTIONS_CAP 64
 
 enum { STEP_OK = 0, STEP_FALLBACK = 1 };
+
+/* ---- the velocity damper's rows computed inside the tick (set_collision) --------------
+ * The collision model's constant tables (kdqp.collision.model.CollisionModel: shapes,
+ * pairs, placement, the bodies moving each element) and the damper's settings
+ * (kdqp.collision.damper.VelocityDamper), given once; per tick the shapes are placed from
+ * the kinematics at q, the exact phase and the rows run (collision/_kernels.h), and the
+ * damper's bounds use the rows of the previous tick it remembers (cur/prev are swapped
+ * when a tick is solved; a tick handed back to Python leaves the memory as it was). */
+typedef struct {
+    ptrdiff_t n_el, n_pairs, cap, n_extra;
+    exact_in in;                 /* the exact phase's constants; in.P = poses */
+    const double *box_center, *box_half;
+    int offset;                  /* whether any local box is off the shape origin */
+    int64_t *kind, *place_robot, *place_body, *mover, *body, *starts, *slot;
+    double *frames, *obj_in_tool, obj[16];
+    int carrier;
+    damper_params par;
+    double gain, d_i, d_s;
+    screw_view *sv;              /* n_r views of the tick's screws at q */
+    /* scratch of one tick */
+    double *poses, *work, *pa, *pb, *nrm, *G, *dq;
+    int64_t *cand, *pairs, *sub;
+    extra_row *xs;
+    ptrdiff_t m;                 /* rows of the tick */
+    double clearance;
+    /* rows of the tick (cur) and of the last solved one (prev): keys, distances, J,
+     * witnesses a in the shape frame, bounds; q and dt of the previous tick */
+    int64_t *keys, *keys_prev;
+    double *d, *d_prev, *J, *J_prev, *local, *local_prev, *h, *h_prev, *q_prev, dt_prev;
+    ptrdiff_t mp;
+    int linked;                  /* whether prev is the previous tick's (not after reset) */
+    void *block;
+} Collision;
 
 /* ---- the step object ---------------------------------------------------------------- */
 typedef struct {
@@ -125,6 +169,7 @@ typedef struct {
     int m_in, cap_in;
     double *stack, *stack_bu, *stack_bl, *stack_lam;
     int *stack_sense;
+    Collision *coll;     /* the damper's rows computed in the tick (NULL: given) */
     void *block;         /* one allocation holding every buffer above */
 } Step;
 
@@ -862,6 +907,9 @@ static void step_dealloc(Step *s) {
     PyMem_Free(s->rx_sense);
     PyMem_Free(s->stack);
     PyMem_Free(s->stack_sense);
+    if (s->coll != NULL) {
+        PyMem_Free(s->coll->block);
+    }
     PyMem_Free(s->block);
     Py_TYPE(s)->tp_free((PyObject *)s);
 }
@@ -1128,12 +1176,428 @@ static int get_targets(PyObject *obj, Py_buffer *view, const char *name, int wid
     return 1;
 }
 
+/* The damper's rows of the tick at q (kinematics at q in s->prefix, s->screws, s->tools)
+ * into s->G, s->h_in, s->m_in, and the clearance; 0 (nothing set) for a non-finite shape
+ * pose or a row the kernels leave to Python: the Python tick redoes it. */
+static int collide(Step *s, const double *q, double dt) {
+    Collision *c = s->coll;
+    const int n_r = s->n_r, nj = s->nj;
+    if (c->carrier >= 0) {
+        matmul44(s->tools + 16 * c->carrier, c->obj_in_tool, c->obj);
+    }
+    for (ptrdiff_t e = 0; e < c->n_el; e++) {  /* CollisionModel.place */
+        const int64_t r = c->place_robot[e];
+        if (r < 0) {
+            continue;  /* static: its pose was set once */
+        }
+        const double *disp = r == n_r ? c->obj
+                                      : s->prefix + 16 * (c->place_body[e] * n_r + r);
+        matmul44(disp, c->frames + 16 * e, c->poses + 16 * e);
+    }
+    double lower_sq, lower;
+    ptrdiff_t n_extra, n_generic;
+    const ptrdiff_t n_cand = exact_prepare(&c->in, c->box_center, c->box_half, c->offset,
+                                           c->work, c->cand, &lower_sq, &n_extra);
+    if (n_cand < 0 || n_extra > c->n_extra) {
+        return 0;
+    }
+    rows_out out = {c->cap, 0, c->pairs, c->sub, c->d, c->pa, c->pb, c->nrm};
+    if (!exact_finish(&c->in, c->cand, n_cand, lower_sq, c->xs, &out, c->local, &lower,
+                      &n_generic) || n_generic) {
+        return 0;
+    }
+    const ptrdiff_t m = out.m;
+    rate_rows(m, c->pairs, c->pa, c->pb, c->nrm, c->in.IA, c->in.IB, c->mover, c->body,
+              c->sv, c->starts, nj, c->J);
+    double clearance = m ? c->d[0] : lower;  /* the smallest distance, NaN propagating */
+    for (ptrdiff_t i = 0; i < m; i++) {
+        c->keys[i] = 16 * c->pairs[i] + c->sub[i];
+        clearance = (c->d[i] < clearance || c->d[i] != c->d[i]) ? c->d[i] : clearance;
+    }
+    const double share = -expm1(-c->gain * dt / (c->d_i - c->d_s));  /* damper.share */
+    const damper_memory prev = {c->mp, nj, c->keys_prev, c->d_prev, c->J_prev, c->local_prev,
+                                c->h_prev, c->dt_prev};
+    for (int j = 0; c->linked && j < nj; j++) {
+        c->dq[j] = q[j] - c->q_prev[j];
+    }
+    damper_bounds(m, c->keys, c->d, c->local, c->kind, c->slot, c->linked ? &prev : NULL,
+                  c->linked ? nj : 0, c->dq, &c->par, share, dt, c->h);
+    for (ptrdiff_t i = 0; i < m * nj; i++) {
+        c->G[i] = -c->J[i];
+    }
+    s->G = c->G;
+    s->h_in = c->h;
+    s->m_in = (int)m;
+    c->m = m;
+    c->clearance = clearance;
+    return 1;
+}
+
+/* After a solved tick: its rows become the damper's memory (VelocityDamper._prev). */
+static void collision_commit(Step *s, const double *q, double dt) {
+    Collision *c = s->coll;
+#define SWAP(T, a, b) do { T t_ = c->a; c->a = c->b; c->b = t_; } while (0)
+    SWAP(int64_t *, keys, keys_prev);
+    SWAP(double *, d, d_prev);
+    SWAP(double *, J, J_prev);
+    SWAP(double *, local, local_prev);
+    SWAP(double *, h, h_prev);
+#undef SWAP
+    c->mp = c->m;
+    memcpy(c->q_prev, q, (size_t)s->nj * sizeof(double));
+    c->dt_prev = dt;
+    c->linked = 1;
+}
+
+/* Copy and check the model's tables (b: the buffers of set_collision's order). */
+enum { C_RADIUS, C_HL, C_HE, C_BC, C_BH, C_IA, C_IB, C_KIND, C_PROBOT, C_PBODY, C_FRAMES,
+       C_POSES, C_MOVER, C_BODY, C_STARTS, C_OBJ, C_COUNT };
+
+static int collision_check(const Step *s, Py_buffer *b, ptrdiff_t n, ptrdiff_t np_,
+                           int carrier) {
+    static const char *names[C_COUNT] = {
+        "radius", "half_length", "half_extents", "box_center", "box_half", "ia", "ib",
+        "kind", "place_robot", "place_body", "frames", "poses", "mover", "body", "starts",
+        "object_in_tool"};
+    const Py_ssize_t sizes[C_COUNT] = {n, n, 3 * n, 3 * n, 3 * n, np_, np_, np_, n, n,
+                                       16 * n, 16 * n, n, n, s->n_r,
+                                       b[C_OBJ].len ? 16 : 0};
+    for (int k = 0; k < C_COUNT; k++) {
+        if (!need(&b[k], sizes[k], 8, names[k])) {
+            return 0;
+        }
+    }
+    const int64_t *ia = b[C_IA].buf, *ib = b[C_IB].buf, *kind = b[C_KIND].buf;
+    const int64_t *pr = b[C_PROBOT].buf, *pb = b[C_PBODY].buf, *mv = b[C_MOVER].buf,
+                  *bd = b[C_BODY].buf, *st = b[C_STARTS].buf;
+    for (ptrdiff_t p = 0; p < np_; p++) {
+        if (ia[p] < 0 || ia[p] >= n || ib[p] < 0 || ib[p] >= n ||
+            (kind[p] != KIND_SS && kind[p] != KIND_SB)) {
+            PyErr_SetString(PyExc_ValueError, "pair elements out of range, or a pair kind "
+                            "the compiled tick does not compute (generic shapes)");
+            return 0;
+        }
+    }
+    for (ptrdiff_t e = 0; e < n; e++) {
+        const int on_robot = pr[e] >= 0 && pr[e] < s->n_r;
+        if (pr[e] < -1 || pr[e] > s->n_r || (on_robot && (pb[e] < 0 || pb[e] > s->dof[pr[e]]))
+            || (pr[e] == s->n_r && (carrier < 0 || b[C_OBJ].len == 0)) ||
+            mv[e] < -1 || mv[e] >= s->n_r || (mv[e] >= 0 && (bd[e] < 0 || bd[e] > s->dof[mv[e]]))) {
+            PyErr_SetString(PyExc_ValueError, "element robot or body out of range");
+            return 0;
+        }
+    }
+    for (int r = 0; r < s->n_r; r++) {
+        if (st[r] < 0 || st[r] + s->dof[r] > s->nj) {
+            PyErr_SetString(PyExc_ValueError, "robot columns beyond the joints");
+            return 0;
+        }
+    }
+    if (carrier < -1 || carrier >= s->n_r) {
+        PyErr_SetString(PyExc_ValueError, "carrier out of range");
+        return 0;
+    }
+    return 1;
+}
+
+/* Carve the collision buffers out of one allocation. */
+static Collision *collision_allocate(const Step *s, ptrdiff_t n, ptrdiff_t np_, ptrdiff_t cap,
+                                     ptrdiff_t n_extra) {
+    const size_t nj = (size_t)s->nj, un = (size_t)n, uc = (size_t)cap;
+    const size_t doubles = un * (1 + 1 + 3 + 3 + 3 + 16 + 16 + 12) + uc * (3 * 3 + 2 + 2 * 3 + 2) +
+                           uc * nj * 3 + 2 * nj + 16;
+    const size_t ints = (size_t)np_ * (3 + 16 + 1) + un * 4 + (size_t)s->n_r + uc * 4;
+    const size_t bytes = sizeof(Collision) + doubles * sizeof(double) + ints * sizeof(int64_t) +
+                         ((size_t)n_extra + 1) * sizeof(extra_row) +
+                         (size_t)s->n_r * sizeof(screw_view);
+    char *block = PyMem_Calloc(bytes, 1);
+    if (block == NULL) {
+        PyErr_NoMemory();
+        return NULL;
+    }
+    Collision *c = (Collision *)block;
+    c->block = block;
+    double *d = (double *)(block + sizeof(Collision));
+#define TAKE(field, count) do { c->field = d; d += (count); } while (0)
+    double *rad = d, *hl = d + un, *he = d + 2 * un;
+    d += 5 * un;
+    c->box_center = d;
+    d += 3 * un;
+    c->box_half = d;
+    d += 3 * un;
+    c->in.RAD = rad;
+    c->in.HL = hl;
+    c->in.HE = he;
+    TAKE(frames, 16 * un); TAKE(poses, 16 * un); TAKE(work, 12 * un);
+    TAKE(pa, 3 * uc); TAKE(pb, 3 * uc); TAKE(nrm, 3 * uc);
+    TAKE(d, uc); TAKE(d_prev, uc); TAKE(local, 3 * uc); TAKE(local_prev, 3 * uc);
+    TAKE(h, uc); TAKE(h_prev, uc);
+    TAKE(G, uc * nj); TAKE(J, uc * nj); TAKE(J_prev, uc * nj);
+    TAKE(dq, nj); TAKE(q_prev, nj); TAKE(obj_in_tool, 16);
+#undef TAKE
+    int64_t *ip = (int64_t *)d;
+#define TAKE(field, count) do { c->field = ip; ip += (count); } while (0)
+    TAKE(kind, (size_t)np_);
+    c->in.IA = ip;
+    ip += np_;
+    c->in.IB = ip;
+    ip += np_;
+    TAKE(slot, 16 * (size_t)np_); TAKE(cand, (size_t)np_);
+    TAKE(place_robot, un); TAKE(place_body, un); TAKE(mover, un); TAKE(body, un);
+    TAKE(starts, (size_t)s->n_r);
+    TAKE(pairs, uc); TAKE(sub, uc); TAKE(keys, uc); TAKE(keys_prev, uc);
+#undef TAKE
+    c->xs = (extra_row *)ip;
+    c->sv = (screw_view *)(c->xs + n_extra + 1);
+    return c;
+}
+
+/* The most rows (model.ROWS_PER_KIND) and extra rows the exact phase may give. */
+static void collision_capacity(const int64_t *kind, ptrdiff_t np_, ptrdiff_t *cap,
+                               ptrdiff_t *n_extra) {
+    *cap = *n_extra = 0;
+    for (ptrdiff_t p = 0; p < np_; p++) {
+        const ptrdiff_t rows = kind[p] == KIND_SS ? ROWS_SS : ROWS_SB;
+        *cap += rows;
+        *n_extra += rows - 1;
+    }
+}
+
+/* Room for the stacked QP and the relaxed QP with cap rows: no allocation in a tick. */
+static int collision_room(Step *s, ptrdiff_t cap) {
+    if (cap > INT_MAX / 4 || !ensure_rows(s, (int)cap)) {
+        if (!PyErr_Occurred()) {
+            PyErr_SetString(PyExc_ValueError, "too many collision rows");
+        }
+        return 0;
+    }
+    if (s->relax && !s->pinv && s->n_slack > 0) {
+        s->m_in = (int)cap;
+        const int ok = ensure_relaxed(s);
+        s->m_in = 0;
+        if (!ok) {
+            PyErr_NoMemory();
+            return 0;
+        }
+    }
+    return 1;
+}
+
 /*
- * tick(q, pose, twist, dt, qd_previous, qd_out, G, h_rows) -> (code, task_error, active)
+ * set_collision(radius, half_length, half_extents, box_center, box_half, offset, ia, ib,
+ *     kind, place_robot, place_body, frames, poses, mover, body, starts, object_in_tool,
+ *     carrier, d_i, feature_distance, band, dedup, cos2, d_s, gain, switch_limit,
+ *     witness_jump, active_tol, curvature): from now on each tick computes the velocity
+ * damper's rows itself (kdqp.tick.CompiledStep.set_collision states the arguments).
+ */
+static PyObject *set_collision_call(Step *s, PyObject *args, PyObject *kwds) {
+    static char *kw[] = {"radius", "half_length", "half_extents", "box_center", "box_half",
+                         "offset", "ia", "ib", "kind", "place_robot", "place_body", "frames",
+                         "poses", "mover", "body", "starts", "object_in_tool", "carrier",
+                         "d_i", "feature_distance", "band", "dedup", "cos2", "d_s", "gain",
+                         "switch_limit", "witness_jump", "active_tol", "curvature", NULL};
+    Py_buffer b[C_COUNT];
+    int offset, carrier;
+    double d_i, feature_distance, band, dedup, cos2, d_s, gain;
+    damper_params par;
+    memset(b, 0, sizeof(b));
+    if (!PyArg_ParseTupleAndKeywords(
+            args, kwds, "y*y*y*y*y*py*y*y*y*y*y*y*y*y*y*y*iddddddddddd", kw, &b[C_RADIUS],
+            &b[C_HL], &b[C_HE], &b[C_BC], &b[C_BH], &offset, &b[C_IA], &b[C_IB], &b[C_KIND],
+            &b[C_PROBOT], &b[C_PBODY], &b[C_FRAMES], &b[C_POSES], &b[C_MOVER], &b[C_BODY],
+            &b[C_STARTS], &b[C_OBJ], &carrier, &d_i, &feature_distance, &band, &dedup,
+            &cos2, &d_s, &gain, &par.switch_limit, &par.witness_jump, &par.active_tol,
+            &par.curvature)) {
+        return NULL;
+    }
+    PyObject *result = NULL;
+    const ptrdiff_t n = b[C_RADIUS].len / 8, np_ = b[C_IA].len / 8;
+    ptrdiff_t cap, n_extra;
+    par.d_s = d_s;
+    if (s->coll != NULL || s->pinv || !(gain > 0.0) || !(d_i > d_s) || !isfinite(d_i)) {
+        PyErr_SetString(PyExc_ValueError, "collision already set, a pseudo-inverse step, or "
+                        "bad damper settings");
+        goto done;
+    }
+    if (!collision_check(s, b, n, np_, carrier)) {
+        goto done;
+    }
+    collision_capacity(b[C_KIND].buf, np_, &cap, &n_extra);
+    Collision *c = collision_allocate(s, n, np_, cap, n_extra);
+    if (c == NULL) {
+        goto done;
+    }
+    c->n_el = n;
+    c->n_pairs = np_;
+    c->cap = cap;
+    c->n_extra = n_extra;
+    c->offset = offset;
+    c->carrier = b[C_OBJ].len ? carrier : -1;
+    c->par = par;
+    c->gain = gain;
+    c->d_i = d_i;
+    c->d_s = d_s;
+    c->in.n = n;
+    c->in.n_pairs = np_;
+    c->in.P = c->poses;
+    c->in.KIND = c->kind;
+    c->in.d_i = d_i;
+    c->in.feature_distance = feature_distance;
+    c->in.band = band;
+    c->in.dedup = dedup;
+    c->in.cos2 = cos2;
+    void *to[C_COUNT] = {(void *)c->in.RAD, (void *)c->in.HL, (void *)c->in.HE,
+                         (void *)c->box_center, (void *)c->box_half, (void *)c->in.IA,
+                         (void *)c->in.IB, c->kind, c->place_robot, c->place_body, c->frames,
+                         c->poses, c->mover, c->body, c->starts, c->obj_in_tool};
+    for (int k = 0; k < C_COUNT; k++) {
+        memcpy(to[k], b[k].buf, (size_t)b[k].len);
+    }
+    for (ptrdiff_t i = 0; i < 16 * np_; i++) {
+        c->slot[i] = -1;
+    }
+    for (int r = 0; r < s->n_r; r++) {  /* the screws of robot r at q: s->screws[j, r, :] */
+        c->sv[r].base = (const char *)(s->screws + 6 * r);
+        c->sv[r].stride_c = (ptrdiff_t)sizeof(double);
+        c->sv[r].stride_j = 6 * (ptrdiff_t)s->n_r * (ptrdiff_t)sizeof(double);
+    }
+    if (!collision_room(s, cap)) {
+        PyMem_Free(c->block);
+        goto done;
+    }
+    s->coll = c;
+    result = Py_NewRef(Py_None);
+done:
+    for (int k = 0; k < C_COUNT; k++) {
+        PyBuffer_Release(&b[k]);
+    }
+    return result;
+}
+
+static int need_collision(const Step *s) {
+    if (s->coll == NULL) {
+        PyErr_SetString(PyExc_RuntimeError, "no collision model (set_collision)");
+        return 0;
+    }
+    return 1;
+}
+
+/* collision_state() -> None (no previous tick), or (keys, d, J, q, h, dt, local): the
+ * damper's memory of the previous tick (bytes of int64 / float64; J m x nj, local m x 3). */
+static PyObject *collision_state_get(Step *s, PyObject *noargs) {
+    (void)noargs;
+    if (!need_collision(s)) {
+        return NULL;
+    }
+    const Collision *c = s->coll;
+    if (!c->linked) {
+        Py_RETURN_NONE;
+    }
+    const Py_ssize_t m = c->mp, d8 = (Py_ssize_t)sizeof(double);
+    return Py_BuildValue("(y#y#y#y#y#dy#)", (const char *)c->keys_prev, m * 8,
+                         (const char *)c->d_prev, m * d8, (const char *)c->J_prev,
+                         m * s->nj * d8, (const char *)c->q_prev, s->nj * d8,
+                         (const char *)c->h_prev, m * d8, c->dt_prev,
+                         (const char *)c->local_prev, 3 * m * d8);
+}
+
+/* set_collision_state(linked, keys, d, J, q, h, dt, local): set the damper's memory (as
+ * collision_state gives it; linked false: none, the other buffers may be empty). */
+static PyObject *collision_state_set(Step *s, PyObject *args) {
+    Py_buffer b[6];
+    int linked;
+    double dt;
+    memset(b, 0, sizeof(b));
+    if (!need_collision(s) ||
+        !PyArg_ParseTuple(args, "py*y*y*y*y*dy*", &linked, &b[0], &b[1], &b[2], &b[3], &b[4],
+                          &dt, &b[5])) {
+        return NULL;
+    }
+    Collision *c = s->coll;
+    PyObject *result = NULL;
+    const Py_ssize_t m = b[0].len / 8;
+    if (!linked) {
+        c->linked = 0;
+        c->mp = 0;
+        result = Py_NewRef(Py_None);
+        goto done;
+    }
+    if (m > c->cap) {
+        PyErr_SetString(PyExc_ValueError, "more rows than the model has");
+        goto done;
+    }
+    if (!need(&b[0], m, 8, "keys") || !need(&b[1], m, 8, "d") ||
+        !need(&b[2], m * s->nj, 8, "J") || !need(&b[3], s->nj, 8, "q") ||
+        !need(&b[4], m, 8, "h") || !need(&b[5], 3 * m, 8, "local")) {
+        goto done;
+    }
+    const int64_t *keys = b[0].buf;
+    for (Py_ssize_t i = 0; i < m; i++) {
+        if (keys[i] < 0 || keys[i] >= 16 * c->n_pairs) {
+            PyErr_SetString(PyExc_ValueError, "row key out of range");
+            goto done;
+        }
+    }
+    double *to[6] = {NULL, c->d_prev, c->J_prev, c->q_prev, c->h_prev, c->local_prev};
+    memcpy(c->keys_prev, b[0].buf, (size_t)b[0].len);
+    for (int k = 1; k < 6; k++) {
+        memcpy(to[k], b[k].buf, (size_t)b[k].len);
+    }
+    c->mp = m;
+    c->dt_prev = dt;
+    c->linked = 1;
+    result = Py_NewRef(Py_None);
+done:
+    for (int k = 0; k < 6; k++) {
+        PyBuffer_Release(&b[k]);
+    }
+    return result;
+}
+
+/* collision_rows(q, dt) -> None (the Python tick would compute them), or (G, h, keys, d,
+ * clearance): the rows G x <= h the tick at q would stack (bytes; G m x nj), from the
+ * damper's memory, which is left as it was (for tests and diagnostics). */
+static PyObject *collision_rows_call(Step *s, PyObject *args) {
+    PyObject *obj;
+    Py_buffer q;
+    double dt;
+    if (!need_collision(s) || !PyArg_ParseTuple(args, "Od", &obj, &dt)) {
+        return NULL;
+    }
+    if (!get_doubles(obj, &q, "q", 0)) {
+        return NULL;
+    }
+    PyObject *result = NULL;
+    if (need(&q, s->nj, 8, "q")) {
+        if (!(dt > 0.0) || !kd_all_finite(q.buf, s->nj)) {
+            result = Py_NewRef(Py_None);
+        } else {
+            kinematics(s, q.buf, s->prefix, s->screws, s->tools, s->qq);
+            if (!collide(s, q.buf, dt)) {
+                result = Py_NewRef(Py_None);
+            } else {
+                const Collision *c = s->coll;
+                const Py_ssize_t m = c->m, d8 = (Py_ssize_t)sizeof(double);
+                result = Py_BuildValue("(y#y#y#y#d)", (const char *)c->G, m * s->nj * d8,
+                                       (const char *)c->h, m * d8, (const char *)c->keys, m * 8,
+                                       (const char *)c->d, m * d8, c->clearance);
+            }
+        }
+    }
+    s->m_in = 0;
+    PyBuffer_Release(&q);
+    return result;
+}
+
+/*
+ * tick(q, pose, twist, dt, qd_previous, qd_out, G, h_rows)
+ *   -> (code, task_error, active, relaxed, slack, clearance)
  *   pose: carry 4x4 (object), track R x 4 x 4; twist: 6, or R x 6 (one per tool);
  *   qd_previous: empty (the previous tick's answer) or nj; active: joints at their speed
- *   limit. On code 1 (also for a non-finite input) nothing is written or remembered: the
- *   Python tick redoes it. Every array must be C-contiguous float64 (TypeError otherwise).
+ *   limit; G, h_rows: the collision rows (empty: none, and always empty after
+ *   set_collision: the tick computes them, and the clearance, else NaN). On code 1 (also
+ *   for a non-finite input) nothing is written or remembered: the Python tick redoes it.
+ *   Every array must be C-contiguous float64 (TypeError otherwise).
  */
 static PyObject *tick_call(Step *s, PyObject *args) {
     Py_buffer b[6], out;
@@ -1162,6 +1626,11 @@ static PyObject *tick_call(Step *s, PyObject *args) {
     if (!get_doubles(obj[4], &out, "qd_out", 1) || !set_rows(s, &b[4], &b[5])) {
         goto done;
     }
+    if (s->coll != NULL && s->m_in) {
+        PyErr_SetString(PyExc_ValueError, "the tick computes its collision rows: G, h_rows "
+                        "must be empty");
+        goto done;
+    }
     const Py_ssize_t n_pose = s->n_grasps ? 16 : (Py_ssize_t)s->n_r * 16;
     const int per_tool = b[2].len == (Py_ssize_t)s->n_r * 48 && !s->n_grasps;
     const double *qd_prev = NULL;
@@ -1187,7 +1656,8 @@ static PyObject *tick_call(Step *s, PyObject *args) {
     if (finite) {
         kinematics(s, q, s->prefix, s->screws, s->tools, s->qq);
     }
-    if (finite && tick_poses(s, b[1].buf, b[2].buf, per_tool, dt)) {
+    if (finite && tick_poses(s, b[1].buf, b[2].buf, per_tool, dt) &&
+        (s->coll == NULL || collide(s, q, dt))) {
         task_error = kd_pose_gap(s->n_r, s->tools, s->desired);
         const double *speed0 = qd_prev != NULL ? qd_prev : (s->has_speed0 ? s->speed0 : NULL);
         StepInput in = {q, s->targets, s->nxt, speed0, s->has_speed1 ? s->speed1 : NULL,
@@ -1202,12 +1672,16 @@ static PyObject *tick_call(Step *s, PyObject *args) {
         /* the speed the tick used as its previous one becomes the one before */
         tick_remember(s, qd_prev != NULL ? qd_prev : s->speed0,
                       qd_prev != NULL || s->has_speed0, dt);
+        if (s->coll != NULL) {
+            collision_commit(s, q, dt);
+        }
         memcpy(out.buf, s->x, (size_t)s->nj * sizeof(double));
         for (int i = 0; i < s->nj; i++) {
             active += fabs(s->x[i]) >= s->vmax[i] * (1.0 - 1e-9);
         }
     }
-    result = Py_BuildValue("(idiid)", code, task_error, active, s->relaxed, s->slack);
+    result = Py_BuildValue("(idiidd)", code, task_error, active, s->relaxed, s->slack,
+                           s->coll != NULL ? s->coll->clearance : NAN);
 done:
     s->m_in = 0;
     for (int i = 0; i < 6; i++) {
@@ -1262,6 +1736,10 @@ static PyObject *reset_call(Step *s, PyObject *args) {
     s->has_speed0 = s->has_speed1 = at_rest;
     s->has_pred = s->has_prevx = 0;
     s->previous_dt = 0.0;
+    if (s->coll != NULL) {  /* VelocityDamper.reset */
+        s->coll->linked = 0;
+        s->coll->mp = 0;
+    }
     Py_RETURN_NONE;
 }
 
@@ -1357,12 +1835,21 @@ static PyMethodDef step_methods[] = {
      "error, solve_time, condition): one planner step; code 0 = solved, 1 = redo it in Python."},
     {"tick", (PyCFunction)tick_call, METH_VARARGS,
      "tick(q, pose, twist, dt, qd_previous, qd_out, G, h_rows) -> (code, task_error, "
-     "active): one "
+     "active, relaxed, slack, clearance): one "
      "controller tick from the state it remembers; code 1 = redo it in Python."},
     {"kinematics", (PyCFunction)kinematics_call, METH_VARARGS,
      "kinematics(q, tools_out, screws_out, prefix_out): the kinematics at q."},
     {"set_reference", (PyCFunction)set_reference_call, METH_VARARGS,
      "set_reference(diag): the Hessian diagonal of a path reference cost (first solves)."},
+    {"set_collision", (PyCFunction)(void (*)(void))set_collision_call,
+     METH_VARARGS | METH_KEYWORDS,
+     "set_collision(...): the collision model and damper whose rows each tick computes."},
+    {"collision_state", (PyCFunction)collision_state_get, METH_NOARGS,
+     "collision_state() -> None or (keys, d, J, q, h, dt, local): the damper's memory."},
+    {"set_collision_state", (PyCFunction)collision_state_set, METH_VARARGS,
+     "set_collision_state(linked, keys, d, J, q, h, dt, local): set the damper's memory."},
+    {"collision_rows", (PyCFunction)collision_rows_call, METH_VARARGS,
+     "collision_rows(q, dt) -> None or (G, h, keys, d, clearance): the tick's rows at q."},
     {"reset", (PyCFunction)reset_call, METH_VARARGS,
      "reset(at_rest): forget the previous ticks."},
     {"state", (PyCFunction)state_get, METH_NOARGS,

@@ -15,10 +15,13 @@ speeds and the binding limit named; the controller stays usable.
 The tick is compiled (:class:`kdqp.tick.CompiledStep`: targets, kinematics, bounds, the
 equality, daqp and the checks in one C call, the previous ticks remembered in C)
 whenever the planner's step is (:func:`kdqp.tick.unsupported`: no free joints, no
-repulsion or manipulability cost, daqp, the native kernels); with collision geometry the
-velocity damper's rows are evaluated by the collision kernels just before that call. A
-tick the compiled code cannot solve is redone by the Python step, which also explains
-it. Free virtual joints (e.g. a carried part free to turn about its axis) are variables
+repulsion or manipulability cost, daqp, the native kernels). With collision geometry of
+capsules, spheres and boxes the tick computes the velocity damper's rows in the same C
+call (:meth:`kdqp.tick.CompiledStep.set_collision`, the damper's memory kept in C); with
+shapes whose pair distances go through Python (convex meshes, cylinders) the collision
+kernels evaluate the rows just before that call. A tick the compiled code cannot solve
+is redone by the Python step, which also explains it (the damper's memory handed over
+both ways). Free virtual joints (e.g. a carried part free to turn about its axis) are variables
 of each tick, remembered from tick to tick (:attr:`Controller.free_joints`; they start
 where the first target puts them), on the Python step.
 """
@@ -178,6 +181,8 @@ class Controller:
         #: rows and the clearance in one call).
         self._damper = rows[0] if len(rows) == 1 and rows[0] is planner.clearance_source \
             and isinstance(rows[0], VelocityDamper) else None
+        if self.compiled is not None and self._damper is not None:  # its rows in the tick
+            self.compiled.set_collision(self._damper, planner.slices)
         self.reset()
 
     @property
@@ -229,13 +234,16 @@ class Controller:
             return self._python_tick(q_measured, target_pose, target_twist, dt, qd_previous,
                                      wall)
         context, kinematics = None, None
-        if self.compiled.row_terms:  # the collision rows need the kinematics in Python
+        fused = self.compiled.fused  # the tick computes the damper's rows itself
+        if self.compiled.row_terms and not fused:  # the rows need the kinematics here
             context, kinematics = self._collision_context(q_measured, float(dt))
         tick = self._compiled_tick(q_measured, target_pose, target_twist, dt, qd_previous,
                                    wall, context)
         if tick is not None:
             return tick
         self._recall()
+        if fused:  # the Python tick evaluates the rows, from the damper memory of the C one
+            context, kinematics = self._collision_context(q_measured, float(dt))
         state = self._state(q_measured, target_pose, qd_previous, kinematics)
         if context is not None:  # the same context: the damper evaluated its rows once
             context.previous, context.earlier = state.speeds
@@ -244,6 +252,8 @@ class Controller:
                                  wall, state, context)
         self.compiled.set_state(*self._speeds, self._predicted, self._previous,
                                 self._previous_dt)
+        if fused and self._damper is not None:  # the rows it evaluated, for the next tick
+            self.compiled.set_collision_memory(self._damper.memory(self._k - 1))
         return tick
 
     def _compiled_tick(self, q_measured: Array, target_pose: Array | Sequence[Array],
@@ -265,15 +275,17 @@ class Controller:
                 clearance = None if record is None else record.clearance
                 g, h = stacked_rows(compiled.row_terms, context) or (_EMPTY, _EMPTY)
         try:  # float64 arrays go in as they are
-            code, error, active, relaxed, slack = compiled.tick(
+            code, error, active, relaxed, slack, fused_clearance = compiled.tick(
                 q_measured, target_pose, target_twist, dt, held, qd, g, h)
         except TypeError:
-            code, error, active, relaxed, slack = compiled.tick(*(
+            code, error, active, relaxed, slack, fused_clearance = compiled.tick(*(
                 np.ascontiguousarray(v, dtype=float) for v in (q_measured, target_pose,
                                                                target_twist)), float(dt),
                 np.ascontiguousarray(held, dtype=float), qd, g, h)
         if code:
             return None
+        if compiled.fused:
+            clearance = fused_clearance
         self._k += 1
         labels = [self._labels[i] for i in np.flatnonzero(
             np.abs(qd) >= self._vmax * (1 - 1e-9))] if active else []
@@ -282,11 +294,14 @@ class Controller:
                     clearance, labels, time.perf_counter() - wall)
 
     def _recall(self) -> None:
-        """Take the compiled tick's memory for a tick redone in Python."""
+        """Take the compiled tick's memory for a tick redone in Python (with the damper's
+        rows of the previous tick when the compiled tick computes them)."""
         assert self.compiled is not None
         speed0, speed1, self._predicted, self._previous, self._previous_dt = \
             self.compiled.state()
         self._speeds = (speed0, speed1)
+        if self.compiled.fused and self._damper is not None:
+            self._damper.remember(self.compiled.collision_memory(), self._k - 1)
 
     def _collision_context(self, q_measured: Array, dt: float
                            ) -> tuple[StepContext, Kinematics]:

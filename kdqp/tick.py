@@ -17,12 +17,24 @@ of a system without free virtual joints, whose terms are the planner's own limit
 (speed, position, acceleration, jerk), the velocity damper of the collision terms, and
 the objectives speed norm, joint centering and a path reference
 (:class:`~kdqp.objectives.PathReference`, whose Hessian joins the first solve's and whose
-linear part the caller gives with each step): no repulsion or manipulability cost. The
-damper's rows ``G x ≤ h`` come from the collision C kernels, called from Python before
-the step (their distances need the kinematics at ``q``, and the
-damper remembers the previous step's rows); the compiled step stacks them into the QP
-and checks them. With ``solver.relax`` (or a relaxing controller), an infeasible step is
-re-solved here over the speeds and the task slacks, as :meth:`Planner.resolve
+linear part the caller gives with each step): no repulsion or manipulability cost.
+
+The damper's rows ``G x ≤ h`` (:class:`~kdqp.collision.damper.VelocityDamper`) are
+stacked into the QP and checked. A planner step is given them (the collision C kernels,
+called from Python before the step). The controller's tick computes them itself once
+:meth:`CompiledStep.set_collision` has given it the collision model's tables, for scenes
+whose pairs the C kernels handle whole (capsules, spheres and boxes: no convex meshes or
+cylinders, whose pair distances go through Python): the shapes placed from the kinematics
+at ``q``, the broad phase, the exact closest points and feature rows, the distance-rate
+rows and the damper's bounds with its memory of the previous tick, kept in C as the
+Python damper keeps it (``kdqp/collision/_kernels.h``, the same kernels as
+``kdqp.collision._native``), so a controller tick with collision is one C call too. A
+tick handed back to Python takes that memory into the Python damper
+(:meth:`CompiledStep.collision_memory`) and gives the damper's back after
+(:meth:`CompiledStep.set_collision_memory`).
+
+With ``solver.relax`` (or a relaxing controller), an infeasible step is re-solved here
+over the speeds and the task slacks, as :meth:`Planner.resolve
 <kdqp.planner.Planner.resolve>` does. A step it cannot finish as solved (infeasible and
 not relaxed, a failed check, a rotation error near π, a sample the corrections cannot
 reach, an infeasible correction of a relaxing step) returns ``None`` and writes nothing:
@@ -41,10 +53,10 @@ from types import ModuleType
 import numpy as np
 
 from kdqp import kernels as _kernels
-from kdqp.collision.damper import VelocityDamper
+from kdqp.collision.damper import DamperMemory, VelocityDamper
 from kdqp.config import SolverConfig
 from kdqp.constraints import AccelerationLimit, JerkLimit, PositionLimit, VelocityLimit
-from kdqp.kernels import EqualityLayout
+from kdqp.kernels import EqualityLayout, Index
 from kdqp.objectives import JointCentering, PathReference, SpeedNorm
 from kdqp.qp.problem import stacked_inequalities
 from kdqp.qp.solve import daqp_settings
@@ -57,6 +69,7 @@ __all__ = ["CompiledStep", "Stepped", "available", "stacked_rows", "unsupported"
 #: The daqp release whose C records ``kdqp/_tick.c`` declares (major, minor).
 DAQP_ABI = (0, 11)
 _EMPTY = np.zeros(0)
+_NO_INTS = np.zeros(0, dtype=np.int64)
 
 _extension: ModuleType | bool | None = False  # False: not looked up yet
 
@@ -233,13 +246,15 @@ class CompiledStep:
 
     Attributes:
         tick: The controller's tick, ``tick(q, pose, twist, dt, qd_previous, qd_out, G,
-            h) -> (code, task_error, active, relaxed, slack)``: the step from ``q``
+            h) -> (code, task_error, active, relaxed, slack, clearance)``: the step from ``q``
             (n_joints,) towards
             ``exp(dt · twist) · pose · grasp_r`` (carry: ``pose`` 4×4 and ``twist`` (6,);
             track: one pose (R×4×4) and twist (R×6) per tool), with the previous speeds,
             the prediction and the previous tick's length remembered in C; ``qd_previous``
             (n_joints,) or empty: the speeds actually held over the previous tick; ``G``,
-            ``h``: the rows of :attr:`row_terms` (empty arrays: none). Writes
+            ``h``: the rows of :attr:`row_terms` (empty arrays: none; always empty after
+            :meth:`set_collision`, when the tick computes them and answers the clearance
+            [m] as a sixth value, else NaN). Writes
             the speeds to ``qd_out`` and returns code 0, the task error at ``q`` and the
             count of joints at their speed limit; code 1 (nothing written or remembered):
             redo the tick in Python (:meth:`state` and :meth:`set_state` carry the memory
@@ -287,13 +302,80 @@ class CompiledStep:
             self._step.set_reference(np.ascontiguousarray(terms.reference.weights, dtype=float))
         #: The constraint terms whose rows ``G x ≤ h`` the caller evaluates at each step
         #: and passes in (the velocity damper: its distances come from the collision
-        #: kernels, called from Python before the step).
+        #: kernels, called from Python before the step), unless :meth:`set_collision`
+        #: lets the tick compute them.
         self.row_terms = () if settings.method == "pinv" else terms.rows  # pinv: no limits
         self._n_joints = n_j
         n, n_r = group.n_max, len(group.robots)
         self._shapes = ((n_r, 4, 4), (n, n_r, 6), (n + 1, n_r, 4, 4))
         self._kinematics_buffers = tuple(np.zeros(shape) for shape in self._shapes)
         self._kinematics_views = group.unpack(*self._kinematics_buffers)
+        #: Whether each :attr:`tick` computes the velocity damper's rows itself
+        #: (:meth:`set_collision`); the planner's :meth:`step` always takes them given.
+        self.fused = False
+
+    def set_collision(self, damper: VelocityDamper, slices: Sequence[slice]) -> bool:
+        """Let every :attr:`tick` compute ``damper``'s rows in C: the shapes placed from the
+        kinematics at ``q``, the exact phase, the rows ``J`` and the damper's bounds with
+        its memory of the previous tick, kept in C (:meth:`collision_memory`). The tick is
+        then passed no rows and answers the clearance.
+
+        Args:
+            damper: The step's one row term (:attr:`row_terms` is ``(damper,)``).
+            slices: Each robot's joints in ``q`` (:attr:`kdqp.planner.Planner.slices`).
+
+        Returns:
+            Whether it does: not when the damper is not the one row term or its model
+            runs on numpy or has pairs the C kernels leave to Python
+            (:meth:`VelocityDamper.kernel_tables`); the caller then passes the rows.
+        """
+        tables = damper.kernel_tables() if self.row_terms == (damper,) else None
+        if self.fused or tables is None:
+            return False
+        starts = np.array([sl.start or 0 for sl in slices], dtype=np.int64)
+        self._step.set_collision(starts=starts, **tables)
+        self.fused = True
+        return True
+
+    def collision_memory(self) -> DamperMemory | None:
+        """The compiled tick's memory of the previous tick's damper rows, as
+        :meth:`VelocityDamper.memory` gives it, or ``None`` (none: after a reset)."""
+        got = self._step.collision_state()
+        if got is None:
+            return None
+        keys, d, rows, q, h, dt, local = got
+        n = self._n_joints
+        return (np.frombuffer(keys, dtype=np.int64).copy(), np.frombuffer(d).copy(),
+                np.frombuffer(rows).reshape(-1, n).copy(), np.frombuffer(q).copy(),
+                np.frombuffer(h).copy(), float(dt), np.frombuffer(local).reshape(-1, 3).copy())
+
+    def set_collision_memory(self, memory: DamperMemory | None) -> None:
+        """Set the compiled tick's damper memory (as :meth:`collision_memory` gives it;
+        e.g. the Python damper's after a tick redone in Python)."""
+        if memory is None:
+            self._step.set_collision_state(False, _NO_INTS, _EMPTY, _EMPTY, _EMPTY, _EMPTY,
+                                           0.0, _EMPTY)
+            return
+        keys, d, rows, q, h, dt, local = memory
+        f64 = np.ascontiguousarray
+        self._step.set_collision_state(
+            True, f64(keys, dtype=np.int64), f64(d, dtype=float),
+            f64(rows[:, : self._n_joints], dtype=float), f64(q, dtype=float),
+            f64(h, dtype=float), float(dt), f64(local, dtype=float))
+
+    def collision_rows(self, q: Array, dt: float
+                       ) -> tuple[Array, Array, Index, Array, float] | None:
+        """The rows ``G x ≤ h`` a tick at ``q`` (n_joints,) of ``dt`` [s] would compute
+        (:meth:`set_collision`), from the memory, which stays as it was: ``(G (m ×
+        n_joints), h (m,), keys (m,), distances (m,) [m], clearance [m])``, or ``None``
+        when the tick would leave them to Python (for tests and diagnostics)."""
+        got = self._step.collision_rows(np.ascontiguousarray(q, dtype=float), float(dt))
+        if got is None:
+            return None
+        g, h, keys, d, clearance = got
+        return (np.frombuffer(g).reshape(-1, self._n_joints).copy(), np.frombuffer(h).copy(),
+                np.frombuffer(keys, dtype=np.int64).copy(), np.frombuffer(d).copy(),
+                float(clearance))
 
     def step(self, q: Array, targets: Array, nxt: Array, h: float, *,
              previous_dt: float = 0.0, stops: bool = False, correct: bool = True,

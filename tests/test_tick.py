@@ -15,6 +15,7 @@ import pytest
 import kdqp
 from kdqp import kernels, tick
 from kdqp.api import REFERENCE_WEIGHT, planner_of
+from kdqp.collision.damper import VelocityDamper, distances
 from kdqp.compile import PlanProblem
 from kdqp.controller import Controller
 from kdqp.objectives import Objective, PathReference
@@ -293,7 +294,27 @@ def _paper_pillar() -> tuple[dict[str, Any], Any]:
     return description, kdqp.compile_request(request)
 
 
-@pytest.mark.parametrize("scene", [_tray, _paper, _tray_collision, _paper_pillar])
+def _bench_scene() -> tuple[dict[str, Any], Any]:
+    """The 14 capsules and five obstacles of examples/bench_tick.py."""
+    request = scene_request(obstacles=bench_obstacles())
+    description = copy.deepcopy(request)
+    del description["task"]["trajectory"]
+    return description, kdqp.compile_request(request)
+
+
+def _paper_mesh() -> tuple[dict[str, Any], Any]:
+    """The pillar as a convex mesh: capsule–mesh pairs, whose distances the collision
+    kernels leave to Python (the tick is given its rows)."""
+    request = scene_request(obstacles=[{
+        "name": "pillar", "pose": {"position": [0.61, -0.43, 0.0]},
+        "shape": {"type": "mesh", "vertices": [[x, y, z] for x in (-0.03, 0.03)
+                                               for y in (-0.03, 0.03) for z in (-0.3, 0.3)]}}])
+    description = copy.deepcopy(request)
+    del description["task"]["trajectory"]
+    return description, kdqp.compile_request(request)
+
+
+@pytest.mark.parametrize("scene", [_tray, _paper, _tray_collision, _paper_pillar, _paper_mesh])
 def test_compiled_and_python_ticks_agree_from_a_perturbed_start(scene: Any) -> None:
     """Ticks along the trajectory from a perturbed start, with measured previous speeds
     every third tick: the same speeds (≤ 1e-12), statuses and task errors."""
@@ -384,3 +405,180 @@ def test_a_tick_takes_lists_too() -> None:
     b = second.step(q.tolist(), pose.tolist(), list(twist), 0.01)  # lists, converted
     assert a.status == b.status == "ok"
     assert np.array_equal(np.concatenate(a.qd), np.concatenate(b.qd))
+
+
+# -- the tick's own collision rows (CompiledStep.set_collision) ---------------------------
+_HANDED_BACK = (1, float("nan"), 0, 0, 0.0, float("nan"))  # a tick C hands to Python
+
+
+def _same_memory(a: Any, b: Any) -> None:
+    """Two damper memories ``(keys, d, J, q, h, dt, local)`` agree (≤ 1e-12)."""
+    assert (a is None) == (b is None)
+    if a is None or b is None:
+        return
+    assert np.array_equal(a[0], b[0])  # the same rows
+    for x, y in zip(a[1:5] + a[6:], b[1:5] + b[6:], strict=True):
+        x, y = np.asarray(x), np.asarray(y)
+        assert x.shape == y.shape
+        assert x.size == 0 or np.abs(x - y).max() <= 1e-12 * max(1.0, np.abs(y).max())
+    assert a[5] == b[5]
+
+
+@pytest.mark.parametrize("scene", [_tray_collision, _paper_pillar, _bench_scene])
+def test_the_tick_computes_the_rows_of_capsule_and_box_scenes_only(scene: Any) -> None:
+    description, _ = scene()
+    fast = Controller(copy.deepcopy(description))
+    assert fast.compiled is not None and fast.compiled.fused
+    mesh = Controller(_paper_mesh()[0])
+    assert mesh.compiled is not None and mesh.compiled.row_terms and not mesh.compiled.fused
+    assert mesh._damper is not None and mesh._damper.kernel_tables() is None
+    with kernels.use("numpy"):  # (the compiled tick needs the native kernels anyway)
+        numpy_damper = Controller(copy.deepcopy(description)).planner.clearance_source
+    assert isinstance(numpy_damper, VelocityDamper) and numpy_damper.kernel_tables() is None
+
+
+@pytest.mark.parametrize(("scene", "relax"), [(_tray_collision, False), (_paper_pillar, True),
+                                              (_bench_scene, False), (_bench_scene, True)])
+def test_ticks_with_their_own_rows_agree_with_python_through_reset_failure_and_fallback(
+        scene: Any, relax: bool) -> None:
+    """Ticks whose damper rows C computes against the Python controller: the same speeds,
+    statuses, clearances and damper memory (≤ 1e-12) at every tick, across a target out of
+    reach (infeasible, or relaxed), ticks handed back to Python, measured previous speeds
+    and a reset."""
+    description, problem = scene()
+    description["solver"]["feedback_gain"] = 0.05
+    traj = next(c.trajectory for c in problem.system.chains if c.trajectory is not None)
+    fast, slow = _controllers(description, relax)
+    assert fast.compiled is not None and fast.compiled.fused and fast._damper is not None
+    assert slow._damper is not None
+    compiled_tick, ran = fast.compiled.tick, []
+
+    def tick(*args: Any) -> Any:  # ticks 6, 7 and 40 handed back to Python
+        if fast._k in (6, 7, 40):
+            return _HANDED_BACK
+        out = compiled_tick(*args)
+        ran.append(out[0] == 0)
+        return out
+
+    fast.compiled.tick = tick  # type: ignore[method-assign]
+    q0 = solve_start(problem) + 1e-4
+    q, dt, held = q0.copy(), 0.004, np.zeros(q0.size)
+    statuses = []
+    for k in range(50):
+        if k == 30:
+            fast.reset()
+            slow.reset()
+            q = q0.copy()
+        t = (k % 30) * dt
+        pose, twist = traj.poses(t)[0], traj.twists(t)[0]
+        if k == 20:  # out of reach (without relaxing, the ticks after it fail too)
+            pose = pose.copy()
+            pose[:3, 3] += [3.0, 0.0, 0.0]
+        measured = held + 1e-4 if k % 4 == 3 else None
+        a = fast.step(q, pose, twist, dt, qd_previous=measured)
+        b = slow.step(q, pose, twist, dt, qd_previous=measured)
+        statuses.append(b.status)
+        assert (a.status, a.message, a.active) == (b.status, b.message, b.active)
+        assert abs(a.task_error - b.task_error) <= 1e-12
+        assert a.clearance is not None and b.clearance is not None
+        assert abs(a.clearance - b.clearance) <= 1e-12
+        qd_a, qd_b = np.concatenate(a.qd), np.concatenate(b.qd)
+        assert np.abs(qd_a - qd_b).max() <= 1e-12 * max(1.0, np.abs(qd_b).max())
+        _same_memory(fast.compiled.collision_memory(), slow._damper.memory(slow._k - 1))
+        q, held = q + dt * qd_b, qd_b
+    assert statuses[20] == ("relaxed" if relax else "infeasible")
+    assert statuses[8] == statuses[30] == statuses[41] == "ok"
+    assert sum(ran) >= 35  # the other ticks ran in C, rows and all
+    assert all(ran[:6]) and all(ran[-9:])  # (ticks 41–49: after the last handed back)
+    assert slow._damper.memory(slow._k - 1) is not None
+    assert max(m.shape[0] for m in [fast.compiled.collision_rows(q, dt)[0]]) > 0
+
+
+@pytest.mark.parametrize("scene", [_tray_collision, _bench_scene])
+def test_the_rows_the_tick_computes_are_the_dampers(scene: Any) -> None:
+    """CompiledStep.collision_rows against VelocityDamper.rows_and_clearance at the same
+    state and memory, and it leaves the memory as it was."""
+    description, problem = scene()
+    fast = Controller(copy.deepcopy(description))
+    compiled, damper = fast.compiled, fast._damper
+    assert compiled is not None and damper is not None
+    traj = next(c.trajectory for c in problem.system.chains if c.trajectory is not None)
+    q, dt = solve_start(problem), 0.01
+    assert compiled.collision_memory() is None
+    for k in range(6):
+        tick = fast.step(q, traj.poses(k * dt)[0], traj.twists(k * dt)[0], dt)
+        q = q + dt * np.concatenate(tick.qd)
+    memory = compiled.collision_memory()
+    assert memory is not None and memory[0].size > 0
+    got = compiled.collision_rows(q, dt)
+    assert got is not None
+    _same_memory(compiled.collision_memory(), memory)  # not changed
+    g, h, keys, d, clearance = got
+    damper.remember(memory, fast._k - 1)
+    context, _ = fast._collision_context(q, dt)
+    g_ref, h_ref, clearance_ref = damper.rows_and_clearance(context)
+    dist = distances(damper.model, context)
+    assert g.shape == g_ref.shape and g.shape[0] > 0
+    assert np.abs(g - g_ref).max() <= 1e-12 and np.abs(h - h_ref).max() <= 1e-12
+    assert np.array_equal(keys, dist.pairs * 16 + dist.sub)
+    assert np.abs(d - dist.distance).max() <= 1e-14
+    assert abs(clearance - clearance_ref) <= 1e-14
+    damper.reset()  # without the memory the second-order terms differ: so does h
+    compiled.set_collision_memory(None)
+    g0, h0, *_ = damper.rows_and_clearance(fast._collision_context(q, dt)[0])
+    got0 = compiled.collision_rows(q, dt)
+    assert got0 is not None and np.abs(got0[1] - h0).max() <= 1e-12
+    assert np.array_equal(got0[0], g0)
+
+
+def test_the_collision_entry_points_check_what_they_are_given() -> None:
+    description, problem = _bench_scene()
+    fast = Controller(copy.deepcopy(description))
+    compiled, damper = fast.compiled, fast._damper
+    assert compiled is not None and damper is not None
+    tables = damper.kernel_tables()
+    assert tables is not None
+    starts = np.array([sl.start or 0 for sl in fast.planner.slices], dtype=np.int64)
+    with pytest.raises(ValueError, match="already set"):
+        compiled._step.set_collision(starts=starts, **tables)
+    assert not compiled.set_collision(damper, fast.planner.slices)  # once only
+    fresh = tick.CompiledStep(fast.planner.group, fast.planner.equality.layout,
+                              fast.problem.solver, fast.planner.constraints,
+                              fast.planner.objectives, 3)
+    with pytest.raises(RuntimeError, match="no collision model"):
+        fresh.collision_memory()
+    bad: list[dict[str, Any]] = [
+        {"kind": np.full_like(tables["kind"], 2)},  # generic pairs
+        {"ia": tables["ia"] + 1000},
+        {"radius": tables["radius"][:-1]},
+        {"place_body": tables["place_body"] + 100},
+        {"mover": tables["mover"] + 5},
+        {"carrier": 7},
+    ]
+    for change in bad:
+        with pytest.raises(ValueError):
+            fresh._step.set_collision(starts=starts, **(tables | change))
+    with pytest.raises(ValueError, match="robot columns"):
+        fresh._step.set_collision(starts=starts + 100, **tables)
+    assert fresh.set_collision(damper, fast.planner.slices) and fresh.fused
+    q = solve_start(problem)
+    traj = next(c.trajectory for c in problem.system.chains if c.trajectory is not None)
+    fast.step(q, traj.poses(0.0)[0], traj.twists(0.0)[0], 0.01)
+    memory = compiled.collision_memory()
+    assert memory is not None and memory[0].size > 0
+    fresh.set_collision_memory(memory)
+    _same_memory(fresh.collision_memory(), memory)
+    keys = memory[0].copy()
+    keys[0] = 16 * len(damper.model.pairs)
+    with pytest.raises(ValueError, match="row key"):
+        fresh.set_collision_memory((keys, *memory[1:]))
+    with pytest.raises(ValueError, match="J has"):
+        fresh.set_collision_memory((memory[0], memory[1], memory[2][:-1], *memory[3:]))
+    _same_memory(fresh.collision_memory(), memory)  # a refused memory changes nothing
+    qd = np.empty(q.size)
+    pose, twist = traj.poses(0.0)[0], traj.twists(0.0)[0]
+    with pytest.raises(ValueError, match="must be empty"):
+        fresh.tick(q, pose, twist, 0.01, np.zeros(0), qd, np.zeros((1, q.size)), np.zeros(1))
+    fresh.reset(True)
+    assert fresh.collision_memory() is None
+    assert fresh.collision_rows(q * np.nan, 0.01) is None  # not finite: Python's to raise

@@ -43,7 +43,16 @@ from typing import Any
 
 import numpy as np
 
-from kdqp.collision.model import SWEPT_BOX, CollisionModel, StepDistances
+from kdqp.collision.model import (
+    DEDUP_TOLERANCE,
+    FEATURE_BAND,
+    GENERIC,
+    PARALLEL_COS2,
+    SWEPT_BOX,
+    CollisionModel,
+    StepDistances,
+)
+from kdqp.kernels import Index
 from kdqp.se3 import Array
 from kdqp.terms import (
     ClearanceRecord,
@@ -64,6 +73,9 @@ SWITCH_LIMIT = 2e-4
 WITNESS_JUMP = 0.005
 #: A row is counted active when its slack is below this [m/s].
 ACTIVE_TOLERANCE = 1e-7
+
+#: What a damper remembers of a step (:meth:`VelocityDamper.memory`).
+DamperMemory = tuple[Index, Array, Array, Array, Array, float, Array]
 
 
 def distances(model: CollisionModel, context: StepContext) -> StepDistances:
@@ -88,7 +100,7 @@ class VelocityDamper(Constraint):
         self.model = model
         self.d_s = float(safety_distance)
         self.gain = float(gain)
-        self._prev: tuple[Array, Array, Array, Array, Array, float, Array] | None = None
+        self._prev: DamperMemory | None = None
         self._prev_step = -2
         self._slot = np.zeros(0, dtype=int)  # row of each key at the previous step, or −1
         self._share_key: tuple[float, float, float, float] | None = None
@@ -98,6 +110,42 @@ class VelocityDamper(Constraint):
         """Forget the previous step (a new start: no second-order term is carried over)."""
         self._prev = None
         self._prev_step = -2
+
+    def memory(self, step: int) -> DamperMemory | None:
+        """The rows it remembers of step ``step`` (``(keys, d, J, q, h, dt, local_a)``: the
+        rows' identities (m,), distances (m,) [m], rows ``J`` (m × n_vars), the joint values
+        (n_joints,), bounds (m,), step length [s] and witnesses in shape a's frame (m×3)),
+        or ``None`` when it remembers none of that step (for the compiled tick, which keeps
+        the same memory in C: :meth:`kdqp.tick.CompiledStep.set_collision`)."""
+        return self._prev if self._prev is not None and self._prev_step == step else None
+
+    def remember(self, memory: DamperMemory | None, step: int) -> None:
+        """Remember ``memory`` (as :meth:`memory` gives it) as the rows of step ``step``
+        (``None``: none, as after :meth:`reset`)."""
+        self._prev = memory
+        self._prev_step = step if memory is not None else -2
+
+    def kernel_tables(self) -> dict[str, Any] | None:
+        """The model's tables and the damper's settings as the compiled tick takes them
+        (keywords of ``kdqp._tick.Step.set_collision``), or ``None`` when the model runs on
+        the numpy kernels or has pairs whose distances the C kernels leave to Python
+        (:data:`~kdqp.collision.model.GENERIC`: polytopes, cylinders, meshes)."""
+        m = self.model
+        if m.native is None or bool(np.any(m.kind == GENERIC)):
+            return None
+        ints = {"ia": m.ia, "ib": m.ib, "kind": m.kind, "place_robot": m._place_robot,
+                "place_body": m._place_body, "mover": m.mover, "body": m.body}
+        floats = {"radius": m.radius, "half_length": m.half_length,
+                  "half_extents": m.half_extents, "box_center": m.box_center,
+                  "box_half": m.box_half, "frames": m._place_frames, "poses": m.poses,
+                  "object_in_tool": _EMPTY if m.object_in_tool is None else m.object_in_tool}
+        return {**{k: np.ascontiguousarray(v, dtype=np.int64) for k, v in ints.items()},
+                **{k: np.ascontiguousarray(v, dtype=float) for k, v in floats.items()},
+                "offset": m._offset_bounds, "carrier": m.carrier, "d_i": m.d_i,
+                "feature_distance": m.feature_distance, "band": FEATURE_BAND,
+                "dedup": DEDUP_TOLERANCE, "cos2": PARALLEL_COS2, "d_s": self.d_s,
+                "gain": self.gain, "switch_limit": SWITCH_LIMIT, "witness_jump": WITNESS_JUMP,
+                "active_tol": ACTIVE_TOLERANCE, "curvature": CURVATURE_SAFETY}
 
     def share(self, dt: float) -> float:
         """Share ``1 − exp(−ξ dt/(d_i − d_s))`` of the margin one step of ``dt`` may close."""
