@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import copy
 import sys
+import tracemalloc
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
@@ -582,3 +583,42 @@ def test_the_collision_entry_points_check_what_they_are_given() -> None:
     fresh.reset(True)
     assert fresh.collision_memory() is None
     assert fresh.collision_rows(q * np.nan, 0.01) is None  # not finite: Python's to raise
+
+
+def test_a_tick_with_its_own_rows_allocates_nothing_in_steady_state() -> None:
+    """The rows, the damper's memory and the stacked QP live in buffers sized once: a
+    steady run of C ticks allocates no more than the answers' Python objects (each tick's
+    rows alone would take ≈ 100 kB here)."""
+    description, problem = _bench_scene()
+    compiled = Controller(copy.deepcopy(description)).compiled
+    assert compiled is not None and compiled.fused
+    traj = next(c.trajectory for c in problem.system.chains if c.trajectory is not None)
+    dt, n = problem.dt, 80
+    poses = [np.ascontiguousarray(p) for p in traj.poses(np.arange(n) * dt)]
+    twists = [np.ascontiguousarray(v) for v in traj.twists(np.arange(n) * dt)]
+    q = np.ascontiguousarray(solve_start(problem), dtype=float)
+    qd, step, empty, codes, rows = np.empty(q.size), np.empty(q.size), np.zeros(0), [], []
+
+    def run(ticks: range) -> None:
+        for k in ticks:
+            codes.append(compiled.tick(q, poses[k], twists[k], dt, empty, qd, empty, empty)[0])
+            np.multiply(qd, dt, out=step)
+            np.add(q, step, out=q)
+
+    run(range(20))  # warm up
+    for v in (*poses, *twists):  # (numpy keeps an array's buffer format once asked)
+        memoryview(v)
+    tracemalloc.start()
+    try:
+        run(range(20, 40))  # (the interpreter's free lists fill)
+        before = tracemalloc.get_traced_memory()[0]
+        tracemalloc.reset_peak()
+        run(range(40, n))
+        current, peak = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    memory = compiled.collision_memory()
+    assert memory is not None
+    rows.append(memory[0].size)
+    assert codes == [0] * n and rows[0] > 0
+    assert peak - before < 2048 and current - before < 512
