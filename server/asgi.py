@@ -6,5 +6,7 @@ This folder holds deployment files only; it is not an installed Python package.
 """
 
 from kdqp.service.app import create_app
+from kdqp.service.connection import freeze_heap
 
 app = create_app()
+freeze_heap()  # short collector pauses while serving (kdqp.service.connection.freeze_heap)

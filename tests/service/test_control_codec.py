@@ -22,6 +22,7 @@ from kdqp.service.routes.control import (
     parse_binary_tick,
     parse_json_tick,
     poses_from_values,
+    speeds_of,
     unpack_answer,
 )
 
@@ -145,8 +146,10 @@ def test_binary_answers_with_and_without_the_session_index_agree() -> None:
     tick = Tick([np.array([0.1, 0.2, -0.3]), np.array([1.0, 2.0, 3.0])], "infeasible",
                 "r1 j2: limit", 0.5, None, ["r1 j2", "r0 j0"], 1e-5)
     plain = binary_answer(tick, 9, labels)
+    speeds = speeds_of(tick)
+    assert speeds == [[0.1, 0.2, -0.3], [1.0, 2.0, 3.0]]
     fast = binary_answer(tick, 9, labels, {label: i for i, label in enumerate(labels)},
-                         np.concatenate(tick.qd))
+                         speeds)
     assert plain == fast
     back, seq = unpack_answer(plain, [3, 3], labels)
     assert seq == 9 and back.active == ["r1 j2", "r0 j0"] and back.status == "infeasible"
@@ -156,3 +159,11 @@ def test_binary_answers_with_and_without_the_session_index_agree() -> None:
     for cut in (10, 30, 40):
         with pytest.raises(ValueError):
             unpack_answer(plain[:cut], [3, 3], labels)
+
+
+def test_speeds_of_a_tick_with_a_non_finite_speed_are_none() -> None:
+    for bad in (math.nan, math.inf, -math.inf):
+        tick = Tick([np.array([0.1, 0.2]), np.array([bad])], "ok", "", 0.0, None)
+        assert speeds_of(tick) is None
+    huge = Tick([np.array([1e308, 1e308])], "ok", "", 0.0, None)  # finite, the sum is not
+    assert speeds_of(huge) == [[1e308, 1e308]]

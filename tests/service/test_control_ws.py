@@ -350,6 +350,28 @@ def test_an_idle_session_closes_with_4408(client, start) -> None:
     works(client, start)
 
 
+def test_the_idle_timeout_counts_from_the_last_message_and_covers_the_first(
+        client, start) -> None:
+    """Ticks 0.6 s apart for 2.4 s (longer than control_idle_timeout_s = 1.5 s in all)
+    keep the session open; the silence after them, and a description that never comes,
+    each end in 4408."""
+    ws, session = opened(client)
+    began = time.monotonic()
+    try:
+        for _ in range(5):
+            session.send_text(json.dumps(tick_json(start)))
+            assert session.receive_json()["status"] == "ok"
+            time.sleep(0.6)
+        assert time.monotonic() - began > 2.0
+        error = session.receive_json()
+        closing = session.receive()
+    finally:
+        ws.__exit__(None, None, None)
+    assert error["error"]["type"] == "RequestTimeout" and closing["code"] == 4408
+    assert refused(client, None) == (error["error"], 4408)
+    works(client, start)
+
+
 def test_too_fast_ticks_close_with_4429(client, start) -> None:
     ws, session = opened(client)
     try:
@@ -560,3 +582,28 @@ def test_a_session_with_free_joints_answers_their_values(client) -> None:
     assert seq == 4 and tick.free is not None
     assert np.abs(tick.free - second.free).max() <= 1e-12
     assert np.abs(np.concatenate(tick.qd) - np.concatenate(second.qd)).max() <= 1e-12
+
+
+def test_kdqp_serve_freezes_the_heap_before_serving(monkeypatch) -> None:
+    """``kdqp serve`` (kdqp.service.connection.run) takes what is alive out of the
+    collector's generations before it serves (short collector pauses in ticks)."""
+    import gc
+
+    from kdqp.service import connection
+
+    seen: dict[str, int] = {}
+
+    class Server:
+        def __init__(self, config: Any) -> None:
+            self.config = config
+
+        def run(self) -> None:
+            seen["frozen"] = gc.get_freeze_count()
+
+    gc.unfreeze()
+    monkeypatch.setattr(connection.uvicorn, "Server", Server)
+    try:
+        connection.run(Settings(workers=1, compile_workers=1))
+    finally:
+        gc.unfreeze()
+    assert seen["frozen"] > 1000

@@ -118,7 +118,6 @@ import json
 import logging
 import math
 import struct
-import sys
 import time
 import uuid
 from collections.abc import Mapping, Sequence
@@ -128,6 +127,7 @@ import numpy as np
 import orjson
 from fastapi import APIRouter, WebSocket
 from starlette.requests import Request
+from starlette.types import Message
 from starlette.websockets import WebSocketDisconnect
 
 from kdqp.controller import Controller, Tick
@@ -215,12 +215,23 @@ def _payload_field(index: int, n: int, count: int, carry: bool) -> str:
     raise AssertionError("unreachable")  # pragma: no cover
 
 
-def _check_finite(payload: Array, n: int, count: int, carry: bool) -> None:
-    """RequestError naming the payload's first NaN or infinite value, if any."""
-    if not np.isfinite(payload).all():
-        bad = int(np.flatnonzero(~np.isfinite(payload))[0])
-        raise RequestError(_payload_field(bad, n, count, carry),
-                           "is not finite (NaN or infinite)")
+def _check_finite(values: Sequence[float], n: int, count: int, carry: bool) -> None:
+    """RequestError naming the first value of a payload that is NaN, infinite or (a JSON
+    integer) beyond float64, if any: one ``sum`` when there is none."""
+    try:
+        if math.isfinite(sum(values)):
+            return
+    except OverflowError:  # an integer beyond float64
+        pass
+    for i, value in enumerate(values):
+        try:
+            finite = math.isfinite(value)
+        except OverflowError:
+            raise RequestError(_payload_field(i, n, count, carry),
+                               "is beyond the float64 range") from None
+        if not finite:
+            raise RequestError(_payload_field(i, n, count, carry),
+                               "is not finite (NaN or infinite)")
 
 
 def poses_from_values(values: Sequence[float], count: int, carry: bool) -> Array:
@@ -266,15 +277,22 @@ def _dt(value: Any) -> float:
     return float(value)
 
 
-def _tick_input(payload: Array, n: int, count: int, carry: bool, previous: bool,
+def _tick_input(values: Sequence[float], n: int, count: int, carry: bool, previous: bool,
                 seq: int | None) -> TickInput:
-    """The tick of a finite payload ``dt, q[n], T × 13 target values (, qd_previous[n])``."""
+    """The tick of a payload ``dt, q[n], T × 13 target values (, qd_previous[n])`` of
+    Python numbers (checked here: finite, dt in range, unit quaternions); a few array
+    constructions, no numpy function otherwise (they dominate a tick's decoding when the
+    process wakes with cold caches)."""
+    _check_finite(values, n, count, carry)
+    dt = _dt(values[0])
     end = 1 + n + TARGET_VALUES * count
-    blocks = payload[1 + n:end]
-    poses = poses_from_values(blocks.tolist(), count, carry)
-    return TickInput(payload[1:1 + n].copy(), poses,
-                     blocks.reshape(count, TARGET_VALUES)[:, 7:].copy(),
-                     _dt(float(payload[0])), payload[end:].copy() if previous else None, seq)
+    blocks = values[1 + n:end]
+    poses = poses_from_values(blocks, count, carry)
+    twists = [v for i in range(count)
+              for v in blocks[TARGET_VALUES * i + 7:TARGET_VALUES * (i + 1)]]
+    return TickInput(np.array(values[1:1 + n], dtype=float), poses,
+                     np.array(twists, dtype=float).reshape(count, 6), dt,
+                     np.array(values[end:], dtype=float) if previous else None, seq)
 
 
 def _numbers(value: Any, size: int, field: str) -> list[Any]:
@@ -297,19 +315,6 @@ def _json_target(node: Any, field: str) -> list[Any]:
     return [*_numbers(pose.get("position"), 3, f"{field}.pose.position"),
             *_numbers(pose.get("quat_xyzw", _IDENTITY), 4, f"{field}.pose.quat_xyzw"),
             *_numbers(node.get("twist", _ZERO_TWIST), 6, f"{field}.twist")]
-
-
-def _json_payload(values: list[Any], n: int, count: int, carry: bool) -> Array:
-    """The payload of a JSON tick as float64 (RequestError naming a finite number beyond
-    float64's range, or the first non-finite one)."""
-    try:
-        payload = np.array(values, dtype=float)
-    except OverflowError:  # an integer beyond float64
-        bad = next(i for i, v in enumerate(values) if abs(v) > sys.float_info.max)
-        raise RequestError(_payload_field(bad, n, count, carry),
-                           "is beyond the float64 range") from None
-    _check_finite(payload, n, count, carry)
-    return payload
 
 
 def _json_doc(text: str | bytes) -> dict[str, Any]:
@@ -354,8 +359,7 @@ def parse_json_tick(text: str | bytes, n: int, count: int, carry: bool) -> TickI
     dt = _dt(doc.get("dt"))
     previous = doc.get("qd_previous")
     held = [] if previous is None else _numbers(previous, n, "qd_previous")
-    payload = _json_payload([dt, *q, *blocks, *held], n, count, carry)
-    return _tick_input(payload, n, count, carry, previous is not None, seq)
+    return _tick_input([dt, *q, *blocks, *held], n, count, carry, previous is not None, seq)
 
 
 def _header_error(fields: tuple[Any, ...], n: int, count: int) -> RequestError:
@@ -397,8 +401,7 @@ def parse_binary_tick(data: bytes, n: int, count: int, carry: bool) -> TickInput
     if len(data) != HEADER.size + 8 * values:
         raise RequestError("message", f"{len(data)} bytes; this header announces "
                            f"{HEADER.size + 8 * values}")
-    payload = np.frombuffer(data, dtype="<f8", offset=HEADER.size)
-    _check_finite(payload, n, count, carry)
+    payload = struct.unpack_from(f"<{values}d", data, HEADER.size)
     return _tick_input(payload, n, count, carry, previous, seq)
 
 
@@ -406,10 +409,22 @@ def _number(value: float | None) -> float | None:
     return None if value is None or not math.isfinite(value) else float(value)
 
 
-def json_answer(tick: Tick, seq: int) -> str:
-    """The JSON answer of a tick (``free``: with free virtual joints only; speeds checked
-    finite before)."""
-    doc: dict[str, Any] = {"type": "tick", "seq": seq, "qd": [v.tolist() for v in tick.qd],
+def speeds_of(tick: Tick) -> list[list[float]] | None:
+    """The tick's speeds per robot as Python floats, or ``None`` if one is not finite."""
+    speeds = [v.tolist() for v in tick.qd]
+    try:
+        if math.isfinite(sum(map(sum, speeds))):
+            return speeds
+    except OverflowError:  # pragma: no cover (float sums give inf instead)
+        pass
+    return speeds if all(math.isfinite(x) for v in speeds for x in v) else None
+
+
+def json_answer(tick: Tick, seq: int, speeds: list[list[float]] | None = None) -> str:
+    """The JSON answer of a tick (``free``: with free virtual joints only; ``speeds``:
+    :func:`speeds_of` the tick, made here when not given)."""
+    doc: dict[str, Any] = {"type": "tick", "seq": seq,
+                           "qd": [v.tolist() for v in tick.qd] if speeds is None else speeds,
                            "status": tick.status, "message": tick.message,
                            "task_error": _number(tick.task_error),
                            "clearance": _number(tick.clearance), "active": list(tick.active),
@@ -419,35 +434,27 @@ def json_answer(tick: Tick, seq: int) -> str:
     return orjson.dumps(doc).decode()
 
 
-def _le_bytes(values: Array) -> bytes:
-    """float64 values as little-endian bytes."""
-    return values.astype("<f8", copy=False).tobytes()
-
-
 def binary_answer(tick: Tick, seq: int, labels: Sequence[str],
-                  index: Mapping[str, int] | None = None, qd: Array | None = None) -> bytes:
-    """The binary answer of a tick.
+                  index: Mapping[str, int] | None = None,
+                  speeds: list[list[float]] | None = None) -> bytes:
+    """The binary answer of a tick (one ``struct.pack`` of every value).
 
     Args:
         tick: The tick. seq: Its sequence number (< 2^32).
         labels: The ``robot joint`` label of each joint (to number the active ones).
         index: The position of each label (made from ``labels`` when not given).
-        qd: The speeds of all robots, concatenated (made from ``tick.qd`` when not given).
+        speeds: :func:`speeds_of` the tick (made here when not given).
     """
     where = {label: i for i, label in enumerate(labels)} if index is None else index
     active = [float(where[a]) for a in tick.active if a in where]
-    qd = (np.concatenate(tick.qd) if tick.qd else np.zeros(0)) if qd is None else qd
+    qd = [x for v in (speeds if speeds is not None else [v.tolist() for v in tick.qd])
+          for x in v]
     clearance = math.nan if tick.clearance is None else tick.clearance
-    parts = [HEADER.pack(MAGIC, PROTOCOL, KIND_ANSWER, _STATUS_CODES.get(tick.status,
-                                                                         OTHER_STATUS),
-                         qd.size, len(active), seq),
-             _ANSWER_HEAD.pack(tick.task_error, clearance, tick.time_s), _le_bytes(qd)]
-    if tick.free is not None:
-        parts.append(_le_bytes(tick.free))
-    if active:
-        parts.append(struct.pack(f"<{len(active)}d", *active))
-    parts.append(tick.message.encode())
-    return b"".join(parts)
+    values = [tick.task_error, clearance, tick.time_s, *qd,
+              *(() if tick.free is None else tick.free.tolist()), *active]
+    status = _STATUS_CODES.get(tick.status, OTHER_STATUS)
+    return HEADER.pack(MAGIC, PROTOCOL, KIND_ANSWER, status, len(qd), len(active), seq) + \
+        struct.pack(f"<{len(values)}d", *values) + tick.message.encode()
 
 
 def pack_values(values: Sequence[float], n: int, count: int, previous: bool,
@@ -697,20 +704,74 @@ async def _refuse(websocket: WebSocket, status: int, body: dict[str, Any]) -> No
         pass
 
 
-async def _receive(websocket: WebSocket, settings: Settings, *, first: bool
-                   ) -> str | bytes | None:
+class _IdleTimer:
+    """The idle timeout of one session's waits for a message: one loop timer for the
+    session, moved on only when it fires before the deadline, so that a message costs a
+    clock read instead of a timer set and cancelled (``asyncio.timeout``: ≈ 6 µs a message,
+    several times that when the process wakes with cold caches). When a wait passes the
+    timeout, the session's task is cancelled and :meth:`wait` turns that into the 408.
+
+    Args:
+        timeout: Longest wait for a message [s].
+    """
+
+    #: A timer may fire this much early (the loop's clock resolution) [s].
+    EARLY_S = 1e-3
+
+    def __init__(self, timeout: float) -> None:
+        self.timeout = timeout
+        self._loop = asyncio.get_running_loop()
+        self._task = asyncio.current_task()
+        self._deadline = math.inf  # inf: not waiting
+        self._handle: asyncio.TimerHandle | None = None
+        self._expired = False
+
+    def _fire(self) -> None:
+        self._handle = None
+        if self._deadline == math.inf:
+            return  # not waiting: the next wait sets the timer again
+        if self._loop.time() < self._deadline - self.EARLY_S:
+            self._handle = self._loop.call_at(self._deadline, self._fire)
+            return
+        self._expired = True
+        if self._task is not None:
+            self._task.cancel()
+
+    async def wait(self, websocket: WebSocket) -> Message:
+        """The next ASGI message of ``websocket``.
+
+        Raises:
+            ApiError: 408, none within the timeout.
+        """
+        self._deadline = self._loop.time() + self.timeout
+        if self._handle is None:
+            self._handle = self._loop.call_at(self._deadline, self._fire)
+        try:
+            return await websocket.receive()
+        except asyncio.CancelledError:
+            if not self._expired:
+                raise
+            uncancel = getattr(self._task, "uncancel", None)  # Python ≥ 3.11
+            if uncancel is not None:
+                uncancel()
+            raise ApiError(408, "RequestTimeout", f"no message within "
+                           f"control_idle_timeout_s = {self.timeout:g} s "
+                           "(KDQP_CONTROL_IDLE_TIMEOUT_S)",
+                           limit="control_idle_timeout_s") from None
+        finally:
+            self._deadline = math.inf
+
+    def close(self) -> None:
+        """Stop the timer (the session ends)."""
+        if self._handle is not None:
+            self._handle.cancel()
+            self._handle = None
+
+
+async def _receive(websocket: WebSocket, settings: Settings, idle: _IdleTimer, *,
+                   first: bool) -> str | bytes | None:
     """The next message (``None``: the client left), within the idle timeout and size."""
-    timeout = settings.control_idle_timeout_s
-    try:
-        if sys.version_info >= (3, 11):  # no task per message, unlike wait_for there
-            async with asyncio.timeout(timeout):
-                message = await websocket.receive()
-        else:  # pragma: no cover
-            message = await asyncio.wait_for(websocket.receive(), timeout)
-    except asyncio.TimeoutError:
-        raise ApiError(408, "RequestTimeout", f"no message within control_idle_timeout_s = "
-                       f"{timeout:g} s (KDQP_CONTROL_IDLE_TIMEOUT_S)",
-                       limit="control_idle_timeout_s") from None
+    message = await idle.wait(websocket)
     if message["type"] == "websocket.disconnect":
         return None
     text = message.get("text")
@@ -734,8 +795,8 @@ async def _answer(websocket: WebSocket, session: Session, data: str | bytes) -> 
         known = _seq_of(data)
         await _send(websocket, json.dumps(body if known is None else {**body, "seq": known}))
         return
-    qd = np.concatenate(tick.qd) if tick.qd else np.zeros(0)
-    if not np.isfinite(qd).all():
+    speeds = speeds_of(tick)
+    if speeds is None:
         session.controller.reset()
         await _send(websocket, json.dumps({**kdqp_error_answer(RequestError(
             "q", "the tick's speeds are not finite (the state or target is out of range); "
@@ -743,9 +804,9 @@ async def _answer(websocket: WebSocket, session: Session, data: str | bytes) -> 
         return
     if isinstance(data, bytes):
         await _send(websocket, binary_answer(tick, seq % 2**32, session.labels,
-                                             session.index, qd))
+                                             session.index, speeds))
     else:
-        await _send(websocket, json_answer(tick, seq))
+        await _send(websocket, json_answer(tick, seq, speeds))
 
 
 def _seq_of(data: str | bytes) -> int | None:
@@ -761,10 +822,11 @@ def _seq_of(data: str | bytes) -> int | None:
     return seq if type(seq) is int else None
 
 
-async def _serve(websocket: WebSocket, session: Session, settings: Settings) -> None:
+async def _serve(websocket: WebSocket, session: Session, settings: Settings,
+                 idle: _IdleTimer) -> None:
     """Answer ticks until the client leaves (or an error ends the session)."""
     bucket = _Bucket(settings.control_max_rate_hz)
-    while (data := await _receive(websocket, settings, first=False)) is not None:
+    while (data := await _receive(websocket, settings, idle, first=False)) is not None:
         bucket.take()
         await _answer(websocket, session, data)
 
@@ -778,17 +840,18 @@ async def control(websocket: WebSocket) -> None:
     sessions = sessions_of(websocket)
     held = False
     await websocket.accept()
+    idle = _IdleTimer(settings.control_idle_timeout_s)
     try:
         require_token(cast(Request, websocket), settings)  # reads .headers only
         sessions.take(settings.control_max_sessions)
         held = True
-        raw = await _receive(websocket, settings, first=True)
+        raw = await _receive(websocket, settings, idle, first=True)
         if raw is None:
             return
         session = await open_session(raw, service, sid)
         log.info("control session %s open (%d joints)", sid, session.n)
         await _send(websocket, json.dumps(session.ready(settings)))
-        await _serve(websocket, session, settings)
+        await _serve(websocket, session, settings, idle)
         log.info("control session %s closed by the client after %d ticks", sid,
                  session.ticks)
     except _GoneError:
@@ -801,10 +864,12 @@ async def control(websocket: WebSocket) -> None:
         log.exception("unexpected error in control session %s", sid)
         await _refuse(websocket, *internal_answer(sid))
     finally:
+        idle.close()
         if held:
             sessions.open -= 1
 
 
 __all__ = ["CLOSE_BASE", "HEADER", "MAGIC", "PROTOCOL", "STATUSES", "Session", "TickInput",
-           "binary_answer", "json_answer", "open_session", "pack_tick", "parse_binary_tick",
-           "parse_json_tick", "router", "unpack_answer"]
+           "binary_answer", "json_answer", "open_session", "pack_tick", "pack_values",
+           "parse_binary_tick", "parse_json_tick", "poses_from_values", "router", "speeds_of",
+           "unpack_answer"]
