@@ -722,4 +722,418 @@ static ptrdiff_t damper_bounds(ptrdiff_t m, const int64_t *K, const double *D,
     return active;
 }
 
+/* -- polytope cores (distance._core_distance) ------------------------------------------ */
+/* distance.CORE_TIE; lower bounds of pruned candidates must exceed the threshold by
+   CORE_SLACK (> CORE_TIE, far above their rounding), so no tie is ever pruned */
+#define CORE_TIE 1e-12
+#define CORE_SLACK 1e-9
+#define CORE_POLYTOPE 0
+#define CORE_SEGMENT 1
+/* per triangle: ab, ac, ab x ac, |ab x ac|^2, bounding centre, bounding radius */
+#define TRI_STRIDE 14
+/* per edge: midpoint, half length */
+#define EDGE_STRIDE 4
+
+/* A core placed in the world (distance._Core), with bounding spheres for pruning. */
+typedef struct {
+    ptrdiff_t nv, nn, nd, nf, ne;
+    double *v, *n, *d;         /* world vertices, facet normals, edge directions (x3) */
+    const int64_t *tri, *edge; /* vertex indices: nf x 3, ne x 2 */
+    double *tri_data, *edge_data;
+    double radius;
+    double c[3], r; /* bounding sphere of the vertices */
+} core_t;
+
+static const int64_t SEGMENT_EDGE[2] = {0, 1};
+
+/* Counts of a packed polytope (geometry.Polytope.packed): ints h [V, N, D, F, E, triangles
+   (F x 3), edges (E x 2)] (n_ints of them), floats [vertices (V x 3), normals (N x 3),
+   offsets (N), directions (D x 3)] (n_floats); checked against the sizes, indices in range.
+   Returns PACKED_OK, or why not. */
+enum { PACKED_OK = 0, PACKED_SIZE, PACKED_COUNTS, PACKED_INDEX };
+static int packed_check(const int64_t *h, ptrdiff_t n_ints, ptrdiff_t n_floats, ptrdiff_t *cnt) {
+    if (n_ints < 5) {
+        return PACKED_SIZE;
+    }
+    for (int k = 0; k < 5; k++) {
+        if (h[k] < 0 || h[k] > (int64_t)1 << 40) {
+            return PACKED_COUNTS;
+        }
+        cnt[k] = (ptrdiff_t)h[k];
+    }
+    if (cnt[0] < 1 || cnt[1] < 1 || cnt[4] < 1 || n_ints != 5 + 3 * cnt[3] + 2 * cnt[4] ||
+        n_floats != 3 * cnt[0] + 4 * cnt[1] + 3 * cnt[2]) {
+        return PACKED_SIZE;
+    }
+    for (ptrdiff_t k = 5; k < n_ints; k++) {
+        if (h[k] < 0 || h[k] >= h[0]) {
+            return PACKED_INDEX;
+        }
+    }
+    return PACKED_OK;
+}
+
+/* Scratch doubles a core needs. */
+static ptrdiff_t core_scratch(int kind, const ptrdiff_t *cnt) {
+    if (kind == CORE_SEGMENT) {
+        return 6 + 3 + EDGE_STRIDE;
+    }
+    return 3 * (cnt[0] + cnt[1] + cnt[2]) + TRI_STRIDE * cnt[3] + EDGE_STRIDE * cnt[4];
+}
+
+/* distance._core: the core in the world (vertices @ R^T + p), plus pruning data. */
+static void core_place(core_t *c, int kind, double radius, double half_length,
+                       const double *fl, const int64_t *in, const ptrdiff_t *cnt,
+                       const double *pose, double *scratch) {
+    c->radius = radius;
+    c->v = scratch;
+    if (kind == CORE_SEGMENT) { /* z = R[:, 2] hl, vertices p - z, p + z */
+        c->nv = 2;
+        c->nn = 0;
+        c->nf = 0;
+        c->ne = 1;
+        c->n = scratch + 6;
+        c->d = scratch + 6;
+        for (int j = 0; j < 3; j++) {
+            double z = pose[4 * j + 2] * half_length;
+            c->v[j] = pose[4 * j + 3] - z;
+            c->v[3 + j] = pose[4 * j + 3] + z;
+        }
+        double dir[3] = {c->v[3] - c->v[0], c->v[4] - c->v[1], c->v[5] - c->v[2]};
+        double norm = sqrt(dot3(dir, dir));
+        c->nd = norm > EPS ? 1 : 0; /* distance._segment_dirs */
+        for (int j = 0; c->nd && j < 3; j++) {
+            c->d[j] = dir[j] / norm;
+        }
+        c->tri = NULL;
+        c->edge = SEGMENT_EDGE;
+        c->tri_data = scratch + 9;
+        c->edge_data = scratch + 9;
+    } else {
+        ptrdiff_t nv = cnt[0], nn = cnt[1], nd = cnt[2];
+        c->nv = nv;
+        c->nn = nn;
+        c->nd = nd;
+        c->nf = cnt[3];
+        c->ne = cnt[4];
+        c->n = scratch + 3 * nv;
+        c->d = c->n + 3 * nn;
+        c->tri_data = c->d + 3 * nd;
+        c->edge_data = c->tri_data + TRI_STRIDE * c->nf;
+        c->tri = in + 5;
+        c->edge = in + 5 + 3 * c->nf;
+        const double *lv = fl, *ln = fl + 3 * nv, *ld = fl + 3 * nv + 4 * nn;
+        for (ptrdiff_t i = 0; i < nv; i++) {
+            for (int j = 0; j < 3; j++) {
+                c->v[3 * i + j] = lv[3 * i] * pose[4 * j] + lv[3 * i + 1] * pose[4 * j + 1] +
+                                  lv[3 * i + 2] * pose[4 * j + 2] + pose[4 * j + 3];
+            }
+        }
+        for (ptrdiff_t i = 0; i < nn; i++) {
+            for (int j = 0; j < 3; j++) {
+                c->n[3 * i + j] = ln[3 * i] * pose[4 * j] + ln[3 * i + 1] * pose[4 * j + 1] +
+                                  ln[3 * i + 2] * pose[4 * j + 2];
+            }
+        }
+        for (ptrdiff_t i = 0; i < nd; i++) {
+            for (int j = 0; j < 3; j++) {
+                c->d[3 * i + j] = ld[3 * i] * pose[4 * j] + ld[3 * i + 1] * pose[4 * j + 1] +
+                                  ld[3 * i + 2] * pose[4 * j + 2];
+            }
+        }
+        for (ptrdiff_t f = 0; f < c->nf; f++) {
+            const double *A = c->v + 3 * c->tri[3 * f], *B = c->v + 3 * c->tri[3 * f + 1],
+                         *C = c->v + 3 * c->tri[3 * f + 2];
+            double *t = c->tri_data + TRI_STRIDE * f;
+            for (int j = 0; j < 3; j++) {
+                t[j] = B[j] - A[j];
+                t[3 + j] = C[j] - A[j];
+                t[10 + j] = (A[j] + B[j] + C[j]) / 3.0;
+            }
+            cross3(t, t + 3, t + 6);
+            t[9] = dot3(t + 6, t + 6);
+            double r = 0.0;
+            for (int k = 0; k < 3; k++) {
+                const double *P = k == 0 ? A : (k == 1 ? B : C);
+                double e[3] = {P[0] - t[10], P[1] - t[11], P[2] - t[12]};
+                double q = sqrt(dot3(e, e));
+                r = q > r ? q : r;
+            }
+            t[13] = r;
+        }
+    }
+    for (ptrdiff_t e = 0; e < c->ne; e++) {
+        const double *P = c->v + 3 * c->edge[2 * e], *Q = c->v + 3 * c->edge[2 * e + 1];
+        double *m = c->edge_data + EDGE_STRIDE * e;
+        double h[3];
+        for (int j = 0; j < 3; j++) {
+            m[j] = 0.5 * (P[j] + Q[j]);
+            h[j] = 0.5 * (Q[j] - P[j]);
+        }
+        m[3] = sqrt(dot3(h, h));
+    }
+    double s[3] = {0.0, 0.0, 0.0};
+    for (ptrdiff_t i = 0; i < c->nv; i++) {
+        for (int j = 0; j < 3; j++) {
+            s[j] += c->v[3 * i + j];
+        }
+    }
+    double r = 0.0;
+    for (int j = 0; j < 3; j++) {
+        c->c[j] = s[j] / (double)c->nv;
+    }
+    for (ptrdiff_t i = 0; i < c->nv; i++) {
+        double e[3] = {c->v[3 * i] - c->c[0], c->v[3 * i + 1] - c->c[1],
+                       c->v[3 * i + 2] - c->c[2]};
+        double q = sqrt(dot3(e, e));
+        r = q > r ? q : r;
+    }
+    c->r = r;
+}
+
+static inline double dist3(const double *a, const double *b) {
+    double e[3] = {a[0] - b[0], a[1] - b[1], a[2] - b[2]};
+    return sqrt(dot3(e, e));
+}
+
+/* The k-th separating axis of distance._sat (normals of a, of b, then the unit cross
+   products of a's and b's directions with norm > 1e-9, row major); 0 if a cross product
+   is dropped. */
+static int sat_axis(const core_t *a, const core_t *b, ptrdiff_t k, double *u) {
+    if (k < a->nn) {
+        memcpy(u, a->n + 3 * k, 3 * sizeof(double));
+        return 1;
+    }
+    k -= a->nn;
+    if (k < b->nn) {
+        memcpy(u, b->n + 3 * k, 3 * sizeof(double));
+        return 1;
+    }
+    k -= b->nn;
+    double cr[3];
+    cross3(a->d + 3 * (k / b->nd), b->d + 3 * (k % b->nd), cr);
+    double norm = sqrt(dot3(cr, cr));
+    if (!(norm > 1e-9)) {
+        return 0;
+    }
+    u[0] = cr[0] / norm;
+    u[1] = cr[1] / norm;
+    u[2] = cr[2] / norm;
+    return 1;
+}
+
+/* The gaps bmin - amax (b on the +u side) and amin - bmax of the projected cores. */
+static void sat_gaps(const core_t *a, const core_t *b, const double *u, double *gp,
+                     double *gn) {
+    double amin = INFINITY, amax = -INFINITY, bmin = INFINITY, bmax = -INFINITY;
+    for (ptrdiff_t i = 0; i < a->nv; i++) {
+        double p = dot3(a->v + 3 * i, u);
+        amin = p < amin ? p : amin;
+        amax = p > amax ? p : amax;
+    }
+    for (ptrdiff_t i = 0; i < b->nv; i++) {
+        double p = dot3(b->v + 3 * i, u);
+        bmin = p < bmin ? p : bmin;
+        bmax = p > bmax ? p : bmax;
+    }
+    *gp = bmin - amax;
+    *gn = amin - bmax;
+}
+
+/* distance._sat with tie CORE_TIE. early: return 1 at the first axis with gap >= -tie
+   (separated, n not set). Else the largest gap, the first axis within the tie of it, its
+   side (n) and the depth -gap when penetrating; returns whether separated. */
+static int core_sat(const core_t *a, const core_t *b, int early, double *depth, double *n) {
+    ptrdiff_t total = a->nn + b->nn + (a->nd && b->nd ? a->nd * b->nd : 0);
+    double u[3], gp, gn, top = -INFINITY;
+    for (ptrdiff_t k = 0; k < total; k++) {
+        if (!sat_axis(a, b, k, u)) {
+            continue;
+        }
+        sat_gaps(a, b, u, &gp, &gn);
+        double g = gp > gn ? gp : gn;
+        if (early && g >= -CORE_TIE) {
+            return 1;
+        }
+        top = g > top ? g : top;
+    }
+    if (early && top < -CORE_TIE) {
+        early = 0; /* penetrating: the axis below */
+    }
+    for (ptrdiff_t k = 0; k < total; k++) {
+        if (!sat_axis(a, b, k, u)) {
+            continue;
+        }
+        sat_gaps(a, b, u, &gp, &gn);
+        double g = gp > gn ? gp : gn;
+        if (g >= top - CORE_TIE) {
+            double sign = gp >= gn - CORE_TIE ? 1.0 : -1.0;
+            n[0] = sign * u[0];
+            n[1] = sign * u[1];
+            n[2] = sign * u[2];
+            *depth = -g;
+            break;
+        }
+    }
+    return top >= -CORE_TIE;
+}
+
+/* distance.closest_on_triangles for one point and one triangle (index f of core c). */
+static double point_triangle(const core_t *c, ptrdiff_t f, const double *p, double *q) {
+    const double *A = c->v + 3 * c->tri[3 * f];
+    const double *t = c->tri_data + TRI_STRIDE * f;
+    const double *ab = t, *ac = t + 3, *nrm = t + 6;
+    double ap[3] = {p[0] - A[0], p[1] - A[1], p[2] - A[2]}, x[3];
+    cross3(ap, ac, x);
+    double v = dot3(x, nrm) / t[9];
+    cross3(ab, ap, x);
+    double w = dot3(x, nrm) / t[9];
+    double best_d = INFINITY;
+    for (int j = 0; j < 3; j++) {
+        q[j] = A[j] + v * ab[j] + w * ac[j];
+    }
+    if (v >= 0.0 && w >= 0.0 && v + w <= 1.0) {
+        best_d = dist3(p, q);
+    }
+    const double zero[3] = {0.0, 0.0, 0.0};
+    for (int k = 0; k < 3; k++) {
+        const double *e0 = c->v + 3 * c->tri[3 * f + k];
+        const double *e1 = c->v + 3 * c->tri[3 * f + (k + 1) % 3];
+        double de[3] = {e1[0] - e0[0], e1[1] - e0[1], e1[2] - e0[2]}, s, tt, r[3];
+        segment_params(p, zero, e0, de, &s, &tt);
+        for (int j = 0; j < 3; j++) {
+            r[j] = e0[j] + tt * de[j];
+        }
+        double dq = dist3(p, r);
+        if (dq < best_d) {
+            best_d = dq;
+            memcpy(q, r, 3 * sizeof(double));
+        }
+    }
+    return best_d;
+}
+
+/* Closest points of edge i of a and edge j of b (distance._core_distance). */
+static double edge_edge(const core_t *a, ptrdiff_t i, const core_t *b, ptrdiff_t j,
+                        double *ca, double *cb) {
+    const double *a0 = a->v + 3 * a->edge[2 * i], *a1 = a->v + 3 * a->edge[2 * i + 1];
+    const double *b0 = b->v + 3 * b->edge[2 * j], *b1 = b->v + 3 * b->edge[2 * j + 1];
+    double da[3] = {a1[0] - a0[0], a1[1] - a0[1], a1[2] - a0[2]};
+    double db[3] = {b1[0] - b0[0], b1[1] - b0[1], b1[2] - b0[2]}, s, t;
+    segment_params(a0, da, b0, db, &s, &t);
+    for (int k = 0; k < 3; k++) {
+        ca[k] = a0[k] + s * da[k];
+        cb[k] = b0[k] + t * db[k];
+    }
+    return dist3(cb, ca);
+}
+
+/* One scan of the feature pairs in distance._core_distance's order. select = 0: the
+   smallest distance, candidates pruned by lower bounds above *bound (updated); select = 1:
+   the first pair within *bound, its points into pa, pb; returns its distance. */
+static double feature_scan(const core_t *a, const core_t *b, int select, double *bound,
+                           double *pa, double *pb) {
+    double qa[3], qb[3];
+    for (int side = 0; side < 2; side++) { /* vertices of one core x triangles of the other */
+        const core_t *P = side ? b : a, *T = side ? a : b;
+        for (ptrdiff_t i = 0; T->nf && i < P->nv; i++) {
+            const double *p = P->v + 3 * i;
+            if (dist3(p, T->c) - T->r - CORE_SLACK > *bound) {
+                continue;
+            }
+            for (ptrdiff_t f = 0; f < T->nf; f++) {
+                const double *t = T->tri_data + TRI_STRIDE * f;
+                if (dist3(p, t + 10) - t[13] - CORE_SLACK > *bound) {
+                    continue;
+                }
+                double dd = point_triangle(T, f, p, qb);
+                if (select && dd <= *bound) {
+                    memcpy(side ? pb : pa, p, 3 * sizeof(double));
+                    memcpy(side ? pa : pb, qb, 3 * sizeof(double));
+                    return dd;
+                }
+                if (!select && dd < *bound) {
+                    *bound = dd;
+                }
+            }
+        }
+    }
+    for (ptrdiff_t i = 0; i < a->ne; i++) {
+        const double *m = a->edge_data + EDGE_STRIDE * i;
+        if (dist3(m, b->c) - m[3] - b->r - CORE_SLACK > *bound) {
+            continue;
+        }
+        for (ptrdiff_t j = 0; j < b->ne; j++) {
+            const double *mb = b->edge_data + EDGE_STRIDE * j;
+            if (dist3(m, mb) - m[3] - mb[3] - CORE_SLACK > *bound) {
+                continue;
+            }
+            double dd = edge_edge(a, i, b, j, qa, qb);
+            if (select && dd <= *bound) {
+                memcpy(pa, qa, 3 * sizeof(double));
+                memcpy(pb, qb, 3 * sizeof(double));
+                return dd;
+            }
+            if (!select && dd < *bound) {
+                *bound = dd;
+            }
+        }
+    }
+    return *bound;
+}
+
+/* distance._core_distance: out = [d, p_a, p_b, n]. */
+static void core_distance(const core_t *a, const core_t *b, double *out) {
+    double n[3] = {1.0, 0.0, 0.0}, depth = 0.0;
+    double ra = a->radius, rb = b->radius;
+    double *pa = out + 1, *pb = out + 4, *no = out + 7;
+    if (!core_sat(a, b, 1, &depth, n)) { /* penetrating: the deepest vertex of a */
+        double top = -INFINITY;
+        for (ptrdiff_t i = 0; i < a->nv; i++) {
+            double p = dot3(a->v + 3 * i, n);
+            top = p > top ? p : top;
+        }
+        const double *core = a->v;
+        for (ptrdiff_t i = 0; i < a->nv; i++) {
+            if (dot3(a->v + 3 * i, n) >= top - CORE_TIE) {
+                core = a->v + 3 * i;
+                break;
+            }
+        }
+        double d = -depth - ra - rb;
+        for (int k = 0; k < 3; k++) {
+            pa[k] = core[k] + ra * n[k];
+            pb[k] = pa[k] + d * n[k];
+            no[k] = n[k];
+        }
+        out[0] = d;
+        return;
+    }
+    /* an upper bound to prune with: the closest pair of vertices */
+    double bound = INFINITY;
+    for (ptrdiff_t i = 0; i < a->nv; i++) {
+        for (ptrdiff_t j = 0; j < b->nv; j++) {
+            double q = dist3(a->v + 3 * i, b->v + 3 * j);
+            bound = q < bound ? q : bound;
+        }
+    }
+    double ba[3], bb[3];
+    double smallest = feature_scan(a, b, 0, &bound, ba, bb);
+    double thr = smallest + CORE_TIE;
+    double best_d = feature_scan(a, b, 1, &thr, ba, bb);
+    if (best_d > 1e-12) {
+        for (int k = 0; k < 3; k++) {
+            n[k] = (bb[k] - ba[k]) / best_d;
+        }
+    } else { /* touching: the separating axis */
+        core_sat(a, b, 0, &depth, n);
+    }
+    for (int k = 0; k < 3; k++) {
+        pa[k] = ba[k] + ra * n[k];
+        pb[k] = bb[k] - rb * n[k];
+        no[k] = n[k];
+    }
+    out[0] = best_d - ra - rb;
+}
+
 #endif /* KDQP_COLLISION_KERNELS_H */
