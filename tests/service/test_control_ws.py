@@ -538,13 +538,23 @@ def test_the_client_and_server_codecs_agree_on_every_field() -> None:
 def test_the_benchmark_runs_every_case(tmp_path) -> None:
     out = tmp_path / "bench.json"
     script = Path(__file__).resolve().parents[2] / "examples" / "bench_control_ws.py"
-    done = subprocess.run([sys.executable, str(script), "--seconds", "0.2", "--json", str(out)],
-                          capture_output=True, text=True, timeout=300)
+    done = subprocess.run([sys.executable, str(script), "--seconds", "0.2", "--runs", "2",
+                           "--json", str(out)], capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr
-    cases = json.loads(out.read_text())["cases"]
-    assert [(c["collision"], c["framing"]) for c in cases] == [
-        (False, "json"), (False, "binary"), (True, "json"), (True, "binary")]
+    figures = json.loads(out.read_text())
+    kinds = [(False, "json"), (False, "binary"), (True, "json"), (True, "binary")]
+    cases, pooled = figures["cases"], figures["pooled"]
+    assert [(c["run"], c["collision"], c["framing"]) for c in cases] == [
+        (k, *kind) for k in range(2) for kind in kinds]
     assert all(c["statuses"] == {"ok": 100} and c["rtt_p99_us"] > 0 for c in cases)
+    assert [(c["collision"], c["framing"]) for c in pooled] == kinds
+    for case in pooled:  # every tick of both runs counts
+        runs = [c for c in cases if (c["collision"], c["framing"]) == (case["collision"],
+                                                                       case["framing"])]
+        assert case["ticks"] == 200 and case["statuses"] == {"ok": 200}
+        assert case["rtt_max_us"] == max(c["rtt_max_us"] for c in runs)
+        assert case["rtt_median_us"] <= case["rtt_p90_us"] <= case["rtt_p99_us"]
+    assert len(figures["machine"]["loadavg_before"]) == 3
 
 
 def test_a_session_with_free_joints_answers_their_values(client) -> None:
