@@ -18,9 +18,10 @@
  *
  * The velocity damper's rows G x <= h (kdqp.collision.damper) join the QP above the
  * equality. A planner step is given them; the controller's tick, once set_collision has
- * given it the collision model's tables (capsules, spheres, boxes: pairs the C kernels
- * handle whole), computes them itself between 1. and 2.: the shapes placed from the
- * bodies at q, the broad phase and exact phase, the distance-rate rows and the damper's
+ * given it the collision model's tables (capsules, spheres, boxes, convex meshes: pairs
+ * the C kernels handle whole; not cylinders), computes them itself between 1. and 2.: the
+ * shapes placed from the bodies at q, the broad phase and exact phase (the polytope cores
+ * for the generic pairs), the distance-rate rows and the damper's
  * bounds (collision/_kernels.h, the kernels of kdqp.collision._native), with the damper's
  * memory of the previous solved tick kept here (collision_state / set_collision_state
  * carry it to and from the Python damper when a tick is redone in Python).
@@ -116,8 +117,18 @@ typedef struct {
     double *d, *d_prev, *J, *J_prev, *local, *local_prev, *h, *h_prev, *q_prev, dt_prev;
     ptrdiff_t mp;
     int linked;                  /* whether prev is the previous tick's (not after reset) */
+    /* the polytope cores of the generic pairs (distance.shape_distance's core path):
+     * per element its core kind (CORE_POLYTOPE, CORE_SEGMENT; -1: none), packed counts
+     * and where its packed floats and ints start; scratch for one pair */
+    int64_t *core_kind, *core_float_at, *core_int_at;
+    ptrdiff_t *core_cnt;
+    double *core_floats, *core_work;
+    int64_t *core_ints;
+    void *core_block;
     void *block;
 } Collision;
+
+static void collision_free(Collision *c);
 
 /* ---- the step object ---------------------------------------------------------------- */
 typedef struct {
@@ -908,7 +919,7 @@ static void step_dealloc(Step *s) {
     PyMem_Free(s->stack);
     PyMem_Free(s->stack_sense);
     if (s->coll != NULL) {
-        PyMem_Free(s->coll->block);
+        collision_free(s->coll);
     }
     PyMem_Free(s->block);
     Py_TYPE(s)->tp_free((PyObject *)s);
@@ -1176,6 +1187,58 @@ static int get_targets(PyObject *obj, Py_buffer *view, const char *name, int wid
     return 1;
 }
 
+/* CollisionModel.distances' generic pairs (rows sub = -1 of the exact phase): their
+ * distance by the polytope cores (distance.shape_distance: core), the witness a in shape
+ * a's frame, kept when within d_i (in order); *lower takes their distances. Returns the
+ * rows left. */
+static ptrdiff_t generic_rows(Collision *c, rows_out *out, double *lower) {
+    ptrdiff_t kept = 0;
+    for (ptrdiff_t i = 0; i < out->m; i++) {
+        if (out->sub[i] == -1) {
+            const int64_t e[2] = {c->in.IA[out->pairs[i]], c->in.IB[out->pairs[i]]};
+            core_t core[2];
+            double *work = c->core_work, w[10];
+            for (int k = 0; k < 2; k++) {
+                const int kind = (int)c->core_kind[e[k]];
+                core_place(&core[k], kind, c->in.RAD[e[k]], c->in.HL[e[k]],
+                           c->core_floats + c->core_float_at[e[k]],
+                           c->core_ints + c->core_int_at[e[k]], c->core_cnt + 5 * e[k],
+                           c->poses + 16 * e[k], work);
+                work += core_scratch(kind, c->core_cnt + 5 * e[k]);
+            }
+            core_distance(&core[0], &core[1], w);
+            out->d[i] = w[0];
+            memcpy(out->pa + 3 * i, w + 1, 3 * sizeof(double));
+            memcpy(out->pb + 3 * i, w + 4, 3 * sizeof(double));
+            memcpy(out->n + 3 * i, w + 7, 3 * sizeof(double));
+            out->sub[i] = 0;
+            *lower = w[0] < *lower ? w[0] : *lower;
+            const double *pose = c->poses + 16 * e[0];
+            for (int j = 0; j < 3; j++) {  /* (p_a - t_a) @ R_a */
+                double u = 0.0;
+                for (int k = 0; k < 3; k++) {
+                    u += (w[1 + k] - pose[4 * k + 3]) * pose[4 * k + j];
+                }
+                c->local[3 * i + j] = u;
+            }
+            if (!(w[0] <= c->d_i)) {
+                continue;  /* beyond d_i: no row */
+            }
+        }
+        if (kept != i) {
+            out->pairs[kept] = out->pairs[i];
+            out->sub[kept] = out->sub[i];
+            out->d[kept] = out->d[i];
+            memcpy(out->pa + 3 * kept, out->pa + 3 * i, 3 * sizeof(double));
+            memcpy(out->pb + 3 * kept, out->pb + 3 * i, 3 * sizeof(double));
+            memcpy(out->n + 3 * kept, out->n + 3 * i, 3 * sizeof(double));
+            memcpy(c->local + 3 * kept, c->local + 3 * i, 3 * sizeof(double));
+        }
+        kept++;
+    }
+    return kept;
+}
+
 /* The damper's rows of the tick at q (kinematics at q in s->prefix, s->screws, s->tools)
  * into s->G, s->h_in, s->m_in, and the clearance; 0 (nothing set) for a non-finite shape
  * pose or a row the kernels leave to Python: the Python tick redoes it. */
@@ -1203,10 +1266,10 @@ static int collide(Step *s, const double *q, double dt) {
     }
     rows_out out = {c->cap, 0, c->pairs, c->sub, c->d, c->pa, c->pb, c->nrm};
     if (!exact_finish(&c->in, c->cand, n_cand, lower_sq, c->xs, &out, c->local, &lower,
-                      &n_generic) || n_generic) {
+                      &n_generic)) {
         return 0;
     }
-    const ptrdiff_t m = out.m;
+    const ptrdiff_t m = n_generic ? generic_rows(c, &out, &lower) : out.m;
     rate_rows(m, c->pairs, c->pa, c->pb, c->nrm, c->in.IA, c->in.IB, c->mover, c->body,
               c->sv, c->starts, nj, c->J);
     double clearance = m ? c->d[0] : lower;  /* the smallest distance, NaN propagating */
@@ -1251,17 +1314,20 @@ static void collision_commit(Step *s, const double *q, double dt) {
 
 /* Copy and check the model's tables (b: the buffers of set_collision's order). */
 enum { C_RADIUS, C_HL, C_HE, C_BC, C_BH, C_IA, C_IB, C_KIND, C_PROBOT, C_PBODY, C_FRAMES,
-       C_POSES, C_MOVER, C_BODY, C_STARTS, C_OBJ, C_COUNT };
+       C_POSES, C_MOVER, C_BODY, C_STARTS, C_OBJ, C_CKIND, C_CFAT, C_CIAT, C_CFLOATS, C_CINTS,
+       C_COUNT };
 
 static int collision_check(const Step *s, Py_buffer *b, ptrdiff_t n, ptrdiff_t np_,
                            int carrier) {
     static const char *names[C_COUNT] = {
         "radius", "half_length", "half_extents", "box_center", "box_half", "ia", "ib",
         "kind", "place_robot", "place_body", "frames", "poses", "mover", "body", "starts",
-        "object_in_tool"};
+        "object_in_tool", "core_kind", "core_float_at", "core_int_at", "core_floats",
+        "core_ints"};
     const Py_ssize_t sizes[C_COUNT] = {n, n, 3 * n, 3 * n, 3 * n, np_, np_, np_, n, n,
                                        16 * n, 16 * n, n, n, s->n_r,
-                                       b[C_OBJ].len ? 16 : 0};
+                                       b[C_OBJ].len ? 16 : 0, n, n + 1, n + 1,
+                                       b[C_CFLOATS].len / 8, b[C_CINTS].len / 8};
     for (int k = 0; k < C_COUNT; k++) {
         if (!need(&b[k], sizes[k], 8, names[k])) {
             return 0;
@@ -1272,9 +1338,8 @@ static int collision_check(const Step *s, Py_buffer *b, ptrdiff_t n, ptrdiff_t n
                   *bd = b[C_BODY].buf, *st = b[C_STARTS].buf;
     for (ptrdiff_t p = 0; p < np_; p++) {
         if (ia[p] < 0 || ia[p] >= n || ib[p] < 0 || ib[p] >= n ||
-            (kind[p] != KIND_SS && kind[p] != KIND_SB)) {
-            PyErr_SetString(PyExc_ValueError, "pair elements out of range, or a pair kind "
-                            "the compiled tick does not compute (generic shapes)");
+            kind[p] < KIND_SS || kind[p] > KIND_GENERIC) {
+            PyErr_SetString(PyExc_ValueError, "pair elements or kind out of range");
             return 0;
         }
     }
@@ -1298,6 +1363,73 @@ static int collision_check(const Step *s, Py_buffer *b, ptrdiff_t n, ptrdiff_t n
         return 0;
     }
     return 1;
+}
+
+/* Check the cores of the generic pairs (each a polytope, or a polytope and a segment) and
+ * copy them into c (one more allocation); 0 with the error set. */
+static int collision_cores(Collision *c, Py_buffer *b) {
+    const ptrdiff_t n = c->n_el, n_fl = b[C_CFLOATS].len / 8, n_in = b[C_CINTS].len / 8;
+    const int64_t *kind = b[C_CKIND].buf, *fat = b[C_CFAT].buf, *iat = b[C_CIAT].buf;
+    const size_t bytes = (size_t)(3 * n + 2 + n_in) * sizeof(int64_t) +
+                         (size_t)(5 * n) * sizeof(ptrdiff_t) + (size_t)n_fl * sizeof(double);
+    char *block = PyMem_Calloc(bytes, 1);
+    if (block == NULL) {
+        PyErr_NoMemory();
+        return 0;
+    }
+    c->core_block = block;
+    c->core_kind = (int64_t *)block;
+    c->core_float_at = c->core_kind + n;
+    c->core_int_at = c->core_float_at + n + 1;
+    c->core_ints = c->core_int_at + n + 1;
+    c->core_cnt = (ptrdiff_t *)(c->core_ints + n_in);
+    c->core_floats = (double *)(c->core_cnt + 5 * n);
+    memcpy(c->core_floats, b[C_CFLOATS].buf, (size_t)b[C_CFLOATS].len);
+    memcpy(c->core_ints, b[C_CINTS].buf, (size_t)b[C_CINTS].len);
+    const char *bad = NULL;
+    for (ptrdiff_t e = 0; e < n && bad == NULL; e++) {
+        c->core_kind[e] = kind[e];
+        c->core_float_at[e] = fat[e];
+        c->core_int_at[e] = iat[e];
+        if (kind[e] < -1 || kind[e] > CORE_SEGMENT || fat[e] < 0 || fat[e] > fat[e + 1] ||
+            fat[e + 1] > n_fl || iat[e] < 0 || iat[e] > iat[e + 1] || iat[e + 1] > n_in) {
+            bad = "core kinds or packed polytope offsets out of range";
+        } else if (kind[e] == CORE_POLYTOPE &&
+                   packed_check(c->core_ints + iat[e], iat[e + 1] - iat[e],
+                                fat[e + 1] - fat[e], c->core_cnt + 5 * e) != PACKED_OK) {
+            bad = "a packed polytope of the wrong size or with indices out of range";
+        }
+    }
+    ptrdiff_t work = 0;
+    for (ptrdiff_t p = 0; p < c->n_pairs && bad == NULL; p++) {
+        const int64_t a = c->in.IA[p], bb = c->in.IB[p];
+        if (c->kind[p] != KIND_GENERIC) {
+            continue;
+        }
+        if (kind[a] < 0 || kind[bb] < 0 || (kind[a] == CORE_SEGMENT && kind[bb] == CORE_SEGMENT)) {
+            bad = "a generic pair without polytope cores (e.g. a cylinder)";
+        } else {
+            const ptrdiff_t need_ = core_scratch((int)kind[a], c->core_cnt + 5 * a) +
+                                    core_scratch((int)kind[bb], c->core_cnt + 5 * bb);
+            work = need_ > work ? need_ : work;
+        }
+    }
+    if (bad == NULL) {
+        c->core_work = PyMem_Malloc((size_t)(work + 1) * sizeof(double));
+        if (c->core_work == NULL) {
+            PyErr_NoMemory();
+            return 0;
+        }
+        return 1;
+    }
+    PyErr_SetString(PyExc_ValueError, bad);
+    return 0;
+}
+
+static void collision_free(Collision *c) {
+    PyMem_Free(c->core_work);
+    PyMem_Free(c->core_block);
+    PyMem_Free(c->block);
 }
 
 /* Carve the collision buffers out of one allocation. */
@@ -1357,7 +1489,7 @@ static void collision_capacity(const int64_t *kind, ptrdiff_t np_, ptrdiff_t *ca
                                ptrdiff_t *n_extra) {
     *cap = *n_extra = 0;
     for (ptrdiff_t p = 0; p < np_; p++) {
-        const ptrdiff_t rows = kind[p] == KIND_SS ? ROWS_SS : ROWS_SB;
+        const ptrdiff_t rows = kind[p] == KIND_SS ? ROWS_SS : (kind[p] == KIND_SB ? ROWS_SB : 1);
         *cap += rows;
         *n_extra += rows - 1;
     }
@@ -1395,19 +1527,22 @@ static PyObject *set_collision_call(Step *s, PyObject *args, PyObject *kwds) {
                          "offset", "ia", "ib", "kind", "place_robot", "place_body", "frames",
                          "poses", "mover", "body", "starts", "object_in_tool", "carrier",
                          "d_i", "feature_distance", "band", "dedup", "cos2", "d_s", "gain",
-                         "switch_limit", "witness_jump", "active_tol", "curvature", NULL};
+                         "switch_limit", "witness_jump", "active_tol", "curvature",
+                         "core_kind", "core_float_at", "core_int_at", "core_floats",
+                         "core_ints", NULL};
     Py_buffer b[C_COUNT];
     int offset, carrier;
     double d_i, feature_distance, band, dedup, cos2, d_s, gain;
     damper_params par;
     memset(b, 0, sizeof(b));
     if (!PyArg_ParseTupleAndKeywords(
-            args, kwds, "y*y*y*y*y*py*y*y*y*y*y*y*y*y*y*y*iddddddddddd", kw, &b[C_RADIUS],
-            &b[C_HL], &b[C_HE], &b[C_BC], &b[C_BH], &offset, &b[C_IA], &b[C_IB], &b[C_KIND],
-            &b[C_PROBOT], &b[C_PBODY], &b[C_FRAMES], &b[C_POSES], &b[C_MOVER], &b[C_BODY],
-            &b[C_STARTS], &b[C_OBJ], &carrier, &d_i, &feature_distance, &band, &dedup,
-            &cos2, &d_s, &gain, &par.switch_limit, &par.witness_jump, &par.active_tol,
-            &par.curvature)) {
+            args, kwds, "y*y*y*y*y*py*y*y*y*y*y*y*y*y*y*y*idddddddddddy*y*y*y*y*", kw,
+            &b[C_RADIUS], &b[C_HL], &b[C_HE], &b[C_BC], &b[C_BH], &offset, &b[C_IA], &b[C_IB],
+            &b[C_KIND], &b[C_PROBOT], &b[C_PBODY], &b[C_FRAMES], &b[C_POSES], &b[C_MOVER],
+            &b[C_BODY], &b[C_STARTS], &b[C_OBJ], &carrier, &d_i, &feature_distance, &band,
+            &dedup, &cos2, &d_s, &gain, &par.switch_limit, &par.witness_jump, &par.active_tol,
+            &par.curvature, &b[C_CKIND], &b[C_CFAT], &b[C_CIAT], &b[C_CFLOATS],
+            &b[C_CINTS])) {
         return NULL;
     }
     PyObject *result = NULL;
@@ -1446,12 +1581,16 @@ static PyObject *set_collision_call(Step *s, PyObject *args, PyObject *kwds) {
     c->in.band = band;
     c->in.dedup = dedup;
     c->in.cos2 = cos2;
-    void *to[C_COUNT] = {(void *)c->in.RAD, (void *)c->in.HL, (void *)c->in.HE,
+    void *to[C_CKIND] = {(void *)c->in.RAD, (void *)c->in.HL, (void *)c->in.HE,
                          (void *)c->box_center, (void *)c->box_half, (void *)c->in.IA,
                          (void *)c->in.IB, c->kind, c->place_robot, c->place_body, c->frames,
                          c->poses, c->mover, c->body, c->starts, c->obj_in_tool};
-    for (int k = 0; k < C_COUNT; k++) {
+    for (int k = 0; k < C_CKIND; k++) {
         memcpy(to[k], b[k].buf, (size_t)b[k].len);
+    }
+    if (!collision_cores(c, b)) {
+        collision_free(c);
+        goto done;
     }
     for (ptrdiff_t i = 0; i < 16 * np_; i++) {
         c->slot[i] = -1;
@@ -1462,7 +1601,7 @@ static PyObject *set_collision_call(Step *s, PyObject *args, PyObject *kwds) {
         c->sv[r].stride_j = 6 * (ptrdiff_t)s->n_r * (ptrdiff_t)sizeof(double);
     }
     if (!collision_room(s, cap)) {
-        PyMem_Free(c->block);
+        collision_free(c);
         goto done;
     }
     s->coll = c;

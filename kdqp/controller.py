@@ -16,9 +16,9 @@ The tick is compiled (:class:`kdqp.tick.CompiledStep`: targets, kinematics, boun
 equality, daqp and the checks in one C call, the previous ticks remembered in C)
 whenever the planner's step is (:func:`kdqp.tick.unsupported`: no free joints, no
 repulsion or manipulability cost, daqp, the native kernels). With collision geometry of
-capsules, spheres and boxes the tick computes the velocity damper's rows in the same C
-call (:meth:`kdqp.tick.CompiledStep.set_collision`, the damper's memory kept in C); with
-shapes whose pair distances go through Python (convex meshes, cylinders) the collision
+capsules, spheres, boxes and convex meshes the tick computes the velocity damper's rows
+in the same C call (:meth:`kdqp.tick.CompiledStep.set_collision`, the damper's memory
+kept in C); with cylinders, whose pair distances may need fcl from Python, the collision
 kernels evaluate the rows just before that call. A tick the compiled code cannot solve
 is redone by the Python step, which also explains it (the damper's memory handed over
 both ways). Free virtual joints (e.g. a carried part free to turn about its axis) are variables

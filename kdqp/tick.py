@@ -23,9 +23,10 @@ The damper's rows ``G x ≤ h`` (:class:`~kdqp.collision.damper.VelocityDamper`)
 stacked into the QP and checked. A planner step is given them (the collision C kernels,
 called from Python before the step). The controller's tick computes them itself once
 :meth:`CompiledStep.set_collision` has given it the collision model's tables, for scenes
-whose pairs the C kernels handle whole (capsules, spheres and boxes: no convex meshes or
-cylinders, whose pair distances go through Python): the shapes placed from the kinematics
-at ``q``, the broad phase, the exact closest points and feature rows, the distance-rate
+whose pairs the C kernels handle whole (capsules, spheres, boxes and convex meshes: no
+cylinders, whose pair distances may need fcl, from Python): the shapes placed from the
+kinematics at ``q``, the broad phase, the exact closest points and feature rows (the
+polytope cores for the pairs of boxes and meshes), the distance-rate
 rows and the damper's bounds with its memory of the previous tick, kept in C as the
 Python damper keeps it (``kdqp/collision/_kernels.h``, the same kernels as
 ``kdqp.collision._native``), so a controller tick with collision is one C call too. A

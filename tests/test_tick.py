@@ -303,19 +303,28 @@ def _bench_scene() -> tuple[dict[str, Any], Any]:
     return description, kdqp.compile_request(request)
 
 
-def _paper_mesh() -> tuple[dict[str, Any], Any]:
-    """The pillar as a convex mesh: capsule–mesh pairs, whose distances the collision
-    kernels leave to Python (the tick is given its rows)."""
+def _paper_pillar_as(shape: dict[str, Any]) -> tuple[dict[str, Any], Any]:
     request = scene_request(obstacles=[{
-        "name": "pillar", "pose": {"position": [0.61, -0.43, 0.0]},
-        "shape": {"type": "mesh", "vertices": [[x, y, z] for x in (-0.03, 0.03)
-                                               for y in (-0.03, 0.03) for z in (-0.3, 0.3)]}}])
+        "name": "pillar", "pose": {"position": [0.61, -0.43, 0.0]}, "shape": shape}])
     description = copy.deepcopy(request)
     del description["task"]["trajectory"]
     return description, kdqp.compile_request(request)
 
 
-@pytest.mark.parametrize("scene", [_tray, _paper, _tray_collision, _paper_pillar, _paper_mesh])
+def _paper_mesh() -> tuple[dict[str, Any], Any]:
+    """The pillar as a convex mesh: capsule–mesh pairs (generic pairs, polytope cores)."""
+    return _paper_pillar_as({"type": "mesh", "vertices": [
+        [x, y, z] for x in (-0.03, 0.03) for y in (-0.03, 0.03) for z in (-0.3, 0.3)]})
+
+
+def _paper_cylinder() -> tuple[dict[str, Any], Any]:
+    """The pillar as a cylinder: its pair distances go through Python (the tick is given
+    its rows)."""
+    return _paper_pillar_as({"type": "cylinder", "radius": 0.03, "length": 0.6})
+
+
+@pytest.mark.parametrize("scene", [_tray, _paper, _tray_collision, _paper_pillar, _paper_mesh,
+                                   _paper_cylinder])
 def test_compiled_and_python_ticks_agree_from_a_perturbed_start(scene: Any) -> None:
     """Ticks along the trajectory from a perturbed start, with measured previous speeds
     every third tick: the same speeds (≤ 1e-12), statuses and task errors."""
@@ -425,21 +434,22 @@ def _same_memory(a: Any, b: Any) -> None:
     assert a[5] == b[5]
 
 
-@pytest.mark.parametrize("scene", [_tray_collision, _paper_pillar, _bench_scene])
-def test_the_tick_computes_the_rows_of_capsule_and_box_scenes_only(scene: Any) -> None:
+@pytest.mark.parametrize("scene", [_tray_collision, _paper_pillar, _bench_scene, _paper_mesh])
+def test_the_tick_computes_the_rows_of_every_scene_but_cylinders(scene: Any) -> None:
     description, _ = scene()
     fast = Controller(copy.deepcopy(description))
     assert fast.compiled is not None and fast.compiled.fused
-    mesh = Controller(_paper_mesh()[0])
-    assert mesh.compiled is not None and mesh.compiled.row_terms and not mesh.compiled.fused
-    assert mesh._damper is not None and mesh._damper.kernel_tables() is None
+    other = Controller(_paper_cylinder()[0])
+    assert other.compiled is not None and other.compiled.row_terms and not other.compiled.fused
+    assert other._damper is not None and other._damper.kernel_tables() is None
     with kernels.use("numpy"):  # (the compiled tick needs the native kernels anyway)
         numpy_damper = Controller(copy.deepcopy(description)).planner.clearance_source
     assert isinstance(numpy_damper, VelocityDamper) and numpy_damper.kernel_tables() is None
 
 
 @pytest.mark.parametrize(("scene", "relax"), [(_tray_collision, False), (_paper_pillar, True),
-                                              (_bench_scene, False), (_bench_scene, True)])
+                                              (_bench_scene, False), (_bench_scene, True),
+                                              (_paper_mesh, False)])
 def test_ticks_with_their_own_rows_agree_with_python_through_reset_failure_and_fallback(
         scene: Any, relax: bool) -> None:
     """Ticks whose damper rows C computes against the Python controller: the same speeds,
@@ -495,7 +505,7 @@ def test_ticks_with_their_own_rows_agree_with_python_through_reset_failure_and_f
     assert max(m.shape[0] for m in [fast.compiled.collision_rows(q, dt)[0]]) > 0
 
 
-@pytest.mark.parametrize("scene", [_tray_collision, _bench_scene])
+@pytest.mark.parametrize("scene", [_tray_collision, _bench_scene, _paper_mesh])
 def test_the_rows_the_tick_computes_are_the_dampers(scene: Any) -> None:
     """CompiledStep.collision_rows against VelocityDamper.rows_and_clearance at the same
     state and memory, and it leaves the memory as it was."""
@@ -555,12 +565,26 @@ def test_the_collision_entry_points_check_what_they_are_given() -> None:
         {"place_body": tables["place_body"] + 100},
         {"mover": tables["mover"] + 5},
         {"carrier": 7},
+        {"core_kind": tables["core_kind"] + 2},
+        {"core_float_at": tables["core_float_at"] + 10**6},
+        {"core_ints": tables["core_ints"][:-1]},
     ]
     for change in bad:
         with pytest.raises(ValueError):
             fresh._step.set_collision(starts=starts, **(tables | change))
     with pytest.raises(ValueError, match="robot columns"):
         fresh._step.set_collision(starts=starts + 100, **tables)
+    mesh = Controller(_paper_mesh()[0])
+    assert mesh.compiled is not None and mesh._damper is not None
+    mesh_tables = mesh._damper.kernel_tables()
+    assert mesh_tables is not None
+    no_core = mesh_tables["core_kind"].copy()
+    no_core[no_core == 0] = -1  # the mesh without its polytope (as a cylinder has none)
+    with pytest.raises(ValueError, match="without polytope cores"):
+        tick.CompiledStep(mesh.planner.group, mesh.planner.equality.layout,
+                          mesh.problem.solver, mesh.planner.constraints,
+                          mesh.planner.objectives, 3)._step.set_collision(
+            starts=starts, **(mesh_tables | {"core_kind": no_core}))
     assert fresh.set_collision(damper, fast.planner.slices) and fresh.fused
     q = solve_start(problem)
     traj = next(c.trajectory for c in problem.system.chains if c.trajectory is not None)

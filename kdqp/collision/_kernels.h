@@ -12,6 +12,8 @@
  *   rate_rows                            distance-rate rows J (CollisionModel.rate_rows)
  *   damper_bounds                        the velocity damper's bounds h and the previous
  *                                        step's tight rows (damper.VelocityDamper)
+ *   packed_check, core_place,            polytope cores (boxes, convex meshes; a swept
+ *   core_distance                        segment against one): distance._core_distance
  *
  * Lengths in metres, world frame unless said otherwise, poses 4x4 row-major homogeneous
  * matrices, indices int64. Every function here reads and writes only the arrays it is

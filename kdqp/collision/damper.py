@@ -74,6 +74,10 @@ WITNESS_JUMP = 0.005
 #: A row is counted active when its slack is below this [m/s].
 ACTIVE_TOLERANCE = 1e-7
 
+#: Core kinds of the polytope kernel (``kdqp.collision._native.core``): a polytope, or a
+#: segment swept by a ball.
+CORE_POLYTOPE, CORE_SEGMENT = 0, 1
+
 #: What a damper remembers of a step (:meth:`VelocityDamper.memory`).
 DamperMemory = tuple[Index, Array, Array, Array, Array, float, Array]
 
@@ -128,10 +132,13 @@ class VelocityDamper(Constraint):
     def kernel_tables(self) -> dict[str, Any] | None:
         """The model's tables and the damper's settings as the compiled tick takes them
         (keywords of ``kdqp._tick.Step.set_collision``), or ``None`` when the model runs on
-        the numpy kernels or has pairs whose distances the C kernels leave to Python
-        (:data:`~kdqp.collision.model.GENERIC`: polytopes, cylinders, meshes)."""
+        the numpy kernels or has a pair with a cylinder (its distance may need fcl, from
+        Python). The polytope cores (boxes, convex meshes) of the generic pairs go packed
+        (:func:`_core_tables`)."""
         m = self.model
-        if m.native is None or bool(np.any(m.kind == GENERIC)):
+        generic = np.concatenate([m.ia[m.kind == GENERIC], m.ib[m.kind == GENERIC]])
+        if m.native is None or any(m.elements[int(e)].shape.kind == "cylinder"
+                                   for e in generic):
             return None
         ints = {"ia": m.ia, "ib": m.ib, "kind": m.kind, "place_robot": m._place_robot,
                 "place_body": m._place_body, "mover": m.mover, "body": m.body}
@@ -141,6 +148,7 @@ class VelocityDamper(Constraint):
                   "object_in_tool": _EMPTY if m.object_in_tool is None else m.object_in_tool}
         return {**{k: np.ascontiguousarray(v, dtype=np.int64) for k, v in ints.items()},
                 **{k: np.ascontiguousarray(v, dtype=float) for k, v in floats.items()},
+                **_core_tables(m),
                 "offset": m._offset_bounds, "carrier": m.carrier, "d_i": m.d_i,
                 "feature_distance": m.feature_distance, "band": FEATURE_BAND,
                 "dedup": DEDUP_TOLERANCE, "cos2": PARALLEL_COS2, "d_s": self.d_s,
@@ -300,6 +308,25 @@ def _widen(rows: Array, n_vars: int) -> Array:
 
 
 _EMPTY = np.zeros(0)
+_NO_INTS = np.zeros(0, dtype=np.int64)
+
+
+def _core_tables(model: CollisionModel) -> dict[str, Array]:
+    """Each element's polytope core for the compiled tick: its kind
+    (:data:`CORE_POLYTOPE`, :data:`CORE_SEGMENT` for a swept shape, −1: none), and the
+    elements' packed polytopes one after the other (:attr:`~kdqp.collision.geometry.
+    Polytope.packed`) with where each starts (n + 1 offsets, floats and ints)."""
+    shapes = [e.shape for e in model.elements]
+    packed = [s.polytope.packed if s.polytope is not None else (_EMPTY, _NO_INTS)
+              for s in shapes]
+    kinds = [CORE_POLYTOPE if s.polytope is not None else CORE_SEGMENT if s.is_swept else -1
+             for s in shapes]
+    i64 = np.int64
+    return {"core_kind": np.array(kinds, dtype=i64),
+            "core_float_at": np.cumsum([0] + [f.size for f, _ in packed], dtype=i64),
+            "core_int_at": np.cumsum([0] + [i.size for _, i in packed], dtype=i64),
+            "core_floats": np.concatenate([f for f, _ in packed] + [_EMPTY]),
+            "core_ints": np.concatenate([i for _, i in packed] + [_NO_INTS]).astype(i64)}
 
 
 def _keys(dist: StepDistances) -> Array:
