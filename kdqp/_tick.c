@@ -1515,12 +1515,52 @@ static int collision_room(Step *s, ptrdiff_t cap) {
     return 1;
 }
 
+/* Fill c (allocated by collision_allocate for the checked buffers b): the constants of
+ * the exact phase (in: d_i, feature_distance, band, dedup, cos2), the damper's, the tables,
+ * the polytope cores and the views of the tick's screws. 0 with the error set. */
+static int collision_fill(const Step *s, Collision *c, Py_buffer *b, const exact_in *in,
+                          int offset, int carrier, double gain, const damper_params *par) {
+    const ptrdiff_t n = c->n_el, np_ = c->n_pairs;
+    c->offset = offset;
+    c->carrier = b[C_OBJ].len ? carrier : -1;
+    c->par = *par;
+    c->gain = gain;
+    c->d_i = in->d_i;
+    c->d_s = par->d_s;
+    c->in.n = n;
+    c->in.n_pairs = np_;
+    c->in.P = c->poses;
+    c->in.KIND = c->kind;
+    c->in.d_i = in->d_i;
+    c->in.feature_distance = in->feature_distance;
+    c->in.band = in->band;
+    c->in.dedup = in->dedup;
+    c->in.cos2 = in->cos2;
+    void *to[C_CKIND] = {(void *)c->in.RAD, (void *)c->in.HL, (void *)c->in.HE,
+                         (void *)c->box_center, (void *)c->box_half, (void *)c->in.IA,
+                         (void *)c->in.IB, c->kind, c->place_robot, c->place_body, c->frames,
+                         c->poses, c->mover, c->body, c->starts, c->obj_in_tool};
+    for (int k = 0; k < C_CKIND; k++) {
+        memcpy(to[k], b[k].buf, (size_t)b[k].len);
+    }
+    for (ptrdiff_t i = 0; i < 16 * np_; i++) {
+        c->slot[i] = -1;
+    }
+    for (int r = 0; r < s->n_r; r++) {  /* the screws of robot r at q: s->screws[j, r, :] */
+        c->sv[r].base = (const char *)(s->screws + 6 * r);
+        c->sv[r].stride_c = (ptrdiff_t)sizeof(double);
+        c->sv[r].stride_j = 6 * (ptrdiff_t)s->n_r * (ptrdiff_t)sizeof(double);
+    }
+    return collision_cores(c, b);
+}
+
 /*
  * set_collision(radius, half_length, half_extents, box_center, box_half, offset, ia, ib,
  *     kind, place_robot, place_body, frames, poses, mover, body, starts, object_in_tool,
  *     carrier, d_i, feature_distance, band, dedup, cos2, d_s, gain, switch_limit,
- *     witness_jump, active_tol, curvature): from now on each tick computes the velocity
- * damper's rows itself (kdqp.tick.CompiledStep.set_collision states the arguments).
+ *     witness_jump, active_tol, curvature, core_kind, core_float_at, core_int_at,
+ *     core_floats, core_ints): from now on each tick computes the velocity damper's rows
+ * itself (kdqp.collision.damper.VelocityDamper.kernel_tables gives the arguments).
  */
 static PyObject *set_collision_call(Step *s, PyObject *args, PyObject *kwds) {
     static char *kw[] = {"radius", "half_length", "half_extents", "box_center", "box_half",
@@ -1532,24 +1572,25 @@ static PyObject *set_collision_call(Step *s, PyObject *args, PyObject *kwds) {
                          "core_ints", NULL};
     Py_buffer b[C_COUNT];
     int offset, carrier;
-    double d_i, feature_distance, band, dedup, cos2, d_s, gain;
+    double gain;
+    exact_in in;
     damper_params par;
     memset(b, 0, sizeof(b));
     if (!PyArg_ParseTupleAndKeywords(
             args, kwds, "y*y*y*y*y*py*y*y*y*y*y*y*y*y*y*y*idddddddddddy*y*y*y*y*", kw,
             &b[C_RADIUS], &b[C_HL], &b[C_HE], &b[C_BC], &b[C_BH], &offset, &b[C_IA], &b[C_IB],
             &b[C_KIND], &b[C_PROBOT], &b[C_PBODY], &b[C_FRAMES], &b[C_POSES], &b[C_MOVER],
-            &b[C_BODY], &b[C_STARTS], &b[C_OBJ], &carrier, &d_i, &feature_distance, &band,
-            &dedup, &cos2, &d_s, &gain, &par.switch_limit, &par.witness_jump, &par.active_tol,
-            &par.curvature, &b[C_CKIND], &b[C_CFAT], &b[C_CIAT], &b[C_CFLOATS],
-            &b[C_CINTS])) {
+            &b[C_BODY], &b[C_STARTS], &b[C_OBJ], &carrier, &in.d_i, &in.feature_distance,
+            &in.band, &in.dedup, &in.cos2, &par.d_s, &gain, &par.switch_limit,
+            &par.witness_jump, &par.active_tol, &par.curvature, &b[C_CKIND], &b[C_CFAT],
+            &b[C_CIAT], &b[C_CFLOATS], &b[C_CINTS])) {
         return NULL;
     }
     PyObject *result = NULL;
     const ptrdiff_t n = b[C_RADIUS].len / 8, np_ = b[C_IA].len / 8;
     ptrdiff_t cap, n_extra;
-    par.d_s = d_s;
-    if (s->coll != NULL || s->pinv || !(gain > 0.0) || !(d_i > d_s) || !isfinite(d_i)) {
+    if (s->coll != NULL || s->pinv || !(gain > 0.0) || !(in.d_i > par.d_s) ||
+        !isfinite(in.d_i)) {
         PyErr_SetString(PyExc_ValueError, "collision already set, a pseudo-inverse step, or "
                         "bad damper settings");
         goto done;
@@ -1566,41 +1607,7 @@ static PyObject *set_collision_call(Step *s, PyObject *args, PyObject *kwds) {
     c->n_pairs = np_;
     c->cap = cap;
     c->n_extra = n_extra;
-    c->offset = offset;
-    c->carrier = b[C_OBJ].len ? carrier : -1;
-    c->par = par;
-    c->gain = gain;
-    c->d_i = d_i;
-    c->d_s = d_s;
-    c->in.n = n;
-    c->in.n_pairs = np_;
-    c->in.P = c->poses;
-    c->in.KIND = c->kind;
-    c->in.d_i = d_i;
-    c->in.feature_distance = feature_distance;
-    c->in.band = band;
-    c->in.dedup = dedup;
-    c->in.cos2 = cos2;
-    void *to[C_CKIND] = {(void *)c->in.RAD, (void *)c->in.HL, (void *)c->in.HE,
-                         (void *)c->box_center, (void *)c->box_half, (void *)c->in.IA,
-                         (void *)c->in.IB, c->kind, c->place_robot, c->place_body, c->frames,
-                         c->poses, c->mover, c->body, c->starts, c->obj_in_tool};
-    for (int k = 0; k < C_CKIND; k++) {
-        memcpy(to[k], b[k].buf, (size_t)b[k].len);
-    }
-    if (!collision_cores(c, b)) {
-        collision_free(c);
-        goto done;
-    }
-    for (ptrdiff_t i = 0; i < 16 * np_; i++) {
-        c->slot[i] = -1;
-    }
-    for (int r = 0; r < s->n_r; r++) {  /* the screws of robot r at q: s->screws[j, r, :] */
-        c->sv[r].base = (const char *)(s->screws + 6 * r);
-        c->sv[r].stride_c = (ptrdiff_t)sizeof(double);
-        c->sv[r].stride_j = 6 * (ptrdiff_t)s->n_r * (ptrdiff_t)sizeof(double);
-    }
-    if (!collision_room(s, cap)) {
+    if (!collision_fill(s, c, b, &in, offset, carrier, gain, &par) || !collision_room(s, cap)) {
         collision_free(c);
         goto done;
     }
