@@ -34,7 +34,11 @@ feature rows appear already inside ``d_i``; they serve the hard constraint).
 
 The bounds ``h`` (with ``ê``) and the count of tight rows are computed by the C kernel
 ``damper_terms`` of ``kdqp.collision._native`` when the model runs on the C kernels
-(:mod:`kdqp.kernels`), else by the numpy code of this module.
+(:mod:`kdqp.kernels`), else by the numpy code of this module. The compiled controller
+tick computes the same rows and bounds inside its one C call
+(:meth:`kdqp.tick.CompiledStep.set_collision`, from :meth:`VelocityDamper.kernel_tables`),
+keeping the damper's memory in C; :meth:`VelocityDamper.memory` and
+:meth:`VelocityDamper.remember` hand it over when a tick is redone in Python.
 """
 
 from __future__ import annotations
