@@ -89,6 +89,8 @@ def _tick_rows(description: dict[str, Any], q0: Any,
         row[f"{label}_tick_median_us"] = statistics.median(times) * 1e6
         row[f"{label}_tick_p90_us"] = float(np.percentile(times, 90)) * 1e6
         row[f"{label}_max_task_error"] = worst
+        if controller.compiled is not None:  # whether the tick computes its collision rows
+            row["collision_rows_in_tick"] = controller.compiled.fused
     row["python_over_compiled"] = row["python_tick_median_us"] / row["compiled_tick_median_us"]
     return row
 
