@@ -326,9 +326,9 @@ class CompiledStep:
             slices: Each robot's joints in ``q`` (:attr:`kdqp.planner.Planner.slices`).
 
         Returns:
-            Whether it does: not when the damper is not the one row term or its model
-            runs on numpy or has pairs the C kernels leave to Python
-            (:meth:`VelocityDamper.kernel_tables`); the caller then passes the rows.
+            Whether it does: not when the damper is not the one row term, or its model
+            runs on numpy or pairs a cylinder (:meth:`VelocityDamper.kernel_tables`), or
+            it was set already; the caller then passes the rows.
         """
         tables = damper.kernel_tables() if self.row_terms == (damper,) else None
         if self.fused or tables is None:
