@@ -39,6 +39,7 @@ import numpy as np
 
 from kdqp.api import planner_of
 from kdqp.collision.damper import VelocityDamper
+from kdqp.collision.geometry import CollisionError
 from kdqp.compile import PlanProblem, compile_request, robot_from_spec
 from kdqp.equality import sample_error
 from kdqp.errors import RequestError
@@ -227,9 +228,19 @@ class Controller:
                 measured; default: the previous tick's answer.
 
         Returns:
-            The :class:`Tick`; never raises for an infeasible tick.
+            The :class:`Tick`; never raises for an infeasible tick, nor for collision terms
+            that cannot be evaluated (e.g. non-finite joint values): ``solver_failed``.
         """
         wall = time.perf_counter()
+        try:
+            return self._step(q_measured, target_pose, target_twist, dt, qd_previous, wall)
+        except CollisionError as exc:
+            return self._failed_tick(f"the collision terms failed: {exc}", float(dt), wall)
+
+    def _step(self, q_measured: Array, target_pose: Array | Sequence[Array],
+              target_twist: Array | Sequence[Array], dt: float, qd_previous: Array | None,
+              wall: float) -> Tick:
+        """:meth:`step`: the compiled tick, or the Python one where it hands the tick back."""
         if self.compiled is None:
             return self._python_tick(q_measured, target_pose, target_twist, dt, qd_previous,
                                      wall)
@@ -255,6 +266,21 @@ class Controller:
         if fused and self._damper is not None:  # the rows it evaluated, for the next tick
             self.compiled.set_collision_memory(self._damper.memory(self._k - 1))
         return tick
+
+    def _failed_tick(self, message: str, dt: float, wall: float) -> Tick:
+        """A ``solver_failed`` tick answering zero speeds, remembered as a failed tick is
+        (:meth:`_remember`)."""
+        if self.compiled is not None:
+            speed0, _, _, _, _ = self.compiled.state()
+            self._speeds = (speed0, self._speeds[1])
+        zeros = np.zeros(self.planner.n_joints)
+        self._speeds = (zeros, self._speeds[0])
+        self._predicted = self._previous = None
+        self._previous_dt, self._k = dt, self._k + 1
+        if self.compiled is not None:
+            self.compiled.set_state(*self._speeds, None, None, dt)
+        return Tick([zeros[sl].copy() for sl in self.planner.slices], "solver_failed",
+                    message, float("nan"), None, [], time.perf_counter() - wall)
 
     def _compiled_tick(self, q_measured: Array, target_pose: Array | Sequence[Array],
                        target_twist: Array | Sequence[Array], dt: float,

@@ -646,3 +646,24 @@ def test_a_tick_with_its_own_rows_allocates_nothing_in_steady_state() -> None:
     rows.append(memory[0].size)
     assert codes == [0] * n and rows[0] > 0
     assert peak - before < 2048 and current - before < 512
+
+
+@pytest.mark.parametrize("scene", [_paper_pillar, _paper_cylinder])
+def test_non_finite_measurements_with_collision_fail_the_tick_not_the_caller(scene: Any
+                                                                             ) -> None:
+    """The collision terms cannot place shapes at non-finite joint values: the tick says
+    so (solver_failed, zero speeds), compiled or not, and the controller carries on."""
+    description, problem = scene()
+    traj = next(c.trajectory for c in problem.system.chains if c.trajectory is not None)
+    fast, slow = _controllers(description)
+    q = solve_start(problem)
+    bad = q.copy()
+    bad[3] = np.nan
+    for controller in (fast, slow):
+        tick = controller.step(bad, traj.poses(0.0)[0], traj.twists(0.0)[0], 0.01)
+        assert tick.status == "solver_failed" and "collision terms failed" in tick.message
+        assert all(np.array_equal(v, np.zeros_like(v)) for v in tick.qd)
+    a = fast.step(q, traj.poses(0.01)[0], traj.twists(0.01)[0], 0.01)
+    b = slow.step(q, traj.poses(0.01)[0], traj.twists(0.01)[0], 0.01)
+    assert a.status == b.status == "ok"
+    np.testing.assert_allclose(np.concatenate(a.qd), np.concatenate(b.qd), rtol=0, atol=1e-12)
