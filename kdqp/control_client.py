@@ -110,10 +110,17 @@ def _quat_xyzw(r: list[list[float]]) -> list[float]:
     return [v * scale for v in q]
 
 
+def _float64(values: Any) -> Array:
+    """``values`` as a float64 array (a float64 array as it is: no conversion call)."""
+    if type(values) is np.ndarray and values.dtype == np.float64:
+        return values
+    return np.asarray(values, dtype=float)
+
+
 def _position_quat(pose: Pose, field: str) -> list[float]:
     """``position + quat_xyzw`` (7 floats) of a 4×4 pose, or of ``[x, y, z, qx, qy, qz,
     qw]``."""
-    a = np.asarray(pose, dtype=float)
+    a = _float64(pose)
     if a.shape == (4, 4):
         rows = a.tolist()
         return [rows[0][3], rows[1][3], rows[2][3], *_quat_xyzw(rows)]
@@ -311,8 +318,10 @@ class _Protocol:
         out: list[float] = []
         for pose, twist in pairs:
             out += _position_quat(pose, "target_pose")
-            out += _ZERO_TWIST if twist is None else \
-                np.asarray(twist, dtype=float).reshape(6).tolist()
+            v = _ZERO_TWIST if twist is None else _float64(twist).ravel().tolist()
+            if len(v) != 6:
+                raise RequestError("target_twist", f"a twist has 6 values, not {len(v)}")
+            out += v
         return out
 
     def _encode(self, q: Array, target_pose: Any, target_twist: Any, dt: float,
@@ -320,9 +329,8 @@ class _Protocol:
         """The tick request (one sequence number more)."""
         self._seq = (self._seq + 1) % 2**32
         blocks = self._targets(target_pose, target_twist)
-        joints = np.asarray(q, dtype=float).ravel().tolist()
-        held = None if qd_previous is None else \
-            np.asarray(qd_previous, dtype=float).ravel().tolist()
+        joints = _float64(q).ravel().tolist()
+        held = None if qd_previous is None else _float64(qd_previous).ravel().tolist()
         if self.framing == "binary":
             return pack_values([float(dt), *joints, *blocks, *(held or ())], len(joints),
                                len(blocks) // TARGET_VALUES, held is not None, self._seq)
