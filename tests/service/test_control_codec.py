@@ -167,3 +167,15 @@ def test_speeds_of_a_tick_with_a_non_finite_speed_are_none() -> None:
         assert speeds_of(tick) is None
     huge = Tick([np.array([1e308, 1e308])], "ok", "", 0.0, None)  # finite, the sum is not
     assert speeds_of(huge) == [[1e308, 1e308]]
+
+
+def test_the_client_refuses_a_twist_of_the_wrong_size_and_takes_any_number_type() -> None:
+    codec = _codec("binary")
+    with pytest.raises(RequestError) as info:
+        codec._encode(np.zeros(14), np.eye(4), np.zeros(5), 0.002, None)
+    assert info.value.field == "target_twist"
+    ints = codec._encode(list(range(14)), np.eye(4).astype(int), [0, 0, 0, 1, 2, 3], 0.002,
+                         None)
+    given = parse_binary_tick(ints, 14, 1, True)
+    assert np.array_equal(given.q, np.arange(14.0)) and np.array_equal(given.poses[0], np.eye(4))
+    assert np.array_equal(given.twists[0], [0, 0, 0, 1, 2, 3])
