@@ -412,11 +412,8 @@ def _number(value: float | None) -> float | None:
 def speeds_of(tick: Tick) -> list[list[float]] | None:
     """The tick's speeds per robot as Python floats, or ``None`` if one is not finite."""
     speeds = [v.tolist() for v in tick.qd]
-    try:
-        if math.isfinite(sum(map(sum, speeds))):
-            return speeds
-    except OverflowError:  # pragma: no cover (float sums give inf instead)
-        pass
+    if math.isfinite(sum(map(sum, speeds))):  # a float sum overflows to inf, never raises
+        return speeds
     return speeds if all(math.isfinite(x) for v in speeds for x in v) else None
 
 
