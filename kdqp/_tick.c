@@ -17,14 +17,17 @@
  *      A x + eps / h) while the gap exceeds the sample tolerance.
  *
  * The velocity damper's rows G x <= h (kdqp.collision.damper) join the QP above the
- * equality. A planner step is given them; the controller's tick, once set_collision has
- * given it the collision model's tables (capsules, spheres, boxes, convex meshes: pairs
- * the C kernels handle whole; not cylinders), computes them itself between 1. and 2.: the
- * shapes placed from the bodies at q, the broad phase and exact phase (the polytope cores
- * for the generic pairs), the distance-rate rows and the damper's
- * bounds (collision/_kernels.h, the kernels of kdqp.collision._native), with the damper's
- * memory of the previous solved tick kept here (collision_state / set_collision_state
- * carry it to and from the Python damper when a tick is redone in Python).
+ * equality. Once set_collision has given it the collision model's tables (capsules,
+ * spheres, boxes, convex meshes: pairs the C kernels handle whole; not cylinders), the
+ * controller's tick and a planner step given its index k compute them themselves between
+ * 1. and 2.: the shapes placed from the bodies at q, the broad phase and exact phase (the
+ * polytope cores for the generic pairs), the distance-rate rows and the damper's bounds
+ * (collision/_kernels.h, the kernels of kdqp.collision._native), with the damper's memory
+ * of the previous solved tick (step) kept here; a planner step links it only when it is
+ * of step k - 1 (VelocityDamper._rows) and answers its clearance record (clearance,
+ * closest pair, rows, previous rows held tight). collision_state / set_collision_state /
+ * collision_step carry the memory to and from the Python damper when a tick or step is
+ * redone in Python. Without set_collision (cylinders) the caller gives the rows.
  *
  * Every arithmetic expression follows the numpy reference term by term, so both paths
  * agree to rounding (tests/test_tick.py). Any outcome but a solved step (infeasible QP,
@@ -111,12 +114,15 @@ typedef struct {
     extra_row *xs;
     ptrdiff_t m;                 /* rows of the tick */
     double clearance;
+    ptrdiff_t closest, held;     /* the pair of the smallest distance (-1: no row); rows of
+                                  * the previous step its solution held tight */
     /* rows of the tick (cur) and of the last solved one (prev): keys, distances, J,
      * witnesses a in the shape frame, bounds; q and dt of the previous tick */
     int64_t *keys, *keys_prev;
     double *d, *d_prev, *J, *J_prev, *local, *local_prev, *h, *h_prev, *q_prev, dt_prev;
     ptrdiff_t mp;
     int linked;                  /* whether prev is the previous tick's (not after reset) */
+    int64_t step_prev;           /* a planner step's: the index of the step prev is of */
     /* the polytope cores of the generic pairs (distance.shape_distance's core path):
      * per element its core kind (CORE_POLYTOPE, CORE_SEGMENT; -1: none), packed counts
      * and where its packed floats and ints start; scratch for one pair */
@@ -183,6 +189,9 @@ typedef struct {
     Collision *coll;     /* the damper's rows computed in the tick (NULL: given) */
     void *block;         /* one allocation holding every buffer above */
 } Step;
+
+static int collide(Step *s, const double *q, double dt, int link);
+static void collision_commit(Step *s, const double *q, double dt, int64_t k);
 
 static double now_seconds(void) {
     struct timespec ts;
@@ -683,12 +692,19 @@ typedef struct {
     const double *q, *targets, *nxt, *previous, *earlier, *predicted;
     double h, previous_dt;
     int stops, correct, want_kinematics;
+    int collide;         /* a planner step computing the damper's rows itself (step k) */
+    int64_t k;
 } StepInput;
 
-/* The whole step; STEP_OK with x, q_next (s->qn) and the kinematics at q_next. */
+/* The whole step; STEP_OK with x, q_next (s->qn) and the kinematics at q_next. With
+ * in->collide, the damper's rows at q first (collide, the memory linked when it is of step
+ * k - 1). */
 static int run_step(Step *s, const StepInput *in, int *corrections, double *error,
                     double *solve_time) {
     kinematics(s, in->q, s->prefix, s->screws, s->tools, s->qq);
+    if (in->collide && !collide(s, in->q, in->h, s->coll->step_prev == in->k - 1)) {
+        return STEP_FALLBACK;
+    }
     bounds(s, in->q, in->h, in->previous_dt, in->stops, in->previous, in->earlier);
     const double tic = now_seconds();
     centering_cost(s, in->q);
@@ -972,20 +988,27 @@ static int set_rows(Step *s, const Py_buffer *g, const Py_buffer *h) {
 
 /*
  * step(q, targets, nxt, h, previous_dt, stops, correct, previous, earlier, predicted,
- *      G, h_rows, x_out, q_out, tools_out, screws_out, prefix_out)
- *   -> (code, residual, corrections, error, solve_time, condition)
+ *      G, h_rows, linear, x_out, q_out, tools_out, screws_out, prefix_out[, k])
+ *   -> (code, residual, corrections, error, solve_time, condition, relaxed, slack,
+ *       clearance, closest, rows, held)
  * (condition: of N_s N_s' for the pseudo-inverse, else 0)
  * G, h_rows: the step's rows G x <= h_rows from the collision terms (empty: none).
+ * k >= 0 after set_collision: step k computes the damper's rows itself (G, h_rows empty),
+ * its memory linked when it is of step k - 1 and, once solved, of step k; it answers the
+ * clearance [m], the closest pair (-1: no row), the rows and the remembered rows held
+ * tight (VelocityDamper.diagnose; NaN, -1, 0, 0 otherwise).
  */
 static PyObject *step_call(Step *s, PyObject *args) {
     Py_buffer in[9], out[5];
     StepInput si;
+    long long k = -1;
     memset(in, 0, sizeof(in));
     memset(out, 0, sizeof(out));
-    if (!PyArg_ParseTuple(args, "y*y*y*ddppy*y*y*y*y*y*w*w*w*w*w*", &in[0], &in[1], &in[2],
+    memset(&si, 0, sizeof(si));
+    if (!PyArg_ParseTuple(args, "y*y*y*ddppy*y*y*y*y*y*w*w*w*w*w*|L", &in[0], &in[1], &in[2],
                           &si.h, &si.previous_dt, &si.stops, &si.correct, &in[3], &in[4],
                           &in[5], &in[6], &in[7], &in[8], &out[0], &out[1], &out[2],
-                          &out[3], &out[4])) {
+                          &out[3], &out[4], &k)) {
         return NULL;
     }
     PyObject *result = NULL;
@@ -1006,6 +1029,13 @@ static PyObject *step_call(Step *s, PyObject *args) {
         PyErr_SetString(PyExc_ValueError, "h must be positive and finite");
         goto done;
     }
+    si.collide = k >= 0 && s->coll != NULL;
+    si.k = (int64_t)k;
+    if (si.collide && s->m_in) {
+        PyErr_SetString(PyExc_ValueError, "the step computes its collision rows: G, h_rows "
+                        "must be empty");
+        goto done;
+    }
     si.q = in[0].buf;
     si.want_kinematics = out[2].len != 0;
     si.targets = in[1].buf;
@@ -1018,8 +1048,15 @@ static PyObject *step_call(Step *s, PyObject *args) {
     if (code == STEP_OK && !write_out(s, out)) {
         goto done;
     }
-    result = Py_BuildValue("(ididddid)", code, s->residual, corrections, error, solve_time,
-                           s->condition, s->relaxed, s->slack);
+    const Collision *c = s->coll;
+    const int fused = si.collide && code == STEP_OK;
+    if (fused) {
+        collision_commit(s, si.q, si.h, si.k);
+    }
+    result = Py_BuildValue("(ididddiddnnn)", code, s->residual, corrections, error, solve_time,
+                           s->condition, s->relaxed, s->slack, fused ? c->clearance : NAN,
+                           (Py_ssize_t)(fused ? c->closest : -1),
+                           (Py_ssize_t)(fused ? c->mp : 0), (Py_ssize_t)(fused ? c->held : 0));
 done:
     s->m_in = 0;
     s->linear = NULL;
@@ -1240,9 +1277,12 @@ static ptrdiff_t generic_rows(Collision *c, rows_out *out, double *lower) {
 }
 
 /* The damper's rows of the tick at q (kinematics at q in s->prefix, s->screws, s->tools)
- * into s->G, s->h_in, s->m_in, and the clearance; 0 (nothing set) for a non-finite shape
- * pose or a row the kernels leave to Python: the Python tick redoes it. */
-static int collide(Step *s, const double *q, double dt) {
+ * into s->G, s->h_in, s->m_in, the clearance, the closest pair and the rows of the
+ * remembered step held tight (VelocityDamper.diagnose); 0 (nothing set) for a non-finite
+ * shape pose or a row the kernels leave to Python: the Python tick redoes it. link: whether
+ * the memory is of the previous step (a tick's always is; a planner step's when it is of
+ * step k - 1, as VelocityDamper._rows links it). */
+static int collide(Step *s, const double *q, double dt, int link) {
     Collision *c = s->coll;
     const int n_r = s->n_r, nj = s->nj;
     if (c->carrier >= 0) {
@@ -1273,18 +1313,25 @@ static int collide(Step *s, const double *q, double dt) {
     rate_rows(m, c->pairs, c->pa, c->pb, c->nrm, c->in.IA, c->in.IB, c->mover, c->body,
               c->sv, c->starts, nj, c->J);
     double clearance = m ? c->d[0] : lower;  /* the smallest distance, NaN propagating */
+    ptrdiff_t closest = m ? 0 : -1;           /* its first row (numpy's argmin) */
     for (ptrdiff_t i = 0; i < m; i++) {
         c->keys[i] = 16 * c->pairs[i] + c->sub[i];
+        if (clearance == clearance && (c->d[i] < clearance || c->d[i] != c->d[i])) {
+            closest = i;
+        }
         clearance = (c->d[i] < clearance || c->d[i] != c->d[i]) ? c->d[i] : clearance;
     }
+    const int linked = c->linked && link;
     const double share = -expm1(-c->gain * dt / (c->d_i - c->d_s));  /* damper.share */
     const damper_memory prev = {c->mp, nj, c->keys_prev, c->d_prev, c->J_prev, c->local_prev,
                                 c->h_prev, c->dt_prev};
-    for (int j = 0; c->linked && j < nj; j++) {
+    for (int j = 0; linked && j < nj; j++) {
         c->dq[j] = q[j] - c->q_prev[j];
     }
-    damper_bounds(m, c->keys, c->d, c->local, c->kind, c->slot, c->linked ? &prev : NULL,
-                  c->linked ? nj : 0, c->dq, &c->par, share, dt, c->h);
+    c->held = damper_bounds(m, c->keys, c->d, c->local, c->kind, c->slot,
+                            linked ? &prev : NULL, linked ? nj : 0, c->dq, &c->par, share, dt,
+                            c->h);
+    c->closest = closest < 0 ? -1 : c->pairs[closest];
     for (ptrdiff_t i = 0; i < m * nj; i++) {
         c->G[i] = -c->J[i];
     }
@@ -1296,8 +1343,9 @@ static int collide(Step *s, const double *q, double dt) {
     return 1;
 }
 
-/* After a solved tick: its rows become the damper's memory (VelocityDamper._prev). */
-static void collision_commit(Step *s, const double *q, double dt) {
+/* After a solved tick (or step k): its rows become the damper's memory
+ * (VelocityDamper._prev, of step k). */
+static void collision_commit(Step *s, const double *q, double dt, int64_t k) {
     Collision *c = s->coll;
 #define SWAP(T, a, b) do { T t_ = c->a; c->a = c->b; c->b = t_; } while (0)
     SWAP(int64_t *, keys, keys_prev);
@@ -1309,6 +1357,7 @@ static void collision_commit(Step *s, const double *q, double dt) {
     c->mp = c->m;
     memcpy(c->q_prev, q, (size_t)s->nj * sizeof(double));
     c->dt_prev = dt;
+    c->step_prev = k;
     c->linked = 1;
 }
 
@@ -1647,16 +1696,31 @@ static PyObject *collision_state_get(Step *s, PyObject *noargs) {
                          (const char *)c->local_prev, 3 * m * d8);
 }
 
-/* set_collision_state(linked, keys, d, J, q, h, dt, local): set the damper's memory (as
- * collision_state gives it; linked false: none, the other buffers may be empty). */
+/* collision_step() -> None (no memory), or the index of the planner step the damper's
+ * memory is of (-1: of a tick). */
+static PyObject *collision_step_get(Step *s, PyObject *noargs) {
+    (void)noargs;
+    if (!need_collision(s)) {
+        return NULL;
+    }
+    if (!s->coll->linked) {
+        Py_RETURN_NONE;
+    }
+    return PyLong_FromLongLong((long long)s->coll->step_prev);
+}
+
+/* set_collision_state(linked, keys, d, J, q, h, dt, local[, k]): set the damper's memory
+ * (as collision_state gives it; linked false: none, the other buffers may be empty), of
+ * planner step k (default -1: a tick's). */
 static PyObject *collision_state_set(Step *s, PyObject *args) {
     Py_buffer b[6];
     int linked;
     double dt;
+    long long k = -1;
     memset(b, 0, sizeof(b));
     if (!need_collision(s) ||
-        !PyArg_ParseTuple(args, "py*y*y*y*y*dy*", &linked, &b[0], &b[1], &b[2], &b[3], &b[4],
-                          &dt, &b[5])) {
+        !PyArg_ParseTuple(args, "py*y*y*y*y*dy*|L", &linked, &b[0], &b[1], &b[2], &b[3],
+                          &b[4], &dt, &b[5], &k)) {
         return NULL;
     }
     Collision *c = s->coll;
@@ -1691,6 +1755,7 @@ static PyObject *collision_state_set(Step *s, PyObject *args) {
     }
     c->mp = m;
     c->dt_prev = dt;
+    c->step_prev = (int64_t)k;
     c->linked = 1;
     result = Py_NewRef(Py_None);
 done:
@@ -1719,7 +1784,7 @@ static PyObject *collision_rows_call(Step *s, PyObject *args) {
             result = Py_NewRef(Py_None);
         } else {
             kinematics(s, q.buf, s->prefix, s->screws, s->tools, s->qq);
-            if (!collide(s, q.buf, dt)) {
+            if (!collide(s, q.buf, dt, 1)) {
                 result = Py_NewRef(Py_None);
             } else {
                 const Collision *c = s->coll;
@@ -1803,11 +1868,11 @@ static PyObject *tick_call(Step *s, PyObject *args) {
         kinematics(s, q, s->prefix, s->screws, s->tools, s->qq);
     }
     if (finite && tick_poses(s, b[1].buf, b[2].buf, per_tool, dt) &&
-        (s->coll == NULL || collide(s, q, dt))) {
+        (s->coll == NULL || collide(s, q, dt, 1))) {
         task_error = kd_pose_gap(s->n_r, s->tools, s->desired);
         const double *speed0 = qd_prev != NULL ? qd_prev : (s->has_speed0 ? s->speed0 : NULL);
         StepInput in = {q, s->targets, s->nxt, speed0, s->has_speed1 ? s->speed1 : NULL,
-                        s->has_pred ? s->pred : NULL, dt, s->previous_dt, 0, 0, 0};
+                        s->has_pred ? s->pred : NULL, dt, s->previous_dt, 0, 0, 0, 0, -1};
         int corrections = 0;
         double error = 0.0, solve_time = 0.0;
         s->relaxed = 0;
@@ -1819,7 +1884,7 @@ static PyObject *tick_call(Step *s, PyObject *args) {
         tick_remember(s, qd_prev != NULL ? qd_prev : s->speed0,
                       qd_prev != NULL || s->has_speed0, dt);
         if (s->coll != NULL) {
-            collision_commit(s, q, dt);
+            collision_commit(s, q, dt, -1);
         }
         memcpy(out.buf, s->x, (size_t)s->nj * sizeof(double));
         for (int i = 0; i < s->nj; i++) {
@@ -1977,8 +2042,10 @@ static PyObject *state_set(Step *s, PyObject *args) {
 static PyMethodDef step_methods[] = {
     {"step", (PyCFunction)step_call, METH_VARARGS,
      "step(q, targets, nxt, h, previous_dt, stops, correct, previous, earlier, predicted, "
-     "G, h_rows, linear, x_out, q_out, tools_out, screws_out, prefix_out) -> (code, residual, corrections, "
-     "error, solve_time, condition): one planner step; code 0 = solved, 1 = redo it in Python."},
+     "G, h_rows, linear, x_out, q_out, tools_out, screws_out, prefix_out[, k]) -> (code, "
+     "residual, corrections, error, solve_time, condition, relaxed, slack, clearance, "
+     "closest, rows, held): one planner step (k >= 0: step k computing the damper's rows "
+     "itself); code 0 = solved, 1 = redo it in Python."},
     {"tick", (PyCFunction)tick_call, METH_VARARGS,
      "tick(q, pose, twist, dt, qd_previous, qd_out, G, h_rows) -> (code, task_error, "
      "active, relaxed, slack, clearance): one "
@@ -1993,7 +2060,10 @@ static PyMethodDef step_methods[] = {
     {"collision_state", (PyCFunction)collision_state_get, METH_NOARGS,
      "collision_state() -> None or (keys, d, J, q, h, dt, local): the damper's memory."},
     {"set_collision_state", (PyCFunction)collision_state_set, METH_VARARGS,
-     "set_collision_state(linked, keys, d, J, q, h, dt, local): set the damper's memory."},
+     "set_collision_state(linked, keys, d, J, q, h, dt, local[, k]): set the damper's "
+     "memory (of planner step k)."},
+    {"collision_step", (PyCFunction)collision_step_get, METH_NOARGS,
+     "collision_step() -> None or the planner step the damper's memory is of."},
     {"collision_rows", (PyCFunction)collision_rows_call, METH_VARARGS,
      "collision_rows(q, dt) -> None or (G, h, keys, d, clearance): the tick's rows at q."},
     {"reset", (PyCFunction)reset_call, METH_VARARGS,

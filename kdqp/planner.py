@@ -23,7 +23,11 @@ every step. ``feedback_gain = 0`` is the open-loop integration of the paper's eq
 status, residual, times, clearance, and the next state); :meth:`Planner.run` loops over it.
 Where it applies (:attr:`Planner.compiled_reason` is ``None``), the step runs compiled in
 one C call (:mod:`kdqp.tick`) and the Python step here redoes only the steps that call
-cannot solve (and stays the tested reference).
+cannot solve (and stays the tested reference). With a velocity damper whose pairs the
+collision C kernels handle (no cylinders) that call also computes the damper's rows and
+the step's clearance record (:meth:`kdqp.tick.CompiledStep.set_collision`; the damper's
+memory handed to and from the Python damper for the steps redone in Python); with
+cylinders the collision kernels evaluate the rows from Python just before it.
 Joint values integrate exactly as ``q_{k+1} = q_k + h q̇_k``: ``q̇_k`` is held over the
 step, and the last sample's speed follows the trajectory's exact derivative.
 """
@@ -37,6 +41,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from kdqp.collision.damper import MemorySource, VelocityDamper
 from kdqp.config import SolverConfig
 from kdqp.constraints import AccelerationLimit, JerkLimit, PositionLimit, VelocityLimit
 from kdqp.equality import StepEquality
@@ -260,6 +265,21 @@ class Planner:
         self._compiled = None if self.compiled_reason is not None else CompiledStep(
             self.group, self.equality.layout, settings, self.constraints, self.objectives,
             MAX_CORRECTIONS, corrects=self.corrects, slack_columns=self._slack)
+        self._damper, self._lend = self._fuse_collision()
+
+    def _fuse_collision(self) -> tuple[VelocityDamper | None, MemorySource | None]:
+        """Let the compiled step compute the velocity damper's rows itself when the
+        damper is its one row term and the clearance source, and the C kernels handle
+        every pair (:meth:`kdqp.tick.CompiledStep.set_collision`): that damper and the
+        compiled step's memory source (:meth:`VelocityDamper.lend`), else ``None``."""
+        compiled = self._compiled
+        rows = () if compiled is None else compiled.row_terms
+        damper = rows[0] if len(rows) == 1 else None
+        if compiled is None or not isinstance(damper, VelocityDamper) or \
+                damper is not self._diagnoser or not compiled.set_collision(damper,
+                                                                           self.slices):
+            return None, None
+        return damper, compiled.lent_memory
 
     def _limits(self) -> list[Constraint]:
         """Speed and position limits, and acceleration and jerk limits where joints have
@@ -430,7 +450,9 @@ class Planner:
                 the next tick's feedback).
             context: The step's context (:meth:`context_of`) when the caller built it
                 already (its collision rows are evaluated once per context, and the
-                damper remembers them); default: built here.
+                damper remembers them; the compiled step is given them); default: built
+                here where the rows are evaluated in Python (the compiled step computes
+                them itself where it can, without a context).
             desired_at: With free joints, the desired tool poses, body poses and chain
                 ends at the step's end for given free joint values (the controller's
                 target); default: the task's next sample (:meth:`desired_tools`).
@@ -444,7 +466,9 @@ class Planner:
         if context is not None:
             clearance = self.clearance_at(context)
         if self._compiled is not None:
-            if self._compiled.row_terms and context is None:  # evaluated once for both paths
+            # The rows in Python, evaluated once for both paths, unless the compiled step
+            # computes them itself (the context is not given).
+            if self._compiled.row_terms and context is None and self._damper is None:
                 context, clearance = self._context(state, h, previous_dt, stops)
             record = self._compiled_step(state, targets, nxt, h, previous_dt, stops, correct,
                                          context, clearance)
@@ -508,17 +532,39 @@ class Planner:
                        previous_dt: float, stops: bool, correct: bool,
                        context: StepContext | None, clearance: ClearanceRecord | None
                        ) -> StepRecord | None:
-        """The step by :class:`kdqp.tick.CompiledStep`, or ``None`` (redo it in Python)."""
+        """The step by :class:`kdqp.tick.CompiledStep`, or ``None`` (redo it in Python).
+
+        Without a ``context`` and with :attr:`_damper` set, the compiled step computes the
+        damper's rows and the clearance record itself, from the damper's memory in C:
+        the Python damper's is handed to it first unless the newest is there already, and
+        after a solved step the damper is lent the compiled step's (it takes it back when
+        it evaluates next, e.g. in a step redone in Python)."""
         compiled = self._compiled
         assert compiled is not None
-        rows = None if context is None else stacked_rows(compiled.row_terms, context)
+        damper, lend = self._damper, self._lend
+        index = None
+        if context is not None:
+            rows = stacked_rows(compiled.row_terms, context)
+        else:
+            rows = None
+            if damper is not None and lend is not None:
+                index = state.k
+                if not damper.lent_to(lend):
+                    compiled.set_collision_memory(damper.memory(index - 1), index - 1)
         reference = compiled.reference
         linear = None if reference is None else reference.linear(state.k, state.q, h)
         done = compiled.step(state.q, targets, nxt, h, previous_dt=previous_dt, stops=stops,
                              correct=correct, previous=state.speeds[0],
                              earlier=state.speeds[1], predicted=state.predicted, rows=rows,
-                             linear=linear)
-        if done is None or done.kinematics is None:
+                             linear=linear, index=index)
+        if done is None:
+            return None
+        if damper is not None and index is not None:
+            damper.lend(lend)  # the C memory is of this step now
+            names = damper.model.names
+            clearance = ClearanceRecord(done.clearance, None if done.closest < 0 else
+                                        names[done.closest], done.rows, done.held)
+        if done.kinematics is None:
             return None
         x = done.x
         record = StepRecord(state.k, "relaxed" if done.relaxed else "ok", "", x,

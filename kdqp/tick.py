@@ -20,19 +20,28 @@ the objectives speed norm, joint centering and a path reference
 linear part the caller gives with each step): no repulsion or manipulability cost.
 
 The damper's rows ``G x ≤ h`` (:class:`~kdqp.collision.damper.VelocityDamper`) are
-stacked into the QP and checked. A planner step is given them (the collision C kernels,
-called from Python before the step). The controller's tick computes them itself once
-:meth:`CompiledStep.set_collision` has given it the collision model's tables, for scenes
-whose pairs the C kernels handle whole (capsules, spheres, boxes and convex meshes: no
-cylinders, whose pair distances may need fcl, from Python): the shapes placed from the
-kinematics at ``q``, the broad phase, the exact closest points and feature rows (the
-polytope cores for the pairs of boxes and meshes), the distance-rate
-rows and the damper's bounds with its memory of the previous tick, kept in C as the
-Python damper keeps it (``kdqp/collision/_kernels.h``, the same kernels as
-``kdqp.collision._native``), so a controller tick with collision is one C call too. A
-tick handed back to Python takes that memory into the Python damper
-(:meth:`CompiledStep.collision_memory`) and gives the damper's back after
-(:meth:`CompiledStep.set_collision_memory`).
+stacked into the QP and checked. Once :meth:`CompiledStep.set_collision` has given it the
+collision model's tables, for scenes whose pairs the C kernels handle whole (capsules,
+spheres, boxes and convex meshes: no cylinders, whose pair distances may need fcl, from
+Python), the step computes them itself, the controller's tick and the planner's step
+alike: the shapes placed from the kinematics at ``q``, the broad phase, the exact closest
+points and feature rows (the polytope cores for the pairs of boxes and meshes), the
+distance-rate rows and the damper's bounds with its memory of the previous step, kept in
+C as the Python damper keeps it (``kdqp/collision/_kernels.h``, the same kernels as
+``kdqp.collision._native``), so a step with collision is one C call too. A planner step
+gives its index ``k`` (:meth:`CompiledStep.step`): the memory links only when it is of
+step ``k − 1`` (as the Python damper links it), and the step answers what its
+:class:`~kdqp.terms.ClearanceRecord` holds (clearance, closest pair, rows, rows of the
+previous step held tight) from the same evaluation. Otherwise (cylinders) the caller
+passes the rows, evaluated by the collision C kernels from Python before the step.
+
+The damper memory goes over to Python with a step redone there: a tick handed back takes
+it into the Python damper (:meth:`CompiledStep.collision_memory`) and gives the damper's
+back after (:meth:`CompiledStep.set_collision_memory`); the planner lends the Python
+damper the compiled step's memory after each solved step
+(:meth:`VelocityDamper.lend <kdqp.collision.damper.VelocityDamper.lend>`, taken back
+when the damper next evaluates) and hands the damper's to the compiled step before a
+step unless the newest is there already.
 
 With ``solver.relax`` (or a relaxing controller), an infeasible step is re-solved here
 over the speeds and the task slacks, as :meth:`Planner.resolve
@@ -212,6 +221,13 @@ class Stepped:
         condition: Condition number of ``N_s N_sᵀ`` (pseudo-inverse only, else 0).
         relaxed: Whether the step is the relaxed one (the task missed by ``slack``).
         slack: Task slack over the step ``|σ| h`` [m, rad] (relaxed steps).
+        clearance: A step that computed the damper's rows itself (``index`` given to
+            :meth:`CompiledStep.step`): the smallest distance at ``q`` [m] (a lower bound
+            when no pair is inside ``d_i``), else NaN.
+        closest: The pair of that distance (index into the model's pairs; −1: no row).
+        rows: The damper's rows of the step.
+        held: The rows of the damper's previous step held tight (as
+            :meth:`VelocityDamper.diagnose` counts them).
     """
 
     x: Array
@@ -224,6 +240,10 @@ class Stepped:
     condition: float
     relaxed: bool
     slack: float
+    clearance: float = float("nan")
+    closest: int = -1
+    rows: int = 0
+    held: int = 0
 
 
 class CompiledStep:
@@ -304,22 +324,23 @@ class CompiledStep:
         #: The constraint terms whose rows ``G x ≤ h`` the caller evaluates at each step
         #: and passes in (the velocity damper: its distances come from the collision
         #: kernels, called from Python before the step), unless :meth:`set_collision`
-        #: lets the tick compute them.
+        #: lets the tick (and a step given its index) compute them.
         self.row_terms = () if settings.method == "pinv" else terms.rows  # pinv: no limits
         self._n_joints = n_j
         n, n_r = group.n_max, len(group.robots)
         self._shapes = ((n_r, 4, 4), (n, n_r, 6), (n + 1, n_r, 4, 4))
         self._kinematics_buffers = tuple(np.zeros(shape) for shape in self._shapes)
         self._kinematics_views = group.unpack(*self._kinematics_buffers)
-        #: Whether each :attr:`tick` computes the velocity damper's rows itself
-        #: (:meth:`set_collision`); the planner's :meth:`step` always takes them given.
+        #: Whether each :attr:`tick`, and each :meth:`step` given its ``index``, computes
+        #: the velocity damper's rows itself (:meth:`set_collision`).
         self.fused = False
 
     def set_collision(self, damper: VelocityDamper, slices: Sequence[slice]) -> bool:
-        """Let every :attr:`tick` compute ``damper``'s rows in C: the shapes placed from the
-        kinematics at ``q``, the exact phase, the rows ``J`` and the damper's bounds with
-        its memory of the previous tick, kept in C (:meth:`collision_memory`). The tick is
-        then passed no rows and answers the clearance.
+        """Let every :attr:`tick` (and every :meth:`step` given its ``index``) compute
+        ``damper``'s rows in C: the shapes placed from the kinematics at ``q``, the exact
+        phase, the rows ``J`` and the damper's bounds with its memory of the previous tick
+        (step), kept in C (:meth:`collision_memory`). The tick is then passed no rows and
+        answers the clearance; the step answers its clearance record's numbers too.
 
         Args:
             damper: The step's one row term (:attr:`row_terms` is ``(damper,)``).
@@ -350,9 +371,15 @@ class CompiledStep:
                 np.frombuffer(rows).reshape(-1, n).copy(), np.frombuffer(q).copy(),
                 np.frombuffer(h).copy(), float(dt), np.frombuffer(local).reshape(-1, 3).copy())
 
-    def set_collision_memory(self, memory: DamperMemory | None) -> None:
+    def collision_step(self) -> int | None:
+        """The planner step the damper memory in C is of (−1: a tick's; ``None``: none)."""
+        got: int | None = self._step.collision_step()
+        return got
+
+    def set_collision_memory(self, memory: DamperMemory | None, step: int = -1) -> None:
         """Set the compiled tick's damper memory (as :meth:`collision_memory` gives it;
-        e.g. the Python damper's after a tick redone in Python)."""
+        e.g. the Python damper's after a tick redone in Python), of planner step ``step``
+        (−1: a tick's)."""
         if memory is None:
             self._step.set_collision_state(False, _NO_INTS, _EMPTY, _EMPTY, _EMPTY, _EMPTY,
                                            0.0, _EMPTY)
@@ -362,7 +389,13 @@ class CompiledStep:
         self._step.set_collision_state(
             True, f64(keys, dtype=np.int64), f64(d, dtype=float),
             f64(rows[:, : self._n_joints], dtype=float), f64(q, dtype=float),
-            f64(h, dtype=float), float(dt), f64(local, dtype=float))
+            f64(h, dtype=float), float(dt), f64(local, dtype=float), int(step))
+
+    def lent_memory(self) -> tuple[DamperMemory | None, int]:
+        """The damper memory in C and the step it is of, for
+        :meth:`VelocityDamper.lend` (the Python damper takes it when it evaluates next)."""
+        step = self.collision_step()
+        return self.collision_memory(), -2 if step is None else step
 
     def collision_rows(self, q: Array, dt: float
                        ) -> tuple[Array, Array, Index, Array, float] | None:
@@ -382,7 +415,8 @@ class CompiledStep:
              previous_dt: float = 0.0, stops: bool = False, correct: bool = True,
              previous: Array | None = None, earlier: Array | None = None,
              predicted: Array | None = None, rows: tuple[Array, Array] | None = None,
-             linear: Array | None = None, kinematics: bool = True) -> Stepped | None:
+             linear: Array | None = None, kinematics: bool = True,
+             index: int | None = None) -> Stepped | None:
         """One step of ``h`` [s] from ``q`` (n_joints,) towards ``nxt`` (R×4×4, world).
 
         Args:
@@ -401,26 +435,33 @@ class CompiledStep:
             linear: The linear part of the path reference cost at this step (n_joints,;
                 :meth:`kdqp.objectives.PathReference.linear`), ``None`` without one.
             kinematics: Return the kinematics at ``q_next`` too.
+            index: After :meth:`set_collision`: the step's index ``k`` ≥ 0; the step then
+                computes the damper's rows itself (``rows`` must be ``None``), with the
+                memory in C linked when it is of step ``k − 1`` (as
+                :meth:`VelocityDamper.memory` links it), and remembers them as step ``k``
+                once solved; ``None``: the rows are given.
 
         Returns:
-            The solved step, or ``None``: the Python step must redo it.
+            The solved step, or ``None``: the Python step must redo it (the damper memory
+            in C left as it was).
         """
         x, q_next = np.empty(self._n_joints), np.empty(self._n_joints)
         if kinematics:
             outs = tuple(np.empty(shape) for shape in self._shapes)
         else:
             outs = (_EMPTY, _EMPTY, _EMPTY)
-        code, residual, corrections, error, solve_time, condition, relaxed, slack = \
-            self._step.step(
+        (code, residual, corrections, error, solve_time, condition, relaxed, slack,
+         clearance, closest, n_rows, held) = self._step.step(
             q, targets, nxt, h, previous_dt, stops, correct,
             _EMPTY if previous is None else previous, _EMPTY if earlier is None else earlier,
             _EMPTY if predicted is None else predicted, *(rows or (_EMPTY, _EMPTY)),
-            _EMPTY if linear is None else linear, x, q_next, *outs)
+            _EMPTY if linear is None else linear, x, q_next, *outs,
+            -1 if index is None else index)
         if code:
             return None
         kin = self.group.unpack(*outs) if kinematics else None
         return Stepped(x, q_next, kin, residual, corrections, error, solve_time, condition,
-                       bool(relaxed), slack)
+                       bool(relaxed), slack, clearance, closest, n_rows, held)
 
 
     def kinematics_at(self, q: Array) -> tuple[Array, list[Array], list[Array]]:

@@ -364,6 +364,7 @@ def test_a_track_task_ticks_the_same_compiled() -> None:
     for _ in range(20):
         a, b = fast.step(q, pose, twist, 0.01), slow.step(q, pose, twist, 0.01)
         assert a.status == b.status == "ok"
+        assert a.closure_error is None and b.closure_error is None  # no grasp closure
         qd = np.concatenate(b.qd)
         assert np.abs(np.concatenate(a.qd) - qd).max() <= 1e-12 * max(1.0, np.abs(qd).max())
         q = q + 0.01 * qd
@@ -667,3 +668,163 @@ def test_non_finite_measurements_with_collision_fail_the_tick_not_the_caller(sce
     b = slow.step(q, traj.poses(0.01)[0], traj.twists(0.01)[0], 0.01)
     assert a.status == b.status == "ok"
     np.testing.assert_allclose(np.concatenate(a.qd), np.concatenate(b.qd), rtol=0, atol=1e-12)
+
+
+# -- the planner step's own collision rows (Planner._compiled_step, index=k) -------------
+def _pillar_request(shape: dict[str, Any]) -> dict[str, Any]:
+    return scene_request(dt=0.02, obstacles=[{
+        "name": "pillar", "pose": {"position": [0.61, -0.43, 0.0]}, "shape": shape}])
+
+
+_FUSED_PLANS: dict[str, Callable[[], dict[str, Any]]] = {
+    "paper carry past a pillar": lambda: scene_request(dt=0.02),
+    "paper carry, five obstacles": lambda: scene_request(obstacles=bench_obstacles(),
+                                                         dt=0.02),
+    "dual Panda tray with collision": lambda: build_request(duration=1.0)[0],
+    "the pillar as a box": lambda: _pillar_request({"type": "box", "size": [0.06, 0.06, 0.6]}),
+    "the pillar as a convex mesh": lambda: _pillar_request({"type": "mesh", "vertices": [
+        [x, y, z] for x in (-0.03, 0.03) for y in (-0.03, 0.03) for z in (-0.3, 0.3)]}),
+}
+
+
+def _assert_same_plans(fast: PlanOutput, slow: PlanOutput) -> None:
+    """Same status, trajectory (≤ 1e-12 of the speed scale), corrections and clearance
+    records (rows and held rows exactly, clearance ≤ 1e-12), final record included."""
+    assert (fast.status, fast.message, fast.failed_step) == \
+        (slow.status, slow.message, slow.failed_step)
+    scale = max(1.0, float(np.abs(slow.qd).max()))
+    assert fast.q.shape == slow.q.shape
+    assert np.abs(fast.q - slow.q).max() <= 1e-12 * scale
+    assert np.abs(fast.qd - slow.qd).max() <= 1e-12 * scale
+    assert [(r.status, r.corrections) for r in fast.records] == \
+        [(r.status, r.corrections) for r in slow.records]
+    pairs = [(a.clearance, b.clearance) for a, b in zip(fast.records, slow.records,
+                                                       strict=True)]
+    if slow.status == "ok":
+        pairs.append((fast.final_clearance, slow.final_clearance))
+    assert (fast.final_clearance is None) == (slow.final_clearance is None)
+    for a, b in pairs:
+        assert a is not None and b is not None
+        assert (a.rows, a.held) == (b.rows, b.held)
+        assert (a.pair is None) == (b.pair is None)
+        assert abs(a.clearance - b.clearance) <= 1e-12
+
+
+def _count_damper_rows(monkeypatch: pytest.MonkeyPatch) -> list[int]:
+    """Counts the Python damper's evaluations (VelocityDamper._rows) in ``[0]``."""
+    count = [0]
+    rows = VelocityDamper._rows
+
+    def counted(self: VelocityDamper, context: Any) -> Any:
+        count[0] += 1
+        return rows(self, context)
+
+    monkeypatch.setattr(VelocityDamper, "_rows", counted)
+    return count
+
+
+@pytest.mark.parametrize("name", list(_FUSED_PLANS))
+def test_a_planner_step_with_collision_is_one_c_call(name: str,
+                                                     monkeypatch: pytest.MonkeyPatch) -> None:
+    """The compiled step computes the damper's rows and the step's clearance record
+    itself: the Python damper evaluates only the steps redone in Python (and the last
+    sample's record), and the plan is the Python step's."""
+    count = _count_damper_rows(monkeypatch)
+    problem = kdqp.compile_request(_FUSED_PLANS[name]())
+    planner, reference = planner_of(problem), planner_of(problem)
+    assert planner._compiled is not None and planner._compiled.fused
+    assert planner._damper is planner.clearance_source
+    reference._compiled = None
+    q0 = solve_start(problem)
+    slow = reference.run(q0)
+    assert count[0] >= len(slow.records)
+    step, solved = planner._compiled.step, []
+
+    def counting(*args: Any, **kwargs: Any) -> Any:
+        out = step(*args, **kwargs)
+        solved.append(out is not None)
+        assert kwargs["rows"] is None and kwargs["index"] == len(solved) - 1
+        return out
+
+    planner._compiled.step = counting  # type: ignore[method-assign]
+    count[0] = 0
+    fast = planner.run(q0)
+    redone = len(fast.records) - sum(solved)
+    assert count[0] == redone + (fast.status == "ok")  # (the last sample's record)
+    assert len(solved) == len(fast.records)
+    assert sum(solved) > 0.9 * len(fast.records)
+    _assert_same_plans(fast, slow)
+    assert max(r.clearance.rows for r in fast.records if r.clearance is not None) > 0
+
+
+def test_a_cylinder_keeps_the_given_rows_and_agrees() -> None:
+    problem = kdqp.compile_request(_pillar_request({"type": "cylinder", "radius": 0.03,
+                                                    "length": 0.6}))
+    planner = planner_of(problem)
+    assert planner._compiled is not None and planner._compiled.row_terms
+    assert planner._damper is None and not planner._compiled.fused
+    _, fast, slow, solved = _runs_problem(problem, solve_start(problem))
+    assert solved == len(fast.records)
+    _assert_same_plans(fast, slow)
+
+
+@pytest.mark.parametrize(("name", "forced"), [
+    ("paper carry, five obstacles", {25, 30, 31, 40}),  # rows held tight at 22–79
+    ("the pillar as a convex mesh", {24, 27, 28, 50}),
+])
+def test_steps_redone_in_python_mid_plan_hand_the_damper_memory_over(name: str,
+                                                                     forced: set[int]) -> None:
+    """Steps handed back to Python in the middle of a plan (forced here, one and two in a
+    row): the Python damper takes the compiled step's memory, the compiled step the
+    Python damper's after; the plan is the Python step's (held rows and all)."""
+    problem = kdqp.compile_request(_FUSED_PLANS[name]())
+    planner, reference = planner_of(problem), planner_of(problem)
+    reference._compiled = None
+    assert planner._compiled is not None and planner._compiled.fused
+    step, ran = planner._compiled.step, []
+
+    def handed_back(*args: Any, **kwargs: Any) -> Any:
+        if kwargs["index"] in forced:
+            return None
+        out = step(*args, **kwargs)
+        ran.append(out is not None)
+        return out
+
+    planner._compiled.step = handed_back  # type: ignore[method-assign]
+    q0 = solve_start(problem)
+    fast, slow = planner.run(q0), reference.run(q0)
+    _assert_same_plans(fast, slow)
+    assert sum(ran) == len(fast.records) - len(forced) - (fast.status != "ok")
+    held = [r.clearance.held for r in slow.records if r.clearance is not None]
+    assert all(held[k] and held[k + 1] for k in forced)  # the memory mattered there
+
+
+def test_steps_out_of_order_link_to_no_memory_in_both() -> None:
+    """Steps planned again out of order (step k after step k + 1, step k + 2 after step k)
+    link to no memory (it is not of the step before), the step after them to theirs,
+    compiled as in Python."""
+    problem = kdqp.compile_request(_FUSED_PLANS["paper carry, five obstacles"]())
+    planner, reference = planner_of(problem), planner_of(problem)
+    reference._compiled = None
+    q0 = solve_start(problem)
+    again = [_out_of_order(p, q0, 35) for p in (planner, reference)]
+    for a, b in zip(*again, strict=True):
+        assert a.clearance is not None and b.clearance is not None
+        assert (a.clearance.rows, a.clearance.held) == (b.clearance.rows, b.clearance.held)
+        assert abs(a.clearance.clearance - b.clearance.clearance) <= 1e-12
+        assert np.abs(a.x - b.x).max() <= 1e-12 * max(1.0, float(np.abs(b.x).max()))
+    held = [r.clearance.held for r in again[1]]
+    assert held[0] == held[1] == 0 and held[2]
+
+
+def _out_of_order(planner: Planner, q0: Any, k: int) -> list[Any]:
+    """Steps 0 … k + 1, then step k again, step k + 2, and the step after it: the records
+    of the last three."""
+    states = [planner.initial_state(q0)]
+    for _ in range(k + 2):
+        record = planner.step(states[-1])
+        assert record.next_state is not None
+        states.append(record.next_state)
+    back, ahead = planner.step(states[k]), planner.step(states[k + 2])
+    assert ahead.next_state is not None
+    return [back, ahead, planner.step(ahead.next_state)]

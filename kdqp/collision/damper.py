@@ -35,14 +35,17 @@ feature rows appear already inside ``d_i``; they serve the hard constraint).
 The bounds ``h`` (with ``ê``) and the count of tight rows are computed by the C kernel
 ``damper_terms`` of ``kdqp.collision._native`` when the model runs on the C kernels
 (:mod:`kdqp.kernels`), else by the numpy code of this module. The compiled controller
-tick computes the same rows and bounds inside its one C call
-(:meth:`kdqp.tick.CompiledStep.set_collision`, from :meth:`VelocityDamper.kernel_tables`),
-keeping the damper's memory in C; :meth:`VelocityDamper.memory` and
-:meth:`VelocityDamper.remember` hand it over when a tick is redone in Python.
+tick and the compiled planner step compute the same rows and bounds inside their one C
+call (:meth:`kdqp.tick.CompiledStep.set_collision`, from
+:meth:`VelocityDamper.kernel_tables`), keeping the damper's memory in C;
+:meth:`VelocityDamper.memory` and :meth:`VelocityDamper.remember` hand it over when a
+tick is redone in Python, and the planner lends the damper the compiled step's memory
+(:meth:`VelocityDamper.lend`), which the damper takes back the next time it evaluates.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -84,6 +87,9 @@ CORE_POLYTOPE, CORE_SEGMENT = 0, 1
 
 #: What a damper remembers of a step (:meth:`VelocityDamper.memory`).
 DamperMemory = tuple[Index, Array, Array, Array, Array, float, Array]
+#: Where a damper's memory is kept meanwhile (:meth:`VelocityDamper.lend`): gives it back
+#: with the step it is of.
+MemorySource = Callable[[], tuple[DamperMemory | None, int]]
 
 
 def distances(model: CollisionModel, context: StepContext) -> StepDistances:
@@ -110,6 +116,7 @@ class VelocityDamper(Constraint):
         self.gain = float(gain)
         self._prev: DamperMemory | None = None
         self._prev_step = -2
+        self._lent: MemorySource | None = None
         self._slot = np.zeros(0, dtype=int)  # row of each key at the previous step, or −1
         self._share_key: tuple[float, float, float, float] | None = None
         self._share = 0.0
@@ -118,6 +125,24 @@ class VelocityDamper(Constraint):
         """Forget the previous step (a new start: no second-order term is carried over)."""
         self._prev = None
         self._prev_step = -2
+        self._lent = None
+
+    def lend(self, source: MemorySource | None) -> None:
+        """Leave the memory to ``source`` (a compiled step that computed this damper's
+        rows: :meth:`kdqp.tick.CompiledStep.lent_memory`), which gives it back the next
+        time the damper evaluates or is asked for it (``None``: keep its own)."""
+        self._lent = source
+
+    def lent_to(self, source: MemorySource) -> bool:
+        """Whether the memory is left to ``source`` (the compiled step's is the newest)."""
+        return self._lent is source
+
+    def _take_back(self) -> None:
+        """Take the memory back from where it was lent (:meth:`lend`)."""
+        if self._lent is not None:
+            source, self._lent = self._lent, None
+            memory, step = source()
+            self._prev, self._prev_step = memory, step if memory is not None else -2
 
     def memory(self, step: int) -> DamperMemory | None:
         """The rows it remembers of step ``step`` (``(keys, d, J, q, h, dt, local_a)``: the
@@ -125,11 +150,13 @@ class VelocityDamper(Constraint):
         (n_joints,), bounds (m,), step length [s] and witnesses in shape a's frame (m×3)),
         or ``None`` when it remembers none of that step (for the compiled tick, which keeps
         the same memory in C: :meth:`kdqp.tick.CompiledStep.set_collision`)."""
+        self._take_back()
         return self._prev if self._prev is not None and self._prev_step == step else None
 
     def remember(self, memory: DamperMemory | None, step: int) -> None:
         """Remember ``memory`` (as :meth:`memory` gives it) as the rows of step ``step``
         (``None``: none, as after :meth:`reset`)."""
+        self._lent = None
         self._prev = memory
         self._prev_step = step if memory is not None else -2
 
@@ -212,6 +239,7 @@ class VelocityDamper(Constraint):
     def _rows(self, context: StepContext) -> tuple[Array, Array, int]:
         """The step's rows ``(G, h)``, and how many rows of the previous step its solution
         held tight; once per step context (the Newton corrections reuse them)."""
+        self._take_back()
         dist = distances(self.model, context)
         keys = _keys(dist)
         lib = self.model.native
