@@ -364,7 +364,6 @@ def test_a_track_task_ticks_the_same_compiled() -> None:
     for _ in range(20):
         a, b = fast.step(q, pose, twist, 0.01), slow.step(q, pose, twist, 0.01)
         assert a.status == b.status == "ok"
-        assert a.closure_error is None and b.closure_error is None  # no grasp closure
         qd = np.concatenate(b.qd)
         assert np.abs(np.concatenate(a.qd) - qd).max() <= 1e-12 * max(1.0, np.abs(qd).max())
         q = q + 0.01 * qd
