@@ -1810,6 +1810,23 @@ static PyObject *collision_rows_call(Step *s, PyObject *args) {
  *   for a non-finite input) nothing is written or remembered: the Python tick redoes it.
  *   Every array must be C-contiguous float64 (TypeError otherwise).
  */
+/* A carry by two or more robots: the largest gap (as kd_pose_gap) between each tool at
+ * the tick's start and tool_0 grasp_0^-1 grasp_r, where the first tool and the grasps
+ * put it (kdqp.controller.Tick.closure_error); NaN otherwise. */
+static double closure_gap(const Step *s) {
+    if (s->n_grasps < 2) {
+        return NAN;
+    }
+    double object[16], wanted[16], worst = 0.0;
+    times_inverse(s->tools, s->grasps, object);
+    for (int r = 1; r < s->n_r; r++) {
+        matmul44(object, s->grasps + 16 * r, wanted);
+        const double gap = kd_pose_gap(1, s->tools + 16 * r, wanted);
+        worst = (gap > worst || gap != gap) ? gap : worst;
+    }
+    return worst;
+}
+
 static PyObject *tick_call(Step *s, PyObject *args) {
     Py_buffer b[6], out;
     PyObject *obj[7];
@@ -1860,7 +1877,7 @@ static PyObject *tick_call(Step *s, PyObject *args) {
     }
     const double *q = b[0].buf;
     int code = STEP_FALLBACK, active = 0;
-    double task_error = NAN;
+    double task_error = NAN, closure = NAN;
     const int finite = kd_all_finite(b[0].buf, b[0].len / 8) && kd_all_finite(b[1].buf, b[1].len / 8)
                        && kd_all_finite(b[2].buf, b[2].len / 8) && kd_all_finite(b[3].buf, b[3].len / 8)
                        && kd_all_finite(b[4].buf, b[4].len / 8) && kd_all_finite(b[5].buf, b[5].len / 8);
@@ -1870,6 +1887,7 @@ static PyObject *tick_call(Step *s, PyObject *args) {
     if (finite && tick_poses(s, b[1].buf, b[2].buf, per_tool, dt) &&
         (s->coll == NULL || collide(s, q, dt, 1))) {
         task_error = kd_pose_gap(s->n_r, s->tools, s->desired);
+        closure = closure_gap(s);
         const double *speed0 = qd_prev != NULL ? qd_prev : (s->has_speed0 ? s->speed0 : NULL);
         StepInput in = {q, s->targets, s->nxt, speed0, s->has_speed1 ? s->speed1 : NULL,
                         s->has_pred ? s->pred : NULL, dt, s->previous_dt, 0, 0, 0, 0, -1};
@@ -1891,8 +1909,8 @@ static PyObject *tick_call(Step *s, PyObject *args) {
             active += fabs(s->x[i]) >= s->vmax[i] * (1.0 - 1e-9);
         }
     }
-    result = Py_BuildValue("(idiidd)", code, task_error, active, s->relaxed, s->slack,
-                           s->coll != NULL ? s->coll->clearance : NAN);
+    result = Py_BuildValue("(idiiddd)", code, task_error, active, s->relaxed, s->slack,
+                           s->coll != NULL ? s->coll->clearance : NAN, closure);
 done:
     s->m_in = 0;
     for (int i = 0; i < 6; i++) {
@@ -2048,7 +2066,7 @@ static PyMethodDef step_methods[] = {
      "itself); code 0 = solved, 1 = redo it in Python."},
     {"tick", (PyCFunction)tick_call, METH_VARARGS,
      "tick(q, pose, twist, dt, qd_previous, qd_out, G, h_rows) -> (code, task_error, "
-     "active, relaxed, slack, clearance): one "
+     "active, relaxed, slack, clearance, closure): one "
      "controller tick from the state it remembers; code 1 = redo it in Python."},
     {"kinematics", (PyCFunction)kinematics_call, METH_VARARGS,
      "kinematics(q, tools_out, screws_out, prefix_out): the kinematics at q."},

@@ -353,13 +353,14 @@ class _Protocol:
             if not isinstance(doc, dict) or doc.get("type") != "tick":
                 raise self._error(doc)
             seq = int(doc["seq"])
-            clearance = doc.get("clearance")
+            clearance, closure = doc.get("clearance"), doc.get("closure_error")
             free = doc.get("free")
             tick = Tick([np.array(v, dtype=float) for v in doc["qd"]], str(doc["status"]),
                         str(doc["message"]), float(doc["task_error"] or 0.0),
                         None if clearance is None else float(clearance),
                         [str(a) for a in doc["active"]], float(doc["time_s"]),
-                        None if free is None else np.array(free, dtype=float))
+                        None if free is None else np.array(free, dtype=float),
+                        None if closure is None else float(closure))
         if seq != self._seq:
             raise RemoteError(f"answer {seq} to tick {self._seq}", status=None,
                               kind="InvalidAnswer")

@@ -71,6 +71,10 @@ class Tick(NamedTuple):
         time_s: Wall time of the tick [s].
         free: The free virtual joints' values after the tick (n_free,) [m] or [rad]
             (chain order), or ``None`` without free joints.
+        closure_error: A carry by two or more robots: the largest gap [m] or [rad] (as
+            ``task_error``) between each measured tool and where the first robot's tool
+            and the grasps put it (``tool_0 · grasp_0⁻¹ · grasp_r``: the closure the task
+            equality holds), at the tick's start; ``None`` otherwise.
     """
 
     qd: list[Array]
@@ -81,6 +85,7 @@ class Tick(NamedTuple):
     active: Sequence[str] = ()
     time_s: float = 0.0
     free: Array | None = None
+    closure_error: float | None = None
 
 
 @dataclass(frozen=True)
@@ -168,6 +173,9 @@ class Controller:
                            for c in system.chains]
         self._free: Array | None = None
         self._grasps = system.grasp_in_object if system.kind == "carry" else []
+        #: Per robot after the first, its tool in the first robot's (grasp_0⁻¹ grasp_r).
+        self._closure = None if len(self._grasps) < 2 else np.stack(
+            [inverse(self._grasps[0]) @ g for g in self._grasps[1:]])
         self._labels = [f"{r.name} {name}" for r in system.robots for name in r.joint_names]
         planner = self.planner
         #: The compiled tick, or ``None`` (``planner.compiled_reason`` says why).
@@ -280,7 +288,8 @@ class Controller:
         if self.compiled is not None:
             self.compiled.set_state(*self._speeds, None, None, dt)
         return Tick([zeros[sl].copy() for sl in self.planner.slices], "solver_failed",
-                    message, float("nan"), None, [], time.perf_counter() - wall)
+                    message, float("nan"), None, [], time.perf_counter() - wall, None,
+                    None if self._closure is None else float("nan"))
 
     def _compiled_tick(self, q_measured: Array, target_pose: Array | Sequence[Array],
                        target_twist: Array | Sequence[Array], dt: float,
@@ -301,10 +310,10 @@ class Controller:
                 clearance = None if record is None else record.clearance
                 g, h = stacked_rows(compiled.row_terms, context) or (_EMPTY, _EMPTY)
         try:  # float64 arrays go in as they are
-            code, error, active, relaxed, slack, fused_clearance = compiled.tick(
+            code, error, active, relaxed, slack, fused_clearance, closure = compiled.tick(
                 q_measured, target_pose, target_twist, dt, held, qd, g, h)
         except TypeError:
-            code, error, active, relaxed, slack, fused_clearance = compiled.tick(*(
+            code, error, active, relaxed, slack, fused_clearance, closure = compiled.tick(*(
                 np.ascontiguousarray(v, dtype=float) for v in (q_measured, target_pose,
                                                                target_twist)), float(dt),
                 np.ascontiguousarray(held, dtype=float), qd, g, h)
@@ -317,7 +326,8 @@ class Controller:
             np.abs(qd) >= self._vmax * (1 - 1e-9))] if active else []
         status, message = ("relaxed", _relaxed_message(slack)) if relaxed else ("ok", "")
         return Tick([qd[sl] for sl in self.planner.slices], status, message, error,
-                    clearance, labels, time.perf_counter() - wall)
+                    clearance, labels, time.perf_counter() - wall, None,
+                    None if self._closure is None else closure)
 
     def _recall(self) -> None:
         """Take the compiled tick's memory for a tick redone in Python (with the damper's
@@ -434,7 +444,13 @@ class Controller:
         message = record.message if record.status != "relaxed" else \
             _relaxed_message(record.slack)
         return Tick(qd, record.status, message, sample_error(tools, desired), clearance,
-                    active, time.perf_counter() - wall)
+                    active, time.perf_counter() - wall, None, self._closure_error(tools))
+
+    def _closure_error(self, tools: Array) -> float | None:
+        """:attr:`Tick.closure_error` of the measured tool poses (R×4×4, world)."""
+        if self._closure is None:
+            return None
+        return sample_error(tools[1:], tools[0] @ self._closure)
 
     def follow(self, trajectory: PoseTrajectory | Sequence[PoseTrajectory], q0: Array,
                dt: float | None = None) -> Followed:

@@ -267,7 +267,8 @@ class CompiledStep:
 
     Attributes:
         tick: The controller's tick, ``tick(q, pose, twist, dt, qd_previous, qd_out, G,
-            h) -> (code, task_error, active, relaxed, slack, clearance)``: the step from ``q``
+            h) -> (code, task_error, active, relaxed, slack, clearance, closure)``: the
+            step from ``q``
             (n_joints,) towards
             ``exp(dt · twist) · pose · grasp_r`` (carry: ``pose`` 4×4 and ``twist`` (6,);
             track: one pose (R×4×4) and twist (R×6) per tool), with the previous speeds,
@@ -276,10 +277,12 @@ class CompiledStep:
             ``h``: the rows of :attr:`row_terms` (empty arrays: none; always empty after
             :meth:`set_collision`, when the tick computes them and answers the clearance
             [m] as a sixth value, else NaN). Writes
-            the speeds to ``qd_out`` and returns code 0, the task error at ``q`` and the
-            count of joints at their speed limit; code 1 (nothing written or remembered):
-            redo the tick in Python (:meth:`state` and :meth:`set_state` carry the memory
-            across). Bound to the C method itself, so a tick costs one call.
+            the speeds to ``qd_out`` and returns code 0, the task error at ``q``, the
+            count of joints at their speed limit and (a carry by two or more robots, else
+            NaN) the closure error at ``q`` (:attr:`kdqp.controller.Tick.closure_error`);
+            code 1 (nothing written or remembered): redo the tick in Python
+            (:meth:`state` and :meth:`set_state` carry the memory across). Bound to the C
+            method itself, so a tick costs one call.
     """
 
     def __init__(self, group: RobotGroup, layout: EqualityLayout, settings: SolverConfig,

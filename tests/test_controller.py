@@ -231,3 +231,44 @@ def test_one_unreachable_target_is_relaxed_and_the_ticks_recover() -> None:
     assert statuses[300] == "relaxed"
     assert set(statuses[:300]) == {"ok"} and set(statuses[320:]) == {"ok"}
     assert max(errors[400:]) <= 1e-4
+
+
+def _relative_closure(problem: kdqp.PlanProblem, q: np.ndarray) -> float:
+    """The closure error by relative poses: ``tool_0⁻¹ tool_r`` against
+    ``grasp_0⁻¹ grasp_r`` (position gap [m] and ‖ΔR‖_F/√2 [rad], the larger)."""
+    from kdqp.robot import RobotGroup
+    from kdqp.se3 import inverse
+
+    tools = RobotGroup(problem.system.robots).kinematics(q)[0]
+    grasps = problem.system.grasp_in_object
+    worst = 0.0
+    for r in range(1, len(tools)):
+        actual = inverse(tools[0]) @ tools[r]
+        wanted = inverse(grasps[0]) @ grasps[r]
+        worst = max(worst, float(np.linalg.norm(actual[:3, 3] - wanted[:3, 3])),
+                    float(np.linalg.norm(actual[:3, :3] - wanted[:3, :3]) / np.sqrt(2.0)))
+    return worst
+
+
+def test_ticks_report_the_closure_error_of_the_measured_state(paper_plan) -> None:
+    """On the plan the grasp closure holds (≤ 1e-8); one robot's joints moved by 1 mrad
+    open it, and the tick reports the gap an independent relative-pose computation finds,
+    compiled and in Python alike."""
+    plan, problem = paper_plan
+    q = np.hstack([r.q[5] for r in plan.robots])
+    traj = _object_trajectory(problem)
+    pose, twist = traj.poses(plan.t[5])[0], traj.twists(plan.t[5])[0]
+    compiled = Controller(_description())
+    with kernels.use("numpy"):
+        python = Controller(_description())
+    assert compiled.compiled is not None and python.compiled is None
+    on_plan = compiled.step(q, pose, twist, 0.01)
+    assert on_plan.closure_error is not None and on_plan.closure_error <= 1e-8
+    moved = q.copy()
+    moved[-3:] += 1e-3
+    expected = _relative_closure(problem, moved)
+    assert expected > 1e-4
+    for controller in (compiled, python):
+        controller.reset()
+        tick = controller.step(moved, pose, twist, 0.01)
+        assert tick.closure_error == pytest.approx(expected, rel=1e-9)

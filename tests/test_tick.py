@@ -364,6 +364,7 @@ def test_a_track_task_ticks_the_same_compiled() -> None:
     for _ in range(20):
         a, b = fast.step(q, pose, twist, 0.01), slow.step(q, pose, twist, 0.01)
         assert a.status == b.status == "ok"
+        assert a.closure_error is None and b.closure_error is None  # no grasp closure
         qd = np.concatenate(b.qd)
         assert np.abs(np.concatenate(a.qd) - qd).max() <= 1e-12 * max(1.0, np.abs(qd).max())
         q = q + 0.01 * qd
@@ -418,7 +419,7 @@ def test_a_tick_takes_lists_too() -> None:
 
 
 # -- the tick's own collision rows (CompiledStep.set_collision) ---------------------------
-_HANDED_BACK = (1, float("nan"), 0, 0, 0.0, float("nan"))  # a tick C hands to Python
+_HANDED_BACK = (1, float("nan"), 0, 0, 0.0, float("nan"), float("nan"))  # C hands it back
 
 
 def _same_memory(a: Any, b: Any) -> None:

@@ -179,3 +179,21 @@ def test_the_client_refuses_a_twist_of_the_wrong_size_and_takes_any_number_type(
     given = parse_binary_tick(ints, 14, 1, True)
     assert np.array_equal(given.q, np.arange(14.0)) and np.array_equal(given.poses[0], np.eye(4))
     assert np.array_equal(given.twists[0], [0, 0, 0, 1, 2, 3])
+
+
+@pytest.mark.parametrize("closure", [None, 2.5e-9])
+def test_the_closure_error_travels_in_both_framings(closure: float | None) -> None:
+    """``closure_error`` (None for a track task) comes back as sent, binary and JSON."""
+    from kdqp.service.routes.control import json_answer
+
+    labels = [f"r{i} j{k}" for i in range(2) for k in range(2)]
+    tick = Tick([np.array([0.1, 0.2]), np.array([0.3, 0.4])], "ok", "", 1e-7, 0.02, [],
+                1e-5, None, closure)
+    back, _ = unpack_answer(binary_answer(tick, 3, labels), [2, 2], labels)
+    assert back.closure_error == closure and back.task_error == 1e-7
+    assert back.clearance == 0.02 and back.time_s == 1e-5
+    doc = json.loads(json_answer(tick, 3))
+    assert doc["closure_error"] == closure and doc["task_error"] == 1e-7
+    codec = _codec("json", joints=(2, 2))
+    codec._seq = 3
+    assert codec._decode(json_answer(tick, 3)).closure_error == closure

@@ -146,7 +146,7 @@ log = logging.getLogger("kdqp.service")
 router = APIRouter(prefix="/v1", tags=["control"])
 
 #: Version of the message formats (``protocol`` of the ready message, binary header byte 4).
-PROTOCOL = 1
+PROTOCOL = 2
 #: First bytes of every binary message.
 MAGIC = b"KDQP"
 #: The binary header: magic, version, kind, flags/status, n, T/A, seq.
@@ -170,7 +170,7 @@ _ZERO_TWIST = [0.0] * 6
 _IDENTITY = [0.0, 0.0, 0.0, 1.0]
 _STATUS_CODES = {name: code for code, name in enumerate(STATUSES)}
 #: The float64 values that start a binary answer: task_error, clearance, time_s.
-_ANSWER_HEAD = struct.Struct("<3d")
+_ANSWER_HEAD = struct.Struct("<4d")
 _NUMBERS = frozenset({float, int})  # JSON numbers (not bool, str, None, lists)
 
 
@@ -424,6 +424,7 @@ def json_answer(tick: Tick, seq: int, speeds: list[list[float]] | None = None) -
                            "qd": [v.tolist() for v in tick.qd] if speeds is None else speeds,
                            "status": tick.status, "message": tick.message,
                            "task_error": _number(tick.task_error),
+                           "closure_error": _number(tick.closure_error),
                            "clearance": _number(tick.clearance), "active": list(tick.active),
                            "time_s": tick.time_s}
     if tick.free is not None:
@@ -447,7 +448,8 @@ def binary_answer(tick: Tick, seq: int, labels: Sequence[str],
     qd = [x for v in (speeds if speeds is not None else [v.tolist() for v in tick.qd])
           for x in v]
     clearance = math.nan if tick.clearance is None else tick.clearance
-    values = [tick.task_error, clearance, tick.time_s, *qd,
+    closure = math.nan if tick.closure_error is None else tick.closure_error
+    values = [tick.task_error, closure, clearance, tick.time_s, *qd,
               *(() if tick.free is None else tick.free.tolist()), *active]
     status = _STATUS_CODES.get(tick.status, OTHER_STATUS)
     return HEADER.pack(MAGIC, PROTOCOL, KIND_ANSWER, status, len(qd), len(active), seq) + \
@@ -504,7 +506,7 @@ def unpack_answer(data: bytes, robot_joints: Sequence[int], labels: Sequence[str
     magic, version, kind, status, n, active, seq = HEADER.unpack_from(data)
     if magic != MAGIC or version != PROTOCOL or kind != KIND_ANSWER:
         raise ValueError("not a kdqp control answer")
-    task_error, clearance, time_s = _ANSWER_HEAD.unpack_from(data, HEADER.size)
+    task_error, closure, clearance, time_s = _ANSWER_HEAD.unpack_from(data, HEADER.size)
     start = HEADER.size + _ANSWER_HEAD.size
     end = start + 8 * (n + n_free + active)
     if len(data) < end:
@@ -520,7 +522,7 @@ def unpack_answer(data: bytes, robot_joints: Sequence[int], labels: Sequence[str
     message = bytes(data[end:]).decode(errors="replace")
     name = STATUSES[status] if status < len(STATUSES) else (message.split(":")[0] or "other")
     return Tick(qd, name, message, task_error, None if math.isnan(clearance) else clearance,
-                names, time_s, free), seq
+                names, time_s, free, None if math.isnan(closure) else closure), seq
 
 
 # --------------------------------------------------------------------------- sessions
