@@ -261,11 +261,13 @@ def test_bad_buffers_are_refused_not_read() -> None:
 # -- the controller's compiled tick -------------------------------------------------------
 def _controllers(description: dict[str, Any], relax: bool = True
                  ) -> tuple[Controller, Controller]:
-    """The same controller with its tick compiled and with the Python tick."""
+    """The same controller with its tick compiled and with the Python tick (the planner's
+    Python step, nothing compiled: the reference)."""
     fast = Controller(copy.deepcopy(description), relax=relax)
     slow = Controller(copy.deepcopy(description), relax=relax)
     assert fast.compiled is not None
     slow.compiled = None
+    slow.planner._compiled = None  # (the planner's step too: all Python)
     return fast, slow
 
 
