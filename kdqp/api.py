@@ -107,18 +107,16 @@ def _run_given(problem: PlanProblem, q0: Array, progress: ProgressCallback | Non
         planned, excess = lower, export_excess(problem, result)
         if excess.ratio < best[1].ratio:
             best = (result, excess)
-    return _with_export_excess(best[0], best[1].ratio)
+    return _noted(best[0], best[1].ratio)
 
 
-def _with_export_excess(result: PlanResult, ratio: float) -> PlanResult:
-    """``result`` with ``diagnostics.export_excess`` (``ratio − 1``: its export's excess
-    over the limits, interpolated as a controller does); an ``ok`` plan whose export passes
-    a limit says so in its message (:func:`kdqp.timing.export_note`)."""
-    update: dict[str, Any] = {"diagnostics": result.diagnostics.model_copy(
-        update={"export_excess": max(ratio - 1.0, 0.0)})}
+def _noted(result: PlanResult, ratio: float) -> PlanResult:
+    """``result``, whose export passes its limits by ``ratio`` (``1 +`` the largest of its
+    ``diagnostics.export_excess``): an ``ok`` plan whose export passes one says so in its
+    message (:func:`kdqp.timing.export_note`)."""
     if ratio > 1.0 and result.status == "ok":
-        update["message"] = export_note(ratio)
-    return result.model_copy(update=update)
+        return result.model_copy(update={"message": export_note(ratio)})
+    return result
 
 
 def _stopped_at_start(first: PlanOutput, message: str) -> PlanOutput:
@@ -168,5 +166,5 @@ def _run_timed(problem: PlanProblem, q0: Array, progress: ProgressCallback | Non
             break
         share = lower
     if kept is None:
-        return _with_export_excess(result, export_ratio(problem, result))
-    return _with_export_excess(*kept)
+        return _noted(result, export_ratio(problem, result))
+    return _noted(*kept)

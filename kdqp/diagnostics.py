@@ -19,6 +19,7 @@ import numpy as np
 
 from kdqp.collision import build_model
 from kdqp.compile import PlanProblem, compile_request
+from kdqp.export import JointLimits, samples_of, spline_excess, worst_excess
 from kdqp.planner import PlanOutput, StepRecord
 from kdqp.schemas import Diagnostics, PlanRequest, PlanResult, RobotTrajectory
 from kdqp.se3 import Array, inverse, pose_gaps
@@ -200,6 +201,7 @@ def to_result(problem: PlanProblem, out: PlanOutput, task_time: Array | None = N
         "sample_task_error_m": task_m.tolist(), "sample_closure_error_m": clo_m.tolist(),
         "delay_s": delay, **_limit_figures(system, out), **_step_figures(out.records, out),
         **_motion_figures(system, out, qdd, jerk), "setup_time_s": problem.setup_time,
+        "export_excess": _export_excess(system, out, qdd),
         "max_hull_error_m": _hull_error(problem.request)}
     if problem.solver.method == "qp":
         figures.update(_recorded_clearance(out.records, out))
@@ -224,6 +226,22 @@ def to_result(problem: PlanProblem, out: PlanOutput, task_time: Array | None = N
         status=cast(PlanStatus, status), message=message, t=out.times.tolist(), robots=robots,
         task_time=task.tolist(), failed_step=out.failed_step,
         diagnostics=Diagnostics.model_construct(**figures))
+
+
+def _export_excess(system: System, out: PlanOutput, qdd: Array) -> dict[str, float]:
+    """``diagnostics.export_excess``: the largest relative excess of each kind over the
+    robots' limits of the plan's export interpolated as a controller does
+    (:func:`kdqp.export.spline_excess` of :func:`kdqp.export.samples_of` the arrays, the
+    same samples :func:`kdqp.export.robot_samples` reads from the result)."""
+    found = []
+    if out.times.size >= 2:
+        for robot, sl in zip(system.robots, system.joint_slices, strict=True):
+            s = samples_of(robot.name, robot.joint_names, out.times, out.q[:, sl],
+                           out.qd[:, sl], qdd[:, sl])
+            found.append(spline_excess(s.t, s.positions, s.velocities, JointLimits.of(robot)))
+    e = worst_excess(found)
+    return {"position": e.position, "velocity": e.velocity, "acceleration": e.acceleration,
+            "jerk": e.jerk}
 
 
 def _pinv_clearance(problem: PlanProblem, q: Array) -> dict[str, Any]:

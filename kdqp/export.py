@@ -49,7 +49,7 @@ import io
 import math
 import re
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -189,11 +189,24 @@ def robot_samples(result: Any, robot: str | int | None = None) -> RobotSamples:
     qdd = getattr(traj, "qdd", None)
     if qdd is not None and np.shape(qdd) != q.shape:
         qdd = None
+    return samples_of(str(traj.name), getattr(traj, "joint_names", None), t, q, qd, qdd)
+
+
+def samples_of(name: str, joint_names: Sequence[str] | None, t: Array, q: Array, qd: Array,
+               qdd: Any) -> RobotSamples:
+    """The exported samples of one robot's trajectory (:func:`robot_samples` of a result).
+
+    Args:
+        name: Robot name. joint_names: One per joint, or ``None`` (``joint_1…``).
+        t: (K,) sample times [s]. q, qd: (K, n) positions and held speeds.
+        qdd: (K, n) accelerations of the held speeds, or ``None`` (both ends then
+            not-a-knot).
+    """
     v, a = sample_derivatives(export_times(t), q, *_end_speeds(t, qd, qdd))
-    names = getattr(traj, "joint_names", None)
-    if not names or len(names) != q.shape[1]:
+    names = list(joint_names) if joint_names else []
+    if len(names) != q.shape[1]:
         names = [f"joint_{j + 1}" for j in range(q.shape[1])]
-    return RobotSamples(str(traj.name), [str(n) for n in names], export_times(t), q, v, a)
+    return RobotSamples(name, [str(n) for n in names], export_times(t), q, v, a)
 
 
 def duration(seconds: float) -> dict[str, int]:
@@ -560,27 +573,44 @@ def _inside(tau: Array, h: Array) -> NDArray[np.bool_]:
 
 def _piece_peaks(h: Array, q: Array, v: Array, c2: Array, c3: Array
                  ) -> tuple[list[Array], list[Array], list[Array], Array]:
-    """Candidate positions and speeds of the pieces (each (K−1, n), NaN: none), the
-    accelerations at both ends and the jerk of each piece."""
+    """Candidate positions and speeds of the pieces (each (K−1, n); the piece's start
+    value where a piece has no such critical point), the accelerations at both ends and
+    the jerk of each piece."""
     q0, v0 = q[:-1], v[:-1]
     with np.errstate(divide="ignore", invalid="ignore"):
         tau_v = -c2 / (3.0 * c3)  # speed extremum (acceleration zero)
         disc = np.sqrt(c2 * c2 - 3.0 * c3 * v0)
         roots = [(-c2 + disc) / (3.0 * c3), (-c2 - disc) / (3.0 * c3),
                  np.where(c3 == 0.0, -v0 / (2.0 * c2), np.nan)]
-    speeds = [np.where(_inside(tau_v, h), v0 + tau_v * (2.0 * c2 + 3.0 * c3 * tau_v),
-                       np.nan)]
-    positions = [np.where(_inside(r, h), q0 + r * (v0 + r * (c2 + r * c3)), np.nan)
+    speeds = [np.where(_inside(tau_v, h), v0 + tau_v * (2.0 * c2 + 3.0 * c3 * tau_v), v0)]
+    positions = [np.where(_inside(r, h), q0 + r * (v0 + r * (c2 + r * c3)), q0)
                  for r in roots]
     accels = [2.0 * c2, 2.0 * c2 + 6.0 * c3 * h]
     return positions, speeds, accels, 6.0 * c3
 
 
-def _relative(values: Array, limit: Array) -> Array:
-    """``(|values| − limit) / limit`` per joint (−inf where unlimited or NaN)."""
-    with np.errstate(invalid="ignore", divide="ignore"):
-        rel = (np.abs(values) - limit) / limit
-    return np.where(np.isfinite(rel), rel, -np.inf)
+def _largest(arrays: list[Array], relative: Callable[[Array], Array], t: Array
+             ) -> tuple[float, tuple[int, float]]:
+    """The largest of ``relative(x)`` over the arrays (0 if none is positive), and its
+    ``(joint, time)``: a sample's, or the start of an interval's."""
+    best, place = 0.0, (0, float(t[0]))
+    for values in arrays:
+        rel = relative(values)
+        if rel.size == 0:
+            continue
+        k = np.unravel_index(int(np.argmax(rel)), rel.shape)
+        if rel[k] > best:
+            best, place = float(rel[k]), (int(k[-1]), float(t[k[0]]))
+    return best, place
+
+
+def worst_excess(excesses: Sequence[LimitExcess]) -> LimitExcess:
+    """The largest figure of each kind among ``excesses`` (zeros for none)."""
+    def worst(kind: str) -> float:
+        return max((float(getattr(e, kind)) for e in excesses), default=0.0)
+
+    return LimitExcess(worst("position"), worst("velocity"), worst("acceleration"),
+                       worst("jerk"))
 
 
 def spline_excess(t: Array, q: Array, v: Array, limits: JointLimits) -> LimitExcess:
@@ -601,32 +631,33 @@ def spline_excess(t: Array, q: Array, v: Array, limits: JointLimits) -> LimitExc
     """
     h, c2, c3 = _hermite_pieces(t, q, v)
     positions, speeds, accels, jerk = _piece_peaks(h, q, v, c2, c3)
-    width = limits.upper - limits.lower
-    with np.errstate(invalid="ignore"):
-        pos = [np.maximum(limits.lower - x, x - limits.upper) / width for x in [q, *positions]]
-    candidates = {
-        "position": [np.where(np.isfinite(x), x, -np.inf) for x in pos],
-        "velocity": [_relative(x, limits.max_velocity) for x in [v, *speeds]],
-        "acceleration": [_relative(x, limits.max_acceleration) for x in accels],
-        "jerk": [] if limits.max_jerk is None else [_relative(jerk, limits.max_jerk)],
-    }
-    figures: dict[str, float] = {}
-    worst: dict[str, tuple[int, float]] = {}
-    for name, arrays in candidates.items():
-        best, place = 0.0, (0, float(t[0]))
-        for values in arrays:
-            k = np.unravel_index(int(np.argmax(values)), values.shape)
-            if values[k] > best:
-                best, place = float(values[k]), (int(k[-1]), float(t[k[0]]))
-        figures[name], worst[name] = best, place
-    return LimitExcess(figures["position"], figures["velocity"], figures["acceleration"],
-                       figures["jerk"], worst)
+    bounded = np.isfinite(limits.upper - limits.lower)
+    lower, upper = limits.lower[bounded], limits.upper[bounded]
+    jerk_limit = (np.full(q.shape[1], math.inf) if limits.max_jerk is None
+                  else limits.max_jerk)
+
+    def position(x: Array) -> Array:
+        x = x[:, bounded]
+        return np.maximum(lower - x, x - upper) / (upper - lower)
+
+    def over(limit: Array) -> Callable[[Array], Array]:
+        cols = np.isfinite(limit)
+        scale = 1.0 / limit[cols]
+        return lambda x: np.abs(x[:, cols]) * scale - 1.0
+
+    figures = {"position": _largest([q, *positions], position, t),
+               "velocity": _largest([v, *speeds], over(limits.max_velocity), t),
+               "acceleration": _largest(accels, over(limits.max_acceleration), t),
+               "jerk": _largest([jerk], over(jerk_limit), t)}
+    return LimitExcess(figures["position"][0], figures["velocity"][0],
+                       figures["acceleration"][0], figures["jerk"][0],
+                       {name: place for name, (_, place) in figures.items()})
 
 
 __all__ = [
     "MSGTYPE", "REST_SPEED", "JointLimits", "LimitExcess", "RobotSamples", "check_limits",
     "duration", "export_times", "from_ros_message", "interpolants", "interpolate",
-    "robot_samples", "sample_derivatives", "spline_excess", "to_csv",
+    "robot_samples", "sample_derivatives", "samples_of", "spline_excess", "to_csv",
     "to_joint_trajectories", "to_joint_trajectory", "to_ros_message", "topic_name",
-    "write_rosbag",
+    "worst_excess", "write_rosbag",
 ]

@@ -620,10 +620,11 @@ class Diagnostics(BaseModel):
     peak_jerk_ratio: list[list[float | None]] = Field(
         default_factory=list, description="Per robot and joint, peak jerk over its limit "
         "(null: no limit).")
-    export_excess: float | None = Field(
+    export_excess: dict[str, float] | None = Field(
         None, description="The export (PlanResult.to_joint_trajectory) interpolated as a "
-        "controller does, cubic or quintic: its largest relative excess over a position, "
-        "speed, acceleration or jerk limit (0: within every limit; null: not measured).")
+        "controller does, cubic or quintic: its largest relative excess over the position, "
+        "velocity, acceleration and jerk limits, by kind ({'position', 'velocity', "
+        "'acceleration', 'jerk'}; 0: within every such limit; null: not measured).")
 
 
 class PlanResult(BaseModel):

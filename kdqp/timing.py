@@ -61,6 +61,7 @@ from kdqp.export import (
     robot_samples,
     sample_derivatives,
     spline_excess,
+    worst_excess,
 )
 from kdqp.interpolation import (
     ArcTiming,
@@ -468,28 +469,24 @@ def fitted_timing(problem: PlanProblem, path: PathSamples, share: float,
     return timing
 
 
-def _worst(excesses: list[LimitExcess]) -> LimitExcess:
-    """The largest figure of each kind among ``excesses`` (zeros for none)."""
-    def worst(kind: str) -> float:
-        return max((float(getattr(e, kind)) for e in excesses), default=0.0)
-
-    return LimitExcess(worst("position"), worst("velocity"), worst("acceleration"),
-                       worst("jerk"))
-
-
 def export_excess(problem: PlanProblem, result: Any) -> LimitExcess:
     """How far past its limits the export of a plan runs when a controller interpolates it
     (step 4): the largest relative excess of position, speed, acceleration and jerk over
     every robot's joints (:func:`kdqp.export.check_limits`' figures, computed in closed
     form by :func:`kdqp.export.spline_excess`: the quintic and the cubic interpolants run
-    the same spline)."""
+    the same spline): the result's ``diagnostics.export_excess`` where it has it
+    (measured from the planner's arrays), else measured from the result."""
+    figures = getattr(getattr(result, "diagnostics", None), "export_excess", None)
+    if isinstance(figures, dict):
+        return LimitExcess(float(figures["position"]), float(figures["velocity"]),
+                           float(figures["acceleration"]), float(figures["jerk"]))
     found = []
     for i, robot in enumerate(problem.system.robots):
         samples = robot_samples(result, i)
         if samples.t.size >= 2:
             found.append(spline_excess(samples.t, samples.positions, samples.velocities,
                                        JointLimits.of(robot)))
-    return _worst(found)
+    return worst_excess(found)
 
 
 def export_ratio(problem: PlanProblem, result: Any) -> float:
@@ -534,7 +531,7 @@ def predicted_excess(problem: PlanProblem, path: PathSamples, timing: TimeLaw
         rest = np.zeros(cols.stop - cols.start)
         v, _ = sample_derivatives(exported, q[:, cols], rest, rest)
         found.append(spline_excess(exported, q[:, cols], v, JointLimits.of(robot)))
-    return _worst(found)
+    return worst_excess(found)
 
 
 def slowed_to_export(problem: PlanProblem, path: PathSamples, timing: TimeLaw) -> TimeLaw:

@@ -270,7 +270,7 @@ def test_a_given_export_past_a_limit_is_planned_again_within_it() -> None:
     assert result.message == ""
     assert_follows(req, result, at_rest=True, spin_free=True)
     assert _interpolated_excess(req, result) <= EXCESS
-    assert result.diagnostics.export_excess == 0.0
+    assert set(result.diagnostics.export_excess.values()) == {0.0}
     assert max(result.diagnostics.peak_acceleration_ratio[0]) > 0.9  # still close to it
 
 
@@ -284,7 +284,14 @@ def test_a_given_export_the_task_keeps_past_a_limit_is_named() -> None:
     excess = _interpolated_excess(req, result)
     assert excess > 0.0
     assert f"passes one by {100.0 * excess:.3g} %" in result.message
-    assert result.diagnostics.export_excess == pytest.approx(excess, rel=1e-6)
+    figures = result.diagnostics.export_excess
+    assert max(figures.values()) == pytest.approx(excess, rel=1e-6)
+    assert figures["acceleration"] == max(figures.values())  # it is the acceleration's
+    # and the figures are those measured from the returned result itself
+    problem = kdqp.compile_request(req)
+    bare = result.model_copy(update={"diagnostics": result.diagnostics.model_copy(
+        update={"export_excess": None})})
+    assert timing.export_excess(problem, bare).acceleration == figures["acceleration"]
 
 
 def test_braking_starts_early_enough_near_a_position_limit() -> None:

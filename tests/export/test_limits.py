@@ -79,7 +79,7 @@ def test_interpolated_export_keeps_every_limit(plans, name: str, mode: str, kind
     req, result = plans[name, mode]
     excess = worst_excess(req, result, kind == "quintic")
     assert max(excess.values()) <= EXCESS, excess
-    assert result.diagnostics.export_excess == 0.0 and result.message == ""
+    assert max(result.diagnostics.export_excess.values()) == 0.0 and result.message == ""
 
 
 def test_the_limits_are_used(plans) -> None:
