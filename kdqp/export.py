@@ -582,9 +582,11 @@ def _piece_peaks(h: Array, q: Array, v: Array, c2: Array, c3: Array
         disc = np.sqrt(c2 * c2 - 3.0 * c3 * v0)
         roots = [(-c2 + disc) / (3.0 * c3), (-c2 - disc) / (3.0 * c3),
                  np.where(c3 == 0.0, -v0 / (2.0 * c2), np.nan)]
-    speeds = [np.where(_inside(tau_v, h), v0 + tau_v * (2.0 * c2 + 3.0 * c3 * tau_v), v0)]
-    positions = [np.where(_inside(r, h), q0 + r * (v0 + r * (c2 + r * c3)), q0)
-                 for r in roots]
+        # (evaluated everywhere, kept inside the pieces only)
+        speeds = [np.where(_inside(tau_v, h), v0 + tau_v * (2.0 * c2 + 3.0 * c3 * tau_v),
+                           v0)]
+        positions = [np.where(_inside(r, h), q0 + r * (v0 + r * (c2 + r * c3)), q0)
+                     for r in roots]
     accels = [2.0 * c2, 2.0 * c2 + 6.0 * c3 * h]
     return positions, speeds, accels, 6.0 * c3
 
