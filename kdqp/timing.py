@@ -1,6 +1,8 @@
 """Timing of a task along its path: ``given``, ``optimal`` and ``scaled`` (TOPP-RA).
 
-``given`` keeps the waypoint times. The two others keep the *path* of the task and choose
+``given`` keeps the waypoint times (its export is checked too: where it passes a limit the
+plan is made again with that limit lowered by the excess, :func:`tightened`). The two
+others keep the *path* of the task and choose
 its timing ``s(t)`` (``s``: the task trajectory's own time, or its length for untimed
 waypoints):
 
@@ -35,12 +37,13 @@ waypoints):
    :class:`~kdqp.interpolation.SlowedTiming`), which spares a second timing in step 4.
 4. **Export check.** The plan's export (:mod:`kdqp.export`: the C² spline through the
    returned positions, which a controller's cubic and quintic interpolation both run) is
-   measured against every limit, densely and at its analytic extrema
-   (:func:`export_ratio`); while it passes one, the path is retimed with the share lowered
-   by the excess (:func:`next_share`; at most :data:`MAX_TIMINGS` timings, never below
-   :data:`MIN_SHARE`). So a returned ``ok`` plan's export keeps every limit when
-   interpolated, unless no share gets there (then the last ``ok`` plan is returned, its
-   message naming the excess: :func:`export_note`).
+   measured against every limit at its peaks, in closed form (:func:`export_ratio` of
+   ``diagnostics.export_excess``, :func:`kdqp.export.spline_excess`); while it passes
+   one, the path is retimed with the share lowered by the excess (:func:`next_share`; at
+   most :data:`MAX_TIMINGS` timings, never below :data:`MIN_SHARE`). So a returned
+   ``ok`` plan's export keeps every limit when interpolated, unless no share gets there
+   (then the last ``ok`` plan is returned, its message naming the excess:
+   :func:`export_note`).
 """
 
 from __future__ import annotations
