@@ -38,7 +38,6 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from kdqp.api import planner_of
-from kdqp.collision.damper import VelocityDamper
 from kdqp.collision.geometry import CollisionError
 from kdqp.compile import PlanProblem, compile_request, robot_from_spec
 from kdqp.equality import sample_error
@@ -49,7 +48,7 @@ from kdqp.schemas import PlanRequest, Pose, RobotSpec
 from kdqp.se3 import Array, exp6, inverse, log6
 from kdqp.system import tool_node
 from kdqp.terms import Remembers, StepContext
-from kdqp.tick import CompiledStep, stacked_rows
+from kdqp.tick import CompiledStep, sole_damper, stacked_rows
 
 __all__ = ["Controller", "Followed", "Tick"]
 
@@ -185,11 +184,10 @@ class Controller:
                               self._grasps, corrects=planner.corrects, relax=self.relax,
                               slack_columns=planner.slack_columns)
         self._vmax = planner.group.limits[2]
-        rows = () if self.compiled is None else self.compiled.row_terms
         #: The compiled tick's one velocity damper, also the source of the clearance (its
         #: rows and the clearance in one call).
-        self._damper = rows[0] if len(rows) == 1 and rows[0] is planner.clearance_source \
-            and isinstance(rows[0], VelocityDamper) else None
+        self._damper = None if self.compiled is None else sole_damper(
+            self.compiled.row_terms, planner.clearance_source)
         if self.compiled is not None and self._damper is not None:  # its rows in the tick
             self.compiled.set_collision(self._damper, planner.slices)
         self.reset()
@@ -278,15 +276,11 @@ class Controller:
     def _failed_tick(self, message: str, dt: float, wall: float) -> Tick:
         """A ``solver_failed`` tick answering zero speeds, remembered as a failed tick is
         (:meth:`_remember`)."""
-        if self.compiled is not None:
-            speed0, _, _, _, _ = self.compiled.state()
-            self._speeds = (speed0, self._speeds[1])
-        zeros = np.zeros(self.planner.n_joints)
-        self._speeds = (zeros, self._speeds[0])
-        self._predicted = self._previous = None
-        self._previous_dt, self._k = dt, self._k + 1
+        held = self._speeds[0] if self.compiled is None else self.compiled.state()[0]
+        self._stopped(held, dt)
         if self.compiled is not None:
             self.compiled.set_state(*self._speeds, None, None, dt)
+        zeros = np.zeros(self.planner.n_joints)
         return Tick([zeros[sl].copy() for sl in self.planner.slices], "solver_failed",
                     message, float("nan"), None, [], time.perf_counter() - wall, None,
                     None if self._closure is None else float("nan"))
@@ -411,9 +405,15 @@ class Controller:
             self._speeds = nxt_state.speeds
             if self.planner.system.n_free:
                 self._free = nxt_state.free
+            self._previous_dt, self._k = dt, self._k + 1
         else:
-            self._speeds = (np.zeros(self.planner.n_joints), speeds[0])
-            self._predicted = self._previous = None
+            self._stopped(speeds[0], dt)
+
+    def _stopped(self, held: Array | None, dt: float) -> None:
+        """Carry a failed tick of ``dt`` [s] to the next: the zero speeds it answered (the
+        robot was told to stop), after the ``held`` ones."""
+        self._speeds = (np.zeros(self.planner.n_joints), held)
+        self._predicted = self._previous = None
         self._previous_dt, self._k = dt, self._k + 1
 
     def _chain_poses(self, target_pose: Array | Sequence[Array]) -> list[Array | None]:

@@ -19,7 +19,7 @@ import numpy as np
 
 from kdqp.collision import build_model
 from kdqp.compile import PlanProblem, compile_request
-from kdqp.export import JointLimits, samples_of, spline_excess, worst_excess
+from kdqp.export import JointLimits, samples_excess, samples_of
 from kdqp.planner import PlanOutput, StepRecord
 from kdqp.schemas import Diagnostics, PlanRequest, PlanResult, RobotTrajectory
 from kdqp.se3 import Array, inverse, pose_gaps
@@ -231,17 +231,12 @@ def to_result(problem: PlanProblem, out: PlanOutput, task_time: Array | None = N
 def _export_excess(system: System, out: PlanOutput, qdd: Array) -> dict[str, float]:
     """``diagnostics.export_excess``: the largest relative excess of each kind over the
     robots' limits of the plan's export interpolated as a controller does
-    (:func:`kdqp.export.spline_excess` of :func:`kdqp.export.samples_of` the arrays, the
-    same samples :func:`kdqp.export.robot_samples` reads from the result)."""
-    found = []
-    if out.times.size >= 2:
-        for robot, sl in zip(system.robots, system.joint_slices, strict=True):
-            s = samples_of(robot.name, robot.joint_names, out.times, out.q[:, sl],
-                           out.qd[:, sl], qdd[:, sl])
-            found.append(spline_excess(s.t, s.positions, s.velocities, JointLimits.of(robot)))
-    e = worst_excess(found)
-    return {"position": e.position, "velocity": e.velocity, "acceleration": e.acceleration,
-            "jerk": e.jerk}
+    (:func:`kdqp.export.samples_excess` of :func:`kdqp.export.samples_of` the arrays,
+    the same samples :func:`kdqp.export.robot_samples` reads from the result)."""
+    samples = [samples_of(robot.name, robot.joint_names, out.times, out.q[:, sl],
+                          out.qd[:, sl], qdd[:, sl])
+               for robot, sl in zip(system.robots, system.joint_slices, strict=True)]
+    return samples_excess(samples, [JointLimits.of(r) for r in system.robots]).figures()
 
 
 def _pinv_clearance(problem: PlanProblem, q: Array) -> dict[str, Any]:

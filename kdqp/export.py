@@ -61,6 +61,9 @@ from kdqp.errors import KdqpError, RequestError
 
 Array = NDArray[np.float64]
 
+#: The kinds of limit an export is measured against (:class:`LimitExcess`).
+EXCESS_KINDS = ("position", "velocity", "acceleration", "jerk")
+
 #: Message type of the export (ROS 2).
 MSGTYPE = "trajectory_msgs/msg/JointTrajectory"
 
@@ -433,6 +436,16 @@ class LimitExcess:
         """The largest of ``1 +`` each excess: how far past its limits the motion runs."""
         return 1.0 + max(self.position, self.velocity, self.acceleration, self.jerk)
 
+    def figures(self) -> dict[str, float]:
+        """The four excesses by kind (``diagnostics.export_excess``)."""
+        return {kind: float(getattr(self, kind)) for kind in EXCESS_KINDS}
+
+    @classmethod
+    def from_figures(cls, figures: dict[str, float]) -> LimitExcess:
+        """The excess of :meth:`figures` (without ``worst``)."""
+        position, velocity, acceleration, jerk = (float(figures[k]) for k in EXCESS_KINDS)
+        return cls(position, velocity, acceleration, jerk)
+
 
 def _point_times(points: Sequence[dict[str, Any]]) -> Array:
     """``time_from_start`` of the points as a controller reads it [s] (K,)."""
@@ -608,11 +621,16 @@ def _largest(arrays: list[Array], relative: Callable[[Array], Array], t: Array
 
 def worst_excess(excesses: Sequence[LimitExcess]) -> LimitExcess:
     """The largest figure of each kind among ``excesses`` (zeros for none)."""
-    def worst(kind: str) -> float:
-        return max((float(getattr(e, kind)) for e in excesses), default=0.0)
+    return LimitExcess.from_figures({kind: max((float(getattr(e, kind)) for e in excesses),
+                                               default=0.0) for kind in EXCESS_KINDS})
 
-    return LimitExcess(worst("position"), worst("velocity"), worst("acceleration"),
-                       worst("jerk"))
+
+def samples_excess(samples: Sequence[RobotSamples], limits: Sequence[JointLimits]
+                   ) -> LimitExcess:
+    """The largest excess of each kind of the robots' exports (:func:`spline_excess` of
+    each robot's samples against its limits; robots with fewer than 2 samples count 0)."""
+    return worst_excess([spline_excess(s.t, s.positions, s.velocities, lim)
+                         for s, lim in zip(samples, limits, strict=True) if s.t.size >= 2])
 
 
 def spline_excess(t: Array, q: Array, v: Array, limits: JointLimits) -> LimitExcess:
@@ -659,7 +677,8 @@ def spline_excess(t: Array, q: Array, v: Array, limits: JointLimits) -> LimitExc
 __all__ = [
     "MSGTYPE", "REST_SPEED", "JointLimits", "LimitExcess", "RobotSamples", "check_limits",
     "duration", "export_times", "from_ros_message", "interpolants", "interpolate",
-    "robot_samples", "sample_derivatives", "samples_of", "spline_excess", "to_csv",
+    "robot_samples", "sample_derivatives", "samples_excess", "samples_of", "spline_excess",
+    "to_csv",
     "to_joint_trajectories", "to_joint_trajectory", "to_ros_message", "topic_name",
     "worst_excess", "write_rosbag",
 ]

@@ -64,7 +64,7 @@ from kdqp.terms import (
     StepContext,
     zero_cost,
 )
-from kdqp.tick import CompiledStep, stacked_rows, unsupported
+from kdqp.tick import CompiledStep, sole_damper, stacked_rows, unsupported
 
 __all__ = ["MAX_CORRECTIONS", "PlanOutput", "Planner", "ProgressCallback", "StepRecord",
            "StepState", "sample_times"]
@@ -273,11 +273,10 @@ class Planner:
         every pair (:meth:`kdqp.tick.CompiledStep.set_collision`): that damper and the
         compiled step's memory source (:meth:`VelocityDamper.lend`), else ``None``."""
         compiled = self._compiled
-        rows = () if compiled is None else compiled.row_terms
-        damper = rows[0] if len(rows) == 1 else None
-        if compiled is None or not isinstance(damper, VelocityDamper) or \
-                damper is not self._diagnoser or not compiled.set_collision(damper,
-                                                                           self.slices):
+        damper = None if compiled is None else sole_damper(compiled.row_terms,
+                                                            self._diagnoser)
+        if compiled is None or damper is None or not compiled.set_collision(damper,
+                                                                            self.slices):
             return None, None
         return damper, compiled.lent_memory
 

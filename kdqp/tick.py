@@ -74,7 +74,8 @@ from kdqp.robot import RobotGroup
 from kdqp.se3 import Array
 from kdqp.terms import Constraint, Objective, StepContext
 
-__all__ = ["CompiledStep", "Stepped", "available", "stacked_rows", "unsupported"]
+__all__ = ["CompiledStep", "Stepped", "available", "sole_damper", "stacked_rows",
+           "unsupported"]
 
 #: The daqp release whose C records ``kdqp/_tick.c`` declares (major, minor).
 DAQP_ABI = (0, 11)
@@ -203,6 +204,17 @@ def stacked_rows(terms: Sequence[Constraint], context: StepContext
     if g is None or h is None:
         return None
     return np.ascontiguousarray(g, dtype=float), np.ascontiguousarray(h, dtype=float)
+
+
+def sole_damper(row_terms: Sequence[Constraint], clearance_source: object
+                ) -> VelocityDamper | None:
+    """The compiled step's one row term when it is a velocity damper that is also the
+    clearance record's source (:attr:`kdqp.planner.Planner.clearance_source`): the damper
+    whose rows and clearance come from one evaluation, and which
+    :meth:`CompiledStep.set_collision` may let the C code compute; else ``None``."""
+    damper = row_terms[0] if len(row_terms) == 1 else None
+    return damper if isinstance(damper, VelocityDamper) and damper is clearance_source \
+        else None
 
 
 @dataclass(slots=True)
@@ -465,7 +477,6 @@ class CompiledStep:
         kin = self.group.unpack(*outs) if kinematics else None
         return Stepped(x, q_next, kin, residual, corrections, error, solve_time, condition,
                        bool(relaxed), slack, clearance, closest, n_rows, held)
-
 
     def kinematics_at(self, q: Array) -> tuple[Array, list[Array], list[Array]]:
         """The kinematics at ``q`` (n_joints,) as :meth:`kdqp.robot.RobotGroup.kinematics`

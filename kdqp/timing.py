@@ -63,6 +63,7 @@ from kdqp.export import (
     export_times,
     robot_samples,
     sample_derivatives,
+    samples_excess,
     spline_excess,
     worst_excess,
 )
@@ -481,15 +482,10 @@ def export_excess(problem: PlanProblem, result: Any) -> LimitExcess:
     (measured from the planner's arrays), else measured from the result."""
     figures = getattr(getattr(result, "diagnostics", None), "export_excess", None)
     if isinstance(figures, dict):
-        return LimitExcess(float(figures["position"]), float(figures["velocity"]),
-                           float(figures["acceleration"]), float(figures["jerk"]))
-    found = []
-    for i, robot in enumerate(problem.system.robots):
-        samples = robot_samples(result, i)
-        if samples.t.size >= 2:
-            found.append(spline_excess(samples.t, samples.positions, samples.velocities,
-                                       JointLimits.of(robot)))
-    return worst_excess(found)
+        return LimitExcess.from_figures(figures)
+    robots = problem.system.robots
+    return samples_excess([robot_samples(result, i) for i in range(len(robots))],
+                          [JointLimits.of(r) for r in robots])
 
 
 def export_ratio(problem: PlanProblem, result: Any) -> float:

@@ -271,19 +271,19 @@ def _controllers(description: dict[str, Any], relax: bool = True
     return fast, slow
 
 
-def _tray(collision: bool = False) -> tuple[dict[str, Any], Any]:
-    request = build_request(duration=2.0, collision=collision)[0]
-    problem = kdqp.compile_request(request)
-    description = copy.deepcopy(request)
-    del description["task"]["trajectory"]
-    return description, problem
-
-
-def _paper() -> tuple[dict[str, Any], Any]:
-    request = paper_request()
+def _described(request: dict[str, Any]) -> tuple[dict[str, Any], Any]:
+    """A plan request as a controller description (no trajectory) and its problem."""
     description = copy.deepcopy(request)
     del description["task"]["trajectory"]
     return description, kdqp.compile_request(request)
+
+
+def _tray(collision: bool = False) -> tuple[dict[str, Any], Any]:
+    return _described(build_request(duration=2.0, collision=collision)[0])
+
+
+def _paper() -> tuple[dict[str, Any], Any]:
+    return _described(paper_request())
 
 
 def _tray_collision() -> tuple[dict[str, Any], Any]:
@@ -291,26 +291,17 @@ def _tray_collision() -> tuple[dict[str, Any], Any]:
 
 
 def _paper_pillar() -> tuple[dict[str, Any], Any]:
-    request = scene_request()
-    description = copy.deepcopy(request)
-    del description["task"]["trajectory"]
-    return description, kdqp.compile_request(request)
+    return _described(scene_request())
 
 
 def _bench_scene() -> tuple[dict[str, Any], Any]:
     """The 14 capsules and five obstacles of examples/bench_tick.py."""
-    request = scene_request(obstacles=bench_obstacles())
-    description = copy.deepcopy(request)
-    del description["task"]["trajectory"]
-    return description, kdqp.compile_request(request)
+    return _described(scene_request(obstacles=bench_obstacles()))
 
 
 def _paper_pillar_as(shape: dict[str, Any]) -> tuple[dict[str, Any], Any]:
-    request = scene_request(obstacles=[{
-        "name": "pillar", "pose": {"position": [0.61, -0.43, 0.0]}, "shape": shape}])
-    description = copy.deepcopy(request)
-    del description["task"]["trajectory"]
-    return description, kdqp.compile_request(request)
+    return _described(scene_request(obstacles=[{
+        "name": "pillar", "pose": {"position": [0.61, -0.43, 0.0]}, "shape": shape}]))
 
 
 def _paper_mesh() -> tuple[dict[str, Any], Any]:
