@@ -49,6 +49,7 @@ waypoints):
 from __future__ import annotations
 
 import dataclasses
+import functools
 from collections.abc import Callable
 from typing import Any
 
@@ -146,12 +147,17 @@ class PathSamples:
     q: Array
     output: PlanOutput
 
-    def joints(self, s: Array) -> Array:
-        """Joint values at path parameters ``s`` (K,), by the cubic spline TOPP-RA times
-        (K × n_joints)."""
+    @functools.cached_property
+    def spline(self) -> Any:
+        """The cubic spline of the joint path TOPP-RA times (scipy ``CubicSpline`` over
+        :attr:`grid`, made once)."""
         from scipy.interpolate import CubicSpline
 
-        return np.asarray(CubicSpline(self.grid, self.q, axis=0)(np.asarray(s)))
+        return CubicSpline(self.grid, self.q, axis=0)
+
+    def joints(self, s: Array) -> Array:
+        """Joint values at path parameters ``s`` (K,), by :attr:`spline` (K × n_joints)."""
+        return np.asarray(self.spline(np.asarray(s)))
 
     def along(self, timing: TimeLaw) -> Callable[[Array], Array]:
         """``q(s(t))``: the joint path as a function of time under ``timing``."""
@@ -184,9 +190,7 @@ class ArcLength:
     """
 
     def __init__(self, path: PathSamples, waypoints: Array) -> None:
-        from scipy.interpolate import CubicSpline
-
-        spline = CubicSpline(path.grid, path.q, axis=0)
+        spline = path.spline
         self.grid = path.grid
         self._d1, self._d2 = spline.derivative(1), spline.derivative(2)
         self._nodes, self._weights = np.polynomial.legendre.leggauss(GAUSS_NODES)
